@@ -1,0 +1,281 @@
+"""The asyncio bridge over the synchronous Zenoh API.
+
+Zenoh calls our callbacks on its own threads. They never block and never touch asyncio state
+directly: each one converts the Zenoh object to plain Python data at once and hands it to the
+event loop with ``call_soon_threadsafe`` (see ../docs/notes-zenoh.md, "asyncio").
+
+- :meth:`Bus.subscribe` gives an :class:`Inbox`, an async iterator of :class:`Received` samples,
+  optionally bounded with drop-oldest semantics (camera frames: a slow consumer loses old frames,
+  never stalls the publisher).
+- :meth:`Bus.get` is an awaitable query that returns every reply as a :class:`BusReply`.
+- :meth:`Bus.serve` runs an async handler on the loop for each query of a queryable.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import dataclass, field
+
+import zenoh
+
+from shared.config import BusConfig
+
+log = logging.getLogger("mopp.bus")
+
+
+@dataclass(frozen=True)
+class Received:
+    """One sample, copied out of Zenoh: key, payload bytes, and whether it was a PUT."""
+
+    key: str
+    payload: bytes
+    is_put: bool = True
+    encoding: str = ""
+
+
+@dataclass(frozen=True)
+class BusReply:
+    """One reply to a query: ``ok`` False means the replier answered ``reply_err``."""
+
+    ok: bool
+    payload: bytes
+    key: str | None = None
+    encoding: str = ""
+
+    def text(self) -> str:
+        return self.payload.decode("utf-8", errors="replace")
+
+    def json(self) -> object:
+        return json.loads(self.payload)
+
+
+def split_parameters(text: str) -> dict[str, str]:
+    """Selector parameters as a dict, accepting both ``;`` (Zenoh) and ``&`` (URL habit).
+
+    Zenoh splits only on ``;``: ``?start=3&goal=17`` would arrive as ``start='3&goal=17'``.
+    A parameter given twice keeps its last value; a bare name maps to ``""``.
+    """
+    params: dict[str, str] = {}
+    for part in text.replace("&", ";").split(";"):
+        if not part.strip():
+            continue
+        name, _, value = part.partition("=")
+        params[name.strip()] = value.strip()
+    return params
+
+
+class Inbox:
+    """Samples of one subscription, as an async iterator (bounded: drops the oldest)."""
+
+    def __init__(self, key: str, maxsize: int = 0) -> None:
+        self.key = key
+        self.maxsize = maxsize
+        self.received = 0
+        self.dropped = 0
+        self._queue: asyncio.Queue[Received | None] = asyncio.Queue()
+        self._subscriber: zenoh.Subscriber | None = None
+
+    def _deliver(self, item: Received | None) -> None:  # runs on the loop thread
+        if item is not None:
+            self.received += 1
+            if self.maxsize and self._queue.qsize() >= self.maxsize:
+                self._queue.get_nowait()
+                self.dropped += 1
+        self._queue.put_nowait(item)
+
+    def pending(self) -> int:
+        return self._queue.qsize()
+
+    async def get(self) -> Received | None:
+        """The next sample, or None once the subscription is closed."""
+        return await self._queue.get()
+
+    def __aiter__(self) -> AsyncIterator[Received]:
+        return self._iterate()
+
+    async def _iterate(self) -> AsyncIterator[Received]:
+        while (item := await self._queue.get()) is not None:
+            yield item
+
+    def close(self) -> None:
+        if self._subscriber is not None:
+            self._subscriber.undeclare()
+            self._subscriber = None
+
+
+class Request:
+    """A query handed to an async handler: parameters parsed, reply helpers that cannot raise."""
+
+    def __init__(self, query: zenoh.Query) -> None:
+        self._query = query
+        self.key = str(query.key_expr)
+        self.raw_parameters = str(query.parameters)
+        self.parameters = split_parameters(self.raw_parameters)
+        payload = query.payload
+        self.payload = payload.to_bytes() if payload is not None else b""
+        self.replied = False
+
+    def reply(self, payload: bytes | str, encoding: zenoh.Encoding | None = None, key: str | None = None) -> None:
+        self._query.reply(key or self.key, payload, encoding=encoding)
+        self.replied = True
+
+    def reply_json(self, value: object) -> None:
+        self.reply(json.dumps(value), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+    def reply_err(self, message: str) -> None:
+        self._query.reply_err(message, encoding=zenoh.Encoding.TEXT_PLAIN)
+        self.replied = True
+
+    def finish(self) -> None:
+        self._query.drop()
+
+
+QueryHandler = Callable[[Request], Awaitable[None]]
+
+
+@dataclass
+class Bus:
+    """One open Zenoh session, used from one asyncio loop."""
+
+    session: zenoh.Session
+    loop: asyncio.AbstractEventLoop
+    _declared: list = field(default_factory=list)
+
+    @classmethod
+    async def open(cls, config: BusConfig) -> Bus:
+        """Open the session off the loop (a client may wait for its router)."""
+        loop = asyncio.get_running_loop()
+        session = await loop.run_in_executor(None, zenoh.open, config.to_zenoh())
+        return cls(session, loop)
+
+    # --- publish / subscribe ------------------------------------------------------------------
+
+    def subscribe(self, key: str, *, maxsize: int = 0) -> Inbox:
+        """Subscribe to ``key``; ``maxsize`` > 0 bounds the inbox, dropping the oldest sample."""
+        inbox = Inbox(key, maxsize)
+        loop = self.loop
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            item = Received(str(sample.key_expr), sample.payload.to_bytes(),
+                            sample.kind == zenoh.SampleKind.PUT, str(sample.encoding))
+            loop.call_soon_threadsafe(inbox._deliver, item)
+
+        def on_close() -> None:
+            if not loop.is_closed():
+                loop.call_soon_threadsafe(inbox._deliver, None)
+
+        inbox._subscriber = self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, on_close))
+        self._declared.append(inbox._subscriber)
+        return inbox
+
+    def publisher(self, key: str, *, priority: zenoh.Priority = zenoh.Priority.DATA,
+                  drop_when_congested: bool = False, express: bool = False) -> zenoh.Publisher:
+        """A publisher; frames use ``drop_when_congested`` so a slow reader never stalls the camera."""
+        congestion = zenoh.CongestionControl.DROP if drop_when_congested else zenoh.CongestionControl.BLOCK
+        publisher = self.session.declare_publisher(key, priority=priority, congestion_control=congestion,
+                                                   express=express)
+        self._declared.append(publisher)
+        return publisher
+
+    async def wait_matching(self, publisher: zenoh.Publisher, timeout: float = 5.0) -> bool:
+        """Wait until some subscriber matches (the first message of a new publisher is lost otherwise)."""
+        deadline = self.loop.time() + timeout
+        while not publisher.matching_status.matching:
+            if self.loop.time() >= deadline:
+                return False
+            await asyncio.sleep(0.02)
+        return True
+
+    def put(self, key: str, payload: bytes | str, *, priority: zenoh.Priority = zenoh.Priority.DATA,
+            encoding: zenoh.Encoding | None = None) -> None:
+        self.session.put(key, payload, priority=priority, encoding=encoding)
+
+    # --- queries ------------------------------------------------------------------------------
+
+    async def get(self, selector: str, *, payload: bytes | str | None = None, timeout: float = 5.0,
+                  all_replies: bool = False) -> list[BusReply]:
+        """Send a query and await all replies (or none, at once, when no queryable matches).
+
+        ``all_replies`` disables consolidation (Zenoh otherwise keeps the last reply per key).
+        """
+        loop = self.loop
+        done: asyncio.Future[list[BusReply]] = loop.create_future()
+        replies: list[BusReply] = []
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                sample = reply.ok
+                replies.append(BusReply(True, sample.payload.to_bytes(), str(sample.key_expr),
+                                        str(sample.encoding)))
+            else:
+                replies.append(BusReply(False, reply.err.payload.to_bytes(), None, str(reply.err.encoding)))
+
+        def on_done() -> None:
+            if not loop.is_closed():
+                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(list(replies)))
+
+        consolidation = zenoh.ConsolidationMode.NONE if all_replies else None
+        self.session.get(selector, zenoh.handlers.Callback(on_reply, on_done), payload=payload,
+                         timeout=timeout, consolidation=consolidation)
+        return await done
+
+    def serve(self, key: str, handler: QueryHandler, *, on_error: Callable[[Exception], None] | None = None,
+              complete: bool = True) -> zenoh.Queryable:
+        """Answer queries on ``key`` with ``handler`` on the loop; a crash becomes ``reply_err``."""
+        loop = self.loop
+
+        async def run(request: Request) -> None:
+            try:
+                await handler(request)
+            except Exception as exc:  # the service must keep serving whatever one query does
+                log.exception("query handler failed on %s", request.key)
+                if on_error:
+                    on_error(exc)
+                if not request.replied:
+                    request.reply_err(f"internal error while answering {request.key}: {exc}")
+            finally:
+                request.finish()
+
+        def on_query(query: zenoh.Query) -> None:
+            request = Request(query)
+            asyncio.run_coroutine_threadsafe(run(request), loop)
+
+        queryable = self.session.declare_queryable(key, zenoh.handlers.Callback(on_query), complete=complete)
+        self._declared.append(queryable)
+        return queryable
+
+    # --- liveliness ---------------------------------------------------------------------------
+
+    def declare_alive(self, key: str) -> zenoh.LivelinessToken:
+        token = self.session.liveliness().declare_token(key)
+        self._declared.append(token)
+        return token
+
+    async def alive_keys(self, pattern: str, timeout: float = 2.0) -> list[str]:
+        """Keys of the liveliness tokens alive now under ``pattern``."""
+        loop = self.loop
+        done: asyncio.Future[list[str]] = loop.create_future()
+        keys: list[str] = []
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                keys.append(str(reply.ok.key_expr))
+
+        def on_done() -> None:
+            if not loop.is_closed():
+                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(sorted(set(keys))))
+
+        self.session.liveliness().get(pattern, zenoh.handlers.Callback(on_reply, on_done), timeout=timeout)
+        return await done
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # already undeclared or session gone: nothing left to release
+                pass
+        self._declared.clear()
+        self.session.close()

@@ -1,0 +1,245 @@
+"""The ``mopp`` command: one thin entry point over the services and tools.
+
+Each sub-command is a ``main(argv) -> int`` in the module that owns it; this file only
+dispatches (imports are lazy so that ``mopp status`` does not load torch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import importlib
+import json
+import sys
+import time
+from urllib.parse import quote
+
+from shared import keys
+from shared.bus import Bus
+from shared.config import DEFAULT_ROUTER, add_bus_arguments, bus_config_from_args
+from shared.log import setup_logging
+from shared.runtime import run_async
+
+# name -> (module, function, one-line help)
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "demo": ("services.replay.demo", "main", "end-to-end demo on the embedded synthetic town"),
+    "up": ("shared.cli", "up_main", "start the router and the services, supervise them"),
+    "status": ("shared.cli", "status_main", "list the live services and their counters"),
+    "plan": ("shared.cli", "plan_main", "ask the planner for the Pareto-optimal paths"),
+    "router": ("shared.router", "main", "run the Zenoh router"),
+    "planner": ("services.planner.service", "main", "run the planner service"),
+    "detector": ("services.detector.service", "main", "run the detector service"),
+    "slam": ("services.slam.service", "main", "run the SLAM service (offline with --kitti)"),
+    "replay": ("services.replay.service", "main", "publish a KITTI-layout sequence on the bus"),
+    "synth": ("services.replay.synth.cli", "main", "render the synthetic town as a KITTI sequence"),
+    "detect": ("services.detector.cli", "main", "detect vehicles in image files"),
+    "pareto": ("services.planner.edges_cli", "main", "Pareto paths on an edges.csv file, offline"),
+    "plot": ("services.planner.plot", "main", "draw the map, the Pareto paths and the front"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: mopp COMMAND [options]   (mopp COMMAND --help for its options)\n\ncommands:")
+        for name, (_, _, text) in COMMANDS.items():
+            print(f"  {name:<10} {text}")
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name == "slam" and "--kitti" in rest:
+        module, function = "services.slam.cli", "main"
+    elif name in COMMANDS:
+        module, function, _ = COMMANDS[name]
+    else:
+        print(f"mopp: unknown command {name!r}; run 'mopp --help' for the list", file=sys.stderr)
+        return 2
+    return int(getattr(importlib.import_module(module), function)(rest) or 0)
+
+
+# --- mopp up --------------------------------------------------------------------------------------
+
+
+def up_main(argv: list[str]) -> int:
+    from shared.supervisor import DEFAULT_SERVICES, SERVICE_MODULES, Supervisor
+
+    parser = argparse.ArgumentParser(prog="mopp up", description=up_main.__doc__)
+    parser.add_argument("--endpoint", default=DEFAULT_ROUTER, help=f"router endpoint (default {DEFAULT_ROUTER})")
+    parser.add_argument("--services", default=",".join(DEFAULT_SERVICES),
+                        help=f"comma-separated, from {','.join(SERVICE_MODULES)} (default: %(default)s)")
+    parser.add_argument("--no-restart", action="store_true", help="do not restart a service that dies")
+    parser.add_argument("--log-dir", help="write each service's log to LOG_DIR/<service>.log")
+    parser.add_argument("--timeout", type=float, default=90.0, help="seconds to wait for liveliness")
+    args = parser.parse_args(argv)
+    log = setup_logging("up")
+    names = [n.strip() for n in args.services.split(",") if n.strip()]
+    try:
+        supervisor = Supervisor.for_services(names, args.endpoint, log, restart=not args.no_restart,
+                                             log_dir=args.log_dir)
+    except ValueError as exc:
+        print(f"mopp up: {exc}", file=sys.stderr)
+        return 2
+    return run_async(_up(supervisor, args.timeout))
+
+
+async def _up(supervisor, timeout: float) -> int:
+    import signal
+
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    supervisor.start_all()
+    try:
+        alive = await supervisor.wait_alive(timeout)
+        for child in supervisor.children:
+            state = "up" if child.name in alive else "NOT UP"
+            print(f"{child.name:<10} {state:<7} pid {child.process.pid}", flush=True)
+        missing = [c.name for c in supervisor.children if c.name not in alive]
+        print("all services up; Ctrl-C stops them" if not missing else f"not up: {', '.join(missing)}",
+              flush=True)
+        while not stop.is_set():
+            supervisor.check_children()
+            try:
+                await asyncio.wait_for(stop.wait(), 0.5)
+            except TimeoutError:
+                pass
+        return 0 if not missing else 1
+    finally:
+        supervisor.stop_all()
+
+
+# --- mopp status ----------------------------------------------------------------------------------
+
+
+def status_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="mopp status", description="List the live MOPP services.")
+    add_bus_arguments(parser)
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--timeout", type=float, default=2.0)
+    args = parser.parse_args(argv)
+    return run_async(_status(args))
+
+
+async def _status(args) -> int:
+    config = bus_config_from_args(args)
+    try:
+        bus = await Bus.open(config)
+    except Exception as exc:
+        print(f"mopp status: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
+        return 1
+    try:
+        services = sorted(keys.service_of_alive_key(k) for k in await bus.alive_keys(keys.ALIVE_PATTERN,
+                                                                                      args.timeout))
+        stats = {}
+        for reply in await bus.get(keys.STATS_PATTERN, timeout=args.timeout, all_replies=True):
+            if reply.ok:
+                body = reply.json()
+                stats[body.get("service", reply.key)] = body
+    finally:
+        bus.close()
+    if args.json:
+        print(json.dumps({"alive": services, "stats": stats}, indent=2))
+    else:
+        if not services:
+            print("no MOPP service is alive")
+        for name in services:
+            counters = stats.get(name, {}).get("counters", {})
+            summary = ", ".join(f"{k}={v}" for k, v in sorted(counters.items()) if ":" not in k)
+            print(f"{name:<10} alive   {summary}")
+    return 0 if services else 1
+
+
+# --- mopp plan ------------------------------------------------------------------------------------
+
+
+def plan_selector(start: str, goal: str, objectives: str | None = None, max_paths: int | None = None,
+                  by_xy: bool = False) -> str:
+    """The ``mopp/plan`` selector for a request (``;`` separates Zenoh selector parameters)."""
+    names = ("start_xy", "goal_xy") if by_xy else ("start", "goal")
+    params = [f"{names[0]}={quote(str(start), safe=',.-')}", f"{names[1]}={quote(str(goal), safe=',.-')}"]
+    if objectives:
+        params.append(f"objectives={objectives}")
+    if max_paths is not None:
+        params.append(f"max_paths={int(max_paths)}")
+    return f"{keys.PLAN}?{';'.join(params)}"
+
+
+def format_plan_table(plan: dict) -> str:
+    """The Pareto set of a plan reply as a text table, one row per path."""
+    objectives = plan.get("objectives", [])
+    lines = [f"{len(plan.get('paths', []))} Pareto-optimal path(s) from {plan.get('start')} to "
+             f"{plan.get('goal')} ({'complete' if plan.get('complete') else 'INCOMPLETE'}; "
+             f"graph v{plan.get('graph', {}).get('version', '?')}, {plan.get('elapsed_ms', 0):.1f} ms)"]
+    header = ["#", *objectives, "nodes"]
+    rows = []
+    for i, path in enumerate(plan.get("paths", []), 1):
+        cost = [f"{c:.2f}" if isinstance(c, float) and not float(c).is_integer() else f"{c:g}"
+                for c in path.get("cost", [])]
+        nodes = path.get("nodes", [])
+        shown = " ".join(map(str, nodes)) if len(nodes) <= 16 else \
+            " ".join(map(str, nodes[:7])) + f" ... ({len(nodes) - 14} more) ... " + " ".join(map(str, nodes[-7:]))
+        rows.append([str(i), *cost, shown])
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header) - 1)]
+    for row in [header, *rows]:
+        lines.append("  ".join(cell.rjust(w) for cell, w in zip(row, widths)) + "  " + row[-1])
+    if plan.get("reason"):
+        lines.append(f"note: {plan['reason']}")
+    return "\n".join(lines)
+
+
+def plan_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="mopp plan", description="Ask the planner for the Pareto set.")
+    add_bus_arguments(parser)
+    parser.add_argument("--start", required=True, help="start keyframe id (or x,z with --xy)")
+    parser.add_argument("--goal", required=True, help="goal keyframe id (or x,z with --xy)")
+    parser.add_argument("--xy", action="store_true", help="start/goal are positions; use the nearest keyframes")
+    parser.add_argument("--objectives", help="comma-separated subset and order, e.g. distance,car")
+    parser.add_argument("--max-paths", type=int)
+    parser.add_argument("--json", action="store_true", help="print the planner's JSON reply")
+    parser.add_argument("--plot", metavar="FILE.png", help="also draw the map and the paths")
+    parser.add_argument("--timeout", type=float, default=10.0)
+    args = parser.parse_args(argv)
+    return run_async(_plan(args))
+
+
+async def _plan(args) -> int:
+    config = bus_config_from_args(args)
+    selector = plan_selector(args.start, args.goal, args.objectives, args.max_paths, args.xy)
+    try:
+        bus = await Bus.open(config)
+    except Exception as exc:
+        print(f"mopp plan: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
+        return 1
+    try:
+        started = time.perf_counter()
+        replies = await bus.get(selector, timeout=args.timeout)
+        graph_replies = await bus.get(keys.GRAPH, timeout=args.timeout) if args.plot else []
+    finally:
+        bus.close()
+    if not replies:
+        print(f"mopp plan: no planner answered {selector} (is 'mopp up' running?)", file=sys.stderr)
+        return 1
+    reply = replies[0]
+    if not reply.ok:
+        print(f"mopp plan: the planner refused the request: {reply.text()}", file=sys.stderr)
+        return 1
+    plan = reply.json()
+    if args.json:
+        print(json.dumps(plan, indent=2))
+    else:
+        print(format_plan_table(plan))
+        print(f"(round trip {1000 * (time.perf_counter() - started):.1f} ms)")
+    if args.plot:
+        from services.planner.plot import draw_plan
+
+        graph = graph_replies[0].json() if graph_replies and graph_replies[0].ok else None
+        if graph is None:
+            print("mopp plan: no graph to plot (mopp/graph did not answer)", file=sys.stderr)
+            return 1
+        draw_plan(graph, plan, args.plot)
+        print(f"picture written to {args.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,335 @@
+"""Message schemas of the MOPP bus: typed dataclasses with a msgpack encoding.
+
+Every message on the wire is a msgpack map ``{"schema": <name>, "v": <version>, <fields>...}``.
+:func:`decode` checks the schema name, the version and the type of every field, and runs the
+message's own ``validate`` (shapes, ranges), so a malformed or foreign message becomes a
+:class:`MessageError` the service logs and counts instead of a crash deeper inside.
+
+Plan and graph replies are JSON (for ``z_get`` users), not msgpack; see services/planner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+MAX_MESSAGE_BYTES = 32 * 1024 * 1024  # larger payloads are rejected before unpacking
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected schema."""
+
+
+M = TypeVar("M", bound="Message")
+
+
+@dataclass
+class Message:
+    """Base of all bus messages. Subclasses set ``SCHEMA`` and may override :meth:`validate`."""
+
+    SCHEMA: ClassVar[str] = ""
+    VERSION: ClassVar[int] = SCHEMA_VERSION
+
+    def validate(self) -> None:
+        """Check invariants beyond field types; raise MessageError."""
+
+    def encode(self) -> bytes:
+        body = {"schema": self.SCHEMA, "v": self.VERSION}
+        body.update(dataclasses.asdict(self))
+        return msgpack.packb(body, use_bin_type=True)
+
+
+def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
+    """Decode and validate ``payload`` as a ``cls`` message.
+
+    Raises MessageError naming what is wrong: not msgpack, not a map, another schema, another
+    version, a missing or unexpected field, a field of the wrong type, or a failed invariant.
+    """
+    raw = bytes(payload)
+    if len(raw) > MAX_MESSAGE_BYTES:
+        raise MessageError(f"{cls.SCHEMA}: payload of {len(raw)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    try:
+        body = msgpack.unpackb(raw, raw=False, strict_map_key=False)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise MessageError(f"{cls.SCHEMA}: payload is not msgpack ({type(exc).__name__}: {exc})") from None
+    if not isinstance(body, dict):
+        raise MessageError(f"{cls.SCHEMA}: expected a map, got {type(body).__name__}")
+    schema, version = body.pop("schema", None), body.pop("v", None)
+    if schema != cls.SCHEMA:
+        raise MessageError(f"expected schema {cls.SCHEMA!r}, got {schema!r}")
+    if version != cls.VERSION:
+        raise MessageError(f"{cls.SCHEMA}: unsupported schema version {version!r} (this build speaks {cls.VERSION})")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unexpected = sorted(set(body) - names)
+    if unexpected:
+        raise MessageError(f"{cls.SCHEMA}: unexpected field(s) {unexpected}")
+    values = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in body:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise MessageError(f"{cls.SCHEMA}: missing field {f.name!r}")
+            continue
+        values[f.name] = _check_type(cls.SCHEMA, f.name, body[f.name], hints[f.name])
+    message = cls(**values)
+    message.validate()
+    return message
+
+
+def _check_type(schema: str, name: str, value: Any, hint: Any) -> Any:
+    """Return ``value`` (ints widened to float where a float is expected) or raise MessageError."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        for option in typing.get_args(hint):
+            try:
+                return _check_type(schema, name, value, option)
+            except MessageError:
+                continue
+        raise MessageError(f"{schema}: field {name!r} has type {type(value).__name__}, expected {hint}")
+    if hint is type(None):
+        if value is None:
+            return None
+    elif hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif hint is bool:
+        if isinstance(value, bool):
+            return value
+    elif hint in (str, bytes):
+        if isinstance(value, hint):
+            return value
+    elif origin is list:
+        (item,) = typing.get_args(hint) or (Any,)
+        if isinstance(value, list):
+            return [_check_type(schema, f"{name}[{i}]", v, item) for i, v in enumerate(value)]
+    elif origin is dict:
+        key_t, val_t = typing.get_args(hint) or (Any, Any)
+        if isinstance(value, dict):
+            return {
+                _check_type(schema, f"{name} key", k, key_t): _check_type(schema, f"{name}[{k!r}]", v, val_t)
+                for k, v in value.items()
+            }
+    elif hint is Any:
+        return value
+    raise MessageError(f"{schema}: field {name!r} has type {type(value).__name__}, expected {hint}")
+
+
+def _require(condition: bool, schema: str, what: str) -> None:
+    if not condition:
+        raise MessageError(f"{schema}: {what}")
+
+
+def _check_pose(schema: str, name: str, pose: list[float]) -> None:
+    _require(len(pose) == 12, schema, f"{name} must have 12 numbers (3x4 row-major), got {len(pose)}")
+    _require(all(math.isfinite(x) for x in pose), schema, f"{name} has non-finite numbers")
+
+
+def pose_to_list(pose: np.ndarray) -> list[float]:
+    """A 4x4 or 3x4 camera-to-world matrix as the 12 row-major numbers of its top 3 rows."""
+    return [float(x) for x in np.asarray(pose, dtype=float)[:3, :4].reshape(12)]
+
+
+def pose_from_list(values: list[float]) -> np.ndarray:
+    """The 4x4 matrix of 12 row-major numbers."""
+    pose = np.eye(4)
+    pose[:3, :4] = np.asarray(values, dtype=float).reshape(3, 4)
+    return pose
+
+
+# --- replay -> slam, detector -------------------------------------------------------------------
+
+
+@dataclass
+class StereoFrame(Message):
+    """One rectified grey stereo pair; ``left``/``right`` are raw uint8 rows (height x width)."""
+
+    SCHEMA: ClassVar[str] = "stereo_frame"
+
+    sequence: str
+    index: int
+    timestamp: float
+    width: int
+    height: int
+    left: bytes
+    right: bytes
+
+    def validate(self) -> None:
+        _require(self.index >= 0, self.SCHEMA, f"index must be >= 0, got {self.index}")
+        _require(0 < self.width <= 8192 and 0 < self.height <= 8192, self.SCHEMA,
+                 f"implausible image size {self.width}x{self.height}")
+        size = self.width * self.height
+        for side in ("left", "right"):
+            got = len(getattr(self, side))
+            _require(got == size, self.SCHEMA, f"{side} image has {got} bytes, expected {size} "
+                     f"({self.width}x{self.height} grey)")
+
+    @classmethod
+    def from_arrays(cls, sequence: str, index: int, timestamp: float,
+                    left: np.ndarray, right: np.ndarray) -> StereoFrame:
+        height, width = left.shape[:2]
+        return cls(sequence, int(index), float(timestamp), int(width), int(height),
+                   np.ascontiguousarray(left, dtype=np.uint8).tobytes(),
+                   np.ascontiguousarray(right, dtype=np.uint8).tobytes())
+
+    def images(self) -> tuple[np.ndarray, np.ndarray]:
+        shape = (self.height, self.width)
+        return (np.frombuffer(self.left, np.uint8).reshape(shape),
+                np.frombuffer(self.right, np.uint8).reshape(shape))
+
+
+@dataclass
+class Calibration(Message):
+    """Rectified stereo intrinsics (pixels) and baseline (metres) of a sequence."""
+
+    SCHEMA: ClassVar[str] = "calibration"
+
+    sequence: str
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    baseline: float
+    width: int
+    height: int
+
+    def validate(self) -> None:
+        _require(self.fx > 0 and self.fy > 0, self.SCHEMA, "focal lengths must be positive")
+        _require(self.baseline > 0, self.SCHEMA, "baseline must be positive")
+        _require(self.width > 0 and self.height > 0, self.SCHEMA, "image size must be positive")
+
+
+@dataclass
+class EndOfSequence(Message):
+    """The replay has published every frame of ``sequence`` (``frames`` of them, last ``last_index``)."""
+
+    SCHEMA: ClassVar[str] = "end_of_sequence"
+
+    sequence: str
+    frames: int
+    last_index: int
+
+
+# --- slam -> planner, detector ------------------------------------------------------------------
+
+
+@dataclass
+class KeyframeEvent(Message):
+    """A new keyframe: its pose (camera-to-world 3x4) and the odometry edge from ``prev_id``.
+
+    ``distance`` is the distance travelled from ``prev_id`` (sum of per-frame camera-centre steps);
+    ``prev_frame_index`` lets the detector close the edge without waiting for other messages.
+    """
+
+    SCHEMA: ClassVar[str] = "keyframe"
+
+    id: int
+    frame_index: int
+    timestamp: float
+    pose: list[float]
+    prev_id: int | None
+    prev_frame_index: int | None
+    distance: float
+    sequence: str = ""
+
+    def validate(self) -> None:
+        _check_pose(self.SCHEMA, "pose", self.pose)
+        _require(self.id >= 0 and self.frame_index >= 0, self.SCHEMA, "id and frame_index must be >= 0")
+        _require(math.isfinite(self.distance) and self.distance >= 0, self.SCHEMA,
+                 f"distance must be finite and >= 0, got {self.distance}")
+        _require((self.prev_id is None) == (self.prev_frame_index is None), self.SCHEMA,
+                 "prev_id and prev_frame_index must both be set or both be null")
+
+
+@dataclass
+class LoopEvent(Message):
+    """An accepted, geometrically verified loop closure between keyframes ``a`` (older) and ``b``."""
+
+    SCHEMA: ClassVar[str] = "loop"
+
+    a: int
+    b: int
+    relative_pose: list[float]
+    inliers: int
+    distance: float
+
+    def validate(self) -> None:
+        _check_pose(self.SCHEMA, "relative_pose", self.relative_pose)
+        _require(self.a != self.b, self.SCHEMA, "a loop needs two different keyframes")
+        _require(math.isfinite(self.distance) and self.distance >= 0, self.SCHEMA, "distance must be >= 0")
+
+
+@dataclass
+class PosesEvent(Message):
+    """Optimised keyframe poses after a pose-graph optimisation (``version`` increases)."""
+
+    SCHEMA: ClassVar[str] = "poses"
+
+    version: int
+    ids: list[int]
+    poses: list[list[float]]
+
+    def validate(self) -> None:
+        _require(len(self.ids) == len(self.poses), self.SCHEMA, "ids and poses differ in length")
+        for i, pose in zip(self.ids, self.poses):
+            _check_pose(self.SCHEMA, f"pose of keyframe {i}", pose)
+
+
+@dataclass
+class SlamStatus(Message):
+    """A change of tracking state, e.g. ``lost`` or ``recovered``, with a human-readable reason."""
+
+    SCHEMA: ClassVar[str] = "slam_status"
+
+    frame_index: int
+    state: str
+    message: str
+
+
+# --- detector -> planner ------------------------------------------------------------------------
+
+
+@dataclass
+class EdgeCounts(Message):
+    """Vehicles counted along the odometry edge ``a -> b`` (see services/detector/counting.py).
+
+    ``revision`` grows when a count is republished (late frames, restart); the planner keeps the
+    highest revision. ``detections`` optionally carries per-frame boxes for visualisation.
+    """
+
+    SCHEMA: ClassVar[str] = "edge_counts"
+
+    a: int
+    b: int
+    counts: dict[str, int]
+    rule: str
+    frames_processed: int
+    frames_skipped: int
+    revision: int = 0
+    detections: list[Any] | None = None
+
+    def validate(self) -> None:
+        _require(all(v >= 0 for v in self.counts.values()), self.SCHEMA, "counts must be >= 0")
+        _require(self.frames_processed >= 0 and self.frames_skipped >= 0, self.SCHEMA,
+                 "frame counters must be >= 0")
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    StereoFrame, Calibration, EndOfSequence, KeyframeEvent, LoopEvent, PosesEvent, SlamStatus, EdgeCounts,
+)
+
+__all__ = [
+    "ALL_MESSAGES", "Calibration", "EdgeCounts", "EndOfSequence", "KeyframeEvent", "LoopEvent", "Message",
+    "MessageError", "PosesEvent", "SlamStatus", "StereoFrame", "decode", "field", "pose_from_list",
+    "pose_to_list",
+]
