@@ -118,7 +118,8 @@ class Request:
         self.payload = payload.to_bytes() if payload is not None else b""
         self.replied = False
 
-    def reply(self, payload: bytes | str, encoding: zenoh.Encoding | None = None, key: str | None = None) -> None:
+    def reply(self, payload: bytes | str, encoding: zenoh.Encoding | None = None,
+              key: str | None = None) -> None:
         self._query.reply(key or self.key, payload, encoding=encoding)
         self.replied = True
 

@@ -63,7 +63,8 @@ def up_main(argv: list[str]) -> int:
     from shared.supervisor import DEFAULT_SERVICES, SERVICE_MODULES, Supervisor
 
     parser = argparse.ArgumentParser(prog="mopp up", description=up_main.__doc__)
-    parser.add_argument("--endpoint", default=DEFAULT_ROUTER, help=f"router endpoint (default {DEFAULT_ROUTER})")
+    parser.add_argument("--endpoint", default=DEFAULT_ROUTER,
+                        help=f"router endpoint (default {DEFAULT_ROUTER})")
     parser.add_argument("--services", default=",".join(DEFAULT_SERVICES),
                         help=f"comma-separated, from {','.join(SERVICE_MODULES)} (default: %(default)s)")
     parser.add_argument("--no-restart", action="store_true", help="do not restart a service that dies")
@@ -176,8 +177,10 @@ def format_plan_table(plan: dict) -> str:
         cost = [f"{c:.2f}" if isinstance(c, float) and not float(c).is_integer() else f"{c:g}"
                 for c in path.get("cost", [])]
         nodes = path.get("nodes", [])
-        shown = " ".join(map(str, nodes)) if len(nodes) <= 16 else \
-            " ".join(map(str, nodes[:7])) + f" ... ({len(nodes) - 14} more) ... " + " ".join(map(str, nodes[-7:]))
+        shown = " ".join(map(str, nodes))
+        if len(nodes) > 16:
+            head, tail = " ".join(map(str, nodes[:7])), " ".join(map(str, nodes[-7:]))
+            shown = f"{head} ... ({len(nodes) - 14} more) ... {tail}"
         rows.append([str(i), *cost, shown])
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header) - 1)]
     for row in [header, *rows]:
@@ -192,7 +195,8 @@ def plan_main(argv: list[str]) -> int:
     add_bus_arguments(parser)
     parser.add_argument("--start", required=True, help="start keyframe id (or x,z with --xy)")
     parser.add_argument("--goal", required=True, help="goal keyframe id (or x,z with --xy)")
-    parser.add_argument("--xy", action="store_true", help="start/goal are positions; use the nearest keyframes")
+    parser.add_argument("--xy", action="store_true",
+                        help="start/goal are positions; use the nearest keyframes")
     parser.add_argument("--objectives", help="comma-separated subset and order, e.g. distance,car")
     parser.add_argument("--max-paths", type=int)
     parser.add_argument("--json", action="store_true", help="print the planner's JSON reply")

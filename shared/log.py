@@ -21,7 +21,8 @@ class _Formatter(logging.Formatter):
 
     def format(self, record: logging.LogRecord) -> str:
         fields = dict(getattr(record, "fields", {}) or {})
-        stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(record.created)) + f".{int(record.msecs):03d}"
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(record.created))
+        stamp += f".{int(record.msecs):03d}"
         message = record.getMessage()
         if record.exc_info:
             fields["exception"] = self.formatException(record.exc_info).splitlines()[-1]

@@ -66,7 +66,8 @@ def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
     if schema != cls.SCHEMA:
         raise MessageError(f"expected schema {cls.SCHEMA!r}, got {schema!r}")
     if version != cls.VERSION:
-        raise MessageError(f"{cls.SCHEMA}: unsupported schema version {version!r} (this build speaks {cls.VERSION})")
+        raise MessageError(f"{cls.SCHEMA}: unsupported schema version {version!r} "
+                           f"(this build speaks {cls.VERSION})")
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unexpected = sorted(set(body) - names)
