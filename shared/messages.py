@@ -325,12 +325,41 @@ class EdgeCounts(Message):
                  "frame counters must be >= 0")
 
 
+# --- late joiners ------------------------------------------------------------------------------
+
+
+@dataclass
+class GraphSnapshot(Message):
+    """The SLAM graph so far (answer of ``mopp/slam/graph``): each item an encoded message.
+
+    Carrying encoded KeyframeEvent / LoopEvent / PosesEvent bytes lets the receiver validate
+    every item with the same rules as live messages.
+    """
+
+    SCHEMA: ClassVar[str] = "graph_snapshot"
+
+    keyframes: list[bytes]
+    loops: list[bytes]
+    poses: bytes | None = None
+
+
+@dataclass
+class CountsSnapshot(Message):
+    """Every edge count the detector has published (answer of ``mopp/detector/counts``)."""
+
+    SCHEMA: ClassVar[str] = "counts_snapshot"
+
+    edges: list[bytes]
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     StereoFrame, Calibration, EndOfSequence, KeyframeEvent, LoopEvent, PosesEvent, SlamStatus, EdgeCounts,
+    GraphSnapshot, CountsSnapshot,
 )
 
 __all__ = [
-    "ALL_MESSAGES", "Calibration", "EdgeCounts", "EndOfSequence", "KeyframeEvent", "LoopEvent", "Message",
+    "ALL_MESSAGES", "Calibration", "CountsSnapshot", "EdgeCounts", "EndOfSequence", "GraphSnapshot",
+    "KeyframeEvent", "LoopEvent", "Message",
     "MessageError", "PosesEvent", "SlamStatus", "StereoFrame", "decode", "field", "pose_from_list",
     "pose_to_list",
 ]

@@ -1,0 +1,120 @@
+"""Plan requests: from selector parameters to a validated request, and from a search to the reply.
+
+Pure functions over the map (no bus): the service calls :func:`parse_plan_request` and
+:func:`plan_reply`; tests call them directly.
+
+Parameters of ``mopp/plan`` (``;`` or ``&`` between them):
+``start``/``goal`` keyframe ids, or ``start_xy``/``goal_xy`` map positions ``X,Z`` (metres, the first
+camera's x right / z forward) answered with the nearest keyframe; ``objectives`` subset and order
+(default ``distance,car,truck``); ``max_paths`` (default unlimited); ``all_paths=1`` lists every path
+sharing an optimal cost vector.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from services.planner.costgraph import CostGraph
+from services.planner.graph import MapGraph, UnknownObjectiveError
+from services.planner.pareto import ParetoResult, pareto_paths
+
+KNOWN_PARAMETERS = {"start", "goal", "start_xy", "goal_xy", "objectives", "max_paths", "all_paths"}
+
+
+class PlanRequestError(ValueError):
+    """A plan request the planner cannot answer; the message says what to fix."""
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    start: int
+    goal: int
+    objectives: tuple[str, ...]
+    max_paths: int | None = None
+    all_paths: bool = False
+
+
+def parse_plan_request(params: dict[str, str], graph: MapGraph) -> PlanRequest:
+    """Validate selector parameters against the current map; raise PlanRequestError."""
+    unknown = sorted(set(params) - KNOWN_PARAMETERS)
+    if unknown:
+        raise PlanRequestError(f"unknown parameter(s) {', '.join(unknown)}; "
+                               f"use {', '.join(sorted(KNOWN_PARAMETERS))}")
+    start = _endpoint(params, "start", graph)
+    goal = _endpoint(params, "goal", graph)
+    try:
+        objectives = graph.resolve_objectives(params["objectives"].split(",") if "objectives" in params else None)
+    except UnknownObjectiveError as exc:
+        raise PlanRequestError(str(exc)) from None
+    max_paths = None
+    if "max_paths" in params:
+        max_paths = _integer(params["max_paths"], "max_paths")
+        if max_paths < 1:
+            raise PlanRequestError(f"max_paths must be >= 1, got {max_paths}")
+    all_paths = params.get("all_paths", "0").lower() in ("1", "true", "yes", "")
+    return PlanRequest(start, goal, objectives, max_paths, all_paths)
+
+
+def _endpoint(params: dict[str, str], role: str, graph: MapGraph) -> int:
+    by_id, by_xy = params.get(role), params.get(f"{role}_xy")
+    if by_id is not None and by_xy is not None:
+        raise PlanRequestError(f"give either {role} or {role}_xy, not both")
+    if by_id is None and by_xy is None:
+        raise PlanRequestError(f"missing {role}: add {role}=<keyframe id> (or {role}_xy=X,Z) to the selector, "
+                               f"e.g. mopp/plan?start=3;goal=17")
+    if by_xy is not None:
+        try:
+            x, z = (float(v) for v in by_xy.split(","))
+        except ValueError:
+            raise PlanRequestError(f"{role}_xy must be two numbers X,Z (metres), got {by_xy!r}") from None
+        if not graph.keyframes:
+            raise PlanRequestError("the map has no keyframes yet: replay a sequence first")
+        return graph.nearest_keyframe(x, z)
+    node = _integer(by_id, role)
+    if node not in graph.keyframes:
+        known = sorted(graph.keyframes)
+        span = f"keyframes {known[0]}..{known[-1]} ({len(known)} in all)" if known else "no keyframes yet"
+        raise PlanRequestError(f"unknown {role} keyframe {node}: the map has {span}")
+    return node
+
+
+def _integer(text: str, name: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise PlanRequestError(f"{name} must be an integer, got {text!r}") from None
+
+
+def run_plan(graph: MapGraph, request: PlanRequest, *, backend: str = "auto") -> dict:
+    """Search the Pareto set for ``request`` on ``graph`` and build the JSON reply."""
+    started = time.perf_counter()
+    result = search(graph.cost_graph(request.objectives), request, backend=backend)
+    return plan_reply(graph, request, result, time.perf_counter() - started)
+
+
+def search(cost_graph: CostGraph, request: PlanRequest, *, backend: str = "auto") -> ParetoResult:
+    """The Pareto search alone (thread-safe: reads only the immutable compiled graph)."""
+    return pareto_paths(cost_graph, request.start, request.goal, backend=backend,
+                        all_paths=request.all_paths, max_paths=request.max_paths)
+
+
+def plan_reply(graph: MapGraph, request: PlanRequest, result: ParetoResult, elapsed_s: float) -> dict:
+    pending = sorted({e for p in result.paths for e in graph.pending_edges(p.nodes)})
+    reason = result.reason
+    if pending:
+        note = f"{len(pending)} edge(s) on these paths have no vehicle counts yet (counted as 0)"
+        reason = f"{reason}; {note}" if reason else note
+    return {
+        "start": request.start,
+        "goal": request.goal,
+        "objectives": list(request.objectives),
+        "paths": [{"nodes": p.nodes, "cost": list(p.cost)} for p in result.paths],
+        "complete": result.complete,
+        "reason": reason,
+        "pending_edges": [list(e) for e in pending],
+        "graph": {"version": graph.version, **graph.size()},
+        "elapsed_ms": round(1000 * elapsed_s, 3),
+        "search_ms": round(1000 * result.elapsed_s, 3),
+        "labels_expanded": result.labels_expanded,
+    }

@@ -1,0 +1,57 @@
+"""Fixtures shared by the whole suite: where ../shared lives, free ports, a real MOPP stack."""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def shared_data_root() -> Path | None:
+    """The ../shared folder (facts and KITTI data for tests), or None when it is absent."""
+    candidate = Path(os.environ.get("MOPP_SHARED", REPO_ROOT.parent / "shared"))
+    return candidate if candidate.is_dir() else None
+
+
+def require_shared(*parts: str) -> Path:
+    """Path inside ../shared, or skip the test with the reason when it is missing."""
+    root = shared_data_root()
+    if root is None:
+        pytest.skip("../shared is absent (set MOPP_SHARED to its location)")
+    path = root.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"{path} is absent")
+    return path
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture
+def endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def make_stack(tmp_path, endpoint):
+    """Factory: ``make_stack(["router", "planner"])`` starts a real stack, torn down after the test."""
+    from tests.integration.stack import Stack
+
+    stacks = []
+
+    def make(services, **kwargs):
+        stack = Stack(list(services), endpoint, tmp_path / "logs", **kwargs)
+        stacks.append(stack)
+        stack.start()
+        return stack
+
+    yield make
+    for stack in stacks:
+        stack.stop()
