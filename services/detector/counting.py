@@ -1,0 +1,265 @@
+"""Per-edge vehicle counting between consecutive keyframes (pure: no bus, no files).
+
+An :class:`EdgeCounter` is fed the detector's output frame by frame (``add_frame``) and, whenever SLAM
+announces a new keyframe, asked for the count of the edge just closed (``close_edge(a, b, last_frame)``).
+Frames are identified by their index in the camera stream; the edge ``a -> b`` owns the frames
+``(previous last_frame, last_frame]`` (the first edge starts at ``first_frame``, default 0), so the keyframe's
+own frame belongs to the edge it closes.
+
+Two rules (``rule=``):
+
+``"max_per_frame"`` - the reference method: per class, the largest number of detections in any single
+    processed frame of the edge. Cheap and stateless, but a vehicle visible on two edges counts on both, and
+    ten vehicles passing one at a time count as one.
+
+``"tracked"`` (default) - detections are tracked across frames (:mod:`services.detector.tracking`,
+    ByteTrack-style) and each *confirmed* track counts once, for its majority class, on the edge that owns the
+    frame where it was confirmed. Edge cases, by design:
+
+    - a vehicle seen across a keyframe boundary counts once: on the edge where it became confirmed, never
+      again on the next one (its track carries on; an identity is counted only once);
+    - an occlusion (or missed detections) shorter than ``max_age`` processed frames keeps the identity, so
+      the vehicle is not counted again when it reappears; a longer one starts a new track, which counts again;
+    - tracks shorter than ``min_hits`` consecutive processed frames are never confirmed, hence never counted
+      (filters one-frame false positives; a vehicle seen only once or twice is lost);
+    - skipped frames (``add_frame(i, None)``, or indices never given) are neither hits nor misses: they do
+      not break a track's streak and do not age it, but the motion model is stepped over them; they are
+      reported as ``frames_skipped``. A long run of skipped frames therefore weakens association;
+    - the class is the track's majority vote when the edge is closed; tracks whose class is not counted
+      (e.g. ``bus`` when counting car and truck) are ignored.
+
+Both rules first merge *split boxes* (``merge_split=True``): the detector sometimes returns a side view of
+one car, 60-80 px wide, as two boxes side by side (measured, see ../shared/docs/notes-detector.md). Two boxes
+are merged when they have about the same top, bottom and height, touch or overlap slightly horizontally, are
+each narrow (w/h <= 1.6, half a car) and together have a car's side-view shape (1.8 <= w/h <= 3.2). Two real
+cars side by side seen from behind normally leave a gap (lanes) and two parked cars seen from the side are
+each wider than 1.6 h, so neither is merged; cars overlapping at an oblique view might be, rarely.
+
+Detections below ``score_threshold`` count for nothing directly: with ``"tracked"`` they can still extend
+an existing track (ByteTrack's second stage) when at least ``low_score_threshold``; feed the counter
+detections down to that lower threshold to benefit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+
+from services.detector.tracking import BoxDetection, ByteTracker, Track
+
+# Shape limits for merging the two halves of one split side view (see the module docstring).
+MAX_PIECE_ASPECT = 1.6
+MERGED_ASPECT_RANGE = (1.8, 3.2)
+MAX_EDGE_MISALIGNMENT = 0.15  # top/bottom difference, relative to the taller box
+MIN_HEIGHT_RATIO = 0.8
+MAX_GAP = 0.1  # horizontal gap, relative to the taller box
+MAX_HORIZONTAL_OVERLAP = 0.3  # relative to the narrower box; more overlap is NMS's business
+
+
+class CountRule(str, Enum):
+    MAX_PER_FRAME = "max_per_frame"
+    TRACKED = "tracked"
+
+
+@dataclass(frozen=True)
+class EdgeCount:
+    """The count of one edge ``a -> b`` over frames ``first_frame..last_frame`` (inclusive).
+
+    ``counts``: class -> number (every counted class present, zeros included). ``frames_processed``: frames
+    with a detector result; ``frames_skipped``: the other frames of the range. ``detections``: per processed
+    frame ``(frame_index, detections after split merging)`` when the counter keeps them, else None.
+    """
+
+    a: int
+    b: int
+    counts: dict[str, int]
+    rule: str
+    first_frame: int
+    last_frame: int
+    frames_processed: int
+    frames_skipped: int
+    detections: tuple[tuple[int, tuple[BoxDetection, ...]], ...] | None = None
+
+    def as_dict(self) -> dict:
+        """Plain JSON/msgpack-friendly fields (detections as ``[frame, [[cls, score, x1, y1, x2, y2], ...]]``)."""
+        out = dataclasses.asdict(self) if self.detections is None else {
+            **{f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "detections"},
+            "detections": [
+                [frame, [[d.cls, float(d.score), *map(float, d.box)] for d in dets]]
+                for frame, dets in self.detections
+            ],
+        }
+        out["counts"] = dict(self.counts)
+        return out
+
+
+def _is_split_pair(a: BoxDetection, b: BoxDetection) -> bool:
+    left, right = (a, b) if a.box[0] <= b.box[0] else (b, a)
+    lx1, ly1, lx2, ly2 = left.box
+    rx1, ry1, rx2, ry2 = right.box
+    lw, lh, rw, rh = lx2 - lx1, ly2 - ly1, rx2 - rx1, ry2 - ry1
+    if min(lw, lh, rw, rh) <= 0:
+        return False
+    height = max(lh, rh)
+    if min(lh, rh) / height < MIN_HEIGHT_RATIO:
+        return False
+    if abs(ly1 - ry1) > MAX_EDGE_MISALIGNMENT * height or abs(ly2 - ry2) > MAX_EDGE_MISALIGNMENT * height:
+        return False
+    if lw / lh > MAX_PIECE_ASPECT or rw / rh > MAX_PIECE_ASPECT:
+        return False
+    gap = rx1 - lx2  # negative when they overlap
+    if gap > MAX_GAP * height or -gap > MAX_HORIZONTAL_OVERLAP * min(lw, rw):
+        return False
+    merged_aspect = (max(lx2, rx2) - lx1) / (max(ly2, ry2) - min(ly1, ry1))
+    return MERGED_ASPECT_RANGE[0] <= merged_aspect <= MERGED_ASPECT_RANGE[1]
+
+
+def _merge_pair(a: BoxDetection, b: BoxDetection) -> BoxDetection:
+    best = a if a.score >= b.score else b
+    box = (min(a.box[0], b.box[0]), min(a.box[1], b.box[1]), max(a.box[2], b.box[2]), max(a.box[3], b.box[3]))
+    return dataclasses.replace(best, box=tuple(float(v) for v in box))
+
+
+def merge_split_boxes(detections: Sequence[BoxDetection]) -> list[BoxDetection]:
+    """Merge pairs of boxes that look like the two halves of one vehicle's side view (module docstring).
+
+    Input: dataclass detections with ``cls``, ``score``, ``box``. Output: a new list where each merged pair
+    is replaced by one detection (class and score of the stronger half, the union box). Greedy, closest
+    pairs first; a box is merged at most once.
+    """
+    dets = list(detections)
+    candidates = []
+    for i in range(len(dets)):
+        for j in range(i + 1, len(dets)):
+            if _is_split_pair(dets[i], dets[j]):
+                left, right = sorted((dets[i], dets[j]), key=lambda d: d.box[0])
+                candidates.append((right.box[0] - left.box[2], i, j))
+    used: set[int] = set()
+    merged = []
+    for _, i, j in sorted(candidates):
+        if i not in used and j not in used:
+            used.update((i, j))
+            merged.append(_merge_pair(dets[i], dets[j]))
+    return [d for k, d in enumerate(dets) if k not in used] + merged
+
+
+@dataclass
+class _Frame:
+    index: int
+    detections: tuple[BoxDetection, ...] | None  # None: skipped
+
+
+class EdgeCounter:
+    """Counts vehicles per edge from per-frame detections, with either rule (see the module docstring).
+
+    ``classes``: the classes counted. ``score_threshold``: minimum score for a detection to count (and to
+    start a track). ``low_score_threshold``: minimum score to extend a track (``"tracked"`` only).
+    ``min_hits`` / ``max_age``: track confirmation and death, in processed frames. ``keep_detections``:
+    attach per-frame detections to each :class:`EdgeCount`. ``first_frame``: first frame of the first edge.
+    """
+
+    def __init__(
+        self,
+        classes: Sequence[str] = ("car", "truck"),
+        rule: str | CountRule = CountRule.TRACKED,
+        score_threshold: float = 0.3,
+        low_score_threshold: float = 0.1,
+        min_hits: int = 3,
+        max_age: int = 10,
+        merge_split: bool = True,
+        keep_detections: bool = False,
+        first_frame: int = 0,
+    ):
+        try:
+            self.rule = CountRule(rule)
+        except ValueError:
+            valid = ", ".join(r.value for r in CountRule)
+            raise ValueError(f"unknown counting rule {rule!r}; valid rules: {valid}") from None
+        self.classes = tuple(classes)
+        if not self.classes:
+            raise ValueError("classes must name at least one class to count")
+        self.score_threshold = score_threshold
+        self.merge_split = merge_split
+        self.keep_detections = keep_detections
+        self.tracker = ByteTracker(
+            high_threshold=score_threshold, low_threshold=low_score_threshold, min_hits=min_hits, max_age=max_age
+        )
+        self._pending: list[_Frame] = []
+        self._confirmations: list[tuple[int, Track]] = []  # (frame confirmed, track), not yet counted
+        self._edge_start = first_frame
+        self._last_added: int | None = None
+
+    def add_frame(self, frame_index: int, detections: Sequence[BoxDetection] | None) -> None:
+        """Record frame ``frame_index``'s detections, or ``None`` when the detector skipped that frame.
+
+        Indices must increase strictly and must not fall into an edge that is already closed (ValueError).
+        """
+        if frame_index < self._edge_start:
+            raise ValueError(
+                f"frame {frame_index} belongs to an edge already closed (next edge starts at {self._edge_start})"
+            )
+        if self._last_added is not None and frame_index <= self._last_added:
+            raise ValueError(f"frame indices must increase: got {frame_index} after {self._last_added}")
+        self._last_added = frame_index
+        if detections is None:
+            self._pending.append(_Frame(frame_index, None))
+            return
+        dets = tuple(detections)
+        if self.merge_split:
+            dets = tuple(merge_split_boxes(dets))
+        self._pending.append(_Frame(frame_index, dets))
+        if self.rule is CountRule.TRACKED:
+            step = self.tracker.update(frame_index, dets)
+            self._confirmations.extend((frame_index, track) for track in step.newly_confirmed)
+
+    def close_edge(self, a: int, b: int, last_frame_index: int) -> EdgeCount:
+        """Close the edge ``a -> b`` whose last frame is ``last_frame_index`` and return its count.
+
+        Frames added with larger indices stay for the next edge. ValueError if ``last_frame_index`` is before
+        the start of this edge.
+        """
+        if last_frame_index < self._edge_start:
+            raise ValueError(
+                f"last_frame_index {last_frame_index} is before this edge's first frame {self._edge_start}"
+            )
+        frames = [f for f in self._pending if f.index <= last_frame_index]
+        self._pending = [f for f in self._pending if f.index > last_frame_index]
+        processed = [f for f in frames if f.detections is not None]
+        if self.rule is CountRule.TRACKED:
+            counts = self._count_confirmed(last_frame_index)
+        else:
+            counts = self._count_max_per_frame(processed)
+        result = EdgeCount(
+            a=a,
+            b=b,
+            counts=counts,
+            rule=self.rule.value,
+            first_frame=self._edge_start,
+            last_frame=last_frame_index,
+            frames_processed=len(processed),
+            frames_skipped=last_frame_index - self._edge_start + 1 - len(processed),
+            detections=tuple((f.index, f.detections) for f in processed) if self.keep_detections else None,
+        )
+        self._edge_start = last_frame_index + 1
+        return result
+
+    def _count_max_per_frame(self, processed: list[_Frame]) -> dict[str, int]:
+        counts = dict.fromkeys(self.classes, 0)
+        for frame in processed:
+            for cls in self.classes:
+                n = sum(1 for d in frame.detections if d.cls == cls and d.score >= self.score_threshold)
+                counts[cls] = max(counts[cls], n)
+        return counts
+
+    def _count_confirmed(self, last_frame_index: int) -> dict[str, int]:
+        counts = dict.fromkeys(self.classes, 0)
+        remaining = []
+        for frame_index, track in self._confirmations:
+            if frame_index > last_frame_index:
+                remaining.append((frame_index, track))
+            elif track.cls in counts:
+                counts[track.cls] += 1
+        self._confirmations = remaining
+        return counts

@@ -1,0 +1,266 @@
+"""Vehicle detection on camera frames with YOLOX-Nano (COCO), in eager PyTorch or onnxruntime.
+
+Pipeline (matches the official YOLOX export, see ``assets/PROVENANCE.md``):
+
+1. Pre-processing: BGR, raw 0-255 floats (no mean/std). Resize by ``r = min(H / h, W / w)`` (bilinear) and
+   paste at the *top-left* of an ``H x W`` canvas filled with 114. Grey frames are expanded to 3 channels.
+2. Network: ``(1, N, 85)`` raw rows ``[x, y, w, h, obj, 80 class scores]`` (sigmoids already applied).
+3. Decoding (Ge et al. 2021, anchor-free): for stride ``s`` in 8/16/32 and cell ``(gx, gy)`` (row-major),
+   ``cx = (x + gx) * s``, ``cy = (y + gy) * s``, ``w = exp(w) * s``, ``h = exp(h) * s``; boxes are divided
+   by ``r`` to return to image pixels and clipped to the image.
+4. Class and score: each anchor takes its best class over *all* 80 classes (so a bus is not reported as a
+   lower-scoring truck); score = objectness * class score. Anchors whose best class is not requested or whose
+   score is under the threshold are dropped.
+5. Class-agnostic NMS at IoU 0.45 over the requested classes: one vehicle gives one box even when two classes
+   both fire on it (a pickup as car 0.80 and truck 0.31 must count once).
+
+Default input size: 256x832 (H x W). A 1242x375 KITTI frame becomes 832x251 (r = 0.67). Measured on
+this 2-core machine (``bench/bench_detector.py``), it finds the same labelled KITTI vehicles as 384x1248 at
+less than half the time, and meets the 50 ms per frame budget on one thread; 416x416 loses small cars.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+import torch
+
+from services.detector.model import STRIDES
+from services.detector.weights import DEFAULT_ONNX_PATH, build_yolox_nano
+
+COCO_VEHICLE_IDS: dict[str, int] = {"car": 2, "motorcycle": 3, "bus": 5, "truck": 7}
+DEFAULT_SIZE: tuple[int, int] = (256, 832)
+DEFAULT_CLASSES: tuple[str, ...] = ("car", "truck")
+NMS_IOU = 0.45
+PAD_VALUE = 114.0
+
+Backend = Literal["torch", "onnxruntime"]
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One detected object: class name, score in [0, 1], box ``(x1, y1, x2, y2)`` in image pixels."""
+
+    cls: str
+    score: float
+    box: tuple[float, float, float, float]
+
+
+def validate_size(size: tuple[int, int]) -> tuple[int, int]:
+    """Return ``size`` as ``(H, W)`` ints; raise ValueError unless both are positive multiples of 32."""
+    if len(size) != 2:
+        raise ValueError(f"size must be (height, width), got {size!r}")
+    h, w = (int(v) for v in size)
+    if h <= 0 or w <= 0 or h % STRIDES[-1] or w % STRIDES[-1]:
+        raise ValueError(f"input size must be positive multiples of {STRIDES[-1]} (H x W), got {h}x{w}")
+    return h, w
+
+
+def validate_classes(classes: Sequence[str]) -> tuple[str, ...]:
+    """Return ``classes`` as a tuple; raise ValueError naming the valid ones on an unknown or empty list."""
+    if isinstance(classes, str):
+        classes = (classes,)
+    classes = tuple(classes)
+    unknown = [c for c in classes if c not in COCO_VEHICLE_IDS]
+    if unknown or not classes:
+        raise ValueError(
+            f"unknown class(es) {unknown or '(none given)'}; valid classes: {', '.join(COCO_VEHICLE_IDS)}"
+        )
+    return classes
+
+
+def as_bgr(image: np.ndarray) -> np.ndarray:
+    """Return an ``(h, w, 3)`` BGR view/copy of a BGR, BGRA or grey (``(h, w)`` or ``(h, w, 1)``) image."""
+    if not isinstance(image, np.ndarray):
+        raise TypeError(f"image must be a numpy array, got {type(image).__name__}")
+    if image.size == 0:
+        raise ValueError(f"image is empty (shape {image.shape})")
+    if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1):
+        return np.repeat(image.reshape(image.shape[0], image.shape[1], 1), 3, axis=2)
+    if image.ndim == 3 and image.shape[2] == 3:
+        return image
+    if image.ndim == 3 and image.shape[2] == 4:
+        return image[:, :, :3]
+    raise ValueError(f"image must be (h, w), (h, w, 1), (h, w, 3) or (h, w, 4), got shape {image.shape}")
+
+
+def letterbox(image: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, float]:
+    """Resize keeping aspect and paste top-left on a 114-filled canvas.
+
+    Input: ``(h, w, 3)`` image (uint8 or float, 0-255). Output: ``((3, H, W) float32 CHW, ratio r)``.
+    """
+    out_h, out_w = size
+    h, w = image.shape[:2]
+    r = min(out_h / h, out_w / w)
+    new_w, new_h = max(1, int(w * r)), max(1, int(h * r))
+    resized = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
+    canvas = np.full((3, out_h, out_w), PAD_VALUE, dtype=np.float32)
+    canvas[:, :new_h, :new_w] = resized.transpose(2, 0, 1)
+    return canvas, r
+
+
+@functools.lru_cache(maxsize=8)
+def anchor_grid(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-anchor ``(gx, gy)`` cell offsets ``(N, 2)`` and stride ``(N, 1)`` for input ``size`` (H, W)."""
+    h, w = size
+    grids, strides = [], []
+    for s in STRIDES:
+        gy, gx = np.meshgrid(np.arange(h // s), np.arange(w // s), indexing="ij")
+        grids.append(np.stack((gx.ravel(), gy.ravel()), axis=1))
+        strides.append(np.full((gx.size, 1), s))
+    return np.concatenate(grids).astype(np.float32), np.concatenate(strides).astype(np.float32)
+
+
+def decode_boxes(raw: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Raw ``(N, >=4)`` regression rows -> ``(N, 4)`` ``x1, y1, x2, y2`` boxes in network-input pixels."""
+    grid, stride = anchor_grid(size)
+    if raw.shape[0] != grid.shape[0]:
+        raise ValueError(f"raw output has {raw.shape[0]} rows, input size {size} needs {grid.shape[0]}")
+    centre = (raw[:, :2] + grid) * stride
+    half = np.exp(raw[:, 2:4]) * stride / 2.0
+    return np.concatenate((centre - half, centre + half), axis=1)
+
+
+def box_iou(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """IoU of one ``(4,)`` box with each row of ``(M, 4)`` boxes (xyxy)."""
+    ix1 = np.maximum(box[0], boxes[:, 0])
+    iy1 = np.maximum(box[1], boxes[:, 1])
+    ix2 = np.minimum(box[2], boxes[:, 2])
+    iy2 = np.minimum(box[3], boxes[:, 3])
+    inter = np.clip(ix2 - ix1, 0, None) * np.clip(iy2 - iy1, 0, None)
+    area = (box[2] - box[0]) * (box[3] - box[1])
+    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    return inter / np.maximum(area + areas - inter, 1e-9)
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float = NMS_IOU) -> np.ndarray:
+    """Greedy non-maximum suppression; returns kept indices, highest score first."""
+    order = np.argsort(-scores, kind="stable")
+    keep = []
+    while order.size:
+        best = order[0]
+        keep.append(best)
+        rest = order[1:]
+        order = rest[box_iou(boxes[best], boxes[rest]) <= iou_threshold]
+    return np.asarray(keep, dtype=np.int64)
+
+
+def postprocess(
+    raw: np.ndarray,
+    size: tuple[int, int],
+    ratio: float,
+    image_shape: tuple[int, int],
+    classes: Sequence[str],
+    score_threshold: float,
+    nms_iou: float = NMS_IOU,
+) -> list[Detection]:
+    """Turn one image's raw ``(N, 85)`` network output into detections in image pixels (steps 3-5 above)."""
+    class_scores = raw[:, 5:] * raw[:, 4:5]
+    best = class_scores.argmax(axis=1)
+    score = class_scores[np.arange(len(best)), best]
+    id_to_name = {COCO_VEHICLE_IDS[c]: c for c in classes}
+    keep = np.isin(best, list(id_to_name)) & (score >= score_threshold)
+    if not keep.any():
+        return []
+    boxes = decode_boxes(raw, size)[keep] / ratio
+    img_h, img_w = image_shape
+    boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, img_w)
+    boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, img_h)
+    score, best = score[keep], best[keep]
+    return [
+        Detection(id_to_name[int(best[i])], float(score[i]), tuple(float(v) for v in boxes[i]))
+        for i in nms(boxes, score, nms_iou)
+    ]
+
+
+def _onnx_session(path: Path, size: tuple[int, int], threads: int | None):
+    """An onnxruntime session with the export's fixed 416x416 input re-declared as ``size``."""
+    import onnx
+    import onnxruntime as ort
+
+    model = onnx.load(str(path))
+    dims = model.graph.input[0].type.tensor_type.shape.dim
+    dims[2].dim_value, dims[3].dim_value = size
+    # The stored intermediate shapes are for 416x416; drop them so onnxruntime infers new ones.
+    del model.graph.value_info[:]
+    for out in model.graph.output:
+        out.type.tensor_type.shape.dim[1].dim_param = "anchors"
+    options = ort.SessionOptions()
+    if threads is not None:
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+    return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+
+
+class Detector:
+    """YOLOX-Nano vehicle detector.
+
+    ``size``: network input ``(H, W)``, multiples of 32. ``classes``: subset of car, truck, bus, motorcycle.
+    ``threads``: if given, ``torch.set_num_threads(threads)`` (process-wide) or onnxruntime's intra-op
+    threads. ``backend``: ``"torch"`` (our native module, default) or ``"onnxruntime"`` (the shipped file).
+    ``model_path``: the ONNX export to take weights from (default: the shipped asset).
+    """
+
+    def __init__(
+        self,
+        size: tuple[int, int] = DEFAULT_SIZE,
+        score_threshold: float = 0.3,
+        classes: Sequence[str] = DEFAULT_CLASSES,
+        device: str = "cpu",
+        threads: int | None = None,
+        backend: Backend = "torch",
+        model_path: str | Path = DEFAULT_ONNX_PATH,
+        nms_iou: float = NMS_IOU,
+    ):
+        self.size = validate_size(size)
+        self.classes = validate_classes(classes)
+        if not 0.0 <= score_threshold <= 1.0:
+            raise ValueError(f"score_threshold must be in [0, 1], got {score_threshold}")
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be >= 1 or None, got {threads}")
+        if backend not in ("torch", "onnxruntime"):
+            raise ValueError(f"backend must be 'torch' or 'onnxruntime', got {backend!r}")
+        self.score_threshold = float(score_threshold)
+        self.nms_iou = float(nms_iou)
+        self.backend = backend
+        self.device = torch.device(device)
+        if backend == "torch":
+            if threads is not None:
+                torch.set_num_threads(threads)
+            # channels_last is ~10 % faster for this depthwise network on CPU (measured, same outputs).
+            self._model = build_yolox_nano(model_path).to(self.device, memory_format=torch.channels_last)
+        else:
+            if self.device.type != "cpu":
+                raise ValueError(f"the onnxruntime backend runs on cpu only, got device {device!r}")
+            self._session = _onnx_session(Path(model_path), self.size, threads)
+
+    def raw_outputs(self, batch: np.ndarray) -> np.ndarray:
+        """Run the network on a ``(B, 3, H, W)`` float32 batch; returns ``(B, N, 85)`` numpy."""
+        if self.backend == "torch":
+            with torch.inference_mode():
+                x = torch.from_numpy(batch).to(self.device).contiguous(memory_format=torch.channels_last)
+                return self._model(x).cpu().numpy()
+        # The export fixes batch 1 in its Reshape nodes, so run image by image.
+        return np.concatenate([self._session.run(None, {"images": img[None]})[0] for img in batch])
+
+    def detect(self, image: np.ndarray) -> list[Detection]:
+        """Detections for one BGR or grey image (uint8 or float 0-255), highest score first."""
+        return self.detect_batch([image])[0]
+
+    def detect_batch(self, images: Sequence[np.ndarray]) -> list[list[Detection]]:
+        """Detections for several images (any sizes) in one network call; one list per image."""
+        if len(images) == 0:
+            return []
+        bgr = [as_bgr(img) for img in images]
+        prepared = [letterbox(img, self.size) for img in bgr]
+        raw = self.raw_outputs(np.stack([canvas for canvas, _ in prepared]))
+        return [
+            postprocess(raw[i], self.size, r, img.shape[:2], self.classes, self.score_threshold, self.nms_iou)
+            for i, ((_, r), img) in enumerate(zip(prepared, bgr))
+        ]

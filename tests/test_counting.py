@@ -1,0 +1,185 @@
+"""Per-edge counting (both rules) and the tracker under it, on scripted detections."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.detector.counting import EdgeCounter, merge_split_boxes
+from services.detector.detect import Detection
+from services.detector.tracking import BoxKalman, ByteTracker
+
+
+def car(x: float, y: float = 180.0, w: float = 60.0, h: float = 40.0, score: float = 0.8, cls: str = "car"):
+    return Detection(cls, score, (x, y, x + w, y + h))
+
+
+def feed(counter: EdgeCounter, frames: dict[int, list | None], upto: int, start: int = 0) -> None:
+    """Add frames ``start..upto``: listed ones as given, unlisted ones with no detections."""
+    for i in range(start, upto + 1):
+        counter.add_frame(i, frames.get(i, []))
+
+
+def test_one_car_across_a_keyframe_boundary_counts_once_when_tracked_twice_with_max_per_frame():
+    frames = {i: [car(100 + 8 * i)] for i in range(10)}
+    tracked, reference = EdgeCounter(), EdgeCounter(rule="max_per_frame")
+    for counter in (tracked, reference):
+        feed(counter, frames, 5)
+    first = (tracked.close_edge(0, 1, 5), reference.close_edge(0, 1, 5))
+    for counter in (tracked, reference):
+        feed(counter, frames, 9, start=6)
+    second = (tracked.close_edge(1, 2, 9), reference.close_edge(1, 2, 9))
+    assert first[0].counts == {"car": 1, "truck": 0} and second[0].counts == {"car": 0, "truck": 0}
+    # The reference rule counts the same car on both edges: the flaw tracking fixes.
+    assert first[1].counts["car"] == 1 and second[1].counts["car"] == 1
+    assert first[0].rule == "tracked" and first[1].rule == "max_per_frame"
+
+
+def test_vehicle_appearing_just_before_a_boundary_is_counted_on_the_next_edge_not_lost():
+    frames = {i: [car(300 + 5 * i)] for i in range(4, 10)}  # confirmed at frame 6 (3 hits)
+    counter = EdgeCounter(min_hits=3)
+    feed(counter, frames, 4)
+    assert counter.close_edge(0, 1, 4).counts["car"] == 0
+    feed(counter, frames, 9, start=5)
+    assert counter.close_edge(1, 2, 9).counts["car"] == 1
+
+
+def test_occlusion_shorter_than_max_age_keeps_identity_longer_one_counts_again():
+    def run(gap: int) -> int:
+        frames = {i: [car(200 + 4 * i)] for i in range(5)}
+        frames.update({i: [car(200 + 4 * i)] for i in range(5 + gap, 10 + gap)})
+        counter = EdgeCounter(max_age=5)
+        feed(counter, frames, 10 + gap)
+        return counter.close_edge(0, 1, 10 + gap).counts["car"]
+
+    assert run(gap=4) == 1
+    assert run(gap=8) == 2
+
+
+def test_track_shorter_than_min_hits_is_not_counted():
+    frames = {0: [car(100)], 1: [car(104)], 5: [car(600, score=0.9)]}
+    counter = EdgeCounter(min_hits=3)
+    feed(counter, frames, 8)
+    count = counter.close_edge(0, 1, 8)
+    assert count.counts["car"] == 0
+    assert count.frames_processed == 9 and count.frames_skipped == 0
+
+
+def test_skipped_frames_are_reported_and_do_not_break_a_track():
+    counter = EdgeCounter(min_hits=3, keep_detections=True)
+    for i in range(12):
+        # The detector keeps up with every third frame only; the car moves 10 px per frame.
+        counter.add_frame(i, [car(100 + 10 * i)] if i % 3 == 0 else None)
+    count = counter.close_edge(0, 1, 11)
+    assert count.counts["car"] == 1
+    assert (count.frames_processed, count.frames_skipped) == (4, 8)
+    assert [frame for frame, _ in count.detections] == [0, 3, 6, 9]
+
+
+def test_frame_indices_never_given_count_as_skipped():
+    counter = EdgeCounter(rule="max_per_frame", first_frame=10)
+    counter.add_frame(12, [car(100)])
+    counter.add_frame(15, [])
+    count = counter.close_edge(3, 4, 19)
+    assert (count.first_frame, count.last_frame) == (10, 19)
+    assert (count.frames_processed, count.frames_skipped) == (2, 8)
+
+
+def test_max_per_frame_is_the_per_class_maximum_over_single_frames():
+    frames = {
+        0: [car(100), car(300), car(500, cls="truck")],
+        1: [car(100), car(300), car(700)],
+        2: [car(100, score=0.2), car(300, score=0.25)],  # under the threshold: not counted
+    }
+    counter = EdgeCounter(rule="max_per_frame", score_threshold=0.3)
+    feed(counter, frames, 2)
+    assert counter.close_edge(0, 1, 2).counts == {"car": 3, "truck": 1}
+
+
+def test_two_cars_at_once_and_a_truck_count_separately_when_tracked():
+    frames = {i: [car(100 + 3 * i), car(500 - 3 * i), car(900, w=80, h=70, cls="truck")] for i in range(6)}
+    counter = EdgeCounter()
+    feed(counter, frames, 5)
+    assert counter.close_edge(0, 1, 5).counts == {"car": 2, "truck": 1}
+
+
+def test_track_class_is_the_majority_vote():
+    labels = ["car", "truck", "car", "car", "truck", "car"]
+    frames = {i: [car(100 + 2 * i, cls=cls)] for i, cls in enumerate(labels)}
+    counter = EdgeCounter()
+    feed(counter, frames, 5)
+    assert counter.close_edge(0, 1, 5).counts == {"car": 1, "truck": 0}
+
+
+def test_detections_added_ahead_of_the_keyframe_stay_for_the_next_edge():
+    frames = {i: [car(100 + 5 * i)] for i in range(6, 12)}  # confirmed at frame 8
+    counter = EdgeCounter()
+    feed(counter, frames, 11)  # detector is ahead: SLAM closes edge 0->1 at frame 7 only now
+    first = counter.close_edge(0, 1, 7)
+    second = counter.close_edge(1, 2, 11)
+    assert first.counts["car"] == 0 and first.frames_processed == 8
+    assert second.counts["car"] == 1 and second.frames_processed == 4
+
+
+def test_a_car_split_into_two_side_by_side_boxes_counts_once():
+    def halves(x: float) -> list:
+        return [Detection("car", 0.6, (x, 200, x + 36, 230)), Detection("car", 0.5, (x + 34, 201, x + 72, 231))]
+
+    frames = {i: (halves(100 + 6 * i) if i % 2 else [car(100 + 6 * i, y=200, w=72, h=31)]) for i in range(8)}
+    for rule in ("tracked", "max_per_frame"):
+        counter = EdgeCounter(rule=rule)
+        feed(counter, frames, 7)
+        assert counter.close_edge(0, 1, 7).counts["car"] == 1, rule
+    counter = EdgeCounter(rule="max_per_frame", merge_split=False)
+    feed(counter, frames, 7)
+    assert counter.close_edge(0, 1, 7).counts["car"] == 2
+
+
+def test_split_merge_leaves_real_neighbours_alone():
+    behind_with_gap = [car(400, w=50, h=42), car(470, w=50, h=42)]  # two cars from behind, lanes apart
+    parked_side_views = [car(100, w=120, h=45), car(215, w=120, h=45)]  # each already a full side view
+    different_heights = [car(600, w=40, h=40), car(638, w=40, h=25)]
+    for dets in (behind_with_gap, parked_side_views, different_heights):
+        assert len(merge_split_boxes(dets)) == 2
+    merged = merge_split_boxes([Detection("car", 0.4, (0, 0, 35, 30)), Detection("truck", 0.7, (33, 0, 70, 30))])
+    assert len(merged) == 1 and merged[0].cls == "truck" and merged[0].box == (0.0, 0.0, 70.0, 30.0)
+
+
+def test_low_score_detections_extend_a_track_but_do_not_start_one():
+    tracker = ByteTracker(high_threshold=0.5, low_threshold=0.1, min_hits=2)
+    tracker.update(0, [car(100, score=0.9)])
+    step = tracker.update(1, [car(103, score=0.2), car(600, score=0.2)])
+    assert [t.track_id for t in step.matched] == [1] and step.newly_confirmed[0].track_id == 1
+    assert len(tracker.tracks) == 1
+
+
+def test_kalman_filter_learns_constant_velocity():
+    kf = BoxKalman((0, 0, 20, 10))
+    for i in range(1, 15):
+        kf.predict(1)
+        kf.update((5 * i, 0, 5 * i + 20, 10))
+    kf.predict(2)
+    assert kf.box()[0] == pytest.approx(5 * 16, abs=1.0)
+
+
+def test_bad_input_raises_clear_errors():
+    with pytest.raises(ValueError, match="valid rules"):
+        EdgeCounter(rule="average")
+    counter = EdgeCounter()
+    counter.add_frame(3, [])
+    with pytest.raises(ValueError, match="increase"):
+        counter.add_frame(3, [])
+    counter.close_edge(0, 1, 5)
+    with pytest.raises(ValueError, match="already closed"):
+        counter.add_frame(4, [])
+    with pytest.raises(ValueError, match="before this edge"):
+        counter.close_edge(1, 2, 5)
+    with pytest.raises(ValueError, match="min_hits"):
+        ByteTracker(min_hits=0)
+
+
+def test_edge_count_as_dict_is_plain_data():
+    counter = EdgeCounter(keep_detections=True)
+    counter.add_frame(0, [car(10)])
+    out = counter.close_edge(0, 1, 0).as_dict()
+    assert out["counts"] == {"car": 0, "truck": 0} and out["rule"] == "tracked"
+    assert out["detections"] == [[0, [["car", 0.8, 10.0, 180.0, 70.0, 220.0]]]]
