@@ -1,14 +1,129 @@
-"""The detector service: Zenoh wiring only (model, tracking and counting live beside it)."""
+"""The detector service: YOLOX-Nano on every camera frame it can, vehicle counts per edge.
+
+Zenoh wiring only (model.py, detect.py, tracking.py, counting.py and pipeline.py do the work).
+Frames come through a small drop-oldest inbox: when detection falls behind, the oldest frames are
+dropped and counted as skipped, the camera is never stalled. Keyframe events and counts are
+control messages: never dropped, sent at a higher priority. Each closed edge is published on
+``mopp/detector/edge/{a}/{b}`` and kept for ``mopp/detector/counts`` (late joiners).
+"""
 
 from __future__ import annotations
 
+import argparse
+import asyncio
+
+import numpy as np
+import zenoh
+
+from services.detector.counting import CountRule, EdgeCount, EdgeCounter
+from services.detector.detect import DEFAULT_SIZE, Detector
+from services.detector.pipeline import CountingPipeline
+from shared import keys
+from shared.bus import Request
+from shared.log import fields
+from shared.messages import CountsSnapshot, EdgeCounts, EndOfSequence, KeyframeEvent, StereoFrame
 from shared.runtime import ServiceContext, run_service
+
+FRAME_QUEUE = 4  # frames waiting for the detector; older ones are dropped
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--size", default=f"{DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]}",
+                        help="network input HxW, multiples of 32 (default %(default)s)")
+    parser.add_argument("--threshold", type=float, default=0.3, help="score threshold (default %(default)s)")
+    parser.add_argument("--classes", default="car,truck", help="counted classes (default %(default)s)")
+    parser.add_argument("--rule", default="tracked", choices=[r.value for r in CountRule],
+                        help="counting rule (default %(default)s)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
+    parser.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"))
+    parser.add_argument("--with-detections", action="store_true",
+                        help="attach per-frame boxes to each edge message (for pictures)")
+
+
+def to_message(count: EdgeCount, revision: int, with_detections: bool) -> EdgeCounts:
+    detections = count.as_dict()["detections"] if with_detections and count.detections is not None else None
+    return EdgeCounts(count.a, count.b, dict(count.counts), count.rule, count.frames_processed,
+                      count.frames_skipped, revision, detections)
+
+
+class DetectorService:
+    """State of one detector process: model, pipeline, and everything published so far."""
+
+    def __init__(self, ctx: ServiceContext) -> None:
+        args = ctx.args
+        height, width = (int(v) for v in args.size.lower().split("x"))
+        classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
+        self.ctx = ctx
+        self.detector = Detector(size=(height, width), score_threshold=args.threshold, classes=classes,
+                                 device=args.device, threads=args.threads, backend=args.backend)
+        self.pipeline = CountingPipeline(EdgeCounter(classes=classes, rule=args.rule,
+                                                     keep_detections=args.with_detections))
+        self.published: dict[tuple[int, int], EdgeCounts] = {}
+        self.frame_shape: tuple[int, int] | None = None
+        self.with_detections = args.with_detections
+
+    def publish(self, counts: list[EdgeCount]) -> None:
+        for count in counts:
+            held = self.published.get((count.a, count.b))
+            revision = 0 if held is None else held.revision + 1
+            message = to_message(count, revision, self.with_detections)
+            self.published[(count.a, count.b)] = message
+            self.ctx.bus.put(keys.detector_edge(count.a, count.b), message.encode(),
+                             priority=zenoh.Priority.INTERACTIVE_HIGH)
+            self.ctx.stats.count("edges_published")
+            self.ctx.log.info("edge counted", extra=fields(a=count.a, b=count.b, counts=count.counts,
+                                                           processed=count.frames_processed,
+                                                           skipped=count.frames_skipped))
+
+    def on_keyframe(self, msg: KeyframeEvent, _sample) -> None:
+        self.publish(self.pipeline.add_keyframe(msg.prev_id, msg.id, msg.frame_index))
+
+    def on_end(self, msg: EndOfSequence, _sample) -> None:
+        self.publish(self.pipeline.end_of_sequence(msg.last_index))
+
+    async def run_frames(self) -> None:
+        inbox = self.ctx.bus.subscribe(keys.CAMERA_STEREO, maxsize=FRAME_QUEUE)
+        loop = asyncio.get_running_loop()
+        async for sample in inbox:
+            self.ctx.stats.counters["frames_dropped_by_queue"] = inbox.dropped
+            frame = self.ctx.decode(StereoFrame, sample)
+            if frame is None:
+                continue  # rejected and counted; its index is unknown, a later frame marks it skipped
+            left, _ = frame.images()
+            if self.frame_shape is None:
+                self.frame_shape = left.shape
+            if left.shape != self.frame_shape:
+                self.ctx.stats.reject(sample.key, f"frame {frame.index} is {left.shape}, stream is "
+                                                  f"{self.frame_shape}")
+                self.publish(self.pipeline.add_frame(frame.index, None))
+                continue
+            # The model runs in a worker thread (torch releases the GIL) so the loop keeps
+            # taking keyframe events and queries meanwhile.
+            detections = await loop.run_in_executor(None, self.detector.detect, left)
+            self.ctx.stats.count("frames_processed")
+            self.publish(self.pipeline.add_frame(frame.index, detections))
+
+    async def answer_counts(self, request: Request) -> None:
+        request.reply(CountsSnapshot([m.encode() for m in self.published.values()]).encode())
+
+    def stats(self) -> dict:
+        return {"pending_edges": len(self.pipeline.pending()), "out_of_order": self.pipeline.out_of_order}
 
 
 async def serve(ctx: ServiceContext) -> None:
+    service = DetectorService(ctx)
+    # One warm-up inference, so that the first real frame is not slow and a broken model fails now.
+    await asyncio.get_running_loop().run_in_executor(None, service.detector.detect, np.zeros((64, 64), np.uint8))
+    ctx.listen(keys.SLAM_KEYFRAME, KeyframeEvent, service.on_keyframe)
+    ctx.listen(keys.CAMERA_END, EndOfSequence, service.on_end)
+    ctx.bus.serve(keys.DETECTOR_COUNTS, service.answer_counts)
+    ctx.extra_stats.append(service.stats)
+    ctx.spawn(service.run_frames(), "frames")
     ctx.ready.set()
     await ctx.stop.wait()
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("detector", serve, argv, description="Vehicle detector and per-edge counter service.")
+    return run_service("detector", serve, argv, add_arguments,
+                       description="Vehicle detector and per-edge counter service.")

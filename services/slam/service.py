@@ -1,14 +1,218 @@
-"""The slam service: Zenoh wiring only (the SLAM itself lives in system.py and friends)."""
+"""The slam service: stereo SLAM on the camera stream, keyframes and loops on the bus.
+
+Zenoh wiring only: the SLAM is services/slam/system.py (tracking, keyframes) with the back end
+(loop closing + gtsam pose graph) in its own OS process (backend.py), because gtsam holds the GIL.
+Publishes every keyframe at once (``mopp/slam/keyframe``), every accepted loop (``mopp/slam/loop``)
+and the optimised poses after each optimisation (``mopp/slam/poses``); answers ``mopp/slam/graph``
+with the whole graph for late joiners. A final optimisation runs at the end of the sequence.
+"""
 
 from __future__ import annotations
 
+import argparse
+import asyncio
+
+import numpy as np
+import zenoh
+
+from services.slam.backend import BackendProcess, LoopAccepted, PosesOptimised
+from services.slam.camera import StereoCamera
+from services.slam.system import SlamSystem
+from services.slam.tracking import TrackingState
+from shared import keys
+from shared.bus import Request
+from shared.log import fields
+from shared.messages import (
+    Calibration,
+    EndOfSequence,
+    GraphSnapshot,
+    KeyframeEvent,
+    LoopEvent,
+    PosesEvent,
+    SlamStatus,
+    StereoFrame,
+    decode,
+    pose_to_list,
+)
 from shared.runtime import ServiceContext, run_service
+
+FRAME_QUEUE = 2  # frames waiting for tracking; a slow tracker loses the oldest, never stalls the camera
+CONTROL = zenoh.Priority.INTERACTIVE_HIGH
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--no-loop-closing", action="store_true", help="run the front end only")
+
+
+class SlamService:
+    """One SLAM session per calibration; converts SLAM results into bus messages."""
+
+    def __init__(self, ctx: ServiceContext) -> None:
+        self.ctx = ctx
+        self.calibration: Calibration | None = None
+        self.system: SlamSystem | None = None
+        self.backend: BackendProcess | None = None
+        self.lock = asyncio.Lock()  # one SlamSystem call at a time (frames run in a worker thread)
+        self.keyframes: dict[int, KeyframeEvent] = {}
+        self.loops: list[LoopEvent] = []
+        self.poses: PosesEvent | None = None
+        self.events_seen = 0
+        self.state = TrackingState.OK
+        self.finished = False
+
+    # --- set-up ----------------------------------------------------------------------------------
+
+    async def on_calibration(self, msg: Calibration, _sample=None) -> None:
+        if self.calibration is not None:
+            if msg != self.calibration:
+                self.ctx.log.warning("ignoring a different calibration while a map is being built",
+                                     extra=fields(sequence=msg.sequence))
+            return
+        self.calibration = msg
+        camera = StereoCamera(fx=msg.fx, fy=msg.fy, cx=msg.cx, cy=msg.cy, baseline=msg.baseline,
+                              width=msg.width, height=msg.height)
+        if not self.ctx.args.no_loop_closing:
+            self.backend = BackendProcess(camera)
+            await asyncio.get_running_loop().run_in_executor(None, self.backend.start)
+        self.system = SlamSystem(camera, backend=self.backend)
+        self.ctx.log.info("calibration received", extra=fields(sequence=msg.sequence, fx=msg.fx,
+                                                                 baseline=round(msg.baseline, 4)))
+
+    async def fetch_calibration(self) -> None:
+        for reply in await self.ctx.bus.get(keys.CAMERA_CALIBRATION, timeout=2.0):
+            if reply.ok:
+                try:
+                    await self.on_calibration(decode(Calibration, reply.payload))
+                    return
+                except Exception as exc:  # a bad calibration is the replay's problem: say it, carry on
+                    self.ctx.stats.reject(keys.CAMERA_CALIBRATION, str(exc))
+
+    # --- frames ----------------------------------------------------------------------------------
+
+    async def run_frames(self) -> None:
+        inbox = self.ctx.bus.subscribe(keys.CAMERA_STEREO, maxsize=FRAME_QUEUE)
+        loop = asyncio.get_running_loop()
+        async for sample in inbox:
+            self.ctx.stats.counters["frames_dropped_by_queue"] = inbox.dropped
+            frame = self.ctx.decode(StereoFrame, sample)
+            if frame is None:
+                continue
+            if self.system is None:
+                await self.fetch_calibration()
+                if self.system is None:
+                    self.ctx.stats.count("frames_without_calibration")
+                    continue
+            cal = self.calibration
+            if (frame.width, frame.height) != (cal.width, cal.height):
+                self.ctx.stats.reject(sample.key, f"frame {frame.index} is {frame.width}x{frame.height}, "
+                                                  f"calibration says {cal.width}x{cal.height}")
+                continue
+            left, right = frame.images()
+            async with self.lock:
+                result = await loop.run_in_executor(None, self.system.process, frame.index, frame.timestamp,
+                                                    left, right)
+            self.ctx.stats.count("frames_tracked")
+            self.report_state(frame.index, result)
+            if result.keyframe is not None:
+                self.publish_keyframe(result.keyframe)
+            self.publish_backend_events()
+
+    def report_state(self, index: int, result) -> None:
+        for warning in result.warnings:
+            self.ctx.log.warning("tracking", extra=fields(frame=index, warning=warning))
+        if result.state != self.state:
+            self.state = result.state
+            message = "; ".join(result.warnings) or result.state.value
+            self.ctx.bus.put(keys.SLAM_STATUS, SlamStatus(index, result.state.value, message).encode(),
+                             priority=CONTROL)
+            self.ctx.stats.count(f"state:{result.state.value}")
+
+    def publish_keyframe(self, kf) -> None:
+        prev = self.keyframes.get(kf.prev_id) if kf.prev_id is not None else None
+        message = KeyframeEvent(kf.id, kf.frame_index, kf.timestamp, pose_to_list(kf.pose), kf.prev_id,
+                                prev.frame_index if prev else None, float(kf.distance),
+                                self.calibration.sequence)
+        self.keyframes[kf.id] = message
+        self.ctx.bus.put(keys.SLAM_KEYFRAME, message.encode(), priority=CONTROL)
+        self.ctx.stats.count("keyframes")
+
+    def publish_backend_events(self) -> None:
+        events = self.system.events if self.system else []
+        for event in events[self.events_seen:]:
+            if isinstance(event, LoopAccepted):
+                loop = LoopEvent(int(event.a), int(event.b), pose_to_list(event.T_a_b), int(event.inliers),
+                                 float(event.distance))
+                self.loops.append(loop)
+                self.ctx.bus.put(keys.SLAM_LOOP, loop.encode(), priority=CONTROL)
+                self.ctx.stats.count("loops")
+                self.ctx.log.info("loop accepted", extra=fields(a=loop.a, b=loop.b, inliers=loop.inliers))
+            elif isinstance(event, PosesOptimised):
+                self.publish_poses(event.version, event.poses)
+            else:
+                self.ctx.stats.count("backend_errors")
+                self.ctx.log.error("back end reported an error", extra=fields(event=repr(event)[:300]))
+        self.events_seen = len(events)
+
+    def publish_poses(self, version: int, poses: dict[int, np.ndarray]) -> None:
+        ids = sorted(int(i) for i in poses)
+        message = PosesEvent(int(version), ids, [pose_to_list(poses[i]) for i in ids])
+        self.poses = message
+        for i, pose in zip(message.ids, message.poses):
+            if i in self.keyframes:
+                self.keyframes[i].pose = pose
+        self.ctx.bus.put(keys.SLAM_POSES, message.encode(), priority=CONTROL)
+        self.ctx.stats.count("optimisations")
+
+    async def poll_backend(self) -> None:
+        """Back-end events also arrive between frames (a loop found after the last frame)."""
+        while True:
+            await asyncio.sleep(0.25)
+            if self.system is not None and not self.finished:
+                async with self.lock:
+                    self.system._poll_backend()
+                self.publish_backend_events()
+
+    async def on_end(self, msg: EndOfSequence, _sample=None) -> None:
+        """The sequence is over: optimise a last time and publish the final poses."""
+        if self.system is None or self.finished:
+            return
+        await asyncio.sleep(0.5)  # the last frames may still be in the inbox
+        async with self.lock:
+            self.finished = True
+            run = await asyncio.get_running_loop().run_in_executor(None, self.system.finish)
+        self.publish_backend_events()
+        version = (self.poses.version if self.poses else 0) + 1
+        self.publish_poses(version, run.keyframe_poses)
+        self.ctx.log.info("sequence finished", extra=fields(sequence=msg.sequence, keyframes=len(self.keyframes),
+                                                            loops=len(self.loops)))
+
+    async def answer_graph(self, request: Request) -> None:
+        snapshot = GraphSnapshot([k.encode() for k in self.keyframes.values()], [lp.encode() for lp in self.loops],
+                                 self.poses.encode() if self.poses else None)
+        request.reply(snapshot.encode())
+
+    def close(self) -> None:
+        if self.backend is not None and self.backend.is_alive() and not self.finished:
+            try:
+                self.backend.close(timeout=5.0)
+            except Exception:  # shutting down: the child is terminated either way
+                pass
 
 
 async def serve(ctx: ServiceContext) -> None:
+    service = SlamService(ctx)
+    ctx.listen(keys.CAMERA_CALIBRATION, Calibration, service.on_calibration)
+    ctx.listen(keys.CAMERA_END, EndOfSequence, service.on_end)
+    ctx.bus.serve(keys.SLAM_GRAPH, service.answer_graph)
+    ctx.spawn(service.run_frames(), "frames")
+    ctx.spawn(service.poll_backend(), "backend events")
+    await service.fetch_calibration()
     ctx.ready.set()
-    await ctx.stop.wait()
+    try:
+        await ctx.stop.wait()
+    finally:
+        service.close()
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("slam", serve, argv, description="Stereo visual SLAM service.")
+    return run_service("slam", serve, argv, add_arguments, description="Stereo visual SLAM service.")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import signal
@@ -75,28 +76,40 @@ def test_killing_one_service_leaves_the_others_up(make_stack, endpoint):
 
 
 GARBAGE = [b"", b"\x00\xff garbage", b"\x93\x01\x02\x03", b"\xc1"]
+# what each service subscribes to, among the keys flooded below
+SUBSCRIBED = {
+    "slam": [keys.CAMERA_STEREO, keys.CAMERA_CALIBRATION, keys.CAMERA_END],
+    "detector": [keys.CAMERA_STEREO, keys.SLAM_KEYFRAME, keys.CAMERA_END],
+    "planner": [keys.SLAM_KEYFRAME, keys.SLAM_LOOP, keys.SLAM_POSES, keys.detector_edge(1, 2)],
+}
 
 
 def test_malformed_messages_are_rejected_logged_and_survived(make_stack):
     stack = make_stack(ALL)
-    wrong_version = KeyframeEvent(1, 10, 1.0, [0.0] * 12, None, None, 0.0)
-    wrong_version_bytes = wrong_version.encode().replace(b"\xa1v\x01", b"\xa1v\x63")
-    subscribed = [keys.CAMERA_STEREO, keys.CAMERA_CALIBRATION, keys.SLAM_KEYFRAME, keys.SLAM_LOOP,
-                  keys.SLAM_POSES, keys.detector_edge(1, 2)]
+    wrong_version = KeyframeEvent(1, 10, 1.0, [0.0] * 12, None, None, 0.0).encode().replace(b"\xa1v\x01", b"\xa1v\x63")
+    payloads = [*GARBAGE, wrong_version]
+    flooded = sorted({key for key_list in SUBSCRIBED.values() for key in key_list})
+    good = KeyframeEvent(7, 70, 7.0, [1.0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 1.0, 0], None, None, 0.0)
 
     async def flood(bus):
-        for key in subscribed:
-            for payload in [*GARBAGE, wrong_version_bytes]:
+        for key in flooded:
+            for payload in payloads:
                 bus.put(key, payload)
-        await __import__("asyncio").sleep(1.0)
+        await asyncio.sleep(0.5)
+        bus.put(keys.SLAM_KEYFRAME, good.encode())  # a valid message after the garbage still counts
+        await asyncio.sleep(0.5)
 
     stack.call(flood)
-    total = 0
-    for service in ("slam", "detector", "planner"):
-        stats = stats_of(stack, service)
-        total += stats["counters"].get("rejected", 0)
+    for service, subscribed in SUBSCRIBED.items():
+        counters = stats_of(stack, service)["counters"]
+        # Frames go through a bounded drop-oldest inbox: a burst loses old frames, and says so.
+        dropped = counters.get("frames_dropped_by_queue", 0)
+        assert counters.get("rejected", 0) + dropped == len(payloads) * len(subscribed), (service, counters)
+        for key in subscribed:
+            seen = counters.get(f"rejected:{key}", 0) + (dropped if key == keys.CAMERA_STEREO else 0)
+            assert seen == len(payloads), (service, key, counters)
         assert stack.child(service).running(), stack.logs(service)
-    # every service rejects what arrives on the keys it subscribes to; nobody accepts garbage
-    assert total >= len(GARBAGE) + 1
-    assert "rejected message" in stack.logs()
-    assert "unsupported schema version" in stack.logs()
+    graph = stack.get(keys.GRAPH)[0].json()
+    assert [n["id"] for n in graph["nodes"]] == [7]
+    logs = stack.logs()
+    assert "rejected message" in logs and "unsupported schema version 99" in logs

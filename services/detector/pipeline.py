@@ -1,0 +1,85 @@
+"""Frame bookkeeping between the camera stream, SLAM's keyframes and the edge counter.
+
+Frames reach the detector in index order but not all of them (a bounded queue drops the oldest
+when detection falls behind). Keyframe events may arrive before or after the detector has got to
+their frame. The pipeline buffers per-frame detections and feeds the counter strictly in frame
+order, up to each keyframe boundary, so that:
+
+- an edge (a, b) is closed only once every frame up to b's frame has been processed or is known
+  to be skipped (a later frame was processed, or the sequence ended);
+- the tracker sees frames in order, whatever the order of arrival of keyframe events;
+- frames before the first keyframe belong to the first edge.
+
+Plain data in, plain data out: the service feeds it from the bus and publishes what it returns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from services.detector.counting import EdgeCount, EdgeCounter
+from services.detector.detect import Detection
+
+
+@dataclass(order=True)
+class Boundary:
+    """The odometry edge a -> b, ending at b's frame index."""
+
+    b_frame: int
+    a: int = field(compare=False)
+    b: int = field(compare=False)
+
+
+@dataclass
+class CountingPipeline:
+    counter: EdgeCounter
+    processed_up_to: int = -1  # highest frame index whose detections are known
+    fed_up_to: int = -1  # highest frame index fed to the counter
+    ended_at: int | None = None
+    frames: dict[int, list[Detection]] = field(default_factory=dict)
+    boundaries: list[Boundary] = field(default_factory=list)
+    closed: set[tuple[int, int]] = field(default_factory=set)
+    out_of_order: int = 0
+
+    def add_frame(self, index: int, detections: list[Detection] | None) -> list[EdgeCount]:
+        """Detections of frame ``index`` (None: the frame was corrupt and skipped)."""
+        if index <= self.processed_up_to:
+            self.out_of_order += 1  # a late duplicate or a restarted replay: never count twice
+            return []
+        if detections is not None:
+            self.frames[index] = detections
+        self.processed_up_to = index
+        return self._close_ready()
+
+    def add_keyframe(self, prev_id: int | None, kf_id: int, frame_index: int) -> list[EdgeCount]:
+        """A keyframe from SLAM; with ``prev_id`` it ends the edge ``prev_id -> kf_id``."""
+        if prev_id is not None and (prev_id, kf_id) not in self.closed and \
+                all((b.a, b.b) != (prev_id, kf_id) for b in self.boundaries):
+            self.boundaries.append(Boundary(frame_index, prev_id, kf_id))
+            self.boundaries.sort()
+        return self._close_ready()
+
+    def end_of_sequence(self, last_index: int) -> list[EdgeCount]:
+        """Every frame up to ``last_index`` was sent: missing ones are skipped for good."""
+        self.ended_at = last_index
+        return self._close_ready()
+
+    def pending(self) -> list[tuple[int, int]]:
+        return [(b.a, b.b) for b in self.boundaries]
+
+    def _known_up_to(self) -> int:
+        return max(self.processed_up_to, self.ended_at if self.ended_at is not None else -1)
+
+    def _close_ready(self) -> list[EdgeCount]:
+        ready = []
+        while self.boundaries and self.boundaries[0].b_frame <= self._known_up_to():
+            boundary = self.boundaries.pop(0)
+            self._feed_through(boundary.b_frame)
+            ready.append(self.counter.close_edge(boundary.a, boundary.b, boundary.b_frame))
+            self.closed.add((boundary.a, boundary.b))
+        return ready
+
+    def _feed_through(self, last: int) -> None:
+        for index in range(self.fed_up_to + 1, last + 1):
+            self.counter.add_frame(index, self.frames.pop(index, None))
+        self.fed_up_to = max(self.fed_up_to, last)
