@@ -88,8 +88,12 @@ class KeyframePolicy:
 
     A keyframe is inserted once at least ``min_frames`` frames passed since the last one and any of:
 
-    - ``tracked < tracked_fraction * reference_points`` (ORB-SLAM's 90 %): the view has changed enough that
-      a new reference gives fresh, closer points; it also keeps the reference's points well spread.
+    - ``tracked < tracked_fraction * reference_points``: the view has changed enough that a new reference
+      gives fresh, closer points; it also keeps the reference's points well spread. ORB-SLAM uses 90 % of
+      the points its *local map* tracks; our reference is one keyframe's near stereo points (< 40
+      baselines) tracked by KLT, of which a car at 10 Hz loses ~25 % per frame (they leave the view), so
+      90 % would make every second frame a keyframe. 50 % gives one keyframe per ~2.5 frames (~3 m) on
+      KITTI 06 and measured best there (ATE 0.09 m, drift 0.4 % vs 0.13 m, 0.6 % at 90 %).
     - ``tracked < min_tracked``: tracking is getting thin (ORB-SLAM needs 50 to track at all; we renew
       before that so PnP never runs on too few points).
     - ``frames_since_keyframe >= max_frames`` while moving at least ``min_distance``: ORB-SLAM's
@@ -102,8 +106,8 @@ class KeyframePolicy:
     many keyframes cost accuracy; ``min_frames`` = 2 keeps at least one tracked frame between them.
     """
 
-    tracked_fraction: float = 0.6
-    min_tracked: int = 150
+    tracked_fraction: float = 0.5
+    min_tracked: int = 100
     min_frames: int = 2
     max_frames: int = 20
     min_distance: float = 0.2

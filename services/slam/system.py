@@ -1,0 +1,302 @@
+"""The SLAM façade: frames in, poses and keyframes out, keyframes fed to the back end.
+
+:class:`SlamSystem` wires the front end (:class:`~services.slam.tracking.Tracker` + the keyframe policy)
+to an optional back end (loop closing + pose graph), following ORB-SLAM's ``System``. The back end is
+duck-typed so the front end runs without it:
+
+- a synchronous core with ``add_keyframe(kf) -> list[event]`` and ``final_poses() -> dict``, or
+- a process with ``submit(kf)``, ``poll() -> list[event]`` and ``close(timeout=...) -> dict``.
+
+Events with ``T_a_b`` are accepted loops (``a``, ``b``, ``distance``), events with ``version`` and ``poses``
+are optimised keyframe poses. :meth:`SlamSystem.finish` re-anchors every frame to its reference keyframe's
+final pose: ``pose_frame = pose_kf_final @ inv(pose_kf_tracked) @ pose_frame_tracked``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from services.slam.camera import StereoCamera
+from services.slam.keyframes import (
+    Keyframe,
+    KeyframePolicy,
+    KeyframeStats,
+    make_thumbnail,
+    rotation_angle_deg,
+)
+from services.slam.stereo import StereoFeatures
+from services.slam.tracking import Tracker, TrackerConfig, TrackingState
+
+if TYPE_CHECKING:
+    from shared.kitti import KittiSequence
+
+__all__ = ["SlamConfig", "FrameResult", "Edge", "SlamRun", "SlamSystem", "run_sequence"]
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    """Front-end configuration: tracking (incl. features and stereo) and the keyframe policy."""
+
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    keyframes: KeyframePolicy = field(default_factory=KeyframePolicy)
+
+
+@dataclass
+class FrameResult:
+    """One processed frame: ``pose`` 4x4 camera-to-world as tracked (before any back-end correction).
+
+    ``keyframe`` is set when this frame became a keyframe; ``reference_id`` is the keyframe this frame's
+    pose was measured against; ``inliers`` the PnP inliers; ``elapsed_ms`` the front-end time.
+    """
+
+    index: int
+    pose: np.ndarray
+    state: TrackingState
+    keyframe: Keyframe | None
+    warnings: list[str]
+    timestamp: float = 0.0
+    reference_id: int | None = None
+    inliers: int = 0
+    elapsed_ms: float = 0.0
+
+
+@dataclass(frozen=True)
+class Edge:
+    """A pose-graph edge for the planner: ``kind`` is "odometry" or "loop"; ``distance`` in metres."""
+
+    kind: str
+    a: int
+    b: int
+    distance: float
+
+
+@dataclass
+class SlamRun:
+    """Everything a finished run produced.
+
+    ``poses`` (N, 4, 4): frame poses re-anchored to the final keyframe poses; ``tracked_poses``: as tracked;
+    ``keyframe_poses``: final pose per keyframe id; ``frame_ms``: front-end time per frame.
+    """
+
+    frame_indices: np.ndarray
+    timestamps: np.ndarray
+    poses: np.ndarray
+    tracked_poses: np.ndarray
+    states: list[TrackingState]
+    keyframes: list[Keyframe]
+    keyframe_poses: dict[int, np.ndarray]
+    edges: list[Edge]
+    events: list[Any]
+    frame_ms: np.ndarray
+    warnings: list[tuple[int, str]]
+
+
+class SlamSystem:
+    """Stereo SLAM front end plus optional back end; feed frames in order with :meth:`process`."""
+
+    def __init__(
+        self, camera: StereoCamera, config: SlamConfig | None = None, backend: Any | None = None
+    ) -> None:
+        self.camera = camera
+        self.config = config or SlamConfig()
+        self.backend = backend
+        self.tracker = Tracker(camera, self.config.tracker)
+        self.keyframes: list[Keyframe] = []
+        self.events: list[Any] = []
+        self.loops: list[Any] = []
+        self.latest_optimised: dict[int, np.ndarray] = {}
+        self._frames: list[FrameResult] = []
+        self._reference_id: int | None = None
+        self._since_keyframe = 0
+        self._distance = 0.0
+        self._last_pose: np.ndarray | None = None
+
+    # ---------------------------------------------------------------------------------------------
+    def process(self, index: int, timestamp: float, left: Any, right: Any) -> FrameResult:
+        """Track one stereo frame, insert a keyframe when the policy says so, feed the back end.
+
+        Never raises on bad images: they come back as ``TrackingState.LOST`` with warnings.
+        """
+        start = time.perf_counter()
+        outcome = self.tracker.track(left, right)
+        if self._last_pose is not None:
+            self._distance += float(np.linalg.norm(outcome.pose[:3, 3] - self._last_pose[:3, 3]))
+        self._last_pose = outcome.pose
+        self._since_keyframe += 1
+        warnings = list(outcome.warnings)
+
+        keyframe = None
+        if outcome.reinitialised and outcome.features is not None:
+            reason = "initial" if not self.keyframes else "reinitialised"
+            keyframe = self._insert_keyframe(index, timestamp, outcome.pose, outcome.features, left, reason)
+            keyframe.extra["reinitialised"] = reason == "reinitialised"
+        elif outcome.state is not TrackingState.LOST and self.keyframes:
+            reason = self.config.keyframes.decide(self._stats(outcome.pose, outcome.inliers))
+            if reason is not None:
+                features = self.tracker.stereo_features(left, right)
+                if len(features) >= self.config.tracker.min_reinit_points:
+                    self.tracker.set_reference(outcome.pose, features, left)
+                    keyframe = self._insert_keyframe(index, timestamp, outcome.pose, features, left, reason)
+                else:
+                    warnings.append(f"keyframe wanted ({reason}) but only {len(features)} stereo points")
+        if keyframe is not None:
+            keyframe.extra.update(state=outcome.state.value, tracked=outcome.inliers)
+            self._feed_backend(keyframe)
+        self._poll_backend()
+
+        result = FrameResult(
+            index=index,
+            pose=outcome.pose,
+            state=outcome.state,
+            keyframe=keyframe,
+            warnings=warnings,
+            timestamp=float(timestamp),
+            reference_id=self._reference_id,
+            inliers=outcome.inliers,
+            elapsed_ms=(time.perf_counter() - start) * 1e3,
+        )
+        self._frames.append(result)
+        return result
+
+    def finish(self, timeout: float = 60.0) -> SlamRun:
+        """Close the back end (last optimisation), re-anchor frames to final keyframe poses, list edges."""
+        final = self._close_backend(timeout)
+        keyframe_poses = {kf.id: kf.pose for kf in self.keyframes}
+        keyframe_poses.update({int(k): np.asarray(v, dtype=np.float64) for k, v in final.items()})
+        tracked_kf = {kf.id: kf.pose for kf in self.keyframes}
+        poses = []
+        for frame in self._frames:
+            kf_id = frame.reference_id
+            if kf_id is None:
+                poses.append(frame.pose)
+                continue
+            correction = keyframe_poses[kf_id] @ np.linalg.inv(tracked_kf[kf_id])
+            poses.append(correction @ frame.pose)
+        return SlamRun(
+            frame_indices=np.array([f.index for f in self._frames], dtype=np.int64),
+            timestamps=np.array([f.timestamp for f in self._frames]),
+            poses=np.array(poses).reshape(-1, 4, 4),
+            tracked_poses=np.array([f.pose for f in self._frames]).reshape(-1, 4, 4),
+            states=[f.state for f in self._frames],
+            keyframes=list(self.keyframes),
+            keyframe_poses=keyframe_poses,
+            edges=self.edges(),
+            events=list(self.events),
+            frame_ms=np.array([f.elapsed_ms for f in self._frames]),
+            warnings=[(f.index, w) for f in self._frames for w in f.warnings],
+        )
+
+    def edges(self) -> list[Edge]:
+        """Odometry edges between consecutive keyframes plus the loops the back end accepted."""
+        edges = [
+            Edge("odometry", kf.prev_id, kf.id, kf.distance)
+            for kf in self.keyframes
+            if kf.prev_id is not None
+        ]
+        edges += [Edge("loop", int(e.a), int(e.b), float(e.distance)) for e in self.loops]
+        return edges
+
+    # ---------------------------------------------------------------------------------------------
+    def _stats(self, pose: np.ndarray, inliers: int) -> KeyframeStats:
+        last_kf = self.keyframes[-1]
+        relative = np.linalg.inv(last_kf.pose) @ pose
+        return KeyframeStats(
+            frames_since_keyframe=self._since_keyframe,
+            tracked=inliers,
+            reference_points=self.tracker.reference_initial_count,
+            distance=self._distance,
+            rotation_deg=rotation_angle_deg(relative),
+        )
+
+    def _insert_keyframe(
+        self, index: int, timestamp: float, pose: np.ndarray, features: StereoFeatures, left: Any, reason: str
+    ) -> Keyframe:
+        prev = self.keyframes[-1] if self.keyframes else None
+        keyframe = Keyframe(
+            id=len(self.keyframes),
+            frame_index=int(index),
+            timestamp=float(timestamp),
+            pose=np.array(pose, dtype=np.float64),
+            keypoints=features.keypoints,
+            descriptors=features.descriptors,
+            points_cam=features.points_cam,
+            thumbnail=make_thumbnail(left),
+            distance=self._distance if prev is not None else 0.0,
+            prev_id=None if prev is None else prev.id,
+            extra={"reason": reason},
+        )
+        self.keyframes.append(keyframe)
+        self._reference_id = keyframe.id
+        self._since_keyframe = 0
+        self._distance = 0.0
+        return keyframe
+
+    def _feed_backend(self, keyframe: Keyframe) -> None:
+        if self.backend is None:
+            return
+        if hasattr(self.backend, "add_keyframe"):
+            self._collect(self.backend.add_keyframe(keyframe) or [])
+        else:
+            self.backend.submit(keyframe)
+
+    def _poll_backend(self) -> None:
+        if self.backend is not None and hasattr(self.backend, "poll"):
+            self._collect(self.backend.poll() or [])
+
+    def _collect(self, events: list[Any]) -> None:
+        for event in events:
+            self.events.append(event)
+            if hasattr(event, "T_a_b"):
+                self.loops.append(event)
+            elif hasattr(event, "poses") and hasattr(event, "version"):
+                self.latest_optimised = dict(event.poses)
+
+    def _close_backend(self, timeout: float) -> dict[int, np.ndarray]:
+        if self.backend is None:
+            return {}
+        if hasattr(self.backend, "close"):
+            final = self.backend.close(timeout=timeout)
+            self._poll_remaining()
+        else:
+            final = self.backend.final_poses()
+        return dict(final or {})
+
+    def _poll_remaining(self) -> None:
+        try:
+            self._poll_backend()
+        except Exception:  # noqa: BLE001 - a closed back end may refuse polling; its events are optional
+            pass
+
+
+def run_sequence(
+    seq: KittiSequence,
+    backend: Any | None = None,
+    progress: bool = True,
+    config: SlamConfig | None = None,
+    rate_hz: float | None = None,
+    timeout: float = 60.0,
+) -> SlamRun:
+    """Run SLAM over a :class:`~shared.kitti.KittiSequence` and return the finished :class:`SlamRun`.
+
+    ``rate_hz`` paces the frames like a live camera (None: back to back). Image decoding is not counted in
+    :attr:`SlamRun.frame_ms`. ``progress`` shows a tqdm bar with rate and ETA on stderr.
+    """
+    from tqdm import tqdm
+
+    system = SlamSystem(StereoCamera.from_calibration(seq.calibration), config=config, backend=backend)
+    positions = tqdm(range(len(seq)), desc=f"slam {seq.sequence}", unit="frame", disable=not progress)
+    t0 = time.perf_counter()
+    for i in positions:
+        if rate_hz:
+            delay = t0 + i / rate_hz - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+        left, right = seq.read(i)
+        result = system.process(int(seq.frame_indices[i]), float(seq.timestamps[i]), left, right)
+        if progress:
+            positions.set_postfix(kf=len(system.keyframes), state=result.state.value, refresh=False)
+    return system.finish(timeout=timeout)

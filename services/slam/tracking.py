@@ -1,0 +1,317 @@
+"""Frame-to-keyframe stereo tracking with constant-velocity prediction, KLT and PnP-RANSAC, and recovery.
+
+Method (a stereo visual odometry in the style of ORB-SLAM's "track reference keyframe", with KLT instead of
+descriptor search):
+
+1. The reference keyframe's stereo 3-D points (in its camera frame) are projected with the
+   constant-velocity prediction of the current pose; the projections seed pyramidal KLT from the last good
+   frame to the current one (``OPTFLOW_USE_INITIAL_FLOW``), which copes with the large forward motion of a
+   car at 10 Hz.
+2. The pose is estimated from the 3-D/2-D correspondences with ``cv2.solvePnPRansac`` and refined on the
+   inliers with ``cv2.solvePnPRefineLM`` (Levenberg-Marquardt on the reprojection error).
+3. The result is accepted when it has enough inliers and stays within a plausible jump of the prediction.
+   Outliers are dropped from the tracked set so bad KLT tracks do not come back.
+
+Because the 3-D points are fixed in the reference keyframe, pose error accumulates per keyframe, not per
+frame. When a frame cannot be tracked (too few inliers, implausible motion, black, corrupt or wrongly shaped
+image) the tracker never raises: the frame gets the constant-velocity pose and state ``LOST``, and, if the
+frame has enough stereo structure, the tracker re-initialises its reference from it (reported through
+:attr:`TrackOutcome.reinitialised`). The next frame tracked successfully is reported ``RECOVERED``.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from services.slam.camera import StereoCamera
+from services.slam.keyframes import rotation_angle_deg
+from services.slam.stereo import (
+    FeatureConfig,
+    OrbExtractor,
+    StereoConfig,
+    StereoFeatures,
+    extract_stereo_features,
+)
+
+__all__ = ["TrackingState", "TrackerConfig", "TrackOutcome", "Tracker", "check_frame"]
+
+
+class TrackingState(enum.StrEnum):
+    """OK: tracked; LOST: not tracked, pose predicted; RECOVERED: first tracked frame after LOST."""
+
+    OK = "ok"
+    LOST = "lost"
+    RECOVERED = "recovered"
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracking thresholds.
+
+    ``min_inliers``: fewest PnP inliers to accept a pose (ORB-SLAM uses 50 matches after optimisation).
+    ``max_jump_m`` / ``max_jump_deg``: largest deviation from the constant-velocity prediction per frame
+    (a car cannot change its velocity by 4 m per 0.1 s). ``min_image_std``: a frame whose intensity
+    standard deviation is below this is treated as blank (covered lens, dropped frame).
+    ``min_reinit_points``: stereo points needed to restart tracking from a frame.
+    """
+
+    klt_window: int = 21
+    klt_levels: int = 3
+    klt_iterations: int = 20
+    ransac_iterations: int = 100
+    ransac_reprojection_px: float = 3.0
+    ransac_confidence: float = 0.999
+    min_inliers: int = 40
+    min_inlier_ratio: float = 0.25
+    max_jump_m: float = 4.0
+    max_jump_deg: float = 20.0
+    min_image_std: float = 2.0
+    min_reinit_points: int = 80
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+
+
+@dataclass
+class TrackOutcome:
+    """Result of tracking one frame.
+
+    ``pose``: 4x4 camera-to-world; ``inliers``: PnP inliers against the reference (0 when lost);
+    ``reinitialised``: the reference was restarted from this frame (``features`` then holds its stereo
+    features, which the caller should turn into a keyframe).
+    """
+
+    pose: np.ndarray
+    state: TrackingState
+    inliers: int
+    warnings: list[str]
+    reinitialised: bool = False
+    features: StereoFeatures | None = None
+
+
+@dataclass
+class _Reference:
+    """The reference keyframe's 3-D points still tracked, and where they were in the last good frame."""
+
+    pose: np.ndarray  # camera-to-world of the reference keyframe
+    points_ref: np.ndarray  # (N, 3) in the reference camera frame
+    uv_last: np.ndarray  # (N, 2) float32 in the last good image
+    initial_count: int
+
+
+def check_frame(image: object, shape: tuple[int, int] | None, min_std: float) -> str | None:
+    """Return why ``image`` cannot be tracked (None when it can): not an array, wrong dtype/shape, blank."""
+    if not isinstance(image, np.ndarray):
+        return f"frame is {type(image).__name__}, not a numpy array"
+    if image.dtype != np.uint8 or image.ndim != 2:
+        return f"frame must be a 2-D uint8 grey image, got dtype {image.dtype} shape {image.shape}"
+    if shape is not None and image.shape != shape:
+        return f"frame shape {image.shape} differs from the camera's {shape}"
+    # A strided subsample is enough to see a blank frame and costs ~0.1 ms.
+    if float(image[::8, ::8].std()) < min_std:
+        return f"frame is blank (intensity std < {min_std})"
+    return None
+
+
+def _to_rt(world_to_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    rvec, _ = cv2.Rodrigues(world_to_cam[:3, :3])
+    return rvec, world_to_cam[:3, 3].reshape(3, 1).copy()
+
+
+def _from_rt(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    transform = np.eye(4)
+    transform[:3, :3] = cv2.Rodrigues(rvec)[0]
+    transform[:3, 3] = tvec.reshape(3)
+    return transform
+
+
+class Tracker:
+    """Stereo tracker; call :meth:`initialise` once (or let :meth:`track` do it), then :meth:`track`."""
+
+    def __init__(self, camera: StereoCamera, config: TrackerConfig | None = None) -> None:
+        self.camera = camera
+        self.config = config or TrackerConfig()
+        self.extractor = OrbExtractor(self.config.features)
+        self._reference: _Reference | None = None
+        self._last_image: np.ndarray | None = None
+        self._pose = np.eye(4)  # pose reported for the last frame (predicted when lost)
+        self._velocity = np.eye(4)  # last good relative motion, previous camera -> current camera
+        self._last_good_pose: np.ndarray | None = None
+        self._lost = False
+
+    @property
+    def has_reference(self) -> bool:
+        return self._reference is not None
+
+    @property
+    def reference_initial_count(self) -> int:
+        return 0 if self._reference is None else self._reference.initial_count
+
+    def stereo_features(self, left: np.ndarray, right: np.ndarray) -> StereoFeatures:
+        """ORB + stereo matching + triangulation of one frame (the data a keyframe needs)."""
+        return extract_stereo_features(left, right, self.camera, self.extractor, self.config.stereo)
+
+    def set_reference(self, pose: np.ndarray, features: StereoFeatures, left: np.ndarray) -> None:
+        """Track against ``features`` (3-D points in the camera at ``pose``) from now on."""
+        self._reference = _Reference(
+            pose=np.array(pose, dtype=np.float64),
+            points_ref=np.asarray(features.points_cam, dtype=np.float64),
+            uv_last=np.ascontiguousarray(features.keypoints, dtype=np.float32),
+            initial_count=len(features),
+        )
+        self._last_image = left
+
+    def initialise(self, left: np.ndarray, right: np.ndarray, pose: np.ndarray | None = None) -> TrackOutcome:
+        """Start tracking from this frame at ``pose`` (identity by default)."""
+        pose = np.eye(4) if pose is None else np.asarray(pose, dtype=np.float64)
+        problem = self._image_problem(left) or self._image_problem(right)
+        if problem is None:
+            features = self.stereo_features(left, right)
+            if len(features) >= self.config.min_reinit_points:
+                self.set_reference(pose, features, left)
+                self._pose, self._last_good_pose, self._lost = pose, pose, False
+                return TrackOutcome(
+                    pose, TrackingState.OK, len(features), [], reinitialised=True, features=features
+                )
+            problem = f"only {len(features)} stereo points (need {self.config.min_reinit_points})"
+        self._pose, self._lost = pose, True
+        return TrackOutcome(pose, TrackingState.LOST, 0, [f"cannot initialise: {problem}"])
+
+    def track(self, left: object, right: object) -> TrackOutcome:
+        """Estimate the pose of a new stereo frame; never raises on bad images (see module docstring)."""
+        if self._reference is None:
+            if self._image_problem(left) is None and self._image_problem(right) is None:
+                return self.initialise(left, right, self._predicted_pose())  # type: ignore[arg-type]
+            return self._lose(
+                self._predicted_pose(), ["no reference yet and the frame is unusable"], None, None
+            )
+
+        predicted = self._predicted_pose()
+        problem = self._image_problem(left)
+        if problem is not None:
+            return self._lose(predicted, [f"left {problem}"], None, None)
+        assert isinstance(left, np.ndarray)
+        pose, inliers, failure = self._track_reference(left, predicted)
+        if failure is None:
+            return self._accept(left, pose, inliers)
+        right_ok = self._image_problem(right) is None
+        return self._lose(predicted, [failure], left, right if right_ok else None)  # type: ignore[arg-type]
+
+    # ----------------------------------------------------------------------------------------------
+    def _image_problem(self, image: object) -> str | None:
+        shape = (self.camera.height, self.camera.width)
+        return check_frame(image, shape, self.config.min_image_std)
+
+    def _predicted_pose(self) -> np.ndarray:
+        return self._pose @ self._velocity
+
+    def _track_reference(self, left: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, int, str | None]:
+        """KLT the reference points into ``left`` and solve PnP; returns (pose, inliers, failure or None)."""
+        ref, cfg = self._reference, self.config
+        assert ref is not None and self._last_image is not None
+        if len(ref.points_ref) < cfg.min_inliers:
+            return predicted, 0, f"only {len(ref.points_ref)} reference points left"
+        cam_from_ref_pred = np.linalg.inv(predicted) @ ref.pose
+        uv_pred, depth = self.camera.project(
+            ref.points_ref @ cam_from_ref_pred[:3, :3].T + cam_from_ref_pred[:3, 3]
+        )
+        usable = self.camera.in_image(uv_pred) & (depth > 0)
+        guess = np.where(usable[:, None], uv_pred, ref.uv_last).astype(np.float32)
+        tracked, status, _ = cv2.calcOpticalFlowPyrLK(
+            self._last_image,
+            left,
+            ref.uv_last.reshape(-1, 1, 2),
+            guess.reshape(-1, 1, 2),
+            winSize=(cfg.klt_window, cfg.klt_window),
+            maxLevel=cfg.klt_levels,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.klt_iterations, 0.03),
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )
+        tracked = tracked.reshape(-1, 2)
+        ok = status.reshape(-1).astype(bool) & self.camera.in_image(tracked)
+        if ok.sum() < cfg.min_inliers:
+            return predicted, 0, f"only {int(ok.sum())} points tracked by KLT (need {cfg.min_inliers})"
+
+        pose, inlier_mask = self._solve_pnp(ref.points_ref[ok], tracked[ok], cam_from_ref_pred, ref.pose)
+        if pose is None:
+            return predicted, 0, "PnP-RANSAC found no pose"
+        n_inliers = int(inlier_mask.sum())
+        if n_inliers < cfg.min_inliers or n_inliers < cfg.min_inlier_ratio * ok.sum():
+            return predicted, n_inliers, f"only {n_inliers} PnP inliers of {int(ok.sum())} tracks"
+        jump = np.linalg.inv(predicted) @ pose
+        jump_m, jump_deg = float(np.linalg.norm(jump[:3, 3])), rotation_angle_deg(jump)
+        if jump_m > cfg.max_jump_m or jump_deg > cfg.max_jump_deg:
+            return (
+                predicted,
+                n_inliers,
+                f"implausible motion: {jump_m:.2f} m / {jump_deg:.1f} deg off the prediction",
+            )
+
+        keep = np.flatnonzero(ok)[inlier_mask]
+        ref.points_ref = ref.points_ref[keep]
+        ref.uv_last = np.ascontiguousarray(tracked[keep], dtype=np.float32)
+        return pose, n_inliers, None
+
+    def _solve_pnp(
+        self, points: np.ndarray, pixels: np.ndarray, cam_from_ref_guess: np.ndarray, ref_pose: np.ndarray
+    ) -> tuple[np.ndarray | None, np.ndarray]:
+        """PnP-RANSAC + LM refinement on the inliers; returns (camera-to-world pose or None, inlier mask)."""
+        cfg, K = self.config, self.camera.K
+        rvec, tvec = _to_rt(cam_from_ref_guess)
+        found, rvec, tvec, inliers = cv2.solvePnPRansac(
+            points,
+            pixels.astype(np.float64),
+            K,
+            None,
+            rvec=rvec,
+            tvec=tvec,
+            useExtrinsicGuess=True,
+            iterationsCount=cfg.ransac_iterations,
+            reprojectionError=cfg.ransac_reprojection_px,
+            confidence=cfg.ransac_confidence,
+            flags=cv2.SOLVEPNP_ITERATIVE,
+        )
+        if not found or inliers is None or len(inliers) < 6:
+            return None, np.zeros(len(points), dtype=bool)
+        idx = inliers.reshape(-1)
+        rvec, tvec = cv2.solvePnPRefineLM(points[idx], pixels[idx].astype(np.float64), K, None, rvec, tvec)
+        # Re-select inliers with the refined pose so the kept set matches the final estimate.
+        projected, _ = cv2.projectPoints(points, rvec, tvec, K, None)
+        error = np.linalg.norm(projected.reshape(-1, 2) - pixels, axis=1)
+        mask = error <= cfg.ransac_reprojection_px
+        cam_from_ref = _from_rt(rvec, tvec)
+        return ref_pose @ np.linalg.inv(cam_from_ref), mask
+
+    def _accept(self, left: np.ndarray, pose: np.ndarray, inliers: int) -> TrackOutcome:
+        state = TrackingState.RECOVERED if self._lost else TrackingState.OK
+        if self._last_good_pose is not None and not self._lost:
+            self._velocity = np.linalg.inv(self._pose) @ pose
+        self._pose, self._last_good_pose, self._lost = pose, pose, False
+        self._last_image = left
+        warnings = ["tracking recovered"] if state is TrackingState.RECOVERED else []
+        return TrackOutcome(pose, state, inliers, warnings)
+
+    def _lose(
+        self,
+        predicted: np.ndarray,
+        warnings: list[str],
+        left: np.ndarray | None,
+        right: np.ndarray | None,
+    ) -> TrackOutcome:
+        """Report LOST at the predicted pose; restart the reference from this frame when it has structure."""
+        self._pose, self._lost = predicted, True
+        warnings = [f"tracking lost: {w}" for w in warnings]
+        if left is None or right is None:
+            return TrackOutcome(predicted, TrackingState.LOST, 0, warnings)
+        features = self.stereo_features(left, right)
+        if len(features) < self.config.min_reinit_points:
+            warnings.append(f"not re-initialised: only {len(features)} stereo points")
+            return TrackOutcome(predicted, TrackingState.LOST, 0, warnings)
+        self.set_reference(predicted, features, left)
+        warnings.append(
+            f"re-initialised from this frame with {len(features)} stereo points at the predicted pose"
+        )
+        return TrackOutcome(predicted, TrackingState.LOST, 0, warnings, reinitialised=True, features=features)
