@@ -122,7 +122,8 @@ def test_detections_added_ahead_of_the_keyframe_stay_for_the_next_edge():
 
 def test_a_car_split_into_two_side_by_side_boxes_counts_once():
     def halves(x: float) -> list:
-        return [Detection("car", 0.6, (x, 200, x + 36, 230)), Detection("car", 0.5, (x + 34, 201, x + 72, 231))]
+        return [Detection("car", 0.6, (x, 200, x + 36, 230)),
+                Detection("car", 0.5, (x + 34, 201, x + 72, 231))]
 
     frames = {i: (halves(100 + 6 * i) if i % 2 else [car(100 + 6 * i, y=200, w=72, h=31)]) for i in range(8)}
     for rule in ("tracked", "max_per_frame"):
@@ -140,7 +141,8 @@ def test_split_merge_leaves_real_neighbours_alone():
     different_heights = [car(600, w=40, h=40), car(638, w=40, h=25)]
     for dets in (behind_with_gap, parked_side_views, different_heights):
         assert len(merge_split_boxes(dets)) == 2
-    merged = merge_split_boxes([Detection("car", 0.4, (0, 0, 35, 30)), Detection("truck", 0.7, (33, 0, 70, 30))])
+    pieces = [Detection("car", 0.4, (0, 0, 35, 30)), Detection("truck", 0.7, (33, 0, 70, 30))]
+    merged = merge_split_boxes(pieces)
     assert len(merged) == 1 and merged[0].cls == "truck" and merged[0].box == (0.0, 0.0, 70.0, 30.0)
 
 

@@ -45,7 +45,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 from services.detector.tracking import BoxDetection, ByteTracker, Track
 
@@ -58,7 +58,7 @@ MAX_GAP = 0.1  # horizontal gap, relative to the taller box
 MAX_HORIZONTAL_OVERLAP = 0.3  # relative to the narrower box; more overlap is NMS's business
 
 
-class CountRule(str, Enum):
+class CountRule(StrEnum):
     MAX_PER_FRAME = "max_per_frame"
     TRACKED = "tracked"
 
@@ -83,7 +83,7 @@ class EdgeCount:
     detections: tuple[tuple[int, tuple[BoxDetection, ...]], ...] | None = None
 
     def as_dict(self) -> dict:
-        """Plain JSON/msgpack-friendly fields (detections as ``[frame, [[cls, score, x1, y1, x2, y2], ...]]``)."""
+        """Plain JSON/msgpack-friendly fields; detections as ``[frame, [[cls, score, x1, y1, x2, y2]]]``."""
         out = dataclasses.asdict(self) if self.detections is None else {
             **{f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "detections"},
             "detections": [
@@ -184,7 +184,8 @@ class EdgeCounter:
         self.merge_split = merge_split
         self.keep_detections = keep_detections
         self.tracker = ByteTracker(
-            high_threshold=score_threshold, low_threshold=low_score_threshold, min_hits=min_hits, max_age=max_age
+            high_threshold=score_threshold, low_threshold=low_score_threshold,
+            min_hits=min_hits, max_age=max_age,
         )
         self._pending: list[_Frame] = []
         self._confirmations: list[tuple[int, Track]] = []  # (frame confirmed, track), not yet counted
@@ -198,7 +199,8 @@ class EdgeCounter:
         """
         if frame_index < self._edge_start:
             raise ValueError(
-                f"frame {frame_index} belongs to an edge already closed (next edge starts at {self._edge_start})"
+                f"frame {frame_index} belongs to an edge already closed "
+                f"(the open edge starts at frame {self._edge_start})"
             )
         if self._last_added is not None and frame_index <= self._last_added:
             raise ValueError(f"frame indices must increase: got {frame_index} after {self._last_added}")

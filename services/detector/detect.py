@@ -11,8 +11,9 @@ Pipeline (matches the official YOLOX export, see ``assets/PROVENANCE.md``):
 4. Class and score: each anchor takes its best class over *all* 80 classes (so a bus is not reported as a
    lower-scoring truck); score = objectness * class score. Anchors whose best class is not requested or whose
    score is under the threshold are dropped.
-5. Class-agnostic NMS at IoU 0.45 over the requested classes: one vehicle gives one box even when two classes
-   both fire on it (a pickup as car 0.80 and truck 0.31 must count once).
+5. Class-agnostic NMS at IoU 0.45 over the four vehicle classes, then only the requested classes are kept:
+   one vehicle gives one box even when two classes both fire on it (a pickup as car 0.80 and truck 0.31 must
+   count once), and it keeps its most likely class whatever classes were requested.
 
 Default input size: 256x832 (H x W). A 1242x375 KITTI frame becomes 832x251 (r = 0.67). Measured on
 this 2-core machine (``bench/bench_detector.py``), it finds the same labelled KITTI vehicles as 384x1248 at
@@ -160,11 +161,15 @@ def postprocess(
     score_threshold: float,
     nms_iou: float = NMS_IOU,
 ) -> list[Detection]:
-    """Turn one image's raw ``(N, 85)`` network output into detections in image pixels (steps 3-5 above)."""
+    """Turn one image's raw ``(N, 85)`` network output into detections in image pixels (steps 3-5 above).
+
+    NMS runs over all four vehicle classes *before* keeping the requested ones, so an ambiguous vehicle
+    keeps the class it is most likely to be: asking for trucks only does not turn a car into a truck.
+    """
     class_scores = raw[:, 5:] * raw[:, 4:5]
     best = class_scores.argmax(axis=1)
     score = class_scores[np.arange(len(best)), best]
-    id_to_name = {COCO_VEHICLE_IDS[c]: c for c in classes}
+    id_to_name = {cid: name for name, cid in COCO_VEHICLE_IDS.items()}
     keep = np.isin(best, list(id_to_name)) & (score >= score_threshold)
     if not keep.any():
         return []
@@ -173,9 +178,11 @@ def postprocess(
     boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, img_w)
     boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, img_h)
     score, best = score[keep], best[keep]
+    wanted = set(classes)
     return [
         Detection(id_to_name[int(best[i])], float(score[i]), tuple(float(v) for v in boxes[i]))
         for i in nms(boxes, score, nms_iou)
+        if id_to_name[int(best[i])] in wanted
     ]
 
 

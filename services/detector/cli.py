@@ -1,0 +1,155 @@
+"""``mopp detect IMAGE...``: run the vehicle detector on image files.
+
+Prints a table per image, or with ``--json`` one JSON object per line:
+``{"image": path, "detections": [{"class": "car", "score": 0.81, "box": [x1, y1, x2, y2]}, ...]}``.
+``--draw OUTDIR`` also writes each image annotated with its boxes as ``OUTDIR/<name>.png``.
+An unreadable image is reported on stderr and skipped; the exit code is then 1 (after the other images).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from services.detector.detect import (
+    COCO_VEHICLE_IDS,
+    DEFAULT_CLASSES,
+    DEFAULT_SIZE,
+    Detection,
+    Detector,
+    as_bgr,
+    validate_classes,
+    validate_size,
+)
+
+# BGR colours per class for --draw.
+CLASS_COLOURS = {
+    "car": (0, 200, 0), "truck": (0, 128, 255), "bus": (255, 128, 0), "motorcycle": (200, 0, 200),
+}
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"256x832"`` -> ``(256, 832)``; argparse error unless two multiples of 32."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+        return validate_size((h, w))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected HxW with multiples of 32, e.g. 256x832 ({exc})") from None
+
+
+def parse_classes(text: str) -> tuple[str, ...]:
+    try:
+        return validate_classes([c.strip() for c in text.split(",") if c.strip()])
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def parse_threshold(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--threshold must be a number, got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"--threshold must be in [0, 1], got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mopp detect", description="Detect vehicles in image files.")
+    parser.add_argument("images", nargs="+", metavar="IMAGE", help="image files (PNG, JPEG, ...)")
+    parser.add_argument("--json", action="store_true", help="one JSON object per image and line")
+    parser.add_argument("--draw", metavar="OUTDIR", type=Path, help="write annotated PNGs into OUTDIR")
+    parser.add_argument("--size", type=parse_size, default=DEFAULT_SIZE, metavar="HxW",
+                        help=f"network input, multiples of 32 (default {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})")
+    parser.add_argument("--threshold", type=parse_threshold, default=0.3, metavar="T",
+                        help="minimum score (default 0.3)")
+    parser.add_argument("--classes", type=parse_classes, default=DEFAULT_CLASSES,
+                        help=f"comma-separated, from {','.join(COCO_VEHICLE_IDS)} (default car,truck)")
+    parser.add_argument("--backend", choices=("torch", "onnxruntime"), default="torch")
+    parser.add_argument("--threads", type=int, default=None, help="CPU threads for inference")
+    return parser
+
+
+def detections_to_json(image: str, detections: list[Detection]) -> str:
+    return json.dumps({
+        "image": image,
+        "detections": [
+            {"class": d.cls, "score": round(d.score, 4), "box": [round(v, 1) for v in d.box]}
+            for d in detections
+        ],
+    })
+
+
+def detections_table(image: str, detections: list[Detection]) -> str:
+    lines = [f"{image}: {len(detections)} detection(s)"]
+    if detections:
+        lines.append(f"  {'class':<11}{'score':>6}  {'x1':>7} {'y1':>7} {'x2':>7} {'y2':>7}")
+        lines += [
+            f"  {d.cls:<11}{d.score:6.2f}  " + " ".join(f"{v:7.1f}" for v in d.box) for d in detections
+        ]
+    return "\n".join(lines)
+
+
+def draw_detections(image: np.ndarray, detections: list[Detection]) -> np.ndarray:
+    """A BGR copy of ``image`` with each box and its ``class score`` label drawn."""
+    out = np.ascontiguousarray(as_bgr(image)).copy()
+    for d in detections:
+        colour = CLASS_COLOURS.get(d.cls, (0, 0, 255))
+        x1, y1, x2, y2 = (int(round(v)) for v in d.box)
+        cv2.rectangle(out, (x1, y1), (x2, y2), colour, 2)
+        cv2.putText(out, f"{d.cls} {d.score:.2f}", (x1, max(12, y1 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    colour, 1, cv2.LINE_AA)
+    return out
+
+
+def read_image(path: str) -> tuple[np.ndarray | None, str]:
+    """Decode the image file at ``path``; returns ``(image, "")`` or ``(None, why it failed)``."""
+    try:
+        data = np.fromfile(path, dtype=np.uint8)  # not cv2.imread: it only warns, and not with the reason
+    except OSError as exc:
+        return None, exc.strerror or str(exc)
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if image is None or image.size == 0:
+        return None, "not a decodable image" if data.size else "empty file"
+    return image, ""
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of ``mopp detect``; returns 0, or 1 when an image could not be read or written."""
+    args = build_parser().parse_args(argv)
+    if args.threads is not None and args.threads < 1:
+        print(f"mopp detect: --threads must be >= 1, got {args.threads}", file=sys.stderr)
+        return 2
+    detector = Detector(size=args.size, score_threshold=args.threshold, classes=args.classes,
+                        threads=args.threads, backend=args.backend)
+    if args.draw is not None:
+        args.draw.mkdir(parents=True, exist_ok=True)
+    failed = 0
+    # The bar goes to stderr and only for many images, so stdout stays clean for --json consumers.
+    for path in tqdm(args.images, unit="img", disable=len(args.images) < 10, file=sys.stderr):
+        image, problem = read_image(path)
+        if image is None:
+            print(f"mopp detect: cannot read image {path!r}: {problem}", file=sys.stderr)
+            failed += 1
+            continue
+        if image.dtype == np.uint16:  # 16-bit PNGs: scale to the 0-255 range the network expects
+            image = (image // 257).astype(np.uint8)
+        detections = detector.detect(image)
+        print(detections_to_json(path, detections) if args.json else detections_table(path, detections),
+              flush=True)
+        if args.draw is not None:
+            target = args.draw / f"{Path(path).stem}.png"
+            if not cv2.imwrite(str(target), draw_detections(image, detections)):
+                print(f"mopp detect: cannot write {target}", file=sys.stderr)
+                failed += 1
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))

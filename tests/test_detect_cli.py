@@ -1,0 +1,76 @@
+"""``mopp detect`` (services.detector.cli.main) on real image files written to a temporary folder."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from services.detector.cli import main
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+torch.set_num_threads(1)  # the machine is shared
+
+
+def kitti_image() -> np.ndarray:
+    """KITTI object frame 000002 (a car and a trailer), from ../shared; skips when absent."""
+    root = Path(os.environ.get("MOPP_SHARED", REPO_ROOT.parent / "shared"))
+    path = root / "data" / "detector" / "kitti_object" / "image_2" / "000002.png"
+    if not path.is_file():
+        pytest.skip(f"{path} is absent (KITTI test data lives in ../shared; set MOPP_SHARED)")
+    return cv2.imread(str(path))
+
+
+def test_json_output_draw_and_an_unreadable_file(tmp_path, capsys):
+    image_path = tmp_path / "street.png"
+    cv2.imwrite(str(image_path), kitti_image())
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"not a png at all")
+    missing = tmp_path / "missing.png"
+    out_dir = tmp_path / "drawn"
+
+    argv = [str(broken), str(image_path), str(missing), "--json", "--threads", "1", "--draw", str(out_dir)]
+    rc = main(argv)
+
+    captured = capsys.readouterr()
+    assert rc == 1
+    assert f"cannot read image {str(broken)!r}" in captured.err
+    assert f"cannot read image {str(missing)!r}" in captured.err
+    lines = [json.loads(line) for line in captured.out.splitlines()]
+    assert len(lines) == 1 and lines[0]["image"] == str(image_path)
+    dets = lines[0]["detections"]
+    car = next(d for d in dets if d["class"] == "car")
+    assert 0.3 <= car["score"] <= 1.0 and len(car["box"]) == 4
+    x1, y1, x2, y2 = car["box"]
+    assert 640 < x1 < x2 < 720 and 180 < y1 < y2 < 235  # the labelled car: 657-700 x 190-223
+    drawn = cv2.imread(str(out_dir / "street.png"))
+    assert drawn is not None and drawn.shape == cv2.imread(str(image_path)).shape
+    assert not np.array_equal(drawn, cv2.imread(str(image_path)))  # boxes were drawn
+
+
+def test_table_output_classes_and_exit_code_zero(tmp_path, capsys):
+    image_path = tmp_path / "street.png"
+    cv2.imwrite(str(image_path), cv2.cvtColor(kitti_image(), cv2.COLOR_BGR2GRAY))
+
+    rc = main([str(image_path), "--classes", "truck", "--threshold", "0.4", "--size", "256x832",
+               "--threads", "1"])
+
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert out.startswith(f"{image_path}: 1 detection(s)")
+    assert "truck" in out and " car " not in out
+
+
+def test_bad_options_are_refused(tmp_path, capsys):
+    bad_options = (["--size", "250x832"], ["--classes", "car,plane"], ["--threshold", "2"])
+    for argv in (["x.png", *options] for options in bad_options):
+        with pytest.raises(SystemExit) as info:
+            main(argv)
+        assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "multiples of 32" in err and "valid classes" in err and "[0, 1]" in err

@@ -1,0 +1,143 @@
+"""Our native YOLOX-Nano against onnxruntime running the shipped export, and the weight mapping's checks."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from onnx import numpy_helper
+
+from services.detector.detect import Detector, letterbox
+from services.detector.model import YOLOXNano, num_anchors
+from services.detector.weights import (
+    DEFAULT_ONNX_PATH,
+    WeightMappingError,
+    build_yolox_nano,
+    conv_state_dict,
+    load_onnx_weights,
+    read_onnx_convs,
+)
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+torch.set_num_threads(1)  # the machine is shared
+
+
+def shared_path(*parts: str) -> Path:
+    """A path inside ../shared (or $MOPP_SHARED); skips the test when it is absent."""
+    root = Path(os.environ.get("MOPP_SHARED", REPO_ROOT.parent / "shared"))
+    path = root.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"{path} is absent (KITTI test data lives in ../shared; set MOPP_SHARED)")
+    return path
+
+
+@pytest.fixture(scope="module")
+def model() -> YOLOXNano:
+    return build_yolox_nano()
+
+
+def onnx_session(size: tuple[int, int]) -> ort.InferenceSession:
+    """onnxruntime on the shipped file, its declared 416x416 input relaxed to ``size``."""
+    proto = onnx.load(str(DEFAULT_ONNX_PATH))
+    dims = proto.graph.input[0].type.tensor_type.shape.dim
+    dims[2].dim_value, dims[3].dim_value = size
+    del proto.graph.value_info[:]
+    proto.graph.output[0].type.tensor_type.shape.dim[1].dim_param = "anchors"
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    return ort.InferenceSession(proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
+
+
+def assert_matches_onnxruntime(model: YOLOXNano, batch: np.ndarray) -> None:
+    reference = onnx_session(batch.shape[2:]).run(None, {"images": batch})[0]
+    with torch.inference_mode():
+        ours = model(torch.from_numpy(batch)).numpy()
+    assert ours.shape == reference.shape == (1, num_anchors(*batch.shape[2:]), 85)
+    scale = max(1.0, float(np.abs(reference).max()))
+    assert np.abs(ours - reference).max() < 1e-3 * scale
+    # Objectness and class scores are sigmoids, as in the export.
+    assert ours[..., 4:].min() >= 0.0 and ours[..., 4:].max() <= 1.0
+
+
+@pytest.mark.parametrize("size", [(416, 416), (256, 832)])
+def test_raw_output_matches_onnxruntime_on_random_input(model, size):
+    batch = np.random.default_rng(7).uniform(0, 255, (1, 3, *size)).astype(np.float32)
+    assert_matches_onnxruntime(model, batch)
+
+
+def test_raw_output_matches_onnxruntime_on_a_real_frame(model):
+    image = cv2.imread(str(shared_path("data", "detector", "kitti_object", "image_2", "000002.png")))
+    canvas, _ = letterbox(image, (256, 832))
+    assert_matches_onnxruntime(model, canvas[None])
+
+
+def test_batches_are_independent(model):
+    rng = np.random.default_rng(3)
+    batch = rng.uniform(0, 255, (2, 3, 64, 96)).astype(np.float32)
+    with torch.inference_mode():
+        together = model(torch.from_numpy(batch)).numpy()
+        alone = model(torch.from_numpy(batch[1:])).numpy()
+    assert np.abs(together[1:] - alone).max() < 1e-4
+
+
+def test_input_not_a_multiple_of_32_is_rejected(model):
+    with pytest.raises(ValueError, match="multiples of 32"):
+        model(torch.zeros(1, 3, 100, 128))
+
+
+def test_a_wrong_weight_shape_raises_weight_mapping_error_naming_layer_and_shapes():
+    convs = read_onnx_convs()
+    bad = list(convs)
+    bad[5] = dataclasses.replace(convs[5], weight=np.zeros((16, 8, 1, 1), np.float32))
+    with pytest.raises(WeightMappingError) as info:
+        conv_state_dict(YOLOXNano(), bad)
+    message = str(info.value)
+    assert "backbone.dark2.1.m.0.conv1.conv.weight" in message
+    assert "(16, 16, 1, 1)" in message and "(16, 8, 1, 1)" in message
+
+
+def test_a_corrupted_onnx_file_is_refused(tmp_path):
+    proto = onnx.load(str(DEFAULT_ONNX_PATH))
+    bias_name = next(n.input[2] for n in proto.graph.node if n.op_type == "Conv")
+    for i, init in enumerate(proto.graph.initializer):
+        if init.name == bias_name:  # the first conv's bias, 16 values -> 15
+            array = numpy_helper.to_array(init)[:15]
+            proto.graph.initializer[i].CopyFrom(numpy_helper.from_array(array, bias_name))
+    path = tmp_path / "corrupted.onnx"
+    onnx.save(proto, str(path))
+    with pytest.raises(WeightMappingError, match=r"backbone\.stem\.conv\.conv\.bias.*\(16,\).*\(15,\)"):
+        load_onnx_weights(YOLOXNano(), path)
+
+
+def test_a_missing_convolution_is_refused():
+    with pytest.raises(WeightMappingError, match="113"):
+        conv_state_dict(YOLOXNano(), read_onnx_convs()[:-1])
+
+
+def test_detector_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="car, motorcycle, bus, truck"):
+        Detector(classes=("car", "plane"))
+    with pytest.raises(ValueError, match="multiples of 32"):
+        Detector(size=(250, 832))
+    with pytest.raises(ValueError, match="backend"):
+        Detector(backend="tensorrt")
+
+
+def test_image_shapes_accepted_and_refused():
+    detector = Detector(threads=1)
+    grey = np.full((120, 300), 128, np.uint8)
+    for image in (grey, grey[:, :, None], np.repeat(grey[:, :, None], 4, axis=2)):
+        assert detector.detect(image) == []  # a flat grey frame holds no vehicle
+    with pytest.raises(ValueError, match="shape"):
+        detector.detect(np.zeros((10, 10, 2), np.uint8))
+    with pytest.raises(ValueError, match="empty"):
+        detector.detect(np.zeros((0, 10, 3), np.uint8))
+    with pytest.raises(TypeError, match="numpy array"):
+        detector.detect([[0, 1], [2, 3]])
