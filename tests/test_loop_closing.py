@@ -159,10 +159,10 @@ class Drive:
 
 
 def make_drive(gt: np.ndarray, worlds: list[Landmarks], world_of: np.ndarray, seed: int,
-               drift: bool = True) -> Drive:
+               yaw_bias: float = 2e-4) -> Drive:
     """Keyframes along ground truth ``gt``; keyframe k observes ``worlds[world_of[k]]``."""
     rng = np.random.default_rng(seed)
-    fe, dist = drift_poses(gt, rng) if drift else (gt.copy(), np.r_[0.0, np.full(len(gt) - 1, SPACING)])
+    fe, dist = drift_poses(gt, rng, yaw_bias=yaw_bias)
     kfs = []
     for k, T in enumerate(gt):
         kps, desc, pts, thumb = observe(worlds[world_of[k]], T, rng)
@@ -172,15 +172,28 @@ def make_drive(gt: np.ndarray, worlds: list[Landmarks], world_of: np.ndarray, se
     return Drive(kfs, gt, fe, np.asarray(world_of))
 
 
-def revisit_drive(seed: int = 1, overlap_m: float = 70.0, new_landmarks_on_revisit: bool = False) -> Drive:
-    """A square lap (~303 m) and then ``overlap_m`` more along the first side: a revisit, same direction.
+def lap_prefix(length: float) -> list[tuple[float, float]]:
+    """The first ``length`` metres of square_lap() (a cut arc keeps its share of the turn)."""
+    out, left = [], length
+    for seg_len, turn in square_lap():
+        if left <= 0:
+            break
+        take = min(seg_len, left)
+        out.append((take, turn * take / seg_len))
+        left -= take
+    return out
+
+
+def revisit_drive(seed: int = 1, overlap_m: float = 70.0, new_landmarks_on_revisit: bool = False,
+                  yaw_bias: float = 2e-4) -> Drive:
+    """A square lap (~303 m), then the first ``overlap_m`` of it again: a revisit in the same direction.
 
     With ``new_landmarks_on_revisit`` the second pass sees a different world with the same layout: the
     same landmark positions and brightness (so thumbnails and proximity agree) but new descriptors.
     """
     lap = square_lap()
     lap_poses = drive(lap)
-    gt = drive(lap + [(overlap_m, 0.0)])
+    gt = drive(lap + lap_prefix(overlap_m))
     rng = np.random.default_rng(seed + 1000)
     world = landmarks_along(lap_poses, rng)
     worlds = [world]
@@ -188,7 +201,7 @@ def revisit_drive(seed: int = 1, overlap_m: float = 70.0, new_landmarks_on_revis
     if new_landmarks_on_revisit:
         worlds.append(Landmarks(world.points, random_descriptors(rng, len(world.points)), world.brightness))
         world_of[len(lap_poses):] = 1
-    return make_drive(gt, worlds, world_of, seed)
+    return make_drive(gt, worlds, world_of, seed, yaw_bias)
 
 
 def no_revisit_drive(seed: int = 2) -> Drive:
@@ -316,7 +329,7 @@ def test_one_isolated_verification_is_not_accepted():
     """Only keyframe lap+5 of the second pass sees the old world: it verifies, but alone it is no loop."""
     lap_poses = drive(square_lap())
     lap = len(lap_poses)
-    gt = drive(square_lap() + [(40.0, 0.0)])
+    gt = drive(square_lap() + lap_prefix(40.0))
     rng = np.random.default_rng(1001)
     world = landmarks_along(lap_poses, rng)
     look_alike = Landmarks(world.points, random_descriptors(rng, len(world.points)), world.brightness)
