@@ -302,3 +302,10 @@ def _key(a: int, b: int) -> tuple[int, int]:
     """Undirected edge key: the smaller id first."""
     a, b = int(a), int(b)
     return (a, b) if a <= b else (b, a)
+
+
+def cost_graph_from_json(graph: dict, objectives: Iterable[str] | None = None) -> CostGraph:
+    """The compiled graph of a ``mopp/graph`` reply (for offline checks and tools)."""
+    names = tuple(objectives) if objectives is not None else tuple(graph["objectives"])
+    triples = [(e["a"], e["b"], [float(e["costs"][n]) for n in names]) for e in graph["edges"]]
+    return CostGraph.from_edges(triples, len(names), directed=False, nodes=[n["id"] for n in graph["nodes"]])

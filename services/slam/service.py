@@ -183,6 +183,7 @@ class SlamService:
         self.publish_backend_events()
         version = (self.poses.version if self.poses else 0) + 1
         self.publish_poses(version, run.keyframe_poses)
+        self.ctx.stats.count("sequences_finished")
         self.ctx.log.info("sequence finished", extra=fields(sequence=msg.sequence, keyframes=len(self.keyframes),
                                                             loops=len(self.loops)))
 

@@ -1,0 +1,194 @@
+"""``mopp demo``: the whole system, end to end, on the embedded synthetic town.
+
+1. renders (or reuses, from the cache) the default synthetic sequence: a drive through a procedural
+   town that revisits its streets, with parked cars and trucks;
+2. starts the router, the planner, the detector and the SLAM service as separate processes;
+3. replays the sequence over the bus at camera rate;
+4. waits until SLAM has delivered every keyframe (and its final optimisation) and the detector
+   every edge count;
+5. asks the planner (over Zenoh, like any client) for the Pareto set between two far-apart
+   keyframes that have alternatives, prints it as a table and writes a picture;
+6. stops everything.
+
+Also runs on a real KITTI-layout dataset: ``mopp demo --kitti ROOT --sequence NN``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from services.planner.graph import cost_graph_from_json
+from shared import keys
+from shared.bus import Bus
+from shared.cli import format_plan_table, plan_selector
+from shared.config import BusConfig
+from shared.log import fields, setup_logging
+from shared.runtime import run_async
+from shared.supervisor import Supervisor
+
+
+def default_cache() -> Path:
+    return Path(os.environ.get("MOPP_CACHE", Path.home() / ".cache" / "mopp"))
+
+
+def free_endpoint() -> str:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="mopp-demo",
+                        help="folder for the picture, JSON and logs (default %(default)s)")
+    parser.add_argument("--kitti", metavar="ROOT",
+                        help="replay this KITTI-layout dataset instead of the synthetic town")
+    parser.add_argument("--sequence", default="00")
+    parser.add_argument("--frames", type=int, help="synthetic town: number of frames (default: the built-in route)")
+    parser.add_argument("--seed", type=int, default=7, help="synthetic town seed (default %(default)s)")
+    parser.add_argument("--rate", type=float, default=1.0, help="replay speed, 1 = camera rate (default)")
+    parser.add_argument("--start", type=int, help="plan from this keyframe (default: chosen automatically)")
+    parser.add_argument("--goal", type=int, help="plan to this keyframe (default: chosen automatically)")
+    parser.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="mopp demo", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    log = setup_logging("demo")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    started = time.perf_counter()
+    root, sequence = (Path(args.kitti), args.sequence) if args.kitti else synthesise(args, log)
+    timings["synthesis_s"] = time.perf_counter() - started
+    code = run_async(run_demo(root, sequence, args, out, log, timings))
+    timings["total_s"] = time.perf_counter() - started
+    print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
+    (out / "timings.json").write_text(json.dumps(timings, indent=2))
+    return code
+
+
+def synthesise(args: argparse.Namespace, log) -> tuple[Path, str]:
+    from services.replay.synth import cli as synth_cli
+
+    target = default_cache() / (f"synth-seed{args.seed}" + ("" if args.frames is None else f"-{args.frames}"))
+    argv = ["--out", str(target), "--sequence", args.sequence, "--seed", str(args.seed)]
+    if args.frames is not None:
+        argv += ["--frames", str(args.frames)]
+    log.info("synthetic town", extra=fields(folder=target))
+    if synth_cli.main(argv) != 0:
+        raise SystemExit("mopp demo: rendering the synthetic town failed")
+    return target, args.sequence
+
+
+async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Path, log,
+                   timings: dict[str, float]) -> int:
+    endpoint = free_endpoint()
+    env = dict(os.environ, MOPP_ZENOH_CONNECT=endpoint)
+    supervisor = Supervisor.for_services(["router", "planner", "detector", "slam"], endpoint, log, env=env,
+                                         restart=False, log_dir=str(out / "logs"))
+    t0 = time.perf_counter()
+    supervisor.start_all()
+    try:
+        alive = await supervisor.wait_alive(90.0)
+        if len(alive) < 4:
+            print(f"mopp demo: services did not come up: {sorted(alive)}; logs in {out / 'logs'}", file=sys.stderr)
+            return 1
+        timings["services_up_s"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        replay = [sys.executable, "-m", "services.replay", "--kitti", str(root), "--sequence", sequence,
+                  "--rate", str(args.rate), "--connect", endpoint]
+        result = await asyncio.to_thread(subprocess.run, replay, env=env)
+        if result.returncode != 0:
+            print("mopp demo: the replay failed (see above)", file=sys.stderr)
+            return 1
+        timings["replay_s"] = time.perf_counter() - t1
+        bus = await Bus.open(BusConfig(connect=[endpoint]))
+        try:
+            t2 = time.perf_counter()
+            graph = await wait_for_complete_map(bus, log, args.timeout)
+            timings["map_complete_after_replay_s"] = time.perf_counter() - t2
+            (out / "graph.json").write_text(json.dumps(graph, indent=1))
+            start, goal = (args.start, args.goal) if args.start is not None and args.goal is not None \
+                else choose_query(graph)
+            t3 = time.perf_counter()
+            replies = await bus.get(plan_selector(str(start), str(goal)), timeout=30.0)
+            timings["plan_round_trip_s"] = time.perf_counter() - t3
+        finally:
+            bus.close()
+        if not replies or not replies[0].ok:
+            print(f"mopp demo: the planner did not answer: {replies[0].text() if replies else 'no reply'}",
+                  file=sys.stderr)
+            return 1
+        plan = replies[0].json()
+        (out / "plan.json").write_text(json.dumps(plan, indent=1))
+        print(format_plan_table(plan))
+        from services.planner.plot import draw_plan
+
+        picture = draw_plan(graph, plan, out / "demo-plan.png")
+        print(f"picture: {picture}")
+        return 0 if plan["paths"] else 1
+    finally:
+        supervisor.stop_all()
+
+
+async def wait_for_complete_map(bus: Bus, log, timeout: float) -> dict:
+    """Poll ``mopp/graph`` until SLAM's final poses arrived and every odometry edge has counts."""
+    deadline = time.monotonic() + timeout
+    last_version, stable_since = None, time.monotonic()
+    while True:
+        replies = await bus.get(keys.GRAPH, timeout=10.0)
+        graph = replies[0].json() if replies and replies[0].ok else None
+        if graph is not None:
+            odometry = [e for e in graph["edges"] if e["kind"] == "odometry"]
+            pending = sum(not e["counts_known"] for e in odometry)
+            final = await slam_finished(bus)
+            if graph["version"] != last_version:
+                last_version, stable_since = graph["version"], time.monotonic()
+            if final and odometry and pending == 0 and time.monotonic() - stable_since > 1.0:
+                log.info("map complete", extra=fields(keyframes=len(graph["nodes"]), edges=len(graph["edges"])))
+                return graph
+        if time.monotonic() > deadline:
+            raise SystemExit("mopp demo: the map did not complete in time (see the logs)")
+        await asyncio.sleep(0.5)
+
+
+async def slam_finished(bus: Bus) -> bool:
+    replies = await bus.get(keys.stats("slam"), timeout=5.0)
+    if not replies or not replies[0].ok:
+        return False
+    return replies[0].json().get("counters", {}).get("sequences_finished", 0) > 0
+
+
+def choose_query(graph: dict) -> tuple[int, int]:
+    """Two keyframes far apart (in space) between which the map offers the most alternatives."""
+    import math
+
+    from services.planner.pareto import pareto_paths
+
+    cost_graph = cost_graph_from_json(graph)
+    position = {n["id"]: n["position"] for n in graph["nodes"]}
+    ids = sorted(position)
+    candidates = []
+    step = max(1, len(ids) // 12)
+    for a in ids[::step]:
+        for b in ids[::step]:
+            if a < b:
+                candidates.append((a, b))
+    best = None
+    for a, b in candidates:
+        result = pareto_paths(cost_graph, a, b)
+        score = (len(result.paths) >= 2, min(len(result.paths), 8), math.dist(position[a], position[b]))
+        if best is None or score > best[0]:
+            best = (score, a, b)
+    return best[1], best[2]
