@@ -13,6 +13,7 @@ import asyncio
 import time
 
 from services.planner.graph import Counts, GraphSettings, Keyframe, MapGraph
+from services.planner.pareto_core import warm_up
 from services.planner.requests import PlanRequestError, parse_plan_request, plan_reply, search
 from shared import keys
 from shared.bus import Request
@@ -138,6 +139,9 @@ async def serve(ctx: ServiceContext) -> None:
 
     ctx.bus.serve(keys.PLAN, answer_plan)
     ctx.bus.serve(keys.GRAPH, answer_graph)
+    # Compile (or load from numba's cache) the search core now, not on the first user's query.
+    compile_s = await loop.run_in_executor(None, warm_up)
+    ctx.log.info("search core ready", extra=fields(seconds=round(compile_s, 2)))
     await catch_up(ctx, state)
     ctx.ready.set()
     await ctx.stop.wait()
