@@ -31,9 +31,11 @@ Two rules (``rule=``):
 Both rules first merge *split boxes* (``merge_split=True``): the detector sometimes returns a side view of
 one car, 60-80 px wide, as two boxes side by side (measured, see ../shared/docs/notes-detector.md). Two boxes
 are merged when they have about the same top, bottom and height, touch or overlap slightly horizontally, are
-each narrow (w/h <= 1.6, half a car) and together have a car's side-view shape (1.8 <= w/h <= 3.2). Two real
+each narrow (w/h <= 1.6, half a car) and together have a car's side-view shape (2.2 <= w/h <= 3.4). Two real
 cars side by side seen from behind normally leave a gap (lanes) and two parked cars seen from the side are
-each wider than 1.6 h, so neither is merged; cars overlapping at an oblique view might be, rarely.
+each wider than 1.6 h, so neither is merged. Two partly hidden parked cars in a row on a real KITTI 06 frame
+made a pair of merged shape 1.8 (hence the 2.2 bound); no pair merges on the 16 real frames in ../shared, but
+cars overlapping at an oblique view could still be merged, rarely. ``merge_split=False`` turns it off.
 
 Detections below ``score_threshold`` count for nothing directly: with ``"tracked"`` they can still extend
 an existing track (ByteTrack's second stage) when at least ``low_score_threshold``; feed the counter
@@ -51,7 +53,7 @@ from services.detector.tracking import BoxDetection, ByteTracker, Track
 
 # Shape limits for merging the two halves of one split side view (see the module docstring).
 MAX_PIECE_ASPECT = 1.6
-MERGED_ASPECT_RANGE = (1.8, 3.2)
+MERGED_ASPECT_RANGE = (2.2, 3.4)
 MAX_EDGE_MISALIGNMENT = 0.15  # top/bottom difference, relative to the taller box
 MIN_HEIGHT_RATIO = 0.8
 MAX_GAP = 0.1  # horizontal gap, relative to the taller box
