@@ -10,6 +10,7 @@ import argparse
 import asyncio
 import importlib
 import json
+import os
 import sys
 import time
 from urllib.parse import quote
@@ -70,12 +71,14 @@ def up_main(argv: list[str]) -> int:
     parser.add_argument("--no-restart", action="store_true", help="do not restart a service that dies")
     parser.add_argument("--log-dir", help="write each service's log to LOG_DIR/<service>.log")
     parser.add_argument("--timeout", type=float, default=90.0, help="seconds to wait for liveliness")
+    parser.add_argument("--state-dir", help="services persist their state here and recover it on restart")
     args = parser.parse_args(argv)
     log = setup_logging("up")
+    env = dict(os.environ, **({"MOPP_STATE_DIR": args.state_dir} if args.state_dir else {}))
     names = [n.strip() for n in args.services.split(",") if n.strip()]
     try:
         supervisor = Supervisor.for_services(names, args.endpoint, log, restart=not args.no_restart,
-                                             log_dir=args.log_dir)
+                                             log_dir=args.log_dir, env=env)
     except ValueError as exc:
         print(f"mopp up: {exc}", file=sys.stderr)
         return 2

@@ -318,6 +318,8 @@ class EdgeCounts(Message):
     frames_skipped: int
     revision: int = 0
     detections: list[Any] | None = None
+    first_frame: int = -1  # the frames the edge covers, inclusive (-1: not stated)
+    last_frame: int = -1
 
     def validate(self) -> None:
         _require(all(v >= 0 for v in self.counts.values()), self.SCHEMA, "counts must be >= 0")

@@ -11,11 +11,13 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import os
 import signal
 import time
 from collections import Counter
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TypeVar
 
 from shared import keys
@@ -23,6 +25,7 @@ from shared.bus import Bus, Inbox, Received, Request
 from shared.config import BusConfig, add_bus_arguments, bus_config_from_args
 from shared.log import fields, setup_logging
 from shared.messages import Message, MessageError, decode
+from shared.store import MessageStore
 
 M = TypeVar("M", bound=Message)
 
@@ -122,6 +125,20 @@ class ServiceContext:
 
 
 Serve = Callable[[ServiceContext], Awaitable[None]]
+ENV_STATE_DIR = "MOPP_STATE_DIR"
+
+
+def add_state_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--state-dir", default=os.environ.get(ENV_STATE_DIR),
+                        help=f"persist state in this folder and recover it on restart (env {ENV_STATE_DIR}; "
+                             "default: memory only)")
+
+
+def open_store(args: argparse.Namespace, service: str) -> MessageStore | None:
+    """The service's durable store under ``--state-dir``, or None when state is kept in memory."""
+    if not getattr(args, "state_dir", None):
+        return None
+    return MessageStore(Path(args.state_dir) / f"{service}.sqlite")
 
 
 def run_service(name: str, serve: Serve, argv: list[str] | None = None,

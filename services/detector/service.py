@@ -21,8 +21,17 @@ from services.detector.pipeline import CountingPipeline
 from shared import keys
 from shared.bus import Request
 from shared.log import fields
-from shared.messages import CountsSnapshot, EdgeCounts, EndOfSequence, KeyframeEvent, StereoFrame
-from shared.runtime import ServiceContext, run_service
+from shared.messages import (
+    CountsSnapshot,
+    EdgeCounts,
+    EndOfSequence,
+    GraphSnapshot,
+    KeyframeEvent,
+    MessageError,
+    StereoFrame,
+    decode,
+)
+from shared.runtime import ServiceContext, add_state_argument, open_store, run_service
 
 FRAME_QUEUE = 4  # frames waiting for the detector; older ones are dropped
 
@@ -39,12 +48,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"))
     parser.add_argument("--with-detections", action="store_true",
                         help="attach per-frame boxes to each edge message (for pictures)")
+    add_state_argument(parser)
 
 
 def to_message(count: EdgeCount, revision: int, with_detections: bool) -> EdgeCounts:
     detections = count.as_dict()["detections"] if with_detections and count.detections is not None else None
     return EdgeCounts(count.a, count.b, dict(count.counts), count.rule, count.frames_processed,
-                      count.frames_skipped, revision, detections)
+                      count.frames_skipped, revision, detections, count.first_frame, count.last_frame)
 
 
 class DetectorService:
@@ -57,11 +67,49 @@ class DetectorService:
         self.ctx = ctx
         self.detector = Detector(size=(height, width), score_threshold=args.threshold, classes=classes,
                                  device=args.device, threads=args.threads, backend=args.backend)
-        self.pipeline = CountingPipeline(EdgeCounter(classes=classes, rule=args.rule,
-                                                     keep_detections=args.with_detections))
-        self.published: dict[tuple[int, int], EdgeCounts] = {}
+        self.store = open_store(args, "detector")
+        self.published: dict[tuple[int, int], EdgeCounts] = self.recover()
+        # After a restart, counting resumes after the last edge already counted; the frames the
+        # detector could not see while it was down are reported as skipped on the next edge.
+        resume_after = max((m.last_frame for m in self.published.values()), default=-1)
+        self.pipeline = CountingPipeline(EdgeCounter(classes=classes, rule=args.rule, first_frame=resume_after + 1,
+                                                     keep_detections=args.with_detections),
+                                         fed_up_to=resume_after, closed=set(self.published))
         self.frame_shape: tuple[int, int] | None = None
         self.with_detections = args.with_detections
+
+    def recover(self) -> dict[tuple[int, int], EdgeCounts]:
+        published = {}
+        for _slot, payload in self.store.items() if self.store else []:
+            try:
+                message = decode(EdgeCounts, payload)
+            except MessageError:
+                self.ctx.stats.count("unreadable_stored_items")
+                continue
+            published[(message.a, message.b)] = message
+        if published:
+            self.ctx.stats.count("recovered_edges", len(published))
+            self.ctx.log.info("counts recovered from disk", extra=fields(edges=len(published)))
+        return published
+
+    async def catch_up(self) -> None:
+        """Keyframes SLAM announced while this detector was down (or before it started)."""
+        for reply in await self.ctx.bus.get(keys.SLAM_GRAPH, timeout=3.0):
+            if not reply.ok:
+                continue
+            try:
+                snapshot = decode(GraphSnapshot, reply.payload)
+            except MessageError as exc:
+                self.ctx.stats.reject(keys.SLAM_GRAPH, str(exc))
+                continue
+            for item in snapshot.keyframes:
+                try:
+                    kf = decode(KeyframeEvent, item)
+                except MessageError:
+                    continue
+                self.publish(self.pipeline.add_keyframe(kf.prev_id, kf.id, kf.frame_index))
+            self.ctx.log.info("caught up with slam", extra=fields(keyframes=len(snapshot.keyframes),
+                                                                   pending=len(self.pipeline.pending())))
 
     def publish(self, counts: list[EdgeCount]) -> None:
         for count in counts:
@@ -69,6 +117,8 @@ class DetectorService:
             revision = 0 if held is None else held.revision + 1
             message = to_message(count, revision, self.with_detections)
             self.published[(count.a, count.b)] = message
+            if self.store is not None:
+                self.store.put(f"counts/{count.a}/{count.b}", message)
             self.ctx.bus.put(keys.detector_edge(count.a, count.b), message.encode(),
                              priority=zenoh.Priority.INTERACTIVE_HIGH)
             self.ctx.stats.count("edges_published")
@@ -120,6 +170,7 @@ async def serve(ctx: ServiceContext) -> None:
     ctx.bus.serve(keys.DETECTOR_COUNTS, service.answer_counts)
     ctx.extra_stats.append(service.stats)
     ctx.spawn(service.run_frames(), "frames")
+    await service.catch_up()
     ctx.ready.set()
     await ctx.stop.wait()
 

@@ -28,28 +28,56 @@ from shared.messages import (
     PosesEvent,
     decode,
 )
-from shared.runtime import ServiceContext, run_service
+from shared.runtime import ServiceContext, add_state_argument, open_store, run_service
+from shared.store import MessageStore
 
 
 class PlannerState:
-    """The map plus the message handlers that update it (bus-free, so tests can drive it)."""
+    """The map plus the message handlers that update it (bus-free, so tests can drive it).
 
-    def __init__(self, settings: GraphSettings | None = None) -> None:
+    With a ``store`` every message that changed the map is persisted, and :meth:`recover` rebuilds
+    the map from it after a restart (``--state-dir``).
+    """
+
+    def __init__(self, settings: GraphSettings | None = None, store: MessageStore | None = None) -> None:
         self.graph = MapGraph(settings or GraphSettings())
+        self.store = store
+
+    def _keep(self, changed: bool, slot: str, message) -> None:
+        if changed and self.store is not None:
+            self.store.put(slot, message)
 
     def on_keyframe(self, msg: KeyframeEvent, _sample=None) -> None:
         kf = Keyframe(msg.id, msg.frame_index, msg.timestamp, list(msg.pose))
-        self.graph.add_keyframe(kf, msg.prev_id, msg.distance)
+        self._keep(self.graph.add_keyframe(kf, msg.prev_id, msg.distance), f"keyframe/{msg.id}", msg)
 
     def on_loop(self, msg: LoopEvent, _sample=None) -> None:
-        self.graph.add_loop(msg.a, msg.b)
+        self._keep(self.graph.add_loop(msg.a, msg.b), f"loop/{msg.a}/{msg.b}", msg)
 
     def on_poses(self, msg: PosesEvent, _sample=None) -> None:
-        self.graph.set_poses(msg.version, dict(zip(msg.ids, msg.poses)))
+        self._keep(self.graph.set_poses(msg.version, dict(zip(msg.ids, msg.poses))), "poses", msg)
 
     def on_counts(self, msg: EdgeCounts, _sample=None) -> None:
         counts = Counts(dict(msg.counts), msg.revision, msg.rule, msg.frames_processed, msg.frames_skipped)
-        self.graph.set_counts(msg.a, msg.b, counts)
+        self._keep(self.graph.set_counts(msg.a, msg.b, counts), f"counts/{msg.a}/{msg.b}", msg)
+
+    def recover(self) -> tuple[int, int]:
+        """Rebuild the map from the store; returns (items applied, items that no longer decode)."""
+        if self.store is None:
+            return 0, 0
+        handlers = {"keyframe": (KeyframeEvent, self.on_keyframe), "loop": (LoopEvent, self.on_loop),
+                    "poses": (PosesEvent, self.on_poses), "counts": (EdgeCounts, self.on_counts)}
+        applied = bad = 0
+        for slot, payload in self.store.items():
+            cls, handler = handlers.get(slot.split("/", 1)[0], (None, None))
+            try:
+                if cls is None:
+                    raise MessageError(f"unknown slot {slot}")
+                handler(decode(cls, payload))
+                applied += 1
+            except MessageError:
+                bad += 1
+        return applied, bad
 
     def apply_graph_snapshot(self, snapshot: GraphSnapshot) -> int:
         """Replay a SLAM snapshot; returns how many items were applied (bad items are skipped)."""
@@ -90,6 +118,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="metres of route between the two keyframes (default %(default)s)")
     parser.add_argument("--closest-to-last", action="store_true",
                         help="the reference work's edge from the last keyframe to its closest keyframe")
+    add_state_argument(parser)
 
 
 async def catch_up(ctx: ServiceContext, state: PlannerState) -> None:
@@ -109,9 +138,15 @@ async def catch_up(ctx: ServiceContext, state: PlannerState) -> None:
 
 async def serve(ctx: ServiceContext) -> None:
     args = ctx.args
-    state = PlannerState(GraphSettings(proximity=not args.no_proximity, proximity_radius=args.proximity_radius,
-                                       proximity_min_separation=args.proximity_min_separation,
-                                       closest_to_last=args.closest_to_last))
+    settings = GraphSettings(proximity=not args.no_proximity, proximity_radius=args.proximity_radius,
+                             proximity_min_separation=args.proximity_min_separation,
+                             closest_to_last=args.closest_to_last)
+    state = PlannerState(settings, open_store(args, "planner"))
+    applied, bad = state.recover()
+    if applied or bad:
+        ctx.stats.count("recovered_items", applied)
+        ctx.log.info("map recovered from disk", extra=fields(items=applied, unreadable=bad,
+                                                             keyframes=len(state.graph.keyframes)))
     ctx.listen(keys.SLAM_KEYFRAME, KeyframeEvent, state.on_keyframe)
     ctx.listen(keys.SLAM_LOOP, LoopEvent, state.on_loop)
     ctx.listen(keys.SLAM_POSES, PosesEvent, state.on_poses)

@@ -1,0 +1,57 @@
+"""Durable state of a service: the latest message per slot, in one SQLite file.
+
+Why SQLite rather than an append-only log: every write is an atomic transaction (a ``kill -9``
+in the middle of one leaves the previous state intact, no torn records to repair), "latest value
+per slot" is a primary key instead of a compaction job, it is one file in the standard library,
+and WAL mode makes a commit cheap (well under a millisecond here, at keyframe rates).
+
+Items are stored as the same encoded bus messages the services exchange, so recovery reuses the
+bus's validation: a row that no longer decodes is reported and skipped, never trusted.
+Rows come back in the order they were last written, which replays the state faithfully.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+from shared.messages import Message
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS items (
+    slot TEXT PRIMARY KEY,
+    seq INTEGER NOT NULL,
+    payload BLOB NOT NULL
+);
+CREATE INDEX IF NOT EXISTS items_seq ON items(seq);
+"""
+
+
+class MessageStore:
+    """Latest encoded message per slot (e.g. ``keyframe/12``, ``counts/3/4``), persisted."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=NORMAL")  # durable across process crashes; fsync at checkpoints
+        self._db.executescript(SCHEMA)
+        row = self._db.execute("SELECT COALESCE(MAX(seq), 0) FROM items").fetchone()
+        self._seq = int(row[0])
+
+    def put(self, slot: str, message: Message) -> None:
+        self._seq += 1
+        self._db.execute("INSERT OR REPLACE INTO items(slot, seq, payload) VALUES (?, ?, ?)",
+                         (slot, self._seq, message.encode()))
+
+    def items(self) -> list[tuple[str, bytes]]:
+        """Every (slot, payload) in the order of their last write."""
+        return [(slot, bytes(payload)) for slot, payload in
+                self._db.execute("SELECT slot, payload FROM items ORDER BY seq")]
+
+    def __len__(self) -> int:
+        return int(self._db.execute("SELECT COUNT(*) FROM items").fetchone()[0])
+
+    def close(self) -> None:
+        self._db.close()
