@@ -361,3 +361,41 @@ def test_bad_keyframes_are_rejected_with_clear_errors():
         detector.process(other)
     with pytest.raises(ValueError, match="fx, fy > 0"):
         LoopDetector(CameraIntrinsics(0.0, 1.0, 0.0, 0.0))
+
+
+# ---- real KITTI frames (../shared/data/kitti-mini, sequence 06 frames 0-50, no loop in the clip) --------
+
+@pytest.fixture(scope="module")
+def kitti_features():
+    from services.slam.camera import StereoCamera
+    from services.slam.stereo import OrbExtractor, extract_stereo_features
+    from shared.kitti import KittiSequence
+    from tests.conftest import require_shared
+
+    root = require_shared("data", "kitti-mini")
+    seq = KittiSequence.open(root, "06")
+    camera = StereoCamera.from_calibration(seq.calibration)
+    extractor = OrbExtractor()
+    frames = (0, 10, 12, 50)
+    features = {i: extract_stereo_features(*seq.read(i), camera, extractor) for i in frames}
+    return camera, seq.ground_truth, features
+
+
+def test_real_frames_same_place_verifies_with_the_true_relative_pose(kitti_features):
+    camera, gt, feats = kitti_features
+    a, b = feats[10], feats[12]  # 2.4 m apart on the same street
+    K = np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]])
+    v = verify_loop_geometry(b.keypoints, b.descriptors, a.points_cam, a.descriptors, K, LoopConfig())
+    assert v.verified, v.reason
+    dt, dr = relative_pose_error(np.linalg.inv(gt[10]) @ gt[12], v.T_a_b)
+    assert dt < 0.15 and dr < 1.0, (dt, dr)
+
+
+@pytest.mark.parametrize(("older", "newer"), [(0, 50), (10, 50)])
+def test_real_frames_of_different_places_are_rejected(kitti_features, older, newer):
+    camera, _, feats = kitti_features
+    a, b = feats[older], feats[newer]  # 48-60 m apart: different street sections
+    K = np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]])
+    v = verify_loop_geometry(b.keypoints, b.descriptors, a.points_cam, a.descriptors, K, LoopConfig())
+    assert not v.verified
+    assert v.T_a_b is None

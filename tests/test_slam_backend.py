@@ -140,6 +140,22 @@ def test_robust_kernel_limits_the_damage_of_a_wrong_loop():
         assert results[kernel, True] < clean + 1.0, results
 
 
+@pytest.mark.parametrize(("kernel", "closes"), [("huber", True), ("cauchy", False)])
+def test_why_huber_is_the_default_a_far_true_loop_must_close(kernel, closes):
+    """A heading drift of 0.11 deg per keyframe puts the first true loop 20+ sigmas off: Huber (convex)
+    pulls lap 1 in; Cauchy (not convex) gives that loop almost no weight and the map stays bent."""
+    gt = drive(square_lap())
+    lap = len(gt) - 1
+    fe, dist = drift_poses(gt, np.random.default_rng(4), yaw_bias=2e-3)
+    graph = PoseGraph(PoseGraphConfig(robust_kernel=kernel))
+    for k in range(len(gt)):
+        graph.add_keyframe(k, fe[k], k - 1 if k else None, dist[k] if k else None)
+    graph.add_loop(0, lap, np.linalg.inv(gt[0]) @ gt[lap])
+    before, after = ate(fe, gt), ate(graph.optimise(), gt)
+    assert before > 5.0
+    assert (after < 0.5 * before) is closes, (kernel, before, after)
+
+
 def test_isam2_and_levenberg_marquardt_agree():
     isam_graph, gt = square_graph(PoseGraphConfig(method="isam2"), wrong_loop=False)
     lm_graph, _ = square_graph(PoseGraphConfig(method="lm"), wrong_loop=False)
@@ -279,3 +295,12 @@ def test_backend_child_exits_when_its_parent_is_killed():
         if parent.poll() is None:
             parent.kill()
         parent.communicate(timeout=10)
+
+
+def test_core_refuses_a_thumbnail_of_another_size_before_touching_the_graph(drive_with_revisit):
+    kfs = drive_with_revisit.keyframes
+    core = BackendCore(CAMERA)
+    core.add_keyframe(kfs[0])
+    with pytest.raises(KeyframeFormatError, match="thumbnail has 9 pixels"):
+        core.add_keyframe(Keyframe(**{**kfs[1].__dict__, "thumbnail": np.ones((3, 3))}))
+    assert len(core.pose_graph) == 1 and len(core.detector) == 1

@@ -112,9 +112,9 @@ class BackendCore:
         Raises :class:`KeyframeFormatError` / ``PoseGraphError`` subclasses on bad input, before any
         state changes.
         """
-        validate_keyframe(kf)
         if kf.id in self._nodes:
             raise KeyframeFormatError(f"keyframe {kf.id} was already added")
+        self.detector.check(kf)
         distance = float(kf.distance) if kf.distance > 0 else None  # None: use the camera-centre step
         self.pose_graph.add_keyframe(kf.id, kf.pose, kf.prev_id, distance)
         self._nodes[kf.id] = (int(kf.frame_index), float(kf.timestamp))

@@ -20,6 +20,11 @@ No bag-of-words vocabulary can be downloaded here, so loops are found the way me
    ``neighbour_window`` keyframes of each other) *and* the verified relative poses agree with each other
    through the odometry of both tracks (within ``consistency_trans_m`` / ``consistency_rot_deg``).
 
+Checked on real KITTI 06 frames (``tests/test_loop_closing.py``, front-end stereo ORB, ~450-700 features):
+the same street 2.4 m apart gives 109 matches / 89 inliers and the true relative pose within 3 cm and
+0.2 deg; places 36-60 m apart give 11-27 ratio-test matches, below ``min_matches``. Cost per candidate:
+2-21 ms for those frames, 78 ms for 2000 x 2000 features (brute-force kNN dominates; bench file).
+
 The output :class:`LoopAccepted` carries ``T_a_b`` (b's pose in a's frame; a = older keyframe,
 b = the query), the inlier count and the straight-line distance between the two camera centres.
 """
@@ -304,17 +309,21 @@ class LoopDetector:
             if i is not None:
                 self._set_pose(i, np.asarray(pose, dtype=float))
 
-    def process(self, kf: Keyframe, pose: np.ndarray | None = None) -> LoopAccepted | None:
-        """Store ``kf``, look for a loop against older keyframes, return it when accepted."""
+    def check(self, kf: Keyframe) -> None:
+        """Raise :class:`KeyframeFormatError` if :meth:`process` would refuse ``kf`` (nothing is stored)."""
         validate_keyframe(kf)
         if kf.id in self._index_of:
             raise KeyframeFormatError(f"keyframe {kf.id} was already processed")
-        pose = np.asarray(kf.pose if pose is None else pose, dtype=float)
-        thumb = normalised_thumbnail(kf.thumbnail)
-        if self._thumbs is not None and thumb.shape[0] != self._thumbs.shape[1]:
-            raise KeyframeFormatError(f"keyframe {kf.id}: thumbnail has {thumb.shape[0]} pixels, earlier "
+        pixels = np.asarray(kf.thumbnail).size
+        if self._thumbs is not None and pixels != self._thumbs.shape[1]:
+            raise KeyframeFormatError(f"keyframe {kf.id}: thumbnail has {pixels} pixels, earlier "
                                       f"keyframes {self._thumbs.shape[1]}")
-        index = self._store(kf, pose, thumb)
+
+    def process(self, kf: Keyframe, pose: np.ndarray | None = None) -> LoopAccepted | None:
+        """Store ``kf``, look for a loop against older keyframes, return it when accepted."""
+        self.check(kf)
+        pose = np.asarray(kf.pose if pose is None else pose, dtype=float)
+        index = self._store(kf, pose, normalised_thumbnail(kf.thumbnail))
         report = LoopQueryReport(query=kf.id)
         self.last_report = report
         self.stats["queries"] += 1

@@ -7,12 +7,14 @@ Vertices are keyframes (4x4 camera-to-world poses, KITTI camera convention). Fac
 * one ``BetweenFactorPose3`` per accepted loop, wrapped in a robust kernel so that a wrong loop that
   slipped through verification bends the map much less than a Gaussian factor would.
 
-Two solvers are offered (``PoseGraphConfig.method``):
+Two solvers are offered (``PoseGraphConfig.method``); measured with ``bench/bench_pose_graph.py``
+(5000 keyframes, 250 loops, shared 2-core box, medians; see bench/results/pose-graph-*.md):
 
-* ``"isam2"`` (default): ISAM2 (Kaess et al., IJRR 2012) fed one keyframe at a time. An odometry
-  keyframe costs ~0.1 ms, a loop a few ms to tens of ms; measured in ``bench/bench_pose_graph.py``.
-* ``"lm"``: Levenberg-Marquardt over the whole graph on every ``optimise()`` (batch; ~0.6 s for
-  5000 poses + 250 loops). Useful as a reference and for a final polish.
+* ``"isam2"`` (default): ISAM2 (Kaess et al., IJRR 2012) fed one keyframe at a time: 0.7 ms per odometry
+  keyframe, 39 ms per loop (update + relinearisation + all 5000 poses as arrays, p95 157 ms).
+* ``"lm"``: Levenberg-Marquardt over the whole graph on every ``optimise()``: 620 ms per solve.
+  Both reach the same poses (largest difference 1 mm), so ISAM2 is the default: loops come every few
+  keyframes along a revisit and LM would cost 16x more per loop.
 
 Noise models (gtsam orders a Pose3 tangent vector as rotation (rad, 3) then translation (m, 3)):
 
@@ -21,10 +23,13 @@ Noise models (gtsam orders a Pose3 tangent vector as rotation (rad, 3) then tran
   A floor keeps near-stationary edges from becoming infinitely stiff.
 * Loop sigmas reflect a PnP pose from stereo points at 5-40 m depth: ~0.2 m, ~0.01 rad.
 * The prior is 1e-6 (rad, m): the first keyframe is the origin by definition.
-* Robust kernel: Huber (k = 1.345 whitened sigmas) by default. Huber is convex, so a true loop that
-  starts many sigmas away (accumulated drift) still pulls the chain to convergence, while a wrong
-  loop's influence grows only linearly with its error; Cauchy rejects wrong loops harder but can
-  stall on true loops with a large initial error. ``tests/test_slam_backend.py`` measures both.
+* Robust kernel: Huber (k = 1.345 whitened sigmas) by default. Measured on two drifting square laps
+  with one injected wrong loop (``tests/test_slam_backend.py``; ATE in m, clean -> with the wrong loop):
+  Gaussian 0.69 -> 44; Huber 0.69 -> 0.87-1.2; Cauchy 0.69 -> 0.69. But Cauchy is not convex: with a
+  larger heading drift (0.06-0.11 deg per 2 m keyframe) it stalls on *true* loops (ATE 7.8 -> 2.3 and
+  15.8 -> 14.2 where Huber reaches 0.9 and 1.9), because a true loop that starts 20+ sigmas away gets
+  almost no weight. Loops are already verified geometrically and by temporal consistency, so the
+  kernel is the second line of defence, and Huber's guaranteed convergence wins.
 """
 
 from __future__ import annotations
