@@ -332,14 +332,16 @@ def _result(
         complete = False
         reason = f"truncated to max_paths={max_paths}; more efficient paths exist"
     paths = [ParetoPath(list(nodes), cost) for cost, nodes in ordered]
-    return ParetoResult(paths, complete, reason, int(expanded), time.perf_counter() - t0, heuristic_s, backend)
+    elapsed = time.perf_counter() - t0
+    return ParetoResult(paths, complete, reason, int(expanded), elapsed, heuristic_s, backend)
 
 
 def _dense_or_raise(graph: CostGraph, node: int, role: str) -> int:
     try:
         return graph.index_of(node)
     except (KeyError, TypeError):
-        raise UnknownNodeError(f"{role} node {node!r} is not in the graph ({graph.num_nodes} nodes)") from None
+        message = f"{role} node {node!r} is not in the graph ({graph.num_nodes} nodes)"
+        raise UnknownNodeError(message) from None
 
 
 def _numba_available() -> bool:

@@ -37,7 +37,10 @@ from services.planner.costgraph import CostGraph
 
 __all__ = [
     "CoreRun",
+    "BUCKETS_MAX",
     "STAIRCASE_MAX_ENTRIES",
+    "VARIANTS",
+    "buckets_eligible",
     "dijkstra_bounds",
     "search",
     "staircase_eligible",
@@ -45,11 +48,15 @@ __all__ = [
 ]
 
 _I32_MAX = np.int32(2**31 - 1)
-# Staircase fronts store objective sums in int32 and pack (f2, f3) into one int64 key, so sums must stay
-# below 2**31; this bound on an edge's cost keeps any loopless path's sum far below that for n <= 2**20.
-_MAX_INT_EDGE_COST = 2**10
+# The staircase core packs (f2, f3) into one exact float64 (f2 * 2**26 + f3) and (node, parent) into
+# another (node * 2**32 + parent + 1), so a loopless path's sum in objectives 2 and 3 must stay below
+# 2**25 (f = g + h below 2**26) and the node count below 2**20.
+_MAX_PATH_SUM = 2**25
+_MAX_NODES = 2**20
 # Largest staircase pool (int32 entries) before the search gives up and the generic core takes over.
 STAIRCASE_MAX_ENTRIES = 2**27
+# Largest bucket array (one int32 per integer value of f1) before the heap variant takes over.
+BUCKETS_MAX = 2**24
 
 _OK, _OVERFLOW = 0, 1
 
@@ -60,7 +67,8 @@ class CoreRun:
 
     ``solutions`` are ``(cost, dense node list)`` in lexicographic cost order; ``search_s`` is the search
     plus path rebuilding inside numba (no heuristic, no conversion to Python lists); ``kind`` is
-    ``"compiled-staircase"`` or ``"compiled-generic"``.
+    ``"compiled-buckets"``, ``"compiled-staircase"`` or ``"compiled-generic"``; ``stats`` = (labels
+    pushed, labels dropped at extraction, most labels open at once).
     """
 
     solutions: list[tuple[tuple[float, ...], list[int]]]
@@ -68,6 +76,7 @@ class CoreRun:
     heuristic_s: float
     search_s: float
     kind: str
+    stats: tuple[int, int, int] = (0, 0, 0)
 
 
 # ---------------------------------------------------------------------- small array helpers
@@ -226,9 +235,14 @@ def _stair_insert(pool, off, cap, used, v, x, y):
 def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_solutions, swap, max_entries):
     """LTMOA* with dense staircase fronts; see the module docstring.
 
-    ``c2``/``c3``/``h2``/``h3`` are int64; ``swap`` makes objective 3 the staircase index. Returns
-    ``(status, enode, epar, nexp, sol_labels, sol_cost, nsol)``; status 1 means the staircase pool would
-    exceed ``max_entries`` and the caller must use the generic core.
+    ``c2``/``c3``/``h2``/``h3`` are int64 below ``2**25`` per path; ``swap`` makes objective 3 the
+    staircase index. Returns ``(status, enode, epar, nexp, sol_labels, sol_cost, nsol, stats)``; status 1
+    means the staircase pool would exceed ``max_entries`` and the caller must use the generic core.
+    ``stats`` = (labels pushed, labels dropped at extraction, largest heap size).
+
+    The heap is 4-ary over rows of one float64 array ``(f1, f2 * 2**26 + f3, g1, node * 2**32 + parent
+    + 1)``: every field is an integer or float stored exactly, an entry is 32 contiguous bytes, and the
+    four children of a heap node share two cache lines (separate arrays per field cost one miss each).
     """
     n = indptr.shape[0] - 1
     # Staircase pool: node v's array is pool[off[v] : off[v] + cap[v]].
@@ -236,59 +250,61 @@ def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_so
     cap = np.zeros(n, np.int64)
     pool = np.empty(max(1024, 8 * n), np.int32)
     used = 0
-    # Expanded labels (for parent pointers) and solutions.
     enode = np.empty(1 << 16, np.int32)
     epar = np.empty(1 << 16, np.int32)
     nexp = 0
     sol_labels = np.empty(256, np.int32)
     sol_cost = np.empty((256, 3), np.float64)
     nsol = 0
-    # Heap of generated labels: key (f1, f2 << 32 | f3), then g1, node, parent label.
-    hcap = 1 << 16
-    hk1 = np.empty(hcap, np.float64)
-    hk2 = np.empty(hcap, np.int64)
-    hg1 = np.empty(hcap, np.float64)
-    hnd = np.empty(hcap, np.int32)
-    hpr = np.empty(hcap, np.int32)
-    hk1[0] = h1[start]
-    hk2[0] = (h2[start] << 32) | h3[start]
-    hg1[0] = 0.0
-    hnd[0] = start
-    hpr[0] = -1
+    npush = 0
+    ndrop = 0
+    maxsize = 1
+    shift = 67108864.0  # 2**26
+    node_shift = 4294967296.0  # 2**32
+    heap = np.empty((1 << 16, 4), np.float64)
+    heap[0, 0] = h1[start]
+    heap[0, 1] = h2[start] * shift + h3[start]
+    heap[0, 2] = 0.0
+    heap[0, 3] = start * node_shift
     size = 1
-    mask = np.int64(0xFFFFFFFF)
     while size > 0:
-        f1 = hk1[0]
-        key2 = hk2[0]
-        g1 = hg1[0]
-        v = hnd[0]
-        par = hpr[0]
+        key2 = np.int64(heap[0, 1])
+        g1 = heap[0, 2]
+        q = np.int64(heap[0, 3])
+        v = q >> 32
+        par = (q & 0xFFFFFFFF) - 1
         size -= 1
-        if size > 0:
-            lk1 = hk1[size]
-            lk2 = hk2[size]
+        if size > 0:  # sift the last entry down from the root (hole technique)
+            l0 = heap[size, 0]
+            l1 = heap[size, 1]
             j = 0
             while True:
-                c = 2 * j + 1
+                c = 4 * j + 1
                 if c >= size:
                     break
-                if c + 1 < size and (hk1[c + 1] < hk1[c] or (hk1[c + 1] == hk1[c] and hk2[c + 1] < hk2[c])):
-                    c += 1
-                if hk1[c] > lk1 or (hk1[c] == lk1 and hk2[c] >= lk2):
+                b = c
+                b0 = heap[c, 0]
+                b1 = heap[c, 1]
+                end = min(c + 4, size)
+                for e in range(c + 1, end):
+                    e0 = heap[e, 0]
+                    if e0 < b0 or (e0 == b0 and heap[e, 1] < b1):
+                        b = e
+                        b0 = e0
+                        b1 = heap[e, 1]
+                if b0 > l0 or (b0 == l0 and b1 >= l1):
                     break
-                hk1[j] = hk1[c]
-                hk2[j] = hk2[c]
-                hg1[j] = hg1[c]
-                hnd[j] = hnd[c]
-                hpr[j] = hpr[c]
-                j = c
-            hk1[j] = lk1
-            hk2[j] = lk2
-            hg1[j] = hg1[size]
-            hnd[j] = hnd[size]
-            hpr[j] = hpr[size]
-        f2 = key2 >> 32
-        f3 = key2 & mask
+                heap[j, 0] = b0
+                heap[j, 1] = b1
+                heap[j, 2] = heap[b, 2]
+                heap[j, 3] = heap[b, 3]
+                j = b
+            heap[j, 0] = l0
+            heap[j, 1] = l1
+            heap[j, 2] = heap[size, 2]
+            heap[j, 3] = heap[size, 3]
+        f2 = key2 >> 26
+        f3 = key2 & 0x3FFFFFF
         g2 = f2 - h2[v]
         g3 = f3 - h3[v]
         if swap:
@@ -298,9 +314,11 @@ def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_so
         # Lazy checks at extraction: against the solutions (goal's staircase, with f) and node v (with g).
         cg = cap[goal]
         if cg > 0 and pool[off[goal] + min(fx, cg - 1)] <= fy:
+            ndrop += 1
             continue
         cv = cap[v]
         if cv > 0 and pool[off[v] + min(gx, cv - 1)] <= gy:
+            ndrop += 1
             continue
         if nexp == enode.shape[0]:
             enode = _grown(enode, nexp + 1)
@@ -309,8 +327,8 @@ def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_so
         epar[nexp] = par
         label = nexp
         nexp += 1
-        if gx >= cap[v] and used + 2 * gx + 16 > max_entries:
-            return _OVERFLOW, enode, epar, nexp, sol_labels, sol_cost, nsol
+        if gx >= cv and used + 2 * gx + 16 > max_entries:
+            return _OVERFLOW, enode, epar, nexp, sol_labels, sol_cost, nsol, (npush, ndrop, maxsize)
         pool, used = _stair_insert(pool, off, cap, used, v, gx, gy)
         if v == goal:
             if nsol == sol_labels.shape[0]:
@@ -327,6 +345,7 @@ def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_so
         pnode = enode[par] if par >= 0 else -1
         cg = cap[goal]
         gbase = off[goal]
+        payload = label + 1.0
         for a in range(indptr[v], indptr[v + 1]):
             w = heads[a]
             hw1 = h1[w]
@@ -348,31 +367,195 @@ def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_so
                 continue
             ng1 = g1 + c1[a]
             nf1 = ng1 + hw1
-            nk2 = (nf2 << 32) | nf3
-            if size == hk1.shape[0]:
-                hk1 = _grown(hk1, size + 1)
-                hk2 = _grown(hk2, size + 1)
-                hg1 = _grown(hg1, size + 1)
-                hnd = _grown(hnd, size + 1)
-                hpr = _grown(hpr, size + 1)
+            nk2 = nf2 * shift + nf3
+            if size == heap.shape[0]:
+                heap = _grown_rows(heap, size + 1)
+            npush += 1
             j = size
             size += 1
+            maxsize = max(maxsize, size)
             while j > 0:
-                p = (j - 1) >> 1
-                if hk1[p] < nf1 or (hk1[p] == nf1 and hk2[p] <= nk2):
+                p = (j - 1) >> 2
+                p0 = heap[p, 0]
+                if p0 < nf1 or (p0 == nf1 and heap[p, 1] <= nk2):
                     break
-                hk1[j] = hk1[p]
-                hk2[j] = hk2[p]
-                hg1[j] = hg1[p]
-                hnd[j] = hnd[p]
-                hpr[j] = hpr[p]
+                heap[j, 0] = p0
+                heap[j, 1] = heap[p, 1]
+                heap[j, 2] = heap[p, 2]
+                heap[j, 3] = heap[p, 3]
                 j = p
-            hk1[j] = nf1
-            hk2[j] = nk2
-            hg1[j] = ng1
-            hnd[j] = w
-            hpr[j] = label
-    return _OK, enode, epar, nexp, sol_labels, sol_cost, nsol
+            heap[j, 0] = nf1
+            heap[j, 1] = nk2
+            heap[j, 2] = ng1
+            heap[j, 3] = w * node_shift + payload
+    return _OK, enode, epar, nexp, sol_labels, sol_cost, nsol, (npush, ndrop, maxsize)
+
+
+@njit(cache=True)
+def _search_staircase_buckets(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_solutions, swap,
+                              max_entries, max_buckets):
+    """Staircase LTMOA* with a bucket queue on integer ``f1`` (all of ``c1``, ``h1`` int64).
+
+    Labels are popped in non-decreasing ``f1`` (LIFO within a bucket) instead of full lexicographic
+    order. That keeps every truncated check sound (an earlier label at a node, or an earlier solution,
+    has ``g1``/cost no larger), but a solution can now be dominated by a later one with the *same*
+    ``c1``; those are removed when the later one arrives. Push and pop are O(1) with no comparisons.
+    Returns like :func:`_search_staircase` plus ``alive`` (solution still efficient); status 1 also when
+    the bucket array would exceed ``max_buckets``.
+    """
+    n = indptr.shape[0] - 1
+    off = np.zeros(n, np.int64)
+    cap = np.zeros(n, np.int64)
+    pool = np.empty(max(1024, 8 * n), np.int32)
+    used = 0
+    enode = np.empty(1 << 16, np.int32)
+    epar = np.empty(1 << 16, np.int32)
+    nexp = 0
+    sol_labels = np.empty(256, np.int32)
+    sol_cost = np.empty((256, 3), np.float64)
+    alive = np.empty(256, np.bool_)
+    nsol = 0
+    nalive = 0
+    npush = 0
+    ndrop = 0
+    maxopen = 1
+    # Open labels: slots (node, parent, g2, g3) chained per bucket through qnext; freed slots are reused.
+    qcap = 1 << 14
+    qn = np.empty(qcap, np.int32)
+    qp = np.empty(qcap, np.int32)
+    qg2 = np.empty(qcap, np.int32)
+    qg3 = np.empty(qcap, np.int32)
+    qnext = np.empty(qcap, np.int32)
+    free_head = -1
+    nslots = 1
+    base = h1[start]
+    nb = 1024
+    bucket = np.full(nb, -1, np.int32)
+    qn[0] = start
+    qp[0] = -1
+    qg2[0] = 0
+    qg3[0] = 0
+    qnext[0] = -1
+    bucket[0] = 0
+    nopen = 1
+    cur = 0
+    stop_after = -1.0  # with enough solutions, stop once f1 passes the last solution's c1
+    while nopen > 0:
+        while bucket[cur] == -1:
+            cur += 1
+        e = bucket[cur]
+        bucket[cur] = qnext[e]
+        qnext[e] = free_head
+        free_head = e
+        nopen -= 1
+        v = qn[e]
+        par = qp[e]
+        g2 = np.int64(qg2[e])
+        g3 = np.int64(qg3[e])
+        f1 = base + cur
+        if stop_after >= 0.0 and f1 > stop_after:
+            break
+        g1 = f1 - h1[v]
+        f2 = g2 + h2[v]
+        f3 = g3 + h3[v]
+        if swap:
+            fx, fy, gx, gy = f3, f2, g3, g2
+        else:
+            fx, fy, gx, gy = f2, f3, g2, g3
+        cg = cap[goal]
+        if cg > 0 and pool[off[goal] + min(fx, cg - 1)] <= fy:
+            ndrop += 1
+            continue
+        cv = cap[v]
+        if cv > 0 and pool[off[v] + min(gx, cv - 1)] <= gy:
+            ndrop += 1
+            continue
+        if nexp == enode.shape[0]:
+            enode = _grown(enode, nexp + 1)
+            epar = _grown(epar, nexp + 1)
+        enode[nexp] = v
+        epar[nexp] = par
+        label = nexp
+        nexp += 1
+        if gx >= cv and used + 2 * gx + 16 > max_entries:
+            return _OVERFLOW, enode, epar, nexp, sol_labels, sol_cost, alive, nsol, (npush, ndrop, maxopen)
+        pool, used = _stair_insert(pool, off, cap, used, v, gx, gy)
+        if v == goal:
+            if nsol == sol_labels.shape[0]:
+                sol_labels = _grown(sol_labels, nsol + 1)
+                sol_cost = _grown_rows(sol_cost, nsol + 1)
+                alive = _grown(alive, nsol + 1)
+            # Earlier solutions with the same c1 that this one dominates are no longer efficient.
+            i = nsol - 1
+            while i >= 0 and sol_cost[i, 0] == g1:
+                if alive[i] and sol_cost[i, 1] >= g2 and sol_cost[i, 2] >= g3:
+                    alive[i] = False
+                    nalive -= 1
+                i -= 1
+            sol_labels[nsol] = label
+            sol_cost[nsol, 0] = g1
+            sol_cost[nsol, 1] = g2
+            sol_cost[nsol, 2] = g3
+            alive[nsol] = True
+            nsol += 1
+            nalive += 1
+            if max_solutions >= 0 and nalive >= max_solutions:
+                stop_after = f1
+            continue
+        pnode = enode[par] if par >= 0 else -1
+        cg = cap[goal]
+        gbase = off[goal]
+        for a in range(indptr[v], indptr[v + 1]):
+            w = heads[a]
+            if w == pnode or h1[w] < 0:
+                continue
+            ng2 = g2 + c2[a]
+            ng3 = g3 + c3[a]
+            nf2 = ng2 + h2[w]
+            nf3 = ng3 + h3[w]
+            if swap:
+                nfx, nfy, ngx, ngy = nf3, nf2, ng3, ng2
+            else:
+                nfx, nfy, ngx, ngy = nf2, nf3, ng2, ng3
+            if cg > 0 and pool[gbase + min(nfx, cg - 1)] <= nfy:
+                continue
+            cw = cap[w]
+            if cw > 0 and pool[off[w] + min(ngx, cw - 1)] <= ngy:
+                continue
+            b = g1 + c1[a] + h1[w] - base
+            if b >= nb:
+                if b >= max_buckets:
+                    return (_OVERFLOW, enode, epar, nexp, sol_labels, sol_cost, alive, nsol,
+                            (npush, ndrop, maxopen))
+                newnb = nb
+                while newnb <= b:
+                    newnb *= 2
+                grown = np.full(newnb, -1, np.int32)
+                grown[:nb] = bucket
+                bucket = grown
+                nb = newnb
+            if free_head >= 0:
+                s = free_head
+                free_head = qnext[s]
+            else:
+                if nslots == qn.shape[0]:
+                    qn = _grown(qn, nslots + 1)
+                    qp = _grown(qp, nslots + 1)
+                    qg2 = _grown(qg2, nslots + 1)
+                    qg3 = _grown(qg3, nslots + 1)
+                    qnext = _grown(qnext, nslots + 1)
+                s = nslots
+                nslots += 1
+            qn[s] = w
+            qp[s] = label
+            qg2[s] = ng2
+            qg3[s] = ng3
+            qnext[s] = bucket[b]
+            bucket[b] = s
+            npush += 1
+            nopen += 1
+            maxopen = max(maxopen, nopen)
+    return _OK, enode, epar, nexp, sol_labels, sol_cost, alive, nsol, (npush, ndrop, maxopen)
 
 
 # ---------------------------------------------------------------------- generic core
@@ -457,7 +640,7 @@ def _on_path(enode, epar, label, w):
 def _search_generic(indptr, heads, costs, h, start, goal, max_solutions, all_paths):
     """LTMOA* with linear-scan fronts for any ``k``; ``all_paths`` keeps labels with equal costs.
 
-    Returns ``(enode, epar, nexp, sol_labels, sol_cost, nsol)``.
+    Returns ``(enode, epar, nexp, sol_labels, sol_cost, nsol, stats)``.
     """
     n = indptr.shape[0] - 1
     k = costs.shape[1]
@@ -476,6 +659,9 @@ def _search_generic(indptr, heads, costs, h, start, goal, max_solutions, all_pat
     sol_labels = np.empty(64, np.int32)
     sol_cost = np.empty((64, k), np.float64)
     nsol = 0
+    npush = 0
+    ndrop = 0
+    maxopen = 1
     # Generated labels live in slots (recycled through a free list); the heap orders slot ids by f.
     scap = 1 << 12
     sf = np.empty((scap, k), np.float64)
@@ -524,9 +710,10 @@ def _search_generic(indptr, heads, costs, h, start, goal, max_solutions, all_pat
         par = spr[slot]
         free[nfree] = slot
         nfree += 1
-        if _front_dominates(fpool, foff, flen, goal, f, cut, strict):
-            continue
-        if _front_dominates(fpool, foff, flen, v, g, cut, strict):
+        if _front_dominates(fpool, foff, flen, goal, f, cut, strict) or _front_dominates(
+            fpool, foff, flen, v, g, cut, strict
+        ):
+            ndrop += 1
             continue
         if nexp == enode.shape[0]:
             enode = _grown(enode, nexp + 1)
@@ -578,8 +765,10 @@ def _search_generic(indptr, heads, costs, h, start, goal, max_solutions, all_pat
                 sg[s, i] = gnew[i]
             snd[s] = w
             spr[s] = label
+            npush += 1
             j = size
             size += 1
+            maxopen = max(maxopen, size)
             while j > 0:
                 p = (j - 1) >> 1
                 if not _lex_less(sf[s], sf[heap[p]], k):
@@ -587,16 +776,31 @@ def _search_generic(indptr, heads, costs, h, start, goal, max_solutions, all_pat
                 heap[j] = heap[p]
                 j = p
             heap[j] = s
-    return enode, epar, nexp, sol_labels, sol_cost, nsol
+    return enode, epar, nexp, sol_labels, sol_cost, nsol, (npush, ndrop, maxopen)
 
 
 # ---------------------------------------------------------------------- Python-facing wrapper
+VARIANTS = ("auto", "buckets", "staircase", "generic")
+
+
 def staircase_eligible(graph: CostGraph) -> bool:
-    """Whether the staircase core applies: 3 objectives, objectives 2 and 3 small non-negative integers."""
-    if graph.num_objectives != 3 or graph.num_nodes >= 2**20:
+    """Whether the staircase cores apply: 3 objectives, objectives 2 and 3 small non-negative integers."""
+    if graph.num_objectives != 3 or graph.num_nodes >= _MAX_NODES:
         return False
     tail = graph.edge_costs[:, 1:]
-    return bool(np.all(tail == np.floor(tail)) and (tail.size == 0 or tail.max() <= _MAX_INT_EDGE_COST))
+    if tail.size == 0:
+        return True
+    if not np.all(tail == np.floor(tail)):
+        return False
+    # A loopless path uses each edge at most once and has at most n - 1 edges.
+    bound = np.minimum(tail.sum(axis=0), tail.max(axis=0) * max(graph.num_nodes - 1, 1))
+    return bool(np.all(bound < _MAX_PATH_SUM))
+
+
+def buckets_eligible(graph: CostGraph) -> bool:
+    """Whether the bucket queue applies on top of the staircase: objective 1 integer-valued too."""
+    c1 = graph.edge_costs[:, 0]
+    return staircase_eligible(graph) and bool(np.all(c1 == np.floor(c1))) and float(c1.sum()) < 2**52
 
 
 def search(
@@ -615,80 +819,98 @@ def search(
         graph: the graph.
         start, goal: dense indices.
         all_paths: keep every path with an efficient cost (generic core only).
-        max_solutions: stop after this many solutions; ``-1`` for all.
+        max_solutions: stop after this many solutions (the first in lexicographic order); ``-1`` for all.
         h: precomputed :func:`dijkstra_bounds` for ``goal`` (computed here when None).
-        variant: ``"auto"`` (staircase when :func:`staircase_eligible` and not ``all_paths``),
-            ``"staircase"`` or ``"generic"``.
+        variant: ``"buckets"`` (staircase fronts + bucket queue, integer costs), ``"staircase"``
+            (staircase fronts + lexicographic heap, float objective 1), ``"generic"``, or ``"auto"``: the
+            first that applies (:func:`buckets_eligible`, :func:`staircase_eligible`, not ``all_paths``).
+            A staircase or bucket array that would grow too large falls back to the next variant.
 
     Returns:
         A :class:`CoreRun`.
 
     Raises:
-        ValueError: unknown ``variant``, or ``"staircase"`` requested where it does not apply.
+        ValueError: unknown ``variant``, or one requested where it does not apply.
     """
-    if variant not in ("auto", "staircase", "generic"):
-        raise ValueError(f"variant must be 'auto', 'staircase' or 'generic', got {variant!r}")
-    eligible = staircase_eligible(graph) and not all_paths
-    if variant == "staircase" and not eligible:
-        raise ValueError("the staircase core needs 3 objectives, integer objectives 2-3 and default mode")
+    if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+    can_stair = staircase_eligible(graph) and not all_paths
+    can_bucket = can_stair and buckets_eligible(graph)
+    if (variant == "staircase" and not can_stair) or (variant == "buckets" and not can_bucket):
+        raise ValueError(f"the {variant!r} core needs 3 objectives, integer objectives 2-3 (and 1 for "
+                         "'buckets') and all_paths=False")
     t0 = time.perf_counter()
     if h is None:
         h = dijkstra_bounds(graph.rev_indptr, graph.rev_heads, graph.rev_costs, goal)
     heuristic_s = time.perf_counter() - t0
     if math.isinf(h[start, 0]):
-        return CoreRun([], 0, heuristic_s, 0.0, "compiled")
+        return CoreRun([], 0, heuristic_s, 0.0, "compiled", (0, 0, 0))
     t1 = time.perf_counter()
     result = None
-    kind = "compiled-generic"
-    if eligible and variant != "generic":
-        result = _run_staircase(graph, start, goal, h, max_solutions)
-        kind = "compiled-staircase"
+    if variant in ("auto", "buckets") and can_bucket:
+        result = _run_staircase(graph, start, goal, h, max_solutions, buckets=True)
+    if result is None and variant in ("auto", "buckets", "staircase") and can_stair:
+        result = _run_staircase(graph, start, goal, h, max_solutions, buckets=False)
     if result is None:
-        kind = "compiled-generic"
         out = _search_generic(graph.indptr, graph.heads, graph.costs, h, start, goal, max_solutions,
                               all_paths)
-        enode, epar, nexp, sol_labels, sol_cost, nsol = out
+        enode, epar, nexp, sol_labels, sol_cost, nsol, stats = out
         flat, offsets = _rebuild_paths(enode, epar, sol_labels, nsol)
-        result = (nexp, sol_cost[:nsol], flat, offsets)
-    nexp, sol_cost, flat, offsets = result
+        result = ("compiled-generic", nexp, sol_cost[:nsol], flat, offsets, stats)
+    kind, nexp, sol_cost, flat, offsets, stats = result
     search_s = time.perf_counter() - t1
     flat_list = flat.tolist()
     bounds = offsets.tolist()
     solutions = [
         (tuple(row), flat_list[bounds[i]: bounds[i + 1]]) for i, row in enumerate(sol_cost.tolist())
     ]
-    return CoreRun(solutions, int(nexp), heuristic_s, search_s, kind)
+    return CoreRun(solutions, int(nexp), heuristic_s, search_s, kind, tuple(int(x) for x in stats))
 
 
 def _run_staircase(
-    graph: CostGraph, start: int, goal: int, h: np.ndarray, max_solutions: int
-) -> tuple[int, np.ndarray, np.ndarray, np.ndarray] | None:
+    graph: CostGraph, start: int, goal: int, h: np.ndarray, max_solutions: int, buckets: bool
+) -> tuple[str, int, np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int]] | None:
+    """Run a staircase core; None when its arrays would grow too large (the caller falls back)."""
     costs = graph.costs
-    c1 = np.ascontiguousarray(costs[:, 0])
     c2 = costs[:, 1].astype(np.int64)
     c3 = costs[:, 2].astype(np.int64)
     finite = np.isfinite(h[:, 0])
-    hi = np.where(finite[:, None], h, 0.0)
-    h1 = np.ascontiguousarray(h[:, 0])
-    h2 = hi[:, 1].astype(np.int64)
-    h3 = hi[:, 2].astype(np.int64)
+    h2 = np.where(finite, h[:, 1], 0.0).astype(np.int64)
+    h3 = np.where(finite, h[:, 2], 0.0).astype(np.int64)
     # Index the staircase by the objective with the smaller spread: shorter arrays, shorter inserts.
     swap = bool(c3.sum() < c2.sum())
-    out = _search_staircase(graph.indptr, graph.heads, c1, c2, c3, h1, h2, h3, start, goal, max_solutions,
-                            swap, STAIRCASE_MAX_ENTRIES)
-    status, enode, epar, nexp, sol_labels, sol_cost, nsol = out
+    if buckets:
+        c1 = costs[:, 0].astype(np.int64)
+        h1 = np.where(finite, h[:, 0], -1.0).astype(np.int64)  # -1 marks "goal unreachable from here"
+        out = _search_staircase_buckets(graph.indptr, graph.heads, c1, c2, c3, h1, h2, h3, start, goal,
+                                        max_solutions, swap, STAIRCASE_MAX_ENTRIES, BUCKETS_MAX)
+        status, enode, epar, nexp, sol_labels, sol_cost, alive, nsol, stats = out
+        keep = np.flatnonzero(alive[:nsol])
+        sol_labels, sol_cost, nsol = sol_labels[keep], sol_cost[keep], len(keep)
+        kind = "compiled-buckets"
+    else:
+        c1 = np.ascontiguousarray(costs[:, 0])
+        h1 = np.ascontiguousarray(h[:, 0])
+        out = _search_staircase(graph.indptr, graph.heads, c1, c2, c3, h1, h2, h3, start, goal, max_solutions,
+                                swap, STAIRCASE_MAX_ENTRIES)
+        status, enode, epar, nexp, sol_labels, sol_cost, nsol, stats = out
+        kind = "compiled-staircase"
     if status != _OK:
         return None
+    # Solutions of one c1 value can come out of the bucket queue in any order: sort lexicographically.
+    order = np.lexsort(sol_cost[:nsol].T[::-1])
+    sol_labels = np.ascontiguousarray(sol_labels[:nsol][order])
     flat, offsets = _rebuild_paths(enode, epar, sol_labels, nsol)
-    return nexp, sol_cost[:nsol], flat, offsets
+    return kind, nexp, sol_cost[:nsol][order], flat, offsets, stats
 
 
 def warm_up() -> float:
     """Compile (or load from the cache) every numba function on a tiny graph; returns seconds taken."""
     t0 = time.perf_counter()
-    edges = [(1, 2, (1.0, 1.0, 0.0)), (2, 3, (1.0, 0.0, 1.0)), (1, 3, (3.0, 0.0, 0.0)), (3, 4, (1.0, 1.0, 1.0))]
+    edges = [(1, 2, (1.0, 1.0, 0.0)), (2, 3, (1.0, 0.0, 1.0)), (1, 3, (3.0, 0.0, 0.0)),
+             (3, 4, (1.0, 1.0, 1.0))]
     graph = CostGraph.from_edges(edges, 3)
-    search(graph, 0, 3)
-    search(graph, 0, 3, variant="generic")
+    for variant in ("buckets", "staircase", "generic"):
+        search(graph, 0, 3, variant=variant)
     search(graph, 0, 3, all_paths=True)
     return time.perf_counter() - t0
