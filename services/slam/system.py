@@ -79,7 +79,8 @@ class SlamRun:
     """Everything a finished run produced.
 
     ``poses`` (N, 4, 4): frame poses re-anchored to the final keyframe poses; ``tracked_poses``: as tracked;
-    ``keyframe_poses``: final pose per keyframe id; ``frame_ms``: front-end time per frame.
+    ``keyframe_poses``: final pose per keyframe id; ``frame_ms``: front-end time per frame;
+    ``warnings``: ``(frame index, text)``, index -1 for the back end's shutdown.
     """
 
     frame_indices: np.ndarray
@@ -109,6 +110,7 @@ class SlamSystem:
         self.events: list[Any] = []
         self.loops: list[Any] = []
         self.latest_optimised: dict[int, np.ndarray] = {}
+        self.finish_warnings: list[str] = []
         self._frames: list[FrameResult] = []
         self._reference_id: int | None = None
         self._since_keyframe = 0
@@ -145,8 +147,8 @@ class SlamSystem:
                     warnings.append(f"keyframe wanted ({reason}) but only {len(features)} stereo points")
         if keyframe is not None:
             keyframe.extra.update(state=outcome.state.value, tracked=outcome.inliers)
-            self._feed_backend(keyframe)
-        self._poll_backend()
+            warnings += self._feed_backend(keyframe)
+        warnings += self._poll_backend()
 
         result = FrameResult(
             index=index,
@@ -187,7 +189,8 @@ class SlamSystem:
             edges=self.edges(),
             events=list(self.events),
             frame_ms=np.array([f.elapsed_ms for f in self._frames]),
-            warnings=[(f.index, w) for f in self._frames for w in f.warnings],
+            warnings=[(f.index, w) for f in self._frames for w in f.warnings]
+            + [(-1, w) for w in self.finish_warnings],
         )
 
     def edges(self) -> list[Edge]:
@@ -235,34 +238,49 @@ class SlamSystem:
         self._distance = 0.0
         return keyframe
 
-    def _feed_backend(self, keyframe: Keyframe) -> None:
+    def _feed_backend(self, keyframe: Keyframe) -> list[str]:
+        """Hand a keyframe to the back end; a failing back end is reported, never fatal to tracking."""
         if self.backend is None:
-            return
-        if hasattr(self.backend, "add_keyframe"):
-            self._collect(self.backend.add_keyframe(keyframe) or [])
-        else:
+            return []
+        try:
+            if hasattr(self.backend, "add_keyframe"):
+                return self._collect(self.backend.add_keyframe(keyframe) or [])
             self.backend.submit(keyframe)
+        except Exception as exc:  # noqa: BLE001 - the front end keeps tracking without a back end
+            return [f"back end rejected keyframe {keyframe.id}: {type(exc).__name__}: {exc}"]
+        return []
 
-    def _poll_backend(self) -> None:
-        if self.backend is not None and hasattr(self.backend, "poll"):
-            self._collect(self.backend.poll() or [])
+    def _poll_backend(self) -> list[str]:
+        if self.backend is None or not hasattr(self.backend, "poll"):
+            return []
+        return self._collect(self.backend.poll() or [])
 
-    def _collect(self, events: list[Any]) -> None:
+    def _collect(self, events: list[Any]) -> list[str]:
+        """Store back-end events; returns warnings for error events."""
+        warnings = []
         for event in events:
             self.events.append(event)
             if hasattr(event, "T_a_b"):
                 self.loops.append(event)
             elif hasattr(event, "poses") and hasattr(event, "version"):
                 self.latest_optimised = dict(event.poses)
+            elif hasattr(event, "error_type"):
+                warnings.append(f"back end error: {event.error_type}: {getattr(event, 'message', '')}")
+        return warnings
 
     def _close_backend(self, timeout: float) -> dict[int, np.ndarray]:
+        """Final optimisation; on a back-end failure the tracked poses stand and a warning says why."""
         if self.backend is None:
             return {}
-        if hasattr(self.backend, "close"):
-            final = self.backend.close(timeout=timeout)
-            self._poll_remaining()
-        else:
-            final = self.backend.final_poses()
+        try:
+            if hasattr(self.backend, "close"):
+                final = self.backend.close(timeout=timeout)
+                self._poll_remaining()
+            else:
+                final = self.backend.final_poses()
+        except Exception as exc:  # noqa: BLE001 - keep the front-end result when the back end fails
+            self.finish_warnings.append(f"back end failed to finish: {type(exc).__name__}: {exc}")
+            return {}
         return dict(final or {})
 
     def _poll_remaining(self) -> None:

@@ -1,0 +1,124 @@
+"""``mopp slam``: offline stereo SLAM over a KITTI odometry sequence.
+
+Writes into ``--out``:
+
+- ``trajectory.txt``: KITTI format, one line per frame (camera-to-world 3x4, row-major), after the final
+  pose-graph optimisation: each frame re-anchored to its optimised reference keyframe.
+- ``keyframes.txt``: ``keyframe_id frame_index`` followed by the 12 numbers of the final keyframe pose.
+- ``edges.csv``: header ``kind,a,b,distance``; ``odometry`` edges between consecutive keyframes (distance
+  travelled, metres) and ``loop`` edges accepted by the back end.
+
+Exit status: 0 on success, 2 on bad arguments or a missing/truncated dataset, 1 when the back end fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from services.slam.camera import StereoCamera
+from services.slam.system import SlamRun, run_sequence
+from shared.kitti import DatasetError, KittiSequence, write_poses_file
+
+__all__ = ["build_parser", "main", "write_outputs"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mopp slam", description="Offline stereo SLAM on a KITTI sequence.")
+    parser.add_argument("--kitti", required=True, type=Path, help="KITTI odometry root (holds sequences/)")
+    parser.add_argument("--sequence", required=True, help="sequence number, e.g. 06")
+    parser.add_argument("--out", required=True, type=Path, help="output folder (created if missing)")
+    parser.add_argument("--start", type=int, default=None, help="first frame (default 0)")
+    parser.add_argument("--end", type=int, default=None, help="frame to stop before (exclusive; default all)")
+    parser.add_argument(
+        "--no-loop-closing", action="store_true", help="run the front end only (no back-end process)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--backend-timeout", type=float, default=120.0, help="seconds for the final optimisation"
+    )
+    return parser
+
+
+def write_outputs(run: SlamRun, out_dir: Path) -> None:
+    """Write trajectory.txt, keyframes.txt and edges.csv (formats in the module docstring)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_poses_file(out_dir / "trajectory.txt", run.poses)
+    lines = []
+    for kf in run.keyframes:
+        pose = np.asarray(run.keyframe_poses[kf.id])[:3, :4].reshape(-1)
+        lines.append(f"{kf.id} {kf.frame_index} " + " ".join(f"{v:.9e}" for v in pose))
+    (out_dir / "keyframes.txt").write_text("".join(line + "\n" for line in lines))
+    rows = ["kind,a,b,distance"] + [f"{e.kind},{e.a},{e.b},{e.distance:.6f}" for e in run.edges]
+    (out_dir / "edges.csv").write_text("\n".join(rows) + "\n")
+
+
+def _start_backend(camera: StereoCamera):  # noqa: ANN202 - the back end is optional, typed there
+    from services.slam.backend import BackendProcess
+
+    backend = BackendProcess(camera)
+    backend.start()
+    return backend
+
+
+def _close_quietly(backend: object | None) -> None:
+    try:
+        if backend is not None and backend.is_alive():  # type: ignore[attr-defined]
+            backend.close(timeout=10.0)  # type: ignore[attr-defined]
+    except Exception:  # noqa: BLE001 - already failing; the child also exits with its parent
+        pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``mopp slam`` with ``argv`` (without the program name); returns the exit status."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse already printed the usage error
+        return int(exc.code or 0)
+    if args.out.exists() and not args.out.is_dir():
+        print(f"error: --out {args.out} exists and is not a folder", file=sys.stderr)
+        return 2
+    try:
+        seq = KittiSequence.open(args.kitti, args.sequence, start=args.start, end=args.end)
+    except DatasetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+    backend = None
+    if not args.no_loop_closing:
+        try:
+            backend = _start_backend(StereoCamera.from_calibration(seq.calibration))
+        except Exception as exc:  # noqa: BLE001 - reported, the user may rerun with --no-loop-closing
+            print(
+                f"error: the SLAM back end did not start ({type(exc).__name__}: {exc}); "
+                "rerun with --no-loop-closing to run the front end only",
+                file=sys.stderr,
+            )
+            return 1
+    try:
+        run = run_sequence(seq, backend=backend, progress=not args.no_progress, timeout=args.backend_timeout)
+    except DatasetError as exc:  # an image unreadable in the middle of the run (truncated PNG)
+        _close_quietly(backend)
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    write_outputs(run, args.out)
+
+    lost = sum(state.value != "ok" for state in run.states)
+    for index, warning in run.warnings:
+        if index < 0:
+            print(f"warning: {warning}", file=sys.stderr)
+    print(
+        f"{len(run.poses)} frames, {len(run.keyframes)} keyframes, "
+        f"{sum(e.kind == 'loop' for e in run.edges)} loops, {lost} frames not tracked OK, "
+        f"front end median {np.median(run.frame_ms):.1f} ms/frame -> {args.out}",
+        file=sys.stderr,
+    )
+    return 1 if any(index < 0 for index, _ in run.warnings) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,378 @@
+"""SLAM front end on a synthetic stereo scene rendered here, plus its pure parts (camera, stereo, metrics).
+
+The scene is a textured "street": a ground plane, two building walls and a far wall, ray-cast for the left
+and right cameras of a rectified pair at known poses. Tracking must recover the motion; black, corrupt,
+wrongly shaped and missing frames must be reported, not crash.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from services.slam.camera import StereoCamera
+from services.slam.evaluation import (
+    absolute_trajectory_error,
+    endpoint_drift_percent,
+    path_length,
+    relative_pose_errors,
+    segment_errors,
+    umeyama_alignment,
+)
+from services.slam.keyframes import KeyframePolicy, KeyframeStats, make_thumbnail
+from services.slam.stereo import FeatureConfig, OrbExtractor, bucket_by_grid, extract_stereo_features
+from services.slam.system import SlamSystem
+from services.slam.tracking import TrackingState, check_frame
+
+CAMERA = StereoCamera(fx=320.0, fy=320.0, cx=256.0, cy=88.0, baseline=0.54, width=512, height=176)
+
+# Planes in world coordinates (x right, y down, z forward): normal n, offset c (n . X = c), tangent axes.
+PLANES = [
+    (np.array([0.0, 1.0, 0.0]), 1.6, np.array([1.0, 0, 0]), np.array([0, 0, 1.0])),  # ground, 1.6 m below
+    (np.array([1.0, 0.0, 0.0]), -6.0, np.array([0, 0, 1.0]), np.array([0, 1.0, 0])),  # left wall
+    (np.array([1.0, 0.0, 0.0]), 6.0, np.array([0, 0, 1.0]), np.array([0, 1.0, 0])),  # right wall
+    (np.array([0.0, 0.0, 1.0]), 90.0, np.array([1.0, 0, 0]), np.array([0, 1.0, 0])),  # far wall
+]
+TEXELS_PER_METRE = 40.0
+
+
+def make_texture(size: int = 1024, seed: int = 3) -> np.ndarray:
+    """Multi-scale blurred noise: corners at every scale, smooth enough for KLT."""
+    rng = np.random.default_rng(seed)
+    texture = np.zeros((size, size), np.float32)
+    for cells, weight in ((8, 0.6), (32, 1.0), (128, 0.8)):
+        noise = rng.random((cells, cells)).astype(np.float32)
+        texture += weight * cv2.resize(noise, (size, size), interpolation=cv2.INTER_CUBIC)
+    texture = cv2.GaussianBlur(texture, (0, 0), 2.0)
+    texture -= texture.min()
+    return (255 * texture / texture.max()).astype(np.float32)
+
+
+TEXTURE = make_texture()
+
+
+def render(pose: np.ndarray, right: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Ray-cast the scene from camera-to-world ``pose`` (left camera; right: shifted by the baseline).
+
+    Returns (grey uint8 image, depth z per pixel in the left camera's sense).
+    """
+    rotation, centre = pose[:3, :3], pose[:3, 3].copy()
+    if right:
+        centre = centre + rotation @ np.array([CAMERA.baseline, 0.0, 0.0])
+    u, v = np.meshgrid(np.arange(CAMERA.width, dtype=np.float64), np.arange(CAMERA.height, dtype=np.float64))
+    rays_cam = np.stack([(u - CAMERA.cx) / CAMERA.fx, (v - CAMERA.cy) / CAMERA.fy, np.ones_like(u)], axis=-1)
+    rays = rays_cam @ rotation.T
+    best = np.full(u.shape, np.inf)
+    tex_u, tex_v = np.zeros_like(u), np.zeros_like(u)
+    for k, (normal, offset, axis1, axis2) in enumerate(PLANES):
+        with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to a plane never hit it
+            t = (offset - normal @ centre) / (rays @ normal)
+            t = np.where(np.isfinite(t), t, -1.0)
+        hit = (t > 0) & (t < best)
+        points = centre + rays * t[..., None]
+        best = np.where(hit, t, best)
+        # each plane gets its own region of the (wrapping) texture
+        tex_u = np.where(hit, points @ axis1 * TEXELS_PER_METRE + 211.0 * k, tex_u)
+        tex_v = np.where(hit, points @ axis2 * TEXELS_PER_METRE + 307.0 * k, tex_v)
+    size = TEXTURE.shape[0]
+    image = cv2.remap(
+        TEXTURE,
+        np.mod(tex_u, size).astype(np.float32),
+        np.mod(tex_v, size).astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_WRAP,
+    )
+    return np.clip(image, 0, 255).astype(np.uint8), best
+
+
+def pose_at(i: int) -> np.ndarray:
+    """Ground-truth trajectory: forward 1.0 m/frame, gentle yaw and sway (like a car at 36 km/h, 10 Hz)."""
+    yaw = np.radians(0.4 * i)
+    pose = np.eye(4)
+    pose[:3, :3] = cv2.Rodrigues(np.array([0.0, yaw, 0.0]))[0]
+    pose[:3, 3] = [0.3 * np.sin(0.2 * i), 0.02 * np.sin(0.5 * i), 1.0 * i]
+    return pose
+
+
+def stereo_pair(i: int) -> tuple[np.ndarray, np.ndarray]:
+    return render(pose_at(i))[0], render(pose_at(i), right=True)[0]
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[tuple[np.ndarray, np.ndarray]]:
+    return [stereo_pair(i) for i in range(24)]
+
+
+def run_system(frames: list, replace: dict[int, tuple[object, object]] | None = None) -> list:
+    system = SlamSystem(CAMERA)
+    results = []
+    for i, (left, right) in enumerate(frames):
+        if replace and i in replace:
+            left, right = replace[i]
+        results.append(system.process(i, 0.1 * i, left, right))
+    return results
+
+
+def pose_errors(results: list) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame position error (m) and rotation error (deg) against ground truth."""
+    trans, rot = [], []
+    for r in results:
+        error = np.linalg.inv(pose_at(r.index)) @ r.pose
+        trans.append(np.linalg.norm(error[:3, 3]))
+        rot.append(np.degrees(np.linalg.norm(cv2.Rodrigues(error[:3, :3])[0])))
+    return np.array(trans), np.array(rot)
+
+
+# ------------------------------------------------------------------------------------------------ tracking
+def test_motion_is_recovered_accurately(frames: list) -> None:
+    results = run_system(frames)
+    assert all(r.state is TrackingState.OK for r in results), [r.warnings for r in results]
+    trans, rot = pose_errors(results)
+    length = path_length(np.array([pose_at(i) for i in range(len(frames))]))
+    assert trans[-1] < 0.01 * length, f"end error {trans[-1]:.3f} m over {length:.1f} m"
+    # KLT on the smooth synthetic texture errs ~0.3-0.9 px (ground perspective), hence ~0.5 % and < 1 deg
+    assert trans.max() < 0.25 and rot.max() < 0.8, (trans.max(), rot.max())
+    keyframes = [r.keyframe for r in results if r.keyframe is not None]
+    assert results[0].keyframe is not None and results[0].keyframe.extra["reason"] == "initial"
+    assert 3 <= len(keyframes) < len(frames)
+    assert all(kf.prev_id == kf.id - 1 for kf in keyframes[1:])
+    # keyframe distance = travelled distance since the previous keyframe (1 m per frame here, plus sway)
+    for a, b in zip(keyframes, keyframes[1:]):
+        assert b.distance == pytest.approx(b.frame_index - a.frame_index, rel=0.05)
+
+
+def test_keyframe_carries_consistent_stereo_data(frames: list) -> None:
+    keyframe = run_system(frames[:2])[0].keyframe
+    n = len(keyframe.keypoints)
+    assert n >= 200
+    assert keyframe.keypoints.shape == (n, 2) and keyframe.keypoints.dtype == np.float32
+    assert keyframe.descriptors.shape == (n, 32) and keyframe.descriptors.dtype == np.uint8
+    assert keyframe.points_cam.shape == (n, 3)
+    uv, _ = CAMERA.project(keyframe.points_cam)
+    np.testing.assert_allclose(uv, keyframe.keypoints, atol=1e-3)  # the 3-D point lies on the pixel's ray
+    _, depth = render(pose_at(0))
+    px = np.round(keyframe.keypoints).astype(int)
+    true_depth = depth[px[:, 1], px[:, 0]]
+    relative = np.abs(keyframe.points_cam[:, 2] - true_depth) / true_depth
+    assert np.median(relative) < 0.01
+    assert keyframe.thumbnail.shape == (20, 64) and abs(float(keyframe.thumbnail.std()) - 1.0) < 1e-3
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "black",
+        "noise",
+        "wrong_shape",
+        "none",
+        "float",
+        "colour",
+    ],
+)
+def test_bad_frame_is_reported_and_tracking_continues(frames: list, bad: str) -> None:
+    rng = np.random.default_rng(5)
+    left, right = frames[10]
+    broken = {
+        "black": (np.zeros_like(left), np.zeros_like(right)),
+        "noise": (
+            rng.integers(0, 256, left.shape, dtype=np.uint8),
+            rng.integers(0, 256, left.shape, np.uint8),
+        ),
+        "wrong_shape": (left[:50], right[:50]),
+        "none": (None, None),
+        "float": (left.astype(np.float32), right.astype(np.float32)),
+        "colour": (cv2.cvtColor(left, cv2.COLOR_GRAY2BGR), cv2.cvtColor(right, cv2.COLOR_GRAY2BGR)),
+    }[bad]
+    results = run_system(frames[:16], replace={10: broken})
+    assert results[10].state is TrackingState.LOST
+    assert results[10].warnings and any("lost" in w for w in results[10].warnings)
+    # the lost frame gets the constant-velocity prediction: still close to the truth
+    trans, _ = pose_errors(results)
+    assert trans[10] < 0.3
+    recovered = first_recovery(results, after=10)
+    assert recovered <= 12
+    assert all(r.state is TrackingState.OK for r in results[recovered + 1 :])
+    assert trans[-1] < 0.3
+
+
+def first_recovery(results: list, after: int) -> int:
+    """Index of the first RECOVERED frame after ``after``; every frame in between must be LOST."""
+    for r in results[after + 1 :]:
+        if r.state is TrackingState.RECOVERED:
+            return r.index
+        assert r.state is TrackingState.LOST, (r.index, r.state)
+    raise AssertionError("never recovered")
+
+
+def test_two_bad_frames_in_a_row_and_a_frozen_camera(frames: list) -> None:
+    black = (np.zeros_like(frames[0][0]), np.zeros_like(frames[0][1]))
+    results = run_system(frames[:16], replace={8: black, 9: black, 13: frames[12]})
+    assert [results[i].state for i in (8, 9)] == [TrackingState.LOST, TrackingState.LOST]
+    recovered = first_recovery(results, after=9)
+    assert recovered <= 11
+    if recovered == 11:  # frame 10 was too far from the last good frame for KLT: restarted from it
+        assert any("re-initialised" in w for w in results[10].warnings)
+        assert results[10].keyframe is not None and results[10].keyframe.extra["reinitialised"]
+    # frame 13 repeats frame 12 (a frozen camera): its pose must be frame 12's, not a prediction
+    np.testing.assert_allclose(results[13].pose[:3, 3], results[12].pose[:3, 3], atol=0.05)
+    trans, _ = pose_errors(results)
+    assert trans[-1] < 0.5
+
+
+def test_unusable_first_frames_do_not_crash(frames: list) -> None:
+    system = SlamSystem(CAMERA)
+    first = system.process(0, 0.0, np.zeros((CAMERA.height, CAMERA.width), np.uint8), None)
+    assert first.state is TrackingState.LOST and first.keyframe is None and first.warnings
+    second = system.process(1, 0.1, *frames[1])
+    assert second.keyframe is not None and second.keyframe.id == 0  # starts from the first usable frame
+
+
+def test_check_frame_messages() -> None:
+    shape = (CAMERA.height, CAMERA.width)
+    assert check_frame(np.full(shape, 7, np.uint8), shape, 2.0).startswith("frame is blank")
+    assert "not a numpy array" in check_frame([1, 2], shape, 2.0)
+    assert "2-D uint8" in check_frame(np.zeros(shape, np.int16), shape, 2.0)
+    assert "differs" in check_frame(np.zeros((4, 4), np.uint8), shape, 2.0)
+    assert check_frame(frames_left_sample(), shape, 2.0) is None
+
+
+def frames_left_sample() -> np.ndarray:
+    return render(pose_at(0))[0]
+
+
+# ------------------------------------------------------------------------------------------ camera, stereo
+def test_camera_projection_round_trip() -> None:
+    rng = np.random.default_rng(2)
+    points = rng.uniform([-5, -2, 2], [5, 2, 50], size=(100, 3))
+    uv, depth = CAMERA.project(points)
+    np.testing.assert_allclose(CAMERA.backproject(uv, depth), points, atol=1e-9)
+    disparity = CAMERA.project(points)[0][:, 0] - CAMERA.project_right(points)[:, 0]
+    np.testing.assert_allclose(disparity, CAMERA.disparity_from_depth(depth))
+    np.testing.assert_allclose(CAMERA.depth_from_disparity(disparity), depth)
+    assert np.isnan(CAMERA.project(np.array([[0.0, 0.0, -1.0]]))[0]).all()
+    assert not CAMERA.in_image(np.array([[np.nan, 3.0], [-1.0, 3.0]])).any()
+    with pytest.raises(ValueError, match="baseline"):
+        StereoCamera(fx=1, fy=1, cx=0, cy=0, baseline=0, width=4, height=4)
+    with pytest.raises(ValueError, match="2 pixels but 1 depths"):
+        CAMERA.backproject(np.zeros((2, 2)), np.ones(1))
+
+
+def test_grid_bucketing_keeps_the_best_per_cell() -> None:
+    points = np.array([[1, 1], [2, 2], [3, 3], [60, 1], [61, 2]], dtype=np.float32)
+    scores = np.array([1.0, 5.0, 3.0, 2.0, 4.0])
+    keep = bucket_by_grid(points, scores, width=100, height=10, rows=1, cols=2, per_cell=2)
+    assert list(keep) == [1, 4, 2, 3]
+    assert len(bucket_by_grid(np.zeros((0, 2)), np.zeros(0), 10, 10, 2, 2, 3)) == 0
+
+
+@pytest.mark.parametrize("detector", ["fast", "orb"])
+def test_stereo_triangulation_matches_rendered_depth(detector: str) -> None:
+    left, depth = render(pose_at(3))
+    right, _ = render(pose_at(3), right=True)
+    extractor = OrbExtractor(FeatureConfig(detector=detector, max_features=800))
+    features = extract_stereo_features(left, right, CAMERA, extractor)
+    assert len(features) > 150
+    px = np.round(features.keypoints).astype(int)
+    true_depth = depth[px[:, 1], px[:, 0]]
+    relative = np.abs(features.points_cam[:, 2] - true_depth) / true_depth
+    assert np.median(relative) < 0.01 and np.mean(relative < 0.05) > 0.9
+    assert features.points_cam[:, 2].max() <= 40 * CAMERA.baseline + 1e-6  # the near-point limit
+
+
+def test_feature_config_rejects_unknown_detector() -> None:
+    with pytest.raises(ValueError, match="detector must be"):
+        FeatureConfig(detector="sift")
+
+
+# ------------------------------------------------------------------------------------------ keyframe policy
+def stats(**overrides: float) -> KeyframeStats:
+    base = dict(frames_since_keyframe=3, tracked=400, reference_points=500, distance=2.0, rotation_deg=1.0)
+    base.update(overrides)
+    return KeyframeStats(**base)  # type: ignore[arg-type]
+
+
+def test_keyframe_policy_reasons() -> None:
+    policy = KeyframePolicy()
+    assert policy.decide(stats()) is None
+    assert policy.decide(stats(tracked=200)) == "tracked_fraction"
+    assert policy.decide(stats(tracked=90, reference_points=120)) == "min_tracked"
+    assert policy.decide(stats(distance=12.0)) == "distance"
+    assert policy.decide(stats(rotation_deg=20.0)) == "rotation"
+    assert policy.decide(stats(frames_since_keyframe=25)) == "max_frames"
+    assert policy.decide(stats(frames_since_keyframe=25, distance=0.0)) is None  # standing still
+    assert policy.decide(stats(frames_since_keyframe=1, tracked=10)) is None  # too soon
+    with pytest.raises(ValueError, match="tracked_fraction"):
+        KeyframePolicy(tracked_fraction=1.5)
+    with pytest.raises(ValueError, match="min_frames"):
+        KeyframePolicy(min_frames=5, max_frames=2)
+
+
+def test_thumbnail_is_normalised_and_flat_image_is_zero() -> None:
+    thumb = make_thumbnail(frames_left_sample())
+    assert thumb.dtype == np.float32 and abs(float(thumb.mean())) < 1e-4
+    assert not make_thumbnail(np.full((100, 300), 9, np.uint8)).any()
+
+
+# -------------------------------------------------------------------------------------------- evaluation
+def random_trajectory(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    for i in range(1, n):
+        step = np.eye(4)
+        step[:3, :3] = cv2.Rodrigues(rng.normal(scale=0.02, size=3))[0]
+        step[:3, 3] = [rng.normal(scale=0.1), rng.normal(scale=0.05), 1.0]
+        poses[i] = poses[i - 1] @ step
+    return poses
+
+
+def test_umeyama_recovers_a_known_transform() -> None:
+    rng = np.random.default_rng(0)
+    source = rng.normal(size=(50, 3))
+    rotation = cv2.Rodrigues(np.array([0.3, -0.2, 0.5]))[0]
+    target = 2.5 * source @ rotation.T + np.array([1.0, -2.0, 3.0])
+    r, t, s = umeyama_alignment(source, target, with_scale=True)
+    np.testing.assert_allclose(r, rotation, atol=1e-9)
+    np.testing.assert_allclose(t, [1.0, -2.0, 3.0], atol=1e-9)
+    assert s == pytest.approx(2.5)
+    with pytest.raises(ValueError, match="at least 3"):
+        umeyama_alignment(source[:2], target[:2])
+
+
+def test_ate_matches_evo() -> None:
+    from evo.core import metrics
+    from evo.core.trajectory import PosePath3D
+
+    gt = random_trajectory(60, seed=1)
+    noise = random_trajectory(60, seed=2)
+    estimate = gt.copy()
+    estimate[:, :3, 3] += 0.05 * (noise[:, :3, 3] - np.arange(60)[:, None] * [0, 0, 1.0])
+    transform = np.eye(4)
+    transform[:3, :3] = cv2.Rodrigues(np.array([0.1, 0.4, -0.2]))[0]
+    transform[:3, 3] = [5.0, -1.0, 2.0]
+    estimate = transform @ estimate  # an arbitrary rigid offset that the alignment must remove
+
+    ours = absolute_trajectory_error(estimate, gt, align=True)
+    traj_ref, traj_est = PosePath3D(poses_se3=list(gt)), PosePath3D(poses_se3=list(estimate))
+    traj_est.align(traj_ref, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((traj_ref, traj_est))
+    assert ours.rmse == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse), rel=1e-6)
+    assert ours.max == pytest.approx(ape.get_statistic(metrics.StatisticsType.max), rel=1e-6)
+    assert absolute_trajectory_error(estimate, gt, align=False).rmse > 1.0
+
+
+def test_drift_and_relative_errors_of_a_scaled_trajectory() -> None:
+    gt = random_trajectory(40, seed=4)
+    estimate = gt.copy()
+    estimate[:, :3, 3] *= 1.02  # 2 % too long: end-point drift = 2 % of the distance from the origin
+    expected = 2.0 * np.linalg.norm(gt[-1, :3, 3]) / path_length(gt)
+    assert endpoint_drift_percent(estimate, gt) == pytest.approx(expected, rel=1e-6)
+    trans, rot = relative_pose_errors(estimate, gt, delta=1)
+    assert len(trans) == 39 and np.all(rot < 1e-5)
+    steps = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
+    np.testing.assert_allclose(trans, 0.02 * steps, rtol=1e-6)
+    segments = segment_errors(estimate, gt, lengths=(5.0, 500.0))
+    assert list(segments) == [5.0] and segments[5.0][0] == pytest.approx(2.0, rel=0.1)
+    with pytest.raises(ValueError, match="40 poses but ground truth has 39"):
+        absolute_trajectory_error(estimate, gt[:-1])
