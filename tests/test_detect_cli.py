@@ -74,3 +74,18 @@ def test_bad_options_are_refused(tmp_path, capsys):
         assert info.value.code == 2
     err = capsys.readouterr().err
     assert "multiples of 32" in err and "valid classes" in err and "[0, 1]" in err
+
+
+def test_without_shared_data_an_empty_street_and_a_broken_file(tmp_path, capsys):
+    # Runs without ../shared: a flat grey frame (no vehicle) next to a file that is not an image.
+    empty = tmp_path / "empty.png"
+    cv2.imwrite(str(empty), np.full((375, 1242), 110, np.uint8))
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"")
+
+    rc = main([str(empty), str(broken), "--json", "--threads", "1"])
+
+    captured = capsys.readouterr()
+    assert rc == 1
+    assert json.loads(captured.out) == {"image": str(empty), "detections": []}
+    assert f"cannot read image {str(broken)!r}: empty file" in captured.err
