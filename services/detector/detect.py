@@ -15,9 +15,11 @@ Pipeline (matches the official YOLOX export, see ``assets/PROVENANCE.md``):
    one vehicle gives one box even when two classes both fire on it (a pickup as car 0.80 and truck 0.31 must
    count once), and it keeps its most likely class whatever classes were requested.
 
-Default input size: 256x832 (H x W). A 1242x375 KITTI frame becomes 832x251 (r = 0.67). Measured on
-this 2-core machine (``bench/bench_detector.py``), it finds the same labelled KITTI vehicles as 384x1248 at
-less than half the time, and meets the 50 ms per frame budget on one thread; 416x416 loses small cars.
+Default input size: 256x832 (H x W). A 1242x375 KITTI frame becomes 832x251 (r = 0.67). Measured on the
+2-core shared machine (``bench/bench_detector.py``, results in ``bench/results/``): torch eager, one thread,
+about 45-50 ms per frame, the only size tried that fits the 50 ms budget; it finds 2 of the 3 labelled KITTI
+Car/Truck boxes (the miss: a 30 px truck 69 m away), as many as 288x928 and more than 384x1248 (1 of 3, at
+twice the time); 320x1024 finds all 3 at about 1.5x the time; 416x416 finds none (small cars vanish).
 """
 
 from __future__ import annotations
