@@ -34,6 +34,7 @@ from shared.messages import (
 from shared.runtime import ServiceContext, add_state_argument, open_store, run_service
 
 FRAME_QUEUE = 4  # frames waiting for the detector; older ones are dropped
+LOW_SCORE = 0.1  # ByteTrack's second stage: weak boxes may extend a track, never start one
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,14 +66,18 @@ class DetectorService:
         height, width = (int(v) for v in args.size.lower().split("x"))
         classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
         self.ctx = ctx
-        self.detector = Detector(size=(height, width), score_threshold=args.threshold, classes=classes,
-                                 device=args.device, threads=args.threads, backend=args.backend)
+        # The model reports boxes down to LOW_SCORE so that the tracker's second association stage can
+        # keep identities through weak frames; only boxes above --threshold ever start or count a vehicle.
+        self.detector = Detector(size=(height, width), score_threshold=min(LOW_SCORE, args.threshold),
+                                 classes=classes, device=args.device, threads=args.threads, backend=args.backend)
         self.store = open_store(args, "detector")
         self.published: dict[tuple[int, int], EdgeCounts] = self.recover()
         # After a restart, counting resumes after the last edge already counted; the frames the
         # detector could not see while it was down are reported as skipped on the next edge.
         resume_after = max((m.last_frame for m in self.published.values()), default=-1)
         self.pipeline = CountingPipeline(EdgeCounter(classes=classes, rule=args.rule, first_frame=resume_after + 1,
+                                                     score_threshold=args.threshold,
+                                                     low_score_threshold=min(LOW_SCORE, args.threshold),
                                                      keep_detections=args.with_detections),
                                          fed_up_to=resume_after, closed=set(self.published))
         self.frame_shape: tuple[int, int] | None = None
