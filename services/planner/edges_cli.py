@@ -1,0 +1,137 @@
+"""``mopp pareto``: the complete Pareto set between two nodes of an edge file, offline (no bus).
+
+Usage::
+
+    mopp pareto --edges FILE --start S --goal G [--objectives 1,3 | c1,c3] [--directed]
+                [--all-paths] [--max-paths N] [--backend auto|compiled|python] [--json]
+
+``FILE`` holds rows ``u,v,c1,...,ck`` (``#`` lines are comments; see
+:func:`services.planner.costgraph.read_edges_csv`). Output is a table, or with ``--json`` one object
+``{"paths": [{"nodes": [...], "cost": [...]}, ...], "complete": bool, "reason": str|null, "elapsed_s": s}``.
+Exit status: 0 on success (an unreachable goal included), 2 on bad input (missing file, malformed row,
+unknown node, bad option).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from services.planner.costgraph import CostGraph, EdgeFileError, read_edges_csv
+from services.planner.pareto import BACKENDS, ParetoResult, UnknownNodeError, pareto_paths
+
+__all__ = ["main", "parse_objectives"]
+
+_MAX_SHOWN_NODES = 12  # the table abbreviates longer paths; --json always has them whole
+
+
+class UsageError(ValueError):
+    """A command-line value that cannot be used (reported on stderr with exit status 2)."""
+
+
+def parse_objectives(text: str, num_objectives: int) -> list[int]:
+    """Turn ``"1,3"`` or ``"c1,c3"`` (1-based) into 0-based objective indices.
+
+    Raises:
+        UsageError: an empty item, an unknown name, or an index outside ``1..num_objectives``.
+    """
+    indices = []
+    for item in (part.strip() for part in text.split(",")):
+        number = item[1:] if item.lower().startswith("c") else item
+        if not number.isdigit():
+            raise UsageError(f"--objectives: {item!r} is neither an index (1..{num_objectives}) nor a name "
+                             f"c1..c{num_objectives}")
+        index = int(number)
+        if not 1 <= index <= num_objectives:
+            raise UsageError(f"--objectives: {item!r} is out of range; the file has {num_objectives} "
+                             f"objectives (c1..c{num_objectives})")
+        indices.append(index - 1)
+    if len(set(indices)) != len(indices):
+        raise UsageError(f"--objectives: {text!r} names an objective twice")
+    return indices
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mopp pareto", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--edges", required=True, help="edge file: rows u,v,c1,...,ck")
+    parser.add_argument("--start", required=True, type=int, help="start node id")
+    parser.add_argument("--goal", required=True, type=int, help="goal node id")
+    parser.add_argument("--objectives", help="objectives to use, in order: 1-based indices or names, "
+                                             "e.g. 1,3 or c1,c3 (default: all)")
+    parser.add_argument("--directed", action="store_true", help="an edge u,v allows u -> v only")
+    parser.add_argument("--all-paths", action="store_true",
+                        help="list every loopless path with an efficient cost, not one per cost vector")
+    parser.add_argument("--max-paths", type=int, help="print at most N paths (the answer is then marked "
+                                                      "incomplete if more exist)")
+    parser.add_argument("--backend", choices=BACKENDS, default="auto", help="search implementation")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    """Run ``mopp pareto`` with ``argv`` (the arguments after ``pareto``); returns the exit status."""
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exc:  # argparse has printed the usage message already
+        return int(exc.code or 0)
+    try:
+        graph = read_edges_csv(args.edges, directed=args.directed)
+        names = [f"c{i + 1}" for i in range(graph.num_objectives)]
+        if args.objectives:
+            chosen = parse_objectives(args.objectives, graph.num_objectives)
+            graph = graph.objectives_subset(chosen)
+            names = [names[i] for i in chosen]
+        if args.max_paths is not None and args.max_paths < 1:
+            raise UsageError(f"--max-paths must be >= 1, got {args.max_paths}")
+        result = pareto_paths(graph, args.start, args.goal, backend=args.backend, all_paths=args.all_paths,
+                              max_paths=args.max_paths)
+    except FileNotFoundError:
+        return _fail(f"edge file not found: {args.edges}")
+    except (EdgeFileError, UnknownNodeError, UsageError) as exc:
+        return _fail(str(exc))
+    if args.json:
+        print(json.dumps(_as_json(result)))
+    else:
+        print(_table(result, names, graph))
+    return 0
+
+
+def _fail(message: str) -> int:
+    print(f"mopp pareto: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _as_json(result: ParetoResult) -> dict[str, object]:
+    return {
+        "paths": [{"nodes": p.nodes, "cost": [_number(c) for c in p.cost]} for p in result.paths],
+        "complete": result.complete,
+        "reason": result.reason,
+        "elapsed_s": result.elapsed_s,
+    }
+
+
+def _number(value: float) -> float | int:
+    """Integral costs print as integers (the benchmark files are integers)."""
+    return int(value) if float(value).is_integer() else value
+
+
+def _table(result: ParetoResult, names: Sequence[str], graph: CostGraph) -> str:
+    header = ["#", *names, "hops", "path"]
+    rows = []
+    for number, path in enumerate(result.paths, start=1):
+        nodes = path.nodes
+        shown = nodes if len(nodes) <= _MAX_SHOWN_NODES else [*nodes[:5], "...", *nodes[-5:]]
+        costs = [str(_number(c)) for c in path.cost]
+        rows.append([str(number), *costs, str(len(nodes) - 1), " ".join(str(x) for x in shown)])
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    lines = ["  ".join(cell.rjust(w) if i < len(header) - 1 else cell
+                       for i, (cell, w) in enumerate(zip(row, widths, strict=True)))
+             for row in [header, *rows]]
+    status = "complete" if result.complete else "INCOMPLETE"
+    summary = (f"{len(result.paths)} Pareto-optimal path(s), {status}"
+               f"{f' ({result.reason})' if result.reason else ''}; {result.labels_expanded} labels expanded "
+               f"in {result.elapsed_s * 1000:.1f} ms [{result.backend}] on {graph!r}")
+    return "\n".join([*lines, summary])
