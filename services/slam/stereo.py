@@ -125,6 +125,7 @@ class OrbExtractor:
 
     def __init__(self, config: FeatureConfig | None = None) -> None:
         self.config = config or FeatureConfig()
+        self._mask: np.ndarray | None = None
         c = self.config
         n_candidates = int(c.max_features * c.oversample)
         if c.detector == "orb":
@@ -140,26 +141,49 @@ class OrbExtractor:
 
     def extract(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Return ``(keypoints (N, 2) float32, descriptors (N, 32) uint8)``, N <= max_features."""
+        keypoints, descriptors = self.detect(image)
+        if descriptors is None:
+            return self.describe(image, keypoints)
+        return self._as_arrays(keypoints, descriptors)
+
+    def detect(self, image: np.ndarray) -> tuple[list, np.ndarray | None]:
+        """Grid-bucketed keypoints; descriptors too in "orb" mode (None in "fast" mode: see describe)."""
         if self.config.detector == "orb":
             keypoints, descriptors = self._orb.detectAndCompute(image, None)
-            return self._bucket(image, keypoints, descriptors)
-        height, width = image.shape[:2]
-        b = self._BORDER
-        candidates = [
-            kp for kp in self._fast.detect(image) if b <= kp.pt[0] < width - b and b <= kp.pt[1] < height - b
-        ]
+            if descriptors is None or not keypoints:
+                return [], np.zeros((0, 32), np.uint8)
+            keep = self._bucket_indices(image, list(keypoints))
+            return [keypoints[i] for i in keep], descriptors[keep]
+        candidates = self._fast.detect(image, self._border_mask(image.shape[:2]))
         keep = self._bucket_indices(image, candidates)
-        chosen = [candidates[i] for i in keep]
-        for kp in chosen:
+        return [candidates[i] for i in keep], None
+
+    def describe(self, image: np.ndarray, keypoints: list) -> tuple[np.ndarray, np.ndarray]:
+        """Upright ORB descriptors of FAST keypoints (all inside the border, so none is dropped)."""
+        if not keypoints:
+            return self._as_arrays([], None)
+        for kp in keypoints:
             kp.angle = 0.0  # upright descriptor
-        chosen, descriptors = self._orb.compute(image, chosen)
-        return self._as_arrays(chosen, descriptors)
+        described, descriptors = self._orb.compute(image, keypoints)
+        if descriptors is None or len(described) != len(keypoints):
+            raise RuntimeError(
+                f"ORB described {len(described)} of {len(keypoints)} keypoints inside the border"
+            )
+        return self._as_arrays(described, descriptors)
+
+    def _border_mask(self, shape: tuple[int, int]) -> np.ndarray:
+        if self._mask is None or self._mask.shape != shape:
+            mask = np.zeros(shape, np.uint8)
+            b = self._BORDER
+            mask[b:-b, b:-b] = 255
+            self._mask = mask
+        return self._mask
 
     def _bucket_indices(self, image: np.ndarray, keypoints: list) -> np.ndarray:
         if not keypoints:
             return np.zeros(0, dtype=np.int64)
         c = self.config
-        points = np.array([kp.pt for kp in keypoints], dtype=np.float32)
+        points = cv2.KeyPoint_convert(keypoints)
         scores = np.array([kp.response for kp in keypoints], dtype=np.float64)
         per_cell = max(1, int(np.ceil(c.cell_cap * c.max_features / (c.grid_rows * c.grid_cols))))
         keep = bucket_by_grid(
@@ -167,17 +191,11 @@ class OrbExtractor:
         )
         return keep[: c.max_features]
 
-    def _bucket(self, image: np.ndarray, keypoints: list, descriptors: np.ndarray | None) -> tuple:
-        if descriptors is None or not keypoints:
-            return self._as_arrays([], None)
-        keep = self._bucket_indices(image, list(keypoints))
-        return self._as_arrays([keypoints[i] for i in keep], descriptors[keep])
-
     @staticmethod
     def _as_arrays(keypoints: list, descriptors: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         if descriptors is None or not keypoints:
             return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
-        return np.array([kp.pt for kp in keypoints], dtype=np.float32), descriptors
+        return cv2.KeyPoint_convert(keypoints).astype(np.float32).reshape(-1, 2), descriptors
 
 
 def match_stereo_klt(
@@ -222,15 +240,24 @@ def extract_stereo_features(
     extractor: OrbExtractor,
     config: StereoConfig | None = None,
 ) -> StereoFeatures:
-    """ORB on the left image, KLT stereo match, triangulation; keeps only features with a valid match."""
-    keypoints, descriptors = extractor.extract(left)
-    disparity, valid = match_stereo_klt(left, right, keypoints, config)
+    """Keypoints on the left image, KLT stereo match, triangulation; keeps features with a valid match.
+
+    Descriptors are computed after matching, only for the points kept (most far points are not).
+    """
     config = config or StereoConfig()
+    keypoints, descriptors = extractor.detect(left)
+    points = cv2.KeyPoint_convert(keypoints).reshape(-1, 2) if keypoints else np.zeros((0, 2), np.float32)
+    disparity, valid = match_stereo_klt(left, right, points, config)
     if config.max_depth_baselines > 0:
         # depth <= k * baseline  <=>  disparity >= fx / k
         valid &= disparity >= camera.fx / config.max_depth_baselines
-    keypoints, descriptors, disparity = keypoints[valid], descriptors[valid], disparity[valid]
-    points_cam = camera.backproject(keypoints, camera.depth_from_disparity(disparity))
+    kept = np.flatnonzero(valid)
+    if descriptors is None:
+        pixels, descriptors = extractor.describe(left, [keypoints[i] for i in kept])
+    else:
+        pixels, descriptors = points[kept].astype(np.float32), descriptors[kept]
+    disparity = disparity[kept]
+    points_cam = camera.backproject(pixels, camera.depth_from_disparity(disparity))
     return StereoFeatures(
-        keypoints=keypoints, descriptors=descriptors, points_cam=points_cam, disparity=disparity
+        keypoints=pixels, descriptors=descriptors, points_cam=points_cam, disparity=disparity
     )
