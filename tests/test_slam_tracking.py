@@ -23,7 +23,7 @@ from services.slam.evaluation import (
 from services.slam.keyframes import KeyframePolicy, KeyframeStats, make_thumbnail
 from services.slam.stereo import FeatureConfig, OrbExtractor, bucket_by_grid, extract_stereo_features
 from services.slam.system import SlamSystem
-from services.slam.tracking import TrackingState, check_frame
+from services.slam.tracking import Tracker, TrackingState, check_frame
 
 CAMERA = StereoCamera(fx=320.0, fy=320.0, cx=256.0, cy=88.0, baseline=0.54, width=512, height=176)
 
@@ -218,6 +218,20 @@ def test_two_bad_frames_in_a_row_and_a_frozen_camera(frames: list) -> None:
     np.testing.assert_allclose(results[13].pose[:3, 3], results[12].pose[:3, 3], atol=0.05)
     trans, _ = pose_errors(results)
     assert trans[-1] < 0.5
+
+
+def test_relocalisation_by_descriptors_when_klt_has_nothing_to_follow(frames: list) -> None:
+    """KLT source image unusable (here: black) -> ORB matching against the reference keyframe recovers."""
+    tracker = Tracker(CAMERA)
+    features = tracker.stereo_features(*frames[4])
+    tracker.set_reference(pose_at(4), features, np.zeros_like(frames[4][0]))
+    outcome = tracker.track(*frames[5])
+    assert outcome.state is TrackingState.OK
+    assert any("relocalised by ORB matching" in w for w in outcome.warnings), outcome.warnings
+    error = np.linalg.inv(pose_at(5)) @ outcome.pose
+    assert np.linalg.norm(error[:3, 3]) < 0.1
+    follow_up = tracker.track(*frames[6])  # and KLT takes over again from the relocalised frame
+    assert follow_up.state is TrackingState.OK and not follow_up.warnings
 
 
 def test_unusable_first_frames_do_not_crash(frames: list) -> None:

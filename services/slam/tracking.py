@@ -100,6 +100,8 @@ class _Reference:
     points_ref: np.ndarray  # (N, 3) in the reference camera frame
     uv_last: np.ndarray  # (N, 2) float32 in the last good image
     initial_count: int
+    all_points: np.ndarray  # (M, 3) every stereo point of the keyframe, for relocalisation
+    all_descriptors: np.ndarray  # (M, 32) their ORB descriptors
 
 
 def check_frame(image: object, shape: tuple[int, int] | None, min_std: float) -> str | None:
@@ -141,6 +143,8 @@ class Tracker:
         self._velocity = np.eye(4)  # last good relative motion, previous camera -> current camera
         self._last_good_pose: np.ndarray | None = None
         self._lost = False
+        self._frames_lost = 0
+        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
 
     @property
     def has_reference(self) -> bool:
@@ -155,12 +159,18 @@ class Tracker:
         return extract_stereo_features(left, right, self.camera, self.extractor, self.config.stereo)
 
     def set_reference(self, pose: np.ndarray, features: StereoFeatures, left: np.ndarray) -> None:
-        """Track against ``features`` (3-D points in the camera at ``pose``) from now on."""
+        """Track against ``features`` (3-D points in the camera at ``pose``, seen in ``left``) from now on.
+
+        ``left`` and ``pose`` become the last frame: the next frame is predicted and tracked from them.
+        """
+        self._pose = np.array(pose, dtype=np.float64)
         self._reference = _Reference(
             pose=np.array(pose, dtype=np.float64),
             points_ref=np.asarray(features.points_cam, dtype=np.float64),
             uv_last=np.ascontiguousarray(features.keypoints, dtype=np.float32),
             initial_count=len(features),
+            all_points=np.asarray(features.points_cam, dtype=np.float64),
+            all_descriptors=features.descriptors,
         )
         self._last_image = left
 
@@ -197,6 +207,11 @@ class Tracker:
         pose, inliers, failure = self._track_reference(left, predicted)
         if failure is None:
             return self._accept(left, pose, inliers)
+        pose, inliers, reloc_failure = self._relocalise(left, predicted)
+        if reloc_failure is None:
+            note = f"KLT tracking failed ({failure}); relocalised by ORB matching with {inliers} inliers"
+            return self._accept(left, pose, inliers, [note])
+        failure = f"{failure}; relocalisation: {reloc_failure}"
         right_ok = self._image_problem(right) is None
         return self._lose(predicted, [failure], left, right if right_ok else None)  # type: ignore[arg-type]
 
@@ -256,7 +271,12 @@ class Tracker:
         return pose, n_inliers, None
 
     def _solve_pnp(
-        self, points: np.ndarray, pixels: np.ndarray, cam_from_ref_guess: np.ndarray, ref_pose: np.ndarray
+        self,
+        points: np.ndarray,
+        pixels: np.ndarray,
+        cam_from_ref_guess: np.ndarray,
+        ref_pose: np.ndarray,
+        use_guess: bool = True,
     ) -> tuple[np.ndarray | None, np.ndarray]:
         """PnP-RANSAC + LM refinement on the inliers; returns (camera-to-world pose or None, inlier mask)."""
         cfg, K = self.config, self.camera.K
@@ -268,7 +288,7 @@ class Tracker:
             None,
             rvec=rvec,
             tvec=tvec,
-            useExtrinsicGuess=True,
+            useExtrinsicGuess=use_guess,
             iterationsCount=cfg.ransac_iterations,
             reprojectionError=cfg.ransac_reprojection_px,
             confidence=cfg.ransac_confidence,
@@ -285,13 +305,53 @@ class Tracker:
         cam_from_ref = _from_rt(rvec, tvec)
         return ref_pose @ np.linalg.inv(cam_from_ref), mask
 
-    def _accept(self, left: np.ndarray, pose: np.ndarray, inliers: int) -> TrackOutcome:
+    def _relocalise(self, left: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, int, str | None]:
+        """Match ORB descriptors of ``left`` against all the reference keyframe's points, then PnP.
+
+        Used when KLT fails (after a dropped or corrupt frame the last good image may be far behind).
+        Brute-force Hamming with Lowe's ratio test (0.8); the motion gate grows with the frames lost.
+        Returns (pose, inliers, failure or None); on success the reference tracks the inliers from now on.
+        """
+        ref, cfg = self._reference, self.config
+        assert ref is not None
+        pixels, descriptors = self.extractor.extract(left)
+        if len(pixels) < cfg.min_inliers or len(ref.all_descriptors) < 2:
+            return predicted, 0, f"only {len(pixels)} features in the frame"
+        pairs = self._matcher.knnMatch(descriptors, ref.all_descriptors, k=2)
+        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
+        if len(good) < cfg.min_inliers:
+            return predicted, 0, f"only {len(good)} descriptor matches"
+        query = np.array([m.queryIdx for m in good])
+        train = np.array([m.trainIdx for m in good])
+        points, uv = ref.all_points[train], pixels[query].astype(np.float64)
+        cam_from_ref_pred = np.linalg.inv(predicted) @ ref.pose
+        pose, mask = self._solve_pnp(points, uv, cam_from_ref_pred, ref.pose, use_guess=False)
+        n_inliers = int(mask.sum())
+        if pose is None or n_inliers < cfg.min_inliers:
+            return predicted, n_inliers, f"only {n_inliers} PnP inliers of {len(good)} matches"
+        jump = np.linalg.inv(predicted) @ pose
+        scale = 1 + self._frames_lost
+        if (
+            np.linalg.norm(jump[:3, 3]) > cfg.max_jump_m * scale
+            or rotation_angle_deg(jump) > cfg.max_jump_deg
+        ):
+            return predicted, n_inliers, "implausible motion"
+        ref.points_ref = points[mask]
+        ref.uv_last = np.ascontiguousarray(uv[mask], dtype=np.float32)
+        return pose, n_inliers, None
+
+    def _accept(
+        self, left: np.ndarray, pose: np.ndarray, inliers: int, notes: list[str] | None = None
+    ) -> TrackOutcome:
         state = TrackingState.RECOVERED if self._lost else TrackingState.OK
         if self._last_good_pose is not None and not self._lost:
             self._velocity = np.linalg.inv(self._pose) @ pose
         self._pose, self._last_good_pose, self._lost = pose, pose, False
+        self._frames_lost = 0
         self._last_image = left
-        warnings = ["tracking recovered"] if state is TrackingState.RECOVERED else []
+        warnings = list(notes or [])
+        if state is TrackingState.RECOVERED:
+            warnings.append("tracking recovered")
         return TrackOutcome(pose, state, inliers, warnings)
 
     def _lose(
@@ -303,6 +363,7 @@ class Tracker:
     ) -> TrackOutcome:
         """Report LOST at the predicted pose; restart the reference from this frame when it has structure."""
         self._pose, self._lost = predicted, True
+        self._frames_lost += 1
         warnings = [f"tracking lost: {w}" for w in warnings]
         if left is None or right is None:
             return TrackOutcome(predicted, TrackingState.LOST, 0, warnings)
