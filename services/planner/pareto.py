@@ -321,8 +321,8 @@ def _result(
     heuristic_s: float,
     backend: str,
 ) -> ParetoResult:
-    ids = graph.node_ids
-    unique = {(tuple(float(c) for c in cost), tuple(int(ids[v]) for v in nodes)) for cost, nodes in solutions}
+    ids = graph.node_ids.tolist()  # Python ints: indexing a list is far cheaper than numpy scalars
+    unique = {(tuple(map(float, cost)), tuple([ids[v] for v in nodes])) for cost, nodes in solutions}
     ordered = sorted(unique)
     complete, reason = True, None
     if not ordered:

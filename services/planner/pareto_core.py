@@ -19,6 +19,9 @@ cheap checks at generation, no arc back to the parent's node), in two variants:
 Both use a binary heap in parallel arrays and keep only the expanded labels (node and parent), so paths
 are rebuilt from parent pointers at the end; generated labels live only in the heap.
 
+The functions release the GIL (``nogil=True``), so a service can keep its event loop thread responsive
+by running a search in a worker thread.
+
 JIT: the first call in a fresh environment compiles (several seconds; see :func:`warm_up`). With
 ``cache=True`` the machine code is stored next to this file and later processes load it in well under
 a second.
@@ -80,7 +83,7 @@ class CoreRun:
 
 
 # ---------------------------------------------------------------------- small array helpers
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _grown(a, need):
     """A copy of 1-D ``a`` with capacity >= ``need`` (doubling), first ``len(a)`` entries kept."""
     cap = max(a.shape[0], 1)
@@ -91,7 +94,7 @@ def _grown(a, need):
     return b
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _grown_rows(a, need):
     """Like :func:`_grown` for a 2-D array, growing the first axis."""
     cap = max(a.shape[0], 1)
@@ -103,7 +106,7 @@ def _grown_rows(a, need):
 
 
 # ---------------------------------------------------------------------- heuristic
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def dijkstra_bounds(indptr, heads, costs, goal):
     """Per-objective Dijkstra distances to ``goal`` over the given (reverse) CSR arrays.
 
@@ -169,7 +172,7 @@ def dijkstra_bounds(indptr, heads, costs, goal):
 
 
 # ---------------------------------------------------------------------- path rebuilding
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rebuild_paths(enode, epar, sol_labels, nsol):
     """Flat node array and offsets of the paths ending at the first ``nsol`` solution labels."""
     total = 0
@@ -200,7 +203,7 @@ def _rebuild_paths(enode, epar, sol_labels, nsol):
 
 
 # ---------------------------------------------------------------------- staircase core
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _stair_insert(pool, off, cap, used, v, x, y):
     """Insert point ``(x, y)`` into node ``v``'s staircase; returns the (possibly regrown) pool and used."""
     c = cap[v]
@@ -231,7 +234,7 @@ def _stair_insert(pool, off, cap, used, v, x, y):
     return pool, used
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_solutions, swap, max_entries):
     """LTMOA* with dense staircase fronts; see the module docstring.
 
@@ -391,7 +394,7 @@ def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_so
     return _OK, enode, epar, nexp, sol_labels, sol_cost, nsol, (npush, ndrop, maxsize)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _search_staircase_buckets(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_solutions, swap,
                               max_entries, max_buckets):
     """Staircase LTMOA* with a bucket queue on integer ``f1`` (all of ``c1``, ``h1`` int64).
@@ -559,7 +562,7 @@ def _search_staircase_buckets(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal
 
 
 # ---------------------------------------------------------------------- generic core
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _front_dominates(fpool, foff, flen, v, x, cut, strict):
     """Whether node ``v``'s front holds a vector <= ``x[cut:]`` (``strict``: also != it)."""
     d = x.shape[0] - cut
@@ -581,7 +584,7 @@ def _front_dominates(fpool, foff, flen, v, x, cut, strict):
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _front_insert(fpool, foff, flen, fcap, used, v, x, cut, prune):
     """Append ``x[cut:]`` to node ``v``'s front (``prune``: drop vectors it weakly dominates first)."""
     d = x.shape[0] - cut
@@ -619,7 +622,7 @@ def _front_insert(fpool, foff, flen, fcap, used, v, x, cut, prune):
     return fpool, used
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lex_less(fa, fb, k):
     for i in range(k):
         if fa[i] != fb[i]:
@@ -627,7 +630,7 @@ def _lex_less(fa, fb, k):
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _on_path(enode, epar, label, w):
     while label >= 0:
         if enode[label] == w:
@@ -636,7 +639,7 @@ def _on_path(enode, epar, label, w):
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _search_generic(indptr, heads, costs, h, start, goal, max_solutions, all_paths):
     """LTMOA* with linear-scan fronts for any ``k``; ``all_paths`` keeps labels with equal costs.
 
