@@ -204,9 +204,14 @@ def _rebuild_paths(enode, epar, sol_labels, nsol):
 
 # ---------------------------------------------------------------------- staircase core
 @njit(cache=True, nogil=True)
-def _stair_insert(pool, off, cap, used, v, x, y):
-    """Insert point ``(x, y)`` into node ``v``'s staircase; returns the (possibly regrown) pool and used."""
-    c = cap[v]
+def _stair_insert(pool, meta, used, v, x, y):
+    """Insert point ``(x, y)`` into node ``v``'s staircase ``pool[meta[v,0] : meta[v,0] + meta[v,1]]``.
+
+    Entry ``j`` holds the least ``y`` over the points with ``x' <= j`` (entries past the end repeat the
+    last one). A point beyond the end regrows the node's array at the end of the pool (doubling), copying
+    the old entries. Returns the (possibly reallocated) pool and its new fill level.
+    """
+    c = meta[v, 1]
     if x >= c:
         newcap = max(8, 2 * c)
         while newcap <= x:
@@ -217,16 +222,16 @@ def _stair_insert(pool, off, cap, used, v, x, y):
         used += newcap
         fill = _I32_MAX
         if c > 0:
-            old = off[v]
+            old = meta[v, 0]
             for j in range(c):
                 pool[start + j] = pool[old + j]
             fill = pool[old + c - 1]
         for j in range(c, newcap):
             pool[start + j] = fill
-        off[v] = start
-        cap[v] = newcap
+        meta[v, 0] = start
+        meta[v, 1] = newcap
         c = newcap
-    base = off[v]
+    base = meta[v, 0]
     for j in range(x, c):
         if pool[base + j] <= y:
             break
@@ -248,9 +253,8 @@ def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_so
     four children of a heap node share two cache lines (separate arrays per field cost one miss each).
     """
     n = indptr.shape[0] - 1
-    # Staircase pool: node v's array is pool[off[v] : off[v] + cap[v]].
-    off = np.zeros(n, np.int64)
-    cap = np.zeros(n, np.int64)
+    # Staircase pool: node v's array is pool[meta[v, 0] : meta[v, 0] + meta[v, 1]].
+    meta = np.zeros((n, 2), np.int64)
     pool = np.empty(max(1024, 8 * n), np.int32)
     used = 0
     enode = np.empty(1 << 16, np.int32)
@@ -315,12 +319,12 @@ def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_so
         else:
             fx, fy, gx, gy = f2, f3, g2, g3
         # Lazy checks at extraction: against the solutions (goal's staircase, with f) and node v (with g).
-        cg = cap[goal]
-        if cg > 0 and pool[off[goal] + min(fx, cg - 1)] <= fy:
+        cg = meta[goal, 1]
+        if cg > 0 and pool[meta[goal, 0] + min(fx, cg - 1)] <= fy:
             ndrop += 1
             continue
-        cv = cap[v]
-        if cv > 0 and pool[off[v] + min(gx, cv - 1)] <= gy:
+        cv = meta[v, 1]
+        if cv > 0 and pool[meta[v, 0] + min(gx, cv - 1)] <= gy:
             ndrop += 1
             continue
         if nexp == enode.shape[0]:
@@ -332,7 +336,7 @@ def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_so
         nexp += 1
         if gx >= cv and used + 2 * gx + 16 > max_entries:
             return _OVERFLOW, enode, epar, nexp, sol_labels, sol_cost, nsol, (npush, ndrop, maxsize)
-        pool, used = _stair_insert(pool, off, cap, used, v, gx, gy)
+        pool, used = _stair_insert(pool, meta, used, v, gx, gy)
         if v == goal:
             if nsol == sol_labels.shape[0]:
                 sol_labels = _grown(sol_labels, nsol + 1)
@@ -346,8 +350,8 @@ def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_so
                 break
             continue  # going on from the goal would only make paths that revisit it
         pnode = enode[par] if par >= 0 else -1
-        cg = cap[goal]
-        gbase = off[goal]
+        cg = meta[goal, 1]
+        gbase = meta[goal, 0]
         payload = label + 1.0
         for a in range(indptr[v], indptr[v + 1]):
             w = heads[a]
@@ -365,8 +369,8 @@ def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_so
             # Cheap checks at generation (O(1) each).
             if cg > 0 and pool[gbase + min(nfx, cg - 1)] <= nfy:
                 continue
-            cw = cap[w]
-            if cw > 0 and pool[off[w] + min(ngx, cw - 1)] <= ngy:
+            cw = meta[w, 1]
+            if cw > 0 and pool[meta[w, 0] + min(ngx, cw - 1)] <= ngy:
                 continue
             ng1 = g1 + c1[a]
             nf1 = ng1 + hw1
@@ -394,171 +398,260 @@ def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_so
     return _OK, enode, epar, nexp, sol_labels, sol_cost, nsol, (npush, ndrop, maxsize)
 
 
+# Layout of the int64 ``state`` array through which the bucket core is resumed after its arrays grew.
+(_S_USED, _S_NEXP, _S_NSOL, _S_NALIVE, _S_NPUSH, _S_NDROP, _S_MAXOPEN, _S_FREE, _S_NSLOTS, _S_NOPEN, _S_CUR,
+ _S_STOP, _S_NEED_POOL, _S_NEED_SLOTS) = range(14)
+_DONE, _GROW = 0, 2
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _stair_insert_fixed(pool, meta, used, v, x, y):
+    """:func:`_stair_insert` for a pool known to be large enough (no reallocation); returns ``used``."""
+    c = meta[v, 1]
+    if x >= c:
+        newcap = max(8, 2 * c)
+        while newcap <= x:
+            newcap *= 2
+        start = used
+        used += newcap
+        fill = _I32_MAX
+        if c > 0:
+            old = meta[v, 0]
+            for j in range(c):
+                pool[start + j] = pool[old + j]
+            fill = pool[old + c - 1]
+        for j in range(c, newcap):
+            pool[start + j] = fill
+        meta[v, 0] = start
+        meta[v, 1] = newcap
+        c = newcap
+    base = meta[v, 0]
+    for j in range(x, c):
+        if pool[base + j] <= y:
+            break
+        pool[base + j] = y
+    return used
+
+
 @njit(cache=True, nogil=True)
-def _search_staircase_buckets(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_solutions, swap,
-                              max_entries, max_buckets):
-    """Staircase LTMOA* with a bucket queue on integer ``f1`` (all of ``c1``, ``h1`` int64).
+def _search_staircase_buckets(indptr, arcs, node_h, goal, base, max_solutions, max_entries, meta, pool,
+                              enode, epar, sol_labels, sol_cost, alive, slots, bucket, state):
+    """Staircase LTMOA* with a bucket queue on integer ``f1``; all inputs int64 (see the module docstring).
+
+    ``arcs[a] = (head, c1, cx, cy)`` and ``node_h[v] = (h1, hx, hy)`` (``h1 = -1``: goal unreachable
+    from ``v``), where ``x`` is the staircase index objective and ``y`` the other one (objectives 2 and 3
+    in either order; the caller maps back).
 
     Labels are popped in non-decreasing ``f1`` (LIFO within a bucket) instead of full lexicographic
-    order. That keeps every truncated check sound (an earlier label at a node, or an earlier solution,
-    has ``g1``/cost no larger), but a solution can now be dominated by a later one with the *same*
-    ``c1``; those are removed when the later one arrives. Push and pop are O(1) with no comparisons.
-    Returns like :func:`_search_staircase` plus ``alive`` (solution still efficient); status 1 also when
-    the bucket array would exceed ``max_buckets``.
+    order. Every truncated check stays sound (an earlier label at a node, or an earlier solution, has
+    ``g1``/cost no larger), but a solution can now be dominated by a later one with the *same* ``c1``;
+    those are marked dead in ``alive`` when the later one arrives. Push and pop are O(1) without
+    comparisons. ``bucket`` is circular (its length, a power of two, exceeds the largest increase of
+    ``f1`` along an arc, so open labels never wrap onto each other).
+
+    The arrays are never reallocated in here: numba would then reference-count them on every use
+    (atomic operations that took half the time). Before taking a label that might not fit, the function
+    stores its counters in ``state``, the sizes it needs in ``state[_S_NEED_*]``, and returns ``_GROW``;
+    the caller grows the arrays and calls again. Returns ``_DONE`` or ``_OVERFLOW`` (the staircase pool
+    would exceed ``max_entries``). Stats and counts stay in ``state``.
     """
-    n = indptr.shape[0] - 1
-    off = np.zeros(n, np.int64)
-    cap = np.zeros(n, np.int64)
-    pool = np.empty(max(1024, 8 * n), np.int32)
-    used = 0
-    enode = np.empty(1 << 16, np.int32)
-    epar = np.empty(1 << 16, np.int32)
-    nexp = 0
-    sol_labels = np.empty(256, np.int32)
-    sol_cost = np.empty((256, 3), np.float64)
-    alive = np.empty(256, np.bool_)
-    nsol = 0
-    nalive = 0
-    npush = 0
-    ndrop = 0
-    maxopen = 1
-    # Open labels: slots (node, parent, g2, g3) chained per bucket through qnext; freed slots are reused.
-    qcap = 1 << 14
-    qn = np.empty(qcap, np.int32)
-    qp = np.empty(qcap, np.int32)
-    qg2 = np.empty(qcap, np.int32)
-    qg3 = np.empty(qcap, np.int32)
-    qnext = np.empty(qcap, np.int32)
-    free_head = -1
-    nslots = 1
-    base = h1[start]
-    nb = 1024
-    bucket = np.full(nb, -1, np.int32)
-    qn[0] = start
-    qp[0] = -1
-    qg2[0] = 0
-    qg3[0] = 0
-    qnext[0] = -1
-    bucket[0] = 0
-    nopen = 1
-    cur = 0
-    stop_after = -1.0  # with enough solutions, stop once f1 passes the last solution's c1
+    mask = bucket.shape[0] - 1
+    used = state[_S_USED]
+    nexp = state[_S_NEXP]
+    nsol = state[_S_NSOL]
+    nalive = state[_S_NALIVE]
+    npush = state[_S_NPUSH]
+    ndrop = state[_S_NDROP]
+    maxopen = state[_S_MAXOPEN]
+    free_head = state[_S_FREE]
+    nslots = state[_S_NSLOTS]
+    nopen = state[_S_NOPEN]
+    cur = state[_S_CUR]
+    stop_after = state[_S_STOP]  # with enough solutions, stop once f1 passes the last solution's c1
+    status = _DONE
     while nopen > 0:
-        while bucket[cur] == -1:
+        while bucket[cur & mask] == -1:
             cur += 1
-        e = bucket[cur]
-        bucket[cur] = qnext[e]
-        qnext[e] = free_head
+        e = bucket[cur & mask]
+        f1 = base + cur
+        if stop_after >= 0 and f1 > stop_after:
+            break
+        v = slots[e, 0]
+        gx = np.int64(slots[e, 2])
+        gy = np.int64(slots[e, 3])
+        # Room for the worst case of this expansion: its label, a solution, its children, a regrown staircase.
+        cv = meta[v, 1]
+        need_pool = 0
+        if gx >= cv:
+            need_pool = max(8, 2 * cv)
+            while need_pool <= gx:
+                need_pool *= 2
+            if used + need_pool > max_entries:
+                status = _OVERFLOW
+                break
+        degree = indptr[v + 1] - indptr[v]
+        if (nexp >= enode.shape[0] or nsol >= sol_labels.shape[0] or nslots + degree > slots.shape[0]
+                or used + need_pool > pool.shape[0]):
+            state[_S_NEED_POOL] = used + need_pool
+            state[_S_NEED_SLOTS] = nslots + degree
+            status = _GROW
+            break
+        bucket[cur & mask] = slots[e, 4]
+        slots[e, 4] = free_head
         free_head = e
         nopen -= 1
-        v = qn[e]
-        par = qp[e]
-        g2 = np.int64(qg2[e])
-        g3 = np.int64(qg3[e])
-        f1 = base + cur
-        if stop_after >= 0.0 and f1 > stop_after:
-            break
-        g1 = f1 - h1[v]
-        f2 = g2 + h2[v]
-        f3 = g3 + h3[v]
-        if swap:
-            fx, fy, gx, gy = f3, f2, g3, g2
-        else:
-            fx, fy, gx, gy = f2, f3, g2, g3
-        cg = cap[goal]
-        if cg > 0 and pool[off[goal] + min(fx, cg - 1)] <= fy:
+        par = slots[e, 1]
+        pnode = slots[e, 5]
+        g1 = f1 - node_h[v, 0]
+        fx = gx + node_h[v, 1]
+        fy = gy + node_h[v, 2]
+        # Lazy checks at extraction: the solutions (goal's staircase, with f), then node v (with g).
+        cg = meta[goal, 1]
+        if cg > 0 and pool[meta[goal, 0] + min(fx, cg - 1)] <= fy:
             ndrop += 1
             continue
-        cv = cap[v]
-        if cv > 0 and pool[off[v] + min(gx, cv - 1)] <= gy:
+        if cv > 0 and pool[meta[v, 0] + min(gx, cv - 1)] <= gy:
             ndrop += 1
             continue
-        if nexp == enode.shape[0]:
-            enode = _grown(enode, nexp + 1)
-            epar = _grown(epar, nexp + 1)
         enode[nexp] = v
         epar[nexp] = par
         label = nexp
         nexp += 1
-        if gx >= cv and used + 2 * gx + 16 > max_entries:
-            return _OVERFLOW, enode, epar, nexp, sol_labels, sol_cost, alive, nsol, (npush, ndrop, maxopen)
-        pool, used = _stair_insert(pool, off, cap, used, v, gx, gy)
+        used = _stair_insert_fixed(pool, meta, used, v, gx, gy)
         if v == goal:
-            if nsol == sol_labels.shape[0]:
-                sol_labels = _grown(sol_labels, nsol + 1)
-                sol_cost = _grown_rows(sol_cost, nsol + 1)
-                alive = _grown(alive, nsol + 1)
             # Earlier solutions with the same c1 that this one dominates are no longer efficient.
             i = nsol - 1
             while i >= 0 and sol_cost[i, 0] == g1:
-                if alive[i] and sol_cost[i, 1] >= g2 and sol_cost[i, 2] >= g3:
+                if alive[i] and sol_cost[i, 1] >= gx and sol_cost[i, 2] >= gy:
                     alive[i] = False
                     nalive -= 1
                 i -= 1
             sol_labels[nsol] = label
             sol_cost[nsol, 0] = g1
-            sol_cost[nsol, 1] = g2
-            sol_cost[nsol, 2] = g3
+            sol_cost[nsol, 1] = gx
+            sol_cost[nsol, 2] = gy
             alive[nsol] = True
             nsol += 1
             nalive += 1
             if max_solutions >= 0 and nalive >= max_solutions:
                 stop_after = f1
-            continue
-        pnode = enode[par] if par >= 0 else -1
-        cg = cap[goal]
-        gbase = off[goal]
+            continue  # going on from the goal would only make paths that revisit it
+        cg = meta[goal, 1]
+        gbase = meta[goal, 0]
         for a in range(indptr[v], indptr[v + 1]):
-            w = heads[a]
-            if w == pnode or h1[w] < 0:
+            w = arcs[a, 0]
+            hw1 = node_h[w, 0]
+            if w == pnode or hw1 < 0:
                 continue
-            ng2 = g2 + c2[a]
-            ng3 = g3 + c3[a]
-            nf2 = ng2 + h2[w]
-            nf3 = ng3 + h3[w]
-            if swap:
-                nfx, nfy, ngx, ngy = nf3, nf2, ng3, ng2
-            else:
-                nfx, nfy, ngx, ngy = nf2, nf3, ng2, ng3
-            if cg > 0 and pool[gbase + min(nfx, cg - 1)] <= nfy:
+            ngx = gx + arcs[a, 2]
+            ngy = gy + arcs[a, 3]
+            # Cheap checks at generation (O(1) each): solutions with f, node w with g.
+            if cg > 0 and pool[gbase + min(ngx + node_h[w, 1], cg - 1)] <= ngy + node_h[w, 2]:
                 continue
-            cw = cap[w]
-            if cw > 0 and pool[off[w] + min(ngx, cw - 1)] <= ngy:
+            cw = meta[w, 1]
+            if cw > 0 and pool[meta[w, 0] + min(ngx, cw - 1)] <= ngy:
                 continue
-            b = g1 + c1[a] + h1[w] - base
-            if b >= nb:
-                if b >= max_buckets:
-                    return (_OVERFLOW, enode, epar, nexp, sol_labels, sol_cost, alive, nsol,
-                            (npush, ndrop, maxopen))
-                newnb = nb
-                while newnb <= b:
-                    newnb *= 2
-                grown = np.full(newnb, -1, np.int32)
-                grown[:nb] = bucket
-                bucket = grown
-                nb = newnb
+            b = (g1 + arcs[a, 1] + hw1 - base) & mask
             if free_head >= 0:
                 s = free_head
-                free_head = qnext[s]
+                free_head = slots[s, 4]
             else:
-                if nslots == qn.shape[0]:
-                    qn = _grown(qn, nslots + 1)
-                    qp = _grown(qp, nslots + 1)
-                    qg2 = _grown(qg2, nslots + 1)
-                    qg3 = _grown(qg3, nslots + 1)
-                    qnext = _grown(qnext, nslots + 1)
                 s = nslots
                 nslots += 1
-            qn[s] = w
-            qp[s] = label
-            qg2[s] = ng2
-            qg3[s] = ng3
-            qnext[s] = bucket[b]
+            slots[s, 0] = w
+            slots[s, 1] = label
+            slots[s, 2] = ngx
+            slots[s, 3] = ngy
+            slots[s, 4] = bucket[b]
+            slots[s, 5] = v
             bucket[b] = s
             npush += 1
             nopen += 1
-            maxopen = max(maxopen, nopen)
-    return _OK, enode, epar, nexp, sol_labels, sol_cost, alive, nsol, (npush, ndrop, maxopen)
+        maxopen = max(maxopen, nopen)
+    state[_S_USED] = used
+    state[_S_NEXP] = nexp
+    state[_S_NSOL] = nsol
+    state[_S_NALIVE] = nalive
+    state[_S_NPUSH] = npush
+    state[_S_NDROP] = ndrop
+    state[_S_MAXOPEN] = maxopen
+    state[_S_FREE] = free_head
+    state[_S_NSLOTS] = nslots
+    state[_S_NOPEN] = nopen
+    state[_S_CUR] = cur
+    state[_S_STOP] = stop_after
+    return status
+
+
+def _grow_to(array: np.ndarray, need: int) -> np.ndarray:
+    """``array`` itself if its first axis holds ``need`` rows, else a copy doubled until it does."""
+    size = max(array.shape[0], 1)
+    if need <= size:
+        return array
+    while size < need:
+        size *= 2
+    grown = np.empty((size, *array.shape[1:]), array.dtype)
+    grown[: array.shape[0]] = array
+    return grown
+
+
+def _run_buckets(
+    graph: CostGraph, start: int, goal: int, h: np.ndarray, max_solutions: int, swap: bool
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, tuple[int, int, int]] | None:
+    """Drive :func:`_search_staircase_buckets`, growing its arrays between calls; None on overflow."""
+    costs = graph.costs
+    finite = np.isfinite(h[:, 0])
+    hi = np.where(finite[:, None], h, 0.0).astype(np.int64)
+    h1 = np.where(finite, hi[:, 0], -1)  # -1 marks "goal unreachable from here"
+    ix, iy = (2, 1) if swap else (1, 2)  # staircase order: the index objective x first
+    arcs = np.stack([graph.heads.astype(np.int64), costs[:, 0].astype(np.int64),
+                     costs[:, ix].astype(np.int64), costs[:, iy].astype(np.int64)], axis=1)
+    node_h = np.ascontiguousarray(np.stack([h1, hi[:, ix], hi[:, iy]], axis=1))
+    # Largest rise of f1 along an arc between nodes that reach the goal: open labels span at most this.
+    tails = np.repeat(np.arange(graph.num_nodes), np.diff(graph.indptr))
+    usable = finite[tails] & finite[graph.heads]
+    rise = arcs[usable, 1] + h1[graph.heads[usable]] - h1[tails[usable]] if usable.any() else np.zeros(1)
+    span = int(rise.max()) + 1 if len(rise) else 1
+    if span > BUCKETS_MAX:
+        return None
+    n = graph.num_nodes
+    meta = np.zeros((n, 2), np.int64)
+    pool = np.empty(max(1024, 8 * n), np.int32)
+    enode = np.empty(1 << 16, np.int32)
+    epar = np.empty(1 << 16, np.int32)
+    sol_labels = np.empty(256, np.int32)
+    sol_cost = np.empty((256, 3), np.float64)
+    alive = np.empty(256, np.bool_)
+    slots = np.empty((1 << 14, 6), np.int32)
+    bucket = np.full(1 << max(10, int(span - 1).bit_length()), -1, np.int32)
+    slots[0] = (start, -1, 0, 0, -1, -1)
+    bucket[0] = 0
+    state = np.zeros(14, np.int64)
+    state[[_S_FREE, _S_STOP]] = -1
+    state[[_S_NSLOTS, _S_NOPEN, _S_MAXOPEN]] = 1
+    base = int(h1[start])
+    while True:
+        status = _search_staircase_buckets(graph.indptr, arcs, node_h, goal, base, max_solutions,
+                                           STAIRCASE_MAX_ENTRIES, meta, pool, enode, epar, sol_labels,
+                                           sol_cost, alive, slots, bucket, state)
+        if status != _GROW:
+            break
+        pool = _grow_to(pool, int(state[_S_NEED_POOL]))
+        enode = _grow_to(enode, int(state[_S_NEXP]) + 1)
+        epar = _grow_to(epar, int(state[_S_NEXP]) + 1)
+        sol_labels = _grow_to(sol_labels, int(state[_S_NSOL]) + 1)
+        sol_cost = _grow_to(sol_cost, int(state[_S_NSOL]) + 1)
+        alive = _grow_to(alive, int(state[_S_NSOL]) + 1)
+        slots = _grow_to(slots, int(state[_S_NEED_SLOTS]))
+    if status == _OVERFLOW:
+        return None
+    nsol = int(state[_S_NSOL])
+    keep = np.flatnonzero(alive[:nsol])
+    sol_cost = sol_cost[keep]
+    if swap:
+        sol_cost = sol_cost[:, [0, 2, 1]]
+    stats = (int(state[_S_NPUSH]), int(state[_S_NDROP]), int(state[_S_MAXOPEN]))
+    return int(state[_S_NEXP]), enode, epar, sol_labels[keep], sol_cost, len(keep), stats
 
 
 # ---------------------------------------------------------------------- generic core
@@ -883,13 +976,11 @@ def _run_staircase(
     # Index the staircase by the objective with the smaller spread: shorter arrays, shorter inserts.
     swap = bool(c3.sum() < c2.sum())
     if buckets:
-        c1 = costs[:, 0].astype(np.int64)
-        h1 = np.where(finite, h[:, 0], -1.0).astype(np.int64)  # -1 marks "goal unreachable from here"
-        out = _search_staircase_buckets(graph.indptr, graph.heads, c1, c2, c3, h1, h2, h3, start, goal,
-                                        max_solutions, swap, STAIRCASE_MAX_ENTRIES, BUCKETS_MAX)
-        status, enode, epar, nexp, sol_labels, sol_cost, alive, nsol, stats = out
-        keep = np.flatnonzero(alive[:nsol])
-        sol_labels, sol_cost, nsol = sol_labels[keep], sol_cost[keep], len(keep)
+        result = _run_buckets(graph, start, goal, h, max_solutions, swap)
+        if result is None:
+            return None
+        nexp, enode, epar, sol_labels, sol_cost, nsol, stats = result
+        status = _OK
         kind = "compiled-buckets"
     else:
         c1 = np.ascontiguousarray(costs[:, 0])
