@@ -193,6 +193,14 @@ class SlamSystem:
             + [(-1, w) for w in self.finish_warnings],
         )
 
+    def poll_backend(self) -> list[str]:
+        """Collect back-end events that arrived (loops, optimised poses); returns back-end error messages.
+
+        :meth:`process` already polls after each frame; call this between frames (e.g. while the camera is
+        idle) to pick up late events. Not thread-safe with :meth:`process`.
+        """
+        return self._poll_backend()
+
     def edges(self) -> list[Edge]:
         """Odometry edges between consecutive keyframes plus the loops the back end accepted."""
         edges = [
