@@ -269,7 +269,7 @@ def pareto_paths(
 
     Algorithm: LTMOA* (Hernández et al., IJCAI 2023) with lazy truncated-front dominance checks; see
     :func:`search_python` and :mod:`services.planner.pareto_core` (which adds O(1) dense staircase fronts
-    when objectives 2..3 are small integers).
+    when objectives 2..3 are small integers, and an O(1) bucket queue when all costs are integers).
 
     Example:
         >>> from services.planner.costgraph import CostGraph

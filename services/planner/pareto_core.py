@@ -1,30 +1,39 @@
 """Compiled (numba) core of the exact multi-objective shortest path search.
 
-Same algorithm and results as the reference :func:`services.planner.pareto.search_python` (LTMOA*,
-Hernández et al., IJCAI 2023: lexicographic order on ``f = g + h``, lazy truncated-front dominance checks,
-cheap checks at generation, no arc back to the parent's node), in two variants:
+Same results as the reference :func:`services.planner.pareto.search_python` (LTMOA*, Hernández et al.,
+IJCAI 2023: per-objective Dijkstra lower bounds as a consistent heuristic, lazy truncated-front dominance
+checks at extraction, cheap checks at generation, no arc back to the parent's node), in three variants
+that :func:`search` picks from automatically:
 
-* **staircase** (three objectives, objectives 2 and 3 non-negative integers, default mode): the truncated
-  front of a node is a 2-D staircase. It is kept as a dense array ``best[x] = min y`` over the expanded
-  labels with ``g_x' <= x`` (a prefix minimum, so non-increasing in ``x``), where ``(x, y)`` are objectives
-  2 and 3 in the order that gives the shorter arrays. A dominance check is then one array read, O(1),
-  instead of the linear scans (or balanced trees) of the published algorithms; inserting a label lowers a
+* **buckets** (three objectives, all integer costs, default mode; the benchmark instances and any graph
+  with integer distances): staircase fronts (below) plus a bucket queue on ``f1``. Labels leave the queue
+  in non-decreasing ``f1`` (LIFO within one value), which keeps every truncated check sound; the only
+  thing full lexicographic order added was that a solution is never dominated by a later one with the
+  same ``c1``, and such solutions are now dropped when the later one arrives. Push and pop are O(1)
+  without comparisons (a binary heap's branch mispredictions were half the time).
+* **staircase** (three objectives, objectives 2 and 3 integers, objective 1 any float: KITTI distances):
+  the truncated front of a node is a 2-D staircase, kept as a dense array ``best[x] = min y`` over the
+  expanded labels with ``g_x' <= x`` (a prefix minimum, non-increasing in ``x``), where ``(x, y)`` are
+  objectives 2 and 3 in the order that gives the shorter arrays. A dominance check is one array read,
+  O(1), instead of the linear scans (or balanced trees) of the published algorithms; an insertion lowers a
   run of entries and stops at the first one already low enough. The arrays are ragged (a node's array
   only reaches its largest expanded ``x``) and live in one growable pool. The goal's array doubles as the
-  front of found solutions (``h(goal) = 0`` makes ``f = g`` there).
+  front of found solutions (``h(goal) = 0`` makes ``f = g`` there). Queue: a 4-ary heap on
+  ``(f1, f2, f3)`` whose entries are 32 contiguous bytes.
 * **generic** (any number of objectives, float costs, all-paths mode): per-node contiguous, append-only
-  fronts of truncated vectors in one growable pool, scanned linearly; vectors made redundant by a new
-  one are compacted away.
+  fronts of truncated vectors in one growable pool, scanned linearly, redundant vectors compacted away;
+  a binary heap of label slots ordered lexicographically by ``f``.
 
-Both use a binary heap in parallel arrays and keep only the expanded labels (node and parent), so paths
-are rebuilt from parent pointers at the end; generated labels live only in the heap.
+All keep only the expanded labels (node, parent) for path rebuilding by parent pointers; generated labels
+live only in the queue. A staircase or bucket array that would grow past its limit makes :func:`search`
+fall back to the next variant, so the answer is always exact.
 
-The functions release the GIL (``nogil=True``), so a service can keep its event loop thread responsive
-by running a search in a worker thread.
+The functions release the GIL (``nogil=True``), so a service can run a search in a worker thread and
+keep its event loop responsive.
 
-JIT: the first call in a fresh environment compiles (several seconds; see :func:`warm_up`). With
-``cache=True`` the machine code is stored next to this file and later processes load it in well under
-a second.
+JIT: the first call in a fresh environment compiles all variants (about 25-45 s on the shared 2-core
+machine; see :func:`warm_up`). With ``cache=True`` the machine code is stored in ``__pycache__`` next to
+this file and later processes load it in about half a second.
 """
 
 from __future__ import annotations
