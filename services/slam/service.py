@@ -169,7 +169,7 @@ class SlamService:
             await asyncio.sleep(0.25)
             if self.system is not None and not self.finished:
                 async with self.lock:
-                    self.system._poll_backend()
+                    self.system.poll_backend()
                 self.publish_backend_events()
 
     async def on_end(self, msg: EndOfSequence, _sample=None) -> None:
