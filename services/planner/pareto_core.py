@@ -70,7 +70,8 @@ STAIRCASE_MAX_ENTRIES = 2**27
 # Largest bucket array (one int32 per integer value of f1) before the heap variant takes over.
 BUCKETS_MAX = 2**24
 
-_OK, _OVERFLOW = 0, 1
+# Status codes of the resumable cores: finished, a limit would be exceeded, arrays must grow first.
+_DONE, _OVERFLOW, _GROW = 0, 1, 2
 
 
 @dataclass
@@ -91,29 +92,6 @@ class CoreRun:
     stats: tuple[int, int, int] = (0, 0, 0)
 
 
-# ---------------------------------------------------------------------- small array helpers
-@njit(cache=True, nogil=True)
-def _grown(a, need):
-    """A copy of 1-D ``a`` with capacity >= ``need`` (doubling), first ``len(a)`` entries kept."""
-    cap = max(a.shape[0], 1)
-    while cap < need:
-        cap *= 2
-    b = np.empty(cap, a.dtype)
-    b[: a.shape[0]] = a
-    return b
-
-
-@njit(cache=True, nogil=True)
-def _grown_rows(a, need):
-    """Like :func:`_grown` for a 2-D array, growing the first axis."""
-    cap = max(a.shape[0], 1)
-    while cap < need:
-        cap *= 2
-    b = np.empty((cap, a.shape[1]), a.dtype)
-    b[: a.shape[0]] = a
-    return b
-
-
 # ---------------------------------------------------------------------- heuristic
 @njit(cache=True, nogil=True)
 def dijkstra_bounds(indptr, heads, costs, goal):
@@ -125,8 +103,9 @@ def dijkstra_bounds(indptr, heads, costs, goal):
     n = indptr.shape[0] - 1
     k = costs.shape[1]
     out = np.full((n, k), np.inf)
-    hkey = np.empty(max(16, n), np.float64)
-    hnode = np.empty(max(16, n), np.int32)
+    # Lazy deletion pushes at most once per relaxed arc (plus the goal): the heap never needs to grow.
+    hkey = np.empty(heads.shape[0] + 1, np.float64)
+    hnode = np.empty(heads.shape[0] + 1, np.int32)
     dist = np.empty(n, np.float64)
     for i in range(k):
         dist[:] = np.inf
@@ -162,9 +141,6 @@ def dijkstra_bounds(indptr, heads, costs, goal):
                 nd = d + costs[a, i]
                 if nd < dist[w]:
                     dist[w] = nd
-                    if size == hkey.shape[0]:
-                        hkey = _grown(hkey, size + 1)
-                        hnode = _grown(hnode, size + 1)
                     j = size
                     size += 1
                     while j > 0:
@@ -212,210 +188,19 @@ def _rebuild_paths(enode, epar, sol_labels, nsol):
 
 
 # ---------------------------------------------------------------------- staircase core
-@njit(cache=True, nogil=True)
-def _stair_insert(pool, meta, used, v, x, y):
-    """Insert point ``(x, y)`` into node ``v``'s staircase ``pool[meta[v,0] : meta[v,0] + meta[v,1]]``.
-
-    Entry ``j`` holds the least ``y`` over the points with ``x' <= j`` (entries past the end repeat the
-    last one). A point beyond the end regrows the node's array at the end of the pool (doubling), copying
-    the old entries. Returns the (possibly reallocated) pool and its new fill level.
-    """
-    c = meta[v, 1]
-    if x >= c:
-        newcap = max(8, 2 * c)
-        while newcap <= x:
-            newcap *= 2
-        if used + newcap > pool.shape[0]:
-            pool = _grown(pool, used + newcap)
-        start = used
-        used += newcap
-        fill = _I32_MAX
-        if c > 0:
-            old = meta[v, 0]
-            for j in range(c):
-                pool[start + j] = pool[old + j]
-            fill = pool[old + c - 1]
-        for j in range(c, newcap):
-            pool[start + j] = fill
-        meta[v, 0] = start
-        meta[v, 1] = newcap
-        c = newcap
-    base = meta[v, 0]
-    for j in range(x, c):
-        if pool[base + j] <= y:
-            break
-        pool[base + j] = y
-    return pool, used
-
-
-@njit(cache=True, nogil=True)
-def _search_staircase(indptr, heads, c1, c2, c3, h1, h2, h3, start, goal, max_solutions, swap, max_entries):
-    """LTMOA* with dense staircase fronts; see the module docstring.
-
-    ``c2``/``c3``/``h2``/``h3`` are int64 below ``2**25`` per path; ``swap`` makes objective 3 the
-    staircase index. Returns ``(status, enode, epar, nexp, sol_labels, sol_cost, nsol, stats)``; status 1
-    means the staircase pool would exceed ``max_entries`` and the caller must use the generic core.
-    ``stats`` = (labels pushed, labels dropped at extraction, largest heap size).
-
-    The heap is 4-ary over rows of one float64 array ``(f1, f2 * 2**26 + f3, g1, node * 2**32 + parent
-    + 1)``: every field is an integer or float stored exactly, an entry is 32 contiguous bytes, and the
-    four children of a heap node share two cache lines (separate arrays per field cost one miss each).
-    """
-    n = indptr.shape[0] - 1
-    # Staircase pool: node v's array is pool[meta[v, 0] : meta[v, 0] + meta[v, 1]].
-    meta = np.zeros((n, 2), np.int64)
-    pool = np.empty(max(1024, 8 * n), np.int32)
-    used = 0
-    enode = np.empty(1 << 16, np.int32)
-    epar = np.empty(1 << 16, np.int32)
-    nexp = 0
-    sol_labels = np.empty(256, np.int32)
-    sol_cost = np.empty((256, 3), np.float64)
-    nsol = 0
-    npush = 0
-    ndrop = 0
-    maxsize = 1
-    shift = 67108864.0  # 2**26
-    node_shift = 4294967296.0  # 2**32
-    heap = np.empty((1 << 16, 4), np.float64)
-    heap[0, 0] = h1[start]
-    heap[0, 1] = h2[start] * shift + h3[start]
-    heap[0, 2] = 0.0
-    heap[0, 3] = start * node_shift
-    size = 1
-    while size > 0:
-        key2 = np.int64(heap[0, 1])
-        g1 = heap[0, 2]
-        q = np.int64(heap[0, 3])
-        v = q >> 32
-        par = (q & 0xFFFFFFFF) - 1
-        size -= 1
-        if size > 0:  # sift the last entry down from the root (hole technique)
-            l0 = heap[size, 0]
-            l1 = heap[size, 1]
-            j = 0
-            while True:
-                c = 4 * j + 1
-                if c >= size:
-                    break
-                b = c
-                b0 = heap[c, 0]
-                b1 = heap[c, 1]
-                end = min(c + 4, size)
-                for e in range(c + 1, end):
-                    e0 = heap[e, 0]
-                    if e0 < b0 or (e0 == b0 and heap[e, 1] < b1):
-                        b = e
-                        b0 = e0
-                        b1 = heap[e, 1]
-                if b0 > l0 or (b0 == l0 and b1 >= l1):
-                    break
-                heap[j, 0] = b0
-                heap[j, 1] = b1
-                heap[j, 2] = heap[b, 2]
-                heap[j, 3] = heap[b, 3]
-                j = b
-            heap[j, 0] = l0
-            heap[j, 1] = l1
-            heap[j, 2] = heap[size, 2]
-            heap[j, 3] = heap[size, 3]
-        f2 = key2 >> 26
-        f3 = key2 & 0x3FFFFFF
-        g2 = f2 - h2[v]
-        g3 = f3 - h3[v]
-        if swap:
-            fx, fy, gx, gy = f3, f2, g3, g2
-        else:
-            fx, fy, gx, gy = f2, f3, g2, g3
-        # Lazy checks at extraction: against the solutions (goal's staircase, with f) and node v (with g).
-        cg = meta[goal, 1]
-        if cg > 0 and pool[meta[goal, 0] + min(fx, cg - 1)] <= fy:
-            ndrop += 1
-            continue
-        cv = meta[v, 1]
-        if cv > 0 and pool[meta[v, 0] + min(gx, cv - 1)] <= gy:
-            ndrop += 1
-            continue
-        if nexp == enode.shape[0]:
-            enode = _grown(enode, nexp + 1)
-            epar = _grown(epar, nexp + 1)
-        enode[nexp] = v
-        epar[nexp] = par
-        label = nexp
-        nexp += 1
-        if gx >= cv and used + 2 * gx + 16 > max_entries:
-            return _OVERFLOW, enode, epar, nexp, sol_labels, sol_cost, nsol, (npush, ndrop, maxsize)
-        pool, used = _stair_insert(pool, meta, used, v, gx, gy)
-        if v == goal:
-            if nsol == sol_labels.shape[0]:
-                sol_labels = _grown(sol_labels, nsol + 1)
-                sol_cost = _grown_rows(sol_cost, nsol + 1)
-            sol_labels[nsol] = label
-            sol_cost[nsol, 0] = g1
-            sol_cost[nsol, 1] = g2
-            sol_cost[nsol, 2] = g3
-            nsol += 1
-            if max_solutions >= 0 and nsol >= max_solutions:
-                break
-            continue  # going on from the goal would only make paths that revisit it
-        pnode = enode[par] if par >= 0 else -1
-        cg = meta[goal, 1]
-        gbase = meta[goal, 0]
-        payload = label + 1.0
-        for a in range(indptr[v], indptr[v + 1]):
-            w = heads[a]
-            hw1 = h1[w]
-            if w == pnode or hw1 == np.inf:
-                continue
-            ng2 = g2 + c2[a]
-            ng3 = g3 + c3[a]
-            nf2 = ng2 + h2[w]
-            nf3 = ng3 + h3[w]
-            if swap:
-                nfx, nfy, ngx, ngy = nf3, nf2, ng3, ng2
-            else:
-                nfx, nfy, ngx, ngy = nf2, nf3, ng2, ng3
-            # Cheap checks at generation (O(1) each).
-            if cg > 0 and pool[gbase + min(nfx, cg - 1)] <= nfy:
-                continue
-            cw = meta[w, 1]
-            if cw > 0 and pool[meta[w, 0] + min(ngx, cw - 1)] <= ngy:
-                continue
-            ng1 = g1 + c1[a]
-            nf1 = ng1 + hw1
-            nk2 = nf2 * shift + nf3
-            if size == heap.shape[0]:
-                heap = _grown_rows(heap, size + 1)
-            npush += 1
-            j = size
-            size += 1
-            maxsize = max(maxsize, size)
-            while j > 0:
-                p = (j - 1) >> 2
-                p0 = heap[p, 0]
-                if p0 < nf1 or (p0 == nf1 and heap[p, 1] <= nk2):
-                    break
-                heap[j, 0] = p0
-                heap[j, 1] = heap[p, 1]
-                heap[j, 2] = heap[p, 2]
-                heap[j, 3] = heap[p, 3]
-                j = p
-            heap[j, 0] = nf1
-            heap[j, 1] = nk2
-            heap[j, 2] = ng1
-            heap[j, 3] = w * node_shift + payload
-    return _OK, enode, epar, nexp, sol_labels, sol_cost, nsol, (npush, ndrop, maxsize)
-
-
 # Layout of the int64 ``state`` array through which the bucket core is resumed after its arrays grew.
 (_S_USED, _S_NEXP, _S_NSOL, _S_NALIVE, _S_NPUSH, _S_NDROP, _S_MAXOPEN, _S_FREE, _S_NSLOTS, _S_NOPEN, _S_CUR,
  _S_STOP, _S_NEED_POOL, _S_NEED_SLOTS) = range(14)
-_DONE, _GROW = 0, 2
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _stair_insert_fixed(pool, meta, used, v, x, y):
-    """:func:`_stair_insert` for a pool known to be large enough (no reallocation); returns ``used``."""
+    """Insert point ``(x, y)`` into node ``v``'s staircase ``pool[meta[v,0] : meta[v,0] + meta[v,1]]``.
+
+    Entry ``j`` holds the least ``y`` over the points with ``x' <= j`` (entries past the end repeat the
+    last one). A point beyond the end regrows the node's array at the end of the pool (doubling), copying
+    the old entries; the caller guarantees the pool has room. Returns the new fill level ``used``.
+    """
     c = meta[v, 1]
     if x >= c:
         newcap = max(8, 2 * c)
@@ -663,6 +448,208 @@ def _run_buckets(
     return int(state[_S_NEXP]), enode, epar, sol_labels[keep], sol_cost, len(keep), stats
 
 
+# Layout of the int64 ``state`` array of the resumable heap core.
+(_H_USED, _H_NEXP, _H_NSOL, _H_NPUSH, _H_NDROP, _H_MAXOPEN, _H_SIZE, _H_NEED_POOL, _H_NEED_HEAP) = range(9)
+
+
+@njit(cache=True, nogil=True)
+def _search_staircase(indptr, arcs, c1, h1, node_h, goal, max_solutions, swap, max_entries, meta, pool,
+                      enode, epar, sol_labels, sol_cost, heap, state):
+    """Staircase LTMOA* with a lexicographic heap, for a float objective 1 (see the module docstring).
+
+    ``arcs[a] = (head, cx, cy)`` int64 and ``node_h[v] = (hx, hy)`` int64 hold objectives 2 and 3 in
+    staircase order (``swap``: objective 3 is the index ``x``); ``c1``/``h1`` are float64 (``h1 = inf``:
+    goal unreachable). The 4-ary heap holds rows ``(f1, f2 * 2**26 + f3, g1, node * 2**32 + parent + 1)``:
+    every field is stored exactly, an entry is 32 contiguous bytes and four children share two cache
+    lines. Resumable like :func:`_search_staircase_buckets` (no array is reallocated in here; ``_GROW``
+    asks the caller for room, counters live in ``state``). Returns ``_DONE``, ``_GROW`` or ``_OVERFLOW``.
+    """
+    shift = 67108864  # 2**26
+    node_shift = 4294967296.0  # 2**32
+    used = state[_H_USED]
+    nexp = state[_H_NEXP]
+    nsol = state[_H_NSOL]
+    npush = state[_H_NPUSH]
+    ndrop = state[_H_NDROP]
+    maxopen = state[_H_MAXOPEN]
+    size = state[_H_SIZE]
+    status = _DONE
+    while size > 0:
+        key2 = np.int64(heap[0, 1])
+        q = np.int64(heap[0, 3])
+        v = q >> 32
+        if swap:
+            fx, fy = key2 & (shift - 1), key2 >> 26
+        else:
+            fx, fy = key2 >> 26, key2 & (shift - 1)
+        gx = fx - node_h[v, 0]
+        gy = fy - node_h[v, 1]
+        cv = meta[v, 1]
+        need_pool = 0
+        if gx >= cv:
+            need_pool = max(8, 2 * cv)
+            while need_pool <= gx:
+                need_pool *= 2
+            if used + need_pool > max_entries:
+                status = _OVERFLOW
+                break
+        degree = indptr[v + 1] - indptr[v]
+        if (nexp >= enode.shape[0] or nsol >= sol_labels.shape[0] or size + degree > heap.shape[0]
+                or used + need_pool > pool.shape[0]):
+            state[_H_NEED_POOL] = used + need_pool
+            state[_H_NEED_HEAP] = size + degree
+            status = _GROW
+            break
+        g1 = heap[0, 2]
+        par = (q & 0xFFFFFFFF) - 1
+        size -= 1
+        if size > 0:  # sift the last entry down from the root (hole technique)
+            l0 = heap[size, 0]
+            l1 = heap[size, 1]
+            j = 0
+            while True:
+                c = 4 * j + 1
+                if c >= size:
+                    break
+                b = c
+                b0 = heap[c, 0]
+                b1 = heap[c, 1]
+                for e in range(c + 1, min(c + 4, size)):
+                    e0 = heap[e, 0]
+                    if e0 < b0 or (e0 == b0 and heap[e, 1] < b1):
+                        b = e
+                        b0 = e0
+                        b1 = heap[e, 1]
+                if b0 > l0 or (b0 == l0 and b1 >= l1):
+                    break
+                heap[j, 0] = b0
+                heap[j, 1] = b1
+                heap[j, 2] = heap[b, 2]
+                heap[j, 3] = heap[b, 3]
+                j = b
+            heap[j, 0] = l0
+            heap[j, 1] = l1
+            heap[j, 2] = heap[size, 2]
+            heap[j, 3] = heap[size, 3]
+        # Lazy checks at extraction: against the solutions (goal's staircase, with f) and node v (with g).
+        cg = meta[goal, 1]
+        if cg > 0 and pool[meta[goal, 0] + min(fx, cg - 1)] <= fy:
+            ndrop += 1
+            continue
+        if cv > 0 and pool[meta[v, 0] + min(gx, cv - 1)] <= gy:
+            ndrop += 1
+            continue
+        enode[nexp] = v
+        epar[nexp] = par
+        label = nexp
+        nexp += 1
+        used = _stair_insert_fixed(pool, meta, used, v, gx, gy)
+        if v == goal:
+            sol_labels[nsol] = label
+            sol_cost[nsol, 0] = g1
+            sol_cost[nsol, 1] = gx
+            sol_cost[nsol, 2] = gy
+            nsol += 1
+            if max_solutions >= 0 and nsol >= max_solutions:
+                break
+            continue  # going on from the goal would only make paths that revisit it
+        pnode = enode[par] if par >= 0 else -1
+        cg = meta[goal, 1]
+        gbase = meta[goal, 0]
+        payload = label + 1.0
+        for a in range(indptr[v], indptr[v + 1]):
+            w = arcs[a, 0]
+            hw1 = h1[w]
+            if w == pnode or hw1 == np.inf:
+                continue
+            ngx = gx + arcs[a, 1]
+            ngy = gy + arcs[a, 2]
+            nfx = ngx + node_h[w, 0]
+            nfy = ngy + node_h[w, 1]
+            # Cheap checks at generation (O(1) each).
+            if cg > 0 and pool[gbase + min(nfx, cg - 1)] <= nfy:
+                continue
+            cw = meta[w, 1]
+            if cw > 0 and pool[meta[w, 0] + min(ngx, cw - 1)] <= ngy:
+                continue
+            ng1 = g1 + c1[a]
+            nf1 = ng1 + hw1
+            nk2 = float(nfy * shift + nfx) if swap else float(nfx * shift + nfy)
+            npush += 1
+            j = size
+            size += 1
+            while j > 0:
+                p = (j - 1) >> 2
+                p0 = heap[p, 0]
+                if p0 < nf1 or (p0 == nf1 and heap[p, 1] <= nk2):
+                    break
+                heap[j, 0] = p0
+                heap[j, 1] = heap[p, 1]
+                heap[j, 2] = heap[p, 2]
+                heap[j, 3] = heap[p, 3]
+                j = p
+            heap[j, 0] = nf1
+            heap[j, 1] = nk2
+            heap[j, 2] = ng1
+            heap[j, 3] = w * node_shift + payload
+        maxopen = max(maxopen, size)
+    state[_H_USED] = used
+    state[_H_NEXP] = nexp
+    state[_H_NSOL] = nsol
+    state[_H_NPUSH] = npush
+    state[_H_NDROP] = ndrop
+    state[_H_MAXOPEN] = maxopen
+    state[_H_SIZE] = size
+    return status
+
+
+def _run_heap(
+    graph: CostGraph, start: int, goal: int, h: np.ndarray, max_solutions: int, swap: bool
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, tuple[int, int, int]] | None:
+    """Drive :func:`_search_staircase`, growing its arrays between calls; None on overflow."""
+    costs = graph.costs
+    finite = np.isfinite(h[:, 0])
+    hi = np.where(finite[:, None], h, 0.0).astype(np.int64)
+    ix, iy = (2, 1) if swap else (1, 2)
+    arcs = np.stack([graph.heads.astype(np.int64), costs[:, ix].astype(np.int64),
+                     costs[:, iy].astype(np.int64)], axis=1)
+    node_h = np.ascontiguousarray(np.stack([hi[:, ix], hi[:, iy]], axis=1))
+    c1 = np.ascontiguousarray(costs[:, 0])
+    h1 = np.ascontiguousarray(h[:, 0])
+    n = graph.num_nodes
+    meta = np.zeros((n, 2), np.int64)
+    pool = np.empty(max(1024, 8 * n), np.int32)
+    enode = np.empty(1 << 16, np.int32)
+    epar = np.empty(1 << 16, np.int32)
+    sol_labels = np.empty(256, np.int32)
+    sol_cost = np.empty((256, 3), np.float64)
+    heap = np.empty((1 << 14, 4), np.float64)
+    key2 = hi[start, 1] * 2**26 + hi[start, 2]
+    heap[0] = (h1[start], float(key2), 0.0, start * 2.0**32)
+    state = np.zeros(9, np.int64)
+    state[[_H_SIZE, _H_MAXOPEN]] = 1
+    while True:
+        status = _search_staircase(graph.indptr, arcs, c1, h1, node_h, goal, max_solutions, swap,
+                                   STAIRCASE_MAX_ENTRIES, meta, pool, enode, epar, sol_labels, sol_cost,
+                                   heap, state)
+        if status != _GROW:
+            break
+        pool = _grow_to(pool, int(state[_H_NEED_POOL]))
+        enode = _grow_to(enode, int(state[_H_NEXP]) + 1)
+        epar = _grow_to(epar, int(state[_H_NEXP]) + 1)
+        sol_labels = _grow_to(sol_labels, int(state[_H_NSOL]) + 1)
+        sol_cost = _grow_to(sol_cost, int(state[_H_NSOL]) + 1)
+        heap = _grow_to(heap, int(state[_H_NEED_HEAP]))
+    if status == _OVERFLOW:
+        return None
+    nsol = int(state[_H_NSOL])
+    sol_cost = sol_cost[:nsol]
+    if swap:
+        sol_cost = sol_cost[:, [0, 2, 1]]
+    stats = (int(state[_H_NPUSH]), int(state[_H_NDROP]), int(state[_H_MAXOPEN]))
+    return int(state[_H_NEXP]), enode, epar, sol_labels[:nsol], sol_cost, nsol, stats
+
+
 # ---------------------------------------------------------------------- generic core
 @njit(cache=True, nogil=True)
 def _front_dominates(fpool, foff, flen, v, x, cut, strict):
@@ -686,9 +673,13 @@ def _front_dominates(fpool, foff, flen, v, x, cut, strict):
     return False
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _front_insert(fpool, foff, flen, fcap, used, v, x, cut, prune):
-    """Append ``x[cut:]`` to node ``v``'s front (``prune``: drop vectors it weakly dominates first)."""
+    """Append ``x[cut:]`` to node ``v``'s front (``prune``: drop vectors it weakly dominates first).
+
+    A full front moves to the end of the pool with twice the room; the caller guarantees the pool has
+    ``max(4, 2 * fcap[v])`` free rows. Returns the new fill level ``used``.
+    """
     d = x.shape[0] - cut
     base = foff[v]
     count = flen[v]
@@ -709,8 +700,6 @@ def _front_insert(fpool, foff, flen, fcap, used, v, x, cut, prune):
         count = keep
     if count == fcap[v]:
         newcap = max(4, 2 * fcap[v])
-        if used + newcap > fpool.shape[0]:
-            fpool = _grown_rows(fpool, used + newcap)
         for e in range(count):
             for i in range(d):
                 fpool[used + e, i] = fpool[base + e, i]
@@ -721,14 +710,17 @@ def _front_insert(fpool, foff, flen, fcap, used, v, x, cut, prune):
     for i in range(d):
         fpool[base + count, i] = x[cut + i]
     flen[v] = count + 1
-    return fpool, used
+    return used
 
 
-@njit(cache=True, nogil=True)
-def _lex_less(fa, fb, k):
-    for i in range(k):
-        if fa[i] != fb[i]:
-            return fa[i] < fb[i]
+@njit(cache=True, nogil=True, inline="always")
+def _rows_less(a, i, j, k):
+    """Whether row ``i`` of ``a`` is lexicographically smaller than row ``j`` (no views: no refcounts)."""
+    for c in range(k):
+        x = a[i, c]
+        y = a[j, c]
+        if x != y:
+            return x < y
     return False
 
 
@@ -741,58 +733,47 @@ def _on_path(enode, epar, label, w):
     return False
 
 
+# Layout of the int64 ``state`` array of the resumable generic core.
+(_G_FUSED, _G_NEXP, _G_NSOL, _G_NPUSH, _G_NDROP, _G_MAXOPEN, _G_SIZE, _G_NSLOTS, _G_NFREE, _G_NEED_FPOOL,
+ _G_NEED_SLOTS) = range(11)
+
+
 @njit(cache=True, nogil=True)
-def _search_generic(indptr, heads, costs, h, start, goal, max_solutions, all_paths):
+def _search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff, flen, fcap, fpool, enode,
+                    epar, sol_labels, sol_cost, sf, sg, snd, spr, free, heap, g, f, gnew, fnew, state):
     """LTMOA* with linear-scan fronts for any ``k``; ``all_paths`` keeps labels with equal costs.
 
-    Returns ``(enode, epar, nexp, sol_labels, sol_cost, nsol, stats)``.
+    Generated labels live in slots (``sf``/``sg`` rows of f and g, node ``snd``, parent label ``spr``)
+    recycled through the ``free`` stack; ``heap`` is a binary heap of slot ids ordered lexicographically
+    by f. Default mode keeps truncated vectors (objectives 2..k) in the fronts and prunes on weak
+    dominance; all-paths mode keeps full vectors, prunes on strict dominance only and rejects a node
+    already on the label's path. The goal's front is the solutions' front. ``g``, ``f``, ``gnew``,
+    ``fnew`` are scratch vectors of length k. Resumable like :func:`_search_staircase_buckets`; returns
+    ``_DONE`` or ``_GROW``.
     """
-    n = indptr.shape[0] - 1
     k = costs.shape[1]
     cut = 0 if all_paths else 1
-    d = k - cut
-    strict = all_paths
-    prune = not all_paths
-    foff = np.zeros(n, np.int64)
-    flen = np.zeros(n, np.int64)
-    fcap = np.zeros(n, np.int64)
-    fpool = np.empty((max(64, 4 * n), max(d, 1)), np.float64)
-    fused = 0
-    enode = np.empty(1 << 12, np.int32)
-    epar = np.empty(1 << 12, np.int32)
-    nexp = 0
-    sol_labels = np.empty(64, np.int32)
-    sol_cost = np.empty((64, k), np.float64)
-    nsol = 0
-    npush = 0
-    ndrop = 0
-    maxopen = 1
-    # Generated labels live in slots (recycled through a free list); the heap orders slot ids by f.
-    scap = 1 << 12
-    sf = np.empty((scap, k), np.float64)
-    sg = np.empty((scap, k), np.float64)
-    snd = np.empty(scap, np.int32)
-    spr = np.empty(scap, np.int32)
-    free = np.empty(scap, np.int32)
-    nfree = 0
-    nslots = 0
-    heap = np.empty(scap, np.int32)
-    size = 0
-    gnew = np.empty(k, np.float64)
-    fnew = np.empty(k, np.float64)
-    g = np.empty(k, np.float64)
-    f = np.empty(k, np.float64)
-
-    # the start label
-    sf[0] = h[start]
-    sg[0] = 0.0
-    snd[0] = start
-    spr[0] = -1
-    nslots = 1
-    heap[0] = 0
-    size = 1
+    fused = state[_G_FUSED]
+    nexp = state[_G_NEXP]
+    nsol = state[_G_NSOL]
+    npush = state[_G_NPUSH]
+    ndrop = state[_G_NDROP]
+    maxopen = state[_G_MAXOPEN]
+    size = state[_G_SIZE]
+    nslots = state[_G_NSLOTS]
+    nfree = state[_G_NFREE]
+    status = _DONE
     while size > 0:
         slot = heap[0]
+        v = snd[slot]
+        need_f = max(4, 2 * fcap[v])
+        degree = indptr[v + 1] - indptr[v]
+        if (nexp >= enode.shape[0] or nsol >= sol_labels.shape[0] or nslots + degree > sf.shape[0]
+                or fused + need_f > fpool.shape[0]):
+            state[_G_NEED_FPOOL] = fused + need_f
+            state[_G_NEED_SLOTS] = nslots + degree
+            status = _GROW
+            break
         size -= 1
         if size > 0:
             last = heap[size]
@@ -801,9 +782,9 @@ def _search_generic(indptr, heads, costs, h, start, goal, max_solutions, all_pat
                 c = 2 * j + 1
                 if c >= size:
                     break
-                if c + 1 < size and _lex_less(sf[heap[c + 1]], sf[heap[c]], k):
+                if c + 1 < size and _rows_less(sf, heap[c + 1], heap[c], k):
                     c += 1
-                if not _lex_less(sf[heap[c]], sf[last], k):
+                if not _rows_less(sf, heap[c], last, k):
                     break
                 heap[j] = heap[c]
                 j = c
@@ -811,29 +792,23 @@ def _search_generic(indptr, heads, costs, h, start, goal, max_solutions, all_pat
         for i in range(k):
             f[i] = sf[slot, i]
             g[i] = sg[slot, i]
-        v = snd[slot]
         par = spr[slot]
         free[nfree] = slot
         nfree += 1
-        if _front_dominates(fpool, foff, flen, goal, f, cut, strict) or _front_dominates(
-            fpool, foff, flen, v, g, cut, strict
+        if _front_dominates(fpool, foff, flen, goal, f, cut, all_paths) or _front_dominates(
+            fpool, foff, flen, v, g, cut, all_paths
         ):
             ndrop += 1
             continue
-        if nexp == enode.shape[0]:
-            enode = _grown(enode, nexp + 1)
-            epar = _grown(epar, nexp + 1)
         enode[nexp] = v
         epar[nexp] = par
         label = nexp
         nexp += 1
-        fpool, fused = _front_insert(fpool, foff, flen, fcap, fused, v, g, cut, prune)
+        fused = _front_insert(fpool, foff, flen, fcap, fused, v, g, cut, not all_paths)
         if v == goal:
-            if nsol == sol_labels.shape[0]:
-                sol_labels = _grown(sol_labels, nsol + 1)
-                sol_cost = _grown_rows(sol_cost, nsol + 1)
             sol_labels[nsol] = label
-            sol_cost[nsol] = g
+            for i in range(k):
+                sol_cost[nsol, i] = g[i]
             nsol += 1
             if max_solutions >= 0 and nsol >= max_solutions:
                 break
@@ -846,9 +821,9 @@ def _search_generic(indptr, heads, costs, h, start, goal, max_solutions, all_pat
             for i in range(k):
                 gnew[i] = g[i] + costs[a, i]
                 fnew[i] = gnew[i] + h[w, i]
-            if _front_dominates(fpool, foff, flen, goal, fnew, cut, strict):
+            if _front_dominates(fpool, foff, flen, goal, fnew, cut, all_paths):
                 continue
-            if _front_dominates(fpool, foff, flen, w, gnew, cut, strict):
+            if _front_dominates(fpool, foff, flen, w, gnew, cut, all_paths):
                 continue
             if all_paths and _on_path(enode, epar, label, w):
                 continue
@@ -856,13 +831,6 @@ def _search_generic(indptr, heads, costs, h, start, goal, max_solutions, all_pat
                 nfree -= 1
                 s = free[nfree]
             else:
-                if nslots == sf.shape[0]:
-                    sf = _grown_rows(sf, nslots + 1)
-                    sg = _grown_rows(sg, nslots + 1)
-                    snd = _grown(snd, nslots + 1)
-                    spr = _grown(spr, nslots + 1)
-                    free = _grown(free, nslots + 1)
-                    heap = _grown(heap, nslots + 1)
                 s = nslots
                 nslots += 1
             for i in range(k):
@@ -873,15 +841,71 @@ def _search_generic(indptr, heads, costs, h, start, goal, max_solutions, all_pat
             npush += 1
             j = size
             size += 1
-            maxopen = max(maxopen, size)
             while j > 0:
                 p = (j - 1) >> 1
-                if not _lex_less(sf[s], sf[heap[p]], k):
+                if not _rows_less(sf, s, heap[p], k):
                     break
                 heap[j] = heap[p]
                 j = p
             heap[j] = s
-    return enode, epar, nexp, sol_labels, sol_cost, nsol, (npush, ndrop, maxopen)
+        maxopen = max(maxopen, size)
+    state[_G_FUSED] = fused
+    state[_G_NEXP] = nexp
+    state[_G_NSOL] = nsol
+    state[_G_NPUSH] = npush
+    state[_G_NDROP] = ndrop
+    state[_G_MAXOPEN] = maxopen
+    state[_G_SIZE] = size
+    state[_G_NSLOTS] = nslots
+    state[_G_NFREE] = nfree
+    return status
+
+
+def _run_generic(
+    graph: CostGraph, start: int, goal: int, h: np.ndarray, max_solutions: int, all_paths: bool
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, tuple[int, int, int]]:
+    """Drive :func:`_search_generic`, growing its arrays between calls."""
+    n, k = graph.num_nodes, graph.num_objectives
+    d = max(k - (0 if all_paths else 1), 1)
+    foff = np.zeros(n, np.int64)
+    flen = np.zeros(n, np.int64)
+    fcap = np.zeros(n, np.int64)
+    fpool = np.empty((max(64, 4 * n), d), np.float64)
+    enode = np.empty(1 << 12, np.int32)
+    epar = np.empty(1 << 12, np.int32)
+    sol_labels = np.empty(64, np.int32)
+    sol_cost = np.empty((64, k), np.float64)
+    slots = 1 << 12
+    sf = np.empty((slots, k), np.float64)
+    sg = np.empty((slots, k), np.float64)
+    snd = np.empty(slots, np.int32)
+    spr = np.empty(slots, np.int32)
+    free = np.empty(slots, np.int32)
+    heap = np.empty(slots, np.int32)
+    sf[0] = h[start]
+    sg[0] = 0.0
+    snd[0] = start
+    spr[0] = -1
+    heap[0] = 0
+    scratch = [np.empty(k, np.float64) for _ in range(4)]
+    state = np.zeros(11, np.int64)
+    state[[_G_SIZE, _G_NSLOTS, _G_MAXOPEN]] = 1
+    while True:
+        status = _search_generic(graph.indptr, graph.heads, graph.costs, h, goal, max_solutions, all_paths,
+                                 foff, flen, fcap, fpool, enode, epar, sol_labels, sol_cost, sf, sg, snd,
+                                 spr, free, heap, *scratch, state)
+        if status != _GROW:
+            break
+        fpool = _grow_to(fpool, int(state[_G_NEED_FPOOL]))
+        enode = _grow_to(enode, int(state[_G_NEXP]) + 1)
+        epar = _grow_to(epar, int(state[_G_NEXP]) + 1)
+        sol_labels = _grow_to(sol_labels, int(state[_G_NSOL]) + 1)
+        sol_cost = _grow_to(sol_cost, int(state[_G_NSOL]) + 1)
+        need = int(state[_G_NEED_SLOTS])
+        sf, sg, snd, spr, free, heap = (_grow_to(a, need) for a in (sf, sg, snd, spr, free, heap))
+    nsol = int(state[_G_NSOL])
+    stats = (int(state[_G_NPUSH]), int(state[_G_NDROP]), int(state[_G_MAXOPEN]))
+    return int(state[_G_NEXP]), enode, epar, sol_labels[:nsol], sol_cost[:nsol], nsol, stats
 
 
 # ---------------------------------------------------------------------- Python-facing wrapper
@@ -957,11 +981,10 @@ def search(
     if result is None and variant in ("auto", "buckets", "staircase") and can_stair:
         result = _run_staircase(graph, start, goal, h, max_solutions, buckets=False)
     if result is None:
-        out = _search_generic(graph.indptr, graph.heads, graph.costs, h, start, goal, max_solutions,
-                              all_paths)
-        enode, epar, nexp, sol_labels, sol_cost, nsol, stats = out
+        nexp, enode, epar, sol_labels, sol_cost, nsol, stats = _run_generic(graph, start, goal, h,
+                                                                            max_solutions, all_paths)
         flat, offsets = _rebuild_paths(enode, epar, sol_labels, nsol)
-        result = ("compiled-generic", nexp, sol_cost[:nsol], flat, offsets, stats)
+        result = ("compiled-generic", nexp, sol_cost, flat, offsets, stats)
     kind, nexp, sol_cost, flat, offsets, stats = result
     search_s = time.perf_counter() - t1
     flat_list = flat.tolist()
@@ -976,35 +999,19 @@ def _run_staircase(
     graph: CostGraph, start: int, goal: int, h: np.ndarray, max_solutions: int, buckets: bool
 ) -> tuple[str, int, np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int]] | None:
     """Run a staircase core; None when its arrays would grow too large (the caller falls back)."""
-    costs = graph.costs
-    c2 = costs[:, 1].astype(np.int64)
-    c3 = costs[:, 2].astype(np.int64)
-    finite = np.isfinite(h[:, 0])
-    h2 = np.where(finite, h[:, 1], 0.0).astype(np.int64)
-    h3 = np.where(finite, h[:, 2], 0.0).astype(np.int64)
     # Index the staircase by the objective with the smaller spread: shorter arrays, shorter inserts.
-    swap = bool(c3.sum() < c2.sum())
-    if buckets:
-        result = _run_buckets(graph, start, goal, h, max_solutions, swap)
-        if result is None:
-            return None
-        nexp, enode, epar, sol_labels, sol_cost, nsol, stats = result
-        status = _OK
-        kind = "compiled-buckets"
-    else:
-        c1 = np.ascontiguousarray(costs[:, 0])
-        h1 = np.ascontiguousarray(h[:, 0])
-        out = _search_staircase(graph.indptr, graph.heads, c1, c2, c3, h1, h2, h3, start, goal, max_solutions,
-                                swap, STAIRCASE_MAX_ENTRIES)
-        status, enode, epar, nexp, sol_labels, sol_cost, nsol, stats = out
-        kind = "compiled-staircase"
-    if status != _OK:
+    swap = bool(graph.costs[:, 2].sum() < graph.costs[:, 1].sum())
+    runner = _run_buckets if buckets else _run_heap
+    result = runner(graph, start, goal, h, max_solutions, swap)
+    if result is None:
         return None
+    nexp, enode, epar, sol_labels, sol_cost, nsol, stats = result
     # Solutions of one c1 value can come out of the bucket queue in any order: sort lexicographically.
-    order = np.lexsort(sol_cost[:nsol].T[::-1])
-    sol_labels = np.ascontiguousarray(sol_labels[:nsol][order])
+    order = np.lexsort(sol_cost.T[::-1])
+    sol_labels = np.ascontiguousarray(sol_labels[order])
     flat, offsets = _rebuild_paths(enode, epar, sol_labels, nsol)
-    return kind, nexp, sol_cost[:nsol][order], flat, offsets, stats
+    kind = "compiled-buckets" if buckets else "compiled-staircase"
+    return kind, nexp, sol_cost[order], flat, offsets, stats
 
 
 def warm_up() -> float:
