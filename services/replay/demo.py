@@ -171,7 +171,11 @@ async def slam_finished(bus: Bus) -> bool:
 
 
 def choose_query(graph: dict) -> tuple[int, int]:
-    """Two keyframes far apart (in space) between which the map offers the most alternatives."""
+    """Two keyframes far apart between which the map offers real alternatives.
+
+    Prefers pairs whose Pareto set holds routes of clearly different length (another way round the
+    block, not a hop between two passes of one street), then more paths, then a longer distance.
+    """
     import math
 
     from services.planner.pareto import pareto_paths
@@ -188,7 +192,9 @@ def choose_query(graph: dict) -> tuple[int, int]:
     best = None
     for a, b in candidates:
         result = pareto_paths(cost_graph, a, b)
-        score = (len(result.paths) >= 2, min(len(result.paths), 8), math.dist(position[a], position[b]))
+        lengths = [p.cost[0] for p in result.paths] or [0.0]
+        spread = (max(lengths) - min(lengths)) / max(min(lengths), 1e-9)
+        score = (len(result.paths) >= 2, spread >= 0.15, min(len(result.paths), 6), math.dist(position[a], position[b]))
         if best is None or score > best[0]:
             best = (score, a, b)
     return best[1], best[2]
