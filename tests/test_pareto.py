@@ -53,13 +53,17 @@ def non_dominated(vectors: set[tuple[float, ...]]) -> set[tuple[float, ...]]:
 
 
 # ---------------------------------------------------------------------- random graphs
+INTEGER_COST = st.integers(min_value=0, max_value=6).map(float)
+FLOAT_COST = st.one_of(st.just(0.0), st.floats(min_value=0.0, max_value=50.0, allow_nan=False,
+                                               allow_infinity=False, allow_subnormal=False))
+
+
 @st.composite
-def cost_vectors(draw: st.DrawFn, k: int, integer: bool) -> tuple[float, ...]:
-    if integer:
-        element = st.integers(min_value=0, max_value=6).map(float)
-    else:
-        element = st.one_of(st.just(0.0), st.floats(min_value=0.0, max_value=50.0, allow_nan=False,
-                                                    allow_infinity=False, allow_subnormal=False))
+def cost_vectors(draw: st.DrawFn, k: int, mode: str) -> tuple[float, ...]:
+    """``mode``: "integer", "float", or "mixed" (float distance, integer counts: the KITTI case)."""
+    if mode == "mixed":
+        return (draw(FLOAT_COST), *(draw(INTEGER_COST) for _ in range(k - 1)))
+    element = INTEGER_COST if mode == "integer" else FLOAT_COST
     return tuple(draw(element) for _ in range(k))
 
 
@@ -69,11 +73,11 @@ def small_graphs(draw: st.DrawFn, max_nodes: int = 9, max_edges: int = 16) -> tu
     n = draw(st.integers(min_value=1, max_value=max_nodes))
     ids = draw(st.lists(st.integers(min_value=-40, max_value=1000), min_size=n, max_size=n, unique=True))
     k = draw(st.integers(min_value=1, max_value=4))
-    integer = draw(st.booleans())
+    mode = draw(st.sampled_from(["integer", "float", "mixed"]))
     directed = draw(st.booleans())
     pair = st.tuples(st.sampled_from(ids), st.sampled_from(ids))
     ends = draw(st.lists(pair, max_size=max_edges))
-    edges = [(u, v, draw(cost_vectors(k, integer))) for u, v in ends]
+    edges = [(u, v, draw(cost_vectors(k, mode))) for u, v in ends]
     graph = CostGraph.from_edges(edges, k, directed=directed, nodes=ids)
     return graph, draw(st.sampled_from(ids)), draw(st.sampled_from(ids))
 
