@@ -115,3 +115,16 @@ def test_cli_range_without_back_end(tmp_path: Path) -> None:
     assert len(trajectory) == 20
     np.testing.assert_allclose(trajectory[0], np.eye(4), atol=1e-9)
     assert int((out / "keyframes.txt").read_text().split()[1]) == 10  # frame numbers are KITTI's
+
+
+def test_fast_motion_every_second_frame(sequence: KittiSequence) -> None:
+    """Every 2nd frame (~2.4 m per frame, like 85 km/h at 10 Hz): still tracked, a loss at most recovered."""
+    from services.slam.system import SlamSystem
+
+    system = SlamSystem(StereoCamera.from_calibration(sequence.calibration))
+    positions = list(range(0, len(sequence), 2))
+    results = [system.process(i, sequence.timestamps[i], *sequence.read(i)) for i in positions]
+    assert sum(r.state is not TrackingState.OK for r in results) <= 3
+    assert results[-1].state is TrackingState.OK
+    run = system.finish()
+    assert absolute_trajectory_error(run.poses, sequence.ground_truth[positions]).rmse <= 0.6

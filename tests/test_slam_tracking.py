@@ -311,13 +311,21 @@ def test_keyframe_policy_reasons() -> None:
     assert policy.decide(stats()) is None
     assert policy.decide(stats(tracked=200)) == "tracked_fraction"
     assert policy.decide(stats(tracked=90, reference_points=120)) == "min_tracked"
+    assert policy.decide(stats(tracked=140)) == "weak_tracking"  # < 30 % of 500
     assert policy.decide(stats(distance=12.0)) == "distance"
     assert policy.decide(stats(rotation_deg=20.0)) == "rotation"
     assert policy.decide(stats(frames_since_keyframe=25)) == "max_frames"
     assert policy.decide(stats(frames_since_keyframe=25, distance=0.0)) is None  # standing still
-    assert policy.decide(stats(frames_since_keyframe=1, tracked=10)) is None  # too soon
+    # one frame after a keyframe only weak tracking inserts another
+    assert policy.decide(stats(frames_since_keyframe=1, tracked=200)) is None
+    assert policy.decide(stats(frames_since_keyframe=1, distance=12.0)) is None
+    assert policy.decide(stats(frames_since_keyframe=1, tracked=10)) == "weak_tracking"
+    assert policy.decide(stats(frames_since_keyframe=1, tracked=90, reference_points=120)) == "min_tracked"
+    assert policy.decide(stats(frames_since_keyframe=0, tracked=10)) is None
     with pytest.raises(ValueError, match="tracked_fraction"):
         KeyframePolicy(tracked_fraction=1.5)
+    with pytest.raises(ValueError, match="weak_fraction"):
+        KeyframePolicy(weak_fraction=0.8)
     with pytest.raises(ValueError, match="min_frames"):
         KeyframePolicy(min_frames=5, max_frames=2)
 

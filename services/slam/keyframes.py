@@ -86,7 +86,8 @@ class KeyframeStats:
 class KeyframePolicy:
     """ORB-SLAM-style keyframe decision (Mur-Artal & Tardos, ORB-SLAM2, T-RO 2017, Sec. V-E), adapted.
 
-    A keyframe is inserted once at least ``min_frames`` frames passed since the last one and any of:
+    A keyframe is inserted at once when tracking is weak (``weak_tracking``, ``min_tracked`` below), else
+    once at least ``min_frames`` frames passed since the last one and any of:
 
     - ``tracked < tracked_fraction * reference_points``: the view has changed enough that a new reference
       gives fresh, closer points; it also keeps the reference's points well spread. ORB-SLAM uses 90 % of
@@ -94,8 +95,8 @@ class KeyframePolicy:
       baselines) tracked by KLT, of which a car at 10 Hz loses ~25 % per frame (they leave the view), so
       90 % would make every second frame a keyframe. 50 % gives one keyframe per ~2.5 frames (~3 m) on
       KITTI 06 and measured best there (ATE 0.09 m, drift 0.4 % vs 0.13 m, 0.6 % at 90 %).
-    - ``tracked < min_tracked``: tracking is getting thin (ORB-SLAM needs 50 to track at all; we renew
-      before that so PnP never runs on too few points).
+    - (at once) ``tracked < min_tracked``: tracking is getting thin (ORB-SLAM needs 50 to track at all;
+      we renew before that so PnP never runs on too few points).
     - ``frames_since_keyframe >= max_frames`` while moving at least ``min_distance``: ORB-SLAM's
       "20 frames since the last keyframe"; a standing car does not fill the graph with copies.
     - ``distance >= max_distance`` or ``rotation_deg >= max_rotation_deg``: bounds the length of a pose-graph
@@ -103,10 +104,14 @@ class KeyframePolicy:
       are found within the proximity radius.
 
     Tracking against a fixed reference makes the error grow per keyframe rather than per frame, so too
-    many keyframes cost accuracy; ``min_frames`` = 2 keeps at least one tracked frame between them.
+    many keyframes cost accuracy; ``min_frames`` = 2 keeps at least one tracked frame between them,
+    except when tracking is weak (``tracked`` below ``weak_fraction`` of the reference, ORB-SLAM's
+    condition c1c uses 25 %, or below ``min_tracked``): then the keyframe comes at once, which is what
+    keeps fast motion (> 2 m per frame) tracked.
     """
 
     tracked_fraction: float = 0.5
+    weak_fraction: float = 0.3
     min_tracked: int = 100
     min_frames: int = 2
     max_frames: int = 20
@@ -117,17 +122,27 @@ class KeyframePolicy:
     def __post_init__(self) -> None:
         if not 0.0 < self.tracked_fraction <= 1.0:
             raise ValueError(f"tracked_fraction must be in (0, 1], got {self.tracked_fraction}")
+        if not 0.0 <= self.weak_fraction <= self.tracked_fraction:
+            raise ValueError(
+                f"need 0 <= weak_fraction <= tracked_fraction, got {self.weak_fraction}, "
+                f"{self.tracked_fraction}"
+            )
         if self.min_frames < 1 or self.max_frames < self.min_frames:
             raise ValueError(f"need 1 <= min_frames <= max_frames, got {self.min_frames}, {self.max_frames}")
 
     def decide(self, stats: KeyframeStats) -> str | None:
         """Return the reason to insert a keyframe now, or None to keep tracking the current reference."""
+        if stats.frames_since_keyframe < 1:
+            return None
+        # weak tracking: renew now whatever min_frames says, or the next frame may be lost
+        if stats.tracked < self.weak_fraction * stats.reference_points:
+            return "weak_tracking"
+        if stats.tracked < self.min_tracked:
+            return "min_tracked"
         if stats.frames_since_keyframe < self.min_frames:
             return None
         if stats.tracked < self.tracked_fraction * stats.reference_points:
             return "tracked_fraction"
-        if stats.tracked < self.min_tracked:
-            return "min_tracked"
         if stats.distance >= self.max_distance:
             return "distance"
         if stats.rotation_deg >= self.max_rotation_deg:

@@ -52,6 +52,7 @@ class TrackingState(enum.StrEnum):
 class TrackerConfig:
     """Tracking thresholds.
 
+    ``klt_retry_levels``: pyramid depth of a second KLT attempt when the first fails (0: no retry).
     ``min_inliers``: fewest PnP inliers to accept a pose (ORB-SLAM uses 50 matches after optimisation).
     ``max_jump_m`` / ``max_jump_deg``: largest deviation from the constant-velocity prediction per frame
     (a car cannot change its velocity by 4 m per 0.1 s). ``min_image_std``: a frame whose intensity
@@ -61,12 +62,13 @@ class TrackerConfig:
 
     klt_window: int = 21
     klt_levels: int = 3
+    klt_retry_levels: int = 5
     klt_iterations: int = 20
     ransac_iterations: int = 100
     ransac_reprojection_px: float = 3.0
     ransac_confidence: float = 0.999
     min_inliers: int = 40
-    min_inlier_ratio: float = 0.25
+    min_inlier_ratio: float = 0.15
     max_jump_m: float = 4.0
     max_jump_deg: float = 20.0
     min_image_std: float = 2.0
@@ -130,6 +132,16 @@ def _from_rt(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
     return transform
 
 
+def _per_frame(motion: np.ndarray, frames: int) -> np.ndarray:
+    """The constant per-frame motion that composes to ``motion`` over ``frames`` frames (approximately)."""
+    if frames <= 1:
+        return motion
+    step = np.eye(4)
+    step[:3, :3] = cv2.Rodrigues(cv2.Rodrigues(motion[:3, :3])[0] / frames)[0]
+    step[:3, 3] = motion[:3, 3] / frames
+    return step
+
+
 class Tracker:
     """Stereo tracker; call :meth:`initialise` once (or let :meth:`track` do it), then :meth:`track`."""
 
@@ -141,7 +153,8 @@ class Tracker:
         self._last_image: np.ndarray | None = None
         self._pose = np.eye(4)  # pose reported for the last frame (predicted when lost)
         self._velocity = np.eye(4)  # last good relative motion, previous camera -> current camera
-        self._last_good_pose: np.ndarray | None = None
+        self._source_pose = np.eye(4)  # pose of the frame that KLT tracks from (the last good one)
+        self._frames_since_source = 0
         self._lost = False
         self._frames_lost = 0
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
@@ -164,6 +177,7 @@ class Tracker:
         ``left`` and ``pose`` become the last frame: the next frame is predicted and tracked from them.
         """
         self._pose = np.array(pose, dtype=np.float64)
+        self._source_pose, self._frames_since_source = self._pose, 0
         self._reference = _Reference(
             pose=np.array(pose, dtype=np.float64),
             points_ref=np.asarray(features.points_cam, dtype=np.float64),
@@ -182,7 +196,7 @@ class Tracker:
             features = self.stereo_features(left, right)
             if len(features) >= self.config.min_reinit_points:
                 self.set_reference(pose, features, left)
-                self._pose, self._last_good_pose, self._lost = pose, pose, False
+                self._pose, self._lost = pose, False
                 return TrackOutcome(
                     pose, TrackingState.OK, len(features), [], reinitialised=True, features=features
                 )
@@ -199,14 +213,24 @@ class Tracker:
                 self._predicted_pose(), ["no reference yet and the frame is unusable"], None, None
             )
 
+        self._frames_since_source += 1
         predicted = self._predicted_pose()
         problem = self._image_problem(left)
         if problem is not None:
             return self._lose(predicted, [f"left {problem}"], None, None)
         assert isinstance(left, np.ndarray)
-        pose, inliers, failure = self._track_reference(left, predicted)
+        pose, inliers, failure = self._track_reference(left, predicted, self.config.klt_levels)
         if failure is None:
             return self._accept(left, pose, inliers)
+        if self.config.klt_retry_levels > self.config.klt_levels:
+            # a bad prediction (unknown velocity, sudden speed change) needs a coarser pyramid level
+            pose, inliers, retry_failure = self._track_reference(
+                left, predicted, self.config.klt_retry_levels
+            )
+            if retry_failure is None:
+                note = f"KLT tracking failed ({failure}); tracked with {self.config.klt_retry_levels} levels"
+                return self._accept(left, pose, inliers, [note])
+            failure = f"{failure}; with {self.config.klt_retry_levels} levels: {retry_failure}"
         pose, inliers, reloc_failure = self._relocalise(left, predicted)
         if reloc_failure is None:
             note = f"KLT tracking failed ({failure}); relocalised by ORB matching with {inliers} inliers"
@@ -223,7 +247,9 @@ class Tracker:
     def _predicted_pose(self) -> np.ndarray:
         return self._pose @ self._velocity
 
-    def _track_reference(self, left: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, int, str | None]:
+    def _track_reference(
+        self, left: np.ndarray, predicted: np.ndarray, levels: int
+    ) -> tuple[np.ndarray, int, str | None]:
         """KLT the reference points into ``left`` and solve PnP; returns (pose, inliers, failure or None)."""
         ref, cfg = self._reference, self.config
         assert ref is not None and self._last_image is not None
@@ -241,7 +267,7 @@ class Tracker:
             ref.uv_last.reshape(-1, 1, 2),
             guess.reshape(-1, 1, 2),
             winSize=(cfg.klt_window, cfg.klt_window),
-            maxLevel=cfg.klt_levels,
+            maxLevel=levels,
             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.klt_iterations, 0.03),
             flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
         )
@@ -344,9 +370,11 @@ class Tracker:
         self, left: np.ndarray, pose: np.ndarray, inliers: int, notes: list[str] | None = None
     ) -> TrackOutcome:
         state = TrackingState.RECOVERED if self._lost else TrackingState.OK
-        if self._last_good_pose is not None and not self._lost:
-            self._velocity = np.linalg.inv(self._pose) @ pose
-        self._pose, self._last_good_pose, self._lost = pose, pose, False
+        # The motion from the frame tracked from is measured even after a loss (the reference's 3-D
+        # points fix it), so the velocity is renewed from it, per frame when frames were skipped.
+        self._velocity = _per_frame(np.linalg.inv(self._source_pose) @ pose, self._frames_since_source)
+        self._source_pose, self._frames_since_source = pose, 0
+        self._pose, self._lost = pose, False
         self._frames_lost = 0
         self._last_image = left
         warnings = list(notes or [])
