@@ -234,6 +234,18 @@ def test_relocalisation_by_descriptors_when_klt_has_nothing_to_follow(frames: li
     assert follow_up.state is TrackingState.OK and not follow_up.warnings
 
 
+def test_missing_right_images_keep_tracking_but_delay_keyframes(frames: list) -> None:
+    """Left-only frames are tracked against the reference's 3-D points; keyframes wait for a stereo pair."""
+    replace = {i: (frames[i][0], None) for i in range(4, 9)}
+    results = run_system(frames[:12], replace=replace)
+    assert all(r.state is TrackingState.OK for r in results)
+    assert all(results[i].keyframe is None for i in range(4, 9))
+    assert any("right frame is NoneType" in w for i in range(4, 9) for w in results[i].warnings)
+    assert results[9].keyframe is not None  # the first good pair renews the (by now weak) reference
+    trans, _ = pose_errors(results)
+    assert trans.max() < 0.3
+
+
 def test_unusable_first_frames_do_not_crash(frames: list) -> None:
     system = SlamSystem(CAMERA)
     first = system.process(0, 0.0, np.zeros((CAMERA.height, CAMERA.width), np.uint8), None)

@@ -121,7 +121,9 @@ class SlamSystem:
     def process(self, index: int, timestamp: float, left: Any, right: Any) -> FrameResult:
         """Track one stereo frame, insert a keyframe when the policy says so, feed the back end.
 
-        Never raises on bad images: they come back as ``TrackingState.LOST`` with warnings.
+        Never raises on bad images: they come back as ``TrackingState.LOST`` with warnings (a bad right
+        image alone still lets the left one be tracked, but delays keyframes). The distance since the last
+        keyframe also adds the predicted motion of LOST frames.
         """
         start = time.perf_counter()
         outcome = self.tracker.track(left, right)
@@ -138,7 +140,10 @@ class SlamSystem:
             keyframe.extra["reinitialised"] = reason == "reinitialised"
         elif outcome.state is not TrackingState.LOST and self.keyframes:
             reason = self.config.keyframes.decide(self._stats(outcome.pose, outcome.inliers))
-            if reason is not None:
+            right_problem = self.tracker.image_problem(right) if reason is not None else None
+            if right_problem is not None:
+                warnings.append(f"keyframe wanted ({reason}) but the right {right_problem}")
+            elif reason is not None:
                 features = self.tracker.stereo_features(left, right)
                 if len(features) >= self.config.tracker.min_reinit_points:
                     self.tracker.set_reference(outcome.pose, features, left)

@@ -206,6 +206,12 @@ class Tracker:
 
     def track(self, left: object, right: object) -> TrackOutcome:
         """Estimate the pose of a new stereo frame; never raises on bad images (see module docstring)."""
+        try:
+            return self._track(left, right)
+        except cv2.error as exc:  # last line of defence: an OpenCV failure loses this frame, not the run
+            return self._lose(self._predicted_pose(), [f"OpenCV error: {str(exc).strip()[:200]}"], None, None)
+
+    def _track(self, left: object, right: object) -> TrackOutcome:
         if self._reference is None:
             if self._image_problem(left) is None and self._image_problem(right) is None:
                 return self.initialise(left, right, self._predicted_pose())  # type: ignore[arg-type]
@@ -240,6 +246,10 @@ class Tracker:
         return self._lose(predicted, [failure], left, right if right_ok else None)  # type: ignore[arg-type]
 
     # ----------------------------------------------------------------------------------------------
+    def image_problem(self, image: object) -> str | None:
+        """Why ``image`` cannot be used with this camera (None when it can); see :func:`check_frame`."""
+        return self._image_problem(image)
+
     def _image_problem(self, image: object) -> str | None:
         shape = (self.camera.height, self.camera.width)
         return check_frame(image, shape, self.config.min_image_std)
