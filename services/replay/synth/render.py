@@ -589,11 +589,7 @@ class _DrawList:
                    solid, np.array(part_of))
 
     def order_for(self, parts: list[Part], cam_w: np.ndarray) -> list[int]:
-        """Polygon draw order: as built for a car (body, then cabin); for a truck the chassis first, then
-        box and cab far to near."""
-        idx = list(range(len(self.start)))
-        if len(parts) <= 2:
-            return idx
-        rest = sorted(range(1, len(parts)), key=lambda p: -float(np.linalg.norm(parts[p].centre - cam_w)))
-        rank = {0: 0, **{p: i + 1 for i, p in enumerate(rest)}}
-        return sorted(idx, key=lambda k: rank[int(self.part[k])])
+        """Polygon draw order: parts by layer (tyres, body, cabin / box and cab), far to near within a layer;
+        polygons of one part in build order (faces before their decals)."""
+        key = {p: (parts[p].layer, -float(np.linalg.norm(parts[p].centre - cam_w))) for p in range(len(parts))}
+        return sorted(range(len(self.start)), key=lambda k: key[int(self.part[k])])

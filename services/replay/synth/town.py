@@ -188,7 +188,7 @@ def _intersection_zones(streets: list[np.ndarray], grid: _Grid, half: float) -> 
     return count >= 2
 
 
-def place_vehicles(route: Route, rng: np.random.Generator, count: int | None, truck_share: float = 0.2,
+def place_vehicles(route: Route, rng: np.random.Generator, count: int | None, truck_share: float = 0.12,
                    density: float = 0.55) -> list[Vehicle]:
     """Parked cars and box trucks in the parking lanes of every street, away from junctions and the path.
 
@@ -210,7 +210,7 @@ def place_vehicles(route: Route, rng: np.random.Generator, count: int | None, tr
                 is_truck = rng.random() < truck_share
                 length = rng.uniform(6.0, 7.5) if is_truck else rng.uniform(3.9, 4.8)
                 width = rng.uniform(2.3, 2.5) if is_truck else rng.uniform(1.7, 1.9)
-                height = rng.uniform(3.0, 3.6) if is_truck else rng.uniform(1.4, 1.6)
+                height = rng.uniform(3.0, 3.6) if is_truck else rng.uniform(1.38, 1.52)
                 k = int(min((s + length / 2) / 0.25, len(pts) - 1))
                 t = tan[k]
                 n = side * np.array([t[1], -t[0]])
@@ -221,7 +221,7 @@ def place_vehicles(route: Route, rng: np.random.Generator, count: int | None, tr
                     # Parked along the kerb, in the direction of traffic on that side (+ small jitter).
                     yaw = float(np.arctan2(t[0], t[1]) + (0.0 if side > 0 else np.pi) + rng.normal(0, 0.03))
                     slots.append(("truck" if is_truck else "car", centre, yaw, (length, width, height)))
-                s += length + rng.uniform(0.8, 2.5)
+                s += length + rng.uniform(1.5, 4.5)
     if count is None:
         count = int(round(density * len(slots)))
     chosen = sorted(rng.choice(len(slots), size=min(count, len(slots)), replace=False)) if slots else []

@@ -34,10 +34,14 @@ class Face:
 
 @dataclass
 class Part:
-    """A convex solid (its faces) with the decals on them; ``centre`` for depth sorting."""
+    """A convex solid (its faces) with the decals on them; ``centre`` for depth sorting.
+
+    Parts are drawn by ``layer`` (lower first) and, within a layer, far to near.
+    """
 
     faces: list[Face]
     centre: np.ndarray
+    layer: int = 0
 
 
 def _box(a0: float, a1: float, u0: float, u1: float, f0: float, f1: float,
@@ -85,21 +89,44 @@ def _wheel(a: float, f: float, r: float, side: float, n: int = 14) -> list[Face]
             Face(disc(r * 0.62, 10, 0.03), 150.0, shaded=True), Face(disc(r * 0.22, 8, 0.035), 70.0, shaded=False)]
 
 
+def _tyres(axles: list[float], half_track: float, r: float, width: float) -> list[Part]:
+    """Tyres as octagonal prisms (axis across the car): they show below the body seen from front or back."""
+    parts = []
+    ang = np.linspace(0, 2 * np.pi, 8, endpoint=False) + np.pi / 8
+    for f in axles:
+        for side in (-1.0, 1.0):
+            a_out, a_in = side * half_track, side * (half_track - width)
+            ring = np.stack([r + r * np.sin(ang), f + r * np.cos(ang)], axis=1)
+            faces = []
+            for i in range(8):
+                (u0, f0), (u1, f1) = ring[i], ring[(i + 1) % 8]
+                faces.append(Face(np.array([(a_in, u0, f0), (a_out, u0, f0), (a_out, u1, f1), (a_in, u1, f1)]),
+                                  20.0, shaded=False))
+            faces.append(Face(np.array([(a_out, u, ff) for u, ff in ring]), 22.0, shaded=False))
+            parts.append(Part(faces, np.array([side * (half_track - width / 2), r, f]), layer=0))
+    return parts
+
+
 def car_model(v: Vehicle) -> list[Part]:
     """Body (slightly tapered box), wheels, lights, plates, and a tapered cabin with glass on every face."""
     rng = np.random.default_rng(v.seed)
     length, width, height = v.size
     la, lf = width / 2, length / 2
     clear = rng.uniform(0.22, 0.3)
-    belt = rng.uniform(0.58, 0.68) * height
+    belt = rng.uniform(0.55, 0.62) * height
     body_tone = float(v.shade)
-    body = _box(-la, la, clear, belt, -lf, lf, top=(-la + 0.05, la - 0.05, -lf + 0.12, lf - 0.25))
+    body = _box(-la, la, clear, belt, -lf, lf, top=(-la + 0.1, la - 0.1, -lf + 0.15, lf - 0.3))
     top, right, left, front, back = body
     r = rng.uniform(0.3, 0.35)
     axle = lf - rng.uniform(0.75, 0.95)
     faces = [Face(top, body_tone), Face(right, body_tone), Face(left, body_tone), Face(front, body_tone),
              Face(back, body_tone)]
+    rocker = body_tone * 0.55
     for side, face in ((1.0, faces[1]), (-1.0, faces[2])):
+        # Dark sill along the bottom of the side, then the wheels over it.
+        a = side * (la + 0.003)
+        face.decals.append(Face(np.array([(a, clear, -lf + 0.05), (a, clear, lf - 0.05), (a, clear + 0.12, lf - 0.05),
+                                          (a, clear + 0.12, -lf + 0.05)]), rocker, shaded=False))
         for f in (axle, -axle + 0.1):
             face.decals.extend(_wheel(side * (la + 0.005), f, r, side))
     lamp_u0, lamp_u1 = belt - 0.2, belt - 0.06
@@ -118,16 +145,20 @@ def car_model(v: Vehicle) -> list[Part]:
         plate = np.array([(-0.26, clear + 0.12, f_plate), (0.26, clear + 0.12, f_plate),
                           (0.26, clear + 0.25, f_plate), (-0.26, clear + 0.25, f_plate)])
         face.decals.append(Face(plate, 215.0, shaded=False))
-    # Bumper shadow line: a dark band low on front and back (reads as the bumper's lower edge).
-    parts = [Part(faces, np.array([0.0, (clear + belt) / 2, 0.0]))]
+    # Bumpers: a dark band low on the front and the back.
+    for f_b, face in ((front_f + 0.011, faces[3]), (back_f - 0.011, faces[4])):
+        band = np.array([(-la, clear, f_b), (la, clear, f_b), (la, clear + 0.1, f_b), (-la, clear + 0.1, f_b)])
+        face.decals.insert(0, Face(band, 38.0, shaded=False))
+    parts = _tyres([axle, -axle + 0.1], la - 0.02, r, 0.2)
+    parts.append(Part(faces, np.array([0.0, (clear + belt) / 2, 0.0]), layer=1))
 
-    # Cabin: a frustum on the body's top; hatchback or saloon rear.
+    # Cabin: a frustum on the body's top; hatchback or saloon rear (proportions of common cars).
     hatch = rng.random() < 0.45
-    f_front0, f_front1 = lf * rng.uniform(0.25, 0.4), lf * rng.uniform(-0.05, 0.08)
-    f_back0 = -lf * (rng.uniform(0.8, 0.9) if hatch else rng.uniform(0.5, 0.62))
-    f_back1 = -lf * (rng.uniform(0.72, 0.82) if hatch else rng.uniform(0.3, 0.42))
-    cab = _box(-la + 0.06, la - 0.06, belt, height, f_back0, f_front0,
-               top=(-la + 0.22, la - 0.22, f_back1, f_front1))
+    f_front0, f_front1 = lf * rng.uniform(0.3, 0.45), lf * rng.uniform(0.0, 0.12)
+    f_back0 = -lf * (rng.uniform(0.88, 0.95) if hatch else rng.uniform(0.68, 0.8))
+    f_back1 = -lf * (rng.uniform(0.8, 0.88) if hatch else rng.uniform(0.45, 0.55))
+    cab = _box(-la + 0.1, la - 0.1, belt, height, f_back0, f_front0,
+               top=(-la + 0.26, la - 0.26, f_back1, f_front1))
     ctop, cright, cleft, cfront, cback = cab
     glass = float(rng.uniform(25, 55))
     cab_faces = [Face(ctop, body_tone), Face(cright, body_tone), Face(cleft, body_tone),
@@ -137,12 +168,12 @@ def car_model(v: Vehicle) -> list[Part]:
     for face, poly in ((cab_faces[1], cright), (cab_faces[2], cleft)):
         # Two side windows split by the B-pillar.
         b0, b1, t1, t0 = poly  # bottom rear?, bottom front?, top, top (order from _box)
-        for lo, hi in ((0.06, 0.48), (0.54, 0.94)):
+        for lo, hi in ((0.05, 0.49), (0.53, 0.95)):
             q = np.array([b0 + (b1 - b0) * lo, b0 + (b1 - b0) * hi, t0 + (t1 - t0) * hi, t0 + (t1 - t0) * lo])
-            q = np.array([q[0] + (q[3] - q[0]) * 0.12, q[1] + (q[2] - q[1]) * 0.12,
-                          q[2] - (q[2] - q[1]) * 0.1, q[3] - (q[3] - q[0]) * 0.1])
+            q = np.array([q[0] + (q[3] - q[0]) * 0.08, q[1] + (q[2] - q[1]) * 0.08,
+                          q[2] - (q[2] - q[1]) * 0.08, q[3] - (q[3] - q[0]) * 0.08])
             face.decals.append(Face(_inset(q, 0.0, 0.0, out=0.01), glass, shaded=False))
-    parts.append(Part(cab_faces, np.array([0.0, (belt + height) / 2, (f_back0 + f_front0) / 2])))
+    parts.append(Part(cab_faces, np.array([0.0, (belt + height) / 2, (f_back0 + f_front0) / 2]), layer=2))
     return parts
 
 
@@ -195,15 +226,33 @@ def truck_model(v: Vehicle) -> list[Part]:
     seam = np.array([back[0] + (back[1] - back[0]) * 0.495, back[0] + (back[1] - back[0]) * 0.505,
                      back[3] + (back[2] - back[3]) * 0.505, back[3] + (back[2] - back[3]) * 0.495]) - (0, 0, 0.012)
     box_faces[4].decals.append(Face(seam, box_tone * 0.45, shaded=False))
+    # Rear doors: a dark frame, two lock rods each, a plate; they make a box read as a truck from behind.
+    b0, b1, t1, t0 = back[0], back[1], back[2], back[3]
+
+    def on_back(x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
+        lo0, lo1 = b0 + (b1 - b0) * x0, b0 + (b1 - b0) * x1
+        hi0, hi1 = t0 + (t1 - t0) * x0, t0 + (t1 - t0) * x1
+        return np.array([lo0 + (hi0 - lo0) * y0, lo1 + (hi1 - lo1) * y0, lo1 + (hi1 - lo1) * y1,
+                         lo0 + (hi0 - lo0) * y1]) - (0, 0, 0.013)
+
+    frame_tone = box_tone * 0.5
+    for x0, x1, y0, y1 in ((0.0, 0.04, 0, 1), (0.96, 1.0, 0, 1), (0, 1, 0.0, 0.05), (0, 1, 0.95, 1.0)):
+        box_faces[4].decals.append(Face(on_back(x0, x1, y0, y1), frame_tone, shaded=False))
+    for x in (0.2, 0.36, 0.64, 0.8):
+        box_faces[4].decals.append(Face(on_back(x - 0.008, x + 0.008, 0.05, 0.95), frame_tone, shaded=False))
+    box_faces[4].decals.append(Face(on_back(0.38, 0.62, 0.07, 0.14), 215.0, shaded=False))
     if rng.random() < 0.6:  # a logo panel on the box sides
         for face, poly in ((box_faces[1], box[1]), (box_faces[2], box[2])):
             b0, b1, t1, t0 = poly
             lo, hi = rng.uniform(0.15, 0.35), rng.uniform(0.6, 0.85)
             q = np.array([b0 + (b1 - b0) * lo, b0 + (b1 - b0) * hi, t0 + (t1 - t0) * hi, t0 + (t1 - t0) * lo])
             face.decals.append(Face(_inset(q, 0.0, 0.45), float(rng.uniform(20, 240)), shaded=True))
-    return [Part(ch_faces, np.array([0.0, 0.7, 0.0])),
-            Part(box_faces, np.array([0.0, (1.0 + height) / 2, (-lf + box_f1) / 2])),
-            Part(cab_faces, np.array([0.0, cab_h / 2, lf - cab_len / 2]))]
+    bar = _box(-la + 0.1, la - 0.1, 0.45, 0.62, -lf + 0.02, -lf + 0.12)
+    parts = _tyres([front_axle, *rear], la - 0.08, r, 0.3)
+    return parts + [Part(ch_faces, np.array([0.0, 0.7, 0.0]), layer=1),
+                    Part([Face(p, 30.0) for p in bar], np.array([0.0, 0.53, -lf + 0.07]), layer=1),
+                    Part(box_faces, np.array([0.0, (1.0 + height) / 2, (-lf + box_f1) / 2]), layer=2),
+                    Part(cab_faces, np.array([0.0, cab_h / 2, lf - cab_len / 2]), layer=2)]
 
 
 def shadow_polygon(v: Vehicle) -> np.ndarray:
@@ -241,4 +290,6 @@ def shade(face_pts: np.ndarray, centre: np.ndarray, tone: float) -> tuple[float,
     if n @ (face_pts.mean(axis=0) - centre) < 0:
         n = -n
     light = 0.5 + 0.6 * max(0.0, float(n @ SUN))
-    return float(np.clip(tone * light + 8, 0, 255)), n
+    # Faces looking up mirror the bright sky: a highlight that keeps dark cars apart from dark asphalt.
+    sky = 45.0 * max(0.0, -float(n[1]))
+    return float(np.clip(tone * light + 8 + sky, 0, 255)), n

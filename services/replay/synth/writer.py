@@ -81,14 +81,25 @@ class SynthResult:
     seconds: float
 
 
-def build_route(params: SynthParams) -> Route:
-    """The route for ``params``: the built-in loop or the given KITTI poses file."""
+def build_routes(params: SynthParams) -> tuple[Route, Route]:
+    """(town route, rendered route) for ``params``.
+
+    Built-in loop: the town is always laid out for the whole loop, so ``--frames N`` renders the first N
+    frames of the default sequence exactly. KITTI poses: the town follows the (subsampled, truncated) drive.
+    """
     if params.poses is not None:
-        return route_from_kitti_poses(params.poses, every=params.every, frames=params.frames)
-    route = builtin_route()
+        route = route_from_kitti_poses(params.poses, every=params.every, frames=params.frames)
+        return route, route
+    full = builtin_route()
+    route = full
     if params.every > 1:
         route = Route(poses=route.poses[::params.every], streets=route.streets)
-    return truncate(route, min(params.frames, len(route.poses)) if params.frames else None)
+    return full, truncate(route, min(params.frames, len(route.poses)) if params.frames else None)
+
+
+def build_route(params: SynthParams) -> Route:
+    """The rendered route for ``params`` (see :func:`build_routes`)."""
+    return build_routes(params)[1]
 
 
 def calib_text(camera: Camera) -> str:
@@ -188,7 +199,7 @@ def render_sequence(out: str | Path, params: SynthParams = SynthParams(), force:
     seq_dir = root / "sequences" / params.sequence
     poses_file = root / "poses" / f"{params.sequence}.txt"
     t_start = time.perf_counter()
-    route = build_route(params)
+    town_route, route = build_routes(params)
     n = len(route.poses)
     expected = manifest_for(params, n, camera)
     if not force and _is_complete(seq_dir, poses_file, expected):
@@ -198,7 +209,7 @@ def render_sequence(out: str | Path, params: SynthParams = SynthParams(), force:
         shutil.rmtree(seq_dir / sub, ignore_errors=True)
         (seq_dir / sub).mkdir(parents=True, exist_ok=True)
     poses_file.parent.mkdir(parents=True, exist_ok=True)
-    town = generate_town(route, seed=params.seed, vehicles=params.vehicles)
+    town = generate_town(town_route, seed=params.seed, vehicles=params.vehicles)
     job = (town, camera, route.poses, params.seed, seq_dir)
     boxes: dict[int, list[dict]] = {}
     try:
