@@ -198,16 +198,23 @@ def texture_level(tex: np.ndarray, lx: int, ly: int) -> np.ndarray:
 # --- ground -------------------------------------------------------------------------------------------
 
 
-def asphalt(shape: tuple[int, int], px_per_m: float, rng: np.random.Generator) -> np.ndarray:
-    """Asphalt: dark grain, repair patches and blotches (float32)."""
+def _unit_noise(shape: tuple[int, int], rng: np.random.Generator, noise: np.ndarray | None) -> np.ndarray:
+    """``noise`` (a shared unit-sigma field, to save time on big maps) or a fresh one."""
+    return gaussian_noise(shape, 1.0, rng) if noise is None else noise
+
+
+def asphalt(shape: tuple[int, int], px_per_m: float, rng: np.random.Generator,
+            noise: np.ndarray | None = None) -> np.ndarray:
+    """Asphalt: dark grain, repair patches and blotches (float32). ``noise``: optional unit-sigma grain."""
     img = np.full(shape, rng.uniform(78, 92), np.float32)
-    img += gaussian_noise(shape, 9.0, rng)
+    img += 9.0 * _unit_noise(shape, rng, noise)
     img += smooth_noise(shape, 1.5 * px_per_m, 5.0, rng)
     img += smooth_noise(shape, 8.0 * px_per_m, 7.0, rng)
     return img
 
 
-def paving(shape: tuple[int, int], px_per_m: float, rng: np.random.Generator) -> np.ndarray:
+def paving(shape: tuple[int, int], px_per_m: float, rng: np.random.Generator,
+           noise: np.ndarray | None = None) -> np.ndarray:
     """Pavement of square slabs (one random tone each) with dark joints (float32)."""
     slab = rng.uniform(0.4, 0.7) * px_per_m
     gh, gw = int(shape[0] / slab) + 2, int(shape[1] / slab) + 2
@@ -216,16 +223,17 @@ def paving(shape: tuple[int, int], px_per_m: float, rng: np.random.Generator) ->
     img = img[:shape[0], :shape[1]].copy()
     joints = (np.arange(shape[0]) % slab < 1.0)[:, None] | (np.arange(shape[1]) % slab < 1.0)[None, :]
     img[joints] -= 35
-    img += gaussian_noise(shape, 5.0, rng)
+    img += 5.0 * _unit_noise(shape, rng, noise)
     return img
 
 
-def open_ground(shape: tuple[int, int], px_per_m: float, rng: np.random.Generator) -> np.ndarray:
+def open_ground(shape: tuple[int, int], px_per_m: float, rng: np.random.Generator,
+                noise: np.ndarray | None = None) -> np.ndarray:
     """Yards and verges: mottled gravel/grass (float32)."""
     img = np.full(shape, 105, np.float32)
     img += smooth_noise(shape, 0.5 * px_per_m, 14.0, rng)
     img += smooth_noise(shape, 5 * px_per_m, 14.0, rng)
-    img += gaussian_noise(shape, 10.0, rng)
+    img += 10.0 * _unit_noise(shape, rng, noise)
     return img
 
 

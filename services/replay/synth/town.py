@@ -130,7 +130,7 @@ class _Grid:
             self.cells[sl] |= mask
 
 
-def town_bounds(route: Route, margin: float = 45.0) -> tuple[float, float, float, float]:
+def town_bounds(route: Route, margin: float = 35.0) -> tuple[float, float, float, float]:
     """(x_min, z_min, x_max, z_max) covering the streets and the camera path plus ``margin`` metres."""
     pts = np.concatenate([*route.streets, route.positions])
     lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
@@ -271,13 +271,15 @@ def paint_ground(route: Route, rng: np.random.Generator, res: float | None = Non
             cv2.polylines(m, [grid.px(st)], False, 1, thickness=max(int(2 * half * ppm), 1), shift=4)
         return m.astype(bool)
 
-    img = textures.open_ground(shape, ppm, rng)
+    # One unit-sigma grain field shared by the layers (they never overlap after masking): one randn.
+    grain = textures.gaussian_noise(shape, 1.0, rng)
+    img = textures.open_ground(shape, ppm, rng, grain)
     walk = corridor(ROAD_HALF + SIDEWALK)
-    img[walk] = textures.paving(shape, ppm, rng)[walk]
+    img[walk] = textures.paving(shape, ppm, rng, grain)[walk]
     kerb = corridor(ROAD_HALF + 0.18)
-    img[kerb] = 165 + textures.gaussian_noise(shape, 6, rng)[kerb]
+    img[kerb] = 165 + 6 * grain[kerb]
     road = corridor(ROAD_HALF)
-    img[road] = textures.asphalt(shape, ppm, rng)[road]
+    img[road] = textures.asphalt(shape, ppm, rng, grain)[road]
     junction = _intersection_zones(route.streets, grid, ROAD_HALF + 1.0)
     marks = np.zeros(shape, np.uint8)
     for st in route.streets:
@@ -287,7 +289,7 @@ def paint_ground(route: Route, rng: np.random.Generator, res: float | None = Non
             edge = _offset(st, side * LANE_WIDTH)
             cv2.polylines(marks, [grid.px(edge)], False, 1, thickness=max(int(0.1 * ppm), 1), shift=4)
     marks = marks.astype(bool) & ~junction & road
-    img[marks] = 205 + textures.gaussian_noise(shape, 8, rng)[marks]
+    img[marks] = 205 + 8 * grain[marks]
     # Cracks and tar seams: random walks, unique per place (useful corners for tracking near the car).
     n_cracks = int(road.sum() * res * res / 6.0)
     road_idx = np.flatnonzero(road)

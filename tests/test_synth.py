@@ -1,0 +1,222 @@
+"""The synthetic town: KITTI layout, determinism, stereo geometry, ground-truth boxes, cache, route."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from services.replay.synth.cli import main as synth_main
+from services.replay.synth.render import Camera, Renderer, right_pose
+from services.replay.synth.route import RouteError, builtin_route, route_from_kitti_poses
+from services.replay.synth.town import generate_town
+from services.replay.synth.writer import SynthError, SynthParams, manifest_for, render_sequence
+from shared.kitti import KittiSequence
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+FRAMES = 12
+
+
+def shared_dir() -> Path:
+    """``$MOPP_SHARED`` or ``<repo>/../shared``; skips the test when absent."""
+    path = Path(os.environ.get("MOPP_SHARED", REPO_ROOT.parent / "shared"))
+    if not path.is_dir():
+        pytest.skip(f"shared data folder {path} is absent (set MOPP_SHARED)")
+    return path
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("synth")
+    result = render_sequence(out, SynthParams(frames=FRAMES), workers=1, progress=False)
+    assert not result.reused and result.frames == FRAMES
+    return out
+
+
+@pytest.fixture(scope="module")
+def town_and_route():
+    route = builtin_route()
+    return generate_town(route, seed=0), route
+
+
+def test_layout_is_complete_kitti(rendered: Path) -> None:
+    seq = rendered / "sequences" / "00"
+    for sub in ("image_0", "image_1"):
+        names = sorted(p.name for p in (seq / sub).glob("*.png"))
+        assert names == [f"{i:06d}.png" for i in range(FRAMES)]
+        for name in names[:3]:
+            assert cv2.imread(str(seq / sub / name), cv2.IMREAD_UNCHANGED).shape == (376, 1241)
+    times = np.loadtxt(seq / "times.txt")
+    assert np.allclose(times, np.arange(FRAMES) * 0.1)
+    calib = {line.split(":")[0]: np.array(line.split()[1:], float).reshape(3, 4)
+             for line in (seq / "calib.txt").read_text().splitlines()}
+    assert set(calib) == {"P0", "P1", "P2", "P3"}
+    fx = calib["P0"][0, 0]
+    assert 700 < fx < 730 and 600 < calib["P0"][0, 2] < 615 and 180 < calib["P0"][1, 2] < 190
+    assert calib["P1"][0, 3] == pytest.approx(-fx * 0.5371, rel=1e-9)
+    poses = np.loadtxt(rendered / "poses" / "00.txt").reshape(-1, 3, 4)
+    assert len(poses) == FRAMES
+    assert np.allclose(poses[0], np.eye(4)[:3])
+    # Camera frames are rotations; the car moves forward (+z first) at a KITTI-like speed.
+    for p in poses:
+        assert np.allclose(p[:, :3] @ p[:, :3].T, np.eye(3), atol=1e-9)
+    speed = np.linalg.norm(np.diff(poses[:, :, 3], axis=0), axis=1) / 0.1
+    assert poses[1, 2, 3] > 0 and np.all((speed > 4) & (speed < 13))
+    manifest = json.loads((seq / "manifest.json").read_text())
+    assert manifest["params"]["seed"] == 0 and manifest["frames"] == FRAMES and manifest["version"]
+
+
+def test_layout_reads_with_the_project_kitti_reader(rendered: Path) -> None:
+    seq = KittiSequence.open(rendered, "00")
+    assert len(seq) == FRAMES
+    assert seq.calibration.baseline == pytest.approx(0.5371)
+    left, right = seq.read(0)
+    assert left.shape == right.shape == (376, 1241)
+    assert seq.ground_truth is not None and len(seq.ground_truth) == FRAMES
+
+
+def test_same_seed_same_bytes_with_two_workers(rendered: Path, tmp_path: Path) -> None:
+    # A shorter render in worker processes gives exactly the first frames of the in-process render.
+    render_sequence(tmp_path, SynthParams(frames=8), workers=2, progress=False)
+    for sub in ("image_0", "image_1"):
+        for i in range(8):
+            a = (rendered / "sequences" / "00" / sub / f"{i:06d}.png").read_bytes()
+            b = (tmp_path / "sequences" / "00" / sub / f"{i:06d}.png").read_bytes()
+            assert a == b, f"{sub}/{i:06d}.png differs"
+    first = json.loads((rendered / "sequences" / "00" / "vehicles.json").read_text())
+    second = json.loads((tmp_path / "sequences" / "00" / "vehicles.json").read_text())
+    assert first["vehicles"] == second["vehicles"]
+    assert all(first["frames"][str(i)] == second["frames"][str(i)] for i in range(8))
+
+
+def test_other_seed_other_town(town_and_route) -> None:
+    town, route = town_and_route
+    other = generate_town(route, seed=1)
+    assert [b.height for b in other.buildings] != [b.height for b in town.buildings]
+
+
+def test_vehicle_boxes_lie_inside_the_image(rendered: Path) -> None:
+    doc = json.loads((rendered / "sequences" / "00" / "vehicles.json").read_text())
+    ids = {v["id"]: v for v in doc["vehicles"]}
+    assert ids and all(v["class"] in ("car", "truck") and len(v["size"]) == 3 for v in ids.values())
+    assert sorted(int(k) for k in doc["frames"]) == list(range(FRAMES))
+    boxes = [b for frame in doc["frames"].values() for b in frame]
+    assert boxes, "no vehicle visible in the first frames of the default route"
+    for b in boxes:
+        x1, y1, x2, y2 = b["box"]
+        assert 0 <= x1 < x2 <= 1241 and 0 <= y1 < y2 <= 376
+        assert 0 < b["visible_fraction"] <= 1 and b["class"] == ids[b["id"]]["class"]
+
+
+def test_disparity_matches_rendered_depth(town_and_route) -> None:
+    """Block matching on a rendered pair agrees with fx * b / Z from the renderer's depth."""
+    town, route = town_and_route
+    cam = Camera()
+    renderer = Renderer(town, cam)
+    pose = route.poses[30]
+    left = renderer.render(pose, with_depth=True)
+    right = renderer.render(right_pose(pose, cam.baseline))
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=128, blockSize=7, P1=8 * 49, P2=32 * 49,
+                                 uniquenessRatio=10, speckleWindowSize=100, speckleRange=2)
+    disp = sgbm.compute(left.image, right.image).astype(np.float32) / 16.0
+    expected = cam.fx * cam.baseline * left.inv_depth
+    valid = (disp > 1) & (left.inv_depth > 0) & (expected < 120)
+    valid[:, :140] = False  # no right-image counterpart near the left border
+    assert valid.mean() > 0.3
+    err = np.abs(disp[valid] - expected[valid])
+    assert np.median(err) < 0.5 and np.mean(err < 1.5) > 0.85
+
+
+def test_rendered_vehicle_box_matches_projection(town_and_route) -> None:
+    """A ground-truth box contains the projection of its vehicle's centre."""
+    town, route = town_and_route
+    renderer = Renderer(town)
+    cam = Camera()
+    seen = 0
+    for f in range(0, 120, 10):
+        pose = route.poses[f]
+        world_to_cam = np.linalg.inv(pose)
+        for v in renderer.render(pose).vehicles:
+            if v.visible_fraction < 0.9:
+                continue
+            veh = town.vehicles[v.id]
+            centre = world_to_cam @ np.array([veh.position[0], veh.position[1] - veh.size[2] / 2,
+                                              veh.position[2], 1.0])
+            u = cam.fx * centre[0] / centre[2] + cam.cx
+            w = cam.fy * centre[1] / centre[2] + cam.cy
+            x1, y1, x2, y2 = v.box
+            assert x1 <= u <= x2 and y1 <= w <= y2
+            seen += 1
+    assert seen > 0
+
+
+def test_cache_reuse_and_force(tmp_path: Path) -> None:
+    params = SynthParams(frames=3, seed=5, sequence="07")
+    first = render_sequence(tmp_path, params, workers=1, progress=False)
+    png = tmp_path / "sequences" / "07" / "image_0" / "000000.png"
+    stamp = png.stat().st_mtime_ns
+    again = render_sequence(tmp_path, params, workers=1, progress=False)
+    assert not first.reused and again.reused and png.stat().st_mtime_ns == stamp
+    forced = render_sequence(tmp_path, params, force=True, workers=1, progress=False)
+    assert not forced.reused and png.stat().st_mtime_ns != stamp
+    assert png.read_bytes() == (tmp_path / "sequences" / "07" / "image_0" / "000000.png").read_bytes()
+    # Other parameters give another manifest, so they do not match the cache.
+    assert manifest_for(SynthParams(frames=3, seed=6, sequence="07"), 3, Camera()) != manifest_for(
+        params, 3, Camera())
+    # A missing file invalidates the cache: re-rendered, and the file is back.
+    missing = tmp_path / "sequences" / "07" / "image_1" / "000002.png"
+    missing.unlink()
+    assert not render_sequence(tmp_path, params, workers=1, progress=False).reused
+    assert missing.is_file()
+
+
+def test_cli_reuses_and_rejects_bad_input(tmp_path: Path, capsys) -> None:
+    assert synth_main(["--out", str(tmp_path), "--frames", "2", "--workers", "1", "--quiet"]) == 0
+    assert synth_main(["--out", str(tmp_path), "--frames", "2", "--workers", "1", "--quiet"]) == 0
+    assert "reused" in capsys.readouterr().out
+    assert synth_main(["--out", str(tmp_path), "--poses", str(tmp_path / "nope.txt")]) == 2
+    assert "poses file not found" in capsys.readouterr().err
+    assert synth_main(["--out", str(tmp_path), "--sequence", "7"]) == 2
+
+
+def test_bad_parameters_raise_clear_errors(town_and_route) -> None:
+    with pytest.raises(SynthError, match="two digits"):
+        SynthParams(sequence="x1").validate()
+    with pytest.raises(SynthError, match="every"):
+        SynthParams(every=0).validate()
+    with pytest.raises(SynthError, match="vehicles"):
+        SynthParams(vehicles=-1).validate()
+    with pytest.raises(RouteError, match="block"):
+        builtin_route(block=10.0)
+    with pytest.raises(ValueError, match="4x4"):
+        Renderer(town_and_route[0]).render(np.eye(3))
+
+
+def test_builtin_route_revisits_places() -> None:
+    route = builtin_route()
+    assert 300 <= len(route.poses) <= 400
+    pos = route.positions
+    arc = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))))
+    # Pairs of frames more than 60 m of driving apart that are less than 2 m apart in space.
+    far_apart = np.abs(arc[:, None] - arc[None, :]) > 60.0
+    dist = np.linalg.norm(pos[:, None] - pos[None, :], axis=2)
+    assert dist[far_apart].min() < 2.0
+    # The revisit is long (a loop closure over many frames), not one crossing.
+    assert np.count_nonzero((dist < 2.0).any(axis=1) & far_apart.any(axis=1)) > 30
+
+
+def test_route_follows_kitti_poses_file() -> None:
+    poses_file = shared_dir() / "data" / "kitti-gt" / "poses" / "07.txt"
+    route = route_from_kitti_poses(poses_file, every=4, frames=40)
+    assert len(route.poses) == 40 and np.allclose(route.poses[0], np.eye(4))
+    assert route.streets and route.length > 50
+    town = generate_town(route, seed=0)
+    assert town.buildings
+    # Buildings stay off the road and pavement: no footprint corner within 5 m of the driven path.
+    corners = np.concatenate([b.footprint for b in town.buildings])
+    gap = np.linalg.norm(corners[:, None] - route.positions[None], axis=2).min()
+    assert gap > 5.0  # facades start 7.6 m from the street centre, the car drives 1.75 m right of it
