@@ -10,7 +10,7 @@ False positives: detections overlapping no vehicle (IoU < 0.3 with every ground-
 counted over all evaluated frames and, separately, on a sequence rendered with no vehicles at all.
 
     .venv/bin/python bench/bench_synth.py                       # full run, writes bench/results/synth-DATE.md
-    .venv/bin/python bench/bench_synth.py --preview /tmp/p.png  # also a mosaic with boxes (green truth, red det)
+    .venv/bin/python bench/bench_synth.py --preview /tmp/p.png  # + mosaic (green truth, red detections)
 """
 
 from __future__ import annotations
@@ -31,8 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from services.replay.synth.render import Renderer  # noqa: E402
-from services.replay.synth.writer import SynthParams, build_routes, render_sequence  # noqa: E402
 from services.replay.synth.town import generate_town  # noqa: E402
+from services.replay.synth.writer import SynthParams, build_routes, render_sequence  # noqa: E402
 
 MODEL = ROOT.parent / "shared" / "models" / "yolox_nano_coco.onnx"
 
@@ -67,7 +67,7 @@ def _ort_detector(size: tuple[int, int]):
         r = min(h_in / bgr.shape[0], w_in / bgr.shape[1])
         canvas = np.full((h_in, w_in, 3), 114, np.float32)
         rs = cv2.resize(bgr, (int(bgr.shape[1] * r), int(bgr.shape[0] * r)), interpolation=cv2.INTER_LINEAR)
-        canvas[:rs.shape[0], :rs.shape[1]] = rs
+        canvas[: rs.shape[0], : rs.shape[1]] = rs
         raw = sess.run(None, {"images": canvas.transpose(2, 0, 1)[None]})[0][0]
         xy = (raw[:, :2] + grid) * stride
         wh = np.exp(raw[:, 2:4]) * stride
@@ -97,9 +97,13 @@ def iou(a, b) -> float:
 
 def match_frame(truth: list[dict], dets: list, min_width: float, min_visible: float) -> dict:
     """Greedy IoU matching of one frame: eligible truths found/missed, class agreement, false positives."""
-    eligible = [t for t in truth if t["box"][2] - t["box"][0] >= min_width and t["visible_fraction"] >= min_visible]
-    pairs = sorted(((iou(t["box"], d[2]), ti, di) for ti, t in enumerate(eligible) for di, d in enumerate(dets)),
-                   reverse=True)
+    eligible = [
+        t for t in truth if t["box"][2] - t["box"][0] >= min_width and t["visible_fraction"] >= min_visible
+    ]
+    pairs = sorted(
+        ((iou(t["box"], d[2]), ti, di) for ti, t in enumerate(eligible) for di, d in enumerate(dets)),
+        reverse=True,
+    )
     used_t, used_d, found, same_class = set(), set(), 0, 0
     for v, ti, di in pairs:
         if v < 0.5:
@@ -108,14 +112,26 @@ def match_frame(truth: list[dict], dets: list, min_width: float, min_visible: fl
             continue
         used_t.add(ti), used_d.add(di)
         found += 1
-        same_class += int(dets[di][0] == eligible[ti]["class"] or (dets[di][0] == "bus"
-                                                                 and eligible[ti]["class"] == "truck"))
+        same_class += int(
+            dets[di][0] == eligible[ti]["class"]
+            or (dets[di][0] == "bus" and eligible[ti]["class"] == "truck")
+        )
     fp = sum(1 for d in dets if all(iou(t["box"], d[2]) < 0.3 for t in truth))
     missed = [t for ti, t in enumerate(eligible) if ti not in used_t]
-    return {"eligible": len(eligible), "found": found, "same_class": same_class, "fp": fp, "missed": missed,
-            "by_class": {c: (sum(1 for t in eligible if t["class"] == c),
-                             sum(1 for ti, t in enumerate(eligible) if ti in used_t and t["class"] == c))
-                         for c in ("car", "truck")}}
+    return {
+        "eligible": len(eligible),
+        "found": found,
+        "same_class": same_class,
+        "fp": fp,
+        "missed": missed,
+        "by_class": {
+            c: (
+                sum(1 for t in eligible if t["class"] == c),
+                sum(1 for ti, t in enumerate(eligible) if ti in used_t and t["class"] == c),
+            )
+            for c in ("car", "truck")
+        },
+    }
 
 
 def render_timing(params: SynthParams, frames: list[int]) -> list[float]:
@@ -133,26 +149,44 @@ def render_timing(params: SynthParams, frames: list[int]) -> list[float]:
 
 
 def preview(seq: Path, doc: dict, detect, frames: list[int], out: Path) -> None:
-    """Mosaic of ``frames`` (left images) with truth boxes (green; thin when not eligible) and detections (red)."""
+    """Mosaic of ``frames`` (left images): truth boxes green (thin: not eligible), detections red."""
     tiles = []
     for f in frames:
         img = cv2.imread(str(seq / "image_0" / f"{f:06d}.png"), cv2.IMREAD_GRAYSCALE)
         vis = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         for t in doc["frames"].get(str(f), []):
             x1, y1, x2, y2 = t["box"]
-            cv2.rectangle(vis, (x1, y1), (x2 - 1, y2 - 1), (0, 200, 0), 2 if t["visible_fraction"] >= 0.7 else 1)
-            cv2.putText(vis, f'{t["class"]} {t["visible_fraction"]:.2f}', (x1 + 2, y1 + 14),
-                        cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 200, 0), 1, cv2.LINE_AA)
+            cv2.rectangle(
+                vis, (x1, y1), (x2 - 1, y2 - 1), (0, 200, 0), 2 if t["visible_fraction"] >= 0.7 else 1
+            )
+            cv2.putText(
+                vis,
+                f"{t['class']} {t['visible_fraction']:.2f}",
+                (x1 + 2, y1 + 14),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.45,
+                (0, 200, 0),
+                1,
+                cv2.LINE_AA,
+            )
         for cls, score, box in detect(img):
             x1, y1, x2, y2 = (int(round(v)) for v in box)
             cv2.rectangle(vis, (x1, y1), (x2, y2), (0, 0, 255), 1)
-            cv2.putText(vis, f"{cls} {score:.2f}", (x1 + 2, y2 - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 255), 1,
-                        cv2.LINE_AA)
+            cv2.putText(
+                vis,
+                f"{cls} {score:.2f}",
+                (x1 + 2, y2 - 4),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.45,
+                (0, 0, 255),
+                1,
+                cv2.LINE_AA,
+            )
         cv2.putText(vis, f"frame {f}", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 0), 1, cv2.LINE_AA)
         tiles.append(vis)
     if len(tiles) % 2:
         tiles.append(np.zeros_like(tiles[0]))
-    rows = [np.hstack(tiles[i:i + 2]) for i in range(0, len(tiles), 2)]
+    rows = [np.hstack(tiles[i : i + 2]) for i in range(0, len(tiles), 2)]
     cv2.imwrite(str(out), np.vstack(rows))
 
 
@@ -167,7 +201,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--preview", type=Path, default=None, help="save a mosaic of frames with boxes here")
     ap.add_argument("--preview-frames", default="", help="comma-separated frames for the mosaic")
-    ap.add_argument("--out", type=Path, default=None, help="results markdown (default bench/results/synth-DATE.md)")
+    ap.add_argument(
+        "--out", type=Path, default=None, help="results markdown (default bench/results/synth-DATE.md)"
+    )
     ap.add_argument("--no-results", action="store_true", help="do not write the markdown file")
     args = ap.parse_args(argv)
     size = tuple(int(v) for v in args.size.lower().split("x"))
@@ -201,16 +237,26 @@ def main(argv: list[str] | None = None) -> int:
                 rate = totals["found"] / max(totals["eligible"], 1)
                 print(f"detect {i + 1}/{len(evaluated)} frames, rate so far {rate:.1%}", flush=True)
         if args.preview is not None:
-            pf = [int(v) for v in args.preview_frames.split(",") if v] or [int(v) for v in np.linspace(0, n - 1, 8)]
+            pf = [int(v) for v in args.preview_frames.split(",") if v] or [
+                int(v) for v in np.linspace(0, n - 1, 8)
+            ]
             preview(seq, doc, detect, pf, args.preview)
             print(f"preview written to {args.preview}")
     # False positives on a street without any vehicle (short sequence, every 6th frame of the route).
     with tempfile.TemporaryDirectory(prefix="bench-synth-empty-") as tmp:
-        empty = render_sequence(tmp, SynthParams(seed=args.seed, vehicles=0, frames=args.frames), workers=args.workers,
-                                progress=False)
+        empty = render_sequence(
+            tmp,
+            SynthParams(seed=args.seed, vehicles=0, frames=args.frames),
+            workers=args.workers,
+            progress=False,
+        )
         empty_frames = list(range(0, empty.frames, 6))
-        empty_fp = sum(len(detect(cv2.imread(str(empty.sequence_dir / "image_0" / f"{f:06d}.png"),
-                                             cv2.IMREAD_GRAYSCALE))) for f in empty_frames)
+        empty_fp = sum(
+            len(
+                detect(cv2.imread(str(empty.sequence_dir / "image_0" / f"{f:06d}.png"), cv2.IMREAD_GRAYSCALE))
+            )
+            for f in empty_frames
+        )
     timing = render_timing(params, list(range(0, n, max(n // 40, 1))))
     rate = totals["found"] / max(totals["eligible"], 1)
     lines = [
@@ -222,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         "| measure | value |",
         "|---|---|",
         f"| frames (stereo pairs) | {n} |",
-        f"| total render + write, {args.workers} worker(s), incl. town generation and PNG writing | {total_s:.1f} s |",
+        f"| total render + write, {args.workers} worker(s), incl. town and PNG writing | {total_s:.1f} s |",
         f"| per stereo pair (total / frames) | {1000 * total_s / n:.0f} ms |",
         f"| per image, one process, warm textures: median (p90) | {statistics.median(timing):.1f} "
         f"({np.percentile(timing, 90):.1f}) ms |",
@@ -233,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         f"| **detection rate** (IoU >= 0.5, score >= 0.3) | **{rate:.1%}** |",
         f"| cars found / eligible | {by_class['car'][1]} / {by_class['car'][0]} |",
         f"| trucks found / eligible | {by_class['truck'][1]} / {by_class['truck'][0]} |",
-        f"| matched with the right class (truck = truck or bus) | {totals['same_class']} / {totals['found']} |",
+        f"| matched with the right class (truck: truck, bus) | {totals['same_class']} / {totals['found']} |",
         f"| false positives (no vehicle within IoU 0.3), all evaluated frames | {totals['fp']} |",
         f"| false positives on {len(empty_frames)} frames of the town without vehicles | {empty_fp} |",
         f"| missed eligible widths (px), median | "

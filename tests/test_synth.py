@@ -52,8 +52,10 @@ def test_layout_is_complete_kitti(rendered: Path) -> None:
             assert cv2.imread(str(seq / sub / name), cv2.IMREAD_UNCHANGED).shape == (376, 1241)
     times = np.loadtxt(seq / "times.txt")
     assert np.allclose(times, np.arange(FRAMES) * 0.1)
-    calib = {line.split(":")[0]: np.array(line.split()[1:], float).reshape(3, 4)
-             for line in (seq / "calib.txt").read_text().splitlines()}
+    calib = {
+        line.split(":")[0]: np.array(line.split()[1:], float).reshape(3, 4)
+        for line in (seq / "calib.txt").read_text().splitlines()
+    }
     assert set(calib) == {"P0", "P1", "P2", "P3"}
     fx = calib["P0"][0, 0]
     assert 700 < fx < 730 and 600 < calib["P0"][0, 2] < 615 and 180 < calib["P0"][1, 2] < 190
@@ -120,8 +122,16 @@ def test_disparity_matches_rendered_depth(town_and_route) -> None:
     pose = route.poses[30]
     left = renderer.render(pose, with_depth=True)
     right = renderer.render(right_pose(pose, cam.baseline))
-    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=128, blockSize=7, P1=8 * 49, P2=32 * 49,
-                                 uniquenessRatio=10, speckleWindowSize=100, speckleRange=2)
+    sgbm = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=128,
+        blockSize=7,
+        P1=8 * 49,
+        P2=32 * 49,
+        uniquenessRatio=10,
+        speckleWindowSize=100,
+        speckleRange=2,
+    )
     disp = sgbm.compute(left.image, right.image).astype(np.float32) / 16.0
     expected = cam.fx * cam.baseline * left.inv_depth
     valid = (disp > 1) & (left.inv_depth > 0) & (expected < 120)
@@ -144,8 +154,9 @@ def test_rendered_vehicle_box_matches_projection(town_and_route) -> None:
             if v.visible_fraction < 0.9:
                 continue
             veh = town.vehicles[v.id]
-            centre = world_to_cam @ np.array([veh.position[0], veh.position[1] - veh.size[2] / 2,
-                                              veh.position[2], 1.0])
+            centre = world_to_cam @ np.array(
+                [veh.position[0], veh.position[1] - veh.size[2] / 2, veh.position[2], 1.0]
+            )
             u = cam.fx * centre[0] / centre[2] + cam.cx
             w = cam.fy * centre[1] / centre[2] + cam.cy
             x1, y1, x2, y2 = v.box
@@ -166,7 +177,8 @@ def test_cache_reuse_and_force(tmp_path: Path) -> None:
     assert png.read_bytes() == (tmp_path / "sequences" / "07" / "image_0" / "000000.png").read_bytes()
     # Other parameters give another manifest, so they do not match the cache.
     assert manifest_for(SynthParams(frames=3, seed=6, sequence="07"), 3, Camera()) != manifest_for(
-        params, 3, Camera())
+        params, 3, Camera()
+    )
     # A missing file invalidates the cache: re-rendered, and the file is back.
     missing = tmp_path / "sequences" / "07" / "image_1" / "000002.png"
     missing.unlink()

@@ -76,8 +76,9 @@ class Frame:
     vehicles: list[VehicleView]
 
 
-def _clip_segment_to_wedge(p0: np.ndarray, p1: np.ndarray, near: float, tan_r: float,
-                           tan_l: float) -> tuple[float, float] | None:
+def _clip_segment_to_wedge(
+    p0: np.ndarray, p1: np.ndarray, near: float, tan_r: float, tan_l: float
+) -> tuple[float, float] | None:
     """Parameter range [t0, t1] of the camera-frame ground segment p0->p1 ((x, z) pairs) inside the view
     wedge z >= near, x <= z * tan_r, -x <= z * tan_l. None when it misses."""
     t0, t1 = 0.0, 1.0
@@ -108,8 +109,16 @@ class Renderer:
     (grey levels). Facade textures are generated lazily per face from the building seed (deterministic).
     """
 
-    def __init__(self, town: Town, camera: Camera = Camera(), max_distance: float = 160.0,
-                 segment_m: float = 4.0, near: float = 0.3, noise_sigma: float = 1.2, blur_sigma: float = 0.55):
+    def __init__(
+        self,
+        town: Town,
+        camera: Camera = Camera(),
+        max_distance: float = 160.0,
+        segment_m: float = 4.0,
+        near: float = 0.3,
+        noise_sigma: float = 1.2,
+        blur_sigma: float = 0.55,
+    ):
         self.town, self.cam = town, camera
         self.max_distance, self.segment_m, self.near = max_distance, segment_m, near
         self.noise_sigma, self.blur_sigma = noise_sigma, blur_sigma
@@ -161,13 +170,20 @@ class Renderer:
         self.ground_levels = [g.image]
         for _ in range(6):
             prev = self.ground_levels[-1]
-            self.ground_levels.append(cv2.resize(prev, (max(prev.shape[1] // 2, 1), max(prev.shape[0] // 2, 1)),
-                                                 interpolation=cv2.INTER_AREA))
+            self.ground_levels.append(
+                cv2.resize(
+                    prev,
+                    (max(prev.shape[1] // 2, 1), max(prev.shape[0] // 2, 1)),
+                    interpolation=cv2.INTER_AREA,
+                )
+            )
         self.ground_fill = float(np.mean(g.image[::16, ::16]))
         cam = self.cam
         rows = np.arange(cam.height, dtype=np.float64)
         below = rows + 0.5 > cam.cy + 0.5
-        self.ground_inv_depth_rows = np.where(below, (rows - cam.cy) / (cam.fy * self.h), 0.0).astype(np.float32)
+        self.ground_inv_depth_rows = np.where(below, (rows - cam.cy) / (cam.fy * self.h), 0.0).astype(
+            np.float32
+        )
         # Mip level per row: geometric mean of lateral and in-depth texel footprint per pixel.
         z = np.where(below, cam.fy * self.h / np.maximum(rows - cam.cy, 1e-3), np.inf)
         lateral = z / cam.fx / g.res
@@ -187,7 +203,7 @@ class Renderer:
         u = np.arange(cam.width, dtype=np.float64) - cam.cx
         v = np.arange(self.sky_rows, dtype=np.float64) - cam.cy
         self.sky_az = (np.arctan(u / cam.fx) * self.pano_w / (2 * np.pi)).astype(np.float32)
-        elev = np.arctan(-v[:, None] / np.sqrt(cam.fx ** 2 + u[None, :] ** 2))
+        elev = np.arctan(-v[:, None] / np.sqrt(cam.fx**2 + u[None, :] ** 2))
         self.sky_map_y = (self.pano_horizon - elev * cam.fx).astype(np.float32)
 
     # --- textures ----------------------------------------------------------------------------------
@@ -199,13 +215,14 @@ class Renderer:
         if tex is None:
             rng = np.random.default_rng(np.random.SeedSequence([self._seeds[key[0]], key[1]]))
             length = float(np.linalg.norm(self.f_p1[face] - self.f_p0[face]))
-            tex = textures.facade_texture(length, float(self.f_h[face]), rng, FACADE_PX_PER_M,
-                                          street_facing=key[1] == 0)
+            tex = textures.facade_texture(
+                length, float(self.f_h[face]), rng, FACADE_PX_PER_M, street_facing=key[1] == 0
+            )
             self._textures[key] = tex
         return tex
 
     def _facade_level(self, face: int, lx: int, ly: int, haze: int) -> np.ndarray:
-        """Mip level ``(lx, ly)`` of a facade with its sun light and ``haze`` / 20 of distance haze baked in."""
+        """Mip level ``(lx, ly)`` of a facade, its sun light and ``haze`` / 20 of distance haze baked in."""
         key = (int(self.f_bid[face]), int(self.f_idx[face]), lx, ly, haze)
         lvl = self._levels.get(key)
         if lvl is None:
@@ -249,8 +266,9 @@ class Renderer:
             drawn[vid] = self._draw_vehicle(img, face_ids, coef, ids, veh_inv, vid, r_cw, t_cw)
         inv_depth = None
         if with_depth:
-            inv_depth = np.maximum(np.maximum(self.face_inv_depth(face_ids, coef), veh_inv),
-                                   self.ground_inv_depth_rows[:, None])
+            inv_depth = np.maximum(
+                np.maximum(self.face_inv_depth(face_ids, coef), veh_inv), self.ground_inv_depth_rows[:, None]
+            )
             # Vehicles are drawn over facades: there, the vehicle depth wins.
             inv_depth = np.where(ids > 0, veh_inv, inv_depth)
         out = self._finish(img, noise_seed)
@@ -260,8 +278,9 @@ class Renderer:
         heading = np.arctan2(pose[0, 2], pose[2, 2])
         map_x = np.mod(self.sky_az[None, :] + heading * self.pano_w / (2 * np.pi), self.pano_w)
         map_x = np.broadcast_to(map_x, self.sky_map_y.shape).astype(np.float32)
-        img[:self.sky_rows] = cv2.remap(self.pano, map_x, self.sky_map_y, cv2.INTER_LINEAR,
-                                        borderMode=cv2.BORDER_WRAP)
+        img[: self.sky_rows] = cv2.remap(
+            self.pano, map_x, self.sky_map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP
+        )
 
     def _draw_ground(self, img: np.ndarray, r_cw: np.ndarray, t_cw: np.ndarray) -> None:
         g = self.town.ground
@@ -274,12 +293,18 @@ class Renderer:
             r1 = r
             while r1 < cam.height and rows[r1] == lvl:
                 r1 += 1
-            scale = g.res * (2 ** lvl)
+            scale = g.res * (2**lvl)
             h_mat = self.K @ np.column_stack([r_cw[:, 0] * scale, r_cw[:, 2] * scale, origin])
             shift = np.array([[1, 0, 0], [0, 1, -r], [0, 0, 1.0]])
-            cv2.warpPerspective(self.ground_levels[lvl], shift @ h_mat, (cam.width, r1 - r),
-                                dst=img[r:r1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                borderValue=self.ground_fill)
+            cv2.warpPerspective(
+                self.ground_levels[lvl],
+                shift @ h_mat,
+                (cam.width, r1 - r),
+                dst=img[r:r1],
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=self.ground_fill,
+            )
             r = r1
 
     def _project(self, pts_w: np.ndarray, r_cw: np.ndarray, t_cw: np.ndarray) -> np.ndarray:
@@ -308,8 +333,9 @@ class Renderer:
         out[:, 1] = out[:, 1] * cam.fy + cam.cy
         return out
 
-    def _draw_buildings(self, img: np.ndarray, face_ids: np.ndarray, pose: np.ndarray, r_cw: np.ndarray,
-                        t_cw: np.ndarray) -> None:
+    def _draw_buildings(
+        self, img: np.ndarray, face_ids: np.ndarray, pose: np.ndarray, r_cw: np.ndarray, t_cw: np.ndarray
+    ) -> None:
         if not len(self.f_p0):
             return
         cam_xz = pose[[0, 2], 3]
@@ -334,8 +360,15 @@ class Renderer:
             if span is not None:
                 self._draw_facade(img, face_ids, int(cand[k]), span, r_cw, t_cw)
 
-    def _draw_facade(self, img: np.ndarray, face_ids: np.ndarray, face: int, span: tuple[float, float],
-                     r_cw: np.ndarray, t_cw: np.ndarray) -> None:
+    def _draw_facade(
+        self,
+        img: np.ndarray,
+        face_ids: np.ndarray,
+        face: int,
+        span: tuple[float, float],
+        r_cw: np.ndarray,
+        t_cw: np.ndarray,
+    ) -> None:
         """Warp the visible part of one facade, sub-quad by sub-quad, straight into ``img``.
 
         BORDER_TRANSPARENT writes only pixels that map inside the (column-sliced) texture, so no masks are
@@ -355,7 +388,7 @@ class Renderer:
         tops = top0 + np.outer(edges * length, e3)
         pc = np.concatenate([tops, tops + (0, height, 0)]) @ r_cw.T + t_cw
         pix = self._to_pixels(pc)
-        top_px, bot_px = pix[:n_seg + 1], pix[n_seg + 1:]
+        top_px, bot_px = pix[: n_seg + 1], pix[n_seg + 1 :]
         dist = float(np.linalg.norm(pc[n_seg // 2]))
         # Haze in steps of 1/20, none in the first 30 m (keeps the texture cache small).
         haze = int(round(20 * (1.0 - np.exp(-max(dist - 30.0, 0.0) / HAZE_RANGE))))
@@ -380,19 +413,29 @@ class Renderer:
             origin = r_cw @ (top0 + e3 * (c0 * sx)) + t_cw
             h_mat = self.K @ np.column_stack([col_u * sx, r_cw[:, 1] * sy, origin])
             h_mat = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]]) @ h_mat
-            cv2.warpPerspective(tex[:, c0:c1], h_mat, (x1 - x0, y1 - y0), dst=img[y0:y1, x0:x1],
-                                flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
+            cv2.warpPerspective(
+                tex[:, c0:c1],
+                h_mat,
+                (x1 - x0, y1 - y0),
+                dst=img[y0:y1, x0:x1],
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_TRANSPARENT,
+            )
             cv2.fillConvexPoly(face_ids, np.round(quad * 16).astype(np.int32), int(face) + 1, cv2.LINE_8, 4)
 
     def face_plane_coefficients(self, r_cw: np.ndarray, t_cw: np.ndarray) -> np.ndarray:
         """(F + 1, 3) coefficients (a, b, c) with 1/Z = a (u - cx) + b (v - cy) + c for each facade plane
-        (row 0: no facade, all zero). A plane n.X = d seen by the camera has 1/Z = (n . K^-1 [u, v, 1]) / d."""
+        (row 0: no facade, all zero). A plane n.X = d seen by the camera has
+        1/Z = (n . K^-1 [u, v, 1]) / d."""
         cam = self.cam
         coef = np.zeros((len(self.f_p0) + 1, 3), np.float32)
         if not len(self.f_p0):
             return coef
         n_c = np.column_stack([self.f_n[:, 0], np.zeros(len(self.f_n)), self.f_n[:, 1]]) @ r_cw.T
-        p_c = np.column_stack([self.f_p0[:, 0], np.full(len(self.f_p0), self.h), self.f_p0[:, 1]]) @ r_cw.T + t_cw
+        p_c = (
+            np.column_stack([self.f_p0[:, 0], np.full(len(self.f_p0), self.h), self.f_p0[:, 1]]) @ r_cw.T
+            + t_cw
+        )
         d = np.einsum("ij,ij->i", n_c, p_c)
         d = np.where(np.abs(d) < 1e-9, 1e-9, d)
         coef[1:] = np.column_stack([n_c[:, 0] / cam.fx / d, n_c[:, 1] / cam.fy / d, n_c[:, 2] / d])
@@ -409,7 +452,9 @@ class Renderer:
 
     # --- vehicles ----------------------------------------------------------------------------------
 
-    def _visible_vehicles(self, pose: np.ndarray, r_cw: np.ndarray, t_cw: np.ndarray) -> list[tuple[int, float]]:
+    def _visible_vehicles(
+        self, pose: np.ndarray, r_cw: np.ndarray, t_cw: np.ndarray
+    ) -> list[tuple[int, float]]:
         """(vehicle id, distance) of vehicles possibly in view, far to near."""
         if not len(self._veh_pos):
             return []
@@ -419,8 +464,8 @@ class Renderer:
         local = rel @ r2.T
         radius = 4.5
         ok = (dist < self.max_distance * 0.6) & (local[:, 1] > -radius)
-        ok &= (local[:, 0] - radius <= (local[:, 1] + radius) * self.tan_r)
-        ok &= (-local[:, 0] - radius <= (local[:, 1] + radius) * self.tan_l)
+        ok &= local[:, 0] - radius <= (local[:, 1] + radius) * self.tan_r
+        ok &= -local[:, 0] - radius <= (local[:, 1] + radius) * self.tan_l
         idx = np.flatnonzero(ok)
         idx = idx[np.argsort(-dist[idx], kind="stable")]
         return [(self.town.vehicles[i].id, float(dist[i])) for i in idx]
@@ -452,8 +497,17 @@ class Renderer:
             self._draw_lists[vid] = dl
         return dl
 
-    def _draw_vehicle(self, img: np.ndarray, face_ids: np.ndarray, coef: np.ndarray, ids: np.ndarray,
-                      veh_inv: np.ndarray, vid: int, r_cw: np.ndarray, t_cw: np.ndarray) -> tuple[int, tuple[int, int, int, int]]:
+    def _draw_vehicle(
+        self,
+        img: np.ndarray,
+        face_ids: np.ndarray,
+        coef: np.ndarray,
+        ids: np.ndarray,
+        veh_inv: np.ndarray,
+        vid: int,
+        r_cw: np.ndarray,
+        t_cw: np.ndarray,
+    ) -> tuple[int, tuple[int, int, int, int]]:
         """Draw one vehicle where no facade is nearer; returns (silhouette area in px incl. off-image parts,
         in-image box of the drawing (x0, y0, x1, y1)); area 0 when not in view."""
         cam = self.cam
@@ -467,7 +521,7 @@ class Renderer:
         for k in order:
             if not facing[k]:
                 continue
-            v = pc[dl.start[k]:dl.end[k]]
+            v = pc[dl.start[k] : dl.end[k]]
             if v[:, 2].min() < self.near:
                 v = self._clip_near(v)
                 if len(v) < 3:
@@ -511,8 +565,12 @@ class Renderer:
         veh_inv[iy0:iy1, ix0:ix1][solid] = 1.0 / z_mean
         return total, (ix0, iy0, ix1, iy1)
 
-    def _vehicle_views(self, ids: np.ndarray, views: list[tuple[int, float]],
-                       drawn: dict[int, tuple[int, tuple[int, int, int, int]]]) -> list[VehicleView]:
+    def _vehicle_views(
+        self,
+        ids: np.ndarray,
+        views: list[tuple[int, float]],
+        drawn: dict[int, tuple[int, tuple[int, int, int, int]]],
+    ) -> list[VehicleView]:
         out = []
         by_id = {v.id: v for v in self.town.vehicles}
         for vid, dist in views:
@@ -523,8 +581,15 @@ class Renderer:
             if not len(xs):
                 continue
             box = (int(x0 + xs.min()), int(y0 + ys.min()), int(x0 + xs.max()) + 1, int(y0 + ys.max()) + 1)
-            out.append(VehicleView(id=vid, cls=by_id[vid].cls, box=box,
-                                   visible_fraction=round(min(len(xs) / total, 1.0), 4), distance=round(dist, 3)))
+            out.append(
+                VehicleView(
+                    id=vid,
+                    cls=by_id[vid].cls,
+                    box=box,
+                    visible_fraction=round(min(len(xs) / total, 1.0), 4),
+                    distance=round(dist, 3),
+                )
+            )
         return out
 
     def _finish(self, img: np.ndarray, noise_seed: int) -> np.ndarray:
@@ -535,7 +600,7 @@ class Renderer:
             # (sigma ~1 grey level) to create trackable corners of its own.
             rng = np.random.default_rng(int(noise_seed) & 0x7FFFFFFF)
             oy, ox = rng.integers(0, NOISE_PAD, 2)
-            noise = self._noise[oy:oy + out.shape[0], ox:ox + out.shape[1]]
+            noise = self._noise[oy : oy + out.shape[0], ox : ox + out.shape[1]]
             out = np.clip(out.astype(np.int16) + noise, 0, 255).astype(np.uint8)
         return out
 
@@ -573,8 +638,10 @@ class _DrawList:
             for face in part.faces:
                 t_face, normal = shade(face.pts, part.centre, face.tone)
                 items = [(face.pts, t_face if face.shaded else face.tone, True)]
-                items += [(d.pts, shade(d.pts, part.centre, d.tone)[0] if d.shaded else d.tone, False)
-                          for d in face.decals]
+                items += [
+                    (d.pts, shade(d.pts, part.centre, d.tone)[0] if d.shaded else d.tone, False)
+                    for d in face.decals
+                ]
                 for pts, t, is_solid in items:
                     verts.append(pts)
                     start.append(n)
@@ -585,11 +652,21 @@ class _DrawList:
                     pn.append(normal)
                     solid.append(is_solid)
                     part_of.append(pi)
-        return cls(np.concatenate(verts), np.array(start), np.array(end), tone, np.array(ppt), np.array(pn),
-                   solid, np.array(part_of))
+        return cls(
+            np.concatenate(verts),
+            np.array(start),
+            np.array(end),
+            tone,
+            np.array(ppt),
+            np.array(pn),
+            solid,
+            np.array(part_of),
+        )
 
     def order_for(self, parts: list[Part], cam_w: np.ndarray) -> list[int]:
         """Polygon draw order: parts by layer (tyres, body, cabin / box and cab), far to near within a layer;
         polygons of one part in build order (faces before their decals)."""
-        key = {p: (parts[p].layer, -float(np.linalg.norm(parts[p].centre - cam_w))) for p in range(len(parts))}
+        key = {
+            p: (parts[p].layer, -float(np.linalg.norm(parts[p].centre - cam_w))) for p in range(len(parts))
+        }
         return sorted(range(len(self.start)), key=lambda k: key[int(self.part[k])])

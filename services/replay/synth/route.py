@@ -98,9 +98,11 @@ def _rounded_polyline(corners: np.ndarray, radius: float, step: float) -> tuple[
     return points, np.unwrap(headings)
 
 
-def _speed_profile(points: np.ndarray, headings: np.ndarray, v_max: float, lat_acc: float,
-                   lon_acc: float) -> np.ndarray:
-    """Speed at each sample: capped by lateral acceleration in curves, limited accel/decel (forward/back pass)."""
+def _speed_profile(
+    points: np.ndarray, headings: np.ndarray, v_max: float, lat_acc: float, lon_acc: float
+) -> np.ndarray:
+    """Speed at each sample: capped by lateral acceleration in curves, with limited accel/decel
+    (a forward and a backward pass)."""
     ds = np.linalg.norm(np.diff(points, axis=0), axis=1)
     curvature = np.abs(np.gradient(headings)) / np.maximum(np.append(ds, ds[-1]), 1e-6)
     # Smooth curvature over ~2 m so the fillet tangency does not cause speed spikes.
@@ -119,8 +121,14 @@ def _frames_along(points: np.ndarray, headings: np.ndarray, speed: np.ndarray, d
     ds = np.linalg.norm(np.diff(points, axis=0), axis=1)
     t = np.concatenate(([0.0], np.cumsum(ds / np.maximum(0.5 * (speed[1:] + speed[:-1]), 0.1))))
     frame_t = np.arange(0.0, t[-1], dt)
-    return np.stack([np.interp(frame_t, t, points[:, 0]), np.interp(frame_t, t, points[:, 1]),
-                     np.interp(frame_t, t, headings)], axis=1)
+    return np.stack(
+        [
+            np.interp(frame_t, t, points[:, 0]),
+            np.interp(frame_t, t, points[:, 1]),
+            np.interp(frame_t, t, headings),
+        ],
+        axis=1,
+    )
 
 
 def _to_first_camera(xzh: np.ndarray, streets: list[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -139,8 +147,14 @@ def _to_first_camera(xzh: np.ndarray, streets: list[np.ndarray]) -> tuple[np.nda
     return out, [move(st) for st in streets]
 
 
-def builtin_route(block: float = 36.0, corner_radius: float = 9.0, v_max: float = 12.0,
-                  lat_acc: float = 4.5, lon_acc: float = 3.0, dt: float = FRAME_DT) -> Route:
+def builtin_route(
+    block: float = 36.0,
+    corner_radius: float = 9.0,
+    v_max: float = 12.0,
+    lat_acc: float = 4.5,
+    lon_acc: float = 3.0,
+    dt: float = FRAME_DT,
+) -> Route:
     """The default drive: around block A, then around blocks A+B (a detour), right-hand traffic.
 
     Two blocks of ``block`` metres (street centreline spacing) side by side: A spans x in [-block, 0],
@@ -162,8 +176,16 @@ def builtin_route(block: float = 36.0, corner_radius: float = 9.0, v_max: float 
     lane = centre + LANE_OFFSET * right
     speed = _speed_profile(lane, heads, v_max, lat_acc, lon_acc)
     xzh = _frames_along(lane, heads, speed, dt)
-    streets = [np.array(s, float) for s in (
-        [(-b, 0), (b, 0)], [(-b, b), (b, b)], [(-b, 0), (-b, b)], [(0, 0), (0, b)], [(b, 0), (b, b)])]
+    streets = [
+        np.array(s, float)
+        for s in (
+            [(-b, 0), (b, 0)],
+            [(-b, b), (b, b)],
+            [(-b, 0), (-b, b)],
+            [(0, 0), (0, b)],
+            [(b, 0), (b, b)],
+        )
+    ]
     xzh, streets = _to_first_camera(xzh, streets)
     poses = np.stack([level_pose(x, z, h) for x, z, h in xzh]) + 0.0  # no "-0" in the files
     return Route(poses=poses, streets=streets)

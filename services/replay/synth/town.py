@@ -41,8 +41,8 @@ class Building:
 
 @dataclass(frozen=True)
 class Vehicle:
-    """A parked vehicle. ``position`` (x, y, z): centre of its footprint on the ground; ``yaw``: heading of its
-    front (angle from +z towards +x); ``size``: (length, width, height) m; ``shade``: body grey 0-255;
+    """A parked vehicle. ``position`` (x, y, z): centre of its footprint on the ground; ``yaw``: heading of
+    its front (angle from +z towards +x); ``size``: (length, width, height) m; ``shade``: body grey 0-255;
     ``seed``: shape variations."""
 
     id: int
@@ -56,7 +56,8 @@ class Vehicle:
 
 @dataclass(frozen=True)
 class GroundMap:
-    """Top-down ground texture: pixel (row, col) is ground point ``x = x0 + col * res``, ``z = z0 + row * res``."""
+    """Top-down ground texture: pixel (row, col) is ground point ``x = x0 + col * res``,
+    ``z = z0 + row * res``."""
 
     image: np.ndarray
     x0: float
@@ -104,7 +105,9 @@ class _Grid:
 
     def draw_polyline(self, poly: np.ndarray, half_width: float) -> None:
         thickness = max(int(round(2 * half_width / self.res)), 1)
-        cv2.polylines(self.cells, [self.px(poly)], False, 1, thickness=thickness, lineType=cv2.LINE_8, shift=4)
+        cv2.polylines(
+            self.cells, [self.px(poly)], False, 1, thickness=thickness, lineType=cv2.LINE_8, shift=4
+        )
 
     def polygon_mask(self, poly: np.ndarray) -> tuple[tuple[slice, slice], np.ndarray] | None:
         p = (poly - (self.x0, self.z0)) / self.res
@@ -140,8 +143,9 @@ def town_bounds(route: Route, margin: float = 35.0) -> tuple[float, float, float
 def place_buildings(route: Route, rng: np.random.Generator, grid_res: float = 0.25) -> list[Building]:
     """Rectangular buildings along both sides of every street, not covering streets, pavements or the path."""
     x_min, z_min, x_max, z_max = town_bounds(route)
-    grid = _Grid(x_min, z_min, int((x_max - x_min) / grid_res) + 1, int((z_max - z_min) / grid_res) + 1,
-                 grid_res)
+    grid = _Grid(
+        x_min, z_min, int((x_max - x_min) / grid_res) + 1, int((z_max - z_min) / grid_res) + 1, grid_res
+    )
     for street in route.streets:
         grid.draw_polyline(street, ROAD_HALF + SIDEWALK - 0.05)
     grid.draw_polyline(route.positions, 4.0)
@@ -166,9 +170,14 @@ def place_buildings(route: Route, rng: np.random.Generator, grid_res: float = 0.
                     foot = np.array([front, front + t * w, front + t * w + n * d, front + n * d])
                     if w >= 4.0 and d >= 4.0 and grid.free(foot):
                         grid.occupy(foot)
-                        buildings.append(Building(id=len(buildings), footprint=foot,
-                                                  height=float(rng.uniform(6.0, 22.0)),
-                                                  seed=int(rng.integers(0, 2**31 - 1))))
+                        buildings.append(
+                            Building(
+                                id=len(buildings),
+                                footprint=foot,
+                                height=float(rng.uniform(6.0, 22.0)),
+                                seed=int(rng.integers(0, 2**31 - 1)),
+                            )
+                        )
                         i += int(w / 0.5) + (0 if rng.random() < 0.85 else int(rng.uniform(1.0, 3.0) / 0.5))
                         placed = True
                         break
@@ -188,8 +197,13 @@ def _intersection_zones(streets: list[np.ndarray], grid: _Grid, half: float) -> 
     return count >= 2
 
 
-def place_vehicles(route: Route, rng: np.random.Generator, count: int | None, truck_share: float = 0.12,
-                   density: float = 0.55) -> list[Vehicle]:
+def place_vehicles(
+    route: Route,
+    rng: np.random.Generator,
+    count: int | None,
+    truck_share: float = 0.12,
+    density: float = 0.55,
+) -> list[Vehicle]:
     """Parked cars and box trucks in the parking lanes of every street, away from junctions and the path.
 
     ``count``: exact number wanted (capped by the free kerb space); None picks ``density`` of the free slots.
@@ -229,9 +243,17 @@ def place_vehicles(route: Route, rng: np.random.Generator, count: int | None, tr
     for vid, idx in enumerate(chosen):
         cls, centre, yaw, size = slots[idx]
         shade = int(rng.choice([rng.uniform(25, 70), rng.uniform(90, 170), rng.uniform(190, 240)]))
-        vehicles.append(Vehicle(id=vid, cls=cls, position=(float(centre[0]), CAMERA_HEIGHT, float(centre[1])),
-                                yaw=yaw, size=tuple(float(v) for v in size), shade=shade,
-                                seed=int(rng.integers(0, 2**31 - 1))))
+        vehicles.append(
+            Vehicle(
+                id=vid,
+                cls=cls,
+                position=(float(centre[0]), CAMERA_HEIGHT, float(centre[1])),
+                yaw=yaw,
+                size=tuple(float(v) for v in size),
+                shade=shade,
+                seed=int(rng.integers(0, 2**31 - 1)),
+            )
+        )
     return vehicles
 
 
@@ -240,7 +262,7 @@ def _dashes(poly: np.ndarray, on: float, off: float) -> list[np.ndarray]:
     pts, _ = _densify(poly, 0.25)
     period = int((on + off) / 0.25)
     n_on = int(on / 0.25)
-    return [pts[i:i + n_on + 1] for i in range(0, len(pts) - n_on, period)]
+    return [pts[i : i + n_on + 1] for i in range(0, len(pts) - n_on, period)]
 
 
 def _offset(poly: np.ndarray, dist: float) -> np.ndarray:
@@ -249,8 +271,9 @@ def _offset(poly: np.ndarray, dist: float) -> np.ndarray:
     return pts + dist * np.stack([tan[:, 1], -tan[:, 0]], axis=1)
 
 
-def paint_ground(route: Route, rng: np.random.Generator, res: float | None = None,
-                 max_pixels: int = 24_000_000) -> GroundMap:
+def paint_ground(
+    route: Route, rng: np.random.Generator, res: float | None = None, max_pixels: int = 24_000_000
+) -> GroundMap:
     """Top-down ground texture: yards, pavements with kerbs, asphalt with lane markings and cracks.
 
     ``res`` m/px (default 0.04, coarsened so the map stays under ``max_pixels``).
@@ -320,6 +343,10 @@ def generate_town(route: Route, seed: int = 0, vehicles: int | None = None) -> T
         raise TownError(f"vehicle count must be >= 0, got {vehicles}")
     ss = np.random.SeedSequence(seed)
     g_build, g_veh, g_ground = (np.random.default_rng(s) for s in ss.spawn(3))
-    return Town(streets=route.streets, buildings=place_buildings(route, g_build),
-                vehicles=place_vehicles(route, g_veh, vehicles), ground=paint_ground(route, g_ground),
-                seed=seed)
+    return Town(
+        streets=route.streets,
+        buildings=place_buildings(route, g_build),
+        vehicles=place_vehicles(route, g_veh, vehicles),
+        ground=paint_ground(route, g_ground),
+        seed=seed,
+    )

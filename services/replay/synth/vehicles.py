@@ -44,8 +44,15 @@ class Part:
     layer: int = 0
 
 
-def _box(a0: float, a1: float, u0: float, u1: float, f0: float, f1: float,
-         top: tuple[float, float, float, float] | None = None) -> list[np.ndarray]:
+def _box(
+    a0: float,
+    a1: float,
+    u0: float,
+    u1: float,
+    f0: float,
+    f1: float,
+    top: tuple[float, float, float, float] | None = None,
+) -> list[np.ndarray]:
     """Faces of a box ``a0..a1 x u0..u1 x f0..f1``; ``top`` = (a0, a1, f0, f1) of a smaller top (a frustum).
 
     Returns polygons [top, right, left, front, back] with outward winding irrelevant (normals are computed
@@ -54,8 +61,13 @@ def _box(a0: float, a1: float, u0: float, u1: float, f0: float, f1: float,
     ta0, ta1, tf0, tf1 = top if top is not None else (a0, a1, f0, f1)
     b = [(a0, u0, f0), (a1, u0, f0), (a1, u0, f1), (a0, u0, f1)]
     t = [(ta0, u1, tf0), (ta1, u1, tf0), (ta1, u1, tf1), (ta0, u1, tf1)]
-    faces = [t, [b[1], b[2], t[2], t[1]], [b[0], b[3], t[3], t[0]], [b[3], b[2], t[2], t[3]],
-             [b[0], b[1], t[1], t[0]]]
+    faces = [
+        t,
+        [b[1], b[2], t[2], t[1]],
+        [b[0], b[3], t[3], t[0]],
+        [b[3], b[2], t[2], t[3]],
+        [b[0], b[1], t[1], t[0]],
+    ]
     return [np.array(f, float) for f in faces]
 
 
@@ -81,12 +93,19 @@ def _inset(poly: np.ndarray, frac_a: float, frac_b: float | None = None, out: fl
 
 def _wheel(a: float, f: float, r: float, side: float, n: int = 14) -> list[Face]:
     """Tyre, rim and hub as polygons in the vertical plane ``a`` (``side`` = +1 right, -1 left)."""
+
     def disc(radius: float, k: int, off: float) -> np.ndarray:
         ang = np.linspace(0, 2 * np.pi, k, endpoint=False)
-        return np.stack([np.full(k, a + side * off), r + radius * np.sin(ang), f + radius * np.cos(ang)], axis=1)
+        return np.stack(
+            [np.full(k, a + side * off), r + radius * np.sin(ang), f + radius * np.cos(ang)], axis=1
+        )
 
-    return [Face(disc(r * 1.12, n, 0.0), 12.0, shaded=False), Face(disc(r, n, 0.02), 22.0, shaded=False),
-            Face(disc(r * 0.62, 10, 0.03), 150.0, shaded=True), Face(disc(r * 0.22, 8, 0.035), 70.0, shaded=False)]
+    return [
+        Face(disc(r * 1.12, n, 0.0), 12.0, shaded=False),
+        Face(disc(r, n, 0.02), 22.0, shaded=False),
+        Face(disc(r * 0.62, 10, 0.03), 150.0, shaded=True),
+        Face(disc(r * 0.22, 8, 0.035), 70.0, shaded=False),
+    ]
 
 
 def _tyres(axles: list[float], half_track: float, r: float, width: float) -> list[Part]:
@@ -100,8 +119,13 @@ def _tyres(axles: list[float], half_track: float, r: float, width: float) -> lis
             faces = []
             for i in range(8):
                 (u0, f0), (u1, f1) = ring[i], ring[(i + 1) % 8]
-                faces.append(Face(np.array([(a_in, u0, f0), (a_out, u0, f0), (a_out, u1, f1), (a_in, u1, f1)]),
-                                  20.0, shaded=False))
+                faces.append(
+                    Face(
+                        np.array([(a_in, u0, f0), (a_out, u0, f0), (a_out, u1, f1), (a_in, u1, f1)]),
+                        20.0,
+                        shaded=False,
+                    )
+                )
             faces.append(Face(np.array([(a_out, u, ff) for u, ff in ring]), 22.0, shaded=False))
             parts.append(Part(faces, np.array([side * (half_track - width / 2), r, f]), layer=0))
     return parts
@@ -119,35 +143,78 @@ def car_model(v: Vehicle) -> list[Part]:
     top, right, left, front, back = body
     r = rng.uniform(0.3, 0.35)
     axle = lf - rng.uniform(0.75, 0.95)
-    faces = [Face(top, body_tone), Face(right, body_tone), Face(left, body_tone), Face(front, body_tone),
-             Face(back, body_tone)]
+    faces = [
+        Face(top, body_tone),
+        Face(right, body_tone),
+        Face(left, body_tone),
+        Face(front, body_tone),
+        Face(back, body_tone),
+    ]
     rocker = body_tone * 0.55
     for side, face in ((1.0, faces[1]), (-1.0, faces[2])):
         # Dark sill along the bottom of the side, then the wheels over it.
         a = side * (la + 0.003)
-        face.decals.append(Face(np.array([(a, clear, -lf + 0.05), (a, clear, lf - 0.05), (a, clear + 0.12, lf - 0.05),
-                                          (a, clear + 0.12, -lf + 0.05)]), rocker, shaded=False))
+        face.decals.append(
+            Face(
+                np.array(
+                    [
+                        (a, clear, -lf + 0.05),
+                        (a, clear, lf - 0.05),
+                        (a, clear + 0.12, lf - 0.05),
+                        (a, clear + 0.12, -lf + 0.05),
+                    ]
+                ),
+                rocker,
+                shaded=False,
+            )
+        )
         for f in (axle, -axle + 0.1):
             face.decals.extend(_wheel(side * (la + 0.005), f, r, side))
     lamp_u0, lamp_u1 = belt - 0.2, belt - 0.06
     front_f, back_f = lf - 0.0, -lf + 0.0
     for s in (-1.0, 1.0):
-        head = np.array([(s * (la - 0.1), lamp_u0, front_f), (s * (la - 0.45), lamp_u0, front_f),
-                         (s * (la - 0.45), lamp_u1, front_f - 0.1), (s * (la - 0.1), lamp_u1, front_f - 0.1)])
+        head = np.array(
+            [
+                (s * (la - 0.1), lamp_u0, front_f),
+                (s * (la - 0.45), lamp_u0, front_f),
+                (s * (la - 0.45), lamp_u1, front_f - 0.1),
+                (s * (la - 0.1), lamp_u1, front_f - 0.1),
+            ]
+        )
         faces[3].decals.append(Face(head + (0, 0, 0.012), 240.0, shaded=False))
-        tail = np.array([(s * (la - 0.08), lamp_u0, back_f), (s * (la - 0.38), lamp_u0, back_f),
-                         (s * (la - 0.38), lamp_u1, back_f + 0.05), (s * (la - 0.08), lamp_u1, back_f + 0.05)])
+        tail = np.array(
+            [
+                (s * (la - 0.08), lamp_u0, back_f),
+                (s * (la - 0.38), lamp_u0, back_f),
+                (s * (la - 0.38), lamp_u1, back_f + 0.05),
+                (s * (la - 0.08), lamp_u1, back_f + 0.05),
+            ]
+        )
         faces[4].decals.append(Face(tail - (0, 0, 0.012), 70.0, shaded=False))
-    grille = np.array([(-0.4, clear + 0.2, front_f + 0.012), (0.4, clear + 0.2, front_f + 0.012),
-                       (0.4, lamp_u0 - 0.02, front_f + 0.012), (-0.4, lamp_u0 - 0.02, front_f + 0.012)])
+    grille = np.array(
+        [
+            (-0.4, clear + 0.2, front_f + 0.012),
+            (0.4, clear + 0.2, front_f + 0.012),
+            (0.4, lamp_u0 - 0.02, front_f + 0.012),
+            (-0.4, lamp_u0 - 0.02, front_f + 0.012),
+        ]
+    )
     faces[3].decals.append(Face(grille, 30.0, shaded=False))
     for f_plate, face in ((front_f + 0.014, faces[3]), (back_f - 0.014, faces[4])):
-        plate = np.array([(-0.26, clear + 0.12, f_plate), (0.26, clear + 0.12, f_plate),
-                          (0.26, clear + 0.25, f_plate), (-0.26, clear + 0.25, f_plate)])
+        plate = np.array(
+            [
+                (-0.26, clear + 0.12, f_plate),
+                (0.26, clear + 0.12, f_plate),
+                (0.26, clear + 0.25, f_plate),
+                (-0.26, clear + 0.25, f_plate),
+            ]
+        )
         face.decals.append(Face(plate, 215.0, shaded=False))
     # Bumpers: a dark band low on the front and the back.
     for f_b, face in ((front_f + 0.011, faces[3]), (back_f - 0.011, faces[4])):
-        band = np.array([(-la, clear, f_b), (la, clear, f_b), (la, clear + 0.1, f_b), (-la, clear + 0.1, f_b)])
+        band = np.array(
+            [(-la, clear, f_b), (la, clear, f_b), (la, clear + 0.1, f_b), (-la, clear + 0.1, f_b)]
+        )
         face.decals.insert(0, Face(band, 38.0, shaded=False))
     parts = _tyres([axle, -axle + 0.1], la - 0.02, r, 0.2)
     parts.append(Part(faces, np.array([0.0, (clear + belt) / 2, 0.0]), layer=1))
@@ -157,12 +224,18 @@ def car_model(v: Vehicle) -> list[Part]:
     f_front0, f_front1 = lf * rng.uniform(0.3, 0.45), lf * rng.uniform(0.0, 0.12)
     f_back0 = -lf * (rng.uniform(0.88, 0.95) if hatch else rng.uniform(0.68, 0.8))
     f_back1 = -lf * (rng.uniform(0.8, 0.88) if hatch else rng.uniform(0.45, 0.55))
-    cab = _box(-la + 0.1, la - 0.1, belt, height, f_back0, f_front0,
-               top=(-la + 0.26, la - 0.26, f_back1, f_front1))
+    cab = _box(
+        -la + 0.1, la - 0.1, belt, height, f_back0, f_front0, top=(-la + 0.26, la - 0.26, f_back1, f_front1)
+    )
     ctop, cright, cleft, cfront, cback = cab
     glass = float(rng.uniform(25, 55))
-    cab_faces = [Face(ctop, body_tone), Face(cright, body_tone), Face(cleft, body_tone),
-                 Face(cfront, body_tone), Face(cback, body_tone)]
+    cab_faces = [
+        Face(ctop, body_tone),
+        Face(cright, body_tone),
+        Face(cleft, body_tone),
+        Face(cfront, body_tone),
+        Face(cback, body_tone),
+    ]
     cab_faces[3].decals.append(Face(_inset(cfront, 0.1, 0.14), glass + 10, shaded=False))
     cab_faces[4].decals.append(Face(_inset(cback, 0.14, 0.16), glass, shaded=False))
     for face, poly in ((cab_faces[1], cright), (cab_faces[2], cleft)):
@@ -170,8 +243,14 @@ def car_model(v: Vehicle) -> list[Part]:
         b0, b1, t1, t0 = poly  # bottom rear?, bottom front?, top, top (order from _box)
         for lo, hi in ((0.05, 0.49), (0.53, 0.95)):
             q = np.array([b0 + (b1 - b0) * lo, b0 + (b1 - b0) * hi, t0 + (t1 - t0) * hi, t0 + (t1 - t0) * lo])
-            q = np.array([q[0] + (q[3] - q[0]) * 0.08, q[1] + (q[2] - q[1]) * 0.08,
-                          q[2] - (q[2] - q[1]) * 0.08, q[3] - (q[3] - q[0]) * 0.08])
+            q = np.array(
+                [
+                    q[0] + (q[3] - q[0]) * 0.08,
+                    q[1] + (q[2] - q[1]) * 0.08,
+                    q[2] - (q[2] - q[1]) * 0.08,
+                    q[3] - (q[3] - q[0]) * 0.08,
+                ]
+            )
             face.decals.append(Face(_inset(q, 0.0, 0.0, out=0.01), glass, shaded=False))
     parts.append(Part(cab_faces, np.array([0.0, (belt + height) / 2, (f_back0 + f_front0) / 2]), layer=2))
     return parts
@@ -193,8 +272,15 @@ def truck_model(v: Vehicle) -> list[Part]:
     for side, face in ((1.0, ch_faces[1]), (-1.0, ch_faces[2])):
         for f in [front_axle, *rear]:
             face.decals.extend(_wheel(side * (la - 0.05), f, r, side))
-    cab = _box(-la + 0.03, la - 0.03, 0.55, cab_h, lf - cab_len, lf,
-               top=(-la + 0.1, la - 0.1, lf - cab_len, lf - 0.25))
+    cab = _box(
+        -la + 0.03,
+        la - 0.03,
+        0.55,
+        cab_h,
+        lf - cab_len,
+        lf,
+        top=(-la + 0.1, la - 0.1, lf - cab_len, lf - 0.25),
+    )
     ctop, cright, cleft, cfront, cback = cab
     glass = float(rng.uniform(25, 50))
     cab_faces = [Face(p, cab_tone) for p in cab]
@@ -204,11 +290,18 @@ def truck_model(v: Vehicle) -> list[Part]:
     ws = np.array([b0 + (t0 - b0) * lo_frac, b1 + (t1 - b1) * lo_frac, t1, t0])
     cab_faces[3].decals.append(Face(_inset(ws, 0.08, 0.12), glass + 10, shaded=False))
     for s in (-1.0, 1.0):
-        head = np.array([(s * (la - 0.15), 0.75, lf), (s * (la - 0.5), 0.75, lf), (s * (la - 0.5), 0.95, lf),
-                         (s * (la - 0.15), 0.95, lf)]) + (0, 0, 0.012)
+        head = np.array(
+            [
+                (s * (la - 0.15), 0.75, lf),
+                (s * (la - 0.5), 0.75, lf),
+                (s * (la - 0.5), 0.95, lf),
+                (s * (la - 0.15), 0.95, lf),
+            ]
+        ) + (0, 0, 0.012)
         cab_faces[3].decals.append(Face(head, 240.0, shaded=False))
-    grille = np.array([(-0.55, 0.7, lf + 0.012), (0.55, 0.7, lf + 0.012), (0.55, 1.2, lf + 0.012),
-                       (-0.55, 1.2, lf + 0.012)])
+    grille = np.array(
+        [(-0.55, 0.7, lf + 0.012), (0.55, 0.7, lf + 0.012), (0.55, 1.2, lf + 0.012), (-0.55, 1.2, lf + 0.012)]
+    )
     cab_faces[3].decals.append(Face(grille, 40.0, shaded=False))
     for face, poly in ((cab_faces[1], cright), (cab_faces[2], cleft)):
         b0, b1, t1, t0 = poly
@@ -220,11 +313,23 @@ def truck_model(v: Vehicle) -> list[Part]:
     box_faces = [Face(p, box_tone) for p in box]
     back = box[4]
     for s in (-1.0, 1.0):
-        tail = np.array([(s * (la - 0.1), 1.05, -lf), (s * (la - 0.4), 1.05, -lf), (s * (la - 0.4), 1.25, -lf),
-                         (s * (la - 0.1), 1.25, -lf)]) - (0, 0, 0.012)
+        tail = np.array(
+            [
+                (s * (la - 0.1), 1.05, -lf),
+                (s * (la - 0.4), 1.05, -lf),
+                (s * (la - 0.4), 1.25, -lf),
+                (s * (la - 0.1), 1.25, -lf),
+            ]
+        ) - (0, 0, 0.012)
         box_faces[4].decals.append(Face(tail, 70.0, shaded=False))
-    seam = np.array([back[0] + (back[1] - back[0]) * 0.495, back[0] + (back[1] - back[0]) * 0.505,
-                     back[3] + (back[2] - back[3]) * 0.505, back[3] + (back[2] - back[3]) * 0.495]) - (0, 0, 0.012)
+    seam = np.array(
+        [
+            back[0] + (back[1] - back[0]) * 0.495,
+            back[0] + (back[1] - back[0]) * 0.505,
+            back[3] + (back[2] - back[3]) * 0.505,
+            back[3] + (back[2] - back[3]) * 0.495,
+        ]
+    ) - (0, 0, 0.012)
     box_faces[4].decals.append(Face(seam, box_tone * 0.45, shaded=False))
     # Rear doors: a dark frame, two lock rods each, a plate; they make a box read as a truck from behind.
     b0, b1, t1, t0 = back[0], back[1], back[2], back[3]
@@ -232,8 +337,9 @@ def truck_model(v: Vehicle) -> list[Part]:
     def on_back(x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
         lo0, lo1 = b0 + (b1 - b0) * x0, b0 + (b1 - b0) * x1
         hi0, hi1 = t0 + (t1 - t0) * x0, t0 + (t1 - t0) * x1
-        return np.array([lo0 + (hi0 - lo0) * y0, lo1 + (hi1 - lo1) * y0, lo1 + (hi1 - lo1) * y1,
-                         lo0 + (hi0 - lo0) * y1]) - (0, 0, 0.013)
+        return np.array(
+            [lo0 + (hi0 - lo0) * y0, lo1 + (hi1 - lo1) * y0, lo1 + (hi1 - lo1) * y1, lo0 + (hi0 - lo0) * y1]
+        ) - (0, 0, 0.013)
 
     frame_tone = box_tone * 0.5
     for x0, x1, y0, y1 in ((0.0, 0.04, 0, 1), (0.96, 1.0, 0, 1), (0, 1, 0.0, 0.05), (0, 1, 0.95, 1.0)):
@@ -249,10 +355,12 @@ def truck_model(v: Vehicle) -> list[Part]:
             face.decals.append(Face(_inset(q, 0.0, 0.45), float(rng.uniform(20, 240)), shaded=True))
     bar = _box(-la + 0.1, la - 0.1, 0.45, 0.62, -lf + 0.02, -lf + 0.12)
     parts = _tyres([front_axle, *rear], la - 0.08, r, 0.3)
-    return parts + [Part(ch_faces, np.array([0.0, 0.7, 0.0]), layer=1),
-                    Part([Face(p, 30.0) for p in bar], np.array([0.0, 0.53, -lf + 0.07]), layer=1),
-                    Part(box_faces, np.array([0.0, (1.0 + height) / 2, (-lf + box_f1) / 2]), layer=2),
-                    Part(cab_faces, np.array([0.0, cab_h / 2, lf - cab_len / 2]), layer=2)]
+    return parts + [
+        Part(ch_faces, np.array([0.0, 0.7, 0.0]), layer=1),
+        Part([Face(p, 30.0) for p in bar], np.array([0.0, 0.53, -lf + 0.07]), layer=1),
+        Part(box_faces, np.array([0.0, (1.0 + height) / 2, (-lf + box_f1) / 2]), layer=2),
+        Part(cab_faces, np.array([0.0, cab_h / 2, lf - cab_len / 2]), layer=2),
+    ]
 
 
 def shadow_polygon(v: Vehicle) -> np.ndarray:

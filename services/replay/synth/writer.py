@@ -93,7 +93,7 @@ def build_routes(params: SynthParams) -> tuple[Route, Route]:
     full = builtin_route()
     route = full
     if params.every > 1:
-        route = Route(poses=route.poses[::params.every], streets=route.streets)
+        route = Route(poses=route.poses[:: params.every], streets=route.streets)
     return full, truncate(route, min(params.frames, len(route.poses)) if params.frames else None)
 
 
@@ -107,8 +107,10 @@ def calib_text(camera: Camera) -> str:
     p0 = np.hstack([camera.K, np.zeros((3, 1))])
     p1 = p0.copy()
     p1[0, 3] = -camera.fx * camera.baseline
-    lines = [f"{name}: " + " ".join(f"{v:.12e}" for v in p.reshape(-1))
-             for name, p in (("P0", p0), ("P1", p1), ("P2", p0), ("P3", p1))]
+    lines = [
+        f"{name}: " + " ".join(f"{v:.12e}" for v in p.reshape(-1))
+        for name, p in (("P0", p0), ("P1", p1), ("P2", p0), ("P3", p1))
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -119,8 +121,15 @@ def manifest_for(params: SynthParams, frames: int, camera: Camera) -> dict:
         poses_sha = hashlib.sha256(Path(params.poses).read_bytes()).hexdigest()
     p = asdict(params)
     p["poses"] = str(Path(params.poses).resolve()) if params.poses else None
-    return {"generator": "mopp-synth", "version": GENERATOR_VERSION, "params": p, "poses_sha256": poses_sha,
-            "frames": frames, "camera": asdict(camera), "frame_dt": FRAME_DT}
+    return {
+        "generator": "mopp-synth",
+        "version": GENERATOR_VERSION,
+        "params": p,
+        "poses_sha256": poses_sha,
+        "frames": frames,
+        "camera": asdict(camera),
+        "frame_dt": FRAME_DT,
+    }
 
 
 def _is_complete(seq_dir: Path, poses_file: Path, expected: dict) -> bool:
@@ -163,8 +172,16 @@ def _render_frame(index: int) -> tuple[int, list[dict]]:
     right = renderer.render(right_pose(pose, renderer.cam.baseline), noise_seed=hash_seed(seed, index, 1))
     cv2.imwrite(str(_JOB["dir"] / "image_0" / name), left.image, PNG_FLAGS)
     cv2.imwrite(str(_JOB["dir"] / "image_1" / name), right.image, PNG_FLAGS)
-    boxes = [{"id": v.id, "class": v.cls, "box": list(v.box), "visible_fraction": v.visible_fraction,
-              "distance": v.distance} for v in left.vehicles]
+    boxes = [
+        {
+            "id": v.id,
+            "class": v.cls,
+            "box": list(v.box),
+            "visible_fraction": v.visible_fraction,
+            "distance": v.distance,
+        }
+        for v in left.vehicles
+    ]
     return index, boxes
 
 
@@ -179,20 +196,36 @@ def vehicles_document(town: Town, boxes: dict[int, list[dict]], sequence: str) -
         "sequence": sequence,
         "classes": ["car", "truck"],
         "box_format": "x1 y1 x2 y2 pixels of the visible part, x2/y2 exclusive",
-        "vehicles": [{"id": v.id, "class": v.cls, "position": [round(c, 4) for c in v.position],
-                      "yaw": round(v.yaw, 6), "size": [round(s, 4) for s in v.size]} for v in town.vehicles],
+        "vehicles": [
+            {
+                "id": v.id,
+                "class": v.cls,
+                "position": [round(c, 4) for c in v.position],
+                "yaw": round(v.yaw, 6),
+                "size": [round(s, 4) for s in v.size],
+            }
+            for v in town.vehicles
+        ],
         "frames": {str(i): boxes[i] for i in sorted(boxes)},
     }
 
 
-def render_sequence(out: str | Path, params: SynthParams = SynthParams(), force: bool = False, workers: int = 2,
-                    progress: bool = True, camera: Camera = Camera()) -> SynthResult:
+def render_sequence(
+    out: str | Path,
+    params: SynthParams = SynthParams(),
+    force: bool = False,
+    workers: int = 2,
+    progress: bool = True,
+    camera: Camera | None = None,
+) -> SynthResult:
     """Render ``params`` into the KITTI layout under ``out`` (or reuse a matching finished render).
 
-    ``workers``: processes rendering frames in parallel (1 renders in this process). Raises
+    ``workers``: processes rendering frames in parallel (1 renders in this process); ``camera``: the
+    stereo rig (default :class:`Camera`, KITTI-like). Raises
     :class:`SynthError` on bad parameters. Returns a :class:`SynthResult`.
     """
     params.validate()
+    camera = camera if camera is not None else Camera()
     if workers < 1:
         raise SynthError(f"workers must be >= 1, got {workers}")
     root = Path(out)
