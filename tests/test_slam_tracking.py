@@ -395,6 +395,10 @@ def test_ate_matches_evo() -> None:
     assert ours.max == pytest.approx(ape.get_statistic(metrics.StatisticsType.max), rel=1e-6)
     assert absolute_trajectory_error(estimate, gt, align=False).rmse > 1.0
 
+    rpe = metrics.RPE(metrics.PoseRelation.translation_part, 2, metrics.Unit.frames, all_pairs=True)
+    rpe.process_data((PosePath3D(poses_se3=list(gt)), PosePath3D(poses_se3=list(estimate))))
+    np.testing.assert_allclose(relative_pose_errors(estimate, gt, delta=2)[0], rpe.error, rtol=1e-6)
+
 
 def test_drift_and_relative_errors_of_a_scaled_trajectory() -> None:
     gt = random_trajectory(40, seed=4)
