@@ -1,11 +1,12 @@
 """Stereo features: grid-bucketed ORB on the left image, left->right matching, triangulation.
 
-Method: keypoints with ORB descriptors (Rublee et al., ICCV 2011, via OpenCV) are detected on the left image
-and thinned with a regular grid so that every image region keeps some points (good geometry for PnP, as in
+Method: FAST corners (default) or OpenCV's multi-scale ORB keypoints are detected on the left image and
+thinned with a regular grid so that every image region keeps some points (good geometry for PnP, as in
 ORB-SLAM's quadtree distribution). Each keypoint is matched into the right image with pyramidal Lucas-Kanade
 (Bouguet's KLT), which gives sub-pixel disparities; rectification means a true match lies on the same row, so
-matches off the row, with disparities outside the limits, or failing a right->left consistency check are
-rejected. Depth is ``z = fx * baseline / disparity``.
+matches off the row, with disparities outside the limits, beyond the near-point depth limit or (optionally)
+failing a right->left consistency check are rejected. Depth is ``z = fx * baseline / disparity``. ORB
+descriptors (Rublee et al., ICCV 2011) are computed for the kept points only.
 """
 
 from __future__ import annotations

@@ -11,12 +11,14 @@ descriptor search):
    inliers with ``cv2.solvePnPRefineLM`` (Levenberg-Marquardt on the reprojection error).
 3. The result is accepted when it has enough inliers and stays within a plausible jump of the prediction.
    Outliers are dropped from the tracked set so bad KLT tracks do not come back.
+4. When that fails, KLT is retried with a deeper pyramid (a bad prediction), then the frame is relocalised
+   by ORB descriptor matching against all the reference keyframe's points + PnP-RANSAC.
 
 Because the 3-D points are fixed in the reference keyframe, pose error accumulates per keyframe, not per
-frame. When a frame cannot be tracked (too few inliers, implausible motion, black, corrupt or wrongly shaped
-image) the tracker never raises: the frame gets the constant-velocity pose and state ``LOST``, and, if the
-frame has enough stereo structure, the tracker re-initialises its reference from it (reported through
-:attr:`TrackOutcome.reinitialised`). The next frame tracked successfully is reported ``RECOVERED``.
+frame. When a frame cannot be tracked even so (too few inliers, implausible motion, black, corrupt or wrongly
+shaped image) the tracker never raises: the frame gets the constant-velocity pose and state ``LOST``,
+and, if the frame has enough stereo structure, the tracker re-initialises its reference from it (reported
+through :attr:`TrackOutcome.reinitialised`). The next frame tracked successfully is reported ``RECOVERED``.
 """
 
 from __future__ import annotations
