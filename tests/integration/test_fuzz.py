@@ -158,7 +158,8 @@ payloads = st.one_of(st.none(), st.binary(max_size=512), st.text(max_size=64).ma
 # The only internal error the fuzzing is known to provoke (see test_huge_max_paths_is_refused_clearly);
 # any other one fails the test.
 KNOWN_INTERNAL_ERROR = "int too big to convert"
-sent_queries: list[str] = []
+sent_queries: list[str] = []  # every query this module sent to the planner (checked against its counter)
+fuzzed: list[str] = []  # those of the generated test
 
 
 def ask(session: zenoh.Session, selector: str, payload: bytes | None) -> list[tuple[bool, bytes]]:
@@ -192,6 +193,7 @@ def check_reply(selector: str, replies: list[tuple[bool, bytes]]) -> None:
 def test_every_generated_plan_query_gets_one_clear_reply(session, selector, payload):
     full = f"{keys.PLAN}?{selector}"
     sent_queries.append(full)
+    fuzzed.append(full)
     check_reply(full, ask(session, full, payload))
 
 
@@ -215,7 +217,9 @@ def test_huge_max_paths_is_refused_clearly(session):
 
 
 def test_the_planner_survived_and_counted_every_query(planner_stack, session):
-    assert len(sent_queries) >= 1000
+    if not fuzzed:
+        pytest.skip("run with test_every_generated_plan_query_gets_one_clear_reply (the whole module)")
+    assert len(fuzzed) >= 1000
     assert planner_stack.child("planner").running(), planner_stack.logs("planner")
     alive = [str(r.ok.key_expr) for r in session.liveliness().get(keys.alive("planner"), timeout=2.0) if r.ok]
     assert alive == [keys.alive("planner")]
