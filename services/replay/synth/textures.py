@@ -274,8 +274,16 @@ def sky_panorama(width: int, height: int, horizon_row: int, rng: np.random.Gener
     """
     rows = np.arange(height, dtype=np.float32)[:, None]
     elev = (horizon_row - rows) / max(horizon_row, 1)
+    weight = np.sin(np.pi * np.arange(width) / width) ** 2
+
+    def periodic(a: np.ndarray) -> np.ndarray:
+        # Cross-fade with a half-turn shift so the 360-degree seam is continuous.
+        return a * weight + np.roll(a, -width // 2, axis=-1) * (1 - weight)
+
     img = np.broadcast_to(215 - 45 * np.clip(elev, 0, 1), (height, width)).astype(np.float32)
-    clouds = smooth_noise((height, width), 60, 1.0, rng) + 0.5 * smooth_noise((height, width), 20, 1.0, rng)
+    clouds = periodic(
+        smooth_noise((height, width), 60, 1.0, rng) + 0.5 * smooth_noise((height, width), 20, 1.0, rng)
+    )
     img += np.clip(clouds, 0, None) * 18 * (elev > 0.05)
     # Distant tree line: an irregular silhouette a few rows above the horizon.
     crest = horizon_row - (
@@ -284,6 +292,6 @@ def sky_panorama(width: int, height: int, horizon_row: int, rng: np.random.Gener
         + 3 * np.abs(smooth_noise((1, width), 4, 1.0, rng)[0])
     )
     trees = rows >= crest[None, :]
-    img[trees] = 95 + smooth_noise((height, width), 6, 10, rng)[trees]
+    img[trees] = 95 + periodic(smooth_noise((height, width), 6, 10, rng))[trees]
     img[int(horizon_row) :] = 100
     return to_u8(img)

@@ -87,6 +87,8 @@ def _densify(poly: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
     seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
     arc = np.concatenate(([0.0], np.cumsum(seg)))
     s = np.arange(0.0, arc[-1] + 1e-9, step)
+    if len(s) < 2:  # a piece shorter than one step: keep both ends (np.gradient needs two samples)
+        s = np.array([0.0, arc[-1]])
     pts = np.stack([np.interp(s, arc, poly[:, 0]), np.interp(s, arc, poly[:, 1])], axis=1)
     tan = np.gradient(pts, axis=0)
     tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-9)

@@ -84,12 +84,12 @@ class SynthResult:
 def build_routes(params: SynthParams) -> tuple[Route, Route]:
     """(town route, rendered route) for ``params``.
 
-    Built-in loop: the town is always laid out for the whole loop, so ``--frames N`` renders the first N
-    frames of the default sequence exactly. KITTI poses: the town follows the (subsampled, truncated) drive.
+    The town is always laid out for the whole (subsampled) drive, so ``--frames N`` renders exactly the
+    first N frames of the full sequence.
     """
     if params.poses is not None:
-        route = route_from_kitti_poses(params.poses, every=params.every, frames=params.frames)
-        return route, route
+        full = route_from_kitti_poses(params.poses, every=params.every)
+        return full, truncate(full, min(params.frames, len(full.poses)) if params.frames else None)
     full = builtin_route()
     route = full
     if params.every > 1:
