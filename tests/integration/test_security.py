@@ -252,6 +252,56 @@ def test_a_service_user_cannot_impersonate_another_service(deployment):
     assert keys.alive("planner-impostor") not in alive
 
 
+def shared_data(*parts: str) -> Path:
+    """A path in ../shared ($MOPP_SHARED or beside the repository), or skip when it is absent."""
+    path = Path(os.environ.get("MOPP_SHARED", REPO_ROOT.parent / "shared")).joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"{path} is absent (set MOPP_SHARED to the shared data folder)")
+    return path
+
+
+def counters_of(session: zenoh.Session, service: str) -> dict:
+    ((ok, payload),) = replies_of(session, keys.stats(service))
+    assert ok, payload
+    return json.loads(payload)["counters"]
+
+
+@pytest.mark.slow
+def test_the_whole_pipeline_runs_under_the_access_rules(deployment, tmp_path):
+    """Replay, slam and detector with their own users: every flow the product needs is allowed."""
+    kitti = shared_data("data", "kitti-mini")
+    secrets = deployment.secrets
+    extra = {name: ["--zenoh-config", str(secrets / f"client-{name}.json5")] for name in ("detector", "slam", "replay")}
+    extra["replay"] += ["--kitti", str(kitti), "--sequence", "06", "--rate", "1", "--no-progress"]
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("ZENOH_", "MOPP_ZENOH"))}
+    services = Supervisor.for_services(["detector", "slam", "replay"], deployment.endpoint,
+                                       logging.getLogger("test.security"), extra_args=extra, env=env,
+                                       restart=False, log_dir=str(tmp_path / "logs"))
+    with deployment.session("operator") as operator:
+        before = counters_of(operator, "planner")
+        services.start_all()
+        try:
+            replay = next(c for c in services.children if c.name == "replay")
+            assert replay.process.wait(timeout=240) == 0, logs(tmp_path / "logs")
+            deadline = time.monotonic() + 30
+            while True:  # slam's last keyframes and the detector's last edges follow the end of the sequence
+                slam, detector = counters_of(operator, "slam"), counters_of(operator, "detector")
+                planner = counters_of(operator, "planner")
+                got = {name: planner.get(f"received:{name}", 0) - before.get(f"received:{name}", 0)
+                       for name in ("keyframe", "edge_counts", "poses")}
+                wanted = {"keyframe": slam.get("keyframes", 0), "edge_counts": detector.get("edges_published", 0),
+                          "poses": slam.get("optimisations", 0)}
+                if (got == wanted and slam.get("sequences_finished")) or time.monotonic() > deadline:
+                    break
+                time.sleep(0.5)
+        finally:
+            services.stop_all()
+    assert slam["received:calibration"] == 1 and slam["frames_tracked"] > 0, slam
+    assert detector["frames_processed"] > 0 and detector["received:keyframe"] == slam["keyframes"], detector
+    assert wanted["keyframe"] > 0 and wanted["edge_counts"] > 0 and got == wanted, (got, wanted)
+    assert not any(c.get("rejected") for c in (slam, detector, planner)), (slam, detector, planner)
+
+
 def test_the_planner_is_still_serving(deployment):
     planner = next(c for c in deployment.supervisor.children if c.name == "planner")
     assert planner.running()
