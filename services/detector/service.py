@@ -33,7 +33,7 @@ from shared.messages import (
 )
 from shared.runtime import ServiceContext, add_state_argument, open_store, run_service
 
-FRAME_QUEUE = 4  # frames waiting for the detector; older ones are dropped
+FRAME_QUEUE = 20  # frames waiting for the detector (2 s at 10 Hz); older ones are dropped and reported
 LOW_SCORE = 0.1  # ByteTrack's second stage: weak boxes may extend a track, never start one
 
 

@@ -36,7 +36,10 @@ from shared.messages import (
 )
 from shared.runtime import ServiceContext, run_service
 
-FRAME_QUEUE = 2  # frames waiting for tracking; a slow tracker loses the oldest, never stalls the camera
+# Frames waiting for tracking: enough to ride out a few seconds of CPU contention (tracking fails when
+# frames are lost at speed), bounded so that a tracker that cannot keep up loses the oldest, never stalls
+# the camera.
+FRAME_QUEUE = 30
 CONTROL = zenoh.Priority.INTERACTIVE_HIGH
 
 
