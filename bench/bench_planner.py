@@ -183,7 +183,8 @@ def markdown(rows: list[dict[str, object]], args: argparse.Namespace, jit: dict[
     lines = [
         f"# Planner benchmark, {datetime.date.today().isoformat()}",
         "",
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs (shared, noisy), "
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs (shared, noisy; load "
+        f"average {args.load_before:.1f} at the start, {os.getloadavg()[0]:.1f} at the end), "
         f"Python {platform.python_version()}, numba {_numba_version()}.",
         f"Command: `.venv/bin/python bench/bench_planner.py {' '.join(sys.argv[1:])}`",
         f"Compiled: median of {args.repeat} runs ({args.repeat_huge} for road80 1-6400), search only "
@@ -217,9 +218,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--measure-jit", action="store_true", help="also time compilation in fresh processes")
     parser.add_argument("--instances", default=",".join(INSTANCES), help="comma-separated instance names")
     parser.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "results")
+    parser.add_argument("--tag", default="", help="suffix for the result file names (planner-<date>-<tag>)")
     args = parser.parse_args(argv)
 
     root = mosp_root()
+    args.load_before = os.getloadavg()[0]
     warm = pareto_core.warm_up()
     print(f"warm_up (numba cache load or compile): {warm:.2f} s", flush=True)
     plan = [(name, s, t) for name in args.instances.split(",")
@@ -248,10 +251,11 @@ def main(argv: list[str] | None = None) -> int:
     jit = measure_jit() if args.measure_jit else None
     text = markdown(rows, args, jit)
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = args.out / f"planner-{datetime.date.today().isoformat()}"
+    stem = args.out / f"planner-{datetime.date.today().isoformat()}{'-' + args.tag if args.tag else ''}"
     stem.with_suffix(".md").write_text(text)
     stem.with_suffix(".json").write_text(json.dumps({"rows": rows, "jit": jit, "warm_up_s": warm,
-                                                     "argv": sys.argv[1:]}, indent=1))
+                                                     "argv": sys.argv[1:], "load_before": args.load_before,
+                                                     "load_after": os.getloadavg()[0]}, indent=1))
     print(text)
     print(f"wrote {stem}.md and {stem}.json")
     wrong = [r for r in rows if r["expected"] is not None and r["size"] != r["expected"]]

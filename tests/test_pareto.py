@@ -104,7 +104,8 @@ def _compiled_variant(
     if variant == "buckets" and not pareto_core.buckets_eligible(graph):
         variant = "staircase"
     run = pareto_core.search(graph, s, t, variant=variant, **kwargs)
-    return pareto._result(graph, run.solutions, run.labels_expanded, None, 0.0, run.heuristic_s, run.kind)
+    return pareto._result(graph, run.solutions, run.labels_expanded, None, 0.0, run.heuristic_s, run.kind,
+                          all_paths=bool(kwargs.get("all_paths")))
 
 
 BACKENDS = ["python", "compiled", "compiled-generic", "compiled-staircase", "compiled-buckets", "tung-chew"]

@@ -22,6 +22,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from operator import itemgetter
 
 import numpy as np
 
@@ -298,7 +299,7 @@ def pareto_paths(
     if backend == "compiled":
         from services.planner import pareto_core
 
-        run = pareto_core.search(graph, s, t, all_paths=all_paths, max_solutions=limit)
+        run = pareto_core.search(graph, s, t, all_paths=all_paths, max_solutions=limit, original_ids=True)
         solutions, expanded, heuristic_s, used = run.solutions, run.labels_expanded, run.heuristic_s, run.kind
     else:
         th = time.perf_counter()
@@ -309,7 +310,8 @@ def pareto_paths(
             solutions, expanded = [], 0
         else:
             solutions, expanded = search_python(graph, s, t, h, all_paths=all_paths, max_solutions=limit)
-    return _result(graph, solutions, expanded, max_paths, t0, heuristic_s, used)
+    return _result(graph, solutions, expanded, max_paths, t0, heuristic_s, used, all_paths=all_paths,
+                   original_ids=backend == "compiled")
 
 
 def _result(
@@ -320,10 +322,18 @@ def _result(
     t0: float,
     heuristic_s: float,
     backend: str,
+    *,
+    all_paths: bool = False,
+    original_ids: bool = False,
 ) -> ParetoResult:
-    ids = graph.node_ids.tolist()  # Python ints: indexing a list is far cheaper than numpy scalars
-    unique = {(tuple(map(float, cost)), tuple([ids[v] for v in nodes])) for cost, nodes in solutions}
-    ordered = sorted(unique)
+    """Assemble the result: node ids mapped back (unless ``original_ids``), sorted, truncated."""
+    if not original_ids:
+        ids = graph.node_ids.tolist()  # Python ints: indexing a list is far cheaper than numpy scalars
+        solutions = [(cost, [ids[v] for v in nodes]) for cost, nodes in solutions]
+    if all_paths:  # identical parallel edges can repeat a (cost, nodes) pair: keep one
+        ordered = sorted({(tuple(map(float, cost)), tuple(nodes)) for cost, nodes in solutions})
+    else:  # one path per cost vector already; the order is lexicographic or nearly so (Timsort: O(n))
+        ordered = sorted(((tuple(map(float, cost)), nodes) for cost, nodes in solutions), key=itemgetter(0))
     complete, reason = True, None
     if not ordered:
         reason = UNREACHABLE

@@ -78,8 +78,9 @@ _DONE, _OVERFLOW, _GROW = 0, 1, 2
 class CoreRun:
     """What the compiled search returns to :func:`services.planner.pareto.pareto_paths`.
 
-    ``solutions`` are ``(cost, dense node list)`` in lexicographic cost order; ``search_s`` is the search
-    plus path rebuilding inside numba (no heuristic, no conversion to Python lists); ``kind`` is
+    ``solutions`` are ``(cost, node list)`` (dense indices, or node ids with ``original_ids``) in
+    lexicographic cost order; ``search_s`` is the search plus path rebuilding inside numba (no
+    heuristic, no conversion to Python lists); ``kind`` is
     ``"compiled-buckets"``, ``"compiled-staircase"`` or ``"compiled-generic"``; ``stats`` = (labels
     pushed, labels dropped at extraction, most labels open at once).
     """
@@ -941,6 +942,7 @@ def search(
     max_solutions: int = -1,
     h: np.ndarray | None = None,
     variant: str = "auto",
+    original_ids: bool = False,
 ) -> CoreRun:
     """Run the compiled search between dense nodes ``start != goal``.
 
@@ -950,6 +952,7 @@ def search(
         all_paths: keep every path with an efficient cost (generic core only).
         max_solutions: stop after this many solutions (the first in lexicographic order); ``-1`` for all.
         h: precomputed :func:`dijkstra_bounds` for ``goal`` (computed here when None).
+        original_ids: give the paths in the graph's node ids instead of dense indices.
         variant: ``"buckets"`` (staircase fronts + bucket queue, integer costs), ``"staircase"``
             (staircase fronts + lexicographic heap, float objective 1), ``"generic"``, or ``"auto"``: the
             first that applies (:func:`buckets_eligible`, :func:`staircase_eligible`, not ``all_paths``).
@@ -987,7 +990,7 @@ def search(
         result = ("compiled-generic", nexp, sol_cost, flat, offsets, stats)
     kind, nexp, sol_cost, flat, offsets, stats = result
     search_s = time.perf_counter() - t1
-    flat_list = flat.tolist()
+    flat_list = (graph.node_ids[flat] if original_ids else flat).tolist()
     bounds = offsets.tolist()
     solutions = [
         (tuple(row), flat_list[bounds[i]: bounds[i + 1]]) for i, row in enumerate(sol_cost.tolist())
