@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from shared.messages import MAX_MESSAGE_BYTES
+
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 ENV_CONNECT = "MOPP_ZENOH_CONNECT"
 ENV_LISTEN = "MOPP_ZENOH_LISTEN"
@@ -39,6 +41,8 @@ class BusConfig:
         if not self.config_file:
             # The default sends discovery traffic off loopback; MOPP finds peers through the router.
             conf.insert_json5("scouting/multicast/enabled", "false")
+            # Oversized messages are dropped by Zenoh before Python ever copies them.
+            conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES + 4 * 1024 * 1024))
         if self.connect:
             conf.insert_json5("connect/endpoints", json.dumps(self.connect))
         if self.mode == "client" or self.connect:

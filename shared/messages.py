@@ -22,6 +22,7 @@ import numpy as np
 
 SCHEMA_VERSION = 1
 MAX_MESSAGE_BYTES = 32 * 1024 * 1024  # larger payloads are rejected before unpacking
+MAX_CLASSES = 16  # vehicle classes an edge may count (each becomes a planner objective)
 
 
 class MessageError(ValueError):
@@ -322,6 +323,8 @@ class EdgeCounts(Message):
     last_frame: int = -1
 
     def validate(self) -> None:
+        _require(len(self.counts) <= MAX_CLASSES, self.SCHEMA, f"at most {MAX_CLASSES} classes, got {len(self.counts)}")
+        _require(all(0 < len(name) <= 32 for name in self.counts), self.SCHEMA, "class names must have 1-32 characters")
         _require(all(v >= 0 for v in self.counts.values()), self.SCHEMA, "counts must be >= 0")
         _require(self.frames_processed >= 0 and self.frames_skipped >= 0, self.SCHEMA,
                  "frame counters must be >= 0")

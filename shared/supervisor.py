@@ -123,7 +123,9 @@ class Supervisor:
     async def wait_alive(self, timeout: float = 60.0) -> set[str]:
         """Wait until every child's liveliness token is seen (or the timeout); return who is alive."""
         wanted = {c.name for c in self.children}
-        bus = await Bus.open(BusConfig(connect=[self.endpoint], connect_timeout_ms=-1))
+        # With a secured router (ZENOH_CONFIG), the supervisor needs the same credentials as its children.
+        bus = await Bus.open(BusConfig(connect=[self.endpoint], connect_timeout_ms=-1,
+                                       config_file=self.env.get("ZENOH_CONFIG")))
         try:
             deadline = time.monotonic() + timeout
             alive: set[str] = set()

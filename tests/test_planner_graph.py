@@ -102,8 +102,11 @@ def test_plan_on_a_loop_returns_both_ways_round():
     ({"start": "x", "goal": "3"}, "start must be an integer"),
     ({"start": "0", "goal": "999"}, "unknown goal keyframe 999"),
     ({"start": "0", "goal": "3", "objectives": "distance,bikes"}, "unknown objective(s) bikes"),
-    ({"start": "0", "goal": "3", "max_paths": "0"}, "max_paths must be >= 1"),
-    ({"start": "0", "goal": "3", "colour": "red"}, "unknown parameter(s) colour"),
+    ({"start": "0", "goal": "3", "max_paths": "0"}, "max_paths must be between 1 and"),
+    ({"start": "0", "goal": "3", "max_paths": str(2**64)}, "max_paths must be between 1 and"),
+    ({"start": "0", "goal": "3", "colour": "red"}, "unknown parameter(s) 'colour'"),
+    ({"start": "9" * 60, "goal": "3"}, "unknown start keyframe .99999"),
+    ({"start": "9" * 5000, "goal": "3"}, "start must be an integer, got .9999"),
     ({"start_xy": "1", "goal": "3"}, "start_xy must be two numbers"),
 ])
 def test_bad_requests_say_what_to_fix(params, message):

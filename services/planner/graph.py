@@ -244,10 +244,11 @@ class MapGraph:
             raise UnknownObjectiveError("objectives is empty; give e.g. objectives=distance,car,truck")
         unknown = [n for n in chosen if n not in self.objectives]
         if unknown:
-            raise UnknownObjectiveError(f"unknown objective(s) {', '.join(unknown)}; "
+            shown = ", ".join(n if len(n) <= 40 else n[:40] + "..." for n in unknown[:5])
+            raise UnknownObjectiveError(f"unknown objective(s) {shown}; "
                                         f"this map has {', '.join(self.objectives)}")
         if len(set(chosen)) != len(chosen):
-            raise UnknownObjectiveError(f"objective listed twice in {','.join(chosen)}")
+            raise UnknownObjectiveError(f"objective listed twice in {','.join(chosen)[:200]}")
         return chosen
 
     def cost_graph(self, objectives: tuple[str, ...]) -> CostGraph:

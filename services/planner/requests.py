@@ -19,6 +19,14 @@ from services.planner.costgraph import CostGraph
 from services.planner.graph import MapGraph, UnknownObjectiveError
 from services.planner.pareto import ParetoResult, pareto_paths
 
+MAX_PATHS_LIMIT = 1_000_000
+QUOTE = 40  # characters of a bad value quoted back in an error message
+
+
+def _shown(text: str) -> str:
+    return repr(text if len(text) <= QUOTE else text[:QUOTE] + "...")
+
+
 KNOWN_PARAMETERS = {"start", "goal", "start_xy", "goal_xy", "objectives", "max_paths", "all_paths"}
 
 
@@ -39,7 +47,7 @@ def parse_plan_request(params: dict[str, str], graph: MapGraph) -> PlanRequest:
     """Validate selector parameters against the current map; raise PlanRequestError."""
     unknown = sorted(set(params) - KNOWN_PARAMETERS)
     if unknown:
-        raise PlanRequestError(f"unknown parameter(s) {', '.join(unknown)}; "
+        raise PlanRequestError(f"unknown parameter(s) {', '.join(_shown(u) for u in unknown[:5])}; "
                                f"use {', '.join(sorted(KNOWN_PARAMETERS))}")
     start = _endpoint(params, "start", graph)
     goal = _endpoint(params, "goal", graph)
@@ -50,8 +58,8 @@ def parse_plan_request(params: dict[str, str], graph: MapGraph) -> PlanRequest:
     max_paths = None
     if "max_paths" in params:
         max_paths = _integer(params["max_paths"], "max_paths")
-        if max_paths < 1:
-            raise PlanRequestError(f"max_paths must be >= 1, got {max_paths}")
+        if not 1 <= max_paths <= MAX_PATHS_LIMIT:
+            raise PlanRequestError(f"max_paths must be between 1 and {MAX_PATHS_LIMIT}, got {_shown(str(max_paths))}")
     all_paths = params.get("all_paths", "0").lower() in ("1", "true", "yes", "")
     return PlanRequest(start, goal, objectives, max_paths, all_paths)
 
@@ -67,15 +75,16 @@ def _endpoint(params: dict[str, str], role: str, graph: MapGraph) -> int:
         try:
             x, z = (float(v) for v in by_xy.split(","))
         except ValueError:
-            raise PlanRequestError(f"{role}_xy must be two numbers X,Z (metres), got {by_xy!r}") from None
+            raise PlanRequestError(f"{role}_xy must be two numbers X,Z (metres), got {_shown(by_xy)}") from None
         if not graph.keyframes:
             raise PlanRequestError("the map has no keyframes yet: replay a sequence first")
         return graph.nearest_keyframe(x, z)
     node = _integer(by_id, role)
     if node not in graph.keyframes:
+        shown = str(node) if len(str(node)) <= QUOTE else _shown(str(node))
         known = sorted(graph.keyframes)
         span = f"keyframes {known[0]}..{known[-1]} ({len(known)} in all)" if known else "no keyframes yet"
-        raise PlanRequestError(f"unknown {role} keyframe {node}: the map has {span}")
+        raise PlanRequestError(f"unknown {role} keyframe {shown}: the map has {span}")
     return node
 
 
@@ -83,7 +92,7 @@ def _integer(text: str, name: str) -> int:
     try:
         return int(text)
     except ValueError:
-        raise PlanRequestError(f"{name} must be an integer, got {text!r}") from None
+        raise PlanRequestError(f"{name} must be an integer, got {_shown(text)}") from None
 
 
 def run_plan(graph: MapGraph, request: PlanRequest, *, backend: str = "auto") -> dict:
@@ -100,7 +109,8 @@ def search(cost_graph: CostGraph, request: PlanRequest, *, backend: str = "auto"
 
 
 def plan_reply(graph: MapGraph, request: PlanRequest, result: ParetoResult, elapsed_s: float) -> dict:
-    pending = sorted({e for p in result.paths for e in graph.pending_edges(p.nodes)})
+    # The per-path scan is skipped in the usual case of a map whose counts have all arrived.
+    pending = sorted({e for p in result.paths for e in graph.pending_edges(p.nodes)}) if graph.pending_edges() else []
     reason = result.reason
     if pending:
         note = f"{len(pending)} edge(s) on these paths have no vehicle counts yet (counted as 0)"

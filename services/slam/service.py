@@ -62,6 +62,7 @@ class SlamService:
         self.events_seen = 0
         self.state = TrackingState.OK
         self.finished = False
+        self.attaching: asyncio.Task | None = None
 
     # --- set-up ----------------------------------------------------------------------------------
 
@@ -74,12 +75,22 @@ class SlamService:
         self.calibration = msg
         camera = StereoCamera(fx=msg.fx, fy=msg.fy, cx=msg.cx, cy=msg.cy, baseline=msg.baseline,
                               width=msg.width, height=msg.height)
+        # Tracking starts at once; the back end (a new process importing gtsam: seconds) joins when
+        # it is up and is handed the keyframes made meanwhile, so no frame waits for it.
+        self.system = SlamSystem(camera)
         if not self.ctx.args.no_loop_closing:
-            self.backend = BackendProcess(camera)
-            await asyncio.get_running_loop().run_in_executor(None, self.backend.start)
-        self.system = SlamSystem(camera, backend=self.backend)
+            self.attaching = self.ctx.spawn(self.attach_backend(camera), "start back end")
         self.ctx.log.info("calibration received", extra=fields(sequence=msg.sequence, fx=msg.fx,
                                                                  baseline=round(msg.baseline, 4)))
+
+    async def attach_backend(self, camera: StereoCamera) -> None:
+        backend = BackendProcess(camera)
+        await asyncio.get_running_loop().run_in_executor(None, backend.start)
+        async with self.lock:
+            for keyframe in self.system.keyframes:
+                backend.submit(keyframe)
+            self.backend = self.system.backend = backend
+        self.ctx.log.info("back end attached", extra=fields(pid=backend.pid, keyframes=len(self.system.keyframes)))
 
     async def fetch_calibration(self) -> None:
         for reply in await self.ctx.bus.get(keys.CAMERA_CALIBRATION, timeout=2.0):
@@ -180,6 +191,8 @@ class SlamService:
         if self.system is None or self.finished:
             return
         await asyncio.sleep(0.5)  # the last frames may still be in the inbox
+        if self.attaching is not None:
+            await asyncio.wait([self.attaching], timeout=120)  # the final optimisation needs the back end
         async with self.lock:
             self.finished = True
             run = await asyncio.get_running_loop().run_in_executor(None, self.system.finish)

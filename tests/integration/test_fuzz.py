@@ -155,9 +155,6 @@ separators = st.sampled_from([";", "&", ";;", "&&", "; ", "&;"])
 selectors = st.tuples(st.lists(parameter, max_size=8), separators).map(lambda p: p[1].join(p[0]))
 payloads = st.one_of(st.none(), st.binary(max_size=512), st.text(max_size=64).map(str.encode))
 
-# The only internal error the fuzzing is known to provoke (see test_huge_max_paths_is_refused_clearly);
-# any other one fails the test.
-KNOWN_INTERNAL_ERROR = "int too big to convert"
 sent_queries: list[str] = []  # every query this module sent to the planner (checked against its counter)
 fuzzed: list[str] = []  # those of the generated test
 
@@ -184,8 +181,7 @@ def check_reply(selector: str, replies: list[tuple[bool, bytes]]) -> None:
     # Clear text: says something, no stack trace, not longer than what it may quote back of the request.
     assert text.strip() and "Traceback" not in text and len(text) < 500 + len(selector), f"{shown}: {text!r:.300}"
     assert "Timeout" not in text, f"{shown}: the planner did not answer in {QUERY_TIMEOUT_S} s"
-    if text.startswith("internal error"):
-        assert KNOWN_INTERNAL_ERROR in text and "max_paths" in selector, f"{shown}: {text:.300}"
+    assert not text.startswith("internal error"), f"{shown}: {text:.300}"
 
 
 @settings(max_examples=1100, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
@@ -208,8 +204,6 @@ def test_valid_plan_queries_answer_a_plan(session, selector):
     assert json.loads(payload)["paths"], payload
 
 
-@pytest.mark.xfail(strict=True, reason="planner bug: max_paths beyond int64 overflows inside the search "
-                                       "(services/planner/requests.py should bound it and refuse clearly)")
 def test_huge_max_paths_is_refused_clearly(session):
     sent_queries.append("huge max_paths")
     ((ok, payload),) = ask(session, f"{keys.PLAN}?start=0;goal=20;max_paths={2**64}", None)

@@ -1,0 +1,69 @@
+"""The product's own demo drive, end to end: synthetic town -> replay -> SLAM + detector -> planner.
+
+Checks the issue's acceptance points on a drive that revisits its streets: keyframes arrived, SLAM
+accepted at least one (verified) loop, the detector's per-edge counts agree with the synthetic
+ground truth within the stated tolerance, and the plan over Zenoh equals an offline Pareto
+computation on the graph from ``mopp/graph`` with at least two paths.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from services.replay.demo import choose_query
+from services.replay.synth import cli as synth_cli
+from services.replay.synth.truth import edge_counts
+from shared import keys
+from tests.integration.test_end_to_end import SERVICES, assert_plan_matches_offline, replay, wait_for_map
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+# Tolerance on the detector's counts against the ground truth (see services/replay/synth/truth.py):
+TOTAL_TOLERANCE = 0.35  # per class, over the whole drive, relative
+EDGE_TOLERANCE = 1  # vehicles per edge and class ...
+EDGE_SHARE = 0.85  # ... for at least this share of (edge, class) pairs
+
+
+@pytest.fixture(scope="module")
+def synthetic_drive(tmp_path_factory) -> Path:
+    cache = Path(os.environ.get("MOPP_CACHE", tmp_path_factory.mktemp("synth")))
+    root = cache / "synth-test"
+    assert synth_cli.main(["--out", str(root), "--sequence", "00", "--seed", "7", "--quiet"]) == 0
+    return root
+
+
+def test_synthetic_drive_end_to_end(make_stack, synthetic_drive):
+    stack = make_stack(SERVICES)
+    result = replay(stack, synthetic_drive, "00", timeout=400)
+    assert result.returncode == 0, result.stderr
+    graph = wait_for_map(stack, timeout=120)
+    (out_dir := stack.log_dir.parent / "out").mkdir(exist_ok=True)
+    (out_dir / "graph.json").write_text(json.dumps(graph))
+    kinds = Counter(e["kind"] for e in graph["edges"])
+    assert len(graph["nodes"]) >= 30
+    assert kinds["loop"] >= 1, f"no loop accepted on a drive that revisits its streets\n{stack.logs('slam')}"
+    slam = stack.get(keys.stats("slam"))[0].json()["counters"]
+    assert slam.get("loops", 0) == kinds["loop"]
+
+    vehicles = json.loads((synthetic_drive / "sequences" / "00" / "vehicles.json").read_text())
+    frame_of = {n["id"]: n["frame_index"] for n in graph["nodes"]}
+    odometry = [e for e in graph["edges"] if e["kind"] == "odometry"]
+    truth = edge_counts(vehicles, [(e["a"], e["b"], frame_of[e["a"]], frame_of[e["b"]]) for e in odometry])
+    close = total = 0
+    for cls in ("car", "truck"):
+        want = sum(t[cls] for t in truth.values())
+        got = sum(e["costs"][cls] for e in odometry)
+        assert abs(got - want) <= TOTAL_TOLERANCE * max(want, 1), (cls, got, want)
+        for e in odometry:
+            close += abs(e["costs"][cls] - truth[(e["a"], e["b"])][cls]) <= EDGE_TOLERANCE
+            total += 1
+    assert close / total >= EDGE_SHARE
+
+    start, goal = choose_query(graph)
+    plan = assert_plan_matches_offline(stack, graph, start, goal)
+    assert len(plan["paths"]) >= 2
