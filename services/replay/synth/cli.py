@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from services.replay.synth.route import RouteError
+from services.replay.synth.route import ROUTES, RouteError
 from services.replay.synth.town import TownError
 from services.replay.synth.writer import SynthError, SynthParams, render_sequence
 
@@ -21,7 +21,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="town seed (default 0)")
     parser.add_argument("--frames", type=int, default=None, help="keep at most N frames")
     parser.add_argument(
-        "--poses", default=None, help="follow this KITTI poses file instead of the built-in loop"
+        "--route",
+        default="default",
+        choices=sorted(ROUTES),
+        help="built-in drive: default (around two blocks, ~385 frames) or short (once round one block and "
+        "~40 m on past the start, ~190 frames, for tests)",
+    )
+    parser.add_argument(
+        "--poses", default=None, help="follow this KITTI poses file instead of a built-in route"
     )
     parser.add_argument("--every", type=int, default=1, help="use every K-th pose (default 1)")
     parser.add_argument(
@@ -43,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         poses=args.poses,
         every=args.every,
         vehicles=args.vehicles,
+        route=args.route,
     )
     try:
         result = render_sequence(

@@ -191,6 +191,63 @@ def builtin_route(
     return Route(poses=poses, streets=streets)
 
 
+def short_route(
+    block: float = 27.0,
+    corner_radius: float = 9.0,
+    revisit: float = 32.0,
+    v_max: float = 12.0,
+    lat_acc: float = 4.5,
+    lon_acc: float = 3.0,
+    dt: float = FRAME_DT,
+) -> Route:
+    """A short drive for tests: once around one block, then on past the start for about ``revisit`` metres.
+
+    Block A spans x in [-block, 0], z in [0, block] (street centrelines). The car starts on the east street
+    heading north, circles A anticlockwise (left turns) and drives the east street and the north-east corner
+    again in the same direction: ``revisit`` m of street centreline re-driven (the lane is within 1 m of the
+    first pass over about 39 m with the defaults), enough for a loop closure. The pose graph is then a ring
+    round the block: between two places the planner has the way round either side of the block. The
+    streets of block B (x in [0, block]) are laid out too, so the town looks like the default one and the
+    east street has real junctions. With the defaults: about 145 m, about 190 frames at 10 Hz.
+    """
+    if block <= 2 * corner_radius + 4 or corner_radius <= LANE_OFFSET:
+        raise RouteError(f"block {block} m must exceed 2 * corner radius ({corner_radius} m) + 4 m")
+    if not 0.0 < revisit <= 2 * block:
+        raise RouteError(f"revisit must be in (0, 2 * block = {2 * block}] m, got {revisit}")
+    b = block
+    start_z = 2.0
+    # Length of the first pass re-driven after the last corner: the straight up the east street from the
+    # end of the last fillet, the corner, then along the north street.
+    straight = b - corner_radius - max(start_z, corner_radius)
+    arc = 0.5 * np.pi * corner_radius
+    west = max(revisit - straight - arc, 0.0)
+    corners = np.array([(0, start_z), (0, b), (-b, b), (-b, 0), (0, 0), (0, b), (-corner_radius - west, b)], float)
+    centre, heads = _rounded_polyline(corners, corner_radius, step=0.05)
+    right = np.stack([np.cos(heads), -np.sin(heads)], axis=1)
+    lane = centre + LANE_OFFSET * right
+    speed = _speed_profile(lane, heads, v_max, lat_acc, lon_acc)
+    xzh = _frames_along(lane, heads, speed, dt)
+    streets = [
+        np.array(s, float)
+        for s in ([(-b, 0), (b, 0)], [(-b, b), (b, b)], [(-b, 0), (-b, b)], [(0, 0), (0, b)], [(b, 0), (b, b)])
+    ]
+    xzh, streets = _to_first_camera(xzh, streets)
+    poses = np.stack([level_pose(x, z, h) for x, z, h in xzh]) + 0.0  # no "-0" in the files
+    return Route(poses=poses, streets=streets)
+
+
+ROUTES = {"default": builtin_route, "short": short_route}
+
+
+def named_route(name: str) -> Route:
+    """The built-in route called ``name`` (see :data:`ROUTES`); raises RouteError for an unknown name."""
+    try:
+        make = ROUTES[name]
+    except KeyError:
+        raise RouteError(f"unknown route {name!r}; built-in routes: {', '.join(ROUTES)}") from None
+    return make()
+
+
 def _dedupe_streets(track: np.ndarray, min_gap: float, skip: float) -> list[np.ndarray]:
     """Split a driven track into street pieces, dropping parts that re-drive an earlier part.
 

@@ -336,19 +336,29 @@ def paint_ground(
     return GroundMap(image=img, x0=x_min, z0=z_min, res=float(res))
 
 
-def generate_town(route: Route, seed: int = 0, vehicles: int | None = None) -> Town:
+def generate_town(
+    route: Route,
+    seed: int = 0,
+    vehicles: int | None = None,
+    density: float = 0.55,
+    truck_share: float = 0.12,
+) -> Town:
     """Build the town for ``route`` from ``seed``: ground map, buildings and ``vehicles`` parked vehicles.
 
-    Each part draws from its own generator so, e.g., changing the vehicle count keeps the buildings.
+    ``density``: share of the free kerb slots that get a vehicle when ``vehicles`` is None;
+    ``truck_share``: probability that a slot is sized for a truck. Each part draws from its own generator
+    so, e.g., changing the vehicle count keeps the buildings.
     """
     if vehicles is not None and vehicles < 0:
         raise TownError(f"vehicle count must be >= 0, got {vehicles}")
+    if not 0.0 <= density <= 1.0 or not 0.0 <= truck_share <= 1.0:
+        raise TownError(f"density and truck_share must be in [0, 1], got {density} and {truck_share}")
     ss = np.random.SeedSequence(seed)
     g_build, g_veh, g_ground = (np.random.default_rng(s) for s in ss.spawn(3))
     return Town(
         streets=route.streets,
         buildings=place_buildings(route, g_build),
-        vehicles=place_vehicles(route, g_veh, vehicles),
+        vehicles=place_vehicles(route, g_veh, vehicles, truck_share=truck_share, density=density),
         ground=paint_ground(route, g_ground),
         seed=seed,
     )

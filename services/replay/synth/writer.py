@@ -29,12 +29,17 @@ import cv2
 import numpy as np
 
 from services.replay.synth.render import Camera, Renderer, right_pose
-from services.replay.synth.route import FRAME_DT, Route, builtin_route, route_from_kitti_poses, truncate
+from services.replay.synth.route import FRAME_DT, ROUTES, Route, named_route, route_from_kitti_poses, truncate
 from services.replay.synth.town import Town, generate_town
 from shared.kitti import write_poses_file
 
-GENERATOR_VERSION = "1.0"
+GENERATOR_VERSION = "2.0"  # 2.0: routes by name (short), new truck models, faster PNG settings
 PNG_FLAGS = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # fast; output is deterministic either way
+
+
+# Town settings per built-in route: the short drive passes few kerbs, so it parks more of them, and more
+# trucks, so that tests on it see both classes.
+ROUTE_TOWN: dict[str, dict[str, float]] = {"short": {"density": 0.9, "truck_share": 0.25}}
 
 
 class SynthError(ValueError):
@@ -45,8 +50,10 @@ class SynthError(ValueError):
 class SynthParams:
     """What defines a synthetic sequence (all of it goes into the manifest).
 
-    ``poses``: a KITTI poses file to follow instead of the built-in route, subsampled by ``every``;
-    ``frames``: keep at most this many frames; ``vehicles``: number of parked vehicles (None: by density).
+    ``route``: a built-in drive (``route.ROUTES``: "default" around two blocks, "short" once around one
+    block and on past the start); ``poses``: a KITTI poses file to follow instead of a built-in route,
+    subsampled by ``every``; ``frames``: keep at most this many frames; ``vehicles``: number of parked
+    vehicles (None: by density).
     """
 
     sequence: str = "00"
@@ -55,6 +62,7 @@ class SynthParams:
     poses: str | None = None
     every: int = 1
     vehicles: int | None = None
+    route: str = "default"
 
     def validate(self) -> None:
         """Raise :class:`SynthError` naming the bad parameter."""
@@ -66,6 +74,10 @@ class SynthParams:
             raise SynthError(f"every must be >= 1, got {self.every}")
         if self.vehicles is not None and self.vehicles < 0:
             raise SynthError(f"vehicles must be >= 0, got {self.vehicles}")
+        if self.route not in ROUTES:
+            raise SynthError(f"unknown route {self.route!r}; built-in routes: {', '.join(ROUTES)}")
+        if self.poses is not None and self.route != "default":
+            raise SynthError(f"route {self.route!r} and a poses file exclude each other: give one of them")
         if self.poses is not None and not Path(self.poses).is_file():
             raise SynthError(f"poses file not found: {self.poses}")
 
@@ -90,11 +102,17 @@ def build_routes(params: SynthParams) -> tuple[Route, Route]:
     if params.poses is not None:
         full = route_from_kitti_poses(params.poses, every=params.every)
         return full, truncate(full, min(params.frames, len(full.poses)) if params.frames else None)
-    full = builtin_route()
+    full = named_route(params.route)
     route = full
     if params.every > 1:
         route = Route(poses=route.poses[:: params.every], streets=route.streets)
     return full, truncate(route, min(params.frames, len(route.poses)) if params.frames else None)
+
+
+def build_town(params: SynthParams, town_route: Route) -> Town:
+    """The town of ``params`` laid out around ``town_route`` (the first of :func:`build_routes`)."""
+    style = ROUTE_TOWN.get(params.route, {}) if params.poses is None else {}
+    return generate_town(town_route, seed=params.seed, vehicles=params.vehicles, **style)
 
 
 def build_route(params: SynthParams) -> Route:
@@ -242,7 +260,7 @@ def render_sequence(
         shutil.rmtree(seq_dir / sub, ignore_errors=True)
         (seq_dir / sub).mkdir(parents=True, exist_ok=True)
     poses_file.parent.mkdir(parents=True, exist_ok=True)
-    town = generate_town(town_route, seed=params.seed, vehicles=params.vehicles)
+    town = build_town(params, town_route)
     job = (town, camera, route.poses, params.seed, seq_dir)
     boxes: dict[int, list[dict]] = {}
     try:
