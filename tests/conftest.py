@@ -55,3 +55,15 @@ def make_stack(tmp_path, endpoint):
     yield make
     for stack in stacks:
         stack.stop()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_planner_core():
+    """Compile the numba search core once (its cache then serves every planner process the tests start).
+
+    On a fresh clone the first compilation takes tens of seconds; paying it here keeps it out of the
+    start-up deadlines of the integration tests.
+    """
+    from services.planner.pareto_core import warm_up
+
+    warm_up()
