@@ -69,8 +69,13 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     started = time.perf_counter()
+    # numba compiles the planner's core on the very first run (tens of seconds, then cached on disk):
+    # do it alongside the rendering instead of inside the planner's start-up.
+    compiling = subprocess.Popen([sys.executable, "-c", "from services.planner.pareto_core import warm_up; warm_up()"])
     root, sequence = (Path(args.kitti), args.sequence) if args.kitti else synthesise(args, log)
     timings["synthesis_s"] = time.perf_counter() - started
+    compiling.wait()
+    timings["planner_compile_wait_s"] = time.perf_counter() - started - timings["synthesis_s"]
     code = run_async(run_demo(root, sequence, args, out, log, timings))
     timings["total_s"] = time.perf_counter() - started
     print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
