@@ -24,6 +24,10 @@ CREATE TABLE IF NOT EXISTS items (
     payload BLOB NOT NULL
 );
 CREATE INDEX IF NOT EXISTS items_seq ON items(seq);
+CREATE TABLE IF NOT EXISTS blobs (
+    slot TEXT PRIMARY KEY,
+    data BLOB NOT NULL
+);
 """
 
 
@@ -44,6 +48,18 @@ class MessageStore:
         self._seq += 1
         self._db.execute("INSERT OR REPLACE INTO items(slot, seq, payload) VALUES (?, ?, ?)",
                          (slot, self._seq, message.encode()))
+
+    def put_blob(self, slot: str, data: bytes) -> None:
+        """Keep raw bytes under ``slot`` (arrays that are no bus message, e.g. keyframe features).
+
+        Blobs are opaque to the store: the caller validates them when it reads them back.
+        """
+        self._db.execute("INSERT OR REPLACE INTO blobs(slot, data) VALUES (?, ?)", (slot, bytes(data)))
+
+    def get_blob(self, slot: str) -> bytes | None:
+        """The bytes last put under ``slot``, or None when there are none."""
+        row = self._db.execute("SELECT data FROM blobs WHERE slot = ?", (slot,)).fetchone()
+        return None if row is None else bytes(row[0])
 
     def items(self) -> list[tuple[str, bytes]]:
         """Every (slot, payload) in the order of their last write."""

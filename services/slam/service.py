@@ -5,6 +5,14 @@ Zenoh wiring only: the SLAM is services/slam/system.py (tracking, keyframes) wit
 Publishes every keyframe at once (``mopp/slam/keyframe``), every accepted loop (``mopp/slam/loop``)
 and the optimised poses after each optimisation (``mopp/slam/poses``); answers ``mopp/slam/graph``
 with the whole graph for late joiners. A final optimisation runs at the end of the sequence.
+
+With ``--state-dir`` every keyframe (event, features, the newest stereo pair), loop and optimised pose set
+is persisted as it is made (services/slam/persistence.py). A restarted service (crash, ``kill -9``)
+reloads them, answers ``mopp/slam/graph`` with everything, republishes it (receivers ignore what they
+hold), hands the keyframes to its new back end, and relocalises against the last keyframe before making
+new ones (services/slam/system.py, ``SlamSystem.restore``): a ``resumed`` SlamStatus says how far the
+camera moved while SLAM was down, a ``map_split`` one that it could not find its place again. The map is
+also republished when the router comes back after an outage (messages sent meanwhile were lost).
 """
 
 from __future__ import annotations
@@ -17,7 +25,8 @@ import zenoh
 
 from services.slam.backend import BackendProcess, LoopAccepted, PosesOptimised
 from services.slam.camera import StereoCamera
-from services.slam.system import SlamSystem
+from services.slam.persistence import SlamState, SlamStateStore, optimised_events
+from services.slam.system import ResumeConfig, ResumeError, SlamConfig, SlamSystem
 from services.slam.tracking import TrackingState
 from shared import keys
 from shared.bus import Request
@@ -34,17 +43,22 @@ from shared.messages import (
     decode,
     pose_to_list,
 )
-from shared.runtime import ServiceContext, run_service
+from shared.runtime import ServiceContext, add_state_argument, open_store, run_service
 
 # Frames waiting for tracking: enough to ride out a few seconds of CPU contention (tracking fails when
 # frames are lost at speed), bounded so that a tracker that cannot keep up loses the oldest, never stalls
 # the camera.
 FRAME_QUEUE = 30
 CONTROL = zenoh.Priority.INTERACTIVE_HIGH
+ROUTER_CHECK_S = 1.0  # how often the router's liveliness is checked (a router back from an outage: republish)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-loop-closing", action="store_true", help="run the front end only")
+    parser.add_argument("--resume-max-failed-frames", type=int, default=ResumeConfig().max_failed_frames,
+                        help="after a restart, frames that may fail to relocalise before a new chain starts "
+                             "(the map is then split; default %(default)s)")
+    add_state_argument(parser)
 
 
 class SlamService:
@@ -63,6 +77,69 @@ class SlamService:
         self.state = TrackingState.OK
         self.finished = False
         self.attaching: asyncio.Task | None = None
+        store = open_store(ctx.args, "slam")
+        self.store = SlamStateStore(store) if store is not None else None
+        self.restored = self.store.load() if self.store is not None else SlamState()
+        self.recover()
+
+    # --- persistence -----------------------------------------------------------------------------
+
+    def recover(self) -> None:
+        """Take the graph stored by an earlier run (keyframe poses: the latest optimised ones)."""
+        state = self.restored
+        self.keyframes = {event.id: event for event in optimised_events(state)}
+        self.loops = list(state.loops)
+        self.poses = state.poses
+        # A new back end numbers its optimisations from 1 again; receivers keep only newer versions.
+        self.version_offset = state.poses.version if state.poses else 0
+        if state.unreadable:
+            self.ctx.stats.count("unreadable_stored_items", state.unreadable)
+        if not state.empty:
+            self.ctx.stats.count("recovered_keyframes", len(state.events))
+            self.ctx.log.info("map recovered from disk", extra=fields(
+                keyframes=len(state.events), loops=len(state.loops), last_id=state.events[-1].id,
+                last_frame=state.events[-1].frame_index, unreadable=state.unreadable))
+
+    def republish(self, reason: str) -> None:
+        """Send the whole graph again (receivers ignore what they already hold; they may have missed some)."""
+        if not self.keyframes:
+            return
+        for kf_id in sorted(self.keyframes):
+            self.ctx.bus.put(keys.SLAM_KEYFRAME, self.keyframes[kf_id].encode(), priority=CONTROL)
+        for loop in self.loops:
+            self.ctx.bus.put(keys.SLAM_LOOP, loop.encode(), priority=CONTROL)
+        if self.poses is not None:
+            self.ctx.bus.put(keys.SLAM_POSES, self.poses.encode(), priority=CONTROL)
+        self.ctx.stats.count("republished")
+        self.ctx.log.info("graph republished", extra=fields(reason=reason, keyframes=len(self.keyframes),
+                                                            loops=len(self.loops)))
+
+    def resume_system(self, msg: Calibration) -> None:
+        """Continue the stored map in the new SlamSystem, if it was made with this calibration."""
+        state = self.restored
+        if state.empty:
+            if self.store is not None:
+                self.store.save_calibration(msg)
+            return
+        problem = None
+        if state.calibration is not None and state.calibration != msg:
+            problem = f"the stored map was made with another calibration ({state.calibration})"
+        else:
+            try:
+                self.system.restore(state.keyframes, state.last_left, state.last_right)
+            except ResumeError as exc:
+                problem = str(exc)
+        if problem is not None:
+            # Never mix two maps in one store: this run keeps its map in memory only.
+            self.ctx.stats.count("resume_refused")
+            self.ctx.log.error("cannot resume the stored map; this run is not persisted",
+                               extra=fields(reason=problem))
+            self.store, self.restored = None, SlamState()
+            self.recover()
+            return
+        self.ctx.log.info("resuming the stored map: relocalising against the last keyframe",
+                          extra=fields(keyframe=state.events[-1].id, frame=state.events[-1].frame_index,
+                                       stereo_pair=state.last_left is not None))
 
     # --- set-up ----------------------------------------------------------------------------------
 
@@ -77,7 +154,9 @@ class SlamService:
                               width=msg.width, height=msg.height)
         # Tracking starts at once; the back end (a new process importing gtsam: seconds) joins when
         # it is up and is handed the keyframes made meanwhile, so no frame waits for it.
-        self.system = SlamSystem(camera)
+        config = SlamConfig(resume=ResumeConfig(max_failed_frames=self.ctx.args.resume_max_failed_frames))
+        self.system = SlamSystem(camera, config)
+        self.resume_system(msg)
         if not self.ctx.args.no_loop_closing:
             self.attaching = self.ctx.spawn(self.attach_backend(camera), "start back end")
         self.ctx.log.info("calibration received", extra=fields(sequence=msg.sequence, fx=msg.fx,
@@ -128,7 +207,7 @@ class SlamService:
             self.ctx.stats.count("frames_tracked")
             self.report_state(frame.index, result)
             if result.keyframe is not None:
-                self.publish_keyframe(result.keyframe)
+                self.publish_keyframe(result.keyframe, left, right)
             self.publish_backend_events()
 
     def report_state(self, index: int, result) -> None:
@@ -141,14 +220,36 @@ class SlamService:
                              priority=CONTROL)
             self.ctx.stats.count(f"state:{result.state.value}")
 
-    def publish_keyframe(self, kf) -> None:
+    def publish_keyframe(self, kf, left: np.ndarray | None = None, right: np.ndarray | None = None) -> None:
         prev = self.keyframes.get(kf.prev_id) if kf.prev_id is not None else None
         message = KeyframeEvent(kf.id, kf.frame_index, kf.timestamp, pose_to_list(kf.pose), kf.prev_id,
                                 prev.frame_index if prev else None, float(kf.distance),
                                 self.calibration.sequence)
+        if self.store is not None:  # on disk before anyone hears of it: a restart never reuses a published id
+            self.store.save_keyframe(message, kf, left, right)
         self.keyframes[kf.id] = message
         self.ctx.bus.put(keys.SLAM_KEYFRAME, message.encode(), priority=CONTROL)
         self.ctx.stats.count("keyframes")
+        self.report_resume(kf, prev)
+
+    def report_resume(self, kf, prev: KeyframeEvent | None) -> None:
+        """After a restart: say how the map was continued (straight-line edge) or that it is split."""
+        reason = kf.extra.get("reason")
+        if reason == "resumed":
+            state, text = "resumed", (
+                f"SLAM was down between frames {prev.frame_index} and {kf.frame_index}: relocalised against "
+                f"keyframe {prev.id}; edge {prev.id} -> {kf.id} gets the straight-line distance "
+                f"{kf.distance:.2f} m (the path driven meanwhile is unknown)")
+        elif reason == "new_chain" and kf.extra.get("map_split"):
+            after = kf.extra.get("after")
+            state, text = "map_split", (
+                f"SLAM could not relocalise against keyframe {after} after a restart: keyframe {kf.id} "
+                f"(frame {kf.frame_index}) starts a new chain with no edge to the earlier map")
+        else:
+            return
+        self.ctx.bus.put(keys.SLAM_STATUS, SlamStatus(kf.frame_index, state, text).encode(), priority=CONTROL)
+        self.ctx.stats.count(f"state:{state}")
+        self.ctx.log.warning(text, extra=fields(state=state, keyframe=kf.id))
 
     def publish_backend_events(self) -> None:
         events = self.system.events if self.system else []
@@ -156,12 +257,16 @@ class SlamService:
             if isinstance(event, LoopAccepted):
                 loop = LoopEvent(int(event.a), int(event.b), pose_to_list(event.T_a_b), int(event.inliers),
                                  float(event.distance))
+                if any((held.a, held.b) == (loop.a, loop.b) for held in self.loops):
+                    continue  # found again by a back end rebuilt after a restart
+                if self.store is not None:
+                    self.store.save_loop(loop)
                 self.loops.append(loop)
                 self.ctx.bus.put(keys.SLAM_LOOP, loop.encode(), priority=CONTROL)
                 self.ctx.stats.count("loops")
                 self.ctx.log.info("loop accepted", extra=fields(a=loop.a, b=loop.b, inliers=loop.inliers))
             elif isinstance(event, PosesOptimised):
-                self.publish_poses(event.version, event.poses)
+                self.publish_poses(self.version_offset + event.version, event.poses)
             else:
                 self.ctx.stats.count("backend_errors")
                 self.ctx.log.error("back end reported an error", extra=fields(event=repr(event)[:300]))
@@ -170,6 +275,8 @@ class SlamService:
     def publish_poses(self, version: int, poses: dict[int, np.ndarray]) -> None:
         ids = sorted(int(i) for i in poses)
         message = PosesEvent(int(version), ids, [pose_to_list(poses[i]) for i in ids])
+        if self.store is not None:
+            self.store.save_poses(message)
         self.poses = message
         for i, pose in zip(message.ids, message.poses):
             if i in self.keyframes:
@@ -185,6 +292,17 @@ class SlamService:
                 async with self.lock:
                     self.system.poll_backend()
                 self.publish_backend_events()
+
+    async def watch_router(self) -> None:
+        """Republish the graph when the router comes back after an outage (what was sent meanwhile is lost)."""
+        present: bool | None = None
+        while True:
+            await asyncio.sleep(ROUTER_CHECK_S)
+            now = bool(await self.ctx.bus.alive_keys(keys.alive("router"), ROUTER_CHECK_S))
+            if now and present is False:
+                self.ctx.stats.count("router_returned")
+                self.republish("the router is back after an outage")
+            present = now
 
     async def on_end(self, msg: EndOfSequence, _sample=None) -> None:
         """The sequence is over: optimise a last time and publish the final poses."""
@@ -223,6 +341,8 @@ async def serve(ctx: ServiceContext) -> None:
     ctx.bus.serve(keys.SLAM_GRAPH, service.answer_graph)
     ctx.spawn(service.run_frames(), "frames")
     ctx.spawn(service.poll_backend(), "backend events")
+    ctx.spawn(service.watch_router(), "router watch")
+    service.republish("restarted with a stored map")
     await service.fetch_calibration()
     ctx.ready.set()
     try:
