@@ -219,10 +219,10 @@ class SlamSystem:
         ids after the last one. The camera moved while no SLAM ran, so the next frames are relocalised
         against the last keyframe (:func:`relocalise`); the first that succeeds becomes a keyframe whose
         odometry edge from the last keyframe has the *straight-line* distance between the two (reason
-        ``"resumed"``). When ``config.resume.max_failed_frames`` usable frames fail, tracking restarts with
-        a keyframe without ``prev_id`` (reason ``"new_chain"``, ``extra["map_split"]``): the map is split
-        until a loop joins the two parts. A back end set on this system must be given the restored
-        keyframes by the caller (they are not resubmitted here).
+        ``"resumed"``). When ``config.resume.max_failed_frames`` usable frames fail (blank or broken frames
+        do not count), tracking restarts with a keyframe without ``prev_id`` (reason ``"new_chain"``,
+        ``extra["map_split"]``): the map is split until a loop joins the two parts. A back end set on this
+        system must be given the restored keyframes by the caller (they are not resubmitted here).
 
         Raises :class:`ResumeError` when frames were already processed, ``keyframes`` is empty, ids do not
         increase, a keyframe's arrays are malformed, or ``last_left`` does not fit the camera.
@@ -394,9 +394,10 @@ class SlamSystem:
         else:
             why = f"frame unusable: {problem}"
         if keyframe is None:
-            resume.failures += 1
+            # only usable frames count: a covered lens says nothing about where the camera is
+            resume.failures += problem is None
             warnings.append(f"relocalisation after a restart failed against keyframe {anchor.id} ({why}); "
-                            f"{resume.failures} of {limit} frames")
+                            f"{resume.failures} of {limit} usable frames")
             if resume.failures >= limit and problem is None:
                 outcome = self.tracker.initialise(left, right, anchor.pose)
                 if outcome.reinitialised:
