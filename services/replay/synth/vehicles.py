@@ -2,8 +2,7 @@
 
 Why this shape: measured in ../shared/docs/notes-detector.md, YOLOX-Nano finds code-drawn cars when they are
 true 3-D shaded boxes (body + tapered cabin) with dark glass on every cabin face, head/tail lights, a
-contact shadow and tyres with rims (86-95 %), and hardly at all as flat drawings. Trucks get a cab with a
-windscreen and a tall cargo box.
+contact shadow and tyres with rims (86-95 %), and hardly at all as flat drawings. Trucks: see :func:`truck_model`.
 
 A model is a list of :class:`Part` (drawn in order for a car; cab and box sorted by distance for a truck);
 each part holds convex solid faces and coplanar decals (glass, lights, wheels) that are drawn only when
@@ -96,9 +95,7 @@ def _wheel(a: float, f: float, r: float, side: float, n: int = 14) -> list[Face]
 
     def disc(radius: float, k: int, off: float) -> np.ndarray:
         ang = np.linspace(0, 2 * np.pi, k, endpoint=False)
-        return np.stack(
-            [np.full(k, a + side * off), r + radius * np.sin(ang), f + radius * np.cos(ang)], axis=1
-        )
+        return np.stack([np.full(k, a + side * off), r + radius * np.sin(ang), f + radius * np.cos(ang)], axis=1)
 
     return [
         Face(disc(r * 1.12, n, 0.0), 12.0, shaded=False),
@@ -212,9 +209,7 @@ def car_model(v: Vehicle) -> list[Part]:
         face.decals.append(Face(plate, 215.0, shaded=False))
     # Bumpers: a dark band low on the front and the back.
     for f_b, face in ((front_f + 0.011, faces[3]), (back_f - 0.011, faces[4])):
-        band = np.array(
-            [(-la, clear, f_b), (la, clear, f_b), (la, clear + 0.1, f_b), (-la, clear + 0.1, f_b)]
-        )
+        band = np.array([(-la, clear, f_b), (la, clear, f_b), (la, clear + 0.1, f_b), (-la, clear + 0.1, f_b)])
         face.decals.insert(0, Face(band, 38.0, shaded=False))
     parts = _tyres([axle, -axle + 0.1], la - 0.02, r, 0.2)
     parts.append(Part(faces, np.array([0.0, (clear + belt) / 2, 0.0]), layer=1))
@@ -224,9 +219,7 @@ def car_model(v: Vehicle) -> list[Part]:
     f_front0, f_front1 = lf * rng.uniform(0.3, 0.45), lf * rng.uniform(0.0, 0.12)
     f_back0 = -lf * (rng.uniform(0.88, 0.95) if hatch else rng.uniform(0.68, 0.8))
     f_back1 = -lf * (rng.uniform(0.8, 0.88) if hatch else rng.uniform(0.45, 0.55))
-    cab = _box(
-        -la + 0.1, la - 0.1, belt, height, f_back0, f_front0, top=(-la + 0.26, la - 0.26, f_back1, f_front1)
-    )
+    cab = _box(-la + 0.1, la - 0.1, belt, height, f_back0, f_front0, top=(-la + 0.26, la - 0.26, f_back1, f_front1))
     ctop, cright, cleft, cfront, cback = cab
     glass = float(rng.uniform(25, 55))
     cab_faces = [
@@ -256,111 +249,177 @@ def car_model(v: Vehicle) -> list[Part]:
     return parts
 
 
+def _patch(
+    quad: np.ndarray, x0: float, x1: float, y0: float, y1: float, centre: np.ndarray, out: float = 0.012
+) -> np.ndarray:
+    """The part ``[x0, x1] x [y0, y1]`` (fractions) of a face ``quad`` of a :func:`_box`, lifted ``out`` m off
+    the face, away from ``centre``.
+
+    ``x`` runs from corner 0 to corner 1 and ``y`` from corner 0 to corner 3; for the side, front and back
+    faces of :func:`_box` that is along the face and upwards.
+    """
+    p0, p1, p2, p3 = quad
+
+    def at(x: float, y: float) -> np.ndarray:
+        return (1 - y) * ((1 - x) * p0 + x * p1) + y * ((1 - x) * p3 + x * p2)
+
+    pts = np.array([at(x0, y0), at(x1, y0), at(x1, y1), at(x0, y1)])
+    n = np.cross(p1 - p0, p3 - p0)
+    n = n / max(np.linalg.norm(n), 1e-12)
+    if n @ (quad.mean(axis=0) - centre) < 0:
+        n = -n
+    return pts + out * n
+
+
+def _truck_rear(faces: list[Face], back: np.ndarray, centre: np.ndarray, tone: float, rng: np.random.Generator) -> None:
+    """Rear doors of a cargo box: a frame, the seam between two doors, handles, a light at each lower corner.
+
+    Kept plain on purpose: measured on the default drive, YOLOX-Nano took a back with many lock rods and
+    hinges for a "bench" and found the truck less often (frames 200-208: 0.06-0.42 truck score with them,
+    0.14-0.66 without); the under-run bar, the dual wheels and the road seen under the box matter more.
+    """
+
+    def add(x0: float, x1: float, y0: float, y1: float, t: float, out: float = 0.012) -> None:
+        faces[4].decals.append(Face(_patch(back, x0, x1, y0, y1, centre, out), t, shaded=False))
+
+    for x0, x1, y0, y1 in ((0.0, 0.04, 0, 1), (0.96, 1.0, 0, 1), (0, 1, 0.0, 0.05), (0, 1, 0.95, 1.0)):
+        add(x0, x1, y0, y1, tone * 0.6)
+    add(0.495, 0.505, 0.05, 0.95, tone * 0.45, 0.014)
+    for x in (0.3, 0.7):
+        add(x - 0.05, x + 0.05, 0.42, 0.46, tone * 0.4, 0.016)
+    for x0, x1 in ((0.01, 0.05), (0.95, 0.99)):
+        add(x0, x1, 0.08, 0.2, float(rng.uniform(70, 90)), 0.016)
+
+
 def truck_model(v: Vehicle) -> list[Part]:
-    """Box truck: a chassis, a cab with windscreen and side windows, a tall cargo box, 2-3 axles."""
+    """Box truck: a cab (flat-fronted or with a bonnet) lower than a tall, usually light cargo box, dual rear
+    wheels, a dark chassis under the box, rear doors, an under-run bar with the plate, mirrors.
+
+    The cues are the ones COCO "truck" images of box trucks share: a cab with a windscreen and side windows
+    that is clearly separate from (and lower than) the cargo box, the box's light flat sides, visible
+    chassis and wheels below it, and, from behind, two plain doors, lights and an under-run bar. Measured
+    with bench/bench_synth.py (seed 0) and on the truck frames of seeds 3 and 7: 25 of 119 eligible truck
+    views found with the previous model (one solid chassis block, cab as tall as the box), 57 with this one.
+    """
     rng = np.random.default_rng(v.seed)
     length, width, height = v.size
     la, lf = width / 2, length / 2
-    cab_len = rng.uniform(1.8, 2.2)
-    cab_h = rng.uniform(2.5, 2.9)
+    bonnet = rng.random() < 0.5  # a conventional cab with an engine bonnet, else a flat cab-over front
+    hood_len = rng.uniform(1.0, 1.3) if bonnet else 0.0
+    cab_len = rng.uniform(1.5, 1.8)
+    cab_h = min(rng.uniform(2.4, 2.7), height - 0.45)
     cab_tone = float(v.shade)
-    box_tone = float(rng.choice([rng.uniform(190, 235), v.shade, rng.uniform(120, 170)]))
-    r = rng.uniform(0.45, 0.52)
-    chassis = _box(-la + 0.25, la - 0.25, 0.4, 1.0, -lf + 0.3, lf - 0.3)
-    ch_faces = [Face(p, 35.0) for p in chassis]
-    front_axle, rear = lf - 1.1, [-lf + 1.5] + ([-lf + 2.6] if length > 6.8 else [])
-    for side, face in ((1.0, ch_faces[1]), (-1.0, ch_faces[2])):
+    box_tone = float(rng.choice([rng.uniform(205, 240), rng.uniform(205, 240), rng.uniform(150, 190), v.shade]))
+    glass = float(rng.uniform(22, 45))
+    r = rng.uniform(0.45, 0.5)
+    floor = rng.uniform(1.05, 1.2)
+    cab_la = la - 0.12
+    f_cab1 = lf - hood_len  # cab front face
+    f_cab0 = f_cab1 - cab_len
+    box_f1 = f_cab0 - rng.uniform(0.12, 0.25)  # a visible gap between cab and box
+
+    # Chassis: two dark frame rails under the box and cab (the road shows between them and the wheels, in
+    # the shadow), wheels with rims on the outer faces of a thin carrier, a fuel tank between the axles.
+    ch_centre = np.array([0.0, 0.7, 0.0])
+    rails = []
+    for s in (-1.0, 1.0):
+        rail = _box(s * 0.32, s * 0.46, floor - 0.28, floor - 0.02, -lf + 0.25, lf - 0.3)
+        rails.append(Part([Face(q, 26.0) for q in rail], np.array([s * 0.39, floor - 0.15, 0.0]), layer=1))
+    front_axle = lf - (0.75 + hood_len * 0.55 if bonnet else 1.05)
+    rear = [-lf + 1.5] + ([-lf + 2.6] if length > 6.8 else [])
+    # The wheels are decals on the two sides of a thin carrier at hub height (its other faces are left out).
+    carrier = _box(-la + 0.06, la - 0.06, r - 0.02, r + 0.02, -lf + 0.3, lf - 0.35)
+    ch_faces = [Face(carrier[1], 26.0), Face(carrier[2], 26.0)]
+    for side, face in ((1.0, ch_faces[0]), (-1.0, ch_faces[1])):
         for f in [front_axle, *rear]:
-            face.decals.extend(_wheel(side * (la - 0.05), f, r, side))
-    cab = _box(
-        -la + 0.03,
-        la - 0.03,
-        0.55,
-        cab_h,
-        lf - cab_len,
-        lf,
-        top=(-la + 0.1, la - 0.1, lf - cab_len, lf - 0.25),
-    )
-    ctop, cright, cleft, cfront, cback = cab
-    glass = float(rng.uniform(25, 50))
+            face.decals.extend(_wheel(side * (la - 0.04), f, r, side))
+    tank_f = (front_axle + rear[0]) / 2
+    tank = _box(-la + 0.15, -0.5, floor - 0.75, floor - 0.15, tank_f - 0.45, tank_f + 0.45)
+    rails.append(Part([Face(q, 95.0) for q in tank], np.array([-la / 2, floor - 0.45, tank_f]), layer=1))
+    # Under-run bar across the back with the number plate, and mud flaps behind the rear wheels.
+    bar = _box(-la + 0.08, la - 0.08, 0.42, 0.6, -lf + 0.02, -lf + 0.14)
+    bar_centre = np.array([0.0, 0.51, -lf + 0.08])
+    bar_faces = [Face(p, 30.0) for p in bar]
+    bar_faces[4].decals.append(Face(_patch(bar[4], 0.37, 0.63, -0.05, 1.25, bar_centre, 0.012), 215.0, False))
+    flaps = []
+    for s in (-1.0, 1.0):
+        flap = _box(s * (la - 0.55), s * (la - 0.06), 0.15, 0.85, rear[0] - r - 0.14, rear[0] - r - 0.1)
+        flaps.append(Part([Face(p, 22.0, shaded=False) for p in flap], np.array([s * (la - 0.3), 0.5, rear[0] - r]), 1))
+
+    # Cab: narrower than the box, lower than it; windscreen, door windows, door lines, bumper, lights.
+    cab = _box(-cab_la, cab_la, 0.55, cab_h, f_cab0, f_cab1, top=(-cab_la + 0.08, cab_la - 0.08, f_cab0, f_cab1 - 0.2))
+    cab_centre = np.array([0.0, (0.55 + cab_h) / 2, (f_cab0 + f_cab1) / 2])
     cab_faces = [Face(p, cab_tone) for p in cab]
-    # Windscreen on the upper part of the front face.
-    b0, b1, t1, t0 = cfront[0], cfront[1], cfront[2], cfront[3]
-    lo_frac = (1.45 - 0.55) / (cab_h - 0.55)
-    ws = np.array([b0 + (t0 - b0) * lo_frac, b1 + (t1 - b1) * lo_frac, t1, t0])
-    cab_faces[3].decals.append(Face(_inset(ws, 0.08, 0.12), glass + 10, shaded=False))
+    ws_lo = (1.35 - 0.55) / (cab_h - 0.55) if not bonnet else (1.5 - 0.55) / (cab_h - 0.55)
+    cab_faces[3].decals.append(Face(_patch(cab[3], 0.06, 0.94, ws_lo, 0.92, cab_centre), glass + 12, False))
+    for k in (1, 2):
+        face, poly = cab_faces[k], cab[k]
+        # x runs back to front along the side: door window over the front two thirds, door outline.
+        face.decals.append(Face(_patch(poly, 0.3, 0.92, ws_lo + 0.02, 0.9, cab_centre), glass, False))
+        for x0, x1, y0, y1 in ((0.26, 0.28, 0.04, 0.93), (0.94, 0.96, 0.04, 0.93)):
+            face.decals.append(Face(_patch(poly, x0, x1, y0, y1, cab_centre), cab_tone * 0.5, False))
+        face.decals.append(Face(_patch(poly, 0.35, 0.45, 0.45, 0.5, cab_centre, 0.014), cab_tone * 0.45, False))
+    if not bonnet:
+        front_face, front_poly, front_centre = cab_faces[3], cab[3], cab_centre
+        front_bottom, front_top = 0.55, cab_h
+    parts_front: list[Part] = []
+    if bonnet:
+        hood_la = cab_la - 0.12
+        hood = _box(-hood_la, hood_la, 0.55, 1.45, f_cab1, lf, top=(-hood_la + 0.05, hood_la - 0.05, f_cab1, lf - 0.15))
+        hood_centre = np.array([0.0, 1.0, (f_cab1 + lf) / 2])
+        hood_faces = [Face(p, cab_tone) for p in hood]
+        parts_front.append(Part(hood_faces, hood_centre, layer=2))
+        front_face, front_poly, front_centre = hood_faces[3], hood[3], hood_centre
+        front_bottom, front_top = 0.55, 1.45
+
+    def on_front(x0: float, x1: float, u0: float, u1: float, tone: float, out: float = 0.012) -> None:
+        span = front_top - front_bottom
+        front_face.decals.append(
+            Face(
+                _patch(front_poly, x0, x1, (u0 - front_bottom) / span, (u1 - front_bottom) / span, front_centre, out),
+                tone,
+                False,
+            )
+        )
+
+    on_front(0.0, 1.0, 0.55, 0.78, 32.0)  # bumper
+    on_front(0.28, 0.72, 0.82, 1.32, 38.0)  # grille
+    for x0, x1 in ((0.05, 0.24), (0.76, 0.95)):
+        on_front(x0, x1, 0.9, 1.08, 238.0, 0.014)  # headlights
+    on_front(0.38, 0.62, 0.6, 0.72, 215.0, 0.014)  # plate
+    # Mirrors on arms ahead of the doors.
+    mirrors = []
     for s in (-1.0, 1.0):
-        head = np.array(
-            [
-                (s * (la - 0.15), 0.75, lf),
-                (s * (la - 0.5), 0.75, lf),
-                (s * (la - 0.5), 0.95, lf),
-                (s * (la - 0.15), 0.95, lf),
-            ]
-        ) + (0, 0, 0.012)
-        cab_faces[3].decals.append(Face(head, 240.0, shaded=False))
-    grille = np.array(
-        [(-0.55, 0.7, lf + 0.012), (0.55, 0.7, lf + 0.012), (0.55, 1.2, lf + 0.012), (-0.55, 1.2, lf + 0.012)]
-    )
-    cab_faces[3].decals.append(Face(grille, 40.0, shaded=False))
-    for face, poly in ((cab_faces[1], cright), (cab_faces[2], cleft)):
-        b0, b1, t1, t0 = poly
-        frac = (1.45 - 0.55) / (cab_h - 0.55)
-        q = np.array([b0 + (t0 - b0) * frac, b1 + (t1 - b1) * frac, t1, t0])
-        face.decals.append(Face(_inset(q, 0.2, 0.15), glass, shaded=False))
-    box_f1 = lf - cab_len - 0.12
-    box = _box(-la, la, 1.0, height, -lf, box_f1)
+        a0, a1 = s * (cab_la + 0.05), s * (cab_la + 0.2)
+        m = _box(min(a0, a1), max(a0, a1), 1.55, 2.05, f_cab1 - 0.12, f_cab1 - 0.05)
+        mirrors.append(
+            Part([Face(p, 30.0, shaded=False) for p in m], np.array([s * (cab_la + 0.12), 1.8, f_cab1 - 0.08]), 2)
+        )
+
+    # Cargo box: light flat sides with a dark rail along the floor, rear doors, maybe a logo panel.
+    box = _box(-la, la, floor, height, -lf, box_f1)
+    box_centre = np.array([0.0, (floor + height) / 2, (-lf + box_f1) / 2])
     box_faces = [Face(p, box_tone) for p in box]
-    back = box[4]
-    for s in (-1.0, 1.0):
-        tail = np.array(
-            [
-                (s * (la - 0.1), 1.05, -lf),
-                (s * (la - 0.4), 1.05, -lf),
-                (s * (la - 0.4), 1.25, -lf),
-                (s * (la - 0.1), 1.25, -lf),
-            ]
-        ) - (0, 0, 0.012)
-        box_faces[4].decals.append(Face(tail, 70.0, shaded=False))
-    seam = np.array(
-        [
-            back[0] + (back[1] - back[0]) * 0.495,
-            back[0] + (back[1] - back[0]) * 0.505,
-            back[3] + (back[2] - back[3]) * 0.505,
-            back[3] + (back[2] - back[3]) * 0.495,
-        ]
-    ) - (0, 0, 0.012)
-    box_faces[4].decals.append(Face(seam, box_tone * 0.45, shaded=False))
-    # Rear doors: a dark frame, two lock rods each, a plate; they make a box read as a truck from behind.
-    b0, b1, t1, t0 = back[0], back[1], back[2], back[3]
+    for k in (1, 2):
+        box_faces[k].decals.append(Face(_patch(box[k], 0.0, 1.0, 0.0, 0.06, box_centre), 45.0, False))
+        box_faces[k].decals.append(Face(_patch(box[k], 0.0, 1.0, 0.97, 1.0, box_centre), box_tone * 0.7, False))
+        for x in (0.25, 0.5, 0.75):  # side posts
+            box_faces[k].decals.append(
+                Face(_patch(box[k], x - 0.006, x + 0.006, 0.06, 0.97, box_centre), box_tone * 0.8, False)
+            )
+    _truck_rear(box_faces, box[4], box_centre, box_tone, rng)
+    if rng.random() < 0.5:  # a logo panel on both box sides
+        tone = float(rng.uniform(20, 240))
+        lo, hi = rng.uniform(0.15, 0.35), rng.uniform(0.6, 0.85)
+        for k in (1, 2):
+            box_faces[k].decals.append(Face(_patch(box[k], lo, hi, 0.3, 0.75, box_centre, 0.014), tone, True))
 
-    def on_back(x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
-        lo0, lo1 = b0 + (b1 - b0) * x0, b0 + (b1 - b0) * x1
-        hi0, hi1 = t0 + (t1 - t0) * x0, t0 + (t1 - t0) * x1
-        return np.array(
-            [lo0 + (hi0 - lo0) * y0, lo1 + (hi1 - lo1) * y0, lo1 + (hi1 - lo1) * y1, lo0 + (hi0 - lo0) * y1]
-        ) - (0, 0, 0.013)
-
-    frame_tone = box_tone * 0.5
-    for x0, x1, y0, y1 in ((0.0, 0.04, 0, 1), (0.96, 1.0, 0, 1), (0, 1, 0.0, 0.05), (0, 1, 0.95, 1.0)):
-        box_faces[4].decals.append(Face(on_back(x0, x1, y0, y1), frame_tone, shaded=False))
-    for x in (0.2, 0.36, 0.64, 0.8):
-        box_faces[4].decals.append(Face(on_back(x - 0.008, x + 0.008, 0.05, 0.95), frame_tone, shaded=False))
-    box_faces[4].decals.append(Face(on_back(0.38, 0.62, 0.07, 0.14), 215.0, shaded=False))
-    if rng.random() < 0.6:  # a logo panel on the box sides
-        for face, poly in ((box_faces[1], box[1]), (box_faces[2], box[2])):
-            b0, b1, t1, t0 = poly
-            lo, hi = rng.uniform(0.15, 0.35), rng.uniform(0.6, 0.85)
-            q = np.array([b0 + (b1 - b0) * lo, b0 + (b1 - b0) * hi, t0 + (t1 - t0) * hi, t0 + (t1 - t0) * lo])
-            face.decals.append(Face(_inset(q, 0.0, 0.45), float(rng.uniform(20, 240)), shaded=True))
-    bar = _box(-la + 0.1, la - 0.1, 0.45, 0.62, -lf + 0.02, -lf + 0.12)
-    parts = _tyres([front_axle, *rear], la - 0.08, r, 0.3)
-    return parts + [
-        Part(ch_faces, np.array([0.0, 0.7, 0.0]), layer=1),
-        Part([Face(p, 30.0) for p in bar], np.array([0.0, 0.53, -lf + 0.07]), layer=1),
-        Part(box_faces, np.array([0.0, (1.0 + height) / 2, (-lf + box_f1) / 2]), layer=2),
-        Part(cab_faces, np.array([0.0, cab_h / 2, lf - cab_len / 2]), layer=2),
-    ]
+    tyres = _tyres([front_axle], la - 0.1, r, 0.3) + _tyres(rear, la - 0.05, r, 0.55)
+    return (
+        tyres
+        + [Part(ch_faces, ch_centre, layer=1), *rails, Part(bar_faces, bar_centre, layer=1), *flaps]
+        + [Part(box_faces, box_centre, layer=2), Part(cab_faces, cab_centre, layer=2), *parts_front, *mirrors]
+    )
 
 
 def shadow_polygon(v: Vehicle) -> np.ndarray:
