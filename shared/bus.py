@@ -191,8 +191,11 @@ class Bus:
         return True
 
     def put(self, key: str, payload: bytes | str, *, priority: zenoh.Priority = zenoh.Priority.DATA,
-            encoding: zenoh.Encoding | None = None) -> None:
-        self.session.put(key, payload, priority=priority, encoding=encoding)
+            encoding: zenoh.Encoding | None = None, drop_when_congested: bool = False) -> None:
+        """Publish once. Zenoh's default for a put is to *drop* under congestion; MOPP's one-off messages
+        (keyframes, loops, counts, status) must not be lost, so they block instead unless told otherwise."""
+        congestion = zenoh.CongestionControl.DROP if drop_when_congested else zenoh.CongestionControl.BLOCK
+        self.session.put(key, payload, priority=priority, encoding=encoding, congestion_control=congestion)
 
     # --- queries ------------------------------------------------------------------------------
 
