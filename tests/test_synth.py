@@ -1,4 +1,8 @@
-"""The synthetic town: KITTI layout, determinism, stereo geometry, ground-truth boxes, cache, route."""
+"""The synthetic town: KITTI layout, determinism, stereo geometry, ground-truth boxes, cache, routes.
+
+Most tests render the short route (a smaller town, so quicker to generate); the default route's own
+properties are checked on its poses only.
+"""
 
 from __future__ import annotations
 
@@ -10,9 +14,10 @@ import cv2
 import numpy as np
 import pytest
 
+from services.replay.synth import render
 from services.replay.synth.cli import main as synth_main
 from services.replay.synth.render import Camera, Renderer, right_pose
-from services.replay.synth.route import RouteError, builtin_route, route_from_kitti_poses
+from services.replay.synth.route import RouteError, builtin_route, named_route, route_from_kitti_poses, short_route
 from services.replay.synth.town import generate_town
 from services.replay.synth.writer import SynthError, SynthParams, manifest_for, render_sequence
 from shared.kitti import KittiSequence
@@ -32,15 +37,15 @@ def shared_dir() -> Path:
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("synth")
-    result = render_sequence(out, SynthParams(frames=FRAMES), workers=1, progress=False)
+    result = render_sequence(out, SynthParams(frames=FRAMES, route="short"), workers=1, progress=False)
     assert not result.reused and result.frames == FRAMES
     return out
 
 
 @pytest.fixture(scope="module")
 def town_and_route():
-    route = builtin_route()
-    return generate_town(route, seed=0), route
+    route = short_route()
+    return generate_town(route, seed=0, density=0.9, truck_share=0.25), route
 
 
 def test_layout_is_complete_kitti(rendered: Path) -> None:
@@ -70,6 +75,7 @@ def test_layout_is_complete_kitti(rendered: Path) -> None:
     assert poses[1, 2, 3] > 0 and np.all((speed > 4) & (speed < 13))
     manifest = json.loads((seq / "manifest.json").read_text())
     assert manifest["params"]["seed"] == 0 and manifest["frames"] == FRAMES and manifest["version"]
+    assert manifest["params"]["route"] == "short"
 
 
 def test_layout_reads_with_the_project_kitti_reader(rendered: Path) -> None:
@@ -83,7 +89,7 @@ def test_layout_reads_with_the_project_kitti_reader(rendered: Path) -> None:
 
 def test_same_seed_same_bytes_with_two_workers(rendered: Path, tmp_path: Path) -> None:
     # A shorter render in worker processes gives exactly the first frames of the in-process render.
-    render_sequence(tmp_path, SynthParams(frames=8), workers=2, progress=False)
+    render_sequence(tmp_path, SynthParams(frames=8, route="short"), workers=2, progress=False)
     for sub in ("image_0", "image_1"):
         for i in range(8):
             a = (rendered / "sequences" / "00" / sub / f"{i:06d}.png").read_bytes()
@@ -107,7 +113,7 @@ def test_vehicle_boxes_lie_inside_the_image(rendered: Path) -> None:
     assert ids and all(v["class"] in ("car", "truck") and len(v["size"]) == 3 for v in ids.values())
     assert sorted(int(k) for k in doc["frames"]) == list(range(FRAMES))
     boxes = [b for frame in doc["frames"].values() for b in frame]
-    assert boxes, "no vehicle visible in the first frames of the default route"
+    assert boxes, "no vehicle visible in the first frames of the short route"
     for b in boxes:
         x1, y1, x2, y2 = b["box"]
         assert 0 <= x1 < x2 <= 1241 and 0 <= y1 < y2 <= 376
@@ -166,7 +172,7 @@ def test_rendered_vehicle_box_matches_projection(town_and_route) -> None:
 
 
 def test_cache_reuse_and_force(tmp_path: Path) -> None:
-    params = SynthParams(frames=3, seed=5, sequence="07")
+    params = SynthParams(frames=3, seed=5, sequence="07", route="short")
     first = render_sequence(tmp_path, params, workers=1, progress=False)
     png = tmp_path / "sequences" / "07" / "image_0" / "000000.png"
     stamp = png.stat().st_mtime_ns
@@ -176,9 +182,10 @@ def test_cache_reuse_and_force(tmp_path: Path) -> None:
     assert not forced.reused and png.stat().st_mtime_ns != stamp
     assert png.read_bytes() == (tmp_path / "sequences" / "07" / "image_0" / "000000.png").read_bytes()
     # Other parameters give another manifest, so they do not match the cache.
-    assert manifest_for(SynthParams(frames=3, seed=6, sequence="07"), 3, Camera()) != manifest_for(
-        params, 3, Camera()
-    )
+    other_seed = SynthParams(frames=3, seed=6, sequence="07", route="short")
+    other_route = SynthParams(frames=3, seed=5, sequence="07")
+    for other in (other_seed, other_route):
+        assert manifest_for(other, 3, Camera()) != manifest_for(params, 3, Camera())
     # A missing file invalidates the cache: re-rendered, and the file is back.
     missing = tmp_path / "sequences" / "07" / "image_1" / "000002.png"
     missing.unlink()
@@ -187,12 +194,19 @@ def test_cache_reuse_and_force(tmp_path: Path) -> None:
 
 
 def test_cli_reuses_and_rejects_bad_input(tmp_path: Path, capsys) -> None:
-    assert synth_main(["--out", str(tmp_path), "--frames", "2", "--workers", "1", "--quiet"]) == 0
-    assert synth_main(["--out", str(tmp_path), "--frames", "2", "--workers", "1", "--quiet"]) == 0
+    args = ["--out", str(tmp_path), "--route", "short", "--frames", "2", "--workers", "1", "--quiet"]
+    assert synth_main(args) == 0
+    assert synth_main(args) == 0
     assert "reused" in capsys.readouterr().out
+    assert json.loads((tmp_path / "sequences" / "00" / "manifest.json").read_text())["params"]["route"] == "short"
     assert synth_main(["--out", str(tmp_path), "--poses", str(tmp_path / "nope.txt")]) == 2
     assert "poses file not found" in capsys.readouterr().err
     assert synth_main(["--out", str(tmp_path), "--sequence", "7"]) == 2
+    with pytest.raises(SystemExit):  # argparse refuses a route it does not know
+        synth_main(["--out", str(tmp_path), "--route", "long"])
+    capsys.readouterr()
+    assert synth_main(["--out", str(tmp_path), "--route", "short", "--poses", str(tmp_path / "nope.txt")]) == 2
+    assert "exclude each other" in capsys.readouterr().err
 
 
 def test_bad_parameters_raise_clear_errors(town_and_route) -> None:
@@ -202,6 +216,12 @@ def test_bad_parameters_raise_clear_errors(town_and_route) -> None:
         SynthParams(every=0).validate()
     with pytest.raises(SynthError, match="vehicles"):
         SynthParams(vehicles=-1).validate()
+    with pytest.raises(SynthError, match="unknown route 'loop'"):
+        SynthParams(route="loop").validate()
+    with pytest.raises(RouteError, match="built-in routes: default, short"):
+        named_route("loop")
+    with pytest.raises(RouteError, match="revisit"):
+        short_route(revisit=0.0)
     with pytest.raises(RouteError, match="block"):
         builtin_route(block=10.0)
     with pytest.raises(ValueError, match="4x4"):
@@ -219,6 +239,46 @@ def test_builtin_route_revisits_places() -> None:
     assert dist[far_apart].min() < 2.0
     # The revisit is long (a loop closure over many frames), not one crossing.
     assert np.count_nonzero((dist < 2.0).any(axis=1) & far_apart.any(axis=1)) > 30
+
+
+def _revisits(route, min_gap: float, radius: float) -> np.ndarray:
+    """Per frame: is there a frame more than ``min_gap`` m of driving away within ``radius`` m, heading the
+    same way (within 10 degrees)? The same-direction pass is what a loop closure needs."""
+    pos = route.positions
+    arc = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))))
+    fwd = route.poses[:, [0, 2], 2]
+    far_apart = np.abs(arc[:, None] - arc[None, :]) > min_gap
+    close = np.linalg.norm(pos[:, None] - pos[None, :], axis=2) < radius
+    same_way = fwd @ fwd.T > np.cos(np.radians(10.0))
+    return (far_apart & close & same_way).any(axis=1), arc
+
+
+def test_short_route_revisits_places() -> None:
+    route = short_route()
+    assert 150 <= len(route.poses) <= 200
+    revisit, arc = _revisits(route, min_gap=60.0, radius=1.0)
+    second = revisit & (np.arange(len(revisit)) > len(revisit) // 2)
+    # About 40 m driven again in the same direction, at the end of the drive, over many frames.
+    assert np.ptp(arc[second]) > 35.0 and np.count_nonzero(second) > 40
+    assert second[-1]
+    # Between the passes, the car goes once round a block: the path's heading turns a full circle.
+    heading = np.unwrap(np.arctan2(route.poses[:, 0, 2], route.poses[:, 2, 2]))
+    start_of_revisit = int(np.argmax(second))
+    assert abs(heading[start_of_revisit] - heading[0]) == pytest.approx(2 * np.pi, abs=0.3)
+    # It is the same town style: the streets of two blocks, like the default route.
+    assert len(route.streets) == len(builtin_route().streets)
+
+
+def test_occlusion_culling_keeps_the_image(town_and_route, monkeypatch) -> None:
+    """Skipping facade quads that later ones paint over gives the same image as drawing them all."""
+    town, route = town_and_route
+    renderer = Renderer(town)
+    for f in (20, 90):
+        culled = renderer.render(route.poses[f], noise_seed=3).image
+        with monkeypatch.context() as m:
+            m.setattr(render, "_unhidden", lambda quads, width, height: quads)
+            full = renderer.render(route.poses[f], noise_seed=3).image
+        assert np.array_equal(culled, full)
 
 
 def test_route_follows_kitti_poses_file() -> None:

@@ -205,6 +205,7 @@ class Renderer:
         self.sky_az = (np.arctan(u / cam.fx) * self.pano_w / (2 * np.pi)).astype(np.float32)
         elev = np.arctan(-v[:, None] / np.sqrt(cam.fx**2 + u[None, :] ** 2))
         self.sky_map_y = (self.pano_horizon - elev * cam.fx).astype(np.float32)
+        self.sky_map_x = np.ascontiguousarray(np.broadcast_to(self.sky_az[None, :], self.sky_map_y.shape))
 
     # --- textures ----------------------------------------------------------------------------------
 
@@ -276,10 +277,11 @@ class Renderer:
 
     def _draw_sky(self, img: np.ndarray, pose: np.ndarray) -> None:
         heading = np.arctan2(pose[0, 2], pose[2, 2])
-        map_x = np.mod(self.sky_az[None, :] + heading * self.pano_w / (2 * np.pi), self.pano_w)
-        map_x = np.broadcast_to(map_x, self.sky_map_y.shape).astype(np.float32)
-        img[: self.sky_rows] = cv2.remap(
-            self.pano, map_x, self.sky_map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP
+        # One add per frame: BORDER_WRAP takes the panorama column modulo its width.
+        offset = float(np.mod(heading * self.pano_w / (2 * np.pi), self.pano_w))
+        map_x = cv2.add(self.sky_map_x, offset)
+        cv2.remap(
+            self.pano, map_x, self.sky_map_y, cv2.INTER_LINEAR, dst=img[: self.sky_rows], borderMode=cv2.BORDER_WRAP
         )
 
     def _draw_ground(self, img: np.ndarray, r_cw: np.ndarray, t_cw: np.ndarray) -> None:
@@ -355,32 +357,25 @@ class Renderer:
         for f in cand:
             bdist[self.f_bid[f]] = min(bdist.get(self.f_bid[f], np.inf), dist[f])
         order = np.argsort([-bdist[self.f_bid[f]] for f in cand], kind="stable")
+        quads: list[_Quad] = []
         for k in order:
             span = _clip_segment_to_wedge(q0[k], q1[k], self.near, self.tan_r, self.tan_l)
             if span is not None:
-                self._draw_facade(img, face_ids, int(cand[k]), span, r_cw, t_cw)
+                quads.extend(self._facade_quads(int(cand[k]), span, r_cw, t_cw))
+        for quad in _unhidden(quads, self.cam.width, self.cam.height):
+            self._warp_quad(img, face_ids, quad, r_cw, t_cw)
 
-    def _draw_facade(
-        self,
-        img: np.ndarray,
-        face_ids: np.ndarray,
-        face: int,
-        span: tuple[float, float],
-        r_cw: np.ndarray,
-        t_cw: np.ndarray,
-    ) -> None:
-        """Warp the visible part of one facade, sub-quad by sub-quad, straight into ``img``.
-
-        BORDER_TRANSPARENT writes only pixels that map inside the (column-sliced) texture, so no masks are
-        needed; the face id goes into ``face_ids`` (depth is computed from the face planes on demand).
-        """
+    def _facade_quads(
+        self, face: int, span: tuple[float, float], r_cw: np.ndarray, t_cw: np.ndarray
+    ) -> list[_Quad]:
+        """The visible part ``span`` of one facade as sub-quads of at most ``segment_m``, each with its own
+        anisotropic mip level (texels per pixel across from the bottom edge, down from the shorter side)."""
         cam = self.cam
         p0, p1, height = self.f_p0[face], self.f_p1[face], float(self.f_h[face])
         length = float(np.linalg.norm(p1 - p0))
         e3 = np.array([(p1 - p0)[0], 0.0, (p1 - p0)[1]]) / length
         top0 = np.array([p0[0], self.h - height, p0[1]])
-        base = self.facade(face)
-        tex_h, tex_w = base.shape
+        tex_h, tex_w = self.facade(face).shape
         t0, t1 = span
         n_seg = max(int(np.ceil((t1 - t0) * length / self.segment_m)), 1)
         edges = np.linspace(t0, t1, n_seg + 1)
@@ -392,36 +387,53 @@ class Renderer:
         dist = float(np.linalg.norm(pc[n_seg // 2]))
         # Haze in steps of 1/20, none in the first 30 m (keeps the texture cache small).
         haze = int(round(20 * (1.0 - np.exp(-max(dist - 30.0, 0.0) / HAZE_RANGE))))
-        col_u = r_cw @ e3
+        w_px = np.maximum(np.abs(np.diff(bot_px[:, 0])), 1e-3)
+        h_px = np.maximum(np.minimum((bot_px - top_px)[:-1, 1], (bot_px - top_px)[1:, 1]), 1e-3)
+        lx = np.clip(np.floor(np.log2(np.maximum(tex_w * np.diff(edges) / w_px, 1.0))), 0, 6).astype(int)
+        ly = np.clip(np.floor(np.log2(np.maximum(tex_h / h_px, 1.0))), 0, 6).astype(int)
+        out = []
         for i in range(n_seg):
-            quad = np.array([top_px[i], top_px[i + 1], bot_px[i + 1], bot_px[i]])
-            x0, y0 = np.floor(quad.min(axis=0)).astype(int)
-            x1, y1 = np.ceil(quad.max(axis=0)).astype(int) + 1
+            corners = np.array([top_px[i], top_px[i + 1], bot_px[i + 1], bot_px[i]])
+            x0, y0 = np.floor(corners.min(axis=0)).astype(int)
+            x1, y1 = np.ceil(corners.max(axis=0)).astype(int) + 1
             x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, cam.width), min(y1, cam.height)
-            if x1 <= x0 or y1 <= y0:
-                continue
-            a, b = edges[i], edges[i + 1]
-            # Anisotropic mip level: texels per pixel horizontally (bottom edge) and vertically (far edge).
-            w_px = max(abs(bot_px[i + 1, 0] - bot_px[i, 0]), 1e-3)
-            h_px = max(min(bot_px[i, 1] - top_px[i, 1], bot_px[i + 1, 1] - top_px[i + 1, 1]), 1e-3)
-            lx = int(np.clip(np.floor(np.log2(max(tex_w * (b - a) / w_px, 1.0))), 0, 6))
-            ly = int(np.clip(np.floor(np.log2(max(tex_h / h_px, 1.0))), 0, 6))
-            tex = self._facade_level(face, lx, ly, haze)
-            sx, sy = length / tex.shape[1], height / tex.shape[0]
-            c0 = int(np.floor(a * tex.shape[1]))
-            c1 = min(int(np.ceil(b * tex.shape[1])) + 1, tex.shape[1])
-            origin = r_cw @ (top0 + e3 * (c0 * sx)) + t_cw
-            h_mat = self.K @ np.column_stack([col_u * sx, r_cw[:, 1] * sy, origin])
-            h_mat = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]]) @ h_mat
-            cv2.warpPerspective(
-                tex[:, c0:c1],
-                h_mat,
-                (x1 - x0, y1 - y0),
-                dst=img[y0:y1, x0:x1],
-                flags=cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_TRANSPARENT,
-            )
-            cv2.fillConvexPoly(face_ids, np.round(quad * 16).astype(np.int32), int(face) + 1, cv2.LINE_8, 4)
+            if x1 > x0 and y1 > y0:
+                out.append(
+                    _Quad(face, corners, (x0, y0, x1, y1), (edges[i], edges[i + 1]), int(lx[i]), int(ly[i]), haze)
+                )
+        return out
+
+    def _warp_quad(
+        self, img: np.ndarray, face_ids: np.ndarray, quad: _Quad, r_cw: np.ndarray, t_cw: np.ndarray
+    ) -> None:
+        """Warp one facade sub-quad from its mip level straight into ``img`` and mark ``face_ids``.
+
+        BORDER_TRANSPARENT writes only pixels that map inside the (column-sliced) texture, so no masks are
+        needed; the face id goes into ``face_ids`` (depth is computed from the face planes on demand).
+        """
+        face = quad.face
+        p0, p1, height = self.f_p0[face], self.f_p1[face], float(self.f_h[face])
+        length = float(np.linalg.norm(p1 - p0))
+        e3 = np.array([(p1 - p0)[0], 0.0, (p1 - p0)[1]]) / length
+        top0 = np.array([p0[0], self.h - height, p0[1]])
+        tex = self._facade_level(face, quad.lx, quad.ly, quad.haze)
+        a, b = quad.span
+        x0, y0, x1, y1 = quad.bounds
+        sx, sy = length / tex.shape[1], height / tex.shape[0]
+        c0 = int(np.floor(a * tex.shape[1]))
+        c1 = min(int(np.ceil(b * tex.shape[1])) + 1, tex.shape[1])
+        origin = r_cw @ (top0 + e3 * (c0 * sx)) + t_cw
+        h_mat = self.K @ np.column_stack([(r_cw @ e3) * sx, r_cw[:, 1] * sy, origin])
+        h_mat = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]]) @ h_mat
+        cv2.warpPerspective(
+            tex[:, c0:c1],
+            h_mat,
+            (x1 - x0, y1 - y0),
+            dst=img[y0:y1, x0:x1],
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_TRANSPARENT,
+        )
+        cv2.fillConvexPoly(face_ids, np.round(quad.corners * 16).astype(np.int32), int(face) + 1, cv2.LINE_8, 4)
 
     def face_plane_coefficients(self, r_cw: np.ndarray, t_cw: np.ndarray) -> np.ndarray:
         """(F + 1, 3) coefficients (a, b, c) with 1/Z = a (u - cx) + b (v - cy) + c for each facade plane
@@ -517,22 +529,32 @@ class Renderer:
         order = dl.order_for(parts, cam_w)
         pc = dl.verts @ r_cw.T + t_cw
         facing = np.einsum("ij,ij->i", cam_w - dl.plane_pt, dl.plane_n) > 1e-6
-        polys = []
-        for k in order:
-            if not facing[k]:
-                continue
-            v = pc[dl.start[k] : dl.end[k]]
-            if v[:, 2].min() < self.near:
-                v = self._clip_near(v)
-                if len(v) < 3:
-                    continue
-            polys.append((self._to_pixels(v), dl.tone[k], dl.solid[k]))
-        if not polys:
+        order = order[facing[order]]
+        if not order.size:
             return 0, (0, 0, 0, 0)
-        allpix = np.concatenate([p for p, _, _ in polys])
+        # Usually the whole vehicle is in front of the near plane: project every vertex at once into 1/16 px
+        # fixed point; polygons crossing the near plane (the camera passing a vehicle) are clipped one by one.
+        polys: list[tuple[np.ndarray, float]] = []
+        if pc[:, 2].min() >= self.near:
+            fixed = np.round(self._to_pixels(pc) * 16).astype(np.int32)
+            used = np.repeat(facing, dl.end - dl.start)
+            lo, hi = fixed[used].min(axis=0), fixed[used].max(axis=0)
+            polys = [(fixed[dl.start[k] : dl.end[k]], dl.tone[k]) for k in order]
+        else:
+            for k in order:
+                v = pc[dl.start[k] : dl.end[k]]
+                if v[:, 2].min() < self.near:
+                    v = self._clip_near(v)
+                    if len(v) < 3:
+                        continue
+                polys.append((np.round(self._to_pixels(v) * 16).astype(np.int32), dl.tone[k]))
+            if not polys:
+                return 0, (0, 0, 0, 0)
+            allpts = np.concatenate([q for q, _ in polys])
+            lo, hi = allpts.min(axis=0), allpts.max(axis=0)
         # Canvas extended one image size around the frame, so off-image silhouette parts are counted.
-        ex0, ey0 = np.floor(allpix.min(axis=0)).astype(int) - 1
-        ex1, ey1 = np.ceil(allpix.max(axis=0)).astype(int) + 2
+        ex0, ey0 = (lo // 16 - 1).tolist()
+        ex1, ey1 = (-(-hi // 16) + 2).tolist()
         ex0, ey0 = max(ex0, -cam.width), max(ey0, -cam.height)
         ex1, ey1 = min(ex1, 2 * cam.width), min(ey1, 2 * cam.height)
         if ex1 <= ex0 or ey1 <= ey0:
@@ -543,8 +565,9 @@ class Renderer:
         inside = (slice(iy0 - ey0, iy1 - ey0), slice(ix0 - ex0, ix1 - ex0))
         if ix1 > ix0 and iy1 > iy0:
             layer[inside] = img[iy0:iy1, ix0:ix1]
-        for pix, tone, _ in polys:
-            pts = np.round((pix - (ex0, ey0)) * 16).astype(np.int32)
+        shift = np.array([16 * ex0, 16 * ey0], np.int32)
+        for pts, tone in polys:
+            pts = pts - shift
             cv2.fillConvexPoly(layer, pts, tone, cv2.LINE_AA, 4)
             cv2.fillConvexPoly(mask, pts, 255, cv2.LINE_AA, 4)
         total = int(np.count_nonzero(mask > 127))
@@ -601,8 +624,45 @@ class Renderer:
             rng = np.random.default_rng(int(noise_seed) & 0x7FFFFFFF)
             oy, ox = rng.integers(0, NOISE_PAD, 2)
             noise = self._noise[oy : oy + out.shape[0], ox : ox + out.shape[1]]
-            out = np.clip(out.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+            out = cv2.add(out, noise, dtype=cv2.CV_8U)  # saturating uint8 + int16, no full-frame int16 copy
         return out
+
+
+@dataclass(frozen=True)
+class _Quad:
+    """A facade sub-quad to warp: ``face`` index, image ``corners`` (4, 2) (top-left, top-right,
+    bottom-right, bottom-left along the face), in-image ``bounds`` (x0, y0, x1, y1), facade parameter
+    ``span`` (t0, t1), mip level ``lx``, ``ly`` and ``haze`` step."""
+
+    face: int
+    corners: np.ndarray
+    bounds: tuple[int, int, int, int]
+    span: tuple[float, float]
+    lx: int
+    ly: int
+    haze: int
+
+
+def _unhidden(quads: list[_Quad], width: int, height: int) -> list[_Quad]:
+    """The quads (in drawing order, far to near) that are not entirely painted over by later ones.
+
+    Occlusion culling for the painter's algorithm: walking from the last-drawn quad back, a quad whose
+    pixels are all already covered by later quads would be overwritten completely, so its warp (the main
+    cost of a frame in a built-up street) is skipped. The output is unchanged up to the anti-aliasing of
+    polygon edges (coverage uses the same rasterisation as the face ids).
+    """
+    covered = np.zeros((height, width), np.uint8)
+    keep = []
+    for quad in reversed(quads):
+        x0, y0, x1, y1 = quad.bounds
+        pts = np.round((quad.corners - (x0, y0)) * 16).astype(np.int32)
+        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.fillConvexPoly(mask, pts, 1, cv2.LINE_8, 4)
+        region = covered[y0:y1, x0:x1]
+        if np.any(mask > region):
+            keep.append(quad)
+            np.maximum(region, mask, out=region)
+    return keep[::-1]
 
 
 def right_pose(pose: np.ndarray, baseline: float) -> np.ndarray:
@@ -663,10 +723,11 @@ class _DrawList:
             np.array(part_of),
         )
 
-    def order_for(self, parts: list[Part], cam_w: np.ndarray) -> list[int]:
-        """Polygon draw order: parts by layer (tyres, body, cabin / box and cab), far to near within a layer;
-        polygons of one part in build order (faces before their decals)."""
-        key = {
-            p: (parts[p].layer, -float(np.linalg.norm(parts[p].centre - cam_w))) for p in range(len(parts))
-        }
-        return sorted(range(len(self.start)), key=lambda k: key[int(self.part[k])])
+    def order_for(self, parts: list[Part], cam_w: np.ndarray) -> np.ndarray:
+        """Polygon draw order (indices): parts by layer (tyres, body, cabin / box and cab), far to near within
+        a layer; polygons of one part in build order (faces before their decals)."""
+        key = [(parts[p].layer, -float(np.linalg.norm(parts[p].centre - cam_w))) for p in range(len(parts))]
+        by_part = sorted(range(len(parts)), key=lambda p: key[p])
+        # Polygons are stored part by part, so a part's polygons are one contiguous run.
+        runs = np.searchsorted(self.part, np.arange(len(parts) + 1))
+        return np.concatenate([np.arange(runs[p], runs[p + 1]) for p in by_part])

@@ -34,7 +34,14 @@ from services.replay.synth.town import Town, generate_town
 from shared.kitti import write_poses_file
 
 GENERATOR_VERSION = "2.0"  # 2.0: routes by name (short), new truck models, faster PNG settings
-PNG_FLAGS = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # fast; output is deterministic either way
+PNG_FLAGS = [  # fast: Huffman-only zlib (LZ matching gains little on sensor noise), "up" row filter
+    cv2.IMWRITE_PNG_COMPRESSION,
+    1,
+    cv2.IMWRITE_PNG_STRATEGY,
+    cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+    cv2.IMWRITE_PNG_FILTER,
+    cv2.IMWRITE_PNG_FILTER_UP,
+]
 
 
 # Town settings per built-in route: the short drive passes few kerbs, so it parks more of them, and more
