@@ -15,7 +15,7 @@ import os
 import signal
 import time
 from collections import Counter
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TypeVar
@@ -116,6 +116,20 @@ class ServiceContext:
 
         self.spawn(pump(), f"listen {key}")
         return inbox
+
+    async def messages(self, key: str, cls: type[M], *, maxsize: int = 0,
+                       dropped_counter: str = "dropped") -> AsyncIterator[M]:
+        """Valid ``cls`` messages on ``key``, one at a time, from a drop-oldest inbox of ``maxsize``.
+
+        For streams a slow consumer may fall behind on (camera frames): what the inbox drops is
+        counted under ``dropped_counter``, what fails validation is rejected and counted.
+        """
+        inbox = self.bus.subscribe(key, maxsize=maxsize)
+        async for sample in inbox:
+            self.stats.counters[dropped_counter] = inbox.dropped
+            message = self.decode(cls, sample)
+            if message is not None:
+                yield message
 
     def stats_snapshot(self) -> dict:
         snapshot = self.stats.snapshot()

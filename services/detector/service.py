@@ -138,19 +138,17 @@ class DetectorService:
         self.publish(self.pipeline.end_of_sequence(msg.last_index))
 
     async def run_frames(self) -> None:
-        inbox = self.ctx.bus.subscribe(keys.CAMERA_STEREO, maxsize=FRAME_QUEUE)
         loop = asyncio.get_running_loop()
-        async for sample in inbox:
-            self.ctx.stats.counters["frames_dropped_by_queue"] = inbox.dropped
-            frame = self.ctx.decode(StereoFrame, sample)
-            if frame is None:
-                continue  # rejected and counted; its index is unknown, a later frame marks it skipped
+        # A frame that fails validation is rejected and counted; its index is unknown, so the next
+        # good frame marks it skipped.
+        async for frame in self.ctx.messages(keys.CAMERA_STEREO, StereoFrame, maxsize=FRAME_QUEUE,
+                                             dropped_counter="frames_dropped_by_queue"):
             left, _ = frame.images()
             if self.frame_shape is None:
                 self.frame_shape = left.shape
             if left.shape != self.frame_shape:
-                self.ctx.stats.reject(sample.key, f"frame {frame.index} is {left.shape}, stream is "
-                                                  f"{self.frame_shape}")
+                self.ctx.stats.reject(keys.CAMERA_STEREO, f"frame {frame.index} is {left.shape}, "
+                                                          f"stream is {self.frame_shape}")
                 self.publish(self.pipeline.add_frame(frame.index, None))
                 continue
             # The model runs in a worker thread (torch releases the GIL) so the loop keeps
