@@ -31,8 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from services.replay.synth.render import Renderer  # noqa: E402
-from services.replay.synth.town import generate_town  # noqa: E402
-from services.replay.synth.writer import SynthParams, build_routes, render_sequence  # noqa: E402
+from services.replay.synth.route import ROUTES  # noqa: E402
+from services.replay.synth.writer import SynthParams, build_routes, build_town, render_sequence  # noqa: E402
 
 MODEL = ROOT.parent / "shared" / "models" / "yolox_nano_coco.onnx"
 
@@ -137,7 +137,7 @@ def match_frame(truth: list[dict], dets: list, min_width: float, min_visible: fl
 def render_timing(params: SynthParams, frames: list[int]) -> list[float]:
     """Per-image render time (ms, one process, textures already warm) on ``frames`` of the route."""
     town_route, route = build_routes(params)
-    renderer = Renderer(generate_town(town_route, seed=params.seed, vehicles=params.vehicles))
+    renderer = Renderer(build_town(params, town_route))
     for f in frames:
         renderer.render(route.poses[f])
     times = []
@@ -193,6 +193,7 @@ def preview(seq: Path, doc: dict, detect, frames: list[int], out: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--route", default="default", choices=sorted(ROUTES), help="built-in route (default: default)")
     ap.add_argument("--frames", type=int, default=None, help="limit the sequence (default: the full route)")
     ap.add_argument("--eval-every", type=int, default=2, help="run the detector on every K-th frame")
     ap.add_argument("--size", default="256x832", help="detector input HxW (multiples of 32)")
@@ -207,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-results", action="store_true", help="do not write the markdown file")
     args = ap.parse_args(argv)
     size = tuple(int(v) for v in args.size.lower().split("x"))
-    params = SynthParams(seed=args.seed, frames=args.frames)
+    params = SynthParams(seed=args.seed, frames=args.frames, route=args.route)
     detect, det_name = load_detector(size)
     with tempfile.TemporaryDirectory(prefix="bench-synth-") as tmp:
         t0 = time.perf_counter()
@@ -246,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-synth-empty-") as tmp:
         empty = render_sequence(
             tmp,
-            SynthParams(seed=args.seed, vehicles=0, frames=args.frames),
+            SynthParams(seed=args.seed, vehicles=0, frames=args.frames, route=args.route),
             workers=args.workers,
             progress=False,
         )
@@ -277,8 +278,11 @@ def main(argv: list[str] | None = None) -> int:
         f"| eligible vehicles (>= {args.min_width:.0f} px wide, >= {args.min_visible:.0%} visible) | "
         f"{totals['eligible']} |",
         f"| **detection rate** (IoU >= 0.5, score >= 0.3) | **{rate:.1%}** |",
-        f"| cars found / eligible | {by_class['car'][1]} / {by_class['car'][0]} |",
-        f"| trucks found / eligible | {by_class['truck'][1]} / {by_class['truck'][0]} |",
+        f"| route, seed | {args.route}, {args.seed} |",
+        f"| cars found / eligible | {by_class['car'][1]} / {by_class['car'][0]} "
+        f"({by_class['car'][1] / max(by_class['car'][0], 1):.1%}) |",
+        f"| trucks found / eligible | {by_class['truck'][1]} / {by_class['truck'][0]} "
+        f"({by_class['truck'][1] / max(by_class['truck'][0], 1):.1%}) |",
         f"| matched with the right class (truck: truck, bus) | {totals['same_class']} / {totals['found']} |",
         f"| false positives (no vehicle within IoU 0.3), all evaluated frames | {totals['fp']} |",
         f"| false positives on {len(empty_frames)} frames of the town without vehicles | {empty_fp} |",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import cv2
@@ -12,6 +11,7 @@ import pytest
 import torch
 
 from services.detector.cli import main
+from tests.conftest import require_shared
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)  # the machine is shared
@@ -19,11 +19,7 @@ torch.set_num_threads(1)  # the machine is shared
 
 def kitti_image() -> np.ndarray:
     """KITTI object frame 000002 (a car and a trailer), from ../shared; skips when absent."""
-    root = Path(os.environ.get("MOPP_SHARED", REPO_ROOT.parent / "shared"))
-    path = root / "data" / "detector" / "kitti_object" / "image_2" / "000002.png"
-    if not path.is_file():
-        pytest.skip(f"{path} is absent (KITTI test data lives in ../shared; set MOPP_SHARED)")
-    return cv2.imread(str(path))
+    return cv2.imread(str(require_shared("data", "detector", "kitti_object", "image_2", "000002.png")))
 
 
 def test_json_output_draw_and_an_unreadable_file(tmp_path, capsys):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
@@ -11,6 +10,7 @@ import pytest
 import torch
 
 from services.detector.detect import Detection, Detector, box_iou
+from tests.conftest import require_shared
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)  # the machine is shared
@@ -18,11 +18,7 @@ torch.set_num_threads(1)  # the machine is shared
 
 def kitti_object_dir() -> Path:
     """../shared/data/detector/kitti_object (or under $MOPP_SHARED); skips the test when it is absent."""
-    root = Path(os.environ.get("MOPP_SHARED", REPO_ROOT.parent / "shared"))
-    path = root / "data" / "detector" / "kitti_object"
-    if not path.is_dir():
-        pytest.skip(f"{path} is absent (KITTI test data lives in ../shared; set MOPP_SHARED)")
-    return path
+    return require_shared("data", "detector", "kitti_object")
 
 
 def read_labels(path: Path) -> list[tuple[str, np.ndarray]]:

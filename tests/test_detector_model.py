@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 
 import cv2
@@ -24,6 +23,7 @@ from services.detector.weights import (
     load_onnx_weights,
     read_onnx_convs,
 )
+from tests.conftest import require_shared
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)  # the machine is shared
@@ -31,11 +31,7 @@ torch.set_num_threads(1)  # the machine is shared
 
 def shared_path(*parts: str) -> Path:
     """A path inside ../shared (or $MOPP_SHARED); skips the test when it is absent."""
-    root = Path(os.environ.get("MOPP_SHARED", REPO_ROOT.parent / "shared"))
-    path = root.joinpath(*parts)
-    if not path.exists():
-        pytest.skip(f"{path} is absent (KITTI test data lives in ../shared; set MOPP_SHARED)")
-    return path
+    return require_shared(*parts)
 
 
 @pytest.fixture(scope="module")

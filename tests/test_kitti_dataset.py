@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
 
@@ -11,6 +10,7 @@ import numpy as np
 import pytest
 
 from shared.kitti import DatasetError, KittiSequence, read_calibration, read_poses_file, write_poses_file
+from tests.conftest import require_shared
 
 FX, CX, CY, BASELINE = 100.0, 20.0, 12.0, 0.5
 CALIB = (
@@ -19,12 +19,6 @@ CALIB = (
     f"P2: {FX} 0 {CX} 0 0 {FX} {CY} 0 0 0 1 0\n"
     "Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n"
 )
-
-
-def shared_data() -> Path | None:
-    """The shared data folder: $MOPP_SHARED or <repo root>/../shared/data (None when absent)."""
-    root = Path(os.environ.get("MOPP_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
-    return root / "data" if (root / "data").is_dir() else None
 
 
 def make_layout(root: Path, frames: int = 4, sequence: str = "03", with_poses: bool = True) -> Path:
@@ -204,10 +198,7 @@ def test_read_calibration_directly(tmp_path: Path) -> None:
 
 
 def test_real_kitti_mini() -> None:
-    data = shared_data()
-    if data is None or not (data / "kitti-mini").is_dir():
-        pytest.skip("shared data (kitti-mini) not found: set MOPP_SHARED or put it at ../shared")
-    seq = KittiSequence.open(data / "kitti-mini", "06")
+    seq = KittiSequence.open(require_shared("data", "kitti-mini"), "06")
     assert len(seq) == 51
     c = seq.calibration
     assert (c.width, c.height) == (1226, 370)

@@ -7,7 +7,6 @@ found as ``$MOPP_SHARED`` or ``<repo root>/../shared``). road80 1-6400 (20421 ve
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +14,7 @@ import pytest
 
 from services.planner.costgraph import CostGraph, read_edges_csv
 from services.planner.pareto import pareto_paths
+from tests.conftest import require_shared
 
 EXPECTED_SIZES = {
     "road20": {(1, 400): 103, (390, 102): 177, (194, 83): 67, (31, 390): 45, (47, 285): 64, (209, 370): 4},
@@ -28,18 +28,8 @@ EXPECTED_SIZES = {
 TOO_SLOW_FOR_SUITE = {("road80", (1, 6400))}
 
 
-def shared_dir() -> Path | None:
-    """The shared data folder: ``$MOPP_SHARED`` or ``<repo root>/../shared``; None when absent."""
-    env = os.environ.get("MOPP_SHARED")
-    candidate = Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared"
-    return candidate if candidate.is_dir() else None
-
-
 def mosp_dir() -> Path:
-    root = shared_dir()
-    if root is None or not (root / "bench" / "mosp").is_dir():
-        pytest.skip("benchmark instances not found: set MOPP_SHARED or put the shared folder at ../shared")
-    return root / "bench" / "mosp"
+    return require_shared("bench", "mosp")
 
 
 def read_queries(path: Path) -> list[tuple[int, int]]:

@@ -5,7 +5,6 @@ Skipped when the shared data is absent ($MOPP_SHARED or <repo root>/../shared).
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -17,19 +16,14 @@ from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_p
 from services.slam.system import SlamRun, run_sequence
 from services.slam.tracking import TrackingState
 from shared.kitti import KittiSequence, read_poses_file
+from tests.conftest import require_shared
 
 ATE_MAX_M = 0.3  # SE(3)-aligned; ORB-SLAM3 stereo got 0.083 m on this clip
 DRIFT_MAX_PERCENT = 1.0  # this clip's frame steps look ~1 % long against its ground truth
 
 
 def kitti_mini() -> Path:
-    root = Path(os.environ.get("MOPP_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
-    path = root / "data" / "kitti-mini"
-    if not (path / "sequences" / "06").is_dir():
-        pytest.skip(
-            f"KITTI mini clip not found at {path}: set MOPP_SHARED or put the shared data at ../shared"
-        )
-    return path
+    return require_shared("data", "kitti-mini", "sequences", "06").parents[1]
 
 
 @pytest.fixture(scope="module")

@@ -77,10 +77,32 @@ class SlamService:
         self.state = TrackingState.OK
         self.finished = False
         self.attaching: asyncio.Task | None = None
+        self.publishers: dict[str, zenoh.Publisher] = {}
         store = open_store(ctx.args, "slam")
         self.store = SlamStateStore(store) if store is not None else None
         self.restored = self.store.load() if self.store is not None else SlamState()
         self.recover()
+
+    # --- output --------------------------------------------------------------------------------
+
+    def declare_publishers(self) -> None:
+        """Declared publishers for SLAM's outputs (see :meth:`wait_for_listeners`)."""
+        self.publishers = {key: self.ctx.bus.publisher(key, priority=CONTROL)
+                           for key in (keys.SLAM_KEYFRAME, keys.SLAM_LOOP, keys.SLAM_POSES, keys.SLAM_STATUS)}
+
+    async def wait_for_listeners(self, timeout: float = 2.0) -> None:
+        """Wait until keyframes have a subscriber: a new session's first messages can be lost behind a
+        router until it has learnt the subscribers (docs: notes-zenoh.md); after a restart those are the
+        republished graph and the resumed keyframe (seen lost here without this wait)."""
+        if not await self.ctx.bus.wait_matching(self.publishers[keys.SLAM_KEYFRAME], timeout):
+            self.ctx.log.info("nobody listens to keyframes yet", extra=fields(waited_s=timeout))
+
+    def send(self, key: str, payload: bytes) -> None:
+        publisher = self.publishers.get(key)
+        if publisher is None:  # before declare_publishers (unit use): a plain put
+            self.ctx.bus.put(key, payload, priority=CONTROL)
+        else:
+            publisher.put(payload)
 
     # --- persistence -----------------------------------------------------------------------------
 
@@ -105,11 +127,11 @@ class SlamService:
         if not self.keyframes:
             return
         for kf_id in sorted(self.keyframes):
-            self.ctx.bus.put(keys.SLAM_KEYFRAME, self.keyframes[kf_id].encode(), priority=CONTROL)
+            self.send(keys.SLAM_KEYFRAME, self.keyframes[kf_id].encode())
         for loop in self.loops:
-            self.ctx.bus.put(keys.SLAM_LOOP, loop.encode(), priority=CONTROL)
+            self.send(keys.SLAM_LOOP, loop.encode())
         if self.poses is not None:
-            self.ctx.bus.put(keys.SLAM_POSES, self.poses.encode(), priority=CONTROL)
+            self.send(keys.SLAM_POSES, self.poses.encode())
         self.ctx.stats.count("republished")
         self.ctx.log.info("graph republished", extra=fields(reason=reason, keyframes=len(self.keyframes),
                                                             loops=len(self.loops)))
@@ -216,8 +238,7 @@ class SlamService:
         if result.state != self.state:
             self.state = result.state
             message = "; ".join(result.warnings) or result.state.value
-            self.ctx.bus.put(keys.SLAM_STATUS, SlamStatus(index, result.state.value, message).encode(),
-                             priority=CONTROL)
+            self.send(keys.SLAM_STATUS, SlamStatus(index, result.state.value, message).encode())
             self.ctx.stats.count(f"state:{result.state.value}")
 
     def publish_keyframe(self, kf, left: np.ndarray | None = None, right: np.ndarray | None = None) -> None:
@@ -228,7 +249,7 @@ class SlamService:
         if self.store is not None:  # on disk before anyone hears of it: a restart never reuses a published id
             self.store.save_keyframe(message, kf, left, right)
         self.keyframes[kf.id] = message
-        self.ctx.bus.put(keys.SLAM_KEYFRAME, message.encode(), priority=CONTROL)
+        self.send(keys.SLAM_KEYFRAME, message.encode())
         self.ctx.stats.count("keyframes")
         self.report_resume(kf, prev)
 
@@ -247,7 +268,7 @@ class SlamService:
                 f"(frame {kf.frame_index}) starts a new chain with no edge to the earlier map")
         else:
             return
-        self.ctx.bus.put(keys.SLAM_STATUS, SlamStatus(kf.frame_index, state, text).encode(), priority=CONTROL)
+        self.send(keys.SLAM_STATUS, SlamStatus(kf.frame_index, state, text).encode())
         self.ctx.stats.count(f"state:{state}")
         self.ctx.log.warning(text, extra=fields(state=state, keyframe=kf.id))
 
@@ -262,7 +283,7 @@ class SlamService:
                 if self.store is not None:
                     self.store.save_loop(loop)
                 self.loops.append(loop)
-                self.ctx.bus.put(keys.SLAM_LOOP, loop.encode(), priority=CONTROL)
+                self.send(keys.SLAM_LOOP, loop.encode())
                 self.ctx.stats.count("loops")
                 self.ctx.log.info("loop accepted", extra=fields(a=loop.a, b=loop.b, inliers=loop.inliers))
             elif isinstance(event, PosesOptimised):
@@ -281,7 +302,7 @@ class SlamService:
         for i, pose in zip(message.ids, message.poses):
             if i in self.keyframes:
                 self.keyframes[i].pose = pose
-        self.ctx.bus.put(keys.SLAM_POSES, message.encode(), priority=CONTROL)
+        self.send(keys.SLAM_POSES, message.encode())
         self.ctx.stats.count("optimisations")
 
     async def poll_backend(self) -> None:
@@ -336,13 +357,15 @@ class SlamService:
 
 async def serve(ctx: ServiceContext) -> None:
     service = SlamService(ctx)
+    service.declare_publishers()
     ctx.listen(keys.CAMERA_CALIBRATION, Calibration, service.on_calibration)
     ctx.listen(keys.CAMERA_END, EndOfSequence, service.on_end)
     ctx.bus.serve(keys.SLAM_GRAPH, service.answer_graph)
-    ctx.spawn(service.run_frames(), "frames")
+    await service.wait_for_listeners()
+    service.republish("restarted with a stored map")
+    ctx.spawn(service.run_frames(), "frames")  # after the wait: no keyframe goes out before it can arrive
     ctx.spawn(service.poll_backend(), "backend events")
     ctx.spawn(service.watch_router(), "router watch")
-    service.republish("restarted with a stored map")
     await service.fetch_calibration()
     ctx.ready.set()
     try:
