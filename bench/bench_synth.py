@@ -207,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--no-results", action="store_true", help="do not write the markdown file")
     args = ap.parse_args(argv)
+    shown = sys.argv[1:] if argv is None else argv
     size = tuple(int(v) for v in args.size.lower().split("x"))
     params = SynthParams(seed=args.seed, frames=args.frames, route=args.route)
     detect, det_name = load_detector(size)
@@ -263,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         f"# Synthetic town benchmark ({dt.date.today().isoformat()})",
         "",
-        f"Command: `.venv/bin/python bench/bench_synth.py{' ' + ' '.join(argv) if argv else ''}`; "
+        f"Command: `.venv/bin/python bench/bench_synth.py{' ' + ' '.join(shown) if shown else ''}`; "
         f"machine: {cv2.getNumberOfCPUs()} CPUs (shared with other work, so times are indicative).",
         "",
         "| measure | value |",
