@@ -12,7 +12,8 @@ reloads them, answers ``mopp/slam/graph`` with everything, republishes it (recei
 hold), hands the keyframes to its new back end, and relocalises against the last keyframe before making
 new ones (services/slam/system.py, ``SlamSystem.restore``): a ``resumed`` SlamStatus says how far the
 camera moved while SLAM was down, a ``map_split`` one that it could not find its place again. The map is
-also republished when the router comes back after an outage (messages sent meanwhile were lost).
+also republished when keyframes have subscribers again after a time without (a router outage: what was
+sent meanwhile, or in flight when it died, was lost).
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ from shared.runtime import ServiceContext, add_state_argument, open_store, run_s
 # the camera.
 FRAME_QUEUE = 30
 CONTROL = zenoh.Priority.INTERACTIVE_HIGH
-ROUTER_CHECK_S = 1.0  # how often the router's liveliness is checked (a router back from an outage: republish)
+LISTENER_CHECK_S = 0.25  # how often SLAM checks that its keyframes have subscribers (see check_listeners)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -78,6 +79,7 @@ class SlamService:
         self.finished = False
         self.attaching: asyncio.Task | None = None
         self.publishers: dict[str, zenoh.Publisher] = {}
+        self.listeners_lost = False
         store = open_store(ctx.args, "slam")
         self.store = SlamStateStore(store) if store is not None else None
         self.restored = self.store.load() if self.store is not None else SlamState()
@@ -96,6 +98,8 @@ class SlamService:
         republished graph and the resumed keyframe (seen lost here without this wait)."""
         if not await self.ctx.bus.wait_matching(self.publishers[keys.SLAM_KEYFRAME], timeout):
             self.ctx.log.info("nobody listens to keyframes yet", extra=fields(waited_s=timeout))
+        # status has no subscriber in a plain deployment: a short wait, for whoever watches (mopp, tests)
+        await self.ctx.bus.wait_matching(self.publishers[keys.SLAM_STATUS], timeout / 4)
 
     def send(self, key: str, payload: bytes) -> None:
         publisher = self.publishers.get(key)
@@ -248,6 +252,7 @@ class SlamService:
                                 self.calibration.sequence)
         if self.store is not None:  # on disk before anyone hears of it: a restart never reuses a published id
             self.store.save_keyframe(message, kf, left, right)
+        self.check_listeners()  # anything missed goes out again before this keyframe
         self.keyframes[kf.id] = message
         self.send(keys.SLAM_KEYFRAME, message.encode())
         self.ctx.stats.count("keyframes")
@@ -314,16 +319,28 @@ class SlamService:
                     self.system.poll_backend()
                 self.publish_backend_events()
 
-    async def watch_router(self) -> None:
-        """Republish the graph when the router comes back after an outage (what was sent meanwhile is lost)."""
-        present: bool | None = None
+    def check_listeners(self) -> None:
+        """Republish the graph when keyframes have subscribers again after a time without any.
+
+        When the router goes down (or every listener does) nothing SLAM sends arrives, and the keyframe
+        sent just before may be lost in flight. The republish must reach the receivers before any newer
+        keyframe does (the detector closes edges in order), so this runs before each keyframe goes out
+        and every ``LISTENER_CHECK_S`` between frames.
+        """
+        publisher = self.publishers.get(keys.SLAM_KEYFRAME)
+        if publisher is None:
+            return
+        if not publisher.matching_status.matching:
+            self.listeners_lost = True
+        elif self.listeners_lost:
+            self.listeners_lost = False
+            self.ctx.stats.count("listeners_returned")
+            self.republish("keyframes have listeners again (router or receivers back)")
+
+    async def watch_listeners(self) -> None:
         while True:
-            await asyncio.sleep(ROUTER_CHECK_S)
-            now = bool(await self.ctx.bus.alive_keys(keys.alive("router"), ROUTER_CHECK_S))
-            if now and present is False:
-                self.ctx.stats.count("router_returned")
-                self.republish("the router is back after an outage")
-            present = now
+            await asyncio.sleep(LISTENER_CHECK_S)
+            self.check_listeners()
 
     async def on_end(self, msg: EndOfSequence, _sample=None) -> None:
         """The sequence is over: optimise a last time and publish the final poses."""
@@ -365,7 +382,7 @@ async def serve(ctx: ServiceContext) -> None:
     service.republish("restarted with a stored map")
     ctx.spawn(service.run_frames(), "frames")  # after the wait: no keyframe goes out before it can arrive
     ctx.spawn(service.poll_backend(), "backend events")
-    ctx.spawn(service.watch_router(), "router watch")
+    ctx.spawn(service.watch_listeners(), "listener watch")
     await service.fetch_calibration()
     ctx.ready.set()
     try:
