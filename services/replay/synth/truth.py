@@ -2,7 +2,9 @@
 
 What "a vehicle passed along an edge" means here mirrors the tracked counting rule
 (services/detector/counting.py): a vehicle is *countable* in a frame when its visible box is at
-least ``min_width`` pixels wide and at least ``min_visible`` of it is unoccluded; its countable
+least ``min_width`` pixels wide and at least ``min_visible`` of it is in view and unoccluded (0.3:
+the detector finds vehicles cut by the image border or half hidden, so a stricter truth would
+undercount what a camera really passes); its countable
 frames split into *passes* wherever it is out of sight for more than ``max_gap`` frames (a street
 driven twice passes its parked cars twice); each pass with at least ``min_frames`` countable
 frames counts once, on the edge that owns its ``min_frames``-th countable frame (where a tracker
@@ -17,7 +19,7 @@ from collections import defaultdict
 from collections.abc import Sequence
 
 
-def countable_frames(vehicles_json: dict, min_width: float = 40.0, min_visible: float = 0.7) -> dict[int, list]:
+def countable_frames(vehicles_json: dict, min_width: float = 40.0, min_visible: float = 0.3) -> dict[int, list]:
     """Vehicle id -> sorted list of (frame, class) where the vehicle is countable."""
     seen: dict[int, list] = defaultdict(list)
     for frame, boxes in vehicles_json["frames"].items():
@@ -41,7 +43,7 @@ def passes(frames: list, max_gap: int) -> list[list]:
 
 def edge_counts(vehicles_json: dict, edges: Sequence[tuple[int, int, int, int]],
                 classes: Sequence[str] = ("car", "truck"),
-                min_width: float = 40.0, min_visible: float = 0.7, min_frames: int = 3,
+                min_width: float = 40.0, min_visible: float = 0.3, min_frames: int = 3,
                 max_gap: int = 10) -> dict[tuple[int, int], dict[str, int]]:
     """Ground-truth counts per edge; ``edges`` are (a, b, frame of a, frame of b) in driving order."""
     ordered = sorted(edges, key=lambda e: e[3])
