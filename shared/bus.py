@@ -260,6 +260,19 @@ class Bus:
         self._declared.append(token)
         return token
 
+    def watch_alive(self, pattern: str) -> Inbox:
+        """Liveliness changes under ``pattern``: ``is_put`` True when a token appears, False when it goes."""
+        inbox = Inbox(pattern)
+        loop = self.loop
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            item = Received(str(sample.key_expr), b"", sample.kind == zenoh.SampleKind.PUT)
+            loop.call_soon_threadsafe(inbox._deliver, item)
+
+        inbox._subscriber = self.session.liveliness().declare_subscriber(pattern, zenoh.handlers.Callback(on_sample))
+        self._declared.append(inbox._subscriber)
+        return inbox
+
     async def alive_keys(self, pattern: str, timeout: float = 2.0) -> list[str]:
         """Keys of the liveliness tokens alive now under ``pattern``."""
         loop = self.loop

@@ -131,6 +131,22 @@ class ServiceContext:
             if message is not None:
                 yield message
 
+    def on_peer_return(self, services: tuple[str, ...], action: Callable[[], Awaitable[None]]) -> None:
+        """Run ``action`` whenever one of ``services`` (or the router) declares its liveliness again.
+
+        Messages sent while a peer or the router was down are lost (Zenoh keeps no history), so a
+        service re-reads what it depends on from the peer's snapshot queryable when the peer returns.
+        """
+        watched = set(services) | {"router"}
+
+        async def watch() -> None:
+            async for change in self.bus.watch_alive(keys.ALIVE_PATTERN):
+                if change.is_put and keys.service_of_alive_key(change.key) in watched:
+                    self.stats.count("catch_ups")
+                    await action()
+
+        self.spawn(watch(), "watch peers")
+
     def stats_snapshot(self) -> dict:
         snapshot = self.stats.snapshot()
         for extra in self.extra_stats:

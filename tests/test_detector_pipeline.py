@@ -88,3 +88,15 @@ def test_a_corrupt_frame_counts_as_skipped():
     p.add_frame(2, [])
     (count,) = p.add_frame(3, [])
     assert (count.frames_processed, count.frames_skipped) == (3, 1)
+
+
+def test_a_keyframe_announced_after_its_frames_were_counted_gets_an_explicit_zero():
+    p = pipeline()
+    p.add_keyframe(None, 0, 0)
+    for i in range(12):
+        p.add_frame(i, [])
+    (second,) = p.add_keyframe(1, 2, 10, prev_frame_index=5)  # keyframe 1 (frame 5) not seen yet
+    (late,) = p.add_keyframe(0, 1, 5, prev_frame_index=0)  # arrives late: frames 1..5 already counted
+    assert (late.a, late.b, late.frames_processed, late.frames_skipped) == (0, 1, 0, 5)
+    assert sum(late.counts.values()) == 0 and p.late_keyframes == 1
+    assert p.add_keyframe(0, 1, 5) == []  # and only once

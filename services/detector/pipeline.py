@@ -40,6 +40,7 @@ class CountingPipeline:
     boundaries: list[Boundary] = field(default_factory=list)
     closed: set[tuple[int, int]] = field(default_factory=set)
     out_of_order: int = 0
+    late_keyframes: int = 0
 
     def add_frame(self, index: int, detections: list[Detection] | None) -> list[EdgeCount]:
         """Detections of frame ``index`` (None: the frame was corrupt and skipped)."""
@@ -51,13 +52,27 @@ class CountingPipeline:
         self.processed_up_to = index
         return self._close_ready()
 
-    def add_keyframe(self, prev_id: int | None, kf_id: int, frame_index: int) -> list[EdgeCount]:
+    def add_keyframe(self, prev_id: int | None, kf_id: int, frame_index: int,
+                     prev_frame_index: int | None = None) -> list[EdgeCount]:
         """A keyframe from SLAM; with ``prev_id`` it ends the edge ``prev_id -> kf_id``."""
-        if prev_id is not None and (prev_id, kf_id) not in self.closed and \
-                all((b.a, b.b) != (prev_id, kf_id) for b in self.boundaries):
-            self.boundaries.append(Boundary(frame_index, prev_id, kf_id))
-            self.boundaries.sort()
+        if prev_id is None or (prev_id, kf_id) in self.closed or \
+                any((b.a, b.b) == (prev_id, kf_id) for b in self.boundaries):
+            return self._close_ready()
+        if frame_index <= self.fed_up_to:
+            return [self._late_edge(prev_id, kf_id, frame_index, prev_frame_index)]
+        self.boundaries.append(Boundary(frame_index, prev_id, kf_id))
+        self.boundaries.sort()
         return self._close_ready()
+
+    def _late_edge(self, a: int, b: int, last: int, prev_frame: int | None) -> EdgeCount:
+        """An edge announced after its frames went to the counter with a later edge (e.g. a keyframe
+        republished by a restarted SLAM): it gets an explicit zero with every frame reported skipped,
+        so the planner is not left waiting and nobody is counted twice."""
+        self.late_keyframes += 1
+        self.closed.add((a, b))
+        first = last if prev_frame is None else prev_frame + 1
+        counts = {cls: 0 for cls in self.counter.classes}
+        return EdgeCount(a, b, counts, self.counter.rule.value, first, last, 0, max(0, last - first + 1))
 
     def end_of_sequence(self, last_index: int) -> list[EdgeCount]:
         """Every frame up to ``last_index`` was sent: missing ones are skipped for good."""

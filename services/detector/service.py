@@ -112,7 +112,7 @@ class DetectorService:
                     kf = decode(KeyframeEvent, item)
                 except MessageError:
                     continue
-                self.publish(self.pipeline.add_keyframe(kf.prev_id, kf.id, kf.frame_index))
+                self.publish(self.pipeline.add_keyframe(kf.prev_id, kf.id, kf.frame_index, kf.prev_frame_index))
             self.ctx.log.info("caught up with slam", extra=fields(keyframes=len(snapshot.keyframes),
                                                                    pending=len(self.pipeline.pending())))
 
@@ -132,7 +132,7 @@ class DetectorService:
                                                            skipped=count.frames_skipped))
 
     def on_keyframe(self, msg: KeyframeEvent, _sample) -> None:
-        self.publish(self.pipeline.add_keyframe(msg.prev_id, msg.id, msg.frame_index))
+        self.publish(self.pipeline.add_keyframe(msg.prev_id, msg.id, msg.frame_index, msg.prev_frame_index))
 
     def on_end(self, msg: EndOfSequence, _sample) -> None:
         self.publish(self.pipeline.end_of_sequence(msg.last_index))
@@ -161,7 +161,8 @@ class DetectorService:
         request.reply(CountsSnapshot([m.encode() for m in self.published.values()]).encode())
 
     def stats(self) -> dict:
-        return {"pending_edges": len(self.pipeline.pending()), "out_of_order": self.pipeline.out_of_order}
+        return {"pending_edges": len(self.pipeline.pending()), "out_of_order": self.pipeline.out_of_order,
+                "late_keyframes": self.pipeline.late_keyframes}
 
 
 async def serve(ctx: ServiceContext) -> None:
@@ -174,6 +175,7 @@ async def serve(ctx: ServiceContext) -> None:
     ctx.extra_stats.append(service.stats)
     ctx.spawn(service.run_frames(), "frames")
     await service.catch_up()
+    ctx.on_peer_return(("slam",), service.catch_up)
     ctx.ready.set()
     await ctx.stop.wait()
 

@@ -178,6 +178,7 @@ async def serve(ctx: ServiceContext) -> None:
     compile_s = await loop.run_in_executor(None, warm_up)
     ctx.log.info("search core ready", extra=fields(seconds=round(compile_s, 2)))
     await catch_up(ctx, state)
+    ctx.on_peer_return(("slam", "detector"), lambda: catch_up(ctx, state))
     ctx.ready.set()
     await ctx.stop.wait()
 
