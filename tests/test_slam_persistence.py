@@ -7,7 +7,6 @@ run; skipped when the shared data is absent ($MOPP_SHARED or <repo root>/../shar
 
 from __future__ import annotations
 
-import os
 import sqlite3
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from services.slam.system import ResumeConfig, ResumeError, SlamConfig, SlamSyst
 from services.slam.tracking import TrackingState
 from shared.messages import Calibration, KeyframeEvent, LoopEvent, PosesEvent, pose_to_list
 from shared.store import MessageStore
+from tests.conftest import require_shared
 from tests.test_slam_tracking import CAMERA, pose_at, render, stereo_pair
 
 CALIBRATION = Calibration("synthetic", CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy, CAMERA.baseline,
@@ -28,11 +28,7 @@ CALIBRATION = Calibration("synthetic", CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.c
 
 
 def kitti_mini() -> Path:
-    root = Path(os.environ.get("MOPP_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
-    path = root / "data" / "kitti-mini"
-    if not (path / "sequences" / "06").is_dir():
-        pytest.skip(f"KITTI mini clip not found at {path}: set MOPP_SHARED or put the shared data at ../shared")
-    return path
+    return require_shared("data", "kitti-mini", "sequences", "06").parents[1]
 
 
 def event_of(kf: Keyframe, keyframes: list[Keyframe]) -> KeyframeEvent:

@@ -7,7 +7,6 @@ properties are checked on its poses only.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import cv2
@@ -21,17 +20,10 @@ from services.replay.synth.route import RouteError, builtin_route, named_route, 
 from services.replay.synth.town import generate_town
 from services.replay.synth.writer import SynthError, SynthParams, manifest_for, render_sequence
 from shared.kitti import KittiSequence
+from tests.conftest import require_shared
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 FRAMES = 12
-
-
-def shared_dir() -> Path:
-    """``$MOPP_SHARED`` or ``<repo>/../shared``; skips the test when absent."""
-    path = Path(os.environ.get("MOPP_SHARED", REPO_ROOT.parent / "shared"))
-    if not path.is_dir():
-        pytest.skip(f"shared data folder {path} is absent (set MOPP_SHARED)")
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -282,7 +274,7 @@ def test_occlusion_culling_keeps_the_image(town_and_route, monkeypatch) -> None:
 
 
 def test_route_follows_kitti_poses_file() -> None:
-    poses_file = shared_dir() / "data" / "kitti-gt" / "poses" / "07.txt"
+    poses_file = require_shared("data", "kitti-gt", "poses", "07.txt")
     route = route_from_kitti_poses(poses_file, every=4, frames=40)
     assert len(route.poses) == 40 and np.allclose(route.poses[0], np.eye(4))
     assert route.streets and route.length > 50

@@ -51,7 +51,7 @@ from shared.cli import plan_selector
 from shared.config import BusConfig
 from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, SlamStatus, decode
 from shared.supervisor import Supervisor
-from tests.conftest import free_port
+from tests.conftest import free_port, require_shared
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -64,11 +64,7 @@ FIRST_KILL_FRAMES = 3  # frames SLAM must have tracked before the first kill
 
 
 def kitti_mini() -> Path:
-    root = Path(os.environ.get("MOPP_SHARED", Path(__file__).resolve().parents[2].parent / "shared"))
-    path = root / "data" / "kitti-mini"
-    if not (path / "sequences" / "06").is_dir():
-        pytest.skip(f"KITTI mini clip not found at {path}: set MOPP_SHARED or put the shared data at ../shared")
-    return path
+    return require_shared("data", "kitti-mini", "sequences", "06").parents[1]
 
 
 class SupervisedStack:
