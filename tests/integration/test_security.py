@@ -25,7 +25,7 @@ import zenoh
 from shared import keys
 from shared.messages import EdgeCounts, KeyframeEvent, decode
 from shared.supervisor import Supervisor
-from tests.conftest import free_port
+from tests.conftest import free_port, require_shared
 
 pytestmark = pytest.mark.integration
 
@@ -253,11 +253,7 @@ def test_a_service_user_cannot_impersonate_another_service(deployment):
 
 
 def shared_data(*parts: str) -> Path:
-    """A path in ../shared ($MOPP_SHARED or beside the repository), or skip when it is absent."""
-    path = Path(os.environ.get("MOPP_SHARED", REPO_ROOT.parent / "shared")).joinpath(*parts)
-    if not path.exists():
-        pytest.skip(f"{path} is absent (set MOPP_SHARED to the shared data folder)")
-    return path
+    return require_shared(*parts)
 
 
 def counters_of(session: zenoh.Session, service: str) -> dict:
