@@ -52,7 +52,7 @@ def draw_map(ax, graph: dict, plan: dict | None = None) -> None:
         colours = path_colours(len(plan["paths"]))
         for i, (path, colour) in enumerate(zip(plan["paths"], colours)):
             px, pz = zip(*(pos[n] for n in path["nodes"])) if path["nodes"] else ((), ())
-            cost = ", ".join(f"{name} {value:g}" for name, value in zip(plan["objectives"], path["cost"]))
+            cost = ", ".join(f"{name} {value:.5g}" for name, value in zip(plan["objectives"], path["cost"]))
             ax.plot(px, pz, color=colour, lw=3.2 - 1.8 * i / max(1, len(plan["paths"])), alpha=0.85, zorder=3,
                     label=f"path {i + 1}: {cost}")
         for node, marker, name in ((plan["start"], "o", "start"), (plan["goal"], "*", "goal")):
@@ -62,7 +62,8 @@ def draw_map(ax, graph: dict, plan: dict | None = None) -> None:
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
-    ax.legend(fontsize=7, loc="best")
+    # Below the map, so that it never hides a path or the start and goal markers.
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, -0.09), ncol=2, frameon=False)
 
 
 def draw_front(ax, plan: dict) -> None:
@@ -86,7 +87,7 @@ def draw_front(ax, plan: dict) -> None:
 
 def draw_plan(graph: dict, plan: dict | None, out: str | Path) -> Path:
     """Write the map (with the plan's paths) and, for a plan, its Pareto front to ``out`` (PNG)."""
-    fig, axes = plt.subplots(1, 2 if plan else 1, figsize=(15 if plan else 8, 7), squeeze=False)
+    fig, axes = plt.subplots(1, 2 if plan else 1, figsize=(15 if plan else 8, 8.5), squeeze=False)
     draw_map(axes[0][0], graph, plan)
     title = f"MOPP map: {len(graph['nodes'])} keyframes, {len(graph['edges'])} edges"
     if plan:
