@@ -209,13 +209,9 @@ class SlamService:
     # --- frames ----------------------------------------------------------------------------------
 
     async def run_frames(self) -> None:
-        inbox = self.ctx.bus.subscribe(keys.CAMERA_STEREO, maxsize=FRAME_QUEUE)
         loop = asyncio.get_running_loop()
-        async for sample in inbox:
-            self.ctx.stats.counters["frames_dropped_by_queue"] = inbox.dropped
-            frame = self.ctx.decode(StereoFrame, sample)
-            if frame is None:
-                continue
+        async for frame in self.ctx.messages(keys.CAMERA_STEREO, StereoFrame, maxsize=FRAME_QUEUE,
+                                             dropped_counter="frames_dropped_by_queue"):
             if self.system is None:
                 await self.fetch_calibration()
                 if self.system is None:
@@ -223,8 +219,8 @@ class SlamService:
                     continue
             cal = self.calibration
             if (frame.width, frame.height) != (cal.width, cal.height):
-                self.ctx.stats.reject(sample.key, f"frame {frame.index} is {frame.width}x{frame.height}, "
-                                                  f"calibration says {cal.width}x{cal.height}")
+                self.ctx.stats.reject(keys.CAMERA_STEREO, f"frame {frame.index} is {frame.width}x{frame.height}, "
+                                                          f"calibration says {cal.width}x{cal.height}")
                 continue
             left, right = frame.images()
             async with self.lock:
