@@ -191,7 +191,13 @@ def postprocess(
 def _onnx_session(path: Path, size: tuple[int, int], threads: int | None):
     """An onnxruntime session with the export's fixed 416x416 input re-declared as ``size``."""
     import onnx
-    import onnxruntime as ort
+
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        raise RuntimeError("the onnxruntime backend needs onnxruntime: pip install -c constraints.txt "
+                           "onnxruntime (or install the project with its [test] extra); the default "
+                           "backend is torch") from None
 
     model = onnx.load(str(path))
     dims = model.graph.input[0].type.tensor_type.shape.dim
