@@ -147,6 +147,24 @@ def _to_first_camera(xzh: np.ndarray, streets: list[np.ndarray]) -> tuple[np.nda
     return out, [move(st) for st in streets]
 
 
+def _drive_two_blocks(corners: np.ndarray, b: float, corner_radius: float, v_max: float, lat_acc: float,
+                      lon_acc: float, dt: float) -> Route:
+    """Drive the street-centreline polyline ``corners`` (rounded corners, right-hand lane, speed limited by
+    lateral and longitudinal acceleration) through the two-block street grid of side ``b``."""
+    centre, heads = _rounded_polyline(corners, corner_radius, step=0.05)
+    right = np.stack([np.cos(heads), -np.sin(heads)], axis=1)
+    lane = centre + LANE_OFFSET * right
+    speed = _speed_profile(lane, heads, v_max, lat_acc, lon_acc)
+    xzh = _frames_along(lane, heads, speed, dt)
+    streets = [
+        np.array(s, float)
+        for s in ([(-b, 0), (b, 0)], [(-b, b), (b, b)], [(-b, 0), (-b, b)], [(0, 0), (0, b)], [(b, 0), (b, b)])
+    ]
+    xzh, streets = _to_first_camera(xzh, streets)
+    poses = np.stack([level_pose(x, z, h) for x, z, h in xzh]) + 0.0  # no "-0" in the files
+    return Route(poses=poses, streets=streets)
+
+
 def builtin_route(
     block: float = 36.0,
     corner_radius: float = 9.0,
@@ -171,24 +189,7 @@ def builtin_route(
     corners[0] = (0, 2.0)  # start just past the southern junction, already on the middle street
     corners[-1] = (-0.5 * b, 0)  # stop mid-block: the bottom of A is re-driven but the start is not reached
     # The second pass crosses the middle junctions straight on: (-b, 0) -> (b, 0) is one straight.
-    centre, heads = _rounded_polyline(corners, corner_radius, step=0.05)
-    right = np.stack([np.cos(heads), -np.sin(heads)], axis=1)
-    lane = centre + LANE_OFFSET * right
-    speed = _speed_profile(lane, heads, v_max, lat_acc, lon_acc)
-    xzh = _frames_along(lane, heads, speed, dt)
-    streets = [
-        np.array(s, float)
-        for s in (
-            [(-b, 0), (b, 0)],
-            [(-b, b), (b, b)],
-            [(-b, 0), (-b, b)],
-            [(0, 0), (0, b)],
-            [(b, 0), (b, b)],
-        )
-    ]
-    xzh, streets = _to_first_camera(xzh, streets)
-    poses = np.stack([level_pose(x, z, h) for x, z, h in xzh]) + 0.0  # no "-0" in the files
-    return Route(poses=poses, streets=streets)
+    return _drive_two_blocks(corners, b, corner_radius, v_max, lat_acc, lon_acc, dt)
 
 
 def short_route(
@@ -222,18 +223,7 @@ def short_route(
     arc = 0.5 * np.pi * corner_radius
     west = max(revisit - straight - arc, 0.0)
     corners = np.array([(0, start_z), (0, b), (-b, b), (-b, 0), (0, 0), (0, b), (-corner_radius - west, b)], float)
-    centre, heads = _rounded_polyline(corners, corner_radius, step=0.05)
-    right = np.stack([np.cos(heads), -np.sin(heads)], axis=1)
-    lane = centre + LANE_OFFSET * right
-    speed = _speed_profile(lane, heads, v_max, lat_acc, lon_acc)
-    xzh = _frames_along(lane, heads, speed, dt)
-    streets = [
-        np.array(s, float)
-        for s in ([(-b, 0), (b, 0)], [(-b, b), (b, b)], [(-b, 0), (-b, b)], [(0, 0), (0, b)], [(b, 0), (b, b)])
-    ]
-    xzh, streets = _to_first_camera(xzh, streets)
-    poses = np.stack([level_pose(x, z, h) for x, z, h in xzh]) + 0.0  # no "-0" in the files
-    return Route(poses=poses, streets=streets)
+    return _drive_two_blocks(corners, b, corner_radius, v_max, lat_acc, lon_acc, dt)
 
 
 ROUTES = {"default": builtin_route, "short": short_route}
