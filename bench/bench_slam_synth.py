@@ -23,7 +23,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from services.replay.synth import cli as synth_cli  # noqa: E402
+from mopp.synth import cli as synth_cli  # noqa: E402
 from services.slam.backend import BackendProcess  # noqa: E402
 from services.slam.camera import StereoCamera  # noqa: E402
 from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent  # noqa: E402

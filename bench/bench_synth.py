@@ -30,9 +30,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.replay.synth.render import Renderer  # noqa: E402
-from services.replay.synth.route import ROUTES  # noqa: E402
-from services.replay.synth.writer import SynthParams, build_routes, build_town, render_sequence  # noqa: E402
+from mopp.synth.render import Renderer  # noqa: E402
+from mopp.synth.route import ROUTES  # noqa: E402
+from mopp.synth.writer import SynthParams, build_routes, build_town, render_sequence  # noqa: E402
 
 MODEL = ROOT.parent / "shared" / "models" / "yolox_nano_coco.onnx"
 

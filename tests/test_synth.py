@@ -13,12 +13,12 @@ import cv2
 import numpy as np
 import pytest
 
-from services.replay.synth import render
-from services.replay.synth.cli import main as synth_main
-from services.replay.synth.render import Camera, Renderer, right_pose
-from services.replay.synth.route import RouteError, builtin_route, named_route, route_from_kitti_poses, short_route
-from services.replay.synth.town import generate_town
-from services.replay.synth.writer import SynthError, SynthParams, manifest_for, render_sequence
+from mopp.synth import render
+from mopp.synth.cli import main as synth_main
+from mopp.synth.render import Camera, Renderer, right_pose
+from mopp.synth.route import RouteError, builtin_route, named_route, route_from_kitti_poses, short_route
+from mopp.synth.town import generate_town
+from mopp.synth.writer import SynthError, SynthParams, manifest_for, render_sequence
 from shared.kitti import KittiSequence
 from tests.conftest import require_shared
 

@@ -1,8 +1,8 @@
-"""Ground-truth per-edge counts of a synthetic drive (services/replay/synth/truth.py)."""
+"""Ground-truth per-edge counts of a synthetic drive (mopp/synth/truth.py)."""
 
 from __future__ import annotations
 
-from services.replay.synth.truth import edge_counts, passes
+from mopp.synth.truth import edge_counts, passes
 
 
 def frames_json(views: dict[int, list[tuple[int, str, int, float]]]) -> dict:

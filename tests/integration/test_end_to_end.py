@@ -13,10 +13,10 @@ import time
 
 import pytest
 
+from mopp.cli import plan_selector
 from services.planner.graph import cost_graph_from_json
 from services.planner.pareto import pareto_paths
 from shared import keys
-from shared.cli import plan_selector
 from tests.conftest import require_shared
 
 pytestmark = pytest.mark.integration

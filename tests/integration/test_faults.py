@@ -45,9 +45,9 @@ from pathlib import Path
 
 import pytest
 
+from mopp.cli import plan_selector
 from shared import keys
 from shared.bus import Bus
-from shared.cli import plan_selector
 from shared.config import BusConfig
 from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, SlamStatus, decode
 from shared.supervisor import Supervisor

@@ -67,7 +67,7 @@ def raw_get(endpoint: str, selector: str) -> list:
 
 def mopp(endpoint: str, *args: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, MOPP_ZENOH_CONNECT=endpoint)
-    return subprocess.run([sys.executable, "-m", "shared.cli", *args], env=env, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "mopp.cli", *args], env=env, capture_output=True, text=True,
                           timeout=60)
 
 

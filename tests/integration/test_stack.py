@@ -22,7 +22,7 @@ ALL = ["router", "planner", "detector", "slam"]
 
 def mopp(*args: str, endpoint: str, timeout: float = 60) -> subprocess.CompletedProcess:
     env = dict(os.environ, MOPP_ZENOH_CONNECT=endpoint)
-    return subprocess.run([sys.executable, "-m", "shared.cli", *args], env=env, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "mopp.cli", *args], env=env, capture_output=True,
                           text=True, timeout=timeout)
 
 

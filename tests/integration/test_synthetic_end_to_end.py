@@ -15,15 +15,15 @@ from pathlib import Path
 
 import pytest
 
-from services.replay.demo import choose_query
-from services.replay.synth import cli as synth_cli
-from services.replay.synth.truth import edge_counts
+from mopp.demo import choose_query
+from mopp.synth import cli as synth_cli
+from mopp.synth.truth import edge_counts
 from shared import keys
 from tests.integration.test_end_to_end import SERVICES, assert_plan_matches_offline, replay, wait_for_map
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
-# Tolerance on the detector's counts against the ground truth (see services/replay/synth/truth.py):
+# Tolerance on the detector's counts against the ground truth (see mopp/synth/truth.py):
 # Per class over the whole drive: within 35 % or CLASS_SLACK vehicles, whichever is larger. The slack is
 # wide because the short drive holds only ~4 trucks and the detector sometimes takes a synthetic car for a
 # truck or follows one truck as two tracks (cab and box); the vehicle total is held tighter.

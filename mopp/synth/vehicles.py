@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.replay.synth.town import Vehicle
+from mopp.synth.town import Vehicle
 
 SUN = np.array([0.45, -0.8, 0.4]) / np.linalg.norm([0.45, -0.8, 0.4])  # world, pointing towards the sun
 

@@ -28,9 +28,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from services.replay.synth.render import Camera, Renderer, right_pose
-from services.replay.synth.route import FRAME_DT, ROUTES, Route, named_route, route_from_kitti_poses, truncate
-from services.replay.synth.town import Town, generate_town
+from mopp.synth.render import Camera, Renderer, right_pose
+from mopp.synth.route import FRAME_DT, ROUTES, Route, named_route, route_from_kitti_poses, truncate
+from mopp.synth.town import Town, generate_town
 from shared.kitti import write_poses_file
 
 GENERATOR_VERSION = "2.0"  # 2.0: routes by name (short), new truck models, faster PNG settings

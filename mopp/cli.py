@@ -23,16 +23,16 @@ from shared.runtime import run_async
 
 # name -> (module, function, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
-    "demo": ("services.replay.demo", "main", "end-to-end demo on the embedded synthetic town"),
-    "up": ("shared.cli", "up_main", "start the router and the services, supervise them"),
-    "status": ("shared.cli", "status_main", "list the live services and their counters"),
-    "plan": ("shared.cli", "plan_main", "ask the planner for the Pareto-optimal paths"),
+    "demo": ("mopp.demo", "main", "end-to-end demo on the embedded synthetic town"),
+    "up": ("mopp.cli", "up_main", "start the router and the services, supervise them"),
+    "status": ("mopp.cli", "status_main", "list the live services and their counters"),
+    "plan": ("mopp.cli", "plan_main", "ask the planner for the Pareto-optimal paths"),
     "router": ("shared.router", "main", "run the Zenoh router"),
     "planner": ("services.planner.service", "main", "run the planner service"),
     "detector": ("services.detector.service", "main", "run the detector service"),
     "slam": ("services.slam.service", "main", "run the SLAM service (offline with --kitti)"),
     "replay": ("services.replay.service", "main", "publish a KITTI-layout sequence on the bus"),
-    "synth": ("services.replay.synth.cli", "main", "render the synthetic town as a KITTI sequence"),
+    "synth": ("mopp.synth.cli", "main", "render the synthetic town as a KITTI sequence"),
     "detect": ("services.detector.cli", "main", "detect vehicles in image files"),
     "pareto": ("services.planner.edges_cli", "main", "Pareto paths on an edges.csv file, offline"),
     "plot": ("services.planner.plot", "main", "draw the map, the Pareto paths and the front"),

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from services.replay.synth import textures
-from services.replay.synth.route import Route
+from mopp.synth import textures
+from mopp.synth.route import Route
 
 LANE_WIDTH = 3.3
 ROAD_HALF = 5.3

@@ -25,9 +25,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from services.replay.synth import textures
-from services.replay.synth.town import Building, Town
-from services.replay.synth.vehicles import Part, shade, shadow_polygon, to_world, vehicle_model
+from mopp.synth import textures
+from mopp.synth.town import Building, Town
+from mopp.synth.vehicles import Part, shade, shadow_polygon, to_world, vehicle_model
 
 FACADE_PX_PER_M = 25.0
 HAZE_GREY = 190.0

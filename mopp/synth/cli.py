@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from services.replay.synth.route import ROUTES, RouteError
-from services.replay.synth.town import TownError
-from services.replay.synth.writer import SynthError, SynthParams, render_sequence
+from mopp.synth.route import ROUTES, RouteError
+from mopp.synth.town import TownError
+from mopp.synth.writer import SynthError, SynthParams, render_sequence
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -24,10 +24,10 @@ import sys
 import time
 from pathlib import Path
 
+from mopp.cli import format_plan_table, plan_selector
 from services.planner.graph import cost_graph_from_json
 from shared import keys
 from shared.bus import Bus
-from shared.cli import format_plan_table, plan_selector
 from shared.config import BusConfig
 from shared.log import fields, setup_logging
 from shared.runtime import run_async
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def synthesise(args: argparse.Namespace, log) -> tuple[Path, str]:
-    from services.replay.synth import cli as synth_cli
+    from mopp.synth import cli as synth_cli
 
     target = default_cache() / (f"synth-seed{args.seed}" + ("" if args.frames is None else f"-{args.frames}"))
     argv = ["--out", str(target), "--sequence", args.sequence, "--seed", str(args.seed)]
