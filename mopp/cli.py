@@ -21,6 +21,8 @@ from shared.config import DEFAULT_ROUTER, add_bus_arguments, bus_config_from_arg
 from shared.log import setup_logging
 from shared.runtime import run_async
 
+DEFAULT_ROUTES = 8  # rows of the plan table unless --all
+
 # name -> (module, function, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "demo": ("mopp.demo", "main", "end-to-end demo on the embedded synthetic town"),
@@ -157,7 +159,7 @@ async def _status(args) -> int:
 
 
 def plan_selector(start: str, goal: str, objectives: str | None = None, max_paths: int | None = None,
-                  by_xy: bool = False) -> str:
+                  by_xy: bool = False, layer: str | None = None, thin: int | None = None) -> str:
     """The ``mopp/plan`` selector for a request (``;`` separates Zenoh selector parameters)."""
     names = ("start_xy", "goal_xy") if by_xy else ("start", "goal")
     params = [f"{names[0]}={quote(str(start), safe=',.-')}", f"{names[1]}={quote(str(goal), safe=',.-')}"]
@@ -165,18 +167,31 @@ def plan_selector(start: str, goal: str, objectives: str | None = None, max_path
         params.append(f"objectives={objectives}")
     if max_paths is not None:
         params.append(f"max_paths={int(max_paths)}")
+    if layer is not None:
+        params.append(f"layer={quote(layer, safe='')}")
+    if thin is not None:
+        params.append(f"thin={int(thin)}")
     return f"{keys.PLAN}?{';'.join(params)}"
 
 
-def format_plan_table(plan: dict) -> str:
-    """The Pareto set of a plan reply as a text table, one row per path."""
+def format_plan_table(plan: dict, routes: int | None = DEFAULT_ROUTES) -> str:
+    """The Pareto set of a plan reply as a text table: at most ``routes`` clearly different routes
+    (services/planner/thinning.py; None: every path), one row each."""
+    from services.planner.thinning import thin_routes
+
     objectives = plan.get("objectives", [])
-    lines = [f"{len(plan.get('paths', []))} Pareto-optimal path(s) from {plan.get('start')} to "
-             f"{plan.get('goal')} ({'complete' if plan.get('complete') else 'INCOMPLETE'}; "
+    paths = plan.get("paths", [])
+    shown_paths = paths if routes is None else [paths[i] for i in thin_routes([p["cost"] for p in paths], routes)]
+    layer = plan.get("layer", "keyframes")
+    lines = [f"{len(paths)} Pareto-optimal path(s) from {plan.get('start')} to "
+             f"{plan.get('goal')} on the {layer} layer ({'complete' if plan.get('complete') else 'INCOMPLETE'}; "
              f"graph v{plan.get('graph', {}).get('version', '?')}, {plan.get('elapsed_ms', 0):.1f} ms)"]
-    header = ["#", *objectives, "nodes"]
+    if len(shown_paths) < len(paths):
+        lines.append(f"showing {len(shown_paths)} clearly different routes (each other path is within 10 % of "
+                     f"one of them on every objective; --all or --json for all {len(paths)})")
+    header = ["#", *objectives, "segments" if layer == "places" else "nodes", "keyframes"]
     rows = []
-    for i, path in enumerate(plan.get("paths", []), 1):
+    for i, path in enumerate(shown_paths, 1):
         cost = [f"{c:.2f}" if isinstance(c, float) and not float(c).is_integer() else f"{c:g}"
                 for c in path.get("cost", [])]
         nodes = path.get("nodes", [])
@@ -184,7 +199,8 @@ def format_plan_table(plan: dict) -> str:
         if len(nodes) > 16:
             head, tail = " ".join(map(str, nodes[:7])), " ".join(map(str, nodes[-7:]))
             shown = f"{head} ... ({len(nodes) - 14} more) ... {tail}"
-        rows.append([str(i), *cost, shown])
+        segments = path.get("segments")
+        rows.append([str(i), *cost, str(len(segments)) if segments is not None else str(len(nodes)), shown])
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header) - 1)]
     for row in [header, *rows]:
         lines.append("  ".join(cell.rjust(w) for cell, w in zip(row, widths)) + "  " + row[-1])
@@ -202,7 +218,11 @@ def plan_main(argv: list[str]) -> int:
                         help="start/goal are positions; use the nearest keyframes")
     parser.add_argument("--objectives", help="comma-separated subset and order, e.g. distance,car")
     parser.add_argument("--max-paths", type=int)
-    parser.add_argument("--json", action="store_true", help="print the planner's JSON reply")
+    parser.add_argument("--layer", choices=("places", "keyframes"), default="places",
+                        help="plan on the place graph (default) or on the keyframe log of passes")
+    parser.add_argument("--all", action="store_true",
+                        help=f"table of every Pareto path (default: at most {DEFAULT_ROUTES} clearly different)")
+    parser.add_argument("--json", action="store_true", help="print the planner's JSON reply (the complete set)")
     parser.add_argument("--plot", metavar="FILE.png", help="also draw the map and the paths")
     parser.add_argument("--timeout", type=float, default=10.0)
     args = parser.parse_args(argv)
@@ -211,7 +231,7 @@ def plan_main(argv: list[str]) -> int:
 
 async def _plan(args) -> int:
     config = bus_config_from_args(args)
-    selector = plan_selector(args.start, args.goal, args.objectives, args.max_paths, args.xy)
+    selector = plan_selector(args.start, args.goal, args.objectives, args.max_paths, args.xy, layer=args.layer)
     try:
         bus = await Bus.open(config)
     except Exception as exc:
@@ -234,7 +254,7 @@ async def _plan(args) -> int:
     if args.json:
         print(json.dumps(plan, indent=2))
     else:
-        print(format_plan_table(plan))
+        print(format_plan_table(plan, None if args.all else DEFAULT_ROUTES))
         print(f"(round trip {1000 * (time.perf_counter() - started):.1f} ms)")
     if args.plot:
         from services.planner.plot import draw_plan

@@ -129,6 +129,7 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
             t3 = time.perf_counter()
             replies = await bus.get(plan_selector(str(start), str(goal)), timeout=30.0)
             timings["plan_round_trip_s"] = time.perf_counter() - t3
+            keyframe_replies = await bus.get(plan_selector(str(start), str(goal), layer="keyframes"), timeout=60.0)
         finally:
             bus.close()
         if not replies or not replies[0].ok:
@@ -138,6 +139,12 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
         plan = replies[0].json()
         (out / "plan.json").write_text(json.dumps(plan, indent=1))
         print(format_plan_table(plan))
+        if keyframe_replies and keyframe_replies[0].ok:
+            by_passes = keyframe_replies[0].json()
+            (out / "plan-keyframes.json").write_text(json.dumps(by_passes, indent=1))
+            print(f"(the keyframe log of passes, layer=keyframes, gives {len(by_passes['paths'])} Pareto paths "
+                  f"for the same query; the place map gives {len(plan['paths'])})")
+        print(map_summary(graph))
         from services.planner.plot import draw_plan
 
         picture = draw_plan(graph, plan, out / "demo-plan.png")
@@ -175,18 +182,33 @@ async def slam_finished(bus: Bus) -> bool:
     return replies[0].json().get("counters", {}).get("sequences_finished", 0) > 0
 
 
+def map_summary(graph: dict) -> str:
+    """One line: keyframes against places, segments and the objects counted once."""
+    places = graph.get("places") or {}
+    vehicles = graph.get("vehicles") or []
+    by_class: dict[str, int] = {}
+    for v in vehicles:
+        by_class[v["class"]] = by_class.get(v["class"], 0) + 1
+    counted = ", ".join(f"{n} {c}" for c, n in sorted(by_class.items())) or "none"
+    return (f"map: {len(graph['nodes'])} keyframes -> {len(places.get('nodes', []))} places, "
+            f"{len(places.get('segments', []))} segments; landmarks (each counted once): {counted}")
+
+
 def choose_query(graph: dict) -> tuple[int, int]:
     """Two keyframes far apart between which the map offers real alternatives.
 
-    Prefers pairs whose Pareto set holds routes of clearly different length (another way round the
-    block, not a hop between two passes of one street), then more paths, then a longer distance.
+    Works on the place layer when the graph has one (the keyframes returned are the places'
+    representatives). Prefers pairs whose Pareto set holds routes of clearly different length (another
+    way round the block), then more paths, then a longer distance.
     """
     import math
 
     from services.planner.pareto import pareto_paths
 
-    cost_graph = cost_graph_from_json(graph)
-    position = {n["id"]: n["position"] for n in graph["nodes"]}
+    layer = graph.get("places") or graph
+    cost_graph = cost_graph_from_json(layer)
+    representative = {n["id"]: n.get("keyframe", n["id"]) for n in layer["nodes"]}
+    position = {n["id"]: n["position"] for n in layer["nodes"]}
     ids = sorted(position)
     candidates = []
     step = max(1, len(ids) // 12)
@@ -202,4 +224,4 @@ def choose_query(graph: dict) -> tuple[int, int]:
         score = (len(result.paths) >= 2, spread >= 0.15, min(len(result.paths), 6), math.dist(position[a], position[b]))
         if best is None or score > best[0]:
             best = (score, a, b)
-    return best[1], best[2]
+    return representative[best[1]], representative[best[2]]

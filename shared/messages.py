@@ -23,6 +23,8 @@ import numpy as np
 SCHEMA_VERSION = 1
 MAX_MESSAGE_BYTES = 32 * 1024 * 1024  # larger payloads are rejected before unpacking
 MAX_CLASSES = 16  # vehicle classes an edge may count (each becomes a planner objective)
+MAX_SIGHTINGS = 4096  # per edge message
+MAX_SIGHTING_POINTS = 64
 
 
 class MessageError(ValueError):
@@ -321,13 +323,38 @@ class EdgeCounts(Message):
     detections: list[Any] | None = None
     first_frame: int = -1  # the frames the edge covers, inclusive (-1: not stated)
     last_frame: int = -1
+    # Counted tracks that ended on this edge's frames, each ``{"track": int, "cls": str, "a": int, "b": int,
+    # "points": [[frame, x, y, z], ...]}``: the edge a -> b it was counted on and camera-frame points in
+    # metres (services/detector/landmarks.py). The planner makes landmarks of them (docs/places.md).
+    sightings: list[dict[str, Any]] = field(default_factory=list)
 
     def validate(self) -> None:
+        _require(len(self.sightings) <= MAX_SIGHTINGS, self.SCHEMA, f"at most {MAX_SIGHTINGS} sightings")
+        for item in self.sightings:
+            _check_sighting(self.SCHEMA, item)
         _require(len(self.counts) <= MAX_CLASSES, self.SCHEMA, f"at most {MAX_CLASSES} classes, got {len(self.counts)}")
         _require(all(0 < len(name) <= 32 for name in self.counts), self.SCHEMA, "class names must have 1-32 characters")
         _require(all(v >= 0 for v in self.counts.values()), self.SCHEMA, "counts must be >= 0")
         _require(self.frames_processed >= 0 and self.frames_skipped >= 0, self.SCHEMA,
                  "frame counters must be >= 0")
+
+
+def _check_sighting(schema: str, item: dict) -> None:
+    """One sighting of :class:`EdgeCounts`: exact keys, integer ids, a short class name, finite points."""
+    _require(set(item) == {"track", "cls", "a", "b", "points"}, schema,
+             f"a sighting has keys track, cls, a, b, points; got {sorted(map(str, item))[:8]}")
+    _require(all(isinstance(item[k], int) and not isinstance(item[k], bool) for k in ("track", "a", "b")),
+             schema, "sighting track, a and b must be integers")
+    _require(isinstance(item["cls"], str) and 0 < len(item["cls"]) <= 32, schema,
+             "sighting class must have 1-32 characters")
+    points = item["points"]
+    _require(isinstance(points, list) and len(points) <= MAX_SIGHTING_POINTS, schema,
+             f"sighting points must be a list of at most {MAX_SIGHTING_POINTS}")
+    for point in points:
+        _require(isinstance(point, list) and len(point) == 4
+                 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in point)
+                 and all(math.isfinite(v) for v in point), schema,
+                 "a sighting point is [frame, x, y, z] with finite numbers")
 
 
 # --- late joiners ------------------------------------------------------------------------------

@@ -88,7 +88,8 @@ def test_plan_on_a_loop_returns_both_ways_round():
     for a in range(last):
         cars = 3 if a < 20 else 0  # one half of the block is busy
         graph.set_counts(a, a + 1, Counts({"car": cars, "truck": 0}, 0))
-    request = parse_plan_request({"start": "0", "goal": "15", "objectives": "distance,car"}, graph)
+    params = {"start": "0", "goal": "15", "objectives": "distance,car", "layer": "keyframes"}
+    request = parse_plan_request(params, graph)
     reply = run_plan(graph, request)
     # forward: 15 busy edges; backward through the revisit edge 0-40: 25 edges, only 5 of them busy
     assert reply["complete"]

@@ -49,6 +49,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
+from services.detector.landmarks import Sighting, SightingCollector
 from services.detector.tracking import BoxDetection, ByteTracker, Track
 
 # Shape limits for merging the two halves of one split side view (see the module docstring).
@@ -83,6 +84,7 @@ class EdgeCount:
     frames_processed: int
     frames_skipped: int
     detections: tuple[tuple[int, tuple[BoxDetection, ...]], ...] | None = None
+    sightings: tuple[Sighting, ...] = ()  # counted tracks that ended on these frames (landmarks.py)
 
     def as_dict(self) -> dict:
         """Plain JSON/msgpack-friendly fields; detections as ``[frame, [[cls, score, x1, y1, x2, y2]]]``."""
@@ -94,6 +96,7 @@ class EdgeCount:
             ],
         }
         out["counts"] = dict(self.counts)
+        out["sightings"] = [s.as_wire() for s in self.sightings]
         return out
 
 
@@ -191,6 +194,7 @@ class EdgeCounter:
         )
         self._pending: list[_Frame] = []
         self._confirmations: list[tuple[int, Track]] = []  # (frame confirmed, track), not yet counted
+        self.sightings = SightingCollector()
         self._edge_start = first_frame
         self._last_added: int | None = None
 
@@ -217,6 +221,7 @@ class EdgeCounter:
         if self.rule is CountRule.TRACKED:
             step = self.tracker.update(frame_index, dets)
             self._confirmations.extend((frame_index, track) for track in step.newly_confirmed)
+            self.sightings.observe(frame_index, step, dets)
 
     def close_edge(self, a: int, b: int, last_frame_index: int) -> EdgeCount:
         """Close the edge ``a -> b`` whose last frame is ``last_frame_index`` and return its count.
@@ -232,7 +237,7 @@ class EdgeCounter:
         self._pending = [f for f in self._pending if f.index > last_frame_index]
         processed = [f for f in frames if f.detections is not None]
         if self.rule is CountRule.TRACKED:
-            counts = self._count_confirmed(last_frame_index)
+            counts = self._count_confirmed(a, b, last_frame_index)
         else:
             counts = self._count_max_per_frame(processed)
         result = EdgeCount(
@@ -245,6 +250,7 @@ class EdgeCounter:
             frames_processed=len(processed),
             frames_skipped=last_frame_index - self._edge_start + 1 - len(processed),
             detections=tuple((f.index, f.detections) for f in processed) if self.keep_detections else None,
+            sightings=self.sightings.take(),
         )
         self._edge_start = last_frame_index + 1
         return result
@@ -257,7 +263,11 @@ class EdgeCounter:
                 counts[cls] = max(counts[cls], n)
         return counts
 
-    def _count_confirmed(self, last_frame_index: int) -> dict[str, int]:
+    def finish_sightings(self) -> tuple[Sighting, ...]:
+        """The sequence ended: every counted track still alive ends now; their sightings."""
+        return self.sightings.finish_all()
+
+    def _count_confirmed(self, a: int, b: int, last_frame_index: int) -> dict[str, int]:
         counts = dict.fromkeys(self.classes, 0)
         remaining = []
         for frame_index, track in self._confirmations:
@@ -265,5 +275,6 @@ class EdgeCounter:
                 remaining.append((frame_index, track))
             elif track.cls in counts:
                 counts[track.cls] += 1
+                self.sightings.counted(track, a, b)
         self._confirmations = remaining
         return counts

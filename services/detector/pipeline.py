@@ -15,10 +15,12 @@ Plain data in, plain data out: the service feeds it from the bus and publishes w
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 from services.detector.counting import EdgeCount, EdgeCounter
 from services.detector.detect import Detection
+from services.detector.landmarks import Sighting
 
 
 @dataclass(order=True)
@@ -41,6 +43,7 @@ class CountingPipeline:
     closed: set[tuple[int, int]] = field(default_factory=set)
     out_of_order: int = 0
     late_keyframes: int = 0
+    orphan_sightings: tuple[Sighting, ...] = ()
 
     def add_frame(self, index: int, detections: list[Detection] | None) -> list[EdgeCount]:
         """Detections of frame ``index`` (None: the frame was corrupt and skipped)."""
@@ -75,9 +78,21 @@ class CountingPipeline:
         return EdgeCount(a, b, counts, self.counter.rule.value, first, last, 0, max(0, last - first + 1))
 
     def end_of_sequence(self, last_index: int) -> list[EdgeCount]:
-        """Every frame up to ``last_index`` was sent: missing ones are skipped for good."""
+        """Every frame up to ``last_index`` was sent: missing ones are skipped for good.
+
+        The tracks still alive end here too; their sightings go with the last edge closed now, or, when no
+        edge closes, into :attr:`orphan_sightings` for the caller to append to the last edge it published.
+        """
         self.ended_at = last_index
-        return self._close_ready()
+        closed = self._close_ready()
+        self._feed_through(last_index)
+        leftover = self.counter.finish_sightings()
+        if closed:
+            last = closed[-1]
+            closed[-1] = dataclasses.replace(last, sightings=last.sightings + leftover)
+        else:
+            self.orphan_sightings = self.orphan_sightings + leftover
+        return closed
 
     def pending(self) -> list[tuple[int, int]]:
         return [(b.a, b.b) for b in self.boundaries]

@@ -11,17 +11,20 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 
 import numpy as np
 import zenoh
 
 from services.detector.counting import CountRule, EdgeCount, EdgeCounter
 from services.detector.detect import DEFAULT_SIZE, Detector
+from services.detector.landmarks import LocatedDetection, StereoIntrinsics, locate
 from services.detector.pipeline import CountingPipeline
 from shared import keys
 from shared.bus import Request
 from shared.log import fields
 from shared.messages import (
+    Calibration,
     CountsSnapshot,
     EdgeCounts,
     EndOfSequence,
@@ -55,7 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def to_message(count: EdgeCount, revision: int, with_detections: bool) -> EdgeCounts:
     detections = count.as_dict()["detections"] if with_detections and count.detections is not None else None
     return EdgeCounts(count.a, count.b, dict(count.counts), count.rule, count.frames_processed,
-                      count.frames_skipped, revision, detections, count.first_frame, count.last_frame)
+                      count.frames_skipped, revision, detections, count.first_frame, count.last_frame,
+                      [s.as_wire() for s in count.sightings])
 
 
 class DetectorService:
@@ -82,6 +86,18 @@ class DetectorService:
                                          fed_up_to=resume_after, closed=set(self.published))
         self.frame_shape: tuple[int, int] | None = None
         self.with_detections = args.with_detections
+        self.camera: StereoIntrinsics | None = None  # until the calibration arrives, objects have no position
+
+    def on_calibration(self, msg: Calibration, _sample=None) -> None:
+        self.camera = StereoIntrinsics.from_calibration(msg)
+
+    async def fetch_calibration(self) -> None:
+        for reply in await self.ctx.bus.get(keys.CAMERA_CALIBRATION, timeout=2.0):
+            if reply.ok:
+                try:
+                    self.on_calibration(decode(Calibration, reply.payload))
+                except MessageError as exc:
+                    self.ctx.stats.reject(keys.CAMERA_CALIBRATION, str(exc))
 
     def recover(self) -> dict[tuple[int, int], EdgeCounts]:
         published = {}
@@ -121,21 +137,31 @@ class DetectorService:
             held = self.published.get((count.a, count.b))
             revision = 0 if held is None else held.revision + 1
             message = to_message(count, revision, self.with_detections)
-            self.published[(count.a, count.b)] = message
-            if self.store is not None:
-                self.store.put(f"counts/{count.a}/{count.b}", message)
-            self.ctx.bus.put(keys.detector_edge(count.a, count.b), message.encode(),
-                             priority=zenoh.Priority.INTERACTIVE_HIGH)
+            self.send(message)
             self.ctx.stats.count("edges_published")
             self.ctx.log.info("edge counted", extra=fields(a=count.a, b=count.b, counts=count.counts,
                                                            processed=count.frames_processed,
                                                            skipped=count.frames_skipped))
+
+    def send(self, message: EdgeCounts) -> None:
+        self.published[(message.a, message.b)] = message
+        if self.store is not None:
+            self.store.put(f"counts/{message.a}/{message.b}", message)
+        self.ctx.bus.put(keys.detector_edge(message.a, message.b), message.encode(),
+                         priority=zenoh.Priority.INTERACTIVE_HIGH)
 
     def on_keyframe(self, msg: KeyframeEvent, _sample) -> None:
         self.publish(self.pipeline.add_keyframe(msg.prev_id, msg.id, msg.frame_index, msg.prev_frame_index))
 
     def on_end(self, msg: EndOfSequence, _sample) -> None:
         self.publish(self.pipeline.end_of_sequence(msg.last_index))
+        orphans, self.pipeline.orphan_sightings = self.pipeline.orphan_sightings, ()
+        last = max(self.published.values(), key=lambda m: m.last_frame, default=None)
+        if orphans and last is not None:
+            # No edge closed at the end: the last tracks' sightings go with the last edge, as a new revision.
+            revised = dataclasses.replace(last, revision=last.revision + 1,
+                                          sightings=last.sightings + [s.as_wire() for s in orphans])
+            self.send(revised)
 
     async def run_frames(self) -> None:
         loop = asyncio.get_running_loop()
@@ -143,7 +169,7 @@ class DetectorService:
         # good frame marks it skipped.
         async for frame in self.ctx.messages(keys.CAMERA_STEREO, StereoFrame, maxsize=FRAME_QUEUE,
                                              dropped_counter="frames_dropped_by_queue"):
-            left, _ = frame.images()
+            left, right = frame.images()
             if self.frame_shape is None:
                 self.frame_shape = left.shape
             if left.shape != self.frame_shape:
@@ -153,9 +179,12 @@ class DetectorService:
                 continue
             # The model runs in a worker thread (torch releases the GIL) so the loop keeps
             # taking keyframe events and queries meanwhile.
-            detections = await loop.run_in_executor(None, self.detector.detect, left)
+            detections = await loop.run_in_executor(None, self.detect_and_locate, left, right)
             self.ctx.stats.count("frames_processed")
             self.publish(self.pipeline.add_frame(frame.index, detections))
+
+    def detect_and_locate(self, left: np.ndarray, right: np.ndarray) -> list[LocatedDetection]:
+        return locate(self.detector.detect(left), left, right, self.camera)
 
     async def answer_counts(self, request: Request) -> None:
         request.reply(CountsSnapshot([m.encode() for m in self.published.values()]).encode())
@@ -171,6 +200,8 @@ async def serve(ctx: ServiceContext) -> None:
     await asyncio.get_running_loop().run_in_executor(None, service.detector.detect, np.zeros((64, 64), np.uint8))
     ctx.listen(keys.SLAM_KEYFRAME, KeyframeEvent, service.on_keyframe)
     ctx.listen(keys.CAMERA_END, EndOfSequence, service.on_end)
+    ctx.listen(keys.CAMERA_CALIBRATION, Calibration, service.on_calibration)
+    await service.fetch_calibration()
     ctx.bus.serve(keys.DETECTOR_COUNTS, service.answer_counts)
     ctx.extra_stats.append(service.stats)
     ctx.spawn(service.run_frames(), "frames")

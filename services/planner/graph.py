@@ -31,6 +31,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from services.planner.costgraph import CostGraph
+from services.planner.place_layer import PlaceLayer
 
 DEFAULT_CLASSES = ("car", "truck")
 DISTANCE = "distance"
@@ -65,6 +66,7 @@ class Counts:
     rule: str = ""
     frames_processed: int = 0
     frames_skipped: int = 0
+    sightings: tuple = ()  # EdgeCounts.sightings: the counted objects, for the place layer's landmarks
 
 
 @dataclass
@@ -102,6 +104,14 @@ class MapGraph:
     version: int = 0
     _edges_cache: tuple[int, list[Edge]] | None = field(default=None, repr=False)
     _cost_cache: dict[tuple[int, tuple[str, ...]], CostGraph] = field(default_factory=dict, repr=False)
+    _places: PlaceLayer | None = field(default=None, repr=False)
+
+    @property
+    def places(self) -> PlaceLayer:
+        """The place layer (places, segments, landmarks) derived from this keyframe layer."""
+        if self._places is None:
+            self._places = PlaceLayer()
+        return self._places
 
     # --- updates (each bumps ``version``) ------------------------------------------------------
 
@@ -278,8 +288,16 @@ class MapGraph:
         return min(self.keyframes.values(),
                    key=lambda kf: (kf.position[0] - x) ** 2 + (kf.position[2] - z) ** 2).id
 
-    def to_json(self) -> dict:
-        """The graph for ``mopp/graph`` and for pictures: nodes with positions, edges with costs."""
+    def to_json(self, layers: bool = True) -> dict:
+        """The graph for ``mopp/graph`` and for pictures: the keyframe layer's nodes and edges with costs,
+        then (``layers``) the place layer under ``places`` and its landmarks under ``vehicles``."""
+        out = self._keyframe_json()
+        if layers:
+            out["places"] = self.places.to_json(self)
+            out["vehicles"] = [lm.as_json() for lm in self.places.view(self).landmarks]
+        return out
+
+    def _keyframe_json(self) -> dict:
         return {
             "version": self.version,
             "poses_version": self.poses_version,

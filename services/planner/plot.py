@@ -21,12 +21,18 @@ EDGE_STYLE = {
     "loop": {"color": "tab:red", "lw": 1.6, "ls": "--"},
     "proximity": {"color": "tab:blue", "lw": 1.0, "ls": ":"},
     "closest": {"color": "tab:purple", "lw": 1.4, "ls": "-."},
+    "road": {"color": "0.6", "lw": 1.2, "ls": "-"},
+    "junction": {"color": "tab:blue", "lw": 1.0, "ls": ":"},
 }
 
 
-def _positions(graph: dict) -> dict[int, tuple[float, float]]:
+HIGHLIGHTED = 8  # routes drawn in colour and labelled; the others are thin grey (thinning.py chooses)
+VEHICLE_STYLE = {"car": ("s", "tab:blue"), "truck": ("^", "tab:orange")}
+
+
+def _positions(layer: dict) -> dict[int, tuple[float, float]]:
     # Bird's eye view of the KITTI camera frame: x to the right, z forward (y points down).
-    return {n["id"]: (n["position"][0], n["position"][2]) for n in graph["nodes"]}
+    return {n["id"]: (n["position"][0], n["position"][2]) for n in layer["nodes"]}
 
 
 def path_colours(n: int) -> list:
@@ -36,29 +42,43 @@ def path_colours(n: int) -> list:
     return [plt.cm.turbo(i / (n - 1)) for i in range(n)]
 
 
+def highlighted_paths(plan: dict) -> list[int]:
+    """Indices of the routes to draw in colour: all of them up to HIGHLIGHTED, else the thinned choice."""
+    from services.planner.thinning import thin_routes
+
+    costs = [p["cost"] for p in plan["paths"]]
+    return list(range(len(costs))) if len(costs) <= HIGHLIGHTED else thin_routes(costs, HIGHLIGHTED)
+
+
+def _plan_layer(graph: dict, plan: dict | None) -> tuple[dict, str]:
+    """The layer to draw: the place layer for a place plan (or no plan) when the graph has one."""
+    places = graph.get("places")
+    if places and places.get("nodes") and (plan is None or plan.get("layer", "keyframes") == "places"):
+        return places, "places"
+    return graph, "keyframes"
+
+
 def draw_map(ax, graph: dict, plan: dict | None = None) -> None:
-    """Keyframe graph (edges styled by kind) and, when given, every path of ``plan`` in its colour."""
-    pos = _positions(graph)
+    """The map (place or keyframe layer, edges styled by kind, landmarks as markers) and the plan's routes."""
+    layer, name = _plan_layer(graph, plan)
+    pos = _positions(layer)
     drawn = set()
-    for edge in graph["edges"]:
+    for edge in layer["edges"]:
         style = EDGE_STYLE.get(edge["kind"], EDGE_STYLE["odometry"])
         (xa, za), (xb, zb) = pos[edge["a"]], pos[edge["b"]]
         label = edge["kind"] if edge["kind"] not in drawn else None
         drawn.add(edge["kind"])
         ax.plot([xa, xb], [za, zb], label=label, zorder=1, **style)
-    xs, zs = zip(*pos.values()) if pos else ((), ())
-    ax.scatter(xs, zs, s=6, color="0.3", zorder=2, label="keyframes")
+    if name == "keyframes":
+        xs, zs = zip(*pos.values()) if pos else ((), ())
+        ax.scatter(xs, zs, s=4, color="0.3", zorder=2, label="keyframes")
+    for cls, (marker, colour) in VEHICLE_STYLE.items():
+        found = [v["position"] for v in graph.get("vehicles", []) if v["class"] == cls]
+        if found:
+            ax.scatter([p[0] for p in found], [p[2] for p in found], s=7, marker=marker, color=colour,
+                       alpha=0.6, zorder=2, label=f"{cls} landmarks ({len(found)})")
     if plan:
-        colours = path_colours(len(plan["paths"]))
-        for i, (path, colour) in enumerate(zip(plan["paths"], colours)):
-            px, pz = zip(*(pos[n] for n in path["nodes"])) if path["nodes"] else ((), ())
-            cost = ", ".join(f"{name} {value:.5g}" for name, value in zip(plan["objectives"], path["cost"]))
-            ax.plot(px, pz, color=colour, lw=3.2 - 1.8 * i / max(1, len(plan["paths"])), alpha=0.85, zorder=3,
-                    label=f"path {i + 1}: {cost}")
-        for node, marker, name in ((plan["start"], "o", "start"), (plan["goal"], "*", "goal")):
-            x, z = pos[node]
-            ax.scatter([x], [z], s=180, marker=marker, color="tab:green" if name == "start" else "tab:red",
-                       edgecolor="black", zorder=5, label=f"{name} (keyframe {node})")
+        _draw_routes(ax, plan, pos, name)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
@@ -66,8 +86,40 @@ def draw_map(ax, graph: dict, plan: dict | None = None) -> None:
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, -0.09), ncol=2, frameon=False)
 
 
+def _route_points(path: dict, pos: dict, layer: str) -> list[tuple[float, float]]:
+    nodes = path["places"] if layer == "places" and "places" in path else path["nodes"]
+    return [pos[n] for n in nodes if n in pos]
+
+
+def _draw_routes(ax, plan: dict, pos: dict, layer: str) -> None:
+    chosen = highlighted_paths(plan)
+    others = [i for i in range(len(plan["paths"])) if i not in set(chosen)]
+    for k, i in enumerate(others):
+        pts = _route_points(plan["paths"][i], pos, layer)
+        if pts:
+            ax.plot(*zip(*pts), color="0.55", lw=0.6, alpha=0.5, zorder=2,
+                    label=f"{len(others)} other Pareto paths" if k == 0 else None)
+    colours = path_colours(len(chosen))
+    for rank, (i, colour) in enumerate(zip(chosen, colours)):
+        path = plan["paths"][i]
+        pts = _route_points(path, pos, layer)
+        cost = ", ".join(f"{name} {value:.4g}" for name, value in zip(plan["objectives"], path["cost"]))
+        if pts:
+            ax.plot(*zip(*pts), color=colour, lw=3.4 - 2.0 * rank / max(1, len(chosen)), alpha=0.85, zorder=3,
+                    label=f"route {rank + 1}: {cost}")
+    first = plan["paths"][0] if plan["paths"] else None
+    if first is not None:
+        ends = _route_points(first, pos, layer)
+        for (x, z), marker, name in ((ends[0], "o", "start"), (ends[-1], "*", "goal")):
+            ax.scatter([x], [z], s=180, marker=marker, color="tab:green" if name == "start" else "tab:red",
+                       edgecolor="black", zorder=5, label=f"{name} (keyframe {plan[name]})")
+
+
 def draw_front(ax, plan: dict) -> None:
-    """The Pareto front: first objective against the second (the third, if any, in each label)."""
+    """The Pareto front: first objective against the second (the third, if any, as the labels and colour).
+
+    Every path is a grey dot; the highlighted routes (at most HIGHLIGHTED) are large, coloured and numbered as
+    on the map, so the picture stays readable with hundreds of paths."""
     objectives = plan["objectives"]
     costs = [p["cost"] for p in plan["paths"]]
     if not costs:
@@ -75,23 +127,32 @@ def draw_front(ax, plan: dict) -> None:
         return
     x = [c[0] for c in costs]
     y = [c[1] if len(c) > 1 else 0 for c in costs]
-    ax.scatter(x, y, c=path_colours(len(costs)), s=80, edgecolor="black", zorder=3)
-    for i, (xi, yi) in enumerate(zip(x, y)):
+    ax.scatter(x, y, s=10, color="0.6", zorder=2, label=f"all {len(costs)} Pareto paths")
+    chosen = highlighted_paths(plan)
+    ax.scatter([x[i] for i in chosen], [y[i] for i in chosen], c=path_colours(len(chosen)), s=90,
+               edgecolor="black", zorder=3)
+    for rank, i in enumerate(chosen):
         extra = f" ({objectives[2]} {costs[i][2]:g})" if len(objectives) > 2 else ""
-        ax.annotate(f"{i + 1}{extra}", (xi, yi), textcoords="offset points", xytext=(6, 4), fontsize=8)
+        ax.annotate(f"{rank + 1}{extra}", (x[i], y[i]), textcoords="offset points",
+                    xytext=(7, 5 if rank % 2 == 0 else -11), fontsize=8)
     ax.set_xlabel(objectives[0])
     ax.set_ylabel(objectives[1] if len(objectives) > 1 else "")
-    ax.set_title(f"Pareto front ({len(costs)} path(s){'' if plan.get('complete', True) else ', incomplete'})")
+    ax.set_title(f"Pareto front ({len(costs)} path(s){'' if plan.get('complete', True) else ', incomplete'}; "
+                 f"{len(chosen)} routes highlighted)")
+    ax.legend(fontsize=7, loc="upper right")
     ax.grid(alpha=0.3)
 
 
 def draw_plan(graph: dict, plan: dict | None, out: str | Path) -> Path:
     """Write the map (with the plan's paths) and, for a plan, its Pareto front to ``out`` (PNG)."""
-    fig, axes = plt.subplots(1, 2 if plan else 1, figsize=(15 if plan else 8, 8.5), squeeze=False)
+    fig, axes = plt.subplots(1, 2 if plan else 1, figsize=(16 if plan else 9, 9), squeeze=False)
     draw_map(axes[0][0], graph, plan)
-    title = f"MOPP map: {len(graph['nodes'])} keyframes, {len(graph['edges'])} edges"
+    layer, name = _plan_layer(graph, plan)
+    title = f"MOPP map: {len(graph['nodes'])} keyframes"
+    if name == "places":
+        title += f" -> {len(layer['nodes'])} places, {len(layer.get('segments', []))} segments"
     if plan:
-        title += f"; Pareto paths from {plan['start']} to {plan['goal']}"
+        title += f"\nPareto routes from keyframe {plan['start']} to {plan['goal']} ({name} layer)"
         draw_front(axes[0][1], plan)
     axes[0][0].set_title(title, fontsize=10)
     fig.tight_layout()

@@ -7,7 +7,9 @@ Parameters of ``mopp/plan`` (``;`` or ``&`` between them):
 ``start``/``goal`` keyframe ids, or ``start_xy``/``goal_xy`` map positions ``X,Z`` (metres, the first
 camera's x right / z forward) answered with the nearest keyframe; ``objectives`` subset and order
 (default ``distance,car,truck``); ``max_paths`` (default unlimited); ``all_paths=1`` lists every path
-sharing an optimal cost vector.
+sharing an optimal cost vector; ``layer=places`` (default: the place graph, each parked object counted once,
+docs/places.md) or ``layer=keyframes`` (the keyframe log of passes, the reference method); ``thin=N`` returns
+at most N clearly different routes (thinning.py) instead of the complete set.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 from services.planner.costgraph import CostGraph
 from services.planner.graph import MapGraph, UnknownObjectiveError
 from services.planner.pareto import ParetoResult, pareto_paths
+from services.planner.thinning import thin_routes
 
 MAX_PATHS_LIMIT = 1_000_000
 QUOTE = 40  # characters of a bad value quoted back in an error message
@@ -27,7 +30,9 @@ def _shown(text: str) -> str:
     return repr(text if len(text) <= QUOTE else text[:QUOTE] + "...")
 
 
-KNOWN_PARAMETERS = {"start", "goal", "start_xy", "goal_xy", "objectives", "max_paths", "all_paths"}
+KNOWN_PARAMETERS = {"start", "goal", "start_xy", "goal_xy", "objectives", "max_paths", "all_paths", "layer", "thin"}
+LAYERS = ("places", "keyframes")
+MAX_THIN = 1000
 
 
 class PlanRequestError(ValueError):
@@ -41,6 +46,8 @@ class PlanRequest:
     objectives: tuple[str, ...]
     max_paths: int | None = None
     all_paths: bool = False
+    layer: str = "places"
+    thin: int | None = None
 
 
 def parse_plan_request(params: dict[str, str], graph: MapGraph) -> PlanRequest:
@@ -61,7 +68,15 @@ def parse_plan_request(params: dict[str, str], graph: MapGraph) -> PlanRequest:
         if not 1 <= max_paths <= MAX_PATHS_LIMIT:
             raise PlanRequestError(f"max_paths must be between 1 and {MAX_PATHS_LIMIT}, got {_shown(str(max_paths))}")
     all_paths = params.get("all_paths", "0").lower() in ("1", "true", "yes", "")
-    return PlanRequest(start, goal, objectives, max_paths, all_paths)
+    layer = params.get("layer", "places")
+    if layer not in LAYERS:
+        raise PlanRequestError(f"layer must be one of {', '.join(LAYERS)}, got {_shown(layer)}")
+    thin = None
+    if "thin" in params:
+        thin = _integer(params["thin"], "thin")
+        if not 1 <= thin <= MAX_THIN:
+            raise PlanRequestError(f"thin must be between 1 and {MAX_THIN}, got {_shown(str(thin))}")
+    return PlanRequest(start, goal, objectives, max_paths, all_paths, layer, thin)
 
 
 def _endpoint(params: dict[str, str], role: str, graph: MapGraph) -> int:
@@ -98,19 +113,49 @@ def _integer(text: str, name: str) -> int:
 def run_plan(graph: MapGraph, request: PlanRequest, *, backend: str = "auto") -> dict:
     """Search the Pareto set for ``request`` on ``graph`` and build the JSON reply."""
     started = time.perf_counter()
-    result = search(graph.cost_graph(request.objectives), request, backend=backend)
+    result = search(search_inputs(graph, request), request, backend=backend)
     return plan_reply(graph, request, result, time.perf_counter() - started)
 
 
-def search(cost_graph: CostGraph, request: PlanRequest, *, backend: str = "auto") -> ParetoResult:
+@dataclass(frozen=True)
+class SearchInputs:
+    """The compiled graph of the request's layer and the start and goal nodes in it."""
+
+    cost_graph: CostGraph
+    start: int
+    goal: int
+
+
+def search_inputs(graph: MapGraph, request: PlanRequest) -> SearchInputs:
+    """The compiled graph to search (immutable: safe to search in another thread while the map changes)."""
+    if request.layer == "keyframes":
+        return SearchInputs(graph.cost_graph(request.objectives), request.start, request.goal)
+    places = graph.places
+    return SearchInputs(places.cost_graph(graph, request.objectives), places.place_of(graph, request.start),
+                        places.place_of(graph, request.goal))
+
+
+def search(inputs: SearchInputs, request: PlanRequest, *, backend: str = "auto") -> ParetoResult:
     """The Pareto search alone (thread-safe: reads only the immutable compiled graph)."""
-    return pareto_paths(cost_graph, request.start, request.goal, backend=backend,
+    return pareto_paths(inputs.cost_graph, inputs.start, inputs.goal, backend=backend,
                         all_paths=request.all_paths, max_paths=request.max_paths)
 
 
 def plan_reply(graph: MapGraph, request: PlanRequest, result: ParetoResult, elapsed_s: float) -> dict:
+    paths = list(result.paths)
+    complete_count = len(paths)
+    if request.thin is not None:
+        paths = [paths[i] for i in thin_routes([p.cost for p in paths], limit=request.thin)]
+    if request.layer == "keyframes":
+        described = [{"nodes": p.nodes, "cost": list(p.cost)} for p in paths]
+        node_lists = [p.nodes for p in paths]
+        size = graph.size()
+    else:
+        described = [{**graph.places.describe_path(graph, p.nodes), "cost": list(p.cost)} for p in paths]
+        node_lists = [d["nodes"] for d in described]
+        size = {**graph.size(), **graph.places.size(graph)}
     # The per-path scan is skipped in the usual case of a map whose counts have all arrived.
-    pending = sorted({e for p in result.paths for e in graph.pending_edges(p.nodes)}) if graph.pending_edges() else []
+    pending = sorted({e for nodes in node_lists for e in graph.pending_edges(nodes)}) if graph.pending_edges() else []
     reason = result.reason
     if pending:
         note = f"{len(pending)} edge(s) on these paths have no vehicle counts yet (counted as 0)"
@@ -119,11 +164,13 @@ def plan_reply(graph: MapGraph, request: PlanRequest, result: ParetoResult, elap
         "start": request.start,
         "goal": request.goal,
         "objectives": list(request.objectives),
-        "paths": [{"nodes": p.nodes, "cost": list(p.cost)} for p in result.paths],
+        "layer": request.layer,
+        "paths": described,
         "complete": result.complete,
+        "thinned_from": complete_count if request.thin is not None else None,
         "reason": reason,
         "pending_edges": [list(e) for e in pending],
-        "graph": {"version": graph.version, **graph.size()},
+        "graph": {"version": graph.version, **size},
         "elapsed_ms": round(1000 * elapsed_s, 3),
         "search_ms": round(1000 * result.elapsed_s, 3),
         "labels_expanded": result.labels_expanded,

@@ -14,7 +14,7 @@ import time
 
 from services.planner.graph import Counts, GraphSettings, Keyframe, MapGraph
 from services.planner.pareto_core import warm_up
-from services.planner.requests import PlanRequestError, parse_plan_request, plan_reply, search
+from services.planner.requests import PlanRequestError, parse_plan_request, plan_reply, search, search_inputs
 from shared import keys
 from shared.bus import Request
 from shared.log import fields
@@ -58,7 +58,8 @@ class PlannerState:
         self._keep(self.graph.set_poses(msg.version, dict(zip(msg.ids, msg.poses))), "poses", msg)
 
     def on_counts(self, msg: EdgeCounts, _sample=None) -> None:
-        counts = Counts(dict(msg.counts), msg.revision, msg.rule, msg.frames_processed, msg.frames_skipped)
+        counts = Counts(dict(msg.counts), msg.revision, msg.rule, msg.frames_processed, msg.frames_skipped,
+                        tuple(msg.sightings))
         self._keep(self.graph.set_counts(msg.a, msg.b, counts), f"counts/{msg.a}/{msg.b}", msg)
 
     def recover(self) -> tuple[int, int]:
@@ -164,9 +165,9 @@ async def serve(ctx: ServiceContext) -> None:
             request.reply_err(str(exc))
             return
         started = time.perf_counter()
-        cost_graph = state.graph.cost_graph(plan_request.objectives)
+        inputs = search_inputs(state.graph, plan_request)
         # The search runs off the loop so that the planner keeps taking messages meanwhile.
-        result = await loop.run_in_executor(None, search, cost_graph, plan_request)
+        result = await loop.run_in_executor(None, search, inputs, plan_request)
         request.reply_json(plan_reply(state.graph, plan_request, result, time.perf_counter() - started))
 
     async def answer_graph(request: Request) -> None:

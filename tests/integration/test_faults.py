@@ -205,7 +205,8 @@ async def run_replay(stack: SupervisedStack, root: Path, faults: list[str]) -> d
         record["done_s"] = round(time.monotonic() - started, 2)
         nodes = record["graph"]["nodes"]
         first_chain = chain_from(record["keyframes"], 0)
-        reply = (await bus.get(plan_selector(str(nodes[0]["id"]), str(first_chain[-1])), timeout=30))[0]
+        selector = plan_selector(str(nodes[0]["id"]), str(first_chain[-1]), layer="keyframes")
+        reply = (await bus.get(selector, timeout=30))[0]
         assert reply.ok, reply.text()
         record["plan"] = reply.json()
         record["statuses"] = list(statuses)

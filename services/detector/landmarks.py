@@ -1,0 +1,189 @@
+"""Where each counted object is: stereo depth inside its box, and one *sighting* per track.
+
+The planner turns objects into landmarks that are counted once however often the camera passes them
+(docs/places.md). For that it needs, per counted track, where the object was relative to the camera on a few
+frames; the detector is the only process that has both the boxes and the stereo pair, so it measures that
+here and the planner places it in the world with the keyframe poses (which it re-reads whenever SLAM
+optimises them).
+
+Stereo depth of a box (:func:`box_point`): the central patch of the box in the left image (the middle
+``PATCH_FRACTION`` of its width and height, where the object is and the background is not) is searched along
+the same rows of the right image with normalised cross-correlation; the best disparity ``d`` (refined to
+sub-pixel by a parabola through the peak) gives ``Z = fx * baseline / d``, then ``X`` and ``Y`` from the
+patch centre. A patch without texture, a weak or ambiguous correlation peak, or a disparity at the search
+limit gives no point: an object without a position is still counted, only not fused across passes.
+
+A :class:`SightingCollector` follows the tracker: for each track matched on a frame it keeps the camera-frame
+point of its detection (the detection with the highest IoU with the track box), and when the track ends it
+yields a :class:`Sighting` with the edge the track was counted on and at most ``MAX_OBSERVATIONS`` points,
+the nearest ones (depth error grows with the square of the distance).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from services.detector.tracking import BoxDetection, Track, TrackingStep, iou_matrix
+
+PATCH_FRACTION = 0.5  # of the box width and height, centred
+MIN_PATCH = 6  # pixels; smaller boxes are too far for a useful depth
+MIN_TEXTURE = 4.0  # grey-level standard deviation of the patch
+MIN_PEAK = 0.6  # normalised cross-correlation of the best match
+MAX_DISPARITY = 192
+MAX_RANGE = 40.0  # metres; farther points are dropped (1 px of disparity is > 5 m there on KITTI)
+MAX_OBSERVATIONS = 8
+
+
+@dataclass(frozen=True)
+class StereoIntrinsics:
+    """What depth needs from the rectified calibration (the wire form is ``shared.messages.Calibration``)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    baseline: float
+
+    @classmethod
+    def from_calibration(cls, calibration) -> StereoIntrinsics:
+        return cls(calibration.fx, calibration.fy, calibration.cx, calibration.cy, calibration.baseline)
+
+
+@dataclass(frozen=True)
+class LocatedDetection:
+    """A detection plus its camera-frame point ``(x, y, z)`` in metres (x right, y down, z forward), or None."""
+
+    cls: str
+    score: float
+    box: tuple[float, float, float, float]
+    point: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class Sighting:
+    """One counted track: its class, the edge ``a -> b`` it was counted on, and camera-frame points per frame.
+
+    ``points``: ``(frame_index, x, y, z)`` tuples, nearest first. Empty when no frame gave a depth.
+    """
+
+    track: int
+    cls: str
+    a: int
+    b: int
+    points: tuple[tuple[int, float, float, float], ...]
+
+    def as_wire(self) -> dict:
+        return {"track": self.track, "cls": self.cls, "a": self.a, "b": self.b,
+                "points": [[int(f), round(x, 3), round(y, 3), round(z, 3)] for f, x, y, z in self.points]}
+
+
+def box_point(left: np.ndarray, right: np.ndarray, box: Sequence[float],
+              camera: StereoIntrinsics) -> tuple[float, float, float] | None:
+    """Camera-frame point of the object in ``box`` from the rectified grey stereo pair, or None.
+
+    >>> rng = np.random.default_rng(0)
+    >>> right = rng.integers(0, 255, (120, 300)).astype(np.uint8)
+    >>> left = np.roll(right, 20, axis=1)              # everything at disparity 20
+    >>> cam = StereoIntrinsics(fx=500.0, fy=500.0, cx=150.0, cy=60.0, baseline=0.5)
+    >>> x, y, z = box_point(left, right, (120, 40, 180, 80), cam)
+    >>> round(z, 2)                                    # 500 * 0.5 / 20
+    12.5
+    """
+    height, width = left.shape[:2]
+    x1, y1, x2, y2 = (float(v) for v in box)
+    pw = max(MIN_PATCH, int((x2 - x1) * PATCH_FRACTION))
+    ph = max(MIN_PATCH, int((y2 - y1) * PATCH_FRACTION))
+    u0 = int(round((x1 + x2) / 2 - pw / 2))
+    v0 = int(round((y1 + y2) / 2 - ph / 2))
+    if x2 - x1 < MIN_PATCH or y2 - y1 < MIN_PATCH or u0 < 1 or v0 < 0 or u0 + pw > width or v0 + ph > height:
+        return None
+    patch = left[v0:v0 + ph, u0:u0 + pw]
+    if float(patch.std()) < MIN_TEXTURE:
+        return None
+    max_d = min(MAX_DISPARITY, u0)
+    strip = right[v0:v0 + ph, u0 - max_d:u0 + pw]  # the patch's rows, shifted left by 0..max_d
+    scores = cv2.matchTemplate(strip, patch, cv2.TM_CCOEFF_NORMED)[0][::-1]  # index = disparity
+    d = int(np.argmax(scores))
+    peak = float(scores[d])
+    if peak < MIN_PEAK or d <= 0 or d >= len(scores) - 1:
+        return None
+    d_sub = d + _parabola_offset(scores[d - 1], peak, scores[d + 1])
+    if d_sub <= 0.5:
+        return None
+    z = camera.fx * camera.baseline / d_sub
+    if z > MAX_RANGE:
+        return None
+    u, v = u0 + pw / 2.0, v0 + ph / 2.0
+    return (float((u - camera.cx) * z / camera.fx), float((v - camera.cy) * z / camera.fy), float(z))
+
+
+def _parabola_offset(before: float, peak: float, after: float) -> float:
+    denominator = before - 2.0 * peak + after
+    return 0.0 if abs(denominator) < 1e-9 else 0.5 * (before - after) / denominator
+
+
+def locate(detections: Iterable[BoxDetection], left: np.ndarray, right: np.ndarray,
+           camera: StereoIntrinsics | None) -> list[LocatedDetection]:
+    """Each detection with its stereo point (None for every one when the calibration is not known yet)."""
+    return [LocatedDetection(d.cls, float(d.score), tuple(d.box),
+                             None if camera is None else box_point(left, right, d.box, camera))
+            for d in detections]
+
+
+@dataclass
+class _TrackPoints:
+    track: Track
+    points: list[tuple[int, float, float, float]] = field(default_factory=list)
+    counted_on: tuple[int, int] | None = None
+    counted_as: str = ""
+
+
+class SightingCollector:
+    """Collects per-track points from tracking steps and yields a :class:`Sighting` when a counted track ends."""
+
+    def __init__(self) -> None:
+        self._tracks: dict[int, _TrackPoints] = {}
+        self._ready: list[Sighting] = []
+
+    def observe(self, frame_index: int, step: TrackingStep, detections: Sequence[BoxDetection]) -> None:
+        """Record the points of the tracks matched on ``frame_index``; retire the removed ones."""
+        if step.matched and detections:
+            track_boxes = np.array([t.box() for t in step.matched]).reshape(-1, 4)
+            det_boxes = np.array([d.box for d in detections], dtype=np.float64).reshape(-1, 4)
+            best = iou_matrix(track_boxes, det_boxes).argmax(axis=1)
+            for track, j in zip(step.matched, best):
+                entry = self._tracks.setdefault(track.track_id, _TrackPoints(track))
+                point = getattr(detections[int(j)], "point", None)
+                if point is not None:
+                    entry.points.append((frame_index, *point))
+        for track in step.removed:
+            self._retire(track.track_id)
+
+    def counted(self, track: Track, a: int, b: int) -> None:
+        """``track`` was counted on the edge ``a -> b``: it will yield a sighting when it ends."""
+        entry = self._tracks.setdefault(track.track_id, _TrackPoints(track))
+        # The class it was counted as, not its later vote: the planner matches sightings against the counts.
+        entry.counted_on, entry.counted_as = (a, b), track.cls
+
+    def take(self) -> tuple[Sighting, ...]:
+        """The sightings of the counted tracks that ended since the last call."""
+        ready, self._ready = tuple(self._ready), []
+        return ready
+
+    def finish_all(self) -> tuple[Sighting, ...]:
+        """End every track now (the sequence ended) and return everything not yet taken."""
+        for track_id in list(self._tracks):
+            self._retire(track_id)
+        return self.take()
+
+    def _retire(self, track_id: int) -> None:
+        entry = self._tracks.pop(track_id, None)
+        if entry is None or entry.counted_on is None:
+            return  # never counted (too short, or a class not counted): no landmark either
+        nearest = sorted(entry.points, key=lambda p: p[3])[:MAX_OBSERVATIONS]
+        a, b = entry.counted_on
+        self._ready.append(Sighting(track_id, entry.counted_as, a, b, tuple(nearest)))

@@ -1,0 +1,228 @@
+"""The place layer of the map: places, segments and landmarks kept in step with the keyframe layer.
+
+:class:`PlaceLayer` follows a :class:`~services.planner.graph.MapGraph`: new keyframes and loops extend the
+place graph in place (only their neighbourhood changes); new optimised poses move every keyframe, so they
+rebuild it (measured: bench/bench_places.py). Costs per place edge (objectives ``distance`` + counted
+classes):
+
+- ``distance``: the length of the edge (between place centres);
+- each class: the landmarks of that class counted on the edge (each landmark on exactly one edge: the road
+  edge nearest to it), plus the objects that are not landmarks (moving, unlocated) as the largest number seen
+  on any single traversal of the edge, so repeated passes do not add up traffic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from services.planner.costgraph import CostGraph
+from services.planner.landmarks import (
+    Landmark,
+    LandmarkSettings,
+    PlacedSighting,
+    PoseTrack,
+    SightingRecord,
+    build_landmarks,
+    place_sighting,
+    transient_counts,
+)
+from services.planner.places import (
+    PlaceEdge,
+    PlaceGraph,
+    PlaceSettings,
+    Segment,
+    contract_segments,
+    heading_of,
+    nearest_edge,
+)
+
+DISTANCE = "distance"
+
+
+@dataclass
+class PlaceView:
+    """Everything derived for one map version: edges with costs, segments, landmarks."""
+
+    version: int
+    edges: list[PlaceEdge]
+    costs: list[dict[str, float]]
+    segment_of: dict[tuple[int, int], int]
+    segments: list[Segment]
+    landmarks: list[Landmark]
+    moving: int
+    unlocated: int
+
+
+class PlaceLayer:
+    """The place graph of a MapGraph, updated incrementally (see the module docstring)."""
+
+    def __init__(self, settings: PlaceSettings | None = None, landmark_settings: LandmarkSettings | None = None):
+        self.settings = settings or PlaceSettings()
+        self.landmark_settings = landmark_settings or LandmarkSettings()
+        self.places = PlaceGraph(self.settings)
+        self._poses_version: int | None = None
+        self._added: dict[int, tuple] = {}  # keyframe id -> pose it was placed with
+        self._loops: set[tuple[int, int]] = set()
+        self._view: PlaceView | None = None
+        self._cost_cache: dict[tuple, CostGraph] = {}
+        self.rebuilds = 0
+
+    # --- keeping in step ---------------------------------------------------------------------------
+
+    def sync(self, graph) -> None:
+        """Bring the place graph up to ``graph`` (incremental unless poses changed or a keyframe was replaced)."""
+        ids = sorted(graph.keyframes)
+        replaced = any(tuple(graph.keyframes[k].pose) != pose for k, pose in self._added.items()
+                       if k in graph.keyframes) or any(k not in graph.keyframes for k in self._added)
+        appended_in_order = not self._added or ids[:len(self._added)] == sorted(self._added)
+        if graph.poses_version != self._poses_version or replaced or not appended_in_order:
+            self.places = PlaceGraph(self.settings)
+            self._added, self._loops = {}, set()
+            self._poses_version = graph.poses_version
+            self.rebuilds += 1
+        prev_of = {b: a for a, b in graph.odometry}
+        for kf_id in ids:
+            if kf_id in self._added:
+                continue
+            kf = graph.keyframes[kf_id]
+            x, _, z = kf.position
+            prev = prev_of.get(kf_id)
+            self.places.add_keyframe(kf_id, (x, z), heading_of(kf.pose), prev if prev in self._added else None)
+            self._added[kf_id] = tuple(kf.pose)
+        for a, b in sorted(graph.loops - self._loops):
+            if a in self._added and b in self._added:
+                self.places.add_loop(a, b)
+                self._loops.add((a, b))
+
+    def view(self, graph) -> PlaceView:
+        """Edges, costs, segments and landmarks for the current ``graph.version`` (cached)."""
+        if self._view is not None and self._view.version == graph.version:
+            return self._view
+        self.sync(graph)
+        edges = self.places.edges()
+        classes = tuple(graph.settings.classes)
+        placed = self._placed_sightings(graph)
+        landmarks = build_landmarks(placed, self.landmark_settings)
+        costs = [{DISTANCE: e.length, **dict.fromkeys(classes, 0.0)} for e in edges]
+        road = [i for i, e in enumerate(edges) if e.kind == "road"] or list(range(len(edges)))
+        centres = {pid: p.centre for pid, p in self.places.places.items()}
+        if edges:
+            mids = np.array([_midpoint(centres, edges[i]) for i in road])
+            tree = cKDTree(mids)
+            self._add_landmark_costs(landmarks, edges, road, centres, tree, costs)
+            self._add_transient_costs(graph, placed, classes, edges, road, centres, tree, costs)
+        segments = contract_segments([(e.a, e.b) for e in edges])
+        segment_of = {edge: s.id for s in segments for edge in s.edges}
+        self._view = PlaceView(graph.version, edges, costs, segment_of, segments, landmarks,
+                               moving=sum(1 for p in placed if p.moving),
+                               unlocated=sum(1 for p in placed if p.position is None))
+        self._cost_cache = {}
+        return self._view
+
+    def _placed_sightings(self, graph) -> list[PlacedSighting]:
+        poses = PoseTrack((kf.frame_index, kf.pose) for kf in graph.keyframes.values())
+        records = [SightingRecord.from_wire(item) for counts in graph.counts.values() for item in counts.sightings]
+        return [place_sighting(r, poses, self.landmark_settings) for r in records]
+
+    @staticmethod
+    def _add_landmark_costs(landmarks, edges, road, centres, tree, costs) -> None:
+        road_pairs = [(edges[i].a, edges[i].b) for i in road]
+        for lm in landmarks:
+            k = nearest_edge((lm.position[0], lm.position[2]), road_pairs, centres, tree)
+            edge = edges[road[k]]
+            lm.edge = (edge.a, edge.b)
+            if lm.cls in costs[road[k]]:
+                costs[road[k]][lm.cls] += 1.0
+
+    def _add_transient_costs(self, graph, placed, classes, edges, road, centres, tree, costs) -> None:
+        """Objects that are not landmarks: per place edge, the most seen on one traversal (module docstring)."""
+        held = {edge: c.counts for edge, c in graph.counts.items()}
+        left = transient_counts(held, placed, classes)
+        road_pairs = [(edges[i].a, edges[i].b) for i in road]
+        best: dict[int, dict[str, int]] = {}
+        run_edge, run = None, dict.fromkeys(classes, 0)
+        for prev, kf, _, _ in self.places.step_places():
+            extra = left.get((min(prev, kf), max(prev, kf)))
+            if not extra or not any(extra.values()):
+                continue
+            pa, pb = graph.keyframes[prev].position, graph.keyframes[kf].position
+            k = road[nearest_edge(((pa[0] + pb[0]) / 2, (pa[2] + pb[2]) / 2), road_pairs, centres, tree)]
+            if k != run_edge:
+                run_edge, run = k, dict.fromkeys(classes, 0)
+            for c in classes:
+                run[c] += extra.get(c, 0)
+            top = best.setdefault(k, dict.fromkeys(classes, 0))
+            for c in classes:
+                top[c] = max(top[c], run[c])
+        for k, top in best.items():
+            for c, n in top.items():
+                costs[k][c] += float(n)
+
+    # --- planning ----------------------------------------------------------------------------------
+
+    def place_of(self, graph, kf_id: int) -> int:
+        self.sync(graph)
+        return self.places.place_of(kf_id)
+
+    def cost_graph(self, graph, objectives: tuple[str, ...]) -> CostGraph:
+        """The compiled place graph over ``objectives`` (immutable; cached per map version)."""
+        view = self.view(graph)
+        key = (view.version, tuple(objectives))
+        if key not in self._cost_cache:
+            triples = [(e.a, e.b, [c[name] for name in objectives]) for e, c in zip(view.edges, view.costs)]
+            self._cost_cache[key] = CostGraph.from_edges(triples, len(objectives), directed=False,
+                                                         nodes=sorted(self.places.places))
+        return self._cost_cache[key]
+
+    def describe_path(self, graph, places: list[int]) -> dict:
+        """A place path as keyframe ids (each place's representative), places and segments."""
+        view = self.view(graph)
+        segments: list[int] = []
+        for a, b in zip(places, places[1:]):
+            s = view.segment_of.get((min(a, b), max(a, b)))
+            if s is not None and (not segments or segments[-1] != s):
+                segments.append(s)
+        return {"nodes": [self.places.representative(p) for p in places], "places": list(places),
+                "segments": segments}
+
+    def to_json(self, graph) -> dict:
+        """The place layer for ``mopp/graph``: places, edges with costs, segments, and the vehicles list."""
+        view = self.view(graph)
+        cost_of = {(e.a, e.b): c for e, c in zip(view.edges, view.costs)}
+        nodes = []
+        for pid in sorted(self.places.places):
+            place = self.places.places[pid]
+            x, z = place.centre
+            y = float(np.mean([graph.keyframes[k].position[1] for k in place.members]))
+            nodes.append({"id": pid, "position": [round(x, 3), round(y, 3), round(z, 3)],
+                          "keyframe": self.places.representative(pid), "keyframes": sorted(place.members)})
+        segments = []
+        for s in view.segments:
+            total: dict[str, float] = {}
+            for edge in s.edges:
+                for name, v in cost_of[edge].items():
+                    total[name] = total.get(name, 0.0) + v
+            segments.append({"id": s.id, "places": list(s.places), "costs": total})
+        return {
+            "objectives": [DISTANCE, *graph.settings.classes],
+            "nodes": nodes,
+            "edges": [{"a": e.a, "b": e.b, "kind": e.kind, "costs": c, "segment": view.segment_of.get((e.a, e.b))}
+                      for e, c in zip(view.edges, view.costs)],
+            "segments": segments,
+            "moving_objects": view.moving,
+            "unlocated_objects": view.unlocated,
+        }
+
+    def size(self, graph) -> dict:
+        view = self.view(graph)
+        return {"places": len(self.places.places), "place_edges": len(view.edges), "segments": len(view.segments),
+                "landmarks": len(view.landmarks)}
+
+
+def _midpoint(centres, edge: PlaceEdge) -> tuple[float, float]:
+    (ax, az), (bx, bz) = centres[edge.a], centres[edge.b]
+    return ((ax + bx) / 2, (az + bz) / 2)
+
