@@ -11,10 +11,17 @@ services/detector/landmarks.py). Here, with the keyframe poses SLAM publishes:
 2. **Moving or parked.** A track whose world points spread more than ``moving_spread`` metres from their
    median is *moving* (oncoming traffic, a car pulling out): it is not a landmark, it stays a per-pass count on
    its edge. Parked objects keep still in the world, whatever the camera does.
-3. **Fuse.** Parked sightings of the same class whose positions lie within ``fuse_radius`` metres (on the
-   ground plane) are one landmark, whichever pass or track they came from: the same parked car seen on three
-   passes, or one truck the tracker split into two tracks, is counted once. Greedy in the order the tracks
-   were seen, against the running mean of each landmark.
+3. **Fuse.** Parked sightings of the same kind whose positions lie within ``fuse_radius`` metres (on the
+   ground plane; ``truck_fuse_radius`` when a truck is involved, trucks being twice as long) are one landmark,
+   whichever pass or track they came from: the same parked car seen on three passes, or one truck the tracker
+   split into two tracks, is counted once. Greedy in the order the tracks were seen, against the running mean
+   of each landmark. Vehicle classes (car, truck, bus) fuse with each other and the landmark takes the class
+   most of its sightings had (ties: the first seen): the detector calls the same parked car a truck on one
+   pass now and then, and that must not make two objects. Any other class (a stop sign, a traffic light)
+   fuses only with its own class.
+
+The camera sees the near surface of an object, not its centre: each point is pushed ``surface_to_centre``
+metres further along its viewing ray (half a car's width) before it is placed.
 
 Tracks without any stereo point (too far, no texture, calibration not known yet) are not landmarks either;
 like moving ones they are counted per pass on their edge (see :func:`transient_counts`).
@@ -31,6 +38,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 GROUND = (0, 2)  # x and z: the ground plane of the first camera (y points down)
+VEHICLES = frozenset({"car", "truck", "bus"})  # classes that fuse with each other (module docstring)
 
 
 @dataclass(frozen=True)
@@ -38,7 +46,9 @@ class LandmarkSettings:
     """Thresholds of the landmark rules (docs/places.md says why these values)."""
 
     fuse_radius: float = 2.5
+    truck_fuse_radius: float = 4.0
     moving_spread: float = 3.0
+    surface_to_centre: float = 0.9
 
 
 @dataclass(frozen=True)
@@ -134,13 +144,33 @@ class PlacedSighting:
 
 
 def place_sighting(record: SightingRecord, poses: PoseTrack, settings: LandmarkSettings) -> PlacedSighting:
-    """World position (median of its points) of one sighting and whether it moved (see the module docstring)."""
+    """World position (median of its points) of one sighting and whether it moved (see the module docstring).
+
+    Moving: the median of the earlier half of its points (by frame) and that of the later half lie more than
+    ``moving_spread`` apart. Noise spreads the points of a parked car, but it does not move their middle.
+    """
     if not record.points or not poses.frames:
         return PlacedSighting(record, None, 0.0, False)
-    world = np.array([poses.to_world(f, (x, y, z)) for f, x, y, z in record.points])
+    by_frame = sorted(record.points)
+    world = np.array([poses.to_world(f, _centre_of(x, y, z, settings.surface_to_centre)) for f, x, y, z in by_frame])
     median = np.median(world, axis=0)
-    spread = float(np.max(np.linalg.norm(world[:, GROUND] - median[list(GROUND)], axis=1)))
+    half = max(1, len(world) // 2)
+    early, late = np.median(world[:half], axis=0), np.median(world[-half:], axis=0)
+    spread = float(np.linalg.norm(early[list(GROUND)] - late[list(GROUND)]))
     return PlacedSighting(record, tuple(float(v) for v in median), spread, spread > settings.moving_spread)
+
+
+def _centre_of(x: float, y: float, z: float, push: float) -> tuple[float, float, float]:
+    """The point ``push`` metres further along its viewing ray (from the seen surface to the object's middle)."""
+    norm = math.sqrt(x * x + y * y + z * z)
+    if norm < 1e-9:
+        return (x, y, z)
+    k = (norm + push) / norm
+    return (x * k, y * k, z * k)
+
+
+def _kind(cls: str) -> str:
+    return "vehicle" if cls in VEHICLES else cls
 
 
 def build_landmarks(placed: Sequence[PlacedSighting], settings: LandmarkSettings) -> list[Landmark]:
@@ -157,26 +187,29 @@ def build_landmarks(placed: Sequence[PlacedSighting], settings: LandmarkSettings
     parked.sort(key=lambda p: (p.record.first_frame, p.record.track))
     landmarks: list[Landmark] = []
     sums: list[np.ndarray] = []
-    cell = settings.fuse_radius
+    votes: list[dict[str, int]] = []
+    cell = max(settings.fuse_radius, settings.truck_fuse_radius)
     grid: dict[tuple[int, int], list[int]] = {}
     for p in parked:
         pos = np.asarray(p.position)
         key = (math.floor(pos[0] / cell), math.floor(pos[2] / cell))
-        best, best_d = None, settings.fuse_radius
+        best, best_d = None, math.inf
         for dx in (-1, 0, 1):
             for dz in (-1, 0, 1):
                 for i in grid.get((key[0] + dx, key[1] + dz), ()):
                     lm = landmarks[i]
-                    if lm.cls != p.record.cls:
+                    if _kind(lm.cls) != _kind(p.record.cls):
                         continue
+                    radius = settings.truck_fuse_radius if "truck" in (lm.cls, p.record.cls) else settings.fuse_radius
                     d = math.hypot(lm.position[0] - pos[0], lm.position[2] - pos[2])
-                    if d <= best_d:
+                    if d <= radius and d < best_d:
                         best, best_d = i, d
         frames = [f for f, *_ in p.record.points]
         if best is None:
             landmarks.append(Landmark(len(landmarks), p.record.cls, tuple(pos.tolist()), min(frames), max(frames),
                                       1, [p.record.track]))
             sums.append(pos.copy())
+            votes.append({p.record.cls: 1})
             grid.setdefault(key, []).append(len(landmarks) - 1)
             continue
         lm = landmarks[best]
@@ -185,6 +218,8 @@ def build_landmarks(placed: Sequence[PlacedSighting], settings: LandmarkSettings
         lm.tracks.append(p.record.track)
         lm.position = tuple((sums[best] / lm.sightings).tolist())
         lm.first_frame, lm.last_frame = min(lm.first_frame, min(frames)), max(lm.last_frame, max(frames))
+        votes[best][p.record.cls] = votes[best].get(p.record.cls, 0) + 1
+        lm.cls = max(votes[best].items(), key=lambda item: item[1])[0]  # dicts keep order: ties go to the first
     return landmarks
 
 

@@ -143,15 +143,17 @@ class PlaceLayer:
         left = transient_counts(held, placed, classes)
         road_pairs = [(edges[i].a, edges[i].b) for i in road]
         best: dict[int, dict[str, int]] = {}
-        run_edge, run = None, dict.fromkeys(classes, 0)
+        run_edge, run_end, run = None, None, dict.fromkeys(classes, 0)
         for prev, kf, _, _ in self.places.step_places():
             extra = left.get((min(prev, kf), max(prev, kf)))
             if not extra or not any(extra.values()):
                 continue
             pa, pb = graph.keyframes[prev].position, graph.keyframes[kf].position
             k = road[nearest_edge(((pa[0] + pb[0]) / 2, (pa[2] + pb[2]) / 2), road_pairs, centres, tree)]
-            if k != run_edge:
+            # One traversal: consecutive steps of one drive on the same place edge.
+            if k != run_edge or prev != run_end:
                 run_edge, run = k, dict.fromkeys(classes, 0)
+            run_end = kf
             for c in classes:
                 run[c] += extra.get(c, 0)
             top = best.setdefault(k, dict.fromkeys(classes, 0))
