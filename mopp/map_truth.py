@@ -100,3 +100,67 @@ def fused_truth_matches(graph: dict, vehicles_json: dict, radius: float = 3.0) -
             hits[best[1]] = hits.get(best[1], 0) + 1
     return {"landmarks_near_truth": near, "truth_matched": len(hits),
             "truth_matched_twice": sum(1 for n in hits.values() if n > 1)}
+
+
+# --- the true street network ------------------------------------------------------------------------
+
+
+def true_streets(sequence_dir) -> list[list[tuple[float, float]]]:
+    """The street centrelines of a synthetic sequence: streets.json, or rebuilt from its manifest."""
+    import json
+    from pathlib import Path
+
+    folder = Path(sequence_dir)
+    if (folder / "streets.json").is_file():
+        return [[tuple(p) for p in street] for street in json.loads((folder / "streets.json").read_text())["streets"]]
+    from mopp.synth.writer import SynthParams, build_routes
+
+    params = json.loads((folder / "manifest.json").read_text())["params"]
+    town_route, _ = build_routes(SynthParams(**params))
+    return [[(float(x), float(z)) for x, z in street] for street in town_route.streets]
+
+
+def true_street_graph(streets: Sequence[Sequence[tuple[float, float]]], vehicles_json: dict,
+                      classes: Sequence[str] = ("car", "truck"), spacing: float = 3.0,
+                      junction_radius: float = 7.0) -> tuple[list[tuple[int, int, list[float]]], dict]:
+    """The true street network as a cost graph: nodes every ``spacing`` metres along each street, edges
+    along streets, junction edges between streets whose nodes come within ``junction_radius``, and every
+    recognised vehicle counted once on the street edge nearest to it. Returns (edges (a, b, costs), positions).
+    """
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    positions: dict[int, tuple[float, float]] = {}
+    edges: dict[tuple[int, int], list[float]] = {}
+    owner: dict[int, int] = {}
+    for s_id, street in enumerate(streets):
+        pts = np.asarray(street, float)
+        arc = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))))
+        stations = np.arange(0.0, arc[-1] + 1e-9, spacing)
+        if stations[-1] < arc[-1]:
+            stations = np.append(stations, arc[-1])
+        ids = []
+        for d in stations:
+            nid = len(positions)
+            positions[nid] = (float(np.interp(d, arc, pts[:, 0])), float(np.interp(d, arc, pts[:, 1])))
+            owner[nid] = s_id
+            ids.append(nid)
+        for a, b in zip(ids, ids[1:]):
+            edges[(a, b)] = [math.dist(positions[a], positions[b]), *[0.0] * len(classes)]
+    ids = sorted(positions)
+    tree = cKDTree(np.array([positions[i] for i in ids]))
+    for i, j in tree.query_pairs(junction_radius):
+        a, b = ids[i], ids[j]
+        if owner[a] != owner[b] and (a, b) not in edges:
+            edges[(a, b)] = [math.dist(positions[a], positions[b]), *[0.0] * len(classes)]
+    street_edges = [e for e in edges if owner[e[0]] == owner[e[1]]]
+    mids = np.array([[(positions[a][0] + positions[b][0]) / 2, (positions[a][1] + positions[b][1]) / 2]
+                     for a, b in street_edges])
+    mid_tree = cKDTree(mids)
+    cls_of = _true_class(vehicles_json)
+    where = {int(v["id"]): (v["position"][0], v["position"][2]) for v in vehicles_json["vehicles"]}
+    for vid in _recognised(vehicles_json):
+        if cls_of.get(vid) in classes:
+            _, k = mid_tree.query(where[vid])
+            edges[street_edges[int(k)]][1 + list(classes).index(cls_of[vid])] += 1.0
+    return [(a, b, c) for (a, b), c in edges.items()], positions

@@ -207,3 +207,26 @@ def test_graph_json_has_both_layers_and_vehicles():
     assert out["places"]["nodes"] and out["places"]["segments"]
     (vehicle,) = out["vehicles"]
     assert vehicle["class"] == "car" and len(vehicle["position"]) == 3 and "id" in vehicle
+
+
+def test_vectorised_placement_equals_one_point_at_a_time():
+    from services.planner.landmarks import PoseTrack
+
+    rng = np.random.default_rng(3)
+    poses = [(10 * k, level_pose(float(k), float(2 * k), 0.3 * k)) for k in range(6)]
+    track = PoseTrack(poses)
+    frames = rng.integers(-5, 60, 40)
+    points = rng.normal(size=(40, 3)) * 5
+    one_by_one = np.array([track.to_world(int(f), p) for f, p in zip(frames, points)])
+    assert np.allclose(track.to_world_many(frames.astype(float), points), one_by_one, atol=1e-9)
+
+
+def test_edge_locator_vectorised_equals_one_by_one():
+    from services.planner.places import EdgeLocator
+
+    rng = np.random.default_rng(5)
+    centres = {i: (float(x), float(z)) for i, (x, z) in enumerate(rng.uniform(0, 100, (40, 2)))}
+    edges = [(i, i + 1) for i in range(39)]
+    locator = EdgeLocator(edges, centres)
+    points = [tuple(p) for p in rng.uniform(0, 100, (30, 2))]
+    assert locator.nearest_many(points) == [locator.nearest(p) for p in points]

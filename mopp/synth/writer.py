@@ -235,6 +235,12 @@ def vehicles_document(town: Town, boxes: dict[int, list[dict]], sequence: str) -
     }
 
 
+def streets_document(town_route: Route) -> dict:
+    """The streets.json content: the true street network, as centreline polylines on the ground plane."""
+    return {"frame": "ground plane (x, z) of the first camera, metres",
+            "streets": [[[round(float(x), 3), round(float(z), 3)] for x, z in street] for street in town_route.streets]}
+
+
 def render_sequence(
     out: str | Path,
     params: SynthParams = SynthParams(),
@@ -279,6 +285,7 @@ def render_sequence(
     (seq_dir / "times.txt").write_text("".join(f"{i * FRAME_DT:.6e}\n" for i in range(n)))
     write_poses_file(poses_file, route.poses)
     (seq_dir / "vehicles.json").write_text(json.dumps(vehicles_document(town, boxes, params.sequence)))
+    (seq_dir / "streets.json").write_text(json.dumps(streets_document(town_route)))
     (seq_dir / "manifest.json").write_text(json.dumps(expected, indent=1, sort_keys=True))
     return SynthResult(root, seq_dir, False, n, time.perf_counter() - t_start)
 

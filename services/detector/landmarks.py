@@ -34,7 +34,7 @@ MIN_PATCH = 6  # pixels; smaller boxes are too far for a useful depth
 MIN_TEXTURE = 4.0  # grey-level standard deviation of the patch
 MIN_PEAK = 0.6  # normalised cross-correlation of the best match
 MAX_DISPARITY = 192
-MAX_RANGE = 40.0  # metres; farther points are dropped (1 px of disparity is > 5 m there on KITTI)
+MAX_RANGE = 80.0  # metres; farther points are dropped (disparity under 5 px on KITTI: the error nears 20 %)
 MAX_OBSERVATIONS = 8
 
 

@@ -21,7 +21,14 @@ services/detector/landmarks.py). Here, with the keyframe poses SLAM publishes:
    fuses only with its own class.
 
 The camera sees the near surface of an object, not its centre: each point is pushed ``surface_to_centre``
-metres further along its viewing ray (half a car's width) before it is placed.
+metres further along its viewing ray before it is placed (between half a car's width, seen from the side, and
+half its length, seen from behind; 1.5 m halved the median position error on the synthetic KITTI 00 drive).
+Stereo depth error grows with range (about 1 % of range per 0.1 px of disparity error at 40 m on KITTI), so
+the fuse radius grows by ``range_slack`` times the range of the farther of the two sightings (its nearest
+point): a car seen only from 50 m away on one pass still fuses with the same car passed at 5 m on another.
+A parked vehicle's points also wander along its body while the camera passes it (the box is cut by the
+image border, the seen face turns from rear to side): hence ``moving_spread`` of 8 m, more than a car's
+length and less than what oncoming traffic covers in the second a track lasts.
 
 Tracks without any stereo point (too far, no texture, calibration not known yet) are not landmarks either;
 like moving ones they are counted per pass on their edge (see :func:`transient_counts`).
@@ -46,9 +53,10 @@ class LandmarkSettings:
     """Thresholds of the landmark rules (docs/places.md says why these values)."""
 
     fuse_radius: float = 2.5
-    truck_fuse_radius: float = 4.0
-    moving_spread: float = 3.0
-    surface_to_centre: float = 0.9
+    truck_fuse_radius: float = 6.0
+    range_slack: float = 0.04  # extra fuse radius per metre of range of the farther sighting
+    moving_spread: float = 8.0
+    surface_to_centre: float = 1.5
 
 
 @dataclass(frozen=True)
@@ -70,6 +78,11 @@ class SightingRecord:
     @property
     def first_frame(self) -> int:
         return min((p[0] for p in self.points), default=-1)
+
+    @property
+    def range(self) -> float:
+        """Distance of its nearest point from the camera (metres; inf without points)."""
+        return min((math.sqrt(x * x + y * y + z * z) for _, x, y, z in self.points), default=math.inf)
 
 
 @dataclass
@@ -107,6 +120,7 @@ class PoseTrack:
         poses = np.array([np.reshape(np.asarray(p, float), (3, 4)) for _, p in items]).reshape(-1, 3, 4)
         self.translations = poses[:, :, 3]
         self.rotations = Rotation.from_matrix(_orthonormal(poses[:, :, :3])) if len(items) else None
+        self._relative: np.ndarray | None = None  # rotation vector from each keyframe to the next
 
     def to_world(self, frame: int, point: Sequence[float]) -> np.ndarray:
         """World coordinates of camera-frame ``point`` seen on ``frame`` (clamped to the keyframe range)."""
@@ -122,6 +136,23 @@ class PoseTrack:
             rotation = Slerp([0.0, 1.0], self.rotations[[j - 1, j]])(t)
             translation = (1 - t) * self.translations[j - 1] + t * self.translations[j]
         return rotation.apply(np.asarray(point, float)) + translation
+
+
+    def to_world_many(self, frames: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """:meth:`to_world` for arrays of frames ``(N,)`` and camera-frame points ``(N, 3)`` at once."""
+        if not self.frames:
+            raise ValueError("no keyframes to place a point with")
+        keyed = np.asarray(self.frames, float)
+        if len(keyed) == 1:
+            return self.rotations[[0] * len(points)].apply(points) + self.translations[0]
+        j = np.clip(np.searchsorted(keyed, frames, side="left"), 1, len(keyed) - 1)
+        f0, f1 = keyed[j - 1], keyed[j]
+        t = np.clip((frames - f0) / np.where(f1 > f0, f1 - f0, 1.0), 0.0, 1.0)
+        if self._relative is None:
+            self._relative = (self.rotations[:-1].inv() * self.rotations[1:]).as_rotvec()
+        rotation = self.rotations[j - 1] * Rotation.from_rotvec(t[:, None] * self._relative[j - 1])
+        translation = (1 - t)[:, None] * self.translations[j - 1] + t[:, None] * self.translations[j]
+        return rotation.apply(points) + translation
 
 
 def _orthonormal(matrices: np.ndarray) -> np.ndarray:
@@ -143,21 +174,41 @@ class PlacedSighting:
     moving: bool
 
 
-def place_sighting(record: SightingRecord, poses: PoseTrack, settings: LandmarkSettings) -> PlacedSighting:
-    """World position (median of its points) of one sighting and whether it moved (see the module docstring).
+def place_sightings(records: Sequence[SightingRecord], poses: PoseTrack,
+                    settings: LandmarkSettings) -> list[PlacedSighting]:
+    """World position (median of its points) of each sighting and whether it moved (module docstring).
 
     Moving: the median of the earlier half of its points (by frame) and that of the later half lie more than
     ``moving_spread`` apart. Noise spreads the points of a parked car, but it does not move their middle.
+    All points of all sightings are placed in one vectorised pass (a map holds thousands).
     """
-    if not record.points or not poses.frames:
-        return PlacedSighting(record, None, 0.0, False)
-    by_frame = sorted(record.points)
-    world = np.array([poses.to_world(f, _centre_of(x, y, z, settings.surface_to_centre)) for f, x, y, z in by_frame])
-    median = np.median(world, axis=0)
-    half = max(1, len(world) // 2)
-    early, late = np.median(world[:half], axis=0), np.median(world[-half:], axis=0)
-    spread = float(np.linalg.norm(early[list(GROUND)] - late[list(GROUND)]))
-    return PlacedSighting(record, tuple(float(v) for v in median), spread, spread > settings.moving_spread)
+    points = [(i, f, _centre_of(x, y, z, settings.surface_to_centre))
+              for i, r in enumerate(records) for f, x, y, z in sorted(r.points)]
+    if not points or not poses.frames:
+        return [PlacedSighting(r, None, 0.0, False) for r in records]
+    world = poses.to_world_many(np.array([f for _, f, _ in points]), np.array([p for _, _, p in points])).tolist()
+    out, k = [], 0
+    for record in records:
+        n = len(record.points)
+        mine, k = world[k:k + n], k + n
+        if not mine:
+            out.append(PlacedSighting(record, None, 0.0, False))
+            continue
+        half = max(1, len(mine) // 2)
+        early, late = _median(mine[:half]), _median(mine[-half:])
+        spread = math.hypot(early[0] - late[0], early[2] - late[2])
+        out.append(PlacedSighting(record, _median(mine), spread, spread > settings.moving_spread))
+    return out
+
+
+def _median(rows: list[list[float]]) -> tuple[float, float, float]:
+    """Per-coordinate median of a few 3-D points (plain Python: faster than numpy for a handful)."""
+    def middle(values: list[float]) -> float:
+        values = sorted(values)
+        m = len(values) // 2
+        return values[m] if len(values) % 2 else 0.5 * (values[m - 1] + values[m])
+
+    return (middle([r[0] for r in rows]), middle([r[1] for r in rows]), middle([r[2] for r in rows]))
 
 
 def _centre_of(x: float, y: float, z: float, push: float) -> tuple[float, float, float]:
@@ -188,7 +239,8 @@ def build_landmarks(placed: Sequence[PlacedSighting], settings: LandmarkSettings
     landmarks: list[Landmark] = []
     sums: list[np.ndarray] = []
     votes: list[dict[str, int]] = []
-    cell = max(settings.fuse_radius, settings.truck_fuse_radius)
+    ranges: list[float] = []  # per landmark: the range of its nearest sighting
+    cell = max(settings.fuse_radius, settings.truck_fuse_radius) + settings.range_slack * 80.0
     grid: dict[tuple[int, int], list[int]] = {}
     for p in parked:
         pos = np.asarray(p.position)
@@ -201,6 +253,7 @@ def build_landmarks(placed: Sequence[PlacedSighting], settings: LandmarkSettings
                     if _kind(lm.cls) != _kind(p.record.cls):
                         continue
                     radius = settings.truck_fuse_radius if "truck" in (lm.cls, p.record.cls) else settings.fuse_radius
+                    radius += settings.range_slack * max(ranges[i], p.record.range)
                     d = math.hypot(lm.position[0] - pos[0], lm.position[2] - pos[2])
                     if d <= radius and d < best_d:
                         best, best_d = i, d
@@ -210,6 +263,7 @@ def build_landmarks(placed: Sequence[PlacedSighting], settings: LandmarkSettings
                                       1, [p.record.track]))
             sums.append(pos.copy())
             votes.append({p.record.cls: 1})
+            ranges.append(p.record.range)
             grid.setdefault(key, []).append(len(landmarks) - 1)
             continue
         lm = landmarks[best]
@@ -219,6 +273,7 @@ def build_landmarks(placed: Sequence[PlacedSighting], settings: LandmarkSettings
         lm.position = tuple((sums[best] / lm.sightings).tolist())
         lm.first_frame, lm.last_frame = min(lm.first_frame, min(frames)), max(lm.last_frame, max(frames))
         votes[best][p.record.cls] = votes[best].get(p.record.cls, 0) + 1
+        ranges[best] = min(ranges[best], p.record.range)
         lm.cls = max(votes[best].items(), key=lambda item: item[1])[0]  # dicts keep order: ties go to the first
     return landmarks
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from services.planner.costgraph import CostGraph
 from services.planner.landmarks import (
@@ -26,17 +25,17 @@ from services.planner.landmarks import (
     PoseTrack,
     SightingRecord,
     build_landmarks,
-    place_sighting,
+    place_sightings,
     transient_counts,
 )
 from services.planner.places import (
+    EdgeLocator,
     PlaceEdge,
     PlaceGraph,
     PlaceSettings,
     Segment,
     contract_segments,
     heading_of,
-    nearest_edge,
 )
 
 DISTANCE = "distance"
@@ -110,10 +109,9 @@ class PlaceLayer:
         road = [i for i, e in enumerate(edges) if e.kind == "road"] or list(range(len(edges)))
         centres = {pid: p.centre for pid, p in self.places.places.items()}
         if edges:
-            mids = np.array([_midpoint(centres, edges[i]) for i in road])
-            tree = cKDTree(mids)
-            self._add_landmark_costs(landmarks, edges, road, centres, tree, costs)
-            self._add_transient_costs(graph, placed, classes, edges, road, centres, tree, costs)
+            locator = EdgeLocator([(edges[i].a, edges[i].b) for i in road], centres)
+            self._add_landmark_costs(landmarks, edges, road, locator, costs)
+            self._add_transient_costs(graph, placed, classes, road, locator, costs)
         segments = contract_segments([(e.a, e.b) for e in edges])
         segment_of = {edge: s.id for s in segments for edge in s.edges}
         self._view = PlaceView(graph.version, edges, costs, segment_of, segments, landmarks,
@@ -125,35 +123,37 @@ class PlaceLayer:
     def _placed_sightings(self, graph) -> list[PlacedSighting]:
         poses = PoseTrack((kf.frame_index, kf.pose) for kf in graph.keyframes.values())
         records = [SightingRecord.from_wire(item) for counts in graph.counts.values() for item in counts.sightings]
-        return [place_sighting(r, poses, self.landmark_settings) for r in records]
+        return place_sightings(records, poses, self.landmark_settings)
 
     @staticmethod
-    def _add_landmark_costs(landmarks, edges, road, centres, tree, costs) -> None:
-        road_pairs = [(edges[i].a, edges[i].b) for i in road]
-        for lm in landmarks:
-            k = nearest_edge((lm.position[0], lm.position[2]), road_pairs, centres, tree)
+    def _add_landmark_costs(landmarks, edges, road, locator: EdgeLocator, costs) -> None:
+        nearest = locator.nearest_many([(lm.position[0], lm.position[2]) for lm in landmarks])
+        for lm, k in zip(landmarks, nearest):
             edge = edges[road[k]]
             lm.edge = (edge.a, edge.b)
             if lm.cls in costs[road[k]]:
                 costs[road[k]][lm.cls] += 1.0
 
-    def _add_transient_costs(self, graph, placed, classes, edges, road, centres, tree, costs) -> None:
+    def _add_transient_costs(self, graph, placed, classes, road, locator: EdgeLocator, costs) -> None:
         """Objects that are not landmarks: per place edge, the most seen on one traversal (module docstring)."""
         held = {edge: c.counts for edge, c in graph.counts.items()}
         left = transient_counts(held, placed, classes)
-        road_pairs = [(edges[i].a, edges[i].b) for i in road]
         best: dict[int, dict[str, int]] = {}
         run_edge, run_end, run = None, None, dict.fromkeys(classes, 0)
+        steps = []
         for prev, kf, _, _ in self.places.step_places():
-            extra = left.get((min(prev, kf), max(prev, kf)))
-            if not extra or not any(extra.values()):
-                continue
+            extra = left.get((min(prev, kf), max(prev, kf))) or {}
             pa, pb = graph.keyframes[prev].position, graph.keyframes[kf].position
-            k = road[nearest_edge(((pa[0] + pb[0]) / 2, (pa[2] + pb[2]) / 2), road_pairs, centres, tree)]
+            steps.append((prev, kf, extra, ((pa[0] + pb[0]) / 2, (pa[2] + pb[2]) / 2)))
+        nearest = locator.nearest_many([mid for *_, mid in steps])
+        for (prev, kf, extra, _), k in zip(steps, nearest):
+            k = road[k]
             # One traversal: consecutive steps of one drive on the same place edge.
             if k != run_edge or prev != run_end:
                 run_edge, run = k, dict.fromkeys(classes, 0)
             run_end = kf
+            if not any(extra.values()):
+                continue
             for c in classes:
                 run[c] += extra.get(c, 0)
             top = best.setdefault(k, dict.fromkeys(classes, 0))
@@ -222,9 +222,4 @@ class PlaceLayer:
         view = self.view(graph)
         return {"places": len(self.places.places), "place_edges": len(view.edges), "segments": len(view.segments),
                 "landmarks": len(view.landmarks)}
-
-
-def _midpoint(centres, edge: PlaceEdge) -> tuple[float, float]:
-    (ax, az), (bx, bz) = centres[edge.a], centres[edge.b]
-    return ((ax + bx) / 2, (az + bz) / 2)
 

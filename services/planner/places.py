@@ -293,21 +293,51 @@ def heading_of(pose: Sequence[float]) -> tuple[float, float]:
     return _unit((pose[2], pose[10]))
 
 
-def nearest_edge(point: tuple[float, float], edges: Sequence[tuple[int, int]],
-                 centres: Mapping[int, tuple[float, float]], tree: cKDTree | None = None,
-                 candidates: int = 12) -> int:
-    """Index of the edge nearest to a ground ``point`` (point-to-segment distance), among the edges whose
-    midpoints are the ``candidates`` nearest (``tree``: a KD-tree over the midpoints, built if None)."""
-    mids = np.array([((centres[a][0] + centres[b][0]) / 2, (centres[a][1] + centres[b][1]) / 2) for a, b in edges])
-    tree = tree if tree is not None else cKDTree(mids)
-    _, near = tree.query(point, k=min(candidates, len(edges)))
-    best, best_d = -1, math.inf
-    for i in np.atleast_1d(near):
-        a, b = edges[int(i)]
-        d = _segment_distance(point, centres[a], centres[b])
-        if d < best_d:
-            best, best_d = int(i), d
-    return best
+class EdgeLocator:
+    """The edge nearest to a ground point (point-to-segment distance) among ``edges`` between ``centres``.
+
+    A KD-tree over the edge midpoints proposes the ``candidates`` nearest edges; the exact distance decides.
+
+    >>> locator = EdgeLocator([(0, 1), (1, 2)], {0: (0.0, 0.0), 1: (10.0, 0.0), 2: (10.0, 10.0)})
+    >>> locator.nearest((9.0, 6.0))
+    1
+    """
+
+    def __init__(self, edges: Sequence[tuple[int, int]], centres: Mapping[int, tuple[float, float]],
+                 candidates: int = 12) -> None:
+        self.edges = list(edges)
+        self.centres = centres
+        self.candidates = min(candidates, len(self.edges))
+        mids = np.array([((centres[a][0] + centres[b][0]) / 2, (centres[a][1] + centres[b][1]) / 2)
+                         for a, b in self.edges]).reshape(-1, 2)
+        self.tree = cKDTree(mids)
+
+    def nearest_many(self, points: Sequence[tuple[float, float]]) -> list[int]:
+        """:meth:`nearest` for many points at once (vectorised)."""
+        if not len(points):
+            return []
+        pts = np.asarray(points, float).reshape(-1, 2)
+        _, near = self.tree.query(pts, k=self.candidates)
+        near = near.reshape(len(pts), -1)
+        ends = np.array([(self.centres[a], self.centres[b]) for a, b in self.edges]).reshape(-1, 2, 2)
+        a, b = ends[near, 0], ends[near, 1]  # (N, K, 2)
+        ab = b - a
+        length2 = np.einsum("nkd,nkd->nk", ab, ab)
+        t = np.einsum("nkd,nkd->nk", pts[:, None, :] - a, ab) / np.where(length2 > 0, length2, 1.0)
+        foot = a + np.clip(t, 0.0, 1.0)[..., None] * ab
+        distance = np.linalg.norm(pts[:, None, :] - foot, axis=2)
+        return near[np.arange(len(pts)), np.argmin(distance, axis=1)].astype(int).tolist()
+
+    def nearest(self, point: tuple[float, float]) -> int:
+        """Index into ``edges`` of the nearest edge."""
+        _, near = self.tree.query(point, k=self.candidates)
+        best, best_d = -1, math.inf
+        for i in np.atleast_1d(near):
+            a, b = self.edges[int(i)]
+            d = _segment_distance(point, self.centres[a], self.centres[b])
+            if d < best_d:
+                best, best_d = int(i), d
+        return best
 
 
 def _segment_distance(p: Sequence[float], a: Sequence[float], b: Sequence[float]) -> float:
