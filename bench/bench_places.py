@@ -35,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +65,26 @@ from shared.supervisor import Supervisor
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CLASSES = ("car", "truck")
+
+
+def aligned_to_truth(graph, graph_json: dict, synth: Path, sequence: str) -> tuple[dict, Callable]:
+    """SLAM's map moved onto the true poses: SE(3) Umeyama over the keyframes (as the SLAM benchmarks align).
+
+    Returns a copy of ``graph_json`` with the landmarks moved, and the function that moves a position."""
+    from services.slam.evaluation import umeyama_alignment
+
+    truth = np.loadtxt(synth / "poses" / f"{sequence}.txt").reshape(-1, 3, 4)
+    kfs = [kf for kf in graph.keyframes.values() if kf.frame_index < len(truth)]
+    source = np.array([kf.position for kf in kfs])
+    target = np.array([truth[kf.frame_index][:, 3] for kf in kfs])
+    rotation, translation, _ = umeyama_alignment(source, target)
+
+    def move(position) -> list[float]:
+        return (rotation @ np.asarray(position, float) + translation).tolist()
+
+    moved = dict(graph_json)
+    moved["vehicles"] = [{**v, "position": move(v["position"])} for v in graph_json["vehicles"]]
+    return moved, move
 
 
 def run_pipeline(synth: Path, sequence: str, state: Path, out: Path) -> None:
@@ -122,7 +143,7 @@ def pareto_sizes(graph, pairs) -> dict:
     return out
 
 
-def against_true_network(graph, graph_json: dict, synth_seq: Path, vehicles: dict, pairs) -> list[dict]:
+def against_true_network(graph, move, synth_seq: Path, vehicles: dict, pairs) -> list[dict]:
     """Per query: Pareto size, shortest distance and fewest cars on the learned place graph and on the truth."""
     streets = true_streets(synth_seq)
     triples, positions = true_street_graph(streets, vehicles, CLASSES)
@@ -135,7 +156,7 @@ def against_true_network(graph, graph_json: dict, synth_seq: Path, vehicles: dic
     rows = []
     for a, b in pairs:
         plan = run_plan(graph, parse_plan_request({"start": str(a), "goal": str(b)}, graph))
-        pa, pb = graph.keyframes[a].position, graph.keyframes[b].position
+        pa, pb = move(graph.keyframes[a].position), move(graph.keyframes[b].position)
         ta, tb = (ids[int(tree.query((p[0], p[2]))[1])] for p in (pa, pb))
         if ta == tb:
             continue
@@ -215,7 +236,8 @@ def markdown(report: dict) -> str:
         err = f"{100 * (got - want) / want:+.1f} %" if want else "-"
         lines.append(f"| {cls} | {got} | {want} | {err} | {c['keyframes'][cls]} | {c['per_pass'][cls]} |")
     e = report["landmark_error_m"]
-    lines += ["", f"Landmark position error (ground plane, to the nearest true vehicle of its class): median "
+    lines += ["", f"Landmark position error (SLAM map aligned to the true poses, SE(3); ground plane, to the "
+              f"nearest true vehicle of its class): median "
               f"{e['median']:.2f} m, p90 {e['p90']:.2f} m; {report['matches']}", ""]
     p = report["pareto_sizes"]
     lines += [f"Pareto-set size over {len(p['places'])} random keyframe pairs: place layer median "
@@ -264,7 +286,8 @@ def main(argv: list[str] | None = None) -> int:
     graph = planner.graph
     graph_json = graph.to_json()
     vehicles = json.loads((seq_dir / "vehicles.json").read_text())
-    errors = landmark_errors(graph_json, vehicles)
+    aligned, move = aligned_to_truth(graph, graph_json, args.synth, args.sequence)
+    errors = landmark_errors(aligned, vehicles)
     pairs = random_pairs(sorted(graph.keyframes), args.queries)
     report = {
         "label": label, "date": dt.date.today().isoformat(), "machine": f"{os.cpu_count()} cores",
@@ -279,9 +302,9 @@ def main(argv: list[str] | None = None) -> int:
                    "unlocated": graph_json["places"]["unlocated_objects"]},
         "landmark_error_m": {"median": float(np.median(errors)) if errors else float("nan"),
                              "p90": float(np.percentile(errors, 90)) if errors else float("nan")},
-        "matches": fused_truth_matches(graph_json, vehicles),
+        "matches": fused_truth_matches(aligned, vehicles),
         "pareto_sizes": pareto_sizes(graph, pairs),
-        "against_truth": against_true_network(graph, graph_json, seq_dir, vehicles, pairs),
+        "against_truth": against_true_network(graph, move, seq_dir, vehicles, pairs),
     }
     start, goal = choose_query(graph_json)
     plan = run_plan(graph, parse_plan_request({"start": str(start), "goal": str(goal)}, graph))

@@ -115,7 +115,7 @@ def seen_from(graph: MapGraph, frame: int, world_xz: tuple[float, float]) -> lis
     position = (1 - t) * track.translations[j - 1] + t * track.translations[j]
     rotation = track.rotations[j].as_matrix()
     local = rotation.T @ (np.array([world_xz[0], 0.5, world_xz[1]]) - position)
-    local *= (np.linalg.norm(local) - 0.9) / np.linalg.norm(local)
+    local *= (np.linalg.norm(local) - 1.8) / np.linalg.norm(local)
     return [frame, *map(float, local)]
 
 
@@ -137,7 +137,7 @@ def two_pass_map(car_sightings: bool = True) -> MapGraph:
             continue
         graph.set_counts(a, a + 1, Counts({"car": 0, "truck": 0}, 0))
     # The car at (5, 30) seen on frame 85 (pass 1, edge 8-9) and frame 295 (pass 2, edge 29-30), as the
-    # detector reports it: the near surface, 0.9 m short of the centre along the viewing ray.
+    # detector reports it: the near surface, 1.8 m short of the centre along the viewing ray.
     up = {"track": 1, "cls": "car", "a": 8, "b": 9, "points": [seen_from(graph, 85, (5.0, 30.0))]}
     back = {"track": 2, "cls": "car", "a": 29, "b": 30, "points": [seen_from(graph, 295, (5.0, 30.0))]}
     graph.set_counts(8, 9, Counts({"car": 1, "truck": 0}, 1, sightings=(up,) if car_sightings else ()))

@@ -11,7 +11,9 @@ Stereo depth of a box (:func:`box_point`): the central patch of the box in the l
 the same rows of the right image with normalised cross-correlation; the best disparity ``d`` (refined to
 sub-pixel by a parabola through the peak) gives ``Z = fx * baseline / d``, then ``X`` and ``Y`` from the
 patch centre. A patch without texture, a weak or ambiguous correlation peak, or a disparity at the search
-limit gives no point: an object without a position is still counted, only not fused across passes.
+limit gives no point, and so does a range that disagrees with the box's height for the class
+(:func:`plausible_range`: the patch hit the background or another object): an object without a position is
+still counted, only not fused across passes.
 
 A :class:`SightingCollector` follows the tracker: for each track matched on a frame it keeps the camera-frame
 point of its detection (the detection with the highest IoU with the track box), and when the track ends it
@@ -36,6 +38,10 @@ MIN_PEAK = 0.6  # normalised cross-correlation of the best match
 MAX_DISPARITY = 192
 MAX_RANGE = 80.0  # metres; farther points are dropped (disparity under 5 px on KITTI: the error nears 20 %)
 MAX_OBSERVATIONS = 8
+# Typical heights (m) of objects that stand on the road: a stereo range far from what the box's height in
+# pixels says (``fy * height / pixels``) is a mismatch (the patch hit the background or another object).
+TYPICAL_HEIGHT = {"car": 1.5, "truck": 3.2, "bus": 3.2, "person": 1.7, "bicycle": 1.6, "motorcycle": 1.5}
+SIZE_RANGE_RATIO = (0.4, 2.5)  # allowed stereo range / size range (the box may be cut by the image border)
 
 
 @dataclass(frozen=True)
@@ -121,6 +127,22 @@ def box_point(left: np.ndarray, right: np.ndarray, box: Sequence[float],
     return (float((u - camera.cx) * z / camera.fx), float((v - camera.cy) * z / camera.fy), float(z))
 
 
+def plausible_range(cls: str, box: Sequence[float], z: float, fy: float) -> bool:
+    """Whether stereo range ``z`` agrees with the box height for an object of class ``cls``.
+
+    >>> plausible_range("car", (0, 100, 50, 130), 36.0, 700.0)   # 30 px tall: about 35 m
+    True
+    >>> plausible_range("car", (0, 100, 50, 130), 4.0, 700.0)
+    False
+    """
+    height = TYPICAL_HEIGHT.get(cls)
+    pixels = float(box[3]) - float(box[1])
+    if height is None or pixels <= 0:
+        return True
+    expected = fy * height / pixels
+    return SIZE_RANGE_RATIO[0] * expected <= z <= SIZE_RANGE_RATIO[1] * expected
+
+
 def _parabola_offset(before: float, peak: float, after: float) -> float:
     denominator = before - 2.0 * peak + after
     return 0.0 if abs(denominator) < 1e-9 else 0.5 * (before - after) / denominator
@@ -129,9 +151,13 @@ def _parabola_offset(before: float, peak: float, after: float) -> float:
 def locate(detections: Iterable[BoxDetection], left: np.ndarray, right: np.ndarray,
            camera: StereoIntrinsics | None) -> list[LocatedDetection]:
     """Each detection with its stereo point (None for every one when the calibration is not known yet)."""
-    return [LocatedDetection(d.cls, float(d.score), tuple(d.box),
-                             None if camera is None else box_point(left, right, d.box, camera))
-            for d in detections]
+    located = []
+    for d in detections:
+        point = None if camera is None else box_point(left, right, d.box, camera)
+        if point is not None and not plausible_range(d.cls, d.box, point[2], camera.fy):
+            point = None
+        located.append(LocatedDetection(d.cls, float(d.score), tuple(d.box), point))
+    return located
 
 
 @dataclass

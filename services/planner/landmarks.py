@@ -21,14 +21,17 @@ services/detector/landmarks.py). Here, with the keyframe poses SLAM publishes:
    fuses only with its own class.
 
 The camera sees the near surface of an object, not its centre: each point is pushed ``surface_to_centre``
-metres further along its viewing ray before it is placed (between half a car's width, seen from the side, and
-half its length, seen from behind; 1.5 m halved the median position error on the synthetic KITTI 00 drive).
+metres further along its viewing ray before it is placed: a little less than half the length of the class
+(1.8 m for a car, 3.2 m for a truck), since a parked vehicle is mostly seen from behind or ahead while the
+camera drives up to it. Measured on 819 vehicle boxes of the synthetic KITTI 00 drive: stereo range (ground
+plane) short of the centre by 1.7-2.1 m for cars and 3.2-3.8 m for trucks (medians at 5-15, 15-30, 30+ m).
 Stereo depth error grows with range (about 1 % of range per 0.1 px of disparity error at 40 m on KITTI), so
 the fuse radius grows by ``range_slack`` times the range of the farther of the two sightings (its nearest
 point): a car seen only from 50 m away on one pass still fuses with the same car passed at 5 m on another.
 A parked vehicle's points also wander along its body while the camera passes it (the box is cut by the
 image border, the seen face turns from rear to side): hence ``moving_spread`` of 8 m, more than a car's
-length and less than what oncoming traffic covers in the second a track lasts.
+length and less than what oncoming traffic covers in the second a track lasts; and a track needs 4 points
+or more to be called moving (with 2 or 3, one bad depth decides).
 
 Tracks without any stereo point (too far, no texture, calibration not known yet) are not landmarks either;
 like moving ones they are counted per pass on their edge (see :func:`transient_counts`).
@@ -56,7 +59,9 @@ class LandmarkSettings:
     truck_fuse_radius: float = 6.0
     range_slack: float = 0.04  # extra fuse radius per metre of range of the farther sighting
     moving_spread: float = 8.0
-    surface_to_centre: float = 1.5
+    moving_min_points: int = 4  # fewer points: one bad depth would make a parked car "move"
+    surface_to_centre: tuple[tuple[str, float], ...] = (("car", 1.8), ("truck", 3.2), ("bus", 3.2))
+    other_surface_to_centre: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -182,7 +187,8 @@ def place_sightings(records: Sequence[SightingRecord], poses: PoseTrack,
     ``moving_spread`` apart. Noise spreads the points of a parked car, but it does not move their middle.
     All points of all sightings are placed in one vectorised pass (a map holds thousands).
     """
-    points = [(i, f, _centre_of(x, y, z, settings.surface_to_centre))
+    push = dict(settings.surface_to_centre)
+    points = [(i, f, _centre_of(x, y, z, push.get(r.cls, settings.other_surface_to_centre)))
               for i, r in enumerate(records) for f, x, y, z in sorted(r.points)]
     if not points or not poses.frames:
         return [PlacedSighting(r, None, 0.0, False) for r in records]
@@ -197,7 +203,8 @@ def place_sightings(records: Sequence[SightingRecord], poses: PoseTrack,
         half = max(1, len(mine) // 2)
         early, late = _median(mine[:half]), _median(mine[-half:])
         spread = math.hypot(early[0] - late[0], early[2] - late[2])
-        out.append(PlacedSighting(record, _median(mine), spread, spread > settings.moving_spread))
+        moving = len(mine) >= settings.moving_min_points and spread > settings.moving_spread
+        out.append(PlacedSighting(record, _median(mine), spread, moving))
     return out
 
 
