@@ -33,6 +33,7 @@ from services.detector.tracking import BoxDetection, Track, TrackingStep, iou_ma
 
 PATCH_FRACTION = 0.5  # of the box width and height, centred
 MIN_PATCH = 6  # pixels; smaller boxes are too far for a useful depth
+MAX_PATCH = (48, 32)  # pixels (width, height)
 MIN_TEXTURE = 4.0  # grey-level standard deviation of the patch
 MIN_PEAK = 0.6  # normalised cross-correlation of the best match
 MAX_DISPARITY = 192
@@ -101,8 +102,9 @@ def box_point(left: np.ndarray, right: np.ndarray, box: Sequence[float],
     """
     height, width = left.shape[:2]
     x1, y1, x2, y2 = (float(v) for v in box)
-    pw = max(MIN_PATCH, int((x2 - x1) * PATCH_FRACTION))
-    ph = max(MIN_PATCH, int((y2 - y1) * PATCH_FRACTION))
+    # A larger patch adds cost (area x search width), not precision: the middle MAX_PATCH pixels suffice.
+    pw = min(MAX_PATCH[0], max(MIN_PATCH, int((x2 - x1) * PATCH_FRACTION)))
+    ph = min(MAX_PATCH[1], max(MIN_PATCH, int((y2 - y1) * PATCH_FRACTION)))
     u0 = int(round((x1 + x2) / 2 - pw / 2))
     v0 = int(round((y1 + y2) / 2 - ph / 2))
     if x2 - x1 < MIN_PATCH or y2 - y1 < MIN_PATCH or u0 < 1 or v0 < 0 or u0 + pw > width or v0 + ph > height:

@@ -3,7 +3,9 @@
 Checks the issue's acceptance points on a drive that revisits its streets: keyframes arrived, SLAM
 accepted at least one (verified) loop, the detector's per-edge counts agree with the synthetic
 ground truth within the stated tolerance, and the plan over Zenoh equals an offline Pareto
-computation on the graph from ``mopp/graph`` with at least two paths.
+computation on the graph from ``mopp/graph`` with at least two paths. The place layer: fewer places
+than keyframes, each parked vehicle counted once (the distinct truth, within a stated tolerance),
+landmarks where the true vehicles are, and its plans equal an offline Pareto computation on it.
 """
 
 from __future__ import annotations
@@ -15,9 +17,13 @@ from pathlib import Path
 
 import pytest
 
+from mopp.cli import plan_selector
 from mopp.demo import choose_query
+from mopp.map_truth import distinct_truth, fused_truth_matches, map_totals
 from mopp.synth import cli as synth_cli
 from mopp.synth.truth import edge_counts
+from services.planner.graph import cost_graph_from_json
+from services.planner.pareto import pareto_paths
 from shared import keys
 from tests.integration.test_end_to_end import SERVICES, assert_plan_matches_offline, replay, wait_for_map
 
@@ -33,6 +39,10 @@ VEHICLES_TOLERANCE = 0.30  # cars + trucks over the whole drive: within 30 % or 
 VEHICLES_SLACK = 3
 EDGE_TOLERANCE = 1  # vehicles per edge and class ...
 EDGE_SHARE = 0.85  # ... for at least this share of (edge, class) pairs
+# The place map against the distinct vehicles: within this share or PLACE_SLACK vehicles per class (the short
+# drive passes ~10 distinct vehicles, so one misclassified car is already 10 %).
+PLACE_TOLERANCE = 0.25
+PLACE_SLACK = 2
 
 
 @pytest.fixture(scope="module")
@@ -79,3 +89,31 @@ def test_synthetic_drive_end_to_end(make_stack, synthetic_drive):
     start, goal = choose_query(graph)
     plan = assert_plan_matches_offline(stack, graph, start, goal)
     assert len(plan["paths"]) >= 2
+
+    check_place_layer(stack, graph, vehicles, start, goal)
+
+
+def check_place_layer(stack, graph: dict, vehicles: dict, start: int, goal: int) -> None:
+    places = graph["places"]
+    assert 0 < len(places["nodes"]) < len(graph["nodes"])
+    distinct = distinct_truth(vehicles)
+    counted = map_totals(places)
+    print(f"place map counts {counted}, distinct truth {distinct}, keyframe map {map_totals(graph)}")
+    for cls, want in distinct.items():
+        assert abs(counted[cls] - want) <= max(PLACE_SLACK, PLACE_TOLERANCE * want), (cls, counted, distinct)
+    matches = fused_truth_matches(graph, vehicles, radius=4.0)
+    assert matches["landmarks_near_truth"] >= 0.6 * len(graph["vehicles"]), matches
+    assert matches["truth_matched_twice"] <= 1, matches
+    (reply,) = stack.get(plan_selector(str(start), str(goal)), timeout=30)
+    assert reply.ok, reply.text()
+    plan = reply.json()
+    assert plan["layer"] == "places"
+    place_of = {kf: node["id"] for node in places["nodes"] for kf in node["keyframes"]}
+    offline = pareto_paths(cost_graph_from_json(places), place_of[start], place_of[goal])
+    assert plan["complete"] and offline.complete
+    assert [tuple(p["cost"]) for p in plan["paths"]] == [p.cost for p in offline.paths]
+    assert [p["places"] for p in plan["paths"]] == [p.nodes for p in offline.paths]
+    members = {node["id"]: node["keyframes"] for node in places["nodes"]}
+    for path in plan["paths"]:
+        assert path["nodes"][0] in members[place_of[start]] and path["nodes"][-1] in members[place_of[goal]]
+        assert path["segments"], "every path names the road segments it uses"
