@@ -96,6 +96,48 @@ def run_pipeline(synth: Path, sequence: str, state: Path, out: Path) -> None:
     subprocess.run(cmd, env=env, check=True)
 
 
+def detect_offline(graph, synth: Path, sequence: str, cache: Path) -> int:
+    """Replace the map's counts by a detector pass over *every* frame (the live run may have skipped some
+    when the machine was loaded), with SLAM's keyframes as edge boundaries; cached in ``cache`` (JSON)."""
+    if cache.is_file():
+        counts = json.loads(cache.read_text())
+    else:
+        from tqdm import tqdm
+
+        from services.detector.counting import EdgeCounter
+        from services.detector.detect import Detector
+        from services.detector.landmarks import StereoIntrinsics, locate
+        from services.detector.pipeline import CountingPipeline
+        from services.detector.service import LOW_SCORE
+        from shared.kitti import KittiSequence
+
+        seq = KittiSequence.open(synth, sequence)
+        cal = seq.calibration
+        camera = StereoIntrinsics(cal.fx, cal.fy, cal.cx, cal.cy, cal.baseline)
+        detector = Detector(score_threshold=LOW_SCORE, classes=CLASSES, threads=1)
+        pipeline = CountingPipeline(EdgeCounter(classes=CLASSES, score_threshold=0.3, low_score_threshold=LOW_SCORE))
+        closed = []
+        prev_of = {b: a for a, b in graph.odometry}
+        for kf in sorted(graph.keyframes.values(), key=lambda k: k.frame_index):
+            prev = prev_of.get(kf.id)
+            if prev is not None:
+                closed += pipeline.add_keyframe(prev, kf.id, kf.frame_index, graph.keyframes[prev].frame_index)
+        for i in tqdm(range(len(seq)), desc="detector, every frame", unit="frame"):
+            left, right = seq.read(i)
+            closed += pipeline.add_frame(i, locate(detector.detect(left), left, right, camera))
+        closed += pipeline.end_of_sequence(len(seq) - 1)
+        counts = [{"a": c.a, "b": c.b, "counts": c.counts, "sightings": [s.as_wire() for s in c.sightings]}
+                  for c in closed]
+        if pipeline.orphan_sightings and counts:
+            counts[-1]["sightings"] += [s.as_wire() for s in pipeline.orphan_sightings]
+        cache.write_text(json.dumps(counts))
+    from services.planner.graph import Counts
+
+    for item in counts:
+        graph.set_counts(item["a"], item["b"], Counts(item["counts"], 10**6, sightings=tuple(item["sightings"])))
+    return len(counts)
+
+
 def load_map(state: Path) -> PlannerState:
     planner = PlannerState(store=MessageStore(state / "planner.sqlite"))
     applied, bad = planner.recover()
@@ -274,6 +316,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--queries", type=int, default=100)
     parser.add_argument("--concurrent", type=int, default=200)
     parser.add_argument("--no-live", action="store_true", help="skip the round trips over Zenoh")
+    parser.add_argument("--detect-offline", type=Path, metavar="CACHE.json",
+                        help="recount with the detector on every frame (no frame skipped), cached in CACHE.json")
     parser.add_argument("--results", type=Path, default=REPO_ROOT / "bench" / "results")
     args = parser.parse_args(argv)
     label = args.label or args.sequence
@@ -284,6 +328,9 @@ def main(argv: list[str] | None = None) -> int:
         run_pipeline(args.synth, args.sequence, state, state / "demo")
     planner = load_map(state)
     graph = planner.graph
+    if args.detect_offline:
+        print(f"recounted {detect_offline(graph, args.synth, args.sequence, args.detect_offline)} edges offline")
+        label += "-every-frame"
     graph_json = graph.to_json()
     vehicles = json.loads((seq_dir / "vehicles.json").read_text())
     aligned, move = aligned_to_truth(graph, graph_json, args.synth, args.sequence)

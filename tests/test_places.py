@@ -43,16 +43,38 @@ def test_parallel_street_eight_metres_away_does_not_merge():
     assert kinds == {"road"}, "parallel places must never be joined by a junction edge"
 
 
-def test_crossing_streets_keep_their_places_and_get_a_junction():
+def test_crossing_streets_share_only_the_crossing_place():
     g = PlaceGraph()
     north = drive(g, 0, street(0.0, -35.0, 35.0), (0.0, 1.0))
     east = drive(g, 100, [(z, 0.0) for _, z in street(0.0, -35.0, 35.0)], (1.0, 0.0))
-    assert not set(north) & set(east), "a crossing street is another street (heading test)"
+    shared = set(north) & set(east)
+    assert len(shared) == 1, "the crossing point is one place of both streets; the rest differ (heading test)"
+    (crossing,) = shared
+    assert math.dist(g.places[crossing].centre, (0.0, 0.0)) < 2.0
+
+
+def test_a_crossing_where_no_keyframe_met_gets_a_junction_edge():
+    g = PlaceGraph()
+    north = drive(g, 0, street(0.0, -35.0, 35.0), (0.0, 1.0))
+    # the east street passes between two north keyframes, 2.5 m from each: no place is shared
+    east = drive(g, 100, [(z, 1.75) for _, z in street(0.0, -33.25, 35.0)], (1.0, 0.0))
+    assert not set(north) & set(east)
     junctions = [e for e in g.edges() if e.kind == "junction"]
     assert junctions, "a junction edge must let the planner turn where no drive turned"
     for e in junctions:
         assert e.length <= PlaceSettings().junction_radius
-        assert {g.place_of(k) for k in range(len(north))} & {e.a, e.b}
+        assert {e.a, e.b} & set(north) and {e.a, e.b} & set(east)
+
+
+def test_a_corner_taken_on_two_lines_is_one_road():
+    g = PlaceGraph()
+    drive(g, 0, street(0.0, 0.0, 21.0), (0.0, 1.0))
+    # a second pass leaves the street 5 m sideways for 10 m, then comes back onto it
+    drive(g, 100, [(0.0, 0.0), (0.0, 3.5), (5.0, 7.0), (5.0, 10.5), (5.0, 14.0), (0.0, 17.5), (0.0, 21.0)],
+          (0.0, 1.0))
+    edges = g.edges()
+    segments = contract_segments([(e.a, e.b) for e in edges])
+    assert len(segments) == 1, "one street, one segment: the weaker parallel chain is dropped"
 
 
 def test_loop_closed_late_merges_drifted_passes():

@@ -9,14 +9,18 @@ one "Pareto path" per way of hopping between passes of the same street. This lay
    *across* it, and whose axis is parallel or reversed to the keyframe's heading within ``heading_deg``;
    otherwise it starts a new place. So the first pass lays places down every few metres, and later passes in
    either direction snap to them; a parallel street 8 m away (``lateral`` < 8) and a crossing street
-   (heading) keep their own places. A verified loop closure between two keyframes of compatible heading also
+   (heading) keep their own places, except within ``any_heading_radius`` of a place's centre, where any
+   heading joins it: the crossing point of two streets, and a corner that two passes took on slightly
+   different lines, are one place. A verified loop closure between two keyframes of compatible heading also
    merges their places (union-find), so a late loop joins passes that drift had kept apart.
 2. **Place edges** (:meth:`PlaceGraph.edges`). Each odometry step between keyframes of different places is a
    place edge (many passes, one edge); its length is the distance between the two place centres. An edge that
    only short-cuts two others (``a-c`` where ``a-b-c`` exists and is at most ``shortcut_ratio`` longer: a pass
-   whose keyframes skipped a place) is dropped, so it cannot offer a false alternative. Places of crossing
+   whose keyframes skipped a place) is dropped, so it cannot offer a false alternative; so is the weaker of two
+   short parallel chains between the same two places (a corner two passes took on different lines). Places of crossing
    streets within ``junction_radius`` are joined by a *junction* edge where no drive turned, so the planner
-   may turn there.
+   may turn there, unless the road already joins them within ``junction_detour`` times their distance (plus
+   ``junction_radius``): a junction edge must never be a short bypass of a stretch of road.
 3. **Segments** (:func:`contract_segments`). Chains of places with two neighbours contract into road
    segments between junctions and dead ends; a segment's costs are its length and the distinct landmarks along
    it. Paths are reported as places, their keyframes, and the segments they use.
@@ -45,6 +49,10 @@ class PlaceSettings:
     junction_radius: float = 6.0
     shortcut_ratio: float = 1.15
     loop_merge_radius: float = 8.0
+    any_heading_radius: float = 2.0
+    bubble_length: float = 25.0
+    bubble_ratio: float = 2.0
+    junction_detour: float = 2.0
 
 
 @dataclass
@@ -147,13 +155,14 @@ class PlaceGraph:
                     root = self._find(pid)
                     place = self.places[root]
                     ax, az = place.axis
-                    if abs(ax * heading[0] + az * heading[1]) < self._cos:
-                        continue
                     px, pz = place.centre
                     dx_, dz_ = position[0] - px, position[1] - pz
                     along, across = abs(dx_ * ax + dz_ * az), abs(dx_ * az - dz_ * ax)
-                    if along > s.spacing or across > s.lateral:
-                        continue
+                    if math.hypot(dx_, dz_) > s.any_heading_radius:  # farther: same street, same axis only
+                        if abs(ax * heading[0] + az * heading[1]) < self._cos:
+                            continue
+                        if along > s.spacing or across > s.lateral:
+                            continue
                     d = along * along + across * across
                     if d < best_d:
                         best, best_d = root, d
@@ -200,6 +209,7 @@ class PlaceGraph:
             neighbours.setdefault(a, set()).add(b)
             neighbours.setdefault(b, set()).add(a)
         road = [(a, b) for a, b in sorted(pairs) if not self._is_shortcut(a, b, neighbours, centres)]
+        road = self._without_bubbles(road, centres)
         neighbours = {}
         for a, b in road:
             neighbours.setdefault(a, set()).add(b)
@@ -207,6 +217,61 @@ class PlaceGraph:
         edges = [PlaceEdge(a, b, "road", math.dist(centres[a], centres[b])) for a, b in road]
         edges += self._junction_edges(centres, neighbours)
         return edges
+
+    def _without_bubbles(self, road: list[tuple[int, int]],
+                         centres: Mapping[int, tuple[float, float]]) -> list[tuple[int, int]]:
+        """Drop the weaker of two short parallel ways between the same two places (a *bubble*).
+
+        Two passes that took a corner on lines more than ``lateral`` apart leave two ways from place ``a`` to
+        place ``b``; both are the same piece of road, and planning on both would offer a false choice. Each
+        chain of degree-2 places at most ``bubble_length`` long is checked, weakest first (fewest keyframes per
+        place): if another way joins its two ends within ``bubble_ratio`` times its length, the chain is
+        dropped (no real alternative route is that short: going round the smallest block is 50 m or more).
+        """
+        neighbours: dict[int, set[int]] = {}
+        for a, b in road:
+            neighbours.setdefault(a, set()).add(b)
+            neighbours.setdefault(b, set()).add(a)
+        chains = []
+        for a in sorted(n for n, nb in neighbours.items() if len(nb) >= 3):
+            for first in sorted(neighbours[a]):
+                chain = self._chain(a, first, neighbours, centres)
+                if chain is not None and a < chain[0]:
+                    chains.append((chain[2], a, *chain))
+        dropped: set[tuple[int, int]] = set()
+        for _, a, b, length, _, inner, edges in sorted(chains):
+            if any(e in dropped for e in edges):
+                continue
+            limit = self.settings.bubble_ratio * length
+            if _road_distance(a, b, neighbours, centres, limit, banned=set(inner), banned_edges=set(edges)) <= limit:
+                dropped.update(edges)
+                for x, y in edges:
+                    neighbours[x].discard(y)
+                    neighbours[y].discard(x)
+        return [e for e in road if e not in dropped]
+
+    def _chain(self, start: int, first: int, neighbours: Mapping[int, set[int]],
+               centres: Mapping[int, tuple[float, float]]):
+        """Follow degree-2 places from ``start`` via ``first``.
+
+        Returns (end place, length, keyframes per inner place, inner places, edges), or None for a ring or a
+        chain longer than ``bubble_length``."""
+        prev, here = start, first
+        length = math.dist(centres[start], centres[first])
+        edges = [_key(start, first)]
+        inner: list[int] = []
+        while len(neighbours[here]) == 2 and length <= self.settings.bubble_length:
+            inner.append(here)
+            (nxt,) = neighbours[here] - {prev}
+            length += math.dist(centres[here], centres[nxt])
+            edges.append(_key(here, nxt))
+            prev, here = here, nxt
+            if here == start:
+                return None
+        if length > self.settings.bubble_length or here == start:
+            return None
+        support = sum(len(self.places[p].members) for p in inner) / max(1, len(inner))
+        return here, length, support, inner, edges
 
     def _is_shortcut(self, a: int, c: int, neighbours: Mapping[int, set[int]],
                      centres: Mapping[int, tuple[float, float]]) -> bool:
@@ -232,10 +297,37 @@ class PlaceGraph:
             ax, bx = self.places[a].axis, self.places[b].axis
             if abs(ax[0] * bx[0] + ax[1] * bx[1]) >= self._cos:
                 continue  # parallel places are the same street or a parallel one: never a turn
-            two_hops = any(b in neighbours.get(n, set()) for n in neighbours.get(a, set()))
-            if not two_hops:
-                out.append(PlaceEdge(a, b, "junction", math.dist(centres[a], centres[b])))
+            straight = math.dist(centres[a], centres[b])
+            limit = self.settings.junction_detour * straight + self.settings.junction_radius
+            if _road_distance(a, b, neighbours, centres, limit) > limit:
+                out.append(PlaceEdge(a, b, "junction", straight))
         return out
+
+
+def _road_distance(a: int, b: int, neighbours: Mapping[int, set[int]], centres: Mapping[int, tuple[float, float]],
+                   limit: float, banned: set[int] | None = None,
+                   banned_edges: set[tuple[int, int]] | None = None) -> float:
+    """Shortest distance from place ``a`` to ``b`` along road edges, searched up to ``limit`` (inf beyond),
+    avoiding the places in ``banned`` and the edges in ``banned_edges``."""
+    import heapq
+
+    banned, banned_edges = banned or set(), banned_edges or set()
+    best = {a: 0.0}
+    queue = [(0.0, a)]
+    while queue:
+        d, node = heapq.heappop(queue)
+        if node == b:
+            return d
+        if d > best.get(node, math.inf) or d > limit:
+            continue
+        for n in neighbours.get(node, ()):
+            if n in banned or _key(node, n) in banned_edges:
+                continue
+            nd = d + math.dist(centres[node], centres[n])
+            if nd < best.get(n, math.inf) and nd <= limit:
+                best[n] = nd
+                heapq.heappush(queue, (nd, n))
+    return math.inf
 
 
 @dataclass(frozen=True)
