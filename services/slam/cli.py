@@ -7,6 +7,8 @@ Writes into ``--out``:
 - ``keyframes.txt``: ``keyframe_id frame_index`` followed by the 12 numbers of the final keyframe pose.
 - ``edges.csv``: header ``kind,a,b,distance``; ``odometry`` edges between consecutive keyframes (distance
   travelled, metres) and ``loop`` edges accepted by the back end.
+- with ``--format kitti`` (the default) and/or ``tum``: ``trajectory.<fmt>`` and ``keyframes.<fmt>``, the
+  frame and keyframe poses in the files ``evo_ape``/``evo_traj`` read (see services/slam/formats.py).
 
 Exit status: 0 on success, 2 on bad arguments or a missing/truncated dataset, 1 when the back end fails.
 """
@@ -20,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from services.slam.camera import StereoCamera
+from services.slam.formats import parse_formats, write_trajectories
 from services.slam.system import SlamRun, run_sequence
 from shared.kitti import DatasetError, KittiSequence, write_poses_file
 
@@ -40,12 +43,20 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--backend-timeout", type=float, default=120.0, help="seconds for the final optimisation"
     )
+    parser.add_argument("--format", default="kitti", metavar="tum|kitti",
+                        help="also write trajectory.<fmt> and keyframes.<fmt> for evo; comma-separated "
+                             "for both (default %(default)s)")
     return parser
 
 
-def write_outputs(run: SlamRun, out_dir: Path) -> None:
-    """Write trajectory.txt, keyframes.txt and edges.csv (formats in the module docstring)."""
+def write_outputs(run: SlamRun, out_dir: Path, formats: tuple[str, ...] = ("kitti",)) -> None:
+    """Write trajectory.txt, keyframes.txt, edges.csv and the evo files (formats in the module docstring)."""
     out_dir.mkdir(parents=True, exist_ok=True)
+    time_of_frame = dict(zip(np.asarray(run.frame_indices).tolist(), np.asarray(run.timestamps).tolist()))
+    keyframe_poses = np.array([np.asarray(run.keyframe_poses[kf.id])[:3, :4] for kf in run.keyframes])
+    keyframe_times = np.array([time_of_frame.get(kf.frame_index, np.nan) for kf in run.keyframes])
+    write_trajectories(out_dir, formats, np.asarray(run.timestamps), run.poses, keyframe_times,
+                       keyframe_poses.reshape(-1, 3, 4))
     write_poses_file(out_dir / "trajectory.txt", run.poses)
     lines = []
     for kf in run.keyframes:
@@ -79,6 +90,11 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse already printed the usage error
         return int(exc.code or 0)
+    try:
+        formats = parse_formats(args.format)
+    except ValueError as exc:
+        print(f"error: --format: {exc}", file=sys.stderr)
+        return 2
     if args.out.exists() and not args.out.is_dir():
         print(f"error: --out {args.out} exists and is not a folder", file=sys.stderr)
         return 2
@@ -105,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         _close_quietly(backend)
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    write_outputs(run, args.out)
+    write_outputs(run, args.out, formats)
 
     lost = sum(state.value != "ok" for state in run.states)
     for index, warning in run.warnings:
