@@ -36,6 +36,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "detect": ("services.detector.cli", "main", "detect vehicles in image files"),
     "pareto": ("services.planner.edges_cli", "main", "Pareto paths on an edges.csv file, offline"),
     "plot": ("services.planner.plot", "main", "draw the map, the Pareto paths and the front"),
+    "export": ("mopp.export", "main", "the map and plans as GeoJSON or GraphML"),
+    "web": ("mopp.web.server", "main", "live map and planning page in the browser (loopback)"),
+    "foxglove": ("mopp.foxglove_bridge", "main", "Foxglove WebSocket bridge (images, poses, map, paths)"),
+    "record": ("mopp.record", "main", "record the bus's channels into an MCAP file"),
+    "ros2": ("mopp.ros2", "main", "publish plans and the map as ROS 2 topics over rmw_zenoh"),
 }
 
 

@@ -1,0 +1,126 @@
+"""``mopp export``: WGS84 conversion, map and plan GeoJSON, GraphML read back by networkx."""
+
+from __future__ import annotations
+
+import json
+import math
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mopp.export import ExportError, graphml_document, main, map_geojson, plan_geojson
+from mopp.geodesy import WGS84_A, WGS84_E2, Datum, DatumError, ecef_to_geodetic, geodetic_to_ecef, map_to_lonlat
+
+MUNICH = Datum(48.137, 11.575, 0.0)
+
+
+def meridional_radius(lat_deg: float) -> float:
+    s = math.sin(math.radians(lat_deg))
+    return WGS84_A * (1 - WGS84_E2) / (1 - WGS84_E2 * s * s) ** 1.5
+
+
+def normal_radius(lat_deg: float) -> float:
+    return WGS84_A / math.sqrt(1 - WGS84_E2 * math.sin(math.radians(lat_deg)) ** 2)
+
+
+def test_ecef_round_trip_is_below_a_millimetre() -> None:
+    rng = np.random.default_rng(1)
+    lat, lon, h = rng.uniform(-89, 89, 200), rng.uniform(-180, 180, 200), rng.uniform(-100, 3000, 200)
+    back = ecef_to_geodetic(geodetic_to_ecef(lat, lon, h))
+    np.testing.assert_allclose(back[0], lat, atol=1e-9)
+    np.testing.assert_allclose(back[1], lon, atol=1e-9)
+    np.testing.assert_allclose(back[2], h, atol=1e-3)
+
+
+def test_forward_is_the_heading_and_metres_match_the_ellipsoid_radii() -> None:
+    # 100 m forward (camera z) facing north moves north by 100 m of meridian arc.
+    lon, lat = map_to_lonlat(np.array([[0.0, 0.0, 100.0]]), MUNICH)[0]
+    assert lon == pytest.approx(MUNICH.longitude, abs=1e-12)
+    assert math.radians(lat - MUNICH.latitude) * meridional_radius(MUNICH.latitude) == pytest.approx(100.0, abs=1e-3)
+    # Facing east (heading 90): forward is east, camera x (right) is south.
+    east = Datum(MUNICH.latitude, MUNICH.longitude, 90.0)
+    lon, lat = map_to_lonlat(np.array([[0.0, 0.0, 100.0]]), east)[0]
+    along = math.radians(lon - MUNICH.longitude) * normal_radius(MUNICH.latitude) * math.cos(math.radians(lat))
+    assert along == pytest.approx(100.0, abs=1e-2) and lat == pytest.approx(MUNICH.latitude, abs=1e-6)
+    _, lat_right = map_to_lonlat(np.array([[10.0, 0.0, 0.0]]), east)[0]
+    assert lat_right < MUNICH.latitude
+
+
+def test_datum_parse_errors_are_one_clear_line() -> None:
+    assert Datum.parse("48.1,11.5,90") == Datum(48.1, 11.5, 90.0)
+    for bad in ("48.1", "north,11", "95,10", "1,2,3,4,5", "nan,1"):
+        with pytest.raises(DatumError, match="datum"):
+            Datum.parse(bad)
+
+
+GRAPH = {
+    "version": 7,
+    "objectives": ["distance", "car", "truck"],
+    "nodes": [{"id": i, "frame_index": 5 * i, "position": [0.0, 0.0, 10.0 * i]} for i in range(4)],
+    "edges": [{"a": i, "b": i + 1, "kind": "odometry", "costs": {"distance": 10.0, "car": i, "truck": 0},
+               "counts_known": i != 2} for i in range(3)] +
+             [{"a": 0, "b": 3, "kind": "loop", "costs": {"distance": 30.0, "car": 0, "truck": 0}}],
+}
+PLAN = {"start": 0, "goal": 3, "objectives": ["distance", "car", "truck"], "complete": True,
+        "paths": [{"nodes": [0, 1, 2, 3], "cost": [30.0, 3.0, 0.0]}, {"nodes": [0, 3], "cost": [30.0, 0.0, 0.0]}]}
+
+
+def test_map_geojson_has_every_node_and_edge_in_lon_lat_order() -> None:
+    doc = map_geojson(GRAPH, MUNICH)
+    layers = [f["properties"]["layer"] for f in doc["features"]]
+    assert layers.count("keyframe") == 4 and layers.count("edge") == 4
+    first = doc["features"][0]
+    assert first["geometry"] == {"type": "Point", "coordinates": [MUNICH.longitude, MUNICH.latitude]}
+    loop = next(f for f in doc["features"] if f["properties"].get("kind") == "loop")
+    assert loop["geometry"]["type"] == "LineString" and loop["properties"]["distance"] == 30.0
+    assert doc["mopp"]["datum"]["latitude"] == MUNICH.latitude
+
+
+def test_map_geojson_draws_vehicles_and_places_when_present() -> None:
+    graph = dict(GRAPH, vehicles=[{"id": 4, "class": "truck", "position": [3.0, 0.0, 12.0]}],
+                 layers={"places": [{"id": "p0", "position": [0, 0, 0]}, {"id": "p1", "position": [0, 0, 30]}],
+                         "segments": [{"a": "p0", "b": "p1"}, {"a": "p0", "b": "nowhere"}]})
+    layers = [f["properties"]["layer"] for f in map_geojson(graph, MUNICH)["features"]]
+    assert layers.count("vehicle") == 1 and layers.count("place") == 2 and layers.count("segment") == 1
+
+
+def test_plan_geojson_follows_each_path() -> None:
+    doc = plan_geojson(PLAN, GRAPH, MUNICH)
+    assert [f["properties"]["rank"] for f in doc["features"]] == [1, 2]
+    assert len(doc["features"][0]["geometry"]["coordinates"]) == 4
+    assert doc["features"][1]["properties"]["cost"] == {"distance": 30.0, "car": 0.0, "truck": 0.0}
+    with pytest.raises(ExportError, match="keyframe 9"):
+        plan_geojson({"paths": [{"nodes": [0, 9], "cost": [1]}]}, GRAPH, MUNICH)
+
+
+def test_graphml_reads_back_in_networkx(tmp_path: Path) -> None:
+    networkx = pytest.importorskip("networkx")
+    graphml_document(GRAPH).write(tmp_path / "m.graphml", encoding="utf-8", xml_declaration=True)
+    g = networkx.read_graphml(tmp_path / "m.graphml")
+    assert sorted(g.nodes) == ["0", "1", "2", "3"] and g.number_of_edges() == 4 and not g.is_directed()
+    assert g.nodes["2"]["z"] == 20.0 and g.nodes["2"]["frame_index"] == 10
+    assert g.edges["1", "2"]["car"] == 1.0 and g.edges["0", "3"]["kind"] == "loop"
+    assert g.edges["2", "3"]["counts_known"] is False
+
+
+def test_cli_writes_files_and_refuses_bad_input_in_one_line(tmp_path: Path, capsys) -> None:
+    (tmp_path / "g.json").write_text(json.dumps(GRAPH))
+    (tmp_path / "p.json").write_text(json.dumps(PLAN))
+    assert main(["geojson", "--graph", str(tmp_path / "g.json"), "--datum", "48.137,11.575,30",
+                 "--out", str(tmp_path / "map.geojson")]) == 0
+    assert json.loads((tmp_path / "map.geojson").read_text())["type"] == "FeatureCollection"
+    assert main(["geojson", "--graph", str(tmp_path / "g.json"), "--plan", str(tmp_path / "p.json"),
+                 "--datum", "48.137,11.575", "--out", str(tmp_path / "plan.geojson")]) == 0
+    assert main(["graphml", "--graph", str(tmp_path / "g.json"), "--out", str(tmp_path / "m.graphml")]) == 0
+    ET.parse(tmp_path / "m.graphml")
+    capsys.readouterr()
+    (tmp_path / "bad.json").write_text("{nodes: oops")
+    for argv in (["geojson", "--graph", str(tmp_path / "g.json"), "--out", "x"],
+                 ["graphml", "--graph", str(tmp_path / "bad.json"), "--out", "x"],
+                 ["graphml", "--graph", str(tmp_path / "absent.json"), "--out", "x"],
+                 ["geojson", "--graph", str(tmp_path / "p.json"), "--datum", "1,2", "--out", "x"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("mopp export: ") and err.count("\n") == 1 and "Traceback" not in err
