@@ -1,0 +1,268 @@
+"""``mopp web``: the map as it grows, the live services, and Pareto plans from two clicks, in a browser.
+
+A bus client like any other (no liveliness token, no queryable of its own): it polls the planner's
+``mopp/graph`` and the services' liveliness and counters, and forwards plan requests to ``mopp/plan``.
+Polling rather than subscribing keeps it within the compose security rules of the ``viewer`` user
+(may query ``mopp/plan`` and ``mopp/graph`` and see liveliness, nothing else: counters then show as
+"not permitted").
+
+HTTP (aiohttp, inside the same uvloop loop as the bus), all GET, bound to loopback by default:
+
+- ``/`` the page, ``/static/*`` its script and style (shipped in the package; no CDN, no build step);
+- ``/api/graph`` the last graph (JSON), ``/api/status`` live services and counters;
+- ``/api/plan?start=S&goal=G[&objectives=..][&max_paths=N]`` (or ``start_xy``/``goal_xy``) the planner's
+  reply unchanged, 400 with the planner's message for a bad request, 503 when no planner answers;
+- ``/ws`` a WebSocket that pushes ``{"type": "graph", "graph": ...}`` whenever the map's version changes
+  and ``{"type": "status", ...}`` every poll. The page never writes anything to the bus.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import ipaddress
+import logging
+import sys
+import time
+from importlib import resources
+from urllib.parse import quote
+
+import orjson
+from aiohttp import WSMsgType, web
+
+from shared import keys
+from shared.bus import Bus
+from shared.config import BusConfig, add_bus_arguments, bus_config_from_args
+from shared.log import setup_logging
+from shared.runtime import run_async
+
+log = logging.getLogger("mopp.web")
+PLAN_PARAMETERS = ("start", "goal", "start_xy", "goal_xy", "objectives", "max_paths")
+STATIC_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html", ".svg": "image/svg+xml"}
+DEFAULT_PORT = 8321
+
+
+def plan_selector_from_query(query: dict[str, str]) -> str:
+    """``mopp/plan`` selector from the page's query string; unknown parameters are refused (ValueError)."""
+    unknown = sorted(set(query) - set(PLAN_PARAMETERS))
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {', '.join(u[:40] for u in unknown[:5])}; "
+                         f"use {', '.join(PLAN_PARAMETERS)}")
+    params = [f"{name}={quote(query[name], safe=',.-')}" for name in PLAN_PARAMETERS if name in query]
+    return f"{keys.PLAN}?{';'.join(params)}"
+
+
+def dumps(value: object) -> bytes:
+    return orjson.dumps(value, option=orjson.OPT_NON_STR_KEYS)
+
+
+class LiveView:
+    """What the page shows, kept fresh from the bus; every WebSocket gets each change."""
+
+    def __init__(self, bus: Bus, poll_s: float = 1.0, timeout_s: float = 5.0) -> None:
+        self.bus = bus
+        self.poll_s = poll_s
+        self.timeout_s = timeout_s
+        self.graph: dict | None = None
+        self.graph_bytes: bytes = b"null"
+        self.status: dict = {"alive": [], "stats": {}, "stats_permitted": True, "updated": None}
+        self.sockets: set[web.WebSocketResponse] = set()
+        self.counters = {"graph_polls": 0, "graph_updates": 0, "plans": 0, "plan_errors": 0}
+
+    async def refresh_graph(self) -> bool:
+        """Fetch ``mopp/graph``; True (and a push to every page) when its version changed."""
+        self.counters["graph_polls"] += 1
+        replies = await self.bus.get(keys.GRAPH, timeout=self.timeout_s)
+        if not replies or not replies[0].ok:
+            return False
+        try:
+            graph = replies[0].json()
+        except orjson.JSONDecodeError:
+            log.warning("mopp/graph answered something that is not JSON; ignored")
+            return False
+        if not isinstance(graph, dict):
+            return False
+        if self.graph is not None and graph.get("version") == self.graph.get("version"):
+            return False
+        self.graph, self.graph_bytes = graph, replies[0].payload
+        self.counters["graph_updates"] += 1
+        await self.broadcast(b'{"type":"graph","graph":' + self.graph_bytes + b"}")
+        return True
+
+    async def refresh_status(self) -> None:
+        alive = sorted(keys.service_of_alive_key(k) for k in await self.bus.alive_keys(keys.ALIVE_PATTERN,
+                                                                                       self.timeout_s))
+        stats, permitted = {}, False
+        for reply in await self.bus.get(keys.STATS_PATTERN, timeout=self.timeout_s, all_replies=True):
+            if reply.ok:
+                permitted = True
+                with contextlib.suppress(orjson.JSONDecodeError, AttributeError):
+                    body = reply.json()
+                    stats[body.get("service", reply.key)] = {
+                        "uptime_s": body.get("uptime_s"),
+                        "counters": {k: v for k, v in body.get("counters", {}).items() if ":" not in k}}
+        # No reply at all while services are alive: the access rules hide the counters from this user.
+        self.status = {"alive": alive, "stats": stats, "stats_permitted": permitted or not alive,
+                       "updated": time.time(), "web": dict(self.counters)}
+        await self.broadcast(dumps({"type": "status", **self.status}))
+
+    async def plan(self, query: dict[str, str]) -> tuple[int, bytes]:
+        """(HTTP status, body) for a plan request forwarded to the planner."""
+        try:
+            selector = plan_selector_from_query(query)
+        except ValueError as exc:
+            return 400, dumps({"error": str(exc)})
+        self.counters["plans"] += 1
+        replies = await self.bus.get(selector, timeout=max(self.timeout_s, 30.0))
+        if not replies:
+            self.counters["plan_errors"] += 1
+            return 503, dumps({"error": "no planner answered mopp/plan (is 'mopp up' running?)"})
+        if not replies[0].ok:
+            self.counters["plan_errors"] += 1
+            return 400, dumps({"error": replies[0].text()})
+        return 200, replies[0].payload
+
+    async def broadcast(self, message: bytes) -> None:
+        text = message.decode()
+        for socket in list(self.sockets):
+            try:
+                await socket.send_str(text)
+            except (ConnectionError, RuntimeError):
+                self.sockets.discard(socket)
+
+    async def run(self, stop: asyncio.Event) -> None:
+        """Poll until ``stop``; a failed poll is logged once per kind and retried."""
+        while not stop.is_set():
+            for refresh in (self.refresh_graph, self.refresh_status):
+                try:
+                    await refresh()
+                except Exception as exc:  # the bus may be down for a while; the page keeps its last view
+                    log.warning("%s failed: %s", refresh.__name__, exc)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), self.poll_s)
+
+
+# --- HTTP handlers ----------------------------------------------------------------------------
+
+
+def _static_bytes(name: str) -> bytes | None:
+    if "/" in name or "\\" in name or name.startswith(".") or not name:
+        return None
+    entry = resources.files("mopp.web") / "static" / name
+    return entry.read_bytes() if entry.is_file() else None
+
+
+def make_app(view: LiveView) -> web.Application:
+    routes = web.RouteTableDef()
+
+    @routes.get("/")
+    async def index(_request: web.Request) -> web.Response:
+        return web.Response(body=_static_bytes("index.html"), content_type="text/html")
+
+    @routes.get("/static/{name}")
+    async def static(request: web.Request) -> web.Response:
+        name = request.match_info["name"]
+        body = _static_bytes(name)
+        if body is None:
+            raise web.HTTPNotFound(text=f"no such file: {name[:60]}")
+        suffix = name[name.rfind("."):]
+        return web.Response(body=body, content_type=STATIC_TYPES.get(suffix, "application/octet-stream"))
+
+    @routes.get("/api/graph")
+    async def graph(_request: web.Request) -> web.Response:
+        return web.Response(body=view.graph_bytes, content_type="application/json")
+
+    @routes.get("/api/status")
+    async def status(_request: web.Request) -> web.Response:
+        return web.Response(body=dumps(view.status), content_type="application/json")
+
+    @routes.get("/api/plan")
+    async def plan(request: web.Request) -> web.Response:
+        code, body = await view.plan(dict(request.query))
+        return web.Response(status=code, body=body, content_type="application/json")
+
+    @routes.get("/ws")
+    async def websocket(request: web.Request) -> web.WebSocketResponse:
+        socket = web.WebSocketResponse(heartbeat=20.0)
+        await socket.prepare(request)
+        view.sockets.add(socket)
+        try:
+            await socket.send_str('{"type":"graph","graph":' + view.graph_bytes.decode() + "}")
+            await socket.send_str(dumps({"type": "status", **view.status}).decode())
+            async for message in socket:  # read-only: anything the page sends is ignored
+                if message.type == WSMsgType.ERROR:
+                    break
+        finally:
+            view.sockets.discard(socket)
+        return socket
+
+    app = web.Application()
+    app.add_routes(routes)
+    return app
+
+
+async def serve_web(config: BusConfig, host: str, port: int, stop: asyncio.Event, poll_s: float = 1.0,
+                    ready: asyncio.Future | None = None) -> None:
+    """Open the bus, serve the page on ``host:port`` until ``stop``; ``ready`` gets the URL."""
+    bus = await Bus.open(config)
+    view = LiveView(bus, poll_s)
+    runner = web.AppRunner(make_app(view), access_log=None)
+    await runner.setup()
+    try:
+        site = web.TCPSite(runner, host, port)
+        await site.start()
+        bound = runner.addresses[0]
+        url = f"http://{bound[0]}:{bound[1]}/" if ":" not in bound[0] else f"http://[{bound[0]}]:{bound[1]}/"
+        if ready is not None and not ready.done():
+            ready.set_result(url)
+        await view.run(stop)
+    finally:
+        for socket in list(view.sockets):
+            await socket.close()
+        await runner.cleanup()
+        bus.close()
+
+
+def is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mopp web", description=__doc__.splitlines()[0])
+    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port (default %(default)s; 0 = any)")
+    parser.add_argument("--poll", type=float, default=1.0, help="seconds between map/status refreshes")
+    add_bus_arguments(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging("web")
+    if not is_loopback(args.host):
+        print(f"mopp web: serving on {args.host}, reachable from other machines; the page is read-only "
+              "but shows the whole map", file=sys.stderr)
+    return run_async(_main(args))
+
+
+async def _main(args: argparse.Namespace) -> int:
+    import signal
+
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    ready: asyncio.Future = loop.create_future()
+    task = asyncio.ensure_future(serve_web(bus_config_from_args(args), args.host, args.port, stop, args.poll, ready))
+    done, _ = await asyncio.wait([task, ready], return_when=asyncio.FIRST_COMPLETED)
+    if task in done and task.exception() is not None:
+        exc = task.exception()
+        print(f"mopp web: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    print(f"MOPP web page on {ready.result()} (Ctrl-C stops)", flush=True)
+    await task
+    return 0

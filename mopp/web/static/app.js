@@ -1,0 +1,242 @@
+// MOPP live page: plain JS + SVG, no dependencies. Read-only: it only GETs from the mopp web server.
+"use strict";
+
+const SVG = "http://www.w3.org/2000/svg";
+const COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf",
+                 "#bcbd22", "#7f7f7f"];
+const state = { graph: null, positions: new Map(), picks: [], plan: null, unit: 1, sticky: null };
+const $ = (id) => document.getElementById(id);
+
+function el(name, attrs, parent) {
+  const node = document.createElementNS(SVG, name);
+  for (const [k, v] of Object.entries(attrs || {})) node.setAttribute(k, v);
+  if (parent) parent.appendChild(node);
+  return node;
+}
+
+// Map metres -> SVG: x stays x (right), the camera's forward z points up the screen.
+const toSvg = (p) => [p[0], -p[2]];
+
+function itemPosition(item) {
+  if (Array.isArray(item.position)) return item.position.length >= 3 ? item.position : [item.position[0], 0, item.position[1]];
+  if (typeof item.x === "number" && typeof item.z === "number") return [item.x, item.y || 0, item.z];
+  return null;
+}
+
+function layer(graph, name) {
+  const value = graph[name] !== undefined ? graph[name] : (graph.layers || {})[name];
+  return Array.isArray(value) ? value.filter((v) => v && typeof v === "object") : [];
+}
+
+function drawGraph(graph) {
+  state.graph = graph;
+  state.positions = new Map((graph.nodes || []).map((n) => [n.id, n.position]));
+  const pts = [...state.positions.values()].map(toSvg);
+  const vehicles = layer(graph, "vehicles"), places = layer(graph, "places"), segments = layer(graph, "segments");
+  for (const v of [...vehicles, ...places]) { const p = itemPosition(v); if (p) pts.push(toSvg(p)); }
+  $("graph-info").textContent = `map v${graph.version}: ${(graph.nodes || []).length} keyframes, ` +
+    `${(graph.edges || []).length} edges` + (vehicles.length ? `, ${vehicles.length} vehicles` : "");
+  for (const id of ["layer-edges", "layer-nodes", "layer-vehicles", "layer-places", "layer-segments"]) $(id).replaceChildren();
+  if (!pts.length) return;
+  const xs = pts.map((p) => p[0]), ys = pts.map((p) => p[1]);
+  const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
+  const span = Math.max(x1 - x0, y1 - y0, 1), pad = span * 0.05;
+  state.unit = span / 250;
+  $("map").setAttribute("viewBox", `${x0 - pad} ${y0 - pad} ${x1 - x0 + 2 * pad} ${y1 - y0 + 2 * pad}`);
+  for (const e of graph.edges || []) {
+    const a = state.positions.get(e.a), b = state.positions.get(e.b);
+    if (!a || !b) continue;
+    const [ax, ay] = toSvg(a), [bx, by] = toSvg(b);
+    el("line", { x1: ax, y1: ay, x2: bx, y2: by, class: `edge ${e.kind}${e.counts_known === false ? " pending" : ""}` },
+       $("layer-edges"));
+  }
+  for (const [id, p] of state.positions) {
+    const [x, y] = toSvg(p);
+    const c = el("circle", { cx: x, cy: y, r: state.unit * 1.6, class: "node", "data-id": id }, $("layer-nodes"));
+    el("title", {}, c).textContent = `keyframe ${id}`;
+  }
+  const placeAt = new Map();
+  for (const p of places) {
+    const q = itemPosition(p); if (!q) continue;
+    placeAt.set(p.id, q);
+    const [x, y] = toSvg(q);
+    el("circle", { cx: x, cy: y, r: state.unit * 4, class: "place" }, $("layer-places"));
+  }
+  for (const s of segments) {
+    const a = placeAt.get(s.a), b = placeAt.get(s.b);
+    if (!a || !b) continue;
+    el("line", { x1: toSvg(a)[0], y1: toSvg(a)[1], x2: toSvg(b)[0], y2: toSvg(b)[1], class: "segment" }, $("layer-segments"));
+  }
+  for (const v of vehicles) {
+    const q = itemPosition(v); if (!q) continue;
+    const [x, y] = toSvg(q), s = state.unit * 3;
+    const r = el("rect", { x: x - s / 2, y: y - s / 2, width: s, height: s, class: `vehicle ${v.class || ""}` },
+                 $("layer-vehicles"));
+    el("title", {}, r).textContent = `${v.class || "vehicle"} ${v.id ?? ""}`;
+  }
+  drawEnds();
+  if (state.plan) drawPaths(state.plan);
+}
+
+function nearestNode(x, y) {
+  let best = null, bestD = Infinity;
+  for (const [id, p] of state.positions) {
+    const [px, py] = toSvg(p), d = (px - x) ** 2 + (py - y) ** 2;
+    if (d < bestD) { bestD = d; best = id; }
+  }
+  return best;
+}
+
+function drawEnds() {
+  $("layer-ends").replaceChildren();
+  state.picks.forEach((id, i) => {
+    const p = state.positions.get(id); if (!p) return;
+    const [x, y] = toSvg(p);
+    el("circle", { cx: x, cy: y, r: state.unit * 4, class: `end ${i ? "goal" : "start"}` }, $("layer-ends"));
+  });
+}
+
+function onMapClick(event) {
+  if (!state.positions.size) return;
+  const point = new DOMPoint(event.clientX, event.clientY).matrixTransform($("map").getScreenCTM().inverse());
+  const id = nearestNode(point.x, point.y);
+  state.picks = state.picks.length >= 2 ? [id] : [...state.picks, id];
+  drawEnds();
+  if (state.picks.length === 2) requestPlan(state.picks[0], state.picks[1]);
+  else $("plan-info").textContent = `start keyframe ${id}: now click a goal`;
+}
+
+async function requestPlan(start, goal) {
+  $("plan-info").textContent = `asking the planner for ${start} → ${goal}…`;
+  $("plan-info").className = "";
+  const response = await fetch(`/api/plan?start=${start}&goal=${goal}`);
+  const body = await response.json();
+  if (!response.ok) {
+    $("plan-info").textContent = body.error || `error ${response.status}`;
+    $("plan-info").className = "error";
+    return;
+  }
+  state.plan = body;
+  state.sticky = null;
+  drawPlan(body);
+}
+
+const formatCost = (v) => (Number.isInteger(v) ? String(v) : v.toFixed(2));
+
+function drawPlan(plan) {
+  const paths = plan.paths || [];
+  $("plan-info").textContent = `${paths.length} Pareto-optimal route(s) from ${plan.start} to ${plan.goal}` +
+    ` (${plan.complete ? "complete" : "INCOMPLETE"}, ${plan.elapsed_ms} ms)` + (plan.reason ? `; ${plan.reason}` : "");
+  $("plan-info").dataset.start = plan.start;
+  $("plan-info").dataset.goal = plan.goal;
+  const head = document.createElement("tr");
+  for (const name of ["", "#", ...plan.objectives, "keyframes"]) {
+    const th = document.createElement("th"); th.textContent = name; head.appendChild(th);
+  }
+  $("routes").tHead.replaceChildren(head);
+  const rows = paths.map((path, i) => {
+    const tr = document.createElement("tr");
+    tr.dataset.index = i;
+    tr.dataset.cost = JSON.stringify(path.cost);
+    tr.dataset.nodes = JSON.stringify(path.nodes);
+    const sw = document.createElement("td"); sw.className = "swatch";
+    const box = document.createElement("span"); box.style.background = COLOURS[i % COLOURS.length];
+    sw.appendChild(box); tr.appendChild(sw);
+    for (const text of [String(i + 1), ...path.cost.map(formatCost), String(path.nodes.length)]) {
+      const td = document.createElement("td"); td.textContent = text; tr.appendChild(td);
+    }
+    tr.addEventListener("mouseenter", () => highlight(i));
+    tr.addEventListener("mouseleave", () => highlight(state.sticky));
+    tr.addEventListener("click", () => { state.sticky = state.sticky === i ? null : i; highlight(state.sticky); });
+    return tr;
+  });
+  $("routes").tBodies[0].replaceChildren(...rows);
+  for (const [id, axis] of [["front-x", 0], ["front-y", 1]]) {
+    const select = $(id), keep = select.value;
+    select.replaceChildren(...plan.objectives.map((name, k) => new Option(name, k)));
+    select.value = keep && Number(keep) < plan.objectives.length ? keep : Math.min(axis, plan.objectives.length - 1);
+  }
+  drawPaths(plan);
+  drawFront(plan);
+}
+
+function drawPaths(plan) {
+  $("layer-paths").replaceChildren();
+  (plan.paths || []).forEach((path, i) => {
+    const pts = path.nodes.map((n) => state.positions.get(n)).filter(Boolean).map(toSvg);
+    const line = el("polyline", { points: pts.map((p) => p.join(",")).join(" "), class: "path",
+                                  stroke: COLOURS[i % COLOURS.length], "data-index": i }, $("layer-paths"));
+    line.addEventListener("mouseenter", () => highlight(i));
+    line.addEventListener("mouseleave", () => highlight(state.sticky));
+  });
+}
+
+function drawFront(plan) {
+  const svg = $("front"); svg.replaceChildren();
+  const paths = plan.paths || [];
+  if (!paths.length) return;
+  const xi = Number($("front-x").value), yi = Number($("front-y").value);
+  const [W, H, L, B] = [320, 220, 44, 30];
+  const xs = paths.map((p) => p.cost[xi]), ys = paths.map((p) => p.cost[yi]);
+  const scale = (v, lo, hi, a, b) => (hi > lo ? a + (b - a) * (v - lo) / (hi - lo) : (a + b) / 2);
+  const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
+  el("line", { x1: L, y1: H - B, x2: W - 8, y2: H - B, class: "axis" }, svg);
+  el("line", { x1: L, y1: 8, x2: L, y2: H - B, class: "axis" }, svg);
+  const label = (text, x, y, anchor) => { const t = el("text", { x, y, "text-anchor": anchor, class: "axis-label" }, svg); t.textContent = text; };
+  label(plan.objectives[xi], (L + W) / 2, H - 4, "middle");
+  label(formatCost(x0), L, H - B + 13, "start"); label(formatCost(x1), W - 8, H - B + 13, "end");
+  label(formatCost(y0), L - 4, H - B, "end"); label(formatCost(y1), L - 4, 14, "end");
+  label(plan.objectives[yi], 4, 12, "start");
+  paths.forEach((p, i) => {
+    const c = el("circle", { cx: scale(p.cost[xi], x0, x1, L + 8, W - 16), cy: scale(p.cost[yi], y0, y1, H - B - 8, 16),
+                             r: 5, fill: COLOURS[i % COLOURS.length], class: "front-point", "data-index": i }, svg);
+    el("title", {}, c).textContent = `route ${i + 1}: ${p.cost.map(formatCost).join(", ")}`;
+    c.addEventListener("mouseenter", () => highlight(i));
+    c.addEventListener("mouseleave", () => highlight(state.sticky));
+  });
+}
+
+function highlight(index) {
+  const on = index !== null && index !== undefined;
+  for (const node of document.querySelectorAll("#layer-paths .path, #front .front-point, #routes tbody tr")) {
+    const mine = on && Number(node.dataset.index) === index;
+    node.classList.toggle("hl", mine);
+    if (node.classList.contains("path")) node.classList.toggle("dim", on && !mine);
+  }
+  const hl = document.querySelector("#layer-paths .path.hl");
+  if (hl) $("layer-paths").appendChild(hl);  // the highlighted route on top
+}
+
+function drawStatus(status) {
+  const items = (status.alive || []).map((name) => {
+    const li = document.createElement("li");
+    const counters = (status.stats[name] || {}).counters;
+    const shown = counters ? Object.entries(counters).sort().map(([k, v]) => `${k}=${v}`).join(", ")
+      : (status.stats_permitted ? "" : "counters not permitted for this user");
+    li.innerHTML = `<span class="name"></span> <span class="counters"></span>`;
+    li.querySelector(".name").textContent = name;
+    li.querySelector(".counters").textContent = shown;
+    li.dataset.service = name;
+    return li;
+  });
+  if (!items.length) { const li = document.createElement("li"); li.textContent = "no MOPP service is alive"; items.push(li); }
+  $("services").replaceChildren(...items);
+}
+
+function connect() {
+  const socket = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
+  socket.onopen = () => { $("connection").textContent = "live"; $("connection").className = "on"; };
+  socket.onclose = () => {
+    $("connection").textContent = "disconnected, retrying…"; $("connection").className = "off";
+    setTimeout(connect, 2000);
+  };
+  socket.onmessage = (event) => {
+    const message = JSON.parse(event.data);
+    if (message.type === "graph" && message.graph) drawGraph(message.graph);
+    else if (message.type === "status") drawStatus(message);
+  };
+}
+
+$("map").addEventListener("click", onMapClick);
+for (const id of ["front-x", "front-y"]) $(id).addEventListener("change", () => state.plan && drawFront(state.plan));
+connect();

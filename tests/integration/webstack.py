@@ -1,0 +1,35 @@
+"""Helpers of the interface tests (the ``map_stack`` fixture is in conftest.py)."""
+
+from __future__ import annotations
+
+from shared.bus import Bus
+from shared.config import BusConfig
+from tests.integration.stack import Stack
+
+
+async def open_bus(endpoint: str) -> Bus:
+    return await Bus.open(BusConfig(connect=[endpoint], connect_timeout_ms=5000))
+
+
+def plan_of(stack: Stack, start: int, goal: int) -> dict:
+    replies = stack.get(f"mopp/plan?start={start};goal={goal}")
+    assert replies and replies[0].ok, replies
+    return replies[0].json()
+
+
+def pick_query(stack: Stack, candidates: range) -> tuple[int, int, dict]:
+    """The two keyframes of ``candidates`` furthest apart whose Pareto set has at least two routes."""
+    best = None
+    ids = list(candidates)
+    for a in ids[::3]:
+        for b in ids[::3]:
+            if b <= a + 4:
+                continue
+            plan = plan_of(stack, a, b)
+            score = (len(plan["paths"]) >= 2, b - a)
+            if best is None or score > best[0]:
+                best = (score, a, b, plan)
+    assert best is not None and best[0][0], "the test map offers no pair with two Pareto routes"
+    return best[1], best[2], best[3]
+
+
