@@ -8,7 +8,7 @@
    every edge count;
 5. asks the planner (over Zenoh, like any client) for the Pareto set between two far-apart
    keyframes that have alternatives, prints it as a table and writes a picture;
-6. stops everything.
+6. stops everything (with ``--web``: first keeps the live page of ``mopp web`` open until Ctrl-C).
 
 Also runs on a real KITTI-layout dataset: ``mopp demo --kitti ROOT --sequence NN``.
 """
@@ -58,6 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start", type=int, help="plan from this keyframe (default: chosen automatically)")
     parser.add_argument("--goal", type=int, help="plan to this keyframe (default: chosen automatically)")
     parser.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
+    parser.add_argument("--web", action="store_true",
+                        help="afterwards keep the services and the live web page (mopp web) open until Ctrl-C")
+    parser.add_argument("--web-port", type=int, default=None, help="port of the page (default: mopp web's)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -142,9 +145,32 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
 
         picture = draw_plan(graph, plan, out / "demo-plan.png")
         print(f"picture: {picture}")
+        if args.web:
+            await keep_web_open(endpoint, args.web_port)
         return 0 if plan["paths"] else 1
     finally:
         supervisor.stop_all()
+
+
+async def keep_web_open(endpoint: str, port: int | None) -> None:
+    """Serve the live page on loopback over the demo's bus until Ctrl-C (or SIGTERM)."""
+    import signal
+
+    from mopp.web.server import DEFAULT_PORT, serve_web
+
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    ready: asyncio.Future = loop.create_future()
+    task = asyncio.ensure_future(serve_web(BusConfig(connect=[endpoint]), "127.0.0.1",
+                                           DEFAULT_PORT if port is None else port, stop, ready=ready))
+    await asyncio.wait([task, ready], return_when=asyncio.FIRST_COMPLETED)
+    if task.done() and task.exception() is not None:
+        print(f"mopp demo: the web page did not start: {task.exception()}", file=sys.stderr)
+        return
+    print(f"live page: {ready.result()}  (services stay up; Ctrl-C stops everything)", flush=True)
+    await task
 
 
 async def wait_for_complete_map(bus: Bus, log, timeout: float) -> dict:

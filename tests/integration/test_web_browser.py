@@ -17,7 +17,7 @@ import pytest
 
 from tests.conftest import REPO_ROOT, free_port
 from tests.integration.browser import Browser, find_chromium
-from tests.integration.webstack import pick_query
+from tests.integration.webstack import pick_query, wait_for_line
 
 pytestmark = pytest.mark.integration
 SCREENSHOT = REPO_ROOT / "bench" / "results" / "web-page.png"
@@ -39,8 +39,7 @@ def web_url(map_stack):
                                 "--connect", map_stack.endpoint], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                text=True)
     try:
-        line = process.stdout.readline()
-        assert "MOPP web page on http://127.0.0.1:" in line, line + process.stdout.read()
+        wait_for_line(process, "MOPP web page on http://127.0.0.1:")
         yield f"http://127.0.0.1:{port}/"
     finally:
         process.terminate()

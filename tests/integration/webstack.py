@@ -33,3 +33,17 @@ def pick_query(stack: Stack, candidates: range) -> tuple[int, int, dict]:
     return best[1], best[2], best[3]
 
 
+
+
+def wait_for_line(process, text: str, max_lines: int = 50) -> str:
+    """Read the process's output until a line containing ``text``; on failure, kill it and show its output."""
+    seen = []
+    for _ in range(max_lines):
+        line = process.stdout.readline()
+        if not line:
+            break
+        seen.append(line)
+        if text in line:
+            return line
+    process.kill()
+    raise AssertionError(f"never printed {text!r}:\n{''.join(seen)}{process.stdout.read()}")

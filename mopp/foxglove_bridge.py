@@ -1,0 +1,429 @@
+"""``mopp foxglove``: MOPP in Foxglove, live over the Foxglove WebSocket protocol (and into MCAP).
+
+A bus client built on foxglove-sdk (optional extra: ``pip install -e '.[foxglove]'``, ~54 MB). It
+turns what MOPP sends into Foxglove's own schemas, so the app's 3D, Image, Raw Message and Plot panels
+show them without configuration:
+
+| topic | schema | from |
+|---|---|---|
+| ``/camera/left`` | ``foxglove.CompressedImage`` (JPEG) | ``mopp/camera/stereo`` (left image; ``--image-every N``) |
+| ``/slam/pose`` | ``foxglove.PoseInFrame`` | each ``mopp/slam/keyframe`` |
+| ``/tf`` | ``foxglove.FrameTransform`` ``map`` -> ``camera`` | each keyframe |
+| ``/slam/keyframes`` | ``foxglove.PosesInFrame`` | the map, whenever its version changes |
+| ``/map/scene`` | ``foxglove.SceneUpdate``: edges as lines, vehicles as cubes, places | ``mopp/graph`` |
+| ``/plan/paths`` | ``foxglove.SceneUpdate``: one coloured line per Pareto path | each answered plan |
+| ``/plan/result`` | JSON: the planner's reply | each answered plan |
+
+Plans are answered by the Foxglove service ``/mopp/plan`` (JSON request ``{"start": 3, "goal": 17}``,
+optionally ``objectives``, ``max_paths``, ``start_xy``/``goal_xy``; the reply is the planner's JSON), and
+``--plan START:GOAL`` asks a standing plan again whenever the map changes.
+
+Frames: Foxglove's 3D panel is z-up; MOPP's map is the first camera's frame (x right, y down, z forward).
+The ``map`` frame here is x forward, y left, z up of that first camera: ``(X, Y, Z) = (z, -x, -y)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import sys
+import time
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from shared import keys
+from shared.bus import Bus
+from shared.config import add_bus_arguments, bus_config_from_args
+from shared.log import setup_logging
+from shared.messages import KeyframeEvent, MessageError, PosesEvent, StereoFrame, decode
+from shared.runtime import run_async
+
+try:
+    import foxglove
+    from foxglove import channels as fc
+    from foxglove import messages as fm
+except ImportError:  # the optional extra is not installed: main() says so in one line
+    foxglove = None
+
+log = logging.getLogger("mopp.foxglove")
+# Camera (x right, y down, z forward) -> map frame for Foxglove (x forward, y left, z up).
+CAMERA_TO_MAP = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+EDGE_COLOURS = {"odometry": (0.45, 0.45, 0.45), "loop": (0.5, 0.34, 0.76), "proximity": (0.15, 0.65, 0.6),
+                "closest": (0.9, 0.6, 0.1)}
+PATH_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf",
+                "#bcbd22", "#7f7f7f")
+VEHICLE_SIZE = {"car": (4.5, 1.8, 1.5), "truck": (8.0, 2.5, 3.2)}
+MAP_FRAME = "map"
+PLAN_SERVICE = "/mopp/plan"
+PLAN_PARAMETERS = ("start", "goal", "start_xy", "goal_xy", "objectives", "max_paths")
+# The planner's reply (services/planner/requests.py plan_reply), for the Raw Message and Plot panels.
+PLAN_JSON_SCHEMA = json.dumps({
+    "type": "object",
+    "properties": {"start": {"type": "integer"}, "goal": {"type": "integer"},
+                   "objectives": {"type": "array", "items": {"type": "string"}},
+                   "paths": {"type": "array", "items": {"type": "object", "properties": {
+                       "nodes": {"type": "array", "items": {"type": "integer"}},
+                       "cost": {"type": "array", "items": {"type": "number"}}}}},
+                   "complete": {"type": "boolean"}, "reason": {"type": ["string", "null"]}}}).encode()
+TOPICS = ("/camera/left", "/slam/pose", "/tf", "/slam/keyframes", "/map/scene", "/plan/paths", "/plan/result")
+
+
+def to_map(points: np.ndarray) -> np.ndarray:
+    """(N, 3) camera-frame points -> (N, 3) points of the z-up ``map`` frame."""
+    return np.atleast_2d(np.asarray(points, dtype=np.float64)) @ CAMERA_TO_MAP.T
+
+
+def pose_to_map(pose12: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    """A camera-to-world 3x4 pose -> (position, quaternion x,y,z,w) of the camera (optical axes) in ``map``."""
+    matrix = np.asarray(pose12, dtype=np.float64).reshape(3, 4)
+    return to_map(matrix[:, 3])[0], Rotation.from_matrix(CAMERA_TO_MAP @ matrix[:, :3]).as_quat()
+
+
+def parse_plan_request(payload: bytes | str) -> dict[str, str]:
+    """The JSON body of a ``/mopp/plan`` service call -> selector parameters; ValueError says what is wrong."""
+    try:
+        body = json.loads(payload or b"{}")
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise ValueError('the request is not JSON; send e.g. {"start": 3, "goal": 17}') from None
+    if not isinstance(body, dict):
+        raise ValueError('the request must be a JSON object, e.g. {"start": 3, "goal": 17}')
+    unknown = sorted(set(body) - set(PLAN_PARAMETERS))
+    if unknown:
+        raise ValueError(f"unknown field(s) {', '.join(u[:40] for u in unknown[:5])}; use {', '.join(PLAN_PARAMETERS)}")
+    params = {}
+    for name, value in body.items():
+        if isinstance(value, list):
+            value = ",".join(str(v) for v in value)
+        params[name] = str(value)
+    return params
+
+
+def plan_selector(params: dict[str, str]) -> str:
+    from urllib.parse import quote
+
+    return f"{keys.PLAN}?" + ";".join(f"{k}={quote(params[k], safe=',.-')}" for k in PLAN_PARAMETERS if k in params)
+
+
+def _colour(rgb: tuple[float, float, float], alpha: float = 1.0):
+    return fm.Color(r=rgb[0], g=rgb[1], b=rgb[2], a=alpha)
+
+
+def _hex_colour(text: str, alpha: float = 1.0):
+    return _colour(tuple(int(text[i:i + 2], 16) / 255 for i in (1, 3, 5)), alpha)
+
+
+def _pose(position, quaternion=(0.0, 0.0, 0.0, 1.0)):
+    return fm.Pose(position=fm.Vector3(x=float(position[0]), y=float(position[1]), z=float(position[2])),
+                   orientation=fm.Quaternion(x=float(quaternion[0]), y=float(quaternion[1]), z=float(quaternion[2]),
+                                             w=float(quaternion[3])))
+
+
+def _point(p):
+    return fm.Point3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+
+
+def _now() -> tuple[int, object]:
+    ns = time.time_ns()
+    return ns, fm.Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+
+
+def graph_scene(graph: dict, stamp) -> object:
+    """The map as a SceneUpdate: one LineList entity per edge kind, cubes for vehicles, places and segments."""
+    from mopp.export import graph_layers, item_position
+
+    positions = {n["id"]: to_map(n["position"])[0] for n in graph.get("nodes", [])}
+    by_kind: dict[str, list] = {}
+    for edge in graph.get("edges", []):
+        if edge.get("a") in positions and edge.get("b") in positions:
+            by_kind.setdefault(edge.get("kind", "odometry"), []).extend(
+                [_point(positions[edge["a"]]), _point(positions[edge["b"]])])
+    entities = [fm.SceneEntity(timestamp=stamp, frame_id=MAP_FRAME, id=f"edges/{kind}",
+                               lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, points=points,
+                                                       thickness=2.0, scale_invariant=True,
+                                                       color=_colour(EDGE_COLOURS.get(kind, (0.3, 0.3, 0.3))))])
+                for kind, points in sorted(by_kind.items())]
+    if positions:
+        entities.append(fm.SceneEntity(
+            timestamp=stamp, frame_id=MAP_FRAME, id="keyframes",
+            spheres=[fm.SpherePrimitive(pose=_pose(p), size=fm.Vector3(x=0.6, y=0.6, z=0.6),
+                                        color=_colour((0.33, 0.43, 0.48))) for p in positions.values()]))
+    layers = graph_layers(graph)
+    cubes = []
+    for vehicle in layers["vehicles"]:
+        position = item_position(vehicle)
+        if position is not None:
+            size = VEHICLE_SIZE.get(str(vehicle.get("class")), (4.5, 1.8, 1.5))
+            centre = to_map(position)[0]
+            cubes.append(fm.CubePrimitive(pose=_pose(centre), size=fm.Vector3(x=size[0], y=size[1], z=size[2]),
+                                          color=_colour((0.9, 0.22, 0.21) if vehicle.get("class") != "truck"
+                                                        else (0.43, 0.3, 0.25), 0.85)))
+    if cubes:
+        entities.append(fm.SceneEntity(timestamp=stamp, frame_id=MAP_FRAME, id="vehicles", cubes=cubes))
+    places = {p.get("id"): item_position(p) for p in layers["places"]}
+    places = {k: to_map(v)[0] for k, v in places.items() if v is not None}
+    if places:
+        segment_points = [_point(places[s[k]]) for s in layers["segments"] if s.get("a") in places
+                          and s.get("b") in places for k in ("a", "b")]
+        entities.append(fm.SceneEntity(
+            timestamp=stamp, frame_id=MAP_FRAME, id="places",
+            spheres=[fm.SpherePrimitive(pose=_pose(p), size=fm.Vector3(x=3.0, y=3.0, z=0.5),
+                                        color=_colour((0.22, 0.29, 0.67), 0.6)) for p in places.values()],
+            lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, points=segment_points, thickness=4.0,
+                                    scale_invariant=True, color=_colour((0.22, 0.29, 0.67)))] if segment_points
+            else []))
+    return fm.SceneUpdate(entities=entities)
+
+
+def paths_scene(plan: dict, graph: dict | None, stamp) -> object:
+    """Each Pareto path as a coloured line (earlier paths replaced: a deletion of all, then the new ones)."""
+    positions = {n["id"]: to_map(n["position"])[0] for n in (graph or {}).get("nodes", [])}
+    entities = []
+    for i, path in enumerate(plan.get("paths", [])):
+        points = [_point(positions[n] + [0, 0, 0.3]) for n in path.get("nodes", []) if n in positions]
+        cost = ", ".join(f"{o}={c:g}" for o, c in zip(plan.get("objectives", []), path.get("cost", [])))
+        entities.append(fm.SceneEntity(
+            timestamp=stamp, frame_id=MAP_FRAME, id=f"path{i}",
+            metadata=[fm.KeyValuePair(key="cost", value=cost)],
+            lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, points=points, thickness=4.0,
+                                    scale_invariant=True, color=_hex_colour(PATH_COLOURS[i % len(PATH_COLOURS)]))]))
+    return fm.SceneUpdate(deletions=[fm.SceneEntityDeletion(timestamp=stamp, type=fm.SceneEntityDeletionType.All)],
+                          entities=entities)
+
+
+class FoxgloveBridge:
+    """Logs MOPP's bus traffic onto Foxglove channels of ``context`` (a server, an MCAP file, or both)."""
+
+    def __init__(self, bus: Bus, context, *, image_every: int = 1, jpeg_quality: int = 80, poll_s: float = 1.0,
+                 standing_plans: list[tuple[str, str]] | None = None) -> None:
+        self.bus = bus
+        self.image_every = max(1, image_every)
+        self.jpeg_quality = jpeg_quality
+        self.poll_s = poll_s
+        self.standing_plans = standing_plans or []
+        self.graph: dict | None = None
+        self.counts = dict.fromkeys(TOPICS, 0)
+        self.rejected = 0
+        self.image = fc.CompressedImageChannel("/camera/left", context=context)
+        self.pose = fc.PoseInFrameChannel("/slam/pose", context=context)
+        self.tf = fc.FrameTransformChannel("/tf", context=context)
+        self.keyframes = fc.PosesInFrameChannel("/slam/keyframes", context=context)
+        self.scene = fc.SceneUpdateChannel("/map/scene", context=context)
+        self.paths = fc.SceneUpdateChannel("/plan/paths", context=context)
+        self.result = foxglove.Channel("/plan/result", message_encoding="json", context=context,
+                                       schema=foxglove.Schema(name="mopp.Plan", encoding="jsonschema",
+                                                              data=PLAN_JSON_SCHEMA))
+
+    def _log(self, channel, topic: str, message, log_time: int) -> None:
+        channel.log(message, log_time=log_time)
+        self.counts[topic] += 1
+
+    # --- bus messages -> channels -------------------------------------------------------------
+
+    def on_frame(self, frame: StereoFrame) -> None:
+        if frame.index % self.image_every:
+            return
+        image = np.frombuffer(frame.left, dtype=np.uint8).reshape(frame.height, frame.width)
+        ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        if ok:
+            ns, stamp = _now()
+            self._log(self.image, "/camera/left",
+                      fm.CompressedImage(timestamp=stamp, frame_id="camera", data=jpeg.tobytes(), format="jpeg"), ns)
+
+    def on_keyframe(self, keyframe: KeyframeEvent) -> None:
+        ns, stamp = _now()
+        position, quaternion = pose_to_map(keyframe.pose)
+        self._log(self.pose, "/slam/pose", fm.PoseInFrame(timestamp=stamp, frame_id=MAP_FRAME,
+                                                          pose=_pose(position, quaternion)), ns)
+        self._log(self.tf, "/tf", fm.FrameTransform(
+            timestamp=stamp, parent_frame_id=MAP_FRAME, child_frame_id="camera",
+            translation=fm.Vector3(x=position[0], y=position[1], z=position[2]),
+            rotation=fm.Quaternion(x=quaternion[0], y=quaternion[1], z=quaternion[2], w=quaternion[3])), ns)
+
+    def on_graph(self, graph: dict) -> None:
+        ns, stamp = _now()
+        self.graph = graph
+        poses = [_pose(*pose_to_map(n["pose"])) for n in graph.get("nodes", []) if len(n.get("pose", [])) == 12]
+        self._log(self.keyframes, "/slam/keyframes", fm.PosesInFrame(timestamp=stamp, frame_id=MAP_FRAME,
+                                                                     poses=poses), ns)
+        self._log(self.scene, "/map/scene", graph_scene(graph, stamp), ns)
+
+    def on_plan(self, plan: dict) -> None:
+        ns, stamp = _now()
+        self._log(self.paths, "/plan/paths", paths_scene(plan, self.graph, stamp), ns)
+        self._log(self.result, "/plan/result", plan, ns)
+
+    # --- plans --------------------------------------------------------------------------------
+
+    async def plan(self, params: dict[str, str]) -> dict:
+        """Ask the planner, log the answer on /plan/paths and /plan/result; ValueError with its message."""
+        replies = await self.bus.get(plan_selector(params), timeout=30.0)
+        if not replies:
+            raise ValueError("no planner answered mopp/plan (is 'mopp up' running?)")
+        if not replies[0].ok:
+            raise ValueError(replies[0].text())
+        plan = replies[0].json()
+        if self.graph is None:
+            await self.refresh_graph()
+        self.on_plan(plan)
+        return plan
+
+    def service_handler(self, loop: asyncio.AbstractEventLoop) -> Callable:
+        """The ``/mopp/plan`` service handler; foxglove calls it on its own thread."""
+        def handle(request) -> bytes:
+            params = parse_plan_request(request.payload)
+            plan = asyncio.run_coroutine_threadsafe(self.plan(params), loop).result(60.0)
+            return json.dumps(plan).encode()
+        return handle
+
+    # --- running ------------------------------------------------------------------------------
+
+    async def refresh_graph(self) -> bool:
+        replies = await self.bus.get(keys.GRAPH, timeout=5.0)
+        if not replies or not replies[0].ok:
+            return False
+        graph = replies[0].json()
+        if not isinstance(graph, dict) or (self.graph is not None and graph.get("version") == self.graph["version"]):
+            return False
+        self.on_graph(graph)
+        for start, goal in self.standing_plans:
+            try:
+                await self.plan({"start": start, "goal": goal})
+            except ValueError as exc:
+                log.warning("standing plan %s:%s refused: %s", start, goal, exc)
+        return True
+
+    async def _pump(self, key: str, cls, handler, maxsize: int) -> None:
+        inbox = self.bus.subscribe(key, maxsize=maxsize)
+        async for sample in inbox:
+            try:
+                message = decode(cls, sample.payload)
+            except MessageError as exc:
+                self.rejected += 1
+                log.warning("rejected message on %s: %s", sample.key, exc)
+                continue
+            handler(message)
+
+    async def _poll(self, stop: asyncio.Event) -> None:
+        while not stop.is_set():
+            try:
+                await self.refresh_graph()
+            except Exception as exc:  # the bus may be down a while; try again at the next poll
+                log.warning("graph refresh failed: %s", exc)
+            try:
+                await asyncio.wait_for(stop.wait(), self.poll_s)
+            except TimeoutError:
+                pass
+
+    async def run(self, stop: asyncio.Event) -> None:
+        tasks = [asyncio.ensure_future(self._pump(keys.CAMERA_STEREO, StereoFrame, self.on_frame, maxsize=4)),
+                 asyncio.ensure_future(self._pump(keys.SLAM_KEYFRAME, KeyframeEvent, self.on_keyframe, maxsize=0)),
+                 asyncio.ensure_future(self._pump(keys.SLAM_POSES, PosesEvent, lambda _m: None, maxsize=1)),
+                 asyncio.ensure_future(self._poll(stop))]
+        try:
+            await stop.wait()
+        finally:
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+
+def parse_standing(texts: list[str] | None) -> list[tuple[str, str]]:
+    pairs = []
+    for text in texts or []:
+        start, sep, goal = text.partition(":")
+        if not sep or not start or not goal:
+            raise ValueError(f"--plan takes START:GOAL keyframe ids, got {text[:40]!r}")
+        pairs.append((start, goal))
+    return pairs
+
+
+def add_bridge_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--image-every", type=int, default=1, help="send every N-th camera frame (default 1)")
+    parser.add_argument("--jpeg-quality", type=int, default=80)
+    parser.add_argument("--plan", action="append", metavar="START:GOAL",
+                        help="a standing plan, asked again whenever the map changes (repeatable)")
+    parser.add_argument("--poll", type=float, default=1.0, help="seconds between map refreshes")
+    add_bus_arguments(parser)
+
+
+def require_foxglove(prog: str) -> bool:
+    if foxglove is None:
+        print(f"{prog}: foxglove-sdk is not installed; pip install -e '.[foxglove]' (about 54 MB)", file=sys.stderr)
+        return False
+    return True
+
+
+def plan_service(bridge: FoxgloveBridge, loop: asyncio.AbstractEventLoop):
+    schema = {"type": "object", "properties": {"start": {"type": "integer"}, "goal": {"type": "integer"},
+                                               "objectives": {"type": "string"}, "max_paths": {"type": "integer"}}}
+    request = foxglove.MessageSchema(encoding="json", schema=foxglove.Schema(
+        name="mopp.PlanRequest", encoding="jsonschema", data=json.dumps(schema).encode()))
+    response = foxglove.MessageSchema(encoding="json", schema=foxglove.Schema(
+        name="mopp.Plan", encoding="jsonschema", data=PLAN_JSON_SCHEMA))
+    return foxglove.Service(PLAN_SERVICE, schema=foxglove.ServiceSchema("mopp.Plan", request=request,
+                                                                        response=response),
+                            handler=bridge.service_handler(loop))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mopp foxglove", description="Foxglove WebSocket bridge of the MOPP bus.")
+    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
+    parser.add_argument("--port", type=int, default=8765, help="Foxglove WebSocket port (default %(default)s)")
+    parser.add_argument("--record", metavar="FILE.mcap", help="also write everything into this MCAP file")
+    add_bridge_arguments(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if not require_foxglove("mopp foxglove"):
+        return 2
+    try:
+        standing = parse_standing(args.plan)
+    except ValueError as exc:
+        print(f"mopp foxglove: {exc}", file=sys.stderr)
+        return 2
+    setup_logging("foxglove")
+    return run_async(_serve(args, standing))
+
+
+async def _serve(args: argparse.Namespace, standing: list[tuple[str, str]]) -> int:
+    import signal
+
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    config = bus_config_from_args(args)
+    try:
+        bus = await Bus.open(config)
+    except Exception as exc:
+        print(f"mopp foxglove: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
+        return 1
+    context = foxglove.Context()
+    bridge = FoxgloveBridge(bus, context, image_every=args.image_every, jpeg_quality=args.jpeg_quality,
+                            poll_s=args.poll, standing_plans=standing)
+    writer = foxglove.open_mcap(args.record, allow_overwrite=True, context=context) if args.record else None
+    try:
+        server = foxglove.start_server(name="mopp", host=args.host, port=args.port, context=context,
+                                       capabilities=[foxglove.Capability.Services],
+                                       supported_encodings=["json"], services=[plan_service(bridge, loop)])
+    except Exception as exc:
+        print(f"mopp foxglove: cannot serve on {args.host}:{args.port}: {exc}", file=sys.stderr)
+        bus.close()
+        return 1
+    print(f"Foxglove bridge on ws://{args.host}:{server.port} (open it in Foxglove: Open connection -> "
+          f"Foxglove WebSocket); Ctrl-C stops", flush=True)
+    try:
+        await bridge.run(stop)
+    finally:
+        server.stop()
+        if writer is not None:
+            writer.close()
+        bus.close()
+    return 0

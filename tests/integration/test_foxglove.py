@@ -1,0 +1,146 @@
+"""``mopp record`` and ``mopp foxglove`` on a real router and planner: MCAP read back, the live server."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import free_port
+from tests.integration.webstack import open_bus, plan_of, wait_for_line
+
+pytest.importorskip("foxglove", reason="foxglove-sdk is an optional extra: pip install -e '.[foxglove]'")
+mcap_reader = pytest.importorskip("mcap.reader", reason="the mcap reader is in the test extra")
+pytestmark = pytest.mark.integration
+FRAMES = 40
+SCHEMAS = {"/camera/left": "foxglove.CompressedImage", "/slam/pose": "foxglove.PoseInFrame",
+           "/tf": "foxglove.FrameTransform", "/slam/keyframes": "foxglove.PosesInFrame",
+           "/map/scene": "foxglove.SceneUpdate", "/plan/paths": "foxglove.SceneUpdate", "/plan/result": "mopp.Plan"}
+
+
+@pytest.fixture(scope="module")
+def frames_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("synth")
+    done = subprocess.run([sys.executable, "-m", "mopp.cli", "synth", "--out", str(root), "--route", "short",
+                           "--frames", str(FRAMES), "--quiet", "--workers", "1"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    return root
+
+
+def protobuf_class(schema):
+    """The Python class of a protobuf schema stored in MCAP (a FileDescriptorSet), to decode messages."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    files = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+    pool = descriptor_pool.DescriptorPool()
+    for file in files.file:
+        pool.Add(file)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+
+
+async def record_run(endpoint: str, path: Path, frames_root: Path, events, start: int, goal: int) -> dict:
+    from mopp.record import Recorder
+
+    bus = await open_bus(endpoint)
+    try:
+        async with Recorder(bus, path) as bridge:
+            replay = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "mopp.cli", "replay", "--kitti", str(frames_root), "--sequence", "00",
+                "--rate", "1", "--wait-for", "", "--no-progress", "--connect", endpoint)
+            for event in events:  # SLAM's keyframes again (the planner already has them: no map change)
+                bus.put("mopp/slam/keyframe", event.encode())
+            assert await replay.wait() == 0
+            plan = await bridge.plan({"start": str(start), "goal": str(goal)})
+            await asyncio.sleep(0.5)
+            return {"plan": plan, "counts": dict(bridge.counts)}
+    finally:
+        bus.close()
+
+
+def test_recorded_mcap_reads_back_with_every_channel(map_stack, frames_root, tmp_path) -> None:
+    path = tmp_path / "run.mcap"
+    recorded = asyncio.run(record_run(map_stack.endpoint, path, frames_root, map_stack.events, 16, 28))
+    with path.open("rb") as stream:
+        reader = mcap_reader.make_reader(stream)
+        summary = reader.get_summary()
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert set(topics) == set(SCHEMAS)
+        for topic, schema_name in SCHEMAS.items():
+            schema = summary.schemas.get(topics[topic].schema_id)
+            assert schema.name == schema_name, topic
+            assert topics[topic].message_encoding == ("json" if topic == "/plan/result" else "protobuf")
+        counts = {topics_by_id.topic: n for topics_by_id, n in
+                  ((summary.channels[cid], n) for cid, n in summary.statistics.channel_message_counts.items())}
+        messages = {topic: [] for topic in SCHEMAS}
+        for schema, channel, message in reader.iter_messages():
+            messages[channel.topic].append((schema, message))
+    assert counts == {topic: len(m) for topic, m in messages.items()} == recorded["counts"]
+    assert counts["/camera/left"] == FRAMES
+    assert counts["/slam/pose"] == counts["/tf"] == len(map_stack.events)
+    assert counts["/map/scene"] == counts["/slam/keyframes"] >= 1 and counts["/plan/paths"] == 1
+
+    plan = recorded["plan"]
+    assert json.loads(messages["/plan/result"][0][1].data) == plan
+    scene_schema, scene_message = messages["/plan/paths"][0]
+    scene = protobuf_class(scene_schema).FromString(scene_message.data)
+    assert [e.id for e in scene.entities] == [f"path{i}" for i in range(len(plan["paths"]))]
+    assert [len(e.lines[0].points) for e in scene.entities] == [len(p["nodes"]) for p in plan["paths"]]
+    map_schema, map_message = messages["/map/scene"][-1]
+    edges = sum(len(e.lines[0].points) // 2 for e in protobuf_class(map_schema).FromString(map_message.data).entities
+                if e.id.startswith("edges/"))
+    assert edges == len(map_stack.get("mopp/graph")[0].json()["edges"])
+    image_schema, image_message = messages["/camera/left"][0]
+    image = protobuf_class(image_schema).FromString(image_message.data)
+    assert image.format == "jpeg" and image.data[:2] == b"\xff\xd8"
+
+
+async def foxglove_session(url: str, start: int, goal: int) -> dict:
+    import aiohttp
+
+    seen: dict = {"channels": set(), "services": {}, "binary": 0}
+    async with aiohttp.ClientSession() as session, session.ws_connect(url, protocols=["foxglove.sdk.v1"]) as ws:
+        assert ws.protocol == "foxglove.sdk.v1"
+        deadline = asyncio.get_running_loop().time() + 20
+        called = False
+        while asyncio.get_running_loop().time() < deadline:
+            message = await ws.receive(timeout=10)
+            if message.type == aiohttp.WSMsgType.TEXT:
+                body = json.loads(message.data)
+                if body["op"] == "advertise":
+                    seen["channels"] |= {c["topic"] for c in body["channels"]}
+                elif body["op"] == "advertiseServices":
+                    seen["services"].update({s["name"]: s["id"] for s in body["services"]})
+                elif body["op"] == "serviceCallFailure":
+                    seen["failure"] = body["message"]
+                    break
+            elif message.type == aiohttp.WSMsgType.BINARY and message.data[0] == 3:  # service call response
+                service_id, call_id, length = struct.unpack_from("<III", message.data, 1)
+                seen["response"] = json.loads(message.data[13 + length:])
+                break
+            if not called and "/mopp/plan" in seen["services"]:
+                request = json.dumps({"start": start, "goal": goal}).encode()
+                await ws.send_bytes(struct.pack("<BIII", 2, seen["services"]["/mopp/plan"], 7, 4) + b"json" + request)
+                called = True
+    return seen
+
+
+def test_live_server_advertises_channels_and_answers_the_plan_service(map_stack) -> None:
+    port = free_port()
+    process = subprocess.Popen([sys.executable, "-m", "mopp.cli", "foxglove", "--port", str(port), "--poll", "0.3",
+                                "--connect", map_stack.endpoint], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True)
+    try:
+        wait_for_line(process, "Foxglove bridge on ws://127.0.0.1:")
+        seen = asyncio.run(foxglove_session(f"ws://127.0.0.1:{port}", 16, 28))
+    finally:
+        process.terminate()
+        process.wait(10)
+    assert "failure" not in seen, seen.get("failure")
+    assert {"/map/scene", "/slam/keyframes", "/plan/paths", "/plan/result"} <= seen["channels"]
+    expected = plan_of(map_stack, 16, 28)
+    assert [p["nodes"] for p in seen["response"]["paths"]] == [p["nodes"] for p in expected["paths"]]
