@@ -61,6 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--web", action="store_true",
                         help="afterwards keep the services and the live web page (mopp web) open until Ctrl-C")
     parser.add_argument("--web-port", type=int, default=None, help="port of the page (default: mopp web's)")
+    parser.add_argument("--record", metavar="FILE.mcap",
+                        help="record the run (camera, poses, map, the plan) into an MCAP file (needs '.[foxglove]')")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -113,6 +115,7 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
             print(f"mopp demo: services did not come up: {sorted(alive)}; logs in {out / 'logs'}", file=sys.stderr)
             return 1
         timings["services_up_s"] = time.perf_counter() - t0
+        recording = await start_recording(endpoint, args.record) if args.record else None
         t1 = time.perf_counter()
         replay = [sys.executable, "-m", "services.replay", "--kitti", str(root), "--sequence", sequence,
                   "--rate", str(args.rate), "--connect", endpoint]
@@ -145,11 +148,37 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
 
         picture = draw_plan(graph, plan, out / "demo-plan.png")
         print(f"picture: {picture}")
+        if recording is not None:
+            await finish_recording(recording, plan)
         if args.web:
             await keep_web_open(endpoint, args.web_port)
         return 0 if plan["paths"] else 1
     finally:
         supervisor.stop_all()
+
+
+async def start_recording(endpoint: str, path: str):
+    """A Recorder (mopp/record.py) on its own bus session, running; None when foxglove-sdk is missing."""
+    from mopp.foxglove_bridge import require_foxglove
+
+    if not require_foxglove("mopp demo --record"):
+        return None
+    from mopp.record import Recorder
+
+    bus = await Bus.open(BusConfig(connect=[endpoint]))
+    recorder = Recorder(bus, path)
+    await recorder.__aenter__()
+    return recorder, bus
+
+
+async def finish_recording(recording, plan: dict) -> None:
+    from mopp.record import summary
+
+    recorder, bus = recording
+    recorder.bridge.on_plan(plan)
+    await recorder.__aexit__(None, None, None)
+    bus.close()
+    print(summary(recorder.bridge, recorder.path))
 
 
 async def keep_web_open(endpoint: str, port: int | None) -> None:

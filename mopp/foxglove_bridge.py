@@ -18,8 +18,7 @@ Plans are answered by the Foxglove service ``/mopp/plan`` (JSON request ``{"star
 optionally ``objectives``, ``max_paths``, ``start_xy``/``goal_xy``; the reply is the planner's JSON), and
 ``--plan START:GOAL`` asks a standing plan again whenever the map changes.
 
-Frames: Foxglove's 3D panel is z-up; MOPP's map is the first camera's frame (x right, y down, z forward).
-The ``map`` frame here is x forward, y left, z up of that first camera: ``(X, Y, Z) = (z, -x, -y)``.
+Frames: the ``map`` frame of mopp/frames.py (z up: x forward, y left of the first camera).
 """
 
 from __future__ import annotations
@@ -34,8 +33,8 @@ from collections.abc import Callable
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from mopp.frames import pose_to_map, to_map
 from shared import keys
 from shared.bus import Bus
 from shared.config import add_bus_arguments, bus_config_from_args
@@ -51,8 +50,6 @@ except ImportError:  # the optional extra is not installed: main() says so in on
     foxglove = None
 
 log = logging.getLogger("mopp.foxglove")
-# Camera (x right, y down, z forward) -> map frame for Foxglove (x forward, y left, z up).
-CAMERA_TO_MAP = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 EDGE_COLOURS = {"odometry": (0.45, 0.45, 0.45), "loop": (0.5, 0.34, 0.76), "proximity": (0.15, 0.65, 0.6),
                 "closest": (0.9, 0.6, 0.1)}
 PATH_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf",
@@ -71,17 +68,6 @@ PLAN_JSON_SCHEMA = json.dumps({
                        "cost": {"type": "array", "items": {"type": "number"}}}}},
                    "complete": {"type": "boolean"}, "reason": {"type": ["string", "null"]}}}).encode()
 TOPICS = ("/camera/left", "/slam/pose", "/tf", "/slam/keyframes", "/map/scene", "/plan/paths", "/plan/result")
-
-
-def to_map(points: np.ndarray) -> np.ndarray:
-    """(N, 3) camera-frame points -> (N, 3) points of the z-up ``map`` frame."""
-    return np.atleast_2d(np.asarray(points, dtype=np.float64)) @ CAMERA_TO_MAP.T
-
-
-def pose_to_map(pose12: list[float]) -> tuple[np.ndarray, np.ndarray]:
-    """A camera-to-world 3x4 pose -> (position, quaternion x,y,z,w) of the camera (optical axes) in ``map``."""
-    matrix = np.asarray(pose12, dtype=np.float64).reshape(3, 4)
-    return to_map(matrix[:, 3])[0], Rotation.from_matrix(CAMERA_TO_MAP @ matrix[:, :3]).as_quat()
 
 
 def parse_plan_request(payload: bytes | str) -> dict[str, str]:

@@ -1,0 +1,367 @@
+"""``mopp ros2``: Pareto plans and the map as ROS 2 topics, over rmw_zenoh, without a ROS installation.
+
+Off by default: a separate bridge process (``mopp ros2``), a bus client like any other. It publishes
+
+- ``/<prefix>/plan/path<i>`` (``nav_msgs/msg/Path``): path ``i`` of each answered plan, one pose per
+  keyframe (the camera's pose in the z-up ``map`` frame of mopp/frames.py);
+- ``/<prefix>/map`` (``visualization_msgs/msg/MarkerArray``): edges as LINE_LISTs (namespace ``edges/<kind>``),
+  keyframes as a SPHERE_LIST, vehicles as CUBEs and places where the graph has them; sent whenever the map
+  changes and every ``--map-every`` seconds (the topic is volatile, so a late ``ros2 topic echo`` sees it).
+
+Plans: ``--plan START:GOAL`` (repeatable) is asked again on every map change. The planner does not announce
+the plans other clients ask for, so only these are published (see docs/interfaces.md).
+
+Wire layout of rmw_zenoh (rmw_zenoh_cpp 0.2+ on Zenoh 1.x: Jazzy, Kilted, Rolling), from its sources
+(``liveliness_utils.cpp``, ``attachment_helpers.cpp``, ``rmw_publisher_data.cpp``):
+
+- data key ``<domain>/<topic without leading/trailing '/'>/<pkg>::msg::dds_::<Type>_/RIHS01_<sha256>``;
+- payload: CDR, little endian, with its 4-byte encapsulation header (rosbags ``serialize_cdr``);
+- attachment (without it rmw_zenoh drops the sample): Zenoh's serialisation of (int64 sequence number,
+  int64 source timestamp in ns, 16-byte gid), 33 bytes;
+- liveliness tokens ``@ros2_lv/<domain>/<zid>/<node id>/<entity id>/<NN|MP>/<enclave>/<namespace>/<node>``
+  ``[/<topic>/<type>/<hash>/<qos>]``, ``/`` inside a field written ``%``.
+
+Type hashes (RIHS01, REP 2011) and CDR come from ``rosbags`` (optional extra ``.[ros2]``, ~2 MB).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import hashlib
+import logging
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mopp.frames import pose_to_map, to_map
+from shared import keys
+from shared.bus import Bus
+from shared.config import add_bus_arguments, bus_config_from_args
+from shared.log import setup_logging
+from shared.runtime import run_async
+
+log = logging.getLogger("mopp.ros2")
+PATH_TYPE = "nav_msgs/msg/Path"
+MARKERS_TYPE = "visualization_msgs/msg/MarkerArray"
+# Reliable, volatile, keep-last 10: written as rmw_zenoh writes the QoS of a default publisher.
+DEFAULT_QOS = "::,10:,:,:,,"
+ADMIN_SPACE = "@ros2_lv"
+MARKER = {"CUBE": 1, "SPHERE_LIST": 7, "LINE_LIST": 5, "ADD": 0, "DELETEALL": 3}
+EDGE_COLOURS = {"odometry": (0.45, 0.45, 0.45), "loop": (0.5, 0.34, 0.76), "proximity": (0.15, 0.65, 0.6),
+                "closest": (0.9, 0.6, 0.1)}
+
+
+def typestore():
+    """rosbags' Jazzy type set (the type hashes of Path and MarkerArray are the same from Humble to Lyrical)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def dds_type_name(msgtype: str) -> str:
+    """``nav_msgs/msg/Path`` -> ``nav_msgs::msg::dds_::Path_`` (the DDS-mangled name rmw_zenoh keys use)."""
+    package, kind, name = msgtype.split("/")
+    return f"{package}::{kind}::dds_::{name}_"
+
+
+def mangle(name: str) -> str:
+    """A liveliness-token field: every ``/`` becomes ``%`` (so an empty namespace ``/`` is ``%``)."""
+    return name.replace("/", "%")
+
+
+def topic_key(domain: int, topic: str, msgtype: str, type_hash: str) -> str:
+    return f"{int(domain)}/{topic.strip('/')}/{dds_type_name(msgtype)}/{type_hash}"
+
+
+def node_token(domain: int, zid: str, node_id: int, namespace: str, node: str, enclave: str = "/") -> str:
+    # A node's entity id is its node id.
+    return (f"{ADMIN_SPACE}/{int(domain)}/{zid}/{node_id}/{node_id}/NN/{mangle(enclave)}/{mangle(namespace)}/"
+            f"{mangle(node)}")
+
+
+def publisher_token(domain: int, zid: str, node_id: int, entity_id: int, namespace: str, node: str, topic: str,
+                    msgtype: str, type_hash: str, qos: str = DEFAULT_QOS, enclave: str = "/") -> str:
+    return (f"{ADMIN_SPACE}/{int(domain)}/{zid}/{node_id}/{entity_id}/MP/{mangle(enclave)}/{mangle(namespace)}/"
+            f"{mangle(node)}/{mangle(topic)}/{dds_type_name(msgtype)}/{type_hash}/{qos}")
+
+
+def attachment(sequence: int, timestamp_ns: int, gid: bytes) -> bytes:
+    """rmw_zenoh's per-sample attachment: Zenoh-serialised (int64, int64, 16 bytes), 33 bytes."""
+    from zenoh.ext import Int64, z_serialize
+
+    if len(gid) != 16:
+        raise ValueError(f"a gid has 16 bytes, got {len(gid)}")
+    return z_serialize((Int64(sequence), Int64(timestamp_ns), bytes(gid))).to_bytes()
+
+
+def gid_of(token: str) -> bytes:
+    """A stable 16-byte publisher gid derived from its liveliness token (rmw_zenoh hashes the token too)."""
+    return hashlib.blake2b(token.encode(), digest_size=16).digest()
+
+
+# --- messages -----------------------------------------------------------------------------------
+
+
+class Messages:
+    """Builders of the ROS 2 messages from MOPP's graph and plan JSON (rosbags dataclasses)."""
+
+    def __init__(self, store=None) -> None:
+        self.store = store or typestore()
+        self.t = self.store.types
+
+    def stamp(self, ns: int):
+        return self.t["builtin_interfaces/msg/Time"](sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+    def header(self, ns: int, frame: str = "map"):
+        return self.t["std_msgs/msg/Header"](stamp=self.stamp(ns), frame_id=frame)
+
+    def pose(self, position, quaternion=(0.0, 0.0, 0.0, 1.0)):
+        g = self.t
+        return g["geometry_msgs/msg/Pose"](
+            position=g["geometry_msgs/msg/Point"](x=float(position[0]), y=float(position[1]), z=float(position[2])),
+            orientation=g["geometry_msgs/msg/Quaternion"](x=float(quaternion[0]), y=float(quaternion[1]),
+                                                          z=float(quaternion[2]), w=float(quaternion[3])))
+
+    def point(self, p):
+        return self.t["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2]))
+
+    def path(self, nodes: list[int], graph: dict, ns: int):
+        """One Pareto path: the camera pose at each of its keyframes."""
+        poses = {n["id"]: n.get("pose") for n in graph.get("nodes", [])}
+        header = self.header(ns)
+        stamped = []
+        for node in nodes:
+            pose = poses.get(node)
+            if pose is None or len(pose) != 12:
+                continue
+            stamped.append(self.t["geometry_msgs/msg/PoseStamped"](header=header, pose=self.pose(*pose_to_map(pose))))
+        return self.t[PATH_TYPE](header=header, poses=stamped)
+
+    def marker(self, ns: int, namespace: str, marker_id: int, kind: str, *, points=(), pose=None,
+               scale=(1.0, 1.0, 1.0), colour=(0.5, 0.5, 0.5, 1.0)):
+        t = self.t
+        return t["visualization_msgs/msg/Marker"](
+            header=self.header(ns), ns=namespace, id=marker_id, type=MARKER[kind], action=MARKER["ADD"],
+            pose=pose or self.pose((0.0, 0.0, 0.0)),
+            scale=t["geometry_msgs/msg/Vector3"](x=float(scale[0]), y=float(scale[1]), z=float(scale[2])),
+            color=t["std_msgs/msg/ColorRGBA"](r=colour[0], g=colour[1], b=colour[2], a=colour[3]),
+            lifetime=t["builtin_interfaces/msg/Duration"](sec=0, nanosec=0), frame_locked=False,
+            points=[self.point(p) for p in points], colors=[], texture_resource="",
+            texture=t["sensor_msgs/msg/CompressedImage"](header=self.header(ns), format="",
+                                                         data=np.zeros(0, dtype=np.uint8)),
+            uv_coordinates=[], text="", mesh_resource="",
+            mesh_file=t["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, dtype=np.uint8)),
+            mesh_use_embedded_materials=False)
+
+    def map_markers(self, graph: dict, ns: int):
+        """The map as a MarkerArray: DELETEALL first (a shrunk map leaves nothing behind), then the layers."""
+        from mopp.export import graph_layers, item_position
+
+        positions = {n["id"]: to_map(n["position"])[0] for n in graph.get("nodes", [])}
+        delete_all = self.marker(ns, "", 0, "CUBE")
+        delete_all.action = MARKER["DELETEALL"]
+        markers = [delete_all]
+        by_kind: dict[str, list] = {}
+        for edge in graph.get("edges", []):
+            if edge.get("a") in positions and edge.get("b") in positions:
+                by_kind.setdefault(edge.get("kind", "odometry"), []).extend([positions[edge["a"]],
+                                                                             positions[edge["b"]]])
+        for i, (kind, points) in enumerate(sorted(by_kind.items())):
+            markers.append(self.marker(ns, f"edges/{kind}", i, "LINE_LIST", points=points, scale=(0.3, 0, 0),
+                                       colour=(*EDGE_COLOURS.get(kind, (0.3, 0.3, 0.3)), 1.0)))
+        if positions:
+            markers.append(self.marker(ns, "keyframes", 0, "SPHERE_LIST", points=list(positions.values()),
+                                       scale=(0.6, 0.6, 0.6), colour=(0.33, 0.43, 0.48, 1.0)))
+        layers = graph_layers(graph)
+        for i, vehicle in enumerate(layers["vehicles"]):
+            position = item_position(vehicle)
+            if position is not None:
+                truck = vehicle.get("class") == "truck"
+                markers.append(self.marker(ns, f"vehicles/{vehicle.get('class', 'vehicle')}", i, "CUBE",
+                                           pose=self.pose(to_map(position)[0]),
+                                           scale=(8.0, 2.5, 3.2) if truck else (4.5, 1.8, 1.5),
+                                           colour=(0.43, 0.3, 0.25, 0.85) if truck else (0.9, 0.22, 0.21, 0.85)))
+        places = [to_map(p)[0] for p in (item_position(q) for q in layers["places"]) if p is not None]
+        if places:
+            markers.append(self.marker(ns, "places", 0, "SPHERE_LIST", points=places, scale=(3.0, 3.0, 0.5),
+                                       colour=(0.22, 0.29, 0.67, 0.6)))
+        return self.t[MARKERS_TYPE](markers=markers)
+
+    def cdr(self, message, msgtype: str) -> bytes:
+        return bytes(self.store.serialize_cdr(message, msgtype))
+
+
+# --- the bridge ---------------------------------------------------------------------------------
+
+
+@dataclass
+class Ros2Publisher:
+    """One rmw_zenoh-style publisher: data key, liveliness token, gid and its sequence counter."""
+
+    topic: str
+    msgtype: str
+    key: str
+    token: str
+    gid: bytes
+    sequence: int = 0
+
+
+class Ros2Bridge:
+    """Declares the node and its publishers on the bus and publishes plans and the map in rmw_zenoh layout."""
+
+    def __init__(self, bus: Bus, *, domain: int = 0, prefix: str = "mopp", node: str = "mopp_bridge",
+                 namespace: str = "/", path_topics: int = 8, map_every_s: float = 5.0, poll_s: float = 1.0,
+                 standing_plans: list[tuple[str, str]] | None = None) -> None:
+        self.bus = bus
+        self.messages = Messages()
+        self.domain, self.prefix, self.node, self.namespace = domain, prefix.strip("/"), node, namespace
+        self.map_every_s, self.poll_s = map_every_s, poll_s
+        self.standing_plans = standing_plans or []
+        self.zid = str(bus.session.info.zid())
+        self.node_id = 0
+        self.graph: dict | None = None
+        self.counts = {"paths": 0, "maps": 0, "plans": 0}
+        self.publishers: dict[str, Ros2Publisher] = {}
+        self._zenoh_publishers: dict[str, object] = {}
+        self.map_topic = f"/{self.prefix}/map"
+        self.path_topics = [f"/{self.prefix}/plan/path{i}" for i in range(path_topics)]
+
+    def declare(self) -> None:
+        """The node's token, then one publisher (token + Zenoh publisher) per topic."""
+        self.bus.declare_alive(node_token(self.domain, self.zid, self.node_id, self.namespace, self.node))
+        for entity_id, (topic, msgtype) in enumerate([(self.map_topic, MARKERS_TYPE)] +
+                                                     [(t, PATH_TYPE) for t in self.path_topics], start=1):
+            type_hash = self.messages.store.hash_rihs01(msgtype)
+            token = publisher_token(self.domain, self.zid, self.node_id, entity_id, self.namespace, self.node,
+                                    topic, msgtype, type_hash)
+            publisher = Ros2Publisher(topic, msgtype, topic_key(self.domain, topic, msgtype, type_hash), token,
+                                      gid_of(token))
+            self.publishers[topic] = publisher
+            self._zenoh_publishers[topic] = self.bus.publisher(publisher.key)
+            self.bus.declare_alive(token)
+
+    def publish(self, topic: str, message) -> None:
+        publisher = self.publishers[topic]
+        publisher.sequence += 1
+        now = time.time_ns()
+        self._zenoh_publishers[topic].put(self.messages.cdr(message, publisher.msgtype),
+                                          attachment=attachment(publisher.sequence, now, publisher.gid))
+
+    def publish_map(self) -> None:
+        if self.graph is not None:
+            self.publish(self.map_topic, self.messages.map_markers(self.graph, time.time_ns()))
+            self.counts["maps"] += 1
+
+    def publish_plan(self, plan: dict) -> None:
+        paths = plan.get("paths", [])
+        if len(paths) > len(self.path_topics):
+            log.info("plan %s->%s has %d paths; the first %d are published (--path-topics)", plan.get("start"),
+                     plan.get("goal"), len(paths), len(self.path_topics))
+        now = time.time_ns()
+        for topic, path in zip(self.path_topics, paths):
+            self.publish(topic, self.messages.path(path["nodes"], self.graph or {}, now))
+            self.counts["paths"] += 1
+        self.counts["plans"] += 1
+
+    async def ask(self, start: str, goal: str) -> dict | None:
+        replies = await self.bus.get(f"{keys.PLAN}?start={start};goal={goal}", timeout=30.0)
+        if not replies or not replies[0].ok:
+            log.warning("plan %s:%s not answered: %s", start, goal, replies[0].text() if replies else "no planner")
+            return None
+        plan = replies[0].json()
+        self.publish_plan(plan)
+        return plan
+
+    async def refresh(self) -> bool:
+        replies = await self.bus.get(keys.GRAPH, timeout=5.0)
+        if not replies or not replies[0].ok:
+            return False
+        graph = replies[0].json()
+        if not isinstance(graph, dict) or (self.graph is not None and graph.get("version") == self.graph["version"]):
+            return False
+        self.graph = graph
+        self.publish_map()
+        for start, goal in self.standing_plans:
+            await self.ask(start, goal)
+        return True
+
+    async def run(self, stop: asyncio.Event) -> None:
+        last_map = time.monotonic()
+        while not stop.is_set():
+            try:
+                if await self.refresh():
+                    last_map = time.monotonic()
+                elif time.monotonic() - last_map >= self.map_every_s:
+                    self.publish_map()
+                    last_map = time.monotonic()
+            except Exception as exc:  # the router may be away for a while; keep the tokens, try again
+                log.warning("refresh failed: %s", exc)
+            try:
+                await asyncio.wait_for(stop.wait(), self.poll_s)
+            except TimeoutError:
+                pass
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mopp ros2", description="Plans and the map as ROS 2 topics (rmw_zenoh).")
+    parser.add_argument("--domain", type=int, default=0, help="ROS_DOMAIN_ID (default 0)")
+    parser.add_argument("--prefix", default="mopp", help="topic prefix (default %(default)s: /mopp/map, ...)")
+    parser.add_argument("--node", default="mopp_bridge", help="ROS 2 node name (default %(default)s)")
+    parser.add_argument("--namespace", default="/", help="ROS 2 node namespace (default /)")
+    parser.add_argument("--path-topics", type=int, default=8, help="publish at most this many paths per plan")
+    parser.add_argument("--map-every", type=float, default=5.0, help="resend the map every N seconds")
+    parser.add_argument("--poll", type=float, default=1.0, help="seconds between map refreshes")
+    parser.add_argument("--plan", action="append", metavar="START:GOAL", help="a standing plan (repeatable)")
+    add_bus_arguments(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from mopp.foxglove_bridge import parse_standing
+
+    args = build_parser().parse_args(argv)
+    try:
+        import rosbags  # noqa: F401 - checked here so the error is one line
+    except ImportError:
+        print("mopp ros2: rosbags is not installed; pip install -e '.[ros2]'", file=sys.stderr)
+        return 2
+    try:
+        standing = parse_standing(args.plan)
+        if not 0 <= args.domain <= 232:
+            raise ValueError(f"--domain must be a ROS_DOMAIN_ID in 0..232, got {args.domain}")
+        if not args.prefix.strip("/") or "//" in args.prefix or any(c in args.prefix for c in "*?#$ "):
+            raise ValueError(f"--prefix must be a plain topic prefix such as mopp or robot1/mopp, got {args.prefix!r}")
+    except ValueError as exc:
+        print(f"mopp ros2: {exc}", file=sys.stderr)
+        return 2
+    setup_logging("ros2")
+    return run_async(_main(args, standing))
+
+
+async def _main(args: argparse.Namespace, standing: list[tuple[str, str]]) -> int:
+    import signal
+
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    config = bus_config_from_args(args)
+    try:
+        bus = await Bus.open(config)
+    except Exception as exc:
+        print(f"mopp ros2: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
+        return 1
+    try:
+        bridge = Ros2Bridge(bus, domain=args.domain, prefix=args.prefix, node=args.node, namespace=args.namespace,
+                            path_topics=args.path_topics, map_every_s=args.map_every, poll_s=args.poll,
+                            standing_plans=standing)
+        bridge.declare()
+        print(f"ROS 2 node {args.namespace.rstrip('/')}/{args.node} (domain {args.domain}) publishing "
+              f"{bridge.map_topic} and {len(bridge.path_topics)} path topics; Ctrl-C stops", flush=True)
+        await bridge.run(stop)
+    finally:
+        bus.close()
+    return 0

@@ -1,0 +1,75 @@
+"""``mopp ros2`` on a real router and planner: what a ROS 2 node on rmw_zenoh would receive, byte by byte."""
+
+from __future__ import annotations
+
+import struct
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+
+from tests.integration.webstack import plan_of, wait_for_line
+
+pytest.importorskip("rosbags", reason="rosbags is the optional extra '.[ros2]'")
+pytestmark = pytest.mark.integration
+
+
+def test_bridge_publishes_paths_and_map_in_the_rmw_zenoh_layout(map_stack) -> None:
+    from mopp.ros2 import MARKERS_TYPE, PATH_TYPE, Messages
+
+    store = Messages().store
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{map_stack.endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    samples = []
+    with zenoh.open(conf) as session:
+        # What an rmw_zenoh subscription of domain 7 declares: every topic of the domain.
+        session.declare_subscriber("7/**", lambda s: samples.append(
+            (str(s.key_expr), s.payload.to_bytes(), s.attachment.to_bytes() if s.attachment else None)))
+        process = subprocess.Popen([sys.executable, "-m", "mopp.cli", "ros2", "--domain", "7", "--prefix",
+                                    "robot1/mopp", "--plan", "16:28", "--map-every", "0.5", "--poll", "0.3",
+                                    "--connect", map_stack.endpoint], stdout=subprocess.PIPE,
+                                   stderr=subprocess.STDOUT, text=True)
+        try:
+            wait_for_line(process, "ROS 2 node /mopp_bridge (domain 7)")
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and sum("MarkerArray" in k for k, _, _ in samples) < 2:
+                time.sleep(0.1)
+            tokens = [str(r.ok.key_expr) for r in session.liveliness().get("@ros2_lv/7/**", timeout=5) if r.ok]
+        finally:
+            process.terminate()
+            process.wait(10)
+
+    path_hash, map_hash = store.hash_rihs01(PATH_TYPE), store.hash_rihs01(MARKERS_TYPE)
+    plan = plan_of(map_stack, 16, 28)
+    expected_paths = {f"7/robot1/mopp/plan/path{i}/nav_msgs::msg::dds_::Path_/{path_hash}": p
+                      for i, p in enumerate(plan["paths"][:8])}
+    map_key = f"7/robot1/mopp/map/visualization_msgs::msg::dds_::MarkerArray_/{map_hash}"
+    assert {k for k, _, _ in samples} == set(expected_paths) | {map_key}
+
+    graph = map_stack.get("mopp/graph")[0].json()
+    sequences: dict[str, list[int]] = {}
+    for key, payload, attachment in samples:
+        assert attachment is not None and len(attachment) == 33
+        sequence, stamp_ns, gid_length = struct.unpack_from("<qqB", attachment)
+        assert gid_length == 16 and abs(stamp_ns - time.time_ns()) < 120e9
+        sequences.setdefault(key, []).append(sequence)
+        if key == map_key:
+            markers = store.deserialize_cdr(payload, MARKERS_TYPE).markers
+            assert sum(len(m.points) // 2 for m in markers if m.ns.startswith("edges/")) == len(graph["edges"])
+        else:
+            path = store.deserialize_cdr(payload, PATH_TYPE)
+            assert len(path.poses) == len(expected_paths[key]["nodes"])
+    assert all(s == list(range(1, len(s) + 1)) for s in sequences.values()), sequences
+
+    node_tokens = [t for t in tokens if "/NN/" in t]
+    publishers = [t for t in tokens if "/MP/" in t]
+    assert len(node_tokens) == 1 and node_tokens[0].endswith("/NN/%/%/mopp_bridge")
+    assert len(publishers) == 9  # the map and 8 path topics
+    assert f"/%robot1%mopp%map/visualization_msgs::msg::dds_::MarkerArray_/{map_hash}/::,10:,:,:,," in \
+        next(t for t in publishers if "MarkerArray" in t)
+    zid = node_tokens[0].split("/")[2]
+    assert all(t.split("/")[2] == zid and t.split("/")[3] == "0" for t in publishers)
