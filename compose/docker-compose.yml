@@ -92,5 +92,19 @@ services:
       - ${MOPP_SECRETS:-./secrets}:/etc/mopp/zenoh:ro
       - ${MOPP_DATA:-./data}:/data:ro
 
+  # The live page (mopp web) as the read-only "viewer" user, on the host's loopback only:
+  #   docker compose -f compose/docker-compose.yml --profile web up -d web   -> http://127.0.0.1:8321/
+  web:
+    <<: *mopp
+    profiles: ["web"]
+    command: ["web", "--host", "0.0.0.0", "--port", "8321"]  # inside the container; published on loopback below
+    environment:
+      <<: *mopp-env
+      ZENOH_CONFIG: /etc/mopp/zenoh/client-viewer.json5
+    ports:
+      - "127.0.0.1:${MOPP_WEB_PORT:-8321}:8321"
+    volumes:
+      - ${MOPP_SECRETS:-./secrets}:/etc/mopp/zenoh:ro
+
 volumes:
   mopp-state:

@@ -123,3 +123,12 @@ def test_make_secrets_writes_certificates_passwords_and_configs(tmp_path):
     verify = subprocess.run(["openssl", "verify", "-CAfile", str(secrets / "ca.pem"), str(secrets / "router.pem")],
                             capture_output=True, text=True)
     assert verify.returncode == 0, verify.stdout + verify.stderr
+
+
+def test_web_page_runs_as_the_viewer_on_the_hosts_loopback():
+    result = compose("--profile", "web", "config", "--format", "json")
+    assert result.returncode == 0, result.stderr
+    web = json.loads(result.stdout)["services"]["web"]
+    assert web["command"][0] == "web"
+    assert web["environment"]["ZENOH_CONFIG"] == "/etc/mopp/zenoh/client-viewer.json5"
+    assert [(p["host_ip"], p["target"]) for p in web["ports"]] == [("127.0.0.1", 8321)]
