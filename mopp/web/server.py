@@ -43,6 +43,10 @@ STATIC_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/htm
 DEFAULT_PORT = 8321
 
 
+class WebError(RuntimeError):
+    """The page cannot be served (router unreachable, port taken); the message says which."""
+
+
 def plan_selector_from_query(query: dict[str, str]) -> str:
     """``mopp/plan`` selector from the page's query string; unknown parameters are refused (ValueError)."""
     unknown = sorted(set(query) - set(PLAN_PARAMETERS))
@@ -204,14 +208,23 @@ def make_app(view: LiveView) -> web.Application:
 
 async def serve_web(config: BusConfig, host: str, port: int, stop: asyncio.Event, poll_s: float = 1.0,
                     ready: asyncio.Future | None = None) -> None:
-    """Open the bus, serve the page on ``host:port`` until ``stop``; ``ready`` gets the URL."""
-    bus = await Bus.open(config)
+    """Open the bus, serve the page on ``host:port`` until ``stop``; ``ready`` gets the URL.
+
+    Raises WebError (one line for the user) when the router or the port is not available.
+    """
+    try:
+        bus = await Bus.open(config)
+    except Exception as exc:
+        raise WebError(f"cannot reach the router ({config.describe()}): {exc}") from None
     view = LiveView(bus, poll_s)
     runner = web.AppRunner(make_app(view), access_log=None)
     await runner.setup()
     try:
         site = web.TCPSite(runner, host, port)
-        await site.start()
+        try:
+            await site.start()
+        except OSError as exc:
+            raise WebError(f"cannot serve on {host}:{port}: {exc.strerror or exc}") from None
         bound = runner.addresses[0]
         url = f"http://{bound[0]}:{bound[1]}/" if ":" not in bound[0] else f"http://[{bound[0]}]:{bound[1]}/"
         if ready is not None and not ready.done():
@@ -261,7 +274,8 @@ async def _main(args: argparse.Namespace) -> int:
     done, _ = await asyncio.wait([task, ready], return_when=asyncio.FIRST_COMPLETED)
     if task in done and task.exception() is not None:
         exc = task.exception()
-        print(f"mopp web: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(f"mopp web: {exc}" if isinstance(exc, WebError) else f"mopp web: {type(exc).__name__}: {exc}",
+              file=sys.stderr)
         return 1
     print(f"MOPP web page on {ready.result()} (Ctrl-C stops)", flush=True)
     await task
