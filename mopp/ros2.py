@@ -21,7 +21,7 @@ Wire layout of rmw_zenoh (rmw_zenoh_cpp 0.2+ on Zenoh 1.x: Jazzy, Kilted, Rollin
 - liveliness tokens ``@ros2_lv/<domain>/<zid>/<node id>/<entity id>/<NN|MP>/<enclave>/<namespace>/<node>``
   ``[/<topic>/<type>/<hash>/<qos>]``, ``/`` inside a field written ``%``.
 
-Type hashes (RIHS01, REP 2011) and CDR come from ``rosbags`` (optional extra ``.[ros2]``, ~2 MB).
+Type hashes (RIHS01, REP 2011) and CDR come from ``rosbags`` (optional extra ``.[ros2]``).
 """
 
 from __future__ import annotations

@@ -203,8 +203,8 @@ function highlight(index) {
     node.classList.toggle("hl", mine);
     if (node.classList.contains("path")) node.classList.toggle("dim", on && !mine);
   }
-  const hl = document.querySelector("#layer-paths .path.hl");
-  if (hl) $("layer-paths").appendChild(hl);  // the highlighted route on top
+  // The highlighted route and front point on top of the others (SVG paints in document order).
+  for (const hl of document.querySelectorAll("#layer-paths .path.hl, #front .front-point.hl")) hl.parentNode.appendChild(hl);
 }
 
 function drawStatus(status) {
