@@ -140,7 +140,21 @@ def test_live_server_advertises_channels_and_answers_the_plan_service(map_stack)
     finally:
         process.terminate()
         process.wait(10)
+        process.stdout.close()
     assert "failure" not in seen, seen.get("failure")
     assert {"/map/scene", "/slam/keyframes", "/plan/paths", "/plan/result"} <= seen["channels"]
     expected = plan_of(map_stack, 16, 28)
     assert [p["nodes"] for p in seen["response"]["paths"]] == [p["nodes"] for p in expected["paths"]]
+
+
+def test_record_command_writes_the_map_for_its_duration(map_stack, tmp_path) -> None:
+    path = tmp_path / "cli.mcap"
+    done = subprocess.run([sys.executable, "-m", "mopp.cli", "record", "--out", str(path), "--duration", "2",
+                           "--plan", "16:28", "--connect", map_stack.endpoint], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert f"recorded {path}" in done.stdout
+    with path.open("rb") as stream:
+        summary = mcap_reader.make_reader(stream).get_summary()
+    counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+    assert counts["/map/scene"] >= 1 and counts["/plan/paths"] >= 1 and counts["/plan/result"] >= 1

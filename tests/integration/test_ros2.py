@@ -42,6 +42,7 @@ def test_bridge_publishes_paths_and_map_in_the_rmw_zenoh_layout(map_stack) -> No
         finally:
             process.terminate()
             process.wait(10)
+            process.stdout.close()
 
     path_hash, map_hash = store.hash_rihs01(PATH_TYPE), store.hash_rihs01(MARKERS_TYPE)
     plan = plan_of(map_stack, 16, 28)

@@ -1,8 +1,9 @@
 """``mopp web`` end to end in real headless Chromium: the live map, two clicks, the Pareto routes.
 
 The page is served by a real ``mopp web`` process on a real router and planner holding the small test
-map (tests/integration/mapfeed.py). Two mouse clicks on keyframes must give a route table equal to
-``mopp plan --json`` for those keyframes. A screenshot goes to bench/results/web-page.png.
+map (tests/integration/mapfeed.py); a keyframe sent while the page is open must appear. Two mouse
+clicks on keyframes must give a route table equal to ``mopp plan --json`` for those keyframes. A
+screenshot goes to bench/results/web-page.png.
 """
 
 from __future__ import annotations
@@ -15,9 +16,11 @@ import time
 
 import pytest
 
+from shared import keys
+from shared.messages import KeyframeEvent
 from tests.conftest import REPO_ROOT, free_port
 from tests.integration.browser import Browser, find_chromium
-from tests.integration.webstack import pick_query, wait_for_line
+from tests.integration.webstack import open_bus, pick_query, wait_for_line
 
 pytestmark = pytest.mark.integration
 SCREENSHOT = REPO_ROOT / "bench" / "results" / "web-page.png"
@@ -44,6 +47,7 @@ def web_url(map_stack):
     finally:
         process.terminate()
         process.wait(10)
+        process.stdout.close()
 
 
 def mopp_plan_json(endpoint: str, start: int, goal: int) -> dict:
@@ -64,10 +68,14 @@ ROWS = """[...document.querySelectorAll('#routes tbody tr')].map(tr => ({
   cells: [...tr.querySelectorAll('td')].slice(1).map(td => td.textContent)}))"""
 
 
-async def drive(chromium: str, url: str, profile, nodes: int, start: int, goal: int, expected_paths: int) -> dict:
+async def drive(chromium: str, url: str, profile, stack, start: int, goal: int, expected_paths: int) -> dict:
+    nodes = len(stack.events)
     async with Browser(chromium, free_port(), profile) as browser:
         await browser.navigate(url)
         await browser.wait_for(f"document.querySelectorAll('#layer-nodes circle').length === {nodes}")
+        # The map grows while the page is open: one more keyframe from "SLAM" appears without a reload.
+        await grow(stack.endpoint, stack.events[-1])
+        await browser.wait_for(f"document.querySelectorAll('#layer-nodes circle').length === {nodes + 1}")
         await browser.wait_for("document.querySelector('#services [data-service=planner]') !== null")
         services = await browser.evaluate(
             "[...document.querySelectorAll('#services li')].map(li => li.dataset.service)")
@@ -94,12 +102,22 @@ async def drive(chromium: str, url: str, profile, nodes: int, start: int, goal: 
                 "front_points": front_points, "highlighted": highlighted, "console": browser.console}
 
 
+async def grow(endpoint: str, last: KeyframeEvent) -> None:
+    bus = await open_bus(endpoint)
+    try:
+        bus.put(keys.SLAM_KEYFRAME, KeyframeEvent(
+            id=last.id + 1, frame_index=last.frame_index + 30, timestamp=last.timestamp + 3.0,
+            pose=list(last.pose[:11]) + [last.pose[11] + 3.0], prev_id=last.id, prev_frame_index=last.frame_index,
+            distance=3.0, sequence="00").encode())
+    finally:
+        bus.close()
+
+
 def test_two_clicks_give_the_route_table_of_mopp_plan(map_stack, web_url, chromium, tmp_path) -> None:
     # Keyframes 14..31 lie on the streets driven once (the revisit doubles keyframes near the start).
     start, goal, plan = pick_query(map_stack, range(14, 32))
     started = time.perf_counter()
-    seen = asyncio.run(drive(chromium, web_url, tmp_path / "profile", len(map_stack.events), start, goal,
-                             len(plan["paths"])))
+    seen = asyncio.run(drive(chromium, web_url, tmp_path / "profile", map_stack, start, goal, len(plan["paths"])))
     print(f"browser session {time.perf_counter() - started:.1f} s; screenshot {SCREENSHOT}")
     assert not [line for line in seen["console"] if line.startswith("exception")], seen["console"]
     assert {"router", "planner"} <= set(seen["services"])
