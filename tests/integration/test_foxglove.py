@@ -52,12 +52,15 @@ async def record_run(endpoint: str, path: Path, frames_root: Path, events, start
             replay = await asyncio.create_subprocess_exec(
                 sys.executable, "-m", "mopp.cli", "replay", "--kitti", str(frames_root), "--sequence", "00",
                 "--rate", "1", "--wait-for", "", "--no-progress", "--connect", endpoint)
+            bus.put("mopp/slam/keyframe", b"not msgpack")  # rejected with one log line; the bridge carries on
             for event in events:  # SLAM's keyframes again (the planner already has them: no map change)
                 bus.put("mopp/slam/keyframe", event.encode())
             assert await replay.wait() == 0
             plan = await bridge.plan({"start": str(start), "goal": str(goal)})
             await asyncio.sleep(0.5)
-            return {"plan": plan, "counts": dict(bridge.counts)}
+            with pytest.raises(ValueError, match="unknown goal keyframe 9999"):
+                await bridge.plan({"start": str(start), "goal": "9999"})
+            return {"plan": plan, "counts": dict(bridge.counts), "rejected": bridge.rejected}
     finally:
         bus.close()
 
@@ -81,6 +84,7 @@ def test_recorded_mcap_reads_back_with_every_channel(map_stack, frames_root, tmp
             messages[channel.topic].append((schema, message))
     assert counts == {topic: len(m) for topic, m in messages.items()} == recorded["counts"]
     assert counts["/camera/left"] == FRAMES
+    assert recorded["rejected"] == 1
     assert counts["/slam/pose"] == counts["/tf"] == len(map_stack.events)
     assert counts["/map/scene"] == counts["/slam/keyframes"] >= 1 and counts["/plan/paths"] == 1
 
@@ -97,6 +101,11 @@ def test_recorded_mcap_reads_back_with_every_channel(map_stack, frames_root, tmp
     image_schema, image_message = messages["/camera/left"][0]
     image = protobuf_class(image_schema).FromString(image_message.data)
     assert image.format == "jpeg" and image.data[:2] == b"\xff\xd8"
+
+
+def service_call(service_id: int, call_id: int, body: bytes) -> bytes:
+    """A Foxglove WebSocket "service call request" (binary opcode 2)."""
+    return struct.pack("<BIII", 2, service_id, call_id, 4) + b"json" + body
 
 
 async def foxglove_session(url: str, start: int, goal: int) -> dict:
@@ -116,15 +125,17 @@ async def foxglove_session(url: str, start: int, goal: int) -> dict:
                 elif body["op"] == "advertiseServices":
                     seen["services"].update({s["name"]: s["id"] for s in body["services"]})
                 elif body["op"] == "serviceCallFailure":
-                    seen["failure"] = body["message"]
-                    break
+                    seen.setdefault("failures", {})[body["callId"]] = body["message"]
             elif message.type == aiohttp.WSMsgType.BINARY and message.data[0] == 3:  # service call response
                 service_id, call_id, length = struct.unpack_from("<III", message.data, 1)
                 seen["response"] = json.loads(message.data[13 + length:])
+            if "response" in seen and len(seen.get("failures", {})) == 2:
                 break
             if not called and "/mopp/plan" in seen["services"]:
-                request = json.dumps({"start": start, "goal": goal}).encode()
-                await ws.send_bytes(struct.pack("<BIII", 2, seen["services"]["/mopp/plan"], 7, 4) + b"json" + request)
+                service = seen["services"]["/mopp/plan"]
+                await ws.send_bytes(service_call(service, 5, b"{not json"))
+                await ws.send_bytes(service_call(service, 6, json.dumps({"start": start, "goal": 99999}).encode()))
+                await ws.send_bytes(service_call(service, 7, json.dumps({"start": start, "goal": goal}).encode()))
                 called = True
     return seen
 
@@ -141,7 +152,9 @@ def test_live_server_advertises_channels_and_answers_the_plan_service(map_stack)
         process.terminate()
         process.wait(10)
         process.stdout.close()
-    assert "failure" not in seen, seen.get("failure")
+    failures = seen.get("failures", {})
+    assert set(failures) == {5, 6}, failures
+    assert "not JSON" in failures[5] and "unknown goal keyframe 99999" in failures[6]
     assert {"/map/scene", "/slam/keyframes", "/plan/paths", "/plan/result"} <= seen["channels"]
     expected = plan_of(map_stack, 16, 28)
     assert [p["nodes"] for p in seen["response"]["paths"]] == [p["nodes"] for p in expected["paths"]]
