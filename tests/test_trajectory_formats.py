@@ -15,6 +15,7 @@ from shared.kitti import read_poses_file
 
 evo_file_interface = pytest.importorskip("evo.tools.file_interface")
 EVO_APE = Path(sys.executable).with_name("evo_ape")
+EVO_TRAJ = Path(sys.executable).with_name("evo_traj")
 
 
 def random_poses(n: int, seed: int = 0) -> np.ndarray:
@@ -91,3 +92,14 @@ def test_keyframe_files_match_keyframes_txt(slam_run) -> None:
     np.testing.assert_allclose(np.array(tum.poses_se3), np.array(kitti.poses_se3), atol=1e-6)
     times = np.loadtxt(out / "trajectory.tum")[:, 0]
     np.testing.assert_allclose(tum.timestamps, times[rows[:, 1].astype(int)], atol=1e-6)
+
+
+@pytest.mark.skipif(not EVO_TRAJ.exists(), reason="evo_traj is not installed beside this Python (pip install evo)")
+def test_evo_traj_reads_the_keyframe_files(slam_run) -> None:
+    _, out = slam_run
+    count = len(np.loadtxt(out / "keyframes.txt", ndmin=2))
+    for fmt in ("tum", "kitti"):
+        done = subprocess.run([str(EVO_TRAJ), fmt, str(out / f"keyframes.{fmt}"), str(out / f"trajectory.{fmt}"),
+                               "--no_warnings"], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stdout + done.stderr
+        assert f"{count} poses" in done.stdout, done.stdout
