@@ -194,6 +194,7 @@ class FoxgloveBridge:
         self.graph: dict | None = None
         self.counts = dict.fromkeys(TOPICS, 0)
         self.rejected = 0
+        self.plan_hooks: list[Callable[[dict, dict | None], None]] = []  # (plan, graph): the ROS 2 bridge
         self.image = fc.CompressedImageChannel("/camera/left", context=context)
         self.pose = fc.PoseInFrameChannel("/slam/pose", context=context)
         self.tf = fc.FrameTransformChannel("/tf", context=context)
@@ -242,6 +243,11 @@ class FoxgloveBridge:
         ns, stamp = _now()
         self._log(self.paths, "/plan/paths", paths_scene(plan, self.graph, stamp), ns)
         self._log(self.result, "/plan/result", plan, ns)
+        for hook in self.plan_hooks:
+            try:
+                hook(plan, self.graph)
+            except Exception:
+                log.exception("plan hook failed")
 
     # --- plans --------------------------------------------------------------------------------
 
@@ -362,6 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--port", type=int, default=8765, help="Foxglove WebSocket port (default %(default)s)")
     parser.add_argument("--record", metavar="FILE.mcap", help="also write everything into this MCAP file")
     add_bridge_arguments(parser)
+    from mopp.ros2 import add_ros2_arguments
+
+    add_ros2_arguments(parser)
     return parser
 
 
@@ -391,9 +400,19 @@ async def _serve(args: argparse.Namespace, standing: list[tuple[str, str]]) -> i
     except Exception as exc:
         print(f"mopp foxglove: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
         return 1
+    from mopp.ros2 import bridge_from_args
+
+    try:
+        ros2 = bridge_from_args(bus, args)
+    except ValueError as exc:
+        print(f"mopp foxglove: {exc}", file=sys.stderr)
+        bus.close()
+        return 2
     context = foxglove.Context()
     bridge = FoxgloveBridge(bus, context, image_every=args.image_every, jpeg_quality=args.jpeg_quality,
                             poll_s=args.poll, standing_plans=standing)
+    if ros2 is not None:
+        bridge.plan_hooks.append(ros2.publish_plan)
     writer = foxglove.open_mcap(args.record, allow_overwrite=True, context=context) if args.record else None
     try:
         server = foxglove.start_server(name="mopp", host=args.host, port=args.port, context=context,
@@ -406,7 +425,7 @@ async def _serve(args: argparse.Namespace, standing: list[tuple[str, str]]) -> i
     print(f"Foxglove bridge on ws://{args.host}:{server.port} (open it in Foxglove: Open connection -> "
           f"Foxglove WebSocket); Ctrl-C stops", flush=True)
     try:
-        await bridge.run(stop)
+        await asyncio.gather(bridge.run(stop), *([ros2.run(stop)] if ros2 else []))
     finally:
         server.stop()
         if writer is not None:

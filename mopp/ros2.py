@@ -9,7 +9,8 @@ Off by default: a separate bridge process (``mopp ros2``), a bus client like any
   changes and every ``--map-every`` seconds (the topic is volatile, so a late ``ros2 topic echo`` sees it).
 
 Plans: ``--plan START:GOAL`` (repeatable) is asked again on every map change. The planner does not announce
-the plans other clients ask for, so only these are published (see docs/interfaces.md).
+the plans other clients ask for; ``mopp web --ros2`` and ``mopp foxglove --ros2`` run this bridge inside
+them and publish every plan they answer (see docs/interfaces.md).
 
 Wire layout of rmw_zenoh (rmw_zenoh_cpp 0.2+ on Zenoh 1.x: Jazzy, Kilted, Rolling), from its sources
 (``liveliness_utils.cpp``, ``attachment_helpers.cpp``, ``rmw_publisher_data.cpp``):
@@ -255,7 +256,10 @@ class Ros2Bridge:
             self.publish(self.map_topic, self.messages.map_markers(self.graph, time.time_ns()))
             self.counts["maps"] += 1
 
-    def publish_plan(self, plan: dict) -> None:
+    def publish_plan(self, plan: dict, graph: dict | None = None) -> None:
+        """Each path of ``plan`` on its topic; ``graph`` (the caller's map) is used until this bridge has its own."""
+        if self.graph is None and graph is not None:
+            self.graph = graph
         paths = plan.get("paths", [])
         if len(paths) > len(self.path_topics):
             log.info("plan %s->%s has %d paths; the first %d are published (--path-topics)", plan.get("start"),
@@ -305,6 +309,37 @@ class Ros2Bridge:
                 pass
 
 
+def add_ros2_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--ros2`` for another command (mopp web, mopp foxglove): also publish the plans it answers."""
+    group = parser.add_argument_group("ROS 2 (off by default)")
+    group.add_argument("--ros2", action="store_true",
+                       help="also publish each plan answered here, and the map, as ROS 2 topics over rmw_zenoh")
+    group.add_argument("--ros2-domain", type=int, default=0, help="ROS_DOMAIN_ID (default 0)")
+    group.add_argument("--ros2-prefix", default="mopp", help="topic prefix (default %(default)s)")
+
+
+def check_options(domain: int, prefix: str) -> None:
+    """ValueError with a clear message for a domain id or topic prefix ROS 2 would not take."""
+    if not 0 <= domain <= 232:
+        raise ValueError(f"the ROS domain id must be in 0..232, got {domain}")
+    if not prefix.strip("/") or "//" in prefix or any(c in prefix for c in "*?#$ "):
+        raise ValueError(f"the topic prefix must be plain, such as mopp or robot1/mopp, got {prefix!r}")
+
+
+def bridge_from_args(bus: Bus, args: argparse.Namespace) -> Ros2Bridge | None:
+    """The in-process bridge asked for with ``--ros2`` (declared), or None; ValueError on bad options."""
+    if not getattr(args, "ros2", False):
+        return None
+    try:
+        import rosbags  # noqa: F401 - the optional extra
+    except ImportError:
+        raise ValueError("--ros2 needs rosbags: pip install -e '.[ros2]'") from None
+    check_options(args.ros2_domain, args.ros2_prefix)
+    bridge = Ros2Bridge(bus, domain=args.ros2_domain, prefix=args.ros2_prefix)
+    bridge.declare()
+    return bridge
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mopp ros2", description="Plans and the map as ROS 2 topics (rmw_zenoh).")
     parser.add_argument("--domain", type=int, default=0, help="ROS_DOMAIN_ID (default 0)")
@@ -330,10 +365,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         standing = parse_standing(args.plan)
-        if not 0 <= args.domain <= 232:
-            raise ValueError(f"--domain must be a ROS_DOMAIN_ID in 0..232, got {args.domain}")
-        if not args.prefix.strip("/") or "//" in args.prefix or any(c in args.prefix for c in "*?#$ "):
-            raise ValueError(f"--prefix must be a plain topic prefix such as mopp or robot1/mopp, got {args.prefix!r}")
+        check_options(args.domain, args.prefix)
     except ValueError as exc:
         print(f"mopp ros2: {exc}", file=sys.stderr)
         return 2

@@ -73,6 +73,8 @@ class LiveView:
         self.status: dict = {"alive": [], "stats": {}, "stats_permitted": True, "updated": None}
         self.sockets: set[web.WebSocketResponse] = set()
         self.counters = {"graph_polls": 0, "graph_updates": 0, "plans": 0, "plan_errors": 0}
+        # Called with (plan, graph) for each plan the page got (the ROS 2 bridge of --ros2); failures are logged.
+        self.plan_hooks: list = []
 
     async def refresh_graph(self) -> bool:
         """Fetch ``mopp/graph``; True (and a push to every page) when its version changed."""
@@ -125,6 +127,11 @@ class LiveView:
         if not replies[0].ok:
             self.counters["plan_errors"] += 1
             return 400, dumps({"error": replies[0].text()})
+        for hook in self.plan_hooks:
+            try:
+                hook(replies[0].json(), self.graph)
+            except Exception:
+                log.exception("plan hook failed")
         return 200, replies[0].payload
 
     async def broadcast(self, message: bytes) -> None:
@@ -207,7 +214,7 @@ def make_app(view: LiveView) -> web.Application:
 
 
 async def serve_web(config: BusConfig, host: str, port: int, stop: asyncio.Event, poll_s: float = 1.0,
-                    ready: asyncio.Future | None = None) -> None:
+                    ready: asyncio.Future | None = None, args: argparse.Namespace | None = None) -> None:
     """Open the bus, serve the page on ``host:port`` until ``stop``; ``ready`` gets the URL.
 
     Raises WebError (one line for the user) when the router or the port is not available.
@@ -217,6 +224,7 @@ async def serve_web(config: BusConfig, host: str, port: int, stop: asyncio.Event
     except Exception as exc:
         raise WebError(f"cannot reach the router ({config.describe()}): {exc}") from None
     view = LiveView(bus, poll_s)
+    ros2 = attach_ros2(view, bus, args)
     runner = web.AppRunner(make_app(view), access_log=None)
     await runner.setup()
     try:
@@ -229,12 +237,26 @@ async def serve_web(config: BusConfig, host: str, port: int, stop: asyncio.Event
         url = f"http://{bound[0]}:{bound[1]}/" if ":" not in bound[0] else f"http://[{bound[0]}]:{bound[1]}/"
         if ready is not None and not ready.done():
             ready.set_result(url)
-        await view.run(stop)
+        await asyncio.gather(view.run(stop), *([ros2.run(stop)] if ros2 else []))
     finally:
         for socket in list(view.sockets):
             await socket.close()
         await runner.cleanup()
         bus.close()
+
+
+def attach_ros2(view: LiveView, bus: Bus, args: argparse.Namespace | None):
+    """With ``--ros2``: a ROS 2 bridge on the same bus that publishes every plan the page answers."""
+    from mopp.ros2 import bridge_from_args
+
+    try:
+        bridge = bridge_from_args(bus, args) if args is not None else None
+    except ValueError as exc:
+        bus.close()
+        raise WebError(str(exc)) from None
+    if bridge is not None:
+        view.plan_hooks.append(bridge.publish_plan)
+    return bridge
 
 
 def is_loopback(host: str) -> bool:
@@ -250,6 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port (default %(default)s; 0 = any)")
     parser.add_argument("--poll", type=float, default=1.0, help="seconds between map/status refreshes")
     add_bus_arguments(parser)
+    from mopp.ros2 import add_ros2_arguments
+
+    add_ros2_arguments(parser)
     return parser
 
 
@@ -270,7 +295,8 @@ async def _main(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     ready: asyncio.Future = loop.create_future()
-    task = asyncio.ensure_future(serve_web(bus_config_from_args(args), args.host, args.port, stop, args.poll, ready))
+    task = asyncio.ensure_future(serve_web(bus_config_from_args(args), args.host, args.port, stop, args.poll, ready,
+                                           args))
     done, _ = await asyncio.wait([task, ready], return_when=asyncio.FIRST_COMPLETED)
     if task in done and task.exception() is not None:
         exc = task.exception()

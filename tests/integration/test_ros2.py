@@ -74,3 +74,40 @@ def test_bridge_publishes_paths_and_map_in_the_rmw_zenoh_layout(map_stack) -> No
         next(t for t in publishers if "MarkerArray" in t)
     zid = node_tokens[0].split("/")[2]
     assert all(t.split("/")[2] == zid and t.split("/")[3] == "0" for t in publishers)
+
+
+def test_every_plan_the_web_page_answers_reaches_ros2(map_stack) -> None:
+    """``mopp web --ros2``: the plans users ask on the page are published as nav_msgs/Path."""
+    import json
+    import urllib.request
+
+    from mopp.ros2 import PATH_TYPE, Messages
+    from tests.conftest import free_port
+
+    store = Messages().store
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{map_stack.endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    samples = []
+    port = free_port()
+    with zenoh.open(conf) as session:
+        session.declare_subscriber("9/mopp/plan/**", lambda s: samples.append((str(s.key_expr), s.payload.to_bytes())))
+        process = subprocess.Popen([sys.executable, "-m", "mopp.cli", "web", "--port", str(port), "--ros2",
+                                    "--ros2-domain", "9", "--connect", map_stack.endpoint],
+                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            wait_for_line(process, "MOPP web page on")
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/plan?start=16&goal=28", timeout=30) as reply:
+                plan = json.load(reply)
+            wanted = min(len(plan["paths"]), 8)
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and len(samples) < wanted:
+                time.sleep(0.1)
+        finally:
+            process.terminate()
+            process.wait(10)
+            process.stdout.close()
+    assert sorted(k.split("/")[3] for k, _ in samples) == sorted(f"path{i}" for i in range(wanted))
+    by_topic = {k.split("/")[3]: store.deserialize_cdr(payload, PATH_TYPE) for k, payload in samples}
+    assert [len(by_topic[f"path{i}"].poses) for i in range(wanted)] == [len(p["nodes"]) for p in plan["paths"][:8]]
