@@ -4,7 +4,7 @@
 const SVG = "http://www.w3.org/2000/svg";
 const COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf",
                  "#bcbd22", "#7f7f7f"];
-const state = { graph: null, positions: new Map(), picks: [], plan: null, unit: 1, sticky: null };
+const state = { graph: null, positions: new Map(), picks: [], plan: null, unit: 1, sticky: null, hl: null };
 const $ = (id) => document.getElementById(id);
 
 function el(name, attrs, parent) {
@@ -50,9 +50,11 @@ function drawGraph(graph) {
     el("line", { x1: ax, y1: ay, x2: bx, y2: by, class: `edge ${e.kind}${e.counts_known === false ? " pending" : ""}` },
        $("layer-edges"));
   }
+  // Dense maps (thousands of keyframes a metre or two apart) get smaller dots, so routes stay visible.
+  const nodeRadius = state.unit * (state.positions.size > 500 ? 0.6 : 1.6);
   for (const [id, p] of state.positions) {
     const [x, y] = toSvg(p);
-    const c = el("circle", { cx: x, cy: y, r: state.unit * 1.6, class: "node", "data-id": id }, $("layer-nodes"));
+    const c = el("circle", { cx: x, cy: y, r: nodeRadius, class: "node", "data-id": id }, $("layer-nodes"));
     el("title", {}, c).textContent = `keyframe ${id}`;
   }
   const placeAt = new Map();
@@ -101,9 +103,20 @@ function onMapClick(event) {
   const point = new DOMPoint(event.clientX, event.clientY).matrixTransform($("map").getScreenCTM().inverse());
   const id = nearestNode(point.x, point.y);
   state.picks = state.picks.length >= 2 ? [id] : [...state.picks, id];
+  if (state.picks.length === 1) clearPlan();  // a new start: the old routes go (a big set is slow to repaint)
   drawEnds();
   if (state.picks.length === 2) requestPlan(state.picks[0], state.picks[1]);
   else $("plan-info").textContent = `start keyframe ${id}: now click a goal`;
+}
+
+function clearPlan() {
+  state.plan = null;
+  state.sticky = null;
+  $("layer-paths").replaceChildren();
+  $("routes").tHead.replaceChildren();
+  $("routes").tBodies[0].replaceChildren();
+  $("front").replaceChildren();
+  state.hl = null;
 }
 
 async function requestPlan(start, goal) {
@@ -160,8 +173,15 @@ function drawPlan(plan) {
   drawFront(plan);
 }
 
+// Above this many routes the map's lines take no mouse events (hit-testing thousands of long polylines
+// costs seconds per mouse move); the table and the front chart still highlight them.
+const HOVERABLE_PATHS = 200;
+
 function drawPaths(plan) {
   $("layer-paths").replaceChildren();
+  $("layer-paths").style.pointerEvents = (plan.paths || []).length > HOVERABLE_PATHS ? "none" : "";
+  $("layer-paths").classList.remove("dimmed");
+  state.hl = null;
   (plan.paths || []).forEach((path, i) => {
     const pts = path.nodes.map((n) => state.positions.get(n)).filter(Boolean).map(toSvg);
     const line = el("polyline", { points: pts.map((p) => p.join(",")).join(" "), class: "path",
@@ -196,15 +216,22 @@ function drawFront(plan) {
   });
 }
 
+// Touches only the elements of the route that gains or loses the highlight (a Pareto set may hold
+// thousands of routes); the others are dimmed through one class on their group.
 function highlight(index) {
   const on = index !== null && index !== undefined;
-  for (const node of document.querySelectorAll("#layer-paths .path, #front .front-point, #routes tbody tr")) {
-    const mine = on && Number(node.dataset.index) === index;
-    node.classList.toggle("hl", mine);
-    if (node.classList.contains("path")) node.classList.toggle("dim", on && !mine);
+  if ((on ? index : null) === state.hl) return;
+  const elements = (i) => document.querySelectorAll(
+    `#layer-paths .path[data-index="${i}"], #front .front-point[data-index="${i}"], #routes tbody tr[data-index="${i}"]`);
+  for (const node of state.hl === null ? [] : elements(state.hl)) node.classList.remove("hl");
+  $("layer-paths").classList.toggle("dimmed", on);
+  state.hl = on ? index : null;
+  if (!on) return;
+  for (const node of elements(index)) {
+    node.classList.add("hl");
+    // On top of the others (SVG paints in document order).
+    if (node.tagName !== "TR") node.parentNode.appendChild(node);
   }
-  // The highlighted route and front point on top of the others (SVG paints in document order).
-  for (const hl of document.querySelectorAll("#layer-paths .path.hl, #front .front-point.hl")) hl.parentNode.appendChild(hl);
 }
 
 function drawStatus(status) {
