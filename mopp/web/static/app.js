@@ -116,14 +116,23 @@ function clearPlan() {
   $("routes").tHead.replaceChildren();
   $("routes").tBodies[0].replaceChildren();
   $("front").replaceChildren();
+  delete $("plan-info").dataset.start;
+  delete $("plan-info").dataset.goal;
   state.hl = null;
 }
 
 async function requestPlan(start, goal) {
   $("plan-info").textContent = `asking the planner for ${start} → ${goal}…`;
   $("plan-info").className = "";
-  const response = await fetch(`/api/plan?start=${start}&goal=${goal}`);
-  const body = await response.json();
+  let response, body;
+  try {
+    response = await fetch(`/api/plan?start=${start}&goal=${goal}`);
+    body = await response.json();
+  } catch (error) {  // the mopp web process went away, or answered something that is not JSON
+    $("plan-info").textContent = `no answer from the page's server (${error.message}); is mopp web running?`;
+    $("plan-info").className = "error";
+    return;
+  }
   if (!response.ok) {
     $("plan-info").textContent = body.error || `error ${response.status}`;
     $("plan-info").className = "error";
