@@ -7,6 +7,7 @@ import json
 import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -171,3 +172,28 @@ def test_record_command_writes_the_map_for_its_duration(map_stack, tmp_path) -> 
         summary = mcap_reader.make_reader(stream).get_summary()
     counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
     assert counts["/map/scene"] >= 1 and counts["/plan/paths"] >= 1 and counts["/plan/result"] >= 1
+
+
+def test_record_until_end_stops_by_itself_after_the_replay(map_stack, frames_root, tmp_path) -> None:
+    path = tmp_path / "until-end.mcap"
+    recorder = subprocess.Popen([sys.executable, "-m", "mopp.cli", "record", "--out", str(path), "--until-end",
+                                 "--settle", "1", "--connect", map_stack.endpoint],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for_line(recorder, "recording into")
+        time.sleep(0.5)  # its subscriptions reach the router
+        replay = subprocess.run([sys.executable, "-m", "mopp.cli", "replay", "--kitti", str(frames_root),
+                                 "--sequence", "00", "--rate", "0", "--wait-for", "", "--no-progress",
+                                 "--connect", map_stack.endpoint], capture_output=True, text=True, timeout=120)
+        assert replay.returncode == 0, replay.stderr
+        assert recorder.wait(30) == 0
+        output = recorder.stdout.read()
+    finally:
+        if recorder.poll() is None:
+            recorder.kill()
+        recorder.stdout.close()
+    assert f"recorded {path}" in output and "/camera/left " in output
+    with path.open("rb") as stream:
+        summary = mcap_reader.make_reader(stream).get_summary()
+    counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+    assert counts["/camera/left"] >= 1 and counts["/map/scene"] >= 1
