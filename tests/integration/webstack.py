@@ -21,8 +21,8 @@ def pick_query(stack: Stack, candidates: range) -> tuple[int, int, dict]:
     """The two keyframes of ``candidates`` furthest apart whose Pareto set has at least two routes."""
     best = None
     ids = list(candidates)
-    for a in ids[::3]:
-        for b in ids[::3]:
+    for a in ids:
+        for b in ids:
             if b <= a + 4:
                 continue
             plan = plan_of(stack, a, b)

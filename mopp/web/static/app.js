@@ -32,10 +32,15 @@ function drawGraph(graph) {
   state.graph = graph;
   state.positions = new Map((graph.nodes || []).map((n) => [n.id, n.position]));
   const pts = [...state.positions.values()].map(toSvg);
-  const vehicles = layer(graph, "vehicles"), places = layer(graph, "places"), segments = layer(graph, "segments");
+  const vehicles = layer(graph, "vehicles");
+  // The planner's place layer: {nodes: [{id, position, keyframe, keyframes}], edges: [{a, b, kind, costs}], ...}
+  const placeLayer = graph.places && !Array.isArray(graph.places) ? graph.places : null;
+  const places = placeLayer ? (placeLayer.nodes || []) : layer(graph, "places");
+  const segments = placeLayer ? (placeLayer.edges || []) : layer(graph, "segments");
   for (const v of [...vehicles, ...places]) { const p = itemPosition(v); if (p) pts.push(toSvg(p)); }
   $("graph-info").textContent = `map v${graph.version}: ${(graph.nodes || []).length} keyframes, ` +
-    `${(graph.edges || []).length} edges` + (vehicles.length ? `, ${vehicles.length} vehicles` : "");
+    `${(graph.edges || []).length} edges` + (placeLayer ? `, ${places.length} places` : "") +
+    (vehicles.length ? `, ${vehicles.length} vehicles` : "");
   for (const id of ["layer-edges", "layer-nodes", "layer-vehicles", "layer-places", "layer-segments"]) $(id).replaceChildren();
   if (!pts.length) return;
   const xs = pts.map((p) => p[0]), ys = pts.map((p) => p[1]);
@@ -62,12 +67,13 @@ function drawGraph(graph) {
     const q = itemPosition(p); if (!q) continue;
     placeAt.set(p.id, q);
     const [x, y] = toSvg(q);
-    el("circle", { cx: x, cy: y, r: state.unit * 4, class: "place" }, $("layer-places"));
+    el("circle", { cx: x, cy: y, r: state.unit * (places.length > 300 ? 0.8 : 1.5), class: "place" }, $("layer-places"));
   }
   for (const s of segments) {
     const a = placeAt.get(s.a), b = placeAt.get(s.b);
     if (!a || !b) continue;
-    el("line", { x1: toSvg(a)[0], y1: toSvg(a)[1], x2: toSvg(b)[0], y2: toSvg(b)[1], class: "segment" }, $("layer-segments"));
+    el("line", { x1: toSvg(a)[0], y1: toSvg(a)[1], x2: toSvg(b)[0], y2: toSvg(b)[1],
+                 class: `segment ${s.kind || ""}` }, $("layer-segments"));
   }
   for (const v of vehicles) {
     const q = itemPosition(v); if (!q) continue;
