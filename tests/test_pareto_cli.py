@@ -84,7 +84,7 @@ def test_max_paths_and_all_paths(edges_file: Path, capsys: pytest.CaptureFixture
         (["--start", "1", "--goal", "4", "--objectives", "cars"], "neither an index"),
         (["--start", "1", "--goal", "4", "--objectives", "1,1"], "twice"),
         (["--start", "1", "--goal", "4", "--max-paths", "0"], "--max-paths"),
-        (["--start", "one", "--goal", "4"], "invalid int value"),
+        (["--start", "one", "--goal", "4"], "node ids must be integers"),
     ],
 )
 def test_bad_input_exits_2(edges_file: Path, capsys: pytest.CaptureFixture[str], argv: list[str],
@@ -118,3 +118,57 @@ def test_reader_errors_name_the_line(tmp_path: Path, text: str, where: str) -> N
     path.write_text(text)
     with pytest.raises(EdgeFileError, match=where):
         read_edges_csv(path)
+
+
+# --- one edges format for `mopp slam --out` and `mopp pareto --edges` (issue 14, items 5 and 9) ---------
+
+SLAM_EDGES = "kind,a,b,distance\nodometry,0,1,1.500000\nodometry,1,2,2.000000\nloop,0,2,3.000000\n"
+
+
+def test_reads_the_edges_csv_that_mopp_slam_writes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "edges.csv"
+    path.write_text(SLAM_EDGES)
+    out = run_json(capsys, "--edges", str(path), "--start", "0", "--goal", "2", "--json")
+    assert out["paths"] == [{"nodes": [0, 2], "cost": [3]}]  # the loop edge is shorter than 1.5 + 2
+    assert main(["--edges", str(path), "--start", "0", "--goal", "2", "--objectives", "distance"]) == 0
+    assert capsys.readouterr().out.splitlines()[0].split() == ["#", "distance", "hops", "path"]
+
+
+def test_kind_column_needs_the_header(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "edges.csv"
+    path.write_text("a,b,distance\n0,1,1.0\nloop,1,2,1.0\n")  # header without kind: every row u,v,cost
+    assert main(["--edges", str(path), "--start", "0", "--goal", "2"]) == 2
+    assert "edges.csv:3: expected 3 columns" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("1,2,1e308,1\n2,3,1e308,1\n", "costs too large: the sum of objective c1 over all edges overflows"),
+        ("1,2,1,1e308\n2,3,1,1e308\n", "sum of objective c2"),
+        ("1,12345678901234567890,1\n", "node id 12345678901234567890 does not fit in a signed 64-bit integer"),
+        ("1,1_0,1\n", "node ids must be integers"),
+    ],
+)
+def test_bad_values_exit_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
+                                        message: str) -> None:
+    path = tmp_path / "edges.csv"
+    path.write_text(text)
+    assert main(["--edges", str(path), "--start", "1", "--goal", "3"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_unreadable_edge_files_exit_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    latin1 = tmp_path / "latin1.csv"
+    latin1.write_bytes("# Straße\n1,2,1\n".encode("latin-1"))
+    for path, message in [(latin1, "latin1.csv: not UTF-8 text (byte 0xdf"),
+                          (tmp_path, "cannot read the edge file")]:
+        assert main(["--edges", str(path), "--start", "1", "--goal", "2"]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1
+
+
+def test_start_id_too_large_is_a_usage_error(edges_file: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--edges", str(edges_file), "--start", "12345678901234567890", "--goal", "4"]) == 2
+    assert "does not fit in a signed 64-bit integer" in capsys.readouterr().err

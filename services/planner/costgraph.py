@@ -20,7 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CostGraph", "EdgeFileError", "read_edges_csv"]
+from shared import edgefile
+
+__all__ = ["CostGraph", "EdgeFile", "EdgeFileError", "read_edge_file", "read_edges_csv"]
 
 # Optional header of the benchmark format: "# n=400 m=724 k=3".
 _HEADER = re.compile(r"^#\s*n=(\d+)\s+m=(\d+)\s+k=(\d+)\s*$")
@@ -83,8 +85,9 @@ class CostGraph:
             The compiled graph.
 
         Raises:
-            ValueError: ``num_objectives < 1``, a cost vector of the wrong length, or a negative, NaN or
-                infinite cost (the message names the edge).
+            ValueError: ``num_objectives < 1``, a cost vector of the wrong length, a negative, NaN or
+                infinite cost (the message names the edge), costs whose column sums overflow a double,
+                or a node id outside the signed 64-bit range.
             TypeError: a node id that is not an integer.
         """
         if num_objectives < 1:
@@ -114,6 +117,7 @@ class CostGraph:
             vs.append(dense(v))
             rows.append(_checked_cost(cost, num_objectives, f"edge #{number} ({u}, {v})"))
         edge_costs = np.asarray(rows, dtype=np.float64).reshape(len(rows), num_objectives)
+        _check_sums(edge_costs)
         return cls._compile(
             np.asarray(order, dtype=np.int64),
             index,
@@ -227,7 +231,24 @@ class CostGraph:
 def _as_node_id(node: object) -> int:
     if isinstance(node, bool) or not isinstance(node, (int, np.integer)):
         raise TypeError(f"node ids must be integers, got {node!r}")
+    if not -(2**63) <= int(node) < 2**63:
+        raise ValueError(f"node id {node} does not fit in a signed 64-bit integer")
     return int(node)
+
+
+def _check_sums(edge_costs: np.ndarray) -> None:
+    """Refuse costs whose sums could overflow to ``inf`` (that would turn answers wrong, not slow).
+
+    A loopless path uses each edge at most once, so its cost is at most the column sum ``S``; a search
+    also adds a lower bound of at most ``S`` to it. ``2 * S`` finite keeps every sum finite.
+    """
+    with np.errstate(over="ignore"):
+        doubled = 2.0 * edge_costs.sum(axis=0)
+    bad = np.flatnonzero(~np.isfinite(doubled))
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(f"costs too large: the sum of objective c{i + 1} over all edges overflows a double "
+                         f"(largest cost {edge_costs[:, i].max():.3g}); scale that objective down")
 
 
 def _checked_cost(cost: Sequence[float], k: int, where: str) -> list[float]:
@@ -260,48 +281,91 @@ def _csr(
 
 
 def read_edges_csv(path: str | Path, directed: bool = False) -> CostGraph:
-    """Read an edge file: rows ``u,v,c1,...,ck``; lines starting with ``#`` and blank lines are skipped.
+    """Read an edge file (the ``edges.csv`` format of :mod:`shared.edgefile`) into a graph.
 
-    The number of objectives ``k`` is taken from the first data row; every row must have the same number
-    of columns. If the first line is the benchmark header ``# n=<n> m=<m> k=<k>``, nodes ``1..n`` are
-    declared (so isolated nodes exist and a query to them reports "unreachable") and ``m`` and ``k``
-    are checked against the rows.
+    Same as :func:`read_edge_file` without the column names.
+    """
+    return read_edge_file(path, directed).graph
+
+
+@dataclass(frozen=True)
+class EdgeFile:
+    """An edge file read by :func:`read_edge_file`: the graph and the names of its cost columns."""
+
+    graph: CostGraph
+    names: tuple[str, ...]
+
+
+def read_edge_file(path: str | Path, directed: bool = False) -> EdgeFile:
+    """Read an edge file: rows ``[kind,]u,v,c1,...,ck`` (format: :mod:`shared.edgefile`).
+
+    The number of objectives ``k`` is taken from the header row or the first data row; every row must
+    have the same number of columns. If the first line is the benchmark header ``# n=<n> m=<m> k=<k>``,
+    nodes ``1..n`` are declared (so isolated nodes exist and a query to them reports "unreachable") and
+    ``m`` and ``k`` are checked against the rows. Files written by ``mopp slam --out`` (header
+    ``kind,a,b,distance``) read as one objective named ``distance``.
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        EdgeFileError: a malformed row (wrong column count, non-integer id, non-number or negative cost)
-            or a header that disagrees with the rows; the message gives the file and line number.
+        EdgeFileError: anything else that makes the file unusable, in one line naming the file (and the
+            line): not readable (a directory, no permission), not UTF-8 text, a malformed row (wrong
+            column count, non-integer or out-of-range id, non-number or negative cost), a header that
+            disagrees with the rows, or costs so large that path costs would overflow.
     """
     path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise
+    except UnicodeDecodeError as exc:
+        raise EdgeFileError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset "
+                            f"{exc.start})") from None
+    except OSError as exc:
+        raise EdgeFileError(f"{path}: cannot read the edge file: {exc.strerror or exc}") from None
+    return _parse_edges(path, text.splitlines(), directed)
+
+
+def _parse_edges(path: Path, lines: list[str], directed: bool) -> EdgeFile:
     header: tuple[int, int, int] | None = None
+    columns: edgefile.EdgeColumns | None = None
     edges: list[tuple[int, int, list[float]]] = []
     k: int | None = None
-    with path.open("r", encoding="utf-8") as stream:
-        for number, raw in enumerate(stream, start=1):
-            line = raw.strip()
-            if not line:
-                continue
-            if line.startswith("#"):
-                match = _HEADER.match(line)
-                if number == 1 and match:
-                    header = (int(match[1]), int(match[2]), int(match[3]))
-                continue
-            fields = [f.strip() for f in line.split(",")]
-            if k is None:
-                k = len(fields) - 2
-                if k < 1:
-                    raise EdgeFileError(f"{path}:{number}: a row needs u,v and at least one cost: {line!r}")
-            if len(fields) != k + 2:
-                raise EdgeFileError(f"{path}:{number}: expected {k + 2} columns, got {len(fields)}: {line!r}")
-            try:
-                u, v = int(fields[0]), int(fields[1])
-            except ValueError as exc:
-                raise EdgeFileError(f"{path}:{number}: node ids must be integers: {line!r}") from exc
-            try:
-                cost = _checked_cost(fields[2:], k, "row")
-            except ValueError as exc:
-                raise EdgeFileError(f"{path}:{number}: {exc}: {line!r}") from exc
-            edges.append((u, v, cost))
+    has_kind = False
+    for number, raw in enumerate(lines, start=1):
+        line = raw.strip()
+        if not line:
+            continue
+        if line.startswith("#"):
+            match = _HEADER.match(line)
+            if number == 1 and match:
+                header = (int(match[1]), int(match[2]), int(match[3]))
+            continue
+        fields = [f.strip() for f in line.split(",")]
+        where = f"{path}:{number}"
+        if k is None and columns is None and edgefile.is_header(fields):
+            columns = edgefile.header_columns(fields)
+            has_kind, k = columns.has_kind, len(columns.names)
+            if k < 1:
+                raise EdgeFileError(f"{where}: the header row names no cost column: {_short(line)}")
+            continue
+        ids_at = 1 if has_kind else 0  # only a header row starting with "kind" declares that column
+        if k is None:
+            k = len(fields) - 2 - ids_at
+            if k < 1:
+                raise EdgeFileError(f"{where}: a row needs {'kind,' if has_kind else ''}u,v and at least "
+                                    f"one cost: {_short(line)}")
+        if len(fields) != k + 2 + ids_at:
+            raise EdgeFileError(f"{where}: expected {k + 2 + ids_at} columns, got {len(fields)}: "
+                                f"{_short(line)}")
+        try:
+            u, v = edgefile.parse_node_id(fields[ids_at]), edgefile.parse_node_id(fields[ids_at + 1])
+        except ValueError as exc:
+            raise EdgeFileError(f"{where}: {exc}: {_short(line)}") from None
+        try:
+            cost = _checked_cost(fields[ids_at + 2:], k, "row")
+        except ValueError as exc:
+            raise EdgeFileError(f"{where}: {exc}: {_short(line)}") from None
+        edges.append((u, v, cost))
     if k is None:
         if header is None:
             raise EdgeFileError(f"{path}: no edges and no '# n=.. m=.. k=..' header")
@@ -316,4 +380,14 @@ def read_edges_csv(path: str | Path, directed: bool = False) -> CostGraph:
         if bad is not None:
             raise EdgeFileError(f"{path}: edge {bad} has a node outside 1..{n} declared by the header")
         nodes = range(1, n + 1)
-    return CostGraph.from_edges(edges, k, directed=directed, nodes=nodes)
+    names = columns.names if columns is not None else tuple(f"c{i + 1}" for i in range(k))
+    try:
+        graph = CostGraph.from_edges(edges, k, directed=directed, nodes=nodes)
+    except ValueError as exc:  # costs whose sums overflow
+        raise EdgeFileError(f"{path}: {exc}") from None
+    return EdgeFile(graph, names)
+
+
+def _short(line: str, limit: int = 80) -> str:
+    """A row quoted for an error message, cut to ``limit`` characters (a bad file can have huge lines)."""
+    return repr(line if len(line) <= limit else line[:limit] + "...")

@@ -5,8 +5,9 @@ Usage::
     mopp pareto --edges FILE --start S --goal G [--objectives 1,3 | c1,c3] [--directed]
                 [--all-paths] [--max-paths N] [--backend auto|compiled|python] [--json]
 
-``FILE`` holds rows ``u,v,c1,...,ck`` (``#`` lines are comments; see
-:func:`services.planner.costgraph.read_edges_csv`). Output is a table, or with ``--json`` one object
+``FILE`` holds rows ``[kind,]u,v,c1,...,ck`` with an optional header row naming the columns: the
+``edges.csv`` format of :mod:`shared.edgefile`, which ``mopp slam --out`` writes (``#`` lines are
+comments). Output is a table, or with ``--json`` one object
 ``{"paths": [{"nodes": [...], "cost": [...]}, ...], "complete": bool, "reason": str|null, "elapsed_s": s}``.
 Exit status: 0 on success (an unreachable goal included), 2 on bad input (missing file, malformed row,
 unknown node, bad option).
@@ -19,8 +20,9 @@ import json
 import sys
 from collections.abc import Sequence
 
-from services.planner.costgraph import CostGraph, EdgeFileError, read_edges_csv
+from services.planner.costgraph import CostGraph, EdgeFileError, read_edge_file
 from services.planner.pareto import BACKENDS, ParetoResult, UnknownNodeError, pareto_paths
+from shared import edgefile
 
 __all__ = ["main", "parse_objectives"]
 
@@ -31,16 +33,22 @@ class UsageError(ValueError):
     """A command-line value that cannot be used (reported on stderr with exit status 2)."""
 
 
-def parse_objectives(text: str, num_objectives: int) -> list[int]:
-    """Turn ``"1,3"`` or ``"c1,c3"`` (1-based) into 0-based objective indices.
+def parse_objectives(text: str, num_objectives: int, names: Sequence[str] = ()) -> list[int]:
+    """Turn ``"1,3"``, ``"c1,c3"`` (1-based) or column names from the file's header into 0-based indices.
+
+    >>> parse_objectives("c3,1", 3), parse_objectives("distance", 1, ["distance"])
+    ([2, 0], [0])
 
     Raises:
         UsageError: an empty item, an unknown name, or an index outside ``1..num_objectives``.
     """
     indices = []
     for item in (part.strip() for part in text.split(",")):
+        if item in names:
+            indices.append(list(names).index(item))
+            continue
         number = item[1:] if item.lower().startswith("c") else item
-        if not number.isdigit():
+        if not (number.isascii() and number.isdigit()):
             raise UsageError(f"--objectives: {item!r} is neither an index (1..{num_objectives}) nor a name "
                              f"c1..c{num_objectives}")
         index = int(number)
@@ -53,12 +61,20 @@ def parse_objectives(text: str, num_objectives: int) -> list[int]:
     return indices
 
 
+def _node_id(text: str) -> int:
+    try:
+        return edgefile.parse_node_id(text.strip())
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mopp pareto", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--edges", required=True, help="edge file: rows u,v,c1,...,ck")
-    parser.add_argument("--start", required=True, type=int, help="start node id")
-    parser.add_argument("--goal", required=True, type=int, help="goal node id")
+    parser.add_argument("--edges", required=True, help="edge file: rows [kind,]u,v,c1,...,ck (as mopp slam "
+                                                       "--out writes)")
+    parser.add_argument("--start", required=True, type=_node_id, help="start node id")
+    parser.add_argument("--goal", required=True, type=_node_id, help="goal node id")
     parser.add_argument("--objectives", help="objectives to use, in order: 1-based indices or names, "
                                              "e.g. 1,3 or c1,c3 (default: all)")
     parser.add_argument("--directed", action="store_true", help="an edge u,v allows u -> v only")
@@ -78,10 +94,10 @@ def main(argv: list[str]) -> int:
     except SystemExit as exc:  # argparse has printed the usage message already
         return int(exc.code or 0)
     try:
-        graph = read_edges_csv(args.edges, directed=args.directed)
-        names = [f"c{i + 1}" for i in range(graph.num_objectives)]
+        edge_file = read_edge_file(args.edges, directed=args.directed)
+        graph, names = edge_file.graph, list(edge_file.names)
         if args.objectives:
-            chosen = parse_objectives(args.objectives, graph.num_objectives)
+            chosen = parse_objectives(args.objectives, graph.num_objectives, names)
             graph = graph.objectives_subset(chosen)
             names = [names[i] for i in chosen]
         if args.max_paths is not None and args.max_paths < 1:

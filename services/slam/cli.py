@@ -5,8 +5,9 @@ Writes into ``--out``:
 - ``trajectory.txt``: KITTI format, one line per frame (camera-to-world 3x4, row-major), after the final
   pose-graph optimisation: each frame re-anchored to its optimised reference keyframe.
 - ``keyframes.txt``: ``keyframe_id frame_index`` followed by the 12 numbers of the final keyframe pose.
-- ``edges.csv``: header ``kind,a,b,distance``; ``odometry`` edges between consecutive keyframes (distance
-  travelled, metres) and ``loop`` edges accepted by the back end.
+- ``edges.csv`` (format: :mod:`shared.edgefile`, which ``mopp pareto --edges`` reads): header
+  ``kind,a,b,distance``; ``odometry`` edges between consecutive keyframes (distance travelled, metres) and
+  ``loop`` edges accepted by the back end.
 
 Exit status: 0 on success, 2 on bad arguments or a missing/truncated dataset, 1 when the back end fails.
 """
@@ -21,6 +22,7 @@ import numpy as np
 
 from services.slam.camera import StereoCamera
 from services.slam.system import SlamRun, run_sequence
+from shared.edgefile import write_edges_csv
 from shared.kitti import DatasetError, KittiSequence, write_poses_file
 
 __all__ = ["build_parser", "main", "write_outputs"]
@@ -52,8 +54,7 @@ def write_outputs(run: SlamRun, out_dir: Path) -> None:
         pose = np.asarray(run.keyframe_poses[kf.id])[:3, :4].reshape(-1)
         lines.append(f"{kf.id} {kf.frame_index} " + " ".join(f"{v:.9e}" for v in pose))
     (out_dir / "keyframes.txt").write_text("".join(line + "\n" for line in lines))
-    rows = ["kind,a,b,distance"] + [f"{e.kind},{e.a},{e.b},{e.distance:.6f}" for e in run.edges]
-    (out_dir / "edges.csv").write_text("\n".join(rows) + "\n")
+    write_edges_csv(out_dir / "edges.csv", [(e.kind, e.a, e.b, [e.distance]) for e in run.edges], ["distance"])
 
 
 def _start_backend(camera: StereoCamera):  # noqa: ANN202 - the back end is optional, typed there
