@@ -1,0 +1,117 @@
+"""Old against new: ``bench/bench_planner.py`` of two commits, interleaved in one run, medians side by side.
+
+Run from the repository root::
+
+    .venv/bin/python -m bench.compare_planner --old fbbd0a9 [--new WORKTREE] [--rounds 3] [--repeat 5]
+
+``--old`` is a commit: its tree is exported with ``git archive`` into a temporary folder (so it compiles
+into its own numba cache). ``--new`` is this working tree (default). Each round runs both trees' own
+``bench/bench_planner.py --tc-cap 0 --skip-huge`` once, alternating which goes first, so that load on the
+shared machine hits both alike. Per query it takes the median over the rounds of each run's median search
+time, and writes ``bench/results/planner-ab-<date>.md`` with the ratio new/old. The Pareto sizes of both
+must equal the expected ones (bench_planner exits non-zero otherwise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tarfile
+import tempfile
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def export_commit(commit: str, into: Path) -> Path:
+    """The tree of ``commit`` as plain files under ``into`` (no .git)."""
+    archive = into / "tree.tar"
+    subprocess.run(["git", "-C", str(REPO_ROOT), "archive", "--format=tar", "-o", str(archive), commit],
+                   check=True)
+    tree = into / "old"
+    with tarfile.open(archive) as tar:
+        tar.extractall(tree, filter="data")
+    return tree
+
+
+def run_bench(tree: Path, repeat: int, out: Path, extra: list[str]) -> dict:
+    """One ``bench_planner.py`` run inside ``tree``; its JSON result."""
+    out.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    command = [sys.executable, "bench/bench_planner.py", "--tc-cap", "0", "--skip-huge", "--repeat", str(repeat),
+               "--out", str(out), *extra]
+    done = subprocess.run(command, cwd=tree, env=env, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise SystemExit(f"bench_planner failed in {tree} (rc {done.returncode}):\n{done.stdout[-2000:]}"
+                         f"\n{done.stderr[-2000:]}")
+    (result,) = out.glob("planner-*.json")
+    data = json.loads(result.read_text())
+    result.unlink()
+    return data
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--old", required=True, help="commit of the old code")
+    parser.add_argument("--new", type=Path, default=REPO_ROOT, help="tree of the new code (default: this one)")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=5, help="search runs per query inside each bench run")
+    parser.add_argument("--instances", default=None, help="comma-separated instance names (default: all)")
+    parser.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "results")
+    args = parser.parse_args(argv)
+    extra = ["--instances", args.instances] if args.instances else []
+    with tempfile.TemporaryDirectory(prefix="compare-planner-") as tmp:
+        trees = {"old": export_commit(args.old, Path(tmp)), "new": args.new.resolve()}
+        times: dict[str, dict[tuple[str, int, int], list[float]]] = {"old": {}, "new": {}}
+        sizes: dict[str, dict[tuple[str, int, int], int]] = {"old": {}, "new": {}}
+        kinds: dict[tuple[str, int, int], str] = {}
+        for number in range(args.rounds):
+            order = ["old", "new"] if number % 2 == 0 else ["new", "old"]
+            for which in order:
+                data = run_bench(trees[which], args.repeat, Path(tmp) / f"out-{which}", extra)
+                for row in data["rows"]:
+                    key = (row["instance"], row["start"], row["goal"])
+                    times[which].setdefault(key, []).append(row["search_s"])
+                    sizes[which][key] = row["size"]
+                    kinds[key] = row["kind"]
+                print(f"round {number + 1}/{args.rounds}: {which} done", flush=True)
+    text = report(args, times, sizes, kinds)
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / f"planner-ab-{datetime.date.today().isoformat()}.md"
+    path.write_text(text)
+    print(text)
+    print(f"wrote {path}")
+    return 0 if sizes["old"] == sizes["new"] else 1
+
+
+def report(args: argparse.Namespace, times: dict, sizes: dict, kinds: dict) -> str:
+    lines = [f"# Planner kernels: old ({args.old}) against new, interleaved in one run",
+             "",
+             f"`python -m bench.compare_planner --old {args.old} --rounds {args.rounds} --repeat {args.repeat}`"
+             f" on {os.cpu_count()} CPUs (shared machine; load at the end {os.getloadavg()[0]:.1f}). Each cell: "
+             f"median over {args.rounds} interleaved runs of `bench/bench_planner.py --tc-cap 0 --skip-huge` "
+             f"of that run's median search time ({args.repeat} searches; heuristic excluded).",
+             "",
+             "| instance | query | size old / new | variant | old ms | new ms | new / old |",
+             "|---|---|---|---|---|---|---|"]
+    ratios = []
+    for key in sorted(times["new"]):
+        old, new = statistics.median(times["old"][key]), statistics.median(times["new"][key])
+        ratios.append(new / old)
+        lines.append(f"| {key[0]} | {key[1]}-{key[2]} | {sizes['old'][key]} / {sizes['new'][key]} | {kinds[key]} "
+                     f"| {old * 1000:.2f} | {new * 1000:.2f} | {new / old:.2f} |")
+    total_old = sum(statistics.median(v) for v in times["old"].values())
+    total_new = sum(statistics.median(v) for v in times["new"].values())
+    lines += ["", f"Sum of the medians: old {total_old * 1000:.1f} ms, new {total_new * 1000:.1f} ms "
+                  f"(new / old {total_new / total_old:.3f}); median per-query ratio "
+                  f"{statistics.median(ratios):.3f}."]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
