@@ -2,10 +2,11 @@
 
 Run from the repository root::
 
-    .venv/bin/python -m bench.compare_planner --old fbbd0a9 [--new WORKTREE] [--rounds 3] [--repeat 5]
+    .venv/bin/python -m bench.compare_planner --old fbbd0a9 [--new HEAD] [--rounds 3] [--repeat 5]
 
-``--old`` is a commit: its tree is exported with ``git archive`` into a temporary folder (so it compiles
-into its own numba cache). ``--new`` is this working tree (default). Each round runs both trees' own
+``--old`` and ``--new`` are commits (``--new`` defaults to this working tree, uncommitted edits
+included): each tree is exported with ``git archive`` into a temporary folder, so each compiles into its
+own numba cache and edits made while the comparison runs cannot leak into it. Each round runs both trees' own
 ``bench/bench_planner.py --tc-cap 0 --skip-huge`` once, alternating which goes first, so that load on the
 shared machine hits both alike. Per query it takes the median over the rounds of each run's median search
 time, and writes ``bench/results/planner-ab-<date>.md`` with the ratio new/old. The Pareto sizes of both
@@ -26,14 +27,18 @@ import tempfile
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED = REPO_ROOT.parent / "shared"  # the old tree lives in a temporary folder: point it at the data
 
 
-def export_commit(commit: str, into: Path) -> Path:
-    """The tree of ``commit`` as plain files under ``into`` (no .git)."""
-    archive = into / "tree.tar"
+def export_commit(commit: str | None, into: Path, name: str) -> Path:
+    """The tree of ``commit`` (None: the working tree, tracked files as they are now) under ``into/name``."""
+    archive = into / f"{name}.tar"
+    if commit is None:  # a stash-like commit object of the working tree, without touching the index
+        commit = subprocess.run(["git", "-C", str(REPO_ROOT), "stash", "create"], capture_output=True,
+                                text=True, check=True).stdout.strip() or "HEAD"
     subprocess.run(["git", "-C", str(REPO_ROOT), "archive", "--format=tar", "-o", str(archive), commit],
                    check=True)
-    tree = into / "old"
+    tree = into / name
     with tarfile.open(archive) as tar:
         tar.extractall(tree, filter="data")
     return tree
@@ -42,7 +47,7 @@ def export_commit(commit: str, into: Path) -> Path:
 def run_bench(tree: Path, repeat: int, out: Path, extra: list[str]) -> dict:
     """One ``bench_planner.py`` run inside ``tree``; its JSON result."""
     out.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, PYTHONPATH=str(tree))
+    env = dict(os.environ, PYTHONPATH=str(tree), MOPP_SHARED=os.environ.get("MOPP_SHARED", str(SHARED)))
     command = [sys.executable, "bench/bench_planner.py", "--tc-cap", "0", "--skip-huge", "--repeat", str(repeat),
                "--out", str(out), *extra]
     done = subprocess.run(command, cwd=tree, env=env, capture_output=True, text=True, check=False)
@@ -58,7 +63,7 @@ def run_bench(tree: Path, repeat: int, out: Path, extra: list[str]) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--old", required=True, help="commit of the old code")
-    parser.add_argument("--new", type=Path, default=REPO_ROOT, help="tree of the new code (default: this one)")
+    parser.add_argument("--new", default=None, help="commit of the new code (default: the working tree)")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--repeat", type=int, default=5, help="search runs per query inside each bench run")
     parser.add_argument("--instances", default=None, help="comma-separated instance names (default: all)")
@@ -66,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     extra = ["--instances", args.instances] if args.instances else []
     with tempfile.TemporaryDirectory(prefix="compare-planner-") as tmp:
-        trees = {"old": export_commit(args.old, Path(tmp)), "new": args.new.resolve()}
+        trees = {which: export_commit(commit, Path(tmp), which) for which, commit in
+                 (("old", args.old), ("new", args.new))}
         times: dict[str, dict[tuple[str, int, int], list[float]]] = {"old": {}, "new": {}}
         sizes: dict[str, dict[tuple[str, int, int], int]] = {"old": {}, "new": {}}
         kinds: dict[tuple[str, int, int], str] = {}
@@ -90,9 +96,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def report(args: argparse.Namespace, times: dict, sizes: dict, kinds: dict) -> str:
-    lines = [f"# Planner kernels: old ({args.old}) against new, interleaved in one run",
+    lines = [f"# Planner kernels: old ({args.old}) against new ({args.new or 'working tree'}), interleaved",
              "",
-             f"`python -m bench.compare_planner --old {args.old} --rounds {args.rounds} --repeat {args.repeat}`"
+             f"`python -m bench.compare_planner --old {args.old}{' --new ' + args.new if args.new else ''} "
+             f"--rounds {args.rounds} --repeat {args.repeat}`"
              f" on {os.cpu_count()} CPUs (shared machine; load at the end {os.getloadavg()[0]:.1f}). Each cell: "
              f"median over {args.rounds} interleaved runs of `bench/bench_planner.py --tc-cap 0 --skip-huge` "
              f"of that run's median search time ({args.repeat} searches; heuristic excluded).",

@@ -18,6 +18,7 @@ With integer-valued costs (up to 2**53) everything is exact.
 from __future__ import annotations
 
 import heapq
+import importlib.util
 import math
 import time
 from collections.abc import Sequence
@@ -355,8 +356,5 @@ def _dense_or_raise(graph: CostGraph, node: int, role: str) -> int:
 
 
 def _numba_available() -> bool:
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """Whether numba is installed, without importing it (that alone takes a few tenths of a second)."""
+    return importlib.util.find_spec("numba") is not None

@@ -33,10 +33,11 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from types import ModuleType
+from types import ModuleType, SimpleNamespace
 
 import numpy as np
 
+from services.planner import pareto_abi as abi
 from services.planner.costgraph import CostGraph
 
 __all__ = [
@@ -84,11 +85,37 @@ class CoreRun:
     stats: tuple[int, int, int] = (0, 0, 0)
 
 
-def _kernels() -> ModuleType:
-    """The numba kernels, imported on first use (importing numba alone takes a few tenths of a second)."""
-    from services.planner import pareto_kernels
+_loaded: list[ModuleType | SimpleNamespace] = []  # the kernels in use, once chosen
+_ahead_of_time = False
 
-    return pareto_kernels
+
+def prefer_ahead_of_time() -> None:
+    """Use the ahead-of-time build of the kernels when there is a fresh one (:mod:`.pareto_aot`).
+
+    For one-shot commands: the build needs no numba at run time, which saves a short command most of
+    its run time. Its kernels hold the GIL, so a service keeps the JIT ones (the default).
+    """
+    global _ahead_of_time
+    _ahead_of_time = True
+
+
+def _kernels() -> ModuleType | SimpleNamespace:
+    """The kernels, chosen and imported on first use (importing numba alone takes a few tenths of a second)."""
+    if not _loaded:
+        kernels = None
+        if _ahead_of_time:
+            from services.planner import pareto_aot
+
+            kernels = pareto_aot.load()
+        if kernels is None:
+            from services.planner import pareto_kernels as kernels
+        _loaded.append(kernels)
+    return _loaded[0]
+
+
+def kernels_in_use() -> str:
+    """``"ahead-of-time"`` or ``"jit"``: which build of the kernels the searches run."""
+    return "ahead-of-time" if getattr(_kernels(), "ahead_of_time", False) else "jit"
 
 
 def dijkstra_bounds(indptr: np.ndarray, heads: np.ndarray, costs: np.ndarray, goal: int) -> np.ndarray:
@@ -116,29 +143,26 @@ def _resume(
     ``growing`` pairs each array the kernel may fill up with what its length must cover (``_LABELS``,
     ``_SOLUTIONS``, ``_POOL``, ``_QUEUE``); after a ``GROW`` each is grown to the size in ``state``.
     """
-    k = _kernels()
     roles = [role for role, _ in growing]
     arrays = [array for _, array in growing]
     while True:
         status = kernel(*fixed, *arrays, state)
-        if status != k.GROW:
+        if status != abi.GROW:
             return status, arrays
-        need = {_LABELS: state[k.S_NEXP] + 1, _SOLUTIONS: state[k.S_NSOL] + 1, _POOL: state[k.S_NEED_POOL],
-                _QUEUE: state[k.S_NEED_QUEUE]}
+        need = {_LABELS: state[abi.S_NEXP] + 1, _SOLUTIONS: state[abi.S_NSOL] + 1, _POOL: state[abi.S_NEED_POOL],
+                _QUEUE: state[abi.S_NEED_QUEUE]}
         arrays = [_grow_to(array, int(need[role])) for role, array in zip(roles, arrays, strict=True)]
 
 
 def _new_state() -> np.ndarray:
-    k = _kernels()
-    state = np.zeros(k.STATE_SIZE, np.int64)
-    state[k.S_STOP] = -1
-    state[k.S_MAXOPEN] = 1
+    state = np.zeros(abi.STATE_SIZE, np.int64)
+    state[abi.S_STOP] = -1
+    state[abi.S_MAXOPEN] = 1
     return state
 
 
 def _stats(state: np.ndarray) -> tuple[int, int, int]:
-    k = _kernels()
-    return int(state[k.S_NPUSH]), int(state[k.S_NDROP]), int(state[k.S_MAXOPEN])
+    return int(state[abi.S_NPUSH]), int(state[abi.S_NDROP]), int(state[abi.S_MAXOPEN])
 
 
 # ---------------------------------------------------------------------- Python-facing wrapper
@@ -255,9 +279,9 @@ def _run_staircase(
                (_QUEUE, qa)]
     status, (_, enode, epar, sol_labels, sol_cost, alive, _) = _resume(k.search_staircase, fixed, growing,
                                                                         state)
-    if status == k.OVERFLOW:
+    if status == abi.OVERFLOW:
         return None
-    keep = np.flatnonzero(alive[: int(state[k.S_NSOL])])
+    keep = np.flatnonzero(alive[: int(state[abi.S_NSOL])])
     sol_cost = sol_cost[keep]
     if swap:
         sol_cost = sol_cost[:, [0, 2, 1]]
@@ -265,14 +289,13 @@ def _run_staircase(
     order = np.lexsort(sol_cost.T[::-1])
     flat, offsets = k.rebuild_paths(enode, epar, np.ascontiguousarray(sol_labels[keep][order]), len(keep))
     kind = "compiled-buckets" if buckets else "compiled-staircase"
-    return kind, int(state[k.S_NEXP]), sol_cost[order], flat, offsets, _stats(state)
+    return kind, int(state[abi.S_NEXP]), sol_cost[order], flat, offsets, _stats(state)
 
 
 def _bucket_queue(
     graph: CostGraph, start: int, finite: np.ndarray, hi: np.ndarray, state: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """``(c1, h1, slots, buckets)`` of the bucket queue holding the start label; None if too wide."""
-    k = _kernels()
     c1 = graph.costs[:, 0].astype(np.int64)
     h1 = np.where(finite, hi[:, 0], -1)  # -1 marks "goal unreachable from here"
     # Largest rise of f1 along an arc between nodes that reach the goal: open labels span at most this,
@@ -288,7 +311,7 @@ def _bucket_queue(
     buckets = np.full(1 << max(10, int(span - 1).bit_length()), -1, np.int32)
     buckets[0] = 0
     # (free slot list, slots used, open labels, current bucket, base = f1 of the start label)
-    state[k.S_Q0: k.S_Q0 + 5] = (-1, 1, 1, 0, h1[start])
+    state[abi.S_Q0: abi.S_Q0 + 5] = (-1, 1, 1, 0, h1[start])
     return c1, h1, slots, buckets
 
 
@@ -296,11 +319,10 @@ def _heap_queue(
     costs: np.ndarray, start: int, h: np.ndarray, hi: np.ndarray, state: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(c1, h1, heap, unused)`` of the lexicographic heap holding the start label."""
-    k = _kernels()
     h1 = np.ascontiguousarray(h[:, 0])
     heap = np.empty((1 << 14, 4), np.float64)
     heap[0] = (h1[start], float(hi[start, 1] * 2**26 + hi[start, 2]), 0.0, start * 2.0**32)
-    state[k.S_Q0] = 1  # heap size
+    state[abi.S_Q0] = 1  # heap size
     return np.ascontiguousarray(costs[:, 0]), h1, heap, np.empty(1, np.int32)
 
 
@@ -316,7 +338,7 @@ def _run_generic(
     snd, spr, heap = np.empty(slots, np.int32), np.empty(slots, np.int32), np.empty(slots, np.int32)
     sf[0], sg[0], snd[0], spr[0], heap[0] = h[start], 0.0, start, -1, 0
     state = _new_state()
-    state[k.S_Q0], state[k.S_Q1] = 1, 1  # heap size, slots used
+    state[abi.S_Q0], state[abi.S_Q1] = 1, 1  # heap size, slots used
     fixed = (graph.indptr, graph.heads, graph.costs, h, goal, max_solutions, all_paths, np.zeros(n, np.int64),
              np.zeros(n, np.int64), np.zeros(n, np.int64), *(np.empty(m, np.float64) for _ in range(4)))
     growing = [(_POOL, np.empty((max(64, 4 * n), d), np.float64)), (_LABELS, np.empty(1 << 12, np.int32)),
@@ -325,9 +347,9 @@ def _run_generic(
                (_QUEUE, spr), (_QUEUE, np.empty(slots, np.int32)), (_QUEUE, heap)]
     _, arrays = _resume(k.search_generic, fixed, growing, state)
     _, enode, epar, sol_labels, sol_cost = arrays[:5]
-    nsol = int(state[k.S_NSOL])
+    nsol = int(state[abi.S_NSOL])
     flat, offsets = k.rebuild_paths(enode, epar, sol_labels[:nsol], nsol)
-    return "compiled-generic", int(state[k.S_NEXP]), sol_cost[:nsol], flat, offsets, _stats(state)
+    return "compiled-generic", int(state[abi.S_NEXP]), sol_cost[:nsol], flat, offsets, _stats(state)
 
 
 def warm_up() -> float:

@@ -13,7 +13,7 @@ Two kernels, one per kind of front (the method: ``docs/planner-search.md``):
 
 Both are resumable and never reallocate an array (numba would then reference-count it on every use:
 atomic operations that took half the time). Before taking a label that might not fit, a kernel stores its
-counters in ``state`` (layout ``S_*`` below, shared by both) and the sizes it needs in
+counters in ``state`` (layout: :mod:`services.planner.pareto_abi`, shared by both) and the sizes it needs in
 ``state[S_NEED_POOL]``/``state[S_NEED_QUEUE]``, and returns :data:`GROW`; the caller grows the arrays and
 calls again. All functions release the GIL (``nogil=True``) and are cached on disk (``cache=True``).
 """
@@ -24,16 +24,34 @@ import numpy as np
 from numba import njit, types
 from numba.extending import overload
 
-__all__ = ["DONE", "GROW", "OVERFLOW", "dijkstra_bounds", "rebuild_paths", "search_generic",
+from services.planner.pareto_abi import (
+    DONE,
+    GROW,
+    OVERFLOW,
+    S_MAXOPEN,
+    S_NALIVE,
+    S_NDROP,
+    S_NEED_POOL,
+    S_NEED_QUEUE,
+    S_NEXP,
+    S_NPUSH,
+    S_NSOL,
+    S_Q0,
+    S_Q1,
+    S_Q2,
+    S_Q3,
+    S_Q4,
+    S_STOP,
+    S_USED,
+)
+
+__all__ = ["DONE", "GROW", "OVERFLOW", "KERNELS", "dijkstra_bounds", "rebuild_paths", "search_generic",
            "search_staircase"]
 
+# What the Python side calls (the ahead-of-time build exports exactly these).
+KERNELS = ("dijkstra_bounds", "rebuild_paths", "search_staircase", "search_generic")
+
 I32_MAX = np.int32(2**31 - 1)
-# Status codes of the resumable kernels: finished, a limit would be exceeded, arrays must grow first.
-DONE, OVERFLOW, GROW = 0, 1, 2
-# Layout of the int64 ``state`` array through which both kernels are resumed. Q0..Q4 belong to the queue.
-(S_USED, S_NEXP, S_NSOL, S_NALIVE, S_NPUSH, S_NDROP, S_MAXOPEN, S_STOP, S_NEED_POOL, S_NEED_QUEUE,
- S_Q0, S_Q1, S_Q2, S_Q3, S_Q4) = range(15)
-STATE_SIZE = 15
 _PACK = 67108864  # 2**26: the heap packs (f2, f3) into one exact float64, f2 * 2**26 + f3
 _NODE_SHIFT = 4294967296.0  # 2**32: and (node, parent) into another, node * 2**32 + parent + 1
 
@@ -153,15 +171,20 @@ def _save_counters(state, used, nexp, nsol, nalive, npush, ndrop, maxopen, stop)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _out_of_room(state, enode, sol_labels, nexp, nsol, queue_fill, degree, queue_cap, need_pool, pool_cap):
-    """Whether one more expansion (a label, a solution, ``degree`` children, ``need_pool`` front entries)
-    might not fit; if so, record the sizes the caller must grow to."""
-    if (nexp >= enode.shape[0] or nsol >= sol_labels.shape[0] or queue_fill + degree > queue_cap
-            or need_pool > pool_cap):
-        state[S_NEED_POOL] = need_pool
-        state[S_NEED_QUEUE] = queue_fill + degree
-        return True
-    return False
+def _out_of_room(nexp, label_cap, nsol, solution_cap, queue_need, queue_cap, pool_need, pool_cap):
+    """Whether one more expansion (a label, a solution, its children, its front entries) might not fit.
+
+    Scalars only, and no branches: an array handed to an inlined helper is reference-counted wherever
+    the helper's body spans several basic blocks, which inside the search loop costs atomic operations.
+    """
+    return (nexp >= label_cap) | (nsol >= solution_cap) | (queue_need > queue_cap) | (pool_need > pool_cap)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ask_for_room(state, pool_need, queue_need):
+    """Record the sizes the caller must grow the arrays to before resuming."""
+    state[S_NEED_POOL] = pool_need
+    state[S_NEED_QUEUE] = queue_need
 
 
 # ---------------------------------------------------------------------- staircase fronts
@@ -173,7 +196,8 @@ def _stair_covers(pool, meta, v, x, y):
     last one.
     """
     c = meta[v, 1]
-    return c > 0 and pool[meta[v, 0] + min(x, c - 1)] <= y
+    # Branch-free (see _out_of_room): with c == 0 the read lands on some valid entry and is masked off.
+    return (c > 0) & (pool[max(meta[v, 0] + min(x, c - 1), 0)] <= y)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -447,8 +471,10 @@ def search_staircase(indptr, arcs, c1, h1, node_h, goal, max_solutions, max_entr
         if need_pool > max_entries:
             status = OVERFLOW
             break
-        if _out_of_room(state, enode, sol_labels, nexp, nsol, _queue_fill(c1, qs), indptr[v + 1] - indptr[v],
-                        qa.shape[0], need_pool, pool.shape[0]):
+        need_queue = _queue_fill(c1, qs) + indptr[v + 1] - indptr[v]
+        if _out_of_room(nexp, enode.shape[0], nsol, sol_labels.shape[0], need_queue, qa.shape[0], need_pool,
+                        pool.shape[0]):
+            _ask_for_room(state, need_pool, need_queue)
             status = GROW
             break
         qs, par, pnode = _queue_remove(c1, qa, qb, qs, entry, enode)
@@ -607,8 +633,11 @@ def search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff
     while size > 0:
         slot = heap[0]
         v = snd[slot]
-        if _out_of_room(state, enode, sol_labels, nexp, nsol, nslots, indptr[v + 1] - indptr[v], sf.shape[0],
-                        fused + max(4, 2 * fcap[v]), fpool.shape[0]):
+        need_pool = fused + max(4, 2 * fcap[v])
+        need_queue = nslots + indptr[v + 1] - indptr[v]
+        if _out_of_room(nexp, enode.shape[0], nsol, sol_labels.shape[0], need_queue, sf.shape[0], need_pool,
+                        fpool.shape[0]):
+            _ask_for_room(state, need_pool, need_queue)
             status = GROW
             break
         size -= 1
