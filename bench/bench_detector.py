@@ -1,6 +1,6 @@
 """Detector benchmark: speed per KITTI frame and vehicles found, for several input sizes and backends.
 
-Run from the repository root:  ``.venv/bin/python bench/bench_detector.py [--repeats 20] [--sizes ...]``
+Run from the repository root:  ``.venv/bin/python -m bench.bench_detector [--repeats 20] [--sizes ...]``
 
 Measures, on a KITTI-shaped colour frame (1242x375), the full ``Detector.detect`` call (letterbox, network,
 decoding, NMS): median and p95 wall time and median CPU time of the process (CPU time shows how much of a
@@ -26,10 +26,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO_ROOT))
+from services.detector.detect import DEFAULT_SIZE, Detector, box_iou
 
-from services.detector.detect import DEFAULT_SIZE, Detector, box_iou  # noqa: E402
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 COUNTED = ("car", "truck")
 MATCHABLE = ("car", "truck", "bus")  # the COCO model calls some KITTI trucks buses
@@ -150,7 +149,7 @@ def main(argv: list[str]) -> int:
                      f"{t['cpu']:.1f} | {recall} | {kitti06} |")
     lines += ["", "Missed labelled vehicles per size:", ""]
     lines += [f"- {h}x{w}: {', '.join(m) or 'none'}" for (h, w), m in misses_by_size.items()]
-    lines += ["", f"Reproduce: `.venv/bin/python bench/bench_detector.py --repeats {args.repeats}`", ""]
+    lines += ["", f"Reproduce: `.venv/bin/python -m bench.bench_detector --repeats {args.repeats}`", ""]
     report = "\n".join(lines)
     args.out.mkdir(parents=True, exist_ok=True)
     target = args.out / f"detector-{today}.md"

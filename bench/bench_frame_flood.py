@@ -12,7 +12,7 @@ Reported: the resident memory of each service over time (VmRSS), frames sent / t
 inbox / dropped by its bounded queue (``frames_dropped_by_queue``) / processed, and whether every keyframe
 and count message sent arrived at the planner (compared with ``mopp/graph``).
 
-Usage: ``.venv/bin/python bench/bench_frame_flood.py [--seconds 60 --rate 100]``
+Usage: ``.venv/bin/python -m bench.bench_frame_flood [--seconds 60 --rate 100]``
 Writes ``bench/results/frame-flood-<date>.md`` and prints the same tables.
 """
 
@@ -34,14 +34,12 @@ import numpy as np
 import zenoh
 from tqdm import tqdm
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO_ROOT))
+from mopp.testing import Stack, free_port
+from shared import keys
+from shared.bus import Bus, Request
+from shared.messages import Calibration, EdgeCounts, KeyframeEvent, StereoFrame
 
-from shared import keys  # noqa: E402
-from shared.bus import Bus, Request  # noqa: E402
-from shared.messages import Calibration, EdgeCounts, KeyframeEvent, StereoFrame  # noqa: E402
-from tests.conftest import free_port  # noqa: E402
-from tests.integration.stack import Stack  # noqa: E402
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 WIDTH, HEIGHT, DISPARITY = 1241, 376, 8
 CALIBRATION = Calibration("flood", 718.856, 718.856, 607.19, 185.22, 0.537, WIDTH, HEIGHT)
@@ -216,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} CPUs (shared), Python {platform.python_version()}; "
         f"real router, slam, detector, planner on loopback; {WIDTH}x{HEIGHT} grey stereo pairs "
-        f"({2 * WIDTH * HEIGHT / 1024:.0f} KB each). Command: `.venv/bin/python bench/bench_frame_flood.py "
+        f"({2 * WIDTH * HEIGHT / 1024:.0f} KB each). Command: `.venv/bin/python -m bench.bench_frame_flood "
         + " ".join(argv if argv is not None else sys.argv[1:]) + "`",
         "",
         f"Sent {total} frames in {elapsed:.1f} s ({total / elapsed:.1f} Hz achieved), "

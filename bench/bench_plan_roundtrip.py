@@ -15,7 +15,7 @@ Measured:
 2. a ``--big-keyframes`` map (sequence 00 with denser keyframes) and ``--concurrent`` plan queries sent at
    once (``asyncio.gather`` of ``Bus.get``): all answered?, p50/p99 per query and wall time (issue 7).
 
-Usage: ``.venv/bin/python bench/bench_plan_roundtrip.py [--queries 100 --big-keyframes 5000 --concurrent 200]``
+Usage: ``.venv/bin/python -m bench.bench_plan_roundtrip [--queries 100 --big-keyframes 5000 --concurrent 200]``
 Writes ``bench/results/plan-roundtrip-<date>.md`` and prints the same tables.
 """
 
@@ -38,14 +38,12 @@ import zenoh
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO_ROOT))
+from mopp.testing import Stack, free_port
+from shared import keys
+from shared.bus import Bus
+from shared.messages import EdgeCounts, KeyframeEvent, LoopEvent, pose_to_list
 
-from shared import keys  # noqa: E402
-from shared.bus import Bus  # noqa: E402
-from shared.messages import EdgeCounts, KeyframeEvent, LoopEvent, pose_to_list  # noqa: E402
-from tests.conftest import free_port  # noqa: E402
-from tests.integration.stack import Stack  # noqa: E402
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 CONTROL = zenoh.Priority.INTERACTIVE_HIGH
 
@@ -337,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} CPUs (shared), Python {platform.python_version()}, "
         f"zenoh {zenoh.__version__ if hasattr(zenoh, '__version__') else '1.10'}; real router + planner "
-        "processes on loopback. Command: `.venv/bin/python bench/bench_plan_roundtrip.py "
+        "processes on loopback. Command: `.venv/bin/python -m bench.bench_plan_roundtrip "
         + " ".join(argv if argv is not None else sys.argv[1:]) + "`",
         "",
         "| map | spacing m | keyframes | odometry edges | loop edges | proximity edges | vehicles | load s |",

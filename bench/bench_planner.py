@@ -2,10 +2,10 @@
 
 Run from the repository root::
 
-    .venv/bin/python bench/bench_planner.py [--repeat 5] [--tc-cap 60] [--skip-huge] [--measure-jit]
+    .venv/bin/python -m bench.bench_planner [--repeat 5] [--tc-cap 60] [--skip-huge] [--measure-jit]
 
 For every query of every instance in ``$MOPP_SHARED/bench/mosp`` (or ``<repo>/../shared/bench/mosp``):
-Pareto size found and expected (from ../shared/docs/notes-planner.md), the compiled search time (median
+Pareto size found and expected (table in docs/planner-search.md), the compiled search time (median
 of ``--repeat`` runs, wall and CPU; graph load and the heuristic excluded, the heuristic reported on its
 own; path rebuilding included), the whole ``pareto_paths`` call (Python result objects included), peak
 memory of the search (RSS sampled every millisecond from a second thread, the core releases the GIL),
@@ -30,15 +30,14 @@ import threading
 import time
 from pathlib import Path
 
+from services.planner import pareto_core
+from services.planner.baseline import tung_chew
+from services.planner.costgraph import CostGraph, read_edges_csv
+from services.planner.pareto import pareto_paths
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO_ROOT))
 
-from services.planner import pareto_core  # noqa: E402
-from services.planner.baseline import tung_chew  # noqa: E402
-from services.planner.costgraph import CostGraph, read_edges_csv  # noqa: E402
-from services.planner.pareto import pareto_paths  # noqa: E402
-
-# Exact Pareto sizes (../shared/docs/notes-planner.md).
+# Exact Pareto sizes (docs/planner-search.md, "Benchmark instances and the bar").
 EXPECTED = {
     ("road20", 1, 400): 103, ("road20", 390, 102): 177, ("road20", 194, 83): 67, ("road20", 31, 390): 45,
     ("road20", 47, 285): 64, ("road20", 209, 370): 4,
@@ -49,7 +48,7 @@ EXPECTED = {
     ("road80", 1, 6400): 20421, ("road80", 5916, 3795): 642, ("road80", 3660, 4418): 478,
     ("road80", 4075, 4578): 382, ("road80", 2950, 1815): 54, ("road80", 3714, 3311): 5,
 }
-# Fastest C++ peer's search time in seconds (same notes; graph load and heuristic excluded).
+# Fastest C++ peer's search time in seconds (same page; graph load and heuristic excluded).
 PEER_SECONDS = {
     ("road20", 1, 400): 0.0015, ("road20", 390, 102): 0.0018, ("grid30", 1, 900): 0.063,
     ("road40", 1, 1600): 0.134, ("road40", 261, 1283): 0.021, ("road40", 569, 992): 0.030,
@@ -186,7 +185,7 @@ def markdown(rows: list[dict[str, object]], args: argparse.Namespace, jit: dict[
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs (shared, noisy; load "
         f"average {args.load_before:.1f} at the start, {os.getloadavg()[0]:.1f} at the end), "
         f"Python {platform.python_version()}, numba {_numba_version()}.",
-        f"Command: `.venv/bin/python bench/bench_planner.py {' '.join(sys.argv[1:])}`",
+        f"Command: `.venv/bin/python -m bench.bench_planner {' '.join(sys.argv[1:])}`",
         f"Compiled: median of {args.repeat} runs ({args.repeat_huge} for road80 1-6400), search only "
         "(heuristic given, path rebuilding included); CPU = median process time of the same runs; "
         "total = whole `pareto_paths` call (heuristic, Python result objects). Peak MB = RSS above the "

@@ -11,7 +11,7 @@ Graph: a car drives square laps (60 m sides, rounded corners, a keyframe every 2
 * loop verification per candidate (``verify_loop_geometry``: ORB ratio matching + PnP-RANSAC + refinement)
   on a synthetic pair with ~2000 features, for a true revisit and for a wrong place.
 
-Usage: ``.venv/bin/python bench/bench_pose_graph.py [--keyframes 5000 --loops 250 --reps 30]``
+Usage: ``.venv/bin/python -m bench.bench_pose_graph [--keyframes 5000 --loops 250 --reps 30]``
 Writes ``bench/results/pose-graph-<date>.md`` and prints the same table.
 """
 
@@ -21,7 +21,6 @@ import argparse
 import datetime as dt
 import importlib.metadata
 import platform
-import sys
 import time
 from pathlib import Path
 
@@ -29,11 +28,10 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO_ROOT))
+from services.slam.loop_closing import CameraIntrinsics, LoopConfig, camera_matrix, verify_loop_geometry
+from services.slam.pose_graph import PoseGraph, PoseGraphConfig
 
-from services.slam.loop_closing import CameraIntrinsics, LoopConfig, camera_matrix, verify_loop_geometry  # noqa: E402
-from services.slam.pose_graph import PoseGraph, PoseGraphConfig  # noqa: E402
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 CAMERA = CameraIntrinsics(fx=718.856, fy=718.856, cx=607.19, cy=185.22)
 WIDTH, HEIGHT = 1241, 376
@@ -178,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         f"Machine: {platform.processor() or platform.machine()}, Python {platform.python_version()}, "
         f"gtsam {importlib.metadata.version('gtsam')}, "
         f"OpenCV {cv2.__version__}; shared 2-core box, other jobs running.",
-        f"Command: `.venv/bin/python bench/bench_pose_graph.py --keyframes {args.keyframes} "
+        f"Command: `.venv/bin/python -m bench.bench_pose_graph --keyframes {args.keyframes} "
         f"--loops {args.loops} --reps {args.reps}`",
         "",
         f"Graph: {args.keyframes} keyframes, {isam['n_loops']} loops (square laps, 2 m spacing, drifting "

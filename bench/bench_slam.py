@@ -16,7 +16,7 @@ KITTI stereo settings file, to a temporary folder outside the repository (derive
 A vocabulary trained on the test frames flatters place recognition, but the clip has no loop, so it only
 serves ORB-SLAM3's tracking (it searches matches by vocabulary node).
 
-Usage: ``.venv/bin/python bench/bench_slam.py [--runs 3] [--no-backend] [--orbslam3]``
+Usage: ``.venv/bin/python -m bench.bench_slam [--runs 3] [--no-backend] [--orbslam3]``
 Writes ``bench/results/slam-<date>.md`` and prints the same table.
 """
 
@@ -33,13 +33,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO_ROOT))
+from services.slam.camera import StereoCamera
+from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent
+from services.slam.system import SlamRun, run_sequence
+from shared.kitti import KittiSequence
 
-from services.slam.camera import StereoCamera  # noqa: E402
-from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent  # noqa: E402
-from services.slam.system import SlamRun, run_sequence  # noqa: E402
-from shared.kitti import KittiSequence  # noqa: E402
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 def kitti_mini() -> Path:
@@ -316,7 +315,7 @@ def render_report(args, seq, rows, pooled, png_ms, kf_ms, other_ms, load_min, lo
         f"(1-min load average {load_min:.1f}-{load_max:.1f} at the runs' starts), Python "
         f"{platform.python_version()}, OpenCV {cv2.__version__}, cv2 threads {cv2.getNumThreads()}.",
         f"Command: `{'PYTHONPATH=/tmp/pyorbslam3_pkg ' if args.orbslam3 else ''}"
-        f".venv/bin/python bench/bench_slam.py --runs {args.runs}"
+        f".venv/bin/python -m bench.bench_slam --runs {args.runs}"
         f"{' --no-backend' if args.no_backend else ''}{' --orbslam3' if args.orbslam3 else ''}`",
         f"Clip: {len(seq)} stereo pairs {seq.calibration.width}x{seq.calibration.height}; "
         f"back end: {backend}.",

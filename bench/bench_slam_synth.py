@@ -6,7 +6,7 @@ ground-truth distance between each loop's two keyframes (a loop is *true* when t
 centres are within ``--true-radius`` metres), ATE (SE(3)-aligned) of the tracked trajectory and of
 the optimised one, and end-point drift. Writes bench/results/slam-synth-<date>.md.
 
-    .venv/bin/python bench/bench_slam_synth.py [--route default|short] [--seed 7] [--rate 0]
+    .venv/bin/python -m bench.bench_slam_synth [--route default|short] [--seed 7] [--rate 0]
 """
 
 from __future__ import annotations
@@ -14,21 +14,19 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from mopp.synth import cli as synth_cli
+from services.slam.backend import BackendProcess
+from services.slam.camera import StereoCamera
+from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent
+from services.slam.system import run_sequence
+from shared.kitti import KittiSequence
 
-from mopp.synth import cli as synth_cli  # noqa: E402
-from services.slam.backend import BackendProcess  # noqa: E402
-from services.slam.camera import StereoCamera  # noqa: E402
-from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent  # noqa: E402
-from services.slam.system import run_sequence  # noqa: E402
-from shared.kitti import KittiSequence  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 
 def main(argv: list[str] | None = None) -> int:

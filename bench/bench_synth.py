@@ -9,8 +9,8 @@ by a car/truck detection with IoU >= 0.5 and score >= 0.3 (one detection per veh
 False positives: detections overlapping no vehicle (IoU < 0.3 with every ground-truth box, any size),
 counted over all evaluated frames and, separately, on a sequence rendered with no vehicles at all.
 
-    .venv/bin/python bench/bench_synth.py                       # full run, writes bench/results/synth-DATE.md
-    .venv/bin/python bench/bench_synth.py --preview /tmp/p.png  # + mosaic (green truth, red detections)
+    .venv/bin/python -m bench.bench_synth                       # full run, writes bench/results/synth-DATE.md
+    .venv/bin/python -m bench.bench_synth --preview /tmp/p.png  # + mosaic (green truth, red detections)
 """
 
 from __future__ import annotations
@@ -27,12 +27,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from mopp.synth.render import Renderer
+from mopp.synth.route import ROUTES
+from mopp.synth.writer import SynthParams, build_routes, build_town, render_sequence
 
-from mopp.synth.render import Renderer  # noqa: E402
-from mopp.synth.route import ROUTES  # noqa: E402
-from mopp.synth.writer import SynthParams, build_routes, build_town, render_sequence  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 MODEL = ROOT.parent / "shared" / "models" / "yolox_nano_coco.onnx"
 
@@ -264,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         f"# Synthetic town benchmark ({dt.date.today().isoformat()})",
         "",
-        f"Command: `.venv/bin/python bench/bench_synth.py{' ' + ' '.join(shown) if shown else ''}`; "
+        f"Command: `.venv/bin/python -m bench.bench_synth{' ' + ' '.join(shown) if shown else ''}`; "
         f"machine: {cv2.getNumberOfCPUs()} CPUs (shared with other work, so times are indicative).",
         "",
         "| measure | value |",

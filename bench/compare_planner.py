@@ -60,6 +60,38 @@ def run_bench(tree: Path, repeat: int, out: Path, extra: list[str]) -> dict:
     return data
 
 
+# The benchmark instances have integer costs, so bench_planner only ever runs the bucket queue. This
+# forces the other two variants (the same kernels serve float distances and all-paths mode).
+VARIANT_SCRIPT = """
+import json, statistics, sys
+from services.planner import pareto_core
+from services.planner.costgraph import read_edges_csv
+pareto_core.warm_up()
+out = {}
+for instance, s, t in QUERIES:
+    g = read_edges_csv(f"{ROOT}/{instance}/edges.csv")
+    si, ti = g.index_of(s), g.index_of(t)
+    h = pareto_core.dijkstra_bounds(g.rev_indptr, g.rev_heads, g.rev_costs, ti)
+    for variant in ("staircase", "generic"):
+        runs = [pareto_core.search(g, si, ti, h=h, variant=variant) for _ in range(REPEAT)]
+        out[f"{instance}|{s}|{t}|{variant}"] = [statistics.median(r.search_s for r in runs), len(runs[0].solutions)]
+print(json.dumps(out))
+"""
+VARIANT_QUERIES = [("road40", 569, 992), ("road40", 261, 1283), ("road80", 4075, 4578), ("grid30", 653, 193)]
+
+
+def run_variants(tree: Path, repeat: int) -> dict[str, list[float]]:
+    """Median search time and size per (query, forced variant) in ``tree``."""
+    script = (VARIANT_SCRIPT.replace("QUERIES", repr(VARIANT_QUERIES)).replace("REPEAT", str(repeat))
+              .replace("{ROOT}", str(SHARED / "bench" / "mosp")))
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    done = subprocess.run([sys.executable, "-c", script], cwd=tree, env=env, capture_output=True, text=True,
+                          check=False)
+    if done.returncode != 0:
+        raise SystemExit(f"variant run failed in {tree}:\n{done.stderr[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--old", required=True, help="commit of the old code")
@@ -85,6 +117,12 @@ def main(argv: list[str] | None = None) -> int:
                     times[which].setdefault(key, []).append(row["search_s"])
                     sizes[which][key] = row["size"]
                     kinds[key] = row["kind"]
+                for key, (seconds, size) in run_variants(trees[which], args.repeat).items():
+                    instance, s, t, variant = key.split("|")
+                    forced = (f"{instance}", int(s), int(t), variant)
+                    times[which].setdefault(forced, []).append(seconds)
+                    sizes[which][forced] = size
+                    kinds[forced] = f"forced {variant}"
                 print(f"round {number + 1}/{args.rounds}: {which} done", flush=True)
     text = report(args, times, sizes, kinds)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -107,16 +145,18 @@ def report(args: argparse.Namespace, times: dict, sizes: dict, kinds: dict) -> s
              "| instance | query | size old / new | variant | old ms | new ms | new / old |",
              "|---|---|---|---|---|---|---|"]
     ratios = []
-    for key in sorted(times["new"]):
+    for key in sorted(times["new"], key=lambda k: (len(k), *map(str, k))):
         old, new = statistics.median(times["old"][key]), statistics.median(times["new"][key])
         ratios.append(new / old)
         lines.append(f"| {key[0]} | {key[1]}-{key[2]} | {sizes['old'][key]} / {sizes['new'][key]} | {kinds[key]} "
                      f"| {old * 1000:.2f} | {new * 1000:.2f} | {new / old:.2f} |")
-    total_old = sum(statistics.median(v) for v in times["old"].values())
-    total_new = sum(statistics.median(v) for v in times["new"].values())
-    lines += ["", f"Sum of the medians: old {total_old * 1000:.1f} ms, new {total_new * 1000:.1f} ms "
-                  f"(new / old {total_new / total_old:.3f}); median per-query ratio "
-                  f"{statistics.median(ratios):.3f}."]
+    auto = [key for key in times["new"] if len(key) == 3]
+    total_old = sum(statistics.median(times["old"][key]) for key in auto)
+    total_new = sum(statistics.median(times["new"][key]) for key in auto)
+    lines += ["", f"bench_planner queries (bucket queue): sum of the medians old {total_old * 1000:.1f} ms, new "
+                  f"{total_new * 1000:.1f} ms (new / old {total_new / total_old:.3f}). Median ratio over all rows, "
+                  f"forced variants included: {statistics.median(ratios):.3f}. Rows 'forced staircase' and 'forced "
+                  "generic' run the heap and the generic kernel on the same queries (median of the same repeats)."]
     return "\n".join(lines) + "\n"
 
 

@@ -1,7 +1,9 @@
 """The ``mopp`` command: one thin entry point over the services and tools.
 
 Each sub-command is a ``main(argv) -> int`` in the module that owns it; this file only
-dispatches (imports are lazy so that ``mopp status`` does not load torch).
+dispatches. Imports are lazy, here and in the command modules: a command loads only what it uses
+(``mopp pareto`` needs neither Zenoh nor torch, ``mopp status`` not torch), which is most of a short
+command's run time.
 """
 
 from __future__ import annotations
@@ -14,12 +16,6 @@ import os
 import sys
 import time
 from urllib.parse import quote
-
-from shared import keys
-from shared.bus import Bus
-from shared.config import DEFAULT_ROUTER, add_bus_arguments, bus_config_from_args
-from shared.log import setup_logging
-from shared.runtime import run_async
 
 # name -> (module, function, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
@@ -61,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def up_main(argv: list[str]) -> int:
+    from shared.config import DEFAULT_ROUTER
+    from shared.log import setup_logging
+    from shared.runtime import run_async
     from shared.supervisor import DEFAULT_SERVICES, SERVICE_MODULES, Supervisor
 
     parser = argparse.ArgumentParser(prog="mopp up", description=up_main.__doc__)
@@ -116,6 +115,9 @@ async def _up(supervisor, timeout: float) -> int:
 
 
 def status_main(argv: list[str]) -> int:
+    from shared.config import add_bus_arguments
+    from shared.runtime import run_async
+
     parser = argparse.ArgumentParser(prog="mopp status", description="List the live MOPP services.")
     add_bus_arguments(parser)
     parser.add_argument("--json", action="store_true")
@@ -125,6 +127,10 @@ def status_main(argv: list[str]) -> int:
 
 
 async def _status(args) -> int:
+    from shared import keys
+    from shared.bus import Bus
+    from shared.config import bus_config_from_args
+
     config = bus_config_from_args(args)
     try:
         bus = await Bus.open(config)
@@ -159,6 +165,8 @@ async def _status(args) -> int:
 def plan_selector(start: str, goal: str, objectives: str | None = None, max_paths: int | None = None,
                   by_xy: bool = False) -> str:
     """The ``mopp/plan`` selector for a request (``;`` separates Zenoh selector parameters)."""
+    from shared import keys
+
     names = ("start_xy", "goal_xy") if by_xy else ("start", "goal")
     params = [f"{names[0]}={quote(str(start), safe=',.-')}", f"{names[1]}={quote(str(goal), safe=',.-')}"]
     if objectives:
@@ -194,6 +202,9 @@ def format_plan_table(plan: dict) -> str:
 
 
 def plan_main(argv: list[str]) -> int:
+    from shared.config import add_bus_arguments
+    from shared.runtime import run_async
+
     parser = argparse.ArgumentParser(prog="mopp plan", description="Ask the planner for the Pareto set.")
     add_bus_arguments(parser)
     parser.add_argument("--start", required=True, help="start keyframe id (or x,z with --xy)")
@@ -210,6 +221,10 @@ def plan_main(argv: list[str]) -> int:
 
 
 async def _plan(args) -> int:
+    from shared import keys
+    from shared.bus import Bus
+    from shared.config import bus_config_from_args
+
     config = bus_config_from_args(args)
     selector = plan_selector(args.start, args.goal, args.objectives, args.max_paths, args.xy)
     try:

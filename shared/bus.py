@@ -2,7 +2,7 @@
 
 Zenoh calls our callbacks on its own threads. They never block and never touch asyncio state
 directly: each one converts the Zenoh object to plain Python data at once and hands it to the
-event loop with ``call_soon_threadsafe`` (see ../docs/notes-zenoh.md, "asyncio").
+event loop with ``call_soon_threadsafe`` (why: docs/architecture.md, "The bus and asyncio").
 
 - :meth:`Bus.subscribe` gives an :class:`Inbox`, an async iterator of :class:`Received` samples,
   optionally bounded with drop-oldest semantics (camera frames: a slow consumer loses old frames,

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import os
-import socket
 from pathlib import Path
 
 import pytest
+
+from mopp.testing import free_port
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -28,12 +29,6 @@ def require_shared(*parts: str) -> Path:
     return path
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 @pytest.fixture
 def endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
@@ -42,7 +37,7 @@ def endpoint() -> str:
 @pytest.fixture
 def make_stack(tmp_path, endpoint):
     """Factory: ``make_stack(["router", "planner"])`` starts a real stack, torn down after the test."""
-    from tests.integration.stack import Stack
+    from mopp.testing import Stack
 
     stacks = []
 

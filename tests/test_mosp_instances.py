@@ -1,8 +1,8 @@
 """The compiled planner reproduces the exact Pareto set sizes of the benchmark instances.
 
-Instances and sizes: ../shared/bench/mosp and ../shared/docs/notes-planner.md (data beside the repository,
-found as ``$MOPP_SHARED`` or ``<repo root>/../shared``). road80 1-6400 (20421 vectors) is left to
-``bench/bench_planner.py``: it takes seconds, too long for the suite.
+Instances: ../shared/bench/mosp (data beside the repository, found as ``$MOPP_SHARED`` or
+``<repo root>/../shared``); their exact sizes are listed in docs/planner-search.md. road80 1-6400 (20421
+vectors) is left to ``bench/bench_planner.py``: it takes seconds, too long for the suite.
 """
 
 from __future__ import annotations

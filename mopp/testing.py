@@ -1,0 +1,73 @@
+"""A real MOPP stack for tests and benchmarks: router + services as OS processes on a free port.
+
+Built on the product's own Supervisor, so the tests exercise what ``mopp up`` runs. It lives in the
+package (not under ``tests/``) so that ``bench/`` can use it without editing ``sys.path``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import socket
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import TypeVar
+
+from shared.bus import Bus, BusReply
+from shared.config import BusConfig
+from shared.supervisor import Supervisor
+
+T = TypeVar("T")
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (the OS picked it)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class Stack:
+    """Processes of one test; ``call`` runs a coroutine with a client Bus connected to them."""
+
+    def __init__(self, services: list[str], endpoint: str, log_dir: Path,
+                 extra_args: dict[str, list[str]] | None = None, env: dict[str, str] | None = None) -> None:
+        self.endpoint = endpoint
+        self.log_dir = log_dir
+        child_env = dict(os.environ, MOPP_ZENOH_CONNECT=endpoint, **(env or {}))
+        self.supervisor = Supervisor.for_services(services, endpoint, logging.getLogger("test.stack"),
+                                                  extra_args=extra_args, env=child_env, restart=False,
+                                                  log_dir=str(log_dir))
+
+    def start(self, timeout: float = 60.0) -> set[str]:
+        self.supervisor.start_all()
+        alive = asyncio.run(self.supervisor.wait_alive(timeout))
+        missing = {c.name for c in self.supervisor.children} - alive
+        if missing:
+            self.stop()
+            raise RuntimeError(f"services not up after {timeout} s: {sorted(missing)}\n{self.logs()}")
+        return alive
+
+    def stop(self) -> None:
+        self.supervisor.stop_all()
+
+    def child(self, name: str):
+        return next(c for c in self.supervisor.children if c.name == name)
+
+    def logs(self, name: str | None = None) -> str:
+        files = [self.log_dir / f"{name}.log"] if name else sorted(self.log_dir.glob("*.log"))
+        return "\n".join(f"--- {f.name}\n{f.read_text(errors='replace')}" for f in files if f.exists())
+
+    def call(self, work: Callable[[Bus], Awaitable[T]]) -> T:
+        async def run() -> T:
+            bus = await Bus.open(BusConfig(connect=[self.endpoint], connect_timeout_ms=5000))
+            try:
+                return await work(bus)
+            finally:
+                bus.close()
+
+        return asyncio.run(run())
+
+    def get(self, selector: str, timeout: float = 10.0, **kwargs) -> list[BusReply]:
+        return self.call(lambda bus: bus.get(selector, timeout=timeout, **kwargs))
