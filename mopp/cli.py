@@ -9,7 +9,6 @@ command's run time.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import importlib
 import json
 import os
@@ -85,6 +84,7 @@ def up_main(argv: list[str]) -> int:
 
 
 async def _up(supervisor, timeout: float) -> int:
+    import asyncio
     import signal
 
     stop = asyncio.Event()

@@ -30,6 +30,7 @@ processes load only the kernels they call.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -100,10 +101,13 @@ def prefer_ahead_of_time() -> None:
 
 
 def _kernels() -> ModuleType | SimpleNamespace:
-    """The kernels, chosen and imported on first use (importing numba alone takes a few tenths of a second)."""
+    """The kernels, chosen and imported on first use (importing numba alone takes a few tenths of a second).
+
+    ``MOPP_KERNELS=jit`` in the environment forces the JIT kernels (for comparisons).
+    """
     if not _loaded:
         kernels = None
-        if _ahead_of_time:
+        if _ahead_of_time and os.environ.get("MOPP_KERNELS", "").lower() != "jit":
             from services.planner import pareto_aot
 
             kernels = pareto_aot.load()

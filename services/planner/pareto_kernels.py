@@ -461,7 +461,7 @@ def search_staircase(indptr, arcs, c1, h1, node_h, goal, max_solutions, max_entr
     """
     used, nexp, nsol, nalive, npush, ndrop, maxopen, stop_after = _load_counters(state)
     qs = (state[S_Q0], state[S_Q1], state[S_Q2], state[S_Q3], state[S_Q4])
-    status = DONE
+    status = np.int64(DONE)
     while _queue_open(c1, qs) > 0:
         qs, entry, v, f1, g1, gx, gy = _queue_front(c1, h1, qa, qb, qs, node_h, swap)
         if stop_after >= 0 and f1 > stop_after:
@@ -469,13 +469,13 @@ def search_staircase(indptr, arcs, c1, h1, node_h, goal, max_solutions, max_entr
         # Room for the worst case of this expansion: its label, a solution, its children, a regrown staircase.
         need_pool = used + _stair_regrow_size(meta[v, 1], gx)
         if need_pool > max_entries:
-            status = OVERFLOW
+            status = np.int64(OVERFLOW)
             break
         need_queue = _queue_fill(c1, qs) + indptr[v + 1] - indptr[v]
         if _out_of_room(nexp, enode.shape[0], nsol, sol_labels.shape[0], need_queue, qa.shape[0], need_pool,
                         pool.shape[0]):
             _ask_for_room(state, need_pool, need_queue)
-            status = GROW
+            status = np.int64(GROW)
             break
         qs, par, pnode = _queue_remove(c1, qa, qb, qs, entry, enode)
         fx = gx + node_h[v, 0]
@@ -629,7 +629,7 @@ def search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff
     cut = 0 if all_paths else 1
     fused, nexp, nsol, nalive, npush, ndrop, maxopen, stop = _load_counters(state)
     size, nslots, nfree = state[S_Q0], state[S_Q1], state[S_Q2]
-    status = DONE
+    status = np.int64(DONE)
     while size > 0:
         slot = heap[0]
         v = snd[slot]
@@ -638,7 +638,7 @@ def search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff
         if _out_of_room(nexp, enode.shape[0], nsol, sol_labels.shape[0], need_queue, sf.shape[0], need_pool,
                         fpool.shape[0]):
             _ask_for_room(state, need_pool, need_queue)
-            status = GROW
+            status = np.int64(GROW)
             break
         size -= 1
         if size > 0:
