@@ -21,7 +21,6 @@ worker thread, which needs the JIT kernels' ``nogil``.
 from __future__ import annotations
 
 import hashlib
-import importlib
 import importlib.util
 import json
 import sys
@@ -45,16 +44,19 @@ def stamp() -> str:
     return digest.hexdigest()[:16]
 
 
-def load() -> SimpleNamespace | None:
+def load(directory: Path = _HERE) -> SimpleNamespace | None:
     """The ahead-of-time kernels (same names and behaviour as the JIT ones), or None if absent or stale."""
     try:
-        index = json.loads(_INDEX.read_text())
+        index = json.loads((directory / _INDEX.name).read_text())
     except (OSError, ValueError):
         return None
-    if index.get("stamp") != stamp() or importlib.util.find_spec(f"services.planner.{MODULE}") is None:
+    extension = next(iter(directory.glob(f"{MODULE}.*.so")), None)
+    if index.get("stamp") != stamp() or extension is None:
         return None
+    spec = importlib.util.spec_from_file_location(MODULE, extension)
     try:
-        module = importlib.import_module(f"services.planner.{MODULE}")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
     except ImportError:
         return None
     kernels = {}
