@@ -163,6 +163,7 @@ def test_rendered_vehicle_box_matches_projection(town_and_route) -> None:
     assert seen > 0
 
 
+@pytest.mark.slow  # over 10 s on the shared 2-core machine: out of the fast loop
 def test_cache_reuse_and_force(tmp_path: Path) -> None:
     params = SynthParams(frames=3, seed=5, sequence="07", route="short")
     first = render_sequence(tmp_path, params, workers=1, progress=False)

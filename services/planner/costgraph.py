@@ -89,6 +89,14 @@ class CostGraph:
                 infinite cost (the message names the edge), costs whose column sums overflow a double,
                 or a node id outside the signed 64-bit range.
             TypeError: a node id that is not an integer.
+
+        Example:
+            >>> graph = CostGraph.from_edges([(10, 20, (1.5, 2)), (20, 30, (1.0, 0))], 2)
+            >>> graph.num_nodes, graph.num_arcs, graph.nodes()
+            (3, 4, [10, 20, 30])
+            >>> CostGraph.from_edges([(1, 2, (1e308,)), (2, 3, (1e308,))], 1)  # doctest: +ELLIPSIS
+            Traceback (most recent call last):
+            ValueError: costs too large: the sum of objective c1 over all edges overflows a double ...
         """
         if num_objectives < 1:
             raise ValueError(f"num_objectives must be >= 1, got {num_objectives}")

@@ -54,6 +54,7 @@ def assert_plan_matches_offline(stack, graph: dict, start: int, goal: int) -> di
     return plan
 
 
+@pytest.mark.slow  # over 10 s on the shared 2-core machine: out of the fast loop
 def test_kitti_mini_replay_builds_a_plannable_map(make_stack):
     root = require_shared("data", "kitti-mini")
     stack = make_stack(SERVICES)

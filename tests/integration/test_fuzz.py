@@ -184,6 +184,7 @@ def check_reply(selector: str, replies: list[tuple[bool, bytes]]) -> None:
     assert not text.startswith("internal error"), f"{shown}: {text:.300}"
 
 
+@pytest.mark.slow  # over 10 s on the shared 2-core machine: out of the fast loop
 @settings(max_examples=1100, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 @given(selector=selectors, payload=payloads)
 def test_every_generated_plan_query_gets_one_clear_reply(session, selector, payload):
@@ -312,6 +313,7 @@ class Flood:
             await asyncio.sleep(0.1)
 
 
+@pytest.mark.slow  # over 10 s on the shared 2-core machine: out of the fast loop
 def test_malformed_messages_on_every_key_are_rejected_counted_and_survived(make_stack):
     stack = make_stack(["router", "planner", "detector", "slam"])
     pids = {name: stack.child(name).process.pid for name in SUBSCRIBED}

@@ -63,6 +63,7 @@ def test_plan_without_planner_fails_clearly(make_stack, endpoint):
     assert "no planner answered" in result.stderr
 
 
+@pytest.mark.slow  # over 10 s on the shared 2-core machine: out of the fast loop
 def test_killing_one_service_leaves_the_others_up(make_stack, endpoint):
     stack = make_stack(ALL)
     slam = stack.child("slam").process
@@ -84,6 +85,7 @@ SUBSCRIBED = {
 }
 
 
+@pytest.mark.slow  # over 10 s on the shared 2-core machine: out of the fast loop
 def test_malformed_messages_are_rejected_logged_and_survived(make_stack):
     stack = make_stack(ALL)
     wrong_version = KeyframeEvent(1, 10, 1.0, [0.0] * 12, None, None, 0.0).encode().replace(b"\xa1v\x01", b"\xa1v\x63")
