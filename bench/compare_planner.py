@@ -63,7 +63,7 @@ def run_bench(tree: Path, repeat: int, out: Path, extra: list[str]) -> dict:
 # The benchmark instances have integer costs, so bench_planner only ever runs the bucket queue. This
 # forces the other two variants (the same kernels serve float distances and all-paths mode).
 VARIANT_SCRIPT = """
-import json, statistics, sys
+import json, statistics, sys, time
 from services.planner import pareto_core
 from services.planner.costgraph import read_edges_csv
 pareto_core.warm_up()
@@ -73,8 +73,12 @@ for instance, s, t in QUERIES:
     si, ti = g.index_of(s), g.index_of(t)
     h = pareto_core.dijkstra_bounds(g.rev_indptr, g.rev_heads, g.rev_costs, ti)
     for variant in ("staircase", "generic"):
-        runs = [pareto_core.search(g, si, ti, h=h, variant=variant) for _ in range(REPEAT)]
-        out[f"{instance}|{s}|{t}|{variant}"] = [statistics.median(r.search_s for r in runs), len(runs[0].solutions)]
+        cpu, size = [], 0
+        for _ in range(REPEAT):
+            c0 = time.thread_time()
+            size = len(pareto_core.search(g, si, ti, h=h, variant=variant).solutions)
+            cpu.append(time.thread_time() - c0)
+        out[f"{instance}|{s}|{t}|{variant}"] = [statistics.median(cpu), size]
 print(json.dumps(out))
 """
 VARIANT_QUERIES = [("road40", 569, 992), ("road40", 261, 1283), ("road80", 4075, 4578), ("grid30", 653, 193)]
@@ -98,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--new", default=None, help="commit of the new code (default: the working tree)")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--repeat", type=int, default=5, help="search runs per query inside each bench run")
+    # CPU time, not wall time: bench_planner records both (search_s, search_cpu_s) in its JSON.
     parser.add_argument("--instances", default=None, help="comma-separated instance names (default: all)")
     parser.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "results")
     args = parser.parse_args(argv)
@@ -114,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
                 data = run_bench(trees[which], args.repeat, Path(tmp) / f"out-{which}", extra)
                 for row in data["rows"]:
                     key = (row["instance"], row["start"], row["goal"])
-                    times[which].setdefault(key, []).append(row["search_s"])
+                    times[which].setdefault(key, []).append(row["search_cpu_s"])
                     sizes[which][key] = row["size"]
                     kinds[key] = row["kind"]
                 for key, (seconds, size) in run_variants(trees[which], args.repeat).items():
@@ -140,9 +145,10 @@ def report(args: argparse.Namespace, times: dict, sizes: dict, kinds: dict) -> s
              f"--rounds {args.rounds} --repeat {args.repeat}`"
              f" on {os.cpu_count()} CPUs (shared machine; load at the end {os.getloadavg()[0]:.1f}). Each cell: "
              f"median over {args.rounds} interleaved runs of `bench/bench_planner.py --tc-cap 0 --skip-huge` "
-             f"of that run's median search time ({args.repeat} searches; heuristic excluded).",
+             f"of that run's median search CPU time ({args.repeat} searches; heuristic excluded; CPU time of the "
+             "search, because on the shared machine wall time mostly measures the other jobs).",
              "",
-             "| instance | query | size old / new | variant | old ms | new ms | new / old |",
+             "| instance | query | size old / new | variant | old CPU ms | new CPU ms | new / old |",
              "|---|---|---|---|---|---|---|"]
     ratios = []
     for key in sorted(times["new"], key=lambda k: (len(k), *map(str, k))):
@@ -153,7 +159,7 @@ def report(args: argparse.Namespace, times: dict, sizes: dict, kinds: dict) -> s
     auto = [key for key in times["new"] if len(key) == 3]
     total_old = sum(statistics.median(times["old"][key]) for key in auto)
     total_new = sum(statistics.median(times["new"][key]) for key in auto)
-    lines += ["", f"bench_planner queries (bucket queue): sum of the medians old {total_old * 1000:.1f} ms, new "
+    lines += ["", f"bench_planner queries (bucket queue): sum of the CPU medians old {total_old * 1000:.1f} ms, new "
                   f"{total_new * 1000:.1f} ms (new / old {total_new / total_old:.3f}). Median ratio over all rows, "
                   f"forced variants included: {statistics.median(ratios):.3f}. Rows 'forced staircase' and 'forced "
                   "generic' run the heap and the generic kernel on the same queries (median of the same repeats)."]

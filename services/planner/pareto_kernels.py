@@ -259,12 +259,16 @@ def _queue_fill(c1, qs):
     """Queue rows in use (the room check compares it with ``qa.shape[0]``)."""
 
 
-def _queue_front(c1, h1, qa, qb, qs, node_h, swap):
-    """``(qs, entry, v, f1, g1, gx, gy)`` of the next label to expand, not yet removed."""
+def _queue_front(c1, h1, qa, qb, qs, node_h, swap, enode):
+    """``(qs, entry, v, f1, g1, gx, gy, parent label, parent node or -1)`` of the next label, not yet removed."""
 
 
-def _queue_remove(c1, qa, qb, qs, entry, enode):
-    """Take the front label out of the queue; returns ``(qs, parent label, parent node or -1)``."""
+def _queue_remove(c1, qa, qb, qs, entry):
+    """Take the front label out of the queue; returns ``(qs, hole)``: a hole >= 0 needs settling."""
+
+
+def _queue_settle(c1, qa, qs, hole):
+    """One step of restoring the queue's order after a removal; the next hole, or -1 when done."""
 
 
 def _queue_push(c1, qa, qb, qs, swap, w, label, v, g1, gx, gy, fx, fy, f1):
@@ -302,9 +306,9 @@ def _ol_queue_fill(c1, qs):
 
 
 @overload(_queue_front, inline="always")
-def _ol_queue_front(c1, h1, qa, qb, qs, node_h, swap):
+def _ol_queue_front(c1, h1, qa, qb, qs, node_h, swap, enode):
     if _integer(c1):
-        def buckets(c1, h1, qa, qb, qs, node_h, swap):
+        def buckets(c1, h1, qa, qb, qs, node_h, swap, enode):
             mask = qb.shape[0] - 1
             cur = qs[3]
             while qb[cur & mask] == -1:
@@ -314,63 +318,77 @@ def _ol_queue_front(c1, h1, qa, qb, qs, node_h, swap):
             f1 = qs[4] + cur
             gx = np.int64(qa[e, 2])
             gy = np.int64(qa[e, 3])
-            return (qs[0], qs[1], qs[2], cur, qs[4]), e, v, f1, f1 - h1[v], gx, gy
+            return ((qs[0], qs[1], qs[2], cur, qs[4]), e, v, f1, f1 - h1[v], gx, gy, np.int64(qa[e, 1]),
+                    np.int64(qa[e, 5]))
         return buckets
 
-    def heap(c1, h1, qa, qb, qs, node_h, swap):
+    def heap(c1, h1, qa, qb, qs, node_h, swap, enode):
         key2 = np.int64(qa[0, 1])
         v = np.int64(qa[0, 3]) >> 32
         if swap:
             fx, fy = key2 & (_PACK - 1), key2 >> 26
         else:
             fx, fy = key2 >> 26, key2 & (_PACK - 1)
-        return qs, np.int64(0), v, qa[0, 0], qa[0, 2], fx - node_h[v, 0], fy - node_h[v, 1]
+        par = (np.int64(qa[0, 3]) & 0xFFFFFFFF) - 1
+        parent_node = np.int64(enode[max(par, 0)])  # read unconditionally: straight-line code, see _out_of_room
+        pnode = parent_node if par >= 0 else np.int64(-1)
+        return qs, np.int64(0), v, qa[0, 0], qa[0, 2], fx - node_h[v, 0], fy - node_h[v, 1], par, pnode
     return heap
 
 
 @overload(_queue_remove, inline="always")
-def _ol_queue_remove(c1, qa, qb, qs, entry, enode):
+def _ol_queue_remove(c1, qa, qb, qs, entry):
     if _integer(c1):
-        def buckets(c1, qa, qb, qs, entry, enode):
+        def buckets(c1, qa, qb, qs, entry):
             mask = qb.shape[0] - 1
             qb[qs[3] & mask] = qa[entry, 4]
             qa[entry, 4] = qs[0]  # the slot goes onto the free list
-            return (entry, qs[1], qs[2] - 1, qs[3], qs[4]), np.int64(qa[entry, 1]), np.int64(qa[entry, 5])
+            return (entry, qs[1], qs[2] - 1, qs[3], qs[4]), np.int64(-1)
         return buckets
 
-    def heap(c1, qa, qb, qs, entry, enode):
-        par = (np.int64(qa[0, 3]) & 0xFFFFFFFF) - 1
-        pnode = np.int64(enode[par]) if par >= 0 else np.int64(-1)
+    def heap(c1, qa, qb, qs, entry):
         size = qs[0] - 1
-        if size > 0:  # sift the last entry down from the root (hole technique)
-            l0 = qa[size, 0]
-            l1 = qa[size, 1]
-            j = 0
-            while True:
-                c = 4 * j + 1
-                if c >= size:
-                    break
-                b = c
-                b0 = qa[c, 0]
-                b1 = qa[c, 1]
-                for e in range(c + 1, min(c + 4, size)):
-                    e0 = qa[e, 0]
-                    if e0 < b0 or (e0 == b0 and qa[e, 1] < b1):
-                        b = e
-                        b0 = e0
-                        b1 = qa[e, 1]
-                if b0 > l0 or (b0 == l0 and b1 >= l1):
-                    break
-                qa[j, 0] = b0
-                qa[j, 1] = b1
-                qa[j, 2] = qa[b, 2]
-                qa[j, 3] = qa[b, 3]
-                j = b
-            qa[j, 0] = l0
-            qa[j, 1] = l1
-            qa[j, 2] = qa[size, 2]
-            qa[j, 3] = qa[size, 3]
-        return (size, qs[1], qs[2], qs[3], qs[4]), par, pnode
+        # The last entry moves into the hole at the root and sinks (hole technique), one level per
+        # _queue_settle call: the loop lives in the kernel, so no helper holds an array across a loop.
+        return (size, qs[1], qs[2], qs[3], qs[4]), np.int64(0) if size > 0 else np.int64(-1)
+    return heap
+
+
+@overload(_queue_settle, inline="always")
+def _ol_queue_settle(c1, qa, qs, hole):
+    if _integer(c1):
+        return lambda c1, qa, qs, hole: np.int64(-1)
+
+    def heap(c1, qa, qs, hole):
+        size = qs[0]
+        l0 = qa[size, 0]
+        l1 = qa[size, 1]
+        c = 4 * hole + 1
+        if c < size:
+            b = c
+            b0 = qa[c, 0]
+            b1 = qa[c, 1]
+            # the other three children, unrolled (no loop in here, see above)
+            e = c + 1
+            if e < size and (qa[e, 0] < b0 or (qa[e, 0] == b0 and qa[e, 1] < b1)):
+                b, b0, b1 = e, qa[e, 0], qa[e, 1]
+            e = c + 2
+            if e < size and (qa[e, 0] < b0 or (qa[e, 0] == b0 and qa[e, 1] < b1)):
+                b, b0, b1 = e, qa[e, 0], qa[e, 1]
+            e = c + 3
+            if e < size and (qa[e, 0] < b0 or (qa[e, 0] == b0 and qa[e, 1] < b1)):
+                b, b0, b1 = e, qa[e, 0], qa[e, 1]
+            if b0 < l0 or (b0 == l0 and b1 < l1):  # the child rises into the hole
+                qa[hole, 0] = b0
+                qa[hole, 1] = b1
+                qa[hole, 2] = qa[b, 2]
+                qa[hole, 3] = qa[b, 3]
+                return b
+        qa[hole, 0] = l0
+        qa[hole, 1] = l1
+        qa[hole, 2] = qa[size, 2]
+        qa[hole, 3] = qa[size, 3]
+        return np.int64(-1)
     return heap
 
 
@@ -463,7 +481,7 @@ def search_staircase(indptr, arcs, c1, h1, node_h, goal, max_solutions, max_entr
     qs = (state[S_Q0], state[S_Q1], state[S_Q2], state[S_Q3], state[S_Q4])
     status = np.int64(DONE)
     while _queue_open(c1, qs) > 0:
-        qs, entry, v, f1, g1, gx, gy = _queue_front(c1, h1, qa, qb, qs, node_h, swap)
+        qs, entry, v, f1, g1, gx, gy, par, pnode = _queue_front(c1, h1, qa, qb, qs, node_h, swap, enode)
         if stop_after >= 0 and f1 > stop_after:
             break
         # Room for the worst case of this expansion: its label, a solution, its children, a regrown staircase.
@@ -477,7 +495,9 @@ def search_staircase(indptr, arcs, c1, h1, node_h, goal, max_solutions, max_entr
             _ask_for_room(state, need_pool, need_queue)
             status = np.int64(GROW)
             break
-        qs, par, pnode = _queue_remove(c1, qa, qb, qs, entry, enode)
+        qs, hole = _queue_remove(c1, qa, qb, qs, entry)
+        while hole >= 0:
+            hole = _queue_settle(c1, qa, qs, hole)
         fx = gx + node_h[v, 0]
         fy = gy + node_h[v, 1]
         # Lazy checks at extraction: the solutions (goal's staircase, with f), then node v (with g).
