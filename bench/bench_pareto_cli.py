@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -37,14 +38,18 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 PEER_SEARCH_S = {("road40", 1, 1600): 0.134}
 
 
-def wall(command: list[str], env: dict[str, str], cwd: Path) -> float:
+def wall(command: list[str], env: dict[str, str], cwd: Path) -> tuple[float, float]:
+    """Wall time and CPU time (user + system) of one process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     started = time.perf_counter()
     done = subprocess.run(command, env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                           text=True, check=False)
     elapsed = time.perf_counter() - started
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode != 0:
         raise SystemExit(f"{' '.join(command)} failed (rc {done.returncode}): {done.stderr[-1500:]}")
-    return elapsed
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return elapsed, cpu
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         }
         for command, env, cwd in variants.values():  # fill the numba caches (untimed)
             wall(command, env, cwd)
-        times: dict[str, list[float]] = {name: [] for name in variants}
+        times: dict[str, list[tuple[float, float]]] = {name: [] for name in variants}
         for number in range(args.runs):
             names = list(variants) if number % 2 == 0 else list(reversed(variants))
             for name in names:
@@ -92,25 +97,29 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def report(args: argparse.Namespace, times: dict[str, list[float]]) -> str:
+def report(args: argparse.Namespace, times: dict[str, list[tuple[float, float]]]) -> str:
     instance, start, goal = args.query.split(",")
     peer = PEER_SEARCH_S.get((instance, int(start), int(goal)))
     lines = [f"# `mopp pareto` whole-process time, {instance} {start}->{goal}",
              "",
              f"`python -m bench.bench_pareto_cli --old {args.old} --runs {args.runs} --query {args.query}` on "
              f"{os.cpu_count()} CPUs (shared machine, load {os.getloadavg()[0]:.1f} at the end). Wall time of "
-             f"each fresh process, median (min-max) of {args.runs} interleaved runs.",
+             f"each fresh process, median and min of {args.runs} interleaved runs, and its CPU time (user + "
+             "system; other jobs on the machine inflate wall time far more than CPU time).",
              "",
-             "| what | median s | min s | max s |",
+             "| what | wall median s | wall min s | CPU median s |",
              "|---|---|---|---|"]
     for name, values in times.items():
-        lines.append(f"| {name} | {statistics.median(values):.3f} | {min(values):.3f} | {max(values):.3f} |")
-    aot = statistics.median(times["new mopp pareto, ahead-of-time kernels"])
+        walls, cpus = [w for w, _ in values], [c for _, c in values]
+        lines.append(f"| {name} | {statistics.median(walls):.3f} | {min(walls):.3f} | "
+                     f"{statistics.median(cpus):.3f} |")
+    aot_runs = times["new mopp pareto, ahead-of-time kernels"]
+    aot_wall, aot_cpu = statistics.median(w for w, _ in aot_runs), statistics.median(c for _, c in aot_runs)
     lines += ["", "C++ peer (LTMOA*), not runnable here, figures measured beside it: "
               f"search {peer if peer is not None else '?'} s on this query, 0.06-0.4 s whole-process over the "
               "benchmark queries. Its whole-process time on this query is at least its search time, so "
-              f"the ahead-of-time `mopp pareto` at {aot:.3f} s is "
-              f"{aot / peer:.1f}x that lower bound." if peer else ""]
+              f"the ahead-of-time `mopp pareto` (wall {aot_wall:.3f} s, CPU {aot_cpu:.3f} s) is "
+              f"{aot_wall / peer:.1f}x (wall) / {aot_cpu / peer:.1f}x (CPU) that lower bound." if peer else ""]
     return "\n".join(lines) + "\n"
 
 
