@@ -211,6 +211,7 @@ def test_huge_max_paths_is_refused_clearly(session):
     assert not ok and not payload.decode().startswith("internal error"), payload
 
 
+@pytest.mark.slow  # needs the (slow) fuzz run above
 def test_the_planner_survived_and_counted_every_query(planner_stack, session):
     if not fuzzed:
         pytest.skip("run with test_every_generated_plan_query_gets_one_clear_reply (the whole module)")
