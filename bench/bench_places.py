@@ -17,7 +17,7 @@ Measured:
 
 Usage::
 
-    .venv/bin/python bench/bench_places.py --synth /data/synth00 --sequence 00 [--state DIR] [--label 00]
+    .venv/bin/python -m bench.bench_places --synth /data/synth00 --sequence 00 [--state DIR] [--label 00]
 
 Writes ``bench/results/places-<label>-<date>.{json,md,png}`` and prints the tables.
 """
@@ -338,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     pairs = random_pairs(sorted(graph.keyframes), args.queries)
     report = {
         "label": label, "date": dt.date.today().isoformat(), "machine": f"{os.cpu_count()} cores",
-        "command": "python bench/bench_places.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "python -m bench.bench_places " + " ".join(argv if argv is not None else sys.argv[1:]),
         "sizes": {"keyframes": len(graph.keyframes), **graph.places.size(graph),
                   "place_edges": len(graph_json["places"]["edges"])},
         "timing": time_place_layer(graph),

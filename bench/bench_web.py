@@ -26,17 +26,14 @@ import tempfile
 import time
 from pathlib import Path
 
+from bench.bench_plan_roundtrip import build_map, publish, read_kitti_poses, shared_root, wait_for_map
+from mopp.testing import Stack
+from mopp.web.server import LiveView
+from tests.conftest import free_port
+from tests.integration.browser import Browser, find_chromium
+from tests.integration.webstack import open_bus, wait_for_line
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO_ROOT))
-sys.path.insert(0, str(REPO_ROOT / "bench"))
-
-from bench_plan_roundtrip import build_map, publish, read_kitti_poses, shared_root, wait_for_map  # noqa: E402
-
-from mopp.web.server import LiveView  # noqa: E402
-from tests.conftest import free_port  # noqa: E402
-from tests.integration.browser import Browser, find_chromium  # noqa: E402
-from tests.integration.stack import Stack  # noqa: E402
-from tests.integration.webstack import open_bus, wait_for_line  # noqa: E402
 
 CENTRE = """(() => {{ const r = document.querySelector('#layer-nodes circle[data-id="{id}"]').getBoundingClientRect();
   return [r.left + r.width / 2, r.top + r.height / 2]; }})()"""

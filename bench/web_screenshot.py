@@ -1,7 +1,7 @@
 """Screenshot of a running ``mopp web`` page after two clicks, in headless Chromium (for the README).
 
     .venv/bin/mopp demo --web --web-port 8321 &        # wait for "live page: ..."
-    .venv/bin/python bench/web_screenshot.py --url http://127.0.0.1:8321/ --start 27 --goal 63 \
+    .venv/bin/python -m bench.web_screenshot --url http://127.0.0.1:8321/ --start 27 --goal 63 \
         --hover 3 --out bench/results/web-demo-DATE.png
 
 Needs Debian's ``chromium``; drives it with the test suite's DevTools client (tests/integration/browser.py).
@@ -15,11 +15,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from tests.conftest import free_port  # noqa: E402
-from tests.integration.browser import Browser, find_chromium  # noqa: E402
+from tests.conftest import free_port
+from tests.integration.browser import Browser, find_chromium
 
 CENTRE = """(() => {{ const r = document.querySelector('#layer-nodes circle[data-id="{id}"]').getBoundingClientRect();
   return [r.left + r.width / 2, r.top + r.height / 2]; }})()"""

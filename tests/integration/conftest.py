@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from mopp.testing import Stack
 from tests.conftest import free_port
 from tests.integration.mapfeed import publish_map
-from tests.integration.stack import Stack
 
 
 @pytest.fixture(scope="module")

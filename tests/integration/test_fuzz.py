@@ -23,6 +23,7 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from mopp.testing import Stack
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
@@ -37,7 +38,6 @@ from shared.messages import (
     StereoFrame,
 )
 from tests.conftest import free_port
-from tests.integration.stack import Stack
 
 pytestmark = pytest.mark.integration
 
@@ -184,6 +184,7 @@ def check_reply(selector: str, replies: list[tuple[bool, bytes]]) -> None:
     assert not text.startswith("internal error"), f"{shown}: {text:.300}"
 
 
+@pytest.mark.slow  # over 10 s on the shared 2-core machine: out of the fast loop
 @settings(max_examples=1100, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 @given(selector=selectors, payload=payloads)
 def test_every_generated_plan_query_gets_one_clear_reply(session, selector, payload):
@@ -210,6 +211,7 @@ def test_huge_max_paths_is_refused_clearly(session):
     assert not ok and not payload.decode().startswith("internal error"), payload
 
 
+@pytest.mark.slow  # needs the (slow) fuzz run above
 def test_the_planner_survived_and_counted_every_query(planner_stack, session):
     if not fuzzed:
         pytest.skip("run with test_every_generated_plan_query_gets_one_clear_reply (the whole module)")
@@ -312,6 +314,7 @@ class Flood:
             await asyncio.sleep(0.1)
 
 
+@pytest.mark.slow  # over 10 s on the shared 2-core machine: out of the fast loop
 def test_malformed_messages_on_every_key_are_rejected_counted_and_survived(make_stack):
     stack = make_stack(["router", "planner", "detector", "slam"])
     pids = {name: stack.child(name).process.pid for name in SUBSCRIBED}

@@ -109,8 +109,8 @@ def test_websocket_pushes_the_map_as_it_grows(map_stack) -> None:
 
 
 def test_no_planner_is_503_with_a_clear_message(tmp_path) -> None:
+    from mopp.testing import Stack
     from tests.conftest import free_port
-    from tests.integration.stack import Stack
 
     stack = Stack(["router"], f"tcp/127.0.0.1:{free_port()}", tmp_path / "logs")
     stack.start()

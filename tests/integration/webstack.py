@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from mopp.testing import Stack
 from shared.bus import Bus
 from shared.config import BusConfig
-from tests.integration.stack import Stack
 
 
 async def open_bus(endpoint: str) -> Bus:
