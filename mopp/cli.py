@@ -158,14 +158,25 @@ async def _status(args) -> int:
 
 def plan_selector(start: str, goal: str, objectives: str | None = None, max_paths: int | None = None,
                   by_xy: bool = False) -> str:
-    """The ``mopp/plan`` selector for a request (``;`` separates Zenoh selector parameters)."""
+    """The ``mopp/plan`` selector for a request.
+
+    One encoding for every value: percent-encoding of everything but letters, digits, ``_.-~``
+    and the list separator ``,``. ``;`` (Zenoh's parameter separator), ``&``, ``=``, ``%`` and
+    blanks are thus escaped, so no value can add or override a parameter; the planner decodes
+    after splitting (shared/bus.py ``split_parameters``).
+    """
     names = ("start_xy", "goal_xy") if by_xy else ("start", "goal")
-    params = [f"{names[0]}={quote(str(start), safe=',.-')}", f"{names[1]}={quote(str(goal), safe=',.-')}"]
-    if objectives:
-        params.append(f"objectives={objectives}")
+    params = [(names[0], start), (names[1], goal)]
+    if objectives is not None:
+        params.append(("objectives", objectives))
     if max_paths is not None:
-        params.append(f"max_paths={int(max_paths)}")
-    return f"{keys.PLAN}?{';'.join(params)}"
+        params.append(("max_paths", int(max_paths)))
+    return f"{keys.PLAN}?{';'.join(f'{name}={_escape(value)}' for name, value in params)}"
+
+
+def _escape(value: object) -> str:
+    # surrogateescape: an argument that was not valid UTF-8 reaches the planner as its own bytes
+    return quote(str(value), safe=",", errors="surrogateescape")
 
 
 def format_plan_table(plan: dict) -> str:

@@ -17,6 +17,7 @@ import asyncio
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
+from urllib.parse import unquote
 
 import orjson
 import zenoh
@@ -52,18 +53,32 @@ class BusReply:
         return orjson.loads(self.payload)
 
 
-def split_parameters(text: str) -> dict[str, str]:
+class Parameters(dict):
+    """Selector parameters by name; ``repeated`` names those given more than once (the last one is kept)."""
+
+    repeated: tuple[str, ...] = ()
+
+
+def split_parameters(text: str) -> Parameters:
     """Selector parameters as a dict, accepting both ``;`` (Zenoh) and ``&`` (URL habit).
 
     Zenoh splits only on ``;``: ``?start=3&goal=17`` would arrive as ``start='3&goal=17'``.
-    A parameter given twice keeps its last value; a bare name maps to ``""``.
+    Names and values are percent-decoded after the split (``mopp plan`` escapes every value, so a
+    value may hold ``;``, ``&``, ``=`` or spaces), then stripped of surrounding blanks. A parameter
+    given twice keeps its last value and is listed in ``repeated`` (a service may refuse it); a bare
+    name maps to ``""``.
     """
-    params: dict[str, str] = {}
+    params = Parameters()
+    repeated: list[str] = []
     for part in text.replace("&", ";").split(";"):
         if not part.strip():
             continue
         name, _, value = part.partition("=")
-        params[name.strip()] = value.strip()
+        name = unquote(name).strip()
+        if name in params and name not in repeated:
+            repeated.append(name)
+        params[name] = unquote(value).strip()
+    params.repeated = tuple(repeated)
     return params
 
 
@@ -109,9 +124,12 @@ class Inbox:
 class Request:
     """A query handed to an async handler: parameters parsed, reply helpers that cannot raise."""
 
-    def __init__(self, query: zenoh.Query) -> None:
+    def __init__(self, query: zenoh.Query, served_key: str | None = None) -> None:
         self._query = query
         self.key = str(query.key_expr)
+        # Replies carry the queryable's own key (``mopp/stats/planner``), not the query's
+        # (``mopp/stats/*``): a client then sees who answered, and consolidation keeps one reply per service.
+        self.served_key = served_key or self.key
         self.raw_parameters = str(query.parameters)
         self.parameters = split_parameters(self.raw_parameters)
         payload = query.payload
@@ -120,7 +138,7 @@ class Request:
 
     def reply(self, payload: bytes | str, encoding: zenoh.Encoding | None = None,
               key: str | None = None) -> None:
-        self._query.reply(key or self.key, payload, encoding=encoding)
+        self._query.reply(key or self.served_key, payload, encoding=encoding)
         self.replied = True
 
     def reply_json(self, value: object) -> None:
@@ -246,7 +264,7 @@ class Bus:
                 request.finish()
 
         def on_query(query: zenoh.Query) -> None:
-            request = Request(query)
+            request = Request(query, key)
             asyncio.run_coroutine_threadsafe(run(request), loop)
 
         queryable = self.session.declare_queryable(key, zenoh.handlers.Callback(on_query), complete=complete)

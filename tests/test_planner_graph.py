@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 
 from services.planner.graph import Counts, GraphSettings, Keyframe, MapGraph
 from services.planner.requests import PlanRequestError, parse_plan_request, run_plan
+from shared.bus import split_parameters
 
 
 def pose_at(x: float, z: float) -> list[float]:
@@ -106,12 +108,47 @@ def test_plan_on_a_loop_returns_both_ways_round():
     ({"start": "0", "goal": "3", "max_paths": str(2**64)}, "max_paths must be between 1 and"),
     ({"start": "0", "goal": "3", "colour": "red"}, "unknown parameter(s) 'colour'"),
     ({"start": "9" * 60, "goal": "3"}, "unknown start keyframe .99999"),
-    ({"start": "9" * 5000, "goal": "3"}, "start must be an integer, got .9999"),
+    ({"start": "9" * 5000, "goal": "3"}, "start must be an integer (ASCII digits), got .9999"),
     ({"start_xy": "1", "goal": "3"}, "start_xy must be two numbers"),
 ])
 def test_bad_requests_say_what_to_fix(params, message):
     with pytest.raises(PlanRequestError, match=message.replace("(", r"\(").replace(")", r"\)")):
         parse_plan_request(params, square_loop())
+
+
+@pytest.mark.parametrize(("params", "message"), [
+    ({"start_xy": "nan,nan", "goal": "3"}, "start_xy must be two numbers"),
+    ({"start_xy": "inf,-inf", "goal": "3"}, "start_xy must be two numbers"),
+    ({"start_xy": "1e400,0", "goal": "3"}, "start_xy must be finite, got '1e400,0'"),
+    ({"start": "0", "goal": "3", "all_paths": "maybe"}, "all_paths must be 1/true/yes or 0/false/no, got 'maybe'"),
+    ({"start": "1_0", "goal": "3"}, "start must be an integer (ASCII digits), got '1_0'"),
+    ({"start": "\u0663", "goal": "1"}, "start must be an integer (ASCII digits)"),  # Arabic-Indic three
+    ({"start": "\uff13", "goal": "1"}, "start must be an integer (ASCII digits)"),  # full-width three
+    ({"start_xy": "\uff13,0", "goal": "1"}, "start_xy must be two numbers"),
+])
+def test_odd_values_are_refused_not_guessed(params, message):
+    with pytest.raises(PlanRequestError, match=re.escape(message)):
+        parse_plan_request(params, square_loop())
+
+
+def test_a_repeated_parameter_is_refused():
+    params = split_parameters("start=1;goal=3;start=2")
+    with pytest.raises(PlanRequestError, match=re.escape("given more than once: 'start'")):
+        parse_plan_request(params, square_loop())
+
+
+def test_objective_listed_twice_is_quoted_short():
+    objectives = ",".join(["distance", "car", *("x" * 50 + str(i) for i in range(200)), "car"])
+    assert len(objectives) > 10_000
+    with pytest.raises(PlanRequestError) as caught:
+        parse_plan_request({"start": "0", "goal": "3", "objectives": objectives}, square_loop())
+    assert "'car' listed twice" in str(caught.value) and len(str(caught.value)) < 200
+
+
+def test_parameters_are_percent_decoded_after_the_split():
+    params = split_parameters("start=%203;objectives=car%3Bgoal%3D1;goal=4")
+    assert dict(params) == {"start": "3", "objectives": "car;goal=1", "goal": "4"}
+    assert params.repeated == ()
 
 
 def test_xy_endpoints_pick_the_nearest_keyframe():

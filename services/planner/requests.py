@@ -12,7 +12,10 @@ sharing an optimal cost vector.
 
 from __future__ import annotations
 
+import math
+import re
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from services.planner.costgraph import CostGraph
@@ -28,6 +31,11 @@ def _shown(text: str) -> str:
 
 
 KNOWN_PARAMETERS = {"start", "goal", "start_xy", "goal_xy", "objectives", "max_paths", "all_paths"}
+# ASCII only: Python's int()/float() also take "1_0", Arabic-Indic or full-width digits, which a
+# selector should never mean silently.
+INTEGER = re.compile(r"-?[0-9]+")
+NUMBER = re.compile(r"[-+]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?")
+FLAGS = {"1": True, "true": True, "yes": True, "": True, "0": False, "false": False, "no": False}
 
 
 class PlanRequestError(ValueError):
@@ -43,25 +51,45 @@ class PlanRequest:
     all_paths: bool = False
 
 
-def parse_plan_request(params: dict[str, str], graph: MapGraph) -> PlanRequest:
-    """Validate selector parameters against the current map; raise PlanRequestError."""
+def parse_plan_request(params: Mapping[str, str], graph: MapGraph) -> PlanRequest:
+    """Validate selector parameters against the current map; raise PlanRequestError.
+
+    ``params`` is a dict, or the :class:`shared.bus.Parameters` of a query, whose ``repeated``
+    names the parameters given more than once: those are refused (which one was meant?).
+    """
     unknown = sorted(set(params) - KNOWN_PARAMETERS)
     if unknown:
         raise PlanRequestError(f"unknown parameter(s) {', '.join(_shown(u) for u in unknown[:5])}; "
                                f"use {', '.join(sorted(KNOWN_PARAMETERS))}")
+    repeated = getattr(params, "repeated", ())
+    if repeated:
+        raise PlanRequestError(f"parameter(s) given more than once: {', '.join(_shown(r) for r in repeated[:5])}; "
+                               "give each once")
     start = _endpoint(params, "start", graph)
     goal = _endpoint(params, "goal", graph)
-    try:
-        objectives = graph.resolve_objectives(params["objectives"].split(",") if "objectives" in params else None)
-    except UnknownObjectiveError as exc:
-        raise PlanRequestError(str(exc)) from None
+    objectives = _objectives(params.get("objectives"), graph)
     max_paths = None
     if "max_paths" in params:
         max_paths = _integer(params["max_paths"], "max_paths")
         if not 1 <= max_paths <= MAX_PATHS_LIMIT:
             raise PlanRequestError(f"max_paths must be between 1 and {MAX_PATHS_LIMIT}, got {_shown(str(max_paths))}")
-    all_paths = params.get("all_paths", "0").lower() in ("1", "true", "yes", "")
+    all_paths = FLAGS.get(params.get("all_paths", "0").lower())
+    if all_paths is None:
+        raise PlanRequestError(f"all_paths must be 1/true/yes or 0/false/no, got {_shown(params['all_paths'])}")
     return PlanRequest(start, goal, objectives, max_paths, all_paths)
+
+
+def _objectives(text: str | None, graph: MapGraph) -> tuple[str, ...]:
+    if text is None:
+        return graph.objectives
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    twice = next((n for i, n in enumerate(names) if n in names[:i]), None)
+    if twice is not None:  # checked here so that the error quotes the name, not the whole list
+        raise PlanRequestError(f"objective {_shown(twice)} listed twice; give each objective once")
+    try:
+        return graph.resolve_objectives(names if names else [""])
+    except UnknownObjectiveError as exc:
+        raise PlanRequestError(str(exc)) from None
 
 
 def _endpoint(params: dict[str, str], role: str, graph: MapGraph) -> int:
@@ -72,10 +100,7 @@ def _endpoint(params: dict[str, str], role: str, graph: MapGraph) -> int:
         raise PlanRequestError(f"missing {role}: add {role}=<keyframe id> (or {role}_xy=X,Z) to the selector, "
                                f"e.g. mopp/plan?start=3;goal=17")
     if by_xy is not None:
-        try:
-            x, z = (float(v) for v in by_xy.split(","))
-        except ValueError:
-            raise PlanRequestError(f"{role}_xy must be two numbers X,Z (metres), got {_shown(by_xy)}") from None
+        x, z = _position(by_xy, f"{role}_xy")
         if not graph.keyframes:
             raise PlanRequestError("the map has no keyframes yet: replay a sequence first")
         return graph.nearest_keyframe(x, z)
@@ -90,9 +115,21 @@ def _endpoint(params: dict[str, str], role: str, graph: MapGraph) -> int:
 
 def _integer(text: str, name: str) -> int:
     try:
-        return int(text)
+        if not INTEGER.fullmatch(text):
+            raise ValueError(text)
+        return int(text)  # raises ValueError past Python's 4300-digit limit
     except ValueError:
-        raise PlanRequestError(f"{name} must be an integer, got {_shown(text)}") from None
+        raise PlanRequestError(f"{name} must be an integer (ASCII digits), got {_shown(text)}") from None
+
+
+def _position(text: str, name: str) -> tuple[float, float]:
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 2 or not all(NUMBER.fullmatch(p) for p in parts):
+        raise PlanRequestError(f"{name} must be two numbers X,Z (metres), got {_shown(text)}")
+    x, z = float(parts[0]), float(parts[1])
+    if not (math.isfinite(x) and math.isfinite(z)):  # 1e400 parses to inf
+        raise PlanRequestError(f"{name} must be finite, got {_shown(text)}")
+    return x, z
 
 
 def run_plan(graph: MapGraph, request: PlanRequest, *, backend: str = "auto") -> dict:
