@@ -88,13 +88,33 @@ def up_main(argv: list[str]) -> int:
 async def _up(supervisor, timeout: float) -> int:
     import signal
 
+    from shared.supervisor import StartupError
+
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    try:
+        await supervisor.preflight()
+    except StartupError as exc:
+        print(f"mopp up: {exc}", file=sys.stderr, flush=True)
+        return 2
     supervisor.start_all()
     try:
-        alive = await supervisor.wait_alive(timeout)
+        # Ctrl-C and SIGTERM stop the stack while it is still coming up, too.
+        waiting = asyncio.ensure_future(supervisor.wait_alive(timeout))
+        stopping = asyncio.ensure_future(stop.wait())
+        await asyncio.wait({waiting, stopping}, return_when=asyncio.FIRST_COMPLETED)
+        stopping.cancel()
+        if not waiting.done():
+            waiting.cancel()
+            print("mopp up: interrupted while starting; stopping", file=sys.stderr, flush=True)
+            return 130
+        try:
+            alive = waiting.result()
+        except StartupError as exc:
+            print(f"mopp up: {exc}", file=sys.stderr, flush=True)
+            return 2
         for child in supervisor.children:
             state = "up" if child.name in alive else "NOT UP"
             print(f"{child.name:<10} {state:<7} pid {child.process.pid}", flush=True)
