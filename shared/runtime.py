@@ -168,7 +168,7 @@ def open_store(args: argparse.Namespace, service: str) -> MessageStore | None:
     """The service's durable store under ``--state-dir``, or None when state is kept in memory."""
     if not getattr(args, "state_dir", None):
         return None
-    return MessageStore(Path(args.state_dir) / f"{service}.sqlite")
+    return MessageStore.open(Path(args.state_dir) / f"{service}.sqlite", logging.getLogger(f"mopp.{service}"))
 
 
 def run_service(name: str, serve: Serve, argv: list[str] | None = None,

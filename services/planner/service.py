@@ -14,6 +14,7 @@ import time
 
 from services.planner.graph import Counts, GraphSettings, Keyframe, MapGraph
 from services.planner.pareto_core import warm_up
+from services.planner.recovery import read_stored_map
 from services.planner.requests import PlanRequestError, parse_plan_request, plan_reply, search
 from shared import keys
 from shared.bus import Request
@@ -42,6 +43,7 @@ class PlannerState:
     def __init__(self, settings: GraphSettings | None = None, store: MessageStore | None = None) -> None:
         self.graph = MapGraph(settings or GraphSettings())
         self.store = store
+        self.held_back: list[str] = []  # set by recover()
 
     def _keep(self, changed: bool, slot: str, message) -> None:
         if changed and self.store is not None:
@@ -62,22 +64,24 @@ class PlannerState:
         self._keep(self.graph.set_counts(msg.a, msg.b, counts), f"counts/{msg.a}/{msg.b}", msg)
 
     def recover(self) -> tuple[int, int]:
-        """Rebuild the map from the store; returns (items applied, items that no longer decode)."""
+        """Rebuild the map from the store; returns (items applied, items that no longer decode).
+
+        What depended on an unreadable keyframe is held back (services/planner/recovery.py); the
+        catch-up from SLAM's snapshot that follows restores it.
+        """
         if self.store is None:
             return 0, 0
-        handlers = {"keyframe": (KeyframeEvent, self.on_keyframe), "loop": (LoopEvent, self.on_loop),
-                    "poses": (PosesEvent, self.on_poses), "counts": (EdgeCounts, self.on_counts)}
-        applied = bad = 0
-        for slot, payload in self.store.items():
-            cls, handler = handlers.get(slot.split("/", 1)[0], (None, None))
-            try:
-                if cls is None:
-                    raise MessageError(f"unknown slot {slot}")
-                handler(decode(cls, payload))
-                applied += 1
-            except MessageError:
-                bad += 1
-        return applied, bad
+        stored = read_stored_map(self.store.items())
+        self.held_back = stored.held_back
+        handlers = {KeyframeEvent: self.on_keyframe, LoopEvent: self.on_loop, PosesEvent: self.on_poses,
+                    EdgeCounts: self.on_counts}
+        store, self.store = self.store, None  # replaying the file must not write it back
+        try:
+            for message in stored.messages:
+                handlers[type(message)](message)
+        finally:
+            self.store = store
+        return len(stored.messages), len(stored.unreadable)
 
     def apply_graph_snapshot(self, snapshot: GraphSnapshot) -> int:
         """Replay a SLAM snapshot; returns how many items were applied (bad items are skipped)."""
@@ -146,7 +150,8 @@ async def serve(ctx: ServiceContext) -> None:
     if applied or bad:
         ctx.stats.count("recovered_items", applied)
         ctx.log.info("map recovered from disk", extra=fields(items=applied, unreadable=bad,
-                                                             keyframes=len(state.graph.keyframes)))
+                                                             keyframes=len(state.graph.keyframes),
+                                                             held_back=len(state.held_back)))
     ctx.listen(keys.SLAM_KEYFRAME, KeyframeEvent, state.on_keyframe)
     ctx.listen(keys.SLAM_LOOP, LoopEvent, state.on_loop)
     ctx.listen(keys.SLAM_POSES, PosesEvent, state.on_poses)
