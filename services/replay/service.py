@@ -4,12 +4,17 @@ The dataset is validated completely (folders, counts, calibration, every image d
 the first message goes out, so a broken dataset is a clear error naming the file, never half a
 replay. Then: calibration (published and answered on ``mopp/camera/calibration``), every stereo
 pair on ``mopp/camera/stereo`` at ``--rate`` times real time, and ``mopp/camera/end``.
+
+With ``--no-verify`` an image that turns out unreadable during the replay is skipped with one line
+naming it (SLAM and the detector see a dropped frame); the replay goes on, sends its end message,
+and exits with code 2 so that a script notices. No router: one line and code 1, like ``mopp plan``.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import sys
 import time
 
@@ -44,12 +49,26 @@ def schedule(timestamps: list[float], rate: float) -> list[float]:
     return [(t - t0) / rate for t in timestamps]
 
 
+MAX_SKIP_LINES = 5  # a dataset broken all through gets a few lines and a count, not one line per frame
+
+
+def replay_rate(text: str) -> float:
+    """``--rate``: a finite number >= 0 (0 = as fast as possible)."""
+    try:
+        rate = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text[:40]!r}") from None
+    if not math.isfinite(rate) or rate < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (0 = as fast as possible), got {text[:40]!r}")
+    return rate
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--kitti", required=True, metavar="ROOT", help="KITTI odometry root (ROOT/sequences/NN)")
     parser.add_argument("--sequence", default="00", help="sequence number (default %(default)s)")
     parser.add_argument("--start", type=int, help="first frame (default 0)")
     parser.add_argument("--end", type=int, help="frame after the last one (exclusive; default: all)")
-    parser.add_argument("--rate", type=float, default=1.0,
+    parser.add_argument("--rate", type=replay_rate, default=1.0,
                         help="1 = real time (default), 2 = twice as fast, 0 = as fast as possible")
     parser.add_argument("--wait-for", default="slam,detector",
                         help="services that must be alive before frames go out ('' = none; default %(default)s)")
@@ -88,7 +107,13 @@ async def wait_for_services(bus: Bus, names: list[str], timeout: float, log) -> 
 
 
 async def replay(seq: KittiSequence, args: argparse.Namespace, log) -> int:
-    bus = await Bus.open(bus_config_from_args(args))
+    config = bus_config_from_args(args)
+    try:
+        bus = await Bus.open(config)
+    except zenoh.ZError as exc:
+        reason = str(exc).split(" at /", 1)[0]  # Zenoh appends its Rust source location
+        print(f"mopp replay: cannot reach the router ({config.describe()}): {reason}", file=sys.stderr)
+        return 1
     calibration = calibration_message(seq)
 
     async def answer_calibration(request: Request) -> None:
@@ -106,25 +131,38 @@ async def replay(seq: KittiSequence, args: argparse.Namespace, log) -> int:
         await bus.wait_matching(frames, timeout=5.0)
         bus.put(keys.CAMERA_CALIBRATION, calibration.encode(), priority=zenoh.Priority.INTERACTIVE_HIGH)
         await asyncio.sleep(0.2)  # let subscribers take the calibration before the first frame
-        sent = await publish_frames(seq, frames, args.rate, not args.no_progress)
+        sent, skipped = await publish_frames(seq, frames, args.rate, not args.no_progress)
         control.put(EndOfSequence(seq.sequence, sent, int(seq.frame_indices[-1])).encode())
-        log.info("replay done", extra=fields(frames=sent))
+        log.info("replay done", extra=fields(frames=sent, skipped=len(skipped)))
         await asyncio.sleep(0.5)  # let the last messages leave before the session closes
+        if skipped:
+            print(f"mopp replay: {len(skipped)} unreadable frame(s) skipped (first: {skipped[0]})", file=sys.stderr)
+            return 2
         return 0
     finally:
         bus.close()
 
 
-async def publish_frames(seq: KittiSequence, publisher: zenoh.Publisher, rate: float, progress: bool) -> int:
+async def publish_frames(seq: KittiSequence, publisher: zenoh.Publisher, rate: float,
+                         progress: bool) -> tuple[int, list[str]]:
+    """Publish every readable frame on schedule; returns (frames sent, what could not be read)."""
     due = schedule([float(t) for t in seq.timestamps], rate)
     started = time.monotonic()
     sent = 0
+    skipped: list[str] = []
     with tqdm(total=len(seq), desc=f"replay {seq.sequence}", unit="frame", disable=not progress) as bar:
         for i in range(len(seq)):
             wait = started + due[i] - time.monotonic()
             if wait > 0:
                 await asyncio.sleep(wait)
-            left, right = seq.read(i)
+            try:
+                left, right = seq.read(i)
+            except DatasetError as exc:
+                skipped.append(str(exc))
+                if len(skipped) <= MAX_SKIP_LINES:
+                    bar.write(f"mopp replay: frame {int(seq.frame_indices[i])} skipped: {exc}", file=sys.stderr)
+                bar.update(1)
+                continue
             message = StereoFrame.from_arrays(seq.sequence, int(seq.frame_indices[i]), float(seq.timestamps[i]),
                                               left, right)
             publisher.put(message.encode())
@@ -132,4 +170,4 @@ async def publish_frames(seq: KittiSequence, publisher: zenoh.Publisher, rate: f
             bar.update(1)
             if rate <= 0:
                 await asyncio.sleep(0)  # stay responsive to queries while flooding
-    return sent
+    return sent, skipped
