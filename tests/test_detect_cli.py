@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import struct
+import time
+import zlib
 from pathlib import Path
 
 import cv2
@@ -10,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.detector.cli import main
+from services.detector.cli import header_size, main, read_image
 from tests.conftest import require_shared
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -85,3 +88,37 @@ def test_without_shared_data_an_empty_street_and_a_broken_file(tmp_path, capsys)
     assert rc == 1
     assert json.loads(captured.out) == {"image": str(empty), "detections": []}
     assert f"cannot read image {str(broken)!r}: empty file" in captured.err
+
+
+def write_huge_png(path: Path, width: int = 20_000, height: int = 20_000) -> None:
+    """A real, valid 8-bit grey PNG of ``width`` x ``height`` black pixels (a few hundred KB on disk)."""
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    packer = zlib.compressobj(1)
+    rows = (b"\x00" + bytes(width)) * 1000  # filter byte + pixels, 1000 rows at a time
+    data = b"".join(packer.compress(rows) for _ in range(height // 1000)) + packer.flush()
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+                     + chunk(b"IDAT", data) + chunk(b"IEND", b""))
+
+
+def test_an_image_above_the_size_limit_is_refused_before_decoding(tmp_path, capsys):
+    huge = tmp_path / "huge.png"
+    write_huge_png(huge)
+    started = time.perf_counter()
+    image, problem = read_image(str(huge))
+    assert time.perf_counter() - started < 0.5  # header only: decoding it takes ~10 s and 2.6 GB
+    assert image is None and problem.startswith("20000x20000 is 400 megapixels, above the limit of 50")
+    assert main([str(huge), "--threads", "1"]) == 1
+    [line] = capsys.readouterr().err.splitlines()
+    assert str(huge) in line and "above the limit" in line
+
+
+@pytest.mark.parametrize("extension", [".png", ".jpg", ".bmp", ".pgm", ".ppm"])
+def test_header_size_matches_what_opencv_writes(tmp_path, extension):
+    image = np.zeros((37, 53, 1 if extension == ".pgm" else 3), np.uint8)
+    path = tmp_path / f"image{extension}"
+    assert cv2.imwrite(str(path), image)
+    with open(path, "rb") as file:
+        assert header_size(file) == (53, 37)
+    assert read_image(str(path))[0].shape[:2] == (37, 53)
