@@ -31,7 +31,7 @@ from shared.bus import Bus
 from shared.config import BusConfig
 from shared.log import fields, setup_logging
 from shared.runtime import run_async
-from shared.supervisor import Supervisor
+from shared.supervisor import StartupError, Supervisor
 
 
 def default_cache() -> Path:
@@ -105,7 +105,11 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
     t0 = time.perf_counter()
     supervisor.start_all()
     try:
-        alive = await supervisor.wait_alive(90.0)
+        try:
+            alive = await supervisor.wait_alive(90.0)
+        except StartupError as exc:
+            print(f"mopp demo: {exc}", file=sys.stderr)
+            return 1
         if len(alive) < 4:
             print(f"mopp demo: services did not come up: {sorted(alive)}; logs in {out / 'logs'}", file=sys.stderr)
             return 1

@@ -227,7 +227,7 @@ class Supervisor:
         try:
             alive: set[str] = set()
             while time.monotonic() < deadline:
-                if failure := self._router_failure():
+                if "router" not in alive and (failure := self._router_failure()):
                     raise StartupError(failure)
                 alive = {keys.service_of_alive_key(k) for k in await bus.alive_keys(keys.ALIVE_PATTERN, 1.0)}
                 if wanted <= alive:
