@@ -8,6 +8,11 @@ pair on ``mopp/camera/stereo`` at ``--rate`` times real time, and ``mopp/camera/
 With ``--no-verify`` an image that turns out unreadable during the replay is skipped with one line
 naming it (SLAM and the detector see a dropped frame); the replay goes on, sends its end message,
 and exits with code 2 so that a script notices. No router: one line and code 1, like ``mopp plan``.
+
+The end of the sequence is also state: when SLAM is among ``--wait-for``, the replay keeps answering
+``mopp/camera/end`` after sending it, until SLAM reports the sequence finished (``mopp/stats/slam``,
+``sequences_finished``) or ``--finish-timeout`` passes. A SLAM that was down when the end went out
+asks for it when it comes back and runs its final optimisation then.
 """
 
 from __future__ import annotations
@@ -73,6 +78,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-for", default="slam,detector",
                         help="services that must be alive before frames go out ('' = none; default %(default)s)")
     parser.add_argument("--wait-timeout", type=float, default=120.0)
+    parser.add_argument("--finish-timeout", type=float, default=300.0,
+                        help="seconds to keep answering mopp/camera/end until SLAM has finished (default %(default)s)")
     parser.add_argument("--no-verify", action="store_true", help="skip decoding every image before the replay")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -131,16 +138,53 @@ async def replay(seq: KittiSequence, args: argparse.Namespace, log) -> int:
         await bus.wait_matching(frames, timeout=5.0)
         bus.put(keys.CAMERA_CALIBRATION, calibration.encode(), priority=zenoh.Priority.INTERACTIVE_HIGH)
         await asyncio.sleep(0.2)  # let subscribers take the calibration before the first frame
+        slam_before = await slam_progress(bus)
         sent, skipped = await publish_frames(seq, frames, args.rate, not args.no_progress)
-        control.put(EndOfSequence(seq.sequence, sent, int(seq.frame_indices[-1])).encode())
+        end = EndOfSequence(seq.sequence, sent, int(seq.frame_indices[-1])).encode()
+        control.put(end)
         log.info("replay done", extra=fields(frames=sent, skipped=len(skipped)))
         await asyncio.sleep(0.5)  # let the last messages leave before the session closes
+        if "slam" in wanted:
+            await hold_end_until_slam_finished(bus, end, slam_before, args.finish_timeout, log)
         if skipped:
             print(f"mopp replay: {len(skipped)} unreadable frame(s) skipped (first: {skipped[0]})", file=sys.stderr)
             return 2
         return 0
     finally:
         bus.close()
+
+
+async def slam_progress(bus: Bus) -> tuple[int, float]:
+    """(sequences SLAM has finished, when its process started) from ``mopp/stats/slam``; (0, 0) if silent."""
+    for reply in await bus.get(keys.stats("slam"), timeout=2.0):
+        if reply.ok:
+            try:
+                body = reply.json()
+                return int(body["counters"].get("sequences_finished", 0)), time.time() - float(body["uptime_s"])
+            except (ValueError, KeyError, TypeError, AttributeError):
+                continue
+    return 0, 0.0
+
+
+async def hold_end_until_slam_finished(bus: Bus, end: bytes, before: tuple[int, float], timeout: float,
+                                       log) -> bool:
+    """Answer ``mopp/camera/end`` until SLAM has finished one more sequence (a restarted SLAM counts afresh)."""
+    async def answer_end(request: Request) -> None:
+        request.reply(end)
+
+    queryable = bus.serve(keys.CAMERA_END, answer_end)
+    deadline = time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            finished, started = await slam_progress(bus)
+            restarted = started > before[1] + 1.0
+            if finished > (0 if restarted else before[0]):
+                return True
+            await asyncio.sleep(0.5)
+        log.warning("slam did not report the sequence finished", extra=fields(waited_s=timeout))
+        return False
+    finally:
+        queryable.undeclare()
 
 
 async def publish_frames(seq: KittiSequence, publisher: zenoh.Publisher, rate: float,

@@ -38,6 +38,7 @@ from shared.messages import (
     GraphSnapshot,
     KeyframeEvent,
     LoopEvent,
+    MessageError,
     PosesEvent,
     SlamStatus,
     StereoFrame,
@@ -355,6 +356,33 @@ class SlamService:
         self.ctx.log.info("sequence finished", extra=fields(sequence=msg.sequence, keyframes=len(self.keyframes),
                                                             loops=len(self.loops)))
 
+    async def finish_missed_end(self) -> None:
+        """A SLAM restarted with a stored map asks whether its sequence ended while it was down.
+
+        The end is an event; a SLAM down at that moment would never run its final optimisation. The
+        replay answers ``mopp/camera/end`` from the moment it sent the end until SLAM has finished
+        (services/replay/service.py), so the restarted SLAM finishes then.
+        """
+        if self.restored.empty or self.finished:
+            return
+        for reply in await self.ctx.bus.get(keys.CAMERA_END, timeout=2.0):
+            if not reply.ok:
+                continue
+            try:
+                end = decode(EndOfSequence, reply.payload)
+            except MessageError as exc:
+                self.ctx.stats.reject(keys.CAMERA_END, str(exc))
+                continue
+            self.ctx.stats.count("missed_ends_finished")
+            self.ctx.log.info("the sequence ended while SLAM was down: finishing now",
+                              extra=fields(sequence=end.sequence))
+            try:
+                await self.on_end(end)
+            except Exception:  # as a listener would: logged and counted, the service carries on
+                self.ctx.stats.count("handler_errors")
+                self.ctx.log.exception("final optimisation after a missed end failed")
+            return
+
     async def answer_graph(self, request: Request) -> None:
         snapshot = GraphSnapshot([k.encode() for k in self.keyframes.values()], [lp.encode() for lp in self.loops],
                                  self.poses.encode() if self.poses else None)
@@ -381,6 +409,7 @@ async def serve(ctx: ServiceContext) -> None:
     ctx.spawn(service.watch_listeners(), "listener watch")
     await service.fetch_calibration()
     ctx.ready.set()
+    ctx.spawn(service.finish_missed_end(), "missed end")
     try:
         await ctx.stop.wait()
     finally:
