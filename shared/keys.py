@@ -11,7 +11,7 @@ PREFIX = "mopp"
 # replay -> slam, detector
 CAMERA_STEREO = f"{PREFIX}/camera/stereo"
 CAMERA_CALIBRATION = f"{PREFIX}/camera/calibration"  # published once and answered as a queryable
-CAMERA_END = f"{PREFIX}/camera/end"  # end of sequence
+CAMERA_END = f"{PREFIX}/camera/end"  # end of sequence; also answered by the replay until SLAM has finished
 
 # slam -> planner, detector
 SLAM_KEYFRAME = f"{PREFIX}/slam/keyframe"

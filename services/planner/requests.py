@@ -8,6 +8,11 @@ Parameters of ``mopp/plan`` (``;`` or ``&`` between them):
 camera's x right / z forward) answered with the nearest keyframe; ``objectives`` subset and order
 (default ``distance,car,truck``); ``max_paths`` (default unlimited); ``all_paths=1`` lists every path
 sharing an optimal cost vector.
+
+Values arrive percent-decoded (shared/bus.py ``split_parameters``; ``mopp plan`` escapes every
+value) and stripped of surrounding blanks. Refused with a short, quoted error rather than guessed:
+a parameter given twice, numbers that are not plain ASCII (``1_0``, ``٣``, ``３``), positions that
+are not finite (``nan``, ``inf``, ``1e400``), ``all_paths`` other than 1/true/yes/0/false/no.
 """
 
 from __future__ import annotations
