@@ -194,7 +194,7 @@ def test_every_generated_plan_query_gets_one_clear_reply(session, selector, payl
 
 
 @pytest.mark.parametrize("selector", [
-    "start=0&goal=20", "start=0;goal=20", "start=0;goal=20;start=0", "start=3;goal=3", "start_xy=0,0;goal_xy=20,20",
+    "start=0&goal=20", "start=0;goal=20", "start=%200;goal=2%30", "start=3;goal=3", "start_xy=0,0;goal_xy=20,20",
     "start=0;goal=39;objectives=truck,distance", "start=0;goal=39;max_paths=1", "start=0;goal=20;all_paths=1",
 ])
 def test_valid_plan_queries_answer_a_plan(session, selector):
@@ -202,6 +202,12 @@ def test_valid_plan_queries_answer_a_plan(session, selector):
     ((ok, payload),) = ask(session, f"{keys.PLAN}?{selector}", None)
     assert ok, payload
     assert json.loads(payload)["paths"], payload
+
+
+def test_a_repeated_parameter_is_refused_clearly(session):
+    sent_queries.append("repeated start")  # which one was meant? (issue 14: it used to be the last one)
+    ((ok, payload),) = ask(session, f"{keys.PLAN}?start=0;goal=20;start=5", None)
+    assert not ok and b"given more than once: 'start'" in payload, payload
 
 
 def test_huge_max_paths_is_refused_clearly(session):
