@@ -128,6 +128,8 @@ async def replay(seq: KittiSequence, args: argparse.Namespace, log) -> int:
 
     try:
         bus.serve(keys.CAMERA_CALIBRATION, answer_calibration)
+        # SLAM asks for a missed end whenever this token (re)appears, e.g. after a router restart.
+        bus.declare_alive(keys.alive("replay"))
         wanted = [n.strip() for n in args.wait_for.split(",") if n.strip()]
         if wanted and not await wait_for_services(bus, wanted, args.wait_timeout, log):
             print(f"mopp replay: {', '.join(wanted)} did not come up within {args.wait_timeout:.0f} s",

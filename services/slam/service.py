@@ -347,6 +347,8 @@ class SlamService:
         if self.attaching is not None:
             await asyncio.wait([self.attaching], timeout=120)  # the final optimisation needs the back end
         async with self.lock:
+            if self.finished:  # the published end and an asked-for one may both arrive
+                return
             self.finished = True
             run = await asyncio.get_running_loop().run_in_executor(None, self.system.finish)
         self.publish_backend_events()
@@ -357,13 +359,14 @@ class SlamService:
                                                             loops=len(self.loops)))
 
     async def finish_missed_end(self) -> None:
-        """A SLAM restarted with a stored map asks whether its sequence ended while it was down.
+        """Ask whether the sequence ended while SLAM (or the router) was down; if so, finish it now.
 
-        The end is an event; a SLAM down at that moment would never run its final optimisation. The
-        replay answers ``mopp/camera/end`` from the moment it sent the end until SLAM has finished
-        (services/replay/service.py), so the restarted SLAM finishes then.
+        The end is an event; a SLAM that was down at that moment, or whose router was, would never run
+        its final optimisation. The replay answers ``mopp/camera/end`` from the moment it sent the end
+        until SLAM has finished (services/replay/service.py). SLAM asks once it is ready, and again
+        whenever the replay or the router declares its liveliness again.
         """
-        if self.restored.empty or self.finished:
+        if self.system is None or self.finished:
             return
         for reply in await self.ctx.bus.get(keys.CAMERA_END, timeout=2.0):
             if not reply.ok:
@@ -410,6 +413,7 @@ async def serve(ctx: ServiceContext) -> None:
     await service.fetch_calibration()
     ctx.ready.set()
     ctx.spawn(service.finish_missed_end(), "missed end")
+    ctx.on_peer_return(("replay",), service.finish_missed_end)
     try:
         await ctx.stop.wait()
     finally:
