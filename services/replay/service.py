@@ -143,11 +143,16 @@ async def replay(seq: KittiSequence, args: argparse.Namespace, log) -> int:
         slam_before = await slam_progress(bus)
         sent, skipped = await publish_frames(seq, frames, args.rate, not args.no_progress)
         end = EndOfSequence(seq.sequence, sent, int(seq.frame_indices[-1])).encode()
+        # Answerable before it is published: a SLAM that asks in between (just restarted) gets it too.
+        end_queryable = serve_end(bus, end) if "slam" in wanted else None
         control.put(end)
         log.info("replay done", extra=fields(frames=sent, skipped=len(skipped)))
         await asyncio.sleep(0.5)  # let the last messages leave before the session closes
-        if "slam" in wanted:
-            await hold_end_until_slam_finished(bus, end, slam_before, args.finish_timeout, log)
+        if end_queryable is not None:
+            try:
+                await wait_until_slam_finished(bus, slam_before, args.finish_timeout, log)
+            finally:
+                end_queryable.undeclare()
         if skipped:
             print(f"mopp replay: {len(skipped)} unreadable frame(s) skipped (first: {skipped[0]})", file=sys.stderr)
             return 2
@@ -168,25 +173,25 @@ async def slam_progress(bus: Bus) -> tuple[int, float]:
     return 0, 0.0
 
 
-async def hold_end_until_slam_finished(bus: Bus, end: bytes, before: tuple[int, float], timeout: float,
-                                       log) -> bool:
-    """Answer ``mopp/camera/end`` until SLAM has finished one more sequence (a restarted SLAM counts afresh)."""
+def serve_end(bus: Bus, end: bytes) -> zenoh.Queryable:
+    """Answer ``mopp/camera/end`` with the encoded end message (for a SLAM that missed it)."""
     async def answer_end(request: Request) -> None:
         request.reply(end)
 
-    queryable = bus.serve(keys.CAMERA_END, answer_end)
+    return bus.serve(keys.CAMERA_END, answer_end)
+
+
+async def wait_until_slam_finished(bus: Bus, before: tuple[int, float], timeout: float, log) -> bool:
+    """Wait until SLAM has finished one more sequence than ``before`` (a restarted SLAM counts afresh)."""
     deadline = time.monotonic() + timeout
-    try:
-        while time.monotonic() < deadline:
-            finished, started = await slam_progress(bus)
-            restarted = started > before[1] + 1.0
-            if finished > (0 if restarted else before[0]):
-                return True
-            await asyncio.sleep(0.5)
-        log.warning("slam did not report the sequence finished", extra=fields(waited_s=timeout))
-        return False
-    finally:
-        queryable.undeclare()
+    while time.monotonic() < deadline:
+        finished, started = await slam_progress(bus)
+        restarted = started > before[1] + 1.0
+        if finished > (0 if restarted else before[0]):
+            return True
+        await asyncio.sleep(0.5)
+    log.warning("slam did not report the sequence finished", extra=fields(waited_s=timeout))
+    return False
 
 
 async def publish_frames(seq: KittiSequence, publisher: zenoh.Publisher, rate: float,
