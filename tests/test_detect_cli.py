@@ -91,7 +91,7 @@ def test_without_shared_data_an_empty_street_and_a_broken_file(tmp_path, capsys)
 
 
 def write_huge_png(path: Path, width: int = 20_000, height: int = 20_000) -> None:
-    """A real, valid 8-bit grey PNG of ``width`` x ``height`` black pixels (a few hundred KB on disk)."""
+    """A real, valid 8-bit grey PNG of ``width`` x ``height`` black pixels (1.7 MB on disk)."""
     def chunk(kind: bytes, body: bytes) -> bytes:
         return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
 
