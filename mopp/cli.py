@@ -94,13 +94,33 @@ async def _up(supervisor, timeout: float) -> int:
     import asyncio
     import signal
 
+    from shared.supervisor import StartupError
+
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    try:
+        await supervisor.preflight()
+    except StartupError as exc:
+        print(f"mopp up: {exc}", file=sys.stderr, flush=True)
+        return 2
     supervisor.start_all()
     try:
-        alive = await supervisor.wait_alive(timeout)
+        # Ctrl-C and SIGTERM stop the stack while it is still coming up, too.
+        waiting = asyncio.ensure_future(supervisor.wait_alive(timeout))
+        stopping = asyncio.ensure_future(stop.wait())
+        await asyncio.wait({waiting, stopping}, return_when=asyncio.FIRST_COMPLETED)
+        stopping.cancel()
+        if not waiting.done():
+            waiting.cancel()
+            print("mopp up: interrupted while starting; stopping", file=sys.stderr, flush=True)
+            return 130
+        try:
+            alive = waiting.result()
+        except StartupError as exc:
+            print(f"mopp up: {exc}", file=sys.stderr, flush=True)
+            return 2
         for child in supervisor.children:
             state = "up" if child.name in alive else "NOT UP"
             print(f"{child.name:<10} {state:<7} pid {child.process.pid}", flush=True)
@@ -171,20 +191,31 @@ async def _status(args) -> int:
 
 def plan_selector(start: str, goal: str, objectives: str | None = None, max_paths: int | None = None,
                   by_xy: bool = False, layer: str | None = None, thin: int | None = None) -> str:
-    """The ``mopp/plan`` selector for a request (``;`` separates Zenoh selector parameters)."""
+    """The ``mopp/plan`` selector for a request.
+
+    One encoding for every value: percent-encoding of everything but letters, digits, ``_.-~``
+    and the list separator ``,``. ``;`` (Zenoh's parameter separator), ``&``, ``=``, ``%`` and
+    blanks are thus escaped, so no value can add or override a parameter; the planner decodes
+    after splitting (shared/bus.py ``split_parameters``).
+    """
     from shared import keys
 
     names = ("start_xy", "goal_xy") if by_xy else ("start", "goal")
-    params = [f"{names[0]}={quote(str(start), safe=',.-')}", f"{names[1]}={quote(str(goal), safe=',.-')}"]
-    if objectives:
-        params.append(f"objectives={objectives}")
+    params = [(names[0], start), (names[1], goal)]
+    if objectives is not None:
+        params.append(("objectives", objectives))
     if max_paths is not None:
-        params.append(f"max_paths={int(max_paths)}")
+        params.append(("max_paths", int(max_paths)))
     if layer is not None:
-        params.append(f"layer={quote(layer, safe='')}")
+        params.append(("layer", layer))
     if thin is not None:
-        params.append(f"thin={int(thin)}")
-    return f"{keys.PLAN}?{';'.join(params)}"
+        params.append(("thin", int(thin)))
+    return f"{keys.PLAN}?{';'.join(f'{name}={_escape(value)}' for name, value in params)}"
+
+
+def _escape(value: object) -> str:
+    # surrogateescape: an argument that was not valid UTF-8 reaches the planner as its own bytes
+    return quote(str(value), safe=",", errors="surrogateescape")
 
 
 def format_plan_table(plan: dict, routes: int | None = DEFAULT_ROUTES) -> str:

@@ -38,6 +38,7 @@ from shared.messages import (
     GraphSnapshot,
     KeyframeEvent,
     LoopEvent,
+    MessageError,
     PosesEvent,
     SlamStatus,
     StereoFrame,
@@ -346,6 +347,8 @@ class SlamService:
         if self.attaching is not None:
             await asyncio.wait([self.attaching], timeout=120)  # the final optimisation needs the back end
         async with self.lock:
+            if self.finished:  # the published end and an asked-for one may both arrive
+                return
             self.finished = True
             run = await asyncio.get_running_loop().run_in_executor(None, self.system.finish)
         self.publish_backend_events()
@@ -354,6 +357,34 @@ class SlamService:
         self.ctx.stats.count("sequences_finished")
         self.ctx.log.info("sequence finished", extra=fields(sequence=msg.sequence, keyframes=len(self.keyframes),
                                                             loops=len(self.loops)))
+
+    async def finish_missed_end(self) -> None:
+        """Ask whether the sequence ended while SLAM (or the router) was down; if so, finish it now.
+
+        The end is an event; a SLAM that was down at that moment, or whose router was, would never run
+        its final optimisation. The replay answers ``mopp/camera/end`` from the moment it sent the end
+        until SLAM has finished (services/replay/service.py). SLAM asks once it is ready, and again
+        whenever the replay or the router declares its liveliness again.
+        """
+        if self.system is None or self.finished:
+            return
+        for reply in await self.ctx.bus.get(keys.CAMERA_END, timeout=2.0):
+            if not reply.ok:
+                continue
+            try:
+                end = decode(EndOfSequence, reply.payload)
+            except MessageError as exc:
+                self.ctx.stats.reject(keys.CAMERA_END, str(exc))
+                continue
+            self.ctx.stats.count("missed_ends_finished")
+            self.ctx.log.info("the sequence ended while SLAM was down: finishing now",
+                              extra=fields(sequence=end.sequence))
+            try:
+                await self.on_end(end)
+            except Exception:  # as a listener would: logged and counted, the service carries on
+                self.ctx.stats.count("handler_errors")
+                self.ctx.log.exception("final optimisation after a missed end failed")
+            return
 
     async def answer_graph(self, request: Request) -> None:
         snapshot = GraphSnapshot([k.encode() for k in self.keyframes.values()], [lp.encode() for lp in self.loops],
@@ -381,6 +412,8 @@ async def serve(ctx: ServiceContext) -> None:
     ctx.spawn(service.watch_listeners(), "listener watch")
     await service.fetch_calibration()
     ctx.ready.set()
+    ctx.spawn(service.finish_missed_end(), "missed end")
+    ctx.on_peer_return(("replay",), service.finish_missed_end)
     try:
         await ctx.stop.wait()
     finally:

@@ -79,17 +79,23 @@ def test_mopp_plan_and_raw_zenoh_get_answer_identically(make_stack, endpoint):
     # a small proximity radius links only the exact revisit of the start (no corner shortcuts)
     stack = make_stack(["router", "planner"], extra_args={"planner": ["--proximity-radius", "1.0"]})
     feed_map(stack)
-    result = mopp(endpoint, "plan", "--start", "0", "--goal", "15", "--json")
+    # the keyframe layer (the reference method), whose costs this map fixes exactly
+    result = mopp(endpoint, "plan", "--start", "0", "--goal", "15", "--layer", "keyframes", "--json")
     assert result.returncode == 0, result.stderr
     via_cli = json.loads(result.stdout)
-    [(kind, text)] = raw_get(endpoint, "mopp/plan?start=0&goal=15")
+    [(kind, text)] = raw_get(endpoint, "mopp/plan?start=0&goal=15&layer=keyframes")
     assert kind == "ok"
     assert stable(json.loads(text)) == stable(via_cli)
-    [(_, text_semicolon)] = raw_get(endpoint, "mopp/plan?start=0;goal=15")
+    [(_, text_semicolon)] = raw_get(endpoint, "mopp/plan?start=0;goal=15;layer=keyframes")
     assert stable(json.loads(text_semicolon)) == stable(via_cli)
     assert [p["cost"] for p in via_cli["paths"]] == [[30.0, 45.0, 3.0], [50.0, 15.0, 3.0]]
-    table = mopp(endpoint, "plan", "--start", "0", "--goal", "15")
-    assert "2 Pareto-optimal path(s) from 0 to 15" in table.stdout
+    table = mopp(endpoint, "plan", "--start", "0", "--goal", "15", "--layer", "keyframes")
+    assert "2 Pareto-optimal path(s) from 0 to 15 on the keyframes layer" in table.stdout
+    # the place layer (the default) answers the same way through both clients
+    places = json.loads(mopp(endpoint, "plan", "--start", "0", "--goal", "15", "--json").stdout)
+    [(_, text)] = raw_get(endpoint, "mopp/plan?start=0&goal=15")
+    assert places["layer"] == "places" and stable(json.loads(text)) == stable(places)
+    assert places["paths"] and all(p["segments"] and p["places"] for p in places["paths"])
 
 
 @pytest.mark.parametrize(("selector", "message"), [
