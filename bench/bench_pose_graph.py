@@ -32,10 +32,11 @@ from tqdm import tqdm
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-from services.slam.loop_closing import CameraIntrinsics, LoopConfig, camera_matrix, verify_loop_geometry  # noqa: E402
+from services.slam.loop_closing import LoopConfig, camera_matrix, verify_loop_geometry  # noqa: E402
 from services.slam.pose_graph import PoseGraph, PoseGraphConfig  # noqa: E402
+from shared.camera import StereoCamera  # noqa: E402
 
-CAMERA = CameraIntrinsics(fx=718.856, fy=718.856, cx=607.19, cy=185.22)
+CAMERA = StereoCamera(fx=718.856, fy=718.856, cx=607.19, cy=185.22, baseline=0.5371, width=1241, height=376)
 WIDTH, HEIGHT = 1241, 376
 
 

@@ -36,7 +36,6 @@ import numpy as np
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-from services.slam.camera import StereoCamera  # noqa: E402
 from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent  # noqa: E402
 from services.slam.system import SlamRun, run_sequence  # noqa: E402
 from shared.kitti import KittiSequence  # noqa: E402
@@ -55,7 +54,7 @@ def one_run(seq: KittiSequence, rate_hz: float | None, with_backend: bool) -> tu
     if with_backend:
         from services.slam.backend import BackendProcess
 
-        backend = BackendProcess(StereoCamera.from_calibration(seq.calibration))
+        backend = BackendProcess(seq.calibration)
         backend.start()
     start = time.perf_counter()
     run = run_sequence(seq, backend=backend, progress=False, rate_hz=rate_hz)

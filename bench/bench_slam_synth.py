@@ -25,7 +25,6 @@ sys.path.insert(0, str(REPO))
 
 from mopp.synth import cli as synth_cli  # noqa: E402
 from services.slam.backend import BackendProcess  # noqa: E402
-from services.slam.camera import StereoCamera  # noqa: E402
 from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent  # noqa: E402
 from services.slam.system import run_sequence  # noqa: E402
 from shared.kitti import KittiSequence  # noqa: E402
@@ -48,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     if synth_cli.main(synth_argv) != 0:
         return 2
     seq = KittiSequence.open(root, "00")
-    backend = BackendProcess(StereoCamera.from_calibration(seq.calibration))
+    backend = BackendProcess(seq.calibration)
     backend.start()
     run = run_sequence(seq, backend=backend, progress=True, rate_hz=args.rate or None)
 

@@ -30,7 +30,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "router": ("shared.router", "main", "run the Zenoh router"),
     "planner": ("services.planner.service", "main", "run the planner service"),
     "detector": ("services.detector.service", "main", "run the detector service"),
-    "slam": ("services.slam.service", "main", "run the SLAM service (offline with --kitti)"),
+    "slam": ("services.slam.service", "main", "run the SLAM service (with --kitti: slam-offline)"),
+    "slam-offline": ("services.slam.cli", "main", "offline SLAM over a KITTI sequence: trajectory, edges"),
     "replay": ("services.replay.service", "main", "publish a KITTI-layout sequence on the bus"),
     "synth": ("mopp.synth.cli", "main", "render the synthetic town as a KITTI sequence"),
     "detect": ("services.detector.cli", "main", "detect vehicles in image files"),
@@ -44,12 +45,12 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print("usage: mopp COMMAND [options]   (mopp COMMAND --help for its options)\n\ncommands:")
         for name, (_, _, text) in COMMANDS.items():
-            print(f"  {name:<10} {text}")
+            print(f"  {name:<13} {text}")
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
-    if name == "slam" and "--kitti" in rest:
-        module, function = "services.slam.cli", "main"
-    elif name in COMMANDS:
+    if name == "slam" and "--kitti" in rest:  # the service takes no dataset: this is offline SLAM
+        name = "slam-offline"
+    if name in COMMANDS:
         module, function, _ = COMMANDS[name]
     else:
         print(f"mopp: unknown command {name!r}; run 'mopp --help' for the list", file=sys.stderr)
@@ -61,28 +62,50 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def up_main(argv: list[str]) -> int:
+    """Start the router and the services as OS processes, supervise them until Ctrl-C."""
     from shared.supervisor import DEFAULT_SERVICES, SERVICE_MODULES, Supervisor
 
     parser = argparse.ArgumentParser(prog="mopp up", description=up_main.__doc__)
-    parser.add_argument("--endpoint", default=DEFAULT_ROUTER,
-                        help=f"router endpoint (default {DEFAULT_ROUTER})")
+    add_bus_arguments(parser)
+    parser.add_argument("--endpoint", help=argparse.SUPPRESS)  # deprecated: --listen (the router's endpoint)
     parser.add_argument("--services", default=",".join(DEFAULT_SERVICES),
                         help=f"comma-separated, from {','.join(SERVICE_MODULES)} (default: %(default)s)")
     parser.add_argument("--no-restart", action="store_true", help="do not restart a service that dies")
     parser.add_argument("--log-dir", help="write each service's log to LOG_DIR/<service>.log")
     parser.add_argument("--timeout", type=float, default=90.0, help="seconds to wait for liveliness")
     parser.add_argument("--state-dir", help="services persist their state here and recover it on restart")
+    replay = parser.add_argument_group("replay (with --services ...,replay)")
+    replay.add_argument("--kitti", metavar="ROOT", help="the dataset the replay publishes (ROOT/sequences/NN)")
+    replay.add_argument("--sequence", help="its sequence number (default 00)")
+    replay.add_argument("--rate", help="1 = real time (default), 0 = as fast as possible")
     args = parser.parse_args(argv)
     log = setup_logging("up")
     env = dict(os.environ, **({"MOPP_STATE_DIR": args.state_dir} if args.state_dir else {}))
     names = [n.strip() for n in args.services.split(",") if n.strip()]
     try:
-        supervisor = Supervisor.for_services(names, args.endpoint, log, restart=not args.no_restart,
-                                             log_dir=args.log_dir, env=env)
+        supervisor = Supervisor.for_services(names, up_endpoint(args), log, restart=not args.no_restart,
+                                             log_dir=args.log_dir, env=env, extra_args={"replay": replay_args(args)})
     except ValueError as exc:
         print(f"mopp up: {exc}", file=sys.stderr)
         return 2
     return run_async(_up(supervisor, args.timeout))
+
+
+def up_endpoint(args: argparse.Namespace) -> str:
+    """The one endpoint of the stack: where its router listens and the services connect (``--listen`` or
+    ``--connect``, the same here; ``--endpoint`` is the old spelling)."""
+    given = [*(args.listen or []), *(args.connect or []), *([args.endpoint] if args.endpoint else [])]
+    return given[0].split(",")[0].strip() if given else DEFAULT_ROUTER
+
+
+def replay_args(args: argparse.Namespace) -> list[str]:
+    """The replay's dataset as its configuration; it keeps serving after the last frame, so a supervisor
+    that restarts what exits does not replay it again."""
+    extra = ["--keep-serving", "--no-progress"]
+    for flag, value in (("--kitti", args.kitti), ("--sequence", args.sequence), ("--rate", args.rate)):
+        if value is not None:
+            extra += [flag, str(value)]
+    return extra
 
 
 async def _up(supervisor, timeout: float) -> int:

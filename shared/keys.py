@@ -38,14 +38,6 @@ def detector_edge(a: int, b: int) -> str:
     return f"{PREFIX}/detector/edge/{int(a)}/{int(b)}"
 
 
-def parse_detector_edge(key: str) -> tuple[int, int]:
-    """Inverse of :func:`detector_edge`; raises ValueError on any other key."""
-    parts = str(key).split("/")
-    if len(parts) != 5 or parts[:3] != [PREFIX, "detector", "edge"]:
-        raise ValueError(f"not a detector edge key: {key!r}")
-    return int(parts[3]), int(parts[4])
-
-
 def alive(service: str) -> str:
     """Liveliness token key of one service (router, slam, detector, planner, replay)."""
     return f"{PREFIX}/alive/{service}"

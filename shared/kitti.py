@@ -15,15 +15,15 @@ middle of a run.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from shared.camera import StereoCamera
+
 __all__ = [
     "DatasetError",
-    "StereoCalibration",
     "KittiSequence",
     "read_calibration",
     "read_poses_file",
@@ -33,23 +33,6 @@ __all__ = [
 
 class DatasetError(Exception):
     """The dataset on disk is missing, incomplete or malformed; the message names the file."""
-
-
-@dataclass(frozen=True)
-class StereoCalibration:
-    """Rectified stereo pinhole calibration of the left camera (P0) and the stereo baseline.
-
-    ``baseline`` is in metres: ``-P1[0, 3] / P1[0, 0]``. ``width`` and ``height`` are the image size in
-    pixels.
-    """
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    baseline: float
-    width: int
-    height: int
 
 
 def _parse_projection_lines(path: Path) -> dict[str, np.ndarray]:
@@ -78,8 +61,8 @@ def _parse_projection_lines(path: Path) -> dict[str, np.ndarray]:
     return matrices
 
 
-def read_calibration(path: str | Path, width: int, height: int) -> StereoCalibration:
-    """Read a KITTI ``calib.txt`` (needs P0 and P1) into a :class:`StereoCalibration`.
+def read_calibration(path: str | Path, width: int, height: int) -> StereoCamera:
+    """Read a KITTI ``calib.txt`` (needs P0 and P1) into a :class:`StereoCamera`.
 
     Raises :class:`DatasetError` when the file is unreadable, P0 or P1 is missing, a line does not hold 12
     numbers, or the focal length / baseline are not positive.
@@ -95,7 +78,7 @@ def read_calibration(path: str | Path, width: int, height: int) -> StereoCalibra
     baseline = -p1[0, 3] / p1[0, 0]
     if baseline <= 0:
         raise DatasetError(f"{path}: baseline -P1[0,3]/P1[0,0] = {baseline:.4f} m is not positive")
-    return StereoCalibration(
+    return StereoCamera(
         fx=float(p0[0, 0]),
         fy=float(p0[1, 1]),
         cx=float(p0[0, 2]),
@@ -181,7 +164,7 @@ class KittiSequence:
         left_paths: list[Path],
         right_paths: list[Path],
         timestamps: np.ndarray,
-        calibration: StereoCalibration,
+        calibration: StereoCamera,
         ground_truth: np.ndarray | None,
         start: int,
     ) -> None:

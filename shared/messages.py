@@ -347,6 +347,11 @@ class GraphSnapshot(Message):
     loops: list[bytes]
     poses: bytes | None = None
 
+    def items(self) -> list[tuple[str, bytes]]:
+        """``(kind, encoded message)`` in the order a receiver applies them (see shared.runtime.apply_items)."""
+        return ([("keyframe", k) for k in self.keyframes] + [("loop", lp) for lp in self.loops]
+                + ([("poses", self.poses)] if self.poses is not None else []))
+
 
 @dataclass
 class CountsSnapshot(Message):
@@ -355,6 +360,9 @@ class CountsSnapshot(Message):
     SCHEMA: ClassVar[str] = "counts_snapshot"
 
     edges: list[bytes]
+
+    def items(self) -> list[tuple[str, bytes]]:
+        return [("counts", edge) for edge in self.edges]
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (

@@ -1,8 +1,20 @@
-"""What every MOPP service process shares: start-up, liveliness, counters, validated
-subscriptions and a clean shutdown on SIGINT/SIGTERM.
+"""What every MOPP service process shares, written once: start-up, liveliness, counters, validated
+subscriptions, recovery and catch-up counting, and a clean shutdown on SIGINT/SIGTERM.
 
-A service is one coroutine ``serve(ctx)`` that declares what it listens to through ``ctx`` and
-returns when ``ctx.stop`` is set (or never returns: it is cancelled on shutdown).
+A service is a bus-free state object (its handlers take decoded messages, it writes through an
+:class:`Outbox`) plus a :class:`ServiceSpec` that says what the runtime does for it:
+
+- ``listen``: control topics; every valid message goes to its handler, in order, never dropped;
+- ``streams``: high-rate topics (camera frames) through a drop-oldest inbox;
+- ``answers``: queryables (snapshots for late joiners, plans);
+- ``catch_up``: what it queries at start-up and again whenever a peer or the router returns
+  (Zenoh keeps no history: what was sent while a peer was down is fetched from its snapshot);
+- ``recovered``: what the state got back from its store (``--state-dir``), reported here;
+- ``publishes``: the keys it sends on, declared as publishers with their priority.
+
+``build(ctx) -> ServiceSpec`` makes the state and the spec; :func:`run_service` executes it. The
+"decode each stored or caught-up item, count the bad ones" loop is :func:`apply_items`, used by every
+service for its store and its catch-up.
 """
 
 from __future__ import annotations
@@ -10,15 +22,19 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import inspect
 import logging
 import os
 import signal
+import sys
 import time
 from collections import Counter
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, Protocol, TypeVar
+
+import zenoh
 
 from shared import keys
 from shared.bus import Bus, Inbox, Received, Request
@@ -28,6 +44,64 @@ from shared.messages import Message, MessageError, decode
 from shared.store import MessageStore
 
 M = TypeVar("M", bound=Message)
+Handler = Callable[[Any], Awaitable[None] | None]
+# kind of item (a store slot's first part, e.g. "keyframe" of "keyframe/12") -> its schema and handler
+Items = dict[str, tuple[type[Message], Callable[[Any], Any]]]
+CONTROL = zenoh.Priority.INTERACTIVE_HIGH  # keyframes, counts, ends: never behind camera frames
+
+
+# --- the one decode-and-count loop ----------------------------------------------------------------
+
+
+@dataclass
+class Applied:
+    """What :func:`apply_items` did: items handed to a handler, items that did not decode (with why)."""
+
+    applied: int = 0
+    bad: int = 0
+    errors: list[str] = field(default_factory=list)
+
+    def __iadd__(self, other: Applied) -> Applied:
+        self.applied += other.applied
+        self.bad += other.bad
+        self.errors = (self.errors + other.errors)[-10:]
+        return self
+
+
+def apply_items(items: Iterable[tuple[str, bytes]], table: Items, *, unknown_is_bad: bool = True) -> Applied:
+    """Decode each ``(kind, payload)`` with its schema from ``table`` and hand it to the handler.
+
+    ``kind`` may be a whole store slot (``counts/3/4``): its first part picks the table entry. An item
+    that does not decode is counted as bad and skipped, never trusted; so is one of an unknown kind when
+    ``unknown_is_bad`` (a store holds only what its service wrote; a peer's snapshot may carry kinds this
+    service does not need, which are skipped).
+    """
+    result = Applied()
+    for kind, payload in items:
+        entry = table.get(kind.split("/", 1)[0])
+        if entry is None:
+            if unknown_is_bad:
+                result.bad += 1
+                result.errors = (result.errors + [f"unknown item {kind!r}"])[-10:]
+            continue
+        cls, handler = entry
+        try:
+            message = decode(cls, payload)
+        except MessageError as exc:
+            result.bad += 1
+            result.errors = (result.errors + [f"{kind}: {exc}"])[-10:]
+            continue
+        handler(message)
+        result.applied += 1
+    return result
+
+
+def recover_store(store: MessageStore | None, table: Items) -> Applied:
+    """Replay a service's store through ``table`` (nothing when state is kept in memory only)."""
+    return Applied() if store is None else apply_items(store.items(), table)
+
+
+# --- counters and what a state object writes to ----------------------------------------------------
 
 
 @dataclass
@@ -41,19 +115,110 @@ class Stats:
     def count(self, name: str, n: int = 1) -> None:
         self.counters[name] += n
 
+    def error(self, text: str) -> None:
+        self.last_errors = (self.last_errors + [text])[-10:]
+
     def reject(self, key: str, reason: str) -> None:
         self.counters["rejected"] += 1
         self.counters[f"rejected:{key}"] += 1
-        self.last_errors = (self.last_errors + [f"{key}: {reason}"])[-10:]
+        self.error(f"{key}: {reason}")
 
     def snapshot(self) -> dict:
         return {"uptime_s": round(time.time() - self.started, 3), "counters": dict(self.counters),
                 "last_errors": list(self.last_errors)}
 
 
+class Outbox(Protocol):
+    """Where a state object sends its messages: the runtime's publishers, or a list in a unit test."""
+
+    def send(self, key: str, message: Message) -> None: ...
+
+    def has_listeners(self, key: str) -> bool: ...
+
+
+# --- the declaration a service hands the runtime ---------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Listen:
+    """A control topic: every valid ``cls`` message on ``key`` goes to ``handler``, in arrival order."""
+
+    key: str
+    cls: type[Message]
+    handler: Handler
+
+
+@dataclass(frozen=True)
+class Stream:
+    """A high-rate topic through a drop-oldest inbox of ``maxsize``; drops are counted as ``dropped``."""
+
+    key: str
+    cls: type[Message]
+    handler: Handler
+    maxsize: int
+    dropped: str = "dropped"
+
+
+@dataclass(frozen=True)
+class CatchUp:
+    """Ask ``key`` at start-up and whenever one of ``peers`` (or the router) declares its liveliness again.
+
+    A reply is decoded as ``cls``; with ``items`` it is a snapshot whose :meth:`items` go through
+    :func:`apply_items` (kinds not in the table are skipped), otherwise the message goes to ``handler``.
+    """
+
+    key: str
+    cls: type[Message]
+    items: Items | None = None
+    handler: Handler | None = None
+    peers: tuple[str, ...] = ()
+    timeout: float = 3.0
+
+
+@dataclass(frozen=True)
+class Publish:
+    """How a declared key is sent: its priority, and whether congestion drops it (camera frames) instead of
+    blocking the sender (everything else: keyframes, counts, status must not be lost)."""
+
+    priority: zenoh.Priority = field(default_factory=lambda: CONTROL)
+    drop_when_congested: bool = False
+
+
+@dataclass
+class ServiceSpec:
+    """What the runtime does for one service (see the module docstring)."""
+
+    listen: list[Listen] = field(default_factory=list)
+    streams: list[Stream] = field(default_factory=list)
+    answers: dict[str, Callable[[Request], Awaitable[None] | None]] = field(default_factory=dict)
+    catch_up: list[CatchUp] = field(default_factory=list)
+    publishes: dict[str, Publish] = field(default_factory=dict)  # key or pattern -> how it is sent
+    recovered: Applied | None = None
+    stats: Callable[[], dict] | None = None
+    # runs after the publishers, subscriptions and queryables exist and before the first catch-up
+    # (SLAM waits here until its keyframes have listeners)
+    start: Callable[[], Awaitable[None]] | None = None
+    tasks: dict[str, Callable[[], Awaitable[None]]] = field(default_factory=dict)
+    # a finite service (the replay): its exit code ends the process when it returns
+    main: Callable[[], Awaitable[int]] | None = None
+    close: Callable[[], None] | None = None
+
+
+async def every(seconds: float, action: Callable[[], Awaitable[None] | None]) -> None:
+    """Run ``action`` (a function or a coroutine function) every ``seconds``, for the life of the service."""
+    while True:
+        await asyncio.sleep(seconds)
+        await _call(action)
+
+
+async def _call(handler: Callable, *args) -> Any:
+    result = handler(*args)
+    return await result if inspect.isawaitable(result) else result
+
+
 @dataclass
 class ServiceContext:
-    """Handed to a service's ``serve``: its bus, arguments, counters, logger and stop event."""
+    """Handed to a service's ``build``: its bus, arguments, counters, logger and stop event."""
 
     name: str
     bus: Bus
@@ -61,9 +226,12 @@ class ServiceContext:
     log: logging.Logger
     stats: Stats = field(default_factory=Stats)
     stop: asyncio.Event = field(default_factory=asyncio.Event)
-    # Set by the service once it can do its job; only then is its liveliness token declared.
+    # Set once the service can do its job; only then is its liveliness token declared.
     ready: asyncio.Event = field(default_factory=asyncio.Event)
-    extra_stats: list[Callable[[], dict]] = field(default_factory=list)
+    exit_code: int = 0
+    publishers: dict[str, zenoh.Publisher] = field(default_factory=dict)
+    stats_sources: list[Callable[[], dict]] = field(default_factory=list)
+    _patterns: list[tuple[zenoh.KeyExpr, zenoh.Priority]] = field(default_factory=list)
     _tasks: list[asyncio.Task] = field(default_factory=list)
 
     def spawn(self, coro: Awaitable, name: str) -> asyncio.Task:
@@ -78,7 +246,31 @@ class ServiceContext:
         if task.cancelled() or task.exception() is None:
             return
         self.log.error("task %s crashed", task.get_name(), exc_info=task.exception())
+        self.exit_code = 1
         self.stop.set()
+
+    # --- output (the Outbox of the state objects) ----------------------------------------------
+
+    def send(self, key: str, message: Message) -> None:
+        """Publish on the declared publisher of ``key``, or put with the priority of the pattern it falls
+        under (control priority for a key the spec did not declare)."""
+        publisher = self.publishers.get(key)
+        if publisher is not None:
+            publisher.put(message.encode())
+            return
+        priority = next((p for pattern, p in self._patterns if pattern.includes(zenoh.KeyExpr(key))), CONTROL)
+        self.bus.put(key, message.encode(), priority=priority)
+
+    def has_listeners(self, key: str) -> bool:
+        publisher = self.publishers.get(key)
+        return publisher is None or bool(publisher.matching_status.matching)
+
+    async def wait_for_listeners(self, key: str, timeout: float) -> bool:
+        """Wait until ``key`` has a subscriber: a new session's first messages can be lost behind a router
+        until it has learnt the subscribers (docs/bus.md)."""
+        return await self.bus.wait_matching(self.publishers[key], timeout)
+
+    # --- input ------------------------------------------------------------------------------------
 
     def decode(self, cls: type[M], sample: Received) -> M | None:
         """Decode a sample as ``cls``; a bad one is logged, counted and answered with None."""
@@ -91,45 +283,73 @@ class ServiceContext:
         self.stats.count(f"received:{cls.SCHEMA}")
         return message
 
-    def listen(self, key: str, cls: type[M], handler: Callable[[M, Received], Awaitable[None] | None], *,
-               maxsize: int = 0) -> Inbox:
-        """Subscribe to ``key`` and call ``handler(message, sample)`` for each valid ``cls`` message.
+    async def _handle(self, key: str, handler: Handler, message: Message) -> None:
+        """Run a handler; one that raises is logged and counted, the service carries on."""
+        try:
+            await _call(handler, message)
+        except Exception as exc:
+            self.stats.count("handler_errors")
+            self.stats.error(f"{key}: {exc!r}")
+            self.log.exception("handler failed", extra=fields(key=key))
 
-        Messages are handled one at a time in arrival order. A handler that raises is logged and
-        counted; the subscription carries on with the next message.
-        """
-        inbox = self.bus.subscribe(key, maxsize=maxsize)
+    def listen(self, item: Listen) -> Inbox:
+        inbox = self.bus.subscribe(item.key)
 
         async def pump() -> None:
             async for sample in inbox:
-                message = self.decode(cls, sample)
-                if message is None:
-                    continue
-                try:
-                    result = handler(message, sample)
-                    if asyncio.iscoroutine(result):
-                        await result
-                except Exception as exc:
-                    self.stats.count("handler_errors")
-                    self.stats.last_errors = (self.stats.last_errors + [f"{key}: {exc!r}"])[-10:]
-                    self.log.exception("handler failed", extra=fields(key=sample.key))
+                message = self.decode(item.cls, sample)
+                if message is not None:
+                    await self._handle(sample.key, item.handler, message)
 
-        self.spawn(pump(), f"listen {key}")
+        self.spawn(pump(), f"listen {item.key}")
         return inbox
 
     async def messages(self, key: str, cls: type[M], *, maxsize: int = 0,
                        dropped_counter: str = "dropped") -> AsyncIterator[M]:
-        """Valid ``cls`` messages on ``key``, one at a time, from a drop-oldest inbox of ``maxsize``.
-
-        For streams a slow consumer may fall behind on (camera frames): what the inbox drops is
-        counted under ``dropped_counter``, what fails validation is rejected and counted.
-        """
+        """Valid ``cls`` messages on ``key``, one at a time, from a drop-oldest inbox of ``maxsize``."""
         inbox = self.bus.subscribe(key, maxsize=maxsize)
         async for sample in inbox:
             self.stats.counters[dropped_counter] = inbox.dropped
             message = self.decode(cls, sample)
             if message is not None:
                 yield message
+
+    def stream(self, item: Stream) -> None:
+        async def pump() -> None:
+            async for message in self.messages(item.key, item.cls, maxsize=item.maxsize,
+                                               dropped_counter=item.dropped):
+                await self._handle(item.key, item.handler, message)
+
+        self.spawn(pump(), f"stream {item.key}")
+
+    async def catch_up(self, item: CatchUp) -> Applied:
+        """One catch-up query: bad replies are rejected, bad snapshot items counted (``bad_items``)."""
+        total = Applied()
+        for reply in await self.bus.get(item.key, timeout=item.timeout):
+            if not reply.ok:
+                continue
+            try:
+                message = decode(item.cls, reply.payload)
+            except MessageError as exc:
+                self.stats.reject(item.key, str(exc))
+                continue
+            try:
+                if item.items is None:
+                    await _call(item.handler, message)
+                    total.applied += 1
+                    continue
+                done = apply_items(message.items(), item.items, unknown_is_bad=False)
+            except Exception as exc:
+                self.stats.count("handler_errors")
+                self.stats.error(f"{item.key}: {exc!r}")
+                self.log.exception("catch-up failed", extra=fields(key=item.key))
+                continue
+            total += done
+            if done.bad:
+                self.stats.count("bad_items", done.bad)
+                self.stats.error(f"{item.key}: {done.bad} bad item(s), e.g. {done.errors[-1]}")
+            self.log.info("caught up", extra=fields(key=item.key, items=done.applied, bad=done.bad))
+        return total
 
     def on_peer_return(self, services: tuple[str, ...], action: Callable[[], Awaitable[None]]) -> None:
         """Run ``action`` whenever one of ``services`` (or the router) declares its liveliness again.
@@ -147,14 +367,60 @@ class ServiceContext:
 
         self.spawn(watch(), "watch peers")
 
+    def report_recovery(self, recovered: Applied) -> None:
+        if recovered.applied:
+            self.stats.count("recovered_items", recovered.applied)
+        if recovered.bad:
+            self.stats.count("unreadable_stored_items", recovered.bad)
+            self.stats.error(f"store: {recovered.bad} unreadable item(s), e.g. {recovered.errors[-1]}")
+        if recovered.applied or recovered.bad:
+            self.log.info("state recovered from disk", extra=fields(items=recovered.applied,
+                                                                    unreadable=recovered.bad))
+
+    async def execute(self, spec: ServiceSpec) -> None:
+        """Do what ``spec`` declares, in the order that loses nothing; returns when the service stops."""
+        if spec.recovered is not None:
+            self.report_recovery(spec.recovered)
+        # concrete keys get a declared publisher (matching status, no per-put key resolution);
+        # patterns (one key per edge) a priority for plain puts
+        self.publishers = {key: self.bus.publisher(key, priority=how.priority,
+                                                   drop_when_congested=how.drop_when_congested)
+                           for key, how in spec.publishes.items() if "*" not in key}
+        self._patterns = [(zenoh.KeyExpr(key), how.priority) for key, how in spec.publishes.items() if "*" in key]
+        for item in spec.listen:
+            self.listen(item)
+        for key, answer in spec.answers.items():
+            self.bus.serve(key, lambda request, answer=answer: _call(answer, request))
+        if spec.stats is not None:
+            self.stats_sources.append(spec.stats)
+        if spec.start is not None:
+            await spec.start()
+        for item in spec.streams:
+            self.stream(item)
+        for name, task in spec.tasks.items():
+            self.spawn(task(), name)
+        for item in spec.catch_up:
+            await self.catch_up(item)
+            if item.peers:
+                self.on_peer_return(item.peers, lambda item=item: self.catch_up(item))
+        self.ready.set()
+        try:
+            if spec.main is not None:
+                self.exit_code = await spec.main()
+                self.stop.set()
+            await self.stop.wait()
+        finally:
+            if spec.close is not None:
+                spec.close()
+
     def stats_snapshot(self) -> dict:
         snapshot = self.stats.snapshot()
-        for extra in self.extra_stats:
+        for extra in self.stats_sources:
             snapshot.update(extra())
         return {"service": self.name, **snapshot}
 
 
-Serve = Callable[[ServiceContext], Awaitable[None]]
+Build = Callable[[ServiceContext], "ServiceSpec | Awaitable[ServiceSpec]"]
 ENV_STATE_DIR = "MOPP_STATE_DIR"
 
 
@@ -171,20 +437,36 @@ def open_store(args: argparse.Namespace, service: str) -> MessageStore | None:
     return MessageStore(Path(args.state_dir) / f"{service}.sqlite")
 
 
-def run_service(name: str, serve: Serve, argv: list[str] | None = None,
+class UsageError(ValueError):
+    """Configuration a service cannot run with; ``mopp <service>`` prints it in one line and exits 2."""
+
+
+def run_service(name: str, build: Build, argv: list[str] | None = None,
                 add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
-                description: str | None = None) -> int:
-    """Parse arguments, join the bus and run ``serve`` until SIGINT/SIGTERM. Returns an exit code."""
-    parser = argparse.ArgumentParser(prog=f"mopp {name}", description=description)
+                description: str | None = None,
+                check: Callable[[argparse.Namespace], Any] | None = None, epilog: str | None = None) -> int:
+    """Parse arguments, join the bus, build the service and run its spec until SIGINT/SIGTERM.
+
+    ``check(args)`` runs before the bus is joined (a bad dataset is reported before anything starts);
+    it raises :class:`UsageError` and may return something ``build`` finds in ``ctx.prepared``.
+    Returns an exit code.
+    """
+    parser = argparse.ArgumentParser(prog=f"mopp {name}", description=description, epilog=epilog,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     add_bus_arguments(parser)
     parser.add_argument("--log-level", default=None, help="DEBUG, INFO (default), WARNING, ERROR")
     if add_arguments:
         add_arguments(parser)
     args = parser.parse_args(argv)
     log = setup_logging(name, args.log_level)
+    try:
+        args.prepared = check(args) if check else None
+    except UsageError as exc:
+        print(f"mopp {name}: {exc}", file=sys.stderr, flush=True)
+        return 2
     # Services wait for the router forever: start order must not matter.
     config = bus_config_from_args(args, connect_timeout_ms=-1)
-    return run_async(_service_main(name, serve, args, config, log))
+    return run_async(_service_main(name, build, args, config, log))
 
 
 def run_async(main: Awaitable[int]) -> int:
@@ -203,7 +485,12 @@ async def _first_of(*aws: Awaitable) -> None:
         task.cancel()
 
 
-async def _service_main(name: str, serve: Serve, args: argparse.Namespace, config: BusConfig,
+async def _serve(ctx: ServiceContext, build: Build) -> None:
+    spec = await _call(build, ctx)
+    await ctx.execute(spec)
+
+
+async def _service_main(name: str, build: Build, args: argparse.Namespace, config: BusConfig,
                         log: logging.Logger) -> int:
     log.info("starting", extra=fields(bus=config.describe()))
     bus = await Bus.open(config)
@@ -216,16 +503,17 @@ async def _service_main(name: str, serve: Serve, args: argparse.Namespace, confi
         request.reply_json(ctx.stats_snapshot())
 
     bus.serve(keys.stats(name), answer_stats)
-    code = 0
     try:
-        main_task = ctx.spawn(serve(ctx), f"{name} serve")
+        main_task = ctx.spawn(_serve(ctx, build), f"{name} serve")
         await _first_of(ctx.ready.wait(), ctx.stop.wait())
         if ctx.ready.is_set() and not ctx.stop.is_set():
             bus.declare_alive(keys.alive(name))
             log.info("ready")
         await ctx.stop.wait()
-        if main_task.done() and not main_task.cancelled() and main_task.exception() is not None:
-            code = 1
+        with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError, Exception):
+            # let the spec's close() run (it is in the serve task's finally)
+            main_task.cancel()
+            await asyncio.wait_for(asyncio.shield(main_task), 10)
     finally:
         log.info("stopping")
         for task in ctx._tasks:
@@ -234,4 +522,4 @@ async def _service_main(name: str, serve: Serve, args: argparse.Namespace, confi
             await asyncio.gather(*ctx._tasks, return_exceptions=True)
         bus.close()
         log.info("stopped")
-    return code
+    return ctx.exit_code

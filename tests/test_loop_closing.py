@@ -17,15 +17,15 @@ import pytest
 
 from services.slam.keyframes import Keyframe
 from services.slam.loop_closing import (
-    CameraIntrinsics,
     KeyframeFormatError,
     LoopConfig,
     LoopDetector,
     relative_pose_error,
     verify_loop_geometry,
 )
+from shared.camera import StereoCamera
 
-CAMERA = CameraIntrinsics(fx=718.856, fy=718.856, cx=607.19, cy=185.22)
+CAMERA = StereoCamera(fx=718.856, fy=718.856, cx=607.19, cy=185.22, baseline=0.5371, width=1241, height=376)
 WIDTH, HEIGHT, BASELINE = 1241, 376, 0.537
 THUMB_W, THUMB_H = 40, 12
 SPACING = 2.0  # m between keyframes
@@ -360,21 +360,20 @@ def test_bad_keyframes_are_rejected_with_clear_errors():
     with pytest.raises(KeyframeFormatError, match="thumbnail"):
         detector.process(other)
     with pytest.raises(ValueError, match="fx, fy > 0"):
-        LoopDetector(CameraIntrinsics(0.0, 1.0, 0.0, 0.0))
+        LoopDetector(StereoCamera(float("nan"), 1.0, 0.0, 0.0, 0.5, 4, 4))
 
 
 # ---- real KITTI frames (../shared/data/kitti-mini, sequence 06 frames 0-50, no loop in the clip) --------
 
 @pytest.fixture(scope="module")
 def kitti_features():
-    from services.slam.camera import StereoCamera
     from services.slam.stereo import OrbExtractor, extract_stereo_features
     from shared.kitti import KittiSequence
     from tests.conftest import require_shared
 
     root = require_shared("data", "kitti-mini")
     seq = KittiSequence.open(root, "06")
-    camera = StereoCamera.from_calibration(seq.calibration)
+    camera = seq.calibration
     extractor = OrbExtractor()
     frames = (0, 10, 12, 50)
     features = {i: extract_stereo_features(*seq.read(i), camera, extractor) for i in frames}

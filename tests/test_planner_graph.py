@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from services.planner.graph import Counts, GraphSettings, Keyframe, MapGraph
+from services.planner.graph import Counts, GraphSettings, MapGraph, MapKeyframe
 from services.planner.requests import PlanRequestError, parse_plan_request, run_plan
 
 
@@ -27,16 +27,16 @@ def square_loop(n_side: int = 10, step: float = 2.0, revisit: bool = True) -> Ma
         points.append((x, z))
     for i, (x, z) in enumerate(points):
         prev = i - 1 if i else None
-        graph.add_keyframe(Keyframe(i, 10 * i, float(i), pose_at(x, z)), prev, step if prev is not None else 0.0)
+        graph.add_keyframe(MapKeyframe(i, 10 * i, float(i), pose_at(x, z)), prev, step if prev is not None else 0.0)
     return graph
 
 
 def test_odometry_edges_and_counts_arriving_before_or_after():
     graph = MapGraph(GraphSettings(proximity=False))
     graph.set_counts(0, 1, Counts({"car": 2, "truck": 0}, revision=0))  # before the edge exists
-    graph.add_keyframe(Keyframe(0, 0, 0.0, pose_at(0, 0)))
-    graph.add_keyframe(Keyframe(1, 5, 0.5, pose_at(0, 3)), prev_id=0, distance=3.1)
-    graph.add_keyframe(Keyframe(2, 9, 0.9, pose_at(0, 6)), prev_id=1, distance=2.9)
+    graph.add_keyframe(MapKeyframe(0, 0, 0.0, pose_at(0, 0)))
+    graph.add_keyframe(MapKeyframe(1, 5, 0.5, pose_at(0, 3)), prev_id=0, distance=3.1)
+    graph.add_keyframe(MapKeyframe(2, 9, 0.9, pose_at(0, 6)), prev_id=1, distance=2.9)
     edges = {(e.a, e.b): e for e in graph.edges()}
     assert edges[(0, 1)].costs == {"distance": 3.1, "car": 2.0, "truck": 0.0}
     assert not edges[(1, 2)].counts_known and graph.pending_edges() == [(1, 2)]

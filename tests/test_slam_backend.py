@@ -84,18 +84,6 @@ def test_core_events_come_in_pairs_with_growing_versions(core_run):
     assert core.version == versions[-1] + 1  # final_poses() optimised once more
 
 
-def test_graph_snapshot_lists_keyframes_odometry_and_loops(drive_with_revisit, core_run):
-    core, events, final = core_run
-    g = core.graph()
-    n = len(drive_with_revisit.keyframes)
-    assert [node.id for node in g.keyframes] == list(range(n))
-    assert [(e.prev, e.cur) for e in g.odometry] == [(k - 1, k) for k in range(1, n)]
-    assert [(e.a, e.b) for e in g.loops] == [(e.a, e.b) for e in events if isinstance(e, LoopAccepted)]
-    assert g.odometry[5].distance == pytest.approx(drive_with_revisit.keyframes[6].distance)
-    np.testing.assert_allclose(g.keyframes[-1].pose, final[n - 1])
-    assert g.version == core.version
-
-
 def test_core_rejects_bad_keyframes_without_changing_state(drive_with_revisit):
     kfs = drive_with_revisit.keyframes
     core = BackendCore(CAMERA)
@@ -245,14 +233,12 @@ def test_backend_process_reports_child_errors_and_keeps_running(drive_with_revis
         process.submit(kfs[0])
         process.submit(Keyframe(**{**kfs[1].__dict__, "prev_id": 99}))  # valid arrays, unknown prev
         process.submit(kfs[1])
-        snapshot = process.graph(timeout=30.0)
-        errors = [e for e in process.poll() if isinstance(e, BackendError)]
         with pytest.raises(KeyframeFormatError):  # malformed arrays are refused in the parent
             process.submit(Keyframe(**{**kfs[2].__dict__, "keypoints": np.zeros((3, 3))}))
-        final = process.close(timeout=30.0)
+        final = process.close(timeout=30.0)  # the child answers in order: every keyframe was handled
+        errors = [e for e in process.poll() if isinstance(e, BackendError)]
     assert [(e.keyframe_id, e.error_type) for e in errors] == [(1, "UnknownKeyframeError")]
     assert "prev_id 99" in errors[0].message and "Traceback" in errors[0].traceback
-    assert [n.id for n in snapshot.keyframes] == [0, 1]
     assert set(final) == {0, 1}
     assert not process.is_alive()
 
@@ -271,8 +257,8 @@ def test_backend_child_exits_when_its_parent_is_killed():
         import sys, time
         sys.path.insert(0, {str(REPO_ROOT)!r})
         from services.slam.backend import BackendProcess
-        from services.slam.loop_closing import CameraIntrinsics
-        p = BackendProcess(CameraIntrinsics(700.0, 700.0, 600.0, 180.0))
+        from shared.camera import StereoCamera
+        p = BackendProcess(StereoCamera(700.0, 700.0, 600.0, 180.0, 0.54, 1241, 376))
         p.start()
         print(p.pid, flush=True)
         time.sleep(120)

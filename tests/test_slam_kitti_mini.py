@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.slam.camera import StereoCamera
 from services.slam.cli import main
 from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent, path_length
 from services.slam.system import SlamRun, run_sequence
@@ -36,7 +35,7 @@ def run(sequence: KittiSequence) -> SlamRun:
     """The whole clip through the front end and the synchronous back end (pose graph + loop closing)."""
     from services.slam.backend import BackendCore
 
-    backend = BackendCore(StereoCamera.from_calibration(sequence.calibration))
+    backend = BackendCore(sequence.calibration)
     return run_sequence(sequence, backend=backend, progress=False)
 
 
@@ -115,7 +114,7 @@ def test_fast_motion_every_second_frame(sequence: KittiSequence) -> None:
     """Every 2nd frame (~2.4 m per frame, like 85 km/h at 10 Hz): still tracked, a loss at most recovered."""
     from services.slam.system import SlamSystem
 
-    system = SlamSystem(StereoCamera.from_calibration(sequence.calibration))
+    system = SlamSystem(sequence.calibration)
     positions = list(range(0, len(sequence), 2))
     results = [system.process(i, sequence.timestamps[i], *sequence.read(i)) for i in positions]
     assert sum(r.state is not TrackingState.OK for r in results) <= 3

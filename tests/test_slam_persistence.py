@@ -13,11 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.slam.camera import StereoCamera
 from services.slam.keyframes import Keyframe
 from services.slam.persistence import SlamStateStore, encode_features, optimised_events
-from services.slam.system import ResumeConfig, ResumeError, SlamConfig, SlamSystem
+from services.slam.resume import ResumeConfig, ResumeError
+from services.slam.system import SlamConfig, SlamSystem
 from services.slam.tracking import TrackingState
+from shared.camera import StereoCamera
 from shared.messages import Calibration, KeyframeEvent, LoopEvent, PosesEvent, pose_to_list
 from shared.store import MessageStore
 from tests.conftest import require_shared
@@ -210,7 +211,7 @@ def kitti():
     from shared.kitti import KittiSequence
 
     seq = KittiSequence.open(kitti_mini(), "06")
-    return seq, StereoCamera.from_calibration(seq.calibration), {i: seq.read(i) for i in range(len(seq))}
+    return seq, seq.calibration, {i: seq.read(i) for i in range(len(seq))}
 
 
 def test_kitti_clip_split_resumed_and_compared_with_the_uninterrupted_run(kitti, tmp_path):

@@ -11,7 +11,6 @@ import cv2
 import numpy as np
 import pytest
 
-from services.slam.camera import StereoCamera
 from services.slam.evaluation import (
     absolute_trajectory_error,
     endpoint_drift_percent,
@@ -24,6 +23,7 @@ from services.slam.keyframes import KeyframePolicy, KeyframeStats, make_thumbnai
 from services.slam.stereo import FeatureConfig, OrbExtractor, bucket_by_grid, extract_stereo_features
 from services.slam.system import SlamSystem
 from services.slam.tracking import Tracker, TrackingState, check_frame
+from shared.camera import StereoCamera
 
 CAMERA = StereoCamera(fx=320.0, fy=320.0, cx=256.0, cy=88.0, baseline=0.54, width=512, height=176)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sqlite3
 
-from services.planner.service import PlannerState
+from services.planner.state import PlannerState
 from shared.messages import EdgeCounts, KeyframeEvent, LoopEvent, PosesEvent
 from shared.store import MessageStore
 
@@ -40,8 +40,8 @@ def test_planner_map_is_rebuilt_identically_from_disk(tmp_path):
     live = PlannerState(store=MessageStore(path))
     feed(live)
     recovered = PlannerState(store=MessageStore(path))
-    applied, bad = recovered.recover()
-    assert bad == 0 and applied == 6 + 1 + 1 + 1  # keyframes, latest counts, loop, poses
+    done = recovered.recover()
+    assert done.bad == 0 and done.applied == 6 + 1 + 1 + 1  # keyframes, latest counts, loop, poses
     want, got = live.graph.to_json(), recovered.graph.to_json()
     for graph in (want, got):
         graph.pop("version")
@@ -56,6 +56,6 @@ def test_a_corrupt_row_is_skipped_and_reported(tmp_path):
     with sqlite3.connect(path) as db:
         db.execute("UPDATE items SET payload = x'00ff' WHERE slot = 'loop/0/5'")
     recovered = PlannerState(store=MessageStore(path))
-    applied, bad = recovered.recover()
-    assert bad == 1 and applied == 8
+    done = recovered.recover()
+    assert done.bad == 1 and done.applied == 8
     assert not recovered.graph.loops and len(recovered.graph.keyframes) == 6

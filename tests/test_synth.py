@@ -15,7 +15,7 @@ import pytest
 
 from mopp.synth import render
 from mopp.synth.cli import main as synth_main
-from mopp.synth.render import Camera, Renderer, right_pose
+from mopp.synth.render import KITTI_CAMERA, Renderer, right_pose
 from mopp.synth.route import RouteError, builtin_route, named_route, route_from_kitti_poses, short_route
 from mopp.synth.town import generate_town
 from mopp.synth.writer import SynthError, SynthParams, manifest_for, render_sequence
@@ -115,7 +115,7 @@ def test_vehicle_boxes_lie_inside_the_image(rendered: Path) -> None:
 def test_disparity_matches_rendered_depth(town_and_route) -> None:
     """Block matching on a rendered pair agrees with fx * b / Z from the renderer's depth."""
     town, route = town_and_route
-    cam = Camera()
+    cam = KITTI_CAMERA
     renderer = Renderer(town, cam)
     pose = route.poses[30]
     left = renderer.render(pose, with_depth=True)
@@ -143,7 +143,7 @@ def test_rendered_vehicle_box_matches_projection(town_and_route) -> None:
     """A ground-truth box contains the projection of its vehicle's centre."""
     town, route = town_and_route
     renderer = Renderer(town)
-    cam = Camera()
+    cam = KITTI_CAMERA
     seen = 0
     for f in range(0, 120, 10):
         pose = route.poses[f]
@@ -177,7 +177,7 @@ def test_cache_reuse_and_force(tmp_path: Path) -> None:
     other_seed = SynthParams(frames=3, seed=6, sequence="07", route="short")
     other_route = SynthParams(frames=3, seed=5, sequence="07")
     for other in (other_seed, other_route):
-        assert manifest_for(other, 3, Camera()) != manifest_for(params, 3, Camera())
+        assert manifest_for(other, 3, KITTI_CAMERA) != manifest_for(params, 3, KITTI_CAMERA)
     # A missing file invalidates the cache: re-rendered, and the file is back.
     missing = tmp_path / "sequences" / "07" / "image_1" / "000002.png"
     missing.unlink()

@@ -28,6 +28,7 @@ import numpy as np
 from mopp.synth import textures
 from mopp.synth.town import Building, Town
 from mopp.synth.vehicles import Part, shade, shadow_polygon, to_world, vehicle_model
+from shared.camera import StereoCamera
 
 FACADE_PX_PER_M = 25.0
 HAZE_GREY = 190.0
@@ -36,21 +37,9 @@ NOISE_PAD = 64
 LEVEL_CACHE_BYTES = 200_000_000  # lit mip levels kept per renderer (cleared when exceeded)
 
 
-@dataclass(frozen=True)
-class Camera:
-    """Rectified stereo pinhole pair like KITTI odometry 00-02 (P0/P1); ``baseline`` m, right camera at +x."""
-
-    fx: float = 718.856
-    fy: float = 718.856
-    cx: float = 607.1928
-    cy: float = 185.2157
-    width: int = 1241
-    height: int = 376
-    baseline: float = 0.5371
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+# A rectified stereo pinhole pair like KITTI odometry 00-02 (P0/P1); right camera ``baseline`` m along +x.
+KITTI_CAMERA = StereoCamera(fx=718.856, fy=718.856, cx=607.1928, cy=185.2157, baseline=0.5371, width=1241,
+                            height=376)
 
 
 @dataclass(frozen=True)
@@ -112,7 +101,7 @@ class Renderer:
     def __init__(
         self,
         town: Town,
-        camera: Camera = Camera(),
+        camera: StereoCamera = KITTI_CAMERA,
         max_distance: float = 160.0,
         segment_m: float = 4.0,
         near: float = 0.3,

@@ -28,9 +28,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mopp.synth.render import Camera, Renderer, right_pose
+from mopp.synth.render import KITTI_CAMERA, Renderer, right_pose
 from mopp.synth.route import FRAME_DT, ROUTES, Route, named_route, route_from_kitti_poses, truncate
 from mopp.synth.town import Town, generate_town
+from shared.camera import StereoCamera
 from shared.kitti import write_poses_file
 
 GENERATOR_VERSION = "2.0"  # 2.0: routes by name (short), new truck models, faster PNG settings
@@ -122,12 +123,7 @@ def build_town(params: SynthParams, town_route: Route) -> Town:
     return generate_town(town_route, seed=params.seed, vehicles=params.vehicles, **style)
 
 
-def build_route(params: SynthParams) -> Route:
-    """The rendered route for ``params`` (see :func:`build_routes`)."""
-    return build_routes(params)[1]
-
-
-def calib_text(camera: Camera) -> str:
+def calib_text(camera: StereoCamera) -> str:
     """KITTI calib.txt lines P0..P3 (P2/P3 repeat P0/P1: there are no colour cameras here)."""
     p0 = np.hstack([camera.K, np.zeros((3, 1))])
     p1 = p0.copy()
@@ -139,7 +135,7 @@ def calib_text(camera: Camera) -> str:
     return "\n".join(lines) + "\n"
 
 
-def manifest_for(params: SynthParams, frames: int, camera: Camera) -> dict:
+def manifest_for(params: SynthParams, frames: int, camera: StereoCamera) -> dict:
     """The manifest dict (no timestamps, so equal parameters give equal manifests)."""
     poses_sha = None
     if params.poses is not None:
@@ -177,7 +173,7 @@ def _is_complete(seq_dir: Path, poses_file: Path, expected: dict) -> bool:
 _JOB: dict = {}
 
 
-def _set_job(town: Town, camera: Camera, poses: np.ndarray, seed: int, seq_dir: Path) -> None:
+def _set_job(town: Town, camera: StereoCamera, poses: np.ndarray, seed: int, seq_dir: Path) -> None:
     """Build this process's renderer (also the initializer of spawned workers)."""
     _JOB.update(renderer=Renderer(town, camera), poses=poses, seed=seed, dir=seq_dir)
 
@@ -241,16 +237,16 @@ def render_sequence(
     force: bool = False,
     workers: int = 2,
     progress: bool = True,
-    camera: Camera | None = None,
+    camera: StereoCamera | None = None,
 ) -> SynthResult:
     """Render ``params`` into the KITTI layout under ``out`` (or reuse a matching finished render).
 
     ``workers``: processes rendering frames in parallel (1 renders in this process); ``camera``: the
-    stereo rig (default :class:`Camera`, KITTI-like). Raises
+    stereo rig (default ``KITTI_CAMERA``, KITTI-like). Raises
     :class:`SynthError` on bad parameters. Returns a :class:`SynthResult`.
     """
     params.validate()
-    camera = camera if camera is not None else Camera()
+    camera = camera if camera is not None else KITTI_CAMERA
     if workers < 1:
         raise SynthError(f"workers must be >= 1, got {workers}")
     root = Path(out)

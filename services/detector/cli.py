@@ -60,11 +60,18 @@ def parse_threshold(text: str) -> float:
     return value
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mopp detect", description="Detect vehicles in image files.")
-    parser.add_argument("images", nargs="+", metavar="IMAGE", help="image files (PNG, JPEG, ...)")
-    parser.add_argument("--json", action="store_true", help="one JSON object per image and line")
-    parser.add_argument("--draw", metavar="OUTDIR", type=Path, help="write annotated PNGs into OUTDIR")
+def parse_threads(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--threads must be a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"--threads must be >= 1, got {value}")
+    return value
+
+
+def add_model_arguments(parser: argparse.ArgumentParser, threads: int | None = None) -> None:
+    """The model options with their validators, shared by ``mopp detect`` and the detector service."""
     parser.add_argument("--size", type=parse_size, default=DEFAULT_SIZE, metavar="HxW",
                         help=f"network input, multiples of 32 (default {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})")
     parser.add_argument("--threshold", type=parse_threshold, default=0.3, metavar="T",
@@ -72,7 +79,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--classes", type=parse_classes, default=DEFAULT_CLASSES,
                         help=f"comma-separated, from {','.join(COCO_VEHICLE_IDS)} (default car,truck)")
     parser.add_argument("--backend", choices=("torch", "onnxruntime"), default="torch")
-    parser.add_argument("--threads", type=int, default=None, help="CPU threads for inference")
+    parser.add_argument("--threads", type=parse_threads, default=threads,
+                        help=f"CPU threads for inference (default {threads or 'torch default'})")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mopp detect", description="Detect vehicles in image files.")
+    parser.add_argument("images", nargs="+", metavar="IMAGE", help="image files (PNG, JPEG, ...)")
+    parser.add_argument("--json", action="store_true", help="one JSON object per image and line")
+    parser.add_argument("--draw", metavar="OUTDIR", type=Path, help="write annotated PNGs into OUTDIR")
+    add_model_arguments(parser)
     return parser
 
 
@@ -123,9 +139,6 @@ def read_image(path: str) -> tuple[np.ndarray | None, str]:
 def main(argv: list[str]) -> int:
     """Entry point of ``mopp detect``; returns 0, or 1 when an image could not be read or written."""
     args = build_parser().parse_args(argv)
-    if args.threads is not None and args.threads < 1:
-        print(f"mopp detect: --threads must be >= 1, got {args.threads}", file=sys.stderr)
-        return 2
     detector = Detector(size=args.size, score_threshold=args.threshold, classes=args.classes,
                         threads=args.threads, backend=args.backend)
     if args.draw is not None:

@@ -42,7 +42,7 @@ class UnknownObjectiveError(ValueError):
 
 
 @dataclass
-class Keyframe:
+class MapKeyframe:
     """A node of the map: keyframe id, frame index, timestamp and camera-to-world pose (3x4)."""
 
     id: int
@@ -79,7 +79,7 @@ class GraphSettings:
 
 
 @dataclass
-class Edge:
+class MapEdge:
     """One edge as planned on: endpoints, kind, and its cost per objective."""
 
     a: int
@@ -94,18 +94,18 @@ class MapGraph:
     """Keyframes, odometry, loops and counts; derives the plannable edge list on demand."""
 
     settings: GraphSettings = field(default_factory=GraphSettings)
-    keyframes: dict[int, Keyframe] = field(default_factory=dict)
+    keyframes: dict[int, MapKeyframe] = field(default_factory=dict)
     odometry: dict[tuple[int, int], float] = field(default_factory=dict)
     loops: set[tuple[int, int]] = field(default_factory=set)
     counts: dict[tuple[int, int], Counts] = field(default_factory=dict)
     poses_version: int = -1
     version: int = 0
-    _edges_cache: tuple[int, list[Edge]] | None = field(default=None, repr=False)
+    _edges_cache: tuple[int, list[MapEdge]] | None = field(default=None, repr=False)
     _cost_cache: dict[tuple[int, tuple[str, ...]], CostGraph] = field(default_factory=dict, repr=False)
 
     # --- updates (each bumps ``version``) ------------------------------------------------------
 
-    def add_keyframe(self, kf: Keyframe, prev_id: int | None = None, distance: float = 0.0) -> bool:
+    def add_keyframe(self, kf: MapKeyframe, prev_id: int | None = None, distance: float = 0.0) -> bool:
         """Add (or replace) a keyframe and its odometry edge from ``prev_id``. True if anything changed."""
         old = self.keyframes.get(kf.id)
         changed = old != kf
@@ -158,7 +158,7 @@ class MapGraph:
     def objectives(self) -> tuple[str, ...]:
         return (DISTANCE, *self.settings.classes)
 
-    def edges(self) -> list[Edge]:
+    def edges(self) -> list[MapEdge]:
         """Every plannable edge with all its costs (cached per version)."""
         if self._edges_cache and self._edges_cache[0] == self.version:
             return self._edges_cache[1]
@@ -173,17 +173,17 @@ class MapGraph:
         self._edges_cache = (self.version, edges)
         return edges
 
-    def _odometry_edge(self, a: int, b: int, distance: float) -> Edge:
+    def _odometry_edge(self, a: int, b: int, distance: float) -> MapEdge:
         held = self.counts.get((a, b))
         costs = {DISTANCE: distance}
         for name in self.settings.classes:
             costs[name] = float(held.counts.get(name, 0)) if held else 0.0
-        return Edge(a, b, "odometry", costs, counts_known=held is not None)
+        return MapEdge(a, b, "odometry", costs, counts_known=held is not None)
 
-    def _free_edge(self, a: int, b: int, kind: str) -> Edge:
+    def _free_edge(self, a: int, b: int, kind: str) -> MapEdge:
         costs = {DISTANCE: self.straight_distance(a, b)}
         costs.update({name: 0.0 for name in self.settings.classes})
-        return Edge(a, b, kind, costs)
+        return MapEdge(a, b, kind, costs)
 
     def straight_distance(self, a: int, b: int) -> float:
         pa, pb = self.keyframes[a].position, self.keyframes[b].position

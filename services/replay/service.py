@@ -1,78 +1,102 @@
 """``mopp replay``: publish a KITTI-layout stereo sequence on the bus, paced like the camera.
 
-The dataset is validated completely (folders, counts, calibration, every image decodable) before
-the first message goes out, so a broken dataset is a clear error naming the file, never half a
-replay. Then: calibration (published and answered on ``mopp/camera/calibration``), every stereo
-pair on ``mopp/camera/stereo`` at ``--rate`` times real time, and ``mopp/camera/end``.
+A service like the others (shared/runtime.py): liveliness, ``mopp/stats/replay``, ``--log-level``, and
+supervisable by ``mopp up --services ...,replay`` with its dataset as configuration (flags, or the
+``MOPP_REPLAY_*`` environment variables). The dataset is validated completely (folders, counts,
+calibration, every image decodable) before the process joins the bus, so a broken dataset is one clear
+error naming the file, never half a replay. Then: calibration (published and answered on
+``mopp/camera/calibration``), every stereo pair on ``mopp/camera/stereo`` at ``--rate`` times real time,
+and ``mopp/camera/end``. It exits when done, or with ``--keep-serving`` (what ``mopp up`` passes, so that a
+supervisor does not replay it again) keeps answering the calibration until stopped.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import sys
+import os
 import time
 
 import zenoh
 from tqdm import tqdm
 
+from services.replay.pacing import schedule, verify_images
 from shared import keys
-from shared.bus import Bus, Request
-from shared.config import add_bus_arguments, bus_config_from_args
+from shared.bus import Bus
 from shared.kitti import DatasetError, KittiSequence
-from shared.log import fields, setup_logging
-from shared.messages import Calibration, EndOfSequence, StereoFrame
-from shared.runtime import run_async
+from shared.log import fields
+from shared.messages import EndOfSequence, StereoFrame
+from shared.runtime import Publish, ServiceContext, ServiceSpec, UsageError, run_service
+
+ENV = "MOPP_REPLAY_"  # MOPP_REPLAY_KITTI, _SEQUENCE, _RATE, _START, _END: the dataset as configuration
 
 
-def calibration_message(seq: KittiSequence) -> Calibration:
-    c = seq.calibration
-    return Calibration(seq.sequence, c.fx, c.fy, c.cx, c.cy, c.baseline, c.width, c.height)
+def _env(name: str, default: str | None = None) -> str | None:
+    return os.environ.get(ENV + name, default)
 
 
-def verify_images(seq: KittiSequence, progress: bool = True) -> None:
-    """Decode every image once so that a corrupt file stops the replay before it starts."""
-    for i in tqdm(range(len(seq)), desc="checking images", unit="pair", disable=not progress, leave=False):
-        seq.read(i)
-
-
-def schedule(timestamps: list[float], rate: float) -> list[float]:
-    """Seconds after the start at which each frame is due (``rate`` 0: all at once)."""
-    if rate <= 0:
-        return [0.0] * len(timestamps)
-    t0 = timestamps[0]
-    return [(t - t0) / rate for t in timestamps]
+def _env_int(name: str) -> int | None:
+    value = _env(name)
+    return int(value) if value not in (None, "") else None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--kitti", required=True, metavar="ROOT", help="KITTI odometry root (ROOT/sequences/NN)")
-    parser.add_argument("--sequence", default="00", help="sequence number (default %(default)s)")
-    parser.add_argument("--start", type=int, help="first frame (default 0)")
-    parser.add_argument("--end", type=int, help="frame after the last one (exclusive; default: all)")
-    parser.add_argument("--rate", type=float, default=1.0,
-                        help="1 = real time (default), 2 = twice as fast, 0 = as fast as possible")
+    parser.add_argument("--kitti", default=_env("KITTI"), metavar="ROOT",
+                        help=f"KITTI odometry root (ROOT/sequences/NN; env {ENV}KITTI)")
+    parser.add_argument("--sequence", default=_env("SEQUENCE", "00"),
+                        help=f"sequence number (default %(default)s; env {ENV}SEQUENCE)")
+    parser.add_argument("--start", type=int, default=_env_int("START"), help="first frame (default 0)")
+    parser.add_argument("--end", type=int, default=_env_int("END"),
+                        help="frame after the last one (exclusive; default: all)")
+    parser.add_argument("--rate", type=float, default=float(_env("RATE", "1.0")),
+                        help=f"1 = real time (default), 2 = twice as fast, 0 = as fast as possible (env {ENV}RATE)")
     parser.add_argument("--wait-for", default="slam,detector",
                         help="services that must be alive before frames go out ('' = none; default %(default)s)")
     parser.add_argument("--wait-timeout", type=float, default=120.0)
     parser.add_argument("--no-verify", action="store_true", help="skip decoding every image before the replay")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--keep-serving", action="store_true",
+                        help="after the last frame keep answering the calibration until stopped (mopp up)")
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="mopp replay", description=__doc__.splitlines()[0])
-    add_bus_arguments(parser)
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    log = setup_logging("replay")
+def open_dataset(args: argparse.Namespace) -> KittiSequence:
+    """The validated sequence, before anything joins the bus; a bad one is a UsageError naming the file."""
+    if not args.kitti:
+        raise UsageError(f"no dataset: pass --kitti ROOT (or set {ENV}KITTI)")
     try:
         seq = KittiSequence.open(args.kitti, args.sequence, args.start, args.end)
         if not args.no_verify:
             verify_images(seq, progress=not args.no_progress)
     except DatasetError as exc:
-        print(f"mopp replay: invalid dataset: {exc}", file=sys.stderr)
-        return 2
-    log.info("dataset ok", extra=fields(root=args.kitti, sequence=seq.sequence, frames=len(seq)))
-    return run_async(replay(seq, args, log))
+        raise UsageError(f"invalid dataset: {exc}") from None
+    return seq
+
+
+def build(ctx: ServiceContext) -> ServiceSpec:
+    args, seq = ctx.args, ctx.args.prepared
+    calibration = seq.calibration.to_message(seq.sequence)
+    ctx.log.info("dataset ok", extra=fields(root=args.kitti, sequence=seq.sequence, frames=len(seq)))
+
+    async def main() -> int:
+        wanted = [n.strip() for n in args.wait_for.split(",") if n.strip()]
+        if wanted and not await wait_for_services(ctx.bus, wanted, args.wait_timeout, ctx.log):
+            return 1
+        await ctx.wait_for_listeners(keys.CAMERA_STEREO, 5.0)
+        ctx.send(keys.CAMERA_CALIBRATION, calibration)
+        await asyncio.sleep(0.2)  # let subscribers take the calibration before the first frame
+        sent = await publish_frames(ctx, seq, args.rate, not args.no_progress)
+        ctx.send(keys.CAMERA_END, EndOfSequence(seq.sequence, sent, int(seq.frame_indices[-1])))
+        ctx.log.info("replay done", extra=fields(frames=sent))
+        await asyncio.sleep(0.5)  # let the last messages leave before the session closes
+        if args.keep_serving:
+            await ctx.stop.wait()
+        return 0
+
+    return ServiceSpec(
+        publishes={keys.CAMERA_STEREO: Publish(zenoh.Priority.DATA, drop_when_congested=True),
+                   keys.CAMERA_END: Publish(), keys.CAMERA_CALIBRATION: Publish()},
+        answers={keys.CAMERA_CALIBRATION: lambda request: request.reply(calibration.encode())},
+        main=main, stats=lambda: {"frames": len(seq), "sequence": seq.sequence})
 
 
 async def wait_for_services(bus: Bus, names: list[str], timeout: float, log) -> bool:
@@ -82,54 +106,34 @@ async def wait_for_services(bus: Bus, names: list[str], timeout: float, log) -> 
         if set(names) <= alive:
             return True
         if time.monotonic() > deadline:
-            log.error("services not alive", extra=fields(missing=",".join(sorted(set(names) - alive))))
+            log.error(f"{', '.join(names)} did not come up within {timeout:.0f} s",
+                      extra=fields(missing=",".join(sorted(set(names) - alive))))
             return False
         await asyncio.sleep(0.2)
 
 
-async def replay(seq: KittiSequence, args: argparse.Namespace, log) -> int:
-    bus = await Bus.open(bus_config_from_args(args))
-    calibration = calibration_message(seq)
-
-    async def answer_calibration(request: Request) -> None:
-        request.reply(calibration.encode())
-
-    try:
-        bus.serve(keys.CAMERA_CALIBRATION, answer_calibration)
-        wanted = [n.strip() for n in args.wait_for.split(",") if n.strip()]
-        if wanted and not await wait_for_services(bus, wanted, args.wait_timeout, log):
-            print(f"mopp replay: {', '.join(wanted)} did not come up within {args.wait_timeout:.0f} s",
-                  file=sys.stderr)
-            return 1
-        frames = bus.publisher(keys.CAMERA_STEREO, priority=zenoh.Priority.DATA, drop_when_congested=True)
-        control = bus.publisher(keys.CAMERA_END, priority=zenoh.Priority.INTERACTIVE_HIGH)
-        await bus.wait_matching(frames, timeout=5.0)
-        bus.put(keys.CAMERA_CALIBRATION, calibration.encode(), priority=zenoh.Priority.INTERACTIVE_HIGH)
-        await asyncio.sleep(0.2)  # let subscribers take the calibration before the first frame
-        sent = await publish_frames(seq, frames, args.rate, not args.no_progress)
-        control.put(EndOfSequence(seq.sequence, sent, int(seq.frame_indices[-1])).encode())
-        log.info("replay done", extra=fields(frames=sent))
-        await asyncio.sleep(0.5)  # let the last messages leave before the session closes
-        return 0
-    finally:
-        bus.close()
-
-
-async def publish_frames(seq: KittiSequence, publisher: zenoh.Publisher, rate: float, progress: bool) -> int:
+async def publish_frames(ctx: ServiceContext, seq: KittiSequence, rate: float, progress: bool) -> int:
     due = schedule([float(t) for t in seq.timestamps], rate)
     started = time.monotonic()
     sent = 0
     with tqdm(total=len(seq), desc=f"replay {seq.sequence}", unit="frame", disable=not progress) as bar:
         for i in range(len(seq)):
+            if ctx.stop.is_set():
+                break
             wait = started + due[i] - time.monotonic()
             if wait > 0:
                 await asyncio.sleep(wait)
             left, right = seq.read(i)
-            message = StereoFrame.from_arrays(seq.sequence, int(seq.frame_indices[i]), float(seq.timestamps[i]),
-                                              left, right)
-            publisher.put(message.encode())
+            ctx.send(keys.CAMERA_STEREO, StereoFrame.from_arrays(seq.sequence, int(seq.frame_indices[i]),
+                                                                 float(seq.timestamps[i]), left, right))
             sent += 1
+            ctx.stats.count("frames_sent")
             bar.update(1)
             if rate <= 0:
                 await asyncio.sleep(0)  # stay responsive to queries while flooding
     return sent
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service("replay", build, argv, add_arguments, check=open_dataset,
+                       description="Publish a KITTI-layout stereo sequence on the bus, paced like the camera.")

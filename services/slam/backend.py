@@ -29,7 +29,6 @@ import numpy as np
 
 from services.slam.keyframes import Keyframe
 from services.slam.loop_closing import (
-    CameraLike,
     KeyframeFormatError,
     LoopAccepted,
     LoopConfig,
@@ -37,11 +36,12 @@ from services.slam.loop_closing import (
     camera_matrix,
     validate_keyframe,
 )
-from services.slam.pose_graph import LoopEdge, OdometryEdge, PoseGraph, PoseGraphConfig
+from services.slam.pose_graph import PoseGraph, PoseGraphConfig
+from shared.camera import StereoCamera
 
 __all__ = [
-    "BackendConfig", "BackendCore", "BackendError", "BackendProcess", "BackendProcessError", "GraphSnapshot",
-    "KeyframeNode", "LoopAccepted", "PosesOptimised",
+    "BackendConfig", "BackendCore", "BackendError", "BackendProcess", "BackendProcessError", "LoopAccepted",
+    "PosesOptimised",
 ]
 
 
@@ -71,26 +71,6 @@ class BackendError:
     traceback: str = ""
 
 
-@dataclass(frozen=True)
-class KeyframeNode:
-    """A graph vertex for the planner: id, source frame, time and current pose estimate."""
-
-    id: int
-    frame_index: int
-    timestamp: float
-    pose: np.ndarray
-
-
-@dataclass(frozen=True)
-class GraphSnapshot:
-    """Everything a late-joining planner needs: vertices, odometry edges, loop edges, pose version."""
-
-    version: int
-    keyframes: list[KeyframeNode]
-    odometry: list[OdometryEdge]
-    loops: list[LoopEdge]
-
-
 class BackendProcessError(RuntimeError):
     """The back-end child process is not running (never started, died, or already closed)."""
 
@@ -98,7 +78,7 @@ class BackendProcessError(RuntimeError):
 class BackendCore:
     """Synchronous back end: ``add_keyframe(kf) -> [events]``, ``final_poses()``, ``graph()``."""
 
-    def __init__(self, camera: CameraLike, config: BackendConfig | None = None) -> None:
+    def __init__(self, camera: StereoCamera, config: BackendConfig | None = None) -> None:
         self.config = config or BackendConfig()
         self.pose_graph = PoseGraph(self.config.pose_graph)
         self.detector = LoopDetector(camera, self.config.loops)
@@ -129,13 +109,6 @@ class BackendCore:
         """Optimise a last time and return ``{id: 4x4}`` for every keyframe."""
         return self._optimise().poses
 
-    def graph(self) -> GraphSnapshot:
-        """Vertices with current estimates, odometry and loop edges (no optimisation)."""
-        poses = self.pose_graph.poses()
-        nodes = [KeyframeNode(k, *self._nodes[k], poses[k]) for k in self.pose_graph.ids]
-        return GraphSnapshot(self.version, nodes, list(self.pose_graph.odometry_edges),
-                             list(self.pose_graph.loop_edges))
-
     def _optimise(self) -> PosesOptimised:
         poses = self.pose_graph.optimise()
         self.detector.update_poses(poses)
@@ -161,7 +134,7 @@ def _error_event(keyframe_id: int | None, exc: BaseException) -> BackendError:
     return BackendError(keyframe_id, type(exc).__name__, str(exc), traceback.format_exc())
 
 
-def _child_main(camera: CameraLike, config: BackendConfig | None, inbox: Any, outbox: Any) -> None:
+def _child_main(camera: StereoCamera, config: BackendConfig | None, inbox: Any, outbox: Any) -> None:
     """Child process: run a BackendCore on messages (kind, payload) until 'close'."""
     _exit_when_parent_dies()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -180,8 +153,6 @@ def _child_main(camera: CameraLike, config: BackendConfig | None, inbox: Any, ou
                 events = [_error_event(getattr(payload, "id", None), exc)]
             for event in events:
                 outbox.put(("event", event))
-        elif kind == "graph":
-            outbox.put(("graph", core.graph()))
         elif kind == "close":
             try:
                 outbox.put(("final", core.final_poses()))
@@ -201,7 +172,7 @@ class BackendProcess:
     stay available to ``poll()``.
     """
 
-    def __init__(self, camera: CameraLike, config: BackendConfig | None = None,
+    def __init__(self, camera: StereoCamera, config: BackendConfig | None = None,
                  start_method: str = "spawn") -> None:
         camera_matrix(camera)  # fail here, not in the child, on bad intrinsics
         self.camera = camera
@@ -212,7 +183,6 @@ class BackendProcess:
         self._outbox: Any = None
         self._events: list[Any] = []
         self._final: dict[int, np.ndarray] | None = None
-        self._graph: GraphSnapshot | None = None
         self._died_reported = False
         self._closed = False
 
@@ -268,16 +238,6 @@ class BackendProcess:
             self._died_reported = True
             self._events.append(BackendError(None, "BackendProcessDied",
                                              f"back-end process exited with code {self._process.exitcode}"))
-
-    def graph(self, timeout: float = 30.0) -> GraphSnapshot:
-        """Ask the child for a :class:`GraphSnapshot` (blocks until it answers)."""
-        self._require_running()
-        self._graph = None
-        self._inbox.put(("graph", None))
-        deadline = time.monotonic() + timeout
-        while self._graph is None:
-            self._handle(*self._receive(deadline))
-        return self._graph
 
     def close(self, timeout: float = 60.0) -> dict[int, np.ndarray]:
         """Final optimisation in the child; returns its poses, then the child exits.
@@ -345,8 +305,6 @@ class BackendProcess:
             self._events.append(payload)
         elif kind == "final":
             self._final = payload
-        elif kind == "graph":
-            self._graph = payload
         elif kind == "fatal":
             self._events.append(payload)
             raise BackendProcessError(f"back end failed: {payload.error_type}: {payload.message}")

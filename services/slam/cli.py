@@ -1,4 +1,4 @@
-"""``mopp slam``: offline stereo SLAM over a KITTI odometry sequence.
+"""``mopp slam-offline`` (also ``mopp slam --kitti ...``): offline stereo SLAM over a KITTI odometry sequence.
 
 Writes into ``--out``:
 
@@ -19,15 +19,16 @@ from pathlib import Path
 
 import numpy as np
 
-from services.slam.camera import StereoCamera
 from services.slam.system import SlamRun, run_sequence
+from shared.camera import StereoCamera
 from shared.kitti import DatasetError, KittiSequence, write_poses_file
 
 __all__ = ["build_parser", "main", "write_outputs"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mopp slam", description="Offline stereo SLAM on a KITTI sequence.")
+    parser = argparse.ArgumentParser(prog="mopp slam-offline", description="Offline stereo SLAM on a KITTI "
+                                     "sequence, no bus (also reached as 'mopp slam --kitti ...').")
     parser.add_argument("--kitti", required=True, type=Path, help="KITTI odometry root (holds sequences/)")
     parser.add_argument("--sequence", required=True, help="sequence number, e.g. 06")
     parser.add_argument("--out", required=True, type=Path, help="output folder (created if missing)")
@@ -91,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     backend = None
     if not args.no_loop_closing:
         try:
-            backend = _start_backend(StereoCamera.from_calibration(seq.calibration))
+            backend = _start_backend(seq.calibration)
         except Exception as exc:  # noqa: BLE001 - reported, the user may rerun with --no-loop-closing
             print(
                 f"error: the SLAM back end did not start ({type(exc).__name__}: {exc}); "

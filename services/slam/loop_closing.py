@@ -32,12 +32,12 @@ b = the query), the inlier count and the straight-line distance between the two 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import cv2
 import numpy as np
 
 from services.slam.keyframes import Keyframe
+from shared.camera import StereoCamera
 
 DESCRIPTOR_BYTES = 32
 
@@ -46,26 +46,7 @@ class KeyframeFormatError(ValueError):
     """A keyframe's arrays have the wrong shape, dtype or values."""
 
 
-class CameraLike(Protocol):
-    """Anything with pinhole intrinsics in pixels (the front end's camera object fits)."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-
-@dataclass(frozen=True)
-class CameraIntrinsics:
-    """Pinhole intrinsics of the rectified left camera, pixels."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-
-def camera_matrix(camera: CameraLike) -> np.ndarray:
+def camera_matrix(camera: StereoCamera) -> np.ndarray:
     """3x3 K from an object with ``fx, fy, cx, cy``; raises ValueError on non-positive focal lengths."""
     try:
         fx, fy, cx, cy = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy))
@@ -283,7 +264,7 @@ class LoopDetector:
     estimates after a pose-graph optimisation so that the proximity gate uses corrected positions.
     """
 
-    def __init__(self, camera: CameraLike, config: LoopConfig | None = None) -> None:
+    def __init__(self, camera: StereoCamera, config: LoopConfig | None = None) -> None:
         self.config = config or LoopConfig()
         self.K = camera_matrix(camera)
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)

@@ -27,14 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from services.slam.keyframes import Keyframe
-from shared.messages import (
-    Calibration,
-    KeyframeEvent,
-    LoopEvent,
-    MessageError,
-    PosesEvent,
-    decode,
-)
+from shared.messages import Calibration, KeyframeEvent, LoopEvent, PosesEvent
+from shared.runtime import apply_items
 from shared.store import MessageStore
 
 __all__ = [
@@ -169,25 +163,12 @@ def load_state(store: MessageStore) -> SlamState:
     (the planner already knows that edge) but the SLAM treats it like any other restored keyframe.
     """
     state = SlamState()
-    decoders = {"calibration": Calibration, "keyframe": KeyframeEvent, "loop": LoopEvent, "poses": PosesEvent}
     events: dict[int, KeyframeEvent] = {}
-    for slot, payload in store.items():
-        cls = decoders.get(slot.split("/", 1)[0])
-        try:
-            if cls is None:
-                raise MessageError(f"unknown slot {slot}")
-            message = decode(cls, payload)
-        except MessageError:
-            state.unreadable += 1
-            continue
-        if isinstance(message, Calibration):
-            state.calibration = message
-        elif isinstance(message, KeyframeEvent):
-            events[message.id] = message
-        elif isinstance(message, LoopEvent):
-            state.loops.append(message)
-        else:
-            state.poses = message
+    table = {"calibration": (Calibration, lambda m: setattr(state, "calibration", m)),
+             "keyframe": (KeyframeEvent, lambda m: events.__setitem__(m.id, m)),
+             "loop": (LoopEvent, state.loops.append),
+             "poses": (PosesEvent, lambda m: setattr(state, "poses", m))}
+    state.unreadable = apply_items(store.items(), table).bad
     for kf_id in sorted(events):
         blob = store.get_blob(f"features/{kf_id}")
         try:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from services.slam.camera import StereoCamera
+from shared.camera import StereoCamera
 
 __all__ = [
     "FeatureConfig",

@@ -14,14 +14,13 @@ final pose: ``pose_frame = pose_kf_final @ inv(pose_kf_tracked) @ pose_frame_tra
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-import cv2
 import numpy as np
 
-from services.slam.camera import StereoCamera
 from services.slam.keyframes import (
     Keyframe,
     KeyframePolicy,
@@ -29,51 +28,20 @@ from services.slam.keyframes import (
     make_thumbnail,
     rotation_angle_deg,
 )
-from services.slam.loop_closing import KeyframeFormatError, LoopConfig, validate_keyframe, verify_loop_geometry
-from services.slam.stereo import OrbExtractor, StereoConfig, StereoFeatures, extract_stereo_features
+from services.slam.resume import Resume, ResumeConfig, ResumeError, prepare_resume
+from services.slam.stereo import StereoFeatures
 from services.slam.tracking import Tracker, TrackerConfig, TrackingState
+from shared.camera import StereoCamera
 
 if TYPE_CHECKING:
     from shared.kitti import KittiSequence
 
-__all__ = [
-    "Edge", "FrameResult", "Relocalisation", "ResumeConfig", "ResumeError", "SlamConfig", "SlamRun", "SlamSystem",
-    "relocalise", "run_sequence",
-]
+_NO_KEYPOINTS = np.zeros((0, 2), np.float32)
+_NO_DESCRIPTORS = np.zeros((0, 32), np.uint8)
+_NO_POINTS = np.zeros((0, 3))
+_NO_THUMBNAIL = np.zeros((0, 0), np.float32)
 
-
-class ResumeError(ValueError):
-    """:meth:`SlamSystem.restore` was given state it cannot resume from (or was called too late)."""
-
-
-@dataclass(frozen=True)
-class ResumeConfig:
-    """How a restored SLAM finds its place again after a restart (see :meth:`SlamSystem.restore`).
-
-    ``max_failed_frames``: frames that may fail to relocalise against the last keyframe before a new chain
-    (a keyframe without ``prev_id``: the map is split) starts. ``verification``: the matching and PnP
-    thresholds of :func:`~services.slam.loop_closing.verify_loop_geometry` (the evidence a loop needs).
-    ``scales``: the query frame is also described at these downscales, because after a gap the camera is
-    closer to the keyframe's points than the keyframe was (the front end's descriptors are single-scale).
-    ``max_gap_m``: a relocalised pose farther than this from the keyframe is not believed.
-    ``stereo``: how the last keyframe's 3-D points are re-made from its stored stereo pair for
-    relocalisation: without the tracker's 40-baseline depth limit, because the near points a keyframe tracks
-    with are behind the camera after a few metres while far ones stay in view. Measured on the KITTI 06
-    clip (keyframes 3, 7, 11): the keyframe's own near points relocalise frames up to 3 m ahead; all points
-    (~1100 instead of ~450) up to 8-13 m ahead, 0.01-0.2 m from the tracked pose.
-    """
-
-    max_failed_frames: int = 10
-    verification: LoopConfig = field(default_factory=LoopConfig)
-    scales: tuple[float, ...] = (1.0, 1.44, 2.07)
-    max_gap_m: float = 150.0
-    stereo: StereoConfig = field(default_factory=lambda: StereoConfig(max_depth_baselines=0.0))
-
-    def __post_init__(self) -> None:
-        if self.max_failed_frames < 1:
-            raise ValueError(f"max_failed_frames must be >= 1, got {self.max_failed_frames}")
-        if not self.scales or min(self.scales) < 1.0:
-            raise ValueError(f"scales must be a non-empty tuple of factors >= 1, got {self.scales}")
+__all__ = ["Edge", "FrameResult", "ResumeConfig", "ResumeError", "SlamConfig", "SlamRun", "SlamSystem", "run_sequence"]
 
 
 @dataclass(frozen=True)
@@ -83,54 +51,6 @@ class SlamConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     keyframes: KeyframePolicy = field(default_factory=KeyframePolicy)
     resume: ResumeConfig = field(default_factory=ResumeConfig)
-
-
-@dataclass(frozen=True)
-class Relocalisation:
-    """Result of :func:`relocalise`: ``pose`` (4x4 camera-to-world) is set only when it succeeded."""
-
-    pose: np.ndarray | None
-    reason: str
-    matches: int = 0
-    inliers: int = 0
-
-
-def relocalise(
-    left: np.ndarray, keyframe: Keyframe, extractor: OrbExtractor, K: np.ndarray, config: ResumeConfig
-) -> Relocalisation:
-    """Where is the camera that took ``left``, given it sees (part of) ``keyframe``'s 3-D points?
-
-    ORB features of ``left`` (at every factor of ``config.scales``, keypoints mapped back to full-resolution
-    pixels) are matched against the keyframe's descriptors and PnP-RANSAC fits the keyframe's stereo points
-    to them (:func:`~services.slam.loop_closing.verify_loop_geometry`, the loop closer's verification, with
-    no motion prior: after a restart the motion since the keyframe is unknown). The pose is
-    ``keyframe.pose @ T_keyframe_query``, in the keyframe's (front-end) world frame.
-    """
-    pixels, descriptors = [], []
-    for scale in config.scales:
-        image = left if scale == 1.0 else cv2.resize(
-            left, (round(left.shape[1] / scale), round(left.shape[0] / scale)), interpolation=cv2.INTER_AREA)
-        points, desc = extractor.extract(image)
-        pixels.append(np.asarray(points, np.float64).reshape(-1, 2) * scale)
-        descriptors.append(np.asarray(desc, np.uint8).reshape(-1, 32))
-    found = verify_loop_geometry(np.concatenate(pixels), np.concatenate(descriptors), keyframe.points_cam,
-                                 keyframe.descriptors, K, config.verification)
-    if not found.verified:
-        return Relocalisation(None, found.reason, found.matches, found.inliers)
-    pose = np.asarray(keyframe.pose, dtype=np.float64) @ found.T_a_b
-    gap = float(np.linalg.norm(pose[:3, 3] - keyframe.pose[:3, 3]))
-    if gap > config.max_gap_m:
-        return Relocalisation(None, f"pose {gap:.0f} m from the keyframe (more than {config.max_gap_m:.0f} m)",
-                              found.matches, found.inliers)
-    return Relocalisation(pose, "relocalised", found.matches, found.inliers)
-
-
-@dataclass
-class _Resume:
-    """A restored system that has not yet found its place: relocalise against ``anchor`` (the last keyframe)."""
-
-    anchor: Keyframe
-    failures: int = 0
 
 
 @dataclass
@@ -188,9 +108,13 @@ class SlamSystem:
     """Stereo SLAM front end plus optional back end; feed frames in order with :meth:`process`."""
 
     def __init__(
-        self, camera: StereoCamera, config: SlamConfig | None = None, backend: Any | None = None
+        self, camera: StereoCamera, config: SlamConfig | None = None, backend: Any | None = None,
+        record_frames: bool = True,
     ) -> None:
+        """``record_frames`` False (the live service): no per-frame history is kept, so memory stays flat
+        over any length of drive; :meth:`finish` then re-anchors no frames and returns keyframe poses only."""
         self.camera = camera
+        self.record_frames = record_frames
         self.config = config or SlamConfig()
         self.backend = backend
         self.tracker = Tracker(camera, self.config.tracker)
@@ -204,7 +128,7 @@ class SlamSystem:
         self._since_keyframe = 0
         self._distance = 0.0
         self._last_pose: np.ndarray | None = None
-        self._resume: _Resume | None = None
+        self._resume: Resume | None = None
 
     # ---------------------------------------------------------------------------------------------
     def restore(
@@ -229,36 +153,10 @@ class SlamSystem:
         """
         if self._frames or self.keyframes:
             raise ResumeError("restore() must be called before the first frame, on an empty system")
-        if not keyframes:
-            raise ResumeError("restore() needs at least one keyframe")
-        ids = [kf.id for kf in keyframes]
-        if any(b <= a for a, b in zip(ids, ids[1:])):
-            raise ResumeError(f"keyframe ids must increase, got {ids[:10]}{'...' if len(ids) > 10 else ''}")
-        for kf in keyframes:
-            try:
-                validate_keyframe(kf)
-            except KeyframeFormatError as exc:
-                raise ResumeError(f"cannot restore: {exc}") from None
-        last = keyframes[-1]
-        anchor = last
-        if last_left is not None:
-            for side, image in (("left", last_left), ("right", last_right)):
-                problem = None if image is None else self.tracker.image_problem(image)
-                if problem is not None:
-                    raise ResumeError(f"last keyframe's {side} image cannot be used: {problem}")
-            disparity = np.zeros(len(last.keypoints), np.float32)
-            self.tracker.set_reference(last.pose, StereoFeatures(last.keypoints, last.descriptors,
-                                                                 last.points_cam, disparity), last_left)
-            if last_right is not None:
-                every = extract_stereo_features(last_left, last_right, self.camera, self.tracker.extractor,
-                                                self.config.resume.stereo)
-                if len(every) > len(last.points_cam):
-                    anchor = Keyframe(last.id, last.frame_index, last.timestamp, last.pose, every.keypoints,
-                                      every.descriptors, every.points_cam, last.thumbnail, last.distance,
-                                      last.prev_id, dict(last.extra))
+        resume = prepare_resume(self, keyframes, last_left, last_right)
         self.keyframes = list(keyframes)
-        self._reference_id = last.id
-        self._resume = _Resume(anchor)
+        self._reference_id = keyframes[-1].id
+        self._resume = resume
 
     @property
     def resuming(self) -> bool:
@@ -286,7 +184,7 @@ class SlamSystem:
         keyframe = None
         if outcome.reinitialised and outcome.features is not None:
             reason = "initial" if not self.keyframes else "reinitialised"
-            keyframe = self._insert_keyframe(index, timestamp, outcome.pose, outcome.features, left, reason)
+            keyframe = self.insert_keyframe(index, timestamp, outcome.pose, outcome.features, left, reason)
             keyframe.extra["reinitialised"] = reason == "reinitialised"
         elif outcome.state is not TrackingState.LOST and self.keyframes:
             reason = self.config.keyframes.decide(self._stats(outcome.pose, outcome.inliers))
@@ -297,7 +195,7 @@ class SlamSystem:
                 features = self.tracker.stereo_features(left, right)
                 if len(features) >= self.config.tracker.min_reinit_points:
                     self.tracker.set_reference(outcome.pose, features, left)
-                    keyframe = self._insert_keyframe(index, timestamp, outcome.pose, features, left, reason)
+                    keyframe = self.insert_keyframe(index, timestamp, outcome.pose, features, left, reason)
                 else:
                     warnings.append(f"keyframe wanted ({reason}) but only {len(features)} stereo points")
         if keyframe is not None:
@@ -316,8 +214,7 @@ class SlamSystem:
             inliers=outcome.inliers,
             elapsed_ms=(time.perf_counter() - start) * 1e3,
         )
-        self._frames.append(result)
-        return result
+        return self._record(result)
 
     def finish(self, timeout: float = 60.0) -> SlamRun:
         """Close the back end (last optimisation), re-anchor frames to final keyframe poses, list edges."""
@@ -348,6 +245,27 @@ class SlamSystem:
             + [(-1, w) for w in self.finish_warnings],
         )
 
+    def take_events(self) -> list[Any]:
+        """Back-end events since the last call, removed from :attr:`events` (a live caller publishes them
+        and keeps no history; :meth:`finish` lists only those never taken)."""
+        events, self.events = self.events, []
+        return events
+
+    def forget_features(self) -> int:
+        """Drop the arrays of every keyframe but the last (the tracker and a resume need only that one).
+
+        For the live service once the back end holds the keyframes (or runs without one): the front end
+        keeps poses, ids and distances, which is all :meth:`finish` and :meth:`edges` read. Returns how many
+        keyframes were slimmed.
+        """
+        slimmed = 0
+        for i, kf in enumerate(self.keyframes[:-1]):
+            if len(kf.keypoints):
+                self.keyframes[i] = dataclasses.replace(kf, keypoints=_NO_KEYPOINTS, descriptors=_NO_DESCRIPTORS,
+                                                        points_cam=_NO_POINTS, thumbnail=_NO_THUMBNAIL)
+                slimmed += 1
+        return slimmed
+
     def poll_backend(self) -> list[str]:
         """Collect back-end events that arrived (loops, optimised poses); returns back-end error messages.
 
@@ -368,56 +286,23 @@ class SlamSystem:
 
     # ---------------------------------------------------------------------------------------------
     def _process_resuming(self, index: int, timestamp: float, left: Any, right: Any, start: float) -> FrameResult:
-        """A frame after :meth:`restore`: relocalise against the last keyframe, or count a failure."""
-        resume, limit = self._resume, self.config.resume.max_failed_frames
-        anchor = resume.anchor
-        problem = self.tracker.image_problem(left) or self.tracker.image_problem(right)
-        keyframe, state, inliers, pose, warnings = None, TrackingState.LOST, 0, anchor.pose, []
-        if problem is None:
-            found = relocalise(left, anchor, self.tracker.extractor, self.camera.K, self.config.resume)
-            why = found.reason
-            if found.pose is not None:
-                features = self.tracker.stereo_features(left, right)
-                if len(features) >= self.config.tracker.min_reinit_points:
-                    gap = float(np.linalg.norm(found.pose[:3, 3] - anchor.pose[:3, 3]))
-                    self.tracker.set_reference(found.pose, features, left)
-                    keyframe = self._insert_keyframe(index, timestamp, found.pose, features, left, "resumed",
-                                                     distance=gap)
-                    keyframe.extra.update(resumed_after=anchor.id, straight_line_m=gap, inliers=found.inliers)
-                    state, inliers, pose = TrackingState.RECOVERED, found.inliers, found.pose
-                    warnings.append(f"resumed after a restart: relocalised against keyframe {anchor.id} with "
-                                    f"{found.inliers} inliers; the camera moved {gap:.2f} m (straight line) "
-                                    f"while SLAM was down, which becomes the length of edge "
-                                    f"{anchor.id} -> {keyframe.id}")
-                else:
-                    why = f"relocalised, but only {len(features)} stereo points for a keyframe"
-        else:
-            why = f"frame unusable: {problem}"
-        if keyframe is None:
-            # only usable frames count: a covered lens says nothing about where the camera is
-            resume.failures += problem is None
-            warnings.append(f"relocalisation after a restart failed against keyframe {anchor.id} ({why}); "
-                            f"{resume.failures} of {limit} usable frames")
-            if resume.failures >= limit and problem is None:
-                outcome = self.tracker.initialise(left, right, anchor.pose)
-                if outcome.reinitialised:
-                    keyframe = self._insert_keyframe(index, timestamp, outcome.pose, outcome.features, left,
-                                                     "new_chain", chain=False)
-                    keyframe.extra.update(map_split=True, after=anchor.id)
-                    state, pose = TrackingState.RECOVERED, outcome.pose
-                    warnings.append(f"map split: no relocalisation in {resume.failures} frames; a new chain "
-                                    f"starts at keyframe {keyframe.id} with no edge to keyframe {anchor.id} "
-                                    "(its pose is a guess until a loop joins the two parts)")
-        if keyframe is not None:
+        """A frame after :meth:`restore`: see services/slam/resume.py."""
+        step = self._resume.step(self, index, timestamp, left, right)
+        warnings = step.warnings
+        if step.keyframe is not None:
             self._resume = None
-            self._last_pose = pose
-            keyframe.extra.update(state=state.value, tracked=inliers)
-            warnings += self._feed_backend(keyframe)
+            self._last_pose = step.pose
+            step.keyframe.extra.update(state=step.state.value, tracked=step.inliers)
+            warnings += self._feed_backend(step.keyframe)
         warnings += self._poll_backend()
-        result = FrameResult(index=index, pose=np.array(pose, dtype=np.float64), state=state, keyframe=keyframe,
-                             warnings=warnings, timestamp=float(timestamp), reference_id=self._reference_id,
-                             inliers=inliers, elapsed_ms=(time.perf_counter() - start) * 1e3)
-        self._frames.append(result)
+        return self._record(FrameResult(index=index, pose=step.pose, state=step.state, keyframe=step.keyframe,
+                                        warnings=warnings, timestamp=float(timestamp),
+                                        reference_id=self._reference_id, inliers=step.inliers,
+                                        elapsed_ms=(time.perf_counter() - start) * 1e3))
+
+    def _record(self, result: FrameResult) -> FrameResult:
+        if self.record_frames:
+            self._frames.append(result)
         return result
 
     def _stats(self, pose: np.ndarray, inliers: int) -> KeyframeStats:
@@ -431,7 +316,7 @@ class SlamSystem:
             rotation_deg=rotation_angle_deg(relative),
         )
 
-    def _insert_keyframe(
+    def insert_keyframe(
         self, index: int, timestamp: float, pose: np.ndarray, features: StereoFeatures, left: Any, reason: str,
         *, chain: bool = True, distance: float | None = None,
     ) -> Keyframe:
@@ -524,7 +409,7 @@ def run_sequence(
     """
     from tqdm import tqdm
 
-    system = SlamSystem(StereoCamera.from_calibration(seq.calibration), config=config, backend=backend)
+    system = SlamSystem(seq.calibration, config=config, backend=backend)
     positions = tqdm(range(len(seq)), desc=f"slam {seq.sequence}", unit="frame", disable=not progress)
     t0 = time.perf_counter()
     for i in positions:

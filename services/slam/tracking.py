@@ -29,7 +29,6 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from services.slam.camera import StereoCamera
 from services.slam.keyframes import rotation_angle_deg
 from services.slam.stereo import (
     FeatureConfig,
@@ -38,6 +37,7 @@ from services.slam.stereo import (
     StereoFeatures,
     extract_stereo_features,
 )
+from shared.camera import StereoCamera
 
 __all__ = ["TrackingState", "TrackerConfig", "TrackOutcome", "Tracker", "check_frame"]
 
@@ -160,10 +160,6 @@ class Tracker:
         self._lost = False
         self._frames_lost = 0
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
-
-    @property
-    def has_reference(self) -> bool:
-        return self._reference is not None
 
     @property
     def reference_initial_count(self) -> int:

@@ -1,4 +1,9 @@
-"""Rectified stereo pinhole camera: projection, back-projection and disparity/depth conversion.
+"""The one camera model of MOPP: a rectified stereo pinhole pair, with its wire form.
+
+:class:`StereoCamera` is what the dataset reader returns (shared/kitti.py), what the replay sends
+(as a :class:`~shared.messages.Calibration` message: :meth:`StereoCamera.to_message` /
+:meth:`StereoCamera.from_message`), what SLAM tracks with and what the synthetic town renders with.
+Projection, back-projection and disparity/depth conversion live here.
 
 Conventions (KITTI): camera x right, y down, z forward; the right camera sits ``baseline`` metres along +x
 of the left one with the same intrinsics (rectified pair), so a point at depth ``z`` appears in the right
@@ -8,21 +13,12 @@ image ``disparity = fx * baseline / z`` pixels to the left of its left-image col
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
-__all__ = ["StereoCamera", "CalibrationLike"]
+from shared.messages import Calibration
 
-
-class CalibrationLike(Protocol):
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    baseline: float
-    width: int
-    height: int
+__all__ = ["StereoCamera"]
 
 
 @dataclass(frozen=True)
@@ -46,17 +42,14 @@ class StereoCamera:
             raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
 
     @classmethod
-    def from_calibration(cls, calib: CalibrationLike) -> StereoCamera:
-        """Build from any object with fx, fy, cx, cy, baseline, width, height (e.g. shared.kitti)."""
-        return cls(
-            fx=float(calib.fx),
-            fy=float(calib.fy),
-            cx=float(calib.cx),
-            cy=float(calib.cy),
-            baseline=float(calib.baseline),
-            width=int(calib.width),
-            height=int(calib.height),
-        )
+    def from_message(cls, message: Calibration) -> StereoCamera:
+        """The camera of a ``calibration`` bus message (already validated by its decoder)."""
+        return cls(fx=float(message.fx), fy=float(message.fy), cx=float(message.cx), cy=float(message.cy),
+                   baseline=float(message.baseline), width=int(message.width), height=int(message.height))
+
+    def to_message(self, sequence: str) -> Calibration:
+        """This camera as the ``calibration`` bus message of ``sequence``."""
+        return Calibration(sequence, self.fx, self.fy, self.cx, self.cy, self.baseline, self.width, self.height)
 
     @property
     def K(self) -> np.ndarray:  # noqa: N802 - the conventional name of the intrinsic matrix

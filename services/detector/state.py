@@ -1,0 +1,115 @@
+"""The detector's state: the model, the counting pipeline and every edge count published so far.
+
+Bus-free: handlers take decoded messages, counts go out through an :class:`~shared.runtime.Outbox`, so
+tests drive it without Zenoh. After a restart (``--state-dir``) the counts already published come back
+from the store and counting resumes after the last edge counted; the frames the detector could not see
+while it was down are reported as skipped on the next edge.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.detector.counting import CountRule, EdgeCount, EdgeCounter
+from services.detector.detect import DEFAULT_CLASSES, DEFAULT_SIZE, Detection, Detector
+from services.detector.pipeline import CountingPipeline
+from shared import keys
+from shared.log import fields
+from shared.messages import CountsSnapshot, EdgeCounts, EndOfSequence, KeyframeEvent, StereoFrame
+from shared.runtime import Applied, Outbox, Stats, recover_store
+from shared.store import MessageStore
+
+LOW_SCORE = 0.1  # ByteTrack's second stage: weak boxes may extend a track, never start one
+
+
+@dataclass(frozen=True)
+class DetectorSettings:
+    """What the detector counts and how (the service's command-line options)."""
+
+    size: tuple[int, int] = DEFAULT_SIZE
+    threshold: float = 0.3
+    classes: tuple[str, ...] = DEFAULT_CLASSES
+    rule: str = CountRule.TRACKED.value
+    with_detections: bool = False
+
+
+def to_message(count: EdgeCount, revision: int, with_detections: bool) -> EdgeCounts:
+    detections = count.as_dict()["detections"] if with_detections and count.detections is not None else None
+    return EdgeCounts(count.a, count.b, dict(count.counts), count.rule, count.frames_processed,
+                      count.frames_skipped, revision, detections, count.first_frame, count.last_frame)
+
+
+class DetectorState:
+    """Edge counting from frames (detected by ``detect``) and SLAM's keyframes; publishes closed edges."""
+
+    def __init__(self, settings: DetectorSettings, outbox: Outbox, stats: Stats, log: logging.Logger,
+                 store: MessageStore | None = None) -> None:
+        self.settings, self.outbox, self.stats, self.log, self.store = settings, outbox, stats, log, store
+        self.published: dict[tuple[int, int], EdgeCounts] = {}
+        self.recovered: Applied = recover_store(store, {"counts": (EdgeCounts, self._keep_published)})
+        resume_after = max((m.last_frame for m in self.published.values()), default=-1)
+        low = min(LOW_SCORE, settings.threshold)
+        self.pipeline = CountingPipeline(EdgeCounter(classes=settings.classes, rule=settings.rule,
+                                                     first_frame=resume_after + 1,
+                                                     score_threshold=settings.threshold, low_score_threshold=low,
+                                                     keep_detections=settings.with_detections),
+                                         fed_up_to=resume_after, closed=set(self.published))
+        self.frame_shape: tuple[int, ...] | None = None
+
+    def _keep_published(self, message: EdgeCounts) -> None:
+        self.published[(message.a, message.b)] = message
+
+    def publish(self, counts: list[EdgeCount]) -> None:
+        for count in counts:
+            held = self.published.get((count.a, count.b))
+            message = to_message(count, 0 if held is None else held.revision + 1, self.settings.with_detections)
+            self.published[(count.a, count.b)] = message
+            if self.store is not None:
+                self.store.put(f"counts/{count.a}/{count.b}", message)
+            self.outbox.send(keys.detector_edge(count.a, count.b), message)
+            self.stats.count("edges_published")
+            self.log.info("edge counted", extra=fields(a=count.a, b=count.b, counts=count.counts,
+                                                       processed=count.frames_processed,
+                                                       skipped=count.frames_skipped))
+
+    def on_keyframe(self, msg: KeyframeEvent) -> None:
+        self.publish(self.pipeline.add_keyframe(msg.prev_id, msg.id, msg.frame_index, msg.prev_frame_index))
+
+    def on_end(self, msg: EndOfSequence) -> None:
+        self.publish(self.pipeline.end_of_sequence(msg.last_index))
+
+    def frame_problem(self, frame: StereoFrame) -> str | None:
+        """Why ``frame`` cannot be detected on (another size than the stream's), or None."""
+        shape = (frame.height, frame.width)
+        if self.frame_shape is None:
+            self.frame_shape = shape
+        if shape != self.frame_shape:
+            return f"frame {frame.index} is {shape}, stream is {self.frame_shape}"
+        return None
+
+    def on_detections(self, index: int, detections: list[Detection] | None) -> None:
+        """Detections of frame ``index`` (None: the frame was unusable and is skipped)."""
+        if detections is not None:
+            self.stats.count("frames_processed")
+        self.publish(self.pipeline.add_frame(index, detections))
+
+    def snapshot(self) -> CountsSnapshot:
+        return CountsSnapshot([m.encode() for m in self.published.values()])
+
+    def report(self) -> dict:
+        return {"pending_edges": len(self.pipeline.pending()), "out_of_order": self.pipeline.out_of_order,
+                "late_keyframes": self.pipeline.late_keyframes}
+
+
+def load_detector(settings: DetectorSettings, device: str = "cpu", threads: int | None = 1,
+                  backend: str = "torch") -> Detector:
+    """The model, reporting boxes down to LOW_SCORE so that the tracker's second association stage can keep
+    identities through weak frames; only boxes above the threshold ever start or count a vehicle. One
+    warm-up inference makes the first real frame fast and a broken model fail now."""
+    detector = Detector(size=settings.size, score_threshold=min(LOW_SCORE, settings.threshold),
+                        classes=settings.classes, device=device, threads=threads, backend=backend)
+    detector.detect(np.zeros((64, 64), np.uint8))
+    return detector

@@ -1,0 +1,52 @@
+"""The planner's state: the map kept from SLAM and detector messages (bus-free, so tests drive it).
+
+With a ``store`` every message that changed the map is persisted, and :meth:`PlannerState.recover`
+rebuilds the map from it after a restart (``--state-dir``). The same handler table serves the live
+messages, the store and the peers' snapshots (shared/runtime.py ``apply_items``).
+"""
+
+from __future__ import annotations
+
+from services.planner.graph import Counts, GraphSettings, MapGraph, MapKeyframe
+from shared.messages import EdgeCounts, KeyframeEvent, LoopEvent, Message, PosesEvent
+from shared.runtime import Applied, Items, recover_store
+from shared.store import MessageStore
+
+
+class PlannerState:
+    """The map plus the message handlers that update it."""
+
+    def __init__(self, settings: GraphSettings | None = None, store: MessageStore | None = None) -> None:
+        self.graph = MapGraph(settings or GraphSettings())
+        self.store = store
+
+    def _keep(self, changed: bool, slot: str, message: Message) -> None:
+        if changed and self.store is not None:
+            self.store.put(slot, message)
+
+    def on_keyframe(self, msg: KeyframeEvent) -> None:
+        kf = MapKeyframe(msg.id, msg.frame_index, msg.timestamp, list(msg.pose))
+        self._keep(self.graph.add_keyframe(kf, msg.prev_id, msg.distance), f"keyframe/{msg.id}", msg)
+
+    def on_loop(self, msg: LoopEvent) -> None:
+        self._keep(self.graph.add_loop(msg.a, msg.b), f"loop/{msg.a}/{msg.b}", msg)
+
+    def on_poses(self, msg: PosesEvent) -> None:
+        self._keep(self.graph.set_poses(msg.version, dict(zip(msg.ids, msg.poses))), "poses", msg)
+
+    def on_counts(self, msg: EdgeCounts) -> None:
+        counts = Counts(dict(msg.counts), msg.revision, msg.rule, msg.frames_processed, msg.frames_skipped)
+        self._keep(self.graph.set_counts(msg.a, msg.b, counts), f"counts/{msg.a}/{msg.b}", msg)
+
+    @property
+    def items(self) -> Items:
+        """Every kind of item the map is made of: store slots and snapshot items alike."""
+        return {"keyframe": (KeyframeEvent, self.on_keyframe), "loop": (LoopEvent, self.on_loop),
+                "poses": (PosesEvent, self.on_poses), "counts": (EdgeCounts, self.on_counts)}
+
+    def recover(self) -> Applied:
+        """Rebuild the map from the store (items applied, items that no longer decode)."""
+        return recover_store(self.store, self.items)
+
+    def stats(self) -> dict:
+        return {"graph": {"version": self.graph.version, **self.graph.size()}}
