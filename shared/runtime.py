@@ -267,7 +267,7 @@ class ServiceContext:
 
     async def wait_for_listeners(self, key: str, timeout: float) -> bool:
         """Wait until ``key`` has a subscriber: a new session's first messages can be lost behind a router
-        until it has learnt the subscribers (docs/bus.md)."""
+        until it has learnt the subscribers (Zenoh routes a put only to subscribers it already knows)."""
         return await self.bus.wait_matching(self.publishers[key], timeout)
 
     # --- input ------------------------------------------------------------------------------------
@@ -437,7 +437,7 @@ def open_store(args: argparse.Namespace, service: str) -> MessageStore | None:
     return MessageStore(Path(args.state_dir) / f"{service}.sqlite")
 
 
-class UsageError(ValueError):
+class ServiceConfigError(ValueError):
     """Configuration a service cannot run with; ``mopp <service>`` prints it in one line and exits 2."""
 
 
@@ -448,7 +448,7 @@ def run_service(name: str, build: Build, argv: list[str] | None = None,
     """Parse arguments, join the bus, build the service and run its spec until SIGINT/SIGTERM.
 
     ``check(args)`` runs before the bus is joined (a bad dataset is reported before anything starts);
-    it raises :class:`UsageError` and may return something ``build`` finds in ``ctx.prepared``.
+    it raises :class:`ServiceConfigError` and may return something ``build`` finds in ``ctx.prepared``.
     Returns an exit code.
     """
     parser = argparse.ArgumentParser(prog=f"mopp {name}", description=description, epilog=epilog,
@@ -461,7 +461,7 @@ def run_service(name: str, build: Build, argv: list[str] | None = None,
     log = setup_logging(name, args.log_level)
     try:
         args.prepared = check(args) if check else None
-    except UsageError as exc:
+    except ServiceConfigError as exc:
         print(f"mopp {name}: {exc}", file=sys.stderr, flush=True)
         return 2
     # Services wait for the router forever: start order must not matter.

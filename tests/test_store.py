@@ -59,3 +59,24 @@ def test_a_corrupt_row_is_skipped_and_reported(tmp_path):
     done = recovered.recover()
     assert done.bad == 1 and done.applied == 8
     assert not recovered.graph.loops and len(recovered.graph.keyframes) == 6
+
+
+def test_write_order_carries_on_after_reopening(tmp_path):
+    path = tmp_path / "s.sqlite"
+    store = MessageStore(path)
+    store.put("keyframe/1", KeyframeEvent(1, 1, 0.0, pose(0, 0), None, None, 0.0))
+    store.put("poses", PosesEvent(1, [1], [pose(0, 0)]))
+    store.close()
+    reopened = MessageStore(path)
+    reopened.put("keyframe/1", KeyframeEvent(1, 1, 0.0, pose(0, 1), None, None, 0.0))  # newest write: last
+    assert [slot for slot, _ in reopened.items()] == ["poses", "keyframe/1"]
+    assert len(reopened) == 2
+
+
+def test_blobs_are_kept_apart_from_messages_and_replaced_per_slot(tmp_path):
+    store = MessageStore(tmp_path / "s.sqlite")
+    assert store.get_blob("features/0") is None
+    store.put_blob("features/0", b"first")
+    store.put_blob("features/0", bytearray(b"second"))
+    assert store.get_blob("features/0") == b"second"
+    assert store.items() == [] and len(store) == 0  # blobs are not replayed as messages

@@ -26,7 +26,7 @@ from shared.bus import Bus
 from shared.kitti import DatasetError, KittiSequence
 from shared.log import fields
 from shared.messages import EndOfSequence, StereoFrame
-from shared.runtime import Publish, ServiceContext, ServiceSpec, UsageError, run_service
+from shared.runtime import Publish, ServiceConfigError, ServiceContext, ServiceSpec, run_service
 
 ENV = "MOPP_REPLAY_"  # MOPP_REPLAY_KITTI, _SEQUENCE, _RATE, _START, _END: the dataset as configuration
 
@@ -60,15 +60,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def open_dataset(args: argparse.Namespace) -> KittiSequence:
-    """The validated sequence, before anything joins the bus; a bad one is a UsageError naming the file."""
+    """The validated sequence, before anything joins the bus; a bad one is a ServiceConfigError (names the file)."""
     if not args.kitti:
-        raise UsageError(f"no dataset: pass --kitti ROOT (or set {ENV}KITTI)")
+        raise ServiceConfigError(f"no dataset: pass --kitti ROOT (or set {ENV}KITTI)")
     try:
         seq = KittiSequence.open(args.kitti, args.sequence, args.start, args.end)
         if not args.no_verify:
             verify_images(seq, progress=not args.no_progress)
     except DatasetError as exc:
-        raise UsageError(f"invalid dataset: {exc}") from None
+        raise ServiceConfigError(f"invalid dataset: {exc}") from None
     return seq
 
 

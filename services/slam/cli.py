@@ -23,7 +23,7 @@ from services.slam.system import SlamRun, run_sequence
 from shared.camera import StereoCamera
 from shared.kitti import DatasetError, KittiSequence, write_poses_file
 
-__all__ = ["build_parser", "main", "write_outputs"]
+__all__ = ["build_parser", "main", "offline_help", "write_outputs"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,6 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--backend-timeout", type=float, default=120.0, help="seconds for the final optimisation"
     )
     return parser
+
+
+def offline_help() -> str:
+    """For ``mopp slam --help``: the offline command and its options (the dispatcher routes ``--kitti`` here)."""
+    return ("offline SLAM over a dataset, no bus: 'mopp slam-offline' (also 'mopp slam --kitti ...')\n\n"
+            + build_parser().format_help())
 
 
 def write_outputs(run: SlamRun, out_dir: Path) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 
+from services.slam.cli import offline_help
 from services.slam.live import LiveSlam
 from services.slam.resume import ResumeConfig
 from shared import keys
@@ -91,14 +92,6 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         catch_up=[calibration], start=start, recovered=slam.recovered, close=slam.close,
         tasks={"backend events": lambda: every(BACKEND_POLL_S, slam.poll_backend),
                "listener watch": lambda: every(LISTENER_CHECK_S, slam.check_listeners)})
-
-
-def offline_help() -> str:
-    """``mopp slam --help`` also shows the offline command (the dispatcher routes ``--kitti`` to it)."""
-    from services.slam.cli import build_parser
-
-    return ("offline SLAM over a dataset, no bus: 'mopp slam-offline' (also 'mopp slam --kitti ...')\n\n"
-            + build_parser().format_help())
 
 
 def main(argv: list[str] | None = None) -> int:

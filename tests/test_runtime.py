@@ -1,0 +1,204 @@
+"""shared/runtime.py with a real Zenoh router in this process: what a ServiceSpec declares is what happens.
+
+The router is a Zenoh session in router mode (as ``mopp router`` runs it), on a free port; the service and
+the test each open a client session to it. Nothing here is a stand-in: messages cross the router.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import sqlite3
+
+import pytest
+import zenoh
+
+from shared import keys
+from shared.bus import Bus
+from shared.config import BusConfig
+from shared.messages import EdgeCounts, GraphSnapshot, KeyframeEvent, LoopEvent, StereoFrame
+from shared.runtime import (
+    CatchUp,
+    Listen,
+    Publish,
+    ServiceContext,
+    ServiceSpec,
+    Stream,
+    _service_main,
+    apply_items,
+    recover_store,
+)
+from shared.store import MessageStore
+
+POSE = [1.0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 1.0, 0]
+LOG = logging.getLogger("test.runtime")
+
+
+def keyframe(i: int) -> KeyframeEvent:
+    return KeyframeEvent(i, 10 * i, float(i), POSE, i - 1 if i else None, 10 * (i - 1) if i else None,
+                         1.0 if i else 0.0)
+
+
+@pytest.fixture
+def router(endpoint):
+    """A real Zenoh router listening on ``endpoint`` for the length of one test."""
+    session = zenoh.open(BusConfig(mode="router", connect=[], listen=[endpoint]).to_zenoh())
+    yield endpoint
+    session.close()
+
+
+def client(endpoint: str) -> BusConfig:
+    return BusConfig(connect=[endpoint], connect_timeout_ms=5000)
+
+
+async def eventually(condition, timeout: float = 5.0) -> None:
+    deadline = asyncio.get_running_loop().time() + timeout
+    while not condition():
+        assert asyncio.get_running_loop().time() < deadline, "condition not met in time"
+        await asyncio.sleep(0.02)
+
+
+# --- apply_items / recover_store: the one decode-and-count loop --------------------------------------
+
+
+def test_apply_items_hands_over_good_items_and_counts_bad_ones():
+    got = []
+    table = {"keyframe": (KeyframeEvent, got.append)}
+    items = [("keyframe/0", keyframe(0).encode()), ("keyframe/1", b"\x00garbage"),
+             ("keyframe/2", LoopEvent(0, 1, POSE, 50, 1.0).encode()), ("loop/0/1", b"x")]
+    done = apply_items(items, table)
+    assert [k.id for k in got] == [0]
+    assert (done.applied, done.bad) == (1, 3)  # garbage, another schema, an unknown kind
+    assert "keyframe/1" in done.errors[0] and "unknown item 'loop/0/1'" in done.errors[-1]
+    assert apply_items(items, table, unknown_is_bad=False).bad == 2  # a peer's snapshot: unknown kinds skipped
+
+
+def test_recover_store_replays_in_write_order_and_skips_a_corrupt_row(tmp_path):
+    store = MessageStore(tmp_path / "s.sqlite")
+    for i in range(3):
+        store.put(f"keyframe/{i}", keyframe(i))
+    store.close()
+    with sqlite3.connect(tmp_path / "s.sqlite") as db:
+        db.execute("UPDATE items SET payload = x'c1' WHERE slot = 'keyframe/1'")
+    got = []
+    done = recover_store(MessageStore(tmp_path / "s.sqlite"), {"keyframe": (KeyframeEvent, got.append)})
+    assert [k.id for k in got] == [0, 2] and (done.applied, done.bad) == (2, 1)
+    assert recover_store(None, {}).applied == 0  # memory only: nothing to recover
+
+
+# --- a ServiceSpec executed against a real router -------------------------------------------------------
+
+
+def test_a_spec_is_executed_over_a_real_router(router):
+    async def scenario() -> None:
+        service_bus, peer = await Bus.open(client(router)), await Bus.open(client(router))
+        ctx = ServiceContext("test", service_bus, argparse.Namespace(), LOG)
+        got, frames = [], []
+
+        def on_keyframe(msg: KeyframeEvent) -> None:
+            if msg.id == 13:
+                raise RuntimeError("a handler bug")
+            got.append(msg.id)
+
+        async def on_frame(frame: StereoFrame) -> None:
+            frames.append(frame.index)
+
+        # a peer's snapshot queryable: two good keyframes, one broken item
+        snapshot = GraphSnapshot([keyframe(0).encode(), b"\x00", keyframe(1).encode()], [])
+        peer.serve(keys.SLAM_GRAPH, lambda request: _reply(request, snapshot.encode()))
+        spec = ServiceSpec(
+            listen=[Listen(keys.SLAM_KEYFRAME, KeyframeEvent, on_keyframe)],
+            streams=[Stream(keys.CAMERA_STEREO, StereoFrame, on_frame, 4, "frames_dropped")],
+            answers={"test/echo": lambda request: request.reply(b"pong")},
+            catch_up=[CatchUp(keys.SLAM_GRAPH, GraphSnapshot, items={"keyframe": (KeyframeEvent, on_keyframe)},
+                              peers=("slam",))],
+            publishes={keys.DETECTOR_EDGE_PATTERN: Publish()},
+            stats=lambda: {"held": len(got)})
+        running = asyncio.ensure_future(ctx.execute(spec))
+        await asyncio.wait_for(ctx.ready.wait(), 10)
+        # catch-up at start: good items applied, the broken one counted
+        assert got == [0, 1] and ctx.stats.counters["bad_items"] == 1
+
+        inbox = peer.subscribe(keys.DETECTOR_EDGE_PATTERN)
+        await asyncio.sleep(0.3)  # let the router learn the subscribers
+        for message in (keyframe(2), keyframe(13), keyframe(3)):
+            peer.put(keys.SLAM_KEYFRAME, message.encode())
+        peer.put(keys.SLAM_KEYFRAME, b"not a message")
+        peer.put(keys.CAMERA_STEREO, StereoFrame("s", 5, 0.5, 1, 1, b"\x01", b"\x02").encode())
+        await eventually(lambda: got[-1:] == [3] and frames == [5] and ctx.stats.counters["rejected"] == 1)
+        assert ctx.stats.counters["handler_errors"] == 1  # the bug was logged, the next message handled
+        assert any("a handler bug" in e for e in ctx.stats.last_errors)
+
+        # the Outbox: a key under a declared pattern goes out at its priority
+        ctx.send(keys.detector_edge(2, 3), EdgeCounts(2, 3, {"car": 1}, "tracked", 10, 0))
+        sample = await asyncio.wait_for(inbox.get(), 5)
+        assert sample.key == keys.detector_edge(2, 3)
+
+        [reply] = await peer.get("test/echo", timeout=5)
+        assert reply.payload == b"pong"
+        assert ctx.stats_snapshot()["held"] == len(got)
+
+        # a returning peer triggers the catch-up again (its liveliness token appears)
+        before = ctx.stats.counters["catch_ups"]
+        token = peer.declare_alive(keys.alive("slam"))
+        await eventually(lambda: ctx.stats.counters["catch_ups"] > before and ctx.stats.counters["bad_items"] == 2)
+        token.undeclare()
+
+        ctx.stop.set()
+        await asyncio.wait_for(running, 5)
+        service_bus.close()
+        peer.close()
+
+    asyncio.run(scenario())
+
+
+async def _reply(request, payload: bytes) -> None:
+    request.reply(payload)
+
+
+def test_a_whole_service_declares_liveliness_answers_stats_and_exits_with_its_code(router):
+    seen: dict = {}
+
+    async def scenario() -> int:
+        finished = asyncio.Event()
+
+        async def build(ctx: ServiceContext) -> ServiceSpec:
+            async def main() -> int:  # a finite service (the replay): its code is the process's
+                await finished.wait()
+                return 3
+
+            ctx.stats.count("work", 2)
+            stored = apply_items([("keyframe/0", b"bad")], {"keyframe": (KeyframeEvent, print)})
+            return ServiceSpec(main=main, recovered=stored)
+
+        async def observe() -> None:
+            bus = await Bus.open(client(router))
+            try:
+                for _ in range(50):
+                    seen["alive"] = await bus.alive_keys(keys.ALIVE_PATTERN, 0.5)
+                    if keys.alive("probe") in seen["alive"]:
+                        break
+                [stats] = await bus.get(keys.stats("probe"), timeout=5)
+                seen["stats"] = stats.json()
+            finally:
+                bus.close()
+                finished.set()
+
+        watcher = asyncio.ensure_future(observe())
+        code = await _service_main("probe", build, argparse.Namespace(), client(router), LOG)
+        await watcher
+        return code
+
+    assert asyncio.run(scenario()) == 3
+    assert keys.alive("probe") in seen["alive"]
+    counters = seen["stats"]["counters"]
+    assert seen["stats"]["service"] == "probe"
+    assert counters["work"] == 2 and counters["unreadable_stored_items"] == 1
+
+
+def test_a_crashing_build_ends_the_service_with_code_1(router):
+    def build(ctx: ServiceContext) -> ServiceSpec:
+        raise ValueError("cannot build")
+
+    assert asyncio.run(_service_main("broken", build, argparse.Namespace(), client(router), LOG)) == 1
