@@ -73,9 +73,9 @@ def free_endpoint() -> str:
         return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
-async def slam_counters(bus: Bus) -> dict:
+async def slam_stats(bus: Bus) -> dict:
     replies = await bus.get(keys.stats("slam"), timeout=2.0)
-    return replies[0].json()["counters"] if replies and replies[0].ok else {}
+    return replies[0].json() if replies and replies[0].ok else {}
 
 
 async def sample(supervisor: Supervisor, endpoint: str, every_s: float, log: logging.Logger) -> list[dict]:
@@ -87,12 +87,15 @@ async def sample(supervisor: Supervisor, endpoint: str, every_s: float, log: log
     started = time.monotonic()
     try:
         while True:
-            counters = await slam_counters(bus)
+            stats = await slam_stats(bus)
+            counters = stats.get("counters", {})
             backend = backend_pid(slam.process.pid)
             samples.append({"t_s": round(time.monotonic() - started, 1), "slam_mb": rss_mb(slam.process.pid),
                             "backend_mb": rss_mb(backend) if backend else None,
                             "frames": counters.get("frames_tracked", 0), "keyframes": counters.get("keyframes", 0),
-                            "dropped": counters.get("frames_dropped_by_queue", 0)})
+                            "dropped": counters.get("frames_dropped_by_queue", 0),
+                            # frames waiting in slam's inbox (None: code without the gauge)
+                            "queued": stats.get("queued", {}).get(keys.CAMERA_STEREO)})
             if counters.get("sequences_finished"):
                 return samples
             if replay.process.poll() not in (None, 0):
@@ -115,13 +118,14 @@ def window_median(samples: list[dict], low: float, high: float, key: str) -> flo
     Medians, because a full frame queue (30 stereo pairs, 28 MB, when the tracker falls behind on a shared
     machine) lifts single samples for a few seconds; that is bounded, not growth."""
     total = samples[-1]["frames"]
-    values = sorted(s[key] for s in samples if low * total <= s["frames"] <= high * total and s[key] is not None)
+    values = sorted(s[key] for s in samples
+                    if low * total <= s["frames"] <= high * total and s.get(key) is not None)
     return round(statistics.median(values), 1) if values else None
 
 
 def summarise(samples: list[dict]) -> dict:
     rows = {f"{int(100 * f)} %": at_fraction(samples, f) for f in (0.1, 0.25, 0.5, 0.75, 1.0)}
-    windows = {name: {key: window_median(samples, low, high, key) for key in ("slam_mb", "backend_mb")}
+    windows = {name: {key: window_median(samples, low, high, key) for key in ("slam_mb", "backend_mb", "queued")}
                for name, low, high in (("20-30 %", 0.2, 0.3), ("45-55 %", 0.45, 0.55), ("90-99 %", 0.9, 0.99))}
     frames = max(1, int(0.7 * samples[-1]["frames"]))  # from the middle of 20-30 % to the middle of 90-99 %
     growth = {key: None if windows["20-30 %"][key] is None or windows["90-99 %"][key] is None else
@@ -142,9 +146,11 @@ def report(args: argparse.Namespace, samples: list[dict], summary: dict) -> str:
     for name, row in summary["rows"].items():
         backend = "-" if row["backend_mb"] is None else f"{row['backend_mb']:.1f}"
         lines.append(f"| {name} | {row['frames']} | {row['keyframes']} | {row['slam_mb']:.1f} | {backend} |")
-    lines += ["", "| median over the frames | slam RSS (MB) | back-end RSS (MB) |", "|---|---|---|"]
+    lines += ["", "| median over the frames | slam RSS (MB) | back-end RSS (MB) | frames queued in slam |",
+              "|---|---|---|---|"]
     for name, window in summary["median_windows"].items():
-        lines.append(f"| {name} | {window['slam_mb']} | {window['backend_mb'] if window['backend_mb'] else '-'} |")
+        cells = ["-" if window[key] is None else str(window[key]) for key in ("slam_mb", "backend_mb", "queued")]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     growth = summary["growth_mb_per_1000_frames"]
     lines += ["", f"Growth (median 20-30 % to median 90-99 %): slam {growth['slam_mb']} MB per 1000 frames, back end "
               f"{growth['backend_mb']} MB per 1000 frames; slam peak {summary['peak_slam_mb']:.1f} MB."]
@@ -171,7 +177,9 @@ def main() -> int:
     endpoint = free_endpoint()
     env = dict(os.environ, MOPP_ZENOH_CONNECT=endpoint)
     if args.code:
+        # ``python -m`` puts the working folder first on sys.path: the children must start there, too
         env["PYTHONPATH"] = str(Path(args.code).resolve())
+        os.chdir(args.code)
     replay = ["--kitti", args.kitti, "--sequence", args.sequence, "--rate", str(args.rate), "--wait-for", "slam",
               "--no-progress", "--no-verify", *(["--end", str(args.end)] if args.end else [])]
     with tempfile.TemporaryDirectory() as logs:

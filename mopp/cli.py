@@ -84,7 +84,8 @@ def up_main(argv: list[str]) -> int:
     names = [n.strip() for n in args.services.split(",") if n.strip()]
     try:
         supervisor = Supervisor.for_services(names, up_endpoint(args), log, restart=not args.no_restart,
-                                             log_dir=args.log_dir, env=env, extra_args={"replay": replay_args(args)})
+                                             log_dir=args.log_dir, env=env,
+                                             extra_args={"replay": replay_args(args, names)})
     except ValueError as exc:
         print(f"mopp up: {exc}", file=sys.stderr)
         return 2
@@ -98,10 +99,11 @@ def up_endpoint(args: argparse.Namespace) -> str:
     return given[0].split(",")[0].strip() if given else DEFAULT_ROUTER
 
 
-def replay_args(args: argparse.Namespace) -> list[str]:
-    """The replay's dataset as its configuration; it keeps serving after the last frame, so a supervisor
-    that restarts what exits does not replay it again."""
-    extra = ["--keep-serving", "--no-progress"]
+def replay_args(args: argparse.Namespace, names: list[str]) -> list[str]:
+    """The replay's dataset as its configuration; it waits for the consumers this stack starts, and keeps
+    serving after the last frame, so a supervisor that restarts what exits does not replay it again."""
+    consumers = ",".join(n for n in names if n in ("slam", "detector"))
+    extra = ["--keep-serving", "--no-progress", "--wait-for", consumers]
     for flag, value in (("--kitti", args.kitti), ("--sequence", args.sequence), ("--rate", args.rate)):
         if value is not None:
             extra += [flag, str(value)]

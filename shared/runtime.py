@@ -232,6 +232,7 @@ class ServiceContext:
     publishers: dict[str, zenoh.Publisher] = field(default_factory=dict)
     stats_sources: list[Callable[[], dict]] = field(default_factory=list)
     _patterns: list[tuple[zenoh.KeyExpr, zenoh.Priority]] = field(default_factory=list)
+    _queues: dict[str, Inbox] = field(default_factory=dict)  # the drop-oldest inboxes, for their depth
     _tasks: list[asyncio.Task] = field(default_factory=list)
 
     def spawn(self, coro: Awaitable, name: str) -> asyncio.Task:
@@ -308,6 +309,7 @@ class ServiceContext:
                        dropped_counter: str = "dropped") -> AsyncIterator[M]:
         """Valid ``cls`` messages on ``key``, one at a time, from a drop-oldest inbox of ``maxsize``."""
         inbox = self.bus.subscribe(key, maxsize=maxsize)
+        self._queues[key] = inbox
         async for sample in inbox:
             self.stats.counters[dropped_counter] = inbox.dropped
             message = self.decode(cls, sample)
@@ -415,6 +417,8 @@ class ServiceContext:
 
     def stats_snapshot(self) -> dict:
         snapshot = self.stats.snapshot()
+        # how many messages wait in each bounded inbox now (a full frame queue is 30 stereo pairs, ~28 MB)
+        snapshot["queued"] = {key: inbox.pending() for key, inbox in self._queues.items()}
         for extra in self.stats_sources:
             snapshot.update(extra())
         return {"service": self.name, **snapshot}

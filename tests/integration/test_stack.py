@@ -113,3 +113,33 @@ def test_malformed_messages_are_rejected_logged_and_survived(make_stack):
     assert [n["id"] for n in graph["nodes"]] == [7]
     logs = stack.logs()
     assert "rejected message" in logs and "unsupported schema version 99" in logs
+
+
+def test_mopp_up_supervises_the_replay_with_its_dataset(endpoint, tmp_path):
+    """``mopp up --services ...,replay --kitti ...``: the replay is a service (liveliness, stats), replays its
+    dataset once into the SLAM it waits for, and is not replayed again by the restarting supervisor."""
+    from tests.conftest import require_shared
+
+    root = require_shared("data", "kitti-mini")
+    up = subprocess.Popen([sys.executable, "-m", "mopp.cli", "up", "--listen", endpoint, "--services",
+                           "router,slam,replay", "--kitti", str(root), "--sequence", "06", "--rate", "0",
+                           "--log-dir", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline, status = time.monotonic() + 120, {}
+        while time.monotonic() < deadline:
+            result = mopp("status", "--json", endpoint=endpoint, timeout=30)
+            status = json.loads(result.stdout) if result.returncode == 0 else {}
+            slam = status.get("stats", {}).get("slam", {}).get("counters", {})
+            if slam.get("sequences_finished"):
+                break
+            time.sleep(1.0)
+        assert set(status.get("alive", [])) == {"router", "slam", "replay"}, (status, up.poll())
+        assert status["stats"]["replay"]["counters"]["frames_sent"] == 51
+        assert status["stats"]["slam"]["counters"]["frames_tracked"] > 40
+        time.sleep(2.0)
+        replay_log = (tmp_path / "replay.log").read_text()
+        assert replay_log.count("replay done") == 1, replay_log
+    finally:
+        up.send_signal(signal.SIGINT)
+        output, _ = up.communicate(timeout=60)
+    assert "all services up" in output and "exited with code" not in output, output
