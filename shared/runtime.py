@@ -174,6 +174,10 @@ class CatchUp:
     peers: tuple[str, ...] = ()
     timeout: float = 3.0
 
+    def __post_init__(self) -> None:
+        if (self.items is None) == (self.handler is None):
+            raise ValueError(f"CatchUp({self.key}): give either items (a snapshot) or handler (one message)")
+
 
 @dataclass(frozen=True)
 class Publish:

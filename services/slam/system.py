@@ -141,7 +141,7 @@ class SlamSystem:
         stereo pair, from which its 3-D points are re-made at every depth for relocalisation (see
         :class:`ResumeConfig`; without them its own near points are used). New keyframes continue the
         ids after the last one. The camera moved while no SLAM ran, so the next frames are relocalised
-        against the last keyframe (:func:`relocalise`); the first that succeeds becomes a keyframe whose
+        against the last keyframe (services/slam/resume.py); the first that succeeds becomes a keyframe whose
         odometry edge from the last keyframe has the *straight-line* distance between the two (reason
         ``"resumed"``). When ``config.resume.max_failed_frames`` usable frames fail (blank or broken frames
         do not count), tracking restarts with a keyframe without ``prev_id`` (reason ``"new_chain"``,
@@ -151,7 +151,7 @@ class SlamSystem:
         Raises :class:`ResumeError` when frames were already processed, ``keyframes`` is empty, ids do not
         increase, a keyframe's arrays are malformed, or ``last_left`` does not fit the camera.
         """
-        if self._frames or self.keyframes:
+        if self._last_pose is not None or self.keyframes:  # (frames are not recorded in the live service)
             raise ResumeError("restore() must be called before the first frame, on an empty system")
         resume = prepare_resume(self, keyframes, last_left, last_right)
         self.keyframes = list(keyframes)

@@ -1,0 +1,88 @@
+"""The services' bus-free state objects, driven directly (no Zenoh): what they send, keep and recover.
+
+The sink is a plain list that records ``send(key, message)``, the interface the runtime implements with
+real publishers (covered against a real router in tests/test_runtime.py and the integration tests).
+"""
+
+from __future__ import annotations
+
+import logging
+
+from services.detector.detect import Detection
+from services.detector.state import DetectorSettings, DetectorState
+from services.slam.live import LiveSlam
+from shared import keys
+from shared.messages import EndOfSequence, KeyframeEvent, LoopEvent, PosesEvent
+from shared.runtime import Stats
+from shared.store import MessageStore
+
+POSE = [1.0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 1.0, 0]
+LOG = logging.getLogger("test.states")
+
+
+class Sink:
+    """Records what a state object sends; ``listeners`` is what ``has_listeners`` answers."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[str, object]] = []
+        self.listeners = True
+
+    def send(self, key: str, message) -> None:
+        self.sent.append((key, message))
+
+    def has_listeners(self, key: str) -> bool:
+        return self.listeners
+
+
+def keyframe(i: int, frame: int) -> KeyframeEvent:
+    prev = (i - 1, frame - 10) if i else (None, None)
+    return KeyframeEvent(i, frame, frame / 10, POSE, prev[0], prev[1], 1.0 if i else 0.0)
+
+
+def car(score: float = 0.9) -> Detection:
+    return Detection("car", score, (100.0, 100.0, 180.0, 150.0))
+
+
+def detector(store: MessageStore | None, sink: Sink) -> DetectorState:
+    return DetectorState(DetectorSettings(classes=("car",)), sink, Stats(), LOG, store)
+
+
+def test_detector_state_closes_an_edge_once_its_frames_are_in_and_recovers_after_a_restart(tmp_path):
+    sink, store = Sink(), MessageStore(tmp_path / "detector.sqlite")
+    state = detector(store, sink)
+    state.on_keyframe(keyframe(0, 0))
+    state.on_keyframe(keyframe(1, 10))
+    for index in range(11):
+        state.on_detections(index, [car()])
+    [(key, counts)] = sink.sent
+    assert key == keys.detector_edge(0, 1) and counts.counts == {"car": 1} and counts.last_frame == 10
+    assert state.snapshot().items()[0][0] == "counts"
+
+    # a restarted detector: the count comes back from disk, counting resumes after frame 10
+    again_sink = Sink()
+    again = detector(MessageStore(tmp_path / "detector.sqlite"), again_sink)
+    assert again.recovered.applied == 1 and set(again.published) == {(0, 1)}
+    again.on_keyframe(keyframe(1, 10))  # SLAM republishes: the edge is not counted twice
+    again.on_keyframe(keyframe(2, 20))
+    again.on_end(EndOfSequence("s", 21, 20))
+    assert [key for key, _ in again_sink.sent] == [keys.detector_edge(1, 2)]
+    assert again_sink.sent[0][1].frames_skipped == 10  # frames 11..20 were never seen by this detector
+
+
+def test_live_slam_republishes_its_map_when_keyframes_have_listeners_again():
+    sink = Sink()
+    slam = LiveSlam(sink, Stats(), LOG)
+    slam.keyframes = {0: keyframe(0, 0), 1: keyframe(1, 10)}
+    slam.loops = [LoopEvent(0, 1, POSE, 80, 1.0)]
+    slam.poses = PosesEvent(1, [0, 1], [POSE, POSE])
+    slam.check_listeners()
+    assert sink.sent == []  # listeners all along: nothing to resend
+    sink.listeners = False
+    slam.check_listeners()  # the router went away
+    sink.listeners = True
+    slam.check_listeners()  # ... and is back: the whole map goes out again, keyframes in id order first
+    assert [key for key, _ in sink.sent] == [keys.SLAM_KEYFRAME, keys.SLAM_KEYFRAME, keys.SLAM_LOOP,
+                                             keys.SLAM_POSES]
+    assert [m.id for k, m in sink.sent if k == keys.SLAM_KEYFRAME] == [0, 1]
+    assert slam.stats.counters["listeners_returned"] == 1
+    assert slam.snapshot().items()[-1][0] == "poses"
