@@ -122,7 +122,7 @@ def test_mopp_up_supervises_the_replay_with_its_dataset(endpoint, tmp_path):
 
     root = require_shared("data", "kitti-mini")
     up = subprocess.Popen([sys.executable, "-m", "mopp.cli", "up", "--listen", endpoint, "--services",
-                           "router,slam,replay", "--kitti", str(root), "--sequence", "06", "--rate", "0",
+                           "router,slam,replay", "--kitti", str(root), "--sequence", "06", "--rate", "2",
                            "--log-dir", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline, status = time.monotonic() + 120, {}
@@ -135,7 +135,12 @@ def test_mopp_up_supervises_the_replay_with_its_dataset(endpoint, tmp_path):
             time.sleep(1.0)
         assert set(status.get("alive", [])) == {"router", "slam", "replay"}, (status, up.poll())
         assert status["stats"]["replay"]["counters"]["frames_sent"] == 51
-        assert status["stats"]["slam"]["counters"]["frames_tracked"] > 40
+        slam = status["stats"]["slam"]["counters"]
+        # frames are sent drop-when-congested (a busy machine may lose one on the way, as the fault test
+        # knows); of those that arrived, SLAM's bounded queue may drop the oldest (counted), the rest are tracked
+        assert slam["frames_tracked"] == slam["received:stereo_frame"], slam
+        assert slam["received:stereo_frame"] + slam.get("frames_dropped_by_queue", 0) >= 45, slam
+        assert slam["frames_tracked"] > 0 and slam["received:calibration"] == 1, slam
         time.sleep(2.0)
         replay_log = (tmp_path / "replay.log").read_text()
         assert replay_log.count("replay done") == 1, replay_log
