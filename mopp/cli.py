@@ -79,6 +79,9 @@ def up_main(argv: list[str]) -> int:
     replay.add_argument("--sequence", help="its sequence number (default 00)")
     replay.add_argument("--rate", help="1 = real time (default), 0 = as fast as possible")
     args = parser.parse_args(argv)
+    if args.endpoint:
+        print("mopp up: --endpoint is deprecated; use --listen (or --connect) like every other command",
+              file=sys.stderr)
     log = setup_logging("up")
     env = dict(os.environ, **({"MOPP_STATE_DIR": args.state_dir} if args.state_dir else {}))
     names = [n.strip() for n in args.services.split(",") if n.strip()]
