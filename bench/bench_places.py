@@ -55,7 +55,7 @@ from services.planner.pareto import pareto_paths
 from services.planner.place_layer import PlaceLayer
 from services.planner.plot import draw_plan
 from services.planner.requests import parse_plan_request, run_plan
-from services.planner.service import PlannerState
+from services.planner.state import PlannerState
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
@@ -106,14 +106,13 @@ def detect_offline(graph, synth: Path, sequence: str, cache: Path) -> int:
 
         from services.detector.counting import EdgeCounter
         from services.detector.detect import Detector
-        from services.detector.landmarks import StereoIntrinsics, locate
+        from services.detector.landmarks import locate
         from services.detector.pipeline import CountingPipeline
-        from services.detector.service import LOW_SCORE
+        from services.detector.state import LOW_SCORE
         from shared.kitti import KittiSequence
 
         seq = KittiSequence.open(synth, sequence)
-        cal = seq.calibration
-        camera = StereoIntrinsics(cal.fx, cal.fy, cal.cx, cal.cy, cal.baseline)
+        camera = seq.calibration
         detector = Detector(score_threshold=LOW_SCORE, classes=CLASSES, threads=1)
         pipeline = CountingPipeline(EdgeCounter(classes=CLASSES, score_threshold=0.3, low_score_threshold=LOW_SCORE))
         closed = []

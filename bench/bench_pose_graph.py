@@ -28,12 +28,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from services.slam.loop_closing import CameraIntrinsics, LoopConfig, camera_matrix, verify_loop_geometry
+from services.slam.loop_closing import LoopConfig, camera_matrix, verify_loop_geometry
 from services.slam.pose_graph import PoseGraph, PoseGraphConfig
+from shared.camera import StereoCamera
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
-CAMERA = CameraIntrinsics(fx=718.856, fy=718.856, cx=607.19, cy=185.22)
+CAMERA = StereoCamera(fx=718.856, fy=718.856, cx=607.19, cy=185.22, baseline=0.5371, width=1241, height=376)
 WIDTH, HEIGHT = 1241, 376
 
 

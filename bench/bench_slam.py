@@ -33,7 +33,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from services.slam.camera import StereoCamera
 from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent
 from services.slam.system import SlamRun, run_sequence
 from shared.kitti import KittiSequence
@@ -54,7 +53,7 @@ def one_run(seq: KittiSequence, rate_hz: float | None, with_backend: bool) -> tu
     if with_backend:
         from services.slam.backend import BackendProcess
 
-        backend = BackendProcess(StereoCamera.from_calibration(seq.calibration))
+        backend = BackendProcess(seq.calibration)
         backend.start()
     start = time.perf_counter()
     run = run_sequence(seq, backend=backend, progress=False, rate_hz=rate_hz)

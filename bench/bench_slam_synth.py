@@ -21,7 +21,6 @@ import numpy as np
 
 from mopp.synth import cli as synth_cli
 from services.slam.backend import BackendProcess
-from services.slam.camera import StereoCamera
 from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent
 from services.slam.system import run_sequence
 from shared.kitti import KittiSequence
@@ -46,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     if synth_cli.main(synth_argv) != 0:
         return 2
     seq = KittiSequence.open(root, "00")
-    backend = BackendProcess(StereoCamera.from_calibration(seq.calibration))
+    backend = BackendProcess(seq.calibration)
     backend.start()
     run = run_sequence(seq, backend=backend, progress=True, rate_hz=args.rate or None)
 

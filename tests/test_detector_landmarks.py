@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 from services.detector.counting import EdgeCounter
-from services.detector.landmarks import MAX_OBSERVATIONS, LocatedDetection, StereoIntrinsics, box_point
+from services.detector.landmarks import MAX_OBSERVATIONS, LocatedDetection, box_point
 from services.detector.pipeline import CountingPipeline
+from shared.camera import StereoCamera
 from shared.messages import EdgeCounts, MessageError, decode
 
-CAMERA = StereoIntrinsics(fx=700.0, fy=700.0, cx=400.0, cy=120.0, baseline=0.54)
+CAMERA = StereoCamera(fx=700.0, fy=700.0, cx=400.0, cy=120.0, baseline=0.54, width=800, height=240)
 
 
 def stereo_scene(object_disparity: int, background_disparity: int = 4) -> tuple[np.ndarray, np.ndarray]:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from services.planner.graph import Counts, Keyframe, MapGraph
+from services.planner.graph import Counts, MapGraph, MapKeyframe
 from services.planner.places import PlaceGraph, PlaceSettings, contract_segments, heading_of
 from services.planner.requests import parse_plan_request, run_plan
 
@@ -147,11 +147,11 @@ def two_pass_map(car_sightings: bool = True) -> MapGraph:
     ids = []
     for k, z in enumerate(np.arange(0.0, 60.1, 3.0)):
         ids.append(k)
-        graph.add_keyframe(Keyframe(k, 10 * k, k, level_pose(0.0, float(z), 0.0)), k - 1 if k else None, 3.0)
+        graph.add_keyframe(MapKeyframe(k, 10 * k, k, level_pose(0.0, float(z), 0.0)), k - 1 if k else None, 3.0)
     n = len(ids)
     for j, z in enumerate(np.arange(60.0, -0.1, -3.0)):
         kf = n + j
-        graph.add_keyframe(Keyframe(kf, 10 * kf, kf, level_pose(3.3, float(z), math.pi)), kf - 1, 3.0)
+        graph.add_keyframe(MapKeyframe(kf, 10 * kf, kf, level_pose(3.3, float(z), math.pi)), kf - 1, 3.0)
     total = 2 * n
     for a in range(total - 1):
         if a == n - 1:
@@ -216,7 +216,7 @@ def test_new_keyframes_extend_the_place_graph_without_a_rebuild():
     graph.places.view(graph)
     rebuilds = graph.places.rebuilds
     last = max(graph.keyframes)
-    graph.add_keyframe(Keyframe(last + 1, 10 * (last + 1), last + 1, level_pose(3.3, -6.0, math.pi)), last, 3.0)
+    graph.add_keyframe(MapKeyframe(last + 1, 10 * (last + 1), last + 1, level_pose(3.3, -6.0, math.pi)), last, 3.0)
     graph.places.view(graph)
     assert graph.places.rebuilds == rebuilds
     assert graph.places.places.place_of(last + 1) is not None

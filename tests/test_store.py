@@ -11,8 +11,9 @@ import pytest
 
 from services.planner.graph import GraphSettings
 from services.planner.requests import parse_plan_request, run_plan
-from services.planner.service import PlannerState
+from services.planner.state import PlannerState
 from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
+from shared.runtime import apply_items
 from shared.store import MessageStore
 
 
@@ -47,8 +48,8 @@ def test_planner_map_is_rebuilt_identically_from_disk(tmp_path):
     live = PlannerState(store=MessageStore(path))
     feed(live)
     recovered = PlannerState(store=MessageStore(path))
-    applied, bad = recovered.recover()
-    assert bad == 0 and applied == 6 + 1 + 1 + 1  # keyframes, latest counts, loop, poses
+    done = recovered.recover()
+    assert done.bad == 0 and done.applied == 6 + 1 + 1 + 1  # keyframes, latest counts, loop, poses
     want, got = live.graph.to_json(), recovered.graph.to_json()
     for graph in (want, got):
         graph.pop("version")
@@ -63,8 +64,8 @@ def test_a_corrupt_row_is_skipped_and_reported(tmp_path):
     with sqlite3.connect(path) as db:
         db.execute("UPDATE items SET payload = x'00ff' WHERE slot = 'loop/0/5'")
     recovered = PlannerState(store=MessageStore(path))
-    applied, bad = recovered.recover()
-    assert bad == 1 and applied == 8
+    done = recovered.recover()
+    assert done.bad == 1 and done.applied == 8
     assert not recovered.graph.loops and len(recovered.graph.keyframes) == 6
 
 
@@ -173,13 +174,33 @@ def test_map_recovered_around_an_unreadable_row_plans_like_an_undisturbed_one(tm
         assert db.execute("UPDATE items SET payload = x'c1c1' WHERE slot = ?", (slot,)).rowcount == 1
     recovered = PlannerState(GraphSettings(proximity_radius=3.0, proximity_min_separation=15.0),
                              MessageStore.open(path))
-    applied, bad = recovered.recover()
-    assert bad == 1
+    assert recovered.recover().bad == 1
     assert dangling(recovered.graph) == []  # consistent before any catch-up
     graph_snapshot, counts_snapshot = snapshots()
-    recovered.apply_graph_snapshot(graph_snapshot)  # the catch-up the service does at start
-    recovered.apply_counts_snapshot(counts_snapshot)
+    for snapshot in (graph_snapshot, counts_snapshot):  # the catch-up the service does at start
+        apply_items(snapshot.items(), recovered.items, unknown_is_bad=False)
     assert plan_answers(recovered) == undisturbed
     # and the store now holds the restored row again: a second restart needs no catch-up
     again = PlannerState(GraphSettings(proximity_radius=3.0, proximity_min_separation=15.0), MessageStore.open(path))
-    assert again.recover()[1] == 0 and plan_answers(again) == undisturbed
+    assert again.recover().bad == 0 and plan_answers(again) == undisturbed
+
+
+def test_write_order_carries_on_after_reopening(tmp_path):
+    path = tmp_path / "s.sqlite"
+    store = MessageStore(path)
+    store.put("keyframe/1", KeyframeEvent(1, 1, 0.0, pose(0, 0), None, None, 0.0))
+    store.put("poses", PosesEvent(1, [1], [pose(0, 0)]))
+    store.close()
+    reopened = MessageStore(path)
+    reopened.put("keyframe/1", KeyframeEvent(1, 1, 0.0, pose(0, 1), None, None, 0.0))  # newest write: last
+    assert [slot for slot, _ in reopened.items()] == ["poses", "keyframe/1"]
+    assert len(reopened) == 2
+
+
+def test_blobs_are_kept_apart_from_messages_and_replaced_per_slot(tmp_path):
+    store = MessageStore(tmp_path / "s.sqlite")
+    assert store.get_blob("features/0") is None
+    store.put_blob("features/0", b"first")
+    store.put_blob("features/0", bytearray(b"second"))
+    assert store.get_blob("features/0") == b"second"
+    assert store.items() == [] and len(store) == 0  # blobs are not replayed as messages

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from services.detector.tracking import BoxDetection, Track, TrackingStep, iou_matrix
+from shared.camera import StereoCamera
 
 PATCH_FRACTION = 0.5  # of the box width and height, centred
 MIN_PATCH = 6  # pixels; smaller boxes are too far for a useful depth
@@ -43,21 +44,6 @@ MAX_OBSERVATIONS = 8
 # pixels says (``fy * height / pixels``) is a mismatch (the patch hit the background or another object).
 TYPICAL_HEIGHT = {"car": 1.5, "truck": 3.2, "bus": 3.2, "person": 1.7, "bicycle": 1.6, "motorcycle": 1.5}
 SIZE_RANGE_RATIO = (0.4, 2.5)  # allowed stereo range / size range (the box may be cut by the image border)
-
-
-@dataclass(frozen=True)
-class StereoIntrinsics:
-    """What depth needs from the rectified calibration (the wire form is ``shared.messages.Calibration``)."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    baseline: float
-
-    @classmethod
-    def from_calibration(cls, calibration) -> StereoIntrinsics:
-        return cls(calibration.fx, calibration.fy, calibration.cx, calibration.cy, calibration.baseline)
 
 
 @dataclass(frozen=True)
@@ -89,13 +75,13 @@ class Sighting:
 
 
 def box_point(left: np.ndarray, right: np.ndarray, box: Sequence[float],
-              camera: StereoIntrinsics) -> tuple[float, float, float] | None:
+              camera: StereoCamera) -> tuple[float, float, float] | None:
     """Camera-frame point of the object in ``box`` from the rectified grey stereo pair, or None.
 
     >>> rng = np.random.default_rng(0)
     >>> right = rng.integers(0, 255, (120, 300)).astype(np.uint8)
     >>> left = np.roll(right, 20, axis=1)              # everything at disparity 20
-    >>> cam = StereoIntrinsics(fx=500.0, fy=500.0, cx=150.0, cy=60.0, baseline=0.5)
+    >>> cam = StereoCamera(fx=500.0, fy=500.0, cx=150.0, cy=60.0, baseline=0.5, width=300, height=120)
     >>> x, y, z = box_point(left, right, (120, 40, 180, 80), cam)
     >>> round(z, 2)                                    # 500 * 0.5 / 20
     12.5
@@ -151,7 +137,7 @@ def _parabola_offset(before: float, peak: float, after: float) -> float:
 
 
 def locate(detections: Iterable[BoxDetection], left: np.ndarray, right: np.ndarray,
-           camera: StereoIntrinsics | None) -> list[LocatedDetection]:
+           camera: StereoCamera | None) -> list[LocatedDetection]:
     """Each detection with its stereo point (None for every one when the calibration is not known yet)."""
     located = []
     for d in detections:

@@ -1,13 +1,18 @@
 """``mopp replay``: publish a KITTI-layout stereo sequence on the bus, paced like the camera.
 
-The dataset is validated completely (folders, counts, calibration, every image decodable) before
-the first message goes out, so a broken dataset is a clear error naming the file, never half a
-replay. Then: calibration (published and answered on ``mopp/camera/calibration``), every stereo
-pair on ``mopp/camera/stereo`` at ``--rate`` times real time, and ``mopp/camera/end``.
+A service like the others (shared/runtime.py): liveliness, ``mopp/stats/replay``, ``--log-level``, and
+supervisable by ``mopp up --services ...,replay`` with its dataset as configuration (flags, or the
+``MOPP_REPLAY_*`` environment variables). The dataset is validated completely (folders, counts,
+calibration, every image decodable) before the process joins the bus, so a broken dataset is one clear
+error naming the file, never half a replay. Then: calibration (published and answered on
+``mopp/camera/calibration``), every stereo pair on ``mopp/camera/stereo`` at ``--rate`` times real time,
+and ``mopp/camera/end``. It exits when done, or with ``--keep-serving`` (what ``mopp up`` passes, so that a
+supervisor does not replay it again) keeps answering the calibration until stopped.
 
 With ``--no-verify`` an image that turns out unreadable during the replay is skipped with one line
 naming it (SLAM and the detector see a dropped frame); the replay goes on, sends its end message,
-and exits with code 2 so that a script notices. No router: one line and code 1, like ``mopp plan``.
+and exits with code 2 so that a script notices. Run by hand it gives up on a missing router after
+``--router-timeout`` seconds with one line and code 1, like ``mopp plan``.
 
 The end of the sequence is also state: when SLAM is among ``--wait-for``, the replay keeps answering
 ``mopp/camera/end`` after sending it, until SLAM reports the sequence finished (``mopp/stats/slam``,
@@ -20,40 +25,22 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import os
 import sys
 import time
 
 import zenoh
 from tqdm import tqdm
 
+from services.replay.pacing import schedule, verify_images
 from shared import keys
 from shared.bus import Bus, Request
-from shared.config import add_bus_arguments, bus_config_from_args
 from shared.kitti import DatasetError, KittiSequence
-from shared.log import fields, setup_logging
-from shared.messages import Calibration, EndOfSequence, StereoFrame
-from shared.runtime import run_async
+from shared.log import fields
+from shared.messages import EndOfSequence, StereoFrame
+from shared.runtime import Publish, ServiceConfigError, ServiceContext, ServiceSpec, run_service
 
-
-def calibration_message(seq: KittiSequence) -> Calibration:
-    c = seq.calibration
-    return Calibration(seq.sequence, c.fx, c.fy, c.cx, c.cy, c.baseline, c.width, c.height)
-
-
-def verify_images(seq: KittiSequence, progress: bool = True) -> None:
-    """Decode every image once so that a corrupt file stops the replay before it starts."""
-    for i in tqdm(range(len(seq)), desc="checking images", unit="pair", disable=not progress, leave=False):
-        seq.read(i)
-
-
-def schedule(timestamps: list[float], rate: float) -> list[float]:
-    """Seconds after the start at which each frame is due (``rate`` 0: all at once)."""
-    if rate <= 0:
-        return [0.0] * len(timestamps)
-    t0 = timestamps[0]
-    return [(t - t0) / rate for t in timestamps]
-
-
+ENV = "MOPP_REPLAY_"  # MOPP_REPLAY_KITTI, _SEQUENCE, _RATE, _START, _END: the dataset as configuration
 MAX_SKIP_LINES = 5  # a dataset broken all through gets a few lines and a count, not one line per frame
 
 
@@ -68,37 +55,88 @@ def replay_rate(text: str) -> float:
     return rate
 
 
+def _env(name: str, default: str | None = None) -> str | None:
+    return os.environ.get(ENV + name, default)
+
+
+def _env_int(name: str) -> int | None:
+    value = _env(name)
+    return int(value) if value not in (None, "") else None
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--kitti", required=True, metavar="ROOT", help="KITTI odometry root (ROOT/sequences/NN)")
-    parser.add_argument("--sequence", default="00", help="sequence number (default %(default)s)")
-    parser.add_argument("--start", type=int, help="first frame (default 0)")
-    parser.add_argument("--end", type=int, help="frame after the last one (exclusive; default: all)")
-    parser.add_argument("--rate", type=replay_rate, default=1.0,
-                        help="1 = real time (default), 2 = twice as fast, 0 = as fast as possible")
+    parser.add_argument("--kitti", default=_env("KITTI"), metavar="ROOT",
+                        help=f"KITTI odometry root (ROOT/sequences/NN; env {ENV}KITTI)")
+    parser.add_argument("--sequence", default=_env("SEQUENCE", "00"),
+                        help=f"sequence number (default %(default)s; env {ENV}SEQUENCE)")
+    parser.add_argument("--start", type=int, default=_env_int("START"), help="first frame (default 0)")
+    parser.add_argument("--end", type=int, default=_env_int("END"),
+                        help="frame after the last one (exclusive; default: all)")
+    parser.add_argument("--rate", type=replay_rate, default=_env("RATE", "1.0"),
+                        help=f"1 = real time (default), 2 = twice as fast, 0 = as fast as possible (env {ENV}RATE)")
     parser.add_argument("--wait-for", default="slam,detector",
                         help="services that must be alive before frames go out ('' = none; default %(default)s)")
     parser.add_argument("--wait-timeout", type=float, default=120.0)
-    parser.add_argument("--finish-timeout", type=float, default=300.0,
-                        help="seconds to keep answering mopp/camera/end until SLAM has finished (default %(default)s)")
     parser.add_argument("--no-verify", action="store_true", help="skip decoding every image before the replay")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--keep-serving", action="store_true",
+                        help="after the last frame keep answering the calibration until stopped (mopp up)")
+    parser.add_argument("--finish-timeout", type=float, default=300.0,
+                        help="seconds to keep answering mopp/camera/end until SLAM has finished (default %(default)s)")
+    parser.add_argument("--router-timeout", type=float, default=5.0,
+                        help="seconds to wait for the router before giving up (-1: forever; default %(default)s)")
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="mopp replay", description=__doc__.splitlines()[0])
-    add_bus_arguments(parser)
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    log = setup_logging("replay")
+def open_dataset(args: argparse.Namespace) -> KittiSequence:
+    """The validated sequence, before anything joins the bus; a bad one is a ServiceConfigError (names the file)."""
+    if not args.kitti:
+        raise ServiceConfigError(f"no dataset: pass --kitti ROOT (or set {ENV}KITTI)")
     try:
         seq = KittiSequence.open(args.kitti, args.sequence, args.start, args.end)
         if not args.no_verify:
             verify_images(seq, progress=not args.no_progress)
     except DatasetError as exc:
-        print(f"mopp replay: invalid dataset: {exc}", file=sys.stderr)
-        return 2
-    log.info("dataset ok", extra=fields(root=args.kitti, sequence=seq.sequence, frames=len(seq)))
-    return run_async(replay(seq, args, log))
+        raise ServiceConfigError(f"invalid dataset: {exc}") from None
+    return seq
+
+
+def build(ctx: ServiceContext) -> ServiceSpec:
+    args, seq = ctx.args, ctx.args.prepared
+    calibration = seq.calibration.to_message(seq.sequence)
+    ctx.log.info("dataset ok", extra=fields(root=args.kitti, sequence=seq.sequence, frames=len(seq)))
+
+    async def main() -> int:
+        wanted = [n.strip() for n in args.wait_for.split(",") if n.strip()]
+        if wanted and not await wait_for_services(ctx.bus, wanted, args.wait_timeout, ctx.log):
+            return 1
+        await ctx.wait_for_listeners(keys.CAMERA_STEREO, 5.0)
+        ctx.send(keys.CAMERA_CALIBRATION, calibration)
+        await asyncio.sleep(0.2)  # let subscribers take the calibration before the first frame
+        slam_before = await slam_progress(ctx.bus)
+        sent, skipped = await publish_frames(ctx, seq, args.rate, not args.no_progress)
+        end = EndOfSequence(seq.sequence, sent, int(seq.frame_indices[-1]))
+        # Answerable before it is published: a SLAM that asks in between (just restarted) gets it too.
+        end_queryable = serve_end(ctx.bus, end.encode()) if "slam" in wanted else None
+        ctx.send(keys.CAMERA_END, end)
+        ctx.log.info("replay done", extra=fields(frames=sent, skipped=len(skipped)))
+        await asyncio.sleep(0.5)  # let the last messages leave before the session closes
+        if end_queryable is not None:
+            try:
+                await wait_until_slam_finished(ctx.bus, slam_before, args.finish_timeout, ctx.log)
+            finally:
+                end_queryable.undeclare()
+        if args.keep_serving:
+            await ctx.stop.wait()
+        if skipped:
+            print(f"mopp replay: {len(skipped)} unreadable frame(s) skipped (first: {skipped[0]})", file=sys.stderr)
+            return 2
+        return 0
+
+    return ServiceSpec(
+        publishes={keys.CAMERA_STEREO: Publish(zenoh.Priority.DATA, drop_when_congested=True),
+                   keys.CAMERA_END: Publish(), keys.CAMERA_CALIBRATION: Publish()},
+        answers={keys.CAMERA_CALIBRATION: lambda request: request.reply(calibration.encode())},
+        main=main, stats=lambda: {"frames": len(seq), "sequence": seq.sequence})
 
 
 async def wait_for_services(bus: Bus, names: list[str], timeout: float, log) -> bool:
@@ -108,57 +146,10 @@ async def wait_for_services(bus: Bus, names: list[str], timeout: float, log) -> 
         if set(names) <= alive:
             return True
         if time.monotonic() > deadline:
-            log.error("services not alive", extra=fields(missing=",".join(sorted(set(names) - alive))))
+            log.error(f"{', '.join(names)} did not come up within {timeout:.0f} s",
+                      extra=fields(missing=",".join(sorted(set(names) - alive))))
             return False
         await asyncio.sleep(0.2)
-
-
-async def replay(seq: KittiSequence, args: argparse.Namespace, log) -> int:
-    config = bus_config_from_args(args)
-    try:
-        bus = await Bus.open(config)
-    except zenoh.ZError as exc:
-        reason = str(exc).split(" at /", 1)[0]  # Zenoh appends its Rust source location
-        print(f"mopp replay: cannot reach the router ({config.describe()}): {reason}", file=sys.stderr)
-        return 1
-    calibration = calibration_message(seq)
-
-    async def answer_calibration(request: Request) -> None:
-        request.reply(calibration.encode())
-
-    try:
-        bus.serve(keys.CAMERA_CALIBRATION, answer_calibration)
-        # SLAM asks for a missed end whenever this token (re)appears, e.g. after a router restart.
-        bus.declare_alive(keys.alive("replay"))
-        wanted = [n.strip() for n in args.wait_for.split(",") if n.strip()]
-        if wanted and not await wait_for_services(bus, wanted, args.wait_timeout, log):
-            print(f"mopp replay: {', '.join(wanted)} did not come up within {args.wait_timeout:.0f} s",
-                  file=sys.stderr)
-            return 1
-        frames = bus.publisher(keys.CAMERA_STEREO, priority=zenoh.Priority.DATA, drop_when_congested=True)
-        control = bus.publisher(keys.CAMERA_END, priority=zenoh.Priority.INTERACTIVE_HIGH)
-        await bus.wait_matching(frames, timeout=5.0)
-        bus.put(keys.CAMERA_CALIBRATION, calibration.encode(), priority=zenoh.Priority.INTERACTIVE_HIGH)
-        await asyncio.sleep(0.2)  # let subscribers take the calibration before the first frame
-        slam_before = await slam_progress(bus)
-        sent, skipped = await publish_frames(seq, frames, args.rate, not args.no_progress)
-        end = EndOfSequence(seq.sequence, sent, int(seq.frame_indices[-1])).encode()
-        # Answerable before it is published: a SLAM that asks in between (just restarted) gets it too.
-        end_queryable = serve_end(bus, end) if "slam" in wanted else None
-        control.put(end)
-        log.info("replay done", extra=fields(frames=sent, skipped=len(skipped)))
-        await asyncio.sleep(0.5)  # let the last messages leave before the session closes
-        if end_queryable is not None:
-            try:
-                await wait_until_slam_finished(bus, slam_before, args.finish_timeout, log)
-            finally:
-                end_queryable.undeclare()
-        if skipped:
-            print(f"mopp replay: {len(skipped)} unreadable frame(s) skipped (first: {skipped[0]})", file=sys.stderr)
-            return 2
-        return 0
-    finally:
-        bus.close()
 
 
 async def slam_progress(bus: Bus) -> tuple[int, float]:
@@ -194,7 +185,7 @@ async def wait_until_slam_finished(bus: Bus, before: tuple[int, float], timeout:
     return False
 
 
-async def publish_frames(seq: KittiSequence, publisher: zenoh.Publisher, rate: float,
+async def publish_frames(ctx: ServiceContext, seq: KittiSequence, rate: float,
                          progress: bool) -> tuple[int, list[str]]:
     """Publish every readable frame on schedule; returns (frames sent, what could not be read)."""
     due = schedule([float(t) for t in seq.timestamps], rate)
@@ -203,6 +194,8 @@ async def publish_frames(seq: KittiSequence, publisher: zenoh.Publisher, rate: f
     skipped: list[str] = []
     with tqdm(total=len(seq), desc=f"replay {seq.sequence}", unit="frame", disable=not progress) as bar:
         for i in range(len(seq)):
+            if ctx.stop.is_set():
+                break
             wait = started + due[i] - time.monotonic()
             if wait > 0:
                 await asyncio.sleep(wait)
@@ -214,11 +207,16 @@ async def publish_frames(seq: KittiSequence, publisher: zenoh.Publisher, rate: f
                     bar.write(f"mopp replay: frame {int(seq.frame_indices[i])} skipped: {exc}", file=sys.stderr)
                 bar.update(1)
                 continue
-            message = StereoFrame.from_arrays(seq.sequence, int(seq.frame_indices[i]), float(seq.timestamps[i]),
-                                              left, right)
-            publisher.put(message.encode())
+            ctx.send(keys.CAMERA_STEREO, StereoFrame.from_arrays(seq.sequence, int(seq.frame_indices[i]),
+                                                                 float(seq.timestamps[i]), left, right))
             sent += 1
+            ctx.stats.count("frames_sent")
             bar.update(1)
             if rate <= 0:
                 await asyncio.sleep(0)  # stay responsive to queries while flooding
     return sent, skipped
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service("replay", build, argv, add_arguments, check=open_dataset,
+                       description="Publish a KITTI-layout stereo sequence on the bus, paced like the camera.")
