@@ -11,6 +11,12 @@ counted over all evaluated frames and, separately, on a sequence rendered with n
 
     .venv/bin/python bench/bench_synth.py                       # full run, writes bench/results/synth-DATE.md
     .venv/bin/python bench/bench_synth.py --preview /tmp/p.png  # + mosaic (green truth, red detections)
+
+Counts against the per-pass truth on a rendered sequence (``mopp synth`` output), with the per-class confusion
+of detections and of counted tracks (``bench/synth_eval.py``); detections are cached in ``--cache``:
+
+    .venv/bin/python bench/bench_synth.py --sequence-dir /work/data/synth00/sequences/00 \
+        --cache /tmp/synth00.jsonl --out bench/results/synth-counts-00.md
 """
 
 from __future__ import annotations
@@ -49,7 +55,7 @@ def load_detector(size: tuple[int, int]):
 
 
 def _ort_detector(size: tuple[int, int]):
-    """Fallback: the preprocessing of notes-detector.md (BGR 0-255, top-left letterbox 114, NMS 0.45)."""
+    """Fallback: the preprocessing of docs/detector.md (BGR 0-255, top-left letterbox 114, NMS 0.45)."""
     import onnxruntime as ort
 
     sess = ort.InferenceSession(str(MODEL), providers=["CPUExecutionProvider"])
@@ -206,8 +212,16 @@ def main(argv: list[str] | None = None) -> int:
         "--out", type=Path, default=None, help="results markdown (default bench/results/synth-DATE.md)"
     )
     ap.add_argument("--no-results", action="store_true", help="do not write the markdown file")
+    ap.add_argument("--sequence-dir", type=Path, default=None,
+                    help="count a rendered sequence (sequences/NN) against its truth instead of rendering one")
+    ap.add_argument("--cache", type=Path, default=None, help="detections cache (JSON lines) for --sequence-dir")
+    ap.add_argument("--keyframe-every", type=int, default=10, help="edge length in frames for --sequence-dir")
+    ap.add_argument("--backend", default="onnxruntime", choices=("torch", "onnxruntime"),
+                    help="detector backend for --sequence-dir (same network; onnxruntime is faster)")
     args = ap.parse_args(argv)
     shown = sys.argv[1:] if argv is None else argv
+    if args.sequence_dir is not None:
+        return count_main(args, shown)
     size = tuple(int(v) for v in args.size.lower().split("x"))
     params = SynthParams(seed=args.seed, frames=args.frames, route=args.route)
     detect, det_name = load_detector(size)
@@ -295,6 +309,41 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_results:
         out = args.out or ROOT / "bench" / "results" / f"synth-{dt.date.today().isoformat()}.md"
         out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+        print(f"results written to {out}")
+    return 0
+
+
+def count_main(args: argparse.Namespace, shown: list[str]) -> int:
+    """``--sequence-dir``: counts before/after the issue-12 counting rules, and both confusion tables."""
+    from bench.synth_eval import CACHE_CLASSES, CACHE_SCORE, count_report, detect_sequence
+    from services.detector.detect import Detector
+
+    seq = args.sequence_dir
+    if not (seq / "vehicles.json").is_file():
+        print(f"bench_synth: {seq} has no vehicles.json (not a finished mopp synth sequence)", file=sys.stderr)
+        return 2
+    size = tuple(int(v) for v in args.size.lower().split("x"))
+    detector = Detector(size=size, score_threshold=CACHE_SCORE, classes=CACHE_CLASSES, backend=args.backend,
+                        threads=1)
+    cache = args.cache or Path(tempfile.gettempdir()) / f"bench-synth-{seq.parent.parent.name}-{args.size}.jsonl"
+    dets = detect_sequence(seq, cache, detector.detect)
+    # The rules before issue 12: plain majority class, no height check, counted on confirmation.
+    before = {"class_confusion": None, "ground": None, "min_count_width": 0.0, "wide_hits": 0}
+    before_lines, _ = count_report(seq, dets, keyframe_every=args.keyframe_every, **before)
+    after_lines, _ = count_report(seq, dets, keyframe_every=args.keyframe_every)
+    lines = [
+        f"# Synthetic counts against per-pass truth ({dt.date.today().isoformat()})", "",
+        f"Command: `.venv/bin/python bench/bench_synth.py {' '.join(shown)}`; sequence {seq}, "
+        f"{len(dets)} frames, detector {args.backend} {args.size}, keyframes every {args.keyframe_every} "
+        "frames (SLAM-free edges).", "",
+        "## Before (majority class, counted on confirmation)", "", *before_lines, "",
+        "## After (default EdgeCounter: height check, class confusion, two wide hits)", "", *after_lines,
+    ]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if not args.no_results:
+        out = args.out or ROOT / "bench" / "results" / f"synth-counts-{dt.date.today().isoformat()}.md"
         out.write_text(text)
         print(f"results written to {out}")
     return 0

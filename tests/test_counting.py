@@ -4,13 +4,18 @@ from __future__ import annotations
 
 import pytest
 
-from services.detector.counting import EdgeCounter, merge_split_boxes
+from services.detector.counting import EdgeCounter, GroundPlane, merge_split_boxes, relabel_short_trucks
 from services.detector.detect import Detection
-from services.detector.tracking import BoxKalman, ByteTracker
+from services.detector.tracking import VEHICLE_CONFUSION, BoxKalman, ByteTracker, track_class
 
 
 def car(x: float, y: float = 180.0, w: float = 60.0, h: float = 40.0, score: float = 0.8, cls: str = "car"):
     return Detection(cls, score, (x, y, x + w, y + h))
+
+
+def tall_truck(x: float, score: float = 0.8):
+    """A truck box standing on the road 35 rows below KITTI's horizon, 110 rows tall: 5 m on a flat road."""
+    return car(x, y=110.0, w=90.0, h=110.0, score=score, cls="truck")
 
 
 def feed(counter: EdgeCounter, frames: dict[int, list | None], upto: int, start: int = 0) -> None:
@@ -86,7 +91,7 @@ def test_frame_indices_never_given_count_as_skipped():
 
 def test_max_per_frame_is_the_per_class_maximum_over_single_frames():
     frames = {
-        0: [car(100), car(300), car(500, cls="truck")],
+        0: [car(100), car(300), tall_truck(500)],
         1: [car(100), car(300), car(700)],
         2: [car(100, score=0.2), car(300, score=0.25)],  # under the threshold: not counted
     }
@@ -96,7 +101,7 @@ def test_max_per_frame_is_the_per_class_maximum_over_single_frames():
 
 
 def test_two_cars_at_once_and_a_truck_count_separately_when_tracked():
-    frames = {i: [car(100 + 3 * i), car(500 - 3 * i), car(900, w=80, h=70, cls="truck")] for i in range(6)}
+    frames = {i: [car(100 + 3 * i), car(500 - 3 * i), tall_truck(900)] for i in range(6)}
     counter = EdgeCounter()
     feed(counter, frames, 5)
     assert counter.close_edge(0, 1, 5).counts == {"car": 2, "truck": 1}
@@ -185,3 +190,45 @@ def test_edge_count_as_dict_is_plain_data():
     out = counter.close_edge(0, 1, 0).as_dict()
     assert out["counts"] == {"car": 0, "truck": 0} and out["rule"] == "tracked"
     assert out["detections"] == [[0, [["car", 0.8, 10.0, 180.0, 70.0, 220.0]]]]
+
+
+def test_object_height_on_a_flat_road_by_similar_triangles():
+    ground = GroundPlane(horizon_row=185.0, camera_height=1.65, image_rows=376)
+    assert ground.object_height((0, 150, 50, 250)) == pytest.approx(1.65 * 100 / 65)
+    assert ground.object_height((0, 0, 50, 250)) is None  # cut by the top of the image
+    assert ground.object_height((0, 200, 50, 375)) is None  # cut by the bottom
+    assert ground.object_height((0, 180, 50, 195)) is None  # too close to the horizon to measure
+
+
+def test_a_truck_label_on_a_car_sized_box_becomes_a_car_and_a_tall_truck_stays():
+    car_sized = Detection("truck", 0.7, (100, 180, 160, 220))  # 1.9 m tall on the road
+    far = Detection("truck", 0.7, (100, 190, 110, 200))  # bottom 15 rows under the horizon: not measured
+    kept = relabel_short_trucks([car_sized, tall_truck(400), far], GroundPlane())
+    assert [d.cls for d in kept] == ["car", "truck", "truck"]
+    frames = {i: [Detection("truck", 0.8, (100 + 4 * i, 180, 160 + 4 * i, 220))] for i in range(6)}
+    counts = {}
+    for ground in (GroundPlane(), None):
+        counter = EdgeCounter(ground=ground)
+        feed(counter, frames, 5)
+        counts[ground is None] = counter.close_edge(0, 1, 5).counts
+    assert counts == {False: {"car": 1, "truck": 0}, True: {"car": 0, "truck": 1}}
+
+
+def test_track_class_weighs_labels_by_how_the_detector_confuses_them():
+    mostly_truck = {"car": [3, 2.4], "truck": [7, 5.6]}
+    assert track_class(mostly_truck) == "truck"  # no table: plain majority
+    assert track_class(mostly_truck, VEHICLE_CONFUSION) == "car"  # close cars are often called trucks
+    assert track_class({"car": [1, 0.8], "truck": [9, 7.2]}, VEHICLE_CONFUSION) == "truck"
+    assert track_class({"person": [2, 1.0], "bicycle": [2, 1.5]}, VEHICLE_CONFUSION) == "bicycle"  # tie: score
+
+
+def test_a_far_vehicle_counts_once_it_has_been_wide_enough_twice():
+    narrow = {i: [car(300 + 2 * i, w=30, h=20)] for i in range(8)}
+    counter = EdgeCounter(min_count_width=40, wide_hits=2)
+    feed(counter, narrow, 7)
+    assert counter.close_edge(0, 1, 7).counts["car"] == 0  # confirmed, but never 40 px wide
+    growing = {i: [car(316 + 2 * (i - 8), w=30 + 2 * (i - 8), h=20)] for i in range(8, 16)}  # 40 px at 13
+    feed(counter, growing, 13, start=8)
+    assert counter.close_edge(1, 2, 13).counts["car"] == 0  # wide on one frame only
+    feed(counter, growing, 15, start=14)
+    assert counter.close_edge(2, 3, 15).counts["car"] == 1

@@ -1,6 +1,6 @@
 """Cars and box trucks as shaded 3-D polygon models (drawn through the pinhole camera by the renderer).
 
-Why this shape: measured in ../shared/docs/notes-detector.md, YOLOX-Nano finds code-drawn cars when they are
+Why this shape: measured (docs/detector.md, "Drawn vehicles"), YOLOX-Nano finds code-drawn cars when they are
 true 3-D shaded boxes (body + tapered cabin) with dark glass on every cabin face, head/tail lights, a
 contact shadow and tyres with rims (86-95 %), and hardly at all as flat drawings. Trucks: see :func:`truck_model`.
 

@@ -13,10 +13,10 @@ Two rules (``rule=``):
     ten vehicles passing one at a time count as one.
 
 ``"tracked"`` (default) - detections are tracked across frames (:mod:`services.detector.tracking`,
-    ByteTrack-style) and each *confirmed* track counts once, for its majority class, on the edge that owns the
-    frame where it was confirmed. Edge cases, by design:
+    ByteTrack-style) and each *confirmed* track counts once, for its class, on the edge that owns the frame
+    where it became countable (confirmed and wide enough, see below). Edge cases, by design:
 
-    - a vehicle seen across a keyframe boundary counts once: on the edge where it became confirmed, never
+    - a vehicle seen across a keyframe boundary counts once: on the edge where it became countable, never
       again on the next one (its track carries on; an identity is counted only once);
     - an occlusion (or missed detections) shorter than ``max_age`` processed frames keeps the identity, so
       the vehicle is not counted again when it reappears; a longer one starts a new track, which counts again;
@@ -25,17 +25,29 @@ Two rules (``rule=``):
     - skipped frames (``add_frame(i, None)``, or indices never given) are neither hits nor misses: they do
       not break a track's streak and do not age it, but the motion model is stepped over them; they are
       reported as ``frames_skipped``. A long run of skipped frames therefore weakens association;
-    - the class is the track's majority vote when the edge is closed; tracks whose class is not counted
+    - the class is the track's class (see *class confusion*) when the edge is closed; tracks whose class is not counted
       (e.g. ``bus`` when counting car and truck) are ignored.
 
 Both rules first merge *split boxes* (``merge_split=True``): the detector sometimes returns a side view of
-one car, 60-80 px wide, as two boxes side by side (measured, see ../shared/docs/notes-detector.md). Two boxes
+one car, 60-80 px wide, as two boxes side by side (measured, see docs/detector.md). Two boxes
 are merged when they have about the same top, bottom and height, touch or overlap slightly horizontally, are
 each narrow (w/h <= 1.6, half a car) and together have a car's side-view shape (2.2 <= w/h <= 3.4). Two real
 cars side by side seen from behind normally leave a gap (lanes) and two parked cars seen from the side are
 each wider than 1.6 h, so neither is merged. Two partly hidden parked cars in a row on a real KITTI 06 frame
-made a pair of merged shape 1.8 (hence the 2.2 bound); no pair merges on the 16 real frames in ../shared, but
+made a pair of merged shape 1.8 (hence the 2.2 bound); no pair merges on 16 real KITTI frames we tried, but
 cars overlapping at an oblique view could still be merged, rarely. ``merge_split=False`` turns it off.
+
+Three rules against over-counting (measured on the synthetic KITTI 00 route, docs/detector.md):
+
+- *height check* (``ground=GroundPlane()``, KITTI's camera): a box labelled truck that stands on a flat road
+  less than 2.1 m tall is a car (the detector calls a quarter of close-up cars "truck"; their boxes measure
+  1.5-1.7 m, real trucks 2.5-3.7 m). ``ground=None`` turns it off (a camera that is not level, hills);
+- *class confusion* (``class_confusion``): a track's class is the most likely true class given how the
+  detector confuses labels (:func:`services.detector.tracking.track_class`); ``None``: plain majority;
+- *wide hits* (``min_count_width``, ``wide_hits``): a confirmed track counts only once it has been matched
+  ``wide_hits`` times with a box at least ``min_count_width`` px wide, on the edge where that happens. Far,
+  small vehicles in a row of parked cars break into several short tracks whose boxes hop between
+  neighbours; the one that grows near is the vehicle that is passed. (The truth counts the same way.)
 
 Detections below ``score_threshold`` count for nothing directly: with ``"tracked"`` they can still extend
 an existing track (ByteTrack's second stage) when at least ``low_score_threshold``; feed the counter
@@ -49,7 +61,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
-from services.detector.tracking import BoxDetection, ByteTracker, Track
+from services.detector.tracking import VEHICLE_CONFUSION, BoxDetection, ByteTracker, ClassConfusion, Track
 
 # Shape limits for merging the two halves of one split side view (see the module docstring).
 MAX_PIECE_ASPECT = 1.6
@@ -58,6 +70,53 @@ MAX_EDGE_MISALIGNMENT = 0.15  # top/bottom difference, relative to the taller bo
 MIN_HEIGHT_RATIO = 0.8
 MAX_GAP = 0.1  # horizontal gap, relative to the taller box
 MAX_HORIZONTAL_OVERLAP = 0.3  # relative to the narrower box; more overlap is NMS's business
+
+
+@dataclass(frozen=True)
+class GroundPlane:
+    """A level camera ``camera_height`` m above a flat road whose horizon is image row ``horizon_row``.
+
+    Defaults: KITTI's left camera (principal point row 185.2 of 376 rectified rows, mounted 1.65 m up); the
+    synthetic town copies both. ``image_rows``: boxes reaching the last rows are cut and not measured.
+    """
+
+    horizon_row: float = 185.2
+    camera_height: float = 1.65
+    image_rows: int = 376
+
+    def object_height(self, box: Sequence[float]) -> float | None:
+        """Height in metres of an upright object standing on the road, from its box; None if unmeasurable.
+
+        By similar triangles the distance is ``Z = f * camera_height / (bottom - horizon)`` and the height
+        ``(bottom - top) * Z / f``, so ``f`` cancels. Not measured: boxes cut by the top or bottom of the image,
+        and boxes whose bottom is within ``MIN_ROWS_BELOW_HORIZON`` rows of the horizon (far away, where a few
+        rows of pitch or slope change the answer a lot).
+        """
+        _, top, _, bottom = box
+        below = bottom - self.horizon_row
+        if top <= 1.0 or bottom >= self.image_rows - 2 or below < MIN_ROWS_BELOW_HORIZON:
+            return None
+        return self.camera_height * (bottom - top) / below
+
+
+MIN_ROWS_BELOW_HORIZON = 20.0  # about 60 m away with KITTI's focal length
+TRUCK_MIN_HEIGHT = 2.1  # m: box trucks and lorries are 2.5-4 m tall, cars 1.4-1.7 m (docs/detector.md)
+
+
+def relabel_short_trucks(detections: Sequence[BoxDetection], ground: GroundPlane) -> list[BoxDetection]:
+    """Detections labelled truck but less than :data:`TRUCK_MIN_HEIGHT` tall on the road become cars.
+
+    The detector labels a car seen close up "truck" in a quarter of the frames (measured, docs/detector.md),
+    but the flat-road height of those boxes is a car's (1.5-1.7 m) while real trucks measure 2.5-3.7 m.
+    """
+    out = []
+    for det in detections:
+        if det.cls == "truck":
+            height = ground.object_height(det.box)
+            if height is not None and height < TRUCK_MIN_HEIGHT:
+                det = dataclasses.replace(det, cls="car")
+        out.append(det)
+    return out
 
 
 class CountRule(StrEnum):
@@ -173,6 +232,10 @@ class EdgeCounter:
         merge_split: bool = True,
         keep_detections: bool = False,
         first_frame: int = 0,
+        min_count_width: float = 40.0,
+        class_confusion: ClassConfusion | None = VEHICLE_CONFUSION,
+        ground: GroundPlane | None = GroundPlane(),
+        wide_hits: int = 2,
     ):
         try:
             self.rule = CountRule(rule)
@@ -187,12 +250,18 @@ class EdgeCounter:
         self.keep_detections = keep_detections
         self.tracker = ByteTracker(
             high_threshold=score_threshold, low_threshold=low_score_threshold,
-            min_hits=min_hits, max_age=max_age,
+            min_hits=min_hits, max_age=max_age, class_confusion=class_confusion,
         )
         self._pending: list[_Frame] = []
         self._confirmations: list[tuple[int, Track]] = []  # (frame confirmed, track), not yet counted
         self._edge_start = first_frame
         self._last_added: int | None = None
+        self.counted_tracks: dict[int, str] = {}  # track id -> the class it was counted as (evaluation)
+        self.min_count_width = float(min_count_width)
+        self.ground = ground
+        self._queued: set[int] = set()  # ids of tracks in _confirmations or counted
+        self._wide_hits: dict[int, int] = {}  # track id -> hits with a box at least min_count_width wide
+        self.wide_hits = int(wide_hits)
 
     def add_frame(self, frame_index: int, detections: Sequence[BoxDetection] | None) -> None:
         """Record frame ``frame_index``'s detections, or ``None`` when the detector skipped that frame.
@@ -213,10 +282,28 @@ class EdgeCounter:
         dets = tuple(detections)
         if self.merge_split:
             dets = tuple(merge_split_boxes(dets))
+        if self.ground is not None:
+            dets = tuple(relabel_short_trucks(dets, self.ground))
         self._pending.append(_Frame(frame_index, dets))
         if self.rule is CountRule.TRACKED:
             step = self.tracker.update(frame_index, dets)
-            self._confirmations.extend((frame_index, track) for track in step.newly_confirmed)
+            for track in step.matched:
+                box = track.last_detection.box
+                if box[2] - box[0] >= self.min_count_width:
+                    self._wide_hits[track.track_id] = self._wide_hits.get(track.track_id, 0) + 1
+                if self._countable(track):
+                    self._queue(frame_index, track)
+            for track in step.removed:  # gone for good: forget its bookkeeping
+                self._wide_hits.pop(track.track_id, None)
+                self._queued.discard(track.track_id)
+
+    def _countable(self, track: Track) -> bool:
+        return track.confirmed and track.track_id not in self._queued and \
+            self._wide_hits.get(track.track_id, 0) >= self.wide_hits
+
+    def _queue(self, frame_index: int, track: Track) -> None:
+        self._queued.add(track.track_id)
+        self._confirmations.append((frame_index, track))
 
     def close_edge(self, a: int, b: int, last_frame_index: int) -> EdgeCount:
         """Close the edge ``a -> b`` whose last frame is ``last_frame_index`` and return its count.
@@ -265,5 +352,6 @@ class EdgeCounter:
                 remaining.append((frame_index, track))
             elif track.cls in counts:
                 counts[track.cls] += 1
+                self.counted_tracks[track.track_id] = track.cls
         self._confirmations = remaining
         return counts

@@ -16,7 +16,8 @@ Per processed frame:
 5. A tentative track becomes *confirmed* after ``min_hits`` consecutive processed-frame hits; a tentative
    track that misses once is dropped. A confirmed track survives up to ``max_age`` consecutive missed
    processed frames (an occlusion shorter than that keeps the identity) and is then dropped.
-6. A track's class is the majority vote over its matched detections (ties: larger summed score).
+6. A track's class is the most likely true class given its detections' labels and how the detector confuses
+   classes (:func:`track_class`); without a confusion table, the majority vote (ties: larger summed score).
 
 Skipped frames (the detector did not run) are neither hits nor misses: they only advance the prediction.
 Detections are any objects with ``cls: str``, ``score: float`` and ``box: (x1, y1, x2, y2)`` (for example
@@ -25,7 +26,8 @@ Detections are any objects with ``cls: str``, ``score: float`` and ``box: (x1, y
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -113,6 +115,39 @@ class BoxKalman:
         return cxcywh_to_xyxy(self.mean)
 
 
+ClassConfusion = Mapping[str, Mapping[str, float]]  # true class -> detected label -> probability
+
+# P(detected label | true class) for the pairs the detector mixes up, measured on the default synthetic route
+# (bench/bench_synth.py, docs/detector.md): close cars are often labelled "truck", trucks hardly ever "car".
+VEHICLE_CONFUSION: dict[str, dict[str, float]] = {
+    "car": {"car": 0.75, "truck": 0.25},
+    "truck": {"truck": 0.97, "car": 0.03},
+}
+SAME_LABEL = 0.9  # P(label = true class) for classes the table does not name
+OTHER_LABEL = 0.02  # P(a given other label | true class) for classes the table does not name
+
+
+def label_probability(confusion: ClassConfusion | None, true_cls: str, label: str) -> float:
+    row = (confusion or {}).get(true_cls)
+    if row is not None and label in row:
+        return max(float(row[label]), 1e-3)
+    return SAME_LABEL if label == true_cls else OTHER_LABEL
+
+
+def track_class(votes: Mapping[str, Sequence[float]], confusion: ClassConfusion | None = None) -> str:
+    """Maximum-likelihood class of a track from its detections' labels (naive Bayes, uniform prior).
+
+    ``votes``: label -> (count, summed score). The likelihood of true class ``c`` is the product over the
+    track's detections of P(label | c) from ``confusion`` (classes it does not name: :data:`SAME_LABEL` /
+    :data:`OTHER_LABEL`, which makes the rule a plain majority vote). With :data:`VEHICLE_CONFUSION` a car
+    track becomes a truck only when about 80 % of its labels say truck. Ties: larger summed score.
+    """
+    def log_likelihood(true_cls: str) -> float:
+        return sum(n * math.log(label_probability(confusion, true_cls, label)) for label, (n, _) in votes.items())
+
+    return max(votes, key=lambda c: (round(log_likelihood(c), 9), votes[c][1]))
+
+
 @dataclass
 class Track:
     """One tracked object. ``confirmed_frame`` is the frame index on which it reached ``min_hits``."""
@@ -125,20 +160,24 @@ class Track:
     misses: int = 0
     confirmed_frame: int | None = None
     votes: dict[str, list[float]] = field(default_factory=dict)  # class -> [count, summed score]
+    last_detection: BoxDetection | None = None  # the detection of its latest hit (for evaluation, drawing)
 
     @property
     def confirmed(self) -> bool:
         return self.confirmed_frame is not None
 
+    confusion: ClassConfusion | None = None  # how the detector mislabels classes; None: plain majority
+
     @property
     def cls(self) -> str:
-        """Majority class over matched detections (ties broken by summed score)."""
-        return max(self.votes.items(), key=lambda item: (item[1][0], item[1][1]))[0]
+        """The most likely true class given the labels of its matched detections (see :func:`track_class`)."""
+        return track_class(self.votes, self.confusion)
 
     def box(self) -> tuple[float, float, float, float]:
         return tuple(float(v) for v in self.filter.box())
 
     def vote(self, detection: BoxDetection) -> None:
+        self.last_detection = detection
         count_score = self.votes.setdefault(detection.cls, [0, 0.0])
         count_score[0] += 1
         count_score[1] += float(detection.score)
@@ -168,6 +207,7 @@ class ByteTracker:
         low_match_iou: float = 0.5,
         min_hits: int = 3,
         max_age: int = 10,
+        class_confusion: ClassConfusion | None = None,
     ):
         if not 0.0 <= low_threshold <= high_threshold <= 1.0:
             raise ValueError(
@@ -183,6 +223,7 @@ class ByteTracker:
         self.low_match_iou = low_match_iou
         self.min_hits = min_hits
         self.max_age = max_age
+        self.class_confusion = class_confusion
         self.tracks: list[Track] = []
         self._next_id = 1
         self._frame: int | None = None
@@ -223,7 +264,7 @@ class ByteTracker:
             else:
                 removed.append(track)
         for det in unmatched_high:
-            track = Track(self._next_id, BoxKalman(det.box), frame_index)
+            track = Track(self._next_id, BoxKalman(det.box), frame_index, confusion=self.class_confusion)
             track.vote(det)
             self._next_id += 1
             if self.min_hits <= 1:
