@@ -1,20 +1,24 @@
-"""Detector benchmark: speed per KITTI frame and vehicles found, for several input sizes and backends.
+"""Detector benchmark: speed per KITTI frame and accuracy of each inference variant, side by side.
 
-Run from the repository root:  ``.venv/bin/python bench/bench_detector.py [--repeats 20] [--sizes ...]``
+Run from the repository root:
+``.venv/bin/python bench/bench_detector.py [--repeats 20] [--sizes 256x832 ...] [--synth-sequence DIR]``
+
+Variants (one thread each): torch eager, torch compiled (inductor, ``Detector(optimise="compile")``), torch
+INT8 (torchao PT2E with the x86 quantizer, calibrated on synthetic frames; skipped without torchao) and
+onnxruntime on the shipped file.
 
 Measures, on a KITTI-shaped colour frame (1242x375), the full ``Detector.detect`` call (letterbox, network,
-decoding, NMS): median and p95 wall time and median CPU time of the process (CPU time shows how much of a
-wall-time spread comes from other jobs on a shared machine), for torch eager and onnxruntime with 1 and 2
-threads at the default size, and 1 thread at the other sizes. Then recall of the labelled KITTI Car/Truck
-boxes (IoU >= 0.5, any of car/truck/bus) and the number of car/truck detections on the kitti06_color frames
-(colour and grey). Writes ``bench/results/detector-<date>.md`` and prints it. Needs ../shared (or
-$MOPP_SHARED) for the images.
+decoding, NMS), interleaved round by round; then recall of the labelled KITTI Car/Truck boxes (IoU >= 0.5,
+any of car/truck/bus), recall on a synthetic sequence's truth (``--synth-sequence``), and box agreement with
+the first variant on the kitti06_color frames. Writes ``bench/results/detector-<date>.md`` and prints it.
+Needs ../shared (or $MOPP_SHARED) for the images.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import os
 import platform
 import sys
@@ -47,23 +51,6 @@ def parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def time_detector(detector: Detector, image: np.ndarray, repeats: int, bar: tqdm) -> dict[str, float]:
-    for _ in range(3):  # warm-up: oneDNN primitive creation, allocator
-        detector.detect(image)
-    wall, cpu = [], []
-    for _ in range(repeats):
-        w0, c0 = time.perf_counter(), time.process_time()
-        detector.detect(image)
-        wall.append(time.perf_counter() - w0)
-        cpu.append(time.process_time() - c0)
-        bar.update(1)
-    return {
-        "median": 1e3 * float(np.median(wall)),
-        "p95": 1e3 * float(np.percentile(wall, 95)),
-        "cpu": 1e3 * float(np.median(cpu)),
-    }
-
-
 def labelled_recall(detector: Detector, root: Path) -> tuple[int, int, list[str]]:
     """(found, labelled, misses) over KITTI object Car/Truck labels, IoU >= 0.5 with any matchable class."""
     found, total, misses = 0, 0, []
@@ -85,72 +72,154 @@ def labelled_recall(detector: Detector, root: Path) -> tuple[int, int, list[str]
     return found, total, misses
 
 
-def odometry_counts(detector: Detector, root: Path) -> tuple[int, int]:
-    """Car/truck detections summed over the kitti06_color frames, (colour, grey)."""
-    colour = grey = 0
-    for path in sorted(root.glob("*.png")):
-        image = cv2.imread(str(path))
-        colour += sum(d.cls in COUNTED for d in detector.detect(image))
-        grey += sum(d.cls in COUNTED for d in detector.detect(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)))
-    return colour, grey
+VARIANTS = ("torch eager", "torch compiled", "torch int8", "onnxruntime")
+
+
+def synthetic_calibration(size: tuple[int, int], frames: int = 32) -> list[torch.Tensor]:
+    """Letterboxed left images of a short synthetic drive (frames the project may ship, not KITTI)."""
+    import tempfile
+
+    from mopp.synth.writer import SynthParams, render_sequence
+    from services.detector.detect import as_bgr, letterbox
+
+    with tempfile.TemporaryDirectory(prefix="bench-det-calib-") as tmp:
+        seq = render_sequence(tmp, SynthParams(route="short", frames=2 * frames), progress=False).sequence_dir
+        paths = sorted((seq / "image_0").glob("*.png"))[::2]
+        return [torch.from_numpy(letterbox(as_bgr(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)), size)[0][None])
+                for p in paths]
+
+
+def quantise_int8(detector: Detector, calibration: list[torch.Tensor]) -> None:
+    """Replace the detector's module by an INT8 one: torchao PT2E with the x86 inductor quantizer, compiled."""
+    import torch._inductor.config as inductor_config
+    import torchao.quantization.pt2e.quantizer.x86_inductor_quantizer as xiq
+    from torchao.quantization.pt2e.quantize_pt2e import convert_pt2e, prepare_pt2e
+
+    inductor_config.freezing = True
+    with torch.no_grad():
+        exported = torch.export.export(detector._model.eval(), (calibration[0],)).module()
+        quantizer = xiq.X86InductorQuantizer()
+        quantizer.set_global(xiq.get_default_x86_inductor_quantization_config())
+        prepared = prepare_pt2e(exported, quantizer)
+        for image in calibration:
+            prepared(image)
+        detector._model = torch.compile(convert_pt2e(prepared))
+        detector._model(calibration[0].contiguous(memory_format=torch.channels_last))
+
+
+def make_variant(variant: str, size: tuple[int, int], calibration) -> Detector | None:
+    """A 1-thread detector for ``variant``, or None when its library is missing (int8 needs torchao)."""
+    if variant == "onnxruntime":
+        return Detector(size=size, threads=1, backend="onnxruntime", classes=MATCHABLE)
+    if variant == "torch compiled":
+        detector = Detector(size=size, threads=1, classes=MATCHABLE, optimise="compile")
+        if not detector.compile.wait():
+            raise SystemExit(f"bench_detector: torch.compile failed: {detector.compile.error}")
+        return detector
+    detector = Detector(size=size, threads=1, classes=MATCHABLE)
+    if variant == "torch int8":
+        try:
+            quantise_int8(detector, calibration(size))
+        except ImportError:
+            return None
+    return detector
+
+
+def time_side_by_side(detectors: dict[str, Detector], image: np.ndarray, repeats: int, bar) -> dict:
+    """Interleaved timing (one call of each variant per round), so load changes hit all alike."""
+    for detector in detectors.values():
+        for _ in range(3):
+            detector.detect(image)
+    wall = {name: [] for name in detectors}
+    for _ in range(repeats):
+        for name, detector in detectors.items():
+            t0 = time.perf_counter()
+            detector.detect(image)
+            wall[name].append(1e3 * (time.perf_counter() - t0))
+        bar.update(1)
+    return {name: float(np.median(v)) for name, v in wall.items()}
+
+
+def agreement(reference: list[list], other: list[list]) -> float:
+    """Share of reference boxes (all images) matched by a same-class box of ``other`` with IoU >= 0.5."""
+    matched = total = 0
+    for ref, oth in zip(reference, other):
+        boxes = np.array([d.box for d in oth]).reshape(-1, 4)
+        for d in ref:
+            total += 1
+            if len(boxes):
+                ious = box_iou(np.array(d.box), boxes)
+                best = int(ious.argmax())
+                matched += int(ious[best] >= 0.5 and oth[best].cls == d.cls)
+    return matched / max(total, 1)
+
+
+def synthetic_recall(detector: Detector, seq: Path | None, every: int = 8) -> tuple[int, int]:
+    """Truth vehicles >= 40 px wide and >= 70 % visible found (IoU >= 0.5) on every ``every``-th frame."""
+    if seq is None:
+        return 0, 0
+    import json
+
+    from bench.synth_eval import _greedy_match
+
+    doc = json.loads((seq / "vehicles.json").read_text())
+    found = total = 0
+    for path in sorted((seq / "image_0").glob("*.png"))[::every]:
+        truth = [g["box"] for g in doc["frames"].get(str(int(path.stem)), [])
+                 if g["box"][2] - g["box"][0] >= 40 and g["visible_fraction"] >= 0.7]
+        dets = detector.detect(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE))
+        total += len(truth)
+        found += len(_greedy_match(truth, [d.box for d in dets], 0.5))
+    return found, total
 
 
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=20, help="timed calls per configuration")
-    parser.add_argument("--sizes", nargs="+", type=parse_size,
-                        default=[(416, 416), DEFAULT_SIZE, (288, 928), (320, 1024), (384, 1248)])
+    parser.add_argument("--repeats", type=int, default=20, help="timed rounds per size")
+    parser.add_argument("--sizes", nargs="+", type=parse_size, default=[DEFAULT_SIZE, (320, 1024)])
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    parser.add_argument("--synth-sequence", type=Path, default=None,
+                        help="a rendered synthetic sequence (sequences/NN) for recall on its truth")
     parser.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "results")
     args = parser.parse_args(argv)
     data = shared_root() / "data" / "detector"
     frame = cv2.imread(str(data / "kitti_object" / "image_2" / "000001.png"))
-
-    configs = [(size, backend, 1) for size in args.sizes for backend in ("torch", "onnxruntime")]
-    configs += [(DEFAULT_SIZE, backend, 2) for backend in ("torch", "onnxruntime")]
+    calibration = functools.lru_cache(maxsize=4)(synthetic_calibration)
+    kitti06 = [cv2.imread(str(p)) for p in sorted((data / "kitti06_color").glob("*.png"))]
     rows = []
-    with tqdm(total=len(configs) * args.repeats, unit="frame", desc="timing") as bar:
-        for size, backend, threads in configs:
-            bar.set_postfix_str(f"{size[0]}x{size[1]} {backend} {threads}t")
-            detector = Detector(size=size, threads=threads, backend=backend, classes=MATCHABLE)
-            timing = time_detector(detector, frame, args.repeats, bar)
-            quality = None
-            if threads == 1 and backend == "torch":
-                quality = (labelled_recall(detector, data / "kitti_object"),
-                           odometry_counts(detector, data / "kitti06_color"))
-            rows.append((size, backend, threads, timing, quality))
-    torch.set_num_threads(1)
-
+    with tqdm(total=len(args.sizes) * args.repeats, unit="round", desc="timing") as bar:
+        for size in args.sizes:
+            detectors = {v: d for v in args.variants if (d := make_variant(v, size, calibration)) is not None}
+            timing = time_side_by_side(detectors, frame, args.repeats, bar)
+            reference = [detectors[next(iter(detectors))].detect(img) for img in kitti06]
+            for name, detector in detectors.items():
+                found, labelled, _ = labelled_recall(detector, data / "kitti_object")
+                boxes = [detector.detect(img) for img in kitti06]
+                rows.append((size, name, timing[name], f"{found}/{labelled}",
+                             synthetic_recall(detector, args.synth_sequence), agreement(reference, boxes)))
     today = datetime.date.today().isoformat()
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     lines = [
         f"# Detector benchmark, {today}",
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} CPUs, load average {load} at the end (shared with "
-        "other jobs: wall time spreads with the load; CPU time is the process's, all threads). "
-        f"torch {torch.__version__}. Frame: KITTI object 000001 (1242x375, colour), full `Detector.detect` "
-        f"call, {args.repeats} timed calls after 3 warm-up calls. Default size: "
-        f"{DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]}.",
+        f"other jobs). torch {torch.__version__}, one thread everywhere. Frame: KITTI object 000001 "
+        f"(1242x375, colour), full `Detector.detect` call, {args.repeats} interleaved rounds (each variant once "
+        "per round, so load changes hit all alike) after 3 warm-up calls; medians.",
         "",
-        "Recall: labelled KITTI object Car/Truck boxes found with IoU >= 0.5 (classes car/truck/bus, "
-        "score >= 0.3). kitti06: car/truck detections summed over the 5 kitti06_color frames (no labels), "
-        "colour / grey.",
+        "Recall: labelled KITTI object Car/Truck boxes found with IoU >= 0.5 (car/truck/bus, score >= 0.3); "
+        f"synthetic: truth vehicles >= 40 px, >= 70 % visible, every 8th frame of {args.synth_sequence}. "
+        f"Agreement: share of the first variant's ({args.variants[0]}) boxes on the 5 kitti06_color frames "
+        "that the variant matches (same class, IoU >= 0.5). INT8: torchao PT2E, x86 inductor quantizer, "
+        "calibrated on 32 frames of the built-in short synthetic drive.",
         "",
-        "| input HxW | backend | threads | median ms | p95 ms | CPU ms (median) | recall "
-        "| kitti06 colour / grey |",
-        "|---|---|---|---|---|---|---|---|",
+        "| input HxW | variant | median ms | KITTI recall | synthetic recall | agreement |",
+        "|---|---|---|---|---|---|",
     ]
-    misses_by_size = {}
-    for size, backend, threads, t, quality in rows:
-        recall = kitti06 = ""
-        if quality:
-            (found, total, misses), (colour, grey) = quality
-            recall, kitti06 = f"{found}/{total}", f"{colour} / {grey}"
-            misses_by_size[size] = misses
-        lines.append(f"| {size[0]}x{size[1]} | {backend} | {threads} | {t['median']:.1f} | {t['p95']:.1f} | "
-                     f"{t['cpu']:.1f} | {recall} | {kitti06} |")
-    lines += ["", "Missed labelled vehicles per size:", ""]
-    lines += [f"- {h}x{w}: {', '.join(m) or 'none'}" for (h, w), m in misses_by_size.items()]
-    lines += ["", f"Reproduce: `.venv/bin/python bench/bench_detector.py --repeats {args.repeats}`", ""]
+    for size, name, ms, recall, (sf, st), agree in rows:
+        synth = f"{sf}/{st} ({sf / st:.1%})" if st else "-"
+        lines.append(f"| {size[0]}x{size[1]} | {name} | {ms:.1f} | {recall} | {synth} | {agree:.1%} |")
+    lines += ["", f"Reproduce: `.venv/bin/python bench/bench_detector.py {' '.join(argv)}`", ""]
     report = "\n".join(lines)
     args.out.mkdir(parents=True, exist_ok=True)
     target = args.out / f"detector-{today}.md"

@@ -13,7 +13,7 @@ import pytest
 import torch
 from onnx import numpy_helper
 
-from services.detector.detect import Detector, letterbox
+from services.detector.detect import Detector, box_iou, grouped_nms, letterbox
 from services.detector.model import YOLOXNano, num_anchors
 from services.detector.weights import (
     DEFAULT_ONNX_PATH,
@@ -118,7 +118,7 @@ def test_a_missing_convolution_is_refused():
 
 
 def test_detector_rejects_bad_arguments():
-    with pytest.raises(ValueError, match="car, motorcycle, bus, truck"):
+    with pytest.raises(ValueError, match="valid classes .COCO.: person, bicycle, car"):
         Detector(classes=("car", "plane"))
     with pytest.raises(ValueError, match="multiples of 32"):
         Detector(size=(250, 832))
@@ -137,3 +137,40 @@ def test_image_shapes_accepted_and_refused():
         detector.detect(np.zeros((0, 10, 3), np.uint8))
     with pytest.raises(TypeError, match="numpy array"):
         detector.detect([[0, 1], [2, 3]])
+
+
+@pytest.mark.slow
+def test_compiled_detector_runs_eager_until_ready_then_gives_the_same_boxes(monkeypatch):
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(Path.home() / ".cache" / "mopp" / "inductor"))
+    image = cv2.imread(str(shared_path("data", "detector", "kitti_object", "image_2", "000001.png")))
+    eager = Detector(threads=1)
+    compiled = Detector(threads=1, optimise="compile")
+    before = compiled.detect(image)  # answered by eager while the compile runs in its thread
+    assert compiled.compile.wait(timeout=900), f"compile failed: {compiled.compile.error}"
+    after, reference = compiled.detect(image), eager.detect(image)
+    assert [d.cls for d in after] == [d.cls for d in reference] == [d.cls for d in before]
+    for ours, theirs in zip(after, reference):
+        assert ours.score == pytest.approx(theirs.score, abs=1e-3)
+        assert np.allclose(ours.box, theirs.box, atol=0.05)
+    with pytest.raises(ValueError, match="optimise"):
+        Detector(optimise="tensorrt")
+
+
+def test_any_coco_class_can_be_asked_for_a_person_on_a_real_kitti_frame():
+    root = shared_path("data", "detector", "kitti_object")
+    label = (root / "label_2" / "000000.txt").read_text().split()
+    assert label[0] == "Pedestrian"
+    truth = np.array([float(v) for v in label[4:8]])
+    image = cv2.imread(str(root / "image_2" / "000000.png"))
+    detections = Detector(threads=1, classes=("person", "stop sign")).detect(image)
+    people = [d for d in detections if d.cls == "person"]
+    assert len(people) == 1 and box_iou(truth, np.array([people[0].box]))[0] >= 0.7
+
+
+def test_nms_is_class_agnostic_among_vehicles_only():
+    boxes = np.array([[0, 0, 10, 20], [1, 0, 11, 20], [0, 0, 10, 20]], dtype=float)
+    scores = np.array([0.9, 0.5, 0.8])
+    person_on_bicycle = grouped_nms(boxes[[0, 2]], scores[[0, 2]], np.array([0, 1]))  # person, bicycle
+    assert sorted(person_on_bicycle.tolist()) == [0, 1]
+    pickup = grouped_nms(boxes[:2], scores[:2], np.array([2, 7]))  # car and truck on one vehicle
+    assert pickup.tolist() == [0]

@@ -11,9 +11,10 @@ Pipeline (matches the official YOLOX export, see ``assets/PROVENANCE.md``):
 4. Class and score: each anchor takes its best class over *all* 80 classes (so a bus is not reported as a
    lower-scoring truck); score = objectness * class score. Anchors whose best class is not requested or whose
    score is under the threshold are dropped.
-5. Class-agnostic NMS at IoU 0.45 over the four vehicle classes, then only the requested classes are kept:
-   one vehicle gives one box even when two classes both fire on it (a pickup as car 0.80 and truck 0.31 must
-   count once), and it keeps its most likely class whatever classes were requested.
+5. NMS at IoU 0.45, class-agnostic over the four vehicle classes and per class otherwise, then only the
+   requested classes are kept: one vehicle gives one box even when two classes both fire on it (a pickup as
+   car 0.80 and truck 0.31 must count once), and it keeps its most likely class whatever classes were
+   requested. Any of the 80 COCO classes may be requested (``COCO_NAMES``), e.g. ``person``, ``stop sign``.
 
 Default input size: 256x832 (H x W). A 1242x375 KITTI frame becomes 832x251 (r = 0.67). Measured on the
 2-core shared machine (``bench/bench_detector.py``, results in ``bench/results/``): torch eager, one thread,
@@ -24,7 +25,10 @@ twice the time); 320x1024 finds all 3 at about 1.5x the time; 416x416 finds none
 
 from __future__ import annotations
 
+import copy
 import functools
+import os
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +41,19 @@ import torch
 from services.detector.model import STRIDES
 from services.detector.weights import DEFAULT_ONNX_PATH, build_yolox_nano
 
+# The 80 COCO classes in the order of the model's class scores (YOLOX's COCO_CLASSES).
+COCO_NAMES: tuple[str, ...] = (
+    "person", "bicycle", "car", "motorcycle", "airplane", "bus", "train", "truck", "boat", "traffic light",
+    "fire hydrant", "stop sign", "parking meter", "bench", "bird", "cat", "dog", "horse", "sheep", "cow",
+    "elephant", "bear", "zebra", "giraffe", "backpack", "umbrella", "handbag", "tie", "suitcase", "frisbee",
+    "skis", "snowboard", "sports ball", "kite", "baseball bat", "baseball glove", "skateboard", "surfboard",
+    "tennis racket", "bottle", "wine glass", "cup", "fork", "knife", "spoon", "bowl", "banana", "apple",
+    "sandwich", "orange", "broccoli", "carrot", "hot dog", "pizza", "donut", "cake", "chair", "couch",
+    "potted plant", "bed", "dining table", "toilet", "tv", "laptop", "mouse", "remote", "keyboard",
+    "cell phone", "microwave", "oven", "toaster", "sink", "refrigerator", "book", "clock", "vase", "scissors",
+    "teddy bear", "hair drier", "toothbrush",
+)
+COCO_IDS: dict[str, int] = {name: i for i, name in enumerate(COCO_NAMES)}
 COCO_VEHICLE_IDS: dict[str, int] = {"car": 2, "motorcycle": 3, "bus": 5, "truck": 7}
 DEFAULT_SIZE: tuple[int, int] = (256, 832)
 DEFAULT_CLASSES: tuple[str, ...] = ("car", "truck")
@@ -44,6 +61,53 @@ NMS_IOU = 0.45
 PAD_VALUE = 114.0
 
 Backend = Literal["torch", "onnxruntime"]
+Optimise = Literal["eager", "compile"]
+# torch.compile's inductor keeps its generated kernels here, so only the first run on a machine pays the C++
+# build (minutes on 2 loaded cores); later runs load them (seconds). Set before inductor is imported.
+INDUCTOR_CACHE = Path(os.environ.get("MOPP_CACHE", Path.home() / ".cache" / "mopp")) / "inductor"
+
+
+class BackgroundCompile:
+    """A torch module compiled with inductor in a background thread; eager runs until it is ready.
+
+    The first-run compile cost never lands on the caller: :meth:`__call__` uses the eager module until the
+    compiled copy has run once on an example input (in the thread), then switches. The compiled copy is a
+    deep copy, so the thread never traces the module the caller is running. A compile that fails leaves
+    eager in place and keeps the error in :attr:`error`.
+    """
+
+    def __init__(self, module: torch.nn.Module, example: torch.Tensor):
+        os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(INDUCTOR_CACHE))
+        self.eager = module
+        self.compiled: torch.nn.Module | None = None
+        self.error: BaseException | None = None
+        self.ready = threading.Event()
+        self._thread = threading.Thread(target=self._compile, args=(copy.deepcopy(module), example),
+                                        name="detector-compile", daemon=True)
+        self._thread.start()
+
+    def _compile(self, module: torch.nn.Module, example: torch.Tensor) -> None:
+        try:
+            import torch._inductor.config as inductor_config
+
+            inductor_config.freezing = True  # weights are constants: fold and pre-pack them
+            compiled = torch.compile(module, backend="inductor", dynamic=False)
+            with torch.inference_mode():
+                compiled(example)
+            self.compiled = compiled
+        except Exception as exc:  # noqa: BLE001 - any compiler failure: stay on eager, say why
+            self.error = exc
+        finally:
+            self.ready.set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the compile finished (or failed); True when the compiled module is in use."""
+        self.ready.wait(timeout)
+        return self.compiled is not None
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        module = self.compiled if self.compiled is not None else self.eager
+        return module(x)
 
 
 @dataclass(frozen=True)
@@ -70,10 +134,10 @@ def validate_classes(classes: Sequence[str]) -> tuple[str, ...]:
     if isinstance(classes, str):
         classes = (classes,)
     classes = tuple(classes)
-    unknown = [c for c in classes if c not in COCO_VEHICLE_IDS]
+    unknown = [c for c in classes if c not in COCO_IDS]
     if unknown or not classes:
         raise ValueError(
-            f"unknown class(es) {unknown or '(none given)'}; valid classes: {', '.join(COCO_VEHICLE_IDS)}"
+            f"unknown class(es) {unknown or '(none given)'}; valid classes (COCO): {', '.join(COCO_NAMES)}"
         )
     return classes
 
@@ -171,8 +235,10 @@ def postprocess(
     class_scores = raw[:, 5:] * raw[:, 4:5]
     best = class_scores.argmax(axis=1)
     score = class_scores[np.arange(len(best)), best]
-    id_to_name = {cid: name for name, cid in COCO_VEHICLE_IDS.items()}
-    keep = np.isin(best, list(id_to_name)) & (score >= score_threshold)
+    wanted = set(classes)
+    # Vehicles always take part (a car must not come back as a lower-scoring truck), other classes if asked.
+    considered = set(COCO_VEHICLE_IDS.values()) | {COCO_IDS[c] for c in wanted}
+    keep = np.isin(best, list(considered)) & (score >= score_threshold)
     if not keep.any():
         return []
     boxes = decode_boxes(raw, size)[keep] / ratio
@@ -180,12 +246,30 @@ def postprocess(
     boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, img_w)
     boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, img_h)
     score, best = score[keep], best[keep]
-    wanted = set(classes)
     return [
-        Detection(id_to_name[int(best[i])], float(score[i]), tuple(float(v) for v in boxes[i]))
-        for i in nms(boxes, score, nms_iou)
-        if id_to_name[int(best[i])] in wanted
+        Detection(COCO_NAMES[int(best[i])], float(score[i]), tuple(float(v) for v in boxes[i]))
+        for i in grouped_nms(boxes, score, best, nms_iou)
+        if COCO_NAMES[int(best[i])] in wanted
     ]
+
+
+def nms_group(class_id: int) -> int:
+    """NMS group of a COCO class: the vehicles share one (class-agnostic among them), others have their own.
+
+    A person on a bicycle, or a traffic light on its pole by a stop sign, are different objects whose boxes
+    overlap a lot; one pickup scored as car and as truck is one object.
+    """
+    return -1 if class_id in COCO_VEHICLE_IDS.values() else class_id
+
+
+def grouped_nms(boxes: np.ndarray, scores: np.ndarray, class_ids: np.ndarray,
+                iou_threshold: float = NMS_IOU) -> np.ndarray:
+    """:func:`nms` within each :func:`nms_group`; kept indices, highest score first."""
+    groups = np.array([nms_group(int(c)) for c in class_ids])
+    kept = [np.flatnonzero(groups == g)[nms(boxes[groups == g], scores[groups == g], iou_threshold)]
+            for g in np.unique(groups)]
+    order = np.concatenate(kept)
+    return order[np.argsort(-scores[order], kind="stable")]
 
 
 def _onnx_session(path: Path, size: tuple[int, int], threads: int | None):
@@ -216,10 +300,12 @@ def _onnx_session(path: Path, size: tuple[int, int], threads: int | None):
 class Detector:
     """YOLOX-Nano vehicle detector.
 
-    ``size``: network input ``(H, W)``, multiples of 32. ``classes``: subset of car, truck, bus, motorcycle.
+    ``size``: network input ``(H, W)``, multiples of 32. ``classes``: COCO class names (``COCO_NAMES``).
     ``threads``: if given, ``torch.set_num_threads(threads)`` (process-wide) or onnxruntime's intra-op
     threads. ``backend``: ``"torch"`` (our native module, default) or ``"onnxruntime"`` (the shipped file).
-    ``model_path``: the ONNX export to take weights from (default: the shipped asset).
+    ``model_path``: the ONNX export to take weights from (default: the shipped asset). ``optimise``
+    (torch only): ``"eager"``, or ``"compile"``: torch.compile with inductor, built in a background thread
+    (:class:`BackgroundCompile`) with a persistent cache; same outputs to 1e-4 (docs/detector.md).
     """
 
     def __init__(
@@ -232,6 +318,7 @@ class Detector:
         backend: Backend = "torch",
         model_path: str | Path = DEFAULT_ONNX_PATH,
         nms_iou: float = NMS_IOU,
+        optimise: Optimise = "eager",
     ):
         self.size = validate_size(size)
         self.classes = validate_classes(classes)
@@ -241,6 +328,8 @@ class Detector:
             raise ValueError(f"threads must be >= 1 or None, got {threads}")
         if backend not in ("torch", "onnxruntime"):
             raise ValueError(f"backend must be 'torch' or 'onnxruntime', got {backend!r}")
+        if optimise not in ("eager", "compile"):
+            raise ValueError(f"optimise must be 'eager' or 'compile', got {optimise!r}")
         self.score_threshold = float(score_threshold)
         self.nms_iou = float(nms_iou)
         self.backend = backend
@@ -250,6 +339,10 @@ class Detector:
                 torch.set_num_threads(threads)
             # channels_last is ~10 % faster for this depthwise network on CPU (measured, same outputs).
             self._model = build_yolox_nano(model_path).to(self.device, memory_format=torch.channels_last)
+            self.compile: BackgroundCompile | None = None
+            if optimise == "compile":
+                example = torch.full((1, 3, *self.size), PAD_VALUE, device=self.device)
+                self.compile = BackgroundCompile(self._model, example.contiguous(memory_format=torch.channels_last))
         else:
             if self.device.type != "cpu":
                 raise ValueError(f"the onnxruntime backend runs on cpu only, got device {device!r}")
@@ -260,7 +353,8 @@ class Detector:
         if self.backend == "torch":
             with torch.inference_mode():
                 x = torch.from_numpy(batch).to(self.device).contiguous(memory_format=torch.channels_last)
-                return self._model(x).cpu().numpy()
+                forward = self._model if self.compile is None or len(batch) != 1 else self.compile
+                return forward(x).cpu().numpy()
         # The export fixes batch 1 in its Reshape nodes, so run image by image.
         return np.concatenate([self._session.run(None, {"images": img[None]})[0] for img in batch])
 
