@@ -91,6 +91,7 @@ class BackgroundCompile:
             import torch._inductor.config as inductor_config
 
             inductor_config.freezing = True  # weights are constants: fold and pre-pack them
+            inductor_config.compile_threads = 1  # one C++ build at a time: leave the other core to SLAM
             compiled = torch.compile(module, backend="inductor", dynamic=False)
             with torch.inference_mode():
                 compiled(example)
