@@ -216,6 +216,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="count a rendered sequence (sequences/NN) against its truth instead of rendering one")
     ap.add_argument("--cache", type=Path, default=None, help="detections cache (JSON lines) for --sequence-dir")
     ap.add_argument("--keyframe-every", type=int, default=10, help="edge length in frames for --sequence-dir")
+    ap.add_argument("--classes", default="car,truck", help="counted classes for --sequence-dir (COCO names)")
     ap.add_argument("--backend", default="onnxruntime", choices=("torch", "onnxruntime"),
                     help="detector backend for --sequence-dir (same network; onnxruntime is faster)")
     args = ap.parse_args(argv)
@@ -330,8 +331,9 @@ def count_main(args: argparse.Namespace, shown: list[str]) -> int:
     dets = detect_sequence(seq, cache, detector.detect)
     # The rules before issue 12: plain majority class, no height check, counted on confirmation.
     before = {"class_confusion": None, "ground": None, "min_count_width": 0.0, "wide_hits": 0}
-    before_lines, _ = count_report(seq, dets, keyframe_every=args.keyframe_every, **before)
-    after_lines, _ = count_report(seq, dets, keyframe_every=args.keyframe_every)
+    classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
+    before_lines, _ = count_report(seq, dets, classes, keyframe_every=args.keyframe_every, **before)
+    after_lines, _ = count_report(seq, dets, classes, keyframe_every=args.keyframe_every)
     lines = [
         f"# Synthetic counts against per-pass truth ({dt.date.today().isoformat()})", "",
         f"Command: `.venv/bin/python bench/bench_synth.py {' '.join(shown)}`; sequence {seq}, "

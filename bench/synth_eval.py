@@ -29,7 +29,7 @@ from services.detector.counting import EdgeCounter, GroundPlane, relabel_short_t
 from services.detector.detect import Detection
 from services.detector.tracking import iou_matrix
 
-CACHE_CLASSES = ("car", "truck", "bus", "motorcycle")
+CACHE_CLASSES = ("car", "truck", "bus", "motorcycle", "stop sign")
 CACHE_SCORE = 0.1
 
 
@@ -186,7 +186,7 @@ def track_confusion(doc: dict, run: CountRun, min_iou: float = 0.3) -> dict:
     """
     truth = _truth_by_frame(doc)
     pass_of = _pass_of(doc)
-    vehicle_class = {int(v["id"]): v["class"] for v in doc["vehicles"]}
+    vehicle_class = {int(v["id"]): v["class"] for v in [*doc["vehicles"], *doc.get("signs", [])]}
     confusion: dict[str, Counter] = defaultdict(Counter)
     tracks_per_pass: Counter = Counter()
     part: Counter = Counter()

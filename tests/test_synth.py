@@ -103,6 +103,8 @@ def test_vehicle_boxes_lie_inside_the_image(rendered: Path) -> None:
     doc = json.loads((rendered / "sequences" / "00" / "vehicles.json").read_text())
     ids = {v["id"]: v for v in doc["vehicles"]}
     assert ids and all(v["class"] in ("car", "truck") and len(v["size"]) == 3 for v in ids.values())
+    ids.update({s["id"]: s for s in doc["signs"]})
+    assert all(s["class"] == "stop sign" for s in doc["signs"])
     assert sorted(int(k) for k in doc["frames"]) == list(range(FRAMES))
     boxes = [b for frame in doc["frames"].values() for b in frame]
     assert boxes, "no vehicle visible in the first frames of the short route"
@@ -149,7 +151,7 @@ def test_rendered_vehicle_box_matches_projection(town_and_route) -> None:
         pose = route.poses[f]
         world_to_cam = np.linalg.inv(pose)
         for v in renderer.render(pose).vehicles:
-            if v.visible_fraction < 0.9:
+            if v.visible_fraction < 0.9 or v.cls == "stop sign":  # a sign's box is its plate, above its centre
                 continue
             veh = town.vehicles[v.id]
             centre = world_to_cam @ np.array(
@@ -284,3 +286,28 @@ def test_route_follows_kitti_poses_file() -> None:
     corners = np.concatenate([b.footprint for b in town.buildings])
     gap = np.linalg.norm(corners[:, None] - route.positions[None], axis=2).min()
     assert gap > 5.0  # facades start 7.6 m from the street centre, the car drives 1.75 m right of it
+
+
+def test_stop_signs_stand_before_junctions_and_the_detector_finds_them(town_and_route) -> None:
+    """Real detector on rendered frames: a near, unhidden stop sign's true box (its plate) is detected."""
+    from services.detector.detect import Detector, box_iou
+
+    town, route = town_and_route
+    plates = [s for s in town.signs if s.cls == "stop sign"]
+    assert plates and len(town.signs) == 2 * len(plates)  # each sign: plate + pole
+    assert {s.id for s in town.signs}.isdisjoint(v.id for v in town.vehicles)
+    renderer = Renderer(town)
+    detector = Detector(threads=1, classes=("stop sign",))
+    near = found = 0
+    for pose in route.poses[::2]:
+        frame = renderer.render(pose)
+        assert all(v.cls != "sign pole" for v in frame.vehicles)
+        signs = [v for v in frame.vehicles if v.cls == "stop sign" and v.visible_fraction > 0.9
+                 and v.box[2] - v.box[0] >= 70]
+        if not signs:
+            continue
+        boxes = np.array([d.box for d in detector.detect(frame.image)]).reshape(-1, 4)
+        for sign in signs:
+            near += 1
+            found += int(len(boxes) > 0 and box_iou(np.array(sign.box, float), boxes).max() >= 0.5)
+    assert near >= 2 and found >= 0.7 * near, (found, near)

@@ -27,7 +27,7 @@ import numpy as np
 
 from mopp.synth import textures
 from mopp.synth.town import Building, Town
-from mopp.synth.vehicles import Part, shade, shadow_polygon, to_world, vehicle_model
+from mopp.synth.vehicles import UNBOXED_CLASS, Part, shade, shadow_polygon, to_world, vehicle_model
 
 FACADE_PX_PER_M = 25.0
 HAZE_GREY = 190.0
@@ -137,10 +137,11 @@ class Renderer:
         cv2.setRNGSeed(int(town.seed) & 0x7FFFFFFF)
         cv2.randn(noise, 0, noise_sigma)
         self._noise = noise
-        self._models = {v.id: vehicle_model(v) for v in town.vehicles}
+        self._objects = town.objects  # parked vehicles and stop signs, drawn and boxed alike
+        self._models = {v.id: vehicle_model(v) for v in self._objects}
         self._draw_lists: dict[int, _DrawList] = {}
-        self._shadows = {v.id: to_world(v, shadow_polygon(v)) for v in town.vehicles}
-        self._veh_pos = np.array([[v.position[0], v.position[2]] for v in town.vehicles]).reshape(-1, 2)
+        self._shadows = {v.id: to_world(v, shadow_polygon(v)) for v in town.objects}
+        self._veh_pos = np.array([[v.position[0], v.position[2]] for v in town.objects]).reshape(-1, 2)
 
     # --- preparation -------------------------------------------------------------------------------
 
@@ -480,7 +481,7 @@ class Renderer:
         ok &= -local[:, 0] - radius <= (local[:, 1] + radius) * self.tan_l
         idx = np.flatnonzero(ok)
         idx = idx[np.argsort(-dist[idx], kind="stable")]
-        return [(self.town.vehicles[i].id, float(dist[i])) for i in idx]
+        return [(self._objects[i].id, float(dist[i])) for i in idx]
 
     def _draw_shadow(self, img: np.ndarray, vid: int, r_cw: np.ndarray, t_cw: np.ndarray) -> None:
         pc = self._clip_near(self._project(self._shadows[vid], r_cw, t_cw))
@@ -595,10 +596,10 @@ class Renderer:
         drawn: dict[int, tuple[int, tuple[int, int, int, int]]],
     ) -> list[VehicleView]:
         out = []
-        by_id = {v.id: v for v in self.town.vehicles}
+        by_id = {v.id: v for v in self._objects}
         for vid, dist in views:
             total, (x0, y0, x1, y1) = drawn.get(vid, (0, (0, 0, 0, 0)))
-            if total <= 0 or x1 <= x0:
+            if total <= 0 or x1 <= x0 or by_id[vid].cls == UNBOXED_CLASS:
                 continue
             ys, xs = np.nonzero(ids[y0:y1, x0:x1] == vid + 1)
             if not len(xs):

@@ -76,6 +76,12 @@ class Town:
     camera_height: float = CAMERA_HEIGHT
     seed: int = 0
     extra: dict = field(default_factory=dict)
+    signs: list[Vehicle] = field(default_factory=list)  # static objects (cls "stop sign"), ids after vehicles
+
+    @property
+    def objects(self) -> list[Vehicle]:
+        """Everything drawn as a 3-D model: parked vehicles, then signs."""
+        return [*self.vehicles, *self.signs]
 
 
 class TownError(ValueError):
@@ -259,6 +265,44 @@ def place_vehicles(
     return vehicles
 
 
+SIGN_KERB_OFFSET = 0.6  # m from the kerb onto the pavement
+SIGN_BEFORE_JUNCTION = 1.0  # m before the junction zone (the zone reaches 4 m past the crossing kerb)
+
+
+def place_stop_signs(route: Route, rng: np.random.Generator, first_id: int, share: float = 0.5,
+                     grid_res: float = 0.5) -> list[Vehicle]:
+    """Stop signs on the right-hand pavement where a street enters a junction, facing the traffic.
+
+    Each street end at a junction (in each driving direction) gets a sign with probability ``share``; each
+    sign is two objects, its plate (cls "stop sign") and its pole ("sign pole", never in the truth). Ids run
+    from ``first_id`` so they never collide with the vehicles'.
+    """
+    x_min, z_min, x_max, z_max = town_bounds(route)
+    grid = _Grid(x_min, z_min, int((x_max - x_min) / grid_res) + 1, int((z_max - z_min) / grid_res) + 1, grid_res)
+    junction = _intersection_zones(route.streets, grid, ROAD_HALF + 4.0)
+    signs: list[Vehicle] = []
+    for street in route.streets:
+        pts, tan = _densify(street, 0.25)
+        cells = np.round((pts - (grid.x0, grid.z0)) / grid_res).astype(int)
+        inside = junction[cells[:, 1].clip(0, junction.shape[0] - 1), cells[:, 0].clip(0, junction.shape[1] - 1)]
+        back = int(round(SIGN_BEFORE_JUNCTION / 0.25))
+        for k in range(1, len(pts)):
+            for side, entering, at in ((1.0, not inside[k - 1] and inside[k], k - 1 - back),
+                                       (-1.0, inside[k - 1] and not inside[k], k + back)):
+                if not entering or not 0 <= at < len(pts) or rng.random() >= share:
+                    continue
+                t = tan[at]
+                n = side * np.array([t[1], -t[0]])
+                centre = pts[at] + n * (ROAD_HALF + SIGN_KERB_OFFSET)
+                facing = -t if side > 0 else t  # towards the traffic that drives up to the junction
+                where = (float(centre[0]), CAMERA_HEIGHT, float(centre[1]))
+                yaw = float(np.arctan2(facing[0], facing[1]))
+                seed = int(rng.integers(0, 2**31 - 1))
+                for cls, size in (("stop sign", (0.05, 0.8, 2.5)), ("sign pole", (0.06, 0.07, 1.9))):
+                    signs.append(Vehicle(first_id + len(signs), cls, where, yaw, size, 0, seed))
+    return signs
+
+
 def _dashes(poly: np.ndarray, on: float, off: float) -> list[np.ndarray]:
     """Split a polyline into dash segments ``on`` m long separated by ``off`` m gaps."""
     pts, _ = _densify(poly, 0.25)
@@ -342,8 +386,10 @@ def generate_town(
     vehicles: int | None = None,
     density: float = 0.55,
     truck_share: float = 0.12,
+    stop_signs: float = 0.5,
 ) -> Town:
-    """Build the town for ``route`` from ``seed``: ground map, buildings and ``vehicles`` parked vehicles.
+    """Build the town for ``route`` from ``seed``: ground map, buildings, ``vehicles`` parked vehicles and
+    stop signs (``stop_signs``: share of junction entries that get one, see :func:`place_stop_signs`).
 
     ``density``: share of the free kerb slots that get a vehicle when ``vehicles`` is None;
     ``truck_share``: probability that a slot is sized for a truck. Each part draws from its own generator
@@ -354,11 +400,13 @@ def generate_town(
     if not 0.0 <= density <= 1.0 or not 0.0 <= truck_share <= 1.0:
         raise TownError(f"density and truck_share must be in [0, 1], got {density} and {truck_share}")
     ss = np.random.SeedSequence(seed)
-    g_build, g_veh, g_ground = (np.random.default_rng(s) for s in ss.spawn(3))
+    g_build, g_veh, g_ground, g_sign = (np.random.default_rng(s) for s in ss.spawn(4))
+    parked = place_vehicles(route, g_veh, vehicles, truck_share=truck_share, density=density)
     return Town(
         streets=route.streets,
         buildings=place_buildings(route, g_build),
-        vehicles=place_vehicles(route, g_veh, vehicles, truck_share=truck_share, density=density),
+        vehicles=parked,
         ground=paint_ground(route, g_ground),
         seed=seed,
+        signs=place_stop_signs(route, g_sign, first_id=len(parked), share=stop_signs),
     )

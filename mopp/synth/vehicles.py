@@ -1,4 +1,4 @@
-"""Cars and box trucks as shaded 3-D polygon models (drawn through the pinhole camera by the renderer).
+"""Cars, box trucks and stop signs as shaded 3-D polygon models (drawn through the pinhole camera by the renderer).
 
 Why this shape: measured (docs/detector.md, "Drawn vehicles"), YOLOX-Nano finds code-drawn cars when they are
 true 3-D shaded boxes (body + tapered cabin) with dark glass on every cabin face, head/tail lights, a
@@ -438,9 +438,76 @@ def to_world(v: Vehicle, local: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=1)
 
 
+# "STOP" as strokes on a 3 x 5 cell grid per letter: (column, row, columns wide, rows tall), row 0 at the top.
+LETTER_STROKES: dict[str, list[tuple[int, int, int, int]]] = {
+    "S": [(0, 0, 3, 1), (0, 0, 1, 3), (0, 2, 3, 1), (2, 2, 1, 3), (0, 4, 3, 1)],
+    "T": [(0, 0, 3, 1), (1, 0, 1, 5)],
+    "O": [(0, 0, 3, 1), (0, 4, 3, 1), (0, 0, 1, 5), (2, 0, 1, 5)],
+    "P": [(0, 0, 3, 1), (0, 0, 1, 5), (2, 0, 1, 3), (0, 2, 3, 1)],
+}
+UNBOXED_CLASS = "sign pole"  # drawn, occludes, but never reported as an object in the truth
+SIGN_FACE_WIDTH = 0.75  # m across the flats (a common stop sign size)
+SIGN_CENTRE_HEIGHT = 2.1  # m above the ground
+
+
+def _octagon(radius: float, centre_up: float, f: float) -> np.ndarray:
+    """Regular octagon with flat top and sides in the plane ``f``: (8, 3) local points."""
+    angles = np.pi / 8 + np.arange(8) * np.pi / 4
+    return np.stack([radius * np.cos(angles), centre_up + radius * np.sin(angles), np.full(8, f)], axis=1)
+
+
+def _letters(centre_up: float, f: float, flat: float) -> list[Face]:
+    """White "STOP" strokes centred on the sign face (plane ``f``), as coplanar rectangles."""
+    cell = flat * 0.055  # four 3-cell letters with 1-cell gaps span 15 cells: 0.83 of the flat width
+    left, top = -7.5 * cell, centre_up + 2.5 * cell
+    faces = []
+    for k, letter in enumerate("STOP"):
+        x0 = left + 4 * k * cell
+        for col, row, w, h in LETTER_STROKES[letter]:
+            # Seen from the front (looking along -f) the right-hand axis +a points left: mirror the text.
+            a0, a1 = -(x0 + (col + w) * cell), -(x0 + col * cell)
+            u1, u0 = top - row * cell, top - (row + h) * cell
+            faces.append(Face(np.array([(a0, u0, f), (a1, u0, f), (a1, u1, f), (a0, u1, f)], float), 235.0, False))
+    return faces
+
+
+def stop_sign_model(v: Vehicle) -> list[Part]:
+    """A stop sign's octagonal plate facing ``+f`` (white rim, dark red field, "STOP"); its pole is
+    :func:`sign_pole_model`.
+
+    Grey levels follow the luminance of the real colours (red 200/30/30 -> about 80, white -> 235), unshaded
+    so that the sign reads the same in sun and shade. YOLOX-Nano finds a drawn sign of this look from about
+    70 px wide (measured, docs/detector.md).
+    """
+    flat = SIGN_FACE_WIDTH
+    radius = flat / 2 / np.cos(np.pi / 8)
+    up = SIGN_CENTRE_HEIGHT
+    front, back = _octagon(radius, up, 0.03), _octagon(radius, up, 0.0)
+    sides = [np.array([back[i], back[(i + 1) % 8], front[(i + 1) % 8], front[i]]) for i in range(8)]
+    field_ = Face(_octagon(radius * 0.88, up, 0.031), 80.0, False)
+    face = Face(front, 235.0, False, decals=[field_, *_letters(up, 0.032, flat)])
+    return [Part([face, Face(back, 150.0), *(Face(q, 190.0) for q in sides)], np.array([0.0, up, 0.015]))]
+
+
+def sign_pole_model(v: Vehicle) -> list[Part]:
+    """The pole under a sign, a separate object so that the sign's true box is its plate (as in COCO)."""
+    top = SIGN_CENTRE_HEIGHT - SIGN_FACE_WIDTH / 4
+    pole = _box(-0.035, 0.035, 0.0, top, -0.06, 0.0)
+    return [Part([Face(p, 130.0) for p in pole], np.array([0.0, top / 2, -0.03]))]
+
+
+def object_model(v: Vehicle) -> list[Part]:
+    """Local parts of a town object by its class: car, box truck or stop sign."""
+    if v.cls == "stop sign":
+        return stop_sign_model(v)
+    if v.cls == UNBOXED_CLASS:
+        return sign_pole_model(v)
+    return car_model(v) if v.cls == "car" else truck_model(v)
+
+
 def vehicle_model(v: Vehicle) -> list[Part]:
     """The parts of ``v`` in world coordinates (faces and decals converted)."""
-    parts = car_model(v) if v.cls == "car" else truck_model(v)
+    parts = object_model(v)
     for part in parts:
         for face in part.faces:
             face.pts = to_world(v, face.pts)

@@ -33,7 +33,7 @@ from mopp.synth.route import FRAME_DT, ROUTES, Route, named_route, route_from_ki
 from mopp.synth.town import Town, generate_town
 from shared.kitti import write_poses_file
 
-GENERATOR_VERSION = "2.0"  # 2.0: routes by name (short), new truck models, faster PNG settings
+GENERATOR_VERSION = "2.1"  # 2.1: stop signs; 2.0: routes by name (short), new truck models, faster PNG settings
 PNG_FLAGS = [  # fast: Huffman-only zlib (LZ matching gains little on sensor noise), "up" row filter
     cv2.IMWRITE_PNG_COMPRESSION,
     1,
@@ -216,10 +216,10 @@ def hash_seed(seed: int, frame: int, camera: int) -> int:
 
 
 def vehicles_document(town: Town, boxes: dict[int, list[dict]], sequence: str) -> dict:
-    """The vehicles.json content: every vehicle, and frame index -> visible vehicles in the left image."""
+    """The vehicles.json content: every vehicle and stop sign, and frame index -> visible ones (left image)."""
     return {
         "sequence": sequence,
-        "classes": ["car", "truck"],
+        "classes": ["car", "truck", "stop sign"],
         "box_format": "x1 y1 x2 y2 pixels of the visible part, x2/y2 exclusive",
         "vehicles": [
             {
@@ -230,6 +230,11 @@ def vehicles_document(town: Town, boxes: dict[int, list[dict]], sequence: str) -
                 "size": [round(s, 4) for s in v.size],
             }
             for v in town.vehicles
+        ],
+        "signs": [
+            {"id": v.id, "class": v.cls, "position": [round(c, 4) for c in v.position], "yaw": round(v.yaw, 6)}
+            for v in town.signs
+            if v.cls == "stop sign"
         ],
         "frames": {str(i): boxes[i] for i in sorted(boxes)},
     }
