@@ -103,6 +103,7 @@ def iou(a, b) -> float:
 
 def match_frame(truth: list[dict], dets: list, min_width: float, min_visible: float) -> dict:
     """Greedy IoU matching of one frame: eligible truths found/missed, class agreement, false positives."""
+    truth = [t for t in truth if t["class"] in ("car", "truck")]  # the town also has stop signs
     eligible = [
         t for t in truth if t["box"][2] - t["box"][0] >= min_width and t["visible_fraction"] >= min_visible
     ]

@@ -58,6 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start", type=int, help="plan from this keyframe (default: chosen automatically)")
     parser.add_argument("--goal", type=int, help="plan to this keyframe (default: chosen automatically)")
     parser.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
+    parser.add_argument("--classes", default="car,truck",
+                        help="COCO classes the detector counts, each a planner objective (default %(default)s)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,7 +103,8 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
     endpoint = free_endpoint()
     env = dict(os.environ, MOPP_ZENOH_CONNECT=endpoint)
     supervisor = Supervisor.for_services(["router", "planner", "detector", "slam"], endpoint, log, env=env,
-                                         restart=False, log_dir=str(out / "logs"))
+                                         restart=False, log_dir=str(out / "logs"),
+                                         extra_args={"detector": ["--classes", args.classes]})
     t0 = time.perf_counter()
     supervisor.start_all()
     try:
