@@ -219,6 +219,9 @@ class EdgeCounter:
     start a track). ``low_score_threshold``: minimum score to extend a track (``"tracked"`` only).
     ``min_hits`` / ``max_age``: track confirmation and death, in processed frames. ``keep_detections``:
     attach per-frame detections to each :class:`EdgeCount`. ``first_frame``: first frame of the first edge.
+    ``min_count_width`` / ``wide_hits``: a track counts once it had ``wide_hits`` boxes at least that wide (px).
+    ``class_confusion``: P(label | class) for the track class (None: majority). ``ground``: the flat-road
+    height check of truck labels (None: off). ``counted_tracks``: track id -> class counted, for evaluation.
     """
 
     def __init__(
