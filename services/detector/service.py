@@ -47,6 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
     parser.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"))
+    parser.add_argument("--optimise", default="eager", choices=("eager", "compile"),
+                        help="torch: compile with inductor in the background, eager until ready (default %(default)s)")
     parser.add_argument("--with-detections", action="store_true",
                         help="attach per-frame boxes to each edge message (for pictures)")
     add_state_argument(parser)
@@ -69,7 +71,8 @@ class DetectorService:
         # The model reports boxes down to LOW_SCORE so that the tracker's second association stage can
         # keep identities through weak frames; only boxes above --threshold ever start or count a vehicle.
         self.detector = Detector(size=(height, width), score_threshold=min(LOW_SCORE, args.threshold),
-                                 classes=classes, device=args.device, threads=args.threads, backend=args.backend)
+                                 classes=classes, device=args.device, threads=args.threads, backend=args.backend,
+                                 optimise=args.optimise if args.backend == "torch" else "eager")
         self.store = open_store(args, "detector")
         self.published: dict[tuple[int, int], EdgeCounts] = self.recover()
         # After a restart, counting resumes after the last edge already counted; the frames the
