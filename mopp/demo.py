@@ -63,6 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--web-port", type=int, default=None, help="port of the page (default: mopp web's)")
     parser.add_argument("--record", metavar="FILE.mcap",
                         help="record the run (camera, poses, map, the plan) into an MCAP file (needs '.[foxglove]')")
+    parser.add_argument("--classes", default="car,truck",
+                        help="COCO classes the detector counts, each a planner objective (default %(default)s)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -106,7 +108,8 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
     endpoint = free_endpoint()
     env = dict(os.environ, MOPP_ZENOH_CONNECT=endpoint)
     supervisor = Supervisor.for_services(["router", "planner", "detector", "slam"], endpoint, log, env=env,
-                                         restart=False, log_dir=str(out / "logs"))
+                                         restart=False, log_dir=str(out / "logs"),
+                                         extra_args={"detector": ["--classes", args.classes]})
     t0 = time.perf_counter()
     supervisor.start_all()
     try:

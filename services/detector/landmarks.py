@@ -16,7 +16,7 @@ limit gives no point, and so does a range that disagrees with the box's height f
 still counted, only not fused across passes.
 
 A :class:`SightingCollector` follows the tracker: for each track matched on a frame it keeps the camera-frame
-point of its detection (the detection with the highest IoU with the track box), and when the track ends it
+point of the detection matched to it, and when the track ends it
 yields a :class:`Sighting` with the edge the track was counted on and at most ``MAX_OBSERVATIONS`` points,
 the nearest ones (depth error grows with the square of the distance).
 """
@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from services.detector.tracking import BoxDetection, Track, TrackingStep, iou_matrix
+from services.detector.tracking import BoxDetection, Track, TrackingStep
 from shared.camera import StereoCamera
 
 PATCH_FRACTION = 0.5  # of the box width and height, centred
@@ -163,17 +163,13 @@ class SightingCollector:
         self._tracks: dict[int, _TrackPoints] = {}
         self._ready: list[Sighting] = []
 
-    def observe(self, frame_index: int, step: TrackingStep, detections: Sequence[BoxDetection]) -> None:
-        """Record the points of the tracks matched on ``frame_index``; retire the removed ones."""
-        if step.matched and detections:
-            track_boxes = np.array([t.box() for t in step.matched]).reshape(-1, 4)
-            det_boxes = np.array([d.box for d in detections], dtype=np.float64).reshape(-1, 4)
-            best = iou_matrix(track_boxes, det_boxes).argmax(axis=1)
-            for track, j in zip(step.matched, best):
-                entry = self._tracks.setdefault(track.track_id, _TrackPoints(track))
-                point = getattr(detections[int(j)], "point", None)
-                if point is not None:
-                    entry.points.append((frame_index, *point))
+    def observe(self, frame_index: int, step: TrackingStep) -> None:
+        """Record the points of the tracks matched on ``frame_index`` (their detection's); retire the removed."""
+        for track in step.matched:
+            entry = self._tracks.setdefault(track.track_id, _TrackPoints(track))
+            point = getattr(track.last_detection, "point", None)
+            if point is not None:
+                entry.points.append((frame_index, *point))
         for track in step.removed:
             self._retire(track.track_id)
 

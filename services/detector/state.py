@@ -120,11 +120,12 @@ class DetectorState:
 
 
 def load_detector(settings: DetectorSettings, device: str = "cpu", threads: int | None = 1,
-                  backend: str = "torch") -> Detector:
+                  backend: str = "torch", optimise: str = "eager") -> Detector:
     """The model, reporting boxes down to LOW_SCORE so that the tracker's second association stage can keep
     identities through weak frames; only boxes above the threshold ever start or count a vehicle. One
     warm-up inference makes the first real frame fast and a broken model fail now."""
     detector = Detector(size=settings.size, score_threshold=min(LOW_SCORE, settings.threshold),
-                        classes=settings.classes, device=device, threads=threads, backend=backend)
+                        classes=settings.classes, device=device, threads=threads, backend=backend,
+                        optimise=optimise if backend == "torch" else "eager")
     detector.detect(np.zeros((64, 64), np.uint8))
     return detector
