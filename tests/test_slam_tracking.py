@@ -414,3 +414,25 @@ def test_drift_and_relative_errors_of_a_scaled_trajectory() -> None:
     assert list(segments) == [5.0] and segments[5.0][0] == pytest.approx(2.0, rel=0.1)
     with pytest.raises(ValueError, match="40 poses but ground truth has 39"):
         absolute_trajectory_error(estimate, gt[:-1])
+
+
+def fast_pose(i: int, step: float) -> np.ndarray:
+    """``pose_at`` driven at ``step`` metres per frame from the first frame on (a start at speed)."""
+    pose = pose_at(i)
+    pose[2, 3] = step * i
+    return pose
+
+
+@pytest.mark.parametrize("step", [2.0, 3.0])
+def test_a_start_at_speed_needs_no_motion_prior(step: float) -> None:
+    """The first frame after initialisation has no velocity (the prediction is "standing still"): the
+    prior-free check (ORB matching over the whole image, KLT re-seeded from it) must find the true motion,
+    not a fraction of it."""
+    tracker = Tracker(CAMERA)
+    poses = [fast_pose(i, step) for i in range(2)]
+    pairs = [(render(p)[0], render(p, right=True)[0]) for p in poses]
+    tracker.initialise(*pairs[0], pose=poses[0])
+    outcome = tracker.track(*pairs[1])
+    assert outcome.state is TrackingState.OK, outcome.warnings
+    error = np.linalg.inv(poses[1]) @ outcome.pose
+    assert np.linalg.norm(error[:3, 3]) < 0.05 * step, (outcome.pose[:3, 3], outcome.warnings)

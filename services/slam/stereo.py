@@ -67,10 +67,15 @@ class StereoConfig:
     limit of 40 baselines, ~21 m on KITTI). Depth from a noisy disparity is biased long (E[1/d] > 1/E[d]),
     and far points dominate that bias: with them the KITTI 06 clip's steps come out ~3 % long, without
     them within ~1 %. 0 keeps all points.
+    ``far_depth_baselines``: points between ``max_depth_baselines`` and this many baselines are returned
+    apart, in :attr:`StereoFeatures.far` (0: not at all). The tracker uses them only as a fallback when
+    the near points cannot be tracked (fast motion: near points change scale too much between frames for
+    KLT and single-scale descriptors; see docs/slam.md, "fast starts").
     """
 
     min_disparity: float = 1.0
     max_depth_baselines: float = 40.0
+    far_depth_baselines: float = 0.0
     max_disparity: float = 150.0
     max_row_error: float = 1.0
     max_lr_error: float = 1.0
@@ -86,13 +91,15 @@ class StereoFeatures:
     """Left-image features with a valid stereo match: all arrays have the same length N.
 
     ``keypoints`` (N, 2) float32 left pixels; ``descriptors`` (N, 32) uint8 ORB; ``points_cam`` (N, 3)
-    float64 left-camera-frame points; ``disparity`` (N,) pixels.
+    float64 left-camera-frame points; ``disparity`` (N,) pixels. ``far``: the points beyond the depth
+    limit, up to :attr:`StereoConfig.far_depth_baselines` (None when not asked for); not in the arrays.
     """
 
     keypoints: np.ndarray
     descriptors: np.ndarray
     points_cam: np.ndarray
     disparity: np.ndarray
+    far: StereoFeatures | None = None
 
     def __len__(self) -> int:
         return len(self.keypoints)
@@ -249,10 +256,35 @@ def extract_stereo_features(
     keypoints, descriptors = extractor.detect(left)
     points = cv2.KeyPoint_convert(keypoints).reshape(-1, 2) if keypoints else np.zeros((0, 2), np.float32)
     disparity, valid = match_stereo_klt(left, right, points, config)
+    near = valid.copy()
     if config.max_depth_baselines > 0:
         # depth <= k * baseline  <=>  disparity >= fx / k
-        valid &= disparity >= camera.fx / config.max_depth_baselines
-    kept = np.flatnonzero(valid)
+        near &= disparity >= camera.fx / config.max_depth_baselines
+    features = _features(left, camera, extractor, keypoints, descriptors, points, disparity, near)
+    if config.far_depth_baselines > config.max_depth_baselines > 0:
+        far = valid & ~near & (disparity >= camera.fx / config.far_depth_baselines)
+        kept = np.flatnonzero(far)  # no descriptors: the tracker only follows far points with KLT
+        pixels = points[kept].astype(np.float32)
+        features.far = StereoFeatures(
+            keypoints=pixels,
+            descriptors=np.zeros((len(kept), 32), np.uint8),
+            points_cam=camera.backproject(pixels, camera.depth_from_disparity(disparity[kept])),
+            disparity=disparity[kept],
+        )
+    return features
+
+
+def _features(
+    left: np.ndarray,
+    camera: StereoCamera,
+    extractor: OrbExtractor,
+    keypoints: list,
+    descriptors: np.ndarray | None,
+    points: np.ndarray,
+    disparity: np.ndarray,
+    keep: np.ndarray,
+) -> StereoFeatures:
+    kept = np.flatnonzero(keep)
     if descriptors is None:
         pixels, descriptors = extractor.describe(left, [keypoints[i] for i in kept])
     else:

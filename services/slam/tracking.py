@@ -60,6 +60,12 @@ class TrackerConfig:
     (a car cannot change its velocity by 4 m per 0.1 s). ``min_image_std``: a frame whose intensity
     standard deviation is below this is treated as blank (covered lens, dropped frame).
     ``min_reinit_points``: stereo points needed to restart tracking from a frame.
+    ``check_jump_m`` / ``check_jump_deg``: a KLT pose this far from the constant-velocity prior (or no
+    prior at all) triggers the prior-free check (ORB matching over the whole image + PnP, see
+    :meth:`Tracker._prior_doubt`); ``max_speed_m``: the largest motion per frame believed when there is no
+    prior (8 m per 0.1 s = 288 km/h); ``pnp_prior_free_iterations``: RANSAC iterations without a guess;
+    ``min_seed_inliers``: a descriptor pose with fewer inliers than ``min_inliers`` but at least this many
+    is not accepted but still seeds KLT (which then has to reach ``min_inliers`` on its own).
     """
 
     klt_window: int = 21
@@ -75,8 +81,13 @@ class TrackerConfig:
     max_jump_deg: float = 20.0
     min_image_std: float = 2.0
     min_reinit_points: int = 80
+    check_jump_m: float = 0.3
+    check_jump_deg: float = 2.0
+    max_speed_m: float = 8.0
+    pnp_prior_free_iterations: int = 1000
+    min_seed_inliers: int = 15
     features: FeatureConfig = field(default_factory=FeatureConfig)
-    stereo: StereoConfig = field(default_factory=StereoConfig)
+    stereo: StereoConfig = field(default_factory=lambda: StereoConfig(far_depth_baselines=80.0))
 
 
 @dataclass
@@ -97,6 +108,77 @@ class TrackOutcome:
 
 
 @dataclass
+class _Candidate:
+    """One pose hypothesis for a frame: where it came from, its 3-D/2-D correspondences and PnP inliers.
+
+    ``pose``: camera-to-world; ``cam_from_ref``: the reference camera frame -> this camera;
+    ``points`` (N, 3) in the reference camera frame, ``pixels`` (N, 2) in the current image, ``mask``
+    (N,) the PnP inliers; ``failure`` says why there is no usable pose (then ``pose`` is None).
+    """
+
+    source: str
+    pose: np.ndarray | None
+    cam_from_ref: np.ndarray | None
+    points: np.ndarray
+    pixels: np.ndarray
+    mask: np.ndarray | None
+    inliers: int
+    rms_px: float
+    failure: str | None = None
+    seed: np.ndarray | None = None  # the PnP pose even when rejected for too few inliers (a KLT seed)
+
+    @classmethod
+    def failed(
+        cls, source: str, why: str, points: np.ndarray | None = None, pixels: np.ndarray | None = None
+    ) -> _Candidate:
+        """No pose; ``points``/``pixels``: the correspondences it had, if any (a later candidate may use
+        them)."""
+        points = np.zeros((0, 3)) if points is None else points
+        pixels = np.zeros((0, 2)) if pixels is None else pixels
+        return cls(source, None, None, points, pixels, None, 0, float("inf"), why)
+
+
+def reprojection_errors(
+    cam_from_ref: np.ndarray, points: np.ndarray, pixels: np.ndarray, K: np.ndarray
+) -> np.ndarray:
+    """Pixel distance between ``pixels`` and ``points`` (reference frame) projected at ``cam_from_ref``;
+    points behind the camera get an infinite error."""
+    cam = points @ cam_from_ref[:3, :3].T + cam_from_ref[:3, 3]
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (cam[:, :2] / z[:, None]) * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+        error = np.linalg.norm(uv - pixels, axis=1)
+    return np.where(z > 1e-6, error, np.inf)
+
+
+def select_candidate(candidates: list[_Candidate], K: np.ndarray, threshold_px: float) -> _Candidate | None:
+    """The candidate whose pose explains most of *all* candidates' correspondences (within
+    ``threshold_px``), ties (within 5 %) broken by the lower RMS reprojection error of those inliers.
+
+    Scoring on the pooled correspondences lets a descriptor-matched pose and a KLT pose be compared on the
+    same evidence: a KLT run seeded by a wrong prior converges on a partial, self-consistent subset that
+    the other candidates' matches contradict. Returns None when no candidate has a pose.
+    """
+    usable = [c for c in candidates if c.failure is None and c.pose is not None]
+    if not usable:
+        return None
+    pool_points = np.concatenate([c.points for c in usable])
+    pool_pixels = np.concatenate([c.pixels for c in usable])
+    scored = []
+    for cand in usable:
+        errors = reprojection_errors(cand.cam_from_ref, pool_points, pool_pixels, K)
+        inside = errors <= threshold_px
+        rms = float(np.sqrt(np.mean(errors[inside] ** 2))) if inside.any() else float("inf")
+        scored.append((int(inside.sum()), rms, cand))
+    scored.sort(key=lambda item: -item[0])
+    best_count, best_rms, best = scored[0]
+    for count, rms, cand in scored[1:]:
+        if count >= 0.95 * best_count and rms < best_rms:
+            best_count, best_rms, best = count, rms, cand
+    return best
+
+
+@dataclass
 class _Reference:
     """The reference keyframe's 3-D points still tracked, and where they were in the last good frame."""
 
@@ -106,6 +188,9 @@ class _Reference:
     initial_count: int
     all_points: np.ndarray  # (M, 3) every stereo point of the keyframe, for relocalisation
     all_descriptors: np.ndarray  # (M, 32) their ORB descriptors
+    far_points: np.ndarray  # (F, 3) points beyond the depth limit (fallback for fast motion)
+    far_uv: np.ndarray  # (F, 2) float32, where they are in the keyframe's image
+    image: np.ndarray  # the keyframe's left image (far points are tracked from it)
 
 
 def check_frame(image: object, shape: tuple[int, int] | None, min_std: float) -> str | None:
@@ -159,6 +244,7 @@ class Tracker:
         self._frames_since_source = 0
         self._lost = False
         self._frames_lost = 0
+        self._velocity_known = False  # False until a frame after (re)initialisation was tracked
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
 
     @property
@@ -180,6 +266,7 @@ class Tracker:
         """
         self._pose = np.array(pose, dtype=np.float64)
         self._source_pose, self._frames_since_source = self._pose, 0
+        far = features.far
         self._reference = _Reference(
             pose=np.array(pose, dtype=np.float64),
             points_ref=np.asarray(features.points_cam, dtype=np.float64),
@@ -187,6 +274,10 @@ class Tracker:
             initial_count=len(features),
             all_points=np.asarray(features.points_cam, dtype=np.float64),
             all_descriptors=features.descriptors,
+            far_points=np.zeros((0, 3)) if far is None else np.asarray(far.points_cam, dtype=np.float64),
+            far_uv=np.zeros((0, 2), np.float32) if far is None else np.ascontiguousarray(far.keypoints,
+                                                                                       dtype=np.float32),
+            image=left,
         )
         self._last_image = left
 
@@ -199,6 +290,7 @@ class Tracker:
             if len(features) >= self.config.min_reinit_points:
                 self.set_reference(pose, features, left)
                 self._pose, self._lost = pose, False
+                self._velocity_known = False
                 return TrackOutcome(
                     pose, TrackingState.OK, len(features), [], reinitialised=True, features=features
                 )
@@ -227,25 +319,68 @@ class Tracker:
         if problem is not None:
             return self._lose(predicted, [f"left {problem}"], None, None)
         assert isinstance(left, np.ndarray)
-        pose, inliers, failure = self._track_reference(left, predicted, self.config.klt_levels)
-        if failure is None:
-            return self._accept(left, pose, inliers)
-        if self.config.klt_retry_levels > self.config.klt_levels:
-            # a bad prediction (unknown velocity, sudden speed change) needs a coarser pyramid level
-            pose, inliers, retry_failure = self._track_reference(
-                left, predicted, self.config.klt_retry_levels
-            )
-            if retry_failure is None:
-                note = f"KLT tracking failed ({failure}); tracked with {self.config.klt_retry_levels} levels"
-                return self._accept(left, pose, inliers, [note])
-            failure = f"{failure}; with {self.config.klt_retry_levels} levels: {retry_failure}"
-        pose, inliers, reloc_failure = self._relocalise(left, predicted)
-        if reloc_failure is None:
-            note = f"KLT tracking failed ({failure}); relocalised by ORB matching with {inliers} inliers"
-            return self._accept(left, pose, inliers, [note])
-        failure = f"{failure}; relocalisation: {reloc_failure}"
+        klt = self._klt_candidate(left, predicted, self.config.klt_levels, "klt")
+        why = self._prior_doubt(klt, predicted)
+        if why is None:
+            return self._commit(left, klt, [])
+        candidates = [klt] + self._prior_free_candidates(left, predicted, klt)
+        best = select_candidate(candidates, self.camera.K, self.config.ransac_reprojection_px)
+        if best is not None:
+            return self._commit(left, best, self._choice_notes(why, klt, best))
+        failure = "; ".join(f"{c.source}: {c.failure}" for c in candidates if c.failure)
         right_ok = self._image_problem(right) is None
         return self._lose(predicted, [failure], left, right if right_ok else None)  # type: ignore[arg-type]
+
+    def _prior_doubt(self, klt: _Candidate, predicted: np.ndarray) -> str | None:
+        """Why the constant-velocity prior (and the KLT result seeded by it) needs checking, or None.
+
+        The prior is unknown right after (re)initialisation and after a loss; it is wrong when KLT failed
+        or when KLT's pose is far from it (a start or a stop: a car cannot change its per-frame motion by
+        ``check_jump_m`` in 0.1 s, so such a jump means the KLT seeds were off and KLT may have converged
+        on a partial solution).
+        """
+        if not self._velocity_known:
+            return "no motion prior yet"
+        if klt.failure is not None:
+            return f"KLT failed ({klt.failure})"
+        jump = np.linalg.inv(predicted) @ klt.pose
+        jump_m, jump_deg = float(np.linalg.norm(jump[:3, 3])), rotation_angle_deg(jump)
+        if jump_m > self.config.check_jump_m or jump_deg > self.config.check_jump_deg:
+            return f"KLT is {jump_m:.2f} m / {jump_deg:.1f} deg off the constant-velocity prior"
+        return None
+
+    def _prior_free_candidates(
+        self, left: np.ndarray, predicted: np.ndarray, klt: _Candidate
+    ) -> list[_Candidate]:
+        """Poses that do not depend on the motion prior: ORB matching over the whole image + PnP, then KLT
+        re-seeded with that pose (accurate tracks where the descriptor matches are few); when the
+        descriptors fail too, KLT with a deeper pyramid (a coarse search around the prior)."""
+        cands = []
+        orb = self._descriptor_candidate(left, predicted)
+        cands.append(orb)
+        seed = orb.pose if orb.pose is not None else orb.seed  # a few correct matches still seed KLT well
+        if seed is not None:
+            cands.append(self._klt_candidate(left, seed, self.config.klt_levels, "klt-reseeded"))
+        if seed is None and self._velocity_known:
+            seed = predicted
+        if seed is not None and all(c.failure is not None for c in cands + [klt]):
+            # Far points only as a fallback (their stereo depth is biased long on real images, stereo.py)
+            # and only from a seed worth the name: KLT from a wrong seed converges on a wrong pose.
+            cands.append(self._far_candidate(left, seed, klt))
+        if all(c.failure is not None for c in cands + [klt]) and \
+                self.config.klt_retry_levels > self.config.klt_levels:
+            cands.append(self._klt_candidate(left, predicted, self.config.klt_retry_levels, "klt-deep"))
+        return cands
+
+    @staticmethod
+    def _choice_notes(why: str, klt: _Candidate, best: _Candidate) -> list[str]:
+        if best.source == "klt":
+            return []  # the check confirmed the prior-seeded KLT: nothing to report
+        if best.source == "descriptors" and klt.failure is not None:
+            return [f"KLT tracking failed ({klt.failure}); relocalised by ORB matching with "
+                    f"{best.inliers} inliers"]
+        return [f"{why}; kept the {best.source} pose ({best.inliers} inliers, "
+                f"{best.rms_px:.2f} px)"]
 
     # ----------------------------------------------------------------------------------------------
     def image_problem(self, image: object) -> str | None:
@@ -259,17 +394,16 @@ class Tracker:
     def _predicted_pose(self) -> np.ndarray:
         return self._pose @ self._velocity
 
-    def _track_reference(
-        self, left: np.ndarray, predicted: np.ndarray, levels: int
-    ) -> tuple[np.ndarray, int, str | None]:
-        """KLT the reference points into ``left`` and solve PnP; returns (pose, inliers, failure or None)."""
+    def _klt_candidate(self, left: np.ndarray, seed_pose: np.ndarray, levels: int, source: str) -> _Candidate:
+        """KLT the reference's tracked points into ``left``, seeded by their projections at ``seed_pose``,
+        and solve PnP (no state changes: :meth:`_commit` applies the chosen candidate)."""
         ref, cfg = self._reference, self.config
         assert ref is not None and self._last_image is not None
         if len(ref.points_ref) < cfg.min_inliers:
-            return predicted, 0, f"only {len(ref.points_ref)} reference points left"
-        cam_from_ref_pred = np.linalg.inv(predicted) @ ref.pose
+            return _Candidate.failed(source, f"only {len(ref.points_ref)} reference points left")
+        cam_from_ref_seed = np.linalg.inv(seed_pose) @ ref.pose
         uv_pred, depth = self.camera.project(
-            ref.points_ref @ cam_from_ref_pred[:3, :3].T + cam_from_ref_pred[:3, 3]
+            ref.points_ref @ cam_from_ref_seed[:3, :3].T + cam_from_ref_seed[:3, 3]
         )
         usable = self.camera.in_image(uv_pred) & (depth > 0)
         guess = np.where(usable[:, None], uv_pred, ref.uv_last).astype(np.float32)
@@ -286,27 +420,105 @@ class Tracker:
         tracked = tracked.reshape(-1, 2)
         ok = status.reshape(-1).astype(bool) & self.camera.in_image(tracked)
         if ok.sum() < cfg.min_inliers:
-            return predicted, 0, f"only {int(ok.sum())} points tracked by KLT (need {cfg.min_inliers})"
+            return _Candidate.failed(source, f"only {int(ok.sum())} points tracked (need {cfg.min_inliers})")
+        points, pixels = ref.points_ref[ok], tracked[ok].astype(np.float64)
+        pose, mask = self._solve_pnp(points, pixels, cam_from_ref_seed, ref.pose)
+        return self._gated(source, pose, mask, points, pixels, seed_pose, 1.0)
 
-        pose, inlier_mask = self._solve_pnp(ref.points_ref[ok], tracked[ok], cam_from_ref_pred, ref.pose)
+    def _far_candidate(self, left: np.ndarray, seed_pose: np.ndarray, klt: _Candidate) -> _Candidate:
+        """PnP on the reference's far points (KLT from the keyframe's image, seeded at ``seed_pose``) plus
+        the near points KLT kept; far points barely change scale when the car moves fast."""
+        ref, cfg = self._reference, self.config
+        assert ref is not None
+        if len(ref.far_points) == 0:
+            return _Candidate.failed("far", "no far points")
+        cam_from_ref_seed = np.linalg.inv(seed_pose) @ ref.pose
+        uv_pred, depth = self.camera.project(
+            ref.far_points @ cam_from_ref_seed[:3, :3].T + cam_from_ref_seed[:3, 3]
+        )
+        usable = self.camera.in_image(uv_pred) & (depth > 0)
+        if usable.sum() < 6:
+            return _Candidate.failed("far", "the far points left the view")
+        tracked, status, _ = cv2.calcOpticalFlowPyrLK(
+            ref.image,
+            left,
+            ref.far_uv[usable].reshape(-1, 1, 2),
+            uv_pred[usable].astype(np.float32).reshape(-1, 1, 2),
+            winSize=(cfg.klt_window, cfg.klt_window),
+            maxLevel=cfg.klt_levels,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.klt_iterations, 0.03),
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )
+        tracked = tracked.reshape(-1, 2)
+        ok = status.reshape(-1).astype(bool) & self.camera.in_image(tracked)
+        points, pixels = ref.far_points[usable][ok], tracked[ok].astype(np.float64)
+        if klt.mask is not None:  # KLT's near inliers, when it had a pose (its other tracks are mostly wrong)
+            points = np.concatenate([points, klt.points[klt.mask]])
+            pixels = np.concatenate([pixels, klt.pixels[klt.mask]])
+        if len(points) < cfg.min_inliers:
+            return _Candidate.failed("far", f"only {len(points)} points tracked (need {cfg.min_inliers})")
+        pose, mask = self._solve_pnp(points, pixels, cam_from_ref_seed, ref.pose)
+        return self._gated("far", pose, mask, points, pixels, seed_pose, 1.0)
+
+    def _descriptor_candidate(self, left: np.ndarray, predicted: np.ndarray) -> _Candidate:
+        """Match ORB descriptors of ``left`` against all the reference keyframe's points, then PnP.
+
+        Needs no motion prior: brute-force Hamming over the whole image with Lowe's ratio test (0.8), then
+        P3P-RANSAC without an initial guess (4-point samples: at a 3 m/frame start only ~25 % of the
+        ratio-test matches are right, where 5-point EPnP samples would need ~10x the iterations).
+        The motion gate around the prediction grows with the frames lost and is widened to
+        ``max_speed_m`` when the prior is unknown.
+        """
+        ref, cfg = self._reference, self.config
+        assert ref is not None
+        pixels, descriptors = self.extractor.extract(left)
+        if len(pixels) < cfg.min_inliers or len(ref.all_descriptors) < 2:
+            return _Candidate.failed("descriptors", f"only {len(pixels)} features in the frame")
+        pairs = self._matcher.knnMatch(descriptors, ref.all_descriptors, k=2)
+        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
+        if len(good) < cfg.min_seed_inliers:  # fewer than min_inliers may still give a KLT seed
+            return _Candidate.failed("descriptors", f"only {len(good)} descriptor matches")
+        query = np.array([m.queryIdx for m in good])
+        train = np.array([m.trainIdx for m in good])
+        points, uv = ref.all_points[train], pixels[query].astype(np.float64)
+        cam_from_ref_pred = np.linalg.inv(predicted) @ ref.pose
+        pose, mask = self._solve_pnp(points, uv, cam_from_ref_pred, ref.pose, use_guess=False)
+        if not self._velocity_known:
+            gate = max(1.0 + self._frames_lost, cfg.max_speed_m / cfg.max_jump_m)
+        else:
+            gate = 1.0 + self._frames_lost
+        return self._gated("descriptors", pose, mask, points, uv, predicted, gate)
+
+    def _gated(
+        self,
+        source: str,
+        pose: np.ndarray | None,
+        mask: np.ndarray,
+        points: np.ndarray,
+        pixels: np.ndarray,
+        expected: np.ndarray,
+        gate: float,
+    ) -> _Candidate:
+        """A PnP result as a candidate: failed when too few inliers or too far from ``expected``."""
+        cfg = self.config
         if pose is None:
-            return predicted, 0, "PnP-RANSAC found no pose"
-        n_inliers = int(inlier_mask.sum())
-        if n_inliers < cfg.min_inliers or n_inliers < cfg.min_inlier_ratio * ok.sum():
-            return predicted, n_inliers, f"only {n_inliers} PnP inliers of {int(ok.sum())} tracks"
-        jump = np.linalg.inv(predicted) @ pose
+            return _Candidate.failed(source, "PnP-RANSAC found no pose", points, pixels)
+        n_inliers = int(mask.sum())
+        if n_inliers < cfg.min_inliers or n_inliers < cfg.min_inlier_ratio * len(points):
+            weak = _Candidate.failed(source, f"only {n_inliers} PnP inliers of {len(points)}", points, pixels)
+            weak.seed = pose if n_inliers >= cfg.min_seed_inliers else None
+            return weak
+        jump = np.linalg.inv(expected) @ pose
         jump_m, jump_deg = float(np.linalg.norm(jump[:3, 3])), rotation_angle_deg(jump)
-        if jump_m > cfg.max_jump_m or jump_deg > cfg.max_jump_deg:
-            return (
-                predicted,
-                n_inliers,
-                f"implausible motion: {jump_m:.2f} m / {jump_deg:.1f} deg off the prediction",
+        if jump_m > cfg.max_jump_m * gate or jump_deg > cfg.max_jump_deg:
+            return _Candidate.failed(
+                source, f"implausible motion: {jump_m:.2f} m / {jump_deg:.1f} deg off the prediction",
+                points, pixels,
             )
-
-        keep = np.flatnonzero(ok)[inlier_mask]
-        ref.points_ref = ref.points_ref[keep]
-        ref.uv_last = np.ascontiguousarray(tracked[keep], dtype=np.float32)
-        return pose, n_inliers, None
+        cam_from_ref = np.linalg.inv(pose) @ self._reference.pose  # type: ignore[union-attr]
+        errors = reprojection_errors(cam_from_ref, points[mask], pixels[mask], self.camera.K)
+        rms = float(np.sqrt(np.mean(errors**2)))
+        return _Candidate(source, pose, cam_from_ref, points, pixels, mask, n_inliers, rms)
 
     def _solve_pnp(
         self,
@@ -327,10 +539,11 @@ class Tracker:
             rvec=rvec,
             tvec=tvec,
             useExtrinsicGuess=use_guess,
-            iterationsCount=cfg.ransac_iterations,
+            iterationsCount=cfg.ransac_iterations if use_guess else cfg.pnp_prior_free_iterations,
             reprojectionError=cfg.ransac_reprojection_px,
             confidence=cfg.ransac_confidence,
-            flags=cv2.SOLVEPNP_ITERATIVE,
+            # with a guess: iterative LM from it; without: minimal 4-point AP3P samples
+            flags=cv2.SOLVEPNP_ITERATIVE if use_guess else cv2.SOLVEPNP_AP3P,
         )
         if not found or inliers is None or len(inliers) < 6:
             return None, np.zeros(len(points), dtype=bool)
@@ -343,40 +556,13 @@ class Tracker:
         cam_from_ref = _from_rt(rvec, tvec)
         return ref_pose @ np.linalg.inv(cam_from_ref), mask
 
-    def _relocalise(self, left: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, int, str | None]:
-        """Match ORB descriptors of ``left`` against all the reference keyframe's points, then PnP.
-
-        Used when KLT fails (after a dropped or corrupt frame the last good image may be far behind).
-        Brute-force Hamming with Lowe's ratio test (0.8); the motion gate grows with the frames lost.
-        Returns (pose, inliers, failure or None); on success the reference tracks the inliers from now on.
-        """
-        ref, cfg = self._reference, self.config
-        assert ref is not None
-        pixels, descriptors = self.extractor.extract(left)
-        if len(pixels) < cfg.min_inliers or len(ref.all_descriptors) < 2:
-            return predicted, 0, f"only {len(pixels)} features in the frame"
-        pairs = self._matcher.knnMatch(descriptors, ref.all_descriptors, k=2)
-        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
-        if len(good) < cfg.min_inliers:
-            return predicted, 0, f"only {len(good)} descriptor matches"
-        query = np.array([m.queryIdx for m in good])
-        train = np.array([m.trainIdx for m in good])
-        points, uv = ref.all_points[train], pixels[query].astype(np.float64)
-        cam_from_ref_pred = np.linalg.inv(predicted) @ ref.pose
-        pose, mask = self._solve_pnp(points, uv, cam_from_ref_pred, ref.pose, use_guess=False)
-        n_inliers = int(mask.sum())
-        if pose is None or n_inliers < cfg.min_inliers:
-            return predicted, n_inliers, f"only {n_inliers} PnP inliers of {len(good)} matches"
-        jump = np.linalg.inv(predicted) @ pose
-        scale = 1 + self._frames_lost
-        if (
-            np.linalg.norm(jump[:3, 3]) > cfg.max_jump_m * scale
-            or rotation_angle_deg(jump) > cfg.max_jump_deg
-        ):
-            return predicted, n_inliers, "implausible motion"
-        ref.points_ref = points[mask]
-        ref.uv_last = np.ascontiguousarray(uv[mask], dtype=np.float32)
-        return pose, n_inliers, None
+    def _commit(self, left: np.ndarray, cand: _Candidate, notes: list[str]) -> TrackOutcome:
+        """Track the chosen candidate's inliers from now on and accept its pose."""
+        ref = self._reference
+        assert ref is not None and cand.pose is not None and cand.mask is not None
+        ref.points_ref = cand.points[cand.mask]
+        ref.uv_last = np.ascontiguousarray(cand.pixels[cand.mask], dtype=np.float32)
+        return self._accept(left, cand.pose, cand.inliers, notes)
 
     def _accept(
         self, left: np.ndarray, pose: np.ndarray, inliers: int, notes: list[str] | None = None
@@ -388,6 +574,7 @@ class Tracker:
         self._source_pose, self._frames_since_source = pose, 0
         self._pose, self._lost = pose, False
         self._frames_lost = 0
+        self._velocity_known = True
         self._last_image = left
         warnings = list(notes or [])
         if state is TrackingState.RECOVERED:
@@ -404,6 +591,7 @@ class Tracker:
         """Report LOST at the predicted pose; restart the reference from this frame when it has structure."""
         self._pose, self._lost = predicted, True
         self._frames_lost += 1
+        self._velocity_known = False  # the next frame is checked without trusting the old velocity
         warnings = [f"tracking lost: {w}" for w in warnings]
         if left is None or right is None:
             return TrackOutcome(predicted, TrackingState.LOST, 0, warnings)
