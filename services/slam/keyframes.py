@@ -32,7 +32,10 @@ class Keyframe:
     per-frame camera-centre displacements); 0 for the first keyframe.
     ``extra`` holds diagnostics: ``reason`` (why it was inserted), ``state`` (tracking state of the
     frame), ``reinitialised`` (True when tracking was lost and restarted at this frame: its pose is then a
-    constant-velocity guess, not a measurement), ``tracked`` (PnP inliers against the previous keyframe).
+    constant-velocity guess, not a measurement), ``tracked`` (PnP inliers against the previous keyframe),
+    ``tracked_from`` (``(reference keyframe id, feature indices (K,), pixels (K, 2))``: the reference's
+    features as KLT tracked them into this keyframe's image, which the local bundle adjustment uses as
+    sub-pixel observations; absent on keyframes that restart tracking).
     """
 
     id: int

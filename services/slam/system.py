@@ -296,8 +296,11 @@ class SlamSystem:
             elif reason is not None:
                 features = self.tracker.stereo_features(left, right)
                 if len(features) >= self.config.tracker.min_reinit_points:
+                    # the reference's points as KLT saw them here: observations for the local BA
+                    seen = (self._reference_id, *self.tracker.tracked_observations())
                     self.tracker.set_reference(outcome.pose, features, left)
                     keyframe = self._insert_keyframe(index, timestamp, outcome.pose, features, left, reason)
+                    keyframe.extra["tracked_from"] = seen
                 else:
                     warnings.append(f"keyframe wanted ({reason}) but only {len(features)} stereo points")
         if keyframe is not None:

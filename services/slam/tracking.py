@@ -126,6 +126,7 @@ class _Candidate:
     rms_px: float
     failure: str | None = None
     seed: np.ndarray | None = None  # the PnP pose even when rejected for too few inliers (a KLT seed)
+    index: np.ndarray | None = None  # (N,) feature index in the reference keyframe per point, -1: far point
 
     @classmethod
     def failed(
@@ -185,6 +186,7 @@ class _Reference:
     pose: np.ndarray  # camera-to-world of the reference keyframe
     points_ref: np.ndarray  # (N, 3) in the reference camera frame
     uv_last: np.ndarray  # (N, 2) float32 in the last good image
+    index: np.ndarray  # (N,) which keyframe feature each tracked point is (-1: a far point)
     initial_count: int
     all_points: np.ndarray  # (M, 3) every stereo point of the keyframe, for relocalisation
     all_descriptors: np.ndarray  # (M, 32) their ORB descriptors
@@ -271,6 +273,7 @@ class Tracker:
             pose=np.array(pose, dtype=np.float64),
             points_ref=np.asarray(features.points_cam, dtype=np.float64),
             uv_last=np.ascontiguousarray(features.keypoints, dtype=np.float32),
+            index=np.arange(len(features)),
             initial_count=len(features),
             all_points=np.asarray(features.points_cam, dtype=np.float64),
             all_descriptors=features.descriptors,
@@ -423,7 +426,7 @@ class Tracker:
             return _Candidate.failed(source, f"only {int(ok.sum())} points tracked (need {cfg.min_inliers})")
         points, pixels = ref.points_ref[ok], tracked[ok].astype(np.float64)
         pose, mask = self._solve_pnp(points, pixels, cam_from_ref_seed, ref.pose)
-        return self._gated(source, pose, mask, points, pixels, seed_pose, 1.0)
+        return self._gated(source, pose, mask, points, pixels, seed_pose, 1.0, ref.index[ok])
 
     def _far_candidate(self, left: np.ndarray, seed_pose: np.ndarray, klt: _Candidate) -> _Candidate:
         """PnP on the reference's far points (KLT from the keyframe's image, seeded at ``seed_pose``) plus
@@ -452,13 +455,15 @@ class Tracker:
         tracked = tracked.reshape(-1, 2)
         ok = status.reshape(-1).astype(bool) & self.camera.in_image(tracked)
         points, pixels = ref.far_points[usable][ok], tracked[ok].astype(np.float64)
+        index = np.full(len(points), -1)
         if klt.mask is not None:  # KLT's near inliers, when it had a pose (its other tracks are mostly wrong)
             points = np.concatenate([points, klt.points[klt.mask]])
             pixels = np.concatenate([pixels, klt.pixels[klt.mask]])
+            index = np.concatenate([index, klt.index[klt.mask]])
         if len(points) < cfg.min_inliers:
             return _Candidate.failed("far", f"only {len(points)} points tracked (need {cfg.min_inliers})")
         pose, mask = self._solve_pnp(points, pixels, cam_from_ref_seed, ref.pose)
-        return self._gated("far", pose, mask, points, pixels, seed_pose, 1.0)
+        return self._gated("far", pose, mask, points, pixels, seed_pose, 1.0, index)
 
     def _descriptor_candidate(self, left: np.ndarray, predicted: np.ndarray) -> _Candidate:
         """Match ORB descriptors of ``left`` against all the reference keyframe's points, then PnP.
@@ -487,7 +492,7 @@ class Tracker:
             gate = max(1.0 + self._frames_lost, cfg.max_speed_m / cfg.max_jump_m)
         else:
             gate = 1.0 + self._frames_lost
-        return self._gated("descriptors", pose, mask, points, uv, predicted, gate)
+        return self._gated("descriptors", pose, mask, points, uv, predicted, gate, train)
 
     def _gated(
         self,
@@ -498,6 +503,7 @@ class Tracker:
         pixels: np.ndarray,
         expected: np.ndarray,
         gate: float,
+        index: np.ndarray,
     ) -> _Candidate:
         """A PnP result as a candidate: failed when too few inliers or too far from ``expected``."""
         cfg = self.config
@@ -518,7 +524,7 @@ class Tracker:
         cam_from_ref = np.linalg.inv(pose) @ self._reference.pose  # type: ignore[union-attr]
         errors = reprojection_errors(cam_from_ref, points[mask], pixels[mask], self.camera.K)
         rms = float(np.sqrt(np.mean(errors**2)))
-        return _Candidate(source, pose, cam_from_ref, points, pixels, mask, n_inliers, rms)
+        return _Candidate(source, pose, cam_from_ref, points, pixels, mask, n_inliers, rms, index=index)
 
     def _solve_pnp(
         self,
@@ -562,7 +568,18 @@ class Tracker:
         assert ref is not None and cand.pose is not None and cand.mask is not None
         ref.points_ref = cand.points[cand.mask]
         ref.uv_last = np.ascontiguousarray(cand.pixels[cand.mask], dtype=np.float32)
+        ref.index = cand.index[cand.mask]
         return self._accept(left, cand.pose, cand.inliers, notes)
+
+    def tracked_observations(self) -> tuple[np.ndarray, np.ndarray]:
+        """(feature indices in the reference keyframe, (K, 2) float32 pixels in the last good frame) of the
+        reference points tracked into it: sub-pixel KLT observations the local bundle adjustment uses when
+        that frame becomes the next keyframe. Empty when there is no reference."""
+        ref = self._reference
+        if ref is None:
+            return np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
+        near = ref.index >= 0
+        return ref.index[near].astype(np.int64), ref.uv_last[near].copy()
 
     def _accept(
         self, left: np.ndarray, pose: np.ndarray, inliers: int, notes: list[str] | None = None

@@ -1,0 +1,327 @@
+"""Local bundle adjustment over a sliding window of keyframes (ORB-SLAM's local mapping, simplified).
+
+Each keyframe brings its stereo features (left pixel, disparity, ORB descriptor, 3-D point). They are
+associated with the landmarks of the previous keyframes by *search by projection* (ORB-SLAM2, Mur-Artal &
+Tardos, T-RO 2017, Sec. V-D): every feature of an earlier keyframe is projected into the new one with the
+current pose estimates, and matched to the new keyframe's features within ``search_radius_px`` by Hamming
+distance (at most ``max_hamming``, ORB-SLAM's TH_LOW = 50), one to one. Unmatched features start new
+landmarks at their stereo point.
+
+Then the window's last ``window`` keyframes and the landmarks that at least ``min_observations`` of them see
+are optimised together with gtsam's ``GenericStereoFactor3D`` (a stereo reprojection residual in
+(u_left, u_right, v), 1 px sigma) under a Huber kernel at sqrt(7.815) px, the 95 % chi-square bound for 3
+degrees of freedom that ORB-SLAM2 uses for stereo observations; Levenberg-Marquardt, ``iterations``
+iterations. The oldest ``fixed`` keyframes are held by a tight prior (they fix the gauge: the window
+cannot slide away from the map as a whole). After the solve, observations whose error still exceeds the
+chi-square bound are detached from their landmark (they do not drag later solves), as ORB-SLAM does.
+
+The window keeps its own world frame (the chain of BA poses); the pose graph takes *relative* poses from it
+(:meth:`LocalMapper.relative`), so loop corrections in the graph and the window never fight. See
+docs/slam.md ("local bundle adjustment") for the measured cost per keyframe and the choice of window.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from scipy.spatial import cKDTree
+
+from services.slam.keyframes import Keyframe
+
+__all__ = ["LocalBAResult", "LocalMapper", "LocalMappingConfig", "match_by_projection"]
+
+CHI2_3DOF_95 = 7.815
+CHI2_2DOF_95 = 5.991
+
+
+@dataclass(frozen=True)
+class LocalMappingConfig:
+    """Window, association and solver settings of :class:`LocalMapper` (see the module docstring)."""
+
+    window: int = 8
+    fixed: int = 1
+    match_previous: int = 2
+    search_radius_px: float = 10.0
+    max_hamming: int = 50
+    pixel_sigma: float = 1.0
+    right_sigma: float = 1.0
+    huber_k: float = math.sqrt(CHI2_3DOF_95)
+    iterations: int = 8
+    min_observations: int = 2
+
+    def __post_init__(self) -> None:
+        if self.window < 2 or not 1 <= self.fixed < self.window:
+            raise ValueError(f"need window >= 2 and 1 <= fixed < window, got {self.window}, {self.fixed}")
+        if self.match_previous < 1 or self.iterations < 1 or self.min_observations < 2:
+            raise ValueError("match_previous and iterations must be >= 1, min_observations >= 2")
+
+
+@dataclass(frozen=True)
+class LocalBAResult:
+    """What one insertion did: window poses after the solve and the numbers that say what it cost."""
+
+    keyframe_id: int
+    poses: dict[int, np.ndarray]
+    keyframes: int
+    landmarks: int
+    observations: int
+    matched: int
+    outliers: int
+    error_before: float
+    error_after: float
+    ms: float
+
+
+@dataclass
+class _WindowKeyframe:
+    id: int
+    pose: np.ndarray  # camera-to-world in the window's frame
+    pixels: np.ndarray  # (N, 2) left image
+    right_u: np.ndarray  # (N,) right image column (u_left - disparity)
+    descriptors: np.ndarray  # (N, 32)
+    points_cam: np.ndarray  # (N, 3)
+    landmark: np.ndarray  # (N,) landmark id per feature, -1 when detached
+    mono_landmark: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (M,) KLT-tracked
+    mono_pixels: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (M, 2) their pixels here
+
+
+def match_by_projection(
+    points_old_cam: np.ndarray,
+    descriptors_old: np.ndarray,
+    new_from_old: np.ndarray,
+    pixels_new: np.ndarray,
+    descriptors_new: np.ndarray,
+    K: np.ndarray,
+    radius_px: float,
+    max_hamming: int,
+) -> np.ndarray:
+    """One-to-one matches ``(M, 2)`` of (old index, new index): old points projected into the new image
+    with ``new_from_old`` (4x4), paired with the new feature of least Hamming distance within ``radius_px``
+    (at most ``max_hamming``); a new feature claimed twice goes to the closer descriptor."""
+    if len(points_old_cam) == 0 or len(pixels_new) == 0:
+        return np.zeros((0, 2), np.int64)
+    cam = points_old_cam @ new_from_old[:3, :3].T + new_from_old[:3, 3]
+    front = cam[:, 2] > 0.1
+    uv = cam[front, :2] / cam[front, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    old_index = np.flatnonzero(front)
+    neighbours = cKDTree(pixels_new).query_ball_point(uv, radius_px)
+    pairs = [(i, j) for i, near in zip(old_index, neighbours) for j in near]
+    if not pairs:
+        return np.zeros((0, 2), np.int64)
+    pairs_arr = np.array(pairs, dtype=np.int64)
+    xor = np.bitwise_xor(descriptors_old[pairs_arr[:, 0]], descriptors_new[pairs_arr[:, 1]])
+    distance = np.bitwise_count(xor).sum(axis=1)
+    good = distance <= max_hamming
+    pairs_arr, distance = pairs_arr[good], distance[good]
+    if len(pairs_arr) == 0:
+        return np.zeros((0, 2), np.int64)
+    # best new feature per old point, then best old point per new feature
+    order = np.lexsort((distance, pairs_arr[:, 0]))
+    pairs_arr, distance = pairs_arr[order], distance[order]
+    first = np.r_[True, pairs_arr[1:, 0] != pairs_arr[:-1, 0]]
+    pairs_arr, distance = pairs_arr[first], distance[first]
+    order = np.lexsort((distance, pairs_arr[:, 1]))
+    pairs_arr = pairs_arr[order]
+    first = np.r_[True, pairs_arr[1:, 1] != pairs_arr[:-1, 1]]
+    return pairs_arr[first]
+
+
+class LocalMapper:
+    """Sliding-window stereo bundle adjustment; :meth:`insert` each keyframe in order."""
+
+    def __init__(self, fx: float, fy: float, cx: float, cy: float, baseline: float,
+                 config: LocalMappingConfig | None = None) -> None:
+        if not (fx > 0 and fy > 0 and baseline > 0):
+            raise ValueError(f"need fx, fy, baseline > 0, got {fx}, {fy}, {baseline}")
+        self.config = config or LocalMappingConfig()
+        self.K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        self.baseline = float(baseline)
+        self._calibration = gtsam.Cal3_S2Stereo(fx, fy, 0.0, cx, cy, baseline)
+        c = self.config
+        gaussian = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.pixel_sigma, c.right_sigma, c.pixel_sigma]))
+        self._noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(c.huber_k),
+                                                     gaussian)
+        self._mono_noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(math.sqrt(CHI2_2DOF_95)),
+            gtsam.noiseModel.Isotropic.Sigma(2, c.pixel_sigma))
+        self._mono_calibration = gtsam.Cal3_S2(fx, fy, 0.0, cx, cy)
+        self._fixed_noise = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+        self._window: list[_WindowKeyframe] = []
+        self._landmarks: dict[int, np.ndarray] = {}  # id -> world point (window frame)
+        self._next_landmark = 0
+
+    # ---- public ---------------------------------------------------------------------------------
+
+    @property
+    def ids(self) -> list[int]:
+        return [w.id for w in self._window]
+
+    def pose(self, kf_id: int) -> np.ndarray:
+        return next(w.pose for w in self._window if w.id == kf_id)
+
+    def relative(self, a: int, b: int) -> np.ndarray:
+        """``inv(pose[a]) @ pose[b]``: keyframe b in keyframe a's frame, from the window's estimates."""
+        return np.linalg.inv(self.pose(a)) @ self.pose(b)
+
+    def reset(self) -> None:
+        """Forget the window (a new chain starts: its first keyframe is not connected to the last)."""
+        self._window.clear()
+        self._landmarks.clear()
+
+    def insert(self, kf: Keyframe, relative_to_last: np.ndarray | None) -> LocalBAResult:
+        """Add ``kf``, placed at the last window pose composed with ``relative_to_last`` (its front-end
+        motion since the previous keyframe; None: start a new window at its front-end pose), associate
+        its features, and optimise the window."""
+        start = time.perf_counter()
+        if relative_to_last is None or not self._window:
+            self.reset()
+            pose = np.asarray(kf.pose, dtype=np.float64)
+        else:
+            pose = self._window[-1].pose @ np.asarray(relative_to_last, dtype=np.float64)
+        entry = self._entry(kf, pose)
+        matched = self._associate(entry, kf.extra.get("tracked_from"))
+        self._window.append(entry)
+        while len(self._window) > self.config.window:
+            self._window.pop(0)
+        self._forget_unseen_landmarks()
+        stats = self._optimise() if len(self._window) >= 2 else (0, 0, 0, 0.0, 0.0)
+        landmarks, observations, outliers, before, after = stats
+        return LocalBAResult(kf.id, {w.id: w.pose.copy() for w in self._window}, len(self._window),
+                             landmarks, observations, matched, outliers, before, after,
+                             (time.perf_counter() - start) * 1e3)
+
+    # ---- association ----------------------------------------------------------------------------
+
+    def _entry(self, kf: Keyframe, pose: np.ndarray) -> _WindowKeyframe:
+        points = np.asarray(kf.points_cam, dtype=np.float64)
+        pixels = np.asarray(kf.keypoints, dtype=np.float64)
+        disparity = self.K[0, 0] * self.baseline / np.maximum(points[:, 2], 1e-6)
+        return _WindowKeyframe(kf.id, pose, pixels, pixels[:, 0] - disparity,
+                               np.asarray(kf.descriptors, dtype=np.uint8), points,
+                               np.full(len(points), -1, dtype=np.int64))
+
+    def _add_tracked(self, new: _WindowKeyframe, tracked_from: tuple | None) -> set[int]:
+        """Monocular observations in ``new`` of the reference keyframe's points, as the front end's KLT
+        tracked them (sub-pixel, far more than descriptor matching finds); returns their landmarks."""
+        if tracked_from is None or not self._window:
+            return set()
+        ref_id, index, pixels = tracked_from
+        old = next((w for w in self._window if w.id == ref_id), None)
+        index = np.asarray(index, dtype=np.int64)
+        if old is None or len(index) == 0 or index.max() >= len(old.landmark):
+            return set()
+        for i in index[old.landmark[index] < 0]:
+            old.landmark[i] = self._new_landmark(old.pose @ np.append(old.points_cam[i], 1.0))
+        new.mono_landmark = old.landmark[index].copy()
+        new.mono_pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        return set(new.mono_landmark.tolist())
+
+    def _associate(self, new: _WindowKeyframe, tracked_from: tuple | None = None) -> int:
+        """Give ``new``'s features the landmark ids of the previous keyframes' features they match
+        (after the KLT-tracked observations, which take precedence)."""
+        cfg = self.config
+        taken = self._add_tracked(new, tracked_from)
+        matched = len(taken)
+        for old in reversed(self._window[-cfg.match_previous:]):
+            new_from_old = np.linalg.inv(new.pose) @ old.pose
+            free = new.landmark < 0
+            pairs = match_by_projection(old.points_cam, old.descriptors, new_from_old,
+                                        new.pixels[free], new.descriptors[free], self.K,
+                                        cfg.search_radius_px, cfg.max_hamming)
+            if len(pairs) == 0:
+                continue
+            new_index = np.flatnonzero(free)[pairs[:, 1]]
+            old_landmark = old.landmark[pairs[:, 0]]
+            for i_old, j_new, lm in zip(pairs[:, 0], new_index, old_landmark):
+                if lm < 0:  # the old feature had no landmark yet (or was detached): start one there
+                    lm = self._new_landmark(old.pose @ np.append(old.points_cam[i_old], 1.0))
+                    old.landmark[i_old] = lm
+                if lm in taken or lm in new.landmark:
+                    continue  # one landmark, one observation per keyframe
+                new.landmark[j_new] = lm
+                matched += 1
+        for j in np.flatnonzero(new.landmark < 0):
+            new.landmark[j] = self._new_landmark(new.pose @ np.append(new.points_cam[j], 1.0))
+        return matched
+
+    def _new_landmark(self, world: np.ndarray) -> int:
+        lm = self._next_landmark
+        self._next_landmark += 1
+        self._landmarks[lm] = np.asarray(world[:3], dtype=np.float64)
+        return lm
+
+    def _forget_unseen_landmarks(self) -> None:
+        seen = set(np.concatenate([w.landmark for w in self._window]
+                                  + [w.mono_landmark for w in self._window]).tolist())
+        for lm in [k for k in self._landmarks if k not in seen]:
+            del self._landmarks[lm]
+
+    # ---- optimisation ---------------------------------------------------------------------------
+
+    def _observations(self) -> tuple[list[tuple[int, int, int]], list[tuple[int, int, int]]]:
+        """Stereo and mono observations (window index, feature/track index, landmark) of the landmarks
+        seen by >= min_observations window keyframes."""
+        counts: dict[int, int] = {}
+        for w in self._window:
+            for lm in np.concatenate([w.landmark[w.landmark >= 0], w.mono_landmark[w.mono_landmark >= 0]]).tolist():
+                counts[lm] = counts.get(lm, 0) + 1
+        keep = {lm for lm, n in counts.items() if n >= self.config.min_observations}
+        stereo = [(k, j, lm) for k, w in enumerate(self._window)
+                  for j, lm in enumerate(w.landmark.tolist()) if lm in keep]
+        mono = [(k, j, lm) for k, w in enumerate(self._window)
+                for j, lm in enumerate(w.mono_landmark.tolist()) if lm in keep]
+        return stereo, mono
+
+    def _optimise(self) -> tuple[int, int, int, float, float]:
+        stereo, mono = self._observations()
+        if not stereo and not mono:
+            return 0, 0, 0, 0.0, 0.0
+        X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for k, w in enumerate(self._window):
+            values.insert(X(k), gtsam.Pose3(w.pose))
+            if k < self.config.fixed:
+                graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(w.pose), self._fixed_noise))
+        stereo_factors, mono_factors = [], []
+        for k, j, lm in stereo:
+            w = self._window[k]
+            measured = gtsam.StereoPoint2(w.pixels[j, 0], w.right_u[j], w.pixels[j, 1])
+            stereo_factors.append(
+                gtsam.GenericStereoFactor3D(measured, self._noise, X(k), L(lm), self._calibration))
+        for k, j, lm in mono:
+            measured = gtsam.Point2(*self._window[k].mono_pixels[j])
+            mono_factors.append(gtsam.GenericProjectionFactorCal3_S2(
+                measured, self._mono_noise, X(k), L(lm), self._mono_calibration))
+        for factor in stereo_factors + mono_factors:
+            graph.add(factor)
+        landmarks = {lm for _, _, lm in stereo + mono}
+        for lm in landmarks:
+            values.insert(L(lm), gtsam.Point3(self._landmarks[lm]))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.config.iterations)
+        before = graph.error(values)
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        after = graph.error(result)
+        for k, w in enumerate(self._window):
+            w.pose = result.atPose3(X(k)).matrix()
+        for lm in landmarks:
+            self._landmarks[lm] = np.asarray(result.atPoint3(L(lm)), dtype=np.float64)
+        outliers = self._detach_outliers(stereo, stereo_factors, result, CHI2_3DOF_95, "landmark")
+        outliers += self._detach_outliers(mono, mono_factors, result, CHI2_2DOF_95, "mono_landmark")
+        return len(landmarks), len(stereo) + len(mono), outliers, float(before), float(after)
+
+    def _detach_outliers(self, obs: list[tuple[int, int, int]], factors: list, result: gtsam.Values,
+                         bound: float, attribute: str) -> int:
+        """Detach observations whose (unweighted) squared error exceeds the chi-square ``bound``."""
+        bound *= self.config.pixel_sigma**2
+        outliers = 0
+        for (k, j, _), factor in zip(obs, factors):
+            residual = factor.unwhitenedError(result)
+            if float(np.dot(residual, residual)) > bound:
+                getattr(self._window[k], attribute)[j] = -1
+                outliers += 1
+        return outliers

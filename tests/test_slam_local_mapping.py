@@ -1,0 +1,129 @@
+"""Local bundle adjustment (services/slam/local_mapping.py) on exact synthetic stereo observations.
+
+A random 3-D point cloud is seen by a short forward drive; each keyframe carries the stereo features a
+front end would produce (noisy pixels and disparities, unique descriptors per point) and the KLT-style
+observations of the previous keyframe's points. Perturbed relative poses must be pulled back to the truth
+by the real gtsam solve, wrong associations must be detached as outliers, and bad calibration is refused.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.slam.keyframes import Keyframe
+from services.slam.local_mapping import LocalMapper, LocalMappingConfig, match_by_projection
+
+FX, FY, CX, CY, BASELINE, WIDTH, HEIGHT = 700.0, 700.0, 600.0, 180.0, 0.54, 1200, 360
+
+
+def true_pose(i: int) -> np.ndarray:
+    angle = np.radians(1.0 * i)
+    pose = np.eye(4)
+    pose[:3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]]
+    pose[:3, 3] = [0.1 * i, 0.0, 1.5 * i]
+    return pose
+
+
+def scene(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    points = np.c_[rng.uniform(-15, 15, 3000), rng.uniform(-3, 2, 3000), rng.uniform(5, 60, 3000)]
+    return points, rng.integers(0, 256, (3000, 32), dtype=np.uint8)
+
+
+def make_keyframes(count: int, seed: int = 0) -> list[Keyframe]:
+    """Keyframes with stereo features (0.3 px noise) and ``tracked_from`` observations of the previous."""
+    rng = np.random.default_rng(seed + 1)
+    points, descriptors = scene(seed)
+    keyframes, visible_before = [], None
+    for i in range(count):
+        cam = (np.linalg.inv(true_pose(i)) @ np.c_[points, np.ones(len(points))].T).T[:, :3]
+        uv = cam[:, :2] / cam[:, 2:3] * [FX, FY] + [CX, CY]
+        inside = (uv[:, 0] > 0) & (uv[:, 0] < WIDTH) & (uv[:, 1] > 0) & (uv[:, 1] < HEIGHT)
+        visible = np.flatnonzero((cam[:, 2] > 3) & (cam[:, 2] < 21.6) & inside)
+        pixels = uv[visible] + rng.normal(0, 0.3, (len(visible), 2))
+        depth = FX * BASELINE / (FX * BASELINE / cam[visible, 2] + rng.normal(0, 0.3, len(visible)))
+        points_cam = np.c_[(pixels[:, 0] - CX) / FX * depth, (pixels[:, 1] - CY) / FY * depth, depth]
+        kf = Keyframe(i, i, 0.1 * i, true_pose(i), pixels.astype(np.float32), descriptors[visible],
+                      points_cam, np.zeros((20, 64), np.float32), prev_id=i - 1 if i else None)
+        if visible_before is not None:
+            # indices into the previous keyframe's features of its points still in view here
+            both = np.flatnonzero(np.isin(visible_before, visible) & inside[visible_before])
+            tracked = uv[visible_before[both]] + rng.normal(0, 0.3, (len(both), 2))
+            kf.extra["tracked_from"] = (i - 1, both, tracked.astype(np.float32))
+        keyframes.append(kf)
+        visible_before = visible
+    return keyframes
+
+
+def relative_error_m(mapper: LocalMapper, a: int, b: int) -> float:
+    truth = np.linalg.inv(true_pose(a)) @ true_pose(b)
+    return float(np.linalg.norm((np.linalg.inv(truth) @ mapper.relative(a, b))[:3, 3]))
+
+
+def test_perturbed_motion_is_pulled_back_to_the_truth() -> None:
+    rng = np.random.default_rng(5)
+    mapper = LocalMapper(FX, FY, CX, CY, BASELINE, LocalMappingConfig(window=6))
+    keyframes = make_keyframes(8)
+    perturbed = []
+    for i, kf in enumerate(keyframes):
+        relative = None
+        if i:
+            relative = np.linalg.inv(true_pose(i - 1)) @ true_pose(i)
+            relative[:3, 3] += rng.normal(0, 0.05, 3)  # 5 cm per axis: ~10x what the front end makes
+            perturbed.append(float(np.linalg.norm(relative[:3, 3] - (np.linalg.inv(true_pose(i - 1))
+                                                                     @ true_pose(i))[:3, 3])))
+        result = mapper.insert(kf, relative)
+        assert result.keyframes == min(i + 1, 6)
+    assert mapper.ids == [2, 3, 4, 5, 6, 7]
+    errors = [relative_error_m(mapper, a, b) for a, b in zip(mapper.ids, mapper.ids[1:])]
+    assert max(errors) < 0.01, errors
+    assert np.median(perturbed) > 0.04
+    assert result.observations > 1000 and result.error_after < result.error_before
+
+
+def test_wrong_tracks_are_detached_as_outliers() -> None:
+    mapper = LocalMapper(FX, FY, CX, CY, BASELINE)
+    keyframes = make_keyframes(4)
+    ref_id, index, pixels = keyframes[2].extra["tracked_from"]
+    pixels = pixels.copy()
+    pixels[:40] += 25.0  # 40 KLT tracks that slipped 25 px
+    keyframes[2].extra["tracked_from"] = (ref_id, index, pixels)
+    outliers = 0
+    for i, kf in enumerate(keyframes):
+        relative = None if i == 0 else np.linalg.inv(true_pose(i - 1)) @ true_pose(i)
+        outliers += mapper.insert(kf, relative).outliers
+    assert outliers >= 40
+    assert relative_error_m(mapper, 1, 2) < 0.01
+
+
+def test_a_new_chain_restarts_the_window() -> None:
+    mapper = LocalMapper(FX, FY, CX, CY, BASELINE)
+    keyframes = make_keyframes(3)
+    for i, kf in enumerate(keyframes):
+        mapper.insert(kf, None if i == 0 else np.linalg.inv(true_pose(i - 1)) @ true_pose(i))
+    mapper.insert(keyframes[0], None)
+    assert mapper.ids == [0]
+
+
+def test_match_by_projection_is_one_to_one_and_gated() -> None:
+    points, descriptors = scene()
+    points = points[:200]
+    new_from_old = np.eye(4)
+    uv = points[:, :2] / points[:, 2:3] * [FX, FY] + [CX, CY]
+    K = np.array([[FX, 0, CX], [0, FY, CY], [0, 0, 1.0]])
+    shuffled = np.random.default_rng(1).permutation(200)
+    pairs = match_by_projection(points, descriptors[:200], new_from_old, uv[shuffled] + 1.0,
+                                descriptors[:200][shuffled], K, 4.0, 30)
+    assert len(pairs) == 200
+    np.testing.assert_array_equal(shuffled[pairs[:, 1]], pairs[:, 0])
+    far = match_by_projection(points, descriptors[:200], new_from_old, uv[shuffled] + 10.0,
+                              descriptors[:200][shuffled], K, 4.0, 30)
+    assert len(far) == 0  # outside the search radius
+
+
+def test_bad_settings_are_refused() -> None:
+    with pytest.raises(ValueError, match="baseline"):
+        LocalMapper(FX, FY, CX, CY, 0.0)
+    with pytest.raises(ValueError, match="window"):
+        LocalMappingConfig(window=1)
