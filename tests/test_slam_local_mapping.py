@@ -127,3 +127,41 @@ def test_bad_settings_are_refused() -> None:
         LocalMapper(FX, FY, CX, CY, 0.0)
     with pytest.raises(ValueError, match="window"):
         LocalMappingConfig(window=1)
+
+
+def test_back_end_feeds_the_refined_poses_to_the_pose_graph() -> None:
+    """With local mapping on, the odometry edges of the pose graph are the BA's relative poses: closer to
+    the truth than the perturbed front-end poses they started from."""
+    from services.slam.backend import BackendConfig, BackendCore
+    from services.slam.camera import StereoCamera
+
+    camera = StereoCamera(fx=FX, fy=FY, cx=CX, cy=CY, baseline=BASELINE, width=WIDTH, height=HEIGHT)
+    core = BackendCore(camera, BackendConfig(local_mapping=LocalMappingConfig(window=6)))
+    rng = np.random.default_rng(9)
+    keyframes = make_keyframes(7)
+    pose = np.eye(4)
+    for i, kf in enumerate(keyframes):  # the front end's chain, 5 cm off per keyframe
+        if i:
+            step = np.linalg.inv(true_pose(i - 1)) @ true_pose(i)
+            step[:3, 3] += rng.normal(0, 0.05, 3)
+            pose = pose @ step
+        kf.pose = pose.copy()
+        kf.distance = 1.5 if i else 0.0
+        core.add_keyframe(kf)
+    assert len(core.local_ba) == 7 and core.local_ba[-1].observations > 1000
+    refined, front = [], []
+    for edge in core.pose_graph.odometry_edges:
+        truth_inv = np.linalg.inv(np.linalg.inv(true_pose(edge.prev)) @ true_pose(edge.cur))
+        refined.append(np.linalg.norm((truth_inv @ edge.T_prev_cur)[:3, 3]))
+        measured = np.linalg.inv(keyframes[edge.prev].pose) @ keyframes[edge.cur].pose
+        front.append(np.linalg.norm((truth_inv @ measured)[:3, 3]))
+    assert len(refined) == 6
+    assert max(refined) < 0.01 and np.median(front) > 0.04, (refined, front)
+
+
+def test_back_end_without_a_baseline_runs_without_local_mapping() -> None:
+    from services.slam.backend import BackendConfig, BackendCore
+    from services.slam.loop_closing import CameraIntrinsics
+
+    core = BackendCore(CameraIntrinsics(FX, FY, CX, CY), BackendConfig(local_mapping=LocalMappingConfig()))
+    assert core.local_mapper is None

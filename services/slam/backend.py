@@ -1,7 +1,10 @@
 """SLAM back end: pose graph + loop closing, synchronously (:class:`BackendCore`) or in its own process.
 
-:class:`BackendCore` takes keyframes in order. Each goes into the pose graph (odometry factor from the
-front-end poses) and through the loop detector, which is given the graph's current estimate of the
+:class:`BackendCore` takes keyframes in order. Each goes through the local bundle adjustment
+(services/slam/local_mapping.py: a sliding window of keyframes and their stereo points) when
+``BackendConfig.local_mapping`` is set, into the pose graph (odometry factor from the BA-refined relative
+pose, or from the front-end poses) and
+through the loop detector, which is given the graph's current estimate of the
 keyframe (front-end pose corrected by earlier loops) for its proximity gate. When a loop is accepted the
 graph is optimised and two events come back, in this order: :class:`LoopAccepted` and
 :class:`PosesOptimised` (with a version number that grows by one per optimisation).
@@ -28,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from services.slam.keyframes import Keyframe
+from services.slam.local_mapping import LocalBAResult, LocalMapper, LocalMappingConfig
 from services.slam.loop_closing import (
     CameraLike,
     KeyframeFormatError,
@@ -47,10 +51,17 @@ __all__ = [
 
 @dataclass(frozen=True)
 class BackendConfig:
-    """Pose-graph and loop-detector settings of the back end."""
+    """Pose-graph, loop-detector and local-BA settings of the back end.
+
+    ``local_mapping``: the local bundle adjustment's settings, None (the default) to run without it; the
+    odometry edges then come from the front-end poses. It is off by default because on the real KITTI 06
+    clip it does not beat the front end's keyframe-to-keyframe PnP yet (ATE 0.100 m with it, 0.088 m
+    without) and costs ~0.1-0.3 s per keyframe on 2 shared cores; see docs/slam.md.
+    """
 
     pose_graph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     loops: LoopConfig = field(default_factory=LoopConfig)
+    local_mapping: LocalMappingConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -105,6 +116,17 @@ class BackendCore:
         self.loops: list[LoopAccepted] = []
         self.version = 0
         self._nodes: dict[int, tuple[int, float]] = {}
+        self.local_mapper = self._local_mapper(camera)
+        self.local_ba: list[LocalBAResult] = []  # one per keyframe, for cost figures
+        self._frontend_pose: dict[int, np.ndarray] = {}
+
+    def _local_mapper(self, camera: CameraLike) -> LocalMapper | None:
+        """The local BA needs the stereo baseline: a camera without one (intrinsics only) runs without."""
+        baseline = getattr(camera, "baseline", None)
+        if self.config.local_mapping is None or baseline is None:
+            return None
+        return LocalMapper(float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
+                           float(baseline), self.config.local_mapping)
 
     def add_keyframe(self, kf: Keyframe) -> list[LoopAccepted | PosesOptimised]:
         """Add one keyframe; returns [] or [LoopAccepted, PosesOptimised] when it closed a loop.
@@ -116,7 +138,8 @@ class BackendCore:
             raise KeyframeFormatError(f"keyframe {kf.id} was already added")
         self.detector.check(kf)
         distance = float(kf.distance) if kf.distance > 0 else None  # None: use the camera-centre step
-        self.pose_graph.add_keyframe(kf.id, kf.pose, kf.prev_id, distance)
+        odometry = self._refined_odometry(kf)
+        self.pose_graph.add_keyframe(kf.id, kf.pose, kf.prev_id, distance, odometry)
         self._nodes[kf.id] = (int(kf.frame_index), float(kf.timestamp))
         loop = self.detector.process(kf, pose=self.pose_graph.estimate(kf.id))
         if loop is None:
@@ -124,6 +147,18 @@ class BackendCore:
         self.loops.append(loop)
         self.pose_graph.add_loop(loop.a, loop.b, loop.T_a_b)
         return [loop, self._optimise()]
+
+    def _refined_odometry(self, kf: Keyframe) -> np.ndarray | None:
+        """Run the local BA on ``kf``; its refined pose relative to ``prev_id`` (None: no local BA, or
+        ``kf`` starts a new chain)."""
+        if self.local_mapper is None:
+            return None
+        prev = self._frontend_pose.get(kf.prev_id) if kf.prev_id is not None else None
+        self._frontend_pose = {kf.id: np.asarray(kf.pose, dtype=np.float64)}  # only the last is needed
+        chained = prev is not None and kf.prev_id in self.local_mapper.ids
+        relative = np.linalg.inv(prev) @ kf.pose if chained else None
+        self.local_ba.append(self.local_mapper.insert(kf, relative))
+        return self.local_mapper.relative(kf.prev_id, kf.id) if chained else None
 
     def final_poses(self) -> dict[int, np.ndarray]:
         """Optimise a last time and return ``{id: 4x4}`` for every keyframe."""

@@ -3,7 +3,8 @@
 Vertices are keyframes (4x4 camera-to-world poses, KITTI camera convention). Factors:
 
 * a tight prior on the first keyframe (it is the map origin, this fixes the gauge);
-* one ``BetweenFactorPose3`` per consecutive keyframe pair, measured from the front-end poses;
+* one ``BetweenFactorPose3`` per consecutive keyframe pair, measured from the front-end poses or, when
+  the back end runs the local bundle adjustment (services/slam/local_mapping.py), from its refined poses;
 * one ``BetweenFactorPose3`` per accepted loop, wrapped in a robust kernel so that a wrong loop that
   slipped through verification bends the map much less than a Gaussian factor would.
 
@@ -181,12 +182,14 @@ class PoseGraph:
         return list(self._order)
 
     def add_keyframe(self, kf_id: int, pose: np.ndarray, prev_id: int | None = None,
-                     distance: float | None = None) -> None:
+                     distance: float | None = None, odometry: np.ndarray | None = None) -> None:
         """Add keyframe ``kf_id`` with its front-end pose (4x4 camera-to-world).
 
         The first keyframe gets the origin prior. A later keyframe with ``prev_id`` gets an odometry
         factor ``inv(pose[prev]) @ pose`` with sigmas scaled by ``distance`` (m driven since
-        ``prev_id``; the camera-centre distance when None). A later keyframe with ``prev_id=None`` is
+        ``prev_id``; the camera-centre distance when None); ``odometry`` (4x4, keyframe in ``prev_id``'s
+        frame) replaces that measurement, e.g. by the local bundle adjustment's refined relative pose.
+        A later keyframe with ``prev_id=None`` is
         held by a loose prior (front end restarted). Its initial estimate is the current estimate of
         ``prev_id`` composed with the odometry, so it follows earlier loop corrections.
         """
@@ -207,7 +210,8 @@ class PoseGraph:
             prev_id = int(prev_id)
             if prev_id not in self._frontend:
                 raise UnknownKeyframeError(f"prev_id {prev_id} of keyframe {kf_id} is not in the graph")
-            odom = self._frontend[prev_id].between(pose3)
+            odom = self._frontend[prev_id].between(pose3) if odometry is None else \
+                as_pose3(odometry, f"odometry of keyframe {kf_id}")
             dist = float(np.linalg.norm(odom.translation())) if distance is None else float(distance)
             if not np.isfinite(dist) or dist < 0:
                 raise PoseGraphError(f"distance of keyframe {kf_id} must be finite and >= 0, got {distance}")
