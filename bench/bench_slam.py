@@ -16,8 +16,18 @@ KITTI stereo settings file, to a temporary folder outside the repository (derive
 A vocabulary trained on the test frames flatters place recognition, but the clip has no loop, so it only
 serves ORB-SLAM3's tracking (it searches matches by vocabulary node).
 
-Usage: ``.venv/bin/python bench/bench_slam.py [--runs 3] [--no-backend] [--orbslam3]``
+Usage: ``.venv/bin/python bench/bench_slam.py [--runs 3] [--no-backend] [--orbslam3] [--local-ba]``
 Writes ``bench/results/slam-<date>.md`` and prints the same table.
+
+Long drives (``--synthetic ROUTE``, e.g. ``00`` or ``07``): the synthetic town rendered along KITTI's
+ROUTE poses (``mopp synth --poses <shared>/data/kitti-gt/poses/ROUTE.txt``; reused from
+``--synthetic-root`` when already rendered there, else rendered into it), one mopp run with the back end in
+its own process, frames back to back, evaluated against the poses file synth wrote (flattened to the
+ground plane). With ``--orbslam3`` the peer runs on the same frames in a child process (its vocabulary is
+trained on every ``--vocabulary-every``-th frame); where it loses tracking and starts a new map, the run is
+split into map segments (a gap in tracking after which the peer's pose jumps by more than
+``SEGMENT_JUMP_M``) and both systems are scored on each segment aligned on its own. Writes
+``bench/results/slam-synthetic-ROUTE-<date>.md``.
 """
 
 from __future__ import annotations
@@ -36,8 +46,10 @@ import numpy as np
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
+from services.slam.backend import BackendConfig  # noqa: E402
 from services.slam.camera import StereoCamera  # noqa: E402
 from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent  # noqa: E402
+from services.slam.local_mapping import LocalMappingConfig  # noqa: E402
 from services.slam.system import SlamRun, run_sequence  # noqa: E402
 from shared.kitti import KittiSequence  # noqa: E402
 
@@ -50,15 +62,22 @@ def kitti_mini() -> Path:
     return path
 
 
-def one_run(seq: KittiSequence, rate_hz: float | None, with_backend: bool) -> tuple[SlamRun, dict]:
+def backend_config(local_ba: bool) -> BackendConfig:
+    return BackendConfig(local_mapping=LocalMappingConfig() if local_ba else None)
+
+
+def one_run(
+    seq: KittiSequence, rate_hz: float | None, with_backend: bool, local_ba: bool = False,
+    progress: bool = False, timeout: float = 60.0,
+) -> tuple[SlamRun, dict]:
     backend = None
     if with_backend:
         from services.slam.backend import BackendProcess
 
-        backend = BackendProcess(StereoCamera.from_calibration(seq.calibration))
+        backend = BackendProcess(StereoCamera.from_calibration(seq.calibration), backend_config(local_ba))
         backend.start()
     start = time.perf_counter()
-    run = run_sequence(seq, backend=backend, progress=False, rate_hz=rate_hz)
+    run = run_sequence(seq, backend=backend, progress=progress, rate_hz=rate_hz, timeout=timeout)
     wall = time.perf_counter() - start
     gt = seq.ground_truth
     stats = {
@@ -95,17 +114,21 @@ def keyframe_split(runs: list[SlamRun]) -> tuple[float, float]:
 
 
 # ---------------------------------------------------------------------------------------- ORB-SLAM3 peer
-def train_vocabulary(seq: KittiSequence, path: Path, k: int = 10, levels: int = 3, seed: int = 0) -> None:
-    """Write a DBoW2 text vocabulary (TF-IDF, L1 scoring) trained by hierarchical binary k-medians.
+def train_vocabulary(
+    seq: KittiSequence, path: Path, k: int = 10, levels: int = 3, seed: int = 0, every: int = 1
+) -> None:
+    """Write a DBoW2 text vocabulary (TF-IDF, L1 scoring) trained by hierarchical binary k-medians on
+    every ``every``-th frame.
 
     Format (DBoW2 ``TemplatedVocabulary::loadFromTextFile``): a header ``k L scoring weighting``, then one
     line per node in breadth-first order: ``parent_id is_leaf 32 descriptor bytes weight``.
     """
     orb = cv2.ORB_create(2000)
     per_image = []
-    for i in range(len(seq)):
+    for i in range(0, len(seq), every):
         _, descriptors = orb.detectAndCompute(seq.read(i)[0], None)
-        per_image.append(np.unpackbits(descriptors, axis=1))
+        if descriptors is not None:
+            per_image.append(np.unpackbits(descriptors, axis=1))
     bits = np.concatenate(per_image)
     image_of = np.concatenate([np.full(len(d), i) for i, d in enumerate(per_image)])
     rng = np.random.default_rng(seed)
@@ -127,7 +150,7 @@ def train_vocabulary(seq: KittiSequence, path: Path, k: int = 10, levels: int = 
         parent, members, depth = queue.pop(0)
         for centre, children in cluster(members):
             leaf = depth + 1 == levels or len(children) <= k
-            weight = np.log(len(seq) / max(1, len(np.unique(image_of[children])))) if leaf else 0.0
+            weight = np.log(len(per_image) / max(1, len(np.unique(image_of[children])))) if leaf else 0.0
             descriptor = " ".join(str(b) for b in np.packbits(centre))
             lines.append(f"{parent} {int(leaf)} {descriptor} {weight:.6f}")
             if not leaf:
@@ -177,10 +200,23 @@ Viewer.ViewpointF: 2000.0
 
 
 def run_orbslam3(seq: KittiSequence, folder: Path, rate_hz: float | None) -> dict:
+    poses, times, ok = orbslam3_track(seq, folder, rate_hz)
+    gt = seq.ground_truth
+    return {
+        "ate": absolute_trajectory_error(poses, gt).rmse,
+        "drift": endpoint_drift_percent(poses, gt),
+        "median_ms": float(np.median(times)),
+        "p95_ms": float(np.percentile(times, 95)),
+        "not_ok": int(np.sum(~ok)),
+    }
+
+
+def orbslam3_track(seq: KittiSequence, folder: Path, rate_hz: float | None) -> tuple[np.ndarray, list, np.ndarray]:
+    """ORB-SLAM3 over ``seq``: (N, 4, 4) poses (the last valid one while not tracking), ms per frame, ok."""
     import pyorbslam3
 
     slam = pyorbslam3.Slam(folder / "voc.txt", folder / "kitti.yaml", pyorbslam3.Sensor.STEREO)
-    poses, times, not_ok = [], [], 0
+    poses, times, oks = [], [], []
     last = np.eye(4)
     t0 = time.perf_counter()
     for i in range(len(seq)):
@@ -192,20 +228,12 @@ def run_orbslam3(seq: KittiSequence, folder: Path, rate_hz: float | None) -> dic
         start = time.perf_counter()
         result = slam.track_stereo(left, right, float(seq.timestamps[i]))
         times.append((time.perf_counter() - start) * 1e3)
-        not_ok += not result.ok
+        oks.append(bool(result.ok))
         if result.pose_valid:
             last = np.asarray(result.pose_wc, dtype=np.float64)
         poses.append(last)
     slam.shutdown()
-    poses = np.array(poses)
-    gt = seq.ground_truth
-    return {
-        "ate": absolute_trajectory_error(poses, gt).rmse,
-        "drift": endpoint_drift_percent(poses, gt),
-        "median_ms": float(np.median(times)),
-        "p95_ms": float(np.percentile(times, 95)),
-        "not_ok": not_ok,
-    }
+    return np.array(poses), times, np.array(oks)
 
 
 def span(values: list[dict], key: str, fmt: str) -> str:
@@ -248,6 +276,179 @@ def orbslam3_lines(rows: list[tuple[str, list[dict]]], problem: str | None) -> l
     return lines
 
 
+# ------------------------------------------------------------------------------------- long synthetic drives
+SEGMENT_JUMP_M = 5.0  # a peer pose this far from its last one after a tracking gap: a new map
+MIN_SEGMENT_FRAMES = 50
+
+
+def shared_root() -> Path:
+    return Path(os.environ.get("MOPP_SHARED", REPO_ROOT.parent / "shared"))
+
+
+def synthetic_sequence(route: str, root: Path) -> KittiSequence:
+    """The synthetic town along KITTI's ``route`` poses, rendered into ``root`` unless already there."""
+    if not (root / "sequences" / route / "image_1").is_dir():
+        from mopp.synth import cli as synth_cli
+
+        poses = shared_root() / "data" / "kitti-gt" / "poses" / f"{route}.txt"
+        if not poses.is_file():
+            sys.exit(f"KITTI poses for route {route} not found at {poses}: set MOPP_SHARED")
+        print(f"rendering route {route} into {root} (minutes) ...", flush=True)
+        if synth_cli.main(["--poses", str(poses), "--out", str(root), "--sequence", route, "--quiet"]) != 0:
+            sys.exit(f"mopp synth failed for route {route}")
+    return KittiSequence.open(root, route)
+
+
+def map_segments(ok: np.ndarray, poses: np.ndarray) -> list[tuple[int, int]]:
+    """Frame ranges ``(first, last)`` of the peer's maps: a new one starts where, after frames not tracked,
+    the first tracked pose is more than SEGMENT_JUMP_M from the last tracked one (ORB-SLAM3 starts a new
+    map at its own origin). Short pieces (< MIN_SEGMENT_FRAMES) are left out."""
+    segments, first, last_ok, gap = [], None, None, False
+    for i, tracked in enumerate(ok):
+        if not tracked:
+            gap = last_ok is not None
+            continue
+        if first is None:
+            first = i
+        elif gap and np.linalg.norm(poses[i, :3, 3] - poses[last_ok, :3, 3]) > SEGMENT_JUMP_M:
+            segments.append((first, last_ok))
+            first = i
+        last_ok, gap = i, False
+    if first is not None and last_ok is not None:
+        segments.append((first, last_ok))
+    return [(a, b) for a, b in segments if b - a + 1 >= MIN_SEGMENT_FRAMES]
+
+
+def segment_ate(poses: np.ndarray, gt: np.ndarray, first: int, last: int) -> float:
+    return absolute_trajectory_error(poses[first:last + 1], gt[first:last + 1]).rmse
+
+
+def _peer_child(root: str, route: str, folder: str, every: int, out: object) -> None:
+    """ORB-SLAM3 in a child process, so that its memory is measured apart and a crash is contained."""
+    import resource
+
+    seq = KittiSequence.open(root, route)
+    start = time.perf_counter()
+    train_vocabulary(seq, Path(folder) / "voc.txt", every=every)
+    write_orbslam3_settings(seq, Path(folder) / "kitti.yaml")
+    vocabulary_s = time.perf_counter() - start
+    poses, times, ok = orbslam3_track(seq, Path(folder), None)
+    out.put({"poses": poses, "ms": np.array(times), "ok": ok, "vocabulary_s": vocabulary_s,
+             "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
+
+
+def run_peer_on(seq: KittiSequence, root: Path, route: str, every: int) -> dict | str:
+    """The peer's result dict, or why it could not run."""
+    import multiprocessing as mp
+    import queue as queue_module
+    import tempfile
+
+    try:
+        import pyorbslam3  # noqa: F401
+    except ImportError as exc:
+        return f"pyorbslam3 is not importable ({exc})"
+    ctx = mp.get_context("spawn")
+    out = ctx.Queue()
+    with tempfile.TemporaryDirectory(prefix="mopp-orbslam3-") as folder:
+        child = ctx.Process(target=_peer_child, args=(str(root), route, folder, every, out))
+        child.start()
+        try:
+            while True:
+                try:
+                    result = out.get(timeout=5.0)
+                    break
+                except queue_module.Empty:
+                    if not child.is_alive():
+                        return f"ORB-SLAM3 exited with code {child.exitcode} before it finished"
+        finally:
+            child.join(30.0)
+    return result
+
+
+def synthetic_main(args: argparse.Namespace) -> int:
+    import resource
+
+    route = args.synthetic
+    root = Path(args.synthetic_root or Path(os.environ.get("MOPP_SYNTH_ROOT", "/tmp")) / f"mopp-synth{route}")
+    seq = synthetic_sequence(route, root)
+    gt = seq.ground_truth
+    print(f"route {route}: {len(seq)} frames from {root}; mopp ...", flush=True)
+    run, stats = one_run(seq, None, with_backend=True, local_ba=args.local_ba, progress=True, timeout=1800.0)
+    ours_rss = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                   resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
+    lost = [int(i) for i, state in zip(run.frame_indices, run.states) if state.value != "ok"]
+    peer: dict | str = "not requested (--orbslam3)"
+    if args.orbslam3:
+        print("ORB-SLAM3 ...", flush=True)
+        peer = run_peer_on(seq, root, route, args.vocabulary_every)
+    segments = map_segments(peer["ok"], peer["poses"]) if isinstance(peer, dict) else []
+    if args.save_poses:
+        folder = Path(args.save_poses)
+        folder.mkdir(parents=True, exist_ok=True)
+        np.save(folder / f"mopp-{route}.npy", run.poses)
+        if isinstance(peer, dict):
+            np.save(folder / f"orbslam3-{route}.npy", peer["poses"])
+            np.save(folder / f"orbslam3-{route}-ok.npy", peer["ok"])
+    report = synthetic_report(args, seq, root, run, stats, ours_rss, lost, peer, segments, gt)
+    out = REPO_ROOT / "bench" / "results" / f"slam-synthetic-{route}-{dt.date.today().isoformat()}.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(report)
+    print(report)
+    print(f"written {out}")
+    return 0
+
+
+def synthetic_report(args, seq, root, run, stats, ours_rss, lost, peer, segments, gt) -> str:  # noqa: ANN001
+    command = (f"{'PYTHONPATH=/tmp/pyorbslam3_pkg ' if args.orbslam3 else ''}.venv/bin/python "
+               f"bench/bench_slam.py --synthetic {args.synthetic} --synthetic-root {root}"
+               f"{' --orbslam3' if args.orbslam3 else ''}{' --local-ba' if args.local_ba else ''}"
+               f"{f' --vocabulary-every {args.vocabulary_every}' if args.vocabulary_every != 20 else ''}")
+    length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
+    lines = [
+        f"# SLAM on the synthetic KITTI {args.synthetic} route ({dt.date.today().isoformat()})",
+        "",
+        f"Machine: {platform.machine()}, {os.cpu_count()} cores shared with other engineers' jobs (1-min load "
+        f"average {os.getloadavg()[0]:.1f} at the end), Python {platform.python_version()}, OpenCV "
+        f"{cv2.__version__}. Command: `{command}`",
+        f"Frames: {len(seq)} stereo pairs {seq.calibration.width}x{seq.calibration.height} rendered by "
+        f"`mopp synth` along KITTI {args.synthetic}'s poses ({length:.0f} m), truth: the poses file synth "
+        f"wrote. mopp: back end (pose graph + loop closing{' + local BA' if args.local_ba else ''}) in its own "
+        "process, frames back to back. ATE: RMSE after SE(3) alignment (segments: each aligned on its own).",
+        "",
+    ]
+    peer_ok = isinstance(peer, dict)
+    head = "| | mopp |" + (" ORB-SLAM3 |" if peer_ok else "")
+    lines += [head, "|---|---|" + ("---|" if peer_ok else "")]
+
+    def row(name: str, ours: str, theirs: str = "") -> None:
+        lines.append(f"| {name} | {ours} |" + (f" {theirs} |" if peer_ok else ""))
+
+    peer_poses = peer["poses"] if peer_ok else None
+    row("whole run, SE(3) ATE m", f"{stats['ate']:.3f}",
+        f"{absolute_trajectory_error(peer_poses, gt).rmse:.3f}" if peer_ok else "")
+    row("end-point drift %", f"{stats['drift']:.2f}",
+        f"{endpoint_drift_percent(peer_poses, gt):.2f}" if peer_ok else "")
+    for first, last in segments:
+        ours_seg = segment_ate(run.poses, gt, first, last)
+        theirs = segment_ate(peer_poses, gt, first, last) if peer_ok else float("nan")
+        ratio = f" ({ours_seg / theirs:.2f}x the peer)" if peer_ok and theirs > 0 else ""
+        row(f"map segment frames {first}-{last}, ATE m", f"{ours_seg:.3f}{ratio}",
+            f"{theirs:.3f}" if peer_ok else "")
+    row("median / p95 ms per frame", f"{stats['median_ms']:.1f} / {stats['p95_ms']:.1f}",
+        f"{np.median(peer['ms']):.1f} / {np.percentile(peer['ms'], 95):.1f}" if peer_ok else "")
+    row("frames not tracked OK", f"{len(lost)}", f"{int(np.sum(~peer['ok']))}" if peer_ok else "")
+    row("peak RSS MB", f"{ours_rss:.0f}", f"{peer['rss_mb']:.0f}" if peer_ok else "")
+    row("keyframes / loops", f"{stats['keyframes']} / {stats['loops']}", "")
+    lines += ["", f"mopp frames not tracked OK: {lost[:40]}{' ...' if len(lost) > 40 else ''}."]
+    if peer_ok:
+        lines.append(f"ORB-SLAM3: pyorbslam3 0.1.1, 2000 ORB, 1000-word vocabulary trained on every "
+                     f"{args.vocabulary_every}-th frame ({peer['vocabulary_s']:.0f} s), map segments "
+                     f"{segments} (a tracking gap followed by a jump > {SEGMENT_JUMP_M} m).")
+    else:
+        lines.append(f"ORB-SLAM3 peer not run: {peer}.")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     import tempfile
 
@@ -255,7 +456,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=3, help="runs per feeding mode")
     parser.add_argument("--no-backend", action="store_true", help="front end only")
     parser.add_argument("--orbslam3", action="store_true", help="also run ORB-SLAM3 (pyorbslam3) on the clip")
+    parser.add_argument("--local-ba", action="store_true", help="run the back end with local bundle adjustment")
+    parser.add_argument("--synthetic", metavar="ROUTE", help="long synthetic drive along KITTI route ROUTE")
+    parser.add_argument("--synthetic-root", help="where the route is (or is to be) rendered")
+    parser.add_argument("--vocabulary-every", type=int, default=20, help="peer vocabulary: every N-th frame")
+    parser.add_argument("--save-poses", help="also write the per-frame poses (.npy) into this folder")
     args = parser.parse_args(argv)
+    if args.synthetic:
+        return synthetic_main(args)
 
     seq = KittiSequence.open(kitti_mini(), "06")
     modes = [("back to back", None), ("paced 10 Hz", 10.0)]
@@ -282,7 +490,7 @@ def main(argv: list[str] | None = None) -> int:
         for _ in range(args.runs):  # interleaved, so both systems see the same machine load
             for name, rate in modes:
                 loads.append(os.getloadavg()[0])
-                run, stats = one_run(seq, rate, with_backend=not args.no_backend)
+                run, stats = one_run(seq, rate, with_backend=not args.no_backend, local_ba=args.local_ba)
                 ours[name].append(stats)
                 frames[name].append(run.frame_ms)
                 all_runs.append(run)
@@ -308,7 +516,8 @@ def render_report(args, seq, rows, pooled, png_ms, kf_ms, other_ms, load_min, lo
     def med(values: list[dict], key: str) -> float:
         return float(np.median([v[key] for v in values]))
 
-    backend = "none (front end only)" if args.no_backend else "BackendProcess (pose graph + loop closing)"
+    backend = "none (front end only)" if args.no_backend else (
+        f"BackendProcess (pose graph + loop closing{' + local BA' if args.local_ba else ''})")
     lines = [
         f"# SLAM front end on KITTI 06 frames 0-50 ({dt.date.today().isoformat()})",
         "",
@@ -317,7 +526,8 @@ def render_report(args, seq, rows, pooled, png_ms, kf_ms, other_ms, load_min, lo
         f"{platform.python_version()}, OpenCV {cv2.__version__}, cv2 threads {cv2.getNumThreads()}.",
         f"Command: `{'PYTHONPATH=/tmp/pyorbslam3_pkg ' if args.orbslam3 else ''}"
         f".venv/bin/python bench/bench_slam.py --runs {args.runs}"
-        f"{' --no-backend' if args.no_backend else ''}{' --orbslam3' if args.orbslam3 else ''}`",
+        f"{' --no-backend' if args.no_backend else ''}{' --orbslam3' if args.orbslam3 else ''}"
+        f"{' --local-ba' if args.local_ba else ''}`",
         f"Clip: {len(seq)} stereo pairs {seq.calibration.width}x{seq.calibration.height}; "
         f"back end: {backend}.",
         "ATE: RMSE after SE(3) Umeyama alignment (no scale). Drift: end-point distance after re-basing both "

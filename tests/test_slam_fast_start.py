@@ -11,29 +11,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation, Slerp
 
 from mopp.synth import cli as synth_cli
-from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent, path_length
+from services.slam.evaluation import (
+    absolute_trajectory_error,
+    endpoint_drift_percent,
+    path_length,
+    resample_by_distance,
+)
 from services.slam.system import run_sequence
 from shared.kitti import KittiSequence
 from tests.conftest import require_shared
 
 FRAMES = 32
 JUDGED = 25  # the town ends where the drive ends: the last frames look at its edge, not at the street
-
-
-def resample_by_distance(poses: np.ndarray, step: float, count: int) -> np.ndarray:
-    """``count`` poses ``step`` metres apart along the path of (N, 3, 4) ``poses`` (positions linear,
-    rotations by slerp); returns (count, 3, 4)."""
-    positions = poses[:, :, 3]
-    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
-    wanted = step * np.arange(count)
-    if wanted[-1] > travelled[-1]:
-        raise ValueError(f"path is {travelled[-1]:.0f} m, need {wanted[-1]:.0f} m")
-    rotations = Slerp(travelled, Rotation.from_matrix(poses[:, :, :3]))(wanted).as_matrix()
-    centres = np.stack([np.interp(wanted, travelled, positions[:, j]) for j in range(3)], axis=1)
-    return np.concatenate([rotations, centres[:, :, None]], axis=2)
 
 
 @pytest.mark.slow
@@ -59,3 +50,17 @@ def test_fast_start_is_tracked_from_the_first_frame(tmp_path: Path, step: float,
     assert abs(first - 1.0) < 0.03, f"first 5 frames travel {first:.3f} x the truth"
     assert endpoint_drift_percent(estimate, truth) < 2.0
     assert absolute_trajectory_error(estimate, truth, with_scale=True).rmse < max_ate
+
+
+def test_resample_by_distance_gives_a_constant_speed() -> None:
+    turn = np.array([np.eye(4) for _ in range(50)])
+    for i, pose in enumerate(turn):
+        angle = np.radians(2.0 * i)
+        pose[:3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]]
+        pose[:3, 3] = [0.0, 0.0, 0.5 * i**1.5]  # accelerating
+    out = resample_by_distance(turn, 2.0, 20)
+    np.testing.assert_allclose(np.linalg.norm(np.diff(out[:, :, 3], axis=0), axis=1), 2.0, atol=1e-9)
+    orthogonality = out[:, :3, :3] @ out[:, :3, :3].transpose(0, 2, 1)
+    np.testing.assert_allclose(orthogonality, np.broadcast_to(np.eye(3), (20, 3, 3)), atol=1e-9)
+    with pytest.raises(ValueError, match="long"):
+        resample_by_distance(turn, 100.0, 20)

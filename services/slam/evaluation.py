@@ -11,6 +11,8 @@ never read files. Definitions:
 - RPE (relative pose error): for frame pairs ``(i, i + delta)`` the error of the estimated relative motion.
 - Segment errors (KITTI devkit style, Geiger et al. CVPR 2012): for segments of given path lengths, the
   translation error in % of the length and rotation error in deg/m, averaged.
+
+:func:`resample_by_distance` makes test drives at a chosen constant speed out of a recorded one.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ __all__ = [
     "path_length",
     "relative_pose_errors",
     "segment_errors",
+    "resample_by_distance",
 ]
 
 
@@ -176,3 +179,22 @@ def segment_errors(
         if trans:
             result[length] = (float(np.mean(trans)), float(np.mean(rot)))
     return result
+
+
+def resample_by_distance(poses: np.ndarray, step: float, count: int) -> np.ndarray:
+    """``count`` poses ``step`` metres apart along the path of (N, 3, 4) or (N, 4, 4) ``poses``: positions
+    interpolated linearly in the distance travelled, rotations by slerp. Returns (count, 3, 4).
+
+    Raises ValueError when the path is shorter than ``step * (count - 1)``.
+    """
+    from scipy.spatial.transform import Rotation, Slerp
+
+    poses = np.asarray(poses, dtype=np.float64)[:, :3, :]
+    positions = poses[:, :, 3]
+    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
+    wanted = step * np.arange(count)
+    if wanted[-1] > travelled[-1]:
+        raise ValueError(f"the path is {travelled[-1]:.0f} m long, {wanted[-1]:.0f} m are needed")
+    rotations = Slerp(travelled, Rotation.from_matrix(poses[:, :, :3]))(wanted).as_matrix()
+    centres = np.stack([np.interp(wanted, travelled, positions[:, j]) for j in range(3)], axis=1)
+    return np.concatenate([rotations, centres[:, :, None]], axis=2)
