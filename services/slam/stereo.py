@@ -71,11 +71,15 @@ class StereoConfig:
     apart, in :attr:`StereoFeatures.far` (0: not at all). The tracker uses them only as a fallback when
     the near points cannot be tracked (fast motion: near points change scale too much between frames for
     KLT and single-scale descriptors; see docs/slam.md, "fast starts").
+    ``min_near_points``: when fewer points than this lie within ``max_depth_baselines`` (low texture
+    nearby, e.g. a turn past a blank wall), the limit is lifted to ``far_depth_baselines``: a slightly
+    biased depth is better than a reference too thin to track (docs/slam.md, "sharp turns").
     """
 
     min_disparity: float = 1.0
     max_depth_baselines: float = 40.0
     far_depth_baselines: float = 0.0
+    min_near_points: int = 0
     max_disparity: float = 150.0
     max_row_error: float = 1.0
     max_lr_error: float = 1.0
@@ -260,6 +264,8 @@ def extract_stereo_features(
     if config.max_depth_baselines > 0:
         # depth <= k * baseline  <=>  disparity >= fx / k
         near &= disparity >= camera.fx / config.max_depth_baselines
+        if near.sum() < config.min_near_points and config.far_depth_baselines > config.max_depth_baselines:
+            near = valid & (disparity >= camera.fx / config.far_depth_baselines)
     features = _features(left, camera, extractor, keypoints, descriptors, points, disparity, near)
     if config.far_depth_baselines > config.max_depth_baselines > 0:
         far = valid & ~near & (disparity >= camera.fx / config.far_depth_baselines)

@@ -65,7 +65,12 @@ class TrackerConfig:
     :meth:`Tracker._prior_doubt`); ``max_speed_m``: the largest motion per frame believed when there is no
     prior (8 m per 0.1 s = 288 km/h); ``pnp_prior_free_iterations``: RANSAC iterations without a guess;
     ``min_seed_inliers``: a descriptor pose with fewer inliers than ``min_inliers`` but at least this many
-    is not accepted but still seeds KLT (which then has to reach ``min_inliers`` on its own).
+    is not accepted but still seeds KLT (which then has to reach ``min_inliers`` on its own);
+    ``min_inliers_consistent`` / ``consistent_ratio``: fewer inliers than ``min_inliers`` are accepted when
+    at least this many are and they are this share of the tracks (a low-texture view where nearly every
+    track agrees: losing the frame would be worse); ``min_inliers_agreeing``: fewer still when the KLT
+    pose is also within ``check_jump_m`` / ``check_jump_deg`` of a known constant-velocity prior, as a
+    last resort when every other candidate failed (two independent sources agree).
     """
 
     klt_window: int = 21
@@ -86,8 +91,13 @@ class TrackerConfig:
     max_speed_m: float = 8.0
     pnp_prior_free_iterations: int = 1000
     min_seed_inliers: int = 15
+    min_inliers_consistent: int = 25
+    consistent_ratio: float = 0.8
+    min_inliers_agreeing: int = 15
     features: FeatureConfig = field(default_factory=FeatureConfig)
-    stereo: StereoConfig = field(default_factory=lambda: StereoConfig(far_depth_baselines=80.0))
+    stereo: StereoConfig = field(
+        default_factory=lambda: StereoConfig(far_depth_baselines=80.0, min_near_points=150)
+    )
 
 
 @dataclass
@@ -127,6 +137,7 @@ class _Candidate:
     failure: str | None = None
     seed: np.ndarray | None = None  # the PnP pose even when rejected for too few inliers (a KLT seed)
     index: np.ndarray | None = None  # (N,) feature index in the reference keyframe per point, -1: far point
+    last_resort: _Candidate | None = None  # too few inliers, but agrees with the prior: used if all fail
 
     @classmethod
     def failed(
@@ -330,6 +341,11 @@ class Tracker:
         best = select_candidate(candidates, self.camera.K, self.config.ransac_reprojection_px)
         if best is not None:
             return self._commit(left, best, self._choice_notes(why, klt, best))
+        fallback = next((c.last_resort for c in candidates if c.last_resort is not None), None)
+        if fallback is not None:
+            note = (f"{why}; nothing else held, kept the {fallback.source} pose with only {fallback.inliers} "
+                    "inliers because it agrees with the constant-velocity prior")
+            return self._commit(left, fallback, [note])
         failure = "; ".join(f"{c.source}: {c.failure}" for c in candidates if c.failure)
         right_ok = self._image_problem(right) is None
         return self._lose(predicted, [failure], left, right if right_ok else None)  # type: ignore[arg-type]
@@ -402,7 +418,8 @@ class Tracker:
         and solve PnP (no state changes: :meth:`_commit` applies the chosen candidate)."""
         ref, cfg = self._reference, self.config
         assert ref is not None and self._last_image is not None
-        if len(ref.points_ref) < cfg.min_inliers:
+        fewest = min(cfg.min_inliers, cfg.min_inliers_agreeing)  # see _enough_inliers
+        if len(ref.points_ref) < fewest:
             return _Candidate.failed(source, f"only {len(ref.points_ref)} reference points left")
         cam_from_ref_seed = np.linalg.inv(seed_pose) @ ref.pose
         uv_pred, depth = self.camera.project(
@@ -422,8 +439,8 @@ class Tracker:
         )
         tracked = tracked.reshape(-1, 2)
         ok = status.reshape(-1).astype(bool) & self.camera.in_image(tracked)
-        if ok.sum() < cfg.min_inliers:
-            return _Candidate.failed(source, f"only {int(ok.sum())} points tracked (need {cfg.min_inliers})")
+        if ok.sum() < fewest:
+            return _Candidate.failed(source, f"only {int(ok.sum())} points tracked (need {fewest})")
         points, pixels = ref.points_ref[ok], tracked[ok].astype(np.float64)
         pose, mask = self._solve_pnp(points, pixels, cam_from_ref_seed, ref.pose)
         return self._gated(source, pose, mask, points, pixels, seed_pose, 1.0, ref.index[ok])
@@ -510,12 +527,10 @@ class Tracker:
         if pose is None:
             return _Candidate.failed(source, "PnP-RANSAC found no pose", points, pixels)
         n_inliers = int(mask.sum())
-        if n_inliers < cfg.min_inliers or n_inliers < cfg.min_inlier_ratio * len(points):
-            weak = _Candidate.failed(source, f"only {n_inliers} PnP inliers of {len(points)}", points, pixels)
-            weak.seed = pose if n_inliers >= cfg.min_seed_inliers else None
-            return weak
         jump = np.linalg.inv(expected) @ pose
         jump_m, jump_deg = float(np.linalg.norm(jump[:3, 3])), rotation_angle_deg(jump)
+        agrees = source == "klt" and self._velocity_known and jump_m <= cfg.check_jump_m \
+            and jump_deg <= cfg.check_jump_deg
         if jump_m > cfg.max_jump_m * gate or jump_deg > cfg.max_jump_deg:
             return _Candidate.failed(
                 source, f"implausible motion: {jump_m:.2f} m / {jump_deg:.1f} deg off the prediction",
@@ -524,7 +539,25 @@ class Tracker:
         cam_from_ref = np.linalg.inv(pose) @ self._reference.pose  # type: ignore[union-attr]
         errors = reprojection_errors(cam_from_ref, points[mask], pixels[mask], self.camera.K)
         rms = float(np.sqrt(np.mean(errors**2)))
-        return _Candidate(source, pose, cam_from_ref, points, pixels, mask, n_inliers, rms, index=index)
+        usable = _Candidate(source, pose, cam_from_ref, points, pixels, mask, n_inliers, rms, index=index)
+        if self._enough_inliers(n_inliers, len(points)):
+            return usable
+        weak = _Candidate.failed(source, f"only {n_inliers} PnP inliers of {len(points)}", points, pixels)
+        weak.seed = pose if n_inliers >= cfg.min_seed_inliers else None
+        if agrees and n_inliers >= cfg.min_inliers_agreeing and n_inliers >= cfg.min_inlier_ratio * len(points):
+            weak.last_resort = usable
+        return weak
+
+    def _enough_inliers(self, inliers: int, tracks: int) -> bool:
+        """``min_inliers``, or fewer (``min_inliers_consistent``) in a low-texture view where nearly all
+        tracks agree. (A pose that agrees with the constant-velocity prior may have fewer still, but only
+        as the last resort: see :attr:`_Candidate.last_resort`.)"""
+        cfg = self.config
+        if inliers < cfg.min_inlier_ratio * tracks:
+            return False
+        if inliers >= cfg.min_inliers:
+            return True
+        return inliers >= cfg.min_inliers_consistent and inliers >= cfg.consistent_ratio * tracks
 
     def _solve_pnp(
         self,
