@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import json
 import os
 import platform
 import sys
@@ -365,6 +366,19 @@ def run_peer_on(seq: KittiSequence, root: Path, route: str, every: int) -> dict 
     return result
 
 
+def load_peer(folder: Path, route: str) -> dict | str:
+    """A peer run saved by ``--save-poses``; ms per frame, RSS and vocabulary time when they were saved."""
+    poses_file = folder / f"orbslam3-{route}.npy"
+    if not poses_file.is_file():
+        return f"no saved peer run at {poses_file}"
+    meta_file = folder / f"orbslam3-{route}.json"
+    meta = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
+    ms_file = folder / f"orbslam3-{route}-ms.npy"
+    return {"poses": np.load(poses_file), "ok": np.load(folder / f"orbslam3-{route}-ok.npy"),
+            "ms": np.load(ms_file) if ms_file.is_file() else None, "rss_mb": meta.get("rss_mb"),
+            "vocabulary_s": meta.get("vocabulary_s"), "saved": str(folder)}
+
+
 def synthetic_main(args: argparse.Namespace) -> int:
     import resource
 
@@ -378,7 +392,9 @@ def synthetic_main(args: argparse.Namespace) -> int:
                    resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
     lost = [int(i) for i, state in zip(run.frame_indices, run.states) if state.value != "ok"]
     peer: dict | str = "not requested (--orbslam3)"
-    if args.orbslam3:
+    if args.peer_saved:
+        peer = load_peer(Path(args.peer_saved), route)
+    elif args.orbslam3:
         print("ORB-SLAM3 ...", flush=True)
         peer = run_peer_on(seq, root, route, args.vocabulary_every)
     segments = map_segments(peer["ok"], peer["poses"]) if isinstance(peer, dict) else []
@@ -386,11 +402,15 @@ def synthetic_main(args: argparse.Namespace) -> int:
         folder = Path(args.save_poses)
         folder.mkdir(parents=True, exist_ok=True)
         np.save(folder / f"mopp-{route}.npy", run.poses)
-        if isinstance(peer, dict):
+        if isinstance(peer, dict) and not args.peer_saved:
             np.save(folder / f"orbslam3-{route}.npy", peer["poses"])
             np.save(folder / f"orbslam3-{route}-ok.npy", peer["ok"])
+            np.save(folder / f"orbslam3-{route}-ms.npy", peer["ms"])
+            (folder / f"orbslam3-{route}.json").write_text(
+                json.dumps({"rss_mb": peer["rss_mb"], "vocabulary_s": peer["vocabulary_s"]}))
     report = synthetic_report(args, seq, root, run, stats, ours_rss, lost, peer, segments, gt)
-    out = REPO_ROOT / "bench" / "results" / f"slam-synthetic-{route}-{dt.date.today().isoformat()}.md"
+    out = Path(args.out) if args.out else \
+        REPO_ROOT / "bench" / "results" / f"slam-synthetic-{route}-{dt.date.today().isoformat()}.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(report)
     print(report)
@@ -402,7 +422,8 @@ def synthetic_report(args, seq, root, run, stats, ours_rss, lost, peer, segments
     command = (f"{'PYTHONPATH=/tmp/pyorbslam3_pkg ' if args.orbslam3 else ''}.venv/bin/python "
                f"bench/bench_slam.py --synthetic {args.synthetic} --synthetic-root {root}"
                f"{' --orbslam3' if args.orbslam3 else ''}{' --local-ba' if args.local_ba else ''}"
-               f"{f' --vocabulary-every {args.vocabulary_every}' if args.vocabulary_every != 20 else ''}")
+               f"{f' --vocabulary-every {args.vocabulary_every}' if args.vocabulary_every != 20 else ''}"
+               f"{f' --peer-saved {args.peer_saved}' if args.peer_saved else ''}")
     length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
     lines = [
         f"# SLAM on the synthetic KITTI {args.synthetic} route ({dt.date.today().isoformat()})",
@@ -434,16 +455,19 @@ def synthetic_report(args, seq, root, run, stats, ours_rss, lost, peer, segments
         ratio = f" ({ours_seg / theirs:.2f}x the peer)" if peer_ok and theirs > 0 else ""
         row(f"map segment frames {first}-{last}, ATE m", f"{ours_seg:.3f}{ratio}",
             f"{theirs:.3f}" if peer_ok else "")
+    peer_ms = peer.get("ms") if peer_ok else None
     row("median / p95 ms per frame", f"{stats['median_ms']:.1f} / {stats['p95_ms']:.1f}",
-        f"{np.median(peer['ms']):.1f} / {np.percentile(peer['ms'], 95):.1f}" if peer_ok else "")
+        f"{np.median(peer_ms):.1f} / {np.percentile(peer_ms, 95):.1f}" if peer_ms is not None else "n/a")
     row("frames not tracked OK", f"{len(lost)}", f"{int(np.sum(~peer['ok']))}" if peer_ok else "")
-    row("peak RSS MB", f"{ours_rss:.0f}", f"{peer['rss_mb']:.0f}" if peer_ok else "")
+    rss = peer.get("rss_mb") if peer_ok else None
+    row("peak RSS MB", f"{ours_rss:.0f}", f"{rss:.0f}" if rss is not None else "n/a")
     row("keyframes / loops", f"{stats['keyframes']} / {stats['loops']}", "")
     lines += ["", f"mopp frames not tracked OK: {lost[:40]}{' ...' if len(lost) > 40 else ''}."]
     if peer_ok:
-        lines.append(f"ORB-SLAM3: pyorbslam3 0.1.1, 2000 ORB, 1000-word vocabulary trained on every "
-                     f"{args.vocabulary_every}-th frame ({peer['vocabulary_s']:.0f} s), map segments "
-                     f"{segments} (a tracking gap followed by a jump > {SEGMENT_JUMP_M} m).")
+        source = f"saved run from {peer['saved']}" if peer.get("saved") else "run here"
+        lines.append(f"ORB-SLAM3 ({source}): pyorbslam3 0.1.1, 2000 ORB, 1000-word vocabulary trained on "
+                     f"every {args.vocabulary_every}-th frame, map segments {segments} (a tracking gap "
+                     f"followed by a jump > {SEGMENT_JUMP_M} m).")
     else:
         lines.append(f"ORB-SLAM3 peer not run: {peer}.")
     return "\n".join(lines) + "\n"
@@ -461,6 +485,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--synthetic-root", help="where the route is (or is to be) rendered")
     parser.add_argument("--vocabulary-every", type=int, default=20, help="peer vocabulary: every N-th frame")
     parser.add_argument("--save-poses", help="also write the per-frame poses (.npy) into this folder")
+    parser.add_argument("--peer-saved", help="take the peer's run from this --save-poses folder (no rerun)")
+    parser.add_argument("--out", help="results file (default bench/results/slam-synthetic-ROUTE-<date>.md)")
     args = parser.parse_args(argv)
     if args.synthetic:
         return synthetic_main(args)
@@ -551,7 +577,7 @@ def render_report(args, seq, rows, pooled, png_ms, kf_ms, other_ms, load_min, lo
         f"Keyframe frames (features + stereo + hand-off): median {kf_ms:.1f} ms; other frames (KLT + PnP): "
         f"median {other_ms:.1f} ms. PNG decoding of one stereo pair: {png_ms:.1f} ms (not in the table).",
         "",
-        "Peer figures from notes-slam.md (another machine/day): ORB-SLAM3 stereo, 10 Hz: ATE 0.083 m, "
+        "Peer figures from docs/slam.md (another machine/day): ORB-SLAM3 stereo, 10 Hz: ATE 0.083 m, "
         "drift 1.01 %, 38-55 ms/frame median, p95 ~70 ms.",
     ]
     warnings = {w for _, values in rows for v in values for w in v["backend_warnings"]}

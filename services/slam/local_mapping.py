@@ -4,15 +4,20 @@ Each keyframe brings its stereo features (left pixel, disparity, ORB descriptor,
 associated with the landmarks of the previous keyframes by *search by projection* (ORB-SLAM2, Mur-Artal &
 Tardos, T-RO 2017, Sec. V-D): every feature of an earlier keyframe is projected into the new one with the
 current pose estimates, and matched to the new keyframe's features within ``search_radius_px`` by Hamming
-distance (at most ``max_hamming``, ORB-SLAM's TH_LOW = 50), one to one. Unmatched features start new
+distance (at most ``max_hamming``), one to one. The limits are tighter than ORB-SLAM's (TH_LOW = 50, a
+radius by scale level): on KITTI 06, 10 px / 50 gave keyframe ATE 0.109 m, 4 px / 30 gave 0.095 m; the
+KLT observations carry most of the information anyway. Unmatched features start new
 landmarks at their stereo point.
 
 Then the window's last ``window`` keyframes and the landmarks that at least ``min_observations`` of them see
 are optimised together with gtsam's ``GenericStereoFactor3D`` (a stereo reprojection residual in
-(u_left, u_right, v), 1 px sigma) under a Huber kernel at sqrt(7.815) px, the 95 % chi-square bound for 3
-degrees of freedom that ORB-SLAM2 uses for stereo observations; Levenberg-Marquardt, ``iterations``
-iterations. The oldest ``fixed`` keyframes are held by a tight prior (they fix the gauge: the window
-cannot slide away from the map as a whole). After the solve, observations whose error still exceeds the
+(u_left, u_right, v), 1 px sigma; points beyond ``close_depth_baselines`` get a monocular factor only, as
+ORB-SLAM2 treats its far points, because their disparity is biased), monocular factors on the front end's
+KLT tracks of the previous keyframe's points in this one (``Keyframe.extra["tracked_from"]``), all under
+Huber kernels at the 95 % chi-square bounds (sqrt(7.815) px for 3 degrees of freedom, as ORB-SLAM2 uses
+for stereo observations, sqrt(5.991) for 2); Levenberg-Marquardt, ``iterations`` iterations. The oldest
+``fixed`` keyframes are held by a tight prior (they fix the gauge: the window cannot slide away from the
+map as a whole). After the solve, observations whose error still exceeds the
 chi-square bound are detached from their landmark (they do not drag later solves), as ORB-SLAM does.
 
 The window keeps its own world frame (the chain of BA poses); the pose graph takes *relative* poses from it
@@ -45,13 +50,14 @@ class LocalMappingConfig:
     window: int = 8
     fixed: int = 1
     match_previous: int = 2
-    search_radius_px: float = 10.0
-    max_hamming: int = 50
+    search_radius_px: float = 4.0
+    max_hamming: int = 30
     pixel_sigma: float = 1.0
     right_sigma: float = 1.0
     huber_k: float = math.sqrt(CHI2_3DOF_95)
     iterations: int = 8
     min_observations: int = 2
+    close_depth_baselines: float = 40.0
 
     def __post_init__(self) -> None:
         if self.window < 2 or not 1 <= self.fixed < self.window:
@@ -287,11 +293,16 @@ class LocalMapper:
             if k < self.config.fixed:
                 graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(w.pose), self._fixed_noise))
         stereo_factors, mono_factors = [], []
+        close = self.config.close_depth_baselines * self.baseline
         for k, j, lm in stereo:
             w = self._window[k]
-            measured = gtsam.StereoPoint2(w.pixels[j, 0], w.right_u[j], w.pixels[j, 1])
-            stereo_factors.append(
-                gtsam.GenericStereoFactor3D(measured, self._noise, X(k), L(lm), self._calibration))
+            if w.points_cam[j, 2] <= close:
+                measured = gtsam.StereoPoint2(w.pixels[j, 0], w.right_u[j], w.pixels[j, 1])
+                stereo_factors.append(
+                    gtsam.GenericStereoFactor3D(measured, self._noise, X(k), L(lm), self._calibration))
+            else:  # a far point's disparity is biased (docs/slam.md): only its direction is used
+                stereo_factors.append(gtsam.GenericProjectionFactorCal3_S2(
+                    gtsam.Point2(*w.pixels[j]), self._mono_noise, X(k), L(lm), self._mono_calibration))
         for k, j, lm in mono:
             measured = gtsam.Point2(*self._window[k].mono_pixels[j])
             mono_factors.append(gtsam.GenericProjectionFactorCal3_S2(

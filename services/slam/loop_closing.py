@@ -1,7 +1,7 @@
 """Vocabulary-free loop closing: proximity candidates, thumbnail ranking, geometric verification.
 
-No bag-of-words vocabulary can be downloaded here, so loops are found the way measured in
-``notes-slam.md`` ("Loop closure without downloaded weights"):
+No bag-of-words vocabulary can be downloaded here, so loops are found the way measured and written down in
+docs/slam.md ("Loop closure without downloaded weights"):
 
 1. **Proximity gate.** A stored keyframe c is a candidate for the query q when the path driven since c
    is at least ``skip_recent_path_m`` (the recent track is not a loop) and the two camera centres are
@@ -13,7 +13,7 @@ No bag-of-words vocabulary can be downloaded here, so loops are found the way me
 3. **Geometric verification** (the only thing that can accept a loop): ORB descriptors of q are matched
    to c's (brute-force Hamming, Lowe ratio test, one-to-one), then PnP-RANSAC fits c's stereo 3-D points
    (c's camera frame) to q's 2-D keypoints, then Levenberg-Marquardt refinement on the inliers. Accept
-   when at least ``min_inliers`` inliers (true revisits gave ~125, wrong places 9-22 in the notes) and
+   when at least ``min_inliers`` inliers (true revisits gave ~125, wrong places 9-22, docs/slam.md) and
    at least ``min_inlier_ratio`` of the matches agree.
 4. **Temporal consistency.** Repeated texture can fool one verification, so a loop is accepted only when
    ``required_consecutive`` consecutive query keyframes verify against neighbouring candidates (within
