@@ -54,9 +54,10 @@ class BackendConfig:
     """Pose-graph, loop-detector and local-BA settings of the back end.
 
     ``local_mapping``: the local bundle adjustment's settings, None (the default) to run without it; the
-    odometry edges then come from the front-end poses. It is off by default because on the real KITTI 06
-    clip it does not beat the front end's keyframe-to-keyframe PnP yet (ATE 0.100 m with it, 0.088 m
-    without) and costs ~0.1-0.3 s per keyframe on 2 shared cores; see docs/slam.md.
+    odometry edges then come from the front-end poses. It is off by default because it does not beat the
+    front end's keyframe-to-keyframe PnP yet (KITTI 06 clip: 0.088 m / 0.35 % with it, 0.088 m / 0.33 %
+    without; worse on a synthetic drive) and costs ~0.15-0.8 s per keyframe on 2 shared cores, which also
+    slows the front end; see docs/slam.md.
     """
 
     pose_graph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
