@@ -11,8 +11,13 @@ descriptor search):
    inliers with ``cv2.solvePnPRefineLM`` (Levenberg-Marquardt on the reprojection error).
 3. The result is accepted when it has enough inliers and stays within a plausible jump of the prediction.
    Outliers are dropped from the tracked set so bad KLT tracks do not come back.
-4. When that fails, KLT is retried with a deeper pyramid (a bad prediction), then the frame is relocalised
-   by ORB descriptor matching against all the reference keyframe's points + PnP-RANSAC.
+4. When the prediction is in doubt — none yet (start, after a loss), KLT failed, or KLT's pose is far from
+   it (a start or a stop) — pose candidates that need no motion prior are added: ORB descriptor matching
+   over the whole image against all the reference keyframe's points + P3P-RANSAC, and KLT re-seeded from
+   that pose. The candidate that explains most of all candidates' correspondences wins
+   (:func:`select_candidate`). Fallbacks: the reference's far points (fast motion), a deeper KLT pyramid,
+   and, as a last resort, a few-inlier KLT pose that agrees with the prior (low texture).
+   docs/slam.md ("fast starts", "sharp turns and low texture") has the reasons and the figures.
 
 Because the 3-D points are fixed in the reference keyframe, pose error accumulates per keyframe, not per
 frame. When a frame cannot be tracked even so (too few inliers, implausible motion, black, corrupt or wrongly
