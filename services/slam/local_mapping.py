@@ -33,7 +33,6 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from scipy.spatial import cKDTree
 
 from services.slam.keyframes import Keyframe
 
@@ -113,6 +112,8 @@ def match_by_projection(
     cam = points_old_cam @ new_from_old[:3, :3].T + new_from_old[:3, 3]
     front = cam[:, 2] > 0.1
     uv = cam[front, :2] / cam[front, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    from scipy.spatial import cKDTree  # here: the front-end process imports this module but never calls it
+
     old_index = np.flatnonzero(front)
     neighbours = cKDTree(pixels_new).query_ball_point(uv, radius_px)
     pairs = [(i, j) for i, near in zip(old_index, neighbours) for j in near]
