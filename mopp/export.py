@@ -56,8 +56,16 @@ def node_positions(graph: dict) -> dict[int, list[float]]:
 
 
 def graph_layers(graph: dict) -> dict[str, list[dict]]:
-    """Optional layers of a newer graph reply: ``vehicles`` and ``places``/``segments`` (absent -> empty)."""
+    """Optional layers of a graph reply: ``vehicles`` and ``places``/``segments`` (absent -> empty).
+
+    The planner sends its place layer as ``places: {nodes, edges, segments}``; ``places`` are then its nodes
+    (with positions) and ``segments`` its place edges, each with the place ids ``a``/``b`` it joins.
+    """
     layers = graph.get("layers") if isinstance(graph.get("layers"), dict) else {}
+    place_layer = graph.get("places")
+    if isinstance(place_layer, dict):
+        layers = {**layers, "places": place_layer.get("nodes", []), "segments": place_layer.get("edges", [])}
+        graph = {k: v for k, v in graph.items() if k != "places"}
     found = {}
     for name in ("vehicles", "places", "segments"):
         items = graph.get(name, layers.get(name, []))

@@ -82,7 +82,7 @@ def check_can_listen(endpoint: str) -> None:
             if exc.errno == 98:  # EADDRINUSE
                 raise StartupError(
                     f"cannot start the router on {endpoint}: the port is already in use (another program, "
-                    "or another MOPP stack). Stop it, choose another --endpoint, or leave 'router' out of "
+                    "or another MOPP stack). Stop it, choose another --listen endpoint, or leave 'router' out of "
                     "--services to join the router that listens there") from None
             raise StartupError(f"cannot start the router on {endpoint}: {exc.strerror}") from None
 

@@ -252,3 +252,12 @@ def test_edge_locator_vectorised_equals_one_by_one():
     locator = EdgeLocator(edges, centres)
     points = [tuple(p) for p in rng.uniform(0, 100, (30, 2))]
     assert locator.nearest_many(points) == [locator.nearest(p) for p in points]
+
+
+def test_exports_read_the_planners_place_layer():
+    from mopp.export import graph_layers
+
+    layers = graph_layers(two_pass_map().to_json())
+    assert layers["places"] and all("position" in p for p in layers["places"])
+    assert layers["segments"] and all({"a", "b"} <= set(s) for s in layers["segments"])
+    assert [v["class"] for v in layers["vehicles"]] == ["car"]

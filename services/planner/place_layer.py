@@ -179,16 +179,24 @@ class PlaceLayer:
                                                          nodes=sorted(self.places.places))
         return self._cost_cache[key]
 
-    def describe_path(self, graph, places: list[int]) -> dict:
-        """A place path as keyframe ids (each place's representative), places and segments."""
+    def describe_path(self, graph, places: list[int], start: int | None = None, goal: int | None = None) -> dict:
+        """A place path as keyframe ids, places and segments.
+
+        The keyframes are the asked ``start`` and ``goal`` at the ends and each inner place's representative
+        (its member nearest to the centre) between them, so a path starts and ends where it was asked to.
+        """
         view = self.view(graph)
         segments: list[int] = []
         for a, b in zip(places, places[1:]):
             s = view.segment_of.get((min(a, b), max(a, b)))
             if s is not None and (not segments or segments[-1] != s):
                 segments.append(s)
-        return {"nodes": [self.places.representative(p) for p in places], "places": list(places),
-                "segments": segments}
+        nodes = [self.places.representative(p) for p in places]
+        if start is not None:
+            nodes[0] = start
+        if goal is not None:
+            nodes = nodes + [goal] if len(places) == 1 and goal != nodes[0] else nodes[:-1] + [goal]
+        return {"nodes": nodes, "places": list(places), "segments": segments}
 
     def to_json(self, graph) -> dict:
         """The place layer for ``mopp/graph``: places, edges with costs, segments, and the vehicles list."""

@@ -193,7 +193,8 @@ def plan_reply(graph: MapGraph, request: PlanRequest, result: ParetoResult, elap
         node_lists = [p.nodes for p in paths]
         size = graph.size()
     else:
-        described = [{**graph.places.describe_path(graph, p.nodes), "cost": list(p.cost)} for p in paths]
+        described = [{**graph.places.describe_path(graph, p.nodes, request.start, request.goal), "cost": list(p.cost)}
+                     for p in paths]
         node_lists = [d["nodes"] for d in described]
         size = {**graph.size(), **graph.places.size(graph)}
     # The per-path scan is skipped in the usual case of a map whose counts have all arrived.

@@ -67,7 +67,14 @@ def build(ctx: ServiceContext) -> ServiceSpec:
     # The end is an event; a SLAM that was down when it went out (or whose router was) would never run its
     # final optimisation. The replay answers mopp/camera/end until SLAM has finished: ask at start-up and
     # whenever the replay or the router comes back (services/replay/service.py).
-    missed_end = CatchUp(keys.CAMERA_END, EndOfSequence, handler=on_end, peers=("replay",), timeout=2.0)
+    async def on_missed_end(msg: EndOfSequence) -> None:
+        if slam.system is None or slam.finished:
+            return  # nothing tracked yet, or finished already: the end was not missed
+        ctx.stats.count("missed_ends_finished")
+        ctx.log.info("the sequence ended while SLAM was down: finishing now", extra=fields(sequence=msg.sequence))
+        await on_end(msg)
+
+    missed_end = CatchUp(keys.CAMERA_END, EndOfSequence, handler=on_missed_end, peers=("replay",), timeout=2.0)
 
     async def on_frame(frame: StereoFrame) -> None:
         if slam.system is None:

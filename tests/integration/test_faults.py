@@ -299,7 +299,10 @@ def test_kill_each_service_during_a_replay_and_lose_nothing(tmp_path):
 
     # detector: each edge counted once, no frame on two edges, the outage reported as skipped frames
     counted = [(e.a, e.b) for e in hurt["counts"]]
-    assert len(counted) == len(set(counted)) and all(e.revision == 0 for e in hurt["counts"])
+    assert len(counted) == len(set(counted))
+    # Revised only to add the sightings of tracks still in view at the end (the last edge), never recounted.
+    last_edge = max(hurt["counts"], key=lambda e: e.last_frame)
+    assert all(e.revision == 0 or (e is last_edge and e.sightings) for e in hurt["counts"])
     spans = sorted((e.first_frame, e.last_frame) for e in hurt["counts"])
     assert all(a_last < b_first for (_, a_last), (b_first, _) in zip(spans, spans[1:])), spans
     calm_counts = {(e.a, e.b): e for e in calm["counts"]}

@@ -236,7 +236,7 @@ def test_the_planner_survived_and_counted_every_query(planner_stack, session):
 
 SUBSCRIBED = {
     "slam": [keys.CAMERA_STEREO, keys.CAMERA_CALIBRATION, keys.CAMERA_END],
-    "detector": [keys.CAMERA_STEREO, keys.SLAM_KEYFRAME, keys.CAMERA_END],
+    "detector": [keys.CAMERA_STEREO, keys.SLAM_KEYFRAME, keys.CAMERA_END, keys.CAMERA_CALIBRATION],
     "planner": [keys.SLAM_KEYFRAME, keys.SLAM_LOOP, keys.SLAM_POSES, keys.detector_edge(1, 2)],
 }
 

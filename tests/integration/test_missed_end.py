@@ -55,7 +55,7 @@ def test_slam_killed_at_the_end_of_the_sequence_finishes_it_after_its_restart(ma
             time.sleep(0.5)
         assert counters.get("missed_ends_finished") == 1, stack.logs("slam")
         assert counters.get("sequences_finished") == 1
-        assert counters.get("recovered_keyframes", 0) > 0  # the restarted SLAM continued the stored map
+        assert counters.get("recovered_items", 0) > 0  # the restarted SLAM continued the stored map
         output, _ = replays[0].communicate(timeout=30)  # it stops answering the end once SLAM has finished
         assert replays[0].returncode == 0, output
     finally:

@@ -80,7 +80,7 @@ GARBAGE = [b"", b"\x00\xff garbage", b"\x93\x01\x02\x03", b"\xc1"]
 # what each service subscribes to, among the keys flooded below
 SUBSCRIBED = {
     "slam": [keys.CAMERA_STEREO, keys.CAMERA_CALIBRATION, keys.CAMERA_END],
-    "detector": [keys.CAMERA_STEREO, keys.SLAM_KEYFRAME, keys.CAMERA_END],
+    "detector": [keys.CAMERA_STEREO, keys.SLAM_KEYFRAME, keys.CAMERA_END, keys.CAMERA_CALIBRATION],
     "planner": [keys.SLAM_KEYFRAME, keys.SLAM_LOOP, keys.SLAM_POSES, keys.detector_edge(1, 2)],
 }
 

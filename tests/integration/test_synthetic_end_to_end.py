@@ -113,7 +113,8 @@ def check_place_layer(stack, graph: dict, vehicles: dict, start: int, goal: int)
     assert plan["complete"] and offline.complete
     assert [tuple(p["cost"]) for p in plan["paths"]] == [p.cost for p in offline.paths]
     assert [p["places"] for p in plan["paths"]] == [p.nodes for p in offline.paths]
-    members = {node["id"]: node["keyframes"] for node in places["nodes"]}
+    members_rep = {node["id"]: node["keyframe"] for node in places["nodes"]}
     for path in plan["paths"]:
-        assert path["nodes"][0] in members[place_of[start]] and path["nodes"][-1] in members[place_of[goal]]
+        assert path["nodes"][0] == start and path["nodes"][-1] == goal, "a path starts and ends where asked"
+        assert path["nodes"][1:-1] == [members_rep[p] for p in path["places"][1:-1]]
         assert path["segments"], "every path names the road segments it uses"

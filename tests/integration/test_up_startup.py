@@ -23,7 +23,7 @@ pytestmark = pytest.mark.integration
 
 def mopp_up(endpoint: str, services: str, *, timeout_s: float = 40.0) -> tuple[subprocess.CompletedProcess, float]:
     started = time.monotonic()
-    result = subprocess.run([sys.executable, "-m", "mopp.cli", "up", "--endpoint", endpoint, "--services", services,
+    result = subprocess.run([sys.executable, "-m", "mopp.cli", "up", "--listen", endpoint, "--services", services,
                              "--timeout", "10"], capture_output=True, text=True, timeout=timeout_s)
     return result, time.monotonic() - started
 
@@ -72,7 +72,7 @@ def test_a_second_up_on_a_taken_endpoint_refuses_and_the_first_stack_keeps_servi
 
 
 def test_ctrl_c_stops_up_while_its_services_are_still_starting(endpoint):
-    up = subprocess.Popen([sys.executable, "-m", "mopp.cli", "up", "--endpoint", endpoint, "--services",
+    up = subprocess.Popen([sys.executable, "-m", "mopp.cli", "up", "--listen", endpoint, "--services",
                            "router,planner", "--timeout", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                           text=True)
     time.sleep(1.0)  # started, not yet up (the planner takes seconds to load)
