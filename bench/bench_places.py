@@ -139,8 +139,8 @@ def detect_offline(graph, synth: Path, sequence: str, cache: Path) -> int:
 
 def load_map(state: Path) -> PlannerState:
     planner = PlannerState(store=MessageStore(state / "planner.sqlite"))
-    applied, bad = planner.recover()
-    print(f"recovered {applied} stored messages ({bad} unreadable) from {state}")
+    done = planner.recover()
+    print(f"recovered {done.applied} stored messages ({done.bad} unreadable) from {state}")
     planner.store = None  # read only from here on
     return planner
 

@@ -12,7 +12,7 @@ services/detector/landmarks.py). Here, with the keyframe poses SLAM publishes:
    median is *moving* (oncoming traffic, a car pulling out): it is not a landmark, it stays a per-pass count on
    its edge. Parked objects keep still in the world, whatever the camera does.
 3. **Fuse.** Parked sightings of the same kind whose positions lie within ``fuse_radius`` metres (on the
-   ground plane; ``truck_fuse_radius`` when a truck is involved, trucks being twice as long) are one landmark,
+   ground plane; ``truck_fuse_radius`` between two trucks, trucks being twice as long) are one landmark,
    whichever pass or track they came from: the same parked car seen on three passes, or one truck the tracker
    split into two tracks, is counted once. Greedy in the order the tracks were seen, against the running mean
    of each landmark. Vehicle classes (car, truck, bus) fuse with each other and the landmark takes the class
@@ -259,7 +259,9 @@ def build_landmarks(placed: Sequence[PlacedSighting], settings: LandmarkSettings
                     lm = landmarks[i]
                     if _kind(lm.cls) != _kind(p.record.cls):
                         continue
-                    radius = settings.truck_fuse_radius if "truck" in (lm.cls, p.record.cls) else settings.fuse_radius
+                    # The long radius only between two trucks: a car parked behind a truck stays a car.
+                    both_trucks = lm.cls == "truck" and p.record.cls == "truck"
+                    radius = settings.truck_fuse_radius if both_trucks else settings.fuse_radius
                     radius += settings.range_slack * max(ranges[i], p.record.range)
                     d = math.hypot(lm.position[0] - pos[0], lm.position[2] - pos[2])
                     if d <= radius and d < best_d:
