@@ -40,7 +40,7 @@ from shared.bus import Bus
 from shared.config import add_bus_arguments, bus_config_from_args
 from shared.log import setup_logging
 from shared.messages import KeyframeEvent, MessageError, PosesEvent, StereoFrame, decode
-from shared.runtime import run_async
+from shared.runtime import open_tool_bus, run_async, stop_on_signals
 
 try:
     import foxglove
@@ -388,17 +388,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 async def _serve(args: argparse.Namespace, standing: list[tuple[str, str]]) -> int:
-    import signal
-
-    loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
-    config = bus_config_from_args(args)
-    try:
-        bus = await Bus.open(config)
-    except Exception as exc:
-        print(f"mopp foxglove: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
+    stop = stop_on_signals()
+    bus = await open_tool_bus("mopp foxglove", bus_config_from_args(args))
+    if bus is None:
         return 1
     from mopp.ros2 import bridge_from_args
 
@@ -417,7 +409,8 @@ async def _serve(args: argparse.Namespace, standing: list[tuple[str, str]]) -> i
     try:
         server = foxglove.start_server(name="mopp", host=args.host, port=args.port, context=context,
                                        capabilities=[foxglove.Capability.Services],
-                                       supported_encodings=["json"], services=[plan_service(bridge, loop)])
+                                       supported_encodings=["json"],
+                                       services=[plan_service(bridge, asyncio.get_running_loop())])
     except Exception as exc:
         print(f"mopp foxglove: cannot serve on {args.host}:{args.port}: {exc}", file=sys.stderr)
         bus.close()

@@ -20,7 +20,7 @@ from shared import keys
 from shared.bus import Bus
 from shared.config import bus_config_from_args
 from shared.log import setup_logging
-from shared.runtime import run_async
+from shared.runtime import open_tool_bus, run_async, stop_on_signals
 
 
 class Recorder:
@@ -80,17 +80,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 async def _record(args: argparse.Namespace, standing: list[tuple[str, str]]) -> int:
-    import signal
-
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
-    config = bus_config_from_args(args)
-    try:
-        bus = await Bus.open(config)
-    except Exception as exc:
-        print(f"mopp record: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
+    stop = stop_on_signals()
+    bus = await open_tool_bus("mopp record", bus_config_from_args(args))
+    if bus is None:
         return 1
     try:
         recorder = Recorder(bus, args.out, image_every=args.image_every, jpeg_quality=args.jpeg_quality,
