@@ -54,8 +54,11 @@ def non_dominated(vectors: set[tuple[float, ...]]) -> set[tuple[float, ...]]:
 
 # ---------------------------------------------------------------------- random graphs
 INTEGER_COST = st.integers(min_value=0, max_value=6).map(float)
-FLOAT_COST = st.one_of(st.just(0.0), st.floats(min_value=0.0, max_value=50.0, allow_nan=False,
-                                               allow_infinity=False, allow_subnormal=False))
+# Float costs as multiples of 1/64 (non-integer, so the float kernels run): their sums are exact in float64, so
+# the brute force and the search agree on ties whatever order they add in. With arbitrary floats a path whose
+# extra costs are absorbed by rounding (1 + 1e-38 == 1) ties in one summation order and not in another: the
+# search is right to drop it (it is dominated before rounding), but an exact set comparison would fail.
+FLOAT_COST = st.one_of(st.just(0.0), st.integers(min_value=1, max_value=50 * 64).map(lambda k: k / 64))
 
 
 @st.composite
