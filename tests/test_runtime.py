@@ -107,6 +107,11 @@ def test_a_spec_is_executed_over_a_real_router(router):
         # a peer's snapshot queryable: two good keyframes, one broken item
         snapshot = GraphSnapshot([keyframe(0).encode(), b"\x00", keyframe(1).encode()], [])
         peer.serve(keys.SLAM_GRAPH, lambda request: _reply(request, snapshot.encode()))
+        # the router must know the queryable before the service asks at start (declarations take a moment)
+        for _ in range(50):
+            if await service_bus.get(keys.SLAM_GRAPH, timeout=1.0):
+                break
+            await asyncio.sleep(0.1)
         spec = ServiceSpec(
             listen=[Listen(keys.SLAM_KEYFRAME, KeyframeEvent, on_keyframe)],
             streams=[Stream(keys.CAMERA_STEREO, StereoFrame, on_frame, 4, "frames_dropped")],
