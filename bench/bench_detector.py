@@ -3,14 +3,17 @@
 Run from the repository root:
 ``.venv/bin/python -m bench.bench_detector [--repeats 20] [--sizes 256x832 ...] [--synth-sequence DIR]``
 
-Variants (one thread each): torch eager, torch compiled (inductor, ``Detector(optimise="compile")``), torch
-INT8 (torchao PT2E with the x86 quantizer, calibrated on synthetic frames; skipped without torchao) and
-onnxruntime on the shipped file.
+Variants (one thread each): torch eager fp32 (``Detector(optimise="eager")``), torch bf16 (the oneDNN-fused
+bf16 graph, ``optimise="bf16"``, the default on CPUs with AMX or AVX512-BF16), torch compiled (inductor fp32,
+``optimise="compile"``; minutes to build the first time), torch INT8 (torchao PT2E with the x86 quantizer,
+calibrated on synthetic frames; skipped without torchao) and onnxruntime on the shipped file.
+``--variants`` picks some; the default is eager, bf16 and onnxruntime.
 
 Measures, on a KITTI-shaped colour frame (1242x375), the full ``Detector.detect`` call (letterbox, network,
 decoding, NMS), interleaved round by round; then recall of the labelled KITTI Car/Truck boxes (IoU >= 0.5,
 any of car/truck/bus), recall on a synthetic sequence's truth (``--synth-sequence``), and box agreement with
-the first variant on the kitti06_color frames. Writes ``bench/results/detector-<date>.md`` and prints it.
+the first variant on real frames: the kitti06_color and KITTI object colour frames, plus the grey KITTI 06
+frames of data/kitti-mini when present. Writes ``bench/results/detector-<date>.md`` and prints it.
 Needs ../shared (or $MOPP_SHARED) for the images.
 """
 
@@ -71,7 +74,9 @@ def labelled_recall(detector: Detector, root: Path) -> tuple[int, int, list[str]
     return found, total, misses
 
 
-VARIANTS = ("torch eager", "torch compiled", "torch int8", "onnxruntime")
+VARIANTS = ("torch eager", "torch bf16", "torch compiled", "torch int8", "onnxruntime")
+DEFAULT_VARIANTS = ("torch eager", "torch bf16", "onnxruntime")
+FORMS = {"torch eager": "eager", "torch bf16": "bf16", "torch compiled": "compile", "torch int8": "eager"}
 
 
 def synthetic_calibration(size: tuple[int, int], frames: int = 32) -> list[torch.Tensor]:
@@ -110,12 +115,9 @@ def make_variant(variant: str, size: tuple[int, int], calibration) -> Detector |
     """A 1-thread detector for ``variant``, or None when its library is missing (int8 needs torchao)."""
     if variant == "onnxruntime":
         return Detector(size=size, threads=1, backend="onnxruntime", classes=MATCHABLE)
-    if variant == "torch compiled":
-        detector = Detector(size=size, threads=1, classes=MATCHABLE, optimise="compile")
-        if not detector.compile.wait():
-            raise SystemExit(f"bench_detector: torch.compile failed: {detector.compile.error}")
-        return detector
-    detector = Detector(size=size, threads=1, classes=MATCHABLE)
+    detector = Detector(size=size, threads=1, classes=MATCHABLE, optimise=FORMS[variant])
+    if detector.fast is not None and not detector.fast.wait():
+        raise SystemExit(f"bench_detector: building {variant} failed: {detector.fast.error}")
     if variant == "torch int8":
         try:
             quantise_int8(detector, calibration(size))
@@ -137,6 +139,15 @@ def time_side_by_side(detectors: dict[str, Detector], image: np.ndarray, repeats
             wall[name].append(1e3 * (time.perf_counter() - t0))
         bar.update(1)
     return {name: float(np.median(v)) for name, v in wall.items()}
+
+
+def real_frames(shared: Path) -> list[np.ndarray]:
+    """Real street frames for box agreement: KITTI colour frames, and grey KITTI 06 frames when stored."""
+    data = shared / "data" / "detector"
+    paths = sorted((data / "kitti06_color").glob("*.png")) + sorted((data / "kitti_object" / "image_2").glob("*.png"))
+    frames = [cv2.imread(str(p)) for p in paths]
+    grey = sorted((shared / "data" / "kitti-mini" / "sequences" / "06" / "image_0").glob("*.png"))
+    return frames + [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in grey]
 
 
 def agreement(reference: list[list], other: list[list]) -> float:
@@ -176,7 +187,7 @@ def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=20, help="timed rounds per size")
     parser.add_argument("--sizes", nargs="+", type=parse_size, default=[DEFAULT_SIZE, (320, 1024)])
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS), choices=VARIANTS)
     parser.add_argument("--synth-sequence", type=Path, default=None,
                         help="a rendered synthetic sequence (sequences/NN) for recall on its truth")
     parser.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "results")
@@ -184,18 +195,19 @@ def main(argv: list[str]) -> int:
     data = shared_root() / "data" / "detector"
     frame = cv2.imread(str(data / "kitti_object" / "image_2" / "000001.png"))
     calibration = functools.lru_cache(maxsize=4)(synthetic_calibration)
-    kitti06 = [cv2.imread(str(p)) for p in sorted((data / "kitti06_color").glob("*.png"))]
+    real = real_frames(shared_root())
     rows = []
     with tqdm(total=len(args.sizes) * args.repeats, unit="round", desc="timing") as bar:
         for size in args.sizes:
             detectors = {v: d for v in args.variants if (d := make_variant(v, size, calibration)) is not None}
             timing = time_side_by_side(detectors, frame, args.repeats, bar)
-            reference = [detectors[next(iter(detectors))].detect(img) for img in kitti06]
+            reference = [detectors[next(iter(detectors))].detect(img) for img in real]
             for name, detector in detectors.items():
                 found, labelled, _ = labelled_recall(detector, data / "kitti_object")
-                boxes = [detector.detect(img) for img in kitti06]
+                boxes = [detector.detect(img) for img in real]
                 rows.append((size, name, timing[name], f"{found}/{labelled}",
-                             synthetic_recall(detector, args.synth_sequence), agreement(reference, boxes)))
+                             synthetic_recall(detector, args.synth_sequence),
+                             (agreement(reference, boxes), agreement(boxes, reference), sum(map(len, boxes)))))
     today = datetime.date.today().isoformat()
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     lines = [
@@ -208,16 +220,20 @@ def main(argv: list[str]) -> int:
         "",
         "Recall: labelled KITTI object Car/Truck boxes found with IoU >= 0.5 (car/truck/bus, score >= 0.3); "
         f"synthetic: truth vehicles >= 40 px, >= 70 % visible, every 8th frame of {args.synth_sequence}. "
-        f"Agreement: share of the first variant's ({args.variants[0]}) boxes on the 5 kitti06_color frames "
-        "that the variant matches (same class, IoU >= 0.5). INT8: torchao PT2E, x86 inductor quantizer, "
-        "calibrated on 32 frames of the built-in short synthetic drive.",
+        f"Agreement on {len(real)} real frames (KITTI colour, and grey KITTI 06 where stored): share of the first "
+        f"variant's ({args.variants[0]}) boxes that the variant matches (same class, IoU >= 0.5), and the "
+        "share of the variant's boxes that the first variant matches; boxes: how many the variant found. "
+        "INT8: torchao PT2E, x86 inductor quantizer, calibrated on 32 frames of the built-in short synthetic "
+        "drive.",
         "",
-        "| input HxW | variant | median ms | KITTI recall | synthetic recall | agreement |",
-        "|---|---|---|---|---|---|",
+        "| input HxW | variant | median ms | KITTI recall | synthetic recall | agreement (of first / of own) "
+        "| boxes |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for size, name, ms, recall, (sf, st), agree in rows:
+    for size, name, ms, recall, (sf, st), (agree, back, count) in rows:
         synth = f"{sf}/{st} ({sf / st:.1%})" if st else "-"
-        lines.append(f"| {size[0]}x{size[1]} | {name} | {ms:.1f} | {recall} | {synth} | {agree:.1%} |")
+        lines.append(f"| {size[0]}x{size[1]} | {name} | {ms:.1f} | {recall} | {synth} | {agree:.1%} / {back:.1%} "
+                     f"| {count} |")
     lines += ["", f"Reproduce: `.venv/bin/python -m bench.bench_detector {' '.join(argv)}`", ""]
     report = "\n".join(lines)
     args.out.mkdir(parents=True, exist_ok=True)

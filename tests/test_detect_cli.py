@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from services.detector import acceleration
 from services.detector.cli import header_size, main, read_image
 from tests.conftest import require_shared
 
@@ -73,6 +74,23 @@ def test_bad_options_are_refused(tmp_path, capsys):
         assert info.value.code == 2
     err = capsys.readouterr().err
     assert "multiples of 32" in err and "valid classes" in err and "[0, 1]" in err
+
+
+def test_help_names_any_coco_class_and_the_optimise_forms(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "COCO class names, any of the 80" in out and "stop sign" in out
+    assert "auto|eager|bf16|compile" in out
+
+
+def test_bf16_on_a_cpu_without_it_is_refused_in_one_line(monkeypatch, capsys):
+    monkeypatch.setattr(acceleration, "native_bf16", lambda: False)
+    with pytest.raises(SystemExit) as info:
+        main(["x.png", "--optimise", "bf16"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "needs a CPU with AMX or AVX512-BF16" in err and "Traceback" not in err
 
 
 def test_without_shared_data_an_empty_street_and_a_broken_file(tmp_path, capsys):

@@ -88,9 +88,9 @@ def test_grey_frames_still_find_the_car(detector):
     assert iou >= 0.5 and match.cls == "car"
 
 
-def test_torch_and_onnxruntime_backends_agree(detector):
+def test_torch_fp32_and_onnxruntime_backends_agree():
     image, _ = frame("000002")
-    ours = detector.detect(image)
+    ours = Detector(threads=1, optimise="eager").detect(image)  # the same arithmetic (bf16: test_detector_model)
     reference = Detector(threads=1, backend="onnxruntime").detect(image)
     assert len(ours) == len(reference) >= 2
     for a, b in zip(ours, reference):

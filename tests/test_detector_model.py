@@ -13,6 +13,7 @@ import pytest
 import torch
 from onnx import numpy_helper
 
+from services.detector import acceleration
 from services.detector.detect import Detector, box_iou, grouped_nms, letterbox
 from services.detector.model import YOLOXNano, num_anchors
 from services.detector.weights import (
@@ -143,10 +144,10 @@ def test_image_shapes_accepted_and_refused():
 def test_compiled_detector_runs_eager_until_ready_then_gives_the_same_boxes(monkeypatch):
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(Path.home() / ".cache" / "mopp" / "inductor"))
     image = cv2.imread(str(shared_path("data", "detector", "kitti_object", "image_2", "000001.png")))
-    eager = Detector(threads=1)
+    eager = Detector(threads=1, optimise="eager")
     compiled = Detector(threads=1, optimise="compile")
     before = compiled.detect(image)  # answered by eager while the compile runs in its thread
-    assert compiled.compile.wait(timeout=900), f"compile failed: {compiled.compile.error}"
+    assert compiled.fast.wait(timeout=900), f"compile failed: {compiled.fast.error}"
     after, reference = compiled.detect(image), eager.detect(image)
     assert [d.cls for d in after] == [d.cls for d in reference] == [d.cls for d in before]
     for ours, theirs in zip(after, reference):
@@ -154,6 +155,57 @@ def test_compiled_detector_runs_eager_until_ready_then_gives_the_same_boxes(monk
         assert np.allclose(ours.box, theirs.box, atol=0.05)
     with pytest.raises(ValueError, match="optimise"):
         Detector(optimise="tensorrt")
+
+
+def kitti_colour_frames() -> list[np.ndarray]:
+    root = shared_path("data", "detector")
+    paths = sorted((root / "kitti_object" / "image_2").glob("*.png")) + sorted((root / "kitti06_color").glob("*.png"))
+    return [cv2.imread(str(p)) for p in paths]
+
+
+@pytest.mark.skipif(not acceleration.native_bf16(), reason="this CPU has no hardware bf16 (AMX or AVX512-BF16)")
+def test_bf16_is_the_default_here_and_finds_the_boxes_fp32_finds():
+    fp32 = Detector(threads=1, optimise="eager")
+    bf16 = Detector(threads=1)
+    assert bf16.optimise == "bf16" and bf16.fast.built is not None, bf16.describe()
+    assert bf16.describe().startswith("torch bf16")
+    found = total = 0
+    for image in kitti_colour_frames():
+        ours = bf16.detect(image)
+        for ref in fp32.detect(image):
+            total += 1
+            same = [d for d in ours if d.cls == ref.cls]
+            if same:
+                ious = box_iou(np.array(ref.box), np.array([d.box for d in same]))
+                best = same[int(ious.argmax())]
+                # bf16 moves a box by a pixel or two and a score by a few hundredths, not more.
+                found += int(ious.max() >= 0.9 and abs(best.score - ref.score) < 0.05)
+    assert total >= 15 and found >= total - 1, f"{found} of {total} fp32 boxes kept by bf16"
+
+
+def test_without_hardware_bf16_auto_is_fp32_and_asking_for_bf16_says_why(monkeypatch):
+    monkeypatch.setattr(acceleration, "native_bf16", lambda: False)
+    detector = Detector(threads=1)
+    assert detector.optimise == "eager" and detector.fast is None
+    assert detector.describe() == "torch eager fp32, 256x832"
+    assert detector.detect(np.full((120, 300), 128, np.uint8)) == []
+    with pytest.raises(ValueError, match="AMX or AVX512-BF16"):
+        Detector(optimise="bf16")
+
+
+def test_a_failed_bf16_build_leaves_eager_fp32_and_says_why(monkeypatch):
+    def broken(module, example):
+        raise RuntimeError("no oneDNN graph here")
+
+    monkeypatch.setattr(acceleration, "native_bf16", lambda: True)
+    monkeypatch.setitem(acceleration.BUILDERS, "bf16", broken)
+    detector = Detector(threads=1, optimise="bf16")
+    assert not detector.fast.wait(timeout=0) and "no oneDNN graph here" in str(detector.fast.error)
+    assert "build failed, eager fp32: no oneDNN graph here" in detector.describe()
+    image = np.random.default_rng(3).uniform(0, 255, (256, 832, 3)).astype(np.float32)
+    batch = np.stack([letterbox(image, (256, 832))[0]])
+    reference = Detector(threads=1, optimise="eager").raw_outputs(batch)
+    assert np.array_equal(detector.raw_outputs(batch), reference)
 
 
 def test_any_coco_class_can_be_asked_for_a_person_on_a_real_kitti_frame():

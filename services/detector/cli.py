@@ -21,10 +21,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 from tqdm import tqdm
 
+from services.detector.acceleration import OPTIMISE_CHOICES, resolve_optimise
 from services.detector.detect import (
-    COCO_VEHICLE_IDS,
     DEFAULT_CLASSES,
     DEFAULT_SIZE,
     Detection,
@@ -56,6 +57,15 @@ def parse_classes(text: str) -> tuple[str, ...]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def parse_optimise(text: str) -> str:
+    """An ``--optimise`` form; argparse error for an unknown one, or for bf16 on a CPU without it."""
+    try:
+        resolve_optimise(text, torch.device("cpu"))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def parse_threshold(text: str) -> float:
     try:
         value = float(text)
@@ -83,8 +93,13 @@ def add_model_arguments(parser: argparse.ArgumentParser, threads: int | None = N
     parser.add_argument("--threshold", type=parse_threshold, default=0.3, metavar="T",
                         help="minimum score (default 0.3)")
     parser.add_argument("--classes", type=parse_classes, default=DEFAULT_CLASSES,
-                        help=f"comma-separated, from {','.join(COCO_VEHICLE_IDS)} (default car,truck)")
+                        help="comma-separated COCO class names, any of the 80, e.g. 'car,truck,person,stop sign' "
+                             "(default car,truck)")
     parser.add_argument("--backend", choices=("torch", "onnxruntime"), default="torch")
+    parser.add_argument("--optimise", type=parse_optimise, default="auto", metavar="|".join(OPTIMISE_CHOICES),
+                        help="torch: auto (default: bf16 on CPUs with AMX or AVX512-BF16, else eager), eager "
+                             "(fp32), bf16 (oneDNN-fused bf16 graph), compile (inductor fp32, built in the "
+                             "background, eager until ready)")
     parser.add_argument("--threads", type=parse_threads, default=threads,
                         help=f"CPU threads for inference (default {threads or 'torch default'})")
 
@@ -199,7 +214,7 @@ def main(argv: list[str]) -> int:
     """Entry point of ``mopp detect``; returns 0, or 1 when an image could not be read or written."""
     args = build_parser().parse_args(argv)
     detector = Detector(size=args.size, score_threshold=args.threshold, classes=args.classes,
-                        threads=args.threads, backend=args.backend)
+                        threads=args.threads, backend=args.backend, optimise=args.optimise)
     if args.draw is not None:
         args.draw.mkdir(parents=True, exist_ok=True)
     failed = 0

@@ -25,10 +25,7 @@ twice the time); 320x1024 finds all 3 at about 1.5x the time; 416x416 finds none
 
 from __future__ import annotations
 
-import copy
 import functools
-import os
-import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +35,7 @@ import cv2
 import numpy as np
 import torch
 
+from services.detector.acceleration import FastPath, Optimise, resolve_optimise
 from services.detector.model import STRIDES
 from services.detector.weights import DEFAULT_ONNX_PATH, build_yolox_nano
 
@@ -61,54 +59,6 @@ NMS_IOU = 0.45
 PAD_VALUE = 114.0
 
 Backend = Literal["torch", "onnxruntime"]
-Optimise = Literal["eager", "compile"]
-# torch.compile's inductor keeps its generated kernels here, so only the first run on a machine pays the C++
-# build (minutes on 2 loaded cores); later runs load them (seconds). Set before inductor is imported.
-INDUCTOR_CACHE = Path(os.environ.get("MOPP_CACHE", Path.home() / ".cache" / "mopp")) / "inductor"
-
-
-class BackgroundCompile:
-    """A torch module compiled with inductor in a background thread; eager runs until it is ready.
-
-    The first-run compile cost never lands on the caller: :meth:`__call__` uses the eager module until the
-    compiled copy has run once on an example input (in the thread), then switches. The compiled copy is a
-    deep copy, so the thread never traces the module the caller is running. A compile that fails leaves
-    eager in place and keeps the error in :attr:`error`.
-    """
-
-    def __init__(self, module: torch.nn.Module, example: torch.Tensor):
-        os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(INDUCTOR_CACHE))
-        self.eager = module
-        self.compiled: torch.nn.Module | None = None
-        self.error: BaseException | None = None
-        self.ready = threading.Event()
-        self._thread = threading.Thread(target=self._compile, args=(copy.deepcopy(module), example),
-                                        name="detector-compile", daemon=True)
-        self._thread.start()
-
-    def _compile(self, module: torch.nn.Module, example: torch.Tensor) -> None:
-        try:
-            import torch._inductor.config as inductor_config
-
-            inductor_config.freezing = True  # weights are constants: fold and pre-pack them
-            inductor_config.compile_threads = 1  # one C++ build at a time: leave the other core to SLAM
-            compiled = torch.compile(module, backend="inductor", dynamic=False)
-            with torch.inference_mode():
-                compiled(example)
-            self.compiled = compiled
-        except Exception as exc:  # noqa: BLE001 - any compiler failure: stay on eager, say why
-            self.error = exc
-        finally:
-            self.ready.set()
-
-    def wait(self, timeout: float | None = None) -> bool:
-        """Block until the compile finished (or failed); True when the compiled module is in use."""
-        self.ready.wait(timeout)
-        return self.compiled is not None
-
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        module = self.compiled if self.compiled is not None else self.eager
-        return module(x)
 
 
 @dataclass(frozen=True)
@@ -305,8 +255,10 @@ class Detector:
     ``threads``: if given, ``torch.set_num_threads(threads)`` (process-wide) or onnxruntime's intra-op
     threads. ``backend``: ``"torch"`` (our native module, default) or ``"onnxruntime"`` (the shipped file).
     ``model_path``: the ONNX export to take weights from (default: the shipped asset). ``optimise``
-    (torch only): ``"eager"``, or ``"compile"``: torch.compile with inductor, built in a background thread
-    (:class:`BackgroundCompile`) with a persistent cache; same outputs to 1e-4 (docs/detector.md).
+    (torch on CPU only, see ``acceleration.py``): ``"auto"`` (default: ``"bf16"`` where the CPU does bf16 in
+    hardware, else ``"eager"``), ``"eager"`` (fp32), ``"bf16"`` (oneDNN-fused bf16 graph, ~2x eager) or
+    ``"compile"`` (inductor, fp32, same outputs to 1e-4, built in a background thread while eager fp32
+    answers). :attr:`optimise` holds the form chosen, :attr:`fast` the :class:`FastPath` (None for eager).
     """
 
     def __init__(
@@ -319,7 +271,7 @@ class Detector:
         backend: Backend = "torch",
         model_path: str | Path = DEFAULT_ONNX_PATH,
         nms_iou: float = NMS_IOU,
-        optimise: Optimise = "eager",
+        optimise: Optimise = "auto",
     ):
         self.size = validate_size(size)
         self.classes = validate_classes(classes)
@@ -329,21 +281,26 @@ class Detector:
             raise ValueError(f"threads must be >= 1 or None, got {threads}")
         if backend not in ("torch", "onnxruntime"):
             raise ValueError(f"backend must be 'torch' or 'onnxruntime', got {backend!r}")
-        if optimise not in ("eager", "compile"):
-            raise ValueError(f"optimise must be 'eager' or 'compile', got {optimise!r}")
         self.score_threshold = float(score_threshold)
         self.nms_iou = float(nms_iou)
         self.backend = backend
         self.device = torch.device(device)
+        self.optimise = resolve_optimise(optimise, self.device) if backend == "torch" else "eager"
+        self.fast: FastPath | None = None
         if backend == "torch":
             if threads is not None:
                 torch.set_num_threads(threads)
-            # channels_last is ~10 % faster for this depthwise network on CPU (measured, same outputs).
-            self._model = build_yolox_nano(model_path).to(self.device, memory_format=torch.channels_last)
-            self.compile: BackgroundCompile | None = None
-            if optimise == "compile":
+            # channels_last is ~10 % faster for this depthwise network on CPU (measured, same outputs); so is
+            # the Focus stem as one strided convolution (same outputs to 1e-5, no strided copies + concat).
+            model = build_yolox_nano(model_path)
+            model.backbone.stem = model.backbone.stem.as_strided_conv()
+            self._model = model.to(self.device, memory_format=torch.channels_last)
+            if self.optimise != "eager":
                 example = torch.full((1, 3, *self.size), PAD_VALUE, device=self.device)
-                self.compile = BackgroundCompile(self._model, example.contiguous(memory_format=torch.channels_last))
+                # bf16 builds in about a second, at once (the same form for every frame); inductor takes
+                # minutes, in a background thread while eager answers.
+                self.fast = FastPath(self._model, example.contiguous(memory_format=torch.channels_last),
+                                     self.optimise, background=self.optimise == "compile")
         else:
             if self.device.type != "cpu":
                 raise ValueError(f"the onnxruntime backend runs on cpu only, got device {device!r}")
@@ -354,10 +311,22 @@ class Detector:
         if self.backend == "torch":
             with torch.inference_mode():
                 x = torch.from_numpy(batch).to(self.device).contiguous(memory_format=torch.channels_last)
-                forward = self._model if self.compile is None or len(batch) != 1 else self.compile
-                return forward(x).cpu().numpy()
+                if self.fast is None:
+                    return self._model(x).cpu().numpy()
+                # The built forms are specialised to batch 1: image by image, so a batch equals single calls.
+                return np.concatenate([self.fast(x[i:i + 1]).cpu().numpy() for i in range(len(x))])
         # The export fixes batch 1 in its Reshape nodes, so run image by image.
         return np.concatenate([self._session.run(None, {"images": img[None]})[0] for img in batch])
+
+    def describe(self) -> str:
+        """What runs the network, for logs: backend, form, and whether a faster form is still being built."""
+        if self.backend != "torch":
+            return f"{self.backend}, {self.size[0]}x{self.size[1]}"
+        state = "" if self.fast is None else (" (eager fp32 until built)" if not self.fast.ready.is_set() else
+                                               "" if self.fast.built is not None else
+                                               f" (build failed, eager fp32: {self.fast.error})")
+        form = {"eager": "eager fp32", "bf16": "bf16 oneDNN graph", "compile": "inductor fp32"}[self.optimise]
+        return f"torch {form}{state}, {self.size[0]}x{self.size[1]}"
 
     def detect(self, image: np.ndarray) -> list[Detection]:
         """Detections for one BGR or grey image (uint8 or float 0-255), highest score first."""

@@ -84,6 +84,10 @@ class CSPLayer(nn.Module):
         return self.conv3(torch.cat((self.m(self.conv1(x)), self.conv2(x)), dim=1))
 
 
+# (row, column) offset in the 2x2 pixel block of each Focus channel group, in the export's order.
+FOCUS_BLOCKS: tuple[tuple[int, int], ...] = ((0, 0), (1, 0), (0, 1), (1, 1))
+
+
 class Focus(nn.Module):
     """Space-to-depth (2x2 pixel blocks -> 4x channels, half resolution) followed by a 3x3 convolution."""
 
@@ -98,6 +102,28 @@ class Focus(nn.Module):
         bottom_left = x[..., 1::2, ::2]
         bottom_right = x[..., 1::2, 1::2]
         return self.conv(torch.cat((top_left, bottom_left, top_right, bottom_right), dim=1))
+
+    def as_strided_conv(self) -> ConvAct:
+        """The same layer as one 6x6 stride-2 convolution (padding 2) on the full-resolution image.
+
+        Space-to-depth then a 3x3 convolution reads, for output cell ``(i, j)``, input rows ``2i - 2 .. 2i + 3``
+        and the same columns: tap ``(di, dj)`` of pixel block ``(a, b)`` (row, column offset in the 2x2 block)
+        is tap ``(2 di + a, 2 dj + b)`` of a 6x6 kernel, and the zero padding of the half-resolution grid is
+        two zero rows/columns of the full one. YOLOv5 v6 made the same replacement (Jocher et al., 2022).
+        Outputs equal the Focus ones to float rounding; it skips the four strided copies and the concat,
+        which cost more than the convolution itself in bf16.
+        """
+        conv = self.conv.conv
+        cin = conv.in_channels // 4
+        weight = torch.zeros(conv.out_channels, cin, 6, 6, dtype=conv.weight.dtype)
+        for block, (a, b) in enumerate(FOCUS_BLOCKS):
+            channels = conv.weight.detach()[:, block * cin:(block + 1) * cin]
+            weight[:, :, a::2, b::2] = channels  # (di, dj) -> (2 di + a, 2 dj + b)
+        strided = ConvAct(cin, conv.out_channels, 6, stride=2, act=isinstance(self.conv.act, nn.SiLU))
+        with torch.no_grad():
+            strided.conv.weight.copy_(weight)
+            strided.conv.bias.copy_(conv.bias.detach())
+        return strided.to(conv.weight.device)
 
 
 class SPPBottleneck(nn.Module):
@@ -201,12 +227,16 @@ class HeadLevel(nn.Module):
         self.obj_pred = nn.Conv2d(hidden, 1, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Return ``(B, 5 + num_classes, h * w)``: raw box, sigmoid objectness, sigmoid classes."""
+        """Return ``(B, h * w, 5 + num_classes)``: raw box, sigmoid objectness, sigmoid classes, cells row-major.
+
+        Channels last, the permute to cells x channels is free and the reshape needs no copy; the export's
+        ``(B, C, h * w)`` then a transpose of the whole output cost ~10 % of the bf16 forward.
+        """
         x = self.stem(x)
         cls = self.cls_pred(self.cls_convs(x))
         reg_feat = self.reg_convs(x)
         out = torch.cat((self.reg_pred(reg_feat), self.obj_pred(reg_feat).sigmoid(), cls.sigmoid()), dim=1)
-        return out.flatten(start_dim=2)
+        return out.permute(0, 2, 3, 1).reshape(out.shape[0], -1, out.shape[1])
 
 
 class YOLOXNano(nn.Module):
@@ -233,8 +263,7 @@ class YOLOXNano(nn.Module):
         if h % STRIDES[-1] or w % STRIDES[-1]:
             raise ValueError(f"input height and width must be multiples of {STRIDES[-1]}, got {h}x{w}")
         feats = self.neck(self.backbone(images))
-        out = torch.cat([level(f) for level, f in zip(self.head, feats)], dim=2)
-        return out.permute(0, 2, 1)
+        return torch.cat([level(f) for level, f in zip(self.head, feats)], dim=1)
 
 
 def num_anchors(height: int, width: int) -> int:

@@ -38,8 +38,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rule", default=CountRule.TRACKED.value, choices=[r.value for r in CountRule],
                         help="counting rule (default %(default)s)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
-    parser.add_argument("--optimise", default="eager", choices=("eager", "compile"),
-                        help="torch: compile with inductor in the background, eager until ready (default %(default)s)")
     parser.add_argument("--with-detections", action="store_true",
                         help="attach per-frame boxes to each edge message (for pictures)")
     add_state_argument(parser)
@@ -50,6 +48,7 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
     settings = DetectorSettings(args.size, args.threshold, tuple(args.classes), args.rule, args.with_detections)
     detector = await loop.run_in_executor(None, load_detector, settings, args.device, args.threads, args.backend,
                                           args.optimise)
+    ctx.log.info("detector network: %s", detector.describe())
     state = DetectorState(settings, ctx, ctx.stats, ctx.log, open_store(args, "detector"))
 
     async def on_frame(frame: StereoFrame) -> None:

@@ -120,7 +120,7 @@ class DetectorState:
 
 
 def load_detector(settings: DetectorSettings, device: str = "cpu", threads: int | None = 1,
-                  backend: str = "torch", optimise: str = "eager") -> Detector:
+                  backend: str = "torch", optimise: str = "auto") -> Detector:
     """The model, reporting boxes down to LOW_SCORE so that the tracker's second association stage can keep
     identities through weak frames; only boxes above the threshold ever start or count a vehicle. One
     warm-up inference makes the first real frame fast and a broken model fail now."""
