@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import asyncio
+import time
+
 from services.detector.counting import EdgeCounter
 from services.detector.detect import Detection
 from services.detector.pipeline import CountingPipeline
+from services.detector.service import wait_for_frames
 
 
 def car(x: float, score: float = 0.9) -> Detection:
@@ -100,3 +104,38 @@ def test_a_keyframe_announced_after_its_frames_were_counted_gets_an_explicit_zer
     assert (late.a, late.b, late.frames_processed, late.frames_skipped) == (0, 1, 0, 5)
     assert sum(late.counts.values()) == 0 and p.late_keyframes == 1
     assert p.add_keyframe(0, 1, 5) == []  # and only once
+
+
+def test_the_end_waits_for_frames_still_being_detected_then_none_is_skipped():
+    # The end message overtakes the last frames: the service lets them be detected before closing the edge.
+    p = pipeline()
+    p.add_keyframe(None, 0, 0)
+    p.add_keyframe(0, 1, 11)  # the last edge ends on the last frame
+    detections = drive(12, range(2, 9))
+    closed = []
+
+    async def feed(frames: range, delay: float) -> None:
+        for i in frames:
+            await asyncio.sleep(delay)
+            closed.extend(p.add_frame(i, detections[i]))
+
+    async def end_arrives_with_four_frames_in_flight() -> bool:
+        for i in range(8):
+            closed.extend(p.add_frame(i, detections[i]))
+        detector = asyncio.get_running_loop().create_task(feed(range(8, 12), delay=0.05))
+        complete = await wait_for_frames(lambda: p.processed_up_to, 11, grace_s=2.0, idle_s=0.5)
+        closed.extend(p.end_of_sequence(11))
+        await detector
+        return complete
+
+    assert asyncio.run(end_arrives_with_four_frames_in_flight())
+    (edge,) = closed
+    assert (edge.frames_processed, edge.frames_skipped, edge.counts["car"]) == (12, 0, 1)
+
+
+def test_the_end_stops_waiting_once_frames_stop_coming():
+    p = pipeline()
+    p.add_frame(0, [])
+    started = time.perf_counter()
+    assert not asyncio.run(wait_for_frames(lambda: p.processed_up_to, 9, grace_s=5.0, idle_s=0.2))
+    assert 0.2 <= time.perf_counter() - started < 2.0  # the idle limit, not the whole grace

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+from collections.abc import Callable
 
 from services.detector.cli import add_model_arguments
 from services.detector.counting import CountRule
@@ -31,6 +32,28 @@ from shared.runtime import (
 )
 
 FRAME_QUEUE = 20  # frames waiting for the detector (2 s at 10 Hz); older ones are dropped and reported
+END_GRACE_S = 3.0  # after the end message, wait at most this long for frames still queued or being detected
+END_IDLE_S = 0.5  # ... and stop waiting once no frame has been detected for this long (the rest were lost)
+
+
+async def wait_for_frames(detected_up_to: Callable[[], int], last_index: int, grace_s: float = END_GRACE_S,
+                          idle_s: float = END_IDLE_S, poll_s: float = 0.02) -> bool:
+    """Wait until ``detected_up_to()`` reaches ``last_index``, stalls for ``idle_s`` or ``grace_s`` passes.
+
+    The end message travels at control priority and can overtake the last frames of the drop-oldest queue
+    (and the one being detected); closing the last edge at once would report those frames as skipped.
+    Returns True when every frame up to ``last_index`` was detected (or known bad).
+    """
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + grace_s
+    seen, since = detected_up_to(), loop.time()
+    while detected_up_to() < last_index and loop.time() < deadline:
+        await asyncio.sleep(poll_s)
+        if detected_up_to() != seen:
+            seen, since = detected_up_to(), loop.time()
+        elif loop.time() - since >= idle_s:
+            break
+    return detected_up_to() >= last_index
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,9 +88,13 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         # The model runs in a worker thread (torch releases the GIL): the loop keeps taking keyframes.
         state.on_detections(frame.index, await loop.run_in_executor(None, detect_and_locate))
 
+    async def on_end(msg: EndOfSequence) -> None:
+        await wait_for_frames(lambda: state.pipeline.processed_up_to, msg.last_index)
+        state.on_end(msg)
+
     return ServiceSpec(
         listen=[Listen(keys.SLAM_KEYFRAME, KeyframeEvent, state.on_keyframe),
-                Listen(keys.CAMERA_END, EndOfSequence, state.on_end),
+                Listen(keys.CAMERA_END, EndOfSequence, on_end),
                 Listen(keys.CAMERA_CALIBRATION, Calibration, state.on_calibration)],
         # A frame that fails validation is rejected and counted; the next good frame marks it skipped.
         streams=[Stream(keys.CAMERA_STEREO, StereoFrame, on_frame, FRAME_QUEUE, "frames_dropped_by_queue")],
