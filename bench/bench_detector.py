@@ -191,6 +191,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--synth-sequence", type=Path, default=None,
                         help="a rendered synthetic sequence (sequences/NN) for recall on its truth")
     parser.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "results")
+    parser.add_argument("--name", default=None, help="results file name (default detector-<date>.md)")
     args = parser.parse_args(argv)
     data = shared_root() / "data" / "detector"
     frame = cv2.imread(str(data / "kitti_object" / "image_2" / "000001.png"))
@@ -237,7 +238,7 @@ def main(argv: list[str]) -> int:
     lines += ["", f"Reproduce: `.venv/bin/python -m bench.bench_detector {' '.join(argv)}`", ""]
     report = "\n".join(lines)
     args.out.mkdir(parents=True, exist_ok=True)
-    target = args.out / f"detector-{today}.md"
+    target = args.out / (args.name or f"detector-{today}.md")
     target.write_text(report)
     print(report)
     print(f"written to {target}", file=sys.stderr)

@@ -337,7 +337,7 @@ def count_main(args: argparse.Namespace, shown: list[str]) -> int:
     lines = [
         f"# Synthetic counts against per-pass truth ({dt.date.today().isoformat()})", "",
         f"Command: `.venv/bin/python -m bench.bench_synth {' '.join(shown)}`; sequence {seq}, "
-        f"{len(dets)} frames, detector {args.backend} {args.size}, keyframes every {args.keyframe_every} "
+        f"{len(dets)} frames, detector {detector.describe()}, keyframes every {args.keyframe_every} "
         "frames (SLAM-free edges).", "",
         "## Before (majority class, counted on confirmation)", "", *before_lines, "",
         "## After (default EdgeCounter: height check, class confusion, two wide hits)", "", *after_lines,
