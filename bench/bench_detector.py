@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from services.detector.detect import DEFAULT_SIZE, Detector, box_iou
+from services.detector.detect import DEFAULT_SIZE, Detector, as_bgr, box_iou, letterbox
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -79,7 +79,7 @@ DEFAULT_VARIANTS = ("torch eager", "torch bf16", "onnxruntime")
 FORMS = {"torch eager": "eager", "torch bf16": "bf16", "torch compiled": "compile", "torch int8": "eager"}
 
 
-def synthetic_calibration(size: tuple[int, int], frames: int = 32) -> list[torch.Tensor]:
+def synthetic_calibration(size: tuple[int, int], frames: int = 64) -> list[torch.Tensor]:
     """Letterboxed left images of a short synthetic drive (frames the project may ship, not KITTI)."""
     import tempfile
 
@@ -93,8 +93,15 @@ def synthetic_calibration(size: tuple[int, int], frames: int = 32) -> list[torch
                 for p in paths]
 
 
+# Left in float by the INT8 recipe: quantising the stem and the first stride-2 block costs 22-24 recall points
+# (docs/detector.md); the score and box convolutions stay float so that scores keep their precision.
+INT8_FLOAT_MODULES = ("backbone.stem", "backbone.dark2.0") + tuple(
+    f"head.{level}.{conv}" for level in range(3) for conv in ("cls_pred", "reg_pred", "obj_pred"))
+
+
 def quantise_int8(detector: Detector, calibration: list[torch.Tensor]) -> None:
-    """Replace the detector's module by an INT8 one: torchao PT2E with the x86 inductor quantizer, compiled."""
+    """Replace the detector's module by an INT8 one: torchao PT2E with the x86 inductor quantizer (per-channel
+    weights), :data:`INT8_FLOAT_MODULES` left in float, compiled."""
     import torch._inductor.config as inductor_config
     import torchao.quantization.pt2e.quantizer.x86_inductor_quantizer as xiq
     from torchao.quantization.pt2e.quantize_pt2e import convert_pt2e, prepare_pt2e
@@ -104,6 +111,8 @@ def quantise_int8(detector: Detector, calibration: list[torch.Tensor]) -> None:
         exported = torch.export.export(detector._model.eval(), (calibration[0],)).module()
         quantizer = xiq.X86InductorQuantizer()
         quantizer.set_global(xiq.get_default_x86_inductor_quantization_config())
+        for name in INT8_FLOAT_MODULES:
+            quantizer.set_module_name_qconfig(name, None)
         prepared = prepare_pt2e(exported, quantizer)
         for image in calibration:
             prepared(image)
@@ -127,18 +136,23 @@ def make_variant(variant: str, size: tuple[int, int], calibration) -> Detector |
 
 
 def time_side_by_side(detectors: dict[str, Detector], image: np.ndarray, repeats: int, bar) -> dict:
-    """Interleaved timing (one call of each variant per round), so load changes hit all alike."""
+    """Interleaved timing (each variant once per round, so load changes hit all alike): median ms of the
+    full ``detect`` call and of the network alone (``raw_outputs`` on the letterboxed frame)."""
+    batch = letterbox(as_bgr(image), next(iter(detectors.values())).size)[0][None]
     for detector in detectors.values():
         for _ in range(3):
             detector.detect(image)
-    wall = {name: [] for name in detectors}
+    wall = {name: ([], []) for name in detectors}
     for _ in range(repeats):
         for name, detector in detectors.items():
             t0 = time.perf_counter()
             detector.detect(image)
-            wall[name].append(1e3 * (time.perf_counter() - t0))
+            t1 = time.perf_counter()
+            detector.raw_outputs(batch)
+            wall[name][0].append(1e3 * (t1 - t0))
+            wall[name][1].append(1e3 * (time.perf_counter() - t1))
         bar.update(1)
-    return {name: float(np.median(v)) for name, v in wall.items()}
+    return {name: (float(np.median(full)), float(np.median(net))) for name, (full, net) in wall.items()}
 
 
 def real_frames(shared: Path) -> list[np.ndarray]:
@@ -216,7 +230,8 @@ def main(argv: list[str]) -> int:
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} CPUs, load average {load} at the end (shared with "
         f"other jobs). torch {torch.__version__}, one thread everywhere. Frame: KITTI object 000001 "
-        f"(1242x375, colour), full `Detector.detect` call, {args.repeats} interleaved rounds (each variant once "
+        f"(1242x375, colour), full `Detector.detect` call (letterbox, network, decoding, NMS) and the network "
+        f"alone (`raw_outputs` on the letterboxed frame), {args.repeats} interleaved rounds (each variant once "
         "per round, so load changes hit all alike) after 3 warm-up calls; medians.",
         "",
         "Recall: labelled KITTI object Car/Truck boxes found with IoU >= 0.5 (car/truck/bus, score >= 0.3); "
@@ -224,17 +239,17 @@ def main(argv: list[str]) -> int:
         f"Agreement on {len(real)} real frames (KITTI colour, and grey KITTI 06 where stored): share of the first "
         f"variant's ({args.variants[0]}) boxes that the variant matches (same class, IoU >= 0.5), and the "
         "share of the variant's boxes that the first variant matches; boxes: how many the variant found. "
-        "INT8: torchao PT2E, x86 inductor quantizer, calibrated on 32 frames of the built-in short synthetic "
-        "drive.",
+        "INT8: torchao PT2E, x86 inductor quantizer, stem, first stride-2 block and score/box convolutions in "
+        "float, calibrated on 64 frames of the built-in short synthetic drive.",
         "",
-        "| input HxW | variant | median ms | KITTI recall | synthetic recall | agreement (of first / of own) "
-        "| boxes |",
-        "|---|---|---|---|---|---|---|",
+        "| input HxW | variant | median ms, detect | median ms, network | KITTI recall | synthetic recall "
+        "| agreement (of first / of own) | boxes |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for size, name, ms, recall, (sf, st), (agree, back, count) in rows:
+    for size, name, (ms, net_ms), recall, (sf, st), (agree, back, count) in rows:
         synth = f"{sf}/{st} ({sf / st:.1%})" if st else "-"
-        lines.append(f"| {size[0]}x{size[1]} | {name} | {ms:.1f} | {recall} | {synth} | {agree:.1%} / {back:.1%} "
-                     f"| {count} |")
+        lines.append(f"| {size[0]}x{size[1]} | {name} | {ms:.1f} | {net_ms:.1f} | {recall} | {synth} "
+                     f"| {agree:.1%} / {back:.1%} | {count} |")
     lines += ["", f"Reproduce: `.venv/bin/python -m bench.bench_detector {' '.join(argv)}`", ""]
     report = "\n".join(lines)
     args.out.mkdir(parents=True, exist_ok=True)

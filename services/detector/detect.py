@@ -1,4 +1,4 @@
-"""Vehicle detection on camera frames with YOLOX-Nano (COCO), in eager PyTorch or onnxruntime.
+"""Object detection on camera frames with YOLOX-Nano (COCO), in PyTorch (bf16 graph or eager fp32) or onnxruntime.
 
 Pipeline (matches the official YOLOX export, see ``assets/PROVENANCE.md``):
 
@@ -17,10 +17,12 @@ Pipeline (matches the official YOLOX export, see ``assets/PROVENANCE.md``):
    requested. Any of the 80 COCO classes may be requested (``COCO_NAMES``), e.g. ``person``, ``stop sign``.
 
 Default input size: 256x832 (H x W). A 1242x375 KITTI frame becomes 832x251 (r = 0.67). Measured on the
-2-core shared machine (``bench/bench_detector.py``, results in ``bench/results/``): torch eager, one thread,
-about 45-50 ms per frame, the only size tried that fits the 50 ms budget; it finds 2 of the 3 labelled KITTI
-Car/Truck boxes (the miss: a 30 px truck 69 m away), as many as 288x928 and more than 384x1248 (1 of 3, at
-twice the time); 320x1024 finds all 3 at about 1.5x the time; 416x416 finds none (small cars vanish).
+2-core shared machine (``bench/bench_detector.py``, results in ``bench/results/``, docs/detector.md): one
+thread, the bf16 graph (the default form where the CPU has AMX or AVX512-BF16, ``acceleration.py``) takes
+about 19 ms per frame under load, eager fp32 about 32 ms; it finds 2 of the 3 labelled KITTI Car/Truck boxes
+(the miss: a 30 px truck 69 m away), as many as 288x928 and more than 384x1248; 320x1024 finds all 3 at 1.6-3x
+the time (the load varied), but the counting rules, tuned at 256x832, count too many trucks there; 416x416 finds none
+(small cars vanish).
 """
 
 from __future__ import annotations
