@@ -312,3 +312,36 @@ def test_stop_signs_stand_before_junctions_and_the_detector_finds_them(town_and_
             near += 1
             found += int(len(boxes) > 0 and box_iou(np.array(sign.box, float), boxes).max() >= 0.5)
     assert near >= 2 and found >= 0.7 * near, (found, near)
+
+
+def test_near_stop_signs_get_a_stereo_point_at_their_true_range(town_and_route) -> None:
+    """Real detector + the detector's stereo box point on rendered pairs: a near stop sign's plate is placed
+    at its true range (what makes it a place-map landmark), and its box-size check accepts it."""
+    from services.detector.detect import Detector, box_iou
+    from services.detector.landmarks import TYPICAL_HEIGHT, locate, plausible_range
+
+    town, route = town_and_route
+    cam = KITTI_CAMERA
+    renderer = Renderer(town, cam)
+    detector = Detector(threads=1, classes=("stop sign",))
+    ranges = []
+    for pose in route.poses[::2]:
+        left = renderer.render(pose)
+        signs = [v for v in left.vehicles if v.cls == "stop sign" and v.visible_fraction > 0.9
+                 and v.box[2] - v.box[0] >= 50]
+        if not signs:
+            continue
+        right = renderer.render(right_pose(pose, cam.baseline))
+        located = locate(detector.detect(left.image), left.image, right.image, cam)
+        world_to_cam = np.linalg.inv(pose)
+        for sign in signs:
+            matches = [d for d in located if box_iou(np.array(sign.box, float), np.array([d.box]))[0] >= 0.5]
+            if not matches or matches[0].point is None:
+                continue
+            true_z = (world_to_cam @ np.array([*town.signs[sign.id - town.signs[0].id].position, 1.0]))[2]
+            ranges.append((matches[0].point[2], true_z))
+            assert plausible_range("stop sign", matches[0].box, matches[0].point[2], cam.fy)
+    assert "stop sign" in TYPICAL_HEIGHT
+    assert len(ranges) >= 2, ranges
+    for measured, true in ranges:  # the plate is 5 cm thick: stereo sees its face, the truth its centre
+        assert abs(measured - true) <= 0.1 * true + 0.3, (measured, true)

@@ -42,7 +42,9 @@ MAX_RANGE = 80.0  # metres; farther points are dropped (disparity under 5 px on 
 MAX_OBSERVATIONS = 8
 # Typical heights (m) of objects that stand on the road: a stereo range far from what the box's height in
 # pixels says (``fy * height / pixels``) is a mismatch (the patch hit the background or another object).
-TYPICAL_HEIGHT = {"car": 1.5, "truck": 3.2, "bus": 3.2, "person": 1.7, "bicycle": 1.6, "motorcycle": 1.5}
+# A COCO "stop sign" box is the plate, not the pole: 0.75 m across the flats (the US/EU standard 750 mm).
+TYPICAL_HEIGHT = {"car": 1.5, "truck": 3.2, "bus": 3.2, "person": 1.7, "bicycle": 1.6, "motorcycle": 1.5,
+                  "stop sign": 0.75}
 SIZE_RANGE_RATIO = (0.4, 2.5)  # allowed stereo range / size range (the box may be cut by the image border)
 
 
