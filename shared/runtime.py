@@ -425,7 +425,7 @@ class ServiceContext:
         snapshot["queued"] = {key: inbox.pending() for key, inbox in self._queues.items()}
         for extra in self.stats_sources:
             snapshot.update(extra())
-        return {"service": self.name, **snapshot}
+        return {"service": self.name, "pid": os.getpid(), **snapshot}
 
 
 Build = Callable[[ServiceContext], "ServiceSpec | Awaitable[ServiceSpec]"]
@@ -452,12 +452,14 @@ class ServiceConfigError(ValueError):
 def run_service(name: str, build: Build, argv: list[str] | None = None,
                 add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
                 description: str | None = None,
-                check: Callable[[argparse.Namespace], Any] | None = None, epilog: str | None = None) -> int:
+                check: Callable[[argparse.Namespace], Any] | None = None, epilog: str | None = None,
+                one_per_bus: bool = False) -> int:
     """Parse arguments, join the bus, build the service and run its spec until SIGINT/SIGTERM.
 
     ``check(args)`` runs before the bus is joined (a bad dataset is reported before anything starts);
     it raises :class:`ServiceConfigError` and may return something ``build`` finds in ``ctx.prepared``.
-    Returns an exit code.
+    With ``one_per_bus`` the service refuses to start (one line, exit code 2) while another live instance
+    of it answers on the bus (:func:`live_twin`). Returns an exit code.
     """
     parser = argparse.ArgumentParser(prog=f"mopp {name}", description=description, epilog=epilog,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -476,7 +478,7 @@ def run_service(name: str, build: Build, argv: list[str] | None = None,
     # hand) may set ``--router-timeout`` and fail in one line instead.
     wait_s = getattr(args, "router_timeout", None)
     config = bus_config_from_args(args, connect_timeout_ms=-1 if wait_s is None or wait_s < 0 else int(1000 * wait_s))
-    return run_async(_service_main(name, build, args, config, log))
+    return run_async(_service_main(name, build, args, config, log, one_per_bus))
 
 
 def stop_on_signals() -> asyncio.Event:
@@ -518,8 +520,41 @@ async def _serve(ctx: ServiceContext, build: Build) -> None:
     await ctx.execute(spec)
 
 
+TWIN_STATS_TIMEOUT_S = 2.0  # how long a live twin has to answer its stats query (it answers in ms when alive)
+
+
+async def live_twin(bus: Bus, name: str, timeout: float = TWIN_STATS_TIMEOUT_S) -> dict | None:
+    """The stats of another live instance of service ``name`` on this bus, or None.
+
+    MOPP runs one instance of each stateful service per bus: two planners would both answer every plan
+    query (Zenoh keeps one reply), two detectors would publish every edge twice. A liveliness token
+    alone is no proof of a live twin: the token of a process killed with -9 lingers until the router
+    notices its session is gone, and the supervisor restarts a killed service at once. So the twin must
+    also answer its stats queryable within ``timeout``; a dead one cannot.
+    """
+    if not await bus.alive_keys(keys.alive(name), timeout=1.0):
+        return None
+    for reply in await bus.get(keys.stats(name), timeout=timeout):
+        if not reply.ok:
+            continue
+        try:
+            body = reply.json()
+        except ValueError:
+            continue
+        if isinstance(body, dict) and body.get("service") == name:
+            return body
+    return None
+
+
+def twin_refusal(name: str, twin: dict, config: BusConfig) -> str:
+    """The one line a service prints when it refuses to start next to a live twin."""
+    pid, uptime = twin.get("pid", "?"), twin.get("uptime_s", "?")
+    return (f"mopp {name}: another {name} is already running on this bus ({config.describe()}; pid {pid}, "
+            f"up {uptime} s): refusing to start a second one (one {name} per bus; stop the other first)")
+
+
 async def _service_main(name: str, build: Build, args: argparse.Namespace, config: BusConfig,
-                        log: logging.Logger) -> int:
+                        log: logging.Logger, one_per_bus: bool = False) -> int:
     log.info("starting", extra=fields(bus=config.describe()))
     try:
         bus = await Bus.open(config)
@@ -527,6 +562,12 @@ async def _service_main(name: str, build: Build, args: argparse.Namespace, confi
         reason = str(exc).split(" at /", 1)[0]  # Zenoh appends its Rust source location
         print(f"mopp {name}: cannot reach the router ({config.describe()}): {reason}", file=sys.stderr, flush=True)
         return 1
+    if one_per_bus:
+        twin = await live_twin(bus, name)
+        if twin is not None:
+            print(twin_refusal(name, twin, config), file=sys.stderr, flush=True)
+            bus.close()
+            return 2
     ctx = ServiceContext(name=name, bus=bus, args=args, log=log)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -17,6 +17,7 @@ from services.detector.counting import CountRule
 from services.detector.landmarks import locate
 from services.detector.state import DetectorSettings, DetectorState, load_detector
 from shared import keys
+from shared.log import fields
 from shared.messages import Calibration, EndOfSequence, GraphSnapshot, KeyframeEvent, StereoFrame
 from shared.runtime import (
     CatchUp,
@@ -66,6 +67,17 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         # The model runs in a worker thread (torch releases the GIL): the loop keeps taking keyframes.
         state.on_detections(frame.index, await loop.run_in_executor(None, detect_and_locate))
 
+    # The end closes the last edge; a detector that was down when it went out (or whose router was) would
+    # never close it. The replay answers mopp/camera/end until the detector has finished too: ask after the
+    # keyframes are caught up, and again whenever the replay, SLAM or the router comes back.
+    def on_missed_end(msg: EndOfSequence) -> None:
+        if state.ended:
+            return  # this process handled the end already
+        ctx.stats.count("missed_ends_finished")
+        ctx.log.info("the sequence ended while the detector was down: closing its last edges now",
+                     extra=fields(sequence=msg.sequence, pending=len(state.pipeline.pending())))
+        state.on_end(msg)
+
     return ServiceSpec(
         listen=[Listen(keys.SLAM_KEYFRAME, KeyframeEvent, state.on_keyframe),
                 Listen(keys.CAMERA_END, EndOfSequence, state.on_end),
@@ -75,10 +87,12 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         answers={keys.DETECTOR_COUNTS: lambda request: request.reply(state.snapshot().encode())},
         catch_up=[CatchUp(keys.SLAM_GRAPH, GraphSnapshot, items={"keyframe": (KeyframeEvent, state.on_keyframe)},
                           peers=("slam",)),
-                  CatchUp(keys.CAMERA_CALIBRATION, Calibration, handler=state.on_calibration, peers=("replay",))],
+                  CatchUp(keys.CAMERA_CALIBRATION, Calibration, handler=state.on_calibration, peers=("replay",)),
+                  CatchUp(keys.CAMERA_END, EndOfSequence, handler=on_missed_end, peers=("replay", "slam"),
+                          timeout=2.0)],
         publishes={keys.DETECTOR_EDGE_PATTERN: Publish()}, recovered=state.recovered, stats=state.report)
 
 
 def main(argv: list[str] | None = None) -> int:
     return run_service("detector", build, argv, add_arguments,
-                       description="Vehicle detector and per-edge counter service.")
+                       description="Vehicle detector and per-edge counter service.", one_per_bus=True)

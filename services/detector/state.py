@@ -87,7 +87,15 @@ class DetectorState:
     def on_keyframe(self, msg: KeyframeEvent) -> None:
         self.publish(self.pipeline.add_keyframe(msg.prev_id, msg.id, msg.frame_index, msg.prev_frame_index))
 
+    @property
+    def ended(self) -> bool:
+        """Whether this process has handled the end of the sequence (published or asked for)."""
+        return self.pipeline.ended_at is not None
+
     def on_end(self, msg: EndOfSequence) -> None:
+        if self.ended:
+            return  # the published end and an asked-for one can both arrive: close the last edges once
+        self.stats.count("sequences_finished")
         self.publish(self.pipeline.end_of_sequence(msg.last_index))
         orphans, self.pipeline.orphan_sightings = self.pipeline.orphan_sightings, ()
         last = max(self.published.values(), key=lambda m: m.last_frame, default=None)

@@ -77,4 +77,5 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("planner", build, argv, add_arguments, description="Multi-objective planner service.")
+    return run_service("planner", build, argv, add_arguments, description="Multi-objective planner service.",
+                       one_per_bus=True)

@@ -14,10 +14,11 @@ naming it (SLAM and the detector see a dropped frame); the replay goes on, sends
 and exits with code 2 so that a script notices. Run by hand it gives up on a missing router after
 ``--router-timeout`` seconds with one line and code 1, like ``mopp plan``.
 
-The end of the sequence is also state: when SLAM is among ``--wait-for``, the replay keeps answering
-``mopp/camera/end`` after sending it, until SLAM reports the sequence finished (``mopp/stats/slam``,
-``sequences_finished``) or ``--finish-timeout`` passes. A SLAM that was down when the end went out
-asks for it when it comes back and runs its final optimisation then.
+The end of the sequence is also state: when SLAM or the detector is among ``--wait-for``, the replay
+keeps answering ``mopp/camera/end`` after sending it, until each of them reports the sequence finished
+(``mopp/stats/<service>``, ``sequences_finished``) or ``--finish-timeout`` passes. A SLAM that was down
+when the end went out asks for it when it comes back and runs its final optimisation then; a detector
+closes its last edges.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from shared.runtime import Publish, ServiceConfigError, ServiceContext, ServiceS
 
 ENV = "MOPP_REPLAY_"  # MOPP_REPLAY_KITTI, _SEQUENCE, _RATE, _START, _END: the dataset as configuration
 MAX_SKIP_LINES = 5  # a dataset broken all through gets a few lines and a count, not one line per frame
+FINISHERS = ("slam", "detector")  # services whose work ends with mopp/camera/end: the replay answers it for them
 
 
 def replay_rate(text: str) -> float:
@@ -82,7 +84,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keep-serving", action="store_true",
                         help="after the last frame keep answering the calibration until stopped (mopp up)")
     parser.add_argument("--finish-timeout", type=float, default=300.0,
-                        help="seconds to keep answering mopp/camera/end until SLAM has finished (default %(default)s)")
+                        help="seconds to keep answering mopp/camera/end until SLAM and the detector have finished "
+                             "(default %(default)s)")
     parser.add_argument("--router-timeout", type=float, default=5.0,
                         help="seconds to wait for the router before giving up (-1: forever; default %(default)s)")
 
@@ -112,17 +115,20 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         await ctx.wait_for_listeners(keys.CAMERA_STEREO, 5.0)
         ctx.send(keys.CAMERA_CALIBRATION, calibration)
         await asyncio.sleep(0.2)  # let subscribers take the calibration before the first frame
-        slam_before = await slam_progress(ctx.bus)
+        finishers = [name for name in FINISHERS if name in wanted]
+        before = {name: await progress(ctx.bus, name) for name in finishers}
         sent, skipped = await publish_frames(ctx, seq, args.rate, not args.no_progress)
         end = EndOfSequence(seq.sequence, sent, int(seq.frame_indices[-1]))
-        # Answerable before it is published: a SLAM that asks in between (just restarted) gets it too.
-        end_queryable = serve_end(ctx.bus, end.encode()) if "slam" in wanted else None
+        # Answerable before it is published: a service that asks in between (just restarted) gets it too.
+        end_queryable = serve_end(ctx.bus, end.encode()) if finishers else None
         ctx.send(keys.CAMERA_END, end)
         ctx.log.info("replay done", extra=fields(frames=sent, skipped=len(skipped)))
         await asyncio.sleep(0.5)  # let the last messages leave before the session closes
         if end_queryable is not None:
             try:
-                await wait_until_slam_finished(ctx.bus, slam_before, args.finish_timeout, ctx.log)
+                deadline = time.monotonic() + args.finish_timeout
+                for name in finishers:
+                    await wait_until_finished(ctx.bus, name, before[name], deadline, ctx.log)
             finally:
                 end_queryable.undeclare()
         if args.keep_serving:
@@ -152,9 +158,10 @@ async def wait_for_services(bus: Bus, names: list[str], timeout: float, log) -> 
         await asyncio.sleep(0.2)
 
 
-async def slam_progress(bus: Bus) -> tuple[int, float]:
-    """(sequences SLAM has finished, when its process started) from ``mopp/stats/slam``; (0, 0) if silent."""
-    for reply in await bus.get(keys.stats("slam"), timeout=2.0):
+async def progress(bus: Bus, service: str) -> tuple[int, float]:
+    """(sequences ``service`` has finished, when its process started) from ``mopp/stats/<service>``; (0, 0)
+    if silent."""
+    for reply in await bus.get(keys.stats(service), timeout=2.0):
         if reply.ok:
             try:
                 body = reply.json()
@@ -172,16 +179,16 @@ def serve_end(bus: Bus, end: bytes) -> zenoh.Queryable:
     return bus.serve(keys.CAMERA_END, answer_end)
 
 
-async def wait_until_slam_finished(bus: Bus, before: tuple[int, float], timeout: float, log) -> bool:
-    """Wait until SLAM has finished one more sequence than ``before`` (a restarted SLAM counts afresh)."""
-    deadline = time.monotonic() + timeout
+async def wait_until_finished(bus: Bus, service: str, before: tuple[int, float], deadline: float, log) -> bool:
+    """Wait until ``service`` has finished one more sequence than ``before`` (a restarted one counts afresh),
+    at most until ``deadline`` (monotonic)."""
     while time.monotonic() < deadline:
-        finished, started = await slam_progress(bus)
+        finished, started = await progress(bus, service)
         restarted = started > before[1] + 1.0
         if finished > (0 if restarted else before[0]):
             return True
         await asyncio.sleep(0.5)
-    log.warning("slam did not report the sequence finished", extra=fields(waited_s=timeout))
+    log.warning(f"{service} did not report the sequence finished", extra=fields(service=service))
     return False
 
 

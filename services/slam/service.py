@@ -111,4 +111,4 @@ def build(ctx: ServiceContext) -> ServiceSpec:
 
 def main(argv: list[str] | None = None) -> int:
     return run_service("slam", build, argv, add_arguments, description="Stereo visual SLAM service.",
-                       epilog=offline_help())
+                       epilog=offline_help(), one_per_bus=True)
