@@ -128,6 +128,59 @@ class Stats:
                 "last_errors": list(self.last_errors)}
 
 
+class FrameRecord:
+    """Which camera frames a service actually processed: run-length intervals per sequence, in memory (its
+    stats, ``frames_seen``) and, with a state directory, appended to a journal that survives ``kill -9``.
+
+    A frame published while the service (or its router) was down, or dropped by its inbox, is in no
+    record: that is how a fault test tells the frames a service provably never saw, without timing. The
+    journal is one ``"<sequence> <index>"`` line per frame, written with one unbuffered ``write`` each
+    (the kernel keeps what was written when the process is killed; ~6 bytes a frame).
+    """
+
+    def __init__(self, journal: Path | None = None) -> None:
+        self.intervals: dict[str, list[list[int]]] = {}
+        self._journal = os.open(journal, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644) if journal else None
+
+    def add(self, sequence: str, index: int) -> None:
+        runs = self.intervals.setdefault(sequence, [])
+        if runs and runs[-1][1] + 1 == index:
+            runs[-1][1] = index
+        elif not runs or index > runs[-1][1]:
+            runs.append([index, index])
+        else:  # out of order (never with one inbox per stream): keep the record exact all the same
+            runs[:] = to_intervals(sorted({i for a, b in runs for i in range(a, b + 1)} | {index}))
+        if self._journal is not None:
+            os.write(self._journal, f"{sequence} {index}\n".encode())
+
+    def close(self) -> None:
+        if self._journal is not None:
+            os.close(self._journal)
+            self._journal = None
+
+
+def to_intervals(indices: Iterable[int]) -> list[list[int]]:
+    """Sorted distinct ``indices`` as ``[first, last]`` runs."""
+    runs: list[list[int]] = []
+    for index in indices:
+        if runs and runs[-1][1] + 1 == index:
+            runs[-1][1] = index
+        else:
+            runs.append([index, index])
+    return runs
+
+
+def read_frame_journal(path: Path) -> dict[str, set[int]]:
+    """The frames a :class:`FrameRecord` journal holds, per sequence; a last line without its newline (a
+    write cut short, e.g. by a full disk) is not trusted."""
+    seen: dict[str, set[int]] = {}
+    for line in path.read_text(errors="replace").split("\n")[:-1]:
+        sequence, _, index = line.partition(" ")
+        if index.isdigit():
+            seen.setdefault(sequence, set()).add(int(index))
+    return seen
+
+
 class Outbox(Protocol):
     """Where a state object sends its messages: the runtime's publishers, or a list in a unit test."""
 
@@ -238,6 +291,18 @@ class ServiceContext:
     _patterns: list[tuple[zenoh.KeyExpr, zenoh.Priority]] = field(default_factory=list)
     _queues: dict[str, Inbox] = field(default_factory=dict)  # the drop-oldest inboxes, for their depth
     _tasks: list[asyncio.Task] = field(default_factory=list)
+    _frames: FrameRecord | None = None
+
+    def record_frame(self, sequence: str, index: int) -> None:
+        """Note that this service processed camera frame ``index`` (see :class:`FrameRecord`)."""
+        if self._frames is None:
+            state_dir = getattr(self.args, "state_dir", None)
+            journal = Path(state_dir) / f"{self.name}.frames" if state_dir else None
+            if journal is not None:
+                journal.parent.mkdir(parents=True, exist_ok=True)
+            self._frames = FrameRecord(journal)
+            self.stats_sources.append(lambda: {"frames_seen": self._frames.intervals})
+        self._frames.add(sequence, index)
 
     def spawn(self, coro: Awaitable, name: str) -> asyncio.Task:
         """Run ``coro`` for the life of the service; a crash is logged and stops the service."""
@@ -319,6 +384,11 @@ class ServiceContext:
             message = self.decode(cls, sample)
             if message is not None:
                 yield message
+
+    def pending(self, key: str) -> int:
+        """Messages waiting in the drop-oldest inbox of stream ``key`` (0 before it exists)."""
+        inbox = self._queues.get(key)
+        return 0 if inbox is None else inbox.pending()
 
     def stream(self, item: Stream) -> None:
         async def pump() -> None:
@@ -595,5 +665,7 @@ async def _service_main(name: str, build: Build, args: argparse.Namespace, confi
         with contextlib.suppress(Exception):
             await asyncio.gather(*ctx._tasks, return_exceptions=True)
         bus.close()
+        if ctx._frames is not None:
+            ctx._frames.close()
         log.info("stopped")
     return ctx.exit_code

@@ -20,6 +20,7 @@ from shared.config import BusConfig
 from shared.messages import EdgeCounts, GraphSnapshot, KeyframeEvent, LoopEvent, StereoFrame
 from shared.runtime import (
     CatchUp,
+    FrameRecord,
     Listen,
     Publish,
     ServiceContext,
@@ -27,6 +28,7 @@ from shared.runtime import (
     Stream,
     _service_main,
     apply_items,
+    read_frame_journal,
     recover_store,
 )
 from shared.store import MessageStore
@@ -207,3 +209,19 @@ def test_a_crashing_build_ends_the_service_with_code_1(router):
         raise ValueError("cannot build")
 
     assert asyncio.run(_service_main("broken", build, argparse.Namespace(), client(router), LOG)) == 1
+
+
+def test_the_frame_record_keeps_runs_and_a_journal_that_outlives_the_process(tmp_path):
+    journal = tmp_path / "slam.frames"
+    record = FrameRecord(journal)
+    for index in [0, 1, 2, 5, 6, 9, 3]:  # 3 out of order: the runs stay exact
+        record.add("00", index)
+    record.add("07", 4)
+    assert record.intervals == {"00": [[0, 3], [5, 6], [9, 9]], "07": [[4, 4]]}
+    # no close(): what a process killed with -9 leaves behind; a restarted process appends to it
+    again = FrameRecord(journal)
+    again.add("00", 12)
+    with journal.open("a") as torn:
+        torn.write("00 7")  # a last line cut short (of "00 71", say) is not a frame
+    assert read_frame_journal(journal) == {"00": {0, 1, 2, 3, 5, 6, 9, 12}, "07": {4}}
+    assert FrameRecord().intervals == {}  # without a state directory: in memory only

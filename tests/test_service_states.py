@@ -67,6 +67,9 @@ def test_detector_state_closes_an_edge_once_its_frames_are_in_and_recovers_after
     again.on_end(EndOfSequence("s", 21, 20))
     assert [key for key, _ in again_sink.sent] == [keys.detector_edge(1, 2)]
     assert again_sink.sent[0][1].frames_skipped == 10  # frames 11..20 were never seen by this detector
+    # the published end and the one asked for after a restart can both arrive: the last edges close once
+    again.on_end(EndOfSequence("s", 21, 20))
+    assert len(again_sink.sent) == 1 and again.ended
 
 
 def test_live_slam_republishes_its_map_when_keyframes_have_listeners_again():

@@ -1,7 +1,7 @@
 """The synthetic town: MOPP's embedded default dataset, rendered as a KITTI odometry stereo sequence.
 
-Modules: ``route`` (built-in drives: "default" round two blocks, "short" once round one block for tests;
-KITTI poses as a route), ``town`` (streets, buildings, parked vehicles), ``textures`` (procedural imagery),
-``vehicles`` (3-D car and truck models), ``render`` (the renderer), ``writer`` (KITTI layout + cache),
-``cli`` (``mopp synth``), ``truth`` (ground-truth counts per edge).
+Modules: ``route`` (built-in drives: "default" round two blocks, "short" once round one block for tests,
+"long" over a minute of driving; KITTI poses as a route), ``town`` (streets, buildings, parked vehicles),
+``textures`` (procedural imagery), ``vehicles`` (3-D car and truck models), ``render`` (the renderer),
+``writer`` (KITTI layout + cache), ``cli`` (``mopp synth``), ``truth`` (ground-truth counts per edge).
 """

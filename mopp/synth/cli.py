@@ -24,8 +24,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--route",
         default="default",
         choices=sorted(ROUTES),
-        help="built-in drive: default (around two blocks, ~385 frames) or short (once round one block and "
-        "~40 m on past the start, ~190 frames, for tests)",
+        help="built-in drive: default (around two blocks, ~385 frames), short (once round one block and "
+        "~40 m on past the start, ~190 frames, for tests) or long (the default drive, then round the second "
+        "block and back, ~640 frames: over a minute of camera)",
     )
     parser.add_argument(
         "--poses", default=None, help="follow this KITTI poses file instead of a built-in route"

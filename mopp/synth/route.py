@@ -226,7 +226,25 @@ def short_route(
     return _drive_two_blocks(corners, b, corner_radius, v_max, lat_acc, lon_acc, dt)
 
 
-ROUTES = {"default": builtin_route, "short": short_route}
+def long_route(block: float = 36.0, corner_radius: float = 9.0, v_max: float = 12.0, lat_acc: float = 4.5,
+               lon_acc: float = 3.0, dt: float = FRAME_DT) -> Route:
+    """The default drive and then on round block B and back along the south street: over a minute of camera.
+
+    After the default drive (round A, round A+B) the car goes on up the middle street, clockwise round B
+    (right turns), west along the whole south street and north up the west street to the north-west
+    corner. With the defaults: about 570 m, about 640 frames at 10 Hz (64 s), every street driven at
+    least twice. For tests that need a drive longer than a minute (the fault test at camera rate).
+    """
+    if block <= 2 * corner_radius + 4 or corner_radius <= LANE_OFFSET:
+        raise RouteError(f"block {block} m must exceed 2 * corner radius ({corner_radius} m) + 4 m")
+    b = block
+    corners = np.array([(0, 0), (0, b), (-b, b), (-b, 0), (b, 0), (b, b), (-b, b), (-b, 0), (0, 0),
+                        (0, b), (b, b), (b, 0), (-b, 0), (-b, 0.75 * b)], float)
+    corners[0] = (0, 2.0)  # start just past the southern junction, as the default drive does
+    return _drive_two_blocks(corners, b, corner_radius, v_max, lat_acc, lon_acc, dt)
+
+
+ROUTES = {"default": builtin_route, "short": short_route, "long": long_route}
 
 
 def named_route(name: str) -> Route:

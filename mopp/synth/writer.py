@@ -59,9 +59,9 @@ class SynthParams:
     """What defines a synthetic sequence (all of it goes into the manifest).
 
     ``route``: a built-in drive (``route.ROUTES``: "default" around two blocks, "short" once around one
-    block and on past the start); ``poses``: a KITTI poses file to follow instead of a built-in route,
-    subsampled by ``every``; ``frames``: keep at most this many frames; ``vehicles``: number of parked
-    vehicles (None: by density).
+    block and on past the start, "long" the default and on round the second block); ``poses``: a KITTI
+    poses file to follow instead of a built-in route, subsampled by ``every``; ``frames``: keep at most
+    this many frames; ``vehicles``: number of parked vehicles (None: by density).
     """
 
     sequence: str = "00"

@@ -32,6 +32,11 @@ from shared.runtime import (
 )
 
 FRAME_QUEUE = 20  # frames waiting for the detector (2 s at 10 Hz); older ones are dropped and reported
+# The end message (control priority) overtakes the last frames (data priority, and up to FRAME_QUEUE of them
+# queued here): before closing the last edges the detector takes the frames still coming, until frames go
+# quiet for END_QUIET_S or END_DRAIN_S has passed. Without it the last frames of a drive counted as skipped.
+END_QUIET_S = 0.5
+END_DRAIN_S = 10.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,7 +58,16 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
                                           args.optimise)
     state = DetectorState(settings, ctx, ctx.stats, ctx.log, open_store(args, "detector"))
 
+    detecting = [0]  # frames in the model right now (the end waits for them)
+
     async def on_frame(frame: StereoFrame) -> None:
+        detecting[0] += 1
+        try:
+            await detect_frame(frame)
+        finally:
+            detecting[0] -= 1
+
+    async def detect_frame(frame: StereoFrame) -> None:
         problem = state.frame_problem(frame)
         if problem is not None:
             ctx.stats.reject(keys.CAMERA_STEREO, problem)
@@ -66,21 +80,42 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
 
         # The model runs in a worker thread (torch releases the GIL): the loop keeps taking keyframes.
         state.on_detections(frame.index, await loop.run_in_executor(None, detect_and_locate))
+        ctx.record_frame(frame.sequence, frame.index)
+
+    async def take_last_frames(last_index: int) -> None:
+        """Wait until frame ``last_index`` is detected, or frames stop coming (see END_QUIET_S)."""
+        deadline, quiet_since, seen = loop.time() + END_DRAIN_S, loop.time(), state.pipeline.processed_up_to
+        while state.pipeline.processed_up_to < last_index and loop.time() < deadline:
+            now = loop.time()
+            if detecting[0] or ctx.pending(keys.CAMERA_STEREO) or state.pipeline.processed_up_to != seen:
+                quiet_since, seen = now, state.pipeline.processed_up_to
+            elif now - quiet_since >= END_QUIET_S:
+                return
+            await asyncio.sleep(0.02)
+
+    ending = [False]  # the published end and an asked-for one may both come: the first one closes
+
+    async def on_end(msg: EndOfSequence) -> None:
+        if ending[0] or state.ended:
+            return
+        ending[0] = True
+        await take_last_frames(msg.last_index)
+        state.on_end(msg)
 
     # The end closes the last edge; a detector that was down when it went out (or whose router was) would
     # never close it. The replay answers mopp/camera/end until the detector has finished too: ask after the
     # keyframes are caught up, and again whenever the replay, SLAM or the router comes back.
-    def on_missed_end(msg: EndOfSequence) -> None:
-        if state.ended:
-            return  # this process handled the end already
+    async def on_missed_end(msg: EndOfSequence) -> None:
+        if ending[0] or state.ended:
+            return  # this process has the end already
         ctx.stats.count("missed_ends_finished")
         ctx.log.info("the sequence ended while the detector was down: closing its last edges now",
                      extra=fields(sequence=msg.sequence, pending=len(state.pipeline.pending())))
-        state.on_end(msg)
+        await on_end(msg)
 
     return ServiceSpec(
         listen=[Listen(keys.SLAM_KEYFRAME, KeyframeEvent, state.on_keyframe),
-                Listen(keys.CAMERA_END, EndOfSequence, state.on_end),
+                Listen(keys.CAMERA_END, EndOfSequence, on_end),
                 Listen(keys.CAMERA_CALIBRATION, Calibration, state.on_calibration)],
         # A frame that fails validation is rejected and counted; the next good frame marks it skipped.
         streams=[Stream(keys.CAMERA_STEREO, StereoFrame, on_frame, FRAME_QUEUE, "frames_dropped_by_queue")],

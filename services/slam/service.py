@@ -87,6 +87,7 @@ def build(ctx: ServiceContext) -> ServiceSpec:
             ctx.stats.reject(keys.CAMERA_STEREO, problem)
             return
         await slam.track(frame)
+        ctx.record_frame(frame.sequence, frame.index)
 
     async def start() -> None:
         """No keyframe goes out before it can arrive: a new session's first messages can be lost behind a

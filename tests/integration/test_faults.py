@@ -25,6 +25,19 @@ odometry edge has counts; no frame is counted on two edges and no edge was count
 before the detector kill have the undisturbed counts; the skipped frames are reported; the planner answers
 a plan at the end; the supervisor logged each restart.
 
+**At camera rate** (``test_kill_each_service_at_camera_rate_on_a_long_drive``): the built-in ``long``
+synthetic drive (640 frames, 64 s; rendered by ``mopp synth``, never skipped) at 1.0x, the planner, the
+detector, SLAM and the router each killed once at a set share of the drive. "Provably unseen" comes from
+each service's own frame record (``frames_seen`` and its journal, shared/runtime.py ``FrameRecord``), not
+from timing; the summary (faults-camera-rate-summary.json, also printed) lists those frames per service
+and run. Exact: SLAM's keyframes before the first frame one SLAM processed and the other did not; the
+counts of every edge over whose frames (and the tracker's memory before them) both detectors processed
+the same frames; each planner's map against what its SLAM and detector sent, and its plans against the
+offline Pareto set of that map. The Pareto fronts over the keyframes both runs made alike agree (counts
+exactly, distances within 5 %: the pose graph is optimised over other keyframes) unless an edge they
+use carries other counts. Not trivial: each kill happened during the replay, was restarted and cost
+frames; the map has >= 60 keyframes, >= 20 of them compared exactly, and >= 10 edges compared.
+
 Status messages are events, not state: one sent just before the router is killed is lost with it (seen
 here when the router kill followed SLAM's restart by < 1 s), so the resume is asserted from SLAM's own
 counter, graph and log line; every status the test received is recorded in faults-summary.json.
@@ -41,15 +54,19 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 from mopp.cli import plan_selector
+from services.planner.graph import cost_graph_from_json
+from services.planner.pareto import pareto_paths
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
 from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, SlamStatus, decode
+from shared.runtime import read_frame_journal, to_intervals
 from shared.supervisor import Supervisor
 from tests.conftest import free_port, require_shared
 
@@ -61,6 +78,21 @@ FAULTS = ["planner", "detector", "slam", "router"]  # the kill order
 # (the detector alone ~5 s: torch), so at 0.25 (20 s) every fault and restart happens during the replay.
 RATE = 0.25
 FIRST_KILL_FRAMES = 3  # frames SLAM must have tracked before the first kill
+
+
+@dataclass(frozen=True)
+class Clip:
+    """What is replayed and when the faults come: ``kill_at`` maps each service to the frames the replay
+    must have sent before it is killed; without it each is killed as soon as the previous one is back."""
+
+    root: Path
+    sequence: str
+    rate: float
+    kill_at: dict[str, int] | None = None
+
+    @property
+    def frames(self) -> int:
+        return len((self.root / "sequences" / self.sequence / "times.txt").read_text().split())
 
 
 def kitti_mini() -> Path:
@@ -107,11 +139,11 @@ class SupervisedStack:
         files = [self.log_dir / f"{name}.log"] if name else sorted(self.log_dir.glob("*.log"))
         return "\n".join(f"--- {f.name}\n{f.read_text(errors='replace')[-6000:]}" for f in files if f.exists())
 
-    def replay(self, root: Path) -> subprocess.Popen:
+    def replay(self, clip: Clip) -> subprocess.Popen:
         env = dict(os.environ, MOPP_ZENOH_CONNECT=self.endpoint)
-        return subprocess.Popen([sys.executable, "-m", "services.replay", "--kitti", str(root), "--sequence", "06",
-                                 "--rate", str(RATE), "--no-progress"], env=env, stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True)
+        return subprocess.Popen([sys.executable, "-m", "services.replay", "--kitti", str(clip.root), "--sequence",
+                                 clip.sequence, "--rate", str(clip.rate), "--no-progress"], env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
 async def alive(bus: Bus) -> set[str]:
@@ -169,7 +201,28 @@ async def wait_for_final_map(bus: Bus, timeout: float = 90.0) -> tuple[dict, lis
     raise AssertionError(f"map incomplete after {timeout} s")
 
 
-async def run_replay(stack: SupervisedStack, root: Path, faults: list[str]) -> dict:
+async def frames_sent(bus: Bus) -> int:
+    reply = await get_one(bus, keys.stats("replay"), 2.0)
+    return reply.json()["counters"].get("frames_sent", 0) if reply else 0
+
+
+async def wait_before_kill(bus: Bus, clip: Clip, name: str, first: bool) -> None:
+    if clip.kill_at is not None:
+        while await frames_sent(bus) < clip.kill_at[name]:
+            await asyncio.sleep(0.1)
+    elif first:
+        while await slam_frames(bus) < FIRST_KILL_FRAMES:
+            await asyncio.sleep(0.1)
+
+
+async def frames_seen_now(bus: Bus, name: str, sequence: str) -> set[int]:
+    """The frames the running ``name`` process has processed (its stats' ``frames_seen``)."""
+    reply = await get_one(bus, keys.stats(name))
+    runs = reply.json().get("frames_seen", {}).get(sequence, []) if reply else []
+    return {i for a, b in runs for i in range(a, b + 1)}
+
+
+async def run_replay(stack: SupervisedStack, clip: Clip, faults: list[str]) -> dict:
     """Replay the clip, killing ``faults`` in turn; return what the test compares."""
     bus = await Bus.open(BusConfig(connect=[stack.endpoint], connect_timeout_ms=5000))
     statuses: list[SlamStatus] = []
@@ -182,12 +235,12 @@ async def run_replay(stack: SupervisedStack, root: Path, faults: list[str]) -> d
     collector = asyncio.ensure_future(collect())
     record: dict = {"kills": []}
     try:
-        replay = stack.replay(root)
+        replay = stack.replay(clip)
         started = time.monotonic()
-        while await slam_frames(bus) < FIRST_KILL_FRAMES:
-            await asyncio.sleep(0.1)
-        for name in faults:
-            before = {"service": name, "at_s": round(time.monotonic() - started, 2)}
+        for number, name in enumerate(faults):
+            await wait_before_kill(bus, clip, name, number == 0)
+            before = {"service": name, "at_s": round(time.monotonic() - started, 2),
+                      "frames_sent": await frames_sent(bus)}
             if name == "slam":
                 before["slam_keyframes"] = [(k.id, k.frame_index) for k in await slam_graph(bus)]
             if name == "detector":
@@ -209,9 +262,17 @@ async def run_replay(stack: SupervisedStack, root: Path, faults: list[str]) -> d
         reply = (await bus.get(selector, timeout=30))[0]
         assert reply.ok, reply.text()
         record["plan"] = reply.json()
+        if clip.kill_at is not None:  # plans from the first keyframe to every third one, to compare the runs
+            record["plans"] = {}
+            for goal in first_chain[3::3]:
+                answer = (await bus.get(plan_selector(str(nodes[0]["id"]), str(goal), layer="keyframes"),
+                                        timeout=30))[0]
+                assert answer.ok, answer.text()
+                record["plans"][goal] = answer.json()
         record["statuses"] = list(statuses)
         record["slam_counters"] = (await get_one(bus, keys.stats("slam"))).json()["counters"]
         record["slam_log"] = stack.logs("slam")
+        record["seen_now"] = {name: await frames_seen_now(bus, name, clip.sequence) for name in ("slam", "detector")}
         return record
     finally:
         collector.cancel()
@@ -227,11 +288,16 @@ def chain_from(keyframes: list[KeyframeEvent], start: int) -> list[int]:
     return chain
 
 
-def run_stack(tmp_path: Path, name: str, root: Path, faults: list[str]) -> tuple[dict, list[str]]:
-    stack = SupervisedStack(tmp_path / name, tmp_path / name / "state" if faults else None)
+def run_stack(tmp_path: Path, name: str, clip: Clip, faults: list[str]) -> tuple[dict, list[str]]:
+    state_dir = tmp_path / name / "state" if faults else None
+    stack = SupervisedStack(tmp_path / name, state_dir)
     stack.start()
     try:
-        record = asyncio.run(run_replay(stack, root, faults))
+        record = asyncio.run(run_replay(stack, clip, faults))
+        # What each service processed over all its processes: the journals under the state directory
+        # survive kill -9 (shared/runtime.py FrameRecord); without one, the one process's own stats.
+        record["seen"] = {service: (read_frame_journal(state_dir / f"{service}.frames").get(clip.sequence, set())
+                                    if state_dir else record["seen_now"][service]) for service in ("slam", "detector")}
         return record, list(stack.supervisor.events)
     except Exception:
         print(stack.logs())
@@ -241,11 +307,11 @@ def run_stack(tmp_path: Path, name: str, root: Path, faults: list[str]) -> tuple
 
 
 def test_kill_each_service_during_a_replay_and_lose_nothing(tmp_path):
-    root = kitti_mini()
+    clip = Clip(kitti_mini(), "06", RATE)
     t0 = time.monotonic()
-    calm, calm_events = run_stack(tmp_path, "undisturbed", root, [])
+    calm, calm_events = run_stack(tmp_path, "undisturbed", clip, [])
     t1 = time.monotonic()
-    hurt, events = run_stack(tmp_path, "faults", root, FAULTS)
+    hurt, events = run_stack(tmp_path, "faults", clip, FAULTS)
     t2 = time.monotonic()
     kills = {k["service"]: k for k in hurt["kills"]}
     summary = {"undisturbed_s": round(t1 - t0, 1), "faulted_s": round(t2 - t1, 1),
@@ -317,3 +383,207 @@ def test_kill_each_service_during_a_replay_and_lose_nothing(tmp_path):
             (want.counts, want.frames_processed, want.frames_skipped), edge
     assert compared or before_kill != calm_prefix
     assert sum(e.frames_skipped for e in hurt["counts"]) > sum(e.frames_skipped for e in calm["counts"])
+
+
+# --- the same at camera rate, on the long synthetic drive -----------------------------------------------------
+
+# Frames the replay has sent before each kill, as shares of the 640-frame drive (64 s at 1.0x). SLAM and the
+# router come late: every keyframe after SLAM's first lost frame may differ, so the early part carries the
+# exact comparison; the detector comes back (~5-10 s: torch) long before SLAM is killed.
+LONG_KILL_AT = {"planner": 0.10, "detector": 0.20, "slam": 0.55, "router": 0.75}
+TRACKER_MEMORY = 30  # frames: a detector edge is compared only if both runs saw the same frames this far back
+DISTANCE_TOLERANCE = 0.05  # relative: edge lengths come from a pose graph optimised over different keyframes
+MIN_EXACT_KEYFRAMES = 20
+MIN_EXACT_EDGES = 10
+
+
+@pytest.fixture(scope="module")
+def long_drive(tmp_path_factory) -> Path:
+    from mopp.synth import cli as synth_cli
+
+    cache = Path(os.environ.get("MOPP_CACHE", tmp_path_factory.mktemp("synth")))
+    root = cache / "synth-test-long"
+    assert synth_cli.main(["--out", str(root), "--sequence", "00", "--seed", "0", "--route", "long", "--quiet"]) == 0
+    return root
+
+
+def runs_of(frames: set[int]) -> list[str]:
+    """``{3, 4, 5, 9}`` as ``["3-5", "9"]``: the unseen frames, as the summary lists them."""
+    return [f"{a}-{b}" if b > a else str(a) for a, b in to_intervals(sorted(frames))]
+
+
+def first_difference(a: set[int], b: set[int], end: int) -> int:
+    """The first frame one run's service processed and the other's did not (``end`` if none)."""
+    return min(a ^ b, default=end)
+
+
+def compare_keyframes(calm: dict, hurt: dict, exact_before: int) -> list[tuple[int, int, int | None]]:
+    """SLAM's keyframes made before ``exact_before`` are identical in both runs (id, frame, predecessor)."""
+    def made_before(run: dict) -> list[tuple[int, int, int | None]]:
+        return [(k.id, k.frame_index, k.prev_id) for k in run["keyframes"] if k.frame_index < exact_before]
+
+    assert made_before(hurt) == made_before(calm)
+    return made_before(calm)
+
+
+def edge_window(edge: EdgeCounts) -> range:
+    return range(max(0, edge.first_frame - TRACKER_MEMORY), edge.last_frame + 1)
+
+
+def compare_counts(calm: dict, hurt: dict) -> tuple[list[tuple[int, int]], list[dict]]:
+    """Edge counts equal wherever both detectors processed the same frames over the edge and the tracker's
+    memory before it; returns the spans compared and, for each other edge, why it was not."""
+    calm_by_span = {(e.first_frame, e.last_frame): e for e in calm["counts"]}
+    compared, not_compared = [], []
+    for edge in hurt["counts"]:
+        span = (edge.first_frame, edge.last_frame)
+        want = calm_by_span.get(span)
+        window = set(edge_window(edge))
+        if want is None:
+            not_compared.append({"span": span, "why": "no edge over the same frames in the undisturbed run"})
+            continue
+        unseen = {"undisturbed": runs_of(window - calm["seen"]["detector"]),
+                  "faulted": runs_of(window - hurt["seen"]["detector"])}
+        if (window & calm["seen"]["detector"]) != (window & hurt["seen"]["detector"]):
+            not_compared.append({"span": span, "why": "frames unseen by one detector", "unseen": unseen})
+            continue
+        assert (edge.counts, edge.frames_processed, edge.frames_skipped) == \
+            (want.counts, want.frames_processed, want.frames_skipped), (span, unseen)
+        compared.append(span)
+    return compared, not_compared
+
+
+def assert_planner_holds_what_slam_and_the_detector_sent(run: dict) -> None:
+    """Exact, in each run: the planner's map is SLAM's keyframes with the detector's counts on every edge."""
+    graph = run["graph"]
+    assert [(n["id"], n["frame_index"]) for n in graph["nodes"]] == [(k.id, k.frame_index) for k in run["keyframes"]]
+    counts = {(e.a, e.b): e.counts for e in run["counts"]}
+    odometry = [e for e in graph["edges"] if e["kind"] == "odometry"]
+    chain = {(k.prev_id, k.id) for k in run["keyframes"] if k.prev_id is not None}
+    assert {(e["a"], e["b"]) for e in odometry} == chain
+    for e in odometry:
+        assert e["counts_known"], e
+        assert {c: e["costs"][c] for c in counts[(e["a"], e["b"])]} == counts[(e["a"], e["b"])], e
+
+
+def assert_plans_match_offline(run: dict) -> None:
+    """Exact, in each run: every plan the (restarted) planner answered is the offline Pareto set of its map."""
+    for goal, plan in run["plans"].items():
+        offline = pareto_paths(cost_graph_from_json(run["graph"], plan["objectives"]), run["graph"]["nodes"][0]["id"],
+                               goal)
+        assert [tuple(p["cost"]) for p in plan["paths"]] == [p.cost for p in offline.paths], goal
+
+
+def map_before(graph: dict, frame_limit: int) -> dict:
+    """The part of the map made of keyframes before ``frame_limit`` (where both runs have the same keyframes)."""
+    nodes = [n for n in graph["nodes"] if n["frame_index"] < frame_limit]
+    ids = {n["id"] for n in nodes}
+    return {"nodes": nodes, "edges": [e for e in graph["edges"] if e["a"] in ids and e["b"] in ids]}
+
+
+def covers(front: list[tuple[float, ...]], other: list[tuple[float, ...]]) -> bool:
+    """Each point of ``other`` is matched or beaten by one of ``front``: counts no higher, distance no longer
+    than DISTANCE_TOLERANCE more (an epsilon-Pareto cover: distances differ by the pose-graph optimisation)."""
+    return all(any(all(a <= b for a, b in zip(q[1:], p[1:])) and q[0] <= p[0] * (1 + DISTANCE_TOLERANCE)
+                   for q in front) for p in other)
+
+
+def compare_plans(calm: dict, hurt: dict, exact_before: int, goals: list[int]) -> dict:
+    """Pareto fronts from the first keyframe to each goal over the part of the map both runs made alike:
+    equal (counts exactly, distances within the tolerance, each front covering the other) unless one of
+    the edges it uses carries other counts in the two runs (frames one detector did not see) or exists in
+    one run only (a proximity edge: it comes from the positions, optimised over other keyframes)."""
+    calm_map, hurt_map = map_before(calm["graph"], exact_before), map_before(hurt["graph"], exact_before)
+    counts_of = {run: {(e["a"], e["b"], e["kind"]): {k: v for k, v in e["costs"].items() if k != "distance"}
+                       for e in graph["edges"]} for run, graph in (("calm", calm_map), ("hurt", hurt_map))}
+    calm_edges, hurt_edges = counts_of["calm"], counts_of["hurt"]
+    assert {e for e in calm_edges if e[2] == "odometry"} == {e for e in hurt_edges if e[2] == "odometry"}
+    # other counts, or an edge of one run only: a proximity edge comes from the optimised positions
+    differing = {edge for edge in set(calm_edges) | set(hurt_edges) if calm_edges.get(edge) != hurt_edges.get(edge)}
+    names = calm["plan"]["objectives"]
+    assert names[0] == "distance"
+    result = {"equal": 0, "differing_where_edges_differ": []}
+    for goal in goals:
+        fronts = [pareto_paths(cost_graph_from_json(graph, names), graph["nodes"][0]["id"], goal).paths
+                  for graph in (calm_map, hurt_map)]
+        costs = [[p.cost for p in front] for front in fronts]
+        if covers(costs[0], costs[1]) and covers(costs[1], costs[0]):
+            result["equal"] += 1
+            continue
+        used = {frozenset(step) for front in fronts for p in front for step in zip(p.nodes, p.nodes[1:])}
+        # (an edge one front would take if it existed in its run too is "used" by the other front)
+        uses_differing = [edge for edge in differing if frozenset(edge[:2]) in used]
+        assert uses_differing, (goal, costs)  # the fronts differ although every edge they use agrees
+        result["differing_where_edges_differ"].append({"goal": goal, "edges": sorted(uses_differing)})
+    return result
+
+
+def test_kill_each_service_at_camera_rate_on_a_long_drive(tmp_path, long_drive):
+    """At 1.0x on the 64 s synthetic drive, kill -9 each part once; equal to an undisturbed run except the
+    frames each service provably did not process (its own frame record), which the summary lists."""
+    frames = Clip(long_drive, "00", 1.0).frames
+    assert frames >= 600  # at least a minute of camera at 10 Hz
+    clip = Clip(long_drive, "00", 1.0, {name: int(share * frames) for name, share in LONG_KILL_AT.items()})
+    t0 = time.monotonic()
+    calm, calm_events = run_stack(tmp_path, "undisturbed", clip, [])
+    t1 = time.monotonic()
+    hurt, events = run_stack(tmp_path, "faults", clip, list(LONG_KILL_AT))
+    t2 = time.monotonic()
+    everything = set(range(frames))
+    unseen = {run: {service: runs_of(everything - record["seen"][service]) for service in ("slam", "detector")}
+              for run, record in (("undisturbed", calm), ("faulted", hurt))}
+    exact_before = first_difference(calm["seen"]["slam"], hurt["seen"]["slam"], frames)
+    summary = {"undisturbed_s": round(t1 - t0, 1), "faulted_s": round(t2 - t1, 1), "frames": frames,
+               "kills": [{k: v for k, v in kill.items() if k not in ("slam_keyframes", "closed")}
+                         for kill in hurt["kills"]],
+               "unseen": unseen, "slam_identical_before_frame": exact_before,
+               "keyframes": [len(calm["keyframes"]), len(hurt["keyframes"])], "supervisor": events}
+    try:
+        # the faults happened: each part killed once during the replay, restarted, back; none in the calm run
+        assert not calm_events
+        for name in LONG_KILL_AT:
+            assert sum(e.startswith(f"{name} exited with code -9") for e in events) == 1, (name, events)
+        assert all(kill["replay_running"] for kill in hurt["kills"]), hurt["kills"]
+        assert [k["service"] for k in hurt["kills"]] == list(LONG_KILL_AT)
+        # ... and cost frames: SLAM and the detector each missed frames after their kill (their own records)
+        for service in ("slam", "detector"):
+            killed_at = clip.kill_at[service]
+            assert any(i >= killed_at for i in everything - hurt["seen"][service]), (service, unseen)
+
+        # a real map: many keyframes, loops closed, a plan at the end
+        assert len(calm["keyframes"]) >= 60 and len(hurt["keyframes"]) >= 60
+        assert hurt["plan"]["paths"] and calm["plan"]["paths"]
+
+        # exact: the planner of each run holds what its SLAM and detector sent (the planner kill lost nothing)
+        for run in (calm, hurt):
+            assert_planner_holds_what_slam_and_the_detector_sent(run)
+
+        # exact: SLAM's keyframes are identical up to the first frame one SLAM processed and the other did not
+        same = compare_keyframes(calm, hurt, exact_before)
+        summary["keyframes_identical"] = len(same)
+        assert len(same) >= MIN_EXACT_KEYFRAMES, (exact_before, unseen)
+        hurt_ids = [k.id for k in hurt["keyframes"]]
+        assert hurt_ids == list(range(len(hurt_ids)))  # after the gap the ids go on, none reused or skipped
+
+        # exact: the counts of every edge both detectors saw alike (frames and the tracker's memory before)
+        compared, not_compared = compare_counts(calm, hurt)
+        summary["edges_compared"], summary["edges_not_compared"] = len(compared), not_compared
+        assert len(compared) >= MIN_EXACT_EDGES, not_compared
+        for run in (calm, hurt):  # each detector's books agree with its frame record
+            for e in run["counts"]:
+                processed = len(set(range(e.first_frame, e.last_frame + 1)) & run["seen"]["detector"])
+                assert e.frames_processed <= processed and e.frames_processed + e.frames_skipped == \
+                    e.last_frame - e.first_frame + 1, e
+        for e in calm["counts"]:  # one process: exactly its record
+            assert e.frames_processed == len(set(range(e.first_frame, e.last_frame + 1)) & calm["seen"]["detector"])
+
+        # plans: the planners answered exactly their maps' Pareto sets; across the runs the fronts agree
+        # over the keyframes both made alike, except where an edge's counts differ (unseen frames)
+        for run in (calm, hurt):
+            assert_plans_match_offline(run)
+        goals = [k.id for k in calm["keyframes"] if 0 < k.frame_index < exact_before]
+        summary["plans"] = compare_plans(calm, hurt, exact_before, goals)
+        assert summary["plans"]["equal"] >= len(goals) // 2, summary["plans"]
+    finally:
+        (tmp_path / "faults-camera-rate-summary.json").write_text(json.dumps(summary, indent=1, default=str))
+        print(json.dumps(summary, indent=1, default=str))
