@@ -16,7 +16,14 @@ import pytest
 from mopp.synth import render
 from mopp.synth.cli import main as synth_main
 from mopp.synth.render import KITTI_CAMERA, Renderer, right_pose
-from mopp.synth.route import RouteError, builtin_route, named_route, route_from_kitti_poses, short_route
+from mopp.synth.route import (
+    RouteError,
+    builtin_route,
+    long_route,
+    named_route,
+    route_from_kitti_poses,
+    short_route,
+)
 from mopp.synth.town import generate_town
 from mopp.synth.writer import SynthError, SynthParams, manifest_for, render_sequence
 from shared.kitti import KittiSequence
@@ -262,6 +269,18 @@ def test_short_route_revisits_places() -> None:
     assert abs(heading[start_of_revisit] - heading[0]) == pytest.approx(2 * np.pi, abs=0.3)
     # It is the same town style: the streets of two blocks, like the default route.
     assert len(route.streets) == len(builtin_route().streets)
+
+
+def test_long_route_is_over_a_minute_and_begins_with_the_default_drive() -> None:
+    route, default = long_route(), builtin_route()
+    assert len(route.poses) >= 600  # 60 s at 10 Hz: the fault test at camera rate needs it
+    assert np.allclose(route.poses[: len(default.poses) // 2], default.poses[: len(default.poses) // 2])
+    revisit, _ = _revisits(route, min_gap=60.0, radius=1.0)
+    assert np.count_nonzero(revisit) > 200  # every street is driven at least twice
+    steps = np.linalg.norm(np.diff(route.positions, axis=0), axis=1)
+    assert steps.max() < 1.3  # no jump: at most 12 m/s at 10 Hz
+    assert len(route.streets) == len(default.streets)
+    assert named_route("long").poses.shape == route.poses.shape
 
 
 def test_occlusion_culling_keeps_the_image(town_and_route, monkeypatch) -> None:

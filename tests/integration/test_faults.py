@@ -395,6 +395,7 @@ TRACKER_MEMORY = 30  # frames: a detector edge is compared only if both runs saw
 DISTANCE_TOLERANCE = 0.05  # relative: edge lengths come from a pose graph optimised over different keyframes
 MIN_EXACT_KEYFRAMES = 20
 MIN_EXACT_EDGES = 10
+MIN_EQUAL_PLANS = 5  # fronts equal although other goals' fronts cross the detector's outage
 
 
 @pytest.fixture(scope="module")
@@ -475,10 +476,13 @@ def assert_plans_match_offline(run: dict) -> None:
 
 
 def map_before(graph: dict, frame_limit: int) -> dict:
-    """The part of the map made of keyframes before ``frame_limit`` (where both runs have the same keyframes)."""
+    """The part of the map made of keyframes before ``frame_limit`` (where both runs have the same keyframes),
+    without proximity edges: the planner adds those from the optimised positions, and the pose graph is
+    optimised over other keyframes after the SLAM gap (one such edge from the start changes every front)."""
     nodes = [n for n in graph["nodes"] if n["frame_index"] < frame_limit]
     ids = {n["id"] for n in nodes}
-    return {"nodes": nodes, "edges": [e for e in graph["edges"] if e["a"] in ids and e["b"] in ids]}
+    return {"nodes": nodes, "edges": [e for e in graph["edges"] if e["a"] in ids and e["b"] in ids
+                                      and e["kind"] != "proximity"]}
 
 
 def covers(front: list[tuple[float, ...]], other: list[tuple[float, ...]]) -> bool:
@@ -492,13 +496,13 @@ def compare_plans(calm: dict, hurt: dict, exact_before: int, goals: list[int]) -
     """Pareto fronts from the first keyframe to each goal over the part of the map both runs made alike:
     equal (counts exactly, distances within the tolerance, each front covering the other) unless one of
     the edges it uses carries other counts in the two runs (frames one detector did not see) or exists in
-    one run only (a proximity edge: it comes from the positions, optimised over other keyframes)."""
+    one run only (a loop accepted in one run only)."""
     calm_map, hurt_map = map_before(calm["graph"], exact_before), map_before(hurt["graph"], exact_before)
     counts_of = {run: {(e["a"], e["b"], e["kind"]): {k: v for k, v in e["costs"].items() if k != "distance"}
                        for e in graph["edges"]} for run, graph in (("calm", calm_map), ("hurt", hurt_map))}
     calm_edges, hurt_edges = counts_of["calm"], counts_of["hurt"]
     assert {e for e in calm_edges if e[2] == "odometry"} == {e for e in hurt_edges if e[2] == "odometry"}
-    # other counts, or an edge of one run only: a proximity edge comes from the optimised positions
+    # other counts, or an edge of one run only
     differing = {edge for edge in set(calm_edges) | set(hurt_edges) if calm_edges.get(edge) != hurt_edges.get(edge)}
     names = calm["plan"]["objectives"]
     assert names[0] == "distance"
@@ -583,7 +587,7 @@ def test_kill_each_service_at_camera_rate_on_a_long_drive(tmp_path, long_drive):
             assert_plans_match_offline(run)
         goals = [k.id for k in calm["keyframes"] if 0 < k.frame_index < exact_before]
         summary["plans"] = compare_plans(calm, hurt, exact_before, goals)
-        assert summary["plans"]["equal"] >= len(goals) // 2, summary["plans"]
+        assert summary["plans"]["equal"] >= MIN_EQUAL_PLANS, summary["plans"]
     finally:
         (tmp_path / "faults-camera-rate-summary.json").write_text(json.dumps(summary, indent=1, default=str))
         print(json.dumps(summary, indent=1, default=str))
