@@ -205,7 +205,7 @@ def test_cli_reuses_and_rejects_bad_input(tmp_path: Path, capsys) -> None:
     assert "poses file not found" in capsys.readouterr().err
     assert synth_main(["--out", str(tmp_path), "--sequence", "7"]) == 2
     with pytest.raises(SystemExit):  # argparse refuses a route it does not know
-        synth_main(["--out", str(tmp_path), "--route", "long"])
+        synth_main(["--out", str(tmp_path), "--route", "loop"])
     capsys.readouterr()
     assert synth_main(["--out", str(tmp_path), "--route", "short", "--poses", str(tmp_path / "nope.txt")]) == 2
     assert "exclude each other" in capsys.readouterr().err
