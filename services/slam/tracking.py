@@ -44,7 +44,7 @@ from services.slam.stereo import (
 )
 from shared.camera import StereoCamera
 
-__all__ = ["TrackingState", "TrackerConfig", "TrackOutcome", "Tracker", "check_frame"]
+__all__ = ["TrackingState", "TrackerConfig", "TrackOutcome", "Tracker", "check_frame", "track_scale_binned"]
 
 
 class TrackingState(enum.StrEnum):
@@ -60,6 +60,9 @@ class TrackerConfig:
     """Tracking thresholds.
 
     ``klt_retry_levels``: pyramid depth of a second KLT attempt when the first fails (0: no retry).
+    ``klt_scale_step``: points whose predicted change of scale between the two images exceeds half this
+    step are tracked from a copy of the source image scaled to their bin (steps of this ratio, at most
+    ``klt_max_scale_steps`` of them; see :func:`track_scale_binned`); 0: plain KLT only.
     ``min_inliers``: fewest PnP inliers to accept a pose (ORB-SLAM uses 50 matches after optimisation).
     ``max_jump_m`` / ``max_jump_deg``: largest deviation from the constant-velocity prediction per frame
     (a car cannot change its velocity by 4 m per 0.1 s). ``min_image_std``: a frame whose intensity
@@ -67,8 +70,11 @@ class TrackerConfig:
     ``min_reinit_points``: stereo points needed to restart tracking from a frame.
     ``check_jump_m`` / ``check_jump_deg``: a KLT pose this far from the constant-velocity prior (or no
     prior at all) triggers the prior-free check (ORB matching over the whole image + PnP, see
-    :meth:`Tracker._prior_doubt`); ``max_speed_m``: the largest motion per frame believed when there is no
-    prior (8 m per 0.1 s = 288 km/h); ``pnp_prior_free_iterations``: RANSAC iterations without a guess;
+    :meth:`Tracker._prior_doubt`), and so does a KLT pose that fewer than ``check_inlier_ratio`` of the
+    tracks agree with (PnP may have settled on a wrong subset); ``few_inliers``: a KLT pose with fewer
+    inliers is weighed against the far-point pose (:meth:`Tracker._confirmed`); ``max_speed_m``: the
+    largest motion per frame believed when there is no prior (8 m per 0.1 s = 288 km/h);
+    ``pnp_prior_free_iterations``: RANSAC iterations without a guess;
     ``min_seed_inliers``: a descriptor pose with fewer inliers than ``min_inliers`` but at least this many
     is not accepted but still seeds KLT (which then has to reach ``min_inliers`` on its own);
     ``min_inliers_consistent`` / ``consistent_ratio``: fewer inliers than ``min_inliers`` are accepted when
@@ -82,6 +88,8 @@ class TrackerConfig:
     klt_levels: int = 3
     klt_retry_levels: int = 5
     klt_iterations: int = 20
+    klt_scale_step: float = 0.1
+    klt_max_scale_steps: int = 6
     ransac_iterations: int = 100
     ransac_reprojection_px: float = 3.0
     ransac_confidence: float = 0.999
@@ -93,6 +101,8 @@ class TrackerConfig:
     min_reinit_points: int = 80
     check_jump_m: float = 0.3
     check_jump_deg: float = 2.0
+    check_inlier_ratio: float = 0.4
+    few_inliers: int = 150
     max_speed_m: float = 8.0
     pnp_prior_free_iterations: int = 1000
     min_seed_inliers: int = 15
@@ -247,6 +257,58 @@ def _per_frame(motion: np.ndarray, frames: int) -> np.ndarray:
     return step
 
 
+def track_scale_binned(
+    source: np.ndarray,
+    target: np.ndarray,
+    uv_source: np.ndarray,
+    uv_guess: np.ndarray,
+    scale: np.ndarray,
+    klt_params: dict,
+    step: float,
+    max_steps: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pyramidal KLT of ``uv_source`` (N, 2) from ``source`` into ``target``, seeded at ``uv_guess``, with
+    each point's expected change of scale ``scale`` (N,) (its depth in the source over its depth in the
+    target) compensated: returns ``(tracked (N, 2) float64, status (N,) bool)``.
+
+    KLT's translation-only patch model breaks down when a patch grows by more than ~10 %: at 2-3 m per
+    frame, points 8-16 m ahead grow by 15-40 % and KLT slides off them even when seeded at the true
+    position (on the fast-start drives, 2-3x fewer tracks within 3 px of the truth; docs/slam.md, "fast
+    starts"). So the points are binned by ``log(scale)`` in steps of ``log(1 + step)``; each bin other
+    than the unscaled one is tracked from a copy of ``source`` scaled by its bin's ratio with an affine
+    warp (its translation puts the bin's points near their guesses, so the copy keeps the image size KLT
+    needs). Bins beyond ``max_steps`` are clipped to it. ``step`` 0: plain KLT. This is the
+    scale-only case of an affine KLT (Shi and Tomasi, "Good features to track", CVPR 1994) with the warp
+    predicted from the motion instead of estimated.
+    """
+    tracked = np.zeros((len(uv_source), 2))
+    status = np.zeros(len(uv_source), dtype=bool)
+    if len(uv_source) == 0:
+        return tracked, status
+    if step > 0:
+        bins = np.clip(np.round(np.log(np.clip(scale, 1e-3, 1e3)) / np.log1p(step)), -max_steps, max_steps)
+    else:
+        bins = np.zeros(len(uv_source))
+    for b in np.unique(bins):
+        members = bins == b
+        start = uv_source[members].astype(np.float64)
+        image = source
+        if b != 0:
+            ratio = (1.0 + step) ** b
+            shift = (uv_guess[members] - ratio * start).mean(axis=0)
+            warp = np.array([[ratio, 0.0, shift[0]], [0.0, ratio, shift[1]]])
+            image = cv2.warpAffine(source, warp, (source.shape[1], source.shape[0]), flags=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_REPLICATE)
+            start = ratio * start + shift
+        out, ok, _ = cv2.calcOpticalFlowPyrLK(
+            image, target, np.ascontiguousarray(start, dtype=np.float32).reshape(-1, 1, 2),
+            np.ascontiguousarray(uv_guess[members], dtype=np.float32).reshape(-1, 1, 2), **klt_params,
+        )
+        tracked[members] = out.reshape(-1, 2)
+        status[members] = ok.reshape(-1).astype(bool)
+    return tracked, status
+
+
 class Tracker:
     """Stereo tracker; call :meth:`initialise` once (or let :meth:`track` do it), then :meth:`track`."""
 
@@ -337,7 +399,7 @@ class Tracker:
         klt = self._klt_candidate(left, predicted, self.config.klt_levels, "klt")
         why = self._prior_doubt(klt, predicted)
         if why is None:
-            return self._commit(left, klt, [])
+            return self._commit(left, *self._confirmed(left, klt))
         candidates = [klt] + self._prior_free_candidates(left, predicted, klt)
         best = select_candidate(candidates, self.camera.K, self.config.ransac_reprojection_px)
         if best is not None:
@@ -351,6 +413,18 @@ class Tracker:
         right_ok = self._image_problem(right) is None
         return self._lose(predicted, [failure], left, right if right_ok else None)  # type: ignore[arg-type]
 
+    def _confirmed(self, left: np.ndarray, klt: _Candidate) -> tuple[_Candidate, list[str]]:
+        """The KLT pose, or, when it rests on fewer than ``few_inliers`` points (a thin reference at speed:
+        the PnP is then poorly conditioned), the better of it and the far-point pose seeded by it."""
+        if klt.inliers >= self.config.few_inliers:
+            return klt, []
+        far = self._far_candidate(left, klt.pose, klt)
+        best = select_candidate([klt, far], self.camera.K, self.config.ransac_reprojection_px)
+        if best is None or best is klt:
+            return klt, []
+        return best, [f"only {klt.inliers} KLT inliers; kept the far pose ({best.inliers} inliers, "
+                      f"{best.rms_px:.2f} px)"]
+
     def _prior_doubt(self, klt: _Candidate, predicted: np.ndarray) -> str | None:
         """Why the constant-velocity prior (and the KLT result seeded by it) needs checking, or None.
 
@@ -363,6 +437,8 @@ class Tracker:
             return "no motion prior yet"
         if klt.failure is not None:
             return f"KLT failed ({klt.failure})"
+        if klt.inliers < self.config.check_inlier_ratio * len(klt.points):
+            return f"only {klt.inliers} of {len(klt.points)} KLT tracks agree"
         jump = np.linalg.inv(predicted) @ klt.pose
         jump_m, jump_deg = float(np.linalg.norm(jump[:3, 3])), rotation_angle_deg(jump)
         if jump_m > self.config.check_jump_m or jump_deg > self.config.check_jump_deg:
@@ -383,14 +459,19 @@ class Tracker:
             cands.append(self._klt_candidate(left, seed, self.config.klt_levels, "klt-reseeded"))
         if seed is None and self._velocity_known:
             seed = predicted
-        if seed is not None and all(c.failure is not None for c in cands + [klt]):
-            # Far points only as a fallback (their stereo depth is biased long on real images, stereo.py)
-            # and only from a seed worth the name: KLT from a wrong seed converges on a wrong pose.
+        if seed is not None and not any(self._strong(c) for c in cands + [klt]):
+            # Far points only as a fallback (their stereo depth is biased long on real images, stereo.py):
+            # when no candidate is strong, and only from a seed worth the name: KLT from a wrong seed
+            # converges on a wrong pose.
             cands.append(self._far_candidate(left, seed, klt))
         if all(c.failure is not None for c in cands + [klt]) and \
                 self.config.klt_retry_levels > self.config.klt_levels:
             cands.append(self._klt_candidate(left, predicted, self.config.klt_retry_levels, "klt-deep"))
         return cands
+
+    def _strong(self, cand: _Candidate) -> bool:
+        """A pose most of whose correspondences agree (no doubt that would call for the far points)."""
+        return cand.failure is None and cand.inliers >= self.config.check_inlier_ratio * len(cand.points)
 
     @staticmethod
     def _choice_notes(why: str, klt: _Candidate, best: _Candidate) -> list[str]:
@@ -414,6 +495,15 @@ class Tracker:
     def _predicted_pose(self) -> np.ndarray:
         return self._pose @ self._velocity
 
+    def _klt_params(self, levels: int) -> dict:
+        cfg = self.config
+        return dict(
+            winSize=(cfg.klt_window, cfg.klt_window),
+            maxLevel=levels,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.klt_iterations, 0.03),
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )
+
     def _klt_candidate(self, left: np.ndarray, seed_pose: np.ndarray, levels: int, source: str) -> _Candidate:
         """KLT the reference's tracked points into ``left``, seeded by their projections at ``seed_pose``,
         and solve PnP (no state changes: :meth:`_commit` applies the chosen candidate)."""
@@ -428,18 +518,16 @@ class Tracker:
         )
         usable = self.camera.in_image(uv_pred) & (depth > 0)
         guess = np.where(usable[:, None], uv_pred, ref.uv_last).astype(np.float32)
-        tracked, status, _ = cv2.calcOpticalFlowPyrLK(
-            self._last_image,
-            left,
-            ref.uv_last.reshape(-1, 1, 2),
-            guess.reshape(-1, 1, 2),
-            winSize=(cfg.klt_window, cfg.klt_window),
-            maxLevel=levels,
-            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.klt_iterations, 0.03),
-            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        # Depth in the image tracked from: the ratio to the predicted depth is the patch's change of scale.
+        cam_from_ref_source = np.linalg.inv(self._source_pose) @ ref.pose
+        source_depth = ref.points_ref @ cam_from_ref_source[2, :3] + cam_from_ref_source[2, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.where(usable & (source_depth > 0), source_depth / depth, 1.0)
+        tracked, status = track_scale_binned(
+            self._last_image, left, ref.uv_last, guess, scale, self._klt_params(levels),
+            cfg.klt_scale_step, cfg.klt_max_scale_steps,
         )
-        tracked = tracked.reshape(-1, 2)
-        ok = status.reshape(-1).astype(bool) & self.camera.in_image(tracked)
+        ok = status & self.camera.in_image(tracked)
         if ok.sum() < fewest:
             return _Candidate.failed(source, f"only {int(ok.sum())} points tracked (need {fewest})")
         points, pixels = ref.points_ref[ok], tracked[ok].astype(np.float64)
