@@ -111,6 +111,13 @@ class KeyframePolicy:
     except when tracking is weak (``tracked`` below ``weak_fraction`` of the reference, ORB-SLAM's
     condition c1c uses 25 %, or below ``min_tracked``): then the keyframe comes at once, which is what
     keeps fast motion (> 2 m per frame) tracked.
+
+    At ``fast_speed_m`` per frame or more since the last keyframe, ``min_frames`` is 1 and ``min_tracked``
+    rises to ``fast_min_tracked``: at 2-3 m per frame a reference loses half its points per frame and the
+    second frame after it rests on ~100 points, often on one facade, where PnP trades ~1 deg of yaw for
+    ~0.5 m sideways; fresh references every frame took the 3 m per frame starts from 0.07-0.18 m Sim(3)
+    ATE to 0.03-0.08 m (docs/slam.md, "fast starts"). Normal speeds (KITTI 06, the 00 and 07 routes) are
+    unaffected.
     """
 
     tracked_fraction: float = 0.5
@@ -121,6 +128,8 @@ class KeyframePolicy:
     min_distance: float = 0.2
     max_distance: float = 10.0
     max_rotation_deg: float = 15.0
+    fast_speed_m: float = 1.5
+    fast_min_tracked: int = 200
 
     def __post_init__(self) -> None:
         if not 0.0 < self.tracked_fraction <= 1.0:
@@ -137,12 +146,13 @@ class KeyframePolicy:
         """Return the reason to insert a keyframe now, or None to keep tracking the current reference."""
         if stats.frames_since_keyframe < 1:
             return None
+        fast = stats.distance >= self.fast_speed_m * stats.frames_since_keyframe
         # weak tracking: renew now whatever min_frames says, or the next frame may be lost
         if stats.tracked < self.weak_fraction * stats.reference_points:
             return "weak_tracking"
-        if stats.tracked < self.min_tracked:
+        if stats.tracked < (max(self.min_tracked, self.fast_min_tracked) if fast else self.min_tracked):
             return "min_tracked"
-        if stats.frames_since_keyframe < self.min_frames:
+        if stats.frames_since_keyframe < (1 if fast else self.min_frames):
             return None
         if stats.tracked < self.tracked_fraction * stats.reference_points:
             return "tracked_fraction"
