@@ -500,7 +500,7 @@ class Tracker:
         """The KLT pose, or, when it rests on fewer than ``few_inliers`` points (a thin reference at speed:
         the PnP is then poorly conditioned), the better of it and the far-point pose seeded by it."""
         cfg = self.config
-        if klt.inliers >= cfg.few_inliers:
+        if klt.inliers >= cfg.few_inliers or not self._fast():
             return klt, []
         cands = [klt]
         if cfg.klt_scale_step > 0 and not self._fast():
@@ -786,8 +786,7 @@ class Tracker:
         ref.index = cand.index[cand.mask]
         pose = cand.pose
         cfg = self.config
-        if self._velocity_known and not self._lost and cfg.prior_sigma_deg > 0 and \
-                cand.inliers < cfg.few_inliers:
+        if cfg.prior_sigma_deg > 0 and cand.inliers < cfg.few_inliers and self._fast():
             cam_from_ref = refine_with_motion_prior(
                 cand.cam_from_ref, ref.points_ref, ref.uv_last.astype(np.float64), self.camera.K,
                 np.linalg.inv(self._predicted_pose()) @ ref.pose, np.radians(cfg.prior_sigma_deg),
