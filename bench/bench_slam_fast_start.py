@@ -7,6 +7,10 @@ Sequences (51 frames each, rendered with ``mopp synth`` into ``--cache``, reused
   start, accelerating to 1.3, 4.1 and 7.2 m per frame by the end;
 - ``stop-start``: 20 frames at ~2 m per frame, 10 frames standing, then on at ~2 m per frame at once.
 
+``--town-frames N`` (default 51) writes N poses per ``const-K`` drive and renders its first 51 frames: the
+synthetic town is laid out around the whole poses file, so N != 51 gives the same drive through another
+town (an overfitting check; use another ``--cache``).
+
 Each is run by the front end of every ``--code`` tree (default: this one; pass an old checkout, e.g. a
 ``git worktree add /tmp/slam-base <commit>``, to compare before and after on the same frames), each in its
 own Python process so the two trees never mix. Reported: Sim(3) and SE(3) ATE, end-point drift, distance of
@@ -63,14 +67,14 @@ def kitti01() -> np.ndarray:
     return np.loadtxt(path).reshape(-1, 3, 4)
 
 
-def poses_files(cache: Path) -> dict[str, tuple[Path, int]]:
-    """name -> (poses file, every) for each sequence."""
+def poses_files(cache: Path, town_frames: int = FRAMES) -> dict[str, tuple[Path, int]]:
+    """name -> (poses file, every) for each sequence; ``town_frames`` poses per constant-speed drive."""
     cache.mkdir(parents=True, exist_ok=True)
     poses = kitti01()[:400]
     files: dict[str, tuple[Path, int]] = {}
     for step in (1, 2, 3):
         path = cache / f"const{step}.txt"
-        np.savetxt(path, resample_by_distance(poses, float(step), FRAMES).reshape(FRAMES, 12))
+        np.savetxt(path, resample_by_distance(poses, float(step), town_frames).reshape(town_frames, 12))
         files[f"const-{step}"] = (path, 1)
     head = cache / "head01.txt"
     np.savetxt(head, poses[:200].reshape(-1, 12))
@@ -119,11 +123,20 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--code", action="append", help="source tree(s) to run (default: this one)")
     parser.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "mopp-fast-start"))
+    parser.add_argument("--town-frames", type=int, default=FRAMES,
+                        help="poses per constant-speed drive (the town is laid out around all of them)")
+    parser.add_argument("--only", help="comma-separated sequence names (default: all)")
+    parser.add_argument("--out", help="results file (default bench/results/slam-fast-start-<date>.md)")
     args = parser.parse_args(argv)
+    if args.town_frames < FRAMES:
+        parser.error(f"--town-frames must be at least {FRAMES}")
     codes = [Path(c).resolve() for c in (args.code or [str(REPO_ROOT)])]
     cache = Path(args.cache)
     rows = []
-    for name, (poses, every) in poses_files(cache).items():
+    only = set(args.only.split(",")) if args.only else None
+    for name, (poses, every) in poses_files(cache, args.town_frames).items():
+        if only is not None and name not in only:
+            continue
         root = render(name, poses, every, cache)
         truth = KittiSequence.open(root, "01").ground_truth
         speeds = np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1)
@@ -131,22 +144,23 @@ def main(argv: list[str] | None = None) -> int:
             result = score(*run_front_end(code, root), truth)
             rows.append((name, f"{speeds[0]:.1f}-{speeds.max():.1f}", code, result))
             print(name, code, json.dumps({k: round(v, 3) for k, v in result.items()}), flush=True)
-    report = render_report(rows, codes, cache)
-    out = REPO_ROOT / "bench" / "results" / f"slam-fast-start-{dt.date.today().isoformat()}.md"
+    report = render_report(rows, codes, cache, args.town_frames)
+    out = Path(args.out) if args.out else \
+        REPO_ROOT / "bench" / "results" / f"slam-fast-start-{dt.date.today().isoformat()}.md"
     out.write_text(report)
     print(report)
     print(f"written {out}")
     return 0
 
 
-def render_report(rows: list, codes: list[Path], cache: Path) -> str:
+def render_report(rows: list, codes: list[Path], cache: Path, town_frames: int = FRAMES) -> str:
     commits = {code: git_commit(code) for code in codes}
     lines = [
         f"# Fast starts: SLAM front end on 51-frame synthetic drives at speed ({dt.date.today().isoformat()})",
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} cores shared with other engineers' jobs (1-min load "
         f"{os.getloadavg()[0]:.1f} at the end). Command: `.venv/bin/python -m bench.bench_slam_fast_start "
-        + " ".join(f"--code {c}" for c in codes) + f" --cache {cache}`",
+        + " ".join(f"--code {c}" for c in codes) + f" --cache {cache} --town-frames {town_frames}`",
         "Trees: " + ", ".join(f"`{c}` = {commits[c]}" for c in codes) + ". Front end only (no back end), "
         "frames back to back. ATE in m (Sim(3): with scale; SE(3): without), drift: end-point % of the path, "
         "first 5: distance travelled in frames 0-5 over the truth's.",

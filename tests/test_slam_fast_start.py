@@ -30,9 +30,8 @@ JUDGED = 25  # the town ends where the drive ends: the last frames look at its e
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("step", "max_ate"),
-    # 2 m/frame meets the target (Sim3 ATE <= 0.1 m); 3 m/frame reaches ~0.27 m today (see
-    # docs/slam.md): the bound guards what is reached, it is not the target.
-    [(2.0, 0.1), (3.0, 0.3)],
+    # the target, Sim(3) ATE <= 0.1 m, at both speeds (docs/slam.md, "fast starts")
+    [(2.0, 0.1), (3.0, 0.1)],
 )
 def test_fast_start_is_tracked_from_the_first_frame(tmp_path: Path, step: float, max_ate: float) -> None:
     kitti = np.loadtxt(require_shared("data", "kitti-gt", "poses", "01.txt")).reshape(-1, 3, 4)[:200]

@@ -22,7 +22,13 @@ from services.slam.evaluation import (
 from services.slam.keyframes import KeyframePolicy, KeyframeStats, make_thumbnail
 from services.slam.stereo import FeatureConfig, OrbExtractor, bucket_by_grid, extract_stereo_features
 from services.slam.system import SlamSystem
-from services.slam.tracking import Tracker, TrackingState, check_frame
+from services.slam.tracking import (
+    Tracker,
+    TrackingState,
+    check_frame,
+    refine_with_motion_prior,
+    track_scale_binned,
+)
 from shared.camera import StereoCamera
 
 CAMERA = StereoCamera(fx=320.0, fy=320.0, cx=256.0, cy=88.0, baseline=0.54, width=512, height=176)
@@ -328,12 +334,17 @@ def test_keyframe_policy_reasons() -> None:
     assert policy.decide(stats(rotation_deg=20.0)) == "rotation"
     assert policy.decide(stats(frames_since_keyframe=25)) == "max_frames"
     assert policy.decide(stats(frames_since_keyframe=25, distance=0.0)) is None  # standing still
-    # one frame after a keyframe only weak tracking inserts another
-    assert policy.decide(stats(frames_since_keyframe=1, tracked=200)) is None
-    assert policy.decide(stats(frames_since_keyframe=1, distance=12.0)) is None
-    assert policy.decide(stats(frames_since_keyframe=1, tracked=10)) == "weak_tracking"
-    assert policy.decide(stats(frames_since_keyframe=1, tracked=90, reference_points=120)) == "min_tracked"
+    # one frame after a keyframe (at a normal speed) only weak tracking inserts another
+    assert policy.decide(stats(frames_since_keyframe=1, tracked=200, distance=1.0)) is None
+    assert policy.decide(stats(frames_since_keyframe=1, distance=1.0, rotation_deg=20.0)) is None
+    assert policy.decide(stats(frames_since_keyframe=1, tracked=10, distance=1.0)) == "weak_tracking"
+    assert policy.decide(stats(frames_since_keyframe=1, tracked=90, reference_points=120, distance=1.0)) \
+        == "min_tracked"
     assert policy.decide(stats(frames_since_keyframe=0, tracked=10)) is None
+    # at speed (>= 1.5 m per frame) a thinning reference is renewed at once, the next frame already
+    assert policy.decide(stats(frames_since_keyframe=1, tracked=180, distance=2.5)) == "min_tracked"
+    assert policy.decide(stats(frames_since_keyframe=1, tracked=240, distance=2.5)) == "tracked_fraction"
+    assert policy.decide(stats(frames_since_keyframe=1, tracked=180, distance=1.0)) is None
     with pytest.raises(ValueError, match="tracked_fraction"):
         KeyframePolicy(tracked_fraction=1.5)
     with pytest.raises(ValueError, match="weak_fraction"):
@@ -436,3 +447,68 @@ def test_a_start_at_speed_needs_no_motion_prior(step: float) -> None:
     assert outcome.state is TrackingState.OK, outcome.warnings
     error = np.linalg.inv(poses[1]) @ outcome.pose
     assert np.linalg.norm(error[:3, 3]) < 0.05 * step, (outcome.pose[:3, 3], outcome.warnings)
+
+
+# ------------------------------------------------------------------------------ fast motion: scale, prior
+def test_scale_binned_klt_follows_patches_that_grew() -> None:
+    """A view 30 % closer (the patches grow by 1.3): plain KLT slides off most points even when seeded at
+    the true position, the scale-compensated one lands on them."""
+    source = TEXTURE[100:100 + CAMERA.height, 200:200 + CAMERA.width].astype(np.uint8)
+    ratio, centre = 1.3, np.array([256.0, 88.0])
+    warp = np.array([[ratio, 0.0, (1 - ratio) * centre[0]], [0.0, ratio, (1 - ratio) * centre[1]]])
+    target = cv2.warpAffine(source, warp, (CAMERA.width, CAMERA.height), flags=cv2.INTER_LINEAR)
+    grid = np.stack(np.meshgrid(np.arange(180, 340, 16.0), np.arange(50, 130, 16.0)), axis=-1).reshape(-1, 2)
+    truth = ratio * grid + (1 - ratio) * centre
+    params = dict(winSize=(21, 21), maxLevel=3, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
+    scale = np.full(len(grid), ratio)
+
+    def on_target(step: float) -> int:
+        tracked, ok = track_scale_binned(source, target, grid, truth, scale, params, step, 6)
+        return int((ok & (np.linalg.norm(tracked - truth, axis=1) < 0.5)).sum())
+
+    plain, scaled = on_target(0.0), on_target(0.1)
+    assert scaled >= 0.9 * len(grid), (plain, scaled, len(grid))
+    assert plain < 0.6 * scaled, (plain, scaled)
+    empty = track_scale_binned(source, target, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), params, 0.1, 6)
+    assert empty[0].shape == (0, 2) and empty[1].shape == (0,)
+
+
+def _pose(rotvec: list[float], t: list[float]) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = cv2.Rodrigues(np.array(rotvec, dtype=np.float64))[0]
+    pose[:3, 3] = t
+    return pose
+
+
+def test_motion_prior_holds_only_what_the_points_leave_open() -> None:
+    rng = np.random.default_rng(5)
+    truth = _pose([0.0, 0.02, 0.0], [0.1, 0.0, -2.0])  # reference -> camera
+    wrong_prior = _pose([0.0, 0.04, 0.01], [0.3, 0.05, -1.7])
+    # well spread points, exact pixels: the points decide, the prior moves the pose by < 1 mm
+    points = np.column_stack([rng.uniform(-8, 8, 300), rng.uniform(-2, 1.5, 300), rng.uniform(6, 40, 300)])
+    cam = points @ truth[:3, :3].T + truth[:3, 3]
+    pixels, _ = CAMERA.project(cam)
+    refined = refine_with_motion_prior(wrong_prior, points, pixels, CAMERA.K, wrong_prior, np.radians(1.0), 0.3)
+    assert np.linalg.norm(refined[:3, 3] - truth[:3, 3]) < 1e-3
+    assert np.degrees(np.linalg.norm(cv2.Rodrigues(refined[:3, :3] @ truth[:3, :3].T)[0])) < 0.01
+    # no points: the prior is all there is
+    alone = refine_with_motion_prior(truth, np.zeros((0, 3)), np.zeros((0, 2)), CAMERA.K, wrong_prior,
+                                     np.radians(1.0), 0.3)
+    np.testing.assert_allclose(alone, wrong_prior, atol=1e-6)
+    # a gross outlier is down-weighted (Huber): the pose stays within 1 cm of the truth
+    noisy = pixels.copy()
+    noisy[:10] += 40.0
+    robust = refine_with_motion_prior(truth, points, noisy, CAMERA.K, truth, np.radians(1.0), 0.3)
+    assert np.linalg.norm(robust[:3, 3] - truth[:3, 3]) < 0.01
+
+
+@pytest.mark.parametrize("step", [2.0, 3.0])
+def test_a_drive_at_speed_is_tracked_frame_after_frame(step: float) -> None:
+    """Ten frames at 2-3 m per frame on the synthetic street: every frame tracked, within 2 % of the path."""
+    poses = [fast_pose(i, step) for i in range(10)]
+    system = SlamSystem(CAMERA)
+    results = [system.process(i, 0.1 * i, render(p)[0], render(p, right=True)[0]) for i, p in enumerate(poses)]
+    assert all(r.state is TrackingState.OK for r in results), [r.warnings for r in results]
+    error = np.linalg.inv(poses[-1]) @ results[-1].pose
+    assert np.linalg.norm(error[:3, 3]) < 0.02 * step * 9, (results[-1].pose[:3, 3], poses[-1][:3, 3])

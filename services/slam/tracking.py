@@ -75,9 +75,10 @@ class TrackerConfig:
     ``min_reinit_points``: stereo points needed to restart tracking from a frame.
     ``check_jump_m`` / ``check_jump_deg``: a KLT pose this far from the constant-velocity prior (or no
     prior at all) triggers the prior-free check (ORB matching over the whole image + PnP, see
-    :meth:`Tracker._prior_doubt`), and so does a KLT pose that fewer than ``check_inlier_ratio`` of the
-    tracks agree with (PnP may have settled on a wrong subset); ``few_inliers``: a KLT pose with fewer
-    inliers is weighed against the far-point pose (:meth:`Tracker._confirmed`); ``max_speed_m``: the
+    :meth:`Tracker._prior_doubt`), and so does, at speed (``klt_scaled_speed_m``), a KLT pose that fewer
+    than ``check_inlier_ratio`` of the tracks agree with (PnP may have settled on a wrong subset);
+    ``few_inliers``: at speed, a KLT pose with fewer inliers is weighed against the scale-compensated and
+    far-point poses and refined with the motion prior (:meth:`Tracker._confirmed`); ``max_speed_m``: the
     largest motion per frame believed when there is no prior (8 m per 0.1 s = 288 km/h);
     ``pnp_prior_free_iterations``: RANSAC iterations without a guess;
     ``prior_sigma_deg`` / ``prior_sigma_m``: standard deviations of the constant-velocity prior per frame
@@ -525,7 +526,7 @@ class Tracker:
             return "no motion prior yet"
         if klt.failure is not None:
             return f"KLT failed ({klt.failure})"
-        if klt.inliers < self.config.check_inlier_ratio * len(klt.points):
+        if self._fast() and klt.inliers < self.config.check_inlier_ratio * len(klt.points):
             return f"only {klt.inliers} of {len(klt.points)} KLT tracks agree"
         jump = np.linalg.inv(predicted) @ klt.pose
         jump_m, jump_deg = float(np.linalg.norm(jump[:3, 3])), rotation_angle_deg(jump)
@@ -545,7 +546,7 @@ class Tracker:
         seed = orb.pose if orb.pose is not None else orb.seed  # a few correct matches still seed KLT well
         if seed is not None:
             cands.append(self._klt_candidate(left, seed, self.config.klt_levels, "klt-reseeded",
-                                             scaled=self._velocity_known))
+                                             scaled=self._fast()))
         if seed is None and self._velocity_known:
             seed = predicted
         if seed is not None and not any(self._strong(c) for c in cands + [klt]):
