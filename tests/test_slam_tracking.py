@@ -26,7 +26,6 @@ from services.slam.tracking import (
     Tracker,
     TrackingState,
     check_frame,
-    refine_with_motion_prior,
     track_scale_binned,
 )
 from shared.camera import StereoCamera
@@ -449,7 +448,7 @@ def test_a_start_at_speed_needs_no_motion_prior(step: float) -> None:
     assert np.linalg.norm(error[:3, 3]) < 0.05 * step, (outcome.pose[:3, 3], outcome.warnings)
 
 
-# ------------------------------------------------------------------------------ fast motion: scale, prior
+# ------------------------------------------------------------------------------------ fast motion: scale
 def test_scale_binned_klt_follows_patches_that_grew() -> None:
     """A view 30 % closer (the patches grow by 1.3): plain KLT slides off most points even when seeded at
     the true position, the scale-compensated one lands on them."""
@@ -472,35 +471,6 @@ def test_scale_binned_klt_follows_patches_that_grew() -> None:
     assert plain < 0.6 * scaled, (plain, scaled)
     empty = track_scale_binned(source, target, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), params, 0.1, 6)
     assert empty[0].shape == (0, 2) and empty[1].shape == (0,)
-
-
-def _pose(rotvec: list[float], t: list[float]) -> np.ndarray:
-    pose = np.eye(4)
-    pose[:3, :3] = cv2.Rodrigues(np.array(rotvec, dtype=np.float64))[0]
-    pose[:3, 3] = t
-    return pose
-
-
-def test_motion_prior_holds_only_what_the_points_leave_open() -> None:
-    rng = np.random.default_rng(5)
-    truth = _pose([0.0, 0.02, 0.0], [0.1, 0.0, -2.0])  # reference -> camera
-    wrong_prior = _pose([0.0, 0.04, 0.01], [0.3, 0.05, -1.7])
-    # well spread points, exact pixels: the points decide, the prior moves the pose by < 1 mm
-    points = np.column_stack([rng.uniform(-8, 8, 300), rng.uniform(-2, 1.5, 300), rng.uniform(6, 40, 300)])
-    cam = points @ truth[:3, :3].T + truth[:3, 3]
-    pixels, _ = CAMERA.project(cam)
-    refined = refine_with_motion_prior(wrong_prior, points, pixels, CAMERA.K, wrong_prior, np.radians(1.0), 0.3)
-    assert np.linalg.norm(refined[:3, 3] - truth[:3, 3]) < 1e-3
-    assert np.degrees(np.linalg.norm(cv2.Rodrigues(refined[:3, :3] @ truth[:3, :3].T)[0])) < 0.01
-    # no points: the prior is all there is
-    alone = refine_with_motion_prior(truth, np.zeros((0, 3)), np.zeros((0, 2)), CAMERA.K, wrong_prior,
-                                     np.radians(1.0), 0.3)
-    np.testing.assert_allclose(alone, wrong_prior, atol=1e-6)
-    # a gross outlier is down-weighted (Huber): the pose stays within 1 cm of the truth
-    noisy = pixels.copy()
-    noisy[:10] += 40.0
-    robust = refine_with_motion_prior(truth, points, noisy, CAMERA.K, truth, np.radians(1.0), 0.3)
-    assert np.linalg.norm(robust[:3, 3] - truth[:3, 3]) < 0.01
 
 
 @pytest.mark.parametrize("step", [2.0, 3.0])

@@ -44,8 +44,7 @@ from services.slam.stereo import (
 )
 from shared.camera import StereoCamera
 
-__all__ = ["TrackingState", "TrackerConfig", "TrackOutcome", "Tracker", "check_frame", "refine_with_motion_prior",
-           "track_scale_binned"]
+__all__ = ["TrackingState", "TrackerConfig", "TrackOutcome", "Tracker", "check_frame", "track_scale_binned"]
 
 
 class TrackingState(enum.StrEnum):
@@ -63,11 +62,11 @@ class TrackerConfig:
     ``klt_retry_levels``: pyramid depth of a second KLT attempt when the first fails (0: no retry).
     ``klt_scale_step``: scale-compensated KLT tracks each point from a copy of the source image scaled to
     its predicted change of scale, rounded to steps of this ratio (at most ``klt_max_scale_steps`` of
-    them; see :func:`track_scale_binned`); 0: plain KLT only. It is the main KLT from
-    ``klt_scaled_speed_m`` per frame on; below that it is a second candidate when KLT has fewer than
-    ``few_inliers`` inliers, and then only points changing scale by ``klt_scale_min`` or more are scaled
-    (on the real KITTI 06 clip at ~1 m per frame, scaling every patch moved the trajectory's scale: SE(3)
-    ATE 0.088 -> 0.14 m although the Sim(3) ATE improved; docs/slam.md, "fast starts").
+    them; see :func:`track_scale_binned`); 0: plain KLT only. It is used from ``klt_scaled_speed_m`` per
+    frame on, as are the other checks for fast motion (``few_inliers``, ``check_inlier_ratio``); below
+    that, tracking is unchanged (on the real KITTI 06 clip at ~1 m per frame, scaling every patch moved
+    the trajectory's scale: SE(3) ATE 0.088 -> 0.14 m although the Sim(3) ATE improved; docs/slam.md,
+    "fast starts").
     ``min_inliers``: fewest PnP inliers to accept a pose (ORB-SLAM uses 50 matches after optimisation).
     ``max_jump_m`` / ``max_jump_deg``: largest deviation from the constant-velocity prediction per frame
     (a car cannot change its velocity by 4 m per 0.1 s). ``min_image_std``: a frame whose intensity
@@ -77,12 +76,10 @@ class TrackerConfig:
     prior at all) triggers the prior-free check (ORB matching over the whole image + PnP, see
     :meth:`Tracker._prior_doubt`), and so does, at speed (``klt_scaled_speed_m``), a KLT pose that fewer
     than ``check_inlier_ratio`` of the tracks agree with (PnP may have settled on a wrong subset);
-    ``few_inliers``: at speed, a KLT pose with fewer inliers is weighed against the scale-compensated and
-    far-point poses and refined with the motion prior (:meth:`Tracker._confirmed`); ``max_speed_m``: the
+    ``few_inliers``: at speed, a KLT pose with fewer inliers is weighed against the far-point pose
+    (:meth:`Tracker._confirmed`); ``max_speed_m``: the
     largest motion per frame believed when there is no prior (8 m per 0.1 s = 288 km/h);
     ``pnp_prior_free_iterations``: RANSAC iterations without a guess;
-    ``prior_sigma_deg`` / ``prior_sigma_m``: standard deviations of the constant-velocity prior per frame
-    in the final pose refinement (:func:`refine_with_motion_prior`; 0: none);
     ``min_seed_inliers``: a descriptor pose with fewer inliers than ``min_inliers`` but at least this many
     is not accepted but still seeds KLT (which then has to reach ``min_inliers`` on its own);
     ``min_inliers_consistent`` / ``consistent_ratio``: fewer inliers than ``min_inliers`` are accepted when
@@ -97,7 +94,6 @@ class TrackerConfig:
     klt_retry_levels: int = 5
     klt_iterations: int = 20
     klt_scale_step: float = 0.1
-    klt_scale_min: float = 0.15
     klt_scaled_speed_m: float = 1.5
     klt_max_scale_steps: int = 6
     ransac_iterations: int = 100
@@ -113,8 +109,6 @@ class TrackerConfig:
     check_jump_deg: float = 2.0
     check_inlier_ratio: float = 0.4
     few_inliers: int = 150
-    prior_sigma_deg: float = 1.0
-    prior_sigma_m: float = 0.3
     max_speed_m: float = 8.0
     pnp_prior_free_iterations: int = 1000
     min_seed_inliers: int = 15
@@ -269,70 +263,6 @@ def _per_frame(motion: np.ndarray, frames: int) -> np.ndarray:
     return step
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(N, 3) vectors -> (N, 3, 3) cross-product matrices."""
-    out = np.zeros((len(v), 3, 3))
-    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
-    return out
-
-
-def refine_with_motion_prior(
-    cam_from_ref: np.ndarray,
-    points: np.ndarray,
-    pixels: np.ndarray,
-    K: np.ndarray,
-    prior_cam_from_ref: np.ndarray,
-    sigma_rad: float,
-    sigma_m: float,
-    huber_px: float = 2.0,
-    iterations: int = 5,
-) -> np.ndarray:
-    """Motion-only maximum a posteriori pose: Gauss-Newton on the reprojection errors of ``points`` (N, 3,
-    reference frame) at ``pixels`` (N, 2) (1 px noise, Huber-weighted beyond ``huber_px``) plus the
-    constant-velocity prior ``prior_cam_from_ref`` with ``sigma_rad`` / ``sigma_m`` per axis; starts at
-    ``cam_from_ref`` (4x4, reference -> camera) and returns the refined one.
-
-    Where the points constrain the pose well (hundreds spread over the view), the prior changes it by
-    millimetres; where they do not (a thin reference at speed: points on one facade, or only far ones,
-    leave rotation and sideways translation nearly interchangeable) it holds the weak direction, instead of
-    letting PnP trade ~1 deg of yaw for ~0.5 m sideways (seen on the 3 m per frame starts; docs/slam.md,
-    "fast starts"). This is the motion prior of a filter-style visual odometry folded into ORB-SLAM's
-    motion-only bundle adjustment (Mur-Artal and Tardos, IEEE T-RO 2017, section IV-B). Left-multiplied
-    perturbation ``exp([w, v]) T``.
-    """
-    transform = np.array(cam_from_ref, dtype=np.float64)
-    info_prior = np.diag([1 / sigma_rad**2] * 3 + [1 / sigma_m**2] * 3)
-    fx, fy = K[0, 0], K[1, 1]
-    for _ in range(iterations):
-        cam = points @ transform[:3, :3].T + transform[:3, 3]
-        z = cam[:, 2]
-        front = z > 1e-3
-        cam, pix, z = cam[front], pixels[front], z[front]
-        residual = np.stack([fx * cam[:, 0] / z + K[0, 2], fy * cam[:, 1] / z + K[1, 2]], axis=1) - pix
-        d_proj = np.zeros((len(cam), 2, 3))
-        d_proj[:, 0, 0], d_proj[:, 0, 2] = fx / z, -fx * cam[:, 0] / z**2
-        d_proj[:, 1, 1], d_proj[:, 1, 2] = fy / z, -fy * cam[:, 1] / z**2
-        d_pose = np.concatenate([-_skew(cam), np.broadcast_to(np.eye(3), (len(cam), 3, 3))], axis=2)
-        jac = d_proj @ d_pose  # (N, 2, 6)
-        norm = np.linalg.norm(residual, axis=1)
-        weight = np.where(norm <= huber_px, 1.0, huber_px / np.maximum(norm, 1e-12))
-        hessian = np.einsum("n,nij,nik->jk", weight, jac, jac)
-        gradient = np.einsum("n,nij,ni->j", weight, jac, residual)
-        prior_error = transform @ np.linalg.inv(prior_cam_from_ref)
-        xi_prior = np.concatenate([cv2.Rodrigues(prior_error[:3, :3])[0].reshape(3), prior_error[:3, 3]])
-        hessian += info_prior
-        gradient += info_prior @ xi_prior
-        step = -np.linalg.solve(hessian, gradient)
-        update = np.eye(4)
-        update[:3, :3] = cv2.Rodrigues(step[:3])[0]
-        update[:3, 3] = step[3:]
-        transform = update @ transform
-        if np.linalg.norm(step) < 1e-9:
-            break
-    return transform
-
-
 def track_scale_binned(
     source: np.ndarray,
     target: np.ndarray,
@@ -342,7 +272,6 @@ def track_scale_binned(
     klt_params: dict,
     step: float,
     max_steps: int,
-    min_change: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pyramidal KLT of ``uv_source`` (N, 2) from ``source`` into ``target``, seeded at ``uv_guess``, with
     each point's expected change of scale ``scale`` (N,) (its depth in the source over its depth in the
@@ -365,8 +294,7 @@ def track_scale_binned(
     bins = np.zeros(len(uv_source))
     if step > 0:
         log_scale = np.log(np.clip(scale, 1e-3, 1e3))
-        scaled = np.abs(log_scale) >= np.log1p(min_change)
-        bins[scaled] = np.clip(np.round(log_scale[scaled] / np.log1p(step)), -max_steps, max_steps)
+        bins = np.clip(np.round(log_scale / np.log1p(step)), -max_steps, max_steps)
     for b in np.unique(bins):
         members = bins == b
         start = uv_source[members].astype(np.float64)
@@ -503,12 +431,8 @@ class Tracker:
         cfg = self.config
         if klt.inliers >= cfg.few_inliers or not self._fast():
             return klt, []
-        cands = [klt]
-        if cfg.klt_scale_step > 0 and not self._fast():
-            cands.append(self._klt_candidate(left, klt.pose, cfg.klt_levels, "klt-scaled", scaled=True))
-        seed = max((c for c in cands if c.failure is None), key=lambda c: c.inliers).pose
-        cands.append(self._far_candidate(left, seed, klt))
-        best = select_candidate(cands, self.camera.K, cfg.ransac_reprojection_px)
+        far = self._far_candidate(left, klt.pose, klt)
+        best = select_candidate([klt, far], self.camera.K, cfg.ransac_reprojection_px)
         if best is None or best is klt:
             return klt, []
         return best, [f"only {klt.inliers} KLT inliers; kept the {best.source} pose ({best.inliers} inliers, "
@@ -619,7 +543,6 @@ class Tracker:
         tracked, status = track_scale_binned(
             self._last_image, left, ref.uv_last, guess, scale, self._klt_params(levels),
             cfg.klt_scale_step if scaled else 0.0, cfg.klt_max_scale_steps,
-            0.0 if self._fast() else cfg.klt_scale_min,
         )
         ok = status & self.camera.in_image(tracked)
         if ok.sum() < fewest:
@@ -785,16 +708,7 @@ class Tracker:
         ref.points_ref = cand.points[cand.mask]
         ref.uv_last = np.ascontiguousarray(cand.pixels[cand.mask], dtype=np.float32)
         ref.index = cand.index[cand.mask]
-        pose = cand.pose
-        cfg = self.config
-        if cfg.prior_sigma_deg > 0 and cand.inliers < cfg.few_inliers and self._fast():
-            cam_from_ref = refine_with_motion_prior(
-                cand.cam_from_ref, ref.points_ref, ref.uv_last.astype(np.float64), self.camera.K,
-                np.linalg.inv(self._predicted_pose()) @ ref.pose, np.radians(cfg.prior_sigma_deg),
-                cfg.prior_sigma_m,
-            )
-            pose = ref.pose @ np.linalg.inv(cam_from_ref)
-        return self._accept(left, pose, cand.inliers, notes)
+        return self._accept(left, cand.pose, cand.inliers, notes)
 
     def tracked_observations(self) -> tuple[np.ndarray, np.ndarray]:
         """(feature indices in the reference keyframe, (K, 2) float32 pixels in the last good frame) of the
