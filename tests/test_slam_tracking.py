@@ -475,10 +475,12 @@ def test_scale_binned_klt_follows_patches_that_grew() -> None:
 
 @pytest.mark.parametrize("step", [2.0, 3.0])
 def test_a_drive_at_speed_is_tracked_frame_after_frame(step: float) -> None:
-    """Ten frames at 2-3 m per frame on the synthetic street: every frame tracked, within 2 % of the path."""
+    """Ten frames at 2-3 m per frame on the synthetic street: every frame tracked, the last within 0.1 m
+    (main, without scale-compensated KLT and fresh references at speed: 0.16 m at 2 m/frame, 2 of 10 frames
+    lost at 3 m/frame; now 0.04 and 0.03 m)."""
     poses = [fast_pose(i, step) for i in range(10)]
     system = SlamSystem(CAMERA)
     results = [system.process(i, 0.1 * i, render(p)[0], render(p, right=True)[0]) for i, p in enumerate(poses)]
     assert all(r.state is TrackingState.OK for r in results), [r.warnings for r in results]
     error = np.linalg.inv(poses[-1]) @ results[-1].pose
-    assert np.linalg.norm(error[:3, 3]) < 0.02 * step * 9, (results[-1].pose[:3, 3], poses[-1][:3, 3])
+    assert np.linalg.norm(error[:3, 3]) < 0.1, (results[-1].pose[:3, 3], poses[-1][:3, 3])
