@@ -115,8 +115,8 @@ class KeyframePolicy:
     At ``fast_speed_m`` per frame or more since the last keyframe, ``min_frames`` is 1 and ``min_tracked``
     rises to ``fast_min_tracked``: at 2-3 m per frame a reference loses half its points per frame and the
     second frame after it rests on ~100 points, often on one facade, where PnP trades ~1 deg of yaw for
-    ~0.5 m sideways; fresh references every frame took the 3 m per frame starts from 0.07-0.18 m Sim(3)
-    ATE to 0.03-0.08 m (docs/slam.md, "fast starts"). Normal speeds (KITTI 06, the 00 and 07 routes) are
+    ~0.5 m sideways; fresh references every frame took the two 3 m per frame starts from 0.07 / 0.20 m
+    Sim(3) ATE to 0.03 / 0.08 m (docs/slam.md, "fast starts"). Normal speeds (KITTI 06, the 00 and 07 routes) are
     unaffected.
     """
 

@@ -77,8 +77,8 @@ class TrackerConfig:
     :meth:`Tracker._prior_doubt`), and so does, at speed (``klt_scaled_speed_m``), a KLT pose that fewer
     than ``check_inlier_ratio`` of the tracks agree with (PnP may have settled on a wrong subset);
     ``few_inliers``: at speed, a KLT pose with fewer inliers is weighed against the far-point pose
-    (:meth:`Tracker._confirmed`); ``max_speed_m``: the
-    largest motion per frame believed when there is no prior (8 m per 0.1 s = 288 km/h);
+    (:meth:`Tracker._confirmed`); ``max_speed_m``: the largest motion per frame believed when there is no
+    prior (8 m per 0.1 s = 288 km/h);
     ``pnp_prior_free_iterations``: RANSAC iterations without a guess;
     ``min_seed_inliers``: a descriptor pose with fewer inliers than ``min_inliers`` but at least this many
     is not accepted but still seeds KLT (which then has to reach ``min_inliers`` on its own);
@@ -473,10 +473,11 @@ class Tracker:
                                              scaled=self._fast()))
         if seed is None and self._velocity_known:
             seed = predicted
-        if seed is not None and not any(self._strong(c) for c in cands + [klt]):
+        failed = all(c.failure is not None for c in cands + [klt])
+        if seed is not None and (failed or (self._fast() and not any(self._strong(c) for c in cands + [klt]))):
             # Far points only as a fallback (their stereo depth is biased long on real images, stereo.py):
-            # when no candidate is strong, and only from a seed worth the name: KLT from a wrong seed
-            # converges on a wrong pose.
+            # when every candidate failed (at speed: when none is strong), and only from a seed worth the
+            # name: KLT from a wrong seed converges on a wrong pose.
             cands.append(self._far_candidate(left, seed, klt))
         if all(c.failure is not None for c in cands + [klt]) and \
                 self.config.klt_retry_levels > self.config.klt_levels:
