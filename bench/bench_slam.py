@@ -16,7 +16,7 @@ KITTI stereo settings file, to a temporary folder outside the repository (derive
 A vocabulary trained on the test frames flatters place recognition, but the clip has no loop, so it only
 serves ORB-SLAM3's tracking (it searches matches by vocabulary node).
 
-Usage: ``.venv/bin/python -m bench.bench_slam [--runs 3] [--no-backend] [--orbslam3] [--local-ba]``
+Usage: ``.venv/bin/python -m bench.bench_slam [--runs 3] [--no-backend] [--orbslam3] [--no-local-ba]``
 Writes ``bench/results/slam-<date>.md`` and prints the same table.
 
 Long drives (``--synthetic ROUTE``, e.g. ``00`` or ``07``): the synthetic town rendered along KITTI's
@@ -66,7 +66,7 @@ def backend_config(local_ba: bool) -> BackendConfig:
 
 
 def one_run(
-    seq: KittiSequence, rate_hz: float | None, with_backend: bool, local_ba: bool = False,
+    seq: KittiSequence, rate_hz: float | None, with_backend: bool, local_ba: bool = True,
     progress: bool = False, timeout: float = 60.0,
 ) -> tuple[SlamRun, dict]:
     backend = None
@@ -419,7 +419,7 @@ def synthetic_main(args: argparse.Namespace) -> int:
 def synthetic_report(args, seq, root, run, stats, ours_rss, lost, peer, segments, gt) -> str:  # noqa: ANN001
     command = (f"{'PYTHONPATH=/tmp/pyorbslam3_pkg ' if args.orbslam3 else ''}.venv/bin/python "
                f"-m bench.bench_slam --synthetic {args.synthetic} --synthetic-root {root}"
-               f"{' --orbslam3' if args.orbslam3 else ''}{' --local-ba' if args.local_ba else ''}"
+               f"{' --orbslam3' if args.orbslam3 else ''}{'' if args.local_ba else ' --no-local-ba'}"
                f"{f' --vocabulary-every {args.vocabulary_every}' if args.vocabulary_every != 20 else ''}"
                f"{f' --peer-saved {args.peer_saved}' if args.peer_saved else ''}")
     length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
@@ -478,13 +478,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=3, help="runs per feeding mode")
     parser.add_argument("--no-backend", action="store_true", help="front end only")
     parser.add_argument("--orbslam3", action="store_true", help="also run ORB-SLAM3 (pyorbslam3) on the clip")
-    parser.add_argument("--local-ba", action="store_true", help="run the back end with local bundle adjustment")
+    parser.add_argument("--no-local-ba", dest="local_ba", action="store_false",
+                        help="run the back end without its local bundle adjustment (on by default)")
     parser.add_argument("--synthetic", metavar="ROUTE", help="long synthetic drive along KITTI route ROUTE")
     parser.add_argument("--synthetic-root", help="where the route is (or is to be) rendered")
     parser.add_argument("--vocabulary-every", type=int, default=20, help="peer vocabulary: every N-th frame")
     parser.add_argument("--save-poses", help="also write the per-frame poses (.npy) into this folder")
     parser.add_argument("--peer-saved", help="take the peer's run from this --save-poses folder (no rerun)")
-    parser.add_argument("--out", help="results file (default bench/results/slam-synthetic-ROUTE-<date>.md)")
+    parser.add_argument("--out", help="results file (default bench/results/slam-synthetic-ROUTE-<date>.md, "
+                        "for the clip slam-<date>.md)")
     args = parser.parse_args(argv)
     if args.synthetic:
         return synthetic_main(args)
@@ -528,7 +530,7 @@ def main(argv: list[str] | None = None) -> int:
     kf_ms, other_ms = keyframe_split(all_runs)
     report = render_report(args, seq, rows, pooled, decode_ms(seq), kf_ms, other_ms, min(loads), max(loads))
     report += "\n".join(orbslam3_lines([(name, peer[name]) for name, _ in modes], problem)) + "\n"
-    out = REPO_ROOT / "bench" / "results" / f"slam-{dt.date.today().isoformat()}.md"
+    out = Path(args.out) if args.out else REPO_ROOT / "bench" / "results" / f"slam-{dt.date.today().isoformat()}.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(report)
     print(report)
@@ -551,7 +553,7 @@ def render_report(args, seq, rows, pooled, png_ms, kf_ms, other_ms, load_min, lo
         f"Command: `{'PYTHONPATH=/tmp/pyorbslam3_pkg ' if args.orbslam3 else ''}"
         f".venv/bin/python -m bench.bench_slam --runs {args.runs}"
         f"{' --no-backend' if args.no_backend else ''}{' --orbslam3' if args.orbslam3 else ''}"
-        f"{' --local-ba' if args.local_ba else ''}`",
+        f"{'' if args.local_ba else ' --no-local-ba'}`",
         f"Clip: {len(seq)} stereo pairs {seq.calibration.width}x{seq.calibration.height}; "
         f"back end: {backend}.",
         "ATE: RMSE after SE(3) Umeyama alignment (no scale). Drift: end-point distance after re-basing both "

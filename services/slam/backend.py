@@ -2,7 +2,7 @@
 
 :class:`BackendCore` takes keyframes in order. Each goes through the local bundle adjustment
 (services/slam/local_mapping.py: a sliding window of keyframes and their stereo points) when
-``BackendConfig.local_mapping`` is set, into the pose graph (odometry factor from the BA-refined relative
+``BackendConfig.local_mapping`` is set (the default), into the pose graph (odometry factor from the BA-refined relative
 pose, or from the front-end poses) and
 through the loop detector, which is given the graph's current estimate of the
 keyframe (front-end pose corrected by earlier loops) for its proximity gate. When a loop is accepted the
@@ -53,16 +53,16 @@ __all__ = [
 class BackendConfig:
     """Pose-graph, loop-detector and local-BA settings of the back end.
 
-    ``local_mapping``: the local bundle adjustment's settings, None (the default) to run without it; the
-    odometry edges then come from the front-end poses. It is off by default because it does not beat the
-    front end's keyframe-to-keyframe PnP yet (KITTI 06 clip: 0.088 m / 0.35 % with it, 0.088 m / 0.33 %
-    without; worse on a synthetic drive) and costs ~0.15-0.8 s per keyframe on 2 shared cores, which also
-    slows the front end; see docs/slam.md.
+    ``local_mapping``: the local bundle adjustment's settings (on by default), None to run without it; the
+    odometry edges then come from the front-end poses. With it the synthetic 00 route's whole-run ATE is
+    0.874 m instead of 1.155 m and every stretch beats ORB-SLAM3's; the KITTI 06 clip 0.079 m / 0.315 %
+    instead of 0.088 m / 0.332 %; the synthetic 07 route 0.235 m instead of 0.220 m. It costs ~65-120 ms
+    per keyframe on 2 shared cores, in the back end's process; see docs/slam.md.
     """
 
     pose_graph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     loops: LoopConfig = field(default_factory=LoopConfig)
-    local_mapping: LocalMappingConfig | None = None
+    local_mapping: LocalMappingConfig | None = field(default_factory=LocalMappingConfig)
 
 
 @dataclass(frozen=True)

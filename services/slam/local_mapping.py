@@ -56,7 +56,11 @@ class LocalMappingConfig:
     huber_k: float = math.sqrt(CHI2_3DOF_95)
     iterations: int = 8
     min_observations: int = 2
-    close_depth_baselines: float = 40.0
+    # 35, not the front end's 40 baselines: with 40 the KITTI 06 clip drifted 0.35 % (0.33 % without the
+    # BA); the stereo factors of the farthest points carry their long depth bias into the relative poses.
+    # Measured (docs/slam.md, "local bundle adjustment"): KITTI 06 clip 0.079 m / 0.315 %, synthetic 00
+    # route 0.874 m, 07 0.235 m (40: 0.088 m / 0.349 %, 07 0.240 m; 30: 0.060 m / 0.302 %, but 00 1.151 m).
+    close_depth_baselines: float = 35.0
 
     def __post_init__(self) -> None:
         if self.window < 2 or not 1 <= self.fixed < self.window:
