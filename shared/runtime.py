@@ -128,6 +128,59 @@ class Stats:
                 "last_errors": list(self.last_errors)}
 
 
+class FrameRecord:
+    """Which camera frames a service actually processed: run-length intervals per sequence, in memory (its
+    stats, ``frames_seen``) and, with a state directory, appended to a journal that survives ``kill -9``.
+
+    A frame published while the service (or its router) was down, or dropped by its inbox, is in no
+    record: that is how a fault test tells the frames a service provably never saw, without timing. The
+    journal is one ``"<sequence> <index>"`` line per frame, written with one unbuffered ``write`` each
+    (the kernel keeps what was written when the process is killed; ~6 bytes a frame).
+    """
+
+    def __init__(self, journal: Path | None = None) -> None:
+        self.intervals: dict[str, list[list[int]]] = {}
+        self._journal = os.open(journal, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644) if journal else None
+
+    def add(self, sequence: str, index: int) -> None:
+        runs = self.intervals.setdefault(sequence, [])
+        if runs and runs[-1][1] + 1 == index:
+            runs[-1][1] = index
+        elif not runs or index > runs[-1][1]:
+            runs.append([index, index])
+        else:  # out of order (never with one inbox per stream): keep the record exact all the same
+            runs[:] = to_intervals(sorted({i for a, b in runs for i in range(a, b + 1)} | {index}))
+        if self._journal is not None:
+            os.write(self._journal, f"{sequence} {index}\n".encode())
+
+    def close(self) -> None:
+        if self._journal is not None:
+            os.close(self._journal)
+            self._journal = None
+
+
+def to_intervals(indices: Iterable[int]) -> list[list[int]]:
+    """Sorted distinct ``indices`` as ``[first, last]`` runs."""
+    runs: list[list[int]] = []
+    for index in indices:
+        if runs and runs[-1][1] + 1 == index:
+            runs[-1][1] = index
+        else:
+            runs.append([index, index])
+    return runs
+
+
+def read_frame_journal(path: Path) -> dict[str, set[int]]:
+    """The frames a :class:`FrameRecord` journal holds, per sequence; a last line without its newline (a
+    write cut short, e.g. by a full disk) is not trusted."""
+    seen: dict[str, set[int]] = {}
+    for line in path.read_text(errors="replace").split("\n")[:-1]:
+        sequence, _, index = line.partition(" ")
+        if index.isdigit():
+            seen.setdefault(sequence, set()).add(int(index))
+    return seen
+
+
 class Outbox(Protocol):
     """Where a state object sends its messages: the runtime's publishers, or a list in a unit test."""
 
@@ -238,6 +291,18 @@ class ServiceContext:
     _patterns: list[tuple[zenoh.KeyExpr, zenoh.Priority]] = field(default_factory=list)
     _queues: dict[str, Inbox] = field(default_factory=dict)  # the drop-oldest inboxes, for their depth
     _tasks: list[asyncio.Task] = field(default_factory=list)
+    _frames: FrameRecord | None = None
+
+    def record_frame(self, sequence: str, index: int) -> None:
+        """Note that this service processed camera frame ``index`` (see :class:`FrameRecord`)."""
+        if self._frames is None:
+            state_dir = getattr(self.args, "state_dir", None)
+            journal = Path(state_dir) / f"{self.name}.frames" if state_dir else None
+            if journal is not None:
+                journal.parent.mkdir(parents=True, exist_ok=True)
+            self._frames = FrameRecord(journal)
+            self.stats_sources.append(lambda: {"frames_seen": self._frames.intervals})
+        self._frames.add(sequence, index)
 
     def spawn(self, coro: Awaitable, name: str) -> asyncio.Task:
         """Run ``coro`` for the life of the service; a crash is logged and stops the service."""
@@ -319,6 +384,11 @@ class ServiceContext:
             message = self.decode(cls, sample)
             if message is not None:
                 yield message
+
+    def pending(self, key: str) -> int:
+        """Messages waiting in the drop-oldest inbox of stream ``key`` (0 before it exists)."""
+        inbox = self._queues.get(key)
+        return 0 if inbox is None else inbox.pending()
 
     def stream(self, item: Stream) -> None:
         async def pump() -> None:
@@ -425,7 +495,7 @@ class ServiceContext:
         snapshot["queued"] = {key: inbox.pending() for key, inbox in self._queues.items()}
         for extra in self.stats_sources:
             snapshot.update(extra())
-        return {"service": self.name, **snapshot}
+        return {"service": self.name, "pid": os.getpid(), **snapshot}
 
 
 Build = Callable[[ServiceContext], "ServiceSpec | Awaitable[ServiceSpec]"]
@@ -452,12 +522,14 @@ class ServiceConfigError(ValueError):
 def run_service(name: str, build: Build, argv: list[str] | None = None,
                 add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
                 description: str | None = None,
-                check: Callable[[argparse.Namespace], Any] | None = None, epilog: str | None = None) -> int:
+                check: Callable[[argparse.Namespace], Any] | None = None, epilog: str | None = None,
+                one_per_bus: bool = False) -> int:
     """Parse arguments, join the bus, build the service and run its spec until SIGINT/SIGTERM.
 
     ``check(args)`` runs before the bus is joined (a bad dataset is reported before anything starts);
     it raises :class:`ServiceConfigError` and may return something ``build`` finds in ``ctx.prepared``.
-    Returns an exit code.
+    With ``one_per_bus`` the service refuses to start (one line, exit code 2) while another live instance
+    of it answers on the bus (:func:`live_twin`). Returns an exit code.
     """
     parser = argparse.ArgumentParser(prog=f"mopp {name}", description=description, epilog=epilog,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -476,7 +548,7 @@ def run_service(name: str, build: Build, argv: list[str] | None = None,
     # hand) may set ``--router-timeout`` and fail in one line instead.
     wait_s = getattr(args, "router_timeout", None)
     config = bus_config_from_args(args, connect_timeout_ms=-1 if wait_s is None or wait_s < 0 else int(1000 * wait_s))
-    return run_async(_service_main(name, build, args, config, log))
+    return run_async(_service_main(name, build, args, config, log, one_per_bus))
 
 
 def stop_on_signals() -> asyncio.Event:
@@ -518,8 +590,41 @@ async def _serve(ctx: ServiceContext, build: Build) -> None:
     await ctx.execute(spec)
 
 
+TWIN_STATS_TIMEOUT_S = 2.0  # how long a live twin has to answer its stats query (it answers in ms when alive)
+
+
+async def live_twin(bus: Bus, name: str, timeout: float = TWIN_STATS_TIMEOUT_S) -> dict | None:
+    """The stats of another live instance of service ``name`` on this bus, or None.
+
+    MOPP runs one instance of each stateful service per bus: two planners would both answer every plan
+    query (Zenoh keeps one reply), two detectors would publish every edge twice. A liveliness token
+    alone is no proof of a live twin: the token of a process killed with -9 lingers until the router
+    notices its session is gone, and the supervisor restarts a killed service at once. So the twin must
+    also answer its stats queryable within ``timeout``; a dead one cannot.
+    """
+    if not await bus.alive_keys(keys.alive(name), timeout=1.0):
+        return None
+    for reply in await bus.get(keys.stats(name), timeout=timeout):
+        if not reply.ok:
+            continue
+        try:
+            body = reply.json()
+        except ValueError:
+            continue
+        if isinstance(body, dict) and body.get("service") == name:
+            return body
+    return None
+
+
+def twin_refusal(name: str, twin: dict, config: BusConfig) -> str:
+    """The one line a service prints when it refuses to start next to a live twin."""
+    pid, uptime = twin.get("pid", "?"), twin.get("uptime_s", "?")
+    return (f"mopp {name}: another {name} is already running on this bus ({config.describe()}; pid {pid}, "
+            f"up {uptime} s): refusing to start a second one (one {name} per bus; stop the other first)")
+
+
 async def _service_main(name: str, build: Build, args: argparse.Namespace, config: BusConfig,
-                        log: logging.Logger) -> int:
+                        log: logging.Logger, one_per_bus: bool = False) -> int:
     log.info("starting", extra=fields(bus=config.describe()))
     try:
         bus = await Bus.open(config)
@@ -527,6 +632,12 @@ async def _service_main(name: str, build: Build, args: argparse.Namespace, confi
         reason = str(exc).split(" at /", 1)[0]  # Zenoh appends its Rust source location
         print(f"mopp {name}: cannot reach the router ({config.describe()}): {reason}", file=sys.stderr, flush=True)
         return 1
+    if one_per_bus:
+        twin = await live_twin(bus, name)
+        if twin is not None:
+            print(twin_refusal(name, twin, config), file=sys.stderr, flush=True)
+            bus.close()
+            return 2
     ctx = ServiceContext(name=name, bus=bus, args=args, log=log)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -554,5 +665,7 @@ async def _service_main(name: str, build: Build, args: argparse.Namespace, confi
         with contextlib.suppress(Exception):
             await asyncio.gather(*ctx._tasks, return_exceptions=True)
         bus.close()
+        if ctx._frames is not None:
+            ctx._frames.close()
         log.info("stopped")
     return ctx.exit_code

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-from collections.abc import Callable
 
 from services.detector.cli import add_model_arguments
 from services.detector.counting import CountRule
 from services.detector.landmarks import locate
 from services.detector.state import DetectorSettings, DetectorState, load_detector
 from shared import keys
+from shared.log import fields
 from shared.messages import Calibration, EndOfSequence, GraphSnapshot, KeyframeEvent, StereoFrame
 from shared.runtime import (
     CatchUp,
@@ -32,28 +32,11 @@ from shared.runtime import (
 )
 
 FRAME_QUEUE = 20  # frames waiting for the detector (2 s at 10 Hz); older ones are dropped and reported
-END_GRACE_S = 3.0  # after the end message, wait at most this long for frames still queued or being detected
-END_IDLE_S = 0.5  # ... and stop waiting once no frame has been detected for this long (the rest were lost)
-
-
-async def wait_for_frames(detected_up_to: Callable[[], int], last_index: int, grace_s: float = END_GRACE_S,
-                          idle_s: float = END_IDLE_S, poll_s: float = 0.02) -> bool:
-    """Wait until ``detected_up_to()`` reaches ``last_index``, stalls for ``idle_s`` or ``grace_s`` passes.
-
-    The end message travels at control priority and can overtake the last frames of the drop-oldest queue
-    (and the one being detected); closing the last edge at once would report those frames as skipped.
-    Returns True when every frame up to ``last_index`` was detected (or known bad).
-    """
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + grace_s
-    seen, since = detected_up_to(), loop.time()
-    while detected_up_to() < last_index and loop.time() < deadline:
-        await asyncio.sleep(poll_s)
-        if detected_up_to() != seen:
-            seen, since = detected_up_to(), loop.time()
-        elif loop.time() - since >= idle_s:
-            break
-    return detected_up_to() >= last_index
+# The end message (control priority) overtakes the last frames (data priority, and up to FRAME_QUEUE of them
+# queued here): before closing the last edges the detector takes the frames still coming, until frames go
+# quiet for END_QUIET_S or END_DRAIN_S has passed. Without it the last frames of a drive counted as skipped.
+END_QUIET_S = 0.5
+END_DRAIN_S = 10.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -74,7 +57,16 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
     ctx.log.info("detector network: %s", detector.describe())
     state = DetectorState(settings, ctx, ctx.stats, ctx.log, open_store(args, "detector"))
 
+    detecting = [0]  # frames in the model right now (the end waits for them)
+
     async def on_frame(frame: StereoFrame) -> None:
+        detecting[0] += 1
+        try:
+            await detect_frame(frame)
+        finally:
+            detecting[0] -= 1
+
+    async def detect_frame(frame: StereoFrame) -> None:
         problem = state.frame_problem(frame)
         if problem is not None:
             ctx.stats.reject(keys.CAMERA_STEREO, problem)
@@ -87,10 +79,38 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
 
         # The model runs in a worker thread (torch releases the GIL): the loop keeps taking keyframes.
         state.on_detections(frame.index, await loop.run_in_executor(None, detect_and_locate))
+        ctx.record_frame(frame.sequence, frame.index)
+
+    async def take_last_frames(last_index: int) -> None:
+        """Wait until frame ``last_index`` is detected, or frames stop coming (see END_QUIET_S)."""
+        deadline, quiet_since, seen = loop.time() + END_DRAIN_S, loop.time(), state.pipeline.processed_up_to
+        while state.pipeline.processed_up_to < last_index and loop.time() < deadline:
+            now = loop.time()
+            if detecting[0] or ctx.pending(keys.CAMERA_STEREO) or state.pipeline.processed_up_to != seen:
+                quiet_since, seen = now, state.pipeline.processed_up_to
+            elif now - quiet_since >= END_QUIET_S:
+                return
+            await asyncio.sleep(0.02)
+
+    ending = [False]  # the published end and an asked-for one may both come: the first one closes
 
     async def on_end(msg: EndOfSequence) -> None:
-        await wait_for_frames(lambda: state.pipeline.processed_up_to, msg.last_index)
+        if ending[0] or state.ended:
+            return
+        ending[0] = True
+        await take_last_frames(msg.last_index)
         state.on_end(msg)
+
+    # The end closes the last edge; a detector that was down when it went out (or whose router was) would
+    # never close it. The replay answers mopp/camera/end until the detector has finished too: ask after the
+    # keyframes are caught up, and again whenever the replay, SLAM or the router comes back.
+    async def on_missed_end(msg: EndOfSequence) -> None:
+        if ending[0] or state.ended:
+            return  # this process has the end already
+        ctx.stats.count("missed_ends_finished")
+        ctx.log.info("the sequence ended while the detector was down: closing its last edges now",
+                     extra=fields(sequence=msg.sequence, pending=len(state.pipeline.pending())))
+        await on_end(msg)
 
     return ServiceSpec(
         listen=[Listen(keys.SLAM_KEYFRAME, KeyframeEvent, state.on_keyframe),
@@ -101,10 +121,12 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         answers={keys.DETECTOR_COUNTS: lambda request: request.reply(state.snapshot().encode())},
         catch_up=[CatchUp(keys.SLAM_GRAPH, GraphSnapshot, items={"keyframe": (KeyframeEvent, state.on_keyframe)},
                           peers=("slam",)),
-                  CatchUp(keys.CAMERA_CALIBRATION, Calibration, handler=state.on_calibration, peers=("replay",))],
+                  CatchUp(keys.CAMERA_CALIBRATION, Calibration, handler=state.on_calibration, peers=("replay",)),
+                  CatchUp(keys.CAMERA_END, EndOfSequence, handler=on_missed_end, peers=("replay", "slam"),
+                          timeout=2.0)],
         publishes={keys.DETECTOR_EDGE_PATTERN: Publish()}, recovered=state.recovered, stats=state.report)
 
 
 def main(argv: list[str] | None = None) -> int:
     return run_service("detector", build, argv, add_arguments,
-                       description="Vehicle detector and per-edge counter service.")
+                       description="Vehicle detector and per-edge counter service.", one_per_bus=True)

@@ -87,6 +87,7 @@ def build(ctx: ServiceContext) -> ServiceSpec:
             ctx.stats.reject(keys.CAMERA_STEREO, problem)
             return
         await slam.track(frame)
+        ctx.record_frame(frame.sequence, frame.index)
 
     async def start() -> None:
         """No keyframe goes out before it can arrive: a new session's first messages can be lost behind a
@@ -111,4 +112,4 @@ def build(ctx: ServiceContext) -> ServiceSpec:
 
 def main(argv: list[str] | None = None) -> int:
     return run_service("slam", build, argv, add_arguments, description="Stereo visual SLAM service.",
-                       epilog=offline_help())
+                       epilog=offline_help(), one_per_bus=True)
