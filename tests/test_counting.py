@@ -232,3 +232,56 @@ def test_a_far_vehicle_counts_once_it_has_been_wide_enough_twice():
     assert counter.close_edge(1, 2, 13).counts["car"] == 0  # wide on one frame only
     feed(counter, growing, 15, start=14)
     assert counter.close_edge(2, 3, 15).counts["car"] == 1
+
+
+def truck_and_part(i: int, part_from: int, x: float = 300.0) -> list:
+    """Frame ``i`` of a truck 90 px wide (5 m tall on the road) moving right, plus from ``part_from`` on a
+    second box on its front 40 px, as the detector returns for a cab next to a cargo box."""
+    whole = tall_truck(x + 3 * i)
+    part = Detection("truck", 0.6, (x + 3 * i + 50, 112.0, x + 3 * i + 90, 220.0))
+    return [whole, part] if i >= part_from else [whole]
+
+
+def test_a_second_box_inside_a_counted_truck_on_the_same_frame_is_not_counted_again():
+    frames = {i: truck_and_part(i, part_from=4) for i in range(12)}
+    counts = {}
+    for rule_on in (True, False):
+        counter = EdgeCounter(nested_fraction=0.9 if rule_on else None)
+        feed(counter, frames, 11)
+        counts[rule_on] = counter.close_edge(0, 1, 11).counts
+        if rule_on:
+            ((part_id, (cls, holder)),) = counter.duplicate_tracks.items()
+            assert cls == "truck" and holder in counter.counted_tracks and part_id not in counter.counted_tracks
+    assert counts == {True: {"car": 0, "truck": 1}, False: {"car": 0, "truck": 2}}
+
+
+def test_nested_rule_uses_measured_boxes_only_and_trucks_only():
+    # The whole truck is missed on the frames where the part becomes countable: only its predicted box is
+    # there, which is not trusted, so the part counts.
+    frames = {i: truck_and_part(i, part_from=4) for i in range(12)}
+    for i in (5, 6, 7, 8):
+        frames[i] = frames[i][1:]
+    counter = EdgeCounter()
+    feed(counter, frames, 11)
+    assert counter.close_edge(0, 1, 11).counts["truck"] == 2
+    # A car box inside a counted car's box is as often a second car behind it: both count.
+    near = {i: [car(200 + 3 * i, y=170, w=200, h=90)] for i in range(12)}
+    for i in range(4, 12):
+        near[i].append(car(300 + 3 * i, y=180, w=90, h=60, score=0.6))
+    counter = EdgeCounter()
+    feed(counter, near, 11)
+    assert counter.close_edge(0, 1, 11).counts["car"] == 2 and not counter.duplicate_tracks
+
+
+def test_a_truck_part_inside_a_car_counted_box_still_counts_as_a_truck():
+    frames = {i: truck_and_part(i, part_from=4) for i in range(12)}
+    for dets in frames.values():
+        dets[0] = Detection("car", 0.8, dets[0].box)  # the whole box labelled car on every frame
+    counter = EdgeCounter(ground=None)
+    feed(counter, frames, 11)
+    assert counter.close_edge(0, 1, 11).counts == {"car": 1, "truck": 1}  # classes differ: not a duplicate
+
+
+def test_nested_fraction_must_be_a_fraction():
+    with pytest.raises(ValueError, match="nested_fraction"):
+        EdgeCounter(nested_fraction=1.5)

@@ -37,7 +37,7 @@ each wider than 1.6 h, so neither is merged. Two partly hidden parked cars in a 
 made a pair of merged shape 1.8 (hence the 2.2 bound); no pair merges on 16 real KITTI frames we tried, but
 cars overlapping at an oblique view could still be merged, rarely. ``merge_split=False`` turns it off.
 
-Three rules against over-counting (measured on the synthetic KITTI 00 route, docs/detector.md):
+Four rules against over-counting (measured on the synthetic KITTI 00 and 07 routes, docs/detector.md):
 
 - *height check* (``ground=GroundPlane()``, KITTI's camera): a box labelled truck that stands on a flat road
   less than 2.1 m tall is a car (the detector calls a quarter of close-up cars "truck"; their boxes measure
@@ -48,6 +48,12 @@ Three rules against over-counting (measured on the synthetic KITTI 00 route, doc
   ``wide_hits`` times with a box at least ``min_count_width`` px wide, on the edge where that happens. Far,
   small vehicles in a row of parked cars break into several short tracks whose boxes hop between
   neighbours; the one that grows near is the vehicle that is passed. (The truth counts the same way.)
+- *nested trucks* (``nested_fraction``, ``nested_classes``): a truck track that becomes countable on a frame
+  where at least 90 % of its box lies inside the box of another countable track, matched on the same frame and
+  counted as a truck too, is not counted. The detector often returns two boxes on one truck that NMS keeps
+  (IoU 0.3-0.4): one on the whole truck or drawn too long, one on its cab, cargo box or the part left of an
+  occluder. Cars are left out: a car box inside a counted car's box is as often a second car behind the
+  first (the near car's box swallowing it) as a duplicate, so the rule would cost recall there.
 
 Detections below ``score_threshold`` count for nothing directly: with ``"tracked"`` they can still extend
 an existing track (ByteTrack's second stage) when at least ``low_score_threshold``; feed the counter
@@ -101,7 +107,18 @@ class GroundPlane:
 
 
 MIN_ROWS_BELOW_HORIZON = 20.0  # about 60 m away with KITTI's focal length
+# A truck track whose box lies this much inside the box of a truck already counted, on the same frame, is that
+# truck again (a second box on its cab or cargo box, or inside a box drawn too long; docs/detector.md).
+NESTED_FRACTION = 0.9
 TRUCK_MIN_HEIGHT = 2.1  # m: box trucks and lorries are 2.5-4 m tall, cars 1.4-1.7 m (docs/detector.md)
+
+
+def box_area(box: Sequence[float]) -> float:
+    return max(box[2] - box[0], 0.0) * max(box[3] - box[1], 0.0)
+
+
+def intersection_area(a: Sequence[float], b: Sequence[float]) -> float:
+    return max(0.0, min(a[2], b[2]) - max(a[0], b[0])) * max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
 
 
 def relabel_short_trucks(detections: Sequence[BoxDetection], ground: GroundPlane) -> list[BoxDetection]:
@@ -224,7 +241,9 @@ class EdgeCounter:
     attach per-frame detections to each :class:`EdgeCount`. ``first_frame``: first frame of the first edge.
     ``min_count_width`` / ``wide_hits``: a track counts once it had ``wide_hits`` boxes at least that wide (px).
     ``class_confusion``: P(label | class) for the track class (None: majority). ``ground``: the flat-road
-    height check of truck labels (None: off). ``counted_tracks``: track id -> class counted, for evaluation.
+    height check of truck labels (None: off). ``nested_fraction`` / ``nested_classes``: the nested-truck rule
+    (None: off). ``counted_tracks``: track id -> class counted, and ``duplicate_tracks``: track id -> (class,
+    id of the counted track it lay inside), both for evaluation.
     """
 
     def __init__(
@@ -242,6 +261,8 @@ class EdgeCounter:
         class_confusion: ClassConfusion | None = VEHICLE_CONFUSION,
         ground: GroundPlane | None = GroundPlane(),
         wide_hits: int = 2,
+        nested_fraction: float | None = NESTED_FRACTION,
+        nested_classes: Sequence[str] = ("truck",),
     ):
         try:
             self.rule = CountRule(rule)
@@ -269,6 +290,12 @@ class EdgeCounter:
         self._queued: set[int] = set()  # ids of tracks in _confirmations or counted
         self._wide_hits: dict[int, int] = {}  # track id -> hits with a box at least min_count_width wide
         self.wide_hits = int(wide_hits)
+        if nested_fraction is not None and not 0.0 < nested_fraction <= 1.0:
+            raise ValueError(f"nested_fraction must be in (0, 1] or None, got {nested_fraction}")
+        self.nested_fraction = nested_fraction
+        self.nested_classes = tuple(nested_classes)
+        self._nested_in: dict[int, list[int]] = {}  # queued track id -> countable tracks its box lay inside
+        self.duplicate_tracks: dict[int, tuple[str, int]] = {}  # not counted: id -> (class, id it lay inside)
 
     def add_frame(self, frame_index: int, detections: Sequence[BoxDetection] | None) -> None:
         """Record frame ``frame_index``'s detections, or ``None`` when the detector skipped that frame.
@@ -310,8 +337,24 @@ class EdgeCounter:
             self._wide_hits.get(track.track_id, 0) >= self.wide_hits
 
     def _queue(self, frame_index: int, track: Track) -> None:
+        if self.nested_fraction is not None:
+            self._nested_in[track.track_id] = self._containers(frame_index, track)
         self._queued.add(track.track_id)
         self._confirmations.append((frame_index, track))
+
+    def _containers(self, frame_index: int, track: Track) -> list[int]:
+        """Countable tracks matched on this frame whose box holds ``nested_fraction`` of ``track``'s box.
+
+        Both boxes are this frame's detections, never a prediction: a Kalman box of an approaching truck that
+        missed a frame overshoots (measured up to twice the truck's width), and would swallow its neighbours.
+        """
+        box = track.last_detection.box
+        area = max(box_area(box), 1e-9)
+        return [
+            other.track_id for other in self.tracker.tracks
+            if other is not track and other.track_id in self._queued and other.last_frame == frame_index
+            and intersection_area(box, other.last_detection.box) / area >= self.nested_fraction
+        ]
 
     def close_edge(self, a: int, b: int, last_frame_index: int) -> EdgeCount:
         """Close the edge ``a -> b`` whose last frame is ``last_frame_index`` and return its count.
@@ -363,9 +406,25 @@ class EdgeCounter:
         for frame_index, track in self._confirmations:
             if frame_index > last_frame_index:
                 remaining.append((frame_index, track))
-            elif track.cls in counts:
+                continue
+            containers = self._nested_in.pop(track.track_id, [])
+            if track.cls in counts:
+                holder = self._holder_of_same_class(track.cls, containers)
+                if holder is not None:  # a part or a second box of a vehicle already counted
+                    self.duplicate_tracks[track.track_id] = (track.cls, holder)
+                    continue
                 counts[track.cls] += 1
                 self.counted_tracks[track.track_id] = track.cls
                 self.sightings.counted(track, a, b)
         self._confirmations = remaining
         return counts
+
+    def _holder_of_same_class(self, cls: str, containers: list[int]) -> int | None:
+        """The first of ``containers`` counted (or itself a duplicate) as ``cls``; None if none or not nested."""
+        if cls not in self.nested_classes:
+            return None
+        for other in containers:
+            other_cls = self.counted_tracks.get(other) or self.duplicate_tracks.get(other, (None,))[0]
+            if other_cls == cls:
+                return other
+        return None
