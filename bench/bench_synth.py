@@ -330,9 +330,11 @@ def count_main(args: argparse.Namespace, shown: list[str]) -> int:
     cache = args.cache or Path(tempfile.gettempdir()) / f"bench-synth-{seq.parent.parent.name}-{args.size}.jsonl"
     dets = detect_sequence(seq, cache, detector.detect)
     # The rules before issue 12: plain majority class, no height check, counted on confirmation.
-    before = {"class_confusion": None, "ground": None, "min_count_width": 0.0, "wide_hits": 0}
+    before = {"class_confusion": None, "ground": None, "min_count_width": 0.0, "wide_hits": 0, "nested_fraction": None}
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
     before_lines, _ = count_report(seq, dets, classes, keyframe_every=args.keyframe_every, **before)
+    no_nested_lines, _ = count_report(seq, dets, classes, keyframe_every=args.keyframe_every,
+                                      nested_fraction=None)
     after_lines, _ = count_report(seq, dets, classes, keyframe_every=args.keyframe_every)
     lines = [
         f"# Synthetic counts against per-pass truth ({dt.date.today().isoformat()})", "",
@@ -340,7 +342,10 @@ def count_main(args: argparse.Namespace, shown: list[str]) -> int:
         f"{len(dets)} frames, detector {detector.describe()}, keyframes every {args.keyframe_every} "
         "frames (SLAM-free edges).", "",
         "## Before (majority class, counted on confirmation)", "", *before_lines, "",
-        "## After (default EdgeCounter: height check, class confusion, two wide hits)", "", *after_lines,
+        "## Without the nested-truck rule (height check, class confusion, two wide hits)", "",
+        *no_nested_lines, "",
+        "## After (default EdgeCounter: height check, class confusion, two wide hits, nested trucks)", "",
+        *after_lines,
     ]
     text = "\n".join(lines) + "\n"
     print(text)

@@ -74,6 +74,7 @@ class CountRun:
     track_class: dict[int, str]  # counted (confirmed, class counted) track id -> class
     track_boxes: dict[int, list[tuple[int, tuple[float, float, float, float]]]]  # id -> (frame, box)
     track_detections: dict[int, list] = None  # id -> matched detections, in frame order
+    duplicates: dict[int, int] = None  # not counted (nested-truck rule): id -> id of the counted track it lay in
 
 
 def count_sequence(dets: dict[int, list[Detection]], n_frames: int, classes: Sequence[str],
@@ -99,7 +100,9 @@ def count_sequence(dets: dict[int, list[Detection]], n_frames: int, classes: Seq
             for cls, n in counter.close_edge(k, k + 1, frame).counts.items():
                 totals[cls] += n
     counted = {tid: cls for tid, cls in counter.counted_tracks.items() if cls in classes}
-    return CountRun(totals, counted, {tid: boxes[tid] for tid in counted}, {tid: matched[tid] for tid in counted})
+    duplicates = {tid: holder for tid, (_, holder) in counter.duplicate_tracks.items()}
+    return CountRun(totals, counted, {tid: boxes[tid] for tid in [*counted, *duplicates]},
+                    {tid: matched[tid] for tid in counted}, duplicates)
 
 
 def truth_totals(doc: dict, n_frames: int, classes: Sequence[str], keyframe_every: int = 10) -> dict[str, int]:
@@ -191,20 +194,7 @@ def track_confusion(doc: dict, run: CountRun, min_iou: float = 0.3) -> dict:
     tracks_per_pass: Counter = Counter()
     part: Counter = Counter()
     for tid, cls in run.track_class.items():
-        votes: Counter = Counter()
-        narrow: Counter = Counter()
-        for frame, box in run.track_boxes[tid]:
-            gts = truth.get(frame, [])
-            if not gts:
-                continue
-            ious = iou_matrix(np.array([box]), np.array([g["box"] for g in gts], float))[0]
-            cover = [_overlap_fraction(box, g["box"]) for g in gts]
-            best = int(np.argmax(ious)) if ious.max() >= min_iou else int(np.argmax(cover))
-            if ious[best] >= min_iou or cover[best] >= 0.8:
-                key = pass_of[(int(gts[best]["id"]), frame)]
-                votes[key] += 1
-                g = gts[best]["box"]
-                narrow[key] += int((box[2] - box[0]) < 0.5 * (g[2] - g[0]))
+        votes, narrow = _pass_votes(truth, pass_of, run.track_boxes[tid], min_iou)
         if not votes:
             confusion["none"][cls] += 1
             continue
@@ -228,6 +218,41 @@ def track_confusion(doc: dict, run: CountRun, min_iou: float = 0.3) -> dict:
     return {"confusion": {k: dict(v) for k, v in confusion.items()}, "split": dict(split),
             "part": dict(part), "passes": dict(n_passes), "found": dict(found),
             "uncountable": dict(uncountable)}
+
+
+def _pass_votes(truth: dict[int, list[dict]], pass_of: dict, boxes: Sequence,
+                min_iou: float) -> tuple[Counter, Counter]:
+    """Per truth pass, how many of a track's boxes follow it, and how many of those cover under half of it."""
+    votes: Counter = Counter()
+    narrow: Counter = Counter()
+    for frame, box in boxes:
+        gts = truth.get(frame, [])
+        if not gts:
+            continue
+        ious = iou_matrix(np.array([box]), np.array([g["box"] for g in gts], float))[0]
+        cover = [_overlap_fraction(box, g["box"]) for g in gts]
+        best = int(np.argmax(ious)) if ious.max() >= min_iou else int(np.argmax(cover))
+        if ious[best] >= min_iou or cover[best] >= 0.8:
+            key = pass_of[(int(gts[best]["id"]), frame)]
+            votes[key] += 1
+            g = gts[best]["box"]
+            narrow[key] += int((box[2] - box[0]) < 0.5 * (g[2] - g[0]))
+    return votes, narrow
+
+
+def duplicate_check(doc: dict, run: CountRun, min_iou: float = 0.3) -> tuple[int, int]:
+    """Tracks the nested-truck rule did not count, and how many of them follow the same truth pass as the
+    counted track they lay inside (a true duplicate; the others may have cost a vehicle)."""
+    truth = _truth_by_frame(doc)
+    pass_of = _pass_of(doc)
+
+    def main_pass(tid: int):
+        votes, _ = _pass_votes(truth, pass_of, run.track_boxes.get(tid, []), min_iou)
+        return votes.most_common(1)[0][0] if votes else None
+
+    same = sum(1 for tid, holder in (run.duplicates or {}).items()
+               if main_pass(tid) is not None and main_pass(tid) == main_pass(holder))
+    return len(run.duplicates or {}), same
 
 
 def _overlap_fraction(box: Sequence[float], truth: Sequence[float]) -> float:
@@ -275,4 +300,8 @@ def count_report(seq_dir: Path, dets: dict[int, list[Detection]], classes: Seque
     for cls in classes:
         lines.append(f"| {cls} | {trk['passes'].get(cls, 0)} | {trk['found'].get(cls, 0)} | "
                      f"{trk['split'].get(cls, 0)} | {trk['part'].get(cls, 0)} |")
+    n_dup, same = duplicate_check(doc, run)
+    if n_dup:
+        lines += ["", f"Not counted by the nested-truck rule: {n_dup} tracks, {same} of them on the truth pass of "
+                  "the counted track they lay inside."]
     return lines, {"counts": run.totals, "truth": truth, "detections": det_conf, "tracks": trk}
