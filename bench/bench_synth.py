@@ -219,6 +219,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--classes", default="car,truck", help="counted classes for --sequence-dir (COCO names)")
     ap.add_argument("--backend", default="onnxruntime", choices=("torch", "onnxruntime"),
                     help="detector backend for --sequence-dir (same network; onnxruntime is faster)")
+    ap.add_argument("--list-tracks", default=None, metavar="CLASS",
+                    help="with --sequence-dir: list the counted tracks on every truth pass of CLASS (e.g. truck)")
     args = ap.parse_args(argv)
     shown = sys.argv[1:] if argv is None else argv
     if args.sequence_dir is not None:
@@ -334,8 +336,9 @@ def count_main(args: argparse.Namespace, shown: list[str]) -> int:
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
     before_lines, _ = count_report(seq, dets, classes, keyframe_every=args.keyframe_every, **before)
     no_nested_lines, _ = count_report(seq, dets, classes, keyframe_every=args.keyframe_every,
-                                      nested_fraction=None)
-    after_lines, _ = count_report(seq, dets, classes, keyframe_every=args.keyframe_every)
+                                      list_tracks=args.list_tracks, nested_fraction=None)
+    after_lines, _ = count_report(seq, dets, classes, keyframe_every=args.keyframe_every,
+                                  list_tracks=args.list_tracks)
     lines = [
         f"# Synthetic counts against per-pass truth ({dt.date.today().isoformat()})", "",
         f"Command: `.venv/bin/python -m bench.bench_synth {' '.join(shown)}`; sequence {seq}, "

@@ -255,6 +255,31 @@ def duplicate_check(doc: dict, run: CountRun, min_iou: float = 0.3) -> tuple[int
     return len(run.duplicates or {}), same
 
 
+def track_listing(doc: dict, run: CountRun, truth_class: str, min_iou: float = 0.3) -> list[str]:
+    """Markdown table: per truth pass of ``truth_class``, the counted (and nested-rule dropped) tracks on it,
+    with their frames and the class they were counted as; plus tracks of that class on other vehicles."""
+    truth = _truth_by_frame(doc)
+    pass_of = _pass_of(doc)
+    vehicle_class = {int(v["id"]): v["class"] for v in [*doc["vehicles"], *doc.get("signs", [])]}
+    on_pass: dict = defaultdict(list)
+    for tid in [*run.track_class, *(run.duplicates or {})]:
+        boxes = run.track_boxes.get(tid, [])
+        votes, _ = _pass_votes(truth, pass_of, boxes, min_iou)
+        key = votes.most_common(1)[0][0] if votes else None
+        counted = run.track_class.get(tid)
+        label = counted if counted else f"not counted, inside {run.duplicates[tid]}"
+        entry = f"{tid} ({boxes[0][0]}-{boxes[-1][0]}, {len(boxes)} hits, {label})" if boxes else f"{tid} ({label})"
+        if key is not None and vehicle_class[key[0]] == truth_class:
+            on_pass[key].append((boxes[0][0] if boxes else 0, entry))
+        elif counted == truth_class:
+            on_pass[("other", key)].append((boxes[0][0] if boxes else 0, entry))
+    lines = [f"| truth {truth_class} (vehicle, pass) | tracks: id (frames, matched frames, counted as) |", "|---|---|"]
+    for key, entries in sorted(on_pass.items(), key=lambda kv: min(e[0] for e in kv[1])):
+        name = f"{key[0]}, {key[1]}" if key[0] != "other" else f"not a {truth_class}: {key[1]}"
+        lines.append(f"| {name} | " + "; ".join(e for _, e in sorted(entries)) + " |")
+    return lines
+
+
 def _overlap_fraction(box: Sequence[float], truth: Sequence[float]) -> float:
     """Fraction of ``box``'s area inside ``truth``."""
     ix = max(0.0, min(box[2], truth[2]) - max(box[0], truth[0]))
@@ -272,7 +297,8 @@ def confusion_markdown(title: str, confusion: dict, columns: Iterable[str]) -> l
 
 
 def count_report(seq_dir: Path, dets: dict[int, list[Detection]], classes: Sequence[str] = ("car", "truck"),
-                 keyframe_every: int = 10, **counter_args) -> tuple[list[str], dict]:
+                 keyframe_every: int = 10, list_tracks: str | None = None,
+                 **counter_args) -> tuple[list[str], dict]:
     """Markdown lines (counts vs truth, detection and track confusion) and the figures behind them."""
     doc = json.loads((seq_dir / "vehicles.json").read_text())
     n_frames = len(list((seq_dir / "image_0").glob("*.png")))
@@ -304,4 +330,7 @@ def count_report(seq_dir: Path, dets: dict[int, list[Detection]], classes: Seque
     if n_dup:
         lines += ["", f"Not counted by the nested-truck rule: {n_dup} tracks, {same} of them on the truth pass of "
                   "the counted track they lay inside."]
+    if list_tracks:
+        lines += ["", f"Counted tracks on each truth {list_tracks} pass (the truth pass a track follows most):", "",
+                  *track_listing(doc, run, list_tracks)]
     return lines, {"counts": run.totals, "truth": truth, "detections": det_conf, "tracks": trk}
