@@ -264,7 +264,7 @@ def test_nested_rule_uses_measured_boxes_only_and_trucks_only():
     counter = EdgeCounter()
     feed(counter, frames, 11)
     assert counter.close_edge(0, 1, 11).counts["truck"] == 2
-    # A car box inside a counted car's box is as often a second car behind it: both count.
+    # A car box inside a counted car's box is more often a second car behind it: both count.
     near = {i: [car(200 + 3 * i, y=170, w=200, h=90)] for i in range(12)}
     for i in range(4, 12):
         near[i].append(car(300 + 3 * i, y=180, w=90, h=60, score=0.6))

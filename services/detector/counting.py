@@ -52,8 +52,8 @@ Four rules against over-counting (measured on the synthetic KITTI 00 and 07 rout
   where at least 90 % of its box lies inside the box of another countable track, matched on the same frame and
   counted as a truck too, is not counted. The detector often returns two boxes on one truck that NMS keeps
   (IoU 0.3-0.4): one on the whole truck or drawn too long, one on its cab, cargo box or the part left of an
-  occluder. Cars are left out: a car box inside a counted car's box is as often a second car behind the
-  first (the near car's box swallowing it) as a duplicate, so the rule would cost recall there.
+  occluder. Cars are left out: a car box inside a counted car's box is more often a second car behind the
+  first (the near car's box grown over both) than a duplicate, so the rule would cost recall there.
 
 Detections below ``score_threshold`` count for nothing directly: with ``"tracked"`` they can still extend
 an existing track (ByteTrack's second stage) when at least ``low_score_threshold``; feed the counter
