@@ -20,7 +20,13 @@ from services.slam.evaluation import (
     umeyama_alignment,
 )
 from services.slam.keyframes import KeyframePolicy, KeyframeStats, make_thumbnail
-from services.slam.stereo import FeatureConfig, OrbExtractor, bucket_by_grid, extract_stereo_features
+from services.slam.stereo import (
+    FeatureConfig,
+    OrbExtractor,
+    StereoFeatures,
+    bucket_by_grid,
+    extract_stereo_features,
+)
 from services.slam.system import SlamSystem
 from services.slam.tracking import (
     Tracker,
@@ -484,3 +490,56 @@ def test_a_drive_at_speed_is_tracked_frame_after_frame(step: float) -> None:
     assert all(r.state is TrackingState.OK for r in results), [r.warnings for r in results]
     error = np.linalg.inv(poses[-1]) @ results[-1].pose
     assert np.linalg.norm(error[:3, 3]) < 0.1, (results[-1].pose[:3, 3], poses[-1][:3, 3])
+
+
+# ---------------------------------------------------------------------------- low texture: the last resort
+KITTI_LIKE = StereoCamera(fx=718.0, fy=718.0, cx=607.0, cy=185.0, baseline=0.54, width=1241, height=376)
+
+
+def test_a_few_inlier_last_resort_is_solved_again_without_the_prior() -> None:
+    """A KLT pose with too few inliers is kept as the last resort only after PnP is solved again without
+    the prior. Here 28 of 80 tracks are right (10-20 m away, all in a band: weak geometry) and the pose the
+    prior-seeded RANSAC handed over is 20 cm / 0.7 deg off yet explains 23 of them within 3 px and lies
+    within the prior's 0.3 m / 2 deg gate: the rule before this one kept it, as it kept synthetic 00's
+    frame 2707 at 22 cm off. The last resort must be the true pose, and nothing when the prior disagrees."""
+    camera = KITTI_LIKE
+    rng = np.random.default_rng(7)
+    depth = rng.uniform(10, 20, 28)
+    right = np.column_stack([rng.uniform(-0.4, 0.4, 28) * depth, rng.uniform(-0.1, 0.1, 28) * depth, depth])
+    slid = np.column_stack([rng.uniform(-6, 6, 52), rng.uniform(-1, 1, 52), rng.uniform(8, 25, 52)])
+    points = np.concatenate([right, slid])
+
+    def pose(yaw_deg: float, x: float, z: float = 0.45) -> np.ndarray:
+        transform = np.eye(4)
+        transform[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(yaw_deg), 0.0]))[0]
+        transform[:3, 3] = [x, 0.0, z]
+        return transform
+
+    def seen_from(camera_pose: np.ndarray, where: np.ndarray) -> np.ndarray:
+        cam_from_ref = np.linalg.inv(camera_pose)
+        return camera.project(where @ cam_from_ref[:3, :3].T + cam_from_ref[:3, 3])[0]
+
+    truth, wrong, prior = pose(3.0, 0.02), pose(2.3, 0.22), pose(3.0, 0.02, 0.5)
+    pixels = np.concatenate([
+        seen_from(truth, right) + rng.normal(0, 0.3, (28, 2)),
+        np.column_stack([rng.uniform(0, camera.width, 52), rng.uniform(0, camera.height, 52)]),  # slid off
+    ])
+    features = StereoFeatures(camera.project(points)[0].astype(np.float32), np.zeros((80, 32), np.uint8),
+                              points, camera.fx * camera.baseline / points[:, 2])
+    tracker = Tracker(camera)
+    tracker.set_reference(np.eye(4), features, np.zeros((camera.height, camera.width), np.uint8))
+    tracker._velocity_known = True
+    wrong_inliers = np.linalg.norm(pixels - seen_from(wrong, points), axis=1) <= 3.0
+    assert 15 <= wrong_inliers.sum() < 28  # enough for the old rule, fewer than the truth explains
+
+    def last_resort(expected: np.ndarray):
+        weak = tracker._gated("klt", wrong, wrong_inliers, points, pixels, expected, 1.0, np.arange(80))
+        assert weak.failure is not None  # too few inliers for a pose of its own
+        return weak.last_resort
+
+    kept = last_resort(prior)
+    assert kept is not None and kept.inliers >= 28, None if kept is None else kept.inliers
+    error = np.linalg.inv(truth) @ kept.pose
+    assert np.linalg.norm(error[:3, 3]) < 0.02, error
+    assert np.degrees(np.linalg.norm(cv2.Rodrigues(error[:3, :3])[0])) < 0.1, error
+    assert last_resort(pose(3.0, 0.02, 1.5)) is None  # the prior 1 m away disagrees: no last resort

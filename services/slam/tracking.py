@@ -28,6 +28,7 @@ through :attr:`TrackOutcome.reinitialised`). The next frame tracked successfully
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from dataclasses import dataclass, field
 
@@ -251,6 +252,12 @@ def _from_rt(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
     transform[:3, :3] = cv2.Rodrigues(rvec)[0]
     transform[:3, 3] = tvec.reshape(3)
     return transform
+
+
+def _deviation(expected: np.ndarray, pose: np.ndarray) -> tuple[float, float]:
+    """(metres, degrees) between two camera-to-world poses."""
+    jump = np.linalg.inv(expected) @ pose
+    return float(np.linalg.norm(jump[:3, 3])), rotation_angle_deg(jump)
 
 
 def _per_frame(motion: np.ndarray, frames: int) -> np.ndarray:
@@ -634,10 +641,7 @@ class Tracker:
         if pose is None:
             return _Candidate.failed(source, "PnP-RANSAC found no pose", points, pixels)
         n_inliers = int(mask.sum())
-        jump = np.linalg.inv(expected) @ pose
-        jump_m, jump_deg = float(np.linalg.norm(jump[:3, 3])), rotation_angle_deg(jump)
-        agrees = source == "klt" and self._velocity_known and jump_m <= cfg.check_jump_m \
-            and jump_deg <= cfg.check_jump_deg
+        jump_m, jump_deg = _deviation(expected, pose)
         if jump_m > cfg.max_jump_m * gate or jump_deg > cfg.max_jump_deg:
             return _Candidate.failed(
                 source, f"implausible motion: {jump_m:.2f} m / {jump_deg:.1f} deg off the prediction",
@@ -651,8 +655,38 @@ class Tracker:
             return usable
         weak = _Candidate.failed(source, f"only {n_inliers} PnP inliers of {len(points)}", points, pixels)
         weak.seed = pose if n_inliers >= cfg.min_seed_inliers else None
-        if agrees and n_inliers >= cfg.min_inliers_agreeing and n_inliers >= cfg.min_inlier_ratio * len(points):
-            weak.last_resort = usable
+        if source == "klt" and self._velocity_known:
+            weak.last_resort = self._last_resort(usable, expected)
+        return weak
+
+    def _last_resort(self, weak: _Candidate, expected: np.ndarray) -> _Candidate | None:
+        """A KLT pose with too few inliers, kept for when every other candidate fails if it agrees with
+        the constant-velocity prior ``expected`` (within ``check_jump_m`` / ``check_jump_deg``) on at least
+        ``min_inliers_agreeing`` inliers; None otherwise.
+
+        The pose is solved again without the prior first (``pnp_prior_free_iterations`` AP3P samples) and
+        the solution with more inliers is kept: when only a third of the tracks are right, the 100
+        RANSAC iterations seeded by the prior can settle on a subset that mixes in wrong tracks. On the
+        synthetic 00 route's frame 2707 (76 tracks, 25-27 of them right) the seeded pose had 25 inliers
+        and was 22 cm / 0.34 deg off the truth, yet within the prior's gate; solved without the prior it
+        has 29 inliers and is 0.9 cm / 0.06 deg off (docs/slam.md, "sharp turns and low texture").
+        """
+        cfg, ref = self.config, self._reference
+        assert ref is not None and weak.mask is not None
+        free_pose, free_mask = self._solve_pnp(
+            weak.points, weak.pixels, np.linalg.inv(expected) @ ref.pose, ref.pose, use_guess=False
+        )
+        if free_pose is not None and free_mask.sum() > weak.mask.sum():
+            cam_from_ref = np.linalg.inv(free_pose) @ ref.pose
+            errors = reprojection_errors(cam_from_ref, weak.points[free_mask], weak.pixels[free_mask],
+                                         self.camera.K)
+            weak = dataclasses.replace(weak, pose=free_pose, cam_from_ref=cam_from_ref, mask=free_mask,
+                                       inliers=int(free_mask.sum()), rms_px=float(np.sqrt(np.mean(errors**2))))
+        jump_m, jump_deg = _deviation(expected, weak.pose)
+        if jump_m > cfg.check_jump_m or jump_deg > cfg.check_jump_deg:
+            return None
+        if weak.inliers < cfg.min_inliers_agreeing or weak.inliers < cfg.min_inlier_ratio * len(weak.points):
+            return None
         return weak
 
     def _enough_inliers(self, inliers: int, tracks: int) -> bool:
