@@ -16,7 +16,8 @@ descriptor search):
    over the whole image against all the reference keyframe's points + P3P-RANSAC, and KLT re-seeded from
    that pose. The candidate that explains most of all candidates' correspondences wins
    (:func:`select_candidate`). Fallbacks: the reference's far points (fast motion), a deeper KLT pyramid,
-   and, as a last resort, a few-inlier KLT pose that agrees with the prior (low texture).
+   and, as a last resort, a few-inlier KLT pose, solved again without the prior, that agrees with it
+   (low texture).
    docs/slam.md ("fast starts", "sharp turns and low texture") has the reasons and the figures.
 
 Because the 3-D points are fixed in the reference keyframe, pose error accumulates per keyframe, not per
@@ -87,7 +88,8 @@ class TrackerConfig:
     at least this many are and they are this share of the tracks (a low-texture view where nearly every
     track agrees: losing the frame would be worse); ``min_inliers_agreeing``: fewer still when the KLT
     pose is also within ``check_jump_m`` / ``check_jump_deg`` of a known constant-velocity prior, as a
-    last resort when every other candidate failed (two independent sources agree).
+    last resort when every other candidate failed (two independent sources agree; the pose is solved
+    again without the prior first, see :meth:`Tracker._last_resort`).
     """
 
     klt_window: int = 21
