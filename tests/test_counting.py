@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from services.detector.counting import EdgeCounter, GroundPlane, merge_split_boxes, relabel_short_trucks
@@ -285,3 +287,16 @@ def test_a_truck_part_inside_a_car_counted_box_still_counts_as_a_truck():
 def test_nested_fraction_must_be_a_fraction():
     with pytest.raises(ValueError, match="nested_fraction"):
         EdgeCounter(nested_fraction=1.5)
+
+
+def test_a_box_cut_by_the_top_of_the_detectors_band_is_not_measured():
+    """A 720-row camera with its horizon at row 360 and the detector's band from row 324: a close truck whose
+    top is cut by the band would measure 2.06 m (a car) from its visible part; it is left unmeasured instead."""
+    whole = GroundPlane(horizon_row=360.0, camera_height=1.65, image_rows=720)
+    band = dataclasses.replace(whole, first_row=324.0)
+    cut_truck = Detection("truck", 0.8, (100, 325.0, 400, 500.0))
+    assert whole.object_height(cut_truck.box) == pytest.approx(1.65 * 175 / 140)
+    assert band.object_height(cut_truck.box) is None
+    assert band.object_height((0, 340, 50, 480)) == pytest.approx(1.65 * 140 / 120)  # inside the band: measured
+    assert [d.cls for d in relabel_short_trucks([cut_truck], whole)] == ["car"]
+    assert [d.cls for d in relabel_short_trucks([cut_truck], band)] == ["truck"]

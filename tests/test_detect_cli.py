@@ -140,3 +140,26 @@ def test_header_size_matches_what_opencv_writes(tmp_path, extension):
     with open(path, "rb") as file:
         assert header_size(file) == (53, 37)
     assert read_image(str(path))[0].shape[:2] == (37, 53)
+
+
+@pytest.mark.parametrize("value", ["0.8:0.2", "x", "0.3", "0.2:1.5", "a:b"])
+def test_a_bad_row_band_is_refused_in_one_line(value, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["x.png", "--rows", value])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --rows: expected TOP:BOTTOM" in err and repr(value) in err and "Traceback" not in err
+    assert len([line for line in err.splitlines() if "error" in line]) == 1
+
+
+def test_rows_are_listed_and_map_boxes_back_to_the_whole_image(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "--rows TOP:BOTTOM" in capsys.readouterr().out
+    path = tmp_path / "street.png"
+    image = kitti_image()
+    cv2.imwrite(str(path), image)
+    assert main([str(path), "--json", "--rows", "0.27:1", "--threads", "1"]) == 0
+    [line] = capsys.readouterr().out.splitlines()
+    boxes = [d["box"] for d in json.loads(line)["detections"]]
+    assert boxes and all(101 <= y1 < y2 <= image.shape[0] for _, y1, _, y2 in boxes)

@@ -14,7 +14,7 @@ import torch
 from onnx import numpy_helper
 
 from services.detector import acceleration
-from services.detector.detect import Detector, box_iou, grouped_nms, letterbox
+from services.detector.detect import Detector, box_iou, grouped_nms, letterbox, row_band
 from services.detector.model import YOLOXNano, num_anchors
 from services.detector.weights import (
     DEFAULT_ONNX_PATH,
@@ -226,3 +226,35 @@ def test_nms_is_class_agnostic_among_vehicles_only():
     assert sorted(person_on_bicycle.tolist()) == [0, 1]
     pickup = grouped_nms(boxes[:2], scores[:2], np.array([2, 7]))  # car and truck on one vehicle
     assert pickup.tolist() == [0]
+
+
+def test_rows_must_be_fractions_top_under_bottom():
+    for rows in ((0.8, 0.2), (0.5, 0.5), (-0.1, 1.0), (0.0, 1.2), (0.5,), ("x", 1.0), (float("nan"), 1.0)):
+        with pytest.raises(ValueError, match="rows must be"):
+            Detector(rows=rows)
+    assert row_band(375, (0.27, 1.0)) == (101, 375) and row_band(375, None) == (0, 375)
+
+
+def test_a_row_band_gives_boxes_in_whole_image_pixels_that_agree_with_the_whole_image():
+    """KITTI frames are width-limited at 256x832, so the band is shrunk as much as the whole frame: the same
+    vehicles must come back in the same place (the band shifts the anchor grid, so not to the pixel)."""
+    root = shared_path("data", "detector")
+    whole, band = Detector(threads=1), Detector(rows=(0.27, 1.0), threads=1)
+    assert band.describe().endswith("rows 0.27:1 of the image")
+    matched = 0
+    for path in (root / "kitti_object" / "image_2" / "000002.png", root / "kitti06_color" / "kitti06-17-color.png"):
+        image = cv2.imread(str(path))
+        top = row_band(image.shape[0], band.rows)[0]
+        found = band.detect(image)
+        assert found, path
+        # Exactly the detections of the band cut by hand, moved down by the band's first row.
+        by_hand = whole.detect(image[top:])
+        assert [d.box for d in found] == [(d.box[0], d.box[1] + top, d.box[2], d.box[3] + top) for d in by_hand]
+        assert all(d.box[1] >= top for d in found)
+        boxes = np.array([d.box for d in found])
+        for d in whole.detect(image):  # every vehicle of the whole image lies below the band's top here
+            assert d.box[1] > top
+            best = int(np.argmax(box_iou(np.array(d.box), boxes)))
+            assert box_iou(np.array(d.box), boxes)[best] >= 0.75 and found[best].cls == d.cls, (path, d)
+            matched += 1
+    assert matched >= 5

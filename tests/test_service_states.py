@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import logging
 
+from services.detector.counting import GroundPlane
 from services.detector.detect import Detection
 from services.detector.state import DetectorSettings, DetectorState
 from services.slam.live import LiveSlam
 from shared import keys
-from shared.messages import EndOfSequence, KeyframeEvent, LoopEvent, PosesEvent
+from shared.messages import Calibration, EndOfSequence, KeyframeEvent, LoopEvent, PosesEvent, StereoFrame
 from shared.runtime import Stats
 from shared.store import MessageStore
 
@@ -89,3 +90,18 @@ def test_live_slam_republishes_its_map_when_keyframes_have_listeners_again():
     assert [m.id for k, m in sink.sent if k == keys.SLAM_KEYFRAME] == [0, 1]
     assert slam.stats.counters["listeners_returned"] == 1
     assert slam.snapshot().items()[-1][0] == "poses"
+
+
+def test_the_detectors_height_check_follows_the_calibration_and_the_band_top():
+    state = DetectorState(DetectorSettings(classes=("car", "truck"), rows=(0.27, 1.0)), Sink(), Stats(), LOG)
+    # KITTI's camera until anything is known; the band's top already applies to its 376 rows.
+    assert state.pipeline.counter.ground == GroundPlane(first_row=102.0)
+    state.on_calibration(Calibration("wide", 1000.0, 1000.0, 640.0, 352.5, 0.5, 1280, 720))
+    assert state.pipeline.counter.ground == GroundPlane(352.5, 1.65, 720, 194.0)  # round(0.27 * 720)
+    frame = StereoFrame("wide", 0, 0.0, 1280, 720, bytes(1280 * 720), bytes(1280 * 720))
+    assert state.frame_problem(frame) is None
+    assert state.pipeline.counter.ground.image_rows == 720
+    whole = DetectorState(DetectorSettings(classes=("car",)), Sink(), Stats(), LOG)
+    assert whole.pipeline.counter.ground == GroundPlane()  # the default: unchanged until calibrated
+    whole.on_calibration(Calibration("00", 718.9, 718.9, 607.2, 185.2, 0.537, 1241, 376))
+    assert whole.pipeline.counter.ground == GroundPlane(185.2, 1.65, 376, 0.0)

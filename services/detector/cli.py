@@ -32,6 +32,7 @@ from services.detector.detect import (
     Detector,
     as_bgr,
     validate_classes,
+    validate_rows,
     validate_size,
 )
 
@@ -55,6 +56,18 @@ def parse_classes(text: str) -> tuple[str, ...]:
         return validate_classes([c.strip() for c in text.split(",") if c.strip()])
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def parse_rows(text: str) -> tuple[float, float]:
+    """``"0.27:1"`` -> ``(0.27, 1.0)``; argparse error unless two fractions with 0 <= top < bottom <= 1."""
+    try:
+        rows = validate_rows(tuple(float(v) for v in text.split(":")))
+    except ValueError:
+        rows = None
+    if rows is None:
+        raise argparse.ArgumentTypeError(f"expected TOP:BOTTOM, fractions of the image height with "
+                                         f"0 <= TOP < BOTTOM <= 1 (e.g. 0.27:1), got {text!r}")
+    return rows
 
 
 def parse_optimise(text: str) -> str:
@@ -100,6 +113,10 @@ def add_model_arguments(parser: argparse.ArgumentParser, threads: int | None = N
                         help="torch: auto (default: bf16 on CPUs with AMX or AVX512-BF16, else eager), eager "
                              "(fp32), bf16 (oneDNN-fused bf16 graph), compile (inductor fp32, built in the "
                              "background, eager until ready)")
+    parser.add_argument("--rows", type=parse_rows, default=None, metavar="TOP:BOTTOM",
+                        help="give the network only this band of the image height (fractions), boxes still in "
+                             "whole-image pixels; for cameras narrower than the input (3.25:1 at 256x832), e.g. "
+                             "0.27:1 drops the sky of a 16:9 image (default: the whole image)")
     parser.add_argument("--threads", type=parse_threads, default=threads,
                         help=f"CPU threads for inference (default {threads or 'torch default'})")
 
@@ -214,7 +231,7 @@ def main(argv: list[str]) -> int:
     """Entry point of ``mopp detect``; returns 0, or 1 when an image could not be read or written."""
     args = build_parser().parse_args(argv)
     detector = Detector(size=args.size, score_threshold=args.threshold, classes=args.classes,
-                        threads=args.threads, backend=args.backend, optimise=args.optimise)
+                        threads=args.threads, backend=args.backend, optimise=args.optimise, rows=args.rows)
     if args.draw is not None:
         args.draw.mkdir(parents=True, exist_ok=True)
     failed = 0

@@ -85,23 +85,26 @@ class GroundPlane:
 
     Defaults: KITTI's left camera (principal point row 185.2 of 376 rectified rows, mounted 1.65 m up); the
     synthetic town copies both. ``image_rows``: boxes reaching the last rows are cut and not measured.
+    ``first_row``: the first row the detector saw (0, or the top of its band, ``Detector(rows=...)``): boxes
+    reaching it are cut by it and not measured either.
     """
 
     horizon_row: float = 185.2
     camera_height: float = 1.65
     image_rows: int = 376
+    first_row: float = 0.0
 
     def object_height(self, box: Sequence[float]) -> float | None:
         """Height in metres of an upright object standing on the road, from its box; None if unmeasurable.
 
         By similar triangles the distance is ``Z = f * camera_height / (bottom - horizon)`` and the height
-        ``(bottom - top) * Z / f``, so ``f`` cancels. Not measured: boxes cut by the top or bottom of the image,
+        ``(bottom - top) * Z / f``, so ``f`` cancels. Not measured: boxes cut by the first or last row seen,
         and boxes whose bottom is within ``MIN_ROWS_BELOW_HORIZON`` rows of the horizon (far away, where a few
         rows of pitch or slope change the answer a lot).
         """
         _, top, _, bottom = box
         below = bottom - self.horizon_row
-        if top <= 1.0 or bottom >= self.image_rows - 2 or below < MIN_ROWS_BELOW_HORIZON:
+        if top <= self.first_row + 1.0 or bottom >= self.image_rows - 2 or below < MIN_ROWS_BELOW_HORIZON:
             return None
         return self.camera_height * (bottom - top) / below
 

@@ -95,6 +95,35 @@ def validate_classes(classes: Sequence[str]) -> tuple[str, ...]:
     return classes
 
 
+def validate_rows(rows: Sequence[float] | None) -> tuple[float, float] | None:
+    """Return ``rows`` as ``(top, bottom)`` floats, or None; raise ValueError unless ``0 <= top < bottom <= 1``."""
+    if rows is None:
+        return None
+    try:
+        top, bottom = (float(v) for v in rows)
+    except (TypeError, ValueError):
+        raise ValueError(f"rows must be (top, bottom) fractions of the image height, got {rows!r}") from None
+    if not 0.0 <= top < bottom <= 1.0:
+        raise ValueError(f"rows must be fractions of the image height with 0 <= top < bottom <= 1, "
+                         f"got {top:g}:{bottom:g}")
+    return top, bottom
+
+
+def row_band(height: int, rows: tuple[float, float] | None) -> tuple[int, int]:
+    """The image rows ``[first, end)`` of the band ``rows`` (fractions) of an image ``height`` rows tall."""
+    if rows is None:
+        return 0, height
+    first = min(height - 1, int(round(rows[0] * height)))
+    return first, max(first + 1, int(round(rows[1] * height)))
+
+
+def shift_rows(detections: list[Detection], dy: float) -> list[Detection]:
+    """Detections of a band starting at image row ``dy``, in the coordinates of the whole image."""
+    if not dy:
+        return detections
+    return [Detection(d.cls, d.score, (d.box[0], d.box[1] + dy, d.box[2], d.box[3] + dy)) for d in detections]
+
+
 def as_bgr(image: np.ndarray) -> np.ndarray:
     """Return an ``(h, w, 3)`` BGR view/copy of a BGR, BGRA or grey (``(h, w)`` or ``(h, w, 1)``) image."""
     if not isinstance(image, np.ndarray):
@@ -261,6 +290,16 @@ class Detector:
     hardware, else ``"eager"``), ``"eager"`` (fp32), ``"bf16"`` (oneDNN-fused bf16 graph, ~2x eager) or
     ``"compile"`` (inductor, fp32, same outputs to 1e-4, built in a background thread while eager fp32
     answers). :attr:`optimise` holds the form chosen, :attr:`fast` the :class:`FastPath` (None for eager).
+
+    ``rows``: ``None`` (default: the whole image) or ``(top, bottom)``, fractions of the image height
+    (``0 <= top < bottom <= 1``): only that band goes to the network, and the boxes come back in the whole
+    image's coordinates. For cameras narrower than the input's aspect (3.25:1 at 256x832), where the input is
+    height-limited: dropping the sky rows enlarges the road. On 16:9 crops of KITTI frames rows 0.27:1 at
+    256x832 find 113 vehicles against 110 for the whole image at 480x832 and 83 at 256x832, in half the time of
+    480x832 (``bench/bench_wide_crop.py``, docs/detector.md). The project's KITTI-shaped 3.3:1 frames gain
+    nothing: there the input is width-limited, so a band is shrunk exactly as much as the whole frame. Boxes cut
+    by the band's top are cut as by the image's top (:class:`~services.detector.counting.GroundPlane`
+    ``first_row``).
     """
 
     def __init__(
@@ -274,8 +313,10 @@ class Detector:
         model_path: str | Path = DEFAULT_ONNX_PATH,
         nms_iou: float = NMS_IOU,
         optimise: Optimise = "auto",
+        rows: Sequence[float] | None = None,
     ):
         self.size = validate_size(size)
+        self.rows = validate_rows(rows)
         self.classes = validate_classes(classes)
         if not 0.0 <= score_threshold <= 1.0:
             raise ValueError(f"score_threshold must be in [0, 1], got {score_threshold}")
@@ -323,12 +364,15 @@ class Detector:
     def describe(self) -> str:
         """What runs the network, for logs: backend, form, and whether a faster form is still being built."""
         if self.backend != "torch":
-            return f"{self.backend}, {self.size[0]}x{self.size[1]}"
+            return f"{self.backend}, {self.size[0]}x{self.size[1]}{self._rows_text()}"
         state = "" if self.fast is None else (" (eager fp32 until built)" if not self.fast.ready.is_set() else
                                                "" if self.fast.built is not None else
                                                f" (build failed, eager fp32: {self.fast.error})")
         form = {"eager": "eager fp32", "bf16": "bf16 oneDNN graph", "compile": "inductor fp32"}[self.optimise]
-        return f"torch {form}{state}, {self.size[0]}x{self.size[1]}"
+        return f"torch {form}{state}, {self.size[0]}x{self.size[1]}{self._rows_text()}"
+
+    def _rows_text(self) -> str:
+        return "" if self.rows is None else f", rows {self.rows[0]:g}:{self.rows[1]:g} of the image"
 
     def detect(self, image: np.ndarray) -> list[Detection]:
         """Detections for one BGR or grey image (uint8 or float 0-255), highest score first."""
@@ -339,9 +383,12 @@ class Detector:
         if len(images) == 0:
             return []
         bgr = [as_bgr(img) for img in images]
+        bands = [row_band(img.shape[0], self.rows) for img in bgr]
+        bgr = [img[first:end] for img, (first, end) in zip(bgr, bands)]
         prepared = [letterbox(img, self.size) for img in bgr]
         raw = self.raw_outputs(np.stack([canvas for canvas, _ in prepared]))
         return [
-            postprocess(raw[i], self.size, r, img.shape[:2], self.classes, self.score_threshold, self.nms_iou)
-            for i, ((_, r), img) in enumerate(zip(prepared, bgr))
+            shift_rows(postprocess(raw[i], self.size, r, img.shape[:2], self.classes, self.score_threshold,
+                                   self.nms_iou), first)
+            for i, ((_, r), img, (first, _)) in enumerate(zip(prepared, bgr, bands))
         ]

@@ -51,7 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 async def build(ctx: ServiceContext) -> ServiceSpec:
     args, loop = ctx.args, asyncio.get_running_loop()
-    settings = DetectorSettings(args.size, args.threshold, tuple(args.classes), args.rule, args.with_detections)
+    settings = DetectorSettings(args.size, args.threshold, tuple(args.classes), args.rule, args.with_detections,
+                                args.rows)
     detector = await loop.run_in_executor(None, load_detector, settings, args.device, args.threads, args.backend,
                                           args.optimise)
     ctx.log.info("detector network: %s", detector.describe())

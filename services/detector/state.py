@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.detector.counting import CountRule, EdgeCount, EdgeCounter
-from services.detector.detect import DEFAULT_CLASSES, DEFAULT_SIZE, Detection, Detector
+from services.detector.counting import CountRule, EdgeCount, EdgeCounter, GroundPlane
+from services.detector.detect import DEFAULT_CLASSES, DEFAULT_SIZE, Detection, Detector, row_band
 from services.detector.pipeline import CountingPipeline
 from shared import keys
 from shared.camera import StereoCamera
@@ -36,6 +36,23 @@ class DetectorSettings:
     classes: tuple[str, ...] = DEFAULT_CLASSES
     rule: str = CountRule.TRACKED.value
     with_detections: bool = False
+    rows: tuple[float, float] | None = None  # the band of the image height given to the network (None: all)
+
+
+def ground_plane(camera: StereoCamera | None, frame_rows: int | None,
+                 rows: tuple[float, float] | None) -> GroundPlane:
+    """The counter's flat-road model for the height check.
+
+    The horizon is the calibration's principal point row (KITTI's, 185.2, until it arrives), the image height
+    the frames' (else the calibration's, else KITTI's 376). With a band (``rows``) the first row seen is the
+    band's top, so boxes cut by it are not measured (a close truck's top would be lost and it would measure
+    as a car).
+    """
+    kitti = GroundPlane()
+    horizon = kitti.horizon_row if camera is None else camera.cy
+    image_rows = frame_rows or (camera.height if camera is not None else kitti.image_rows)
+    first_row = float(row_band(image_rows, rows)[0])
+    return GroundPlane(horizon, kitti.camera_height, image_rows, first_row)
 
 
 def to_message(count: EdgeCount, revision: int, with_detections: bool) -> EdgeCounts:
@@ -62,9 +79,16 @@ class DetectorState:
                                          fed_up_to=resume_after, closed=set(self.published))
         self.frame_shape: tuple[int, ...] | None = None
         self.camera: StereoCamera | None = None  # until the calibration arrives, objects have no position
+        self._update_ground()
 
     def on_calibration(self, msg: Calibration) -> None:
         self.camera = StereoCamera.from_message(msg)
+        self._update_ground()
+
+    def _update_ground(self) -> None:
+        """Fit the height check to the camera and the band seen, once either is known."""
+        frame_rows = None if self.frame_shape is None else self.frame_shape[0]
+        self.pipeline.counter.ground = ground_plane(self.camera, frame_rows, self.settings.rows)
 
     def _keep_published(self, message: EdgeCounts) -> None:
         self.published[(message.a, message.b)] = message
@@ -109,6 +133,7 @@ class DetectorState:
         shape = (frame.height, frame.width)
         if self.frame_shape is None:
             self.frame_shape = shape
+            self._update_ground()
         if shape != self.frame_shape:
             return f"frame {frame.index} is {shape}, stream is {self.frame_shape}"
         return None
@@ -134,6 +159,6 @@ def load_detector(settings: DetectorSettings, device: str = "cpu", threads: int 
     warm-up inference makes the first real frame fast and a broken model fail now."""
     detector = Detector(size=settings.size, score_threshold=min(LOW_SCORE, settings.threshold),
                         classes=settings.classes, device=device, threads=threads, backend=backend,
-                        optimise=optimise if backend == "torch" else "eager")
+                        optimise=optimise if backend == "torch" else "eager", rows=settings.rows)
     detector.detect(np.zeros((64, 64), np.uint8))
     return detector
