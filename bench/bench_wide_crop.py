@@ -10,8 +10,9 @@ score >= 0.3, boxes mapped back to the crop:
 
 - ``reference``: the whole crop at 480x832;
 - ``default``: the whole crop at the default 256x832;
-- ``256x832@T:B``: rows T..B of the crop (sky above T, the nearest road below B dropped) at 256x832; rows
-  140:345 (205 rows) give the reference's scale, 1.25;
+- ``256x832@T:B``: the band T..B of the crop's height (fractions: sky above T, the nearest road below B
+  dropped) at 256x832, with the shipped option ``Detector(rows=(T, B))`` (``--rows T:B``); 0.373:0.92 (rows
+  140-345 of 375, 205 rows) gives the reference's scale, 1.25;
 - other inputs, e.g. ``288x512``, a 16:9 input for a 16:9 image.
 
 Per variant: vehicles found, how many of the reference's vehicles it finds (IoU >= 0.5), the labelled KITTI
@@ -37,6 +38,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from services.detector.cli import parse_rows, parse_size
 from services.detector.detect import DEFAULT_SIZE, Detection, Detector
 from services.detector.tracking import iou_matrix
 
@@ -90,14 +92,9 @@ def load_images(data: Path) -> list[Image]:
     return out
 
 
-def detect_rows(detector: Detector, image: np.ndarray, rows: tuple[int, int] | None) -> list[Detection]:
-    """Vehicles in ``image`` (or in its rows ``rows``), in the coordinates of the whole image."""
-    part = image if rows is None else image[rows[0]:rows[1]]
-    dets = [d for d in detector.detect(part) if d.cls in VEHICLES and d.score >= SCORE]
-    if rows is None:
-        return dets
-    dy = rows[0]
-    return [Detection(d.cls, d.score, (d.box[0], d.box[1] + dy, d.box[2], d.box[3] + dy)) for d in dets]
+def vehicles(detector: Detector, image: np.ndarray) -> list[Detection]:
+    """Vehicles in ``image`` (in its band ``detector.rows``, boxes in the whole image's pixels)."""
+    return [d for d in detector.detect(image) if d.cls in VEHICLES and d.score >= SCORE]
 
 
 def matched(found: list, wanted: list, min_iou: float = 0.5) -> int:
@@ -113,24 +110,20 @@ def matched(found: list, wanted: list, min_iou: float = 0.5) -> int:
     return n
 
 
-def parse_variant(text: str) -> tuple[tuple[int, int], tuple[int, int] | None]:
-    """``HxW`` (the whole crop at that input) or ``HxW@TOP:BOTTOM`` (rows TOP..BOTTOM of the crop)."""
+def parse_variant(text: str) -> tuple[tuple[int, int], tuple[float, float] | None]:
+    """``HxW`` (the whole crop at that input) or ``HxW@TOP:BOTTOM`` (that band of the crop, fractions)."""
+    size_text, _, rows_text = text.partition("@")
     try:
-        size_text, _, rows_text = text.partition("@")
-        size = tuple(int(v) for v in size_text.lower().split("x"))
-        rows = tuple(int(v) for v in rows_text.split(":")) if rows_text else None
-        if len(size) != 2 or min(size) <= 0 or size[0] % 32 or size[1] % 32:
-            raise ValueError
-        if rows is not None and (len(rows) != 2 or not 0 <= rows[0] < rows[1]):
-            raise ValueError
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"a variant is HxW (multiples of 32) or HxW@TOP:BOTTOM with TOP < BOTTOM, got {text!r}") from None
-    return size, rows
+        return parse_size(size_text), parse_rows(rows_text) if rows_text else None
+    except argparse.ArgumentTypeError as exc:
+        raise argparse.ArgumentTypeError(f"a variant is HxW or HxW@TOP:BOTTOM, got {text!r}: {exc}") from None
 
 
-DEFAULT_VARIANTS = ("256x832", "256x832@100:375", "256x832@120:375", "256x832@140:345", "320x832@100:375",
-                    "288x512")
+# The band's top row is swept because the count is sensitive to it: a few rows change the scale and the anchor
+# grid's alignment, and most of the images are consecutive frames of one drive (the same parked cars).
+DEFAULT_VARIANTS = ("256x832", *(f"256x832@{top}:1" for top in ("0.2", "0.22", "0.24", "0.26", "0.27", "0.28", "0.3",
+                                                                 "0.32")),
+                    "256x832@0.373:0.92", *(f"320x832@{top}:1" for top in ("0.2", "0.25", "0.27", "0.3")), "288x512")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -138,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=None, help="folder holding detector/ and kitti-mini/")
     ap.add_argument("--variants", type=parse_variant, nargs="*",
                     default=[parse_variant(v) for v in DEFAULT_VARIANTS],
-                    help="compared with the 480x832 reference: HxW or HxW@TOP:BOTTOM (rows of the crop)")
+                    help="compared with the 480x832 reference: HxW or HxW@TOP:BOTTOM (band of the crop's "
+                         "height, fractions)")
     ap.add_argument("--out", type=Path, default=None, help="results markdown (default: print only)")
     args = ap.parse_args(argv)
     if args.data is None:
@@ -149,26 +143,24 @@ def main(argv: list[str] | None = None) -> int:
     if not images:
         print(f"bench_wide_crop: no KITTI images under {args.data}", file=sys.stderr)
         return 2
-    detectors: dict[tuple[int, int], Detector] = {}
+    def detector(size: tuple[int, int], rows: tuple[float, float] | None = None) -> Detector:
+        return Detector(size=size, score_threshold=0.1, classes=VEHICLES, threads=1, rows=rows)
 
-    def detector(size: tuple[int, int]) -> Detector:
-        if size not in detectors:
-            detectors[size] = Detector(size=size, score_threshold=0.1, classes=VEHICLES, threads=1)
-        return detectors[size]
-
-    variants = [("reference: 480x832, whole crop", detector((480, 832)), None)]
+    reference = detector((480, 832))
+    variants = [("reference: 480x832, whole crop", reference)]
     for size, rows in args.variants:
-        where = "whole crop" if rows is None else f"rows {rows[0]}:{rows[1]}"
+        where = "whole crop" if rows is None else \
+            f"rows {rows[0]:g}:{rows[1]:g} ({rows[0] * 375:.0f}-{rows[1] * 375:.0f} of 375)"
         default = " (the default input)" if size == DEFAULT_SIZE else ""
-        variants.append((f"{size[0]}x{size[1]}{default}, {where}", detector(size), rows))
-    results = {name: {"found": 0, "of_reference": 0, "labelled": 0, "ms": []} for name, _, _ in variants}
+        variants.append((f"{size[0]}x{size[1]}{default}, {where}", detector(size, rows)))
+    results = {name: {"found": 0, "of_reference": 0, "labelled": 0, "ms": []} for name, _ in variants}
     n_labels = sum(len(img.labels) for img in images)
     ref_total = 0
     for img in images:
         ref_boxes = None
-        for name, det, rows in variants:  # interleaved, so machine load hits every variant alike
+        for name, det in variants:  # interleaved, so machine load hits every variant alike
             t0 = time.perf_counter()
-            dets = detect_rows(det, img.pixels, rows)
+            dets = vehicles(det, img.pixels)
             results[name]["ms"].append((time.perf_counter() - t0) * 1000)
             boxes = [d.box for d in dets]
             if ref_boxes is None:
@@ -184,14 +176,14 @@ def main(argv: list[str] | None = None) -> int:
         f"Command: `.venv/bin/python -m bench.bench_wide_crop {' '.join(sys.argv[1:] if argv is None else argv)}`; "
         f"{len(images)} images (3 KITTI object, 5 KITTI 06 colour, the rest grey kitti-mini 06), centred 16:9 "
         f"crops (667x375 of a 1242x375 frame, {w}x{h} of the first one), detector "
-        f"{detectors[(480, 832)].describe().rsplit(',', 1)[0]} at every size, one thread, "
+        f"{reference.describe().rsplit(',', 1)[0]} at every size, one thread, "
         f"car/truck/bus at score >= {SCORE}; load average {os.getloadavg()[0]:.1f} at the end (shared machine: "
         "read the ms as ratios).", "",
         f"| variant | vehicles found | of the reference's {ref_total} (IoU >= 0.5) | labelled KITTI boxes "
         f"({n_labels}) | ms per image, median |",
         "|---|---|---|---|---|",
     ]
-    for name, _, _ in variants:
+    for name, _ in variants:
         r = results[name]
         lines.append(f"| {name} | {r['found']} | {r['of_reference']} | {r['labelled']} | "
                      f"{statistics.median(r['ms']):.1f} |")
