@@ -294,9 +294,10 @@ class Detector:
     ``rows``: ``None`` (default: the whole image) or ``(top, bottom)``, fractions of the image height
     (``0 <= top < bottom <= 1``): only that band goes to the network, and the boxes come back in the whole
     image's coordinates. For cameras narrower than the input's aspect (3.25:1 at 256x832), where the input is
-    height-limited: dropping the sky rows enlarges the road. On 16:9 crops of KITTI frames rows 0.27:1 at
-    256x832 find 113 vehicles against 110 for the whole image at 480x832 and 83 at 256x832, in half the time of
-    480x832 (``bench/bench_wide_crop.py``, docs/detector.md). The project's KITTI-shaped 3.3:1 frames gain
+    height-limited: dropping the sky rows enlarges the road. On 16:9 crops of KITTI frames, 256x832 finds 83
+    vehicles on the whole image, 480x832 110, and 256x832 on rows 0.2-0.32:1 90-112 (112 at 0.27:1; the count
+    swings with the exact top row) in half the time of 480x832 (``bench/bench_wide_crop.py``,
+    docs/detector.md). The project's KITTI-shaped 3.3:1 frames gain
     nothing: there the input is width-limited, so a band is shrunk exactly as much as the whole frame. Boxes cut
     by the band's top are cut as by the image's top (:class:`~services.detector.counting.GroundPlane`
     ``first_row``).
