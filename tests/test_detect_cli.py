@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import struct
 import time
@@ -15,6 +16,7 @@ import torch
 
 from services.detector import acceleration
 from services.detector.cli import header_size, main, read_image
+from services.detector.service import add_arguments as add_service_arguments
 from tests.conftest import require_shared
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -163,3 +165,15 @@ def test_rows_are_listed_and_map_boxes_back_to_the_whole_image(tmp_path, capsys)
     [line] = capsys.readouterr().out.splitlines()
     boxes = [d["box"] for d in json.loads(line)["detections"]]
     assert boxes and all(101 <= y1 < y2 <= image.shape[0] for _, y1, _, y2 in boxes)
+
+
+def test_the_detector_service_takes_rows_and_refuses_a_bad_band_in_one_line(capsys):
+    parser = argparse.ArgumentParser(prog="mopp detector")
+    add_service_arguments(parser)
+    assert parser.parse_args(["--rows", "0.27:1"]).rows == (0.27, 1.0)
+    assert parser.parse_args([]).rows is None  # the default: the whole image
+    with pytest.raises(SystemExit) as info:
+        parser.parse_args(["--rows", "0.8:0.2"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "mopp detector: error: argument --rows: expected TOP:BOTTOM" in err and "Traceback" not in err
