@@ -290,6 +290,7 @@ class ServiceContext:
     stats_sources: list[Callable[[], dict]] = field(default_factory=list)
     _patterns: list[tuple[zenoh.KeyExpr, zenoh.Priority]] = field(default_factory=list)
     _queues: dict[str, Inbox] = field(default_factory=dict)  # the drop-oldest inboxes, for their depth
+    _handling: set[str] = field(default_factory=set)  # streams whose handler is running right now
     _tasks: list[asyncio.Task] = field(default_factory=list)
     _frames: FrameRecord | None = None
 
@@ -390,11 +391,35 @@ class ServiceContext:
         inbox = self._queues.get(key)
         return 0 if inbox is None else inbox.pending()
 
+    async def drain(self, key: str, reached: Callable[[], bool] | None = None, *, quiet_s: float = 0.5,
+                    max_s: float = 10.0, poll_s: float = 0.02) -> bool:
+        """Wait for the messages of stream ``key`` still coming: until ``reached()``, or until the stream has been
+        idle (nothing queued, no handler running) for ``quiet_s``, at most ``max_s``. Returns ``reached()``.
+
+        Why: an end of sequence is a control message and overtakes the frames (data priority) still queued here;
+        a service that closes its books on it at once would count those frames as never seen.
+        """
+        loop = asyncio.get_running_loop()
+        quiet_since = loop.time()
+        deadline = quiet_since + max_s
+        done = reached or (lambda: False)
+        while not done() and loop.time() < deadline:
+            if key in self._handling or self.pending(key):
+                quiet_since = loop.time()
+            elif loop.time() - quiet_since >= quiet_s:
+                break
+            await asyncio.sleep(poll_s)
+        return done()
+
     def stream(self, item: Stream) -> None:
         async def pump() -> None:
             async for message in self.messages(item.key, item.cls, maxsize=item.maxsize,
                                                dropped_counter=item.dropped):
-                await self._handle(item.key, item.handler, message)
+                self._handling.add(item.key)
+                try:
+                    await self._handle(item.key, item.handler, message)
+                finally:
+                    self._handling.discard(item.key)
 
         self.spawn(pump(), f"stream {item.key}")
 

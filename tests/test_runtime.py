@@ -160,6 +160,39 @@ def test_a_spec_is_executed_over_a_real_router(router):
     asyncio.run(scenario())
 
 
+
+def test_drain_waits_for_the_frames_an_end_overtook_and_stops_once_the_stream_is_idle(router):
+    async def scenario() -> None:
+        service_bus, peer = await Bus.open(client(router)), await Bus.open(client(router))
+        ctx = ServiceContext("test", service_bus, argparse.Namespace(), LOG)
+        frames: list[int] = []
+
+        async def slow_frame(frame: StereoFrame) -> None:  # a detector-speed handler: frames queue up
+            await asyncio.sleep(0.15)
+            frames.append(frame.index)
+
+        spec = ServiceSpec(streams=[Stream(keys.CAMERA_STEREO, StereoFrame, slow_frame, 10, "frames_dropped")])
+        running = asyncio.ensure_future(ctx.execute(spec))
+        await asyncio.wait_for(ctx.ready.wait(), 10)
+        await asyncio.sleep(0.3)  # let the router learn the subscriber
+        for i in range(5):
+            peer.put(keys.CAMERA_STEREO, StereoFrame("s", i, 0.1 * i, 1, 1, b"\x01", b"\x02").encode())
+        await eventually(lambda: frames[:1] == [0])
+        # the end came now: frames 1-4 are still queued or in the handler
+        assert await ctx.drain(keys.CAMERA_STEREO, lambda: len(frames) == 5, quiet_s=0.5, max_s=10)
+        assert frames == [0, 1, 2, 3, 4]
+        # nothing more comes: it returns after the quiet time, not the maximum, and says the goal was not reached
+        start = asyncio.get_running_loop().time()
+        assert not await ctx.drain(keys.CAMERA_STEREO, lambda: len(frames) == 6, quiet_s=0.3, max_s=10)
+        assert asyncio.get_running_loop().time() - start < 2.0
+
+        ctx.stop.set()
+        await asyncio.wait_for(running, 5)
+        service_bus.close()
+        peer.close()
+
+    asyncio.run(scenario())
+
 async def _reply(request, payload: bytes) -> None:
     request.reply(payload)
 

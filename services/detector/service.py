@@ -32,11 +32,7 @@ from shared.runtime import (
 )
 
 FRAME_QUEUE = 20  # frames waiting for the detector (2 s at 10 Hz); older ones are dropped and reported
-# The end message (control priority) overtakes the last frames (data priority, and up to FRAME_QUEUE of them
-# queued here): before closing the last edges the detector takes the frames still coming, until frames go
-# quiet for END_QUIET_S or END_DRAIN_S has passed. Without it the last frames of a drive counted as skipped.
-END_QUIET_S = 0.5
-END_DRAIN_S = 10.0
+END_DRAIN_S = 10.0  # the end waits at most this long for the frames it overtook (ServiceContext.drain)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,16 +54,7 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
     ctx.log.info("detector network: %s", detector.describe())
     state = DetectorState(settings, ctx, ctx.stats, ctx.log, open_store(args, "detector"))
 
-    detecting = [0]  # frames in the model right now (the end waits for them)
-
     async def on_frame(frame: StereoFrame) -> None:
-        detecting[0] += 1
-        try:
-            await detect_frame(frame)
-        finally:
-            detecting[0] -= 1
-
-    async def detect_frame(frame: StereoFrame) -> None:
         problem = state.frame_problem(frame)
         if problem is not None:
             ctx.stats.reject(keys.CAMERA_STEREO, problem)
@@ -82,24 +69,15 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         state.on_detections(frame.index, await loop.run_in_executor(None, detect_and_locate))
         ctx.record_frame(frame.sequence, frame.index)
 
-    async def take_last_frames(last_index: int) -> None:
-        """Wait until frame ``last_index`` is detected, or frames stop coming (see END_QUIET_S)."""
-        deadline, quiet_since, seen = loop.time() + END_DRAIN_S, loop.time(), state.pipeline.processed_up_to
-        while state.pipeline.processed_up_to < last_index and loop.time() < deadline:
-            now = loop.time()
-            if detecting[0] or ctx.pending(keys.CAMERA_STEREO) or state.pipeline.processed_up_to != seen:
-                quiet_since, seen = now, state.pipeline.processed_up_to
-            elif now - quiet_since >= END_QUIET_S:
-                return
-            await asyncio.sleep(0.02)
-
     ending = [False]  # the published end and an asked-for one may both come: the first one closes
 
     async def on_end(msg: EndOfSequence) -> None:
         if ending[0] or state.ended:
             return
         ending[0] = True
-        await take_last_frames(msg.last_index)
+        # The end overtakes the last frames: detect them before the last edges close.
+        await ctx.drain(keys.CAMERA_STEREO, lambda: state.pipeline.processed_up_to >= msg.last_index,
+                        max_s=END_DRAIN_S)
         state.on_end(msg)
 
     # The end closes the last edge; a detector that was down when it went out (or whose router was) would

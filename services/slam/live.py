@@ -259,10 +259,11 @@ class LiveSlam:
         """The sequence is over: optimise a last time and publish the final poses."""
         if self.system is None or self.finished:
             return
-        await asyncio.sleep(0.5)  # the last frames may still be in the inbox
         if attaching is not None:
             await asyncio.wait([attaching], timeout=120)  # the final optimisation needs the back end
         async with self.lock:
+            if self.finished:  # the published end and an asked-for one came together: the first finished
+                return
             self.finished = True
             run = await asyncio.get_running_loop().run_in_executor(None, self.system.finish)
         self.publish_backend_events()

@@ -62,6 +62,7 @@ def build(ctx: ServiceContext) -> ServiceSpec:
                           timeout=2.0)
 
     async def on_end(msg: EndOfSequence) -> None:
+        await ctx.drain(keys.CAMERA_STEREO)  # the end overtakes the last frames: track them first
         await slam.on_end(msg, next(iter(attaching), None))
 
     # The end is an event; a SLAM that was down when it went out (or whose router was) would never run its
