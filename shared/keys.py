@@ -2,52 +2,189 @@
 
 Services import these names; no other module spells a key as a string. Keys are grouped by the
 service that publishes (or answers) them; the diagram in README.md shows who listens.
+
+Every key lives under a **namespace** (one vehicle, or one fleet; ``mopp`` by default), so that two
+stacks can share one Zenoh network without colliding. :class:`KeySpace` builds every key of one
+namespace; the module-level names below are the default namespace's, for code that runs one stack.
+
+>>> KeySpace("car1").camera_stereo
+'car1/camera/stereo'
+>>> KeySpace().plan
+'mopp/plan'
+>>> KeySpace("fleet/car1").detector_edge(3, 4)
+'fleet/car1/detector/edge/3/4'
 """
 
 from __future__ import annotations
 
+import re
+from dataclasses import dataclass
+
 PREFIX = "mopp"
 
-# replay -> slam, detector
-CAMERA_STEREO = f"{PREFIX}/camera/stereo"
-CAMERA_CALIBRATION = f"{PREFIX}/camera/calibration"  # published once and answered as a queryable
-CAMERA_END = f"{PREFIX}/camera/end"  # end of sequence; also answered by the replay until SLAM has finished
+# A namespace is one or more '/'-separated chunks of letters, digits, '_' and '-', starting with a letter:
+# no wildcard ('*', '$*'), no '?' or '#', no empty chunk, so it is always a valid, literal key prefix.
+_CHUNK = r"[A-Za-z][A-Za-z0-9_-]{0,62}"
+_NAMESPACE = re.compile(rf"{_CHUNK}(/{_CHUNK}){{0,3}}")
 
-# slam -> planner, detector
-SLAM_KEYFRAME = f"{PREFIX}/slam/keyframe"
-SLAM_LOOP = f"{PREFIX}/slam/loop"
-SLAM_POSES = f"{PREFIX}/slam/poses"
-SLAM_GRAPH = f"{PREFIX}/slam/graph"  # queryable: the whole keyframe graph, for late joiners
-SLAM_STATUS = f"{PREFIX}/slam/status"  # tracking state changes (lost, recovered)
 
-# detector -> planner
-DETECTOR_EDGE_PATTERN = f"{PREFIX}/detector/edge/*/*"
-DETECTOR_COUNTS = f"{PREFIX}/detector/counts"  # queryable: every edge count so far, for late joiners
+def check_namespace(namespace: str) -> str:
+    """Return ``namespace`` if it is a valid key prefix, else raise ValueError with one clear line.
 
-# planner (queryables)
-PLAN = f"{PREFIX}/plan"
-GRAPH = f"{PREFIX}/graph"
+    >>> check_namespace("car-2")
+    'car-2'
+    >>> check_namespace("a*b")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ValueError: namespace 'a*b' is not a valid key prefix: ...
+    """
+    if not isinstance(namespace, str) or not _NAMESPACE.fullmatch(namespace):
+        raise ValueError(f"namespace {namespace!r} is not a valid key prefix: use letters, digits, '_' and '-' "
+                         "(starting with a letter), chunks joined by '/'")
+    return namespace
 
-# every service
-ALIVE_PATTERN = f"{PREFIX}/alive/*"
-STATS_PATTERN = f"{PREFIX}/stats/*"
+
+@dataclass(frozen=True)
+class KeySpace:
+    """All key expressions of one namespace (a vehicle or a fleet)."""
+
+    namespace: str = PREFIX
+
+    def __post_init__(self) -> None:
+        check_namespace(self.namespace)
+
+    def _key(self, suffix: str) -> str:
+        return f"{self.namespace}/{suffix}"
+
+    # camera source -> slam, detector
+    @property
+    def camera_stereo(self) -> str:
+        return self._key("camera/stereo")
+
+    @property
+    def camera_calibration(self) -> str:
+        """Published once and answered as a queryable."""
+        return self._key("camera/calibration")
+
+    @property
+    def camera_end(self) -> str:
+        """End of sequence; also answered by the source until SLAM has finished."""
+        return self._key("camera/end")
+
+    @property
+    def camera_gnss(self) -> str:
+        """GNSS fixes of the source (KITTI OXTS, NavSatFix), when it has them."""
+        return self._key("camera/gnss")
+
+    @property
+    def camera_imu(self) -> str:
+        """IMU samples of the source, in batches, when it has them."""
+        return self._key("camera/imu")
+
+    # slam -> planner, detector
+    @property
+    def slam_keyframe(self) -> str:
+        return self._key("slam/keyframe")
+
+    @property
+    def slam_loop(self) -> str:
+        return self._key("slam/loop")
+
+    @property
+    def slam_poses(self) -> str:
+        return self._key("slam/poses")
+
+    @property
+    def slam_graph(self) -> str:
+        """Queryable: the whole keyframe graph, for late joiners."""
+        return self._key("slam/graph")
+
+    @property
+    def slam_status(self) -> str:
+        """Tracking state changes (lost, recovered)."""
+        return self._key("slam/status")
+
+    # detector -> planner
+    @property
+    def detector_edge_pattern(self) -> str:
+        return self._key("detector/edge/*/*")
+
+    @property
+    def detector_counts(self) -> str:
+        """Queryable: every edge count so far, for late joiners."""
+        return self._key("detector/counts")
+
+    def detector_edge(self, a: int, b: int) -> str:
+        """Key of the vehicle counts along the odometry edge from keyframe ``a`` to keyframe ``b``."""
+        return self._key(f"detector/edge/{int(a)}/{int(b)}")
+
+    # planner (queryables)
+    @property
+    def plan(self) -> str:
+        return self._key("plan")
+
+    @property
+    def graph(self) -> str:
+        return self._key("graph")
+
+    # every service
+    @property
+    def alive_pattern(self) -> str:
+        return self._key("alive/*")
+
+    @property
+    def stats_pattern(self) -> str:
+        return self._key("stats/*")
+
+    def alive(self, service: str) -> str:
+        """Liveliness token key of one service (router, slam, detector, planner, replay)."""
+        return self._key(f"alive/{service}")
+
+    def stats(self, service: str) -> str:
+        """Queryable key where a service reports its counters (messages received, rejected, dropped)."""
+        return self._key(f"stats/{service}")
+
+
+DEFAULT = KeySpace(PREFIX)
+
+# The default namespace's keys, for code that runs one stack.
+CAMERA_STEREO = DEFAULT.camera_stereo
+CAMERA_CALIBRATION = DEFAULT.camera_calibration
+CAMERA_END = DEFAULT.camera_end
+CAMERA_GNSS = DEFAULT.camera_gnss
+CAMERA_IMU = DEFAULT.camera_imu
+
+SLAM_KEYFRAME = DEFAULT.slam_keyframe
+SLAM_LOOP = DEFAULT.slam_loop
+SLAM_POSES = DEFAULT.slam_poses
+SLAM_GRAPH = DEFAULT.slam_graph
+SLAM_STATUS = DEFAULT.slam_status
+
+DETECTOR_EDGE_PATTERN = DEFAULT.detector_edge_pattern
+DETECTOR_COUNTS = DEFAULT.detector_counts
+
+PLAN = DEFAULT.plan
+GRAPH = DEFAULT.graph
+
+ALIVE_PATTERN = DEFAULT.alive_pattern
+STATS_PATTERN = DEFAULT.stats_pattern
 
 
 def detector_edge(a: int, b: int) -> str:
     """Key of the vehicle counts along the odometry edge from keyframe ``a`` to keyframe ``b``."""
-    return f"{PREFIX}/detector/edge/{int(a)}/{int(b)}"
+    return DEFAULT.detector_edge(a, b)
 
 
 def alive(service: str) -> str:
     """Liveliness token key of one service (router, slam, detector, planner, replay)."""
-    return f"{PREFIX}/alive/{service}"
+    return DEFAULT.alive(service)
 
 
 def stats(service: str) -> str:
     """Queryable key where a service reports its counters (messages received, rejected, dropped)."""
-    return f"{PREFIX}/stats/{service}"
+    return DEFAULT.stats(service)
 
 
 def service_of_alive_key(key: str) -> str:
-    """Service name from a liveliness key ``mopp/alive/<service>``."""
+    """Service name from a liveliness key ``<namespace>/alive/<service>``."""
     return str(key).rsplit("/", 1)[-1]

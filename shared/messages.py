@@ -224,6 +224,67 @@ class EndOfSequence(Message):
     last_index: int
 
 
+MAX_IMU_SAMPLES = 2000  # per ImuSamples batch (10 s at 200 Hz)
+MAX_TIMESTAMP_S = 1e10  # seconds; a source's clock (data time or Unix time) stays below year 2286
+
+
+def _check_timestamp(schema: str, name: str, value: float) -> None:
+    _require(math.isfinite(value) and abs(value) <= MAX_TIMESTAMP_S, schema,
+             f"{name} must be finite seconds within +-{MAX_TIMESTAMP_S:g}, got {value!r}")
+
+
+@dataclass
+class GnssFix(Message):
+    """One satellite position fix of the source (KITTI OXTS packet, ``sensor_msgs/NavSatFix``), WGS84.
+
+    ``timestamp`` is on the same clock as the frames' timestamps. ``accuracy`` is the reported
+    horizontal standard deviation in metres (0 when the source does not say).
+    """
+
+    SCHEMA: ClassVar[str] = "gnss_fix"
+
+    sequence: str
+    timestamp: float
+    latitude: float
+    longitude: float
+    altitude: float
+    accuracy: float = 0.0
+
+    def validate(self) -> None:
+        _check_timestamp(self.SCHEMA, "timestamp", self.timestamp)
+        _require(math.isfinite(self.latitude) and -90.0 <= self.latitude <= 90.0, self.SCHEMA,
+                 f"latitude must be within [-90, 90] degrees, got {self.latitude!r}")
+        _require(math.isfinite(self.longitude) and -180.0 <= self.longitude <= 180.0, self.SCHEMA,
+                 f"longitude must be within [-180, 180] degrees, got {self.longitude!r}")
+        _require(math.isfinite(self.altitude) and -1e4 <= self.altitude <= 1e5, self.SCHEMA,
+                 f"altitude must be within [-1e4, 1e5] m, got {self.altitude!r}")
+        _require(math.isfinite(self.accuracy) and 0.0 <= self.accuracy <= 1e5, self.SCHEMA,
+                 f"accuracy must be within [0, 1e5] m, got {self.accuracy!r}")
+
+
+@dataclass
+class ImuSamples(Message):
+    """A batch of IMU samples (body frame): gyro in rad/s, accelerometer in m/s^2, one row per sample."""
+
+    SCHEMA: ClassVar[str] = "imu_samples"
+
+    sequence: str
+    timestamps: list[float]
+    gyro: list[list[float]]
+    accel: list[list[float]]
+
+    def validate(self) -> None:
+        n = len(self.timestamps)
+        _require(0 < n <= MAX_IMU_SAMPLES, self.SCHEMA, f"a batch holds 1-{MAX_IMU_SAMPLES} samples, got {n}")
+        _require(len(self.gyro) == n and len(self.accel) == n, self.SCHEMA,
+                 "timestamps, gyro and accel differ in length")
+        for t in self.timestamps:
+            _check_timestamp(self.SCHEMA, "timestamp", t)
+        for name, rows, bound in (("gyro", self.gyro, 1e3), ("accel", self.accel, 1e4)):
+            _require(all(len(r) == 3 and all(math.isfinite(v) and abs(v) <= bound for v in r) for r in rows),
+                     self.SCHEMA, f"each {name} sample is 3 finite numbers within +-{bound:g}")
+
+
 # --- slam -> planner, detector ------------------------------------------------------------------
 
 
@@ -393,13 +454,13 @@ class CountsSnapshot(Message):
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
-    StereoFrame, Calibration, EndOfSequence, KeyframeEvent, LoopEvent, PosesEvent, SlamStatus, EdgeCounts,
-    GraphSnapshot, CountsSnapshot,
+    StereoFrame, Calibration, EndOfSequence, GnssFix, ImuSamples, KeyframeEvent, LoopEvent, PosesEvent, SlamStatus,
+    EdgeCounts, GraphSnapshot, CountsSnapshot,
 )
 
 __all__ = [
-    "ALL_MESSAGES", "Calibration", "CountsSnapshot", "EdgeCounts", "EndOfSequence", "GraphSnapshot",
-    "KeyframeEvent", "LoopEvent", "Message",
+    "ALL_MESSAGES", "Calibration", "CountsSnapshot", "EdgeCounts", "EndOfSequence", "GnssFix", "GraphSnapshot",
+    "ImuSamples", "KeyframeEvent", "LoopEvent", "Message",
     "MessageError", "PosesEvent", "SlamStatus", "StereoFrame", "decode", "field", "pose_from_list",
     "pose_to_list",
 ]

@@ -14,7 +14,9 @@ from shared.messages import (
     CountsSnapshot,
     EdgeCounts,
     EndOfSequence,
+    GnssFix,
     GraphSnapshot,
+    ImuSamples,
     KeyframeEvent,
     LoopEvent,
     MessageError,
@@ -39,6 +41,8 @@ SAMPLES = [
     EdgeCounts(2, 3, {"car": 4, "truck": 0}, "tracked", 10, 1, revision=2, first_frame=20, last_frame=30),
     GraphSnapshot([KEYFRAME.encode()], [], PosesEvent(1, [3], [POSE]).encode()),
     CountsSnapshot([EdgeCounts(2, 3, {"car": 1}, "tracked", 10, 0).encode()]),
+    GnssFix("r0926", 1.25, 49.0093, 8.4376, 112.9, 0.3),
+    ImuSamples("v101", [0.0, 0.005], [[0.0, 0.1, -0.2], [0.01, 0.1, -0.2]], [[9.8, 0.0, 0.1], [9.7, 0.0, 0.1]]),
 ]
 
 
@@ -148,3 +152,17 @@ def test_the_camera_model_and_its_wire_form_agree():
     message = camera.to_message("00")
     assert message == SAMPLES[1]
     assert StereoCamera.from_message(decode(Calibration, message.encode())) == camera
+
+
+@pytest.mark.parametrize("message", [
+    GnssFix("r", 0.0, 91.0, 8.0, 0.0),
+    GnssFix("r", 0.0, 49.0, float("nan"), 0.0),
+    GnssFix("r", float("inf"), 49.0, 8.0, 0.0),
+    GnssFix("r", 0.0, 49.0, 8.0, 1e200),
+    ImuSamples("v", [], [], []),
+    ImuSamples("v", [0.0], [[0.0, 0.0]], [[0.0, 0.0, 0.0]]),
+    ImuSamples("v", [0.0], [[0.0, 0.0, 1e200]], [[0.0, 0.0, 0.0]]),
+], ids=lambda m: m.SCHEMA)
+def test_sensor_messages_out_of_physical_range_are_refused(message):
+    with pytest.raises(MessageError):
+        decode(type(message), message.encode())
