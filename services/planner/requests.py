@@ -29,6 +29,7 @@ from services.planner.costgraph import CostGraph
 from services.planner.graph import MapGraph, UnknownObjectiveError
 from services.planner.pareto import ParetoResult, pareto_paths
 from services.planner.thinning import thin_routes
+from shared.plan import LAYERS, PLAN_PARAMETERS, PlanPath, PlanReply
 
 MAX_PATHS_LIMIT = 1_000_000
 QUOTE = 40  # characters of a bad value quoted back in an error message
@@ -38,8 +39,7 @@ def _shown(text: str) -> str:
     return repr(text if len(text) <= QUOTE else text[:QUOTE] + "...")
 
 
-KNOWN_PARAMETERS = {"start", "goal", "start_xy", "goal_xy", "objectives", "max_paths", "all_paths", "layer", "thin"}
-LAYERS = ("places", "keyframes")
+KNOWN_PARAMETERS = frozenset(PLAN_PARAMETERS)  # the one list, shared/plan.py
 MAX_THIN = 1000
 # ASCII only: Python's int()/float() also take "1_0", Arabic-Indic or full-width digits, which a
 # selector should never mean silently.
@@ -72,7 +72,7 @@ def parse_plan_request(params: Mapping[str, str], graph: MapGraph) -> PlanReques
     unknown = sorted(set(params) - KNOWN_PARAMETERS)
     if unknown:
         raise PlanRequestError(f"unknown parameter(s) {', '.join(_shown(u) for u in unknown[:5])}; "
-                               f"use {', '.join(sorted(KNOWN_PARAMETERS))}")
+                               f"use {', '.join(PLAN_PARAMETERS)}")
     repeated = getattr(params, "repeated", ())
     if repeated:
         raise PlanRequestError(f"parameter(s) given more than once: {', '.join(_shown(r) for r in repeated[:5])}; "
@@ -113,6 +113,9 @@ def _objectives(text: str | None, graph: MapGraph) -> tuple[str, ...]:
 
 
 def _endpoint(params: dict[str, str], role: str, graph: MapGraph) -> int:
+    if f"{role}_latlon" in params:
+        raise PlanRequestError(f"{role}_latlon is not answered by this planner yet (its map has no GNSS datum); "
+                               f"give {role} or {role}_xy")
     by_id, by_xy = params.get(role), params.get(f"{role}_xy")
     if by_id is not None and by_xy is not None:
         raise PlanRequestError(f"give either {role} or {role}_xy, not both")
@@ -184,37 +187,30 @@ def search(inputs: SearchInputs, request: PlanRequest, *, backend: str = "auto")
 
 
 def plan_reply(graph: MapGraph, request: PlanRequest, result: ParetoResult, elapsed_s: float) -> dict:
+    """The JSON reply (the contract's :class:`shared.plan.PlanReply`) of ``request``'s search ``result``."""
     paths = list(result.paths)
     complete_count = len(paths)
     if request.thin is not None:
         paths = [paths[i] for i in thin_routes([p.cost for p in paths], limit=request.thin)]
     if request.layer == "keyframes":
-        described = [{"nodes": p.nodes, "cost": list(p.cost)} for p in paths]
-        node_lists = [p.nodes for p in paths]
+        described = [PlanPath(list(p.nodes), list(p.cost)) for p in paths]
         size = graph.size()
     else:
-        described = [{**graph.places.describe_path(graph, p.nodes, request.start, request.goal), "cost": list(p.cost)}
+        described = [PlanPath(cost=list(p.cost), **graph.places.describe_path(graph, p.nodes, request.start,
+                                                                              request.goal))
                      for p in paths]
-        node_lists = [d["nodes"] for d in described]
         size = {**graph.size(), **graph.places.size(graph)}
     # The per-path scan is skipped in the usual case of a map whose counts have all arrived.
-    pending = sorted({e for nodes in node_lists for e in graph.pending_edges(nodes)}) if graph.pending_edges() else []
+    pending = (sorted({e for path in described for e in graph.pending_edges(path.nodes)})
+               if graph.pending_edges() else [])
     reason = result.reason
     if pending:
         note = f"{len(pending)} edge(s) on these paths have no vehicle counts yet (counted as 0)"
         reason = f"{reason}; {note}" if reason else note
-    return {
-        "start": request.start,
-        "goal": request.goal,
-        "objectives": list(request.objectives),
-        "layer": request.layer,
-        "paths": described,
-        "complete": result.complete,
-        "thinned_from": complete_count if request.thin is not None else None,
-        "reason": reason,
-        "pending_edges": [list(e) for e in pending],
-        "graph": {"version": graph.version, **size},
-        "elapsed_ms": round(1000 * elapsed_s, 3),
-        "search_ms": round(1000 * result.elapsed_s, 3),
-        "labels_expanded": result.labels_expanded,
-    }
+    return PlanReply(
+        start=request.start, goal=request.goal, objectives=list(request.objectives), layer=request.layer,
+        paths=described, complete=result.complete,
+        thinned_from=complete_count if request.thin is not None else None, reason=reason,
+        pending_edges=[list(e) for e in pending], graph={"version": graph.version, **size},
+        elapsed_ms=round(1000 * elapsed_s, 3), search_ms=round(1000 * result.elapsed_s, 3),
+        labels_expanded=result.labels_expanded).to_json()

@@ -3,7 +3,8 @@
 Wiring only: the state is services/planner/state.py, the map graph.py, requests/replies requests.py,
 the search pareto.py. Subscribes to keyframes, loops, optimised poses and edge counts; catches up from
 ``mopp/slam/graph`` and ``mopp/detector/counts`` at start and when SLAM, the detector or the router
-return. Answers ``mopp/plan`` (JSON Pareto set, ``reply_err`` for bad requests) and ``mopp/graph``.
+return. Answers ``mopp/plan`` (JSON Pareto set, ``reply_err`` for bad requests) and ``mopp/graph`` (``?since=V``:
+just the version while the map is still at V; shared/plan.py).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from shared import keys
 from shared.bus import Request
 from shared.log import fields
 from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
+from shared.plan import GraphReply, graph_since
 from shared.runtime import CatchUp, Listen, ServiceContext, ServiceSpec, add_state_argument, open_store, run_service
 
 
@@ -62,6 +64,17 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         result = await loop.run_in_executor(None, search, inputs, plan_request)
         request.reply_json(plan_reply(state.graph, plan_request, result, time.perf_counter() - started))
 
+    def answer_graph(request: Request) -> None:
+        try:
+            since = graph_since(request.parameters)
+        except ValueError as exc:
+            request.reply_err(str(exc))
+            return
+        if since is not None and since == state.graph.version:  # a poll of an unchanged map: nearly free
+            request.reply_json(GraphReply.unchanged_json(since))
+        else:
+            request.reply_json(state.graph.to_json())
+
     # Compile (or load from numba's cache) the search core now, not on the first user's query.
     compile_s = await loop.run_in_executor(None, warm_up)
     ctx.log.info("search core ready", extra=fields(seconds=round(compile_s, 2)))
@@ -70,7 +83,7 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
                 Listen(keys.SLAM_LOOP, LoopEvent, state.on_loop),
                 Listen(keys.SLAM_POSES, PosesEvent, state.on_poses),
                 Listen(keys.DETECTOR_EDGE_PATTERN, EdgeCounts, state.on_counts)],
-        answers={keys.PLAN: answer_plan, keys.GRAPH: lambda request: request.reply_json(state.graph.to_json())},
+        answers={keys.PLAN: answer_plan, keys.GRAPH: answer_graph},
         catch_up=[CatchUp(keys.SLAM_GRAPH, GraphSnapshot, items=state.items, peers=("slam",)),
                   CatchUp(keys.DETECTOR_COUNTS, CountsSnapshot, items=state.items, peers=("detector",))],
         recovered=recovered, stats=state.stats)

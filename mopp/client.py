@@ -1,0 +1,216 @@
+"""The one planner client of the tools: the map, plans, standing plans and the services' counters.
+
+Every tool that talks to a running stack (``mopp plan``, ``mopp status``, ``mopp export``, the web page,
+the Foxglove and ROS 2 bridges, the demo, the test and bench stacks) goes through :class:`PlannerClient`,
+so the queries are written once: the selectors by shared/plan.py, the keys by the
+:class:`shared.keys.KeySpace` of one namespace, the replies read into the typed forms of shared/plan.py.
+
+- :meth:`PlannerClient.graph` asks ``<ns>/graph``; with ``since`` the planner answers just the version
+  when nothing changed (:attr:`shared.plan.GraphReply.unchanged`);
+- :meth:`PlannerClient.plan` asks ``<ns>/plan`` and raises :class:`PlanError` with one line for the user
+  when no planner answers or the planner refuses;
+- :meth:`PlannerClient.watch` is the one "poll the map, and when its version changed, hand it over and
+  ask the standing plans again" loop;
+- :meth:`PlannerClient.status` reads the liveliness tokens and every ``<ns>/stats/<service>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import inspect
+import logging
+from collections.abc import Awaitable, Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import orjson
+
+from shared.bus import Bus, BusReply
+from shared.keys import PREFIX, KeySpace, check_namespace, service_of_alive_key
+from shared.plan import GraphReply, PlanReply, ReplyError, StatsReply, graph_selector, plan_selector
+
+log = logging.getLogger("mopp.client")
+GRAPH_TIMEOUT_S = 5.0
+PLAN_TIMEOUT_S = 30.0
+STATUS_TIMEOUT_S = 2.0
+
+
+class PlanError(RuntimeError):
+    """A plan that was not answered (no planner, refused, unreadable); the message is one line for the user."""
+
+
+@dataclass
+class Status:
+    """The live services (liveliness tokens) and their counters; ``stats_permitted`` is False when services are
+    alive but none answered its stats (the access rules hide them from this user)."""
+
+    alive: list[str]
+    stats: dict[str, StatsReply] = field(default_factory=dict)
+    stats_permitted: bool = True
+
+    def to_json(self) -> dict[str, Any]:
+        return {"alive": self.alive, "stats": {name: s.to_json() for name, s in self.stats.items()},
+                "stats_permitted": self.stats_permitted}
+
+
+Handler = Callable[..., "Awaitable[None] | None"]
+
+
+async def _call(handler: Handler | None, *args: Any) -> None:
+    if handler is None:
+        return
+    result = handler(*args)
+    if inspect.isawaitable(result):
+        await result
+
+
+class PlannerClient:
+    """Queries of one stack (the ``keys`` namespace) over an open :class:`shared.bus.Bus`."""
+
+    def __init__(self, bus: Bus, keys: KeySpace | None = None, *, timeout_s: float = GRAPH_TIMEOUT_S,
+                 plan_timeout_s: float = PLAN_TIMEOUT_S) -> None:
+        self.bus = bus
+        self.keys = keys or KeySpace()
+        self.timeout_s = timeout_s
+        self.plan_timeout_s = plan_timeout_s
+
+    # --- the map -----------------------------------------------------------------------------
+
+    async def graph(self, since: int | None = None, timeout_s: float | None = None) -> GraphReply | None:
+        """The planner's map (``unchanged`` when it is still at version ``since``); None when no planner answered.
+
+        Raises :class:`shared.plan.ReplyError` when the answer is not a graph.
+        """
+        replies = await self.bus.get(graph_selector(self.keys.graph, since), timeout=timeout_s or self.timeout_s)
+        if not replies or not replies[0].ok:
+            return None
+        return GraphReply.from_json(_json(replies[0], "graph reply"), payload=replies[0].payload)
+
+    # --- plans -------------------------------------------------------------------------------
+
+    def plan_selector(self, request: Mapping[str, object]) -> str:
+        """The selector of ``request`` (ValueError for an unknown parameter)."""
+        return plan_selector(self.keys.plan, request)
+
+    async def plan(self, request: Mapping[str, object], timeout_s: float | None = None) -> PlanReply:
+        """The planner's answer to ``request`` (parameters of shared/plan.py ``PLAN_PARAMETERS``).
+
+        Raises ValueError for an unknown parameter (before anything is sent) and :class:`PlanError` when no
+        planner answers, the planner refuses (its message), or the answer is not a plan.
+        """
+        selector = self.plan_selector(request)
+        replies = await self.bus.get(selector, timeout=timeout_s or self.plan_timeout_s)
+        if not replies:
+            raise PlanError(f"no planner answered {self.keys.plan} (is 'mopp up' running?)")
+        if not replies[0].ok:
+            raise PlanError(f"the planner refused the request: {replies[0].text()}")
+        try:
+            return PlanReply.from_json(_json(replies[0], "plan reply"), payload=replies[0].payload)
+        except ReplyError as exc:
+            raise PlanError(str(exc)) from None
+
+    # --- standing plans and graph changes ----------------------------------------------------
+
+    async def watch(self, stop: asyncio.Event, *, on_graph: Handler | None = None,
+                    standing: Sequence[Mapping[str, object]] = (), on_plan: Handler | None = None,
+                    after_poll: Handler | None = None, poll_s: float = 1.0) -> None:
+        """Poll the map until ``stop``; when its version changed, ``on_graph(graph)`` then each standing plan.
+
+        Each poll asks ``graph?since=<last version>``, so an unchanged city map costs one tiny reply.
+        ``on_plan(plan, request)`` gets each standing plan's answer (a refused one is logged);
+        ``after_poll(changed)`` runs after every poll (the web page's status, the ROS 2 map resend).
+        Handlers may be plain functions or coroutines. A failed poll (the bus away a while) is logged and
+        retried at the next one; the last map is kept.
+        """
+        version: int | None = None
+        while not stop.is_set():
+            changed = False
+            try:
+                graph = await self.graph(since=version)
+                if graph is not None and not graph.unchanged and graph.version != version:
+                    version, changed = graph.version, True
+                    await _call(on_graph, graph)
+                    for request in standing:
+                        await self._standing_plan(request, on_plan)
+            except ReplyError as exc:
+                log.warning("%s answered something that is not a graph: %s", self.keys.graph, exc)
+            except Exception as exc:  # the bus may be down a while; try again at the next poll
+                log.warning("graph refresh failed: %s", exc)
+            try:
+                await _call(after_poll, changed)
+            except Exception as exc:
+                log.warning("%s failed: %s", getattr(after_poll, "__name__", "after_poll"), exc)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), poll_s)
+
+    async def _standing_plan(self, request: Mapping[str, object], on_plan: Handler | None) -> None:
+        try:
+            plan = await self.plan(request)
+        except (PlanError, ValueError) as exc:
+            log.warning("standing plan %s refused: %s", _describe(request), exc)
+            return
+        await _call(on_plan, plan, request)
+
+    # --- services ----------------------------------------------------------------------------
+
+    async def alive(self, timeout_s: float = STATUS_TIMEOUT_S) -> list[str]:
+        """The services whose liveliness token is on the bus, sorted."""
+        return sorted(service_of_alive_key(k) for k in await self.bus.alive_keys(self.keys.alive_pattern, timeout_s))
+
+    async def stats(self, service: str | None = None, timeout_s: float = STATUS_TIMEOUT_S) -> dict[str, StatsReply]:
+        """The counters of every service (or of ``service``) that answered, by service name."""
+        key = self.keys.stats(service) if service else self.keys.stats_pattern
+        out: dict[str, StatsReply] = {}
+        for reply in await self.bus.get(key, timeout=timeout_s, all_replies=True):
+            if not reply.ok:
+                continue
+            try:
+                stats = StatsReply.from_json(_json(reply, "stats reply"), key=reply.key)
+            except ReplyError as exc:
+                log.warning("%s answered unreadable stats: %s", reply.key, exc)
+                continue
+            out[stats.service] = stats
+        return out
+
+    async def status(self, timeout_s: float = STATUS_TIMEOUT_S) -> Status:
+        alive = await self.alive(timeout_s)
+        stats = await self.stats(timeout_s=timeout_s)
+        # No reply at all while services are alive: the access rules hide the counters from this user.
+        return Status(alive, stats, bool(stats) or not alive)
+
+
+def _json(reply: BusReply, what: str) -> object:
+    try:
+        return orjson.loads(reply.payload)
+    except orjson.JSONDecodeError:
+        raise ReplyError(f"{what} from {reply.key or 'the bus'} is not JSON") from None
+
+
+def _describe(request: Mapping[str, object]) -> str:
+    return ";".join(f"{k}={v}" for k, v in request.items())
+
+
+# --- the tools' --namespace ------------------------------------------------------------------------
+
+
+def add_namespace_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+                           flag: str = "--namespace") -> None:
+    """The bus namespace a tool talks to (a vehicle or fleet name; the services' ``--namespace``)."""
+    parser.add_argument(flag, dest="bus_namespace", default=PREFIX, type=_namespace, metavar="NAME",
+                        help="bus namespace of the stack (a vehicle or fleet name; default %(default)s)")
+
+
+def _namespace(text: str) -> str:
+    try:
+        return check_namespace(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def keyspace_from_args(args: argparse.Namespace) -> KeySpace:
+    return KeySpace(getattr(args, "bus_namespace", PREFIX))
+
+
+__all__ = ["PlanError", "PlannerClient", "Status", "add_namespace_argument", "keyspace_from_args"]
