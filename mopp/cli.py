@@ -14,7 +14,6 @@ import json
 import os
 import sys
 import time
-from urllib.parse import quote
 
 DEFAULT_ROUTES = 8  # rows of the plan table unless --all
 
@@ -172,11 +171,13 @@ async def _up(supervisor, timeout: float) -> int:
 
 
 def status_main(argv: list[str]) -> int:
+    from mopp.client import add_namespace_argument
     from shared.config import add_bus_arguments
     from shared.runtime import run_async
 
     parser = argparse.ArgumentParser(prog="mopp status", description="List the live MOPP services.")
     add_bus_arguments(parser)
+    add_namespace_argument(parser)
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--timeout", type=float, default=2.0)
     args = parser.parse_args(argv)
@@ -184,7 +185,7 @@ def status_main(argv: list[str]) -> int:
 
 
 async def _status(args) -> int:
-    from shared import keys
+    from mopp.client import PlannerClient, keyspace_from_args
     from shared.bus import Bus
     from shared.config import bus_config_from_args
 
@@ -195,57 +196,38 @@ async def _status(args) -> int:
         print(f"mopp status: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
         return 1
     try:
-        services = sorted(keys.service_of_alive_key(k) for k in await bus.alive_keys(keys.ALIVE_PATTERN,
-                                                                                      args.timeout))
-        stats = {}
-        for reply in await bus.get(keys.STATS_PATTERN, timeout=args.timeout, all_replies=True):
-            if reply.ok:
-                body = reply.json()
-                stats[body.get("service", reply.key)] = body
+        status = await PlannerClient(bus, keyspace_from_args(args)).status(args.timeout)
     finally:
         bus.close()
     if args.json:
-        print(json.dumps({"alive": services, "stats": stats}, indent=2))
+        print(json.dumps({"alive": status.alive, "stats": {k: v.to_json() for k, v in status.stats.items()}},
+                         indent=2))
     else:
-        if not services:
+        if not status.alive:
             print("no MOPP service is alive")
-        for name in services:
-            counters = stats.get(name, {}).get("counters", {})
-            summary = ", ".join(f"{k}={v}" for k, v in sorted(counters.items()) if ":" not in k)
+        for name in status.alive:
+            stats = status.stats.get(name)
+            counters = stats.summary_counters() if stats is not None else {}
+            summary = ", ".join(f"{k}={v}" for k, v in sorted(counters.items()))
             print(f"{name:<10} alive   {summary}")
-    return 0 if services else 1
+    return 0 if status.alive else 1
 
 
 # --- mopp plan ------------------------------------------------------------------------------------
 
 
-def plan_selector(start: str, goal: str, objectives: str | None = None, max_paths: int | None = None,
-                  by_xy: bool = False, layer: str | None = None, thin: int | None = None) -> str:
-    """The ``mopp/plan`` selector for a request.
+def plan_request(start: str, goal: str, objectives: str | None = None, max_paths: int | None = None,
+                 by_xy: bool = False, layer: str | None = None, thin: int | None = None) -> dict[str, object]:
+    """The plan request of ``mopp plan``'s options (shared/plan.py writes its selector).
 
-    One encoding for every value: percent-encoding of everything but letters, digits, ``_.-~``
-    and the list separator ``,``. ``;`` (Zenoh's parameter separator), ``&``, ``=``, ``%`` and
-    blanks are thus escaped, so no value can add or override a parameter; the planner decodes
-    after splitting (shared/bus.py ``split_parameters``).
+    >>> plan_request("1.5,2", "3,4", by_xy=True, layer="keyframes")
+    {'start_xy': '1.5,2', 'goal_xy': '3,4', 'layer': 'keyframes'}
     """
-    from shared import keys
-
     names = ("start_xy", "goal_xy") if by_xy else ("start", "goal")
-    params = [(names[0], start), (names[1], goal)]
-    if objectives is not None:
-        params.append(("objectives", objectives))
-    if max_paths is not None:
-        params.append(("max_paths", int(max_paths)))
-    if layer is not None:
-        params.append(("layer", layer))
-    if thin is not None:
-        params.append(("thin", int(thin)))
-    return f"{keys.PLAN}?{';'.join(f'{name}={_escape(value)}' for name, value in params)}"
-
-
-def _escape(value: object) -> str:
-    # surrogateescape: an argument that was not valid UTF-8 reaches the planner as its own bytes
-    return quote(str(value), safe=",", errors="surrogateescape")
+    request = {names[0]: start, names[1]: goal, "objectives": objectives,
+               "max_paths": None if max_paths is None else int(max_paths), "layer": layer,
+               "thin": None if thin is None else int(thin)}
+    return {name: value for name, value in request.items() if value is not None}
 
 
 def format_plan_table(plan: dict, routes: int | None = DEFAULT_ROUTES) -> str:
@@ -284,11 +266,13 @@ def format_plan_table(plan: dict, routes: int | None = DEFAULT_ROUTES) -> str:
 
 
 def plan_main(argv: list[str]) -> int:
+    from mopp.client import add_namespace_argument
     from shared.config import add_bus_arguments
     from shared.runtime import run_async
 
     parser = argparse.ArgumentParser(prog="mopp plan", description="Ask the planner for the Pareto set.")
     add_bus_arguments(parser)
+    add_namespace_argument(parser)
     parser.add_argument("--start", required=True, help="start keyframe id (or x,z with --xy)")
     parser.add_argument("--goal", required=True, help="goal keyframe id (or x,z with --xy)")
     parser.add_argument("--xy", action="store_true",
@@ -297,6 +281,8 @@ def plan_main(argv: list[str]) -> int:
     parser.add_argument("--max-paths", type=int)
     parser.add_argument("--layer", choices=("places", "keyframes"), default="places",
                         help="plan on the place graph (default) or on the keyframe log of passes")
+    parser.add_argument("--thin", type=int, metavar="N",
+                        help="ask the planner for at most N clearly different routes instead of the complete set")
     parser.add_argument("--all", action="store_true",
                         help=f"table of every Pareto path (default: at most {DEFAULT_ROUTES} clearly different)")
     parser.add_argument("--json", action="store_true", help="print the planner's JSON reply (the complete set)")
@@ -307,44 +293,44 @@ def plan_main(argv: list[str]) -> int:
 
 
 async def _plan(args) -> int:
-    from shared import keys
+    from mopp.client import PlanError, PlannerClient, keyspace_from_args
     from shared.bus import Bus
     from shared.config import bus_config_from_args
+    from shared.plan import ReplyError
 
     config = bus_config_from_args(args)
-    selector = plan_selector(args.start, args.goal, args.objectives, args.max_paths, args.xy, layer=args.layer)
+    request = plan_request(args.start, args.goal, args.objectives, args.max_paths, args.xy, layer=args.layer,
+                           thin=args.thin)
     try:
         bus = await Bus.open(config)
     except Exception as exc:
         print(f"mopp plan: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
         return 1
+    client = PlannerClient(bus, keyspace_from_args(args), timeout_s=args.timeout, plan_timeout_s=args.timeout)
+    graph = None
     try:
         started = time.perf_counter()
-        replies = await bus.get(selector, timeout=args.timeout)
-        graph_replies = await bus.get(keys.GRAPH, timeout=args.timeout) if args.plot else []
+        plan = await client.plan(request)
+        if args.plot:
+            graph = await client.graph()
+    except (PlanError, ReplyError) as exc:
+        print(f"mopp plan: {exc}", file=sys.stderr)
+        return 1
     finally:
         bus.close()
-    if not replies:
-        print(f"mopp plan: no planner answered {selector} (is 'mopp up' running?)", file=sys.stderr)
-        return 1
-    reply = replies[0]
-    if not reply.ok:
-        print(f"mopp plan: the planner refused the request: {reply.text()}", file=sys.stderr)
-        return 1
-    plan = reply.json()
     if args.json:
-        print(json.dumps(plan, indent=2))
+        # the reply as the planner sent it, whatever fields it adds (the same JSON as a raw z_get)
+        print(json.dumps(json.loads(plan.payload) if plan.payload else plan.to_json(), indent=2))
     else:
-        print(format_plan_table(plan, None if args.all else DEFAULT_ROUTES))
+        print(format_plan_table(plan.to_json(), None if args.all else DEFAULT_ROUTES))
         print(f"(round trip {1000 * (time.perf_counter() - started):.1f} ms)")
     if args.plot:
         from services.planner.plot import draw_plan
 
-        graph = graph_replies[0].json() if graph_replies and graph_replies[0].ok else None
         if graph is None:
             print("mopp plan: no graph to plot (mopp/graph did not answer)", file=sys.stderr)
             return 1
-        draw_plan(graph, plan, args.plot)
+        draw_plan(graph.body, plan.to_json(), args.plot)
         print(f"picture written to {args.plot}")
     return 0
 

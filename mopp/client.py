@@ -23,13 +23,15 @@ import inspect
 import logging
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import orjson
 
-from shared.bus import Bus, BusReply
 from shared.keys import PREFIX, KeySpace, check_namespace, service_of_alive_key
 from shared.plan import GraphReply, PlanReply, ReplyError, StatsReply, graph_selector, plan_selector
+
+if TYPE_CHECKING:  # the bus (Zenoh) is loaded by whoever opens one, not by a tool that reads a file
+    from shared.bus import Bus, BusReply
 
 log = logging.getLogger("mopp.client")
 GRAPH_TIMEOUT_S = 5.0
@@ -38,7 +40,14 @@ STATUS_TIMEOUT_S = 2.0
 
 
 class PlanError(RuntimeError):
-    """A plan that was not answered (no planner, refused, unreadable); the message is one line for the user."""
+    """A plan that was not answered (no planner, refused, unreadable); the message is one line for the user.
+
+    ``refused`` is the planner's own message when it refused the request (None: no planner, or unreadable).
+    """
+
+    def __init__(self, message: str, refused: str | None = None) -> None:
+        super().__init__(message)
+        self.refused = refused
 
 
 @dataclass
@@ -88,6 +97,13 @@ class PlannerClient:
             return None
         return GraphReply.from_json(_json(replies[0], "graph reply"), payload=replies[0].payload)
 
+    async def changed_graph(self, version: int | None) -> GraphReply | None:
+        """The map if its version is not ``version`` any more (None: unchanged, or no planner answered)."""
+        graph = await self.graph(since=version)
+        if graph is None or graph.unchanged or graph.version == version:
+            return None
+        return graph
+
     # --- plans -------------------------------------------------------------------------------
 
     def plan_selector(self, request: Mapping[str, object]) -> str:
@@ -105,7 +121,7 @@ class PlannerClient:
         if not replies:
             raise PlanError(f"no planner answered {self.keys.plan} (is 'mopp up' running?)")
         if not replies[0].ok:
-            raise PlanError(f"the planner refused the request: {replies[0].text()}")
+            raise PlanError(f"the planner refused the request: {replies[0].text()}", refused=replies[0].text())
         try:
             return PlanReply.from_json(_json(replies[0], "plan reply"), payload=replies[0].payload)
         except ReplyError as exc:
@@ -113,33 +129,41 @@ class PlannerClient:
 
     # --- standing plans and graph changes ----------------------------------------------------
 
+    async def refresh(self, version: int | None, *, on_graph: Handler | None = None,
+                      standing: Sequence[Mapping[str, object]] = (), on_plan: Handler | None = None) -> int | None:
+        """One poll: if the map is no longer at ``version``, ``on_graph(graph)`` then each standing plan.
+
+        Returns the map's version now (``version`` when unchanged or no planner answered). ``on_plan(plan,
+        request)`` gets each standing plan's answer; a refused one is logged. Handlers may be coroutines.
+        """
+        graph = await self.changed_graph(version)
+        if graph is None:
+            return version
+        await _call(on_graph, graph)
+        for request in standing:
+            await self._standing_plan(request, on_plan)
+        return graph.version
+
     async def watch(self, stop: asyncio.Event, *, on_graph: Handler | None = None,
                     standing: Sequence[Mapping[str, object]] = (), on_plan: Handler | None = None,
-                    after_poll: Handler | None = None, poll_s: float = 1.0) -> None:
-        """Poll the map until ``stop``; when its version changed, ``on_graph(graph)`` then each standing plan.
+                    after_poll: Handler | None = None, poll_s: float = 1.0, version: int | None = None) -> None:
+        """Poll the map (:meth:`refresh`) every ``poll_s`` until ``stop``: the one "poll the map, and when its
+        version changed, hand it over and ask the standing plans again" loop of the tools.
 
         Each poll asks ``graph?since=<last version>``, so an unchanged city map costs one tiny reply.
-        ``on_plan(plan, request)`` gets each standing plan's answer (a refused one is logged);
-        ``after_poll(changed)`` runs after every poll (the web page's status, the ROS 2 map resend).
-        Handlers may be plain functions or coroutines. A failed poll (the bus away a while) is logged and
-        retried at the next one; the last map is kept.
+        ``after_poll(changed)`` runs after every poll (the web page's status, the ROS 2 map resend). A failed
+        poll (the bus away a while) is logged and retried at the next one; the last map is kept.
         """
-        version: int | None = None
         while not stop.is_set():
-            changed = False
+            before = version
             try:
-                graph = await self.graph(since=version)
-                if graph is not None and not graph.unchanged and graph.version != version:
-                    version, changed = graph.version, True
-                    await _call(on_graph, graph)
-                    for request in standing:
-                        await self._standing_plan(request, on_plan)
+                version = await self.refresh(version, on_graph=on_graph, standing=standing, on_plan=on_plan)
             except ReplyError as exc:
                 log.warning("%s answered something that is not a graph: %s", self.keys.graph, exc)
             except Exception as exc:  # the bus may be down a while; try again at the next poll
                 log.warning("graph refresh failed: %s", exc)
             try:
-                await _call(after_poll, changed)
+                await _call(after_poll, version != before)
             except Exception as exc:
                 log.warning("%s failed: %s", getattr(after_poll, "__name__", "after_poll"), exc)
             with contextlib.suppress(TimeoutError):
@@ -192,6 +216,21 @@ def _describe(request: Mapping[str, object]) -> str:
     return ";".join(f"{k}={v}" for k, v in request.items())
 
 
+def parse_standing(texts: Sequence[str] | None) -> list[dict[str, object]]:
+    """``--plan START:GOAL`` options as plan requests; ValueError with one line for a malformed one.
+
+    >>> parse_standing(["3:17"])
+    [{'start': '3', 'goal': '17'}]
+    """
+    requests: list[dict[str, object]] = []
+    for text in texts or []:
+        start, sep, goal = text.partition(":")
+        if not sep or not start or not goal:
+            raise ValueError(f"--plan takes START:GOAL keyframe ids, got {text[:40]!r}")
+        requests.append({"start": start, "goal": goal})
+    return requests
+
+
 # --- the tools' --namespace ------------------------------------------------------------------------
 
 
@@ -213,4 +252,4 @@ def keyspace_from_args(args: argparse.Namespace) -> KeySpace:
     return KeySpace(getattr(args, "bus_namespace", PREFIX))
 
 
-__all__ = ["PlanError", "PlannerClient", "Status", "add_namespace_argument", "keyspace_from_args"]
+__all__ = ["PlanError", "PlannerClient", "Status", "add_namespace_argument", "keyspace_from_args", "parse_standing"]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import subprocess
@@ -24,9 +25,9 @@ import sys
 import time
 from pathlib import Path
 
-from mopp.cli import format_plan_table, plan_selector
+from mopp.cli import format_plan_table
+from mopp.client import PlanError, PlannerClient
 from services.planner.graph import cost_graph_from_json
-from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
 from shared.log import fields, setup_logging
@@ -132,28 +133,30 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
             return 1
         timings["replay_s"] = time.perf_counter() - t1
         bus = await Bus.open(BusConfig(connect=[endpoint]))
+        client = PlannerClient(bus)
+        by_passes = None
         try:
             t2 = time.perf_counter()
-            graph = await wait_for_complete_map(bus, log, args.timeout)
+            graph = await wait_for_complete_map(client, log, args.timeout)
             timings["map_complete_after_replay_s"] = time.perf_counter() - t2
             (out / "graph.json").write_text(json.dumps(graph, indent=1))
             start, goal = (args.start, args.goal) if args.start is not None and args.goal is not None \
                 else choose_query(graph)
             t3 = time.perf_counter()
-            replies = await bus.get(plan_selector(str(start), str(goal)), timeout=30.0)
+            reply = await client.plan({"start": start, "goal": goal}, timeout_s=30.0)
             timings["plan_round_trip_s"] = time.perf_counter() - t3
-            keyframe_replies = await bus.get(plan_selector(str(start), str(goal), layer="keyframes"), timeout=60.0)
+            with contextlib.suppress(PlanError):
+                by_passes = await client.plan({"start": start, "goal": goal, "layer": "keyframes"}, timeout_s=60.0)
+        except PlanError as exc:
+            print(f"mopp demo: the planner did not answer: {exc}", file=sys.stderr)
+            return 1
         finally:
             bus.close()
-        if not replies or not replies[0].ok:
-            print(f"mopp demo: the planner did not answer: {replies[0].text() if replies else 'no reply'}",
-                  file=sys.stderr)
-            return 1
-        plan = replies[0].json()
+        plan = json.loads(reply.payload) if reply.payload else reply.to_json()
         (out / "plan.json").write_text(json.dumps(plan, indent=1))
         print(format_plan_table(plan))
-        if keyframe_replies and keyframe_replies[0].ok:
-            by_passes = keyframe_replies[0].json()
+        if by_passes is not None:
+            by_passes = json.loads(by_passes.payload) if by_passes.payload else by_passes.to_json()
             (out / "plan-keyframes.json").write_text(json.dumps(by_passes, indent=1))
             print(f"(the keyframe log of passes, layer=keyframes, gives {len(by_passes['paths'])} Pareto paths "
                   f"for the same query; the place map gives {len(plan['paths'])})")
@@ -216,19 +219,19 @@ async def keep_web_open(endpoint: str, port: int | None) -> None:
     await task
 
 
-async def wait_for_complete_map(bus: Bus, log, timeout: float) -> dict:
+async def wait_for_complete_map(client: PlannerClient, log, timeout: float) -> dict:
     """Poll ``mopp/graph`` until SLAM's final poses arrived and every odometry edge has counts."""
     deadline = time.monotonic() + timeout
-    last_version, stable_since = None, time.monotonic()
+    graph: dict | None = None
+    version, stable_since = None, time.monotonic()
     while True:
-        replies = await bus.get(keys.GRAPH, timeout=10.0)
-        graph = replies[0].json() if replies and replies[0].ok else None
+        changed = await client.changed_graph(version)
+        if changed is not None:
+            graph, version, stable_since = changed.body, changed.version, time.monotonic()
         if graph is not None:
             odometry = [e for e in graph["edges"] if e["kind"] == "odometry"]
             pending = sum(not e["counts_known"] for e in odometry)
-            final = await slam_finished(bus)
-            if graph["version"] != last_version:
-                last_version, stable_since = graph["version"], time.monotonic()
+            final = await slam_finished(client)
             if final and odometry and pending == 0 and time.monotonic() - stable_since > 1.0:
                 log.info("map complete", extra=fields(keyframes=len(graph["nodes"]), edges=len(graph["edges"])))
                 return graph
@@ -237,11 +240,9 @@ async def wait_for_complete_map(bus: Bus, log, timeout: float) -> dict:
         await asyncio.sleep(0.5)
 
 
-async def slam_finished(bus: Bus) -> bool:
-    replies = await bus.get(keys.stats("slam"), timeout=5.0)
-    if not replies or not replies[0].ok:
-        return False
-    return replies[0].json().get("counters", {}).get("sequences_finished", 0) > 0
+async def slam_finished(client: PlannerClient) -> bool:
+    stats = (await client.stats("slam", timeout_s=5.0)).get("slam")
+    return stats is not None and stats.counters.get("sequences_finished", 0) > 0
 
 
 def map_summary(graph: dict) -> str:

@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mopp.client import PlannerClient, add_namespace_argument, keyspace_from_args
 from mopp.geodesy import Datum, DatumError, map_to_lonlat
-from shared import keys
 from shared.config import add_bus_arguments, bus_config_from_args
 from shared.runtime import run_async
 
@@ -208,19 +208,23 @@ def read_json(path: str, what: str) -> dict:
 
 async def fetch_graph(args: argparse.Namespace) -> dict:
     from shared.bus import Bus
+    from shared.plan import ReplyError
 
     config = bus_config_from_args(args)
     try:
         bus = await Bus.open(config)
     except Exception as exc:
         raise ExportError(f"cannot reach the router ({config.describe()}): {exc}") from None
+    client = PlannerClient(bus, keyspace_from_args(args))
     try:
-        replies = await bus.get(keys.GRAPH, timeout=args.timeout)
+        graph = await client.graph(timeout_s=args.timeout)
+    except ReplyError as exc:
+        raise ExportError(str(exc)) from None
     finally:
         bus.close()
-    if not replies or not replies[0].ok:
-        raise ExportError("no planner answered mopp/graph (is 'mopp up' running? or give --graph FILE)")
-    return replies[0].json()
+    if graph is None:
+        raise ExportError(f"no planner answered {client.keys.graph} (is 'mopp up' running? or give --graph FILE)")
+    return graph.body
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -233,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
                                         "heading clockwise from north)")
     parser.add_argument("--timeout", type=float, default=10.0)
     add_bus_arguments(parser)
+    add_namespace_argument(parser)
     return parser
 
 

@@ -15,7 +15,8 @@ show them without configuration:
 | ``/plan/result`` | JSON: the planner's reply | each answered plan |
 
 Plans are answered by the Foxglove service ``/mopp/plan`` (JSON request ``{"start": 3, "goal": 17}``,
-optionally ``objectives``, ``max_paths``, ``start_xy``/``goal_xy``; the reply is the planner's JSON), and
+optionally any other plan parameter of shared/plan.py: ``objectives``, ``max_paths``, ``start_xy``/``goal_xy``,
+``layer``, ``thin``, ...; the reply is the planner's JSON), and
 ``--plan START:GOAL`` asks a standing plan again whenever the map changes.
 
 Frames: the ``map`` frame of mopp/frames.py (z up: x forward, y left of the first camera).
@@ -34,12 +35,14 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
+from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args, parse_standing
 from mopp.frames import pose_to_map, to_map
-from shared import keys
 from shared.bus import Bus
 from shared.config import add_bus_arguments, bus_config_from_args
+from shared.keys import KeySpace
 from shared.log import setup_logging
 from shared.messages import KeyframeEvent, MessageError, PosesEvent, StereoFrame, decode
+from shared.plan import PLAN_PARAMETERS, GraphReply, PlanReply, plan_parameters
 from shared.runtime import open_tool_bus, run_async, stop_on_signals
 
 try:
@@ -57,7 +60,6 @@ PATH_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"
 VEHICLE_SIZE = {"car": (4.5, 1.8, 1.5), "truck": (8.0, 2.5, 3.2)}
 MAP_FRAME = "map"
 PLAN_SERVICE = "/mopp/plan"
-PLAN_PARAMETERS = ("start", "goal", "start_xy", "goal_xy", "objectives", "max_paths")
 # The planner's reply (services/planner/requests.py plan_reply), for the Raw Message and Plot panels.
 PLAN_JSON_SCHEMA = json.dumps({
     "type": "object",
@@ -67,32 +69,22 @@ PLAN_JSON_SCHEMA = json.dumps({
                        "nodes": {"type": "array", "items": {"type": "integer"}},
                        "cost": {"type": "array", "items": {"type": "number"}}}}},
                    "complete": {"type": "boolean"}, "reason": {"type": ["string", "null"]}}}).encode()
+# The request of the /mopp/plan service: every plan parameter (shared/plan.py), typed where it is not text.
+PLAN_REQUEST_FIELDS = {"start": {"type": "integer"}, "goal": {"type": "integer"}, "max_paths": {"type": "integer"},
+                       "all_paths": {"type": "boolean"}, "layer": {"type": "string", "enum": ["places", "keyframes"]},
+                       "thin": {"type": "integer"}}
 TOPICS = ("/camera/left", "/slam/pose", "/tf", "/slam/keyframes", "/map/scene", "/plan/paths", "/plan/result")
 
 
 def parse_plan_request(payload: bytes | str) -> dict[str, str]:
-    """The JSON body of a ``/mopp/plan`` service call -> selector parameters; ValueError says what is wrong."""
+    """The JSON body of a ``/mopp/plan`` service call -> plan parameters; ValueError says what is wrong."""
     try:
         body = json.loads(payload or b"{}")
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise ValueError('the request is not JSON; send e.g. {"start": 3, "goal": 17}') from None
     if not isinstance(body, dict):
         raise ValueError('the request must be a JSON object, e.g. {"start": 3, "goal": 17}')
-    unknown = sorted(set(body) - set(PLAN_PARAMETERS))
-    if unknown:
-        raise ValueError(f"unknown field(s) {', '.join(u[:40] for u in unknown[:5])}; use {', '.join(PLAN_PARAMETERS)}")
-    params = {}
-    for name, value in body.items():
-        if isinstance(value, list):
-            value = ",".join(str(v) for v in value)
-        params[name] = str(value)
-    return params
-
-
-def plan_selector(params: dict[str, str]) -> str:
-    from urllib.parse import quote
-
-    return f"{keys.PLAN}?" + ";".join(f"{k}={quote(params[k], safe=',.-')}" for k in PLAN_PARAMETERS if k in params)
+    return plan_parameters(body)
 
 
 def _colour(rgb: tuple[float, float, float], alpha: float = 1.0):
@@ -185,13 +177,16 @@ class FoxgloveBridge:
     """Logs MOPP's bus traffic onto Foxglove channels of ``context`` (a server, an MCAP file, or both)."""
 
     def __init__(self, bus: Bus, context, *, image_every: int = 1, jpeg_quality: int = 80, poll_s: float = 1.0,
-                 standing_plans: list[tuple[str, str]] | None = None) -> None:
+                 standing_plans: list[dict[str, object]] | None = None, keyspace: KeySpace | None = None) -> None:
         self.bus = bus
+        self.client = PlannerClient(bus, keyspace)
+        self.keys = self.client.keys
         self.image_every = max(1, image_every)
         self.jpeg_quality = jpeg_quality
         self.poll_s = poll_s
         self.standing_plans = standing_plans or []
         self.graph: dict | None = None
+        self.version: int | None = None
         self.counts = dict.fromkeys(TOPICS, 0)
         self.rejected = 0
         self.plan_hooks: list[Callable[[dict, dict | None], None]] = []  # (plan, graph): the ROS 2 bridge
@@ -231,9 +226,10 @@ class FoxgloveBridge:
             translation=fm.Vector3(x=position[0], y=position[1], z=position[2]),
             rotation=fm.Quaternion(x=quaternion[0], y=quaternion[1], z=quaternion[2], w=quaternion[3])), ns)
 
-    def on_graph(self, graph: dict) -> None:
+    def on_graph(self, reply: GraphReply) -> None:
         ns, stamp = _now()
-        self.graph = graph
+        graph = self.graph = reply.body
+        self.version = reply.version
         poses = [_pose(*pose_to_map(n["pose"])) for n in graph.get("nodes", []) if len(n.get("pose", [])) == 12]
         self._log(self.keyframes, "/slam/keyframes", fm.PosesInFrame(timestamp=stamp, frame_id=MAP_FRAME,
                                                                      poses=poses), ns)
@@ -253,16 +249,18 @@ class FoxgloveBridge:
 
     async def plan(self, params: dict[str, str]) -> dict:
         """Ask the planner, log the answer on /plan/paths and /plan/result; ValueError with its message."""
-        replies = await self.bus.get(plan_selector(params), timeout=30.0)
-        if not replies:
-            raise ValueError("no planner answered mopp/plan (is 'mopp up' running?)")
-        if not replies[0].ok:
-            raise ValueError(replies[0].text())
-        plan = replies[0].json()
+        try:
+            reply = await self.client.plan(params)
+        except PlanError as exc:
+            raise ValueError(exc.refused if exc.refused is not None else str(exc)) from None
         if self.graph is None:
             await self.refresh_graph()
+        plan = json.loads(reply.payload) if reply.payload else reply.to_json()
         self.on_plan(plan)
         return plan
+
+    def on_standing_plan(self, reply: PlanReply, _request: object) -> None:
+        self.on_plan(json.loads(reply.payload) if reply.payload else reply.to_json())
 
     def service_handler(self, loop: asyncio.AbstractEventLoop) -> Callable:
         """The ``/mopp/plan`` service handler; foxglove calls it on its own thread."""
@@ -275,19 +273,11 @@ class FoxgloveBridge:
     # --- running ------------------------------------------------------------------------------
 
     async def refresh_graph(self) -> bool:
-        replies = await self.bus.get(keys.GRAPH, timeout=5.0)
-        if not replies or not replies[0].ok:
-            return False
-        graph = replies[0].json()
-        if not isinstance(graph, dict) or (self.graph is not None and graph.get("version") == self.graph["version"]):
-            return False
-        self.on_graph(graph)
-        for start, goal in self.standing_plans:
-            try:
-                await self.plan({"start": start, "goal": goal})
-            except ValueError as exc:
-                log.warning("standing plan %s:%s refused: %s", start, goal, exc)
-        return True
+        """One poll of the map (mopp/client.py): on a new version, the map channels and the standing plans."""
+        before = self.version
+        await self.client.refresh(before, on_graph=self.on_graph, standing=self.standing_plans,
+                                  on_plan=self.on_standing_plan)
+        return self.version != before
 
     async def _pump(self, key: str, cls, handler, maxsize: int) -> None:
         inbox = self.bus.subscribe(key, maxsize=maxsize)
@@ -300,38 +290,19 @@ class FoxgloveBridge:
                 continue
             handler(message)
 
-    async def _poll(self, stop: asyncio.Event) -> None:
-        while not stop.is_set():
-            try:
-                await self.refresh_graph()
-            except Exception as exc:  # the bus may be down a while; try again at the next poll
-                log.warning("graph refresh failed: %s", exc)
-            try:
-                await asyncio.wait_for(stop.wait(), self.poll_s)
-            except TimeoutError:
-                pass
-
     async def run(self, stop: asyncio.Event) -> None:
-        tasks = [asyncio.ensure_future(self._pump(keys.CAMERA_STEREO, StereoFrame, self.on_frame, maxsize=4)),
-                 asyncio.ensure_future(self._pump(keys.SLAM_KEYFRAME, KeyframeEvent, self.on_keyframe, maxsize=0)),
-                 asyncio.ensure_future(self._pump(keys.SLAM_POSES, PosesEvent, lambda _m: None, maxsize=1)),
-                 asyncio.ensure_future(self._poll(stop))]
+        keys = self.keys
+        tasks = [asyncio.ensure_future(self._pump(keys.camera_stereo, StereoFrame, self.on_frame, maxsize=4)),
+                 asyncio.ensure_future(self._pump(keys.slam_keyframe, KeyframeEvent, self.on_keyframe, maxsize=0)),
+                 asyncio.ensure_future(self._pump(keys.slam_poses, PosesEvent, lambda _m: None, maxsize=1)),
+                 asyncio.ensure_future(self.client.watch(stop, on_graph=self.on_graph, standing=self.standing_plans,
+                                                         on_plan=self.on_standing_plan, poll_s=self.poll_s))]
         try:
             await stop.wait()
         finally:
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
-
-
-def parse_standing(texts: list[str] | None) -> list[tuple[str, str]]:
-    pairs = []
-    for text in texts or []:
-        start, sep, goal = text.partition(":")
-        if not sep or not start or not goal:
-            raise ValueError(f"--plan takes START:GOAL keyframe ids, got {text[:40]!r}")
-        pairs.append((start, goal))
-    return pairs
 
 
 def add_bridge_arguments(parser: argparse.ArgumentParser) -> None:
@@ -341,6 +312,7 @@ def add_bridge_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a standing plan, asked again whenever the map changes (repeatable)")
     parser.add_argument("--poll", type=float, default=1.0, help="seconds between map refreshes")
     add_bus_arguments(parser)
+    add_namespace_argument(parser)
 
 
 def require_foxglove(prog: str) -> bool:
@@ -351,8 +323,8 @@ def require_foxglove(prog: str) -> bool:
 
 
 def plan_service(bridge: FoxgloveBridge, loop: asyncio.AbstractEventLoop):
-    schema = {"type": "object", "properties": {"start": {"type": "integer"}, "goal": {"type": "integer"},
-                                               "objectives": {"type": "string"}, "max_paths": {"type": "integer"}}}
+    schema = {"type": "object", "properties": {name: PLAN_REQUEST_FIELDS.get(name, {"type": "string"})
+                                               for name in PLAN_PARAMETERS}}
     request = foxglove.MessageSchema(encoding="json", schema=foxglove.Schema(
         name="mopp.PlanRequest", encoding="jsonschema", data=json.dumps(schema).encode()))
     response = foxglove.MessageSchema(encoding="json", schema=foxglove.Schema(
@@ -387,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
     return run_async(_serve(args, standing))
 
 
-async def _serve(args: argparse.Namespace, standing: list[tuple[str, str]]) -> int:
+async def _serve(args: argparse.Namespace, standing: list[dict[str, object]]) -> int:
     stop = stop_on_signals()
     bus = await open_tool_bus("mopp foxglove", bus_config_from_args(args))
     if bus is None:
@@ -402,7 +374,7 @@ async def _serve(args: argparse.Namespace, standing: list[tuple[str, str]]) -> i
         return 2
     context = foxglove.Context()
     bridge = FoxgloveBridge(bus, context, image_every=args.image_every, jpeg_quality=args.jpeg_quality,
-                            poll_s=args.poll, standing_plans=standing)
+                            poll_s=args.poll, standing_plans=standing, keyspace=keyspace_from_args(args))
     if ros2 is not None:
         bridge.plan_hooks.append(ros2.publish_plan)
     writer = foxglove.open_mcap(args.record, allow_overwrite=True, context=context) if args.record else None

@@ -15,8 +15,8 @@ import sys
 import time
 from pathlib import Path
 
-from mopp.foxglove_bridge import FoxgloveBridge, add_bridge_arguments, parse_standing, require_foxglove
-from shared import keys
+from mopp.client import keyspace_from_args, parse_standing
+from mopp.foxglove_bridge import FoxgloveBridge, add_bridge_arguments, require_foxglove
 from shared.bus import Bus
 from shared.config import bus_config_from_args
 from shared.log import setup_logging
@@ -79,20 +79,20 @@ def main(argv: list[str] | None = None) -> int:
     return run_async(_record(args, standing))
 
 
-async def _record(args: argparse.Namespace, standing: list[tuple[str, str]]) -> int:
+async def _record(args: argparse.Namespace, standing: list[dict[str, object]]) -> int:
     stop = stop_on_signals()
     bus = await open_tool_bus("mopp record", bus_config_from_args(args))
     if bus is None:
         return 1
     try:
         recorder = Recorder(bus, args.out, image_every=args.image_every, jpeg_quality=args.jpeg_quality,
-                            poll_s=args.poll, standing_plans=standing)
+                            poll_s=args.poll, standing_plans=standing, keyspace=keyspace_from_args(args))
     except Exception as exc:
         bus.close()
         print(f"mopp record: cannot write {args.out}: {exc}", file=sys.stderr)
         return 1
     ended = asyncio.Event()
-    end_inbox = bus.subscribe(keys.CAMERA_END)
+    end_inbox = bus.subscribe(recorder.bridge.keys.camera_end)
 
     async def watch_end() -> None:
         async for _sample in end_inbox:

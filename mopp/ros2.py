@@ -37,11 +37,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args, parse_standing
 from mopp.frames import pose_to_map, to_map
-from shared import keys
 from shared.bus import Bus
 from shared.config import add_bus_arguments, bus_config_from_args
+from shared.keys import KeySpace
 from shared.log import setup_logging
+from shared.plan import GraphReply, PlanReply
 from shared.runtime import open_tool_bus, run_async, stop_on_signals
 
 log = logging.getLogger("mopp.ros2")
@@ -215,8 +217,9 @@ class Ros2Bridge:
 
     def __init__(self, bus: Bus, *, domain: int = 0, prefix: str = "mopp", node: str = "mopp_bridge",
                  namespace: str = "/", path_topics: int = 8, map_every_s: float = 5.0, poll_s: float = 1.0,
-                 standing_plans: list[tuple[str, str]] | None = None) -> None:
+                 standing_plans: list[dict[str, object]] | None = None, keyspace: KeySpace | None = None) -> None:
         self.bus = bus
+        self.client = PlannerClient(bus, keyspace)
         self.messages = Messages()
         self.domain, self.prefix, self.node, self.namespace = domain, prefix.strip("/"), node, namespace
         self.map_every_s, self.poll_s = map_every_s, poll_s
@@ -224,6 +227,8 @@ class Ros2Bridge:
         self.zid = str(bus.session.info.zid())
         self.node_id = 0
         self.graph: dict | None = None
+        self.version: int | None = None
+        self.last_map = time.monotonic()
         self.counts = {"paths": 0, "maps": 0, "plans": 0}
         self.publishers: dict[str, Ros2Publisher] = {}
         self._zenoh_publishers: dict[str, object] = {}
@@ -271,42 +276,40 @@ class Ros2Bridge:
         self.counts["plans"] += 1
 
     async def ask(self, start: str, goal: str) -> dict | None:
-        replies = await self.bus.get(f"{keys.PLAN}?start={start};goal={goal}", timeout=30.0)
-        if not replies or not replies[0].ok:
-            log.warning("plan %s:%s not answered: %s", start, goal, replies[0].text() if replies else "no planner")
+        try:
+            reply = await self.client.plan({"start": start, "goal": goal})
+        except PlanError as exc:
+            log.warning("plan %s:%s not answered: %s", start, goal, exc)
             return None
-        plan = replies[0].json()
+        plan = reply.to_json()
         self.publish_plan(plan)
         return plan
 
-    async def refresh(self) -> bool:
-        replies = await self.bus.get(keys.GRAPH, timeout=5.0)
-        if not replies or not replies[0].ok:
-            return False
-        graph = replies[0].json()
-        if not isinstance(graph, dict) or (self.graph is not None and graph.get("version") == self.graph["version"]):
-            return False
-        self.graph = graph
+    def on_graph(self, reply: GraphReply) -> None:
+        self.graph, self.version = reply.body, reply.version
         self.publish_map()
-        for start, goal in self.standing_plans:
-            await self.ask(start, goal)
-        return True
+        self.last_map = time.monotonic()
+
+    def on_standing_plan(self, reply: PlanReply, _request: object) -> None:
+        self.publish_plan(reply.to_json())
+
+    def after_poll(self, changed: bool) -> None:
+        """A volatile topic gives a late subscriber nothing: resend the map every ``map_every_s``."""
+        if not changed and time.monotonic() - self.last_map >= self.map_every_s:
+            self.publish_map()
+            self.last_map = time.monotonic()
+
+    async def refresh(self) -> bool:
+        """One poll of the map (mopp/client.py): on a new version, the map and the standing plans."""
+        before = self.version
+        await self.client.refresh(before, on_graph=self.on_graph, standing=self.standing_plans,
+                                  on_plan=self.on_standing_plan)
+        return self.version != before
 
     async def run(self, stop: asyncio.Event) -> None:
-        last_map = time.monotonic()
-        while not stop.is_set():
-            try:
-                if await self.refresh():
-                    last_map = time.monotonic()
-                elif time.monotonic() - last_map >= self.map_every_s:
-                    self.publish_map()
-                    last_map = time.monotonic()
-            except Exception as exc:  # the router may be away for a while; keep the tokens, try again
-                log.warning("refresh failed: %s", exc)
-            try:
-                await asyncio.wait_for(stop.wait(), self.poll_s)
-            except TimeoutError:
-                pass
+        self.last_map = time.monotonic()
+        await self.client.watch(stop, on_graph=self.on_graph, standing=self.standing_plans,
+                                on_plan=self.on_standing_plan, after_poll=self.after_poll, poll_s=self.poll_s)
 
 
 def add_ros2_arguments(parser: argparse.ArgumentParser) -> None:
@@ -335,7 +338,7 @@ def bridge_from_args(bus: Bus, args: argparse.Namespace) -> Ros2Bridge | None:
     except ImportError:
         raise ValueError("--ros2 needs rosbags: pip install -e '.[ros2]'") from None
     check_options(args.ros2_domain, args.ros2_prefix)
-    bridge = Ros2Bridge(bus, domain=args.ros2_domain, prefix=args.ros2_prefix)
+    bridge = Ros2Bridge(bus, domain=args.ros2_domain, prefix=args.ros2_prefix, keyspace=keyspace_from_args(args))
     bridge.declare()
     return bridge
 
@@ -345,18 +348,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--domain", type=int, default=0, help="ROS_DOMAIN_ID (default 0)")
     parser.add_argument("--prefix", default="mopp", help="topic prefix (default %(default)s: /mopp/map, ...)")
     parser.add_argument("--node", default="mopp_bridge", help="ROS 2 node name (default %(default)s)")
-    parser.add_argument("--namespace", default="/", help="ROS 2 node namespace (default /)")
+    parser.add_argument("--node-namespace", default="/", help="ROS 2 node namespace (default /)")
     parser.add_argument("--path-topics", type=int, default=8, help="publish at most this many paths per plan")
     parser.add_argument("--map-every", type=float, default=5.0, help="resend the map every N seconds")
     parser.add_argument("--poll", type=float, default=1.0, help="seconds between map refreshes")
     parser.add_argument("--plan", action="append", metavar="START:GOAL", help="a standing plan (repeatable)")
     add_bus_arguments(parser)
+    add_namespace_argument(parser)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mopp.foxglove_bridge import parse_standing
-
     args = build_parser().parse_args(argv)
     try:
         import rosbags  # noqa: F401 - checked here so the error is one line
@@ -373,17 +375,17 @@ def main(argv: list[str] | None = None) -> int:
     return run_async(_main(args, standing))
 
 
-async def _main(args: argparse.Namespace, standing: list[tuple[str, str]]) -> int:
+async def _main(args: argparse.Namespace, standing: list[dict[str, object]]) -> int:
     stop = stop_on_signals()
     bus = await open_tool_bus("mopp ros2", bus_config_from_args(args))
     if bus is None:
         return 1
     try:
-        bridge = Ros2Bridge(bus, domain=args.domain, prefix=args.prefix, node=args.node, namespace=args.namespace,
-                            path_topics=args.path_topics, map_every_s=args.map_every, poll_s=args.poll,
-                            standing_plans=standing)
+        bridge = Ros2Bridge(bus, domain=args.domain, prefix=args.prefix, node=args.node,
+                            namespace=args.node_namespace, path_topics=args.path_topics, map_every_s=args.map_every,
+                            poll_s=args.poll, standing_plans=standing, keyspace=keyspace_from_args(args))
         bridge.declare()
-        print(f"ROS 2 node {args.namespace.rstrip('/')}/{args.node} (domain {args.domain}) publishing "
+        print(f"ROS 2 node {args.node_namespace.rstrip('/')}/{args.node} (domain {args.domain}) publishing "
               f"{bridge.map_topic} and {len(bridge.path_topics)} path topics; Ctrl-C stops", flush=True)
         await bridge.run(stop)
     finally:

@@ -14,8 +14,12 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import TypeVar
 
+import orjson
+
+from mopp.client import PlannerClient
 from shared.bus import Bus, BusReply
 from shared.config import BusConfig
+from shared.keys import KeySpace
 from shared.supervisor import Supervisor
 
 T = TypeVar("T")
@@ -32,8 +36,10 @@ class Stack:
     """Processes of one test; ``call`` runs a coroutine with a client Bus connected to them."""
 
     def __init__(self, services: list[str], endpoint: str, log_dir: Path,
-                 extra_args: dict[str, list[str]] | None = None, env: dict[str, str] | None = None) -> None:
+                 extra_args: dict[str, list[str]] | None = None, env: dict[str, str] | None = None,
+                 keyspace: KeySpace | None = None) -> None:
         self.endpoint = endpoint
+        self.keys = keyspace or KeySpace()
         self.log_dir = log_dir
         child_env = dict(os.environ, MOPP_ZENOH_CONNECT=endpoint, **(env or {}))
         self.supervisor = Supervisor.for_services(services, endpoint, logging.getLogger("test.stack"),
@@ -71,3 +77,23 @@ class Stack:
 
     def get(self, selector: str, timeout: float = 10.0, **kwargs) -> list[BusReply]:
         return self.call(lambda bus: bus.get(selector, timeout=timeout, **kwargs))
+
+    # --- the planner client (mopp/client.py) over a fresh session ------------------------------
+
+    def with_client(self, work: Callable[[PlannerClient], Awaitable[T]]) -> T:
+        return self.call(lambda bus: work(PlannerClient(bus, self.keys)))
+
+    def plan(self, request: dict[str, object], timeout: float = 30.0) -> dict:
+        """The planner's JSON reply to ``request``, as it sent it; raises mopp.client.PlanError."""
+        reply = self.with_client(lambda client: client.plan(request, timeout_s=timeout))
+        return orjson.loads(reply.payload) if reply.payload else reply.to_json()
+
+    def graph(self, timeout: float = 10.0) -> dict | None:
+        """The planner's map (None: no planner answered)."""
+        reply = self.with_client(lambda client: client.graph(timeout_s=timeout))
+        return None if reply is None else reply.body
+
+    def stats(self, service: str, timeout: float = 5.0) -> dict:
+        """The JSON counters one service answers (an empty dict when it did not)."""
+        replies = self.with_client(lambda client: client.stats(service, timeout_s=timeout))
+        return replies[service].to_json() if service in replies else {}

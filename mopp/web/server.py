@@ -10,8 +10,9 @@ HTTP (aiohttp, inside the same uvloop loop as the bus), all GET, bound to loopba
 
 - ``/`` the page, ``/static/*`` its script and style (shipped in the package; no CDN, no build step);
 - ``/api/graph`` the last graph (JSON), ``/api/status`` live services and counters;
-- ``/api/plan?start=S&goal=G[&objectives=..][&max_paths=N]`` (or ``start_xy``/``goal_xy``) the planner's
-  reply unchanged, 400 with the planner's message for a bad request, 503 when no planner answers;
+- ``/api/plan?start=S&goal=G[&objectives=..][&max_paths=N][&layer=..][&thin=N]`` (or ``start_xy``/``goal_xy``;
+  any parameter of shared/plan.py ``PLAN_PARAMETERS``) the planner's reply unchanged, 400 with the planner's
+  message for a bad request, 503 when no planner answers;
 - ``/ws`` a WebSocket that pushes ``{"type": "graph", "graph": ...}`` whenever the map's version changes
   and ``{"type": "status", ...}`` every poll. The page never writes anything to the bus.
 """
@@ -20,25 +21,24 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import ipaddress
 import logging
 import sys
 import time
 from importlib import resources
-from urllib.parse import quote
 
 import orjson
 from aiohttp import WSMsgType, web
 
-from shared import keys
+from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args
 from shared.bus import Bus
 from shared.config import BusConfig, add_bus_arguments, bus_config_from_args
+from shared.keys import KeySpace
 from shared.log import setup_logging
+from shared.plan import GraphReply, ReplyError, plan_selector
 from shared.runtime import run_async
 
 log = logging.getLogger("mopp.web")
-PLAN_PARAMETERS = ("start", "goal", "start_xy", "goal_xy", "objectives", "max_paths")
 STATIC_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html", ".svg": "image/svg+xml"}
 DEFAULT_PORT = 8321
 
@@ -47,14 +47,9 @@ class WebError(RuntimeError):
     """The page cannot be served (router unreachable, port taken); the message says which."""
 
 
-def plan_selector_from_query(query: dict[str, str]) -> str:
+def plan_selector_from_query(query: dict[str, str], keyspace: KeySpace | None = None) -> str:
     """``mopp/plan`` selector from the page's query string; unknown parameters are refused (ValueError)."""
-    unknown = sorted(set(query) - set(PLAN_PARAMETERS))
-    if unknown:
-        raise ValueError(f"unknown parameter(s) {', '.join(u[:40] for u in unknown[:5])}; "
-                         f"use {', '.join(PLAN_PARAMETERS)}")
-    params = [f"{name}={quote(query[name], safe=',.-')}" for name in PLAN_PARAMETERS if name in query]
-    return f"{keys.PLAN}?{';'.join(params)}"
+    return plan_selector((keyspace or KeySpace()).plan, query)
 
 
 def dumps(value: object) -> bytes:
@@ -64,11 +59,13 @@ def dumps(value: object) -> bytes:
 class LiveView:
     """What the page shows, kept fresh from the bus; every WebSocket gets each change."""
 
-    def __init__(self, bus: Bus, poll_s: float = 1.0, timeout_s: float = 5.0) -> None:
+    def __init__(self, bus: Bus, poll_s: float = 1.0, timeout_s: float = 5.0, keyspace: KeySpace | None = None) -> None:
         self.bus = bus
+        self.client = PlannerClient(bus, keyspace, timeout_s=timeout_s, plan_timeout_s=max(timeout_s, 30.0))
         self.poll_s = poll_s
         self.timeout_s = timeout_s
         self.graph: dict | None = None
+        self.version: int | None = None
         self.graph_bytes: bytes = b"null"
         self.status: dict = {"alive": [], "stats": {}, "stats_permitted": True, "updated": None}
         self.sockets: set[web.WebSocketResponse] = set()
@@ -77,62 +74,54 @@ class LiveView:
         self.plan_hooks: list = []
 
     async def refresh_graph(self) -> bool:
-        """Fetch ``mopp/graph``; True (and a push to every page) when its version changed."""
+        """Poll ``mopp/graph``; True (and a push to every page) when its version changed."""
         self.counters["graph_polls"] += 1
-        replies = await self.bus.get(keys.GRAPH, timeout=self.timeout_s)
-        if not replies or not replies[0].ok:
-            return False
         try:
-            graph = replies[0].json()
-        except orjson.JSONDecodeError:
-            log.warning("mopp/graph answered something that is not JSON; ignored")
+            graph = await self.client.changed_graph(self.version)
+        except ReplyError as exc:
+            log.warning("%s answered something that is not a graph (%s); ignored", self.client.keys.graph, exc)
             return False
-        if not isinstance(graph, dict):
-            return False
-        if self.graph is not None and graph.get("version") == self.graph.get("version"):
-            return False
-        self.graph, self.graph_bytes = graph, replies[0].payload
+        if graph is not None:
+            await self.on_graph(graph)
+        return graph is not None
+
+    async def on_graph(self, graph: GraphReply) -> None:
+        self.graph, self.version = graph.body, graph.version
+        self.graph_bytes = graph.payload or dumps(graph.body)
         self.counters["graph_updates"] += 1
         await self.broadcast(b'{"type":"graph","graph":' + self.graph_bytes + b"}")
-        return True
+
+    async def after_poll(self, _changed: bool) -> None:
+        self.counters["graph_polls"] += 1
+        await self.refresh_status()
 
     async def refresh_status(self) -> None:
-        alive = sorted(keys.service_of_alive_key(k) for k in await self.bus.alive_keys(keys.ALIVE_PATTERN,
-                                                                                       self.timeout_s))
-        stats, permitted = {}, False
-        for reply in await self.bus.get(keys.STATS_PATTERN, timeout=self.timeout_s, all_replies=True):
-            if reply.ok:
-                permitted = True
-                with contextlib.suppress(orjson.JSONDecodeError, AttributeError):
-                    body = reply.json()
-                    stats[body.get("service", reply.key)] = {
-                        "uptime_s": body.get("uptime_s"),
-                        "counters": {k: v for k, v in body.get("counters", {}).items() if ":" not in k}}
-        # No reply at all while services are alive: the access rules hide the counters from this user.
-        self.status = {"alive": alive, "stats": stats, "stats_permitted": permitted or not alive,
+        status = await self.client.status(self.timeout_s)
+        stats = {name: {"uptime_s": s.uptime_s, "counters": s.summary_counters()} for name, s in status.stats.items()}
+        self.status = {"alive": status.alive, "stats": stats, "stats_permitted": status.stats_permitted,
                        "updated": time.time(), "web": dict(self.counters)}
         await self.broadcast(dumps({"type": "status", **self.status}))
 
     async def plan(self, query: dict[str, str]) -> tuple[int, bytes]:
         """(HTTP status, body) for a plan request forwarded to the planner."""
         try:
-            selector = plan_selector_from_query(query)
+            self.client.plan_selector(query)
         except ValueError as exc:
             return 400, dumps({"error": str(exc)})
         self.counters["plans"] += 1
-        replies = await self.bus.get(selector, timeout=max(self.timeout_s, 30.0))
-        if not replies:
+        try:
+            plan = await self.client.plan(query)
+        except PlanError as exc:
             self.counters["plan_errors"] += 1
-            return 503, dumps({"error": "no planner answered mopp/plan (is 'mopp up' running?)"})
-        if not replies[0].ok:
-            self.counters["plan_errors"] += 1
-            return 400, dumps({"error": replies[0].text()})
+            if exc.refused is not None:
+                return 400, dumps({"error": exc.refused})
+            return 503, dumps({"error": str(exc)})
         for hook in self.plan_hooks:
             try:
-                hook(replies[0].json(), self.graph)
+                hook(plan.to_json(), self.graph)
             except Exception:
                 log.exception("plan hook failed")
-        return 200, replies[0].payload
+        return 200, plan.payload or dumps(plan.to_json())
 
     async def broadcast(self, message: bytes) -> None:
         text = message.decode()
@@ -143,15 +132,8 @@ class LiveView:
                 self.sockets.discard(socket)
 
     async def run(self, stop: asyncio.Event) -> None:
-        """Poll until ``stop``; a failed poll is logged once per kind and retried."""
-        while not stop.is_set():
-            for refresh in (self.refresh_graph, self.refresh_status):
-                try:
-                    await refresh()
-                except Exception as exc:  # the bus may be down for a while; the page keeps its last view
-                    log.warning("%s failed: %s", refresh.__name__, exc)
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), self.poll_s)
+        """Poll until ``stop`` (mopp/client.py ``watch``); a failed poll is logged and retried."""
+        await self.client.watch(stop, on_graph=self.on_graph, after_poll=self.after_poll, poll_s=self.poll_s)
 
 
 # --- HTTP handlers ----------------------------------------------------------------------------
@@ -214,7 +196,8 @@ def make_app(view: LiveView) -> web.Application:
 
 
 async def serve_web(config: BusConfig, host: str, port: int, stop: asyncio.Event, poll_s: float = 1.0,
-                    ready: asyncio.Future | None = None, args: argparse.Namespace | None = None) -> None:
+                    ready: asyncio.Future | None = None, args: argparse.Namespace | None = None,
+                    keyspace: KeySpace | None = None) -> None:
     """Open the bus, serve the page on ``host:port`` until ``stop``; ``ready`` gets the URL.
 
     Raises WebError (one line for the user) when the router or the port is not available.
@@ -223,7 +206,8 @@ async def serve_web(config: BusConfig, host: str, port: int, stop: asyncio.Event
         bus = await Bus.open(config)
     except Exception as exc:
         raise WebError(f"cannot reach the router ({config.describe()}): {exc}") from None
-    view = LiveView(bus, poll_s)
+    keyspace = keyspace or (keyspace_from_args(args) if args is not None else None)
+    view = LiveView(bus, poll_s, keyspace=keyspace)
     ros2 = attach_ros2(view, bus, args)
     runner = web.AppRunner(make_app(view), access_log=None)
     await runner.setup()
@@ -272,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port (default %(default)s; 0 = any)")
     parser.add_argument("--poll", type=float, default=1.0, help="seconds between map/status refreshes")
     add_bus_arguments(parser)
+    add_namespace_argument(parser)
     from mopp.ros2 import add_ros2_arguments
 
     add_ros2_arguments(parser)

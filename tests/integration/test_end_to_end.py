@@ -13,10 +13,10 @@ import time
 
 import pytest
 
-from mopp.cli import plan_selector
 from services.planner.graph import cost_graph_from_json
 from services.planner.pareto import pareto_paths
 from shared import keys
+from shared.plan import plan_selector
 from tests.conftest import require_shared
 
 pytestmark = pytest.mark.integration
@@ -45,7 +45,7 @@ def wait_for_map(stack, timeout: float = 90.0) -> dict:
 
 
 def assert_plan_matches_offline(stack, graph: dict, start: int, goal: int) -> dict:
-    (reply,) = stack.get(plan_selector(str(start), str(goal), layer="keyframes"), timeout=30)
+    (reply,) = stack.get(plan_selector(keys.PLAN, {"start": start, "goal": goal, "layer": "keyframes"}), timeout=30)
     assert reply.ok, reply.text()
     plan = reply.json()
     offline = pareto_paths(cost_graph_from_json(graph, plan["objectives"]), start, goal)

@@ -60,13 +60,13 @@ from pathlib import Path
 
 import pytest
 
-from mopp.cli import plan_selector
 from services.planner.graph import cost_graph_from_json
 from services.planner.pareto import pareto_paths
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
 from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, SlamStatus, decode
+from shared.plan import plan_selector
 from shared.runtime import read_frame_journal, to_intervals
 from shared.supervisor import Supervisor
 from tests.conftest import free_port, require_shared
@@ -259,15 +259,15 @@ async def run_replay(stack: SupervisedStack, clip: Clip, faults: list[str]) -> d
         record["done_s"] = round(time.monotonic() - started, 2)
         nodes = record["graph"]["nodes"]
         first_chain = chain_from(record["keyframes"], 0)
-        selector = plan_selector(str(nodes[0]["id"]), str(first_chain[-1]), layer="keyframes")
+        selector = plan_selector(keys.PLAN, {"start": nodes[0]["id"], "goal": first_chain[-1], "layer": "keyframes"})
         reply = (await bus.get(selector, timeout=30))[0]
         assert reply.ok, reply.text()
         record["plan"] = reply.json()
         if clip.kill_at is not None:  # plans from the first keyframe to every third one, to compare the runs
             record["plans"] = {}
             for goal in first_chain[3::3]:
-                answer = (await bus.get(plan_selector(str(nodes[0]["id"]), str(goal), layer="keyframes"),
-                                        timeout=30))[0]
+                request = {"start": nodes[0]["id"], "goal": goal, "layer": "keyframes"}
+                answer = (await bus.get(plan_selector(keys.PLAN, request), timeout=30))[0]
                 assert answer.ok, answer.text()
                 record["plans"][goal] = answer.json()
         record["statuses"] = list(statuses)

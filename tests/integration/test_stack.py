@@ -27,9 +27,9 @@ def mopp(*args: str, endpoint: str, timeout: float = 60) -> subprocess.Completed
 
 
 def stats_of(stack, service: str) -> dict:
-    (reply,) = stack.get(keys.stats(service))
-    assert reply.ok, reply.text()
-    return reply.json()
+    stats = stack.stats(service)
+    assert stats, f"{service} did not answer its stats"
+    return stats
 
 
 def test_all_services_come_up_and_status_lists_them(make_stack, endpoint):

@@ -17,7 +17,6 @@ from pathlib import Path
 
 import pytest
 
-from mopp.cli import plan_selector
 from mopp.demo import choose_query
 from mopp.map_truth import distinct_truth, fused_truth_matches, map_totals
 from mopp.synth import cli as synth_cli
@@ -25,6 +24,7 @@ from mopp.synth.truth import edge_counts
 from services.planner.graph import cost_graph_from_json
 from services.planner.pareto import pareto_paths
 from shared import keys
+from shared.plan import plan_selector
 from tests.integration.test_end_to_end import SERVICES, assert_plan_matches_offline, replay, wait_for_map
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -104,7 +104,7 @@ def check_place_layer(stack, graph: dict, vehicles: dict, start: int, goal: int)
     matches = fused_truth_matches(graph, vehicles, radius=4.0)
     assert matches["landmarks_near_truth"] >= 0.6 * len(graph["vehicles"]), matches
     assert matches["truth_matched_twice"] <= 1, matches
-    (reply,) = stack.get(plan_selector(str(start), str(goal)), timeout=30)
+    (reply,) = stack.get(plan_selector(keys.PLAN, {"start": start, "goal": goal}), timeout=30)
     assert reply.ok, reply.text()
     plan = reply.json()
     assert plan["layer"] == "places"

@@ -12,9 +12,7 @@ async def open_bus(endpoint: str) -> Bus:
 
 
 def plan_of(stack: Stack, start: int, goal: int) -> dict:
-    replies = stack.get(f"mopp/plan?start={start};goal={goal}")
-    assert replies and replies[0].ok, replies
-    return replies[0].json()
+    return stack.plan({"start": start, "goal": goal})
 
 
 def pick_query(stack: Stack, candidates: range) -> tuple[int, int, dict]:

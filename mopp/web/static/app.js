@@ -127,12 +127,19 @@ function clearPlan() {
   state.hl = null;
 }
 
+// The planner's own parameters (shared/plan.py): the layer to plan on and, optionally, thinning.
+function planQuery(start, goal) {
+  const query = new URLSearchParams({ start, goal, layer: $("plan-layer").value });
+  if ($("plan-thin").value) query.set("thin", $("plan-thin").value);
+  return query.toString();
+}
+
 async function requestPlan(start, goal) {
   $("plan-info").textContent = `asking the planner for ${start} → ${goal}…`;
   $("plan-info").className = "";
   let response, body;
   try {
-    response = await fetch(`/api/plan?start=${start}&goal=${goal}`);
+    response = await fetch(`/api/plan?${planQuery(start, goal)}`);
     body = await response.json();
   } catch (error) {  // the mopp web process went away, or answered something that is not JSON
     $("plan-info").textContent = `no answer from the page's server (${error.message}); is mopp web running?`;
@@ -154,6 +161,8 @@ const formatCost = (v) => (Number.isInteger(v) ? String(v) : v.toFixed(2));
 function drawPlan(plan) {
   const paths = plan.paths || [];
   $("plan-info").textContent = `${paths.length} Pareto-optimal route(s) from ${plan.start} to ${plan.goal}` +
+    ` on the ${plan.layer || "keyframes"} layer` +
+    (plan.thinned_from != null ? ` (${paths.length} clearly different of ${plan.thinned_from})` : "") +
     ` (${plan.complete ? "complete" : "INCOMPLETE"}, ${plan.elapsed_ms} ms)` + (plan.reason ? `; ${plan.reason}` : "");
   $("plan-info").dataset.start = plan.start;
   $("plan-info").dataset.goal = plan.goal;
@@ -282,3 +291,8 @@ function connect() {
 $("map").addEventListener("click", onMapClick);
 for (const id of ["front-x", "front-y"]) $(id).addEventListener("change", () => state.plan && drawFront(state.plan));
 connect();
+
+// A new layer or thinning asks the shown plan again.
+for (const id of ["plan-layer", "plan-thin"]) {
+  $(id).addEventListener("change", () => { if (state.plan) requestPlan(state.plan.start, state.plan.goal); });
+}
