@@ -125,15 +125,17 @@ def detect_offline(graph, synth: Path, sequence: str, cache: Path) -> int:
             left, right = seq.read(i)
             closed += pipeline.add_frame(i, locate(detector.detect(left), left, right, camera))
         closed += pipeline.end_of_sequence(len(seq) - 1)
-        counts = [{"a": c.a, "b": c.b, "counts": c.counts, "sightings": [s.as_wire() for s in c.sightings]}
-                  for c in closed]
+        counts = [{"a": c.a, "b": c.b, "counts": c.counts,
+                   "sightings": [s.as_wire().to_wire() for s in c.sightings]} for c in closed]
         if pipeline.orphan_sightings and counts:
-            counts[-1]["sightings"] += [s.as_wire() for s in pipeline.orphan_sightings]
+            counts[-1]["sightings"] += [s.as_wire().to_wire() for s in pipeline.orphan_sightings]
         cache.write_text(json.dumps(counts))
     from services.planner.graph import Counts
+    from shared.messages import Sighting
 
     for item in counts:
-        graph.set_counts(item["a"], item["b"], Counts(item["counts"], 10**6, sightings=tuple(item["sightings"])))
+        sightings = tuple(Sighting.from_wire(s) for s in item["sightings"])
+        graph.set_counts(item["a"], item["b"], Counts(item["counts"], 10**6, sightings=sightings))
     return len(counts)
 
 

@@ -124,9 +124,28 @@ def _check_type(schema: str, name: str, value: Any, hint: Any) -> Any:
                 _check_type(schema, f"{name} key", k, key_t): _check_type(schema, f"{name}[{k!r}]", v, val_t)
                 for k, v in value.items()
             }
+    elif isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        if isinstance(value, dict):
+            return _nested(schema, name, value, hint)
     elif hint is Any:
         return value
     raise MessageError(f"{schema}: field {name!r} has type {type(value).__name__}, expected {hint}")
+
+
+def _nested(schema: str, name: str, value: dict, cls: type) -> Any:
+    """A sub-message (a dataclass inside a message, e.g. :class:`Sighting`): exact fields, each type-checked,
+    then its own ``validate(schema)``."""
+    fields = dataclasses.fields(cls)
+    names = [f.name for f in fields]
+    if set(value) != set(names):
+        raise MessageError(f"{schema}: {name} ({cls.__name__.lower()}) has keys {', '.join(names)}; "
+                           f"got {sorted(map(str, value))[:8]}")
+    hints = typing.get_type_hints(cls)
+    item = cls(**{f.name: _check_type(schema, f"{name}.{f.name}", value[f.name], hints[f.name]) for f in fields})
+    validate = getattr(item, "validate", None)
+    if validate is not None:
+        validate(schema)
+    return item
 
 
 def _require(condition: bool, schema: str, what: str) -> None:
@@ -365,6 +384,47 @@ class SlamStatus(Message):
 
 
 @dataclass
+class Sighting:
+    """One counted track of an :class:`EdgeCounts` (a sub-message: a msgpack map inside the message).
+
+    ``a -> b`` is the edge it was counted on, ``cls`` the class it was counted as, ``points`` its
+    camera-frame positions ``[frame, x, y, z]`` in metres, nearest first (services/detector/landmarks.py). The
+    planner makes landmarks of them (docs/places.md). On the wire it is the map ``{"track", "cls", "a", "b",
+    "points"}``, exactly as the untyped form was, so stored state stays readable.
+
+    >>> s = Sighting(4, "car", 0, 1, [[12, 1.5, 0.2, 9.0]])
+    >>> decode(EdgeCounts, EdgeCounts(0, 1, {"car": 1}, "tracked", 10, 0, sightings=[s]).encode()).sightings == [s]
+    True
+    """
+
+    track: int
+    cls: str
+    a: int
+    b: int
+    points: list[list[int | float]] = field(default_factory=list)
+
+    def validate(self, schema: str = "sighting") -> None:
+        _require(0 < len(self.cls) <= 32, schema, "sighting class must have 1-32 characters")
+        _require(len(self.points) <= MAX_SIGHTING_POINTS, schema,
+                 f"sighting points must be a list of at most {MAX_SIGHTING_POINTS}")
+        for point in self.points:
+            _require(isinstance(point, list) and len(point) == 4
+                     and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in point)
+                     and all(math.isfinite(v) for v in point), schema,
+                     "a sighting point is [frame, x, y, z] with finite numbers")
+
+    @classmethod
+    def from_wire(cls, item: object, schema: str = "sighting") -> Sighting:
+        """From its wire map (a JSON cache, a test); MessageError when it is not one."""
+        if not isinstance(item, dict):
+            raise MessageError(f"{schema}: a sighting must be a map, got {type(item).__name__}")
+        return _nested(schema, "sighting", item, cls)
+
+    def to_wire(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass
 class EdgeCounts(Message):
     """Vehicles counted along the odometry edge ``a -> b`` (see services/detector/counting.py).
 
@@ -384,38 +444,18 @@ class EdgeCounts(Message):
     detections: list[Any] | None = None
     first_frame: int = -1  # the frames the edge covers, inclusive (-1: not stated)
     last_frame: int = -1
-    # Counted tracks that ended on this edge's frames, each ``{"track": int, "cls": str, "a": int, "b": int,
-    # "points": [[frame, x, y, z], ...]}``: the edge a -> b it was counted on and camera-frame points in
-    # metres (services/detector/landmarks.py). The planner makes landmarks of them (docs/places.md).
-    sightings: list[dict[str, Any]] = field(default_factory=list)
+    # Counted tracks that ended on this edge's frames (:class:`Sighting`).
+    sightings: list[Sighting] = field(default_factory=list)
 
     def validate(self) -> None:
         _require(len(self.sightings) <= MAX_SIGHTINGS, self.SCHEMA, f"at most {MAX_SIGHTINGS} sightings")
         for item in self.sightings:
-            _check_sighting(self.SCHEMA, item)
+            item.validate(self.SCHEMA)
         _require(len(self.counts) <= MAX_CLASSES, self.SCHEMA, f"at most {MAX_CLASSES} classes, got {len(self.counts)}")
         _require(all(0 < len(name) <= 32 for name in self.counts), self.SCHEMA, "class names must have 1-32 characters")
         _require(all(v >= 0 for v in self.counts.values()), self.SCHEMA, "counts must be >= 0")
         _require(self.frames_processed >= 0 and self.frames_skipped >= 0, self.SCHEMA,
                  "frame counters must be >= 0")
-
-
-def _check_sighting(schema: str, item: dict) -> None:
-    """One sighting of :class:`EdgeCounts`: exact keys, integer ids, a short class name, finite points."""
-    _require(set(item) == {"track", "cls", "a", "b", "points"}, schema,
-             f"a sighting has keys track, cls, a, b, points; got {sorted(map(str, item))[:8]}")
-    _require(all(isinstance(item[k], int) and not isinstance(item[k], bool) for k in ("track", "a", "b")),
-             schema, "sighting track, a and b must be integers")
-    _require(isinstance(item["cls"], str) and 0 < len(item["cls"]) <= 32, schema,
-             "sighting class must have 1-32 characters")
-    points = item["points"]
-    _require(isinstance(points, list) and len(points) <= MAX_SIGHTING_POINTS, schema,
-             f"sighting points must be a list of at most {MAX_SIGHTING_POINTS}")
-    for point in points:
-        _require(isinstance(point, list) and len(point) == 4
-                 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in point)
-                 and all(math.isfinite(v) for v in point), schema,
-                 "a sighting point is [frame, x, y, z] with finite numbers")
 
 
 # --- late joiners ------------------------------------------------------------------------------
@@ -461,6 +501,6 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
 __all__ = [
     "ALL_MESSAGES", "Calibration", "CountsSnapshot", "EdgeCounts", "EndOfSequence", "GnssFix", "GraphSnapshot",
     "ImuSamples", "KeyframeEvent", "LoopEvent", "Message",
-    "MessageError", "PosesEvent", "SlamStatus", "StereoFrame", "decode", "field", "pose_from_list",
+    "MessageError", "PosesEvent", "Sighting", "SlamStatus", "StereoFrame", "decode", "field", "pose_from_list",
     "pose_to_list",
 ]

@@ -10,6 +10,7 @@ import pytest
 from services.planner.graph import Counts, MapGraph, MapKeyframe
 from services.planner.places import PlaceGraph, PlaceSettings, contract_segments, heading_of
 from services.planner.requests import parse_plan_request, run_plan
+from shared.messages import Sighting
 
 
 def drive(graph: PlaceGraph, first_id: int, points, heading) -> list[int]:
@@ -160,8 +161,8 @@ def two_pass_map(car_sightings: bool = True) -> MapGraph:
         graph.set_counts(a, a + 1, Counts({"car": 0, "truck": 0}, 0))
     # The car at (5, 30) seen on frame 85 (pass 1, edge 8-9) and frame 295 (pass 2, edge 29-30), as the
     # detector reports it: the near surface, 1.8 m short of the centre along the viewing ray.
-    up = {"track": 1, "cls": "car", "a": 8, "b": 9, "points": [seen_from(graph, 85, (5.0, 30.0))]}
-    back = {"track": 2, "cls": "car", "a": 29, "b": 30, "points": [seen_from(graph, 295, (5.0, 30.0))]}
+    up = Sighting(1, "car", 8, 9, [seen_from(graph, 85, (5.0, 30.0))])
+    back = Sighting(2, "car", 29, 30, [seen_from(graph, 295, (5.0, 30.0))])
     graph.set_counts(8, 9, Counts({"car": 1, "truck": 0}, 1, sightings=(up,) if car_sightings else ()))
     if car_sightings:
         graph.set_counts(29, 30, Counts({"car": 1, "truck": 0}, 1, sightings=(back,)))

@@ -31,6 +31,7 @@ import numpy as np
 
 from services.detector.tracking import BoxDetection, Track, TrackingStep
 from shared.camera import StereoCamera
+from shared.messages import Sighting as WireSighting
 
 PATCH_FRACTION = 0.5  # of the box width and height, centred
 MIN_PATCH = 6  # pixels; smaller boxes are too far for a useful depth
@@ -71,9 +72,10 @@ class Sighting:
     b: int
     points: tuple[tuple[int, float, float, float], ...]
 
-    def as_wire(self) -> dict:
-        return {"track": self.track, "cls": self.cls, "a": self.a, "b": self.b,
-                "points": [[int(f), round(x, 3), round(y, 3), round(z, 3)] for f, x, y, z in self.points]}
+    def as_wire(self) -> WireSighting:
+        """The typed sub-message of ``EdgeCounts.sightings`` (shared/messages.py), points rounded to mm."""
+        return WireSighting(self.track, self.cls, self.a, self.b,
+                            [[int(f), round(x, 3), round(y, 3), round(z, 3)] for f, x, y, z in self.points])
 
 
 def box_point(left: np.ndarray, right: np.ndarray, box: Sequence[float],

@@ -32,6 +32,7 @@ from scipy.spatial import cKDTree
 
 from services.planner.costgraph import CostGraph
 from services.planner.place_layer import PlaceLayer
+from shared.messages import Sighting
 
 DEFAULT_CLASSES = ("car", "truck")
 DISTANCE = "distance"
@@ -66,7 +67,7 @@ class Counts:
     rule: str = ""
     frames_processed: int = 0
     frames_skipped: int = 0
-    sightings: tuple = ()  # EdgeCounts.sightings: the counted objects, for the place layer's landmarks
+    sightings: tuple[Sighting, ...] = ()  # EdgeCounts.sightings: the counted objects, for the landmarks
 
 
 @dataclass

@@ -47,6 +47,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from shared.messages import Sighting
+
 GROUND = (0, 2)  # x and z: the ground plane of the first camera (y points down)
 VEHICLES = frozenset({"car", "truck", "bus"})  # classes that fuse with each other (module docstring)
 
@@ -75,10 +77,10 @@ class SightingRecord:
     points: tuple[tuple[int, float, float, float], ...]
 
     @classmethod
-    def from_wire(cls, item: Mapping) -> SightingRecord:
-        """From one ``EdgeCounts.sightings`` item (validated by shared/messages.py)."""
-        return cls(int(item["track"]), str(item["cls"]), int(item["a"]), int(item["b"]),
-                   tuple((int(p[0]), float(p[1]), float(p[2]), float(p[3])) for p in item["points"]))
+    def from_wire(cls, item: Sighting) -> SightingRecord:
+        """From one ``EdgeCounts.sightings`` item (shared/messages.py ``Sighting``, validated there)."""
+        return cls(item.track, item.cls, item.a, item.b,
+                   tuple((int(p[0]), float(p[1]), float(p[2]), float(p[3])) for p in item.points))
 
     @property
     def first_frame(self) -> int:
