@@ -17,6 +17,7 @@ import asyncio
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
+from typing import Any
 from urllib.parse import unquote
 
 import orjson
@@ -51,6 +52,19 @@ class BusReply:
 
     def json(self) -> object:
         return orjson.loads(self.payload)
+
+
+def has_matching(publisher: zenoh.Publisher) -> bool:
+    """Whether some subscriber matches ``publisher``. Zenoh returns a ``MatchingStatus`` (its type stub says
+    ``bool``), so both are read."""
+    status: Any = publisher.matching_status
+    return bool(getattr(status, "matching", status))
+
+
+def _resolve_once(future: asyncio.Future, value: Any) -> None:
+    """Set ``future``'s result unless it is done (a query's end may race its timeout); runs on the loop."""
+    if not future.done():
+        future.set_result(value)
 
 
 class Parameters(dict):
@@ -204,7 +218,7 @@ class Bus:
     async def wait_matching(self, publisher: zenoh.Publisher, timeout: float = 5.0) -> bool:
         """Wait until some subscriber matches (the first message of a new publisher is lost otherwise)."""
         deadline = self.loop.time() + timeout
-        while not publisher.matching_status.matching:
+        while not has_matching(publisher):
             if self.loop.time() >= deadline:
                 return False
             await asyncio.sleep(0.02)
@@ -234,12 +248,12 @@ class Bus:
                 sample = reply.ok
                 replies.append(BusReply(True, sample.payload.to_bytes(), str(sample.key_expr),
                                         str(sample.encoding)))
-            else:
+            elif reply.err is not None:
                 replies.append(BusReply(False, reply.err.payload.to_bytes(), None, str(reply.err.encoding)))
 
         def on_done() -> None:
             if not loop.is_closed():
-                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(list(replies)))
+                loop.call_soon_threadsafe(_resolve_once, done, list(replies))
 
         consolidation = zenoh.ConsolidationMode.NONE if all_replies else None
         self.session.get(selector, zenoh.handlers.Callback(on_reply, on_done), payload=payload,
@@ -303,7 +317,7 @@ class Bus:
 
         def on_done() -> None:
             if not loop.is_closed():
-                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(sorted(set(keys))))
+                loop.call_soon_threadsafe(_resolve_once, done, sorted(set(keys)))
 
         self.session.liveliness().get(pattern, zenoh.handlers.Callback(on_reply, on_done), timeout=timeout)
         return await done

@@ -29,15 +29,16 @@ import signal
 import sys
 import time
 from collections import Counter
-from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
+from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine, Iterable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 import zenoh
 
 from shared import keys
-from shared.bus import Bus, Inbox, Received, Request
+from shared.bus import Bus, Inbox, Received, Request, has_matching
 from shared.config import BusConfig, add_bus_arguments, bus_config_from_args
 from shared.log import fields, setup_logging
 from shared.messages import Message, MessageError, decode
@@ -301,8 +302,8 @@ class ServiceContext:
             journal = Path(state_dir) / f"{self.name}.frames" if state_dir else None
             if journal is not None:
                 journal.parent.mkdir(parents=True, exist_ok=True)
-            self._frames = FrameRecord(journal)
-            self.stats_sources.append(lambda: {"frames_seen": self._frames.intervals})
+            frames = self._frames = FrameRecord(journal)
+            self.stats_sources.append(lambda: {"frames_seen": frames.intervals})
         self._frames.add(sequence, index)
 
     def spawn(self, coro: Awaitable, name: str) -> asyncio.Task:
@@ -334,7 +335,7 @@ class ServiceContext:
 
     def has_listeners(self, key: str) -> bool:
         publisher = self.publishers.get(key)
-        return publisher is None or bool(publisher.matching_status.matching)
+        return publisher is None or has_matching(publisher)
 
     async def wait_for_listeners(self, key: str, timeout: float) -> bool:
         """Wait until ``key`` has a subscriber: a new session's first messages can be lost behind a router
@@ -436,10 +437,12 @@ class ServiceContext:
                 continue
             try:
                 if item.items is None:
-                    await _call(item.handler, message)
+                    if item.handler is not None:
+                        await _call(item.handler, message)
                     total.applied += 1
                     continue
-                done = apply_items(message.items(), item.items, unknown_is_bad=False)
+                snapshot: Any = message  # a snapshot message (GraphSnapshot, CountsSnapshot): it has items()
+                done = apply_items(snapshot.items(), item.items, unknown_is_bad=False)
             except Exception as exc:
                 self.stats.count("handler_errors")
                 self.stats.error(f"{item.key}: {exc!r}")
@@ -451,6 +454,9 @@ class ServiceContext:
                 self.stats.error(f"{item.key}: {done.bad} bad item(s), e.g. {done.errors[-1]}")
             self.log.info("caught up", extra=fields(key=item.key, items=done.applied, bad=done.bad))
         return total
+
+    async def _catch_up_again(self, item: CatchUp) -> None:
+        await self.catch_up(item)
 
     def on_peer_return(self, services: tuple[str, ...], action: Callable[[], Awaitable[None]]) -> None:
         """Run ``action`` whenever one of ``services`` (or the router) declares its liveliness again.
@@ -491,19 +497,19 @@ class ServiceContext:
         for item in spec.listen:
             self.listen(item)
         for key, answer in spec.answers.items():
-            self.bus.serve(key, lambda request, answer=answer: _call(answer, request))
+            self.bus.serve(key, partial(_call, answer))
         if spec.stats is not None:
             self.stats_sources.append(spec.stats)
         if spec.start is not None:
             await spec.start()
-        for item in spec.streams:
-            self.stream(item)
+        for stream in spec.streams:
+            self.stream(stream)
         for name, task in spec.tasks.items():
             self.spawn(task(), name)
-        for item in spec.catch_up:
-            await self.catch_up(item)
-            if item.peers:
-                self.on_peer_return(item.peers, lambda item=item: self.catch_up(item))
+        for catch_up in spec.catch_up:
+            await self.catch_up(catch_up)
+            if catch_up.peers:
+                self.on_peer_return(catch_up.peers, partial(self._catch_up_again, catch_up))
         self.ready.set()
         try:
             if spec.main is not None:
@@ -594,7 +600,7 @@ async def open_tool_bus(prog: str, config: BusConfig) -> Bus | None:
         return None
 
 
-def run_async(main: Awaitable[int]) -> int:
+def run_async(main: Coroutine[Any, Any, int]) -> int:
     """Run a coroutine on uvloop (falls back to asyncio's loop where uvloop is missing)."""
     try:
         import uvloop

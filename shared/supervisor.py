@@ -240,7 +240,7 @@ class Supervisor:
 
     def stop_all(self, grace_s: float = 8.0) -> None:
         for child in reversed(self.children):
-            if child.running():
+            if child.running() and child.process is not None:
                 child.process.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + grace_s
         for child in reversed(self.children):
@@ -267,6 +267,7 @@ async def _open_bus(config: BusConfig) -> Bus | None:
     opened: asyncio.Future = loop.create_future()
 
     def work() -> None:
+        result: zenoh.Session | Exception
         try:
             result = zenoh.open(config.to_zenoh())
         except Exception as exc:  # noqa: BLE001 - any failure to open means "no router yet"
