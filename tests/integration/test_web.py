@@ -79,6 +79,21 @@ def test_plan_is_the_planners_reply_and_errors_are_400(map_stack) -> None:
     assert posted_status == 405  # read-only: nothing but GET
 
 
+def test_the_page_can_ask_for_a_layer_and_thinning(map_stack) -> None:
+    async def work(client, _view, _bus):
+        thinned = await client.get("/api/plan", params={"start": "16", "goal": "28", "layer": "keyframes", "thin": "2"})
+        bad = await client.get("/api/plan", params={"start": "3", "goal": "25", "thin": "0"})
+        page = await (await client.get("/")).text()
+        return thinned.status, await thinned.json(), bad.status, await bad.json(), page
+
+    status, plan, bad_status, bad, page = asyncio.run(with_client(map_stack.endpoint, work))
+    assert status == 200 and plan["layer"] == "keyframes"
+    complete = map_stack.plan({"start": 16, "goal": 28, "layer": "keyframes"})
+    assert len(plan["paths"]) <= 2 and plan["thinned_from"] == len(complete["paths"]) > 2
+    assert bad_status == 400 and "thin must be between 1 and" in bad["error"]
+    assert 'id="plan-layer"' in page and 'id="plan-thin"' in page
+
+
 def test_websocket_pushes_the_map_as_it_grows(map_stack) -> None:
     last = map_stack.events[-1]
 
