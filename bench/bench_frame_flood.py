@@ -34,6 +34,7 @@ import numpy as np
 import zenoh
 from tqdm import tqdm
 
+from mopp.client import PlannerClient
 from mopp.testing import Stack, free_port
 from shared import keys
 from shared.bus import Bus, Request
@@ -85,10 +86,10 @@ class Control:
 
 async def stats(bus: Bus, service: str) -> dict:
     try:
-        replies = await bus.get(keys.stats(service), timeout=5.0)
+        replies = await PlannerClient(bus).stats(service, timeout_s=5.0)
     except Exception:  # a loaded router may time out: the sample just lacks this service
         return {}
-    return replies[0].json().get("counters", {}) if replies and replies[0].ok else {}
+    return replies[service].counters if service in replies else {}
 
 
 async def sample(bus: Bus, pids: dict[str, int], began: float, sent: int) -> Sample:

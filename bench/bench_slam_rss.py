@@ -33,6 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from mopp.client import PlannerClient
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
@@ -74,8 +75,8 @@ def free_endpoint() -> str:
 
 
 async def slam_stats(bus: Bus) -> dict:
-    replies = await bus.get(keys.stats("slam"), timeout=2.0)
-    return replies[0].json() if replies and replies[0].ok else {}
+    stats = (await PlannerClient(bus).stats("slam", timeout_s=2.0)).get("slam")
+    return stats.to_json() if stats is not None else {}
 
 
 async def sample(supervisor: Supervisor, endpoint: str, every_s: float, log: logging.Logger) -> list[dict]:
