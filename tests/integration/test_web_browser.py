@@ -50,9 +50,9 @@ def web_url(map_stack):
         process.stdout.close()
 
 
-def mopp_plan_json(endpoint: str, start: int, goal: int) -> dict:
+def mopp_plan_json(endpoint: str, start: int, goal: int, *options: str) -> dict:
     done = subprocess.run([sys.executable, "-m", "mopp.cli", "plan", "--start", str(start), "--goal", str(goal),
-                           "--json", "--connect", endpoint], capture_output=True, text=True, timeout=60)
+                           *options, "--json", "--connect", endpoint], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout)
 
@@ -63,6 +63,8 @@ def shown(value: float) -> str:
 
 CENTRE = """(() => {{ const r = document.querySelector('#layer-nodes circle[data-id="{id}"]').getBoundingClientRect();
   return [r.left + r.width / 2, r.top + r.height / 2]; }})()"""
+CHOOSE = """(() => {{ const s = document.querySelector('#{id}'); s.value = '{value}';
+  s.dispatchEvent(new Event('change')); return s.value; }})()"""
 ROWS = """[...document.querySelectorAll('#routes tbody tr')].map(tr => ({
   cost: JSON.parse(tr.dataset.cost), nodes: JSON.parse(tr.dataset.nodes),
   cells: [...tr.querySelectorAll('td')].slice(1).map(td => td.textContent)}))"""
@@ -98,8 +100,16 @@ async def drive(chromium: str, url: str, profile, stack, start: int, goal: int, 
             " return p.length === 1 && f.length === 1 ? [p[0], f[0]] : null; })()")
         SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
         await browser.screenshot(SCREENSHOT)
+        # The plan options: the keyframe layer, then at most 3 clearly different routes, asked again at once.
+        await browser.evaluate(CHOOSE.format(id="plan-layer", value="keyframes"))
+        await browser.wait_for("document.querySelector('#plan-info').textContent.includes('on the keyframes layer')")
+        keyframe_rows = await browser.evaluate(ROWS)
+        await browser.evaluate(CHOOSE.format(id="plan-thin", value="3"))
+        await browser.wait_for("document.querySelector('#plan-info').textContent.includes('clearly different of')")
+        thinned_rows = await browser.evaluate(ROWS)
         return {"services": services, "rows": rows, "info": info, "paths_drawn": paths_drawn,
-                "front_points": front_points, "highlighted": highlighted, "console": browser.console}
+                "front_points": front_points, "highlighted": highlighted, "console": browser.console,
+                "keyframe_rows": keyframe_rows, "thinned_rows": thinned_rows}
 
 
 async def grow(endpoint: str, last: KeyframeEvent) -> None:
@@ -131,3 +141,8 @@ def test_two_clicks_give_the_route_table_of_mopp_plan(map_stack, web_url, chromi
     assert seen["paths_drawn"] == seen["front_points"] == len(expected["paths"])
     assert seen["highlighted"] == ["1", "1"]
     assert SCREENSHOT.stat().st_size > 10_000
+    by_keyframes = mopp_plan_json(map_stack.endpoint, start, goal, "--layer", "keyframes")
+    assert [row["nodes"] for row in seen["keyframe_rows"]] == [p["nodes"] for p in by_keyframes["paths"]]
+    thinned = mopp_plan_json(map_stack.endpoint, start, goal, "--layer", "keyframes", "--thin", "3")
+    assert [row["nodes"] for row in seen["thinned_rows"]] == [p["nodes"] for p in thinned["paths"]]
+    assert len(thinned["paths"]) <= 3 and thinned["thinned_from"] == len(by_keyframes["paths"])
