@@ -197,3 +197,15 @@ def test_record_until_end_stops_by_itself_after_the_replay(map_stack, frames_roo
         summary = mcap_reader.make_reader(stream).get_summary()
     counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
     assert counts["/camera/left"] >= 1 and counts["/map/scene"] >= 1
+
+
+def test_the_plan_service_takes_every_plan_parameter() -> None:
+    from mopp.foxglove_bridge import PLAN_REQUEST_FIELDS, parse_plan_request
+    from shared.plan import PLAN_PARAMETERS
+
+    body = b'{"start": 3, "goal": 17, "layer": "keyframes", "thin": 2, "objectives": ["distance", "car"]}'
+    assert parse_plan_request(body) == {"start": "3", "goal": "17", "objectives": "distance,car",
+                                        "layer": "keyframes", "thin": "2"}
+    with pytest.raises(ValueError, match="unknown parameter.*'colour'"):
+        parse_plan_request(b'{"start": 3, "goal": 17, "colour": "red"}')
+    assert set(PLAN_REQUEST_FIELDS) <= set(PLAN_PARAMETERS)
