@@ -105,6 +105,19 @@ def test_the_planner_builds_its_reply_through_the_contract():
         assert PlanReply.from_json(body).to_json() == body
 
 
+def test_the_planner_answers_since_its_version_with_just_the_version():
+    from services.planner.graph import GraphSettings, MapGraph, MapKeyframe
+    from services.planner.requests import PlanRequestError, graph_reply
+
+    graph = MapGraph(GraphSettings(proximity=False))
+    graph.add_keyframe(MapKeyframe(0, 0, 0.0, [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0.0]), None, 0.0)
+    version = graph.version
+    assert graph_reply(graph, {"since": str(version)}) == {"version": version, "unchanged": True}
+    assert graph_reply(graph, {"since": str(version - 1)}) == graph.to_json() == graph_reply(graph, {})
+    with pytest.raises(PlanRequestError, match="since must be a graph version"):
+        graph_reply(graph, {"since": "latest"})
+
+
 def test_graph_replies_full_and_unchanged():
     unchanged = GraphReply.from_json(GraphReply.unchanged_json(12))
     assert unchanged.unchanged and unchanged.version == 12 and unchanged.to_json() == {"version": 12,

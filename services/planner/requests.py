@@ -29,7 +29,7 @@ from services.planner.costgraph import CostGraph
 from services.planner.graph import MapGraph, UnknownObjectiveError
 from services.planner.pareto import ParetoResult, pareto_paths
 from services.planner.thinning import thin_routes
-from shared.plan import LAYERS, PLAN_PARAMETERS, PlanPath, PlanReply
+from shared.plan import LAYERS, PLAN_PARAMETERS, GraphReply, PlanPath, PlanReply, graph_since
 
 MAX_PATHS_LIMIT = 1_000_000
 QUOTE = 40  # characters of a bad value quoted back in an error message
@@ -153,6 +153,20 @@ def _position(text: str, name: str) -> tuple[float, float]:
     if not (math.isfinite(x) and math.isfinite(z)):  # 1e400 parses to inf
         raise PlanRequestError(f"{name} must be finite, got {_shown(text)}")
     return x, z
+
+
+def graph_reply(graph: MapGraph, params: Mapping[str, str]) -> dict:
+    """The answer to ``mopp/graph``: the whole map, or just its version when ``since`` names the current one
+    (a poll of an unchanged map is then nearly free; shared/plan.py ``GraphReply``). PlanRequestError for a
+    ``since`` that is not an integer.
+    """
+    try:
+        since = graph_since(params)
+    except ValueError as exc:
+        raise PlanRequestError(str(exc)) from None
+    if since is not None and since == graph.version:
+        return GraphReply.unchanged_json(since)
+    return graph.to_json()
 
 
 def run_plan(graph: MapGraph, request: PlanRequest, *, backend: str = "auto") -> dict:

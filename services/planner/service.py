@@ -14,13 +14,19 @@ import asyncio
 import time
 
 from services.planner.graph import GraphSettings
-from services.planner.requests import PlanRequestError, parse_plan_request, plan_reply, search, search_inputs
+from services.planner.requests import (
+    PlanRequestError,
+    graph_reply,
+    parse_plan_request,
+    plan_reply,
+    search,
+    search_inputs,
+)
 from services.planner.state import PlannerState
 from shared import keys
 from shared.bus import Request
 from shared.log import fields
 from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
-from shared.plan import GraphReply, graph_since
 from shared.runtime import CatchUp, Listen, ServiceContext, ServiceSpec, add_state_argument, open_store, run_service
 
 
@@ -66,14 +72,9 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
 
     def answer_graph(request: Request) -> None:
         try:
-            since = graph_since(request.parameters)
-        except ValueError as exc:
+            request.reply_json(graph_reply(state.graph, request.parameters))
+        except PlanRequestError as exc:
             request.reply_err(str(exc))
-            return
-        if since is not None and since == state.graph.version:  # a poll of an unchanged map: nearly free
-            request.reply_json(GraphReply.unchanged_json(since))
-        else:
-            request.reply_json(state.graph.to_json())
 
     # Compile (or load from numba's cache) the search core now, not on the first user's query.
     compile_s = await loop.run_in_executor(None, warm_up)
