@@ -199,6 +199,8 @@ async def _status(args) -> int:
         status = await PlannerClient(bus, keyspace_from_args(args)).status(args.timeout)
     finally:
         bus.close()
+    for reason in status.skipped:
+        print(f"mopp status: {reason}", file=sys.stderr)
     if args.json:
         print(json.dumps({"alive": status.alive, "stats": {k: v.to_json() for k, v in status.stats.items()}},
                          indent=2))

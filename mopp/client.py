@@ -58,6 +58,7 @@ class Status:
     alive: list[str]
     stats: dict[str, StatsReply] = field(default_factory=dict)
     stats_permitted: bool = True
+    skipped: list[str] = field(default_factory=list)  # why each unreadable stats reply was left out
 
     def to_json(self) -> dict[str, Any]:
         return {"alive": self.alive, "stats": {name: s.to_json() for name, s in self.stats.items()},
@@ -183,8 +184,13 @@ class PlannerClient:
         """The services whose liveliness token is on the bus, sorted."""
         return sorted(service_of_alive_key(k) for k in await self.bus.alive_keys(self.keys.alive_pattern, timeout_s))
 
-    async def stats(self, service: str | None = None, timeout_s: float = STATUS_TIMEOUT_S) -> dict[str, StatsReply]:
-        """The counters of every service (or of ``service``) that answered, by service name."""
+    async def stats(self, service: str | None = None, timeout_s: float = STATUS_TIMEOUT_S,
+                    skipped: list[str] | None = None) -> dict[str, StatsReply]:
+        """The counters of every service (or of ``service``) that answered, by service name.
+
+        Any client may answer a stats query: a reply that cannot be read is left out, and why (one line
+        naming its key) is appended to ``skipped`` (logged when no list is given).
+        """
         key = self.keys.stats(service) if service else self.keys.stats_pattern
         out: dict[str, StatsReply] = {}
         for reply in await self.bus.get(key, timeout=timeout_s, all_replies=True):
@@ -193,23 +199,28 @@ class PlannerClient:
             try:
                 stats = StatsReply.from_json(_json(reply, "stats reply"), key=reply.key)
             except ReplyError as exc:
-                log.warning("%s answered unreadable stats: %s", reply.key, exc)
+                reason = f"{str(reply.key)[:120]} answered unreadable stats ({exc}); skipped"
+                if skipped is None:
+                    log.warning("%s", reason)
+                else:
+                    skipped.append(reason)
                 continue
             out[stats.service] = stats
         return out
 
     async def status(self, timeout_s: float = STATUS_TIMEOUT_S) -> Status:
         alive = await self.alive(timeout_s)
-        stats = await self.stats(timeout_s=timeout_s)
+        skipped: list[str] = []
+        stats = await self.stats(timeout_s=timeout_s, skipped=skipped)
         # No reply at all while services are alive: the access rules hide the counters from this user.
-        return Status(alive, stats, bool(stats) or not alive)
+        return Status(alive, stats, bool(stats) or not alive, skipped)
 
 
 def _json(reply: BusReply, what: str) -> object:
     try:
         return orjson.loads(reply.payload)
-    except orjson.JSONDecodeError:
-        raise ReplyError(f"{what} from {reply.key or 'the bus'} is not JSON") from None
+    except orjson.JSONDecodeError:  # also not UTF-8, or nested past the parser's limit
+        raise ReplyError(f"{what} from {str(reply.key or 'the bus')[:120]} is not JSON") from None
 
 
 def _describe(request: Mapping[str, object]) -> str:

@@ -346,16 +346,21 @@ class StatsReply:
 
     @classmethod
     def from_json(cls, body: object, key: str | None = None) -> StatsReply:
+        """Any bus client may answer a stats query, so the reply is read defensively: counters that are not
+        plain values are dropped, and a reply that is not an object, or whose ``service`` or ``counters`` have
+        the wrong type, is a :class:`ReplyError`."""
         what = "stats reply"
         reply = dict(_mapping(body, what))
         service = reply.pop("service", None)
-        if not isinstance(service, str):
-            if key is None:
-                raise ReplyError(f"{what}: missing 'service'")
+        if service is None and key is not None:
             service = str(key).rsplit("/", 1)[-1]
+        if not isinstance(service, str) or not service:
+            raise ReplyError(f"{what}: 'service' must be a name, got {_shown(service)}")
         counters = reply.pop("counters", {})
         if not isinstance(counters, dict):
             raise ReplyError(f"{what}: counters must be an object")
+        counters = {str(k): v for k, v in counters.items() if isinstance(v, (int, float, str, bool, type(None)))}
+        service = service[:QUOTED * 3]
         pid, uptime = reply.pop("pid", None), reply.pop("uptime_s", None)
         return cls(service, pid if isinstance(pid, int) else None,
                    float(uptime) if isinstance(uptime, (int, float)) else None, counters, reply)

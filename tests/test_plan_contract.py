@@ -140,6 +140,10 @@ def test_stats_reply_keeps_what_the_service_adds():
     assert StatsReply.from_json({"counters": {}}, key="car1/stats/detector").service == "detector"
     with pytest.raises(ReplyError, match="counters must be an object"):
         StatsReply.from_json({"service": "slam", "counters": [1]})
+    with pytest.raises(ReplyError, match="'service' must be a name"):
+        StatsReply.from_json({"service": 7, "counters": {}}, key="mopp/stats/x")
+    odd = StatsReply.from_json({"service": "x", "counters": {"ok": 1, "nested": {"a": 1}, "list": [1]}})
+    assert odd.counters == {"ok": 1}, "only plain values are counters"
 
 
 # --- the typed sighting: same bytes as the untyped form ------------------------------------------

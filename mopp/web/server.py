@@ -72,6 +72,7 @@ class LiveView:
         self.counters = {"graph_polls": 0, "graph_updates": 0, "plans": 0, "plan_errors": 0}
         # Called with (plan, graph) for each plan the page got (the ROS 2 bridge of --ros2); failures are logged.
         self.plan_hooks: list = []
+        self.skipped: set[str] = set()  # the unreadable stats replies already logged
 
     async def refresh_graph(self) -> bool:
         """Poll ``mopp/graph``; True (and a push to every page) when its version changed."""
@@ -97,6 +98,9 @@ class LiveView:
 
     async def refresh_status(self) -> None:
         status = await self.client.status(self.timeout_s)
+        for reason in set(status.skipped) - self.skipped:  # each unreadable stats answerer named once
+            log.warning("%s", reason)
+        self.skipped |= set(status.skipped)
         stats = {name: {"uptime_s": s.uptime_s, "counters": s.summary_counters()} for name, s in status.stats.items()}
         self.status = {"alive": status.alive, "stats": stats, "stats_permitted": status.stats_permitted,
                        "updated": time.time(), "web": dict(self.counters)}

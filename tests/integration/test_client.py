@@ -119,3 +119,24 @@ def test_the_tools_namespace_option(map_stack) -> None:
     assert status.returncode == 1 and "no MOPP service is alive" in status.stdout
     wrong = mopp("status", "--namespace", "a*b", endpoint=map_stack.endpoint)
     assert wrong.returncode == 2 and "not a valid key prefix" in wrong.stderr and "Traceback" not in wrong.stderr
+
+
+def test_an_unreadable_stats_reply_is_one_line_and_the_rest_is_shown(map_stack) -> None:
+    """Any bus client may answer a stats query: ``mopp status`` names the bad one and lists the others."""
+    answers = {"evil": b"[1, 2]", "deep": b"[" * 5000 + b"]" * 5000, "odd": b'{"service": 7, "counters": {}}'}
+
+    async def work(bus):
+        for name, payload in answers.items():
+            async def answer(request, payload=payload):
+                request.reply(payload)
+
+            bus.serve(keys.stats(name), answer)
+        await asyncio.sleep(0.3)
+        return await asyncio.to_thread(mopp, "status", endpoint=map_stack.endpoint)
+
+    done = map_stack.call(work)
+    assert done.returncode == 0, done.stderr
+    assert "planner" in done.stdout and "Traceback" not in done.stderr
+    for name in answers:
+        assert f"mopp status: mopp/stats/{name} answered unreadable stats" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == len(answers), "one line each"
