@@ -322,7 +322,7 @@ async def _plan(args) -> int:
         bus.close()
     if args.json:
         # the reply as the planner sent it, whatever fields it adds (the same JSON as a raw z_get)
-        print(json.dumps(json.loads(plan.payload) if plan.payload else plan.to_json(), indent=2))
+        print(json.dumps(plan.as_sent(), indent=2))
     else:
         print(format_plan_table(plan.to_json(), None if args.all else DEFAULT_ROUTES))
         print(f"(round trip {1000 * (time.perf_counter() - started):.1f} ms)")

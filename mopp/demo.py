@@ -152,13 +152,12 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
             return 1
         finally:
             bus.close()
-        plan = json.loads(reply.payload) if reply.payload else reply.to_json()
+        plan = reply.as_sent()
         (out / "plan.json").write_text(json.dumps(plan, indent=1))
         print(format_plan_table(plan))
         if by_passes is not None:
-            by_passes = json.loads(by_passes.payload) if by_passes.payload else by_passes.to_json()
-            (out / "plan-keyframes.json").write_text(json.dumps(by_passes, indent=1))
-            print(f"(the keyframe log of passes, layer=keyframes, gives {len(by_passes['paths'])} Pareto paths "
+            (out / "plan-keyframes.json").write_text(json.dumps(by_passes.as_sent(), indent=1))
+            print(f"(the keyframe log of passes, layer=keyframes, gives {len(by_passes.paths)} Pareto paths "
                   f"for the same query; the place map gives {len(plan['paths'])})")
         print(map_summary(graph))
         from services.planner.plot import draw_plan

@@ -255,12 +255,12 @@ class FoxgloveBridge:
             raise ValueError(exc.refused if exc.refused is not None else str(exc)) from None
         if self.graph is None:
             await self.refresh_graph()
-        plan = json.loads(reply.payload) if reply.payload else reply.to_json()
+        plan = reply.as_sent()
         self.on_plan(plan)
         return plan
 
     def on_standing_plan(self, reply: PlanReply, _request: object) -> None:
-        self.on_plan(json.loads(reply.payload) if reply.payload else reply.to_json())
+        self.on_plan(reply.as_sent())
 
     def service_handler(self, loop: asyncio.AbstractEventLoop) -> Callable:
         """The ``/mopp/plan`` service handler; foxglove calls it on its own thread."""

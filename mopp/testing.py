@@ -14,8 +14,6 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import TypeVar
 
-import orjson
-
 from mopp.client import PlannerClient
 from shared.bus import Bus, BusReply
 from shared.config import BusConfig
@@ -86,7 +84,7 @@ class Stack:
     def plan(self, request: dict[str, object], timeout: float = 30.0) -> dict:
         """The planner's JSON reply to ``request``, as it sent it; raises mopp.client.PlanError."""
         reply = self.with_client(lambda client: client.plan(request, timeout_s=timeout))
-        return orjson.loads(reply.payload) if reply.payload else reply.to_json()
+        return reply.as_sent()
 
     def graph(self, timeout: float = 10.0) -> dict | None:
         """The planner's map (None: no planner answered)."""

@@ -22,6 +22,7 @@ objectives, max_paths, all_paths, layer, thin
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -248,6 +249,11 @@ class PlanReply:
             graph=_mapping(reply.get("graph", {}), f"{what} graph"),
             elapsed_ms=float(reply.get("elapsed_ms", 0.0)), search_ms=float(reply.get("search_ms", 0.0)),
             labels_expanded=int(reply.get("labels_expanded", 0)), payload=payload)
+
+    def as_sent(self) -> dict[str, Any]:
+        """The reply as the planner sent it (every field, also those this build does not read), when a client
+        received it; else :meth:`to_json`. What ``mopp plan --json`` prints and the tools pass on."""
+        return json.loads(self.payload) if self.payload is not None else self.to_json()
 
     def to_json(self) -> dict[str, Any]:
         return {
