@@ -50,12 +50,12 @@ from mopp.map_truth import (
     true_street_graph,
     true_streets,
 )
-from services.planner.costgraph import CostGraph
-from services.planner.pareto import pareto_paths
-from services.planner.place_layer import PlaceLayer
-from services.planner.plot import draw_plan
+from mopp.plot import draw_plan
+from services.planner.map.place_layer import PlaceLayer
+from services.planner.map.state import PlannerState
 from services.planner.requests import parse_plan_request, run_plan
-from services.planner.state import PlannerState
+from services.planner.search.costgraph import CostGraph
+from services.planner.search.pareto import pareto_paths
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
@@ -130,7 +130,7 @@ def detect_offline(graph, synth: Path, sequence: str, cache: Path) -> int:
         if pipeline.orphan_sightings and counts:
             counts[-1]["sightings"] += [s.as_wire() for s in pipeline.orphan_sightings]
         cache.write_text(json.dumps(counts))
-    from services.planner.graph import Counts
+    from services.planner.map.graph import Counts
 
     for item in counts:
         graph.set_counts(item["a"], item["b"], Counts(item["counts"], 10**6, sightings=tuple(item["sightings"])))
@@ -156,7 +156,7 @@ def time_place_layer(graph) -> dict:
     layer = PlaceLayer()
     ids = sorted(graph.keyframes)
     prev_of = {b: a for a, b in graph.odometry}
-    from services.planner.places import heading_of
+    from services.planner.map.places import heading_of
 
     started = time.perf_counter()
     for kf_id in ids:

@@ -30,10 +30,10 @@ import threading
 import time
 from pathlib import Path
 
-from services.planner import pareto_core
-from services.planner.baseline import tung_chew
-from services.planner.costgraph import CostGraph, read_edges_csv
-from services.planner.pareto import pareto_paths
+from services.planner.search import compiled as pareto_core
+from services.planner.search.baseline import tung_chew
+from services.planner.search.costgraph import CostGraph, read_edges_csv
+from services.planner.search.pareto import pareto_paths
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -141,7 +141,7 @@ def time_tung_chew(graph: CostGraph, start: int, goal: int, cap: float) -> dict[
 
 def measure_jit() -> dict[str, float]:
     """warm_up() in fresh processes: with an empty numba cache (compile) and with the project's cache."""
-    code = "import time; t=time.perf_counter(); from services.planner import pareto_core; " \
+    code = "import time; t=time.perf_counter(); from services.planner.search import compiled as pareto_core; " \
            "pareto_core.warm_up(); print(time.perf_counter()-t)"
     out = {}
     with tempfile.TemporaryDirectory() as empty_cache:

@@ -32,8 +32,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "replay": ("services.replay.service", "main", "publish a KITTI-layout sequence on the bus"),
     "synth": ("mopp.synth.cli", "main", "render the synthetic town as a KITTI sequence"),
     "detect": ("services.detector.cli", "main", "detect vehicles in image files"),
-    "pareto": ("services.planner.edges_cli", "main", "Pareto paths on an edges.csv file, offline"),
-    "plot": ("services.planner.plot", "main", "draw the map, the Pareto paths and the front"),
+    "pareto": ("mopp.pareto_cli", "main", "Pareto paths on an edges.csv file, offline"),
+    "plot": ("mopp.plot", "main", "draw the map, the Pareto paths and the front"),
     "export": ("mopp.export", "main", "the map and plans as GeoJSON or GraphML"),
     "web": ("mopp.web.server", "main", "live map and planning page in the browser (loopback)"),
     "foxglove": ("mopp.foxglove_bridge", "main", "Foxglove WebSocket bridge (images, poses, map, paths)"),
@@ -250,8 +250,8 @@ def _escape(value: object) -> str:
 
 def format_plan_table(plan: dict, routes: int | None = DEFAULT_ROUTES) -> str:
     """The Pareto set of a plan reply as a text table: at most ``routes`` clearly different routes
-    (services/planner/thinning.py; None: every path), one row each."""
-    from services.planner.thinning import thin_routes
+    (services/planner/search/thinning.py; None: every path), one row each."""
+    from services.planner.search.thinning import thin_routes
 
     objectives = plan.get("objectives", [])
     paths = plan.get("paths", [])
@@ -338,7 +338,7 @@ async def _plan(args) -> int:
         print(format_plan_table(plan, None if args.all else DEFAULT_ROUTES))
         print(f"(round trip {1000 * (time.perf_counter() - started):.1f} ms)")
     if args.plot:
-        from services.planner.plot import draw_plan
+        from mopp.plot import draw_plan
 
         graph = graph_replies[0].json() if graph_replies and graph_replies[0].ok else None
         if graph is None:

@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 from mopp.cli import format_plan_table, plan_selector
-from services.planner.graph import cost_graph_from_json
+from services.planner.map.graph import cost_graph_from_json
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
@@ -78,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     # numba compiles the planner's core on the very first run (tens of seconds, then cached on disk):
     # do it alongside the rendering instead of inside the planner's start-up.
-    compiling = subprocess.Popen([sys.executable, "-c", "from services.planner.pareto_core import warm_up; warm_up()"])
+    warm_up = "from services.planner.search.compiled import warm_up; warm_up()"
+    compiling = subprocess.Popen([sys.executable, "-c", warm_up])
     root, sequence = (Path(args.kitti), args.sequence) if args.kitti else synthesise(args, log)
     timings["synthesis_s"] = time.perf_counter() - started
     compiling.wait()
@@ -158,7 +159,7 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
             print(f"(the keyframe log of passes, layer=keyframes, gives {len(by_passes['paths'])} Pareto paths "
                   f"for the same query; the place map gives {len(plan['paths'])})")
         print(map_summary(graph))
-        from services.planner.plot import draw_plan
+        from mopp.plot import draw_plan
 
         picture = draw_plan(graph, plan, out / "demo-plan.png")
         print(f"picture: {picture}")
@@ -265,7 +266,7 @@ def choose_query(graph: dict) -> tuple[int, int]:
     """
     import math
 
-    from services.planner.pareto import pareto_paths
+    from services.planner.search.pareto import pareto_paths
 
     layer = graph.get("places") or graph
     cost_graph = cost_graph_from_json(layer)

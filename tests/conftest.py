@@ -59,6 +59,6 @@ def compiled_planner_core():
     On a fresh clone the first compilation takes tens of seconds; paying it here keeps it out of the
     start-up deadlines of the integration tests.
     """
-    from services.planner.pareto_core import warm_up
+    from services.planner.search.compiled import warm_up
 
     warm_up()

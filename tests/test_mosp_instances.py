@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.planner.costgraph import CostGraph, read_edges_csv
-from services.planner.pareto import pareto_paths
+from services.planner.search.costgraph import CostGraph, read_edges_csv
+from services.planner.search.pareto import pareto_paths
 from tests.conftest import require_shared
 
 EXPECTED_SIZES = {

@@ -14,10 +14,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from services.planner import pareto_core
-from services.planner.baseline import tung_chew
-from services.planner.costgraph import CostGraph
-from services.planner.pareto import UNREACHABLE, ParetoResult, UnknownNodeError, pareto_paths
+from services.planner.search import compiled as pareto_core
+from services.planner.search.baseline import tung_chew
+from services.planner.search.costgraph import CostGraph
+from services.planner.search.pareto import UNREACHABLE, ParetoResult, UnknownNodeError, pareto_paths
 
 SETTINGS = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -99,7 +99,7 @@ def run_backend(name: str, graph: CostGraph, start: int, goal: int, **kwargs: ob
 def _compiled_variant(
     graph: CostGraph, start: int, goal: int, variant: str, **kwargs: object
 ) -> ParetoResult:
-    from services.planner import pareto
+    from services.planner.search import pareto
 
     s, t = graph.index_of(start), graph.index_of(goal)
     if s == t:

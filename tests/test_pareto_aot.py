@@ -11,8 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.planner import pareto_aot, pareto_core
-from services.planner.costgraph import CostGraph
+from services.planner.search import aot as pareto_aot
+from services.planner.search import compiled as pareto_core
+from services.planner.search.costgraph import CostGraph
 
 pytestmark = pytest.mark.slow
 
@@ -51,7 +52,7 @@ def test_same_answers_as_the_jit_kernels(aot_kernels: object, case: tuple[CostGr
     graph, start, goal = case
     if start == goal or (all_paths and variant != "generic"):
         return
-    from services.planner import pareto_kernels
+    from services.planner.search import kernels as pareto_kernels
 
     options = {"variant": variant, "all_paths": all_paths}
     assert run_with(aot_kernels, graph, start, goal, **options) == run_with(pareto_kernels, graph, start, goal,

@@ -1,4 +1,4 @@
-"""``mopp pareto`` (services.planner.edges_cli.main) on small edge files written by the tests."""
+"""``mopp pareto`` (mopp.pareto_cli.main) on small edge files written by the tests."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from services.planner.costgraph import EdgeFileError, read_edges_csv
-from services.planner.edges_cli import main
+from mopp.pareto_cli import main
+from services.planner.search.costgraph import EdgeFileError, read_edges_csv
 
 DIAMOND = """# n=5 m=5 k=3
 1,2,1,5,0

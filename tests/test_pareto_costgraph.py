@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.planner.costgraph import CostGraph, EdgeFileError, read_edges_csv
+from services.planner.search.costgraph import CostGraph, EdgeFileError, read_edges_csv
 
 
 def arcs_of(graph: CostGraph, reverse: bool = False) -> set[tuple[int, int, tuple[float, ...]]]:

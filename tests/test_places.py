@@ -1,4 +1,4 @@
-"""The place graph's merge rules (services/planner/places.py) and the place layer over a MapGraph."""
+"""The place graph's merge rules (services/planner/map/places.py) and the place layer over a MapGraph."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from services.planner.graph import Counts, MapGraph, MapKeyframe
-from services.planner.places import PlaceGraph, PlaceSettings, contract_segments, heading_of
+from services.planner.map.graph import Counts, MapGraph, MapKeyframe
+from services.planner.map.places import PlaceGraph, PlaceSettings, contract_segments, heading_of
 from services.planner.requests import parse_plan_request, run_plan
 
 
@@ -128,7 +128,7 @@ def level_pose(x: float, z: float, yaw: float) -> list[float]:
 
 def seen_from(graph: MapGraph, frame: int, world_xz: tuple[float, float]) -> list[float]:
     """The detector's point for a car centred at ``world_xz``, seen on ``frame`` (poses interpolated)."""
-    from services.planner.landmarks import PoseTrack
+    from services.planner.map.landmarks import PoseTrack
 
     track = PoseTrack((kf.frame_index, kf.pose) for kf in graph.keyframes.values())
     j = next(i for i, f in enumerate(track.frames) if f >= frame)
@@ -232,7 +232,7 @@ def test_graph_json_has_both_layers_and_vehicles():
 
 
 def test_vectorised_placement_equals_one_point_at_a_time():
-    from services.planner.landmarks import PoseTrack
+    from services.planner.map.landmarks import PoseTrack
 
     rng = np.random.default_rng(3)
     poses = [(10 * k, level_pose(float(k), float(2 * k), 0.3 * k)) for k in range(6)]
@@ -244,7 +244,7 @@ def test_vectorised_placement_equals_one_point_at_a_time():
 
 
 def test_edge_locator_vectorised_equals_one_by_one():
-    from services.planner.places import EdgeLocator
+    from services.planner.map.places import EdgeLocator
 
     rng = np.random.default_rng(5)
     centres = {i: (float(x), float(z)) for i, (x, z) in enumerate(rng.uniform(0, 100, (40, 2)))}

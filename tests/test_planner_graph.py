@@ -7,7 +7,7 @@ import re
 
 import pytest
 
-from services.planner.graph import Counts, GraphSettings, MapGraph, MapKeyframe
+from services.planner.map.graph import Counts, GraphSettings, MapGraph, MapKeyframe
 from services.planner.requests import PlanRequestError, parse_plan_request, run_plan
 from shared.bus import split_parameters
 

@@ -9,9 +9,9 @@ import sqlite3
 
 import pytest
 
-from services.planner.graph import GraphSettings
+from services.planner.map.graph import GraphSettings
+from services.planner.map.state import PlannerState
 from services.planner.requests import parse_plan_request, run_plan
-from services.planner.state import PlannerState
 from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
 from shared.runtime import apply_items
 from shared.store import MessageStore

@@ -25,10 +25,10 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from services.planner.costgraph import CostGraph
-from services.planner.graph import MapGraph, UnknownObjectiveError
-from services.planner.pareto import ParetoResult, pareto_paths
-from services.planner.thinning import thin_routes
+from services.planner.map.graph import MapGraph, UnknownObjectiveError
+from services.planner.search.costgraph import CostGraph
+from services.planner.search.pareto import ParetoResult, pareto_paths
+from services.planner.search.thinning import thin_routes
 
 MAX_PATHS_LIMIT = 1_000_000
 QUOTE = 40  # characters of a bad value quoted back in an error message

@@ -1,6 +1,6 @@
 """The planner service: keeps the map from SLAM and detector messages and answers plans.
 
-Wiring only: the state is services/planner/state.py, the map graph.py, requests/replies requests.py,
+Wiring only: the state is services/planner/map/state.py, the map graph.py, requests/replies requests.py,
 the search pareto.py. Subscribes to keyframes, loops, optimised poses and edge counts; catches up from
 ``mopp/slam/graph`` and ``mopp/detector/counts`` at start and when SLAM, the detector or the router
 return. Answers ``mopp/plan`` (JSON Pareto set, ``reply_err`` for bad requests) and ``mopp/graph``.
@@ -12,9 +12,9 @@ import argparse
 import asyncio
 import time
 
-from services.planner.graph import GraphSettings
+from services.planner.map.graph import GraphSettings
+from services.planner.map.state import PlannerState
 from services.planner.requests import PlanRequestError, parse_plan_request, plan_reply, search, search_inputs
-from services.planner.state import PlannerState
 from shared import keys
 from shared.bus import Request
 from shared.log import fields
@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 async def build(ctx: ServiceContext) -> ServiceSpec:
-    from services.planner.pareto_core import warm_up
+    from services.planner.search.compiled import warm_up
 
     args = ctx.args
     state = PlannerState(GraphSettings(proximity=not args.no_proximity, proximity_radius=args.proximity_radius,

@@ -14,8 +14,8 @@ import time
 import pytest
 
 from mopp.cli import plan_selector
-from services.planner.graph import cost_graph_from_json
-from services.planner.pareto import pareto_paths
+from services.planner.map.graph import cost_graph_from_json
+from services.planner.search.pareto import pareto_paths
 from shared import keys
 from tests.conftest import require_shared
 

@@ -61,8 +61,8 @@ from pathlib import Path
 import pytest
 
 from mopp.cli import plan_selector
-from services.planner.graph import cost_graph_from_json
-from services.planner.pareto import pareto_paths
+from services.planner.map.graph import cost_graph_from_json
+from services.planner.search.pareto import pareto_paths
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.planner.state import PlannerState
+from services.planner.map.state import PlannerState
 from shared import keys
 from shared.messages import KeyframeEvent
 from shared.store import MessageStore

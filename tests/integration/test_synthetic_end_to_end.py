@@ -22,8 +22,8 @@ from mopp.demo import choose_query
 from mopp.map_truth import distinct_truth, fused_truth_matches, map_totals
 from mopp.synth import cli as synth_cli
 from mopp.synth.truth import edge_counts
-from services.planner.graph import cost_graph_from_json
-from services.planner.pareto import pareto_paths
+from services.planner.map.graph import cost_graph_from_json
+from services.planner.search.pareto import pareto_paths
 from shared import keys
 from tests.integration.test_end_to_end import SERVICES, assert_plan_matches_offline, replay, wait_for_map
 

@@ -1,7 +1,7 @@
 """Exact multi-objective shortest paths: the complete Pareto set between two nodes.
 
 Public entry point: :func:`pareto_paths`. It dispatches to the numba core in
-:mod:`services.planner.pareto_core` (``backend="compiled"``) or to the plain-Python reference
+:mod:`services.planner.search.compiled` (``backend="compiled"``) or to the plain-Python reference
 implementation in this module (``backend="python"``), which is the test oracle for the compiled one.
 
 Definitions. A path's cost is the vector sum of its edges' costs. Cost ``a`` dominates ``b`` if ``a <= b``
@@ -27,7 +27,7 @@ from operator import itemgetter
 
 import numpy as np
 
-from services.planner.costgraph import CostGraph
+from services.planner.search.costgraph import CostGraph
 
 __all__ = [
     "BACKENDS",
@@ -254,7 +254,7 @@ def pareto_paths(
     Args:
         graph: the multi-objective graph (non-negative costs, see :class:`CostGraph`).
         start, goal: original node ids.
-        backend: ``"compiled"`` (numba core, :mod:`services.planner.pareto_core`), ``"python"`` (the
+        backend: ``"compiled"`` (numba core, :mod:`services.planner.search.compiled`), ``"python"`` (the
             reference in this module), or ``"auto"`` (compiled when numba imports, else python).
         all_paths: also return every other loopless path whose cost equals an efficient vector (paths
             that differ only in which of two identical parallel edges they use are reported once).
@@ -270,11 +270,11 @@ def pareto_paths(
         ValueError: unknown ``backend`` or ``max_paths < 1``.
 
     Algorithm: LTMOA* (Hernández et al., IJCAI 2023) with lazy truncated-front dominance checks; see
-    :func:`search_python` and :mod:`services.planner.pareto_core` (which adds O(1) dense staircase fronts
+    :func:`search_python` and :mod:`services.planner.search.compiled` (which adds O(1) dense staircase fronts
     when objectives 2..3 are small integers, and an O(1) bucket queue when all costs are integers).
 
     Example:
-        >>> from services.planner.costgraph import CostGraph
+        >>> from services.planner.search.costgraph import CostGraph
         >>> g = CostGraph.from_edges([(1, 2, (1, 5)), (2, 3, (1, 5)), (1, 3, (4, 0))], 2)
         >>> [(p.nodes, p.cost) for p in pareto_paths(g, 1, 3, backend="python").paths]
         [([1, 2, 3], (2.0, 10.0)), ([1, 3], (4.0, 0.0))]
@@ -298,9 +298,9 @@ def pareto_paths(
     # there the search runs to the end and the answer is truncated afterwards.
     limit = -1 if max_paths is None or all_paths else max_paths + 1
     if backend == "compiled":
-        from services.planner import pareto_core
+        from services.planner.search import compiled
 
-        run = pareto_core.search(graph, s, t, all_paths=all_paths, max_solutions=limit, original_ids=True)
+        run = compiled.search(graph, s, t, all_paths=all_paths, max_solutions=limit, original_ids=True)
         solutions, expanded, heuristic_s, used = run.solutions, run.labels_expanded, run.heuristic_s, run.kind
     else:
         th = time.perf_counter()

@@ -44,7 +44,7 @@ def path_colours(n: int) -> list:
 
 def highlighted_paths(plan: dict) -> list[int]:
     """Indices of the routes to draw in colour: all of them up to HIGHLIGHTED, else the thinned choice."""
-    from services.planner.thinning import thin_routes
+    from services.planner.search.thinning import thin_routes
 
     costs = [p["cost"] for p in plan["paths"]]
     return list(range(len(costs))) if len(costs) <= HIGHLIGHTED else thin_routes(costs, HIGHLIGHTED)

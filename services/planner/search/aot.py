@@ -7,13 +7,13 @@ time with ``numba.pycc`` is a plain CPython extension that needs only numpy at r
 
 Build (about a minute; rebuild after changing the kernels, a stale build is ignored)::
 
-    python -m services.planner.pareto_aot
+    python -m services.planner.search.aot
 
 It writes ``_pareto_aot.<platform>.so`` and ``_pareto_aot.json`` next to this file (neither is in git).
 The build exports every signature the JIT kernels are compiled for by
-:func:`services.planner.pareto_core.warm_up`, so both paths run the same code.
+:func:`services.planner.search.compiled.warm_up`, so both paths run the same code.
 
-Who uses it: :func:`services.planner.pareto_core.prefer_ahead_of_time` (called by ``mopp pareto``). The
+Who uses it: :func:`services.planner.search.compiled.prefer_ahead_of_time` (called by ``mopp pareto``). The
 planner service keeps the JIT kernels: it is long-lived, pays the start-up once, and runs searches in a
 worker thread, which needs the JIT kernels' ``nogil``.
 """
@@ -33,7 +33,7 @@ __all__ = ["MODULE", "build", "load", "stamp"]
 MODULE = "_pareto_aot"
 _HERE = Path(__file__).resolve().parent
 _INDEX = _HERE / f"{MODULE}.json"
-_SOURCES = ("pareto_kernels.py", "pareto_abi.py")
+_SOURCES = ("kernels.py", "abi.py")
 
 
 def stamp() -> str:
@@ -84,16 +84,16 @@ def build(out_dir: Path = _HERE) -> Path:
     from numba import types as nb_types
     from numba.pycc import CC
 
-    from services.planner import pareto_kernels
-    from services.planner.pareto_core import warm_up
+    from services.planner.search import kernels
+    from services.planner.search.compiled import warm_up
 
     warm_up()  # compiles (or loads) every signature the searches use
     cc = CC(MODULE)
     cc.output_dir = str(out_dir)
     cc.verbose = False
     index: dict[str, list[tuple[str, list[str | None]]]] = {}
-    for name in pareto_kernels.KERNELS:
-        dispatcher = getattr(pareto_kernels, name)
+    for name in kernels.KERNELS:
+        dispatcher = getattr(kernels, name)
         for number, signature in enumerate(dispatcher.nopython_signatures):
             export = f"{name}_{number}"
             cc.export(export, signature)(dispatcher.py_func)

@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from services.planner.costgraph import CostGraph
-from services.planner.place_layer import PlaceLayer
+from services.planner.map.place_layer import PlaceLayer
+from services.planner.search.costgraph import CostGraph
 
 DEFAULT_CLASSES = ("car", "truck")
 DISTANCE = "distance"

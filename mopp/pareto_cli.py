@@ -20,9 +20,9 @@ import json
 import sys
 from collections.abc import Sequence
 
-from services.planner import pareto_core
-from services.planner.costgraph import CostGraph, EdgeFileError, read_edge_file
-from services.planner.pareto import BACKENDS, ParetoResult, UnknownNodeError, pareto_paths
+from services.planner.search import compiled as pareto_core
+from services.planner.search.costgraph import CostGraph, EdgeFileError, read_edge_file
+from services.planner.search.pareto import BACKENDS, ParetoResult, UnknownNodeError, pareto_paths
 from shared import edgefile
 
 __all__ = ["main", "parse_objectives"]

@@ -1,6 +1,6 @@
 """The compiled exact multi-objective shortest path search: the Python side of the numba kernels.
 
-Same results as the reference :func:`services.planner.pareto.search_python`: LTMOA* (Hernández et al.,
+Same results as the reference :func:`services.planner.search.pareto.search_python`: LTMOA* (Hernández et al.,
 IJCAI 2023; per-objective Dijkstra lower bounds as a consistent heuristic, lazy truncated-front dominance
 checks at extraction, cheap checks at generation, no arc back to the parent's node). The method, and why
 the fronts are dense staircases, is written up in ``docs/planner-search.md``. :func:`search` picks one of
@@ -12,9 +12,9 @@ three variants automatically:
   staircase fronts plus a 4-ary lexicographic heap.
 * **generic** (any number of objectives, float costs, all-paths mode): linear-scan fronts, binary heap.
 
-The first two are one kernel (:func:`services.planner.pareto_kernels.search_staircase`) whose queue
+The first two are one kernel (:func:`services.planner.search.kernels.search_staircase`) whose queue
 follows from the type of objective 1; the third is
-:func:`services.planner.pareto_kernels.search_generic`. All keep only the expanded labels (node,
+:func:`services.planner.search.kernels.search_generic`. All keep only the expanded labels (node,
 parent) for path rebuilding by parent pointers; generated labels live only in the queue. A staircase or
 bucket array that would grow past its limit makes :func:`search` fall back to the next variant, so the
 answer is always exact.
@@ -38,8 +38,8 @@ from types import ModuleType, SimpleNamespace
 
 import numpy as np
 
-from services.planner import pareto_abi as abi
-from services.planner.costgraph import CostGraph
+from services.planner.search import abi
+from services.planner.search.costgraph import CostGraph
 
 __all__ = [
     "CoreRun",
@@ -69,7 +69,7 @@ _LABELS, _SOLUTIONS, _POOL, _QUEUE = range(4)
 
 @dataclass
 class CoreRun:
-    """What the compiled search returns to :func:`services.planner.pareto.pareto_paths`.
+    """What the compiled search returns to :func:`services.planner.search.pareto.pareto_paths`.
 
     ``solutions`` are ``(cost, node list)`` (dense indices, or node ids with ``original_ids``) in
     lexicographic cost order; ``search_s`` is the search plus path rebuilding inside numba (no
@@ -91,7 +91,7 @@ _ahead_of_time = False
 
 
 def prefer_ahead_of_time() -> None:
-    """Use the ahead-of-time build of the kernels when there is a fresh one (:mod:`.pareto_aot`).
+    """Use the ahead-of-time build of the kernels when there is a fresh one (:mod:`.aot`).
 
     For one-shot commands: the build needs no numba at run time, which saves a short command most of
     its run time. Its kernels hold the GIL, so a service keeps the JIT ones (the default).
@@ -108,11 +108,11 @@ def _kernels() -> ModuleType | SimpleNamespace:
     if not _loaded:
         kernels = None
         if _ahead_of_time and os.environ.get("MOPP_KERNELS", "").lower() != "jit":
-            from services.planner import pareto_aot
+            from services.planner.search import aot
 
-            kernels = pareto_aot.load()
+            kernels = aot.load()
         if kernels is None:
-            from services.planner import pareto_kernels as kernels
+            from services.planner.search import kernels
         _loaded.append(kernels)
     return _loaded[0]
 

@@ -1,6 +1,6 @@
 """The place layer of the map: places, segments and landmarks kept in step with the keyframe layer.
 
-:class:`PlaceLayer` follows a :class:`~services.planner.graph.MapGraph`: new keyframes and loops extend the
+:class:`PlaceLayer` follows a :class:`~services.planner.map.graph.MapGraph`: new keyframes and loops extend the
 place graph in place (only their neighbourhood changes); new optimised poses move every keyframe, so they
 rebuild it (measured: bench/bench_places.py). Costs per place edge (objectives ``distance`` + counted
 classes):
@@ -17,8 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.planner.costgraph import CostGraph
-from services.planner.landmarks import (
+from services.planner.map.landmarks import (
     Landmark,
     LandmarkSettings,
     PlacedSighting,
@@ -28,7 +27,7 @@ from services.planner.landmarks import (
     place_sightings,
     transient_counts,
 )
-from services.planner.places import (
+from services.planner.map.places import (
     EdgeLocator,
     PlaceEdge,
     PlaceGraph,
@@ -37,6 +36,7 @@ from services.planner.places import (
     contract_segments,
     heading_of,
 )
+from services.planner.search.costgraph import CostGraph
 
 DISTANCE = "distance"
 

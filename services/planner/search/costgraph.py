@@ -4,10 +4,10 @@
 (compressed sparse row) form: the arcs leaving dense node ``u`` are ``indptr[u]:indptr[u+1]`` with heads
 ``heads[a]`` and cost vectors ``costs[a, :]``. An undirected edge becomes two arcs. Parallel edges are kept
 (they can carry different cost vectors). Costs must be finite and non-negative, which every exact label
-setting algorithm in :mod:`services.planner.pareto` relies on.
+setting algorithm in :mod:`services.planner.search.pareto` relies on.
 
 The arrays are plain numpy (``int32`` indices, ``float64`` costs), so the numba core in
-:mod:`services.planner.pareto_core` can consume them directly.
+:mod:`services.planner.search.compiled` can consume them directly.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The numba kernels of the compiled Pareto search (the Python side is :mod:`services.planner.pareto_core`).
+"""The numba kernels of the compiled Pareto search (the Python side is :mod:`services.planner.search.compiled`).
 
 Two kernels, one per kind of front (the method: ``docs/planner-search.md``):
 
@@ -13,7 +13,7 @@ Two kernels, one per kind of front (the method: ``docs/planner-search.md``):
 
 Both are resumable and never reallocate an array (numba would then reference-count it on every use:
 atomic operations that took half the time). Before taking a label that might not fit, a kernel stores its
-counters in ``state`` (layout: :mod:`services.planner.pareto_abi`, shared by both) and the sizes it needs in
+counters in ``state`` (layout: :mod:`services.planner.search.abi`, shared by both) and the sizes it needs in
 ``state[S_NEED_POOL]``/``state[S_NEED_QUEUE]``, and returns :data:`GROW`; the caller grows the arrays and
 calls again. All functions release the GIL (``nogil=True``) and are cached on disk (``cache=True``).
 """
@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit, types
 from numba.extending import overload
 
-from services.planner.pareto_abi import (
+from services.planner.search.abi import (
     DONE,
     GROW,
     OVERFLOW,

@@ -1,8 +1,8 @@
 """How Python and the planner kernels talk: status codes and the layout of the resumable ``state`` array.
 
-Kept apart from :mod:`services.planner.pareto_kernels` (which imports numba) so that the Python side
+Kept apart from :mod:`services.planner.search.kernels` (which imports numba) so that the Python side
 can read them without loading numba, for instance when it runs the ahead-of-time build
-(:mod:`services.planner.pareto_aot`).
+(:mod:`services.planner.search.aot`).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 C. T. Tung and K. L. Chew, "A multicriteria Pareto-optimal path algorithm", European Journal of
 Operational Research 62 (1992) 203-209. Plain Python, kept to compare against the LTMOA* planner in
-:mod:`services.planner.pareto`; it is exact but slow (full-dimension, eager dominance checks).
+:mod:`services.planner.search.pareto`; it is exact but slow (full-dimension, eager dominance checks).
 
 Algorithm, in the reference work's terms:
 
@@ -23,8 +23,8 @@ import heapq
 import math
 import time
 
-from services.planner.costgraph import CostGraph
-from services.planner.pareto import ParetoPath, ParetoResult, UnknownNodeError, lower_bounds
+from services.planner.search.costgraph import CostGraph
+from services.planner.search.pareto import ParetoPath, ParetoResult, UnknownNodeError, lower_bounds
 
 __all__ = ["tung_chew"]
 
@@ -43,7 +43,7 @@ def tung_chew(graph: CostGraph, start: int, goal: int, *, time_limit_s: float | 
             ``reason`` (the paths found so far are efficient, but others may be missing).
 
     Returns:
-        A :class:`~services.planner.pareto.ParetoResult` (``backend="tung-chew"``), paths sorted
+        A :class:`~services.planner.search.pareto.ParetoResult` (``backend="tung-chew"``), paths sorted
         lexicographically by cost.
 
     Raises:

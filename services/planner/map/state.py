@@ -7,8 +7,8 @@ messages, the store and the peers' snapshots (shared/runtime.py ``apply_items``)
 
 from __future__ import annotations
 
-from services.planner.graph import Counts, GraphSettings, MapGraph, MapKeyframe
-from services.planner.recovery import read_stored_map
+from services.planner.map.graph import Counts, GraphSettings, MapGraph, MapKeyframe
+from services.planner.map.recovery import read_stored_map
 from shared.messages import EdgeCounts, KeyframeEvent, LoopEvent, Message, PosesEvent
 from shared.runtime import Applied, Items
 from shared.store import MessageStore
@@ -50,7 +50,7 @@ class PlannerState:
     def recover(self) -> Applied:
         """Rebuild the map from the store (items applied, items that no longer decode).
 
-        What depended on an unreadable keyframe is held back (services/planner/recovery.py, listed in
+        What depended on an unreadable keyframe is held back (services/planner/map/recovery.py, listed in
         :attr:`held_back`); the catch-up from SLAM's snapshot that follows restores it.
         """
         if self.store is None:
