@@ -20,7 +20,6 @@ import json
 import sys
 from collections.abc import Sequence
 
-from services.planner.search import compiled as pareto_core
 from services.planner.search.costgraph import CostGraph, EdgeFileError, read_edge_file
 from services.planner.search.pareto import BACKENDS, ParetoResult, UnknownNodeError, pareto_paths
 from shared import edgefile
@@ -103,7 +102,6 @@ def main(argv: list[str]) -> int:
             names = [names[i] for i in chosen]
         if args.max_paths is not None and args.max_paths < 1:
             raise UsageError(f"--max-paths must be >= 1, got {args.max_paths}")
-        pareto_core.prefer_ahead_of_time()  # a one-shot process: skip numba if the kernels are built
         result = pareto_paths(graph, args.start, args.goal, backend=args.backend, all_paths=args.all_paths,
                               max_paths=args.max_paths)
     except FileNotFoundError:

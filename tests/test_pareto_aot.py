@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.planner.search import aot as pareto_aot
+from services.planner.search import aot_build
 from services.planner.search import compiled as pareto_core
 from services.planner.search.costgraph import CostGraph
 
@@ -21,7 +22,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def aot_kernels(tmp_path_factory: pytest.TempPathFactory):
     directory = tmp_path_factory.mktemp("aot")
-    pareto_aot.build(directory)
+    aot_build.build(directory)
     kernels = pareto_aot.load(directory)
     assert kernels is not None and kernels.ahead_of_time
     return kernels
@@ -38,11 +39,7 @@ def graphs(draw: st.DrawFn) -> tuple[CostGraph, int, int]:
 
 
 def run_with(kernels: object, graph: CostGraph, start: int, goal: int, **options: object) -> list:
-    pareto_core._loaded[:] = [kernels]
-    try:
-        return pareto_core.search(graph, start, goal, **options).solutions
-    finally:
-        pareto_core._loaded.clear()
+    return pareto_core.search(graph, start, goal, kernels=kernels, **options).solutions
 
 
 @settings(max_examples=60, deadline=None)

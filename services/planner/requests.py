@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 from services.planner.map.graph import MapGraph, UnknownObjectiveError
 from services.planner.search.costgraph import CostGraph
+from services.planner.search.kernelset import Kernels
 from services.planner.search.pareto import ParetoResult, pareto_paths
 from services.planner.search.thinning import thin_routes
 
@@ -177,10 +178,11 @@ def search_inputs(graph: MapGraph, request: PlanRequest) -> SearchInputs:
                         places.place_of(graph, request.goal))
 
 
-def search(inputs: SearchInputs, request: PlanRequest, *, backend: str = "auto") -> ParetoResult:
+def search(inputs: SearchInputs, request: PlanRequest, *, backend: str = "auto",
+           kernels: Kernels | None = None) -> ParetoResult:
     """The Pareto search alone (thread-safe: reads only the immutable compiled graph)."""
     return pareto_paths(inputs.cost_graph, inputs.start, inputs.goal, backend=backend,
-                        all_paths=request.all_paths, max_paths=request.max_paths)
+                        all_paths=request.all_paths, max_paths=request.max_paths, kernels=kernels)
 
 
 def plan_reply(graph: MapGraph, request: PlanRequest, result: ParetoResult, elapsed_s: float) -> dict:

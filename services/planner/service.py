@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import time
 
 from services.planner.map.graph import GraphSettings
@@ -35,8 +36,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 async def build(ctx: ServiceContext) -> ServiceSpec:
+    from services.planner.search import kernelset
     from services.planner.search.compiled import warm_up
 
+    # The JIT kernels, not the default ahead-of-time build: searches run in a worker thread, and only the
+    # JIT kernels release the GIL; a long-lived service pays numba's start-up once.
+    kernels = kernelset.jit()
     args = ctx.args
     state = PlannerState(GraphSettings(proximity=not args.no_proximity, proximity_radius=args.proximity_radius,
                                        proximity_min_separation=args.proximity_min_separation,
@@ -59,11 +64,11 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         started = time.perf_counter()
         inputs = search_inputs(state.graph, plan_request)  # the layer's compiled graph, immutable
         # The search runs off the loop so that the planner keeps taking messages meanwhile.
-        result = await loop.run_in_executor(None, search, inputs, plan_request)
+        result = await loop.run_in_executor(None, functools.partial(search, inputs, plan_request, kernels=kernels))
         request.reply_json(plan_reply(state.graph, plan_request, result, time.perf_counter() - started))
 
     # Compile (or load from numba's cache) the search core now, not on the first user's query.
-    compile_s = await loop.run_in_executor(None, warm_up)
+    compile_s = await loop.run_in_executor(None, warm_up, kernels)
     ctx.log.info("search core ready", extra=fields(seconds=round(compile_s, 2)))
     return ServiceSpec(
         listen=[Listen(keys.SLAM_KEYFRAME, KeyframeEvent, state.on_keyframe),

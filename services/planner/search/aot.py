@@ -1,68 +1,94 @@
-"""Ahead-of-time build of the planner kernels, for one-shot commands such as ``mopp pareto``.
+"""The ahead-of-time build of the planner kernels in the user's cache: where it lives, loading it, starting it.
 
-Why: a numba JIT kernel, even loaded from its disk cache, costs a one-shot process about 0.3 s to import
-numba (it imports scipy.linalg and numpy.f2py) plus about 0.3 s to start numba's code generator on the
-first call: several times the 0.08 s that the largest road40 query searches. A module compiled ahead of
-time with ``numba.pycc`` is a plain CPython extension that needs only numpy at run time.
+Why a build at all: a numba JIT kernel, even loaded from numba's disk cache, costs a fresh process about
+0.3 s to import numba (it imports scipy.linalg and numpy.f2py) plus about 0.3 s to start numba's code
+generator on the first call, several times what a one-shot ``mopp pareto`` searches. The same kernels
+compiled ahead of time are a plain CPython extension that needs only numpy.
 
-Build (about a minute; rebuild after changing the kernels, a stale build is ignored)::
+Where: ``$MOPP_CACHE_DIR`` (default ``$XDG_CACHE_HOME/mopp``, else ``~/.cache/mopp``), in
+``planner-kernels/<stamp>/``. The stamp hashes the kernel sources and the Python, numpy and numba versions
+the build depends on, so a change to any of them makes a new folder, and a stale build is never loaded.
 
-    python -m services.planner.search.aot
+When: on first use. :func:`ensure_built` starts ``python -m services.planner.search.aot_build`` in the
+background (its own session, its output in ``build.log`` beside the build); the process that asked runs on
+the JIT kernels, later ones load the build. A lock file keeps to one build at a time, and a failed build
+leaves ``failed`` so it is not retried on every run (delete the folder to retry). To build up front, e.g.
+at install: ``python -m services.planner.search.aot_build``.
 
-It writes ``_pareto_aot.<platform>.so`` and ``_pareto_aot.json`` next to this file (neither is in git).
-The build exports every signature the JIT kernels are compiled for by
-:func:`services.planner.search.compiled.warm_up`, so both paths run the same code.
-
-Who uses it: :func:`services.planner.search.compiled.prefer_ahead_of_time` (called by ``mopp pareto``). The
-planner service keeps the JIT kernels: it is long-lived, pays the start-up once, and runs searches in a
-worker thread, which needs the JIT kernels' ``nogil``.
+This module imports nothing of the kernels or of numba: loading must stay cheap.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.machinery
+import importlib.metadata
 import importlib.util
 import json
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
 
-__all__ = ["MODULE", "build", "load", "stamp"]
+import numpy as np
+
+__all__ = ["MODULE", "build_folder", "cache_root", "ensure_built", "load", "stamp"]
 
 MODULE = "_pareto_aot"
+INDEX = f"{MODULE}.json"
+LOCK, FAILED, LOG = "building.lock", "failed", "build.log"
 _HERE = Path(__file__).resolve().parent
-_INDEX = _HERE / f"{MODULE}.json"
 _SOURCES = ("kernels.py", "abi.py")
+_STALE_LOCK_S = 30 * 60  # a build takes about a minute; a lock this old belongs to a build that died
 
 
 def stamp() -> str:
-    """Hash of the kernel sources: a build made from other sources is stale."""
+    """Hash of what the build depends on: the kernel sources and the Python, numpy and numba versions."""
     digest = hashlib.sha256()
     for name in _SOURCES:
         digest.update((_HERE / name).read_bytes())
+    try:
+        numba_version = importlib.metadata.version("numba")
+    except importlib.metadata.PackageNotFoundError:
+        numba_version = "none"
+    digest.update(f"{sys.version}|{np.__version__}|{numba_version}".encode())
     return digest.hexdigest()[:16]
 
 
-def load(directory: Path = _HERE) -> SimpleNamespace | None:
+def cache_root() -> Path:
+    """The folder that holds every build (one subfolder per stamp)."""
+    base = os.environ.get("MOPP_CACHE_DIR") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "mopp"
+    return Path(base) / "planner-kernels"
+
+
+def build_folder() -> Path:
+    """Where the build for these sources and versions lives."""
+    return cache_root() / stamp()
+
+
+def load(directory: Path | None = None) -> SimpleNamespace | None:
     """The ahead-of-time kernels (same names and behaviour as the JIT ones), or None if absent or stale."""
+    directory = build_folder() if directory is None else directory
     try:
-        index = json.loads((directory / _INDEX.name).read_text())
+        index = json.loads((directory / INDEX).read_text())
     except (OSError, ValueError):
         return None
-    extension = next(iter(directory.glob(f"{MODULE}.*.so")), None)
-    if index.get("stamp") != stamp() or extension is None:
+    suffixes = importlib.machinery.EXTENSION_SUFFIXES
+    extension = next((p for p in directory.glob(f"{MODULE}.*") if any(p.name.endswith(s) for s in suffixes)), None)
+    if not isinstance(index, dict) or index.get("stamp") != stamp() or extension is None:
         return None
     spec = importlib.util.spec_from_file_location(MODULE, extension)
     try:
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
-    except ImportError:
+        kernels = {}
+        for name, exports in index["kernels"].items():
+            table = [(tuple(types), getattr(module, export)) for export, types in exports]
+            kernels[name] = table[0][1] if len(table) == 1 else _by_array_dtypes(table)
+    except (ImportError, AttributeError, KeyError, TypeError, ValueError):
         return None
-    kernels = {}
-    for name, exports in index["kernels"].items():
-        table = [(tuple(types), getattr(module, export)) for export, types in exports]
-        kernels[name] = table[0][1] if len(table) == 1 else _by_array_dtypes(table)
     return SimpleNamespace(**kernels, ahead_of_time=True)
 
 
@@ -79,38 +105,32 @@ def _by_array_dtypes(table: list[tuple[tuple[str | None, ...], object]]):  # noq
     return call
 
 
-def build(out_dir: Path = _HERE) -> Path:
-    """Compile the kernels ahead of time into ``out_dir``; returns the extension's path."""
-    from numba import types as nb_types
-    from numba.pycc import CC
-
-    from services.planner.search import kernels
-    from services.planner.search.compiled import warm_up
-
-    warm_up()  # compiles (or loads) every signature the searches use
-    cc = CC(MODULE)
-    cc.output_dir = str(out_dir)
-    cc.verbose = False
-    index: dict[str, list[tuple[str, list[str | None]]]] = {}
-    for name in kernels.KERNELS:
-        dispatcher = getattr(kernels, name)
-        for number, signature in enumerate(dispatcher.nopython_signatures):
-            export = f"{name}_{number}"
-            cc.export(export, signature)(dispatcher.py_func)
-            dtypes = [str(t.dtype) if isinstance(t, nb_types.Array) else None for t in signature.args]
-            index.setdefault(name, []).append((export, dtypes))
-    cc.compile()
-    (out_dir / _INDEX.name).write_text(json.dumps({"stamp": stamp(), "kernels": index}, indent=1))
-    (path,) = out_dir.glob(f"{MODULE}.*.so")
-    return path
+def ensure_built(directory: Path | None = None) -> str:
+    """Start the build in the background unless it is running or failed; says what happened, in a sentence."""
+    directory = build_folder() if directory is None else directory
+    if (directory / FAILED).exists():
+        return f"the ahead-of-time build failed (see {directory / LOG}; delete {directory} to retry)"
+    lock = directory / LOCK
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        if lock.exists() and time.time() - lock.stat().st_mtime > _STALE_LOCK_S:
+            lock.unlink(missing_ok=True)
+        descriptor = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return f"the ahead-of-time build is under way in {directory}"
+    except OSError as exc:
+        return f"cannot build ahead of time into {directory} ({exc.strerror or exc})"
+    os.write(descriptor, str(os.getpid()).encode())
+    os.close(descriptor)
+    _start_build(directory)
+    return f"building them ahead of time into {directory} in the background (about a minute)"
 
 
-def main() -> int:
-    started = time.perf_counter()
-    path = build()
-    print(f"built {path} in {time.perf_counter() - started:.0f} s")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+def _start_build(directory: Path) -> None:
+    """Run the build detached (own session, output in the log) so this process neither waits nor kills it."""
+    root = str(_HERE.parents[2])  # the folder holding the services package: the child imports these sources
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
+    with open(directory / LOG, "wb") as log:
+        subprocess.Popen([sys.executable, "-m", "services.planner.search.aot_build", "--into", str(directory),
+                          "--lock", str(directory / LOCK)], stdin=subprocess.DEVNULL, stdout=log,
+                         stderr=subprocess.STDOUT, env=env, cwd=root, start_new_session=True)

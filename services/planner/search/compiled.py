@@ -30,16 +30,15 @@ processes load only the kernels they call.
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from types import ModuleType, SimpleNamespace
 
 import numpy as np
 
-from services.planner.search import abi
+from services.planner.search import abi, kernelset
 from services.planner.search.costgraph import CostGraph
+from services.planner.search.kernelset import Kernels
 
 __all__ = [
     "CoreRun",
@@ -86,45 +85,10 @@ class CoreRun:
     stats: tuple[int, int, int] = (0, 0, 0)
 
 
-_loaded: list[ModuleType | SimpleNamespace] = []  # the kernels in use, once chosen
-_ahead_of_time = False
-
-
-def prefer_ahead_of_time() -> None:
-    """Use the ahead-of-time build of the kernels when there is a fresh one (:mod:`.aot`).
-
-    For one-shot commands: the build needs no numba at run time, which saves a short command most of
-    its run time. Its kernels hold the GIL, so a service keeps the JIT ones (the default).
-    """
-    global _ahead_of_time
-    _ahead_of_time = True
-
-
-def _kernels() -> ModuleType | SimpleNamespace:
-    """The kernels, chosen and imported on first use (importing numba alone takes a few tenths of a second).
-
-    ``MOPP_KERNELS=jit`` in the environment forces the JIT kernels (for comparisons).
-    """
-    if not _loaded:
-        kernels = None
-        if _ahead_of_time and os.environ.get("MOPP_KERNELS", "").lower() != "jit":
-            from services.planner.search import aot
-
-            kernels = aot.load()
-        if kernels is None:
-            from services.planner.search import kernels
-        _loaded.append(kernels)
-    return _loaded[0]
-
-
-def kernels_in_use() -> str:
-    """``"ahead-of-time"`` or ``"jit"``: which build of the kernels the searches run."""
-    return "ahead-of-time" if getattr(_kernels(), "ahead_of_time", False) else "jit"
-
-
-def dijkstra_bounds(indptr: np.ndarray, heads: np.ndarray, costs: np.ndarray, goal: int) -> np.ndarray:
+def dijkstra_bounds(indptr: np.ndarray, heads: np.ndarray, costs: np.ndarray, goal: int,
+                    kernels: Kernels | None = None) -> np.ndarray:
     """Per-objective Dijkstra distances to ``goal`` over (reverse) CSR arrays; ``inf`` where unreachable."""
-    return _kernels().dijkstra_bounds(indptr, heads, costs, goal)
+    return (kernels or kernelset.default()).dijkstra_bounds(indptr, heads, costs, goal)
 
 
 def _grow_to(array: np.ndarray, need: int) -> np.ndarray:
@@ -203,6 +167,7 @@ def search(
     h: np.ndarray | None = None,
     variant: str = "auto",
     original_ids: bool = False,
+    kernels: Kernels | None = None,
 ) -> CoreRun:
     """Run the compiled search between dense nodes ``start != goal``.
 
@@ -213,6 +178,8 @@ def search(
         max_solutions: stop after this many solutions (the first in lexicographic order); ``-1`` for all.
         h: precomputed :func:`dijkstra_bounds` for ``goal`` (computed here when None).
         original_ids: give the paths in the graph's node ids instead of dense indices.
+        kernels: which build of the kernels runs (:mod:`services.planner.search.kernelset`); None: the
+            default one, the ahead-of-time build when it is there, else the numba JIT.
         variant: ``"buckets"`` (staircase fronts + bucket queue, integer costs), ``"staircase"``
             (staircase fronts + lexicographic heap, float objective 1), ``"generic"``, or ``"auto"``: the
             first that applies (:func:`buckets_eligible`, :func:`staircase_eligible`, not ``all_paths``).
@@ -231,20 +198,21 @@ def search(
     if (variant == "staircase" and not can_stair) or (variant == "buckets" and not can_bucket):
         raise ValueError(f"the {variant!r} core needs 3 objectives, integer objectives 2-3 (and 1 for "
                          "'buckets') and all_paths=False")
+    kernels = kernels or kernelset.default()
     t0 = time.perf_counter()
     if h is None:
-        h = _kernels().dijkstra_bounds(graph.rev_indptr, graph.rev_heads, graph.rev_costs, goal)
+        h = kernels.dijkstra_bounds(graph.rev_indptr, graph.rev_heads, graph.rev_costs, goal)
     heuristic_s = time.perf_counter() - t0
     if math.isinf(h[start, 0]):
         return CoreRun([], 0, heuristic_s, 0.0, "compiled", (0, 0, 0))
     t1 = time.perf_counter()
     result = None
     if variant in ("auto", "buckets") and can_bucket:
-        result = _run_staircase(graph, start, goal, h, max_solutions, buckets=True)
+        result = _run_staircase(kernels, graph, start, goal, h, max_solutions, buckets=True)
     if result is None and variant in ("auto", "buckets", "staircase") and can_stair:
-        result = _run_staircase(graph, start, goal, h, max_solutions, buckets=False)
+        result = _run_staircase(kernels, graph, start, goal, h, max_solutions, buckets=False)
     if result is None:
-        result = _run_generic(graph, start, goal, h, max_solutions, all_paths)
+        result = _run_generic(kernels, graph, start, goal, h, max_solutions, all_paths)
     kind, nexp, sol_cost, flat, offsets, stats = result
     search_s = time.perf_counter() - t1
     flat_list = (graph.node_ids[flat] if original_ids else flat).tolist()
@@ -256,10 +224,9 @@ def search(
 
 
 def _run_staircase(
-    graph: CostGraph, start: int, goal: int, h: np.ndarray, max_solutions: int, buckets: bool
+    k: Kernels, graph: CostGraph, start: int, goal: int, h: np.ndarray, max_solutions: int, buckets: bool
 ) -> tuple[str, int, np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int]] | None:
     """Run the staircase kernel (bucket queue or heap); None when its arrays would grow too large."""
-    k = _kernels()
     costs = graph.costs
     # Index the staircase by the objective with the smaller spread: shorter arrays, shorter inserts.
     swap = bool(costs[:, 2].sum() < costs[:, 1].sum())
@@ -331,10 +298,9 @@ def _heap_queue(
 
 
 def _run_generic(
-    graph: CostGraph, start: int, goal: int, h: np.ndarray, max_solutions: int, all_paths: bool
+    k: Kernels, graph: CostGraph, start: int, goal: int, h: np.ndarray, max_solutions: int, all_paths: bool
 ) -> tuple[str, int, np.ndarray, np.ndarray, np.ndarray, tuple[int, int, int]]:
     """Run the generic kernel."""
-    k = _kernels()
     n, m = graph.num_nodes, graph.num_objectives
     d = max(m - (0 if all_paths else 1), 1)
     slots = 1 << 12
@@ -356,13 +322,17 @@ def _run_generic(
     return "compiled-generic", int(state[abi.S_NEXP]), sol_cost[:nsol], flat, offsets, _stats(state)
 
 
-def warm_up() -> float:
-    """Compile (or load from the cache) every numba function on a tiny graph; returns seconds taken."""
+def warm_up(kernels: Kernels | None = None) -> float:
+    """Compile (or load from the cache) every numba function on a tiny graph; returns seconds taken.
+
+    ``kernels`` defaults to the JIT ones: warming up is what compiles them.
+    """
+    kernels = kernels or kernelset.jit()
     t0 = time.perf_counter()
     edges = [(1, 2, (1.0, 1.0, 0.0)), (2, 3, (1.0, 0.0, 1.0)), (1, 3, (3.0, 0.0, 0.0)),
              (3, 4, (1.0, 1.0, 1.0))]
     graph = CostGraph.from_edges(edges, 3)
     for variant in ("buckets", "staircase", "generic"):
-        search(graph, 0, 3, variant=variant)
-    search(graph, 0, 3, all_paths=True)
+        search(graph, 0, 3, variant=variant, kernels=kernels)
+    search(graph, 0, 3, all_paths=True, kernels=kernels)
     return time.perf_counter() - t0
