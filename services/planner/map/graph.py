@@ -30,11 +30,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from services.planner.map import objectives as declared
+from services.planner.map.objectives import DISTANCE, EdgeFacts, Objective, edge_costs
 from services.planner.map.place_layer import PlaceLayer
 from services.planner.search.costgraph import CostGraph
 
 DEFAULT_CLASSES = ("car", "truck")
-DISTANCE = "distance"
 EDGE_KINDS = ("odometry", "loop", "proximity", "closest")
 
 
@@ -166,34 +167,34 @@ class MapGraph:
 
     @property
     def objectives(self) -> tuple[str, ...]:
-        return (DISTANCE, *self.settings.classes)
+        """The objective names, in order (declared in :mod:`services.planner.map.objectives`)."""
+        return tuple(o.name for o in declared.objectives_for(self.settings.classes))
 
     def edges(self) -> list[MapEdge]:
         """Every plannable edge with all its costs (cached per version)."""
         if self._edges_cache and self._edges_cache[0] == self.version:
             return self._edges_cache[1]
-        edges = [self._odometry_edge(a, b, d) for (a, b), d in sorted(self.odometry.items())]
+        objectives = declared.objectives_for(self.settings.classes)
+        edges = [self._odometry_edge(a, b, d, objectives) for (a, b), d in sorted(self.odometry.items())]
         linked = set(self.odometry)
         for a, b in sorted(self.loops):
             if a in self.keyframes and b in self.keyframes:
-                edges.append(self._free_edge(a, b, "loop"))
+                edges.append(self._free_edge(a, b, "loop", objectives))
                 linked.add((a, b))
         for a, b, kind in self._extra_pairs(linked):
-            edges.append(self._free_edge(a, b, kind))
+            edges.append(self._free_edge(a, b, kind, objectives))
         self._edges_cache = (self.version, edges)
         return edges
 
-    def _odometry_edge(self, a: int, b: int, distance: float) -> MapEdge:
+    def _odometry_edge(self, a: int, b: int, distance: float, objectives: tuple[Objective, ...]) -> MapEdge:
+        """The driven edge: SLAM's travelled distance, and the detector's counts once they arrive."""
         held = self.counts.get((a, b))
-        costs = {DISTANCE: distance}
-        for name in self.settings.classes:
-            costs[name] = float(held.counts.get(name, 0)) if held else 0.0
-        return MapEdge(a, b, "odometry", costs, counts_known=held is not None)
+        facts = EdgeFacts(distance, held.counts if held else {})
+        return MapEdge(a, b, "odometry", edge_costs(objectives, facts), counts_known=held is not None)
 
-    def _free_edge(self, a: int, b: int, kind: str) -> MapEdge:
-        costs = {DISTANCE: self.straight_distance(a, b)}
-        costs.update({name: 0.0 for name in self.settings.classes})
-        return MapEdge(a, b, kind, costs)
+    def _free_edge(self, a: int, b: int, kind: str, objectives: tuple[Objective, ...]) -> MapEdge:
+        """An edge never driven along: the straight distance, nothing counted."""
+        return MapEdge(a, b, kind, edge_costs(objectives, EdgeFacts(self.straight_distance(a, b))))
 
     def straight_distance(self, a: int, b: int) -> float:
         pa, pb = self.keyframes[a].position, self.keyframes[b].position

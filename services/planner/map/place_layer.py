@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.planner.map import objectives as declared
 from services.planner.map.landmarks import (
     Landmark,
     LandmarkSettings,
@@ -27,6 +28,7 @@ from services.planner.map.landmarks import (
     place_sightings,
     transient_counts,
 )
+from services.planner.map.objectives import EdgeFacts, edge_costs
 from services.planner.map.places import (
     EdgeLocator,
     PlaceEdge,
@@ -37,8 +39,6 @@ from services.planner.map.places import (
     heading_of,
 )
 from services.planner.search.costgraph import CostGraph
-
-DISTANCE = "distance"
 
 
 @dataclass
@@ -105,13 +105,15 @@ class PlaceLayer:
         classes = tuple(graph.settings.classes)
         placed = self._placed_sightings(graph)
         landmarks = build_landmarks(placed, self.landmark_settings)
-        costs = [{DISTANCE: e.length, **dict.fromkeys(classes, 0.0)} for e in edges]
+        counted: list[dict[str, float]] = [{} for _ in edges]  # per place edge: objects of each class on it
         road = [i for i, e in enumerate(edges) if e.kind == "road"] or list(range(len(edges)))
         centres = {pid: p.centre for pid, p in self.places.places.items()}
         if edges:
             locator = EdgeLocator([(edges[i].a, edges[i].b) for i in road], centres)
-            self._add_landmark_costs(landmarks, edges, road, locator, costs)
-            self._add_transient_costs(graph, placed, classes, road, locator, costs)
+            self._count_landmarks(landmarks, edges, road, locator, classes, counted)
+            self._count_transients(graph, placed, classes, road, locator, counted)
+        objectives = declared.objectives_for(classes)
+        costs = [edge_costs(objectives, EdgeFacts(e.length, c)) for e, c in zip(edges, counted)]
         segments = contract_segments([(e.a, e.b) for e in edges])
         segment_of = {edge: s.id for s in segments for edge in s.edges}
         self._view = PlaceView(graph.version, edges, costs, segment_of, segments, landmarks,
@@ -126,15 +128,16 @@ class PlaceLayer:
         return place_sightings(records, poses, self.landmark_settings)
 
     @staticmethod
-    def _add_landmark_costs(landmarks, edges, road, locator: EdgeLocator, costs) -> None:
+    def _count_landmarks(landmarks, edges, road, locator: EdgeLocator, classes, counted) -> None:
+        """Each landmark on its nearest road edge (and counted there when its class is an objective)."""
         nearest = locator.nearest_many([(lm.position[0], lm.position[2]) for lm in landmarks])
         for lm, k in zip(landmarks, nearest):
             edge = edges[road[k]]
             lm.edge = (edge.a, edge.b)
-            if lm.cls in costs[road[k]]:
-                costs[road[k]][lm.cls] += 1.0
+            if lm.cls in classes:
+                counted[road[k]][lm.cls] = counted[road[k]].get(lm.cls, 0.0) + 1.0
 
-    def _add_transient_costs(self, graph, placed, classes, road, locator: EdgeLocator, costs) -> None:
+    def _count_transients(self, graph, placed, classes, road, locator: EdgeLocator, counted) -> None:
         """Objects that are not landmarks: per place edge, the most seen on one traversal (module docstring)."""
         held = {edge: c.counts for edge, c in graph.counts.items()}
         left = transient_counts(held, placed, classes)
@@ -161,7 +164,7 @@ class PlaceLayer:
                 top[c] = max(top[c], run[c])
         for k, top in best.items():
             for c, n in top.items():
-                costs[k][c] += float(n)
+                counted[k][c] = counted[k].get(c, 0.0) + float(n)
 
     # --- planning ----------------------------------------------------------------------------------
 
@@ -217,7 +220,7 @@ class PlaceLayer:
                     total[name] = total.get(name, 0.0) + v
             segments.append({"id": s.id, "places": list(s.places), "costs": total})
         return {
-            "objectives": [DISTANCE, *graph.settings.classes],
+            "objectives": list(graph.objectives),
             "nodes": nodes,
             "edges": [{"a": e.a, "b": e.b, "kind": e.kind, "costs": c, "segment": view.segment_of.get((e.a, e.b))}
                       for e, c in zip(view.edges, view.costs)],

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import hashlib
 import importlib.machinery
-import importlib.metadata
 import importlib.util
 import json
 import os
@@ -49,12 +48,19 @@ def stamp() -> str:
     digest = hashlib.sha256()
     for name in _SOURCES:
         digest.update((_HERE / name).read_bytes())
-    try:
-        numba_version = importlib.metadata.version("numba")
-    except importlib.metadata.PackageNotFoundError:
-        numba_version = "none"
-    digest.update(f"{sys.version}|{np.__version__}|{numba_version}".encode())
+    digest.update(f"{sys.version}|{np.__version__}|{_numba_version()}".encode())
     return digest.hexdigest()[:16]
+
+
+def _numba_version() -> str:
+    """numba's version without importing it (0.3 s) or importlib.metadata (40 ms): its _version.py."""
+    spec = importlib.util.find_spec("numba")
+    if spec is None or spec.origin is None:
+        return "none"
+    try:
+        return hashlib.sha256((Path(spec.origin).parent / "_version.py").read_bytes()).hexdigest()
+    except OSError:
+        return "unknown"
 
 
 def cache_root() -> Path:
