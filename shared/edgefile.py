@@ -15,6 +15,10 @@ One line per edge, comma-separated::
 - ``k >= 1`` costs per row, finite and non-negative, the same ``k`` on every row.
 - ``#`` lines and blank lines are skipped anywhere.
 
+The reader (:func:`read_edge_rows`) sits next to the writer (:func:`write_edges_csv`) and returns plain
+rows; the planner compiles them into its search graph
+(:func:`services.planner.search.costgraph.read_edge_file`).
+
 The header row is recognised by its first two fields not being integers (``kind,a,b,...`` or
 ``u,v,c1,...``); only a header starting with ``kind`` declares the kind column. Without a header row the
 columns are named ``c1..ck`` and there is no kind column.
@@ -29,6 +33,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -37,17 +42,38 @@ from pathlib import Path
 __all__ = [
     "KIND",
     "EdgeColumns",
+    "EdgeFileError",
+    "EdgeRows",
     "format_row",
     "header_columns",
     "header_row",
     "is_header",
     "parse_node_id",
+    "read_edge_rows",
     "write_edges_csv",
 ]
 
 KIND = "kind"
 _INT_TEXT = re.compile(r"-?[0-9]+")  # ASCII digits only: int() would also take "1_0" or "٣"
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+# Optional first line of the benchmark format: "# n=400 m=724 k=3".
+_BENCHMARK_HEADER = re.compile(r"^#\s*n=(\d+)\s+m=(\d+)\s+k=(\d+)\s*$")
+
+
+class EdgeFileError(ValueError):
+    """An edge file could not be parsed; the message names the file and line."""
+
+
+@dataclass(frozen=True)
+class EdgeRows:
+    """An edge file's content: ``(u, v, costs)`` rows, ``k`` costs per row, the cost columns' names, and
+    the declared nodes (``1..n`` of a benchmark header, else None: just the nodes the rows name)."""
+
+    path: Path
+    edges: list[tuple[int, int, list[float]]]
+    k: int
+    names: tuple[str, ...]
+    nodes: range | None
 
 
 @dataclass(frozen=True)
@@ -118,3 +144,112 @@ def write_edges_csv(
     with_kind = not rows or kinds == {False}
     lines = [header_row(names, with_kind)] + [format_row(a, b, costs, kind) for kind, a, b, costs in rows]
     Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def read_edge_rows(path: str | Path) -> EdgeRows:
+    """Read an edge file: rows ``[kind,]u,v,c1,...,ck``.
+
+    The number of costs ``k`` is taken from the header row or the first data row; every row must have the
+    same number of columns. If the first line is the benchmark header ``# n=<n> m=<m> k=<k>``, nodes
+    ``1..n`` are declared (so isolated nodes exist) and ``m`` and ``k`` are checked against the rows. Files
+    written by ``mopp slam --out`` (header ``kind,a,b,distance``) read as one cost named ``distance``.
+
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     path = Path(folder) / "edges.csv"
+    ...     write_edges_csv(path, [("odometry", 0, 1, [1.25]), ("loop", 1, 2, [0.5])], ["distance"])
+    ...     rows = read_edge_rows(path)
+    >>> rows.edges, rows.names
+    ([(0, 1, [1.25]), (1, 2, [0.5])], ('distance',))
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        EdgeFileError: anything else that makes the file unusable, in one line naming the file (and the
+            line): not readable (a directory, no permission), not UTF-8 text, a malformed row (wrong
+            column count, non-integer or out-of-range id, non-number or negative cost), or a header that
+            disagrees with the rows.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise
+    except UnicodeDecodeError as exc:
+        raise EdgeFileError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset "
+                            f"{exc.start})") from None
+    except OSError as exc:
+        raise EdgeFileError(f"{path}: cannot read the edge file: {exc.strerror or exc}") from None
+    return _parse_rows(path, text.splitlines())
+
+
+def _parse_rows(path: Path, lines: list[str]) -> EdgeRows:
+    header: tuple[int, int, int] | None = None
+    columns: EdgeColumns | None = None
+    edges: list[tuple[int, int, list[float]]] = []
+    k: int | None = None
+    has_kind = False
+    for number, raw in enumerate(lines, start=1):
+        line = raw.strip()
+        if not line:
+            continue
+        if line.startswith("#"):
+            match = _BENCHMARK_HEADER.match(line)
+            if number == 1 and match:
+                header = (int(match[1]), int(match[2]), int(match[3]))
+            continue
+        fields = [f.strip() for f in line.split(",")]
+        where = f"{path}:{number}"
+        if k is None and columns is None and is_header(fields):
+            columns = header_columns(fields)
+            has_kind, k = columns.has_kind, len(columns.names)
+            if k < 1:
+                raise EdgeFileError(f"{where}: the header row names no cost column: {_short(line)}")
+            continue
+        ids_at = 1 if has_kind else 0  # only a header row starting with "kind" declares that column
+        if k is None:
+            k = len(fields) - 2 - ids_at
+            if k < 1:
+                raise EdgeFileError(f"{where}: a row needs {'kind,' if has_kind else ''}u,v and at least "
+                                    f"one cost: {_short(line)}")
+        if len(fields) != k + 2 + ids_at:
+            raise EdgeFileError(f"{where}: expected {k + 2 + ids_at} columns, got {len(fields)}: "
+                                f"{_short(line)}")
+        try:
+            u, v = parse_node_id(fields[ids_at]), parse_node_id(fields[ids_at + 1])
+            cost = _row_costs(fields[ids_at + 2:])
+        except ValueError as exc:
+            raise EdgeFileError(f"{where}: {exc}: {_short(line)}") from None
+        edges.append((u, v, cost))
+    if k is None:
+        if header is None:
+            raise EdgeFileError(f"{path}: no edges and no '# n=.. m=.. k=..' header")
+        k = header[2]
+    nodes: range | None = None
+    if header is not None:
+        n, m, hk = header
+        if hk != k or m != len(edges):
+            raise EdgeFileError(f"{path}:1: header says m={m} k={hk} but the file has {len(edges)} rows "
+                                f"with k={k}")
+        bad = next(((u, v) for u, v, _ in edges if not (1 <= u <= n and 1 <= v <= n)), None)
+        if bad is not None:
+            raise EdgeFileError(f"{path}: edge {bad} has a node outside 1..{n} declared by the header")
+        nodes = range(1, n + 1)
+    names = columns.names if columns is not None else tuple(f"c{i + 1}" for i in range(k))
+    return EdgeRows(path, edges, k, names, nodes)
+
+
+def _row_costs(fields: Sequence[str]) -> list[float]:
+    """A row's cost fields as floats; ValueError unless each is a finite, non-negative number."""
+    try:
+        values = [float(c) for c in fields]
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"row: costs must be a sequence of numbers, got {list(fields)!r}") from exc
+    for c in values:
+        if math.isnan(c) or math.isinf(c) or c < 0.0:
+            raise ValueError(f"row: costs must be finite and non-negative, got {values}")
+    return values
+
+
+def _short(line: str, limit: int = 80) -> str:
+    """A row quoted for an error message, cut to ``limit`` characters (a bad file can have huge lines)."""
+    return repr(line if len(line) <= limit else line[:limit] + "...")

@@ -13,7 +13,6 @@ The arrays are plain numpy (``int32`` indices, ``float64`` costs), so the numba 
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,12 +23,7 @@ from shared import edgefile
 
 __all__ = ["CostGraph", "EdgeFile", "EdgeFileError", "read_edge_file", "read_edges_csv"]
 
-# Optional header of the benchmark format: "# n=400 m=724 k=3".
-_HEADER = re.compile(r"^#\s*n=(\d+)\s+m=(\d+)\s+k=(\d+)\s*$")
-
-
-class EdgeFileError(ValueError):
-    """An edge file could not be parsed; the message names the file and line."""
+EdgeFileError = edgefile.EdgeFileError  # where callers of the reader have always found it
 
 
 @dataclass(frozen=True, eq=False)
@@ -305,97 +299,17 @@ class EdgeFile:
 
 
 def read_edge_file(path: str | Path, directed: bool = False) -> EdgeFile:
-    """Read an edge file: rows ``[kind,]u,v,c1,...,ck`` (format: :mod:`shared.edgefile`).
-
-    The number of objectives ``k`` is taken from the header row or the first data row; every row must
-    have the same number of columns. If the first line is the benchmark header ``# n=<n> m=<m> k=<k>``,
-    nodes ``1..n`` are declared (so isolated nodes exist and a query to them reports "unreachable") and
-    ``m`` and ``k`` are checked against the rows. Files written by ``mopp slam --out`` (header
-    ``kind,a,b,distance``) read as one objective named ``distance``.
+    """Read an edge file (rows ``[kind,]u,v,c1,...,ck``, :func:`shared.edgefile.read_edge_rows`) into a graph.
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
         EdgeFileError: anything else that makes the file unusable, in one line naming the file (and the
-            line): not readable (a directory, no permission), not UTF-8 text, a malformed row (wrong
-            column count, non-integer or out-of-range id, non-number or negative cost), a header that
-            disagrees with the rows, or costs so large that path costs would overflow.
+            line), as :func:`shared.edgefile.read_edge_rows` says, or costs so large that path costs would
+            overflow.
     """
-    path = Path(path)
+    rows = edgefile.read_edge_rows(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise
-    except UnicodeDecodeError as exc:
-        raise EdgeFileError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset "
-                            f"{exc.start})") from None
-    except OSError as exc:
-        raise EdgeFileError(f"{path}: cannot read the edge file: {exc.strerror or exc}") from None
-    return _parse_edges(path, text.splitlines(), directed)
-
-
-def _parse_edges(path: Path, lines: list[str], directed: bool) -> EdgeFile:
-    header: tuple[int, int, int] | None = None
-    columns: edgefile.EdgeColumns | None = None
-    edges: list[tuple[int, int, list[float]]] = []
-    k: int | None = None
-    has_kind = False
-    for number, raw in enumerate(lines, start=1):
-        line = raw.strip()
-        if not line:
-            continue
-        if line.startswith("#"):
-            match = _HEADER.match(line)
-            if number == 1 and match:
-                header = (int(match[1]), int(match[2]), int(match[3]))
-            continue
-        fields = [f.strip() for f in line.split(",")]
-        where = f"{path}:{number}"
-        if k is None and columns is None and edgefile.is_header(fields):
-            columns = edgefile.header_columns(fields)
-            has_kind, k = columns.has_kind, len(columns.names)
-            if k < 1:
-                raise EdgeFileError(f"{where}: the header row names no cost column: {_short(line)}")
-            continue
-        ids_at = 1 if has_kind else 0  # only a header row starting with "kind" declares that column
-        if k is None:
-            k = len(fields) - 2 - ids_at
-            if k < 1:
-                raise EdgeFileError(f"{where}: a row needs {'kind,' if has_kind else ''}u,v and at least "
-                                    f"one cost: {_short(line)}")
-        if len(fields) != k + 2 + ids_at:
-            raise EdgeFileError(f"{where}: expected {k + 2 + ids_at} columns, got {len(fields)}: "
-                                f"{_short(line)}")
-        try:
-            u, v = edgefile.parse_node_id(fields[ids_at]), edgefile.parse_node_id(fields[ids_at + 1])
-        except ValueError as exc:
-            raise EdgeFileError(f"{where}: {exc}: {_short(line)}") from None
-        try:
-            cost = _checked_cost(fields[ids_at + 2:], k, "row")
-        except ValueError as exc:
-            raise EdgeFileError(f"{where}: {exc}: {_short(line)}") from None
-        edges.append((u, v, cost))
-    if k is None:
-        if header is None:
-            raise EdgeFileError(f"{path}: no edges and no '# n=.. m=.. k=..' header")
-        k = header[2]
-    nodes: Iterable[int] | None = None
-    if header is not None:
-        n, m, hk = header
-        if hk != k or m != len(edges):
-            raise EdgeFileError(f"{path}:1: header says m={m} k={hk} but the file has {len(edges)} rows "
-                                f"with k={k}")
-        bad = next(((u, v) for u, v, _ in edges if not (1 <= u <= n and 1 <= v <= n)), None)
-        if bad is not None:
-            raise EdgeFileError(f"{path}: edge {bad} has a node outside 1..{n} declared by the header")
-        nodes = range(1, n + 1)
-    names = columns.names if columns is not None else tuple(f"c{i + 1}" for i in range(k))
-    try:
-        graph = CostGraph.from_edges(edges, k, directed=directed, nodes=nodes)
+        graph = CostGraph.from_edges(rows.edges, rows.k, directed=directed, nodes=rows.nodes)
     except ValueError as exc:  # costs whose sums overflow
-        raise EdgeFileError(f"{path}: {exc}") from None
-    return EdgeFile(graph, names)
-
-
-def _short(line: str, limit: int = 80) -> str:
-    """A row quoted for an error message, cut to ``limit`` characters (a bad file can have huge lines)."""
-    return repr(line if len(line) <= limit else line[:limit] + "...")
+        raise EdgeFileError(f"{rows.path}: {exc}") from None
+    return EdgeFile(graph, rows.names)
