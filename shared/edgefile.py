@@ -39,6 +39,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 __all__ = [
     "KIND",
     "EdgeColumns",
@@ -64,16 +66,28 @@ class EdgeFileError(ValueError):
     """An edge file could not be parsed; the message names the file and line."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class EdgeRows:
-    """An edge file's content: ``(u, v, costs)`` rows, ``k`` costs per row, the cost columns' names, and
-    the declared nodes (``1..n`` of a benchmark header, else None: just the nodes the rows name)."""
+    """An edge file's content: the rows' endpoints ``us``, ``vs`` (int64) and ``costs`` (``(rows, k)``
+    float64), the cost columns' names, and the declared nodes (``1..n`` of a benchmark header, else None:
+    just the nodes the rows name)."""
 
     path: Path
-    edges: list[tuple[int, int, list[float]]]
-    k: int
+    us: np.ndarray
+    vs: np.ndarray
+    costs: np.ndarray
     names: tuple[str, ...]
     nodes: range | None
+
+    @property
+    def k(self) -> int:
+        """Costs per row."""
+        return self.costs.shape[1]
+
+    @property
+    def edges(self) -> list[tuple[int, int, list[float]]]:
+        """The rows as ``(u, v, costs)`` triples."""
+        return list(zip(self.us.tolist(), self.vs.tolist(), self.costs.tolist(), strict=True))
 
 
 @dataclass(frozen=True)
@@ -161,6 +175,8 @@ def read_edge_rows(path: str | Path) -> EdgeRows:
     ...     rows = read_edge_rows(path)
     >>> rows.edges, rows.names
     ([(0, 1, [1.25]), (1, 2, [0.5])], ('distance',))
+    >>> rows.costs.shape
+    (2, 1)
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
@@ -179,7 +195,56 @@ def read_edge_rows(path: str | Path) -> EdgeRows:
                             f"{exc.start})") from None
     except OSError as exc:
         raise EdgeFileError(f"{path}: cannot read the edge file: {exc.strerror or exc}") from None
-    return _parse_rows(path, text.splitlines())
+    return _parse_plain_rows(path, text) or _parse_rows(path, text.splitlines())
+
+
+# The characters of a plain file: digits, signs, points, exponents, commas and newlines. Benchmark and planner
+# files have nothing else; a file with anything else (spaces, a kind column, comments) is read line by line.
+_NOT_PLAIN = re.compile(r"[^0-9.,eE+\-\n]")
+_NOT_ID = re.compile(r"[^0-9\-]")
+
+
+def _parse_plain_rows(path: Path, text: str) -> EdgeRows | None:
+    """The same rows as :func:`_parse_rows` for a file of plain ``u,v,c1..ck`` rows, read in bulk; else None.
+
+    Why: a road map has tens of thousands of rows, and reading them one by one in Python took longer than
+    the search on them. numpy converts the fields (as ``int`` and ``float`` would); a file that does not
+    pass every check here goes the careful way, which also words the errors.
+    """
+    header: tuple[int, int, int] | None = None
+    body = text
+    if body.startswith("#"):
+        first, _, body = body.partition("\n")
+        match = _BENCHMARK_HEADER.match(first.strip())
+        if match is None:
+            return None
+        header = (int(match[1]), int(match[2]), int(match[3]))
+    body = body.rstrip("\n")
+    if not body or _NOT_PLAIN.search(body):
+        return None
+    lines = body.split("\n")
+    commas = {line.count(",") for line in lines}
+    if len(commas) != 1 or (k := commas.pop() - 1) < 1:
+        return None  # ragged rows, blank lines, or no cost column
+    width = k + 2
+    fields = body.replace("\n", ",").split(",")
+    id_fields = fields[0::width] + fields[1::width]
+    if _NOT_ID.search("".join(id_fields)):
+        return None
+    try:
+        ids = np.array(id_fields, dtype=np.int64).reshape(2, len(lines))
+        costs = np.ascontiguousarray(np.array(fields, dtype=np.float64).reshape(len(lines), width)[:, 2:])
+    except (OverflowError, ValueError):
+        return None  # a malformed number, or an id beyond 64 bits
+    if not (np.isfinite(costs).all() and (costs >= 0.0).all()):
+        return None
+    nodes: range | None = None
+    if header is not None:
+        n, m, hk = header
+        if hk != k or m != len(lines) or ids.min() < 1 or ids.max() > n:
+            return None
+        nodes = range(1, n + 1)
+    return EdgeRows(path, ids[0], ids[1], costs, tuple(f"c{i + 1}" for i in range(k)), nodes)
 
 
 def _parse_rows(path: Path, lines: list[str]) -> EdgeRows:
@@ -235,7 +300,10 @@ def _parse_rows(path: Path, lines: list[str]) -> EdgeRows:
             raise EdgeFileError(f"{path}: edge {bad} has a node outside 1..{n} declared by the header")
         nodes = range(1, n + 1)
     names = columns.names if columns is not None else tuple(f"c{i + 1}" for i in range(k))
-    return EdgeRows(path, edges, k, names, nodes)
+    us = np.array([u for u, _, _ in edges], dtype=np.int64)
+    vs = np.array([v for _, v, _ in edges], dtype=np.int64)
+    costs = np.array([c for _, _, c in edges], dtype=np.float64).reshape(len(edges), k)
+    return EdgeRows(path, us, vs, costs, names, nodes)
 
 
 def _row_costs(fields: Sequence[str]) -> list[float]:

@@ -130,6 +130,51 @@ class CostGraph:
         )
 
     @classmethod
+    def from_arrays(
+        cls,
+        us: np.ndarray,
+        vs: np.ndarray,
+        costs: np.ndarray,
+        directed: bool = False,
+        nodes: Iterable[int] | None = None,
+    ) -> CostGraph:
+        """The graph :meth:`from_edges` compiles from ``zip(us, vs, costs)``, built without a Python loop.
+
+        For large inputs (an edge file of a city): endpoints ``us``, ``vs`` as integer arrays, ``costs``
+        as an ``(edges, k)`` array. Same dense order, same checks (and errors) as :meth:`from_edges`.
+
+        >>> a = CostGraph.from_arrays(np.array([10, 20]), np.array([20, 30]), np.array([[1.5, 2], [1.0, 0]]))
+        >>> b = CostGraph.from_edges([(10, 20, (1.5, 2)), (20, 30, (1.0, 0))], 2)
+        >>> a.nodes() == b.nodes() and a.edges() == b.edges()
+        True
+        """
+        us, vs = np.asarray(us, dtype=np.int64).ravel(), np.asarray(vs, dtype=np.int64).ravel()
+        costs = np.asarray(costs, dtype=np.float64)
+        if costs.ndim != 2 or costs.shape[1] < 1 or len(costs) != len(us) or len(us) != len(vs):
+            raise ValueError(f"costs must be (edges, k >= 1) with one row per edge, got shape {costs.shape} "
+                             f"for {len(us)} and {len(vs)} endpoints")
+        bad = np.flatnonzero(~(np.isfinite(costs) & (costs >= 0.0)).all(axis=1))
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(f"edge #{i} ({us[i]}, {vs[i]}): costs must be finite and non-negative, "
+                             f"got {costs[i].tolist()}")
+        _check_sums(costs)
+        listed = np.array([_as_node_id(node) for node in nodes], dtype=np.int64) if (
+            nodes is not None and not isinstance(nodes, range)) else (
+            np.arange(nodes.start, nodes.stop, nodes.step, dtype=np.int64) if nodes is not None
+            else np.empty(0, np.int64))
+        # Dense order as from_edges gives it: listed nodes first, then endpoints in first-seen order.
+        seen = np.concatenate([listed, np.column_stack([us, vs]).ravel()])
+        distinct, first = np.unique(seen, return_index=True)
+        rank = np.empty(len(distinct), dtype=np.int64)
+        rank[np.argsort(first, kind="stable")] = np.arange(len(distinct))
+        node_ids = seen[np.sort(first)]
+        index = dict(zip(node_ids.tolist(), range(len(node_ids)), strict=True))
+        dense_u = rank[np.searchsorted(distinct, us)].astype(np.int32)
+        dense_v = rank[np.searchsorted(distinct, vs)].astype(np.int32)
+        return cls._compile(node_ids, index, dense_u, dense_v, np.array(costs, dtype=np.float64), directed)
+
+    @classmethod
     def _compile(
         cls,
         node_ids: np.ndarray,
@@ -309,7 +354,7 @@ def read_edge_file(path: str | Path, directed: bool = False) -> EdgeFile:
     """
     rows = edgefile.read_edge_rows(path)
     try:
-        graph = CostGraph.from_edges(rows.edges, rows.k, directed=directed, nodes=rows.nodes)
+        graph = CostGraph.from_arrays(rows.us, rows.vs, rows.costs, directed=directed, nodes=rows.nodes)
     except ValueError as exc:  # costs whose sums overflow
         raise EdgeFileError(f"{rows.path}: {exc}") from None
     return EdgeFile(graph, rows.names)
