@@ -55,35 +55,57 @@ def pareto_paths(
 ) -> ParetoResult:
     """All Pareto-optimal paths from ``start`` to ``goal`` (exact multi-objective shortest path).
 
-    Args:
-        graph: the multi-objective graph (non-negative costs, see :class:`CostGraph`).
-        start, goal: original node ids.
-        backend: ``"compiled"`` (numba core, :mod:`services.planner.search.compiled`), ``"python"`` (the
-            reference in this module), or ``"auto"`` (compiled when numba imports, else python).
-        all_paths: also return every other loopless path whose cost equals an efficient vector (paths
-            that differ only in which of two identical parallel edges they use are reported once).
-        max_paths: return at most this many paths (the first ones in lexicographic cost order); if more
-            exist the result has ``complete=False`` and a ``reason``.
-        kernels: which build of the compiled kernels runs (:mod:`services.planner.search.kernelset`);
-            None: :func:`~services.planner.search.kernelset.default`.
+    Parameters
+    ----------
+    graph : CostGraph
+        The multi-objective graph (finite, non-negative costs; see :class:`CostGraph`).
+    start, goal : int
+        Original node ids.
+    backend : {"auto", "compiled", "python"}
+        ``"compiled"``: the compiled kernels (:mod:`services.planner.search.compiled`); ``"python"``: the
+        plain-Python reference (:mod:`services.planner.search.reference`); ``"auto"``: compiled when numba
+        is installed, else python.
+    all_paths : bool
+        Also return every other loopless path whose cost equals an efficient vector (paths that differ
+        only in which of two identical parallel edges they use are reported once).
+    max_paths : int or None
+        Return at most this many paths (the first in lexicographic cost order); if more exist the result
+        has ``complete=False`` and a ``reason``.
+    kernels : Kernels or None
+        Which build of the compiled kernels runs (:mod:`services.planner.search.kernelset`); None:
+        :func:`~services.planner.search.kernelset.default`, the ahead-of-time build when it is there.
 
-    Returns:
-        A :class:`ParetoResult`. ``start == goal`` gives the single path ``[start]`` with zero cost; an
-        unreachable goal gives no paths, ``complete=True`` and ``reason="goal unreachable from start"``.
+    Returns
+    -------
+    ParetoResult
+        Every Pareto-optimal cost vector once, each with one loopless path, sorted lexicographically by
+        cost. ``start == goal`` gives the single path ``[start]`` with zero cost; an unreachable goal gives
+        no paths, ``complete=True`` and ``reason="goal unreachable from start"``.
 
-    Raises:
-        UnknownNodeError: ``start`` or ``goal`` is not a node of ``graph``.
-        ValueError: unknown ``backend`` or ``max_paths < 1``.
+    Raises
+    ------
+    UnknownNodeError
+        ``start`` or ``goal`` is not a node of ``graph``.
+    ValueError
+        Unknown ``backend``, or ``max_paths < 1``.
 
-    Algorithm: LTMOA* (Hernández et al., IJCAI 2023) with lazy truncated-front dominance checks; see
-    :func:`search_python` and :mod:`services.planner.search.compiled` (which adds O(1) dense staircase fronts
-    when objectives 2..3 are small integers, and an O(1) bucket queue when all costs are integers).
+    Notes
+    -----
+    LTMOA* (Hernández et al., IJCAI 2023) with lazy truncated-front dominance checks, and, when objectives
+    2 and 3 are small integers, O(1) dense staircase fronts (plus an O(1) bucket queue when all costs are
+    integers); docs/planner-search.md has the method and the measurements.
 
-    Example:
-        >>> from services.planner.search.costgraph import CostGraph
-        >>> g = CostGraph.from_edges([(1, 2, (1, 5)), (2, 3, (1, 5)), (1, 3, (4, 0))], 2)
-        >>> [(p.nodes, p.cost) for p in pareto_paths(g, 1, 3, backend="python").paths]
-        [([1, 2, 3], (2.0, 10.0)), ([1, 3], (4.0, 0.0))]
+    Examples
+    --------
+    Two ways from 1 to 3: short through a busy street, or long through a quiet one.
+
+    >>> from services.planner.search import CostGraph, pareto_paths
+    >>> g = CostGraph.from_edges([(1, 2, (1, 5)), (2, 3, (1, 5)), (1, 3, (4, 0))], 2)
+    >>> result = pareto_paths(g, 1, 3)
+    >>> [(p.nodes, p.cost) for p in result.paths]
+    [([1, 2, 3], (2.0, 10.0)), ([1, 3], (4.0, 0.0))]
+    >>> result.complete, pareto_paths(g, 1, 3, backend="python").costs() == result.costs()
+    (True, True)
     """
     t0 = time.perf_counter()
     if backend not in BACKENDS:

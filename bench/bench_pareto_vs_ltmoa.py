@@ -1,0 +1,166 @@
+"""Whole-process time of ``mopp pareto`` against the C++ LTMOA* binary, side by side in one run.
+
+Run from the repository root, with the C++ peer built from its public source (Zhang et al.'s
+MultiObjectiveSearch, ``mohs``; not part of this repository, never committed)::
+
+    .venv/bin/python -m bench.bench_pareto_vs_ltmoa --peer /path/to/mohs [--runs 5]
+
+For each query every variant is a fresh process, started the way a user starts it, and the variants take
+turns run after run, so load on the shared machine hits them alike:
+
+- ``LTMOA*``: ``mohs -a LTMOA`` and ``mohs -a LTMOABucket`` (the peer with its bucket queue) on the
+  instance written as three DIMACS ``.gr`` files (one per objective, both directions of every edge; the
+  conversion is not timed). The faster of the two, query by query, is the bar.
+- ``mopp pareto``: ``python -m mopp.cli pareto`` as installed: the default kernels, i.e. the
+  ahead-of-time build from the cache (built here first, untimed, if it is not there yet: a user's first
+  run starts that build and later runs use it).
+- ``mopp pareto, JIT``: the same with ``MOPP_KERNELS=jit`` (numba kernels from numba's disk cache).
+
+Every variant's Pareto-set size is checked against the others. Wall time and CPU time (user + system)
+per process, medians of ``--runs``. Writes ``bench/results/pareto-vs-ltmoa-<date>.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+QUERIES = (("road40", 1, 1600), ("road40", 261, 1283), ("grid30", 1, 900), ("road80", 5916, 3795),
+           ("road80", 3660, 4418))
+PEER_ALGORITHMS = ("LTMOA", "LTMOABucket")
+SHARED = Path(os.environ.get("MOPP_SHARED") or REPO_ROOT.parent / "shared")
+
+
+def timed(command: list[str], env: dict[str, str]) -> tuple[float, float, str]:
+    """Wall time, CPU time (user + system) and stdout of one process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    started = time.perf_counter()
+    done = subprocess.run(command, env=env, cwd=REPO_ROOT, capture_output=True, text=True, check=False)
+    elapsed = time.perf_counter() - started
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if done.returncode != 0:
+        raise SystemExit(f"{' '.join(command)} failed (rc {done.returncode}): {done.stderr[-1500:]}")
+    return elapsed, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), done.stdout
+
+
+def write_dimacs(edges_csv: Path, folder: Path) -> list[Path]:
+    """The instance as one DIMACS file per objective, every undirected edge as two arcs."""
+    from shared.edgefile import read_edge_rows
+
+    rows = read_edge_rows(edges_csv)
+    arcs = [(u, v, c) for u, v, c in rows.edges] + [(v, u, c) for u, v, c in rows.edges]
+    files = []
+    for objective in range(rows.k):
+        path = folder / f"{edges_csv.parent.name}-c{objective + 1}.gr"
+        lines = [f"p sp {int(max(rows.us.max(), rows.vs.max()))} {len(arcs)}"]
+        lines += [f"a {u} {v} {int(c[objective])}" for u, v, c in arcs]
+        path.write_text("\n".join(lines) + "\n")
+        files.append(path)
+    return files
+
+
+def peer_command(peer: Path, files: list[Path], start: int, goal: int, algorithm: str, out: Path) -> list[str]:
+    return [str(peer), "-m", *map(str, files), "-s", str(start), "-g", str(goal), "-a", algorithm,
+            "-o", str(out), "-t", "300"]
+
+
+def peer_size(out: Path) -> int:
+    """The number of solutions in the peer's last result line (name, s, t, generated, expanded, size, s)."""
+    return int(out.read_text().strip().splitlines()[-1].split("\t")[5])
+
+
+def ensure_ahead_of_time_build() -> str:
+    """Build the ahead-of-time kernels into the cache if they are not there (untimed); their folder."""
+    from services.planner.search import aot, aot_build
+
+    if aot.load() is None:
+        print("building the ahead-of-time kernels (untimed) ...", flush=True)
+        aot_build.main([])
+    if aot.load() is None:
+        raise SystemExit("the ahead-of-time build did not load")
+    return str(aot.build_folder())
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--peer", type=Path, required=True, help="the LTMOA* binary (mohs)")
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "results")
+    args = parser.parse_args(argv)
+    build = ensure_ahead_of_time_build()
+    here = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    here.pop("MOPP_KERNELS", None)
+    python = sys.executable
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench-ltmoa-") as tmp:
+        folder = Path(tmp)
+        for instance, start, goal in QUERIES:
+            edges = SHARED / "bench" / "mosp" / instance / "edges.csv"
+            files = write_dimacs(edges, folder)
+            pareto = [python, "-m", "mopp.cli", "pareto", "--edges", str(edges), "--start", str(start),
+                      "--goal", str(goal), "--json"]
+            variants = {f"LTMOA* ({a})": (peer_command(args.peer, files, start, goal, a, folder / f"{a}.out"), here)
+                        for a in PEER_ALGORITHMS}
+            variants["mopp pareto"] = (pareto, here)
+            variants["mopp pareto, JIT"] = (pareto, dict(here, MOPP_KERNELS="jit"))
+            sizes = {}
+            for name, (command, env) in variants.items():  # warm the page cache and numba's cache (untimed)
+                _, _, stdout = timed(command, env)
+                sizes[name] = len(json.loads(stdout)["paths"]) if "mopp" in name else peer_size(
+                    folder / f"{name.split('(')[1][:-1]}.out")
+            if len(set(sizes.values())) != 1:
+                raise SystemExit(f"{instance} {start}->{goal}: Pareto-set sizes disagree: {sizes}")
+            times: dict[str, list[tuple[float, float]]] = {name: [] for name in variants}
+            for number in range(args.runs):
+                for name in list(variants) if number % 2 == 0 else list(reversed(variants)):
+                    wall_s, cpu_s, _ = timed(*variants[name])
+                    times[name].append((wall_s, cpu_s))
+            rows.append((instance, start, goal, sizes["mopp pareto"], times))
+            print(f"{instance} {start}->{goal} done", flush=True)
+    text = report(args, rows, build)
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / f"pareto-vs-ltmoa-{datetime.date.today().isoformat()}.md"
+    path.write_text(text)
+    print(text)
+    print(f"wrote {path}")
+    return 0
+
+
+def report(args: argparse.Namespace, rows: list, build: str) -> str:
+    def median(values: list[tuple[float, float]], which: int) -> float:
+        return statistics.median(v[which] for v in values)
+
+    lines = [f"# `mopp pareto` against the C++ LTMOA* binary, whole process, {datetime.date.today().isoformat()}",
+             "",
+             f"`python -m bench.bench_pareto_vs_ltmoa --peer {args.peer} --runs {args.runs}` on {os.cpu_count()} "
+             f"CPUs (a shared machine; load {os.getloadavg()[0]:.1f} at the end). Each cell: median wall s / "
+             f"median CPU s of {args.runs} interleaved fresh processes. The bar is the faster LTMOA* variant "
+             "per query; ratio = mopp pareto / bar (wall, and CPU). mopp pareto ran the ahead-of-time "
+             f"kernels from the cache ({build}).",
+             "",
+             "| query | Pareto size | " + " | ".join(rows[0][4]) + " | ratio wall | ratio CPU | JIT ratio wall |",
+             "|---|---|" + "---|" * (len(rows[0][4]) + 3)]
+    for instance, start, goal, size, times in rows:
+        cells = [f"{median(v, 0):.3f} / {median(v, 1):.3f}" for v in times.values()]
+        peers = [v for name, v in times.items() if name.startswith("LTMOA*")]
+        bar_wall = min(median(v, 0) for v in peers)
+        bar_cpu = min(median(v, 1) for v in peers)
+        ours, jit = times["mopp pareto"], times["mopp pareto, JIT"]
+        lines.append(f"| {instance} {start}->{goal} | {size} | " + " | ".join(cells)
+                     + f" | {median(ours, 0) / bar_wall:.2f} | {median(ours, 1) / bar_cpu:.2f} | "
+                       f"{median(jit, 0) / bar_wall:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
