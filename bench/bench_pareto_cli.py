@@ -1,6 +1,7 @@
 """Whole-process time of ``mopp pareto``: the old code, the JIT kernels, the ahead-of-time build, the floors.
 
-Run from the repository root (build the ahead-of-time kernels first: ``python -m services.planner.search.aot``)::
+Run from the repository root (the ahead-of-time kernels must be in the cache:
+``python -m services.planner.search.aot_build``)::
 
     .venv/bin/python -m bench.bench_pareto_cli [--old fbbd0a9] [--runs 7] [--query road40,1,1600]
 
@@ -66,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     from services.planner.search import aot as pareto_aot
 
     if pareto_aot.load() is None:
-        raise SystemExit("no fresh ahead-of-time build: run python -m services.planner.search.aot first")
+        raise SystemExit("no fresh ahead-of-time build: run python -m services.planner.search.aot_build first")
     with tempfile.TemporaryDirectory(prefix="bench-pareto-cli-") as tmp:
         old_tree = export_commit(args.old, Path(tmp), "old")
         here = dict(os.environ, PYTHONPATH=str(REPO_ROOT))

@@ -126,17 +126,23 @@ def ensure_built(directory: Path | None = None) -> str:
         return f"the ahead-of-time build is under way in {directory}"
     except OSError as exc:
         return f"cannot build ahead of time into {directory} ({exc.strerror or exc})"
-    os.write(descriptor, str(os.getpid()).encode())
-    os.close(descriptor)
-    _start_build(directory)
+    try:
+        pid = _start_build(directory)
+        os.write(descriptor, str(pid).encode())  # the build's process id, which is its session's too
+    except OSError as exc:
+        lock.unlink(missing_ok=True)
+        return f"cannot start the ahead-of-time build ({exc.strerror or exc})"
+    finally:
+        os.close(descriptor)
     return f"building them ahead of time into {directory} in the background (about a minute)"
 
 
-def _start_build(directory: Path) -> None:
+def _start_build(directory: Path) -> int:
     """Run the build detached (own session, output in the log) so this process neither waits nor kills it."""
     root = str(_HERE.parents[2])  # the folder holding the services package: the child imports these sources
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
     with open(directory / LOG, "wb") as log:
-        subprocess.Popen([sys.executable, "-m", "services.planner.search.aot_build", "--into", str(directory),
-                          "--lock", str(directory / LOCK)], stdin=subprocess.DEVNULL, stdout=log,
-                         stderr=subprocess.STDOUT, env=env, cwd=root, start_new_session=True)
+        command = [sys.executable, "-m", "services.planner.search.aot_build", "--into", str(directory),
+                   "--lock", str(directory / LOCK)]
+        return subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                cwd=root, start_new_session=True).pid
