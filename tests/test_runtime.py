@@ -1,4 +1,4 @@
-"""shared/runtime.py with a real Zenoh router in this process: what a ServiceSpec declares is what happens.
+"""shared/runtime/ with a real Zenoh router in this process: what a ServiceSpec declares is what happens.
 
 The router is a Zenoh session in router mode (as ``mopp router`` runs it), on a free port; the service and
 the test each open a client session to it. Nothing here is a stand-in: messages cross the router.
@@ -26,11 +26,12 @@ from shared.runtime import (
     ServiceContext,
     ServiceSpec,
     Stream,
-    _service_main,
     apply_items,
+    execute,
     read_frame_journal,
     recover_store,
 )
+from shared.runtime.main import _service_main
 from shared.store import MessageStore
 
 POSE = [1.0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 1.0, 0]
@@ -122,7 +123,7 @@ def test_a_spec_is_executed_over_a_real_router(router):
                               peers=("slam",))],
             publishes={keys.DETECTOR_EDGE_PATTERN: Publish()},
             stats=lambda: {"held": len(got)})
-        running = asyncio.ensure_future(ctx.execute(spec))
+        running = asyncio.ensure_future(execute(ctx, spec))
         await asyncio.wait_for(ctx.ready.wait(), 10)
         # catch-up at start: good items applied, the broken one counted
         assert got == [0, 1] and ctx.stats.counters["bad_items"] == 1
@@ -172,7 +173,7 @@ def test_drain_waits_for_the_frames_an_end_overtook_and_stops_once_the_stream_is
             frames.append(frame.index)
 
         spec = ServiceSpec(streams=[Stream(keys.CAMERA_STEREO, StereoFrame, slow_frame, 10, "frames_dropped")])
-        running = asyncio.ensure_future(ctx.execute(spec))
+        running = asyncio.ensure_future(execute(ctx, spec))
         await asyncio.wait_for(ctx.ready.wait(), 10)
         await asyncio.sleep(0.3)  # let the router learn the subscriber
         for i in range(5):

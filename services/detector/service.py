@@ -16,11 +16,10 @@ from services.detector.cli import add_model_arguments
 from services.detector.counting import CountRule
 from services.detector.landmarks import locate
 from services.detector.state import DetectorSettings, DetectorState, load_detector
-from shared import keys
-from shared.log import fields
-from shared.messages import Calibration, EndOfSequence, GraphSnapshot, KeyframeEvent, StereoFrame
+from shared.messages import Calibration, GraphSnapshot, KeyframeEvent, StereoFrame
 from shared.runtime import (
     CatchUp,
+    EndOfStream,
     Listen,
     Publish,
     ServiceContext,
@@ -32,7 +31,7 @@ from shared.runtime import (
 )
 
 FRAME_QUEUE = 20  # frames waiting for the detector (2 s at 10 Hz); older ones are dropped and reported
-END_DRAIN_S = 10.0  # the end waits at most this long for the frames it overtook (ServiceContext.drain)
+END_DRAIN_S = 10.0  # the end waits at most this long for the frames it overtook (EndOfStream)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,18 +45,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 async def build(ctx: ServiceContext) -> ServiceSpec:
-    args, loop = ctx.args, asyncio.get_running_loop()
+    args, keys, loop = ctx.args, ctx.keys, asyncio.get_running_loop()
     settings = DetectorSettings(args.size, args.threshold, tuple(args.classes), args.rule, args.with_detections,
                                 args.rows)
     detector = await loop.run_in_executor(None, load_detector, settings, args.device, args.threads, args.backend,
                                           args.optimise)
     ctx.log.info("detector network: %s", detector.describe())
-    state = DetectorState(settings, ctx, ctx.stats, ctx.log, open_store(args, "detector"))
+    state = DetectorState(settings, ctx, ctx.stats, ctx.log, open_store(args, "detector"), keys)
 
     async def on_frame(frame: StereoFrame) -> None:
         problem = state.frame_problem(frame)
         if problem is not None:
-            ctx.stats.reject(keys.CAMERA_STEREO, problem)
+            ctx.stats.reject(keys.camera_stereo, problem)
             state.on_detections(frame.index, None)
             return
         left, right = frame.images()
@@ -69,41 +68,22 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         state.on_detections(frame.index, await loop.run_in_executor(None, detect_and_locate))
         ctx.record_frame(frame.sequence, frame.index)
 
-    ending = [False]  # the published end and an asked-for one may both come: the first one closes
-
-    async def on_end(msg: EndOfSequence) -> None:
-        if ending[0] or state.ended:
-            return
-        ending[0] = True
-        # The end overtakes the last frames: detect them before the last edges close.
-        await ctx.drain(keys.CAMERA_STEREO, lambda: state.pipeline.processed_up_to >= msg.last_index,
-                        max_s=END_DRAIN_S)
-        state.on_end(msg)
-
-    # The end closes the last edge; a detector that was down when it went out (or whose router was) would
-    # never close it. The replay answers mopp/camera/end until the detector has finished too: ask after the
-    # keyframes are caught up, and again whenever the replay, SLAM or the router comes back.
-    async def on_missed_end(msg: EndOfSequence) -> None:
-        if ending[0] or state.ended:
-            return  # this process has the end already
-        ctx.stats.count("missed_ends_finished")
-        ctx.log.info("the sequence ended while the detector was down: closing its last edges now",
-                     extra=fields(sequence=msg.sequence, pending=len(state.pipeline.pending())))
-        await on_end(msg)
+    # The end overtakes the last frames: the runtime drains them (until the pipeline has processed the last
+    # index) before the last edges close. A detector that was down when the end went out asks the replay
+    # for it after the keyframes are caught up, and again whenever the replay, SLAM or the router returns.
+    end = EndOfStream(state.on_end, reached=lambda msg: state.pipeline.processed_up_to >= msg.last_index,
+                      finished=lambda: state.ended, peers=("replay", "slam"), drain_s=END_DRAIN_S)
 
     return ServiceSpec(
-        listen=[Listen(keys.SLAM_KEYFRAME, KeyframeEvent, state.on_keyframe),
-                Listen(keys.CAMERA_END, EndOfSequence, on_end),
-                Listen(keys.CAMERA_CALIBRATION, Calibration, state.on_calibration)],
+        listen=[Listen(keys.slam_keyframe, KeyframeEvent, state.on_keyframe),
+                Listen(keys.camera_calibration, Calibration, state.on_calibration)],
         # A frame that fails validation is rejected and counted; the next good frame marks it skipped.
-        streams=[Stream(keys.CAMERA_STEREO, StereoFrame, on_frame, FRAME_QUEUE, "frames_dropped_by_queue")],
-        answers={keys.DETECTOR_COUNTS: lambda request: request.reply(state.snapshot().encode())},
-        catch_up=[CatchUp(keys.SLAM_GRAPH, GraphSnapshot, items={"keyframe": (KeyframeEvent, state.on_keyframe)},
+        streams=[Stream(keys.camera_stereo, StereoFrame, on_frame, FRAME_QUEUE, "frames_dropped_by_queue")],
+        answers={keys.detector_counts: lambda request: request.reply(state.snapshot().encode())},
+        catch_up=[CatchUp(keys.slam_graph, GraphSnapshot, items={"keyframe": (KeyframeEvent, state.on_keyframe)},
                           peers=("slam",)),
-                  CatchUp(keys.CAMERA_CALIBRATION, Calibration, handler=state.on_calibration, peers=("replay",)),
-                  CatchUp(keys.CAMERA_END, EndOfSequence, handler=on_missed_end, peers=("replay", "slam"),
-                          timeout=2.0)],
-        publishes={keys.DETECTOR_EDGE_PATTERN: Publish()}, recovered=state.recovered, stats=state.report)
+                  CatchUp(keys.camera_calibration, Calibration, handler=state.on_calibration, peers=("replay",))],
+        end=end, publishes={keys.detector_edge_pattern: Publish()}, recovered=state.recovered, stats=state.report)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,8 +17,8 @@ import numpy as np
 from services.detector.counting import CountRule, EdgeCount, EdgeCounter, GroundPlane
 from services.detector.detect import DEFAULT_CLASSES, DEFAULT_SIZE, Detection, Detector, row_band
 from services.detector.pipeline import CountingPipeline
-from shared import keys
 from shared.camera import StereoCamera
+from shared.keys import DEFAULT, KeySpace
 from shared.log import fields
 from shared.messages import Calibration, CountsSnapshot, EdgeCounts, EndOfSequence, KeyframeEvent, StereoFrame
 from shared.runtime import Applied, Outbox, Stats, recover_store
@@ -66,8 +66,9 @@ class DetectorState:
     """Edge counting from frames (detected by ``detect``) and SLAM's keyframes; publishes closed edges."""
 
     def __init__(self, settings: DetectorSettings, outbox: Outbox, stats: Stats, log: logging.Logger,
-                 store: MessageStore | None = None) -> None:
+                 store: MessageStore | None = None, keys: KeySpace = DEFAULT) -> None:
         self.settings, self.outbox, self.stats, self.log, self.store = settings, outbox, stats, log, store
+        self.keys = keys
         self.published: dict[tuple[int, int], EdgeCounts] = {}
         self.recovered: Applied = recover_store(store, {"counts": (EdgeCounts, self._keep_published)})
         resume_after = max((m.last_frame for m in self.published.values()), default=-1)
@@ -105,7 +106,7 @@ class DetectorState:
         self.published[(message.a, message.b)] = message
         if self.store is not None:
             self.store.put(f"counts/{message.a}/{message.b}", message)
-        self.outbox.send(keys.detector_edge(message.a, message.b), message)
+        self.outbox.send(self.keys.detector_edge(message.a, message.b), message)
         self.stats.count("edges_published")
 
     def on_keyframe(self, msg: KeyframeEvent) -> None:

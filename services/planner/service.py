@@ -15,7 +15,6 @@ import time
 from services.planner.graph import GraphSettings
 from services.planner.requests import PlanRequestError, parse_plan_request, plan_reply, search, search_inputs
 from services.planner.state import PlannerState
-from shared import keys
 from shared.bus import Request
 from shared.log import fields
 from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
@@ -37,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 async def build(ctx: ServiceContext) -> ServiceSpec:
     from services.planner.pareto_core import warm_up
 
-    args = ctx.args
+    args, keys = ctx.args, ctx.keys
     state = PlannerState(GraphSettings(proximity=not args.no_proximity, proximity_radius=args.proximity_radius,
                                        proximity_min_separation=args.proximity_min_separation,
                                        closest_to_last=args.closest_to_last), open_store(args, "planner"))
@@ -66,13 +65,13 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
     compile_s = await loop.run_in_executor(None, warm_up)
     ctx.log.info("search core ready", extra=fields(seconds=round(compile_s, 2)))
     return ServiceSpec(
-        listen=[Listen(keys.SLAM_KEYFRAME, KeyframeEvent, state.on_keyframe),
-                Listen(keys.SLAM_LOOP, LoopEvent, state.on_loop),
-                Listen(keys.SLAM_POSES, PosesEvent, state.on_poses),
-                Listen(keys.DETECTOR_EDGE_PATTERN, EdgeCounts, state.on_counts)],
-        answers={keys.PLAN: answer_plan, keys.GRAPH: lambda request: request.reply_json(state.graph.to_json())},
-        catch_up=[CatchUp(keys.SLAM_GRAPH, GraphSnapshot, items=state.items, peers=("slam",)),
-                  CatchUp(keys.DETECTOR_COUNTS, CountsSnapshot, items=state.items, peers=("detector",))],
+        listen=[Listen(keys.slam_keyframe, KeyframeEvent, state.on_keyframe),
+                Listen(keys.slam_loop, LoopEvent, state.on_loop),
+                Listen(keys.slam_poses, PosesEvent, state.on_poses),
+                Listen(keys.detector_edge_pattern, EdgeCounts, state.on_counts)],
+        answers={keys.plan: answer_plan, keys.graph: lambda request: request.reply_json(state.graph.to_json())},
+        catch_up=[CatchUp(keys.slam_graph, GraphSnapshot, items=state.items, peers=("slam",)),
+                  CatchUp(keys.detector_counts, CountsSnapshot, items=state.items, peers=("detector",))],
         recovered=recovered, stats=state.stats)
 
 

@@ -2,7 +2,7 @@
 
 With a ``store`` every message that changed the map is persisted, and :meth:`PlannerState.recover`
 rebuilds the map from it after a restart (``--state-dir``). The same handler table serves the live
-messages, the store and the peers' snapshots (shared/runtime.py ``apply_items``).
+messages, the store and the peers' snapshots (shared/runtime/items.py ``apply_items``).
 """
 
 from __future__ import annotations

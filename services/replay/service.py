@@ -1,6 +1,6 @@
 """``mopp replay``: publish a KITTI-layout stereo sequence on the bus, paced like the camera.
 
-A service like the others (shared/runtime.py): liveliness, ``mopp/stats/replay``, ``--log-level``, and
+A service like the others (shared/runtime/): liveliness, ``mopp/stats/replay``, ``--log-level``, and
 supervisable by ``mopp up --services ...,replay`` with its dataset as configuration (flags, or the
 ``MOPP_REPLAY_*`` environment variables). The dataset is validated completely (folders, counts,
 calibration, every image decodable) before the process joins the bus, so a broken dataset is one clear
@@ -34,8 +34,8 @@ import zenoh
 from tqdm import tqdm
 
 from services.replay.pacing import schedule, verify_images
-from shared import keys
 from shared.bus import Bus, Request
+from shared.keys import DEFAULT, KeySpace, service_of_alive_key
 from shared.kitti import DatasetError, KittiSequence
 from shared.log import fields
 from shared.messages import EndOfSequence, StereoFrame
@@ -104,31 +104,31 @@ def open_dataset(args: argparse.Namespace) -> KittiSequence:
 
 
 def build(ctx: ServiceContext) -> ServiceSpec:
-    args, seq = ctx.args, ctx.args.prepared
+    args, seq, keys = ctx.args, ctx.args.prepared, ctx.keys
     calibration = seq.calibration.to_message(seq.sequence)
     ctx.log.info("dataset ok", extra=fields(root=args.kitti, sequence=seq.sequence, frames=len(seq)))
 
     async def main() -> int:
         wanted = [n.strip() for n in args.wait_for.split(",") if n.strip()]
-        if wanted and not await wait_for_services(ctx.bus, wanted, args.wait_timeout, ctx.log):
+        if wanted and not await wait_for_services(ctx.bus, wanted, args.wait_timeout, ctx.log, keys):
             return 1
-        await ctx.wait_for_listeners(keys.CAMERA_STEREO, 5.0)
-        ctx.send(keys.CAMERA_CALIBRATION, calibration)
+        await ctx.wait_for_listeners(keys.camera_stereo, 5.0)
+        ctx.send(keys.camera_calibration, calibration)
         await asyncio.sleep(0.2)  # let subscribers take the calibration before the first frame
         finishers = [name for name in FINISHERS if name in wanted]
-        before = {name: await progress(ctx.bus, name) for name in finishers}
+        before = {name: await progress(ctx.bus, name, keys) for name in finishers}
         sent, skipped = await publish_frames(ctx, seq, args.rate, not args.no_progress)
         end = EndOfSequence(seq.sequence, sent, int(seq.frame_indices[-1]))
         # Answerable before it is published: a service that asks in between (just restarted) gets it too.
-        end_queryable = serve_end(ctx.bus, end.encode()) if finishers else None
-        ctx.send(keys.CAMERA_END, end)
+        end_queryable = serve_end(ctx.bus, end.encode(), keys) if finishers else None
+        ctx.send(keys.camera_end, end)
         ctx.log.info("replay done", extra=fields(frames=sent, skipped=len(skipped)))
         await asyncio.sleep(0.5)  # let the last messages leave before the session closes
         if end_queryable is not None:
             try:
                 deadline = time.monotonic() + args.finish_timeout
                 for name in finishers:
-                    await wait_until_finished(ctx.bus, name, before[name], deadline, ctx.log)
+                    await wait_until_finished(ctx.bus, name, before[name], deadline, ctx.log, keys)
             finally:
                 end_queryable.undeclare()
         if args.keep_serving:
@@ -139,16 +139,16 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         return 0
 
     return ServiceSpec(
-        publishes={keys.CAMERA_STEREO: Publish(zenoh.Priority.DATA, drop_when_congested=True),
-                   keys.CAMERA_END: Publish(), keys.CAMERA_CALIBRATION: Publish()},
-        answers={keys.CAMERA_CALIBRATION: lambda request: request.reply(calibration.encode())},
+        publishes={keys.camera_stereo: Publish(zenoh.Priority.DATA, drop_when_congested=True),
+                   keys.camera_end: Publish(), keys.camera_calibration: Publish()},
+        answers={keys.camera_calibration: lambda request: request.reply(calibration.encode())},
         main=main, stats=lambda: {"frames": len(seq), "sequence": seq.sequence})
 
 
-async def wait_for_services(bus: Bus, names: list[str], timeout: float, log) -> bool:
+async def wait_for_services(bus: Bus, names: list[str], timeout: float, log, keys: KeySpace = DEFAULT) -> bool:
     deadline = time.monotonic() + timeout
     while True:
-        alive = {keys.service_of_alive_key(k) for k in await bus.alive_keys(keys.ALIVE_PATTERN, 1.0)}
+        alive = {service_of_alive_key(k) for k in await bus.alive_keys(keys.alive_pattern, 1.0)}
         if set(names) <= alive:
             return True
         if time.monotonic() > deadline:
@@ -158,7 +158,7 @@ async def wait_for_services(bus: Bus, names: list[str], timeout: float, log) -> 
         await asyncio.sleep(0.2)
 
 
-async def progress(bus: Bus, service: str) -> tuple[int, float]:
+async def progress(bus: Bus, service: str, keys: KeySpace = DEFAULT) -> tuple[int, float]:
     """(sequences ``service`` has finished, when its process started) from ``mopp/stats/<service>``; (0, 0)
     if silent."""
     for reply in await bus.get(keys.stats(service), timeout=2.0):
@@ -171,19 +171,20 @@ async def progress(bus: Bus, service: str) -> tuple[int, float]:
     return 0, 0.0
 
 
-def serve_end(bus: Bus, end: bytes) -> zenoh.Queryable:
+def serve_end(bus: Bus, end: bytes, keys: KeySpace = DEFAULT) -> zenoh.Queryable:
     """Answer ``mopp/camera/end`` with the encoded end message (for a SLAM that missed it)."""
     async def answer_end(request: Request) -> None:
         request.reply(end)
 
-    return bus.serve(keys.CAMERA_END, answer_end)
+    return bus.serve(keys.camera_end, answer_end)
 
 
-async def wait_until_finished(bus: Bus, service: str, before: tuple[int, float], deadline: float, log) -> bool:
+async def wait_until_finished(bus: Bus, service: str, before: tuple[int, float], deadline: float, log,
+                              keys: KeySpace = DEFAULT) -> bool:
     """Wait until ``service`` has finished one more sequence than ``before`` (a restarted one counts afresh),
     at most until ``deadline`` (monotonic)."""
     while time.monotonic() < deadline:
-        finished, started = await progress(bus, service)
+        finished, started = await progress(bus, service, keys)
         restarted = started > before[1] + 1.0
         if finished > (0 if restarted else before[0]):
             return True
@@ -214,7 +215,7 @@ async def publish_frames(ctx: ServiceContext, seq: KittiSequence, rate: float,
                     bar.write(f"mopp replay: frame {int(seq.frame_indices[i])} skipped: {exc}", file=sys.stderr)
                 bar.update(1)
                 continue
-            ctx.send(keys.CAMERA_STEREO, StereoFrame.from_arrays(seq.sequence, int(seq.frame_indices[i]),
+            ctx.send(ctx.keys.camera_stereo, StereoFrame.from_arrays(seq.sequence, int(seq.frame_indices[i]),
                                                                  float(seq.timestamps[i]), left, right))
             sent += 1
             ctx.stats.count("frames_sent")

@@ -27,8 +27,8 @@ from services.slam.persistence import SlamState, SlamStateStore, optimised_event
 from services.slam.resume import ResumeConfig, ResumeError, resume_status
 from services.slam.system import FrameResult, SlamConfig, SlamSystem
 from services.slam.tracking import TrackingState
-from shared import keys
 from shared.camera import StereoCamera
+from shared.keys import DEFAULT, KeySpace
 from shared.log import fields
 from shared.messages import (
     Calibration,
@@ -49,8 +49,8 @@ class LiveSlam:
     """One SLAM session; converts SLAM results into bus messages (see the module docstring)."""
 
     def __init__(self, outbox: Outbox, stats: Stats, log: logging.Logger, store: MessageStore | None = None,
-                 loop_closing: bool = True, resume: ResumeConfig | None = None) -> None:
-        self.outbox, self.stats, self.log = outbox, stats, log
+                 loop_closing: bool = True, resume: ResumeConfig | None = None, keys: KeySpace = DEFAULT) -> None:
+        self.outbox, self.stats, self.log, self.keys = outbox, stats, log, keys
         self.loop_closing, self.resume_config = loop_closing, resume or ResumeConfig()
         self.calibration: Calibration | None = None
         self.system: SlamSystem | None = None
@@ -83,11 +83,11 @@ class LiveSlam:
         if not self.keyframes:
             return
         for kf_id in sorted(self.keyframes):
-            self.outbox.send(keys.SLAM_KEYFRAME, self.keyframes[kf_id])
+            self.outbox.send(self.keys.slam_keyframe, self.keyframes[kf_id])
         for loop in self.loops:
-            self.outbox.send(keys.SLAM_LOOP, loop)
+            self.outbox.send(self.keys.slam_loop, loop)
         if self.poses is not None:
-            self.outbox.send(keys.SLAM_POSES, self.poses)
+            self.outbox.send(self.keys.slam_poses, self.poses)
         self.stats.count("republished")
         self.log.info("graph republished", extra=fields(reason=reason, keyframes=len(self.keyframes),
                                                         loops=len(self.loops)))
@@ -100,7 +100,7 @@ class LiveSlam:
         keyframe does (the detector closes edges in order), so this runs before each keyframe goes out
         and periodically between frames.
         """
-        if not self.outbox.has_listeners(keys.SLAM_KEYFRAME):
+        if not self.outbox.has_listeners(self.keys.slam_keyframe):
             self.listeners_lost = True
         elif self.listeners_lost:
             self.listeners_lost = False
@@ -196,7 +196,7 @@ class LiveSlam:
         if result.state != self.state:
             self.state = result.state
             message = "; ".join(result.warnings) or result.state.value
-            self.outbox.send(keys.SLAM_STATUS, SlamStatus(index, result.state.value, message))
+            self.outbox.send(self.keys.slam_status, SlamStatus(index, result.state.value, message))
             self.stats.count(f"state:{result.state.value}")
 
     def publish_keyframe(self, kf, left: np.ndarray | None = None, right: np.ndarray | None = None) -> None:
@@ -207,11 +207,11 @@ class LiveSlam:
             self.store.save_keyframe(message, kf, left, right)
         self.check_listeners()  # anything missed goes out again before this keyframe
         self.keyframes[kf.id] = message
-        self.outbox.send(keys.SLAM_KEYFRAME, message)
+        self.outbox.send(self.keys.slam_keyframe, message)
         self.stats.count("keyframes")
         status = resume_status(kf, prev)
         if status is not None:
-            self.outbox.send(keys.SLAM_STATUS, status)
+            self.outbox.send(self.keys.slam_status, status)
             self.stats.count(f"state:{status.state}")
             self.log.warning(status.message, extra=fields(state=status.state, keyframe=kf.id))
 
@@ -232,7 +232,7 @@ class LiveSlam:
         if self.store is not None:
             self.store.save_loop(loop)
         self.loops.append(loop)
-        self.outbox.send(keys.SLAM_LOOP, loop)
+        self.outbox.send(self.keys.slam_loop, loop)
         self.stats.count("loops")
         self.log.info("loop accepted", extra=fields(a=loop.a, b=loop.b, inliers=loop.inliers))
 
@@ -245,7 +245,7 @@ class LiveSlam:
         for i, pose in zip(message.ids, message.poses):
             if i in self.keyframes:
                 self.keyframes[i].pose = pose
-        self.outbox.send(keys.SLAM_POSES, message)
+        self.outbox.send(self.keys.slam_poses, message)
         self.stats.count("optimisations")
 
     async def poll_backend(self) -> None:

@@ -29,7 +29,7 @@ frames are reported; the planner answers a plan at the end; the supervisor logge
 **At camera rate** (``test_kill_each_service_at_camera_rate_on_a_long_drive``): the built-in ``long``
 synthetic drive (640 frames, 64 s; rendered by ``mopp synth``, never skipped) at 1.0x, the planner, the
 detector, SLAM and the router each killed once at a set share of the drive. "Provably unseen" comes from
-each service's own frame record (``frames_seen`` and its journal, shared/runtime.py ``FrameRecord``), not
+each service's own frame record (``frames_seen`` and its journal, shared/runtime/frame_journal.py ``FrameRecord``), not
 from timing; the summary (faults-camera-rate-summary.json, also printed) lists those frames per service
 and run. Exact: SLAM's keyframes before the first frame one SLAM processed and the other did not; the
 counts of every edge over whose frames (and the tracker's memory before them) both detectors processed
@@ -296,7 +296,7 @@ def run_stack(tmp_path: Path, name: str, clip: Clip, faults: list[str]) -> tuple
     try:
         record = asyncio.run(run_replay(stack, clip, faults))
         # What each service processed over all its processes: the journals under the state directory
-        # survive kill -9 (shared/runtime.py FrameRecord); without one, the one process's own stats.
+        # survive kill -9 (shared/runtime/frame_journal.py FrameRecord); without one, the one process's own stats.
         record["seen"] = {service: (read_frame_journal(state_dir / f"{service}.frames").get(clip.sequence, set())
                                     if state_dir else record["seen_now"][service]) for service in ("slam", "detector")}
         return record, list(stack.supervisor.events)
