@@ -50,6 +50,7 @@ from mopp.map_truth import (
     true_street_graph,
     true_streets,
 )
+from mopp.supervisor import Supervisor
 from services.planner.costgraph import CostGraph
 from services.planner.pareto import pareto_paths
 from services.planner.place_layer import PlaceLayer
@@ -61,7 +62,6 @@ from shared.bus import Bus
 from shared.config import BusConfig
 from shared.log import setup_logging
 from shared.store import MessageStore
-from shared.supervisor import Supervisor
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CLASSES = ("car", "truck")

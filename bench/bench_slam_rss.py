@@ -33,10 +33,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from mopp.supervisor import Supervisor
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
-from shared.supervisor import Supervisor
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

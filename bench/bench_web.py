@@ -2,7 +2,7 @@
 
 Map: KITTI 00's ground truth, a keyframe every ``--spacing`` m, counts and loops as in
 bench_plan_roundtrip.py (published to a real router + planner). Then a real ``mopp web`` process and
-headless Chromium (tests/integration/browser.py):
+headless Chromium (bench/browser.py):
 
 1. ``LiveView.refresh_graph`` in-process: median time of a poll that finds the same version (the
    steady cost while nothing changes) and the graph reply's size;
@@ -27,11 +27,9 @@ import time
 from pathlib import Path
 
 from bench.bench_plan_roundtrip import build_map, publish, read_kitti_poses, shared_root, wait_for_map
-from mopp.testing import Stack
+from bench.browser import Browser, find_chromium
+from mopp.testing import Stack, free_port, open_bus, wait_for_line
 from mopp.web.server import LiveView
-from tests.conftest import free_port
-from tests.integration.browser import Browser, find_chromium
-from tests.integration.webstack import open_bus, wait_for_line
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 

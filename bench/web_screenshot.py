@@ -4,7 +4,7 @@
     .venv/bin/python -m bench.web_screenshot --url http://127.0.0.1:8321/ --start 27 --goal 63 \
         --hover 3 --out bench/results/web-demo-DATE.png
 
-Needs Debian's ``chromium``; drives it with the test suite's DevTools client (tests/integration/browser.py).
+Needs Debian's ``chromium``; drives it with the test suite's DevTools client (bench/browser.py).
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from tests.conftest import free_port
-from tests.integration.browser import Browser, find_chromium
+from bench.browser import Browser, find_chromium
+from mopp.testing import free_port
 
 CENTRE = """(() => {{ const r = document.querySelector('#layer-nodes circle[data-id="{id}"]').getBoundingClientRect();
   return [r.left + r.width / 2, r.top + r.height / 2]; }})()"""

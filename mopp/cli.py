@@ -65,10 +65,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def up_main(argv: list[str]) -> int:
     """Start the router and the services as OS processes, supervise them until Ctrl-C."""
+    from mopp.supervisor import DEFAULT_SERVICES, SERVICE_MODULES, Supervisor
     from shared.config import add_bus_arguments
+    from shared.keys import PREFIX, KeySpace
     from shared.log import setup_logging
-    from shared.runtime import run_async
-    from shared.supervisor import DEFAULT_SERVICES, SERVICE_MODULES, Supervisor
+    from shared.runtime import ENV_NAMESPACE, run_async
+    from shared.runtime.arguments import namespace_argument
 
     parser = argparse.ArgumentParser(prog="mopp up", description=up_main.__doc__)
     add_bus_arguments(parser)
@@ -79,6 +81,9 @@ def up_main(argv: list[str]) -> int:
     parser.add_argument("--log-dir", help="write each service's log to LOG_DIR/<service>.log")
     parser.add_argument("--timeout", type=float, default=90.0, help="seconds to wait for liveliness")
     parser.add_argument("--state-dir", help="services persist their state here and recover it on restart")
+    parser.add_argument("--namespace", type=namespace_argument, default=os.environ.get(ENV_NAMESPACE, PREFIX),
+                        help="key prefix of this stack, passed to every service (a vehicle or fleet name; default "
+                             f"%(default)s; env {ENV_NAMESPACE}): two stacks with two namespaces share one router")
     replay = parser.add_argument_group("replay (with --services ...,replay)")
     replay.add_argument("--kitti", metavar="ROOT", help="the dataset the replay publishes (ROOT/sequences/NN)")
     replay.add_argument("--sequence", help="its sequence number (default 00)")
@@ -93,7 +98,8 @@ def up_main(argv: list[str]) -> int:
     try:
         supervisor = Supervisor.for_services(names, up_endpoint(args), log, restart=not args.no_restart,
                                              log_dir=args.log_dir, env=env,
-                                             extra_args={"replay": replay_args(args, names)})
+                                             extra_args={"replay": replay_args(args, names)},
+                                             keys=KeySpace(args.namespace))
     except ValueError as exc:
         print(f"mopp up: {exc}", file=sys.stderr)
         return 2
@@ -124,7 +130,7 @@ async def _up(supervisor, timeout: float) -> int:
     import asyncio
     import signal
 
-    from shared.supervisor import StartupError
+    from mopp.supervisor import StartupError
 
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()

@@ -25,13 +25,13 @@ import time
 from pathlib import Path
 
 from mopp.cli import format_plan_table, plan_selector
+from mopp.supervisor import StartupError, Supervisor
 from services.planner.graph import cost_graph_from_json
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
 from shared.log import fields, setup_logging
 from shared.runtime import run_async
-from shared.supervisor import StartupError, Supervisor
 
 
 def default_cache() -> Path:

@@ -14,9 +14,10 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import TypeVar
 
+from mopp.supervisor import Supervisor
 from shared.bus import Bus, BusReply
 from shared.config import BusConfig
-from shared.supervisor import Supervisor
+from shared.keys import DEFAULT, KeySpace
 
 T = TypeVar("T")
 
@@ -32,13 +33,15 @@ class Stack:
     """Processes of one test; ``call`` runs a coroutine with a client Bus connected to them."""
 
     def __init__(self, services: list[str], endpoint: str, log_dir: Path,
-                 extra_args: dict[str, list[str]] | None = None, env: dict[str, str] | None = None) -> None:
+                 extra_args: dict[str, list[str]] | None = None, env: dict[str, str] | None = None,
+                 keys: KeySpace = DEFAULT) -> None:
         self.endpoint = endpoint
         self.log_dir = log_dir
+        self.keys = keys  # the stack's namespace: every service gets it, its router declares itself there
         child_env = dict(os.environ, MOPP_ZENOH_CONNECT=endpoint, **(env or {}))
         self.supervisor = Supervisor.for_services(services, endpoint, logging.getLogger("test.stack"),
                                                   extra_args=extra_args, env=child_env, restart=False,
-                                                  log_dir=str(log_dir))
+                                                  log_dir=str(log_dir), keys=keys)
 
     def start(self, timeout: float = 60.0) -> set[str]:
         self.supervisor.start_all()
@@ -71,3 +74,22 @@ class Stack:
 
     def get(self, selector: str, timeout: float = 10.0, **kwargs) -> list[BusReply]:
         return self.call(lambda bus: bus.get(selector, timeout=timeout, **kwargs))
+
+
+async def open_bus(endpoint: str) -> Bus:
+    """A client session on ``endpoint`` (5 s to find the router)."""
+    return await Bus.open(BusConfig(connect=[endpoint], connect_timeout_ms=5000))
+
+
+def wait_for_line(process, text: str, max_lines: int = 50) -> str:
+    """Read the process's output until a line containing ``text``; on failure, kill it and show its output."""
+    seen = []
+    for _ in range(max_lines):
+        line = process.stdout.readline()
+        if not line:
+            break
+        seen.append(line)
+        if text in line:
+            return line
+    process.kill()
+    raise AssertionError(f"never printed {text!r}:\n{''.join(seen)}{process.stdout.read()}")

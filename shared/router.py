@@ -1,34 +1,48 @@
 """``mopp router``: a Zenoh router in a Python session.
 
 No ``zenohd`` ships on PyPI or Debian; a session opened in ``router`` mode routes for every
-client that connects to it. It also declares ``mopp/alive/router`` so ``mopp status`` sees it.
+client that connects to it. It also declares ``<namespace>/alive/router`` in each namespace it routes for
+(``--namespace a,b``; default ``mopp``), so that ``mopp status`` sees it and the services of each stack
+catch up when it returns.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import signal
 
 import zenoh
 
-from shared import keys
 from shared.config import add_bus_arguments, bus_config_from_args
+from shared.keys import PREFIX, KeySpace, check_namespace
 from shared.log import fields, setup_logging
-from shared.runtime import run_async
+from shared.runtime import ENV_NAMESPACE, run_async
+
+
+def namespaces(text: str) -> list[KeySpace]:
+    """``--namespace a,b``: the key spaces of every stack this router serves (argparse error if one is bad)."""
+    try:
+        return [KeySpace(check_namespace(part.strip())) for part in text.split(",") if part.strip()]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="mopp router", description="Run the MOPP Zenoh router.")
     add_bus_arguments(parser)
     parser.add_argument("--log-level", default=None)
+    parser.add_argument("--namespace", type=namespaces, default=os.environ.get(ENV_NAMESPACE, PREFIX),
+                        help=f"comma-separated namespaces of the stacks it routes for (default %(default)s; env "
+                             f"{ENV_NAMESPACE})")
     args = parser.parse_args(argv)
     log = setup_logging("router", args.log_level)
     config = bus_config_from_args(args, mode="router")
-    return run_async(_serve(config, log))
+    return run_async(_serve(config, log, args.namespace or [KeySpace()]))
 
 
-async def _serve(config, log) -> int:
+async def _serve(config, log, spaces: list[KeySpace]) -> int:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -38,11 +52,13 @@ async def _serve(config, log) -> int:
     except zenoh.ZError as exc:
         log.error("cannot start the router", extra=fields(bus=config.describe(), reason=str(exc)))
         return 2
-    token = session.liveliness().declare_token(keys.alive("router"))
-    log.info("ready", extra=fields(bus=config.describe(), zid=str(session.zid())))
+    tokens = [session.liveliness().declare_token(space.alive("router")) for space in spaces]
+    log.info("ready", extra=fields(bus=config.describe(), zid=str(session.zid()),
+                                   namespaces=",".join(space.namespace for space in spaces)))
     await stop.wait()
     log.info("stopping")
-    token.undeclare()
+    for token in tokens:
+        token.undeclare()
     session.close()
     return 0
 

@@ -61,6 +61,7 @@ from pathlib import Path
 import pytest
 
 from mopp.cli import plan_selector
+from mopp.supervisor import Supervisor
 from services.planner.graph import cost_graph_from_json
 from services.planner.pareto import pareto_paths
 from shared import keys
@@ -68,7 +69,6 @@ from shared.bus import Bus
 from shared.config import BusConfig
 from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, SlamStatus, decode
 from shared.runtime import read_frame_journal, to_intervals
-from shared.supervisor import Supervisor
 from tests.conftest import free_port, require_shared
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]

@@ -22,9 +22,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from mopp.supervisor import Supervisor
 from shared import keys
 from shared.messages import EdgeCounts, KeyframeEvent, decode
-from shared.supervisor import Supervisor
 from tests.conftest import free_port, require_shared
 
 pytestmark = pytest.mark.integration

@@ -16,7 +16,7 @@ import time
 
 import pytest
 
-from shared.supervisor import StartupError, Supervisor
+from mopp.supervisor import StartupError, Supervisor
 
 pytestmark = pytest.mark.integration
 

@@ -16,10 +16,10 @@ import time
 
 import pytest
 
+from bench.browser import Browser, find_chromium
 from shared import keys
 from shared.messages import KeyframeEvent
 from tests.conftest import REPO_ROOT, free_port
-from tests.integration.browser import Browser, find_chromium
 from tests.integration.webstack import open_bus, pick_query, wait_for_line
 
 pytestmark = pytest.mark.integration

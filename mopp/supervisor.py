@@ -9,8 +9,12 @@ outlive a supervisor killed with -9.
 Before anything starts, :meth:`Supervisor.preflight` checks the endpoint: a router is started only
 on an address that resolves and a port nobody holds (a second ``mopp up`` on a taken port is
 refused, never quietly joined to the first stack's bus), and a service is started only if no
-service of that name is alive on the bus already: MOPP runs one instance of each service per bus
-(two planners would both answer ``mopp/plan`` and a client would keep one reply at random).
+service of that name is alive in its namespace already: MOPP runs one instance of each service per
+namespace (two planners would both answer ``<namespace>/plan`` and a client would keep one reply at random).
+
+Every child gets the supervisor's ``--namespace``: two stacks with two namespaces share one router (the
+second one started without ``router`` in its services; the router declares its token in each namespace it
+is given). The supervisor is a tool: it names the services by module, so it lives above them.
 """
 
 from __future__ import annotations
@@ -29,9 +33,9 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
+from shared.keys import DEFAULT, KeySpace, service_of_alive_key
 from shared.log import fields
 
 # The module each service runs as; the order is the start order.
@@ -122,19 +126,22 @@ class Supervisor:
     log_dir: str | None = None
     max_backoff_s: float = 30.0
     events: list[str] = field(default_factory=list)
+    keys: KeySpace = DEFAULT  # the namespace of the stack: its children's, and the one it watches
 
     @classmethod
     def for_services(cls, names: list[str], endpoint: str, log: logging.Logger,
-                     extra_args: dict[str, list[str]] | None = None, **kwargs) -> Supervisor:
+                     extra_args: dict[str, list[str]] | None = None, keys: KeySpace = DEFAULT,
+                     **kwargs) -> Supervisor:
         extra_args = extra_args or {}
         children = []
         for name in names:
             if name not in SERVICE_MODULES:
                 raise ValueError(f"unknown service {name!r}; choose from {', '.join(SERVICE_MODULES)}")
             bus_flag = ["--listen", endpoint] if name == "router" else ["--connect", endpoint]
-            argv = [sys.executable, "-m", SERVICE_MODULES[name], *bus_flag, *extra_args.get(name, [])]
+            argv = [sys.executable, "-m", SERVICE_MODULES[name], *bus_flag, "--namespace", keys.namespace,
+                    *extra_args.get(name, [])]
             children.append(Child(name, argv))
-        return cls(children, endpoint, log, **kwargs)
+        return cls(children, endpoint, log, keys=keys, **kwargs)
 
     def start_child(self, child: Child) -> None:
         stdout = None
@@ -190,13 +197,14 @@ class Supervisor:
         if bus is None:
             raise StartupError(f"no router answers on {self.endpoint} (start one with --services router,...)")
         try:
-            alive = {keys.service_of_alive_key(k) for k in await bus.alive_keys(keys.ALIVE_PATTERN, 1.0)}
+            alive = {service_of_alive_key(k) for k in await bus.alive_keys(self.keys.alive_pattern, 1.0)}
         finally:
             bus.close()
         doubled = sorted(alive & set(names))
         if doubled:
-            raise StartupError(f"{', '.join(doubled)} already alive on the bus at {self.endpoint}: MOPP runs one "
-                               "of each service per bus ('mopp status' lists them)")
+            raise StartupError(f"{', '.join(doubled)} already alive on the bus at {self.endpoint} in namespace "
+                               f"{self.keys.namespace}: MOPP runs one of each service per namespace ('mopp status' "
+                               "lists them; give this stack its own --namespace)")
 
     def _router_failure(self) -> str | None:
         """Why the router child died before coming up, or None while it runs (it is not restarted then)."""
@@ -229,7 +237,7 @@ class Supervisor:
             while time.monotonic() < deadline:
                 if "router" not in alive and (failure := self._router_failure()):
                     raise StartupError(failure)
-                alive = {keys.service_of_alive_key(k) for k in await bus.alive_keys(keys.ALIVE_PATTERN, 1.0)}
+                alive = {service_of_alive_key(k) for k in await bus.alive_keys(self.keys.alive_pattern, 1.0)}
                 if wanted <= alive:
                     break
                 self.check_children()
