@@ -38,8 +38,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from services.detector.cli import parse_rows, parse_size
 from services.detector.detect import DEFAULT_SIZE, Detection, Detector
+from services.detector.options import parse_rows, parse_size
 from services.detector.tracking import iou_matrix
 
 VEHICLES = ("car", "truck", "bus")

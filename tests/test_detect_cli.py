@@ -1,4 +1,4 @@
-"""``mopp detect`` (services.detector.cli.main) on real image files written to a temporary folder."""
+"""``mopp detect`` (mopp.detect.main) on real image files written to a temporary folder."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import torch
 
+from mopp.detect import header_size, main, read_image
 from services.detector import acceleration
-from services.detector.cli import header_size, main, read_image
 from services.detector.service import add_arguments as add_service_arguments
 from tests.conftest import require_shared
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.slam.cli import main
+from mopp.slam_offline import main
 
 CALIB = "P0: 100 0 20 0 0 100 12 0 0 0 1 0\nP1: 100 0 20 -50 0 100 12 0 0 0 1 0\n"
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.slam.cli import main
+from mopp.slam_offline import main
 from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent, path_length
 from services.slam.system import SlamRun, run_sequence
 from services.slam.tracking import TrackingState

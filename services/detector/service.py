@@ -12,9 +12,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 
-from services.detector.cli import add_model_arguments
 from services.detector.counting import CountRule
 from services.detector.landmarks import locate
+from services.detector.options import add_model_arguments
 from services.detector.state import DetectorSettings, DetectorState, load_detector
 from shared.messages import Calibration, GraphSnapshot, KeyframeEvent, StereoFrame
 from shared.runtime import (

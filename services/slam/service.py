@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 
-from services.slam.cli import offline_help
 from services.slam.live import LiveSlam
 from services.slam.resume import ResumeConfig
 from shared.log import fields
@@ -37,6 +36,8 @@ from shared.runtime import (
 # frames are lost at speed), bounded so that a tracker that cannot keep up loses the oldest, never stalls
 # the camera.
 FRAME_QUEUE = 30
+# offline SLAM is a tool (mopp/slam_offline.py); ``mopp slam --kitti ...`` is routed there by the dispatcher
+OFFLINE = "offline SLAM over a dataset, no bus: 'mopp slam-offline --help' (also 'mopp slam --kitti ...')"
 LISTENER_CHECK_S = 0.25  # how often SLAM checks that its keyframes have subscribers (LiveSlam.check_listeners)
 BACKEND_POLL_S = 0.25  # back-end events between frames (a loop found after the last frame)
 
@@ -103,4 +104,4 @@ def build(ctx: ServiceContext) -> ServiceSpec:
 
 def main(argv: list[str] | None = None) -> int:
     return run_service("slam", build, argv, add_arguments, description="Stereo visual SLAM service.",
-                       epilog=offline_help(), one_per_bus=True)
+                       epilog=OFFLINE, one_per_bus=True)

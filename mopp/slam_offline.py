@@ -28,7 +28,7 @@ from shared.camera import StereoCamera
 from shared.edgefile import write_edges_csv
 from shared.kitti import DatasetError, KittiSequence, write_poses_file
 
-__all__ = ["build_parser", "main", "offline_help", "write_outputs"]
+__all__ = ["build_parser", "main", "write_outputs"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,12 +50,6 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also write trajectory.<fmt> and keyframes.<fmt> for evo; comma-separated "
                              "for both (default %(default)s)")
     return parser
-
-
-def offline_help() -> str:
-    """For ``mopp slam --help``: the offline command and its options (the dispatcher routes ``--kitti`` here)."""
-    return ("offline SLAM over a dataset, no bus: 'mopp slam-offline' (also 'mopp slam --kitti ...')\n\n"
-            + build_parser().format_help())
 
 
 def write_outputs(run: SlamRun, out_dir: Path, formats: tuple[str, ...] = ("kitti",)) -> None:

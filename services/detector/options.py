@@ -1,0 +1,95 @@
+"""The detector's model options and their validators, shared by the service and ``mopp detect``."""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from services.detector.acceleration import OPTIMISE_CHOICES, resolve_optimise
+from services.detector.detect import (
+    DEFAULT_CLASSES,
+    DEFAULT_SIZE,
+    validate_classes,
+    validate_rows,
+    validate_size,
+)
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"256x832"`` -> ``(256, 832)``; argparse error unless two multiples of 32."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+        return validate_size((h, w))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected HxW with multiples of 32, e.g. 256x832 ({exc})") from None
+
+
+def parse_classes(text: str) -> tuple[str, ...]:
+    try:
+        return validate_classes([c.strip() for c in text.split(",") if c.strip()])
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def parse_rows(text: str) -> tuple[float, float]:
+    """``"0.27:1"`` -> ``(0.27, 1.0)``; argparse error unless two fractions with 0 <= top < bottom <= 1."""
+    try:
+        rows = validate_rows(tuple(float(v) for v in text.split(":")))
+    except ValueError:
+        rows = None
+    if rows is None:
+        raise argparse.ArgumentTypeError(f"expected TOP:BOTTOM, fractions of the image height with "
+                                         f"0 <= TOP < BOTTOM <= 1 (e.g. 0.27:1), got {text!r}")
+    return rows
+
+
+def parse_optimise(text: str) -> str:
+    """An ``--optimise`` form; argparse error for an unknown one, or for bf16 on a CPU without it."""
+    try:
+        resolve_optimise(text, torch.device("cpu"))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def parse_threshold(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--threshold must be a number, got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"--threshold must be in [0, 1], got {value}")
+    return value
+
+
+def parse_threads(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--threads must be a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"--threads must be >= 1, got {value}")
+    return value
+
+
+def add_model_arguments(parser: argparse.ArgumentParser, threads: int | None = None) -> None:
+    """The model options with their validators, shared by ``mopp detect`` and the detector service."""
+    parser.add_argument("--size", type=parse_size, default=DEFAULT_SIZE, metavar="HxW",
+                        help=f"network input, multiples of 32 (default {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})")
+    parser.add_argument("--threshold", type=parse_threshold, default=0.3, metavar="T",
+                        help="minimum score (default 0.3)")
+    parser.add_argument("--classes", type=parse_classes, default=DEFAULT_CLASSES,
+                        help="comma-separated COCO class names, any of the 80, e.g. 'car,truck,person,stop sign' "
+                             "(default car,truck)")
+    parser.add_argument("--backend", choices=("torch", "onnxruntime"), default="torch")
+    parser.add_argument("--optimise", type=parse_optimise, default="auto", metavar="|".join(OPTIMISE_CHOICES),
+                        help="torch: auto (default: bf16 on CPUs with AMX or AVX512-BF16, else eager), eager "
+                             "(fp32), bf16 (oneDNN-fused bf16 graph), compile (inductor fp32, built in the "
+                             "background, eager until ready)")
+    parser.add_argument("--rows", type=parse_rows, default=None, metavar="TOP:BOTTOM",
+                        help="give the network only this band of the image height (fractions), boxes still in "
+                             "whole-image pixels; for cameras narrower than the input (3.25:1 at 256x832), e.g. "
+                             "0.27:1 drops the sky of a 16:9 image (default: the whole image)")
+    parser.add_argument("--threads", type=parse_threads, default=threads,
+                        help=f"CPU threads for inference (default {threads or 'torch default'})")
