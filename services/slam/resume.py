@@ -15,7 +15,7 @@ query at several scales and verifies with the loop closer's geometric check inst
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -23,14 +23,12 @@ import numpy as np
 from services.slam.keyframes import Keyframe
 from services.slam.loop_closing import KeyframeFormatError, LoopConfig, validate_keyframe, verify_loop_geometry
 from services.slam.stereo import OrbExtractor, StereoConfig, StereoFeatures, extract_stereo_features
-from services.slam.tracking import TrackingState
+from services.slam.tracking import Tracker, TrackerConfig, TrackingState
+from shared.camera import StereoCamera
 from shared.messages import KeyframeEvent, SlamStatus
 
-if TYPE_CHECKING:
-    from services.slam.system import SlamSystem
-
-__all__ = ["Relocalisation", "Resume", "ResumeConfig", "ResumeError", "ResumeStep", "prepare_resume", "relocalise",
-           "resume_status"]
+__all__ = ["Relocalisation", "Resume", "ResumeConfig", "ResumeError", "ResumeStep", "ResumingSystem", "prepare_resume",
+           "relocalise", "resume_status"]
 
 
 class ResumeError(ValueError):
@@ -107,7 +105,25 @@ def relocalise(
     return Relocalisation(pose, "relocalised", found.matches, found.inliers)
 
 
-def prepare_resume(system: SlamSystem, keyframes: list[Keyframe], last_left: np.ndarray | None,
+class _ResumingConfig(Protocol):
+    tracker: TrackerConfig
+    resume: ResumeConfig
+
+
+class ResumingSystem(Protocol):
+    """What a resume needs of the SLAM system: its tracker, camera and configuration, and a way to add a
+    keyframe. :class:`services.slam.system.SlamSystem` is one; this module does not import it (the system
+    imports this module: the dependency points one way)."""
+
+    tracker: Tracker
+    camera: StereoCamera
+    config: _ResumingConfig
+
+    def insert_keyframe(self, index: int, timestamp: float, pose: np.ndarray, features: StereoFeatures, left: Any,
+                        reason: str, *, chain: bool = True, distance: float | None = None) -> Keyframe: ...
+
+
+def prepare_resume(system: ResumingSystem, keyframes: list[Keyframe], last_left: np.ndarray | None,
                    last_right: np.ndarray | None) -> Resume:
     """Check the stored ``keyframes`` and make the :class:`Resume` of ``system`` (see SlamSystem.restore)."""
     if not keyframes:
@@ -158,7 +174,7 @@ class Resume:
     anchor: Keyframe
     failures: int = 0
 
-    def step(self, system: SlamSystem, index: int, timestamp: float, left: Any, right: Any) -> ResumeStep:
+    def step(self, system: ResumingSystem, index: int, timestamp: float, left: Any, right: Any) -> ResumeStep:
         """A frame after a restore: relocalise against the last keyframe, or count a failure."""
         resume, limit, anchor = self, system.config.resume.max_failed_frames, self.anchor
         problem = system.tracker.image_problem(left) or system.tracker.image_problem(right)
