@@ -92,7 +92,39 @@ class AteResult:
 def absolute_trajectory_error(
     estimate: np.ndarray, ground_truth: np.ndarray, align: bool = True, with_scale: bool = False
 ) -> AteResult:
-    """ATE of the positions after SE(3) (Sim(3) with ``with_scale``) alignment of estimate onto truth."""
+    """ATE of the positions after SE(3) (Sim(3) with ``with_scale``) alignment of estimate onto truth.
+
+    Parameters
+    ----------
+    estimate, ground_truth : numpy.ndarray
+        (N, 4, 4) camera-to-world poses of the same N >= 2 frames.
+    align : bool
+        Align the estimate onto the truth first (Umeyama); False compares the raw positions.
+    with_scale : bool
+        Also fit a scale (Sim(3)), for monocular estimates; stereo SLAM has metric scale.
+
+    Returns
+    -------
+    AteResult
+        RMSE, mean, median and max position error in metres, and the alignment used.
+
+    Raises
+    ------
+    ValueError
+        For arrays that are not (N, 4, 4), of different lengths, or shorter than two poses.
+
+    Examples
+    --------
+    A drive 10 m along x, estimated in a frame turned 90 degrees and moved: after alignment the error is 0.
+
+    >>> truth = np.tile(np.eye(4), (5, 1, 1)); truth[:, 0, 3] = np.linspace(0.0, 10.0, 5)
+    >>> turn = np.array([[0.0, -1, 0, 3], [1, 0, 0, -2], [0, 0, 1, 0], [0, 0, 0, 1]])
+    >>> estimate = turn @ truth
+    >>> round(absolute_trajectory_error(estimate, truth).rmse, 9)
+    0.0
+    >>> round(absolute_trajectory_error(estimate, truth, align=False).rmse, 2)  # raw positions are far off
+    6.16
+    """
     est, gt = _check_pair(estimate, ground_truth)
     p_est, p_gt = est[:, :3, 3], gt[:, :3, 3]
     rotation, translation, scale = np.eye(3), np.zeros(3), 1.0
