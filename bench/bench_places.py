@@ -106,8 +106,8 @@ def detect_offline(graph, synth: Path, sequence: str, cache: Path) -> int:
 
         from services.detector.counting import EdgeCounter
         from services.detector.detect import Detector
-        from services.detector.landmarks import locate
         from services.detector.pipeline import CountingPipeline
+        from services.detector.sightings import locate
         from services.detector.state import LOW_SCORE
         from shared.kitti import KittiSequence
 

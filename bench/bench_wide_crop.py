@@ -38,9 +38,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from services.detector.box_tracking import iou_matrix
 from services.detector.detect import DEFAULT_SIZE, Detection, Detector
 from services.detector.options import parse_rows, parse_size
-from services.detector.tracking import iou_matrix
 
 VEHICLES = ("car", "truck", "bus")
 LABELLED = ("Car", "Van", "Truck")

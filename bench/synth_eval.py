@@ -25,9 +25,9 @@ import cv2
 import numpy as np
 
 from mopp.synth.truth import countable_frames, edge_counts, passes
+from services.detector.box_tracking import iou_matrix
 from services.detector.counting import EdgeCounter, GroundPlane, relabel_short_trucks
 from services.detector.detect import Detection
-from services.detector.tracking import iou_matrix
 
 CACHE_CLASSES = ("car", "truck", "bus", "motorcycle", "stop sign")
 CACHE_SCORE = 0.1

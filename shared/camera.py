@@ -23,7 +23,40 @@ __all__ = ["StereoCamera"]
 
 @dataclass(frozen=True)
 class StereoCamera:
-    """Rectified stereo pinhole model of the left camera plus baseline (metres) and image size (pixels)."""
+    """Rectified stereo pinhole model of the left camera plus baseline (metres) and image size (pixels).
+
+    Parameters
+    ----------
+    fx, fy : float
+        Focal lengths in pixels (positive).
+    cx, cy : float
+        Principal point in pixels.
+    baseline : float
+        Distance from the left to the right camera along +x, metres (positive).
+    width, height : int
+        Image size in pixels.
+
+    Raises
+    ------
+    ValueError
+        For a non-positive focal length, baseline or image size.
+
+    Examples
+    --------
+    KITTI's grey cameras (sequence 00): a point 10 m ahead and 1 m right lands right of the centre, 38.6
+    pixels further left in the right image; depth and disparity convert both ways.
+
+    >>> camera = StereoCamera(718.856, 718.856, 607.1928, 185.2157, 0.5371657, 1241, 376)
+    >>> uv, depth = camera.project([[1.0, 0.0, 10.0]])
+    >>> uv.round(2).tolist(), depth.tolist()
+    ([[679.08, 185.22]], [10.0])
+    >>> float(camera.disparity_from_depth(10.0).round(2))
+    38.61
+    >>> camera.backproject(uv, depth).round(6).tolist()
+    [[1.0, 0.0, 10.0]]
+    >>> StereoCamera.from_message(camera.to_message("00")) == camera
+    True
+    """
 
     fx: float
     fy: float

@@ -110,6 +110,33 @@ def write_edges_csv(
     """Write ``(kind, a, b, costs)`` rows under a header naming the costs; ``kind`` None on every row omits it.
 
     Mixing rows with and without a kind is refused: a file has the column on every row or on none.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write (replaced).
+    rows : iterable of (str or None, int, int, sequence of float)
+        Kind (or None), the two node ids and the edge's costs, one row per edge.
+    names : sequence of str
+        The cost columns' names, as many as each row has costs.
+
+    Raises
+    ------
+    ValueError
+        When some rows have a kind and others do not, or a kind is empty or holds a comma.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> path = Path(tempfile.mkdtemp()) / "edges.csv"
+    >>> write_edges_csv(path, [("odometry", 0, 1, [12.5]), ("loop", 1, 0, [0.8])], ["distance"])
+    >>> print(path.read_text(), end="")
+    kind,a,b,distance
+    odometry,0,1,12.500000
+    loop,1,0,0.800000
+    >>> write_edges_csv(path, [("odometry", 0, 1, [1.0]), (None, 1, 2, [1.0])], ["distance"])
+    Traceback (most recent call last):
+    ValueError: either every edge row has a kind or none has
     """
     rows = list(rows)
     kinds = {kind is None for kind, *_ in rows}

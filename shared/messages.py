@@ -386,7 +386,7 @@ class EdgeCounts(Message):
     last_frame: int = -1
     # Counted tracks that ended on this edge's frames, each ``{"track": int, "cls": str, "a": int, "b": int,
     # "points": [[frame, x, y, z], ...]}``: the edge a -> b it was counted on and camera-frame points in
-    # metres (services/detector/landmarks.py). The planner makes landmarks of them (docs/places.md).
+    # metres (services/detector/sightings.py). The planner makes landmarks of them (docs/places.md).
     sightings: list[dict[str, Any]] = field(default_factory=list)
 
     def validate(self) -> None:

@@ -6,9 +6,9 @@ import dataclasses
 
 import pytest
 
+from services.detector.box_tracking import VEHICLE_CONFUSION, BoxKalman, ByteTracker, track_class
 from services.detector.counting import EdgeCounter, GroundPlane, merge_split_boxes, relabel_short_trucks
 from services.detector.detect import Detection
-from services.detector.tracking import VEHICLE_CONFUSION, BoxKalman, ByteTracker, track_class
 
 
 def car(x: float, y: float = 180.0, w: float = 60.0, h: float = 40.0, score: float = 0.8, cls: str = "car"):

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from services.slam.keyframes import Keyframe
-from services.slam.persistence import SlamStateStore, encode_features, optimised_events
+from services.slam.persistence import SlamStore, encode_features, optimised_events
 from services.slam.resume import ResumeConfig, ResumeError
 from services.slam.system import SlamConfig, SlamSystem
 from services.slam.tracking import TrackingState
@@ -60,7 +60,7 @@ def street() -> dict[int, tuple[np.ndarray, np.ndarray]]:
 def first_life(street, tmp_path_factory) -> tuple[Path, list[Keyframe]]:
     """Frames 0-9 of the street through a SLAM that persists what it makes (then it is killed)."""
     path = tmp_path_factory.mktemp("slam") / "slam.sqlite"
-    store = SlamStateStore.open(path)
+    store = SlamStore.open(path)
     store.save_calibration(CALIBRATION)
     system = SlamSystem(CAMERA)
     run_frames(system, {i: street[i] for i in range(10)}, store)
@@ -82,7 +82,7 @@ def test_blobs_are_kept_per_slot_and_survive_reopening(tmp_path):
 
 def test_state_round_trip(first_life):
     path, keyframes = first_life
-    state = SlamStateStore.open(path).load()
+    state = SlamStore.open(path).load()
     assert state.unreadable == 0 and state.calibration == CALIBRATION
     assert [e.id for e in state.events] == [kf.id for kf in keyframes] == list(range(len(keyframes)))
     assert len(keyframes) >= 2
@@ -99,7 +99,7 @@ def test_state_round_trip(first_life):
 
 def test_loops_and_optimised_poses_are_restored(tmp_path, first_life):
     path, keyframes = first_life
-    store = SlamStateStore(MessageStore(tmp_path / "copy.sqlite"))
+    store = SlamStore(MessageStore(tmp_path / "copy.sqlite"))
     for kf in keyframes:
         store.save_keyframe(event_of(kf, keyframes), kf)
     store.save_loop(LoopEvent(0, 2, pose_to_list(np.eye(4)), 80, 3.0))
@@ -120,7 +120,7 @@ def test_torn_and_corrupt_keyframes_are_skipped(tmp_path, first_life):
     copy = tmp_path / "torn.sqlite"
     with sqlite3.connect(path) as src, sqlite3.connect(copy) as dst:
         src.backup(dst)
-    store = SlamStateStore.open(copy)
+    store = SlamStore.open(copy)
     # killed between writing the next keyframe's features + images and its event:
     ghost = keyframes[-1]
     ghost_next = Keyframe(ghost.id + 1, ghost.frame_index + 1, 0.0, ghost.pose, ghost.keypoints, ghost.descriptors,
@@ -137,7 +137,7 @@ def test_torn_and_corrupt_keyframes_are_skipped(tmp_path, first_life):
 # ------------------------------------------------------------------------------------------------ resume
 def resumed_system(path: Path, config: SlamConfig | None = None, camera: StereoCamera = CAMERA) -> SlamSystem:
     """A new SlamSystem continuing the map stored at ``path`` (what a restarted slam service does)."""
-    state = SlamStateStore.open(path).load()
+    state = SlamStore.open(path).load()
     assert state.unreadable == 0 and state.last_left is not None
     system = SlamSystem(camera, config)
     system.restore(state.keyframes, state.last_left, state.last_right)
@@ -221,7 +221,7 @@ def test_kitti_clip_split_resumed_and_compared_with_the_uninterrupted_run(kitti,
     seq, camera, frames = kitti
     whole = SlamSystem(camera)
     uninterrupted = run_frames(whole, frames)
-    store = SlamStateStore.open(tmp_path / "slam.sqlite")
+    store = SlamStore.open(tmp_path / "slam.sqlite")
     first = SlamSystem(camera)
     run_frames(first, {i: frames[i] for i in range(25)}, store)
     store.close()

@@ -337,7 +337,7 @@ def test_near_stop_signs_get_a_stereo_point_at_their_true_range(town_and_route) 
     """Real detector + the detector's stereo box point on rendered pairs: a near stop sign's plate is placed
     at its true range (what makes it a place-map landmark), and its box-size check accepts it."""
     from services.detector.detect import Detector, box_iou
-    from services.detector.landmarks import TYPICAL_HEIGHT, locate, plausible_range
+    from services.detector.sightings import TYPICAL_HEIGHT, locate, plausible_range
 
     town, route = town_and_route
     cam = KITTI_CAMERA

@@ -5,3 +5,15 @@ Modules: ``route`` (built-in drives: "default" round two blocks, "short" once ro
 ``textures`` (procedural imagery), ``vehicles`` (3-D car and truck models), ``render`` (the renderer),
 ``writer`` (KITTI layout + cache), ``cli`` (``mopp synth``), ``truth`` (ground-truth counts per edge).
 """
+
+from shared.lazy_exports import lazy_exports
+
+_EXPORTS = {
+    "SynthParams": "mopp.synth.writer",
+    "SynthResult": "mopp.synth.writer",
+    "SynthError": "mopp.synth.writer",
+    "render_sequence": "mopp.synth.writer",
+    "named_route": "mopp.synth.route",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -12,7 +12,7 @@ Two rules (``rule=``):
     processed frame of the edge. Cheap and stateless, but a vehicle visible on two edges counts on both, and
     ten vehicles passing one at a time count as one.
 
-``"tracked"`` (default) - detections are tracked across frames (:mod:`services.detector.tracking`,
+``"tracked"`` (default) - detections are tracked across frames (:mod:`services.detector.box_tracking`,
     ByteTrack-style) and each *confirmed* track counts once, for its class, on the edge that owns the frame
     where it became countable (confirmed and wide enough, see below). Edge cases, by design:
 
@@ -43,7 +43,7 @@ Four rules against over-counting (measured on the synthetic KITTI 00 and 07 rout
   less than 2.1 m tall is a car (the detector calls a quarter of close-up cars "truck"; their boxes measure
   1.5-1.7 m, real trucks 2.5-3.7 m). ``ground=None`` turns it off (a camera that is not level, hills);
 - *class confusion* (``class_confusion``): a track's class is the most likely true class given how the
-  detector confuses labels (:func:`services.detector.tracking.track_class`); ``None``: plain majority;
+  detector confuses labels (:func:`services.detector.box_tracking.track_class`); ``None``: plain majority;
 - *wide hits* (``min_count_width``, ``wide_hits``): a confirmed track counts only once it has been matched
   ``wide_hits`` times with a box at least ``min_count_width`` px wide, on the edge where that happens. Far,
   small vehicles in a row of parked cars break into several short tracks whose boxes hop between
@@ -67,8 +67,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
-from services.detector.landmarks import Sighting, SightingCollector
-from services.detector.tracking import VEHICLE_CONFUSION, BoxDetection, ByteTracker, ClassConfusion, Track
+from services.detector.box_tracking import VEHICLE_CONFUSION, BoxDetection, ByteTracker, ClassConfusion, Track
+from services.detector.sightings import Sighting, SightingCollector
 
 # Shape limits for merging the two halves of one split side view (see the module docstring).
 MAX_PIECE_ASPECT = 1.6
@@ -146,7 +146,7 @@ class CountRule(StrEnum):
 
 
 @dataclass(frozen=True)
-class EdgeCount:
+class EdgeTally:
     """The count of one edge ``a -> b`` over frames ``first_frame..last_frame`` (inclusive).
 
     ``counts``: class -> number (every counted class present, zeros included). ``frames_processed``: frames
@@ -241,7 +241,7 @@ class EdgeCounter:
     ``classes``: the classes counted. ``score_threshold``: minimum score for a detection to count (and to
     start a track). ``low_score_threshold``: minimum score to extend a track (``"tracked"`` only).
     ``min_hits`` / ``max_age``: track confirmation and death, in processed frames. ``keep_detections``:
-    attach per-frame detections to each :class:`EdgeCount`. ``first_frame``: first frame of the first edge.
+    attach per-frame detections to each :class:`EdgeTally`. ``first_frame``: first frame of the first edge.
     ``min_count_width`` / ``wide_hits``: a track counts once it had ``wide_hits`` boxes at least that wide (px).
     ``class_confusion``: P(label | class) for the track class (None: majority). ``ground``: the flat-road
     height check of truck labels (None: off). ``nested_fraction`` / ``nested_classes``: the nested-truck rule
@@ -359,7 +359,7 @@ class EdgeCounter:
             and intersection_area(box, other.last_detection.box) / area >= self.nested_fraction
         ]
 
-    def close_edge(self, a: int, b: int, last_frame_index: int) -> EdgeCount:
+    def close_edge(self, a: int, b: int, last_frame_index: int) -> EdgeTally:
         """Close the edge ``a -> b`` whose last frame is ``last_frame_index`` and return its count.
 
         Frames added with larger indices stay for the next edge. ValueError if ``last_frame_index`` is before
@@ -376,7 +376,7 @@ class EdgeCounter:
             counts = self._count_confirmed(a, b, last_frame_index)
         else:
             counts = self._count_max_per_frame(processed)
-        result = EdgeCount(
+        result = EdgeTally(
             a=a,
             b=b,
             counts=counts,

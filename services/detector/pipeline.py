@@ -18,9 +18,9 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from services.detector.counting import EdgeCount, EdgeCounter
+from services.detector.counting import EdgeCounter, EdgeTally
 from services.detector.detect import Detection
-from services.detector.landmarks import Sighting
+from services.detector.sightings import Sighting
 
 
 @dataclass(order=True)
@@ -45,7 +45,7 @@ class CountingPipeline:
     late_keyframes: int = 0
     orphan_sightings: tuple[Sighting, ...] = ()
 
-    def add_frame(self, index: int, detections: list[Detection] | None) -> list[EdgeCount]:
+    def add_frame(self, index: int, detections: list[Detection] | None) -> list[EdgeTally]:
         """Detections of frame ``index`` (None: the frame was corrupt and skipped)."""
         if index <= self.processed_up_to:
             self.out_of_order += 1  # a late duplicate or a restarted replay: never count twice
@@ -56,7 +56,7 @@ class CountingPipeline:
         return self._close_ready()
 
     def add_keyframe(self, prev_id: int | None, kf_id: int, frame_index: int,
-                     prev_frame_index: int | None = None) -> list[EdgeCount]:
+                     prev_frame_index: int | None = None) -> list[EdgeTally]:
         """A keyframe from SLAM; with ``prev_id`` it ends the edge ``prev_id -> kf_id``."""
         if prev_id is None or (prev_id, kf_id) in self.closed or \
                 any((b.a, b.b) == (prev_id, kf_id) for b in self.boundaries):
@@ -67,7 +67,7 @@ class CountingPipeline:
         self.boundaries.sort()
         return self._close_ready()
 
-    def _late_edge(self, a: int, b: int, last: int, prev_frame: int | None) -> EdgeCount:
+    def _late_edge(self, a: int, b: int, last: int, prev_frame: int | None) -> EdgeTally:
         """An edge announced after its frames went to the counter with a later edge (e.g. a keyframe
         republished by a restarted SLAM): it gets an explicit zero with every frame reported skipped,
         so the planner is not left waiting and nobody is counted twice."""
@@ -75,9 +75,9 @@ class CountingPipeline:
         self.closed.add((a, b))
         first = last if prev_frame is None else prev_frame + 1
         counts = {cls: 0 for cls in self.counter.classes}
-        return EdgeCount(a, b, counts, self.counter.rule.value, first, last, 0, max(0, last - first + 1))
+        return EdgeTally(a, b, counts, self.counter.rule.value, first, last, 0, max(0, last - first + 1))
 
-    def end_of_sequence(self, last_index: int) -> list[EdgeCount]:
+    def end_of_sequence(self, last_index: int) -> list[EdgeTally]:
         """Every frame up to ``last_index`` was sent: missing ones are skipped for good.
 
         The tracks still alive end here too; their sightings go with the last edge closed now, or, when no
@@ -100,7 +100,7 @@ class CountingPipeline:
     def _known_up_to(self) -> int:
         return max(self.processed_up_to, self.ended_at if self.ended_at is not None else -1)
 
-    def _close_ready(self) -> list[EdgeCount]:
+    def _close_ready(self) -> list[EdgeTally]:
         ready = []
         while self.boundaries and self.boundaries[0].b_frame <= self._known_up_to():
             boundary = self.boundaries.pop(0)

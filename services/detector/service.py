@@ -13,8 +13,8 @@ import argparse
 import asyncio
 
 from services.detector.counting import CountRule
-from services.detector.landmarks import locate
 from services.detector.options import add_model_arguments
+from services.detector.sightings import locate
 from services.detector.state import DetectorSettings, DetectorState, load_detector
 from shared.messages import Calibration, GraphSnapshot, KeyframeEvent, StereoFrame
 from shared.runtime import (

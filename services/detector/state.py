@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.detector.counting import CountRule, EdgeCount, EdgeCounter, GroundPlane
+from services.detector.counting import CountRule, EdgeCounter, EdgeTally, GroundPlane
 from services.detector.detect import DEFAULT_CLASSES, DEFAULT_SIZE, Detection, Detector, row_band
 from services.detector.pipeline import CountingPipeline
 from shared.camera import StereoCamera
@@ -55,7 +55,7 @@ def ground_plane(camera: StereoCamera | None, frame_rows: int | None,
     return GroundPlane(horizon, kitti.camera_height, image_rows, first_row)
 
 
-def to_message(count: EdgeCount, revision: int, with_detections: bool) -> EdgeCounts:
+def to_message(count: EdgeTally, revision: int, with_detections: bool) -> EdgeCounts:
     detections = count.as_dict()["detections"] if with_detections and count.detections is not None else None
     return EdgeCounts(count.a, count.b, dict(count.counts), count.rule, count.frames_processed,
                       count.frames_skipped, revision, detections, count.first_frame, count.last_frame,
@@ -94,7 +94,7 @@ class DetectorState:
     def _keep_published(self, message: EdgeCounts) -> None:
         self.published[(message.a, message.b)] = message
 
-    def publish(self, counts: list[EdgeCount]) -> None:
+    def publish(self, counts: list[EdgeTally]) -> None:
         for count in counts:
             held = self.published.get((count.a, count.b))
             self.send(to_message(count, 0 if held is None else held.revision + 1, self.settings.with_detections))

@@ -2,7 +2,7 @@
 
 The detector reports one *sighting* per counted track (``EdgeCounts.sightings``): its class, the keyframe edge
 it was counted on, and camera-frame points of the object on a few frames (stereo depth inside its box,
-services/detector/landmarks.py). Here, with the keyframe poses SLAM publishes:
+services/detector/sightings.py). Here, with the keyframe poses SLAM publishes:
 
 1. **Place.** Each point goes to the world with the camera pose of its frame, interpolated between the two
    keyframes around that frame (linear in position, spherical in rotation). Because the points stay in

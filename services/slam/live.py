@@ -23,7 +23,7 @@ import logging
 import numpy as np
 
 from services.slam.backend import BackendProcess, LoopAccepted, PosesOptimised
-from services.slam.persistence import SlamState, SlamStateStore, optimised_events
+from services.slam.persistence import SlamStore, StoredMap, optimised_events
 from services.slam.resume import ResumeConfig, ResumeError, resume_status
 from services.slam.system import FrameResult, SlamConfig, SlamSystem
 from services.slam.tracking import TrackingState
@@ -59,12 +59,12 @@ class LiveSlam:
         self.state = TrackingState.OK
         self.finished = False
         self.listeners_lost = False
-        self.store = SlamStateStore(store) if store is not None else None
-        self.restored = self.store.load() if self.store is not None else SlamState()
+        self.store = SlamStore(store) if store is not None else None
+        self.restored = self.store.load() if self.store is not None else StoredMap()
         self.recovered = Applied(len(self.restored.events) + len(self.restored.loops), self.restored.unreadable)
         self._hold(self.restored)
 
-    def _hold(self, state: SlamState) -> None:
+    def _hold(self, state: StoredMap) -> None:
         """Take the stored map as the published one (optimised poses where known)."""
         self.keyframes: dict[int, KeyframeEvent] = {event.id: event for event in optimised_events(state)}
         self.loops: list[LoopEvent] = list(state.loops)
@@ -151,7 +151,7 @@ class LiveSlam:
         if problem is not None:
             self.stats.count("resume_refused")
             self.log.error("cannot resume the stored map; this run is not persisted", extra=fields(reason=problem))
-            self.store, self.restored = None, SlamState()
+            self.store, self.restored = None, StoredMap()
             self._hold(self.restored)
             return
         self.log.info("resuming the stored map: relocalising against the last keyframe",

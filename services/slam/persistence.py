@@ -15,7 +15,7 @@ shared/store.py for why SQLite). Slots:
 Write order makes a crash at any instant safe: a keyframe's features and images are written before its
 event, and :func:`load_state` keeps only keyframes with both and images only with the id of the newest
 keyframe kept, so a torn keyframe is simply absent (its id is reused).
-Rows that do not decode are counted in :attr:`SlamState.unreadable`, never trusted.
+Rows that do not decode are counted in :attr:`StoredMap.unreadable`, never trusted.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from shared.runtime import apply_items
 from shared.store import MessageStore
 
 __all__ = [
-    "FeatureBlobError", "SlamState", "SlamStateStore", "decode_features", "encode_features", "load_state",
+    "FeatureBlobError", "StoredMap", "SlamStore", "decode_features", "encode_features", "load_state",
     "optimised_events",
 ]
 
@@ -71,7 +71,7 @@ def decode_features(data: bytes) -> dict[str, np.ndarray]:
 
 
 @dataclass
-class SlamState:
+class StoredMap:
     """What a restarted slam service gets back (all lists ordered by keyframe id / write order).
 
     ``events`` are the keyframe events as published; ``keyframes`` the matching front-end keyframes
@@ -94,14 +94,14 @@ class SlamState:
         return not self.events
 
 
-class SlamStateStore:
+class SlamStore:
     """Writes the slam service's state as it is made; :meth:`load` reads it back (see the module docstring)."""
 
     def __init__(self, store: MessageStore) -> None:
         self.store = store
 
     @classmethod
-    def open(cls, path: str | Path) -> SlamStateStore:
+    def open(cls, path: str | Path) -> SlamStore:
         return cls(MessageStore(path))
 
     def save_calibration(self, calibration: Calibration) -> None:
@@ -123,7 +123,7 @@ class SlamStateStore:
     def save_poses(self, poses: PosesEvent) -> None:
         self.store.put("poses", poses)
 
-    def load(self) -> SlamState:
+    def load(self) -> StoredMap:
         return load_state(self.store)
 
     def close(self) -> None:
@@ -155,14 +155,14 @@ def _keyframe(event: KeyframeEvent, arrays: dict[str, np.ndarray]) -> Keyframe:
                     prev_id=event.prev_id, extra={"reason": "restored"})
 
 
-def load_state(store: MessageStore) -> SlamState:
-    """Read a :class:`SlamState` from ``store``; unreadable rows are counted and skipped.
+def load_state(store: MessageStore) -> StoredMap:
+    """Read a :class:`StoredMap` from ``store``; unreadable rows are counted and skipped.
 
     A keyframe needs its event and its feature blob; one without the other is counted as unreadable.
     Keyframes come back sorted by id; a keyframe whose ``prev_id`` is not among the restored ones keeps it
     (the planner already knows that edge) but the SLAM treats it like any other restored keyframe.
     """
-    state = SlamState()
+    state = StoredMap()
     events: dict[int, KeyframeEvent] = {}
     table = {"calibration": (Calibration, lambda m: setattr(state, "calibration", m)),
              "keyframe": (KeyframeEvent, lambda m: events.__setitem__(m.id, m)),
@@ -187,7 +187,7 @@ def load_state(store: MessageStore) -> SlamState:
     return state
 
 
-def optimised_events(state: SlamState) -> list[KeyframeEvent]:
+def optimised_events(state: StoredMap) -> list[KeyframeEvent]:
     """The keyframe events with their pose replaced by the latest optimised one (what a receiver should hold)."""
     poses = dict(zip(state.poses.ids, state.poses.poses)) if state.poses else {}
     out = []

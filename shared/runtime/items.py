@@ -39,6 +39,32 @@ def apply_items(items: Iterable[tuple[str, bytes]], table: Items, *, unknown_is_
     that does not decode is counted as bad and skipped, never trusted; so is one of an unknown kind when
     ``unknown_is_bad`` (a store holds only what its service wrote; a peer's snapshot may carry kinds this
     service does not need, which are skipped).
+
+    Parameters
+    ----------
+    items : iterable of (str, bytes)
+        Kind (or store slot) and encoded message, in the order they are to be applied.
+    table : Items
+        Kind -> (message class, handler).
+    unknown_is_bad : bool
+        Count an item of a kind the table lacks as bad (a store), or skip it silently (a peer's snapshot).
+
+    Returns
+    -------
+    Applied
+        How many items were handed to a handler, how many were bad, and the last ten reasons.
+
+    Examples
+    --------
+    >>> from shared.messages import SlamStatus
+    >>> seen = []
+    >>> good = SlamStatus(7, "lost", "too few points").encode()
+    >>> done = apply_items([("status", good), ("status", b"junk"), ("loop/1", good)],
+    ...                    {"status": (SlamStatus, seen.append)})
+    >>> done.applied, done.bad, [m.frame_index for m in seen]
+    (1, 2, [7])
+    >>> done.errors[-1]
+    "unknown item 'loop/1'"
     """
     result = Applied()
     for kind, payload in items:

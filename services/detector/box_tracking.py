@@ -197,7 +197,35 @@ class TrackingStep:
 
 
 class ByteTracker:
-    """Two-stage IoU tracker (see the module docstring for the rules and their parameters)."""
+    """Two-stage IoU tracker (see the module docstring for the rules and their parameters).
+
+    Parameters
+    ----------
+    high_threshold, low_threshold : float
+        Detections scoring at least ``high_threshold`` are matched first and may start a track; those
+        between the two only extend an existing track (ByteTrack's second stage).
+    match_iou, low_match_iou : float
+        The IoU a confident (weak) detection needs with a track's predicted box to be matched to it.
+    min_hits : int
+        Hits before a track is confirmed (counted); ``max_age``: frames a track survives unmatched.
+    class_confusion : ClassConfusion or None
+        How the detector mislabels classes, for a track's class vote; None: plain majority.
+
+    Examples
+    --------
+    A car seen on three frames, moving right, becomes one confirmed track on the third (``min_hits``):
+
+    >>> from services.detector.detect import Detection
+    >>> tracker = ByteTracker(min_hits=3)
+    >>> steps = [tracker.update(i, [Detection("car", 0.9, (10.0 + 5 * i, 20, 60 + 5 * i, 50))]) for i in range(3)]
+    >>> [len(step.newly_confirmed) for step in steps]
+    [0, 0, 1]
+    >>> track = tracker.tracks[0]
+    >>> track.track_id, track.cls, track.confirmed_frame
+    (1, 'car', 2)
+    >>> len(tracker.update(3, []).matched)  # a frame without it: the track waits (max_age), unmatched
+    0
+    """
 
     def __init__(
         self,

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from services.detector.tracking import BoxDetection, Track, TrackingStep
+from services.detector.box_tracking import BoxDetection, Track, TrackingStep
 from shared.camera import StereoCamera
 
 PATCH_FRACTION = 0.5  # of the box width and height, centred

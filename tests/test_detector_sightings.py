@@ -1,4 +1,4 @@
-"""Stereo points of detected objects and per-track sightings (services/detector/landmarks.py)."""
+"""Stereo points of detected objects and per-track sightings (services/detector/sightings.py)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from services.detector.counting import EdgeCounter
-from services.detector.landmarks import MAX_OBSERVATIONS, LocatedDetection, box_point
 from services.detector.pipeline import CountingPipeline
+from services.detector.sightings import MAX_OBSERVATIONS, LocatedDetection, box_point
 from shared.camera import StereoCamera
 from shared.messages import EdgeCounts, MessageError, decode
 
