@@ -154,6 +154,30 @@ def test_the_check_catches_a_module_named_by_string_and_a_tool_library(tmp_path:
     assert violations_of("mopp.bad", bad) == []  # the tools may use all of it
 
 
+def spelt_keys(path: Path, prefix: str = "mopp/") -> list[tuple[int, str]]:
+    """``(line, text)`` of every string in the code (not a docstring) that starts like a key of the default
+    namespace (``mopp/...``), f-string parts included."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    docstrings = {id(node.value) for node in ast.walk(tree) if isinstance(node, ast.Expr)
+                  and isinstance(node.value, ast.Constant)}
+    return [(node.lineno, node.value) for node in ast.walk(tree)
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings
+            and node.value.startswith(prefix)]
+
+
+def test_no_key_is_spelt_outside_the_key_module() -> None:
+    """Every key comes from shared/keys.py (a ``KeySpace``), so that a second namespace reaches every module."""
+    hits = [f"{module_path(m).relative_to(REPO_ROOT)}:{line}: {text!r}" for m in product_modules()
+            if m != "shared.keys" for line, text in spelt_keys(module_path(m))]
+    assert not hits, "keys spelt by hand (use shared.keys):\n" + "\n".join(hits)
+
+
+def test_the_key_check_sees_f_strings_and_skips_docstrings(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.py"
+    bad.write_text('"""Answers ``mopp/plan``."""\nKEY = "mopp/plan"\n\ndef stats(s):\n    return f"mopp/stats/{s}"\n')
+    assert spelt_keys(bad) == [(2, "mopp/plan"), (5, "mopp/stats/")]
+
+
 # --- import circles ----------------------------------------------------------------------------------
 
 

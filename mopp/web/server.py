@@ -85,7 +85,7 @@ class LiveView:
         try:
             graph = replies[0].json()
         except orjson.JSONDecodeError:
-            log.warning("mopp/graph answered something that is not JSON; ignored")
+            log.warning("%s answered something that is not JSON; ignored", keys.GRAPH)
             return False
         if not isinstance(graph, dict):
             return False
