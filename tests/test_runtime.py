@@ -17,9 +17,11 @@ import zenoh
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
-from shared.messages import EdgeCounts, GraphSnapshot, KeyframeEvent, LoopEvent, StereoFrame
+from shared.keys import KeySpace
+from shared.messages import EdgeCounts, EndOfSequence, GraphSnapshot, KeyframeEvent, LoopEvent, StereoFrame
 from shared.runtime import (
     CatchUp,
+    EndOfStream,
     FrameRecord,
     Listen,
     Publish,
@@ -30,6 +32,7 @@ from shared.runtime import (
     execute,
     read_frame_journal,
     recover_store,
+    run_service,
 )
 from shared.runtime.main import _service_main
 from shared.store import MessageStore
@@ -193,6 +196,111 @@ def test_drain_waits_for_the_frames_an_end_overtook_and_stops_once_the_stream_is
         peer.close()
 
     asyncio.run(scenario())
+
+def test_end_of_stream_drains_runs_once_and_waits_until_something_started(router):
+    """The published end: finish after the frames it overtook, once, and never before anything started."""
+    async def scenario() -> None:
+        service_bus, peer = await Bus.open(client(router)), await Bus.open(client(router))
+        ctx = ServiceContext("test", service_bus, argparse.Namespace(), LOG, keys=KeySpace("car7"))
+        frames: list[int] = []
+        finished: list[tuple[int, list[int]]] = []
+
+        async def slow_frame(frame: StereoFrame) -> None:
+            await asyncio.sleep(0.1)
+            frames.append(frame.index)
+
+        end = EndOfStream(lambda msg: finished.append((msg.last_index, list(frames))),
+                          reached=lambda msg: bool(frames) and frames[-1] >= msg.last_index,
+                          started=lambda: bool(frames), peers=("replay",))
+        spec = ServiceSpec(streams=[Stream(ctx.keys.camera_stereo, StereoFrame, slow_frame, 10)], end=end)
+        running = asyncio.ensure_future(execute(ctx, spec))
+        await asyncio.wait_for(ctx.ready.wait(), 10)
+        await asyncio.sleep(0.3)  # let the router learn the subscribers
+        peer.put(ctx.keys.camera_end, EndOfSequence("s", 0, 0).encode())  # nothing tracked yet: not an end
+        await asyncio.sleep(0.3)
+        assert finished == []
+        for i in range(4):
+            peer.put(ctx.keys.camera_stereo, StereoFrame("s", i, 0.1 * i, 1, 1, b"\x01", b"\x02").encode())
+        await eventually(lambda: frames[:1] == [0])
+        peer.put(ctx.keys.camera_end, EndOfSequence("s", 4, 3).encode())  # overtakes frames 1-3
+        await eventually(lambda: len(finished) == 1)
+        assert finished == [(3, [0, 1, 2, 3])]
+        peer.put(ctx.keys.camera_end, EndOfSequence("s", 4, 3).encode())  # a repeat (the asked-for end) is ignored
+        await asyncio.sleep(0.3)
+        assert len(finished) == 1 and ctx.stats.counters["missed_ends_finished"] == 0
+
+        ctx.stop.set()
+        await asyncio.wait_for(running, 5)
+        service_bus.close()
+        peer.close()
+
+    asyncio.run(scenario())
+
+
+def test_a_missed_end_is_asked_for_at_start_and_one_already_finished_is_not_redone(router):
+    async def scenario() -> None:
+        service_bus, source = await Bus.open(client(router)), await Bus.open(client(router))
+        space = KeySpace("car8")
+        end_message = EndOfSequence("s", 10, 9)
+        source.serve(space.camera_end, lambda request: _reply(request, end_message.encode()))
+        for _ in range(50):  # the router must know the queryable before the service asks at start
+            if await service_bus.get(space.camera_end, timeout=1.0):
+                break
+            await asyncio.sleep(0.1)
+        contexts, finished = [], []
+        for state_says_finished in (False, True):
+            ctx = ServiceContext("test", service_bus, argparse.Namespace(), LOG, keys=space)
+            end = EndOfStream(lambda msg: finished.append(msg.last_index), finished=lambda f=state_says_finished: f)
+            running = asyncio.ensure_future(execute(ctx, ServiceSpec(end=end)))
+            await asyncio.wait_for(ctx.ready.wait(), 10)  # the catch-up runs before the service is ready
+            contexts.append(ctx)
+            ctx.stop.set()
+            await asyncio.wait_for(running, 5)
+            for task in ctx._tasks:
+                task.cancel()
+        assert finished == [9]  # the first finished the missed end; the second had it in its state already
+        assert [c.stats.counters["missed_ends_finished"] for c in contexts] == [1, 0]
+        service_bus.close()
+        source.close()
+
+    asyncio.run(scenario())
+
+
+def test_a_service_lives_in_its_namespace_only(router):
+    seen: dict = {}
+
+    async def scenario() -> int:
+        async def build(ctx: ServiceContext) -> ServiceSpec:
+            async def main() -> int:
+                bus = await Bus.open(client(router))
+                try:
+                    for _ in range(50):
+                        seen["alive"] = await bus.alive_keys("*/alive/*", 0.5)
+                        if KeySpace("car9").alive("probe") in seen["alive"]:
+                            break
+                    seen["stats"] = [r.json()["service"] for r in await bus.get("car9/stats/probe", timeout=5)]
+                    seen["default"] = await bus.get(keys.stats("probe"), timeout=1)
+                finally:
+                    bus.close()
+                return 0
+
+            seen["keys"] = ctx.keys
+            return ServiceSpec(main=main)
+
+        return await _service_main("probe", build, argparse.Namespace(namespace="car9"), client(router), LOG)
+
+    assert asyncio.run(scenario()) == 0
+    assert seen["keys"] == KeySpace("car9")
+    assert seen["alive"] == ["car9/alive/probe"] and seen["stats"] == ["probe"] and seen["default"] == []
+
+
+def test_a_bad_namespace_is_one_line_and_exit_code_2(capsys):
+    with pytest.raises(SystemExit) as stopped:
+        run_service("probe", lambda ctx: ServiceSpec(), ["--namespace", "car*"])
+    assert stopped.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert "namespace 'car*' is not a valid key prefix" in lines[-1] and "Traceback" not in "".join(lines)
+
 
 async def _reply(request, payload: bytes) -> None:
     request.reply(payload)

@@ -82,6 +82,10 @@ def test_two_namespaces_share_one_router_without_colliding(endpoint, tmp_path):
     try:
         car2.start(timeout=180)
         try:
+            # the one router declares itself in both namespaces (each stack catches up when it returns)
+            alive = car1.call(lambda bus: bus.alive_keys("*/alive/*", 1.0))
+            assert {CAR1.alive("router"), CAR2.alive("router"), CAR2.alive("slam")} <= set(alive), alive
+            assert not [k for k in alive if k.startswith("mopp/")], alive  # nothing in the default namespace
             car1.call(lambda bus: asyncio.wait_for(replay_both(bus), 400))
             for replay in replays:
                 output, _ = replay.communicate(timeout=30)
