@@ -51,6 +51,7 @@ from mopp.map_truth import (
     true_streets,
 )
 from mopp.plot import draw_plan
+from mopp.supervisor import Supervisor
 from services.planner.map.place_layer import PlaceLayer
 from services.planner.map.state import PlannerState
 from services.planner.requests import parse_plan_request, run_plan
@@ -61,7 +62,6 @@ from shared.bus import Bus
 from shared.config import BusConfig
 from shared.log import setup_logging
 from shared.store import MessageStore
-from shared.supervisor import Supervisor
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CLASSES = ("car", "truck")
@@ -106,8 +106,8 @@ def detect_offline(graph, synth: Path, sequence: str, cache: Path) -> int:
 
         from services.detector.counting import EdgeCounter
         from services.detector.detect import Detector
-        from services.detector.landmarks import locate
         from services.detector.pipeline import CountingPipeline
+        from services.detector.sightings import locate
         from services.detector.state import LOW_SCORE
         from shared.kitti import KittiSequence
 
