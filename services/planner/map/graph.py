@@ -34,6 +34,7 @@ from services.planner.map import objectives as declared
 from services.planner.map.objectives import DISTANCE, EdgeFacts, Objective, edge_costs
 from services.planner.map.place_layer import PlaceLayer
 from services.planner.search.costgraph import CostGraph
+from shared.messages import Sighting
 
 DEFAULT_CLASSES = ("car", "truck")
 EDGE_KINDS = ("odometry", "loop", "proximity", "closest")
@@ -67,7 +68,7 @@ class Counts:
     rule: str = ""
     frames_processed: int = 0
     frames_skipped: int = 0
-    sightings: tuple = ()  # EdgeCounts.sightings: the counted objects, for the place layer's landmarks
+    sightings: tuple[Sighting, ...] = ()  # EdgeCounts.sightings: the counted objects, for the landmarks
 
 
 @dataclass
