@@ -34,10 +34,10 @@ import time
 from pathlib import Path
 
 from mopp.client import PlannerClient
+from mopp.supervisor import Supervisor
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
-from shared.supervisor import Supervisor
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

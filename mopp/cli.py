@@ -27,12 +27,12 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "planner": ("services.planner.service", "main", "run the planner service"),
     "detector": ("services.detector.service", "main", "run the detector service"),
     "slam": ("services.slam.service", "main", "run the SLAM service (with --kitti: slam-offline)"),
-    "slam-offline": ("services.slam.cli", "main", "offline SLAM over a KITTI sequence: trajectory, edges"),
+    "slam-offline": ("mopp.slam_offline", "main", "offline SLAM over a KITTI sequence: trajectory, edges"),
     "replay": ("services.replay.service", "main", "publish a KITTI-layout sequence on the bus"),
     "synth": ("mopp.synth.cli", "main", "render the synthetic town as a KITTI sequence"),
-    "detect": ("services.detector.cli", "main", "detect vehicles in image files"),
-    "pareto": ("services.planner.edges_cli", "main", "Pareto paths on an edges.csv file, offline"),
-    "plot": ("services.planner.plot", "main", "draw the map, the Pareto paths and the front"),
+    "detect": ("mopp.detect", "main", "detect vehicles in image files"),
+    "pareto": ("mopp.pareto_cli", "main", "Pareto paths on an edges.csv file, offline"),
+    "plot": ("mopp.plot", "main", "draw the map, the Pareto paths and the front"),
     "export": ("mopp.export", "main", "the map and plans as GeoJSON or GraphML"),
     "web": ("mopp.web.server", "main", "live map and planning page in the browser (loopback)"),
     "foxglove": ("mopp.foxglove_bridge", "main", "Foxglove WebSocket bridge (images, poses, map, paths)"),
@@ -64,10 +64,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def up_main(argv: list[str]) -> int:
     """Start the router and the services as OS processes, supervise them until Ctrl-C."""
+    from mopp.supervisor import DEFAULT_SERVICES, SERVICE_MODULES, Supervisor
     from shared.config import add_bus_arguments
+    from shared.keys import PREFIX, KeySpace
     from shared.log import setup_logging
-    from shared.runtime import run_async
-    from shared.supervisor import DEFAULT_SERVICES, SERVICE_MODULES, Supervisor
+    from shared.runtime import ENV_NAMESPACE, run_async
+    from shared.runtime.arguments import namespace_argument
 
     parser = argparse.ArgumentParser(prog="mopp up", description=up_main.__doc__)
     add_bus_arguments(parser)
@@ -78,6 +80,9 @@ def up_main(argv: list[str]) -> int:
     parser.add_argument("--log-dir", help="write each service's log to LOG_DIR/<service>.log")
     parser.add_argument("--timeout", type=float, default=90.0, help="seconds to wait for liveliness")
     parser.add_argument("--state-dir", help="services persist their state here and recover it on restart")
+    parser.add_argument("--namespace", type=namespace_argument, default=os.environ.get(ENV_NAMESPACE, PREFIX),
+                        help="key prefix of this stack, passed to every service (a vehicle or fleet name; default "
+                             f"%(default)s; env {ENV_NAMESPACE}): two stacks with two namespaces share one router")
     replay = parser.add_argument_group("replay (with --services ...,replay)")
     replay.add_argument("--kitti", metavar="ROOT", help="the dataset the replay publishes (ROOT/sequences/NN)")
     replay.add_argument("--sequence", help="its sequence number (default 00)")
@@ -92,7 +97,8 @@ def up_main(argv: list[str]) -> int:
     try:
         supervisor = Supervisor.for_services(names, up_endpoint(args), log, restart=not args.no_restart,
                                              log_dir=args.log_dir, env=env,
-                                             extra_args={"replay": replay_args(args, names)})
+                                             extra_args={"replay": replay_args(args, names)},
+                                             keys=KeySpace(args.namespace))
     except ValueError as exc:
         print(f"mopp up: {exc}", file=sys.stderr)
         return 2
@@ -123,7 +129,7 @@ async def _up(supervisor, timeout: float) -> int:
     import asyncio
     import signal
 
-    from shared.supervisor import StartupError
+    from mopp.supervisor import StartupError
 
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -234,8 +240,8 @@ def plan_request(start: str, goal: str, objectives: str | None = None, max_paths
 
 def format_plan_table(plan: dict, routes: int | None = DEFAULT_ROUTES) -> str:
     """The Pareto set of a plan reply as a text table: at most ``routes`` clearly different routes
-    (services/planner/thinning.py; None: every path), one row each."""
-    from services.planner.thinning import thin_routes
+    (services/planner/search/thinning.py; None: every path), one row each."""
+    from services.planner.search.thinning import thin_routes
 
     objectives = plan.get("objectives", [])
     paths = plan.get("paths", [])
@@ -327,7 +333,7 @@ async def _plan(args) -> int:
         print(format_plan_table(plan.to_json(), None if args.all else DEFAULT_ROUTES))
         print(f"(round trip {1000 * (time.perf_counter() - started):.1f} ms)")
     if args.plot:
-        from services.planner.plot import draw_plan
+        from mopp.plot import draw_plan
 
         if graph is None:
             print("mopp plan: no graph to plot (mopp/graph did not answer)", file=sys.stderr)

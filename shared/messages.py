@@ -388,7 +388,7 @@ class Sighting:
     """One counted track of an :class:`EdgeCounts` (a sub-message: a msgpack map inside the message).
 
     ``a -> b`` is the edge it was counted on, ``cls`` the class it was counted as, ``points`` its
-    camera-frame positions ``[frame, x, y, z]`` in metres, nearest first (services/detector/landmarks.py). The
+    camera-frame positions ``[frame, x, y, z]`` in metres, nearest first (services/detector/sightings.py). The
     planner makes landmarks of them (docs/places.md). On the wire it is the map ``{"track", "cls", "a", "b",
     "points"}``, exactly as the untyped form was, so stored state stays readable.
 

@@ -91,7 +91,7 @@ def test_a_malformed_plan_reply_is_one_clear_error(broken, message):
 
 
 def test_the_planner_builds_its_reply_through_the_contract():
-    from services.planner.graph import Counts, GraphSettings, MapGraph, MapKeyframe
+    from services.planner.map.graph import Counts, GraphSettings, MapGraph, MapKeyframe
     from services.planner.requests import parse_plan_request, run_plan
 
     graph = MapGraph(GraphSettings(proximity=False))
@@ -106,7 +106,7 @@ def test_the_planner_builds_its_reply_through_the_contract():
 
 
 def test_the_planner_answers_since_its_version_with_just_the_version():
-    from services.planner.graph import GraphSettings, MapGraph, MapKeyframe
+    from services.planner.map.graph import GraphSettings, MapGraph, MapKeyframe
     from services.planner.requests import PlanRequestError, graph_reply
 
     graph = MapGraph(GraphSettings(proximity=False))

@@ -13,8 +13,8 @@ import time
 
 import pytest
 
-from services.planner.graph import cost_graph_from_json
-from services.planner.pareto import pareto_paths
+from services.planner.map.graph import cost_graph_from_json
+from services.planner.search.pareto import pareto_paths
 from shared import keys
 from shared.plan import plan_selector
 from tests.conftest import require_shared
