@@ -140,3 +140,27 @@ def test_an_unreadable_stats_reply_is_one_line_and_the_rest_is_shown(map_stack) 
     for name in answers:
         assert f"mopp status: mopp/stats/{name} answered unreadable stats" in done.stderr
     assert len(done.stderr.strip().splitlines()) == len(answers), "one line each"
+
+
+def test_the_tools_reach_a_stack_in_its_namespace(tmp_path, monkeypatch) -> None:
+    """A planner started in ``car1`` answers ``mopp plan --namespace car1`` (or MOPP_NAMESPACE=car1), not the
+    default namespace's ``mopp/plan``."""
+    from mopp.testing import Stack
+    from tests.conftest import free_port
+
+    car1 = KeySpace("car1")
+    stack = Stack(["router", "planner"], f"tcp/127.0.0.1:{free_port()}", tmp_path / "logs", keys=car1,
+                  extra_args={"router": ["--namespace", "car1"]})
+    stack.start()
+    try:
+        there = mopp("plan", "--namespace", "car1", "--start", "1", "--goal", "2", endpoint=stack.endpoint)
+        default = mopp("plan", "--start", "1", "--goal", "2", endpoint=stack.endpoint)
+        status = mopp("status", endpoint=stack.endpoint)
+        monkeypatch.setenv("MOPP_NAMESPACE", "car1")
+        by_env = mopp("status", endpoint=stack.endpoint)
+    finally:
+        stack.stop()
+    assert there.returncode == 1 and "the planner refused the request" in there.stderr, there.stderr
+    assert default.returncode == 1 and "no planner answered mopp/plan" in default.stderr
+    assert status.returncode == 1 and "no MOPP service is alive" in status.stdout
+    assert by_env.returncode == 0 and "planner" in by_env.stdout, by_env.stderr
