@@ -98,7 +98,9 @@ class TrackerConfig:
     klt_iterations: int = 20
     klt_scale_step: float = 0.1
     klt_scaled_speed_m: float = 1.5
+    fast_speed_m: float = 1.5
     klt_max_scale_steps: int = 6
+    klt_scale_min_change: float = 0.0
     ransac_iterations: int = 100
     ransac_reprojection_px: float = 3.0
     ransac_confidence: float = 0.999
@@ -130,7 +132,8 @@ class TrackOutcome:
 
     ``pose``: 4x4 camera-to-world; ``inliers``: PnP inliers against the reference (0 when lost);
     ``reinitialised``: the reference was restarted from this frame (``features`` then holds its stereo
-    features, which the caller should turn into a keyframe).
+    features, which the caller should turn into a keyframe); ``source``: which pose candidate won
+    ("klt", "descriptors", "klt-reseeded", "far", "klt-deep"; "" when lost or initialised).
     """
 
     pose: np.ndarray
@@ -139,6 +142,7 @@ class TrackOutcome:
     warnings: list[str]
     reinitialised: bool = False
     features: StereoFeatures | None = None
+    source: str = ""
 
 
 @dataclass
@@ -281,6 +285,7 @@ def track_scale_binned(
     klt_params: dict,
     step: float,
     max_steps: int,
+    min_change: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pyramidal KLT of ``uv_source`` (N, 2) from ``source`` into ``target``, seeded at ``uv_guess``, with
     each point's expected change of scale ``scale`` (N,) (its depth in the source over its depth in the
@@ -304,6 +309,7 @@ def track_scale_binned(
     if step > 0:
         log_scale = np.log(np.clip(scale, 1e-3, 1e3))
         bins = np.clip(np.round(log_scale / np.log1p(step)), -max_steps, max_steps)
+        bins[np.abs(log_scale) < np.log1p(min_change)] = 0
     for b in np.unique(bins):
         members = bins == b
         start = uv_source[members].astype(np.float64)
@@ -411,7 +417,7 @@ class Tracker:
         if problem is not None:
             return self._lose(predicted, [f"left {problem}"], None, None)
         assert isinstance(left, np.ndarray)
-        klt = self._klt_candidate(left, predicted, self.config.klt_levels, "klt", scaled=self._fast())
+        klt = self._klt_candidate(left, predicted, self.config.klt_levels, "klt", scaled=self._scaled())
         why = self._prior_doubt(klt, predicted)
         if why is None:
             return self._commit(left, *self._confirmed(left, klt))
@@ -428,11 +434,18 @@ class Tracker:
         right_ok = self._image_problem(right) is None
         return self._lose(predicted, [failure], left, right if right_ok else None)  # type: ignore[arg-type]
 
+    def _speed(self) -> float:
+        """Metres per frame of the constant-velocity prior (0 while it is unknown)."""
+        return float(np.linalg.norm(self._velocity[:3, 3])) if self._velocity_known else 0.0
+
     def _fast(self) -> bool:
-        """Moving so fast (``klt_scaled_speed_m`` per frame) that near patches change scale by tens of
-        percent from frame to frame: KLT then always compensates the scale (:func:`track_scale_binned`)."""
-        return self._velocity_known and float(np.linalg.norm(self._velocity[:3, 3])) >= \
-            self.config.klt_scaled_speed_m
+        """Moving so fast (``fast_speed_m`` per frame) that the extra checks for fast motion apply."""
+        return self._velocity_known and self._speed() >= self.config.fast_speed_m
+
+    def _scaled(self) -> bool:
+        """KLT compensates each patch's predicted change of scale (:func:`track_scale_binned`) from
+        ``klt_scaled_speed_m`` per frame on."""
+        return self._velocity_known and self._speed() >= self.config.klt_scaled_speed_m
 
     def _confirmed(self, left: np.ndarray, klt: _Candidate) -> tuple[_Candidate, list[str]]:
         """The KLT pose, or, when it rests on fewer than ``few_inliers`` points (a thin reference at speed:
@@ -479,7 +492,7 @@ class Tracker:
         seed = orb.pose if orb.pose is not None else orb.seed  # a few correct matches still seed KLT well
         if seed is not None:
             cands.append(self._klt_candidate(left, seed, self.config.klt_levels, "klt-reseeded",
-                                             scaled=self._fast()))
+                                             scaled=self._scaled()))
         if seed is None and self._velocity_known:
             seed = predicted
         failed = all(c.failure is not None for c in cands + [klt])
@@ -552,7 +565,7 @@ class Tracker:
             scale = np.where(usable & (source_depth > 0), source_depth / depth, 1.0)
         tracked, status = track_scale_binned(
             self._last_image, left, ref.uv_last, guess, scale, self._klt_params(levels),
-            cfg.klt_scale_step if scaled else 0.0, cfg.klt_max_scale_steps,
+            cfg.klt_scale_step if scaled else 0.0, cfg.klt_max_scale_steps, cfg.klt_scale_min_change,
         )
         ok = status & self.camera.in_image(tracked)
         if ok.sum() < fewest:
@@ -745,7 +758,9 @@ class Tracker:
         ref.points_ref = cand.points[cand.mask]
         ref.uv_last = np.ascontiguousarray(cand.pixels[cand.mask], dtype=np.float32)
         ref.index = cand.index[cand.mask]
-        return self._accept(left, cand.pose, cand.inliers, notes)
+        outcome = self._accept(left, cand.pose, cand.inliers, notes)
+        outcome.source = cand.source
+        return outcome
 
     def tracked_observations(self) -> tuple[np.ndarray, np.ndarray]:
         """(feature indices in the reference keyframe, (K, 2) float32 pixels in the last good frame) of the
