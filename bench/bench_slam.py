@@ -1,4 +1,4 @@
-"""Benchmark of the SLAM front end on the KITTI 06 clip (kitti-mini, frames 0-50): accuracy and speed.
+"""Benchmark of the SLAM front end on a kitti-mini clip (06 or 01, frames 0-50): accuracy and speed.
 
 For each feeding mode — back to back (as fast as the front end goes) and paced at the camera's 10 Hz — the
 clip runs ``--runs`` times through :class:`~services.slam.system.SlamSystem` with the back end
@@ -81,6 +81,7 @@ def one_run(
     gt = seq.ground_truth
     stats = {
         "ate": absolute_trajectory_error(run.poses, gt).rmse,
+        "sim3": absolute_trajectory_error(run.poses, gt, with_scale=True).rmse,
         "drift": endpoint_drift_percent(run.poses, gt),
         "median_ms": float(np.median(run.frame_ms)),
         "p95_ms": float(np.percentile(run.frame_ms, 95)),
@@ -203,6 +204,7 @@ def run_orbslam3(seq: KittiSequence, folder: Path, rate_hz: float | None) -> dic
     gt = seq.ground_truth
     return {
         "ate": absolute_trajectory_error(poses, gt).rmse,
+        "sim3": absolute_trajectory_error(poses, gt, with_scale=True).rmse,
         "drift": endpoint_drift_percent(poses, gt),
         "median_ms": float(np.median(times)),
         "p95_ms": float(np.percentile(times, 95)),
@@ -263,12 +265,13 @@ def orbslam3_lines(rows: list[tuple[str, list[dict]]], problem: str | None) -> l
         "clip; its own local-mapping and loop threads), same frames, runs interleaved with ours. Time: its "
         "`track_stereo` call per frame:",
         "",
-        "| feeding | ATE m | drift % | median ms/frame | p95 ms/frame | frames not OK |",
-        "|---|---|---|---|---|---|",
+        "| feeding | ATE m | Sim(3) ATE m | drift % | median ms/frame | p95 ms/frame | frames not OK |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, values in rows:
         lines.append(
-            f"| {name} | {span(values, 'ate', '.3f')} | {span(values, 'drift', '.2f')} | "
+            f"| {name} | {span(values, 'ate', '.3f')} | {span(values, 'sim3', '.3f')} | "
+            f"{span(values, 'drift', '.2f')} | "
             f"{span(values, 'median_ms', '.1f')} | {span(values, 'p95_ms', '.1f')} | "
             f"{np.median([v['not_ok'] for v in values]):.0f} |"
         )
@@ -480,6 +483,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--orbslam3", action="store_true", help="also run ORB-SLAM3 (pyorbslam3) on the clip")
     parser.add_argument("--no-local-ba", dest="local_ba", action="store_false",
                         help="run the back end without its local bundle adjustment (on by default)")
+    parser.add_argument("--sequence", default="06", help="kitti-mini clip: 06 (default) or 01 (a highway)")
     parser.add_argument("--synthetic", metavar="ROUTE", help="long synthetic drive along KITTI route ROUTE")
     parser.add_argument("--synthetic-root", help="where the route is (or is to be) rendered")
     parser.add_argument("--vocabulary-every", type=int, default=20, help="peer vocabulary: every N-th frame")
@@ -491,7 +495,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.synthetic:
         return synthetic_main(args)
 
-    seq = KittiSequence.open(kitti_mini(), "06")
+    seq = KittiSequence.open(kitti_mini(), args.sequence)
     modes = [("back to back", None), ("paced 10 Hz", 10.0)]
     ours: dict[str, list[dict]] = {name: [] for name, _ in modes}
     peer: dict[str, list[dict]] = {name: [] for name, _ in modes}
@@ -530,7 +534,9 @@ def main(argv: list[str] | None = None) -> int:
     kf_ms, other_ms = keyframe_split(all_runs)
     report = render_report(args, seq, rows, pooled, decode_ms(seq), kf_ms, other_ms, min(loads), max(loads))
     report += "\n".join(orbslam3_lines([(name, peer[name]) for name, _ in modes], problem)) + "\n"
-    out = Path(args.out) if args.out else REPO_ROOT / "bench" / "results" / f"slam-{dt.date.today().isoformat()}.md"
+    clip = "" if args.sequence == "06" else f"kitti{args.sequence}-"
+    default = REPO_ROOT / "bench" / "results" / f"slam-{clip}{dt.date.today().isoformat()}.md"
+    out = Path(args.out) if args.out else default
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(report)
     print(report)
@@ -545,7 +551,7 @@ def render_report(args, seq, rows, pooled, png_ms, kf_ms, other_ms, load_min, lo
     backend = "none (front end only)" if args.no_backend else (
         f"BackendProcess (pose graph + loop closing{' + local BA' if args.local_ba else ''})")
     lines = [
-        f"# SLAM front end on KITTI 06 frames 0-50 ({dt.date.today().isoformat()})",
+        f"# SLAM front end on KITTI {args.sequence} frames 0-50 ({dt.date.today().isoformat()})",
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} cores shared with other engineers' jobs "
         f"(1-min load average {load_min:.1f}-{load_max:.1f} at the runs' starts), Python "
@@ -553,21 +559,23 @@ def render_report(args, seq, rows, pooled, png_ms, kf_ms, other_ms, load_min, lo
         f"Command: `{'PYTHONPATH=/tmp/pyorbslam3_pkg ' if args.orbslam3 else ''}"
         f".venv/bin/python -m bench.bench_slam --runs {args.runs}"
         f"{' --no-backend' if args.no_backend else ''}{' --orbslam3' if args.orbslam3 else ''}"
-        f"{'' if args.local_ba else ' --no-local-ba'}`",
+        f"{'' if args.local_ba else ' --no-local-ba'}"
+        f"{'' if args.sequence == '06' else ' --sequence ' + args.sequence}`",
         f"Clip: {len(seq)} stereo pairs {seq.calibration.width}x{seq.calibration.height}; "
         f"back end: {backend}.",
         "ATE: RMSE after SE(3) Umeyama alignment (no scale). Drift: end-point distance after re-basing both "
         "trajectories on their first pose, % of the ground-truth path length. Times: `SlamSystem.process` "
         "per frame (PNG decoding excluded). Values: median over runs (min-max).",
         "",
-        "| feeding | ATE m | drift % | median ms/frame | p95 ms/frame | pooled median / p95 ms | keyframes "
-        "| frames not OK | loops |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| feeding | ATE m | Sim(3) ATE m | drift % | median ms/frame | p95 ms/frame | pooled median / p95 ms "
+        "| keyframes | frames not OK | loops |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, values in rows:
         frames = pooled[name]
         lines.append(
-            f"| {name} | {span(values, 'ate', '.3f')} | {span(values, 'drift', '.2f')} | "
+            f"| {name} | {span(values, 'ate', '.3f')} | {span(values, 'sim3', '.3f')} | "
+            f"{span(values, 'drift', '.2f')} | "
             f"{span(values, 'median_ms', '.1f')} | {span(values, 'p95_ms', '.1f')} | "
             f"{np.median(frames):.1f} / {np.percentile(frames, 95):.1f} | {med(values, 'keyframes'):.0f} | "
             f"{med(values, 'not_ok'):.0f} | {med(values, 'loops'):.0f} |"
@@ -577,8 +585,8 @@ def render_report(args, seq, rows, pooled, png_ms, kf_ms, other_ms, load_min, lo
         f"Keyframe frames (features + stereo + hand-off): median {kf_ms:.1f} ms; other frames (KLT + PnP): "
         f"median {other_ms:.1f} ms. PNG decoding of one stereo pair: {png_ms:.1f} ms (not in the table).",
         "",
-        "Peer figures from docs/slam.md (another machine/day): ORB-SLAM3 stereo, 10 Hz: ATE 0.083 m, "
-        "drift 1.01 %, 38-55 ms/frame median, p95 ~70 ms.",
+        "Peer figures from docs/slam.md (another machine/day, KITTI 06 clip): ORB-SLAM3 stereo, 10 Hz: "
+        "ATE 0.083 m, drift 1.01 %, 38-55 ms/frame median, p95 ~70 ms.",
     ]
     warnings = {w for _, values in rows for v in values for w in v["backend_warnings"]}
     if warnings:

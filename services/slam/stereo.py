@@ -251,30 +251,37 @@ def extract_stereo_features(
     camera: StereoCamera,
     extractor: OrbExtractor,
     config: StereoConfig | None = None,
+    disparity_offset: float = 0.0,
 ) -> StereoFeatures:
     """Keypoints on the left image, KLT stereo match, triangulation; keeps features with a valid match.
 
     Descriptors are computed after matching, only for the points kept (most far points are not).
+    ``disparity_offset`` (pixels) is added to every measured disparity before depth and the depth limits
+    (a calibration's constant disparity error, services/slam/disparity_offset.py); ``disparity`` in the
+    result stays as measured.
     """
     config = config or StereoConfig()
     keypoints, descriptors = extractor.detect(left)
     points = cv2.KeyPoint_convert(keypoints).reshape(-1, 2) if keypoints else np.zeros((0, 2), np.float32)
     disparity, valid = match_stereo_klt(left, right, points, config)
+    corrected = disparity + disparity_offset
+    valid &= corrected >= config.min_disparity
     near = valid.copy()
     if config.max_depth_baselines > 0:
         # depth <= k * baseline  <=>  disparity >= fx / k
-        near &= disparity >= camera.fx / config.max_depth_baselines
+        near &= corrected >= camera.fx / config.max_depth_baselines
         if near.sum() < config.min_near_points and config.far_depth_baselines > config.max_depth_baselines:
-            near = valid & (disparity >= camera.fx / config.far_depth_baselines)
-    features = _features(left, camera, extractor, keypoints, descriptors, points, disparity, near)
+            near = valid & (corrected >= camera.fx / config.far_depth_baselines)
+    features = _features(left, camera, extractor, keypoints, descriptors, points, disparity, near,
+                         disparity_offset)
     if config.far_depth_baselines > config.max_depth_baselines > 0:
-        far = valid & ~near & (disparity >= camera.fx / config.far_depth_baselines)
+        far = valid & ~near & (corrected >= camera.fx / config.far_depth_baselines)
         kept = np.flatnonzero(far)  # no descriptors: the tracker only follows far points with KLT
         pixels = points[kept].astype(np.float32)
         features.far = StereoFeatures(
             keypoints=pixels,
             descriptors=np.zeros((len(kept), 32), np.uint8),
-            points_cam=camera.backproject(pixels, camera.depth_from_disparity(disparity[kept])),
+            points_cam=camera.backproject(pixels, camera.depth_from_disparity(corrected[kept])),
             disparity=disparity[kept],
         )
     return features
@@ -289,6 +296,7 @@ def _features(
     points: np.ndarray,
     disparity: np.ndarray,
     keep: np.ndarray,
+    disparity_offset: float = 0.0,
 ) -> StereoFeatures:
     kept = np.flatnonzero(keep)
     if descriptors is None:
@@ -296,7 +304,7 @@ def _features(
     else:
         pixels, descriptors = points[kept].astype(np.float32), descriptors[kept]
     disparity = disparity[kept]
-    points_cam = camera.backproject(pixels, camera.depth_from_disparity(disparity))
+    points_cam = camera.backproject(pixels, camera.depth_from_disparity(disparity + disparity_offset))
     return StereoFeatures(
         keypoints=pixels, descriptors=descriptors, points_cam=points_cam, disparity=disparity
     )

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from services.slam.disparity_offset import DisparityOffset, DisparityOffsetConfig, estimate_disparity_offset
 from services.slam.keyframes import rotation_angle_deg
 from services.slam.stereo import (
     FeatureConfig,
@@ -98,9 +99,7 @@ class TrackerConfig:
     klt_iterations: int = 20
     klt_scale_step: float = 0.1
     klt_scaled_speed_m: float = 1.5
-    fast_speed_m: float = 1.5
     klt_max_scale_steps: int = 6
-    klt_scale_min_change: float = 0.0
     ransac_iterations: int = 100
     ransac_reprojection_px: float = 3.0
     ransac_confidence: float = 0.999
@@ -121,6 +120,7 @@ class TrackerConfig:
     consistent_ratio: float = 0.8
     min_inliers_agreeing: int = 15
     features: FeatureConfig = field(default_factory=FeatureConfig)
+    disparity_offset: DisparityOffsetConfig = field(default_factory=DisparityOffsetConfig)
     stereo: StereoConfig = field(
         default_factory=lambda: StereoConfig(far_depth_baselines=80.0, min_near_points=150)
     )
@@ -232,6 +232,9 @@ class _Reference:
     far_points: np.ndarray  # (F, 3) points beyond the depth limit (fallback for fast motion)
     far_uv: np.ndarray  # (F, 2) float32, where they are in the keyframe's image
     image: np.ndarray  # the keyframe's left image (far points are tracked from it)
+    keypoints: np.ndarray  # (M, 2) every stereo point's pixel in the keyframe's image
+    disparity: np.ndarray  # (M,) their disparities as measured (before the offset)
+    far_disparity: np.ndarray  # (F,) the far points' measured disparities
 
 
 def check_frame(image: object, shape: tuple[int, int] | None, min_std: float) -> str | None:
@@ -285,7 +288,6 @@ def track_scale_binned(
     klt_params: dict,
     step: float,
     max_steps: int,
-    min_change: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pyramidal KLT of ``uv_source`` (N, 2) from ``source`` into ``target``, seeded at ``uv_guess``, with
     each point's expected change of scale ``scale`` (N,) (its depth in the source over its depth in the
@@ -309,7 +311,6 @@ def track_scale_binned(
     if step > 0:
         log_scale = np.log(np.clip(scale, 1e-3, 1e3))
         bins = np.clip(np.round(log_scale / np.log1p(step)), -max_steps, max_steps)
-        bins[np.abs(log_scale) < np.log1p(min_change)] = 0
     for b in np.unique(bins):
         members = bins == b
         start = uv_source[members].astype(np.float64)
@@ -347,6 +348,7 @@ class Tracker:
         self._frames_lost = 0
         self._velocity_known = False  # False until a frame after (re)initialisation was tracked
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        self.disparity_offset = DisparityOffset(self.config.disparity_offset)
 
     @property
     def reference_initial_count(self) -> int:
@@ -354,13 +356,18 @@ class Tracker:
 
     def stereo_features(self, left: np.ndarray, right: np.ndarray) -> StereoFeatures:
         """ORB + stereo matching + triangulation of one frame (the data a keyframe needs)."""
-        return extract_stereo_features(left, right, self.camera, self.extractor, self.config.stereo)
+        return extract_stereo_features(left, right, self.camera, self.extractor, self.config.stereo,
+                                       self.disparity_offset.value)
 
     def set_reference(self, pose: np.ndarray, features: StereoFeatures, left: np.ndarray) -> None:
         """Track against ``features`` (3-D points in the camera at ``pose``, seen in ``left``) from now on.
 
         ``left`` and ``pose`` become the last frame: the next frame is predicted and tracked from them.
+        When ``left`` is the frame just tracked, the old reference's points seen in it first refine the
+        stereo disparity offset (:meth:`_calibrate_disparity`).
         """
+        if self._reference is not None and left is self._last_image and not self._lost:
+            self._calibrate_disparity(left, np.asarray(pose, dtype=np.float64))
         self._pose = np.array(pose, dtype=np.float64)
         self._source_pose, self._frames_since_source = self._pose, 0
         far = features.far
@@ -376,8 +383,70 @@ class Tracker:
             far_uv=np.zeros((0, 2), np.float32) if far is None else np.ascontiguousarray(far.keypoints,
                                                                                        dtype=np.float32),
             image=left,
+            keypoints=np.asarray(features.keypoints, dtype=np.float64),
+            disparity=np.asarray(features.disparity, dtype=np.float64),
+            far_disparity=np.zeros(0) if far is None else np.asarray(far.disparity, dtype=np.float64),
         )
         self._last_image = left
+
+    def _calibrate_disparity(self, left: np.ndarray, pose: np.ndarray) -> None:
+        """Add a disparity offset estimate from the reference keyframe to the frame ``left`` at ``pose``
+        (services/slam/disparity_offset.py): the near points as tracked into it, plus the far points KLT
+        follows from the keyframe's image; the far points make the offset observable (their depths
+        depend on it most)."""
+        ref, offset = self._reference, self.disparity_offset
+        assert ref is not None
+        if not offset.wants_more:
+            return
+        near = ref.index >= 0
+        uv_ref = [ref.keypoints[ref.index[near]]]
+        disparity = [ref.disparity[ref.index[near]]]
+        uv_cur = [ref.uv_last[near].astype(np.float64)]
+        usable, tracked, ok = self._track_far(left, pose)
+        if ok is not None:
+            uv_ref.append(ref.far_uv[usable][ok].astype(np.float64))
+            disparity.append(ref.far_disparity[usable][ok])
+            uv_cur.append(tracked[ok].astype(np.float64))
+        uv_ref_all, disparity_all, uv_cur_all = (np.concatenate(a) for a in (uv_ref, disparity, uv_cur))
+        cam_from_ref = np.linalg.inv(pose) @ ref.pose
+        if not offset.usable(disparity_all, float(np.linalg.norm(cam_from_ref[:3, 3]))):
+            return
+        result = estimate_disparity_offset(
+            uv_ref_all, disparity_all, uv_cur_all, cam_from_ref, self.camera.K,
+            self.camera.fx * self.camera.baseline, offset.value, offset.config.outlier_px,
+        )
+        if result is not None and result[2] >= offset.config.min_points:
+            offset.add(result[0], result[1])
+
+    def _track_far(
+        self, left: np.ndarray, seed_pose: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """KLT of the reference's far points from the keyframe's image into ``left``, seeded at their
+        projections at ``seed_pose``: ``(usable (F,) in view, tracked (U, 2), ok (U,) or None)``, U the
+        far points in view (None when fewer than 6 are)."""
+        ref, cfg = self._reference, self.config
+        assert ref is not None
+        if len(ref.far_points) == 0:
+            return np.zeros(0, dtype=bool), np.zeros((0, 2)), None
+        cam_from_ref_seed = np.linalg.inv(seed_pose) @ ref.pose
+        uv_pred, depth = self.camera.project(
+            ref.far_points @ cam_from_ref_seed[:3, :3].T + cam_from_ref_seed[:3, 3]
+        )
+        usable = self.camera.in_image(uv_pred) & (depth > 0)
+        if usable.sum() < 6:
+            return usable, np.zeros((0, 2)), None
+        tracked, status, _ = cv2.calcOpticalFlowPyrLK(
+            ref.image,
+            left,
+            ref.far_uv[usable].reshape(-1, 1, 2),
+            uv_pred[usable].astype(np.float32).reshape(-1, 1, 2),
+            winSize=(cfg.klt_window, cfg.klt_window),
+            maxLevel=cfg.klt_levels,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.klt_iterations, 0.03),
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )
+        tracked = tracked.reshape(-1, 2)
+        return usable, tracked, status.reshape(-1).astype(bool) & self.camera.in_image(tracked)
 
     def initialise(self, left: np.ndarray, right: np.ndarray, pose: np.ndarray | None = None) -> TrackOutcome:
         """Start tracking from this frame at ``pose`` (identity by default)."""
@@ -417,7 +486,7 @@ class Tracker:
         if problem is not None:
             return self._lose(predicted, [f"left {problem}"], None, None)
         assert isinstance(left, np.ndarray)
-        klt = self._klt_candidate(left, predicted, self.config.klt_levels, "klt", scaled=self._scaled())
+        klt = self._klt_candidate(left, predicted, self.config.klt_levels, "klt", scaled=self._fast())
         why = self._prior_doubt(klt, predicted)
         if why is None:
             return self._commit(left, *self._confirmed(left, klt))
@@ -434,18 +503,11 @@ class Tracker:
         right_ok = self._image_problem(right) is None
         return self._lose(predicted, [failure], left, right if right_ok else None)  # type: ignore[arg-type]
 
-    def _speed(self) -> float:
-        """Metres per frame of the constant-velocity prior (0 while it is unknown)."""
-        return float(np.linalg.norm(self._velocity[:3, 3])) if self._velocity_known else 0.0
-
     def _fast(self) -> bool:
-        """Moving so fast (``fast_speed_m`` per frame) that the extra checks for fast motion apply."""
-        return self._velocity_known and self._speed() >= self.config.fast_speed_m
-
-    def _scaled(self) -> bool:
-        """KLT compensates each patch's predicted change of scale (:func:`track_scale_binned`) from
-        ``klt_scaled_speed_m`` per frame on."""
-        return self._velocity_known and self._speed() >= self.config.klt_scaled_speed_m
+        """Moving so fast (``klt_scaled_speed_m`` per frame) that near patches change scale by tens of
+        percent from frame to frame: KLT then always compensates the scale (:func:`track_scale_binned`)."""
+        return self._velocity_known and float(np.linalg.norm(self._velocity[:3, 3])) >= \
+            self.config.klt_scaled_speed_m
 
     def _confirmed(self, left: np.ndarray, klt: _Candidate) -> tuple[_Candidate, list[str]]:
         """The KLT pose, or, when it rests on fewer than ``few_inliers`` points (a thin reference at speed:
@@ -492,7 +554,7 @@ class Tracker:
         seed = orb.pose if orb.pose is not None else orb.seed  # a few correct matches still seed KLT well
         if seed is not None:
             cands.append(self._klt_candidate(left, seed, self.config.klt_levels, "klt-reseeded",
-                                             scaled=self._scaled()))
+                                             scaled=self._fast()))
         if seed is None and self._velocity_known:
             seed = predicted
         failed = all(c.failure is not None for c in cands + [klt])
@@ -565,7 +627,7 @@ class Tracker:
             scale = np.where(usable & (source_depth > 0), source_depth / depth, 1.0)
         tracked, status = track_scale_binned(
             self._last_image, left, ref.uv_last, guess, scale, self._klt_params(levels),
-            cfg.klt_scale_step if scaled else 0.0, cfg.klt_max_scale_steps, cfg.klt_scale_min_change,
+            cfg.klt_scale_step if scaled else 0.0, cfg.klt_max_scale_steps,
         )
         ok = status & self.camera.in_image(tracked)
         if ok.sum() < fewest:
@@ -582,24 +644,9 @@ class Tracker:
         if len(ref.far_points) == 0:
             return _Candidate.failed("far", "no far points")
         cam_from_ref_seed = np.linalg.inv(seed_pose) @ ref.pose
-        uv_pred, depth = self.camera.project(
-            ref.far_points @ cam_from_ref_seed[:3, :3].T + cam_from_ref_seed[:3, 3]
-        )
-        usable = self.camera.in_image(uv_pred) & (depth > 0)
-        if usable.sum() < 6:
+        usable, tracked, ok = self._track_far(left, seed_pose)
+        if ok is None:
             return _Candidate.failed("far", "the far points left the view")
-        tracked, status, _ = cv2.calcOpticalFlowPyrLK(
-            ref.image,
-            left,
-            ref.far_uv[usable].reshape(-1, 1, 2),
-            uv_pred[usable].astype(np.float32).reshape(-1, 1, 2),
-            winSize=(cfg.klt_window, cfg.klt_window),
-            maxLevel=cfg.klt_levels,
-            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.klt_iterations, 0.03),
-            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-        )
-        tracked = tracked.reshape(-1, 2)
-        ok = status.reshape(-1).astype(bool) & self.camera.in_image(tracked)
         points, pixels = ref.far_points[usable][ok], tracked[ok].astype(np.float64)
         index = np.full(len(points), -1)
         if klt.mask is not None:  # KLT's near inliers, when it had a pose (its other tracks are mostly wrong)
