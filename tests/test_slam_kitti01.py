@@ -72,12 +72,14 @@ def test_running_offset_weights_and_refuses() -> None:
     assert offset.value == 0.0  # not enough estimates yet
     assert not offset.add(5.0, 0.1)  # beyond max_offset_px: a failed fit
     assert not offset.add(None)
-    assert offset.add(2.0, 0.2)
-    assert offset.value == pytest.approx((1.0 / 0.01 + 2.0 / 0.04) / (1 / 0.01 + 1 / 0.04))
+    assert offset.add(1.2, 0.2)
+    assert offset.value == pytest.approx((1.0 / 0.01 + 1.2 / 0.04) / (1 / 0.01 + 1 / 0.04))
     assert offset.wants_more
     offset.add(1.0, 0.1)
     assert not offset.wants_more
-    assert DisparityOffset(DisparityOffsetConfig(enabled=False), [1.0, 1.0, 1.0], [0.1] * 3).value == 0.0
+    assert DisparityOffset(DisparityOffsetConfig(enabled=False), [1.0, 1.1, 0.9], [0.1] * 3).value == 0.0
+    # scattered around zero (a well rectified rig): not told from zero, not applied
+    assert DisparityOffset(DisparityOffsetConfig(), [0.0, -0.04, 0.12, 0.27, 0.04], [0.08] * 5).value == 0.0
 
 
 def kitti01() -> KittiSequence:

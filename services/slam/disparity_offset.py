@@ -29,8 +29,11 @@ class DisparityOffsetConfig:
     ``min_points`` points were tracked whose disparities spread by ``min_spread`` (90th over 10th
     percentile: with one disparity the offset is the same as a change of scale, which the baseline fixes).
     The offset applied is the inverse-variance weighted mean of the pair estimates once there are
-    ``min_estimates`` of them;
-    estimation stops after ``max_estimates``. Estimates beyond ``max_offset_px`` are refused (not a
+    ``min_estimates`` of them, and only when it differs from zero by ``significance`` standard errors
+    (from the scatter of the pair estimates, which model errors dominate): an offset that cannot be told
+    from zero (a well rectified rig, e.g. the synthetic drives: 0.03 +- 0.04 px) is not applied, since
+    even a 0.03 px change moves keyframe decisions on a short clip. Estimation stops after
+    ``max_estimates``. Estimates beyond ``max_offset_px`` are refused (not a
     calibration error but a failed fit). ``outlier_px``: tracks this far off after a first fit are dropped
     before the second (moving cars, slid KLT tracks)."""
 
@@ -42,6 +45,7 @@ class DisparityOffsetConfig:
     max_estimates: int = 30
     max_offset_px: float = 3.0
     outlier_px: float = 2.0
+    significance: float = 3.0
 
 
 def _project(params: np.ndarray, uv_ref: np.ndarray, disparity: np.ndarray, K: np.ndarray,
@@ -156,8 +160,11 @@ class DisparityOffset:
     def value(self) -> float:
         if not self.config.enabled or len(self.estimates) < self.config.min_estimates:
             return 0.0
+        estimates = np.asarray(self.estimates)
         weights = 1.0 / np.maximum(np.asarray(self.sigmas), 0.05) ** 2
-        return float(np.sum(weights * np.asarray(self.estimates)) / np.sum(weights))
+        mean = float(np.sum(weights * estimates) / np.sum(weights))
+        standard_error = float(np.std(estimates, ddof=1)) / np.sqrt(len(estimates))
+        return mean if abs(mean) > self.config.significance * standard_error else 0.0
 
     @property
     def wants_more(self) -> bool:
