@@ -11,8 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.planner import pareto_aot, pareto_core
-from services.planner.costgraph import CostGraph
+from services.planner.search import aot as pareto_aot
+from services.planner.search import aot_build
+from services.planner.search import compiled as pareto_core
+from services.planner.search.costgraph import CostGraph
 
 pytestmark = pytest.mark.slow
 
@@ -20,7 +22,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def aot_kernels(tmp_path_factory: pytest.TempPathFactory):
     directory = tmp_path_factory.mktemp("aot")
-    pareto_aot.build(directory)
+    aot_build.build(directory)
     kernels = pareto_aot.load(directory)
     assert kernels is not None and kernels.ahead_of_time
     return kernels
@@ -37,11 +39,7 @@ def graphs(draw: st.DrawFn) -> tuple[CostGraph, int, int]:
 
 
 def run_with(kernels: object, graph: CostGraph, start: int, goal: int, **options: object) -> list:
-    pareto_core._loaded[:] = [kernels]
-    try:
-        return pareto_core.search(graph, start, goal, **options).solutions
-    finally:
-        pareto_core._loaded.clear()
+    return pareto_core.search(graph, start, goal, kernels=kernels, **options).solutions
 
 
 @settings(max_examples=60, deadline=None)
@@ -51,7 +49,7 @@ def test_same_answers_as_the_jit_kernels(aot_kernels: object, case: tuple[CostGr
     graph, start, goal = case
     if start == goal or (all_paths and variant != "generic"):
         return
-    from services.planner import pareto_kernels
+    from services.planner.search import kernels as pareto_kernels
 
     options = {"variant": variant, "all_paths": all_paths}
     assert run_with(aot_kernels, graph, start, goal, **options) == run_with(pareto_kernels, graph, start, goal,

@@ -1,4 +1,4 @@
-"""The place graph's merge rules (services/planner/places.py) and the place layer over a MapGraph."""
+"""The place graph's merge rules (services/planner/map/places.py) and the place layer over a MapGraph."""
 
 from __future__ import annotations
 
@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from services.planner.graph import Counts, MapGraph, MapKeyframe
-from services.planner.places import PlaceGraph, PlaceSettings, contract_segments, heading_of
+from services.planner.map.graph import Counts, MapGraph, MapKeyframe
+from services.planner.map.places import PlaceGraph, PlaceSettings, contract_segments, heading_of
 from services.planner.requests import parse_plan_request, run_plan
+from shared.messages import Sighting
 
 
 def drive(graph: PlaceGraph, first_id: int, points, heading) -> list[int]:
@@ -128,7 +129,7 @@ def level_pose(x: float, z: float, yaw: float) -> list[float]:
 
 def seen_from(graph: MapGraph, frame: int, world_xz: tuple[float, float]) -> list[float]:
     """The detector's point for a car centred at ``world_xz``, seen on ``frame`` (poses interpolated)."""
-    from services.planner.landmarks import PoseTrack
+    from services.planner.map.landmarks import PoseTrack
 
     track = PoseTrack((kf.frame_index, kf.pose) for kf in graph.keyframes.values())
     j = next(i for i, f in enumerate(track.frames) if f >= frame)
@@ -160,8 +161,8 @@ def two_pass_map(car_sightings: bool = True) -> MapGraph:
         graph.set_counts(a, a + 1, Counts({"car": 0, "truck": 0}, 0))
     # The car at (5, 30) seen on frame 85 (pass 1, edge 8-9) and frame 295 (pass 2, edge 29-30), as the
     # detector reports it: the near surface, 1.8 m short of the centre along the viewing ray.
-    up = {"track": 1, "cls": "car", "a": 8, "b": 9, "points": [seen_from(graph, 85, (5.0, 30.0))]}
-    back = {"track": 2, "cls": "car", "a": 29, "b": 30, "points": [seen_from(graph, 295, (5.0, 30.0))]}
+    up = Sighting(1, "car", 8, 9, [seen_from(graph, 85, (5.0, 30.0))])
+    back = Sighting(2, "car", 29, 30, [seen_from(graph, 295, (5.0, 30.0))])
     graph.set_counts(8, 9, Counts({"car": 1, "truck": 0}, 1, sightings=(up,) if car_sightings else ()))
     if car_sightings:
         graph.set_counts(29, 30, Counts({"car": 1, "truck": 0}, 1, sightings=(back,)))
@@ -232,7 +233,7 @@ def test_graph_json_has_both_layers_and_vehicles():
 
 
 def test_vectorised_placement_equals_one_point_at_a_time():
-    from services.planner.landmarks import PoseTrack
+    from services.planner.map.landmarks import PoseTrack
 
     rng = np.random.default_rng(3)
     poses = [(10 * k, level_pose(float(k), float(2 * k), 0.3 * k)) for k in range(6)]
@@ -244,7 +245,7 @@ def test_vectorised_placement_equals_one_point_at_a_time():
 
 
 def test_edge_locator_vectorised_equals_one_by_one():
-    from services.planner.places import EdgeLocator
+    from services.planner.map.places import EdgeLocator
 
     rng = np.random.default_rng(5)
     centres = {i: (float(x), float(z)) for i, (x, z) in enumerate(rng.uniform(0, 100, (40, 2)))}

@@ -1,24 +1,26 @@
 """The planner service: keeps the map from SLAM and detector messages and answers plans.
 
-Wiring only: the state is services/planner/state.py, the map graph.py, requests/replies requests.py,
+Wiring only: the state is services/planner/map/state.py, the map graph.py, requests/replies requests.py,
 the search pareto.py. Subscribes to keyframes, loops, optimised poses and edge counts; catches up from
 ``mopp/slam/graph`` and ``mopp/detector/counts`` at start and when SLAM, the detector or the router
-return. Answers ``mopp/plan`` (JSON Pareto set, ``reply_err`` for bad requests) and ``mopp/graph``.
+return. Answers ``mopp/plan`` (JSON Pareto set, ``reply_err`` for bad requests) and ``mopp/graph`` (``?since=V``:
+just the version while the map is still at V; shared/plan.py).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import time
 
-from services.planner.graph import GraphSettings
+from services.planner.map.graph import GraphSettings
+from services.planner.map.state import PlannerState
 from services.planner.requests import PlanRequestError, parse_plan_request, plan_reply, search, search_inputs
-from services.planner.state import PlannerState
-from shared import keys
 from shared.bus import Request
 from shared.log import fields
 from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
+from shared.plan import GraphReply, graph_since
 from shared.runtime import CatchUp, Listen, ServiceContext, ServiceSpec, add_state_argument, open_store, run_service
 
 
@@ -35,9 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 async def build(ctx: ServiceContext) -> ServiceSpec:
-    from services.planner.pareto_core import warm_up
+    from services.planner.search import kernelset
+    from services.planner.search.compiled import warm_up
 
-    args = ctx.args
+    # The JIT kernels, not the default ahead-of-time build: searches run in a worker thread, and only the
+    # JIT kernels release the GIL; a long-lived service pays numba's start-up once.
+    kernels = kernelset.jit()
+    args, keys = ctx.args, ctx.keys
     state = PlannerState(GraphSettings(proximity=not args.no_proximity, proximity_radius=args.proximity_radius,
                                        proximity_min_separation=args.proximity_min_separation,
                                        closest_to_last=args.closest_to_last), open_store(args, "planner"))
@@ -59,20 +65,31 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         started = time.perf_counter()
         inputs = search_inputs(state.graph, plan_request)  # the layer's compiled graph, immutable
         # The search runs off the loop so that the planner keeps taking messages meanwhile.
-        result = await loop.run_in_executor(None, search, inputs, plan_request)
+        result = await loop.run_in_executor(None, functools.partial(search, inputs, plan_request, kernels=kernels))
         request.reply_json(plan_reply(state.graph, plan_request, result, time.perf_counter() - started))
 
+    def answer_graph(request: Request) -> None:
+        try:
+            since = graph_since(request.parameters)
+        except ValueError as exc:
+            request.reply_err(str(exc))
+            return
+        if since is not None and since == state.graph.version:  # a poll of an unchanged map: nearly free
+            request.reply_json(GraphReply.unchanged_json(since))
+        else:
+            request.reply_json(state.graph.to_json())
+
     # Compile (or load from numba's cache) the search core now, not on the first user's query.
-    compile_s = await loop.run_in_executor(None, warm_up)
+    compile_s = await loop.run_in_executor(None, warm_up, kernels)
     ctx.log.info("search core ready", extra=fields(seconds=round(compile_s, 2)))
     return ServiceSpec(
-        listen=[Listen(keys.SLAM_KEYFRAME, KeyframeEvent, state.on_keyframe),
-                Listen(keys.SLAM_LOOP, LoopEvent, state.on_loop),
-                Listen(keys.SLAM_POSES, PosesEvent, state.on_poses),
-                Listen(keys.DETECTOR_EDGE_PATTERN, EdgeCounts, state.on_counts)],
-        answers={keys.PLAN: answer_plan, keys.GRAPH: lambda request: request.reply_json(state.graph.to_json())},
-        catch_up=[CatchUp(keys.SLAM_GRAPH, GraphSnapshot, items=state.items, peers=("slam",)),
-                  CatchUp(keys.DETECTOR_COUNTS, CountsSnapshot, items=state.items, peers=("detector",))],
+        listen=[Listen(keys.slam_keyframe, KeyframeEvent, state.on_keyframe),
+                Listen(keys.slam_loop, LoopEvent, state.on_loop),
+                Listen(keys.slam_poses, PosesEvent, state.on_poses),
+                Listen(keys.detector_edge_pattern, EdgeCounts, state.on_counts)],
+        answers={keys.plan: answer_plan, keys.graph: answer_graph},
+        catch_up=[CatchUp(keys.slam_graph, GraphSnapshot, items=state.items, peers=("slam",)),
+                  CatchUp(keys.detector_counts, CountsSnapshot, items=state.items, peers=("detector",))],
         recovered=recovered, stats=state.stats)
 
 
