@@ -65,6 +65,17 @@ def main(argv: list[str] | None = None) -> int:
 
 def up_main(argv: list[str]) -> int:
     """Start the router and the services as OS processes, supervise them until Ctrl-C."""
+    started: list = []  # the supervisor, once made: stopped here when Ctrl-C comes before the loop's handler
+    try:
+        return _up_main(argv, started)
+    except KeyboardInterrupt:  # Ctrl-C while the imports run, before the event loop handles SIGINT
+        for supervisor in started:
+            supervisor.stop_all()
+        print("mopp up: interrupted while starting; stopping", file=sys.stderr, flush=True)
+        return 130
+
+
+def _up_main(argv: list[str], started: list) -> int:
     from mopp.supervisor import DEFAULT_SERVICES, SERVICE_MODULES, Supervisor
     from shared.config import add_bus_arguments
     from shared.keys import PREFIX, KeySpace
@@ -103,6 +114,7 @@ def up_main(argv: list[str]) -> int:
     except ValueError as exc:
         print(f"mopp up: {exc}", file=sys.stderr)
         return 2
+    started.append(supervisor)
     return run_async(_up(supervisor, args.timeout))
 
 

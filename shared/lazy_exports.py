@@ -17,15 +17,14 @@ from __future__ import annotations
 
 import importlib
 import sys
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable  # not typing: importing it costs a short command ~20 ms
 
 
-def lazy_exports(package: str, exports: dict[str, str]) -> tuple[Callable[[str], Any], Callable[[], list[str]]]:
+def lazy_exports(package: str, exports: dict[str, str]) -> tuple[Callable[[str], object], Callable[[], list[str]]]:
     """``(__getattr__, __dir__)`` for ``package``, whose front-door names live in the modules ``exports`` maps
     them to; a name, once imported, is kept in the package (no second look-up)."""
 
-    def getattr_(name: str) -> Any:
+    def getattr_(name: str) -> object:
         owner = exports.get(name)
         if owner is None:
             raise AttributeError(f"module {package!r} has no attribute {name!r}")
