@@ -256,8 +256,7 @@ def test_a_missed_end_is_asked_for_at_start_and_one_already_finished_is_not_redo
             contexts.append(ctx)
             ctx.stop.set()
             await asyncio.wait_for(running, 5)
-            for task in ctx._tasks:
-                task.cancel()
+            await ctx.close()
         assert finished == [9]  # the first finished the missed end; the second had it in its state already
         assert [c.stats.counters["missed_ends_finished"] for c in contexts] == [1, 0]
         service_bus.close()

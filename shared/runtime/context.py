@@ -22,7 +22,7 @@ from shared.messages import Message, MessageError, decode
 from shared.runtime.calls import call
 from shared.runtime.counters import Stats
 from shared.runtime.frame_journal import FrameRecord
-from shared.runtime.spec import CONTROL, Handler, Listen, Stream
+from shared.runtime.spec import CONTROL, Handler, Listen, Publish, Stream
 
 M = TypeVar("M", bound=Message)
 
@@ -178,6 +178,22 @@ class ServiceContext:
                     self._handling.discard(item.key)
 
         self.spawn(pump(), f"stream {item.key}")
+
+    def declare_publishers(self, publishes: dict[str, Publish]) -> None:
+        """Concrete keys get a declared publisher (matching status, no per-put key resolution); patterns (one
+        key per edge) a priority for plain puts."""
+        self.publishers = {key: self.bus.publisher(key, priority=how.priority,
+                                                   drop_when_congested=how.drop_when_congested)
+                           for key, how in publishes.items() if "*" not in key}
+        self._patterns = [(zenoh.KeyExpr(key), how.priority) for key, how in publishes.items() if "*" in key]
+
+    async def close(self) -> None:
+        """Cancel every task of the service and wait for them; close the frame journal."""
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self._frames is not None:
+            self._frames.close()
 
     def stats_snapshot(self) -> dict:
         snapshot = self.stats.snapshot()

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import zenoh
-
 from shared.log import fields
 from shared.runtime.calls import call
 from shared.runtime.catch_up import catch_up, watch_and_catch_up
@@ -24,19 +22,11 @@ def report_recovery(ctx: ServiceContext, recovered: Applied) -> None:
         ctx.log.info("state recovered from disk", extra=fields(items=recovered.applied, unreadable=recovered.bad))
 
 
-def declare_publishers(ctx: ServiceContext, spec: ServiceSpec) -> None:
-    """Concrete keys get a declared publisher (matching status, no per-put key resolution); patterns (one
-    key per edge) a priority for plain puts."""
-    ctx.publishers = {key: ctx.bus.publisher(key, priority=how.priority, drop_when_congested=how.drop_when_congested)
-                      for key, how in spec.publishes.items() if "*" not in key}
-    ctx._patterns = [(zenoh.KeyExpr(key), how.priority) for key, how in spec.publishes.items() if "*" in key]
-
-
 async def execute(ctx: ServiceContext, spec: ServiceSpec) -> None:
     """Do what ``spec`` declares, in the order that loses nothing; returns when the service stops."""
     if spec.recovered is not None:
         report_recovery(ctx, spec.recovered)
-    declare_publishers(ctx, spec)
+    ctx.declare_publishers(spec.publishes)
     end = EndGuard(ctx, spec.end) if spec.end is not None else None
     for item in [*spec.listen, *([end.listen()] if end else [])]:
         ctx.listen(item)

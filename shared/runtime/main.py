@@ -146,12 +146,8 @@ async def _service_main(name: str, build: Build, args: argparse.Namespace, confi
             await asyncio.wait_for(asyncio.shield(main_task), 10)
     finally:
         log.info("stopping")
-        for task in ctx._tasks:
-            task.cancel()
         with contextlib.suppress(Exception):
-            await asyncio.gather(*ctx._tasks, return_exceptions=True)
+            await ctx.close()
         bus.close()
-        if ctx._frames is not None:
-            ctx._frames.close()
         log.info("stopped")
     return ctx.exit_code
