@@ -4,6 +4,7 @@ the router returns (Zenoh keeps no history: what was sent while a peer was down 
 from __future__ import annotations
 
 from collections.abc import Awaitable, Callable
+from typing import Any
 
 from shared.keys import service_of_alive_key
 from shared.log import fields
@@ -27,10 +28,12 @@ async def catch_up(ctx: ServiceContext, item: CatchUp) -> Applied:
             continue
         try:
             if item.items is None:
-                await call(item.handler, message)
+                if item.handler is not None:
+                    await call(item.handler, message)
                 total.applied += 1
                 continue
-            done = apply_items(message.items(), item.items, unknown_is_bad=False)
+            snapshot: Any = message  # a snapshot message (GraphSnapshot, CountsSnapshot): it has items()
+            done = apply_items(snapshot.items(), item.items, unknown_is_bad=False)
         except Exception as exc:
             ctx.stats.count("handler_errors")
             ctx.stats.error(f"{item.key}: {exc!r}")
@@ -64,5 +67,8 @@ def on_peer_return(ctx: ServiceContext, services: tuple[str, ...], action: Calla
 
 def watch_and_catch_up(ctx: ServiceContext, item: CatchUp) -> None:
     """Re-run ``item`` whenever one of its peers (or the router) returns."""
+    async def again() -> None:
+        await catch_up(ctx, item)
+
     if item.peers:
-        on_peer_return(ctx, item.peers, lambda: catch_up(ctx, item))
+        on_peer_return(ctx, item.peers, again)

@@ -57,8 +57,8 @@ class ServiceContext:
             journal = Path(state_dir) / f"{self.name}.frames" if state_dir else None
             if journal is not None:
                 journal.parent.mkdir(parents=True, exist_ok=True)
-            self._frames = FrameRecord(journal)
-            self.stats_sources.append(lambda: {"frames_seen": self._frames.intervals})
+            frames = self._frames = FrameRecord(journal)
+            self.stats_sources.append(lambda: {"frames_seen": frames.intervals})
         self._frames.add(sequence, index)
 
     def spawn(self, coro: Awaitable, name: str) -> asyncio.Task:

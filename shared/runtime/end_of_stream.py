@@ -28,7 +28,8 @@ class EndGuard:
         if not self.applies():
             return
         self.taken = True
-        reached = (lambda: self.end.reached(msg)) if self.end.reached is not None else None
+        goal = self.end.reached
+        reached = (lambda: goal(msg)) if goal is not None else None
         await self.ctx.drain(self.stream, reached, max_s=self.end.drain_s)
         await call(self.end.finish, msg)
 

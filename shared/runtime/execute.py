@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 from shared.log import fields
 from shared.runtime.calls import call
 from shared.runtime.catch_up import catch_up, watch_and_catch_up
@@ -28,10 +30,10 @@ async def execute(ctx: ServiceContext, spec: ServiceSpec) -> None:
         report_recovery(ctx, spec.recovered)
     ctx.declare_publishers(spec.publishes)
     end = EndGuard(ctx, spec.end) if spec.end is not None else None
-    for item in [*spec.listen, *([end.listen()] if end else [])]:
-        ctx.listen(item)
+    for listen in [*spec.listen, *([end.listen()] if end else [])]:
+        ctx.listen(listen)
     for key, answer in spec.answers.items():
-        ctx.bus.serve(key, lambda request, answer=answer: call(answer, request))
+        ctx.bus.serve(key, partial(call, answer))
     if spec.stats is not None:
         ctx.stats_sources.append(spec.stats)
     if spec.start is not None:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import asyncio
 import signal
 import sys
-from collections.abc import Awaitable
+from collections.abc import Coroutine
+from typing import Any
 
 from shared.bus import Bus
 from shared.config import BusConfig
@@ -29,7 +30,7 @@ async def open_tool_bus(prog: str, config: BusConfig) -> Bus | None:
         return None
 
 
-def run_async(main: Awaitable[int]) -> int:
+def run_async(main: Coroutine[Any, Any, int]) -> int:
     """Run a coroutine on uvloop (falls back to asyncio's loop where uvloop is missing)."""
     try:
         import uvloop
