@@ -66,8 +66,6 @@ class Publish:
     drop_when_congested: bool = False
 
 
-
-
 def _always() -> bool:
     return True
 
