@@ -50,13 +50,13 @@ from mopp.map_truth import (
     true_street_graph,
     true_streets,
 )
+from mopp.plot import draw_plan
 from mopp.supervisor import Supervisor
-from services.planner.costgraph import CostGraph
-from services.planner.pareto import pareto_paths
-from services.planner.place_layer import PlaceLayer
-from services.planner.plot import draw_plan
+from services.planner.map.place_layer import PlaceLayer
+from services.planner.map.state import PlannerState
 from services.planner.requests import parse_plan_request, run_plan
-from services.planner.state import PlannerState
+from services.planner.search.costgraph import CostGraph
+from services.planner.search.pareto import pareto_paths
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
@@ -125,15 +125,17 @@ def detect_offline(graph, synth: Path, sequence: str, cache: Path) -> int:
             left, right = seq.read(i)
             closed += pipeline.add_frame(i, locate(detector.detect(left), left, right, camera))
         closed += pipeline.end_of_sequence(len(seq) - 1)
-        counts = [{"a": c.a, "b": c.b, "counts": c.counts, "sightings": [s.as_wire() for s in c.sightings]}
-                  for c in closed]
+        counts = [{"a": c.a, "b": c.b, "counts": c.counts,
+                   "sightings": [s.as_wire().to_wire() for s in c.sightings]} for c in closed]
         if pipeline.orphan_sightings and counts:
-            counts[-1]["sightings"] += [s.as_wire() for s in pipeline.orphan_sightings]
+            counts[-1]["sightings"] += [s.as_wire().to_wire() for s in pipeline.orphan_sightings]
         cache.write_text(json.dumps(counts))
-    from services.planner.graph import Counts
+    from services.planner.map.graph import Counts
+    from shared.messages import Sighting
 
     for item in counts:
-        graph.set_counts(item["a"], item["b"], Counts(item["counts"], 10**6, sightings=tuple(item["sightings"])))
+        sightings = tuple(Sighting.from_wire(s) for s in item["sightings"])
+        graph.set_counts(item["a"], item["b"], Counts(item["counts"], 10**6, sightings=sightings))
     return len(counts)
 
 
@@ -156,7 +158,7 @@ def time_place_layer(graph) -> dict:
     layer = PlaceLayer()
     ids = sorted(graph.keyframes)
     prev_of = {b: a for a, b in graph.odometry}
-    from services.planner.places import heading_of
+    from services.planner.map.places import heading_of
 
     started = time.perf_counter()
     for kf_id in ids:

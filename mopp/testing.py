@@ -14,6 +14,9 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import TypeVar
 
+import orjson
+
+from mopp.client import PlannerClient
 from mopp.supervisor import Supervisor
 from shared.bus import Bus, BusReply
 from shared.config import BusConfig
@@ -74,6 +77,27 @@ class Stack:
 
     def get(self, selector: str, timeout: float = 10.0, **kwargs) -> list[BusReply]:
         return self.call(lambda bus: bus.get(selector, timeout=timeout, **kwargs))
+
+
+    # --- the planner client (mopp/client.py) over a fresh session ------------------------------
+
+    def with_client(self, work: Callable[[PlannerClient], Awaitable[T]]) -> T:
+        return self.call(lambda bus: work(PlannerClient(bus, self.keys)))
+
+    def plan(self, request: dict[str, object], timeout: float = 30.0) -> dict:
+        """The planner's JSON reply to ``request``, as it sent it; raises mopp.client.PlanError."""
+        reply = self.with_client(lambda client: client.plan(request, timeout_s=timeout))
+        return orjson.loads(reply.payload) if reply.payload else reply.to_json()
+
+    def graph(self, timeout: float = 10.0) -> dict | None:
+        """The planner's map (None: no planner answered)."""
+        reply = self.with_client(lambda client: client.graph(timeout_s=timeout))
+        return None if reply is None else reply.body
+
+    def stats(self, service: str, timeout: float = 5.0) -> dict:
+        """The JSON counters one service answers (an empty dict when it did not)."""
+        replies = self.with_client(lambda client: client.stats(service, timeout_s=timeout))
+        return replies[service].to_json() if service in replies else {}
 
 
 async def open_bus(endpoint: str) -> Bus:

@@ -5,7 +5,7 @@ plans over it (docs/planner-search.md). Front-door names are imported on first u
 from shared.lazy_exports import lazy_exports
 
 _EXPORTS = {
-    "PlannerState": "services.planner.state",
+    "PlannerState": "services.planner.map.state",
     "main": "services.planner.service",
 }
 __all__ = sorted(_EXPORTS)
