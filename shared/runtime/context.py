@@ -15,7 +15,7 @@ from typing import TypeVar
 
 import zenoh
 
-from shared.bus import Bus, Inbox, Received
+from shared.bus import Bus, Inbox, Received, has_matching
 from shared.keys import DEFAULT, KeySpace
 from shared.log import fields
 from shared.messages import Message, MessageError, decode
@@ -90,7 +90,7 @@ class ServiceContext:
 
     def has_listeners(self, key: str) -> bool:
         publisher = self.publishers.get(key)
-        return publisher is None or bool(publisher.matching_status.matching)
+        return publisher is None or has_matching(publisher)
 
     async def wait_for_listeners(self, key: str, timeout: float) -> bool:
         """Wait until ``key`` has a subscriber: a new session's first messages can be lost behind a router
