@@ -77,10 +77,9 @@ def up_main(argv: list[str]) -> int:
 def _up_main(argv: list[str], started: list) -> int:
     from mopp.supervisor import DEFAULT_SERVICES, SERVICE_MODULES, Supervisor
     from shared.config import add_bus_arguments
-    from shared.keys import PREFIX, KeySpace
+    from shared.keys import ENV_NAMESPACE, PREFIX, KeySpace, namespace_argument
     from shared.log import setup_logging
-    from shared.runtime import ENV_NAMESPACE, run_async
-    from shared.runtime.arguments import namespace_argument
+    from shared.runtime import run_async
 
     parser = argparse.ArgumentParser(prog="mopp up", description=up_main.__doc__)
     add_bus_arguments(parser)

@@ -21,13 +21,14 @@ import asyncio
 import contextlib
 import inspect
 import logging
+import os
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import orjson
 
-from shared.keys import PREFIX, KeySpace, check_namespace, service_of_alive_key
+from shared.keys import ENV_NAMESPACE, PREFIX, KeySpace, namespace_argument, service_of_alive_key
 from shared.plan import GraphReply, PlanReply, ReplyError, StatsReply, graph_selector, plan_selector
 
 if TYPE_CHECKING:  # the bus (Zenoh) is loaded by whoever opens one, not by a tool that reads a file
@@ -237,15 +238,10 @@ def parse_standing(texts: Sequence[str] | None) -> list[dict[str, object]]:
 def add_namespace_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup,
                            flag: str = "--namespace") -> None:
     """The bus namespace a tool talks to (a vehicle or fleet name; the services' ``--namespace``)."""
-    parser.add_argument(flag, dest="bus_namespace", default=PREFIX, type=_namespace, metavar="NAME",
-                        help="bus namespace of the stack (a vehicle or fleet name; default %(default)s)")
-
-
-def _namespace(text: str) -> str:
-    try:
-        return check_namespace(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+    parser.add_argument(flag, dest="bus_namespace", default=os.environ.get(ENV_NAMESPACE, PREFIX),
+                        type=namespace_argument, metavar="NAME",
+                        help=f"bus namespace of the stack (a vehicle or fleet name; default %(default)s; env "
+                             f"{ENV_NAMESPACE}, as for the services)")
 
 
 def keyspace_from_args(args: argparse.Namespace) -> KeySpace:

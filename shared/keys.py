@@ -44,6 +44,19 @@ def check_namespace(namespace: str) -> str:
     return namespace
 
 
+ENV_NAMESPACE = "MOPP_NAMESPACE"  # the namespace of a service or tool not given --namespace
+
+
+def namespace_argument(text: str) -> str:
+    """``--namespace`` of a service or tool: a valid key prefix, or argparse's one-line usage error."""
+    import argparse  # only the command lines need it
+
+    try:
+        return check_namespace(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 @dataclass(frozen=True)
 class KeySpace:
     """All key expressions of one namespace (a vehicle or a fleet)."""

@@ -16,9 +16,9 @@ import signal
 import zenoh
 
 from shared.config import add_bus_arguments, bus_config_from_args
-from shared.keys import PREFIX, KeySpace, check_namespace
+from shared.keys import ENV_NAMESPACE, PREFIX, KeySpace, check_namespace
 from shared.log import fields, setup_logging
-from shared.runtime import ENV_NAMESPACE, run_async
+from shared.runtime import run_async
 
 
 def namespaces(text: str) -> list[KeySpace]:

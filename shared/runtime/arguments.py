@@ -7,19 +7,10 @@ import logging
 import os
 from pathlib import Path
 
-from shared.keys import PREFIX, KeySpace, check_namespace
+from shared.keys import ENV_NAMESPACE, PREFIX, KeySpace, namespace_argument
 from shared.store import MessageStore
 
 ENV_STATE_DIR = "MOPP_STATE_DIR"
-ENV_NAMESPACE = "MOPP_NAMESPACE"
-
-
-def namespace_argument(text: str) -> str:
-    """``--namespace``: a valid key prefix, or argparse's one-line usage error."""
-    try:
-        return check_namespace(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_runtime_arguments(parser: argparse.ArgumentParser) -> None:
