@@ -64,12 +64,22 @@ def main(argv: list[str] | None = None) -> int:
 
 def up_main(argv: list[str]) -> int:
     """Start the router and the services as OS processes, supervise them until Ctrl-C."""
+    started: list = []  # the supervisor, once made: stopped here when Ctrl-C comes before the loop's handler
+    try:
+        return _up_main(argv, started)
+    except KeyboardInterrupt:  # Ctrl-C while the imports run, before the event loop handles SIGINT
+        for supervisor in started:
+            supervisor.stop_all()
+        print("mopp up: interrupted while starting; stopping", file=sys.stderr, flush=True)
+        return 130
+
+
+def _up_main(argv: list[str], started: list) -> int:
     from mopp.supervisor import DEFAULT_SERVICES, SERVICE_MODULES, Supervisor
     from shared.config import add_bus_arguments
-    from shared.keys import PREFIX, KeySpace
+    from shared.keys import ENV_NAMESPACE, PREFIX, KeySpace, namespace_argument
     from shared.log import setup_logging
-    from shared.runtime import ENV_NAMESPACE, run_async
-    from shared.runtime.arguments import namespace_argument
+    from shared.runtime import run_async
 
     parser = argparse.ArgumentParser(prog="mopp up", description=up_main.__doc__)
     add_bus_arguments(parser)
@@ -102,6 +112,7 @@ def up_main(argv: list[str]) -> int:
     except ValueError as exc:
         print(f"mopp up: {exc}", file=sys.stderr)
         return 2
+    started.append(supervisor)
     return run_async(_up(supervisor, args.timeout))
 
 
