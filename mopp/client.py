@@ -28,9 +28,8 @@ from typing import TYPE_CHECKING, Any
 
 import orjson
 
-from shared.keys import PREFIX, KeySpace, service_of_alive_key
+from shared.keys import ENV_NAMESPACE, PREFIX, KeySpace, namespace_argument, service_of_alive_key
 from shared.plan import GraphReply, PlanReply, ReplyError, StatsReply, graph_selector, plan_selector
-from shared.runtime.arguments import ENV_NAMESPACE, namespace_argument
 
 if TYPE_CHECKING:  # the bus (Zenoh) is loaded by whoever opens one, not by a tool that reads a file
     from shared.bus import Bus, BusReply

@@ -67,8 +67,8 @@ def on_peer_return(ctx: ServiceContext, services: tuple[str, ...], action: Calla
 
 def watch_and_catch_up(ctx: ServiceContext, item: CatchUp) -> None:
     """Re-run ``item`` whenever one of its peers (or the router) returns."""
-    if item.peers:
-        async def again() -> None:
-            await catch_up(ctx, item)
+    async def again() -> None:
+        await catch_up(ctx, item)
 
+    if item.peers:
         on_peer_return(ctx, item.peers, again)
