@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {name:<13} {text}")
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
-    if name == "slam" and "--kitti" in rest:  # the service takes no dataset: this is offline SLAM
+    if name == "slam" and ("--kitti" in rest or "--source" in rest):  # the service takes no dataset: offline SLAM
         name = "slam-offline"
     if name in COMMANDS:
         module, function, _ = COMMANDS[name]

@@ -208,10 +208,10 @@ def send_frame(ctx: ServiceContext, sequence: str, index: int, timestamp: float,
 
 
 async def publish_recorded(ctx: ServiceContext, source: CameraSource, rate: float,
-                           bar=None) -> tuple[int, list[str]]:
+                           bar=None, prog: str = "mopp replay") -> tuple[int, list[str]]:
     """Publish every readable frame, GNSS fix and IMU batch on schedule (``rate`` x real time, 0 = flat out);
     returns (frames sent, the frames that could not be read). ``bar`` (a tqdm bar) counts the frames and
-    shows the first few skipped ones."""
+    shows the first few skipped ones, each one line starting with ``prog``."""
     started = time.monotonic()
     t0 = float(source.timestamps[0]) if len(source) else 0.0
     sent = 0
@@ -236,7 +236,7 @@ async def publish_recorded(ctx: ServiceContext, source: CameraSource, rate: floa
         except DatasetError as exc:
             skipped.append(str(exc))
             if bar is not None and len(skipped) <= MAX_SKIP_LINES:
-                bar.write(f"frame {int(source.frame_indices[i])} skipped: {exc}", file=sys.stderr)
+                bar.write(f"{prog}: frame {int(source.frame_indices[i])} skipped: {exc}", file=sys.stderr)
         else:
             send_frame(ctx, source.sequence, int(source.frame_indices[i]), float(source.timestamps[i]), left, right)
             sent += 1

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from tqdm import tqdm
 
-from shared.kitti import KittiSequence
+from shared.camera_source import CameraSource
 
 
-def verify_images(seq: KittiSequence, progress: bool = True) -> None:
+def verify_images(seq: CameraSource, progress: bool = True) -> None:
     """Decode every image once so that a corrupt file stops the replay before it starts."""
     for i in tqdm(range(len(seq)), desc="checking images", unit="pair", disable=not progress, leave=False):
         seq.read(i)

@@ -1,12 +1,16 @@
-"""``mopp replay``: publish a KITTI-layout stereo sequence on the bus, paced like the camera.
+"""``mopp replay``: publish a recorded stereo source on the bus, paced like the camera.
 
-A service like the others (shared/runtime.py): liveliness, ``mopp/stats/replay``, ``--log-level``, and
-supervisable by ``mopp up --services ...,replay`` with its dataset as configuration (flags, or the
-``MOPP_REPLAY_*`` environment variables). The dataset is validated completely (folders, counts,
-calibration, every image decodable) before the process joins the bus, so a broken dataset is one clear
-error naming the file, never half a replay. Then: calibration (published and answered on
-``mopp/camera/calibration``), every stereo pair on ``mopp/camera/stereo`` at ``--rate`` times real time,
-and ``mopp/camera/end``. It exits when done, or with ``--keep-serving`` (what ``mopp up`` passes, so that a
+The source is a KITTI sequence folder, an EuRoC folder or a ROS 2 bag (``--source PATH``, its kind
+detected: shared/sources/detect.py), or ``--kitti ROOT --sequence NN``; the bus protocol is the one of
+every camera source (shared/camera_source.py, docs/sources.md). A service like the others
+(shared/runtime.py): liveliness, ``mopp/stats/replay``, ``--log-level``, and supervisable by
+``mopp up --services ...,replay`` with its dataset as configuration (flags, or the ``MOPP_REPLAY_*``
+environment variables). The source is validated completely (folders, counts, calibration, every image
+decodable) before the process joins the bus, so a broken dataset is one clear error naming the file,
+never half a replay. Then: calibration (published and answered on ``mopp/camera/calibration``), every
+stereo pair on ``mopp/camera/stereo`` at ``--rate`` times real time (GNSS fixes and IMU batches, when the
+source has them, interleaved by time on ``mopp/camera/gnss`` and ``mopp/camera/imu``), and
+``mopp/camera/end``. It exits when done, or with ``--keep-serving`` (what ``mopp up`` passes, so that a
 supervisor does not replay it again) keeps answering the calibration until stopped.
 
 With ``--no-verify`` an image that turns out unreadable during the replay is skipped with one line
@@ -24,26 +28,31 @@ closes its last edges.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import math
 import os
-import sys
-import time
 
-import zenoh
 from tqdm import tqdm
 
-from services.replay.pacing import schedule, verify_images
-from shared import keys
-from shared.bus import Bus, Request
-from shared.kitti import DatasetError, KittiSequence
+from services.replay.pacing import verify_images
+from shared.camera_source import (
+    FINISHERS,
+    CameraSource,
+    announce,
+    finish_sequence,
+    progress,
+    publish_recorded,
+    report_skipped,
+    source_spec,
+    wait_for_services,
+    wanted_services,
+)
+from shared.kitti import DatasetError
 from shared.log import fields
-from shared.messages import EndOfSequence, StereoFrame
-from shared.runtime import Publish, ServiceConfigError, ServiceContext, ServiceSpec, run_service
+from shared.messages import EndOfSequence
+from shared.runtime import ServiceConfigError, ServiceContext, ServiceSpec, run_service
+from shared.sources.detect import add_source_arguments, source_from_args
 
-ENV = "MOPP_REPLAY_"  # MOPP_REPLAY_KITTI, _SEQUENCE, _RATE, _START, _END: the dataset as configuration
-MAX_SKIP_LINES = 5  # a dataset broken all through gets a few lines and a count, not one line per frame
-FINISHERS = ("slam", "detector")  # services whose work ends with mopp/camera/end: the replay answers it for them
+ENV = "MOPP_REPLAY_"  # MOPP_REPLAY_SOURCE, _KITTI, _SEQUENCE, _RATE, _START, _END: the dataset as configuration
 
 
 def replay_rate(text: str) -> float:
@@ -67,6 +76,7 @@ def _env_int(name: str) -> int | None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_source_arguments(parser, ENV)
     parser.add_argument("--kitti", default=_env("KITTI"), metavar="ROOT",
                         help=f"KITTI odometry root (ROOT/sequences/NN; env {ENV}KITTI)")
     parser.add_argument("--sequence", default=_env("SEQUENCE", "00"),
@@ -90,140 +100,45 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds to wait for the router before giving up (-1: forever; default %(default)s)")
 
 
-def open_dataset(args: argparse.Namespace) -> KittiSequence:
-    """The validated sequence, before anything joins the bus; a bad one is a ServiceConfigError (names the file)."""
-    if not args.kitti:
-        raise ServiceConfigError(f"no dataset: pass --kitti ROOT (or set {ENV}KITTI)")
+def open_dataset(args: argparse.Namespace) -> CameraSource:
+    """The validated source, before anything joins the bus; a bad one is a ServiceConfigError (names the file)."""
     try:
-        seq = KittiSequence.open(args.kitti, args.sequence, args.start, args.end)
+        source = source_from_args(args, "mopp replay", ENV)
         if not args.no_verify:
-            verify_images(seq, progress=not args.no_progress)
+            verify_images(source, progress=not args.no_progress)
     except DatasetError as exc:
         raise ServiceConfigError(f"invalid dataset: {exc}") from None
-    return seq
+    return source
 
 
 def build(ctx: ServiceContext) -> ServiceSpec:
-    args, seq = ctx.args, ctx.args.prepared
-    calibration = seq.calibration.to_message(seq.sequence)
-    ctx.log.info("dataset ok", extra=fields(root=args.kitti, sequence=seq.sequence, frames=len(seq)))
+    args, source = ctx.args, ctx.args.prepared
+    ctx.log.info("dataset ok", extra=fields(source=args.source or args.kitti, kind=source.kind,
+                                            sequence=source.sequence, frames=len(source), rate_hz=source.rate_hz))
 
     async def main() -> int:
-        wanted = [n.strip() for n in args.wait_for.split(",") if n.strip()]
+        wanted = wanted_services(args.wait_for)
         if wanted and not await wait_for_services(ctx.bus, wanted, args.wait_timeout, ctx.log):
             return 1
-        await ctx.wait_for_listeners(keys.CAMERA_STEREO, 5.0)
-        ctx.send(keys.CAMERA_CALIBRATION, calibration)
-        await asyncio.sleep(0.2)  # let subscribers take the calibration before the first frame
+        await announce(ctx, source.calibration, source.sequence)
         finishers = [name for name in FINISHERS if name in wanted]
         before = {name: await progress(ctx.bus, name) for name in finishers}
-        sent, skipped = await publish_frames(ctx, seq, args.rate, not args.no_progress)
-        end = EndOfSequence(seq.sequence, sent, int(seq.frame_indices[-1]))
-        # Answerable before it is published: a service that asks in between (just restarted) gets it too.
-        end_queryable = serve_end(ctx.bus, end.encode()) if finishers else None
-        ctx.send(keys.CAMERA_END, end)
+        with tqdm(total=len(source), desc=f"replay {source.sequence}", unit="frame",
+                  disable=args.no_progress) as bar:
+            sent, skipped = await publish_recorded(ctx, source, args.rate, bar)
         ctx.log.info("replay done", extra=fields(frames=sent, skipped=len(skipped)))
-        await asyncio.sleep(0.5)  # let the last messages leave before the session closes
-        if end_queryable is not None:
-            try:
-                deadline = time.monotonic() + args.finish_timeout
-                for name in finishers:
-                    await wait_until_finished(ctx.bus, name, before[name], deadline, ctx.log)
-            finally:
-                end_queryable.undeclare()
+        end = EndOfSequence(source.sequence, sent, int(source.frame_indices[-1]))
+        await finish_sequence(ctx, end, finishers, before, args.finish_timeout)
         if args.keep_serving:
             await ctx.stop.wait()
-        if skipped:
-            print(f"mopp replay: {len(skipped)} unreadable frame(s) skipped (first: {skipped[0]})", file=sys.stderr)
-            return 2
-        return 0
+        report_skipped("mopp replay", skipped)
+        return 2 if skipped else 0
 
-    return ServiceSpec(
-        publishes={keys.CAMERA_STEREO: Publish(zenoh.Priority.DATA, drop_when_congested=True),
-                   keys.CAMERA_END: Publish(), keys.CAMERA_CALIBRATION: Publish()},
-        answers={keys.CAMERA_CALIBRATION: lambda request: request.reply(calibration.encode())},
-        main=main, stats=lambda: {"frames": len(seq), "sequence": seq.sequence})
-
-
-async def wait_for_services(bus: Bus, names: list[str], timeout: float, log) -> bool:
-    deadline = time.monotonic() + timeout
-    while True:
-        alive = {keys.service_of_alive_key(k) for k in await bus.alive_keys(keys.ALIVE_PATTERN, 1.0)}
-        if set(names) <= alive:
-            return True
-        if time.monotonic() > deadline:
-            log.error(f"{', '.join(names)} did not come up within {timeout:.0f} s",
-                      extra=fields(missing=",".join(sorted(set(names) - alive))))
-            return False
-        await asyncio.sleep(0.2)
-
-
-async def progress(bus: Bus, service: str) -> tuple[int, float]:
-    """(sequences ``service`` has finished, when its process started) from ``mopp/stats/<service>``; (0, 0)
-    if silent."""
-    for reply in await bus.get(keys.stats(service), timeout=2.0):
-        if reply.ok:
-            try:
-                body = reply.json()
-                return int(body["counters"].get("sequences_finished", 0)), time.time() - float(body["uptime_s"])
-            except (ValueError, KeyError, TypeError, AttributeError):
-                continue
-    return 0, 0.0
-
-
-def serve_end(bus: Bus, end: bytes) -> zenoh.Queryable:
-    """Answer ``mopp/camera/end`` with the encoded end message (for a SLAM that missed it)."""
-    async def answer_end(request: Request) -> None:
-        request.reply(end)
-
-    return bus.serve(keys.CAMERA_END, answer_end)
-
-
-async def wait_until_finished(bus: Bus, service: str, before: tuple[int, float], deadline: float, log) -> bool:
-    """Wait until ``service`` has finished one more sequence than ``before`` (a restarted one counts afresh),
-    at most until ``deadline`` (monotonic)."""
-    while time.monotonic() < deadline:
-        finished, started = await progress(bus, service)
-        restarted = started > before[1] + 1.0
-        if finished > (0 if restarted else before[0]):
-            return True
-        await asyncio.sleep(0.5)
-    log.warning(f"{service} did not report the sequence finished", extra=fields(service=service))
-    return False
-
-
-async def publish_frames(ctx: ServiceContext, seq: KittiSequence, rate: float,
-                         progress: bool) -> tuple[int, list[str]]:
-    """Publish every readable frame on schedule; returns (frames sent, what could not be read)."""
-    due = schedule([float(t) for t in seq.timestamps], rate)
-    started = time.monotonic()
-    sent = 0
-    skipped: list[str] = []
-    with tqdm(total=len(seq), desc=f"replay {seq.sequence}", unit="frame", disable=not progress) as bar:
-        for i in range(len(seq)):
-            if ctx.stop.is_set():
-                break
-            wait = started + due[i] - time.monotonic()
-            if wait > 0:
-                await asyncio.sleep(wait)
-            try:
-                left, right = seq.read(i)
-            except DatasetError as exc:
-                skipped.append(str(exc))
-                if len(skipped) <= MAX_SKIP_LINES:
-                    bar.write(f"mopp replay: frame {int(seq.frame_indices[i])} skipped: {exc}", file=sys.stderr)
-                bar.update(1)
-                continue
-            ctx.send(keys.CAMERA_STEREO, StereoFrame.from_arrays(seq.sequence, int(seq.frame_indices[i]),
-                                                                 float(seq.timestamps[i]), left, right))
-            sent += 1
-            ctx.stats.count("frames_sent")
-            bar.update(1)
-            if rate <= 0:
-                await asyncio.sleep(0)  # stay responsive to queries while flooding
-    return sent, skipped
+    return source_spec(source.calibration, source.sequence, main,
+                       stats=lambda: {"frames": len(source), "sequence": source.sequence, "kind": source.kind})
 
 
 def main(argv: list[str] | None = None) -> int:
     return run_service("replay", build, argv, add_arguments, check=open_dataset,
-                       description="Publish a KITTI-layout stereo sequence on the bus, paced like the camera.")
+                       description="Publish a recorded stereo source (KITTI, EuRoC, ROS 2 bag) on the "
+                       "bus, paced like the camera.")

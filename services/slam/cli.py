@@ -1,4 +1,7 @@
-"""``mopp slam-offline`` (also ``mopp slam --kitti ...``): offline stereo SLAM over a KITTI odometry sequence.
+"""``mopp slam-offline`` (also ``mopp slam --kitti ...``): offline stereo SLAM over a recorded source.
+
+The source is ``--source PATH`` (a KITTI sequence folder, an EuRoC folder or a ROS 2 bag, its kind
+detected: shared/sources/detect.py) or ``--kitti ROOT --sequence NN``.
 
 Writes into ``--out``:
 
@@ -26,16 +29,18 @@ from services.slam.formats import parse_formats, write_trajectories
 from services.slam.system import SlamRun, run_sequence
 from shared.camera import StereoCamera
 from shared.edgefile import write_edges_csv
-from shared.kitti import DatasetError, KittiSequence, write_poses_file
+from shared.kitti import DatasetError, write_poses_file
+from shared.sources.detect import add_source_arguments, source_from_args
 
 __all__ = ["build_parser", "main", "offline_help", "write_outputs"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mopp slam-offline", description="Offline stereo SLAM on a KITTI "
-                                     "sequence, no bus (also reached as 'mopp slam --kitti ...').")
-    parser.add_argument("--kitti", required=True, type=Path, help="KITTI odometry root (holds sequences/)")
-    parser.add_argument("--sequence", required=True, help="sequence number, e.g. 06")
+    parser = argparse.ArgumentParser(prog="mopp slam-offline", description="Offline stereo SLAM on a recorded "
+                                     "source (KITTI, EuRoC, ROS 2 bag), no bus (also 'mopp slam --kitti ...').")
+    add_source_arguments(parser)
+    parser.add_argument("--kitti", type=Path, help="KITTI odometry root (holds sequences/); with --sequence")
+    parser.add_argument("--sequence", default="00", help="sequence number with --kitti, e.g. 06")
     parser.add_argument("--out", required=True, type=Path, help="output folder (created if missing)")
     parser.add_argument("--start", type=int, default=None, help="first frame (default 0)")
     parser.add_argument("--end", type=int, default=None, help="frame to stop before (exclusive; default all)")
@@ -107,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --out {args.out} exists and is not a folder", file=sys.stderr)
         return 2
     try:
-        seq = KittiSequence.open(args.kitti, args.sequence, start=args.start, end=args.end)
+        seq = source_from_args(args, "mopp slam-offline")
     except DatasetError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -34,7 +34,7 @@ from services.slam.tracking import Tracker, TrackerConfig, TrackingState
 from shared.camera import StereoCamera
 
 if TYPE_CHECKING:
-    from shared.kitti import KittiSequence
+    from shared.camera_source import CameraSource
 
 _NO_KEYPOINTS = np.zeros((0, 2), np.float32)
 _NO_DESCRIPTORS = np.zeros((0, 32), np.uint8)
@@ -398,14 +398,14 @@ class SlamSystem:
 
 
 def run_sequence(
-    seq: KittiSequence,
+    seq: CameraSource,
     backend: Any | None = None,
     progress: bool = True,
     config: SlamConfig | None = None,
     rate_hz: float | None = None,
     timeout: float = 60.0,
 ) -> SlamRun:
-    """Run SLAM over a :class:`~shared.kitti.KittiSequence` and return the finished :class:`SlamRun`.
+    """Run SLAM over a camera source (shared/camera_source.py: KITTI, EuRoC, a bag); returns the :class:`SlamRun`.
 
     ``rate_hz`` paces the frames like a live camera (None: back to back). Image decoding is not counted in
     :attr:`SlamRun.frame_ms`. ``progress`` shows a tqdm bar with rate and ETA on stderr.
