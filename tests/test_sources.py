@@ -125,8 +125,8 @@ def keyframe_summary(run: SlamRun) -> tuple[list[int], list[tuple[str, int, int]
             np.array([np.asarray(run.keyframe_poses[kf.id])[:3, 3] for kf in run.keyframes]))
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("raw,storage", [(False, "mcap"), (True, "db3")], ids=["rectified-mcap", "raw-db3"])
+@pytest.mark.parametrize("raw,storage", [pytest.param(False, "mcap", id="rectified-mcap"),
+                                         pytest.param(True, "db3", id="raw-db3", marks=pytest.mark.slow)])
 def test_a_bag_of_the_frames_gives_the_kitti_folders_keyframes_and_edges(tmp_path, kitti_40, kitti_run, raw,
                                                                          storage) -> None:
     bag = rosbag_maker.write_bag(tmp_path / "bag", kitti_40, ROUND_TRIP_FRAMES, raw=raw, storage=storage)

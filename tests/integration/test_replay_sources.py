@@ -1,0 +1,65 @@
+"""``mopp replay --source`` on a real router: an EuRoC folder (its frames at 752x480 and its IMU batches)
+and the KITTI raw street (its OXTS packets as GNSS fixes, in time order with the frames)."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+
+import pytest
+
+from shared import keys
+from shared.messages import Calibration, EndOfSequence, GnssFix, ImuSamples, StereoFrame, decode
+from tests.conftest import require_shared
+
+pytestmark = pytest.mark.integration
+
+
+def replay(source, endpoint: str, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "services.replay", "--source", str(source), "--wait-for", "", "--no-progress",
+            "--connect", endpoint, *extra]
+
+
+async def collect(bus, command: list[str]) -> tuple[int, str, dict[str, list]]:
+    channels = {"frame": (keys.CAMERA_STEREO, StereoFrame), "imu": (keys.CAMERA_IMU, ImuSamples),
+                "gnss": (keys.CAMERA_GNSS, GnssFix), "calibration": (keys.CAMERA_CALIBRATION, Calibration),
+                "end": (keys.CAMERA_END, EndOfSequence)}
+    queues = {name: bus.subscribe(key) for name, (key, _) in channels.items()}
+    process = await asyncio.create_subprocess_exec(*command, stderr=subprocess.PIPE)
+    _, err = await asyncio.wait_for(process.communicate(), 120)
+    await asyncio.sleep(0.3)
+    got: dict[str, list] = {}
+    for name, queue in queues.items():
+        got[name] = []
+        while queue.pending():
+            got[name].append(decode(channels[name][1], (await queue.get()).payload))
+    return process.returncode, err.decode(), got
+
+
+def test_replay_of_an_euroc_folder_sends_its_frames_and_imu(make_stack, endpoint) -> None:
+    source = require_shared("data", "euroc-v101-mini")
+    stack = make_stack(["router"])
+    code, err, got = stack.call(lambda bus: collect(bus, replay(source, endpoint, "--rate", "0")))
+    assert code == 0 and "Traceback" not in err, err
+    [calibration] = got["calibration"]
+    assert (calibration.width, calibration.height) == (752, 480) and calibration.baseline == pytest.approx(0.11, 0.02)
+    assert [f.index for f in got["frame"]] == list(range(50))
+    assert {(f.width, f.height) for f in got["frame"]} == {(752, 480)}
+    samples = [t for batch in got["imu"] for t in batch.timestamps]
+    assert len(samples) >= 490 and samples == sorted(samples)
+    assert got["end"][0].frames == 50 and got["gnss"] == []
+
+
+def test_replay_of_the_kitti_raw_street_sends_its_gnss_fixes(make_stack, endpoint) -> None:
+    source = require_shared("data", "kitti-raw-0926", "sequences", "r0926")
+    stack = make_stack(["router"])
+    code, err, got = stack.call(lambda bus: collect(bus, replay(source, endpoint, "--rate", "0", "--end", "30",
+                                                                 "--no-verify")))
+    assert code == 0 and "Traceback" not in err, err
+    assert [f.index for f in got["frame"]] == list(range(30))
+    fixes = got["gnss"]
+    assert fixes and all(f.sequence == "r0926" for f in fixes)
+    assert [f.timestamp for f in fixes] == sorted(f.timestamp for f in fixes)
+    assert fixes[-1].timestamp <= got["frame"][-1].timestamp + 0.5  # only those of the frames' time span
+    assert fixes[0].latitude == pytest.approx(49.0324, abs=1e-3)
