@@ -12,8 +12,9 @@ Plans: ``--plan START:GOAL`` (repeatable) is asked again on every map change. Th
 the plans other clients ask for; ``mopp web --ros2`` and ``mopp foxglove --ros2`` run this bridge inside
 them and publish every plan they answer (see docs/interfaces.md).
 
-Wire layout of rmw_zenoh (rmw_zenoh_cpp 0.2+ on Zenoh 1.x: Jazzy, Kilted, Rolling), from its sources
-(``liveliness_utils.cpp``, ``attachment_helpers.cpp``, ``rmw_publisher_data.cpp``):
+Wire layout of rmw_zenoh (rmw_zenoh_cpp 0.2+ on Zenoh 1.x: Jazzy, Kilted, Rolling; defined once in
+shared/ros2_wire.py), from its sources (``liveliness_utils.cpp``, ``attachment_helpers.cpp``,
+``rmw_publisher_data.cpp``):
 
 - data key ``<domain>/<topic without leading/trailing '/'>/<pkg>::msg::dds_::<Type>_/RIHS01_<sha256>``;
 - payload: CDR, little endian, with its 4-byte encapsulation header (rosbags ``serialize_cdr``);
@@ -29,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import hashlib
 import logging
 import sys
 import time
@@ -42,65 +42,26 @@ from shared import keys
 from shared.bus import Bus
 from shared.config import add_bus_arguments, bus_config_from_args
 from shared.log import setup_logging
+from shared.ros2_wire import (  # noqa: F401 - the wire layout, re-exported for the callers of mopp.ros2
+    ADMIN_SPACE,
+    DEFAULT_QOS,
+    attachment,
+    dds_type_name,
+    gid_of,
+    mangle,
+    node_token,
+    publisher_token,
+    topic_key,
+    typestore,
+)
 from shared.runtime import open_tool_bus, run_async, stop_on_signals
 
 log = logging.getLogger("mopp.ros2")
 PATH_TYPE = "nav_msgs/msg/Path"
 MARKERS_TYPE = "visualization_msgs/msg/MarkerArray"
-# Reliable, volatile, keep-last 10: written as rmw_zenoh writes the QoS of a default publisher.
-DEFAULT_QOS = "::,10:,:,:,,"
-ADMIN_SPACE = "@ros2_lv"
 MARKER = {"CUBE": 1, "SPHERE_LIST": 7, "LINE_LIST": 5, "ADD": 0, "DELETEALL": 3}
 EDGE_COLOURS = {"odometry": (0.45, 0.45, 0.45), "loop": (0.5, 0.34, 0.76), "proximity": (0.15, 0.65, 0.6),
                 "closest": (0.9, 0.6, 0.1)}
-
-
-def typestore():
-    """rosbags' Jazzy type set (the type hashes of Path and MarkerArray are the same from Humble to Lyrical)."""
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.ROS2_JAZZY)
-
-
-def dds_type_name(msgtype: str) -> str:
-    """``nav_msgs/msg/Path`` -> ``nav_msgs::msg::dds_::Path_`` (the DDS-mangled name rmw_zenoh keys use)."""
-    package, kind, name = msgtype.split("/")
-    return f"{package}::{kind}::dds_::{name}_"
-
-
-def mangle(name: str) -> str:
-    """A liveliness-token field: every ``/`` becomes ``%`` (so an empty namespace ``/`` is ``%``)."""
-    return name.replace("/", "%")
-
-
-def topic_key(domain: int, topic: str, msgtype: str, type_hash: str) -> str:
-    return f"{int(domain)}/{topic.strip('/')}/{dds_type_name(msgtype)}/{type_hash}"
-
-
-def node_token(domain: int, zid: str, node_id: int, namespace: str, node: str, enclave: str = "/") -> str:
-    # A node's entity id is its node id.
-    return (f"{ADMIN_SPACE}/{int(domain)}/{zid}/{node_id}/{node_id}/NN/{mangle(enclave)}/{mangle(namespace)}/"
-            f"{mangle(node)}")
-
-
-def publisher_token(domain: int, zid: str, node_id: int, entity_id: int, namespace: str, node: str, topic: str,
-                    msgtype: str, type_hash: str, qos: str = DEFAULT_QOS, enclave: str = "/") -> str:
-    return (f"{ADMIN_SPACE}/{int(domain)}/{zid}/{node_id}/{entity_id}/MP/{mangle(enclave)}/{mangle(namespace)}/"
-            f"{mangle(node)}/{mangle(topic)}/{dds_type_name(msgtype)}/{type_hash}/{qos}")
-
-
-def attachment(sequence: int, timestamp_ns: int, gid: bytes) -> bytes:
-    """rmw_zenoh's per-sample attachment: Zenoh-serialised (int64, int64, 16 bytes), 33 bytes."""
-    from zenoh.ext import Int64, z_serialize
-
-    if len(gid) != 16:
-        raise ValueError(f"a gid has 16 bytes, got {len(gid)}")
-    return z_serialize((Int64(sequence), Int64(timestamp_ns), bytes(gid))).to_bytes()
-
-
-def gid_of(token: str) -> bytes:
-    """A stable 16-byte publisher gid derived from its liveliness token (rmw_zenoh hashes the token too)."""
-    return hashlib.blake2b(token.encode(), digest_size=16).digest()
 
 
 # --- messages -----------------------------------------------------------------------------------

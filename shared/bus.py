@@ -29,12 +29,14 @@ log = logging.getLogger("mopp.bus")
 
 @dataclass(frozen=True)
 class Received:
-    """One sample, copied out of Zenoh: key, payload bytes, and whether it was a PUT."""
+    """One sample, copied out of Zenoh: key, payload bytes, whether it was a PUT, and its attachment
+    (rmw_zenoh's sequence number, source time and gid ride there: shared/ros2_wire.py)."""
 
     key: str
     payload: bytes
     is_put: bool = True
     encoding: str = ""
+    attachment: bytes | None = None
 
 
 @dataclass(frozen=True)
@@ -180,8 +182,10 @@ class Bus:
         loop = self.loop
 
         def on_sample(sample: zenoh.Sample) -> None:
+            attachment = sample.attachment
             item = Received(str(sample.key_expr), sample.payload.to_bytes(),
-                            sample.kind == zenoh.SampleKind.PUT, str(sample.encoding))
+                            sample.kind == zenoh.SampleKind.PUT, str(sample.encoding),
+                            attachment.to_bytes() if attachment is not None else None)
             loop.call_soon_threadsafe(inbox._deliver, item)
 
         def on_close() -> None:
