@@ -108,3 +108,19 @@ def test_path_and_markers_decode_with_rosbags() -> None:
     assert [len(m.points) for m in markers if m.ns == "keyframes"] == [6]
     truck = next(m for m in markers if m.ns == "vehicles/truck")
     assert truck.type == 1 and (truck.pose.position.x, truck.pose.position.y) == (4.0, -3.0)
+
+
+def test_a_subscription_token_has_the_publisher_layout_with_ms() -> None:
+    """liveliness_utils.cpp: the same fields for MP and MS; the type field is the DDS name, the QoS string
+    the default subscription's."""
+    from shared.ros2_wire import parse_attachment, subscription_token
+
+    token = subscription_token(0, "aabb", 0, 3, "/", "mopp_camera", "/stereo/left/image_raw",
+                               "sensor_msgs/msg/Image", "RIHS01_x")
+    assert token == ("@ros2_lv/0/aabb/0/3/MS/%/%/mopp_camera/%stereo%left%image_raw/sensor_msgs::msg::dds_::Image_/"
+                     "RIHS01_x/::,10:,:,:,,")
+    gid = bytes(range(16))
+    assert parse_attachment(attachment(9, 1_700_000_000_000_000_001, gid)) == (9, 1_700_000_000_000_000_001, gid)
+    for bad in (None, b"", b"\x00" * 32, attachment(9, 1, gid)[:-1] + b"\x00\x00"):
+        with pytest.raises(ValueError):
+            parse_attachment(bad)
