@@ -81,6 +81,8 @@ def up_main(argv: list[str]) -> int:
     parser.add_argument("--timeout", type=float, default=90.0, help="seconds to wait for liveliness")
     parser.add_argument("--state-dir", help="services persist their state here and recover it on restart")
     replay = parser.add_argument_group("replay (with --services ...,replay)")
+    replay.add_argument("--source", metavar="PATH", help="the camera source the replay publishes (KITTI sequence "
+                        "folder, EuRoC folder or ROS 2 bag; docs/sources.md)")
     replay.add_argument("--kitti", metavar="ROOT", help="the dataset the replay publishes (ROOT/sequences/NN)")
     replay.add_argument("--sequence", help="its sequence number (default 00)")
     replay.add_argument("--rate", help="1 = real time (default), 0 = as fast as possible")
@@ -115,7 +117,8 @@ def replay_args(args: argparse.Namespace, names: list[str]) -> list[str]:
     serving after the last frame, so a supervisor that restarts what exits does not replay it again."""
     consumers = ",".join(n for n in names if n in ("slam", "detector"))
     extra = ["--keep-serving", "--no-progress", "--wait-for", consumers, "--router-timeout", "-1"]
-    for flag, value in (("--kitti", args.kitti), ("--sequence", args.sequence), ("--rate", args.rate)):
+    for flag, value in (("--source", args.source), ("--kitti", args.kitti), ("--sequence", args.sequence),
+                        ("--rate", args.rate)):
         if value is not None:
             extra += [flag, str(value)]
     return extra

@@ -10,7 +10,8 @@
    keyframes that have alternatives, prints it as a table and writes a picture;
 6. stops everything (with ``--web``: first keeps the live page of ``mopp web`` open until Ctrl-C).
 
-Also runs on a real KITTI-layout dataset: ``mopp demo --kitti ROOT --sequence NN``.
+Also runs on a recorded camera source, its kind detected (a KITTI sequence folder, an EuRoC folder, a ROS 2
+bag: docs/sources.md): ``mopp demo --source PATH``, or ``mopp demo --kitti ROOT --sequence NN``.
 """
 
 from __future__ import annotations
@@ -49,6 +50,11 @@ def free_endpoint() -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="mopp-demo",
                         help="folder for the picture, JSON and logs (default %(default)s)")
+    parser.add_argument("--source", metavar="PATH",
+                        help="replay this camera source instead of the synthetic town: a KITTI sequence folder, an "
+                             "EuRoC folder or a ROS 2 bag (its kind is detected)")
+    parser.add_argument("--left-topic", help="with a bag: its left image topic (default: found)")
+    parser.add_argument("--right-topic", help="with a bag: its right image topic")
     parser.add_argument("--kitti", metavar="ROOT",
                         help="replay this KITTI-layout dataset instead of the synthetic town")
     parser.add_argument("--sequence", default="00")
@@ -72,6 +78,15 @@ def main(argv: list[str] | None = None) -> int:
     add_arguments(parser)
     args = parser.parse_args(argv)
     log = setup_logging("demo")
+    if args.source:
+        from shared.camera_source import SourceError
+        from shared.sources.detect import source_kind
+
+        try:
+            source_kind(args.source)
+        except SourceError as exc:  # one line naming the path, before anything starts
+            print(f"mopp demo: {exc}", file=sys.stderr)
+            return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -79,15 +94,24 @@ def main(argv: list[str] | None = None) -> int:
     # numba compiles the planner's core on the very first run (tens of seconds, then cached on disk):
     # do it alongside the rendering instead of inside the planner's start-up.
     compiling = subprocess.Popen([sys.executable, "-c", "from services.planner.pareto_core import warm_up; warm_up()"])
-    root, sequence = (Path(args.kitti), args.sequence) if args.kitti else synthesise(args, log)
+    source = replay_source(args) if args.source or args.kitti else replay_source(args, *synthesise(args, log))
     timings["synthesis_s"] = time.perf_counter() - started
     compiling.wait()
     timings["planner_compile_wait_s"] = time.perf_counter() - started - timings["synthesis_s"]
-    code = run_async(run_demo(root, sequence, args, out, log, timings))
+    code = run_async(run_demo(source, args, out, log, timings))
     timings["total_s"] = time.perf_counter() - started
     print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
     (out / "timings.json").write_text(json.dumps(timings, indent=2))
     return code
+
+
+def replay_source(args: argparse.Namespace, root: Path | None = None, sequence: str | None = None) -> list[str]:
+    """The replay's source arguments: ``--source`` (with a bag's topics), ``--kitti`` or the rendered town."""
+    if args.source:
+        topics = [arg for flag, value in (("--left-topic", args.left_topic), ("--right-topic", args.right_topic))
+                  if value for arg in (flag, value)]
+        return ["--source", str(args.source), *topics]
+    return ["--kitti", str(root or args.kitti), "--sequence", sequence or args.sequence]
 
 
 def synthesise(args: argparse.Namespace, log) -> tuple[Path, str]:
@@ -103,7 +127,7 @@ def synthesise(args: argparse.Namespace, log) -> tuple[Path, str]:
     return target, args.sequence
 
 
-async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Path, log,
+async def run_demo(source: list[str], args: argparse.Namespace, out: Path, log,
                    timings: dict[str, float]) -> int:
     endpoint = free_endpoint()
     env = dict(os.environ, MOPP_ZENOH_CONNECT=endpoint)
@@ -124,8 +148,7 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
         timings["services_up_s"] = time.perf_counter() - t0
         recording = await start_recording(endpoint, args.record) if args.record else None
         t1 = time.perf_counter()
-        replay = [sys.executable, "-m", "services.replay", "--kitti", str(root), "--sequence", sequence,
-                  "--rate", str(args.rate), "--connect", endpoint]
+        replay = [sys.executable, "-m", "services.replay", *source, "--rate", str(args.rate), "--connect", endpoint]
         result = await asyncio.to_thread(subprocess.run, replay, env=env)
         if result.returncode != 0:
             print("mopp demo: the replay failed (see above)", file=sys.stderr)
