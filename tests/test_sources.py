@@ -130,6 +130,8 @@ def keyframe_summary(run: SlamRun) -> tuple[list[int], list[tuple[str, int, int]
 def test_a_bag_of_the_frames_gives_the_kitti_folders_keyframes_and_edges(tmp_path, kitti_40, kitti_run, raw,
                                                                          storage) -> None:
     bag = rosbag_maker.write_bag(tmp_path / "bag", kitti_40, ROUND_TRIP_FRAMES, raw=raw, storage=storage)
+    [storage_file] = bag.glob(f"*.{storage}")
+    assert source_kind(storage_file) == "rosbag"  # the storage file stands for its folder
     with open_source(bag) as source:
         assert source.kind == "rosbag" and (source.rectifier is not None) == raw and source.warnings == []
         assert source.calibration == kitti_40.calibration
