@@ -63,3 +63,19 @@ def test_replay_of_the_kitti_raw_street_sends_its_gnss_fixes(make_stack, endpoin
     assert [f.timestamp for f in fixes] == sorted(f.timestamp for f in fixes)
     assert fixes[-1].timestamp <= got["frame"][-1].timestamp + 0.5  # only those of the frames' time span
     assert fixes[0].latitude == pytest.approx(49.0324, abs=1e-3)
+
+
+def test_replay_of_a_ros2_bag_sends_its_frames_and_navsat_fixes(make_stack, endpoint, tmp_path) -> None:
+    pytest.importorskip("rosbags", reason="rosbags is the optional extra '.[ros2]'")
+    from shared.sources.kitti import KittiSource
+    from tests.rosbag_maker import write_bag
+
+    kitti = KittiSource.open(require_shared("data", "kitti-raw-0926", "sequences", "r0926"), 0, 5)
+    bag = write_bag(tmp_path / "drive", kitti, 5, raw=True, gnss=True)
+    stack = make_stack(["router"])
+    code, err, got = stack.call(lambda bus: collect(bus, replay(bag, endpoint, "--rate", "0")))
+    assert code == 0 and "Traceback" not in err, err
+    assert [f.index for f in got["frame"]] == list(range(5))
+    assert got["calibration"][0].sequence == "drive" and got["calibration"][0].width == 1242
+    assert [round(f.timestamp, 6) for f in got["gnss"]] == [round(float(t), 6) for t in kitti.timestamps]
+    assert got["end"][0].frames == 5

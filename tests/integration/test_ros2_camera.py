@@ -136,3 +136,16 @@ def test_the_live_ros2_camera_source_over_rmw_zenoh(make_stack, endpoint) -> Non
     assert len(topic_lines) == 2, err
     assert any("corrupt message" in line for line in topic_lines)
     assert any("image 600x200 disagrees with its camera_info (1242x375)" in line for line in topic_lines)
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--left-topic", "/cam/image", "--right-topic", "/cam/image"], "--left-topic and --right-topic must differ"),
+    (["--domain", "300"], "the ROS domain id must be in 0..232, got 300"),
+    (["--left-info", "/cam/*"], "not a ROS 2 topic name: '/cam/*'"),
+])
+def test_bad_options_are_one_line_before_joining_the_bus(argv, message) -> None:
+    result = subprocess.run([sys.executable, "-m", "services.ros2cam", *argv], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    [line] = [line for line in result.stderr.splitlines() if line.strip()]
+    assert line == f"mopp ros2cam: {message}"
