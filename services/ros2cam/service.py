@@ -4,7 +4,8 @@ A ROS 2 node without a ROS installation: it declares its liveliness like one (a 
 subscription token per topic, so ``ros2 node list`` and ``ros2 topic info`` see it) and subscribes to
 two image topics (``sensor_msgs/Image`` or, with ``--compressed``, ``CompressedImage``) and their
 ``camera_info`` on rmw_zenoh's key layout (shared/ros2_wire.py; the type-hash field is a wildcard, so a
-Humble publisher's ``TypeHashNotSupported`` matches too). Once both camera_infos are in it publishes the
+Humble publisher's ``TypeHashNotSupported`` matches too), and to a ``NavSatFix`` topic with
+``--gnss-topic`` (published as GNSS fixes on ``mopp/camera/gnss``). Once both camera_infos are in it publishes the
 calibration (rectifying when the images are raw: shared/sources/ros_image.py) and then every stereo pair
 (matched by header stamp within half a frame period: services/ros2cam/pairing.py) on
 ``mopp/camera/stereo``, with the header stamps as timestamps: the camera-source protocol of
@@ -36,7 +37,7 @@ from shared.camera_source import (
     wanted_services,
 )
 from shared.log import fields
-from shared.messages import EndOfSequence
+from shared.messages import EndOfSequence, GnssFix
 from shared.ros2_wire import (
     ADMIN_SPACE,
     dds_type_name,
@@ -50,9 +51,11 @@ from shared.sources.ros_image import (
     COMPRESSED_TYPE,
     IMAGE_TYPE,
     INFO_TYPE,
+    NAVSAT_TYPE,
     CameraInfo,
     UnsupportedImage,
     grey,
+    navsat_fix,
     stamp_seconds,
     stereo_camera,
 )
@@ -66,6 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--left-info", help="left camera_info topic (default: camera_info beside the image topic)")
     parser.add_argument("--right-info", help="right camera_info topic (default: beside the image topic)")
     parser.add_argument("--compressed", action="store_true", help="the image topics are sensor_msgs/CompressedImage")
+    parser.add_argument("--gnss-topic", help="a sensor_msgs/NavSatFix topic, published as GNSS fixes (default none)")
     parser.add_argument("--domain", type=int, default=0, help="ROS_DOMAIN_ID (default 0)")
     parser.add_argument("--node", default="mopp_camera", help="ROS 2 node name (default %(default)s)")
     parser.add_argument("--namespace", default="/", help="ROS 2 node namespace (default /)")
@@ -98,7 +102,7 @@ def check(args: argparse.Namespace) -> None:
         raise ServiceConfigError("rosbags is not installed; pip install -e '.[ros2]'") from None
     if not 0 <= args.domain <= 232:
         raise ServiceConfigError(f"the ROS domain id must be in 0..232, got {args.domain}")
-    for topic in (args.left_topic, args.right_topic, args.left_info, args.right_info):
+    for topic in (args.left_topic, args.right_topic, args.left_info, args.right_info, args.gnss_topic):
         if topic is not None and (not topic.strip("/") or any(c in topic for c in "*?#$ ")):
             raise ServiceConfigError(f"not a ROS 2 topic name: {topic!r}")
     if args.left_topic == args.right_topic:
@@ -118,6 +122,8 @@ class Ros2Camera:
         self.topics = {("image", LEFT): args.left_topic, ("image", RIGHT): args.right_topic,
                        ("info", LEFT): args.left_info or sibling_info(args.left_topic),
                        ("info", RIGHT): args.right_info or sibling_info(args.right_topic)}
+        if args.gnss_topic:
+            self.topics[("gnss", LEFT)] = args.gnss_topic
         self.infos: dict[int, CameraInfo] = {}
         self.calibration: StereoCamera | None = None
         self.rectifier: StereoRectifier | None = None
@@ -129,7 +135,7 @@ class Ros2Camera:
         self.done = asyncio.Event()
 
     def msgtype(self, kind: str) -> str:
-        return self.image_type if kind == "image" else INFO_TYPE
+        return {"image": self.image_type, "info": INFO_TYPE, "gnss": NAVSAT_TYPE}[kind]
 
     def data_key(self, kind: str, topic: str) -> str:
         """The rmw_zenoh data key of ``topic``, any type hash (Jazzy's RIHS01, Humble's placeholder)."""
@@ -164,6 +170,8 @@ class Ros2Camera:
                 continue
             if kind == "info":
                 self.on_info(side, topic, msg)
+            elif kind == "gnss":
+                self.on_fix(msg)
             else:
                 self.on_image(side, topic, msg)
 
@@ -200,6 +208,14 @@ class Ros2Camera:
         self.ctx.log.info("calibration from camera_info", extra=fields(
             width=self.calibration.width, height=self.calibration.height, fx=round(self.calibration.fx, 2),
             baseline=round(self.calibration.baseline, 4), rectify=self.rectifier is not None))
+
+    def on_fix(self, msg) -> None:
+        fix = navsat_fix(msg)
+        if fix is None:
+            self.ctx.stats.count("gnss_without_fix")
+            return
+        self.ctx.send(keys.CAMERA_GNSS, GnssFix(self.args.sequence, *fix))
+        self.ctx.stats.count("gnss_sent")
 
     def on_image(self, side: int, topic: str, msg) -> None:
         if self.calibration is None:
@@ -272,7 +288,7 @@ def build(ctx: ServiceContext) -> ServiceSpec:
 
     return ServiceSpec(
         publishes={keys.CAMERA_STEREO: Publish(zenoh.Priority.DATA, drop_when_congested=True),
-                   keys.CAMERA_END: Publish(), keys.CAMERA_CALIBRATION: Publish()},
+                   keys.CAMERA_END: Publish(), keys.CAMERA_CALIBRATION: Publish(), keys.CAMERA_GNSS: Publish()},
         answers={keys.CAMERA_CALIBRATION: answer_calibration}, main=main,
         stats=lambda: {"sequence": args.sequence, "frames": camera.sent, "unmatched": camera.pairer.unmatched,
                        "calibrated": camera.calibration is not None, "admin_space": ADMIN_SPACE})

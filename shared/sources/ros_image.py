@@ -33,6 +33,21 @@ class UnsupportedImage(SourceError):
     """An image whose encoding or format MOPP cannot read (the message names it)."""
 
 
+NAVSAT_NO_FIX = -1  # sensor_msgs/NavSatStatus.STATUS_NO_FIX
+COVARIANCE_UNKNOWN = 0  # NavSatFix.COVARIANCE_TYPE_UNKNOWN
+
+
+def navsat_fix(msg) -> tuple[float, float, float, float, float] | None:
+    """(stamp s, latitude, longitude, altitude, horizontal accuracy m) of a ``sensor_msgs/NavSatFix`` with a
+    fix; None without one. The accuracy is the east standard deviation when the covariance is known, else 0."""
+    if int(msg.status.status) <= NAVSAT_NO_FIX or not np.isfinite([msg.latitude, msg.longitude]).all():
+        return None
+    known = int(msg.position_covariance_type) != COVARIANCE_UNKNOWN
+    accuracy = float(np.sqrt(max(float(msg.position_covariance[0]), 0.0))) if known else 0.0
+    altitude = float(msg.altitude) if np.isfinite(msg.altitude) else 0.0
+    return stamp_seconds(msg.header), float(msg.latitude), float(msg.longitude), altitude, accuracy
+
+
 def stamp_seconds(header) -> float:
     return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
 
@@ -130,4 +145,5 @@ def stereo_camera(left: CameraInfo, right: CameraInfo, left_topic: str, right_to
 
 
 __all__ = ["COMPRESSED_TYPE", "IMAGE_TYPE", "IMAGE_TYPES", "INFO_TYPE", "NAVSAT_TYPE", "CameraInfo",
-           "UnsupportedImage", "grey", "grey_from_compressed", "grey_from_image", "stamp_seconds", "stereo_camera"]
+           "UnsupportedImage", "grey", "grey_from_compressed", "grey_from_image", "navsat_fix", "stamp_seconds",
+           "stereo_camera"]

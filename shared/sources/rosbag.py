@@ -26,13 +26,12 @@ from shared.sources.ros_image import (
     CameraInfo,
     UnsupportedImage,
     grey,
+    navsat_fix,
     stamp_seconds,
     stereo_camera,
 )
 
 PAIR_TOLERANCE = 0.5  # of a frame period: left and right stamps closer than this are one pair
-NAVSAT_NO_FIX = -1  # sensor_msgs/NavSatStatus.STATUS_NO_FIX
-COVARIANCE_UNKNOWN = 0  # NavSatFix.COVARIANCE_TYPE_UNKNOWN
 
 
 def bag_folder(path: Path) -> Path | None:
@@ -234,11 +233,8 @@ class RosbagSource:
                     sides[connection.topic].problem(f"corrupt message ({type(exc).__name__})", where)
                 continue
             if connection.topic not in sides:
-                if int(msg.status.status) > NAVSAT_NO_FIX and np.isfinite([msg.latitude, msg.longitude]).all():
-                    accuracy = (float(np.sqrt(max(msg.position_covariance[0], 0.0)))
-                                if msg.position_covariance_type != COVARIANCE_UNKNOWN else 0.0)
-                    gnss.append((stamp_seconds(msg.header), float(msg.latitude), float(msg.longitude),
-                                 float(msg.altitude) if np.isfinite(msg.altitude) else 0.0, accuracy))
+                if (fix := navsat_fix(msg)) is not None:
+                    gnss.append(fix)
                 continue
             side = sides[connection.topic]
             try:

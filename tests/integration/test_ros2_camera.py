@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from shared import keys
-from shared.messages import Calibration, EndOfSequence, StereoFrame, decode
+from shared.messages import Calibration, EndOfSequence, GnssFix, StereoFrame, decode
 from shared.sources.kitti import KittiSource
 from tests.conftest import require_shared
 
@@ -35,7 +35,9 @@ pytestmark = pytest.mark.integration
 FRAMES = 8
 BROKEN_LEFT = {3: "corrupt", 5: "wrong size"}  # frames whose left image is bad: those pairs cannot form
 TOPICS = {"left": "/stereo/left/image_raw", "right": "/stereo/right/image_raw",
-          "left_info": "/stereo/left/camera_info", "right_info": "/stereo/right/camera_info"}
+          "left_info": "/stereo/left/camera_info", "right_info": "/stereo/right/camera_info", "gnss": "/gps/fix"}
+TYPES = {"left": "sensor_msgs/msg/Image", "right": "sensor_msgs/msg/Image", "left_info": "sensor_msgs/msg/CameraInfo",
+         "right_info": "sensor_msgs/msg/CameraInfo", "gnss": "sensor_msgs/msg/NavSatFix"}
 
 
 class Driver:
@@ -47,7 +49,7 @@ class Driver:
         bus.declare_alive(ros2_wire.node_token(0, zid, 0, "/", "stereo_driver"))
         self.publishers = {}
         for entity, (name, topic) in enumerate(TOPICS.items(), start=1):
-            msgtype = "sensor_msgs/msg/CameraInfo" if name.endswith("info") else "sensor_msgs/msg/Image"
+            msgtype = TYPES[name]
             type_hash = self.store.hash_rihs01(msgtype)
             token = ros2_wire.publisher_token(0, zid, 0, entity, "/", "stereo_driver", topic, msgtype, type_hash)
             bus.declare_alive(token)
@@ -64,11 +66,11 @@ class Driver:
 
 async def drive(bus, source: KittiSource, process) -> dict:
     ts = rosbag_maker.store()
-    frames, calibrations, ends = (bus.subscribe(k) for k in (keys.CAMERA_STEREO, keys.CAMERA_CALIBRATION,
-                                                               keys.CAMERA_END))
+    frames, calibrations, ends, fixes = (bus.subscribe(k) for k in (keys.CAMERA_STEREO, keys.CAMERA_CALIBRATION,
+                                                                      keys.CAMERA_END, keys.CAMERA_GNSS))
     driver = Driver(bus)
     deadline = time.monotonic() + 60
-    while len([k for k in await bus.alive_keys(f"{ros2_wire.ADMIN_SPACE}/0/**", 1.0) if "/MS/" in k]) < 4:
+    while len([k for k in await bus.alive_keys(f"{ros2_wire.ADMIN_SPACE}/0/**", 1.0) if "/MS/" in k]) < 5:
         assert time.monotonic() < deadline and process.returncode is None, "the camera node did not appear"
         await asyncio.sleep(0.3)
     tokens = await bus.alive_keys(f"{ros2_wire.ADMIN_SPACE}/0/**", 1.0)
@@ -84,9 +86,12 @@ async def drive(bus, source: KittiSource, process) -> dict:
             if side == "left" and BROKEN_LEFT.get(i) == "wrong size":
                 image = image[:200, :600]
             driver.put(side, rosbag_maker.image_msg(ts, stamp, f"camera_{side}", image))
+        driver.put("gnss", rosbag_maker.navsat_msg(ts, stamp, 49.0 + 1e-5 * i, 8.4, 112.0))
         await asyncio.sleep(0.1)
     end = await asyncio.wait_for(ends.get(), 30)
-    got = {"tokens": tokens, "end": decode(EndOfSequence, end.payload), "frames": [], "calibration": []}
+    got = {"tokens": tokens, "end": decode(EndOfSequence, end.payload), "frames": [], "calibration": [], "gnss": []}
+    while fixes.pending():
+        got["gnss"].append(decode(GnssFix, (await fixes.get()).payload))
     while frames.pending():
         got["frames"].append(decode(StereoFrame, (await frames.get()).payload))
     while calibrations.pending():
@@ -101,7 +106,8 @@ def test_the_live_ros2_camera_source_over_rmw_zenoh(make_stack, endpoint) -> Non
     # Images that arrive before both camera_infos are dropped: the first pair may be lost to that race.
     expected = FRAMES - len(BROKEN_LEFT) - 1
     process = subprocess.Popen([sys.executable, "-m", "services.ros2cam", "--connect", endpoint,
-                                "--frames", str(FRAMES - len(BROKEN_LEFT)), "--idle-end", "3"],
+                                "--frames", str(FRAMES - len(BROKEN_LEFT)), "--idle-end", "3",
+                                "--gnss-topic", TOPICS["gnss"]],
                                stderr=subprocess.PIPE, text=True)
     try:
         got = stack.call(lambda bus: drive(bus, source, process))
@@ -132,6 +138,9 @@ def test_the_live_ros2_camera_source_over_rmw_zenoh(make_stack, endpoint) -> Non
         left, right = frame.images()
         want_left, want_right = source.read(i)
         assert np.array_equal(left, want_left) and np.array_equal(right, want_right)
+    fixes = got["gnss"]
+    assert len(fixes) >= FRAMES - 2 and all(f.sequence == "ros2" and f.accuracy == pytest.approx(0.3) for f in fixes)
+    assert [round(f.timestamp - 1.7e9, 4) for f in fixes] == sorted(round(f.timestamp - 1.7e9, 4) for f in fixes)
     topic_lines = [line for line in err.splitlines() if "/stereo/left/image_raw:" in line]
     assert len(topic_lines) == 2, err
     assert any("corrupt message" in line for line in topic_lines)
