@@ -280,14 +280,20 @@ def test_a_camera_info_that_disagrees_with_the_images(tmp_path, kitti_4, capsys)
     assert "disagrees with its camera_info (1241x376)" in lines[0]
 
 
-def test_an_euroc_data_csv_naming_a_missing_png(tmp_path) -> None:
+def euroc_copy(tmp_path: Path, frames: int = 6) -> Path:
+    """``tmp_path/mav0`` with the mini set's yaml and csv files copied and its first PNGs linked."""
     mav0 = tmp_path / "mav0"
     for side in ("cam0", "cam1"):
         (mav0 / side / "data").mkdir(parents=True)
         for name in ("data.csv", "sensor.yaml"):
             shutil.copy(euroc() / "mav0" / side / name, mav0 / side / name)
-        for png in sorted((euroc() / "mav0" / side / "data").glob("*.png"))[:6]:
+        for png in sorted((euroc() / "mav0" / side / "data").glob("*.png"))[:frames]:
             (mav0 / side / "data" / png.name).symlink_to(png)
+    return mav0
+
+
+def test_an_euroc_data_csv_naming_a_missing_png(tmp_path) -> None:
+    mav0 = euroc_copy(tmp_path)
     missing = sorted((mav0 / "cam1" / "data").glob("*.png"))[3]
     missing.unlink()
     source = EurocSource.open(tmp_path)
@@ -300,3 +306,22 @@ def test_an_euroc_data_csv_naming_a_missing_png(tmp_path) -> None:
 def test_not_a_source_is_one_line(tmp_path, capsys) -> None:
     code, lines = slam_offline_lines(tmp_path, tmp_path / "out", capsys)
     assert code == 2 and len(lines) == 1 and "not a camera source" in lines[0]
+
+
+def test_a_corrupt_euroc_sensor_yaml_is_one_line_and_a_corrupt_imu_table_only_a_warning(tmp_path, capsys) -> None:
+    mav0 = euroc_copy(tmp_path)
+    (mav0 / "imu0").mkdir()
+    (mav0 / "imu0" / "data.csv").write_text("#timestamp\n1403715273262142976,0.1,0.2,oops\n")
+    source = EurocSource.open(mav0)
+    assert len(source) == 6 and source.imu() == []
+    assert any(str(mav0 / "imu0" / "data.csv") in w and "no IMU samples" in w for w in source.warnings)
+    (mav0 / "cam1" / "sensor.yaml").write_text("%YAML:1.0\nintrinsics: [1, 2\n")
+    code, lines = slam_offline_lines(mav0, tmp_path / "out", capsys)
+    assert code == 2 and len(lines) == 1 and str(mav0 / "cam1" / "sensor.yaml") in lines[0]
+
+
+def test_a_bag_with_a_corrupt_metadata_file_is_one_line(tmp_path, kitti_4, capsys) -> None:
+    bag = rosbag_maker.write_bag(tmp_path / "bag", kitti_4, 2)
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: [unclosed\n")
+    code, lines = slam_offline_lines(bag, tmp_path / "out", capsys)
+    assert code == 2 and len(lines) == 1 and "not a readable rosbag2" in lines[0] and str(bag) in lines[0]

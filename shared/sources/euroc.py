@@ -51,8 +51,11 @@ def read_camera_yaml(path: Path) -> dict:
         raise SourceError(f"missing file {path}")
     try:
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        raise SourceError(f"{path}: not a readable sensor.yaml ({str(exc).splitlines()[-1][:80]})") from None
+    except (cv2.error, SystemError) as exc:  # OpenCV's parser error surfaces as either
+        cause = " ".join(str(exc).split())[-100:]
+        raise SourceError(f"{path}: not a readable sensor.yaml ({cause})") from None
+    if not storage.isOpened():
+        raise SourceError(f"{path}: not a readable sensor.yaml")
     try:
         model = storage.getNode("camera_model").string()
         distortion = storage.getNode("distortion_model").string()
@@ -153,9 +156,13 @@ class EurocSource:
         imu_csv = root / "imu0" / "data.csv"
         if imu_csv.is_file():
             name = root.parent.name if root.name == "mav0" else root.name
-            t, gyro, accel = read_imu_csv(imu_csv, pairs[0][0])
-            keep = (t >= -IMU_MARGIN_S) & (t <= (pairs[-1][0] - pairs[0][0]) * 1e-9 + IMU_MARGIN_S)
-            imu = imu_batches(name, t[keep], gyro[keep], accel[keep])
+            try:
+                t, gyro, accel = read_imu_csv(imu_csv, pairs[0][0])
+            except SourceError as exc:  # the IMU is optional: the frames still play
+                warnings.append(f"{exc}; no IMU samples are published")
+            else:
+                keep = (t >= -IMU_MARGIN_S) & (t <= (pairs[-1][0] - pairs[0][0]) * 1e-9 + IMU_MARGIN_S)
+                imu = imu_batches(name, t[keep], gyro[keep], accel[keep])
         return cls(root, pairs, rectifier, left_cam["rate_hz"], imu, warnings, first)
 
     @staticmethod

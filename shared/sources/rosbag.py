@@ -149,7 +149,8 @@ class RosbagSource:
         try:
             reader.open()
         except Exception as exc:  # noqa: BLE001 - rosbags raises its own kinds for a broken bag
-            raise SourceError(f"{folder}: not a readable rosbag2 ({type(exc).__name__}: {exc})") from None
+            first_line = " ".join(str(exc).split())[:160]  # YAML errors span several lines
+            raise SourceError(f"{folder}: not a readable rosbag2 ({type(exc).__name__}: {first_line})") from None
         try:
             return cls._index(folder, reader, left_topic, right_topic, start, end)
         except BaseException:
