@@ -325,3 +325,15 @@ def test_a_bag_with_a_corrupt_metadata_file_is_one_line(tmp_path, kitti_4, capsy
     (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: [unclosed\n")
     code, lines = slam_offline_lines(bag, tmp_path / "out", capsys)
     assert code == 2 and len(lines) == 1 and "not a readable rosbag2" in lines[0] and str(bag) in lines[0]
+
+
+def test_frames_and_side_streams_merge_in_time_order() -> None:
+    from shared.camera_source import merge_streams
+
+    for source in (open_source(raw_0926(), end=30), open_source(euroc(), end=20)):
+        items = list(merge_streams(source))
+        times = [t for t, _, _ in items]
+        assert times == sorted(times)
+        kinds = {kind for _, kind, _ in items}
+        assert kinds == {"frame", "gnss" if source.kind == "kitti" else "imu"}
+        assert [item for _, kind, item in items if kind == "frame"] == list(range(len(source)))
