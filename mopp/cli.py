@@ -30,7 +30,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "slam": ("services.slam.service", "main", "run the SLAM service (with --kitti: slam-offline)"),
     "slam-offline": ("services.slam.cli", "main", "offline SLAM over a recorded source: trajectory, edges"),
     "replay": ("services.replay.service", "main", "publish a recorded source (KITTI, EuRoC, ROS 2 bag) on the bus"),
-    "ros2-camera": ("services.ros2cam.service", "main", "a live ROS 2 stereo camera (rmw_zenoh) as the source"),
+    "ros2cam": ("services.ros2cam.service", "main", "a live ROS 2 stereo camera (rmw_zenoh) as the source"),
     "synth": ("mopp.synth.cli", "main", "render the synthetic town as a KITTI sequence"),
     "detect": ("services.detector.cli", "main", "detect vehicles in image files"),
     "pareto": ("services.planner.edges_cli", "main", "Pareto paths on an edges.csv file, offline"),

@@ -1,4 +1,4 @@
-"""``python -m services.ros2cam``: the live ROS 2 camera source (also ``mopp ros2-camera``)."""
+"""``python -m services.ros2cam``: the live ROS 2 camera source (also ``mopp ros2cam``)."""
 
 from services.ros2cam.service import main
 

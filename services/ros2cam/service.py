@@ -1,4 +1,4 @@
-"""``mopp ros2-camera``: a live ROS 2 stereo camera, over rmw_zenoh, as MOPP's camera source.
+"""``mopp ros2cam``: a live ROS 2 stereo camera, over rmw_zenoh, as MOPP's camera source.
 
 A ROS 2 node without a ROS installation: it declares its liveliness like one (a node token and one
 subscription token per topic, so ``ros2 node list`` and ``ros2 topic info`` see it) and subscribes to

@@ -1,4 +1,4 @@
-"""``mopp ros2-camera`` against a ROS 2 camera driver built from the same rmw_zenoh layout, on a real router.
+"""``mopp ros2cam`` against a ROS 2 camera driver built from the same rmw_zenoh layout, on a real router.
 
 There is no ROS 2 install here (none on Debian 12 or PyPI): the driver below writes what an rmw_zenoh
 publisher writes, checked against rmw_zenoh_cpp's sources (``liveliness_utils.cpp``: data key and
