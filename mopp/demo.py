@@ -34,6 +34,8 @@ from shared.log import fields, setup_logging
 from shared.runtime import run_async
 from shared.supervisor import StartupError, Supervisor
 
+NO_EDGE_GRACE_S = 3.0  # SLAM finished, the graph stable this long and still without an edge: no map to plan on
+
 
 def default_cache() -> Path:
     return Path(os.environ.get("MOPP_CACHE", Path.home() / ".cache" / "mopp"))
@@ -255,6 +257,9 @@ async def wait_for_complete_map(bus: Bus, log, timeout: float) -> dict:
             if final and odometry and pending == 0 and time.monotonic() - stable_since > 1.0:
                 log.info("map complete", extra=fields(keyframes=len(graph["nodes"]), edges=len(graph["edges"])))
                 return graph
+            if final and not odometry and time.monotonic() - stable_since > NO_EDGE_GRACE_S:
+                raise SystemExit(f"mopp demo: SLAM finished with {len(graph['nodes'])} keyframe(s) and no edge: "
+                                 "nothing to plan on (the camera moved less than one keyframe spacing)")
         if time.monotonic() > deadline:
             raise SystemExit("mopp demo: the map did not complete in time (see the logs)")
         await asyncio.sleep(0.5)
