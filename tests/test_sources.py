@@ -114,9 +114,16 @@ def kitti_40() -> KittiSource:
     return KittiSource.open(raw_0926(), 0, ROUND_TRIP_FRAMES)
 
 
+def offline_slam(source) -> SlamRun:
+    """What ``mopp slam-offline`` runs: the front end and the (synchronous) back end with its final optimisation."""
+    from services.slam.backend import BackendCore
+
+    return run_sequence(source, backend=BackendCore(source.calibration), progress=False)
+
+
 @pytest.fixture(scope="module")
 def kitti_run(kitti_40) -> SlamRun:
-    return run_sequence(kitti_40, progress=False)
+    return offline_slam(kitti_40)
 
 
 def keyframe_summary(run: SlamRun) -> tuple[list[int], list[tuple[str, int, int]], np.ndarray, np.ndarray]:
@@ -136,7 +143,7 @@ def test_a_bag_of_the_frames_gives_the_kitti_folders_keyframes_and_edges(tmp_pat
         assert source.kind == "rosbag" and (source.rectifier is not None) == raw and source.warnings == []
         assert source.calibration == kitti_40.calibration
         np.testing.assert_allclose(source.timestamps, kitti_40.timestamps - kitti_40.timestamps[0], atol=1e-6)
-        run = run_sequence(source, progress=False)
+        run = offline_slam(source)
     assert all(state is TrackingState.OK for state in run.states)
     frames, edges, distances, positions = keyframe_summary(run)
     want_frames, want_edges, want_distances, want_positions = keyframe_summary(kitti_run)
