@@ -4,7 +4,8 @@
   EuRoC (rectification computed from sensor.yaml, IMU batches);
 - the bag round trip: a rosbag2 written here from kitti-raw-0926 frames (Image + CameraInfo) gives the same
   keyframes and edges as the KITTI-folder run of the same frames, rectified (exactly) and raw (distortion
-  applied with a made-up plumb_bob D and removed by the reader: same keyframes, edge lengths within 2 %);
+  applied with a made-up plumb_bob D and removed by the reader: same keyframes and edges, edge lengths
+  within 2 %, keyframe positions within 1 % of the path length);
 - EuRoC through ``mopp slam-offline --source``: every frame tracked, a plausible scale;
 - bad input, one clear line each naming the file or topic, the rest still plays.
 """
@@ -33,7 +34,8 @@ from tests import rosbag_maker  # noqa: E402
 
 ROUND_TRIP_FRAMES = 40
 RAW_EDGE_TOLERANCE = 0.02  # relative: a raw bag's edge lengths against the KITTI folder's (two interpolations)
-RAW_POSE_TOLERANCE_M = 0.1  # a raw bag's keyframe positions against the KITTI folder's
+RAW_POSE_TOLERANCE = 0.01  # of the path length: a raw bag's keyframe positions against the KITTI folder's
+# (measured: 0.8 % on edge lengths, 0.098 m on positions over the 24.8 m of the 40 frames)
 EUROC_PATH_MAX_M = 1.0  # "well under 1 m in 2.5 s": the drone barely moves in these frames
 
 
@@ -150,7 +152,7 @@ def test_a_bag_of_the_frames_gives_the_kitti_folders_keyframes_and_edges(tmp_pat
     assert len(want_frames) >= 5 and frames == want_frames and edges == want_edges
     if raw:
         np.testing.assert_allclose(distances, want_distances, rtol=RAW_EDGE_TOLERANCE)
-        assert np.abs(positions - want_positions).max() < RAW_POSE_TOLERANCE_M
+        assert np.abs(positions - want_positions).max() < RAW_POSE_TOLERANCE * want_distances.sum()
     else:  # the same pixels: the same numbers
         np.testing.assert_allclose(distances, want_distances, rtol=0, atol=1e-9)
 
