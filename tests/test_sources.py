@@ -346,3 +346,23 @@ def test_frames_and_side_streams_merge_in_time_order() -> None:
         kinds = {kind for _, kind, _ in items}
         assert kinds == {"frame", "gnss" if source.kind == "kitti" else "imu"}
         assert [item for _, kind, item in items if kind == "frame"] == list(range(len(source)))
+
+
+def test_camera_infos_that_cannot_be_one_rectified_stereo_pair_are_refused_naming_the_topics(kitti_4) -> None:
+    from dataclasses import replace
+
+    from shared.sources.ros_image import CameraInfo, stereo_camera
+
+    ts = rosbag_maker.store()
+    left, right = (CameraInfo.from_msg(rosbag_maker.camera_info_msg(ts, 0.0, f"cam_{s}", kitti_4.calibration, s == "r",
+                                                                    d=rosbag_maker.PLUMB_BOB_D)) for s in "lr")
+    camera, rectifier = stereo_camera(left, right, "/l/camera_info", "/r/camera_info")
+    assert rectifier is not None and camera == kitti_4.calibration  # raw: rectified by the reader
+    bad_p = right.P.copy()
+    bad_p[0, 0] += 5.0
+    cases = {"distortion model 'equidistant' is not supported": (replace(left, model="equidistant"), right),
+             "the rectified projections P differ": (left, replace(right, P=bad_p)),
+             "camera_info is 1242x375 but /r/camera_info's is 1241x375": (left, replace(right, width=1241))}
+    for message, (a, b) in cases.items():
+        with pytest.raises(SourceError, match=message.replace("(", r"\(").replace(")", r"\)")):
+            stereo_camera(a, b, "/l/camera_info", "/r/camera_info")
