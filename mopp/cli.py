@@ -86,6 +86,10 @@ def up_main(argv: list[str]) -> int:
     replay.add_argument("--kitti", metavar="ROOT", help="the dataset the replay publishes (ROOT/sequences/NN)")
     replay.add_argument("--sequence", help="its sequence number (default 00)")
     replay.add_argument("--rate", help="1 = real time (default), 0 = as fast as possible")
+    camera = parser.add_argument_group("live ROS 2 camera (with --services ...,ros2cam; docs/sources.md)")
+    camera.add_argument("--left-topic", help="its left image topic (default /stereo/left/image_raw)")
+    camera.add_argument("--right-topic", help="its right image topic (default /stereo/right/image_raw)")
+    camera.add_argument("--compressed", action="store_true", help="the image topics are CompressedImage")
     args = parser.parse_args(argv)
     if args.endpoint:
         print("mopp up: --endpoint is deprecated; use --listen (or --connect) like every other command",
@@ -96,7 +100,8 @@ def up_main(argv: list[str]) -> int:
     try:
         supervisor = Supervisor.for_services(names, up_endpoint(args), log, restart=not args.no_restart,
                                              log_dir=args.log_dir, env=env,
-                                             extra_args={"replay": replay_args(args, names)})
+                                             extra_args={"replay": replay_args(args, names),
+                                                         "ros2cam": ros2cam_args(args, names)})
     except ValueError as exc:
         print(f"mopp up: {exc}", file=sys.stderr)
         return 2
@@ -122,6 +127,20 @@ def replay_args(args: argparse.Namespace, names: list[str]) -> list[str]:
         if value is not None:
             extra += [flag, str(value)]
     return extra
+
+
+def ros2cam_args(args: argparse.Namespace, names: list[str]) -> list[str]:
+    """The live camera's topics; it waits for the consumers this stack starts (a live camera never ends, so
+    a supervisor restarting it is harmless).
+
+    >>> ros2cam_args(argparse.Namespace(left_topic="/l/image", right_topic=None, compressed=True), ["slam", "ros2cam"])
+    ['--wait-for', 'slam', '--left-topic', '/l/image', '--compressed']
+    """
+    extra = ["--wait-for", ",".join(n for n in names if n in ("slam", "detector"))]
+    for flag, value in (("--left-topic", args.left_topic), ("--right-topic", args.right_topic)):
+        if value is not None:
+            extra += [flag, value]
+    return extra + (["--compressed"] if args.compressed else [])
 
 
 async def _up(supervisor, timeout: float) -> int:

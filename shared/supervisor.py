@@ -41,6 +41,7 @@ SERVICE_MODULES: dict[str, str] = {
     "detector": "services.detector",
     "slam": "services.slam",
     "replay": "services.replay",
+    "ros2cam": "services.ros2cam",
 }
 DEFAULT_SERVICES = ("router", "planner", "detector", "slam")
 

@@ -158,3 +158,26 @@ def test_bad_options_are_one_line_before_joining_the_bus(argv, message) -> None:
     assert result.returncode == 2 and "Traceback" not in result.stderr
     [line] = [line for line in result.stderr.splitlines() if line.strip()]
     assert line == f"mopp ros2cam: {message}"
+
+
+def test_mopp_up_runs_the_camera_as_a_service_with_its_topics(make_stack) -> None:
+    import argparse
+
+    from mopp.cli import ros2cam_args
+
+    options = argparse.Namespace(left_topic="/robot/left/image_raw", right_topic="/robot/right/image_raw",
+                                 compressed=False)
+    stack = make_stack(["router", "ros2cam"], extra_args={"ros2cam": ros2cam_args(options, ["router", "ros2cam"])})
+
+    async def tokens(bus):
+        deadline = time.monotonic() + 30
+        while True:
+            found = [k for k in await bus.alive_keys(f"{ros2_wire.ADMIN_SPACE}/0/**", 1.0) if "/mopp_camera/" in k]
+            if len(found) >= 4 or time.monotonic() > deadline:
+                return found
+
+    found = stack.call(tokens)
+    assert {t.split("/")[9] for t in found} == {"%robot%left%image_raw", "%robot%right%image_raw",
+                                                "%robot%left%camera_info", "%robot%right%camera_info"}
+    [stats] = stack.get(keys.stats("ros2cam"))
+    assert stats.json()["calibrated"] is False and stats.json()["frames"] == 0
