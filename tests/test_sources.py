@@ -366,3 +366,12 @@ def test_camera_infos_that_cannot_be_one_rectified_stereo_pair_are_refused_namin
     for message, (a, b) in cases.items():
         with pytest.raises(SourceError, match=message.replace("(", r"\(").replace(")", r"\)")):
             stereo_camera(a, b, "/l/camera_info", "/r/camera_info")
+
+
+def test_a_truncated_kitti_sequence_folder_names_what_is_missing(tmp_path, capsys) -> None:
+    from tests.test_kitti_dataset import make_layout
+
+    folder = make_layout(tmp_path, frames=3)
+    (folder / "calib.txt").unlink()
+    code, lines = slam_offline_lines(folder, tmp_path / "out", capsys)
+    assert code == 2 and lines == [f"error: missing file {folder / 'calib.txt'}"]

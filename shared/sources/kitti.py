@@ -21,7 +21,9 @@ GNSS_MARGIN_S = 0.5  # fixes this far outside the frames' time span still go out
 
 
 def is_kitti_sequence(path: Path) -> bool:
-    return (path / "image_0").is_dir() and (path / "calib.txt").is_file() and path.parent.name == "sequences"
+    """A folder ``sequences/NN`` with any part of the layout (KittiSequence.open then names what is missing)."""
+    parts = (path / "image_0", path / "image_1", path / "calib.txt", path / "times.txt")
+    return path.parent.name == "sequences" and any(part.exists() for part in parts)
 
 
 class KittiSource:
