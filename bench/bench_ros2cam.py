@@ -66,9 +66,15 @@ async def run_case(bus, source, frames: int, rate_hz: float, process) -> dict:
     while len(arrivals) < frames - 1 and time.monotonic() < deadline:
         await asyncio.sleep(0.2)
     collector.cancel()
+    stats = await bus.get(keys.stats("ros2cam"), timeout=3.0)
+    counters = stats[0].json()["counters"] if stats and stats[0].ok else {}
+    body = stats[0].json() if stats and stats[0].ok else {}
+    unmatched, dropped = body.get("unmatched", "?"), body.get("dropped_in_inbox", "?")
     got = len(arrivals)
     delays = [1000 * (arrived - put_at[round(stamp * 10)]) for stamp, arrived in arrivals]
-    return {"sent": frames, "got": got, "put_s": sent_s, "median_ms": statistics.median(delays) if delays else 0,
+    return {"sent": frames, "got": got, "unmatched": unmatched, "dropped": dropped,
+            "lost": counters.get("samples_lost", 0), "put_s": sent_s,
+            "median_ms": statistics.median(delays) if delays else 0,
             "p90_ms": sorted(delays)[int(0.9 * len(delays))] if delays else 0}
 
 
@@ -81,8 +87,9 @@ def main() -> int:
     args = parser.parse_args()
     data = Path(os.environ.get("MOPP_SHARED", ROOT.parent / "shared")) / "data"
     source = KittiSource.open(data / "kitti-raw-0926" / "sequences" / "r0926", 0, 40)
-    rows = ["| driver rate | pairs put | frames out | put time s | put -> frame ms (median) | p90 ms |",
-            "|---|---:|---:|---:|---:|---:|"]
+    rows = ["| driver rate | pairs put | frames out | images unpaired | samples dropped (inbox full) | "
+            "samples lost (attachment) | put time s | put -> frame ms (median) | p90 ms |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     load = os.getloadavg()
     for rate in (10.0, 0.0):
         endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -97,7 +104,8 @@ def main() -> int:
             camera.wait(10)
             stack.stop()
         label = f"{rate:g} Hz" if rate else "flat out"
-        rows.append(f"| {label} | {r['sent']} | {r['got']} | {r['put_s']:.1f} | {r['median_ms']:.1f} | "
+        rows.append(f"| {label} | {r['sent']} | {r['got']} | {r['unmatched']} | {r['dropped']} | {r['lost']} | "
+                    f"{r['put_s']:.1f} | {r['median_ms']:.1f} | "
                     f"{r['p90_ms']:.1f} |")
         print(rows[-1], flush=True)
     lines = [f"# Live ROS 2 camera source: frames through `mopp ros2cam` ({dt.date.today()})", "",

@@ -6,7 +6,8 @@ two image topics (``sensor_msgs/Image`` or, with ``--compressed``, ``CompressedI
 ``camera_info`` on rmw_zenoh's key layout (shared/ros2_wire.py; the type-hash field is a wildcard, so a
 Humble publisher's ``TypeHashNotSupported`` matches too), and to a ``NavSatFix`` topic with
 ``--gnss-topic`` (published as GNSS fixes on ``mopp/camera/gnss``). Once both camera_infos are in it publishes the
-calibration (rectifying when the images are raw: shared/sources/ros_image.py) and then every stereo pair
+calibration (rectifying when the images are raw: shared/sources/ros_image.py; the last image of each side
+that came before it is kept for it) and then every stereo pair
 (matched by header stamp within half a frame period: services/ros2cam/pairing.py) on
 ``mopp/camera/stereo``, with the header stamps as timestamps: the camera-source protocol of
 shared/camera_source.py. The end of the sequence goes out after ``--frames`` pairs, after ``--idle-end``
@@ -61,6 +62,7 @@ from shared.sources.ros_image import (
 )
 
 SIDES = ("left", "right")
+INBOX_SAMPLES = 8  # per topic: 0.8 s of a 10 Hz camera; when full, the oldest goes (counted)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -132,6 +134,8 @@ class Ros2Camera:
         self.last_pair = 0.0
         self.reported: set[tuple[str, str]] = set()
         self.sequence_numbers: dict[str, int] = {}
+        self.early: dict[int, tuple[str, object]] = {}  # the last image of each side before the calibration
+        self.inboxes: list = []  # per topic; their drops (the oldest sample when one is full) are reported
         self.done = asyncio.Event()
 
     def msgtype(self, kind: str) -> str:
@@ -161,7 +165,9 @@ class Ros2Camera:
                                  extra=fields(topic=topic))
 
     async def pump(self, kind: str, side: int, topic: str) -> None:
-        async for sample in self.ctx.bus.subscribe(self.data_key(kind, topic), maxsize=4):
+        inbox = self.ctx.bus.subscribe(self.data_key(kind, topic), maxsize=INBOX_SAMPLES)
+        self.inboxes.append(inbox)
+        async for sample in inbox:
             self.check_attachment(topic, sample.attachment)
             try:
                 msg = self.store.deserialize_cdr(sample.payload, self.msgtype(kind))
@@ -208,6 +214,9 @@ class Ros2Camera:
         self.ctx.log.info("calibration from camera_info", extra=fields(
             width=self.calibration.width, height=self.calibration.height, fx=round(self.calibration.fx, 2),
             baseline=round(self.calibration.baseline, 4), rectify=self.rectifier is not None))
+        early, self.early = self.early, {}
+        for side, (image_topic, image_msg) in sorted(early.items()):
+            self.on_image(side, image_topic, image_msg)
 
     def on_fix(self, msg) -> None:
         fix = navsat_fix(msg)
@@ -218,8 +227,10 @@ class Ros2Camera:
         self.ctx.stats.count("gnss_sent")
 
     def on_image(self, side: int, topic: str, msg) -> None:
-        if self.calibration is None:
-            self.ctx.stats.count("images_before_calibration")
+        if self.calibration is None:  # kept until it comes, so the first pair is not lost to the race
+            if side in self.early:
+                self.ctx.stats.count("images_before_calibration")
+            self.early[side] = (topic, msg)
             return
         try:
             image = grey(msg, self.image_type)
@@ -291,6 +302,7 @@ def build(ctx: ServiceContext) -> ServiceSpec:
                    keys.CAMERA_END: Publish(), keys.CAMERA_CALIBRATION: Publish(), keys.CAMERA_GNSS: Publish()},
         answers={keys.CAMERA_CALIBRATION: answer_calibration}, main=main,
         stats=lambda: {"sequence": args.sequence, "frames": camera.sent, "unmatched": camera.pairer.unmatched,
+                       "dropped_in_inbox": sum(inbox.dropped for inbox in camera.inboxes),
                        "calibrated": camera.calibration is not None, "admin_space": ADMIN_SPACE})
 
 

@@ -103,8 +103,7 @@ async def drive(bus, source: KittiSource, process) -> dict:
 def test_the_live_ros2_camera_source_over_rmw_zenoh(make_stack, endpoint) -> None:
     source = KittiSource.open(require_shared("data", "kitti-raw-0926", "sequences", "r0926"), 0, FRAMES)
     stack = make_stack(["router"])
-    # Images that arrive before both camera_infos are dropped: the first pair may be lost to that race.
-    expected = FRAMES - len(BROKEN_LEFT) - 1
+    expected = FRAMES - len(BROKEN_LEFT)  # the first images, there before both camera_infos, are kept for them
     process = subprocess.Popen([sys.executable, "-m", "services.ros2cam", "--connect", endpoint,
                                 "--frames", str(FRAMES - len(BROKEN_LEFT)), "--idle-end", "3",
                                 "--gnss-topic", TOPICS["gnss"]],
@@ -132,7 +131,7 @@ def test_the_live_ros2_camera_source_over_rmw_zenoh(make_stack, endpoint) -> Non
     stamps = [round(f.timestamp - 1.7e9, 4) for f in frames]
     good = [i for i in range(FRAMES) if i not in BROKEN_LEFT]
     assert stamps == [round(float(source.timestamps[i]), 4) for i in good][-len(frames):]
-    assert len(frames) >= expected and got["end"].frames == len(frames)
+    assert len(frames) == expected and got["end"].frames == len(frames)
     for frame in frames:
         i = [round(float(t), 4) for t in source.timestamps].index(round(frame.timestamp - 1.7e9, 4))
         left, right = frame.images()
