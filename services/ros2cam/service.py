@@ -6,8 +6,8 @@ two image topics (``sensor_msgs/Image`` or, with ``--compressed``, ``CompressedI
 ``camera_info`` on rmw_zenoh's key layout (shared/ros2_wire.py; the type-hash field is a wildcard, so a
 Humble publisher's ``TypeHashNotSupported`` matches too), and to a ``NavSatFix`` topic with
 ``--gnss-topic`` (published as GNSS fixes on ``mopp/camera/gnss``). Once both camera_infos are in it publishes the
-calibration (rectifying when the images are raw: shared/sources/ros_image.py; the last image of each side
-that came before it is kept for it) and then every stereo pair
+calibration (rectifying when the images are raw: shared/sources/ros_image.py; the images that came before it,
+up to 8 a side, are kept for it) and then every stereo pair
 (matched by header stamp within half a frame period: services/ros2cam/pairing.py) on
 ``mopp/camera/stereo``, with the header stamps as timestamps: the camera-source protocol of
 shared/camera_source.py. The end of the sequence goes out after ``--frames`` pairs, after ``--idle-end``
@@ -23,10 +23,11 @@ from __future__ import annotations
 import argparse
 import asyncio
 import time
+from collections import deque
 
 import zenoh
 
-from services.ros2cam.pairing import LEFT, RIGHT, StereoPairer
+from services.ros2cam.pairing import HISTORY, LEFT, RIGHT, StereoPairer
 from shared import keys
 from shared.camera import StereoCamera
 from shared.camera_source import (
@@ -134,7 +135,7 @@ class Ros2Camera:
         self.last_pair = 0.0
         self.reported: set[tuple[str, str]] = set()
         self.sequence_numbers: dict[str, int] = {}
-        self.early: dict[int, tuple[str, object]] = {}  # the last image of each side before the calibration
+        self.early: deque = deque(maxlen=2 * HISTORY)  # (side, topic, msg) before the calibration, for it
         self.inboxes: list = []  # per topic; their drops (the oldest sample when one is full) are reported
         self.done = asyncio.Event()
 
@@ -214,8 +215,8 @@ class Ros2Camera:
         self.ctx.log.info("calibration from camera_info", extra=fields(
             width=self.calibration.width, height=self.calibration.height, fx=round(self.calibration.fx, 2),
             baseline=round(self.calibration.baseline, 4), rectify=self.rectifier is not None))
-        early, self.early = self.early, {}
-        for side, (image_topic, image_msg) in sorted(early.items()):
+        early, self.early = list(self.early), deque()
+        for side, image_topic, image_msg in early:
             self.on_image(side, image_topic, image_msg)
 
     def on_fix(self, msg) -> None:
@@ -227,10 +228,10 @@ class Ros2Camera:
         self.ctx.stats.count("gnss_sent")
 
     def on_image(self, side: int, topic: str, msg) -> None:
-        if self.calibration is None:  # kept until it comes, so the first pair is not lost to the race
-            if side in self.early:
-                self.ctx.stats.count("images_before_calibration")
-            self.early[side] = (topic, msg)
+        if self.calibration is None:  # kept until it comes, so the first pairs are not lost to the race
+            if len(self.early) == self.early.maxlen:
+                self.ctx.stats.count("images_before_calibration")  # the oldest kept one goes
+            self.early.append((side, topic, msg))
             return
         try:
             image = grey(msg, self.image_type)
