@@ -1,6 +1,6 @@
 """The live ROS 2 camera source: frames through ``mopp ros2cam`` at camera rate and flat out.
 
-A driver built from rmw_zenoh's layout (tests/integration/test_ros2_camera.py's) publishes kitti-raw-0926
+A driver built from rmw_zenoh's layout (mopp/ros2_camera_driver.py) publishes kitti-raw-0926
 pairs (1242x375 mono8 Image + CameraInfo, with attachments) on a real router; ``python -m
 services.ros2cam`` pairs them and publishes MOPP frames; a subscriber counts them and measures the delay
 from the driver's put to the frame's arrival. Two runs: at 10 Hz (the camera's rate) and as fast as the
@@ -26,13 +26,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 async def run_case(bus, source, frames: int, rate_hz: float, process) -> dict:
+    from mopp import camera_bag
+    from mopp.ros2_camera_driver import Driver
     from shared import keys
     from shared.messages import StereoFrame, decode
     from shared.ros2_wire import ADMIN_SPACE
-    from tests import rosbag_maker
-    from tests.integration.test_ros2_camera import Driver
 
-    ts = rosbag_maker.store()
+    ts = camera_bag.store()
     inbox = bus.subscribe(keys.CAMERA_STEREO)
     driver = Driver(bus)
     while len([k for k in await bus.alive_keys(f"{ADMIN_SPACE}/0/**", 1.0) if "/MS/" in k]) < 4:
@@ -53,9 +53,9 @@ async def run_case(bus, source, frames: int, rate_hz: float, process) -> dict:
         stamp = 1.7e9 + i / 10.0
         left, right = images[i % len(images)]
         for side, image in (("left", left), ("right", right)):
-            driver.put(f"{side}_info", rosbag_maker.camera_info_msg(ts, stamp, f"camera_{side}", source.calibration,
+            driver.put(f"{side}_info", camera_bag.camera_info_msg(ts, stamp, f"camera_{side}", source.calibration,
                                                                     side == "right"))
-            driver.put(side, rosbag_maker.image_msg(ts, stamp, f"camera_{side}", image))
+            driver.put(side, camera_bag.image_msg(ts, stamp, f"camera_{side}", image))
         put_at[round(stamp * 10)] = time.perf_counter()
         if rate_hz > 0:
             await asyncio.sleep(max(0.0, started + (i + 1) / rate_hz - time.perf_counter()))

@@ -45,10 +45,10 @@ def time_source(open_source, repeats: int) -> dict:
 
 
 def main() -> int:
+    from mopp.camera_bag import write_bag
     from shared.sources.euroc import EurocSource
     from shared.sources.kitti import KittiSource
     from shared.sources.rosbag import RosbagSource
-    from tests.rosbag_maker import write_bag
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)

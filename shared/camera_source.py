@@ -28,9 +28,9 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import zenoh
 
-from shared import keys
 from shared.bus import Bus, Request
 from shared.camera import StereoCamera
+from shared.keys import DEFAULT, KeySpace, service_of_alive_key
 from shared.kitti import DatasetError
 from shared.log import fields
 from shared.messages import EndOfSequence, GnssFix, ImuSamples, StereoFrame
@@ -114,15 +114,20 @@ def merge_streams(source: CameraSource) -> Iterator[tuple[float, str, object]]:
 # --- the bus protocol -----------------------------------------------------------------------------
 
 
-def source_spec(calibration: StereoCamera, sequence: str, main: Callable, stats: Callable[[], dict]) -> ServiceSpec:
-    """The ServiceSpec of a camera source: what it publishes, the calibration it answers, and its ``main``."""
+def source_publishes(keys: KeySpace) -> dict[str, Publish]:
+    """The keys a camera source sends on: frames drop when congested, nothing else does."""
+    return {keys.camera_stereo: Publish(zenoh.Priority.DATA, drop_when_congested=True),
+            keys.camera_end: Publish(), keys.camera_calibration: Publish(),
+            keys.camera_gnss: Publish(), keys.camera_imu: Publish()}
+
+
+def source_spec(keys: KeySpace, calibration: StereoCamera, sequence: str, main: Callable,
+                stats: Callable[[], dict]) -> ServiceSpec:
+    """The ServiceSpec of a recorded camera source: what it publishes, the calibration it answers, its ``main``."""
     message = calibration.to_message(sequence)
-    return ServiceSpec(
-        publishes={keys.CAMERA_STEREO: Publish(zenoh.Priority.DATA, drop_when_congested=True),
-                   keys.CAMERA_END: Publish(), keys.CAMERA_CALIBRATION: Publish(),
-                   keys.CAMERA_GNSS: Publish(), keys.CAMERA_IMU: Publish()},
-        answers={keys.CAMERA_CALIBRATION: lambda request: request.reply(message.encode())},
-        main=main, stats=stats)
+    return ServiceSpec(publishes=source_publishes(keys),
+                       answers={keys.camera_calibration: lambda request: request.reply(message.encode())},
+                       main=main, stats=stats)
 
 
 def wanted_services(wait_for: str) -> list[str]:
@@ -132,15 +137,15 @@ def wanted_services(wait_for: str) -> list[str]:
 
 async def announce(ctx: ServiceContext, calibration: StereoCamera, sequence: str) -> None:
     """Publish the calibration once the frame channel has a listener (or after 5 s)."""
-    await ctx.wait_for_listeners(keys.CAMERA_STEREO, 5.0)
-    ctx.send(keys.CAMERA_CALIBRATION, calibration.to_message(sequence))
+    await ctx.wait_for_listeners(ctx.keys.camera_stereo, 5.0)
+    ctx.send(ctx.keys.camera_calibration, calibration.to_message(sequence))
     await asyncio.sleep(CALIBRATION_SETTLE_S)
 
 
-async def wait_for_services(bus: Bus, names: list[str], timeout: float, log) -> bool:
+async def wait_for_services(bus: Bus, names: list[str], timeout: float, log, keys: KeySpace = DEFAULT) -> bool:
     deadline = time.monotonic() + timeout
     while True:
-        alive = {keys.service_of_alive_key(k) for k in await bus.alive_keys(keys.ALIVE_PATTERN, 1.0)}
+        alive = {service_of_alive_key(k) for k in await bus.alive_keys(keys.alive_pattern, 1.0)}
         if set(names) <= alive:
             return True
         if time.monotonic() > deadline:
@@ -150,7 +155,7 @@ async def wait_for_services(bus: Bus, names: list[str], timeout: float, log) -> 
         await asyncio.sleep(0.2)
 
 
-async def progress(bus: Bus, service: str) -> tuple[int, float]:
+async def progress(bus: Bus, service: str, keys: KeySpace = DEFAULT) -> tuple[int, float]:
     """(sequences ``service`` has finished, when its process started) from ``mopp/stats/<service>``; (0, 0)
     if silent."""
     for reply in await bus.get(keys.stats(service), timeout=2.0):
@@ -163,19 +168,20 @@ async def progress(bus: Bus, service: str) -> tuple[int, float]:
     return 0, 0.0
 
 
-def serve_end(bus: Bus, end: bytes) -> zenoh.Queryable:
+def serve_end(bus: Bus, end: bytes, keys: KeySpace = DEFAULT) -> zenoh.Queryable:
     """Answer ``mopp/camera/end`` with the encoded end message (for a SLAM that missed it)."""
     async def answer_end(request: Request) -> None:
         request.reply(end)
 
-    return bus.serve(keys.CAMERA_END, answer_end)
+    return bus.serve(keys.camera_end, answer_end)
 
 
-async def wait_until_finished(bus: Bus, service: str, before: tuple[int, float], deadline: float, log) -> bool:
+async def wait_until_finished(bus: Bus, service: str, before: tuple[int, float], deadline: float, log,
+                              keys: KeySpace = DEFAULT) -> bool:
     """Wait until ``service`` has finished one more sequence than ``before`` (a restarted one counts afresh),
     at most until ``deadline`` (monotonic)."""
     while time.monotonic() < deadline:
-        finished, started = await progress(bus, service)
+        finished, started = await progress(bus, service, keys)
         restarted = started > before[1] + 1.0
         if finished > (0 if restarted else before[0]):
             return True
@@ -188,22 +194,22 @@ async def finish_sequence(ctx: ServiceContext, end: EndOfSequence, finishers: li
                           before: dict[str, tuple[int, float]], finish_timeout: float) -> None:
     """Publish the end, then answer it until every finisher has reported the sequence finished."""
     # Answerable before it is published: a service that asks in between (just restarted) gets it too.
-    end_queryable = serve_end(ctx.bus, end.encode()) if finishers else None
-    ctx.send(keys.CAMERA_END, end)
+    end_queryable = serve_end(ctx.bus, end.encode(), ctx.keys) if finishers else None
+    ctx.send(ctx.keys.camera_end, end)
     await asyncio.sleep(0.5)  # let the last messages leave before the session closes
     if end_queryable is None:
         return
     try:
         deadline = time.monotonic() + finish_timeout
         for name in finishers:
-            await wait_until_finished(ctx.bus, name, before[name], deadline, ctx.log)
+            await wait_until_finished(ctx.bus, name, before[name], deadline, ctx.log, ctx.keys)
     finally:
         end_queryable.undeclare()
 
 
 def send_frame(ctx: ServiceContext, sequence: str, index: int, timestamp: float,
                left: np.ndarray, right: np.ndarray) -> None:
-    ctx.send(keys.CAMERA_STEREO, StereoFrame.from_arrays(sequence, index, timestamp, left, right))
+    ctx.send(ctx.keys.camera_stereo, StereoFrame.from_arrays(sequence, index, timestamp, left, right))
     ctx.stats.count("frames_sent")
 
 
@@ -223,11 +229,11 @@ async def publish_recorded(ctx: ServiceContext, source: CameraSource, rate: floa
         if wait > 0:
             await asyncio.sleep(wait)
         if kind == "gnss":
-            ctx.send(keys.CAMERA_GNSS, item)
+            ctx.send(ctx.keys.camera_gnss, item)
             ctx.stats.count("gnss_sent")
             continue
         if kind == "imu":
-            ctx.send(keys.CAMERA_IMU, item)
+            ctx.send(ctx.keys.camera_imu, item)
             ctx.stats.count("imu_batches_sent")
             continue
         i = int(item)
@@ -254,4 +260,5 @@ def report_skipped(prog: str, skipped: list[str]) -> None:
 
 __all__ = ["FINISHERS", "CameraSource", "SourceError", "announce", "finish_sequence", "frame_rate",
            "imu_batches", "merge_streams", "progress", "publish_recorded", "report_skipped", "send_frame",
-           "serve_end", "source_spec", "wait_for_services", "wait_until_finished", "wanted_services"]
+           "serve_end", "source_publishes", "source_spec", "wait_for_services", "wait_until_finished",
+           "wanted_services"]

@@ -29,8 +29,8 @@ from tests.conftest import require_shared
 
 rosbags = pytest.importorskip("rosbags", reason="rosbags is the optional extra '.[ros2]'")
 
+from mopp import camera_bag  # noqa: E402
 from shared.sources.rosbag import RosbagSource  # noqa: E402 - after the skip
-from tests import rosbag_maker  # noqa: E402
 
 ROUND_TRIP_FRAMES = 40
 RAW_EDGE_TOLERANCE = 0.02  # relative: a raw bag's edge lengths against the KITTI folder's (two interpolations)
@@ -96,7 +96,7 @@ def test_euroc_calibration_rectification_and_imu() -> None:
 
 
 def test_euroc_through_slam_offline_tracks_every_frame_with_a_plausible_scale(tmp_path, capsys) -> None:
-    from services.slam.cli import main
+    from mopp.slam_offline import main
     from services.slam.evaluation import path_length
     from shared.kitti import read_poses_file
 
@@ -138,7 +138,7 @@ def keyframe_summary(run: SlamRun) -> tuple[list[int], list[tuple[str, int, int]
                                          pytest.param(True, "db3", id="raw-db3", marks=pytest.mark.slow)])
 def test_a_bag_of_the_frames_gives_the_kitti_folders_keyframes_and_edges(tmp_path, kitti_40, kitti_run, raw,
                                                                          storage) -> None:
-    bag = rosbag_maker.write_bag(tmp_path / "bag", kitti_40, ROUND_TRIP_FRAMES, raw=raw, storage=storage)
+    bag = camera_bag.write_bag(tmp_path / "bag", kitti_40, ROUND_TRIP_FRAMES, raw=raw, storage=storage)
     [storage_file] = bag.glob(f"*.{storage}")
     assert source_kind(storage_file) == "rosbag"  # the storage file stands for its folder
     with open_source(bag) as source:
@@ -168,7 +168,7 @@ def kitti_4() -> KittiSource:
 @pytest.mark.parametrize("encoding,compressed", [("mono16", None), ("bgr8", None), ("rgb8", None),
                                                  (None, "png"), (None, "jpeg")])
 def test_bag_encodings_read_as_the_same_grey_images(tmp_path, kitti_4, encoding, compressed) -> None:
-    bag = rosbag_maker.write_bag(tmp_path / "bag", kitti_4, 4, encoding=encoding or "mono8", compressed=compressed)
+    bag = camera_bag.write_bag(tmp_path / "bag", kitti_4, 4, encoding=encoding or "mono8", compressed=compressed)
     with RosbagSource.open(bag) as source:
         left, right = source.read(2)
     want_left, _ = kitti_4.read(2)
@@ -177,7 +177,7 @@ def test_bag_encodings_read_as_the_same_grey_images(tmp_path, kitti_4, encoding,
 
 
 def test_topics_found_by_name_or_given_and_navsat_read(tmp_path, kitti_4) -> None:
-    bag = rosbag_maker.write_bag(tmp_path / "bag", kitti_4, 4, gnss=True,
+    bag = camera_bag.write_bag(tmp_path / "bag", kitti_4, 4, gnss=True,
                                  topics=("/cam_a/image", "/cam_b/image"))  # no left/right in the names
     with RosbagSource.open(bag) as source:  # found by the camera_info frame ids camera_left/camera_right
         assert len(source) == 4
@@ -195,7 +195,7 @@ def write_messages(path: Path, messages: list[tuple[str, str, int, bytes]]) -> P
     """A rosbag2 (mcap) of ``(topic, msgtype, log time ns, CDR bytes)``."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    ts = rosbag_maker.store()
+    ts = camera_bag.store()
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         connections = {}
         for topic, msgtype, ns, data in messages:
@@ -208,7 +208,7 @@ def write_messages(path: Path, messages: list[tuple[str, str, int, bytes]]) -> P
 def stereo_messages(source, count: int, *, right_shift_s: float = 0.0, encodings: dict[int, str] | None = None,
                     corrupt: tuple[int, ...] = (), info: bool = True, info_size: tuple[int, int] | None = None):
     """The messages of a stereo bag of ``source``'s first ``count`` pairs, with the faults asked for."""
-    ts = rosbag_maker.store()
+    ts = camera_bag.store()
     messages = []
     for i in range(count):
         stamp = 1.7e9 + float(source.timestamps[i])
@@ -216,13 +216,13 @@ def stereo_messages(source, count: int, *, right_shift_s: float = 0.0, encodings
             when = stamp + (right_shift_s if right else 0.0)
             ns = int(round(when * 1e9))
             encoding = (encodings or {}).get(i, "mono8") if not right else "mono8"
-            data = bytes(ts.serialize_cdr(rosbag_maker.image_msg(ts, when, f"camera_{side}", grey, encoding),
+            data = bytes(ts.serialize_cdr(camera_bag.image_msg(ts, when, f"camera_{side}", grey, encoding),
                                           "sensor_msgs/msg/Image"))
             if i in corrupt and not right:
                 data = data[:40]  # cut short: no image behind the header
             messages.append((f"/stereo/{side}/image_raw", "sensor_msgs/msg/Image", ns, data))
             if info:
-                msg = rosbag_maker.camera_info_msg(ts, when, f"camera_{side}", source.calibration, right,
+                msg = camera_bag.camera_info_msg(ts, when, f"camera_{side}", source.calibration, right,
                                                    size=info_size)
                 messages.append((f"/stereo/{side}/camera_info", "sensor_msgs/msg/CameraInfo", ns,
                                  bytes(ts.serialize_cdr(msg, "sensor_msgs/msg/CameraInfo"))))
@@ -230,7 +230,7 @@ def stereo_messages(source, count: int, *, right_shift_s: float = 0.0, encodings
 
 
 def slam_offline_lines(path: Path, out: Path, capsys) -> tuple[int, list[str]]:
-    from services.slam.cli import main
+    from mopp.slam_offline import main
 
     code = main(["--source", str(path), "--out", str(out), "--no-progress", "--no-loop-closing"])
     err = capsys.readouterr().err
@@ -239,8 +239,8 @@ def slam_offline_lines(path: Path, out: Path, capsys) -> tuple[int, list[str]]:
 
 
 def test_a_bag_without_images_is_one_line(tmp_path, capsys) -> None:
-    ts = rosbag_maker.store()
-    fix = bytes(ts.serialize_cdr(rosbag_maker.navsat_msg(ts, 1.7e9, 49.0, 8.4, 100.0), "sensor_msgs/msg/NavSatFix"))
+    ts = camera_bag.store()
+    fix = bytes(ts.serialize_cdr(camera_bag.navsat_msg(ts, 1.7e9, 49.0, 8.4, 100.0), "sensor_msgs/msg/NavSatFix"))
     bag = write_messages(tmp_path / "bag", [("/gps/fix", "sensor_msgs/msg/NavSatFix", 1, fix)])
     code, lines = slam_offline_lines(bag, tmp_path / "out", capsys)
     assert code == 2 and len(lines) == 1 and "no image topic" in lines[0] and str(bag) in lines[0]
@@ -330,7 +330,7 @@ def test_a_corrupt_euroc_sensor_yaml_is_one_line_and_a_corrupt_imu_table_only_a_
 
 
 def test_a_bag_with_a_corrupt_metadata_file_is_one_line(tmp_path, kitti_4, capsys) -> None:
-    bag = rosbag_maker.write_bag(tmp_path / "bag", kitti_4, 2)
+    bag = camera_bag.write_bag(tmp_path / "bag", kitti_4, 2)
     (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: [unclosed\n")
     code, lines = slam_offline_lines(bag, tmp_path / "out", capsys)
     assert code == 2 and len(lines) == 1 and "not a readable rosbag2" in lines[0] and str(bag) in lines[0]
@@ -353,9 +353,9 @@ def test_camera_infos_that_cannot_be_one_rectified_stereo_pair_are_refused_namin
 
     from shared.sources.ros_image import CameraInfo, stereo_camera
 
-    ts = rosbag_maker.store()
-    left, right = (CameraInfo.from_msg(rosbag_maker.camera_info_msg(ts, 0.0, f"cam_{s}", kitti_4.calibration, s == "r",
-                                                                    d=rosbag_maker.PLUMB_BOB_D)) for s in "lr")
+    ts = camera_bag.store()
+    left, right = (CameraInfo.from_msg(camera_bag.camera_info_msg(ts, 0.0, f"cam_{s}", kitti_4.calibration, s == "r",
+                                                                    d=camera_bag.PLUMB_BOB_D)) for s in "lr")
     camera, rectifier = stereo_camera(left, right, "/l/camera_info", "/r/camera_info")
     assert rectifier is not None and camera == kitti_4.calibration  # raw: rectified by the reader
     bad_p = right.P.copy()

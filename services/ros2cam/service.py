@@ -25,16 +25,14 @@ import asyncio
 import time
 from collections import deque
 
-import zenoh
-
 from services.ros2cam.pairing import HISTORY, LEFT, RIGHT, StereoPairer
-from shared import keys
 from shared.camera import StereoCamera
 from shared.camera_source import (
     FINISHERS,
     finish_sequence,
     progress,
     send_frame,
+    source_publishes,
     wait_for_services,
     wanted_services,
 )
@@ -47,7 +45,7 @@ from shared.ros2_wire import (
     parse_attachment,
     subscription_token,
 )
-from shared.runtime import Publish, ServiceConfigError, ServiceContext, ServiceSpec, run_service
+from shared.runtime import ServiceConfigError, ServiceContext, ServiceSpec, run_service
 from shared.sources.rectify import StereoRectifier
 from shared.sources.ros_image import (
     COMPRESSED_TYPE,
@@ -211,7 +209,7 @@ class Ros2Camera:
             self.report(topic, str(exc))
             self.infos.clear()
             return
-        self.ctx.send(keys.CAMERA_CALIBRATION, self.calibration.to_message(self.args.sequence))
+        self.ctx.send(self.ctx.keys.camera_calibration, self.calibration.to_message(self.args.sequence))
         self.ctx.log.info("calibration from camera_info", extra=fields(
             width=self.calibration.width, height=self.calibration.height, fx=round(self.calibration.fx, 2),
             baseline=round(self.calibration.baseline, 4), rectify=self.rectifier is not None))
@@ -224,7 +222,7 @@ class Ros2Camera:
         if fix is None:
             self.ctx.stats.count("gnss_without_fix")
             return
-        self.ctx.send(keys.CAMERA_GNSS, GnssFix(self.args.sequence, *fix))
+        self.ctx.send(self.ctx.keys.camera_gnss, GnssFix(self.args.sequence, *fix))
         self.ctx.stats.count("gnss_sent")
 
     def on_image(self, side: int, topic: str, msg) -> None:
@@ -280,10 +278,10 @@ def build(ctx: ServiceContext) -> ServiceSpec:
 
     async def main() -> int:
         wanted = wanted_services(args.wait_for)
-        if wanted and not await wait_for_services(ctx.bus, wanted, args.wait_timeout, ctx.log):
+        if wanted and not await wait_for_services(ctx.bus, wanted, args.wait_timeout, ctx.log, ctx.keys):
             return 1
         finishers = [name for name in FINISHERS if name in wanted]
-        before = {name: await progress(ctx.bus, name) for name in finishers}
+        before = {name: await progress(ctx.bus, name, ctx.keys) for name in finishers}
         camera.declare()
         ctx.log.info(f"ROS 2 node {args.namespace.rstrip('/')}/{args.node} (domain {args.domain}) listening",
                      extra=fields(left=args.left_topic, right=args.right_topic))
@@ -292,16 +290,15 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         if camera.sent:
             end = EndOfSequence(args.sequence, camera.sent, camera.sent - 1)
             if ctx.stop.is_set():
-                ctx.send(keys.CAMERA_END, end)  # stopped: say so, do not linger
+                ctx.send(ctx.keys.camera_end, end)  # stopped: say so, do not linger
             else:
                 await finish_sequence(ctx, end, finishers, before, args.finish_timeout)
         ctx.log.info("camera done", extra=fields(frames=camera.sent, unmatched=camera.pairer.unmatched))
         return 0
 
     return ServiceSpec(
-        publishes={keys.CAMERA_STEREO: Publish(zenoh.Priority.DATA, drop_when_congested=True),
-                   keys.CAMERA_END: Publish(), keys.CAMERA_CALIBRATION: Publish(), keys.CAMERA_GNSS: Publish()},
-        answers={keys.CAMERA_CALIBRATION: answer_calibration}, main=main,
+        publishes=source_publishes(ctx.keys),
+        answers={ctx.keys.camera_calibration: answer_calibration}, main=main,
         stats=lambda: {"sequence": args.sequence, "frames": camera.sent, "unmatched": camera.pairer.unmatched,
                        "dropped_in_inbox": sum(inbox.dropped for inbox in camera.inboxes),
                        "calibrated": camera.calibration is not None, "admin_space": ADMIN_SPACE})

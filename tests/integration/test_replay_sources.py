@@ -67,8 +67,8 @@ def test_replay_of_the_kitti_raw_street_sends_its_gnss_fixes(make_stack, endpoin
 
 def test_replay_of_a_ros2_bag_sends_its_frames_and_navsat_fixes(make_stack, endpoint, tmp_path) -> None:
     pytest.importorskip("rosbags", reason="rosbags is the optional extra '.[ros2]'")
+    from mopp.camera_bag import write_bag
     from shared.sources.kitti import KittiSource
-    from tests.rosbag_maker import write_bag
 
     kitti = KittiSource.open(require_shared("data", "kitti-raw-0926", "sequences", "r0926"), 0, 5)
     bag = write_bag(tmp_path / "drive", kitti, 5, raw=True, gnss=True)

@@ -27,45 +27,19 @@ from tests.conftest import require_shared
 
 rosbags = pytest.importorskip("rosbags", reason="rosbags is the optional extra '.[ros2]'")
 
+from mopp import camera_bag  # noqa: E402
+from mopp.ros2_camera_driver import STEREO_TOPICS, Driver  # noqa: E402
 from shared import ros2_wire  # noqa: E402 - after the skip
-from tests import rosbag_maker  # noqa: E402
 
 pytestmark = pytest.mark.integration
 
 FRAMES = 8
 BROKEN_LEFT = {3: "corrupt", 5: "wrong size"}  # frames whose left image is bad: those pairs cannot form
-TOPICS = {"left": "/stereo/left/image_raw", "right": "/stereo/right/image_raw",
-          "left_info": "/stereo/left/camera_info", "right_info": "/stereo/right/camera_info", "gnss": "/gps/fix"}
-TYPES = {"left": "sensor_msgs/msg/Image", "right": "sensor_msgs/msg/Image", "left_info": "sensor_msgs/msg/CameraInfo",
-         "right_info": "sensor_msgs/msg/CameraInfo", "gnss": "sensor_msgs/msg/NavSatFix"}
-
-
-class Driver:
-    """A ROS 2 camera node as rmw_zenoh writes one: node + publisher tokens, CDR payloads, attachments."""
-
-    def __init__(self, bus) -> None:
-        self.bus, self.store = bus, rosbag_maker.store()
-        zid = str(bus.session.info.zid())
-        bus.declare_alive(ros2_wire.node_token(0, zid, 0, "/", "stereo_driver"))
-        self.publishers = {}
-        for entity, (name, topic) in enumerate(TOPICS.items(), start=1):
-            msgtype = TYPES[name]
-            type_hash = self.store.hash_rihs01(msgtype)
-            token = ros2_wire.publisher_token(0, zid, 0, entity, "/", "stereo_driver", topic, msgtype, type_hash)
-            bus.declare_alive(token)
-            key = ros2_wire.topic_key(0, topic, msgtype, type_hash)
-            self.publishers[name] = [bus.publisher(key), msgtype, ros2_wire.gid_of(token), 0, key]
-
-    def put(self, name: str, message=None, raw: bytes | None = None) -> None:
-        entry = self.publishers[name]
-        publisher, msgtype, gid, sequence, _ = entry
-        entry[3] = sequence = sequence + 1
-        payload = raw if raw is not None else bytes(self.store.serialize_cdr(message, msgtype))
-        publisher.put(payload, attachment=ros2_wire.attachment(sequence, time.time_ns(), gid))
+TOPICS = STEREO_TOPICS
 
 
 async def drive(bus, source: KittiSource, process) -> dict:
-    ts = rosbag_maker.store()
+    ts = camera_bag.store()
     frames, calibrations, ends, fixes = (bus.subscribe(k) for k in (keys.CAMERA_STEREO, keys.CAMERA_CALIBRATION,
                                                                       keys.CAMERA_END, keys.CAMERA_GNSS))
     driver = Driver(bus)
@@ -78,15 +52,15 @@ async def drive(bus, source: KittiSource, process) -> dict:
         stamp = 1.7e9 + float(source.timestamps[i])
         left, right = source.read(i)
         for side, image in (("left", left), ("right", right)):
-            info = rosbag_maker.camera_info_msg(ts, stamp, f"camera_{side}", source.calibration, side == "right")
+            info = camera_bag.camera_info_msg(ts, stamp, f"camera_{side}", source.calibration, side == "right")
             driver.put(f"{side}_info", info)
             if side == "left" and BROKEN_LEFT.get(i) == "corrupt":
                 driver.put(side, raw=b"\x00\x01\x00\x00garbage")
                 continue
             if side == "left" and BROKEN_LEFT.get(i) == "wrong size":
                 image = image[:200, :600]
-            driver.put(side, rosbag_maker.image_msg(ts, stamp, f"camera_{side}", image))
-        driver.put("gnss", rosbag_maker.navsat_msg(ts, stamp, 49.0 + 1e-5 * i, 8.4, 112.0))
+            driver.put(side, camera_bag.image_msg(ts, stamp, f"camera_{side}", image))
+        driver.put("gnss", camera_bag.navsat_msg(ts, stamp, 49.0 + 1e-5 * i, 8.4, 112.0))
         await asyncio.sleep(0.1)
     end = await asyncio.wait_for(ends.get(), 30)
     got = {"tokens": tokens, "end": decode(EndOfSequence, end.payload), "frames": [], "calibration": [], "gnss": []}
@@ -96,7 +70,7 @@ async def drive(bus, source: KittiSource, process) -> dict:
         got["frames"].append(decode(StereoFrame, (await frames.get()).payload))
     while calibrations.pending():
         got["calibration"].append(decode(Calibration, (await calibrations.get()).payload))
-    got["keys"] = [entry[4] for entry in driver.publishers.values()]
+    got["keys"] = [driver.key(name) for name in TOPICS]
     return got
 
 
@@ -117,7 +91,7 @@ def test_the_live_ros2_camera_source_over_rmw_zenoh(make_stack, endpoint) -> Non
     assert process.returncode == 0 and "Traceback" not in err, err
     node = [t for t in got["tokens"] if t.endswith("/NN/%/%/mopp_camera")]
     assert len(node) == 1
-    image_hash = rosbag_maker.store().hash_rihs01("sensor_msgs/msg/Image")
+    image_hash = camera_bag.store().hash_rihs01("sensor_msgs/msg/Image")
     assert re.fullmatch(r"RIHS01_[0-9a-f]{64}", image_hash)
     subscriptions = {t.split("/")[9]: t for t in got["tokens"] if "/MS/" in t and "/mopp_camera/" in t}
     assert set(subscriptions) == {mangled.replace("/", "%") for mangled in TOPICS.values()}
