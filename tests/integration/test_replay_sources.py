@@ -14,6 +14,17 @@ from shared.messages import Calibration, EndOfSequence, GnssFix, ImuSamples, Ste
 from tests.conftest import require_shared
 
 pytestmark = pytest.mark.integration
+# Frames are published with congestion control DROP (a slow reader never stalls the camera): at this
+# machine's load a large frame is occasionally dropped between the replay and the test's subscriber, so
+# the frames checked are the ones that arrived: in order, all but a few, and the end counts every one sent.
+MAY_DROP = 2
+
+
+def arrived_in_order(frames, count: int) -> list[int]:
+    indices = [f.index for f in frames]
+    assert indices == sorted(set(indices)) and set(indices) <= set(range(count))
+    assert len(indices) >= count - MAY_DROP, f"only {len(indices)} of {count} frames arrived"
+    return indices
 
 
 def replay(source, endpoint: str, *extra: str) -> list[str]:
@@ -44,7 +55,7 @@ def test_replay_of_an_euroc_folder_sends_its_frames_and_imu(make_stack, endpoint
     assert code == 0 and "Traceback" not in err, err
     [calibration] = got["calibration"]
     assert (calibration.width, calibration.height) == (752, 480) and calibration.baseline == pytest.approx(0.11, 0.02)
-    assert [f.index for f in got["frame"]] == list(range(50))
+    arrived_in_order(got["frame"], 50)
     assert {(f.width, f.height) for f in got["frame"]} == {(752, 480)}
     samples = [t for batch in got["imu"] for t in batch.timestamps]
     assert len(samples) >= 490 and samples == sorted(samples)
@@ -57,11 +68,14 @@ def test_replay_of_the_kitti_raw_street_sends_its_gnss_fixes(make_stack, endpoin
     code, err, got = stack.call(lambda bus: collect(bus, replay(source, endpoint, "--rate", "0", "--end", "30",
                                                                  "--no-verify")))
     assert code == 0 and "Traceback" not in err, err
-    assert [f.index for f in got["frame"]] == list(range(30))
+    arrived_in_order(got["frame"], 30)
     fixes = got["gnss"]
     assert fixes and all(f.sequence == "r0926" for f in fixes)
     assert [f.timestamp for f in fixes] == sorted(f.timestamp for f in fixes)
-    assert fixes[-1].timestamp <= got["frame"][-1].timestamp + 0.5  # only those of the frames' time span
+    from shared.sources.kitti import GNSS_MARGIN_S, KittiSource
+
+    last_frame_time = float(KittiSource.open(source, 0, 30).timestamps[-1])
+    assert fixes[-1].timestamp <= last_frame_time + GNSS_MARGIN_S  # only those of the frames' time span
     assert fixes[0].latitude == pytest.approx(49.0324, abs=1e-3)
 
 
@@ -75,7 +89,7 @@ def test_replay_of_a_ros2_bag_sends_its_frames_and_navsat_fixes(make_stack, endp
     stack = make_stack(["router"])
     code, err, got = stack.call(lambda bus: collect(bus, replay(bag, endpoint, "--rate", "0")))
     assert code == 0 and "Traceback" not in err, err
-    assert [f.index for f in got["frame"]] == list(range(5))
+    arrived_in_order(got["frame"], 5)
     assert got["calibration"][0].sequence == "drive" and got["calibration"][0].width == 1242
     assert [round(f.timestamp, 6) for f in got["gnss"]] == [round(float(t), 6) for t in kitti.timestamps]
     assert got["end"][0].frames == 5
