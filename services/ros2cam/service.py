@@ -73,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gnss-topic", help="a sensor_msgs/NavSatFix topic, published as GNSS fixes (default none)")
     parser.add_argument("--domain", type=int, default=0, help="ROS_DOMAIN_ID (default 0)")
     parser.add_argument("--node", default="mopp_camera", help="ROS 2 node name (default %(default)s)")
-    parser.add_argument("--namespace", default="/", help="ROS 2 node namespace (default /)")
+    parser.add_argument("--node-namespace", default="/", help="ROS 2 node namespace (default /)")
     parser.add_argument("--sequence", default="ros2", help="the sequence name on MOPP's bus (default %(default)s)")
     parser.add_argument("--frames", type=int, default=0, help="end the sequence after N pairs (0: never)")
     parser.add_argument("--idle-end", type=float, default=0.0,
@@ -148,10 +148,10 @@ class Ros2Camera:
         """The node's token and one subscription token per topic, then the four subscriptions."""
         bus, args = self.ctx.bus, self.args
         zid = str(bus.session.info.zid())
-        bus.declare_alive(node_token(args.domain, zid, 0, args.namespace, args.node))
+        bus.declare_alive(node_token(args.domain, zid, 0, args.node_namespace, args.node))
         for entity_id, ((kind, side), topic) in enumerate(self.topics.items(), start=1):
             msgtype = self.msgtype(kind)
-            bus.declare_alive(subscription_token(args.domain, zid, 0, entity_id, args.namespace, args.node, topic,
+            bus.declare_alive(subscription_token(args.domain, zid, 0, entity_id, args.node_namespace, args.node, topic,
                                                  msgtype, self.store.hash_rihs01(msgtype)))
             self.ctx.spawn(self.pump(kind, side, topic), f"ros2 {topic}")
 
@@ -283,7 +283,7 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         finishers = [name for name in FINISHERS if name in wanted]
         before = {name: await progress(ctx.bus, name, ctx.keys) for name in finishers}
         camera.declare()
-        ctx.log.info(f"ROS 2 node {args.namespace.rstrip('/')}/{args.node} (domain {args.domain}) listening",
+        ctx.log.info(f"ROS 2 node {args.node_namespace.rstrip('/')}/{args.node} (domain {args.domain}) listening",
                      extra=fields(left=args.left_topic, right=args.right_topic))
         await camera.until_done()
         camera.done.set()
