@@ -64,8 +64,12 @@ def run_bench(tree: Path, repeat: int, out: Path, extra: list[str]) -> dict:
 # forces the other two variants (the same kernels serve float distances and all-paths mode).
 VARIANT_SCRIPT = """
 import json, statistics, sys, time
-from services.planner.search import compiled as pareto_core
-from services.planner.search.costgraph import read_edges_csv
+try:  # the planner's search package, or the flat layout of trees from before the split
+    from services.planner.search import compiled as pareto_core
+    from services.planner.search.costgraph import read_edges_csv
+except ImportError:
+    from services.planner import pareto_core
+    from services.planner.costgraph import read_edges_csv
 pareto_core.warm_up()
 out = {}
 for instance, s, t in QUERIES:

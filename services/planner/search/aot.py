@@ -25,7 +25,6 @@ import importlib.machinery
 import importlib.util
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -139,6 +138,8 @@ def ensure_built(directory: Path | None = None) -> str:
 
 def _start_build(directory: Path) -> int:
     """Run the build detached (own session, output in the log) so this process neither waits nor kills it."""
+    import subprocess  # here: loading a build, the common case, needs no subprocess machinery
+
     root = str(_HERE.parents[2])  # the folder holding the services package: the child imports these sources
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
     with open(directory / LOG, "wb") as log:

@@ -21,7 +21,6 @@ Loading a build is memoised (a loaded extension cannot be unloaded anyway); noth
 from __future__ import annotations
 
 import functools
-import logging
 import os
 from types import ModuleType, SimpleNamespace
 from typing import TypeAlias
@@ -32,7 +31,7 @@ __all__ = ["ENVIRONMENT", "Kernels", "ahead_of_time", "default", "describe", "ji
 Kernels: TypeAlias = ModuleType | SimpleNamespace
 ENVIRONMENT = "MOPP_KERNELS"
 
-_log = logging.getLogger("mopp.planner")
+LOGGER = "mopp.planner"
 
 
 @functools.cache
@@ -59,9 +58,11 @@ def default() -> Kernels:
     built = ahead_of_time()
     if built is not None:
         return built
+    import logging  # here: only the fallback logs, and a one-shot command should not pay for logging
+
     from services.planner.search import aot
 
-    _log.warning("planner kernels: %s; using the numba JIT kernels", aot.ensure_built())
+    logging.getLogger(LOGGER).warning("planner kernels: %s; using the numba JIT kernels", aot.ensure_built())
     return jit()
 
 
