@@ -27,7 +27,8 @@ import tempfile
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-SHARED = REPO_ROOT.parent / "shared"  # the old tree lives in a temporary folder: point it at the data
+# The old tree lives in a temporary folder: point it at the data (MOPP_SHARED, else beside the checkout).
+SHARED = Path(os.environ.get("MOPP_SHARED") or REPO_ROOT.parent / "shared")
 
 
 def export_commit(commit: str | None, into: Path, name: str) -> Path:
