@@ -15,6 +15,8 @@ turns run after run, so load on the shared machine hits them alike:
   ahead-of-time build from the cache (built here first, untimed, if it is not there yet: a user's first
   run starts that build and later runs use it).
 - ``mopp pareto, JIT``: the same with ``MOPP_KERNELS=jit`` (numba kernels from numba's disk cache).
+- the floor: ``python -c 'import numpy'``, what any process that searches with numpy arrays pays first;
+  its ratio to the bar says how far below it a numpy-based ``mopp pareto`` can go.
 
 Every variant's Pareto-set size is checked against the others. Wall time and CPU time (user + system)
 per process, medians of ``--runs``. Writes ``bench/results/pareto-vs-ltmoa-<date>.md``.
@@ -113,9 +115,12 @@ def main(argv: list[str] | None = None) -> int:
                         for a in PEER_ALGORITHMS}
             variants["mopp pareto"] = (pareto, here)
             variants["mopp pareto, JIT"] = (pareto, dict(here, MOPP_KERNELS="jit"))
+            variants["floor: python -c 'import numpy'"] = ([python, "-c", "import numpy"], here)
             sizes = {}
             for name, (command, env) in variants.items():  # warm the page cache and numba's cache (untimed)
                 _, _, stdout = timed(command, env)
+                if name.startswith("floor"):
+                    continue
                 sizes[name] = len(json.loads(stdout)["paths"]) if "mopp" in name else peer_size(
                     folder / f"{name.split('(')[1][:-1]}.out")
             if len(set(sizes.values())) != 1:
@@ -148,17 +153,19 @@ def report(args: argparse.Namespace, rows: list, build: str) -> str:
              "per query; ratio = mopp pareto / bar (wall, and CPU). mopp pareto ran the ahead-of-time "
              f"kernels from the cache ({build}).",
              "",
-             "| query | Pareto size | " + " | ".join(rows[0][4]) + " | ratio wall | ratio CPU | JIT ratio wall |",
-             "|---|---|" + "---|" * (len(rows[0][4]) + 3)]
+             "| query | Pareto size | " + " | ".join(rows[0][4]) + " | ratio wall | ratio CPU | JIT ratio wall "
+             "| floor ratio CPU |",
+             "|---|---|" + "---|" * (len(rows[0][4]) + 4)]
     for instance, start, goal, size, times in rows:
         cells = [f"{median(v, 0):.3f} / {median(v, 1):.3f}" for v in times.values()]
         peers = [v for name, v in times.items() if name.startswith("LTMOA*")]
         bar_wall = min(median(v, 0) for v in peers)
         bar_cpu = min(median(v, 1) for v in peers)
         ours, jit = times["mopp pareto"], times["mopp pareto, JIT"]
+        floor = times["floor: python -c 'import numpy'"]
         lines.append(f"| {instance} {start}->{goal} | {size} | " + " | ".join(cells)
                      + f" | {median(ours, 0) / bar_wall:.2f} | {median(ours, 1) / bar_cpu:.2f} | "
-                       f"{median(jit, 0) / bar_wall:.2f} |")
+                       f"{median(jit, 0) / bar_wall:.2f} | {median(floor, 1) / bar_cpu:.2f} |")
     return "\n".join(lines) + "\n"
 
 

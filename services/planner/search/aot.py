@@ -6,8 +6,9 @@ generator on the first call, several times what a one-shot ``mopp pareto`` searc
 compiled ahead of time are a plain CPython extension that needs only numpy.
 
 Where: ``$MOPP_CACHE_DIR`` (default ``$XDG_CACHE_HOME/mopp``, else ``~/.cache/mopp``), in
-``planner-kernels/<stamp>/``. The stamp hashes the kernel sources and the Python, numpy and numba versions
-the build depends on, so a change to any of them makes a new folder, and a stale build is never loaded.
+``planner-kernels/<stamp>/``. The stamp hashes the kernel sources, the Python, numpy and numba versions and
+the CPU model the build is compiled for, so a change to any of them makes a new folder, and a stale build is
+never loaded.
 
 When: on first use. :func:`ensure_built` starts ``python -m services.planner.search.aot_build`` in the
 background (its own session, its output in ``build.log`` beside the build); the process that asked runs on
@@ -25,6 +26,7 @@ import importlib.machinery
 import importlib.util
 import json
 import os
+import platform
 import sys
 import time
 from pathlib import Path
@@ -43,11 +45,11 @@ _STALE_LOCK_S = 30 * 60  # a build takes about a minute; a lock this old belongs
 
 
 def stamp() -> str:
-    """Hash of what the build depends on: the kernel sources and the Python, numpy and numba versions."""
+    """Hash of what the build depends on: the kernel sources, the Python, numpy and numba versions, the CPU."""
     digest = hashlib.sha256()
     for name in _SOURCES:
         digest.update((_HERE / name).read_bytes())
-    digest.update(f"{sys.version}|{np.__version__}|{_numba_version()}".encode())
+    digest.update(f"{sys.version}|{np.__version__}|{_numba_version()}|{_cpu()}".encode())
     return digest.hexdigest()[:16]
 
 
@@ -60,6 +62,17 @@ def _numba_version() -> str:
         return hashlib.sha256((Path(spec.origin).parent / "_version.py").read_bytes()).hexdigest()
     except OSError:
         return "unknown"
+
+
+def _cpu() -> str:
+    """This machine's CPU model and instruction-set flags (the build is compiled for them), read cheaply."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as info:
+            head = info.read(8192)
+    except OSError:
+        return f"{platform.machine()}|{platform.processor()}"
+    wanted = ("model name", "flags", "cpu family", "model\t")
+    return "|".join(line for line in head.splitlines() if line.startswith(wanted))
 
 
 def cache_root() -> Path:

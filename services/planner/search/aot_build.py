@@ -41,6 +41,10 @@ def build(out_dir: Path) -> Path:
 
     warm_up(kernels)  # compiles (or loads) every signature the searches use
     cc = CC(aot.MODULE)
+    # This machine's CPU model, as the JIT compiles for (pycc's default is the generic x86-64 model,
+    # without AVX2: about 10 % slower searches). The stamp includes the CPU, so the build is never loaded
+    # on another model (a home folder shared between machines).
+    cc.target_cpu = "host"
     cc.output_dir = str(out_dir)
     cc.verbose = False
     index: dict[str, list[tuple[str, list[str | None]]]] = {}
