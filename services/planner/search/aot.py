@@ -21,14 +21,13 @@ This module imports nothing of the kernels or of numba: loading must stay cheap.
 
 from __future__ import annotations
 
-import hashlib
 import importlib.machinery
 import importlib.util
 import json
 import os
-import platform
 import sys
 import time
+import zlib
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -45,12 +44,14 @@ _STALE_LOCK_S = 30 * 60  # a build takes about a minute; a lock this old belongs
 
 
 def stamp() -> str:
-    """Hash of what the build depends on: the kernel sources, the Python, numpy and numba versions, the CPU."""
-    digest = hashlib.sha256()
-    for name in _SOURCES:
-        digest.update((_HERE / name).read_bytes())
-    digest.update(f"{sys.version}|{np.__version__}|{_numba_version()}|{_cpu()}".encode())
-    return digest.hexdigest()[:16]
+    """Hash of what the build depends on: the kernel sources, the Python, numpy and numba versions, the CPU.
+
+    CRC-32 and Adler-32 (64 bits together) from zlib, not hashlib: importing hashlib loads OpenSSL, a
+    noticeable part of a one-shot command's start, and a cache key needs no cryptographic strength.
+    """
+    material = b"".join((_HERE / name).read_bytes() for name in _SOURCES)
+    material += f"|{sys.version}|{np.__version__}|{_numba_version()}|{_cpu()}".encode()
+    return f"{zlib.crc32(material):08x}{zlib.adler32(material):08x}"
 
 
 def _numba_version() -> str:
@@ -59,7 +60,7 @@ def _numba_version() -> str:
     if spec is None or spec.origin is None:
         return "none"
     try:
-        return hashlib.sha256((Path(spec.origin).parent / "_version.py").read_bytes()).hexdigest()
+        return (Path(spec.origin).parent / "_version.py").read_text(encoding="utf-8", errors="replace")
     except OSError:
         return "unknown"
 
@@ -70,6 +71,8 @@ def _cpu() -> str:
         with open("/proc/cpuinfo", encoding="ascii", errors="replace") as info:
             head = info.read(8192)
     except OSError:
+        import platform  # elsewhere than Linux
+
         return f"{platform.machine()}|{platform.processor()}"
     wanted = ("model name", "flags", "cpu family", "model\t")
     return "|".join(line for line in head.splitlines() if line.startswith(wanted))
@@ -111,14 +114,20 @@ def load(directory: Path | None = None) -> SimpleNamespace | None:
 
 
 def _by_array_dtypes(table: list[tuple[tuple[str | None, ...], object]]):  # noqa: ANN202 - a kernel
-    """One callable over several exported signatures, picked by the dtypes of the array arguments."""
+    """One callable over several exported signatures, picked by the dtypes of the array arguments.
+
+    Only the arguments whose dtype tells the signatures apart are looked at (for the staircase kernel: the
+    type of objective 1), so the choice costs next to nothing per call.
+    """
+    telling = [i for i in range(len(table[0][0])) if len({types[i] for types, _ in table}) > 1]
+    by_dtypes = {tuple(types[i] for i in telling): function for types, function in table}
 
     def call(*args: object) -> object:
-        dtypes = tuple(str(a.dtype) if hasattr(a, "dtype") and hasattr(a, "shape") else None for a in args)
-        for types, function in table:
-            if all(t is None or t == d for t, d in zip(types, dtypes, strict=True)):
-                return function(*args)
-        raise TypeError(f"no ahead-of-time signature for argument dtypes {dtypes}")
+        key = tuple(str(getattr(args[i], "dtype", None)) for i in telling)
+        function = by_dtypes.get(key)
+        if function is None:
+            raise TypeError(f"no ahead-of-time signature for argument dtypes {key} at positions {telling}")
+        return function(*args)
 
     return call
 
