@@ -12,8 +12,11 @@ says so, everyone else gets :func:`default`.
   cache. They release the GIL, which is why the long-lived planner service asks for them explicitly: it
   runs searches in a worker thread and pays numba's start-up once.
 * :func:`default`: the ahead-of-time build when a fresh one is in the cache; otherwise the JIT, with one
-  log line, after starting the build in the background so the next process has it.
-  ``MOPP_KERNELS=jit`` forces the JIT (comparisons, or to never build).
+  log line, after starting the build in the background so the next process has it. A process that has
+  loaded numba already (a service, a benchmark, the tests) gets the JIT kernels: for it they start at no
+  extra cost, release the GIL, and a kernel call is about 30 us cheaper (the extension's argument
+  conversion), which is 10-30 % of a sub-millisecond search. ``MOPP_KERNELS=jit`` forces the JIT
+  (comparisons, or to never build).
 
 Loading a build is memoised (a loaded extension cannot be unloaded anyway); nothing else is global.
 """
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
 from types import ModuleType, SimpleNamespace
 from typing import TypeAlias
 
@@ -50,11 +54,17 @@ def ahead_of_time() -> SimpleNamespace | None:
     return aot.load()
 
 
-@functools.cache
 def default() -> Kernels:
-    """The ahead-of-time kernels when built, else the JIT ones (and the build is started for next time)."""
-    if os.environ.get(ENVIRONMENT, "").lower() == "jit":
+    """The ahead-of-time kernels when built, else the JIT ones (and the build is started for next time);
+    the JIT ones in a process that has loaded numba already, or with ``MOPP_KERNELS=jit``."""
+    if "numba" in sys.modules or os.environ.get(ENVIRONMENT, "").lower() == "jit":
         return jit()
+    return _built_or_jit()
+
+
+@functools.cache
+def _built_or_jit() -> Kernels:
+    """The ahead-of-time build, or (once per process: one log line) the JIT while the build is started."""
     built = ahead_of_time()
     if built is not None:
         return built
