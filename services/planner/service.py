@@ -1,7 +1,7 @@
 """The planner service: keeps the map from SLAM and detector messages and answers plans.
 
-Wiring only: the state is services/planner/map/state.py, the map graph.py, requests/replies requests.py,
-the search pareto.py. Subscribes to keyframes, loops, optimised poses and edge counts; catches up from
+Wiring only: the state is services/planner/map/state.py, the map map/graph.py, requests/replies requests.py,
+the search search/pareto.py. Subscribes to keyframes, loops, optimised poses and edge counts; catches up from
 ``mopp/slam/graph`` and ``mopp/detector/counts`` at start and when SLAM, the detector or the router
 return. Answers ``mopp/plan`` (JSON Pareto set, ``reply_err`` for bad requests) and ``mopp/graph``.
 """
