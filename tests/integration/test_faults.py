@@ -29,7 +29,7 @@ frames are reported; the planner answers a plan at the end; the supervisor logge
 **At camera rate** (``test_kill_each_service_at_camera_rate_on_a_long_drive``): the built-in ``long``
 synthetic drive (640 frames, 64 s; rendered by ``mopp synth``, never skipped) at 1.0x, the planner, the
 detector, SLAM and the router each killed once at a set share of the drive. "Provably unseen" comes from
-each service's own frame record (``frames_seen`` and its journal, shared/runtime.py ``FrameRecord``), not
+each service's own frame record (``frames_seen`` and its journal, shared/runtime/frame_journal.py ``FrameRecord``), not
 from timing; the summary (faults-camera-rate-summary.json, also printed) lists those frames per service
 and run. Exact: SLAM's keyframes before the first frame one SLAM processed and the other did not; the
 counts of every edge over whose frames (and the tracker's memory before them) both detectors processed
@@ -60,15 +60,15 @@ from pathlib import Path
 
 import pytest
 
-from mopp.cli import plan_selector
+from mopp.supervisor import Supervisor
 from services.planner.map.graph import cost_graph_from_json
 from services.planner.search.pareto import pareto_paths
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
 from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, SlamStatus, decode
+from shared.plan import plan_selector
 from shared.runtime import read_frame_journal, to_intervals
-from shared.supervisor import Supervisor
 from tests.conftest import free_port, require_shared
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -259,15 +259,15 @@ async def run_replay(stack: SupervisedStack, clip: Clip, faults: list[str]) -> d
         record["done_s"] = round(time.monotonic() - started, 2)
         nodes = record["graph"]["nodes"]
         first_chain = chain_from(record["keyframes"], 0)
-        selector = plan_selector(str(nodes[0]["id"]), str(first_chain[-1]), layer="keyframes")
+        selector = plan_selector(keys.PLAN, {"start": nodes[0]["id"], "goal": first_chain[-1], "layer": "keyframes"})
         reply = (await bus.get(selector, timeout=30))[0]
         assert reply.ok, reply.text()
         record["plan"] = reply.json()
         if clip.kill_at is not None:  # plans from the first keyframe to every third one, to compare the runs
             record["plans"] = {}
             for goal in first_chain[3::3]:
-                answer = (await bus.get(plan_selector(str(nodes[0]["id"]), str(goal), layer="keyframes"),
-                                        timeout=30))[0]
+                request = {"start": nodes[0]["id"], "goal": goal, "layer": "keyframes"}
+                answer = (await bus.get(plan_selector(keys.PLAN, request), timeout=30))[0]
                 assert answer.ok, answer.text()
                 record["plans"][goal] = answer.json()
         record["statuses"] = list(statuses)
@@ -296,7 +296,7 @@ def run_stack(tmp_path: Path, name: str, clip: Clip, faults: list[str]) -> tuple
     try:
         record = asyncio.run(run_replay(stack, clip, faults))
         # What each service processed over all its processes: the journals under the state directory
-        # survive kill -9 (shared/runtime.py FrameRecord); without one, the one process's own stats.
+        # survive kill -9 (shared/runtime/frame_journal.py FrameRecord); without one, the one process's own stats.
         record["seen"] = {service: (read_frame_journal(state_dir / f"{service}.frames").get(clip.sequence, set())
                                     if state_dir else record["seen_now"][service]) for service in ("slam", "detector")}
         return record, list(stack.supervisor.events)
