@@ -2,19 +2,21 @@
 
 The front door: :class:`MapGraph` (keyframes and the edges between them, with one cost per objective),
 its settings, and the objectives (:mod:`services.planner.map.objectives`, where a new one is declared).
+Front-door names are imported on first use.
 """
 
-from services.planner.map.graph import GraphSettings, MapEdge, MapGraph, MapKeyframe, UnknownObjectiveError
-from services.planner.map.objectives import DISTANCE, EdgeFacts, Objective, objectives_for
+from shared.lazy_exports import lazy_exports
 
-__all__ = [
-    "DISTANCE",
-    "EdgeFacts",
-    "GraphSettings",
-    "MapEdge",
-    "MapGraph",
-    "MapKeyframe",
-    "Objective",
-    "UnknownObjectiveError",
-    "objectives_for",
-]
+_EXPORTS = {
+    "GraphSettings": "services.planner.map.graph",
+    "MapEdge": "services.planner.map.graph",
+    "MapGraph": "services.planner.map.graph",
+    "MapKeyframe": "services.planner.map.graph",
+    "UnknownObjectiveError": "services.planner.map.graph",
+    "DISTANCE": "services.planner.map.objectives",
+    "EdgeFacts": "services.planner.map.objectives",
+    "Objective": "services.planner.map.objectives",
+    "objectives_for": "services.planner.map.objectives",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

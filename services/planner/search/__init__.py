@@ -3,7 +3,7 @@
 The front door: build a :class:`CostGraph` (``from_edges``, ``from_arrays`` or
 :func:`read_edge_file`), call :func:`pareto_paths`, read the :class:`ParetoResult`. Which compiled
 kernels run is the ``kernels=`` argument (:mod:`services.planner.search.kernelset`). The method and its
-measurements: ``docs/planner-search.md``.
+measurements: ``docs/planner-search.md``. Front-door names are imported on first use.
 
 >>> from services.planner.search import CostGraph, pareto_paths
 >>> graph = CostGraph.from_edges([(1, 2, (1, 5)), (2, 3, (1, 5)), (1, 3, (4, 0))], 2)
@@ -11,19 +11,19 @@ measurements: ``docs/planner-search.md``.
 [(2.0, 10.0), (4.0, 0.0)]
 """
 
-from services.planner.search.costgraph import CostGraph, EdgeFile, EdgeFileError, read_edge_file
-from services.planner.search.pareto import BACKENDS, pareto_paths
-from services.planner.search.result import UNREACHABLE, ParetoPath, ParetoResult, UnknownNodeError
+from shared.lazy_exports import lazy_exports
 
-__all__ = [
-    "BACKENDS",
-    "UNREACHABLE",
-    "CostGraph",
-    "EdgeFile",
-    "EdgeFileError",
-    "ParetoPath",
-    "ParetoResult",
-    "UnknownNodeError",
-    "pareto_paths",
-    "read_edge_file",
-]
+_EXPORTS = {
+    "CostGraph": "services.planner.search.costgraph",
+    "EdgeFile": "services.planner.search.costgraph",
+    "EdgeFileError": "services.planner.search.costgraph",
+    "read_edge_file": "services.planner.search.costgraph",
+    "BACKENDS": "services.planner.search.pareto",
+    "pareto_paths": "services.planner.search.pareto",
+    "UNREACHABLE": "services.planner.search.result",
+    "ParetoPath": "services.planner.search.result",
+    "ParetoResult": "services.planner.search.result",
+    "UnknownNodeError": "services.planner.search.result",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
