@@ -15,14 +15,14 @@ from typing import TypeVar
 
 import zenoh
 
-from shared.bus import Bus, Inbox, Received
+from shared.bus import Bus, Inbox, Received, has_matching
 from shared.keys import DEFAULT, KeySpace
 from shared.log import fields
 from shared.messages import Message, MessageError, decode
 from shared.runtime.calls import call
 from shared.runtime.counters import Stats
 from shared.runtime.frame_journal import FrameRecord
-from shared.runtime.spec import CONTROL, Handler, Listen, Stream
+from shared.runtime.spec import CONTROL, Handler, Listen, Publish, Stream
 
 M = TypeVar("M", bound=Message)
 
@@ -57,8 +57,8 @@ class ServiceContext:
             journal = Path(state_dir) / f"{self.name}.frames" if state_dir else None
             if journal is not None:
                 journal.parent.mkdir(parents=True, exist_ok=True)
-            self._frames = FrameRecord(journal)
-            self.stats_sources.append(lambda: {"frames_seen": self._frames.intervals})
+            frames = self._frames = FrameRecord(journal)
+            self.stats_sources.append(lambda: {"frames_seen": frames.intervals})
         self._frames.add(sequence, index)
 
     def spawn(self, coro: Awaitable, name: str) -> asyncio.Task:
@@ -90,7 +90,7 @@ class ServiceContext:
 
     def has_listeners(self, key: str) -> bool:
         publisher = self.publishers.get(key)
-        return publisher is None or bool(publisher.matching_status.matching)
+        return publisher is None or has_matching(publisher)
 
     async def wait_for_listeners(self, key: str, timeout: float) -> bool:
         """Wait until ``key`` has a subscriber: a new session's first messages can be lost behind a router
@@ -178,6 +178,22 @@ class ServiceContext:
                     self._handling.discard(item.key)
 
         self.spawn(pump(), f"stream {item.key}")
+
+    def declare_publishers(self, publishes: dict[str, Publish]) -> None:
+        """Concrete keys get a declared publisher (matching status, no per-put key resolution); patterns (one
+        key per edge) a priority for plain puts."""
+        self.publishers = {key: self.bus.publisher(key, priority=how.priority,
+                                                   drop_when_congested=how.drop_when_congested)
+                           for key, how in publishes.items() if "*" not in key}
+        self._patterns = [(zenoh.KeyExpr(key), how.priority) for key, how in publishes.items() if "*" in key]
+
+    async def close(self) -> None:
+        """Cancel every task of the service and wait for them; close the frame journal."""
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self._frames is not None:
+            self._frames.close()
 
     def stats_snapshot(self) -> dict:
         snapshot = self.stats.snapshot()
