@@ -11,7 +11,7 @@
 
 The graph comes from ``--graph graph.json`` (as ``mopp demo`` writes it) or, without that flag, from the
 planner's ``mopp/graph`` queryable; ``--plan -`` reads ``mopp plan --json`` from standard input.
-Map metres become longitude/latitude through mopp/geodesy.py (exact WGS84, no dependency).
+Map metres become longitude/latitude through shared/geodesy.py (exact WGS84, no dependency).
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mopp.geodesy import Datum, DatumError, map_to_lonlat
 from shared import keys
 from shared.config import add_bus_arguments, bus_config_from_args
+from shared.geodesy import Datum, DatumError, map_to_lonlat
 from shared.runtime import run_async
 
 PATH_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf",

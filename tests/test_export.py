@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mopp.export import ExportError, graphml_document, main, map_geojson, plan_geojson
-from mopp.geodesy import WGS84_A, WGS84_E2, Datum, DatumError, ecef_to_geodetic, geodetic_to_ecef, map_to_lonlat
+from shared.geodesy import WGS84_A, WGS84_E2, Datum, DatumError, ecef_to_geodetic, geodetic_to_ecef, map_to_lonlat
 
 MUNICH = Datum(48.137, 11.575, 0.0)
 
