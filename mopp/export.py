@@ -1,6 +1,6 @@
 """``mopp export``: the map and plans as standard files GIS and graph tools open.
 
-- ``mopp export geojson --datum LAT,LON[,HEADING] --out map.geojson`` writes the map as an RFC 7946
+- ``mopp export geojson [--datum LAT,LON[,HEADING]] --out map.geojson`` writes the map as an RFC 7946
   FeatureCollection: keyframes (Point, ``layer: keyframe``), edges (LineString, ``layer: edge``, with
   ``kind`` and every cost), vehicles and places where the graph has them. ``--plan plan.json`` writes
   the plan instead: one LineString per Pareto path (``layer: path``, ``rank``, ``cost`` per objective,
@@ -9,7 +9,8 @@
   x, y, z, frame_index; edge attributes kind, counts_known and one per objective), read by networkx,
   Gephi, yEd and igraph.
 
-The graph comes from ``--graph graph.json`` (as ``mopp demo`` writes it) or, without that flag, from the
+Without ``--datum`` the datum is the graph's own ``georeference`` (the planner fits it to the source's GNSS
+fixes, docs/georeference.md); ``--datum`` overrides it. The graph comes from ``--graph graph.json`` (as ``mopp demo`` writes it) or, without that flag, from the
 planner's ``mopp/graph`` queryable; ``--plan -`` reads ``mopp plan --json`` from standard input.
 Map metres become longitude/latitude through shared/geodesy.py (exact WGS84, no dependency).
 """
@@ -149,8 +150,27 @@ def plan_geojson(plan: dict, graph: dict, datum: Datum) -> dict:
 
 def _datum_member(datum: Datum, graph: dict) -> dict:
     # A foreign member (RFC 7946 section 6.1): how these coordinates were made.
+    fitted = graph.get("georeference") if isinstance(graph.get("georeference"), dict) else None
+    source = "gnss" if fitted and graph_datum(graph) == datum else "given"
     return {"datum": {"latitude": datum.latitude, "longitude": datum.longitude, "heading": datum.heading,
-                      "height": datum.height}, "graph_version": graph.get("version")}
+                      "height": datum.height, "source": source,
+                      **({"rms_m": fitted.get("rms_m"), "pairs": fitted.get("pairs")} if source == "gnss" else {})},
+            "graph_version": graph.get("version")}
+
+
+def graph_datum(graph: dict) -> Datum | None:
+    """The datum the planner fitted to GNSS fixes (the graph's ``georeference``), None when it has none."""
+    fitted = graph.get("georeference")
+    if not isinstance(fitted, dict):
+        return None
+    try:
+        datum = Datum(float(fitted["latitude"]), float(fitted["longitude"]), float(fitted.get("heading", 0.0)),
+                      float(fitted.get("height", 0.0)))
+    except (KeyError, TypeError, ValueError):
+        raise ExportError("the graph's georeference is not LAT/LON/HEADING numbers") from None
+    if not (-90 <= datum.latitude <= 90 and -180 <= datum.longitude <= 180) or not np.isfinite(datum.heading):
+        raise ExportError("the graph's georeference lies outside valid coordinates")
+    return datum
 
 
 # --- GraphML ----------------------------------------------------------------------------------
@@ -230,7 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--graph", help="graph JSON file (default: ask the planner's mopp/graph)")
     parser.add_argument("--plan", help="geojson: write this plan (mopp plan --json; '-' = stdin) instead of the map")
     parser.add_argument("--datum", help="geojson: LAT,LON[,HEADING[,HEIGHT]] of the first camera (degrees; "
-                                        "heading clockwise from north)")
+                                        "heading clockwise from north); default: the map's georeference "
+                                        "from GNSS fixes")
     parser.add_argument("--timeout", type=float, default=10.0)
     add_bus_arguments(parser)
     return parser
@@ -239,10 +260,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        if args.format == "geojson" and not args.datum:
-            raise ExportError("geojson needs --datum LAT,LON[,HEADING]: where the first camera stood")
         datum = Datum.parse(args.datum) if args.datum else None
         graph = read_json(args.graph, "graph") if args.graph else run_async(fetch_graph(args))
+        if args.format == "geojson" and datum is None:
+            datum = graph_datum(graph) if isinstance(graph, dict) else None
+            if datum is None:
+                raise ExportError("the map is not georeferenced (no GNSS fixes from the source): give --datum "
+                                  "LAT,LON[,HEADING], where the first camera stood")
         if args.format == "graphml":
             graphml_document(graph).write(args.out, encoding="utf-8", xml_declaration=True)
         else:

@@ -31,7 +31,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from services.planner.costgraph import CostGraph
+from services.planner.gnss import GnssTrack, fit_map_georeference
 from services.planner.place_layer import PlaceLayer
+from shared.georeference import Georeference
+from shared.messages import GnssFix
 
 DEFAULT_CLASSES = ("car", "truck")
 DISTANCE = "distance"
@@ -105,6 +108,8 @@ class MapGraph:
     _edges_cache: tuple[int, list[MapEdge]] | None = field(default=None, repr=False)
     _cost_cache: dict[tuple[int, tuple[str, ...]], CostGraph] = field(default_factory=dict, repr=False)
     _places: PlaceLayer | None = field(default=None, repr=False)
+    gnss: GnssTrack = field(default_factory=GnssTrack)
+    _georeference_cache: tuple[tuple[int, int], Georeference | None] | None = field(default=None, repr=False)
 
     @property
     def places(self) -> PlaceLayer:
@@ -156,6 +161,19 @@ class MapGraph:
             if kf_id in self.keyframes:
                 self.keyframes[kf_id].pose = list(pose)
         return self._bump(True)
+
+    def add_fix(self, fix: GnssFix) -> bool:
+        """Keep a GNSS fix (services/planner/gnss.py thins them); True if kept. The plannable graph is
+        unchanged, so ``version`` is not bumped: the georeference is refitted from ``gnss.revision``."""
+        return self.gnss.add(fix)
+
+    @property
+    def georeference(self) -> Georeference | None:
+        """The map's datum fitted to the GNSS fixes (None without enough of them), cached per change."""
+        stamp = (self.version, self.gnss.revision)
+        if self._georeference_cache is None or self._georeference_cache[0] != stamp:
+            self._georeference_cache = (stamp, fit_map_georeference(self.keyframes.values(), self.gnss))
+        return self._georeference_cache[1]
 
     def _bump(self, changed: bool) -> bool:
         if changed:
@@ -308,6 +326,9 @@ class MapGraph:
                       for kf in sorted(self.keyframes.values(), key=lambda k: k.id)],
             "edges": [{"a": e.a, "b": e.b, "kind": e.kind, "costs": e.costs, "counts_known": e.counts_known}
                       for e in self.edges()],
+            # The map-to-WGS84 datum (docs/georeference.md), None until GNSS fixes span enough of the map.
+            "georeference": georeference.as_json() if (georeference := self.georeference) else None,
+            "gnss": self.gnss.as_json(),
         }
 
     def size(self) -> dict:

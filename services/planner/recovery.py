@@ -14,10 +14,10 @@ import dataclasses
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from shared.messages import EdgeCounts, KeyframeEvent, LoopEvent, Message, MessageError, PosesEvent, decode
+from shared.messages import EdgeCounts, GnssFix, KeyframeEvent, LoopEvent, Message, MessageError, PosesEvent, decode
 
 STORED_KINDS: dict[str, type[Message]] = {"keyframe": KeyframeEvent, "loop": LoopEvent, "poses": PosesEvent,
-                                          "counts": EdgeCounts}
+                                          "counts": EdgeCounts, "gnss": GnssFix}
 
 
 @dataclass

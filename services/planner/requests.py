@@ -5,7 +5,8 @@ Pure functions over the map (no bus): the service calls :func:`parse_plan_reques
 
 Parameters of ``mopp/plan`` (``;`` or ``&`` between them):
 ``start``/``goal`` keyframe ids, or ``start_xy``/``goal_xy`` map positions ``X,Z`` (metres, the first
-camera's x right / z forward) answered with the nearest keyframe; ``objectives`` subset and order
+camera's x right / z forward), or ``start_latlon``/``goal_latlon`` WGS84 ``LAT,LON`` (degrees; needs the
+map's georeference from GNSS fixes, docs/georeference.md), each answered with the nearest keyframe; ``objectives`` subset and order
 (default ``distance,car,truck``); ``max_paths`` (default unlimited); ``all_paths=1`` lists every path
 sharing an optimal cost vector; ``layer=places`` (default: the place graph, each parked object counted once,
 docs/places.md) or ``layer=keyframes`` (the keyframe log of passes, the reference method); ``thin=N`` returns
@@ -38,7 +39,10 @@ def _shown(text: str) -> str:
     return repr(text if len(text) <= QUOTE else text[:QUOTE] + "...")
 
 
-KNOWN_PARAMETERS = {"start", "goal", "start_xy", "goal_xy", "objectives", "max_paths", "all_paths", "layer", "thin"}
+KNOWN_PARAMETERS = {"start", "goal", "start_xy", "goal_xy", "start_latlon", "goal_latlon", "objectives", "max_paths",
+                    "all_paths", "layer", "thin"}
+ENDPOINT_FORMS = ("", "_xy", "_latlon")
+MAX_LATLON_OFF_MAP_M = 250.0  # a lat/lon farther than this from every keyframe is a typo, not a place on the map
 LAYERS = ("places", "keyframes")
 MAX_THIN = 1000
 # ASCII only: Python's int()/float() also take "1_0", Arabic-Indic or full-width digits, which a
@@ -113,12 +117,15 @@ def _objectives(text: str | None, graph: MapGraph) -> tuple[str, ...]:
 
 
 def _endpoint(params: dict[str, str], role: str, graph: MapGraph) -> int:
+    given = [role + form for form in ENDPOINT_FORMS if role + form in params]
+    if len(given) > 1:
+        raise PlanRequestError(f"give one of {', '.join(given)}, not several")
+    if not given:
+        raise PlanRequestError(f"missing {role}: add {role}=<keyframe id> (or {role}_xy=X,Z, {role}_latlon=LAT,LON) "
+                               "to the selector, e.g. mopp/plan?start=3;goal=17")
     by_id, by_xy = params.get(role), params.get(f"{role}_xy")
-    if by_id is not None and by_xy is not None:
-        raise PlanRequestError(f"give either {role} or {role}_xy, not both")
-    if by_id is None and by_xy is None:
-        raise PlanRequestError(f"missing {role}: add {role}=<keyframe id> (or {role}_xy=X,Z) to the selector, "
-                               f"e.g. mopp/plan?start=3;goal=17")
+    if f"{role}_latlon" in params:
+        return _latlon_endpoint(params[f"{role}_latlon"], f"{role}_latlon", graph)
     if by_xy is not None:
         x, z = _position(by_xy, f"{role}_xy")
         if not graph.keyframes:
@@ -130,6 +137,32 @@ def _endpoint(params: dict[str, str], role: str, graph: MapGraph) -> int:
         known = sorted(graph.keyframes)
         span = f"keyframes {known[0]}..{known[-1]} ({len(known)} in all)" if known else "no keyframes yet"
         raise PlanRequestError(f"unknown {role} keyframe {shown}: the map has {span}")
+    return node
+
+
+def _latlon_endpoint(text: str, name: str, graph: MapGraph) -> int:
+    from shared.geodesy import latlon_to_map_xz
+
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 2 or not all(NUMBER.fullmatch(p) for p in parts):
+        raise PlanRequestError(f"{name} must be two numbers LAT,LON (degrees), got {_shown(text)}")
+    lat, lon = float(parts[0]), float(parts[1])
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        raise PlanRequestError(f"{name} must be a latitude in [-90, 90] and a longitude in [-180, 180], "
+                               f"got {_shown(text)}")
+    if not graph.keyframes:
+        raise PlanRequestError("the map has no keyframes yet: replay a sequence first")
+    georeference = graph.georeference
+    if georeference is None:
+        raise PlanRequestError(f"{name} needs a georeferenced map, and this one is not (no GNSS fixes, or too "
+                               "few over too short a stretch): use the keyframe id or X,Z form")
+    x, z = latlon_to_map_xz(lat, lon, georeference.datum)
+    node = graph.nearest_keyframe(x, z)
+    kx, _, kz = graph.keyframes[node].position
+    off = math.hypot(kx - x, kz - z)
+    if off > MAX_LATLON_OFF_MAP_M:
+        raise PlanRequestError(f"{name} {_shown(text)} is {off:.0f} m from the nearest keyframe (more than "
+                               f"{MAX_LATLON_OFF_MAP_M:.0f} m): not on this map")
     return node
 
 

@@ -1,7 +1,8 @@
 """The planner service: keeps the map from SLAM and detector messages and answers plans.
 
 Wiring only: the state is services/planner/state.py, the map graph.py, requests/replies requests.py,
-the search pareto.py. Subscribes to keyframes, loops, optimised poses and edge counts; catches up from
+the search pareto.py. Subscribes to keyframes, loops, optimised poses, edge counts and
+the source's GNSS fixes (the map's georeference, services/planner/gnss.py); catches up from
 ``mopp/slam/graph`` and ``mopp/detector/counts`` at start and when SLAM, the detector or the router
 return. Answers ``mopp/plan`` (JSON Pareto set, ``reply_err`` for bad requests) and ``mopp/graph``.
 """
@@ -18,7 +19,7 @@ from services.planner.state import PlannerState
 from shared import keys
 from shared.bus import Request
 from shared.log import fields
-from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
+from shared.messages import CountsSnapshot, EdgeCounts, GnssFix, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
 from shared.runtime import CatchUp, Listen, ServiceContext, ServiceSpec, add_state_argument, open_store, run_service
 
 
@@ -69,7 +70,8 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         listen=[Listen(keys.SLAM_KEYFRAME, KeyframeEvent, state.on_keyframe),
                 Listen(keys.SLAM_LOOP, LoopEvent, state.on_loop),
                 Listen(keys.SLAM_POSES, PosesEvent, state.on_poses),
-                Listen(keys.DETECTOR_EDGE_PATTERN, EdgeCounts, state.on_counts)],
+                Listen(keys.DETECTOR_EDGE_PATTERN, EdgeCounts, state.on_counts),
+                Listen(keys.CAMERA_GNSS, GnssFix, state.on_gnss)],
         answers={keys.PLAN: answer_plan, keys.GRAPH: lambda request: request.reply_json(state.graph.to_json())},
         catch_up=[CatchUp(keys.SLAM_GRAPH, GraphSnapshot, items=state.items, peers=("slam",)),
                   CatchUp(keys.DETECTOR_COUNTS, CountsSnapshot, items=state.items, peers=("detector",))],

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from services.planner.graph import Counts, GraphSettings, MapGraph, MapKeyframe
 from services.planner.recovery import read_stored_map
-from shared.messages import EdgeCounts, KeyframeEvent, LoopEvent, Message, PosesEvent
+from shared.messages import EdgeCounts, GnssFix, KeyframeEvent, LoopEvent, Message, PosesEvent
 from shared.runtime import Applied, Items
 from shared.store import MessageStore
 
@@ -41,11 +41,16 @@ class PlannerState:
                         tuple(msg.sightings))
         self._keep(self.graph.set_counts(msg.a, msg.b, counts), f"counts/{msg.a}/{msg.b}", msg)
 
+    def on_gnss(self, msg: GnssFix) -> None:
+        # One slot per kept fix (the track keeps at most one per 50 ms): the georeference survives restarts.
+        self._keep(self.graph.add_fix(msg), f"gnss/{msg.timestamp:.3f}", msg)
+
     @property
     def items(self) -> Items:
         """Every kind of item the map is made of: store slots and snapshot items alike."""
         return {"keyframe": (KeyframeEvent, self.on_keyframe), "loop": (LoopEvent, self.on_loop),
-                "poses": (PosesEvent, self.on_poses), "counts": (EdgeCounts, self.on_counts)}
+                "poses": (PosesEvent, self.on_poses), "counts": (EdgeCounts, self.on_counts),
+                "gnss": (GnssFix, self.on_gnss)}
 
     def recover(self) -> Applied:
         """Rebuild the map from the store (items applied, items that no longer decode).
@@ -58,7 +63,7 @@ class PlannerState:
         stored = read_stored_map(self.store.items())
         self.held_back = stored.held_back
         handlers = {KeyframeEvent: self.on_keyframe, LoopEvent: self.on_loop, PosesEvent: self.on_poses,
-                    EdgeCounts: self.on_counts}
+                    EdgeCounts: self.on_counts, GnssFix: self.on_gnss}
         store, self.store = self.store, None  # replaying the file must not write it back
         try:
             for message in stored.messages:
@@ -69,4 +74,4 @@ class PlannerState:
                        [f"unreadable row {slot}" for slot in stored.unreadable][-10:])
 
     def stats(self) -> dict:
-        return {"graph": {"version": self.graph.version, **self.graph.size()}}
+        return {"graph": {"version": self.graph.version, **self.graph.size()}, "gnss_fixes": len(self.graph.gnss)}
