@@ -116,9 +116,10 @@ def fixes_at(times: np.ndarray, fix_times: np.ndarray, fix_values: np.ndarray,
     ``fix_times`` must be increasing. A time outside the fixes, or between two fixes more than
     ``max_gap`` seconds apart, has none.
 
-    >>> ok, values = fixes_at(np.array([0.5, 1.5, 9.0]), np.array([0.0, 1.0, 2.0]), np.array([[0.0], [10.0], [30.0]]))
-    >>> ok.tolist(), values[:, 0].tolist()
-    ([True, True, False], [5.0, 20.0])
+    >>> times, values = np.array([0.0, 1.0, 2.0, 5.0]), np.array([[0.0], [10.0], [30.0], [60.0]])
+    >>> ok, at = fixes_at(np.array([0.5, 1.5, 2.0, 3.0, 9.0]), times, values)
+    >>> ok.tolist(), at[:, 0].tolist()
+    ([True, True, True, False, False], [5.0, 20.0, 30.0])
     """
     times = np.asarray(times, dtype=np.float64)
     fix_times = np.asarray(fix_times, dtype=np.float64)
@@ -128,7 +129,8 @@ def fixes_at(times: np.ndarray, fix_times: np.ndarray, fix_values: np.ndarray,
     after = np.clip(np.searchsorted(fix_times, times), 1, len(fix_times) - 1)
     before = after - 1
     t0, t1 = fix_times[before], fix_times[after]
-    ok = (times >= fix_times[0]) & (times <= fix_times[-1]) & (t1 - t0 <= max_gap) & (t1 > t0)
+    on_a_fix = (times == t0) | (times == t1)  # a fix right at the time counts even beside an outage
+    ok = (times >= fix_times[0]) & (times <= fix_times[-1]) & ((t1 - t0 <= max_gap) | on_a_fix)
     fraction = ((times - t0) / np.where(t1 > t0, t1 - t0, 1.0))[:, None]
     values = fix_values[before] + fraction * (fix_values[after] - fix_values[before])
     return ok, values[ok]
