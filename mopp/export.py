@@ -10,8 +10,9 @@
   Gephi, yEd and igraph.
 
 Without ``--datum`` the datum is the graph's own ``georeference`` (the planner fits it to the source's GNSS
-fixes, docs/georeference.md); ``--datum`` overrides it. The graph comes from ``--graph graph.json`` (as ``mopp demo`` writes it) or, without that flag, from the
-planner's ``mopp/graph`` queryable; ``--plan -`` reads ``mopp plan --json`` from standard input.
+fixes, docs/georeference.md); ``--datum`` overrides it. The graph comes from ``--graph graph.json`` (as
+``mopp demo`` writes it) or, without that flag, from the planner's ``mopp/graph`` queryable; ``--plan -``
+reads ``mopp plan --json`` from standard input.
 Map metres become longitude/latitude through shared/geodesy.py (exact WGS84, no dependency).
 """
 

@@ -6,11 +6,12 @@ Pure functions over the map (no bus): the service calls :func:`parse_plan_reques
 Parameters of ``mopp/plan`` (``;`` or ``&`` between them):
 ``start``/``goal`` keyframe ids, or ``start_xy``/``goal_xy`` map positions ``X,Z`` (metres, the first
 camera's x right / z forward), or ``start_latlon``/``goal_latlon`` WGS84 ``LAT,LON`` (degrees; needs the
-map's georeference from GNSS fixes, docs/georeference.md), each answered with the nearest keyframe; ``objectives`` subset and order
-(default ``distance,car,truck``); ``max_paths`` (default unlimited); ``all_paths=1`` lists every path
-sharing an optimal cost vector; ``layer=places`` (default: the place graph, each parked object counted once,
-docs/places.md) or ``layer=keyframes`` (the keyframe log of passes, the reference method); ``thin=N`` returns
-at most N clearly different routes (thinning.py) instead of the complete set.
+map's georeference from GNSS fixes, docs/georeference.md), each answered with the nearest keyframe;
+``objectives`` subset and order (default ``distance,car,truck``); ``max_paths`` (default unlimited);
+``all_paths=1`` lists every path sharing an optimal cost vector; ``layer=places`` (default: the place
+graph, each parked object counted once, docs/places.md) or ``layer=keyframes`` (the keyframe log of
+passes, the reference method); ``thin=N`` returns at most N clearly different routes (thinning.py)
+instead of the complete set.
 
 Values arrive percent-decoded (shared/bus.py ``split_parameters``; ``mopp plan`` escapes every
 value) and stripped of surrounding blanks. Refused with a short, quoted error rather than guessed:
