@@ -38,7 +38,7 @@ from shared.log import setup_logging
 from shared.runtime import run_async
 
 log = logging.getLogger("mopp.web")
-PLAN_PARAMETERS = ("start", "goal", "start_xy", "goal_xy", "objectives", "max_paths")
+PLAN_PARAMETERS = ("start", "goal", "start_xy", "goal_xy", "start_latlon", "goal_latlon", "objectives", "max_paths")
 STATIC_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html", ".svg": "image/svg+xml"}
 DEFAULT_PORT = 8321
 
