@@ -11,6 +11,7 @@ descriptors (Rublee et al., ICCV 2011) are computed for the kept points only.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -24,6 +25,7 @@ __all__ = [
     "StereoFeatures",
     "OrbExtractor",
     "bucket_by_grid",
+    "disparity_ceiling",
     "match_stereo_klt",
     "extract_stereo_features",
 ]
@@ -61,7 +63,14 @@ class FeatureConfig:
 
 @dataclass(frozen=True)
 class StereoConfig:
-    """Left->right matching limits (pixels). KITTI: disparity 1 px ~ 380 m, 150 px ~ 2.5 m.
+    """Left->right matching limits. KITTI: disparity 1 px ~ 380 m, 150 px ~ 2.5 m.
+
+    ``min_depth_baselines``: matches nearer than this many baselines are refused (a disparity above
+    ``fx / min_depth_baselines`` pixels: 150 px on KITTI, 91 px on EuRoC's 436 px rectified focal length):
+    at a few baselines the left and right views differ too much for a KLT match to be trusted. It was a
+    fixed 150 px, which on a camera with a shorter focal length admitted matches far too close; in
+    baselines it means the same for every camera. ``max_disparity`` (pixels, None: no further cap) keeps
+    an absolute ceiling for callers who want one.
 
     ``max_depth_baselines``: points farther than this many baselines are dropped (ORB-SLAM2's "close point"
     limit of 40 baselines, ~21 m on KITTI). Depth from a noisy disparity is biased long (E[1/d] > 1/E[d]),
@@ -80,7 +89,8 @@ class StereoConfig:
     max_depth_baselines: float = 40.0
     far_depth_baselines: float = 0.0
     min_near_points: int = 0
-    max_disparity: float = 150.0
+    min_depth_baselines: float = 4.79  # 150 px at KITTI odometry's 718.9 px, as before
+    max_disparity: float | None = None
     max_row_error: float = 1.0
     max_lr_error: float = 1.0
     window: int = 11
@@ -210,14 +220,28 @@ class OrbExtractor:
         return cv2.KeyPoint_convert(keypoints).astype(np.float32).reshape(-1, 2), descriptors
 
 
+def disparity_ceiling(config: StereoConfig, fx: float | None) -> float:
+    """The largest disparity (pixels) a match may have: ``fx / min_depth_baselines``, capped by ``max_disparity``.
+
+    >>> round(disparity_ceiling(StereoConfig(), 718.856), 1)  # KITTI odometry's focal length
+    150.1
+    >>> disparity_ceiling(StereoConfig(max_disparity=100.0), 718.856), disparity_ceiling(StereoConfig(), None)
+    (100.0, inf)
+    """
+    derived = fx / config.min_depth_baselines if fx and config.min_depth_baselines > 0 else math.inf
+    return min(derived, config.max_disparity if config.max_disparity is not None else math.inf)
+
+
 def match_stereo_klt(
-    left: np.ndarray, right: np.ndarray, points: np.ndarray, config: StereoConfig | None = None
+    left: np.ndarray, right: np.ndarray, points: np.ndarray, config: StereoConfig | None = None,
+    fx: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Match left pixels into the rectified right image with KLT.
 
     Returns ``(disparity (N,), valid (N,) bool)``. A match is valid when KLT converged both ways (if
     ``bidirectional``), lies within ``max_row_error`` of the same row, has a disparity within the limits and
-    (if bidirectional) tracks back to within ``max_lr_error`` of the left point.
+    (if bidirectional) tracks back to within ``max_lr_error`` of the left point. ``fx``: the focal length
+    the disparity ceiling derives from (:func:`disparity_ceiling`; None: only ``max_disparity``).
     """
     config = config or StereoConfig()
     n = len(points)
@@ -240,7 +264,7 @@ def match_stereo_klt(
     pts, right_pts = pts.reshape(-1, 2), right_pts.reshape(-1, 2)
     disparity = (pts[:, 0] - right_pts[:, 0]).astype(np.float64)
     valid &= np.abs(pts[:, 1] - right_pts[:, 1]) <= config.max_row_error
-    valid &= (disparity >= config.min_disparity) & (disparity <= config.max_disparity)
+    valid &= (disparity >= config.min_disparity) & (disparity <= disparity_ceiling(config, fx))
     valid &= (right_pts[:, 0] >= 0) & (right_pts[:, 0] <= right.shape[1] - 1)
     return disparity, valid
 
@@ -259,7 +283,7 @@ def extract_stereo_features(
     config = config or StereoConfig()
     keypoints, descriptors = extractor.detect(left)
     points = cv2.KeyPoint_convert(keypoints).reshape(-1, 2) if keypoints else np.zeros((0, 2), np.float32)
-    disparity, valid = match_stereo_klt(left, right, points, config)
+    disparity, valid = match_stereo_klt(left, right, points, config, camera.fx)
     near = valid.copy()
     if config.max_depth_baselines > 0:
         # depth <= k * baseline  <=>  disparity >= fx / k
