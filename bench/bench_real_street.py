@@ -190,7 +190,7 @@ def run_demo(args: argparse.Namespace, out: Path) -> dict:
     return {"load_before": load_before, "load_after": os.getloadavg()[0], "wall_s": time.perf_counter() - started,
             "detector_processed": processed, "detector_skipped": skipped,
             "replay_skipped": int(replay[-1][1]) if replay else None,
-            "slam_lost": slam_log.count("tracking lost"), "command": " ".join(command[2:])}
+            "slam_lost": slam_log.count("tracking lost"), "command": " ".join(command[3:])}
 
 
 def report(args, graph, landmarks, truth, result, georef, distances, run) -> str:  # noqa: ANN001
