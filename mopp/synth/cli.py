@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
+from mopp.synth.render import stereo_rig
 from mopp.synth.route import ROUTES, RouteError
 from mopp.synth.town import TownError
 from mopp.synth.writer import SynthError, SynthParams, render_sequence
+from shared.camera import StereoCamera
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,7 +41,31 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--force", action="store_true", help="re-render even if a matching output exists")
     parser.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--camera", default=None, metavar="FX,BASELINE,WxH",
+                        help="the stereo rig: focal length (px), baseline (m) and image size, principal point "
+                             "at the centre, e.g. 436,0.11,752x480 (default: a KITTI-like rig)")
     return parser
+
+
+def parse_camera(text: str) -> StereoCamera:
+    """``FX,BASELINE,WIDTHxHEIGHT`` -> a centred stereo rig; SynthError with one line when malformed.
+
+    >>> parse_camera("436,0.11,752x480").width
+    752
+    """
+    try:
+        fx, baseline, size = (part.strip() for part in text.split(","))
+        width, height = (int(v) for v in size.lower().split("x"))
+        camera = stereo_rig(float(fx), float(baseline), width, height)
+    except ValueError as exc:
+        detail = f" ({exc})" if "must be" in str(exc) else ""
+        raise SynthError(f"--camera must be FX,BASELINE,WIDTHxHEIGHT, e.g. 436,0.11,752x480, got {text[:60]!r}"
+                         f"{detail}") from None
+    if not (math.isfinite(camera.fx) and math.isfinite(camera.baseline)) or not 16 <= width <= 8192 \
+            or not 16 <= height <= 8192:
+        raise SynthError("--camera needs a finite focal length and baseline and a size of 16-8192 px, "
+                         f"got {text[:60]!r}")
+    return camera
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -54,8 +81,9 @@ def main(argv: list[str] | None = None) -> int:
         route=args.route,
     )
     try:
+        camera = parse_camera(args.camera) if args.camera else None
         result = render_sequence(
-            args.out, params, force=args.force, workers=args.workers, progress=not args.quiet
+            args.out, params, force=args.force, workers=args.workers, progress=not args.quiet, camera=camera
         )
     except (SynthError, RouteError, TownError) as exc:
         print(f"mopp synth: {exc}", file=sys.stderr)

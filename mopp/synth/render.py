@@ -37,9 +37,22 @@ NOISE_PAD = 64
 LEVEL_CACHE_BYTES = 200_000_000  # lit mip levels kept per renderer (cleared when exceeded)
 
 
-# A rectified stereo pinhole pair like KITTI odometry 00-02 (P0/P1); right camera ``baseline`` m along +x.
-KITTI_CAMERA = StereoCamera(fx=718.856, fy=718.856, cx=607.1928, cy=185.2157, baseline=0.5371, width=1241,
-                            height=376)
+def stereo_rig(fx: float, baseline: float, width: int, height: int, cx: float | None = None,
+               cy: float | None = None) -> StereoCamera:
+    """A rectified stereo pinhole pair (square pixels, principal point at the image centre unless given);
+    the right camera ``baseline`` m along +x. The renderer draws any such rig (``mopp synth --camera``).
+
+    >>> rig = stereo_rig(436.0, 0.11, 752, 480)  # a EuRoC-like rig after rectification
+    >>> (rig.cx, rig.cy, rig.fy)
+    (375.5, 239.5, 436.0)
+    """
+    return StereoCamera(fx=fx, fy=fx, cx=(width - 1) / 2 if cx is None else cx,
+                        cy=(height - 1) / 2 if cy is None else cy, baseline=baseline, width=width, height=height)
+
+
+# The default rig: like KITTI odometry 00-02 (P0/P1), so that the synthetic town's results compare with
+# KITTI's. Nothing downstream assumes it: every consumer reads the camera from calib.txt or the bus.
+KITTI_CAMERA = stereo_rig(718.856, 0.5371, 1241, 376, cx=607.1928, cy=185.2157)
 
 
 @dataclass(frozen=True)
