@@ -13,8 +13,9 @@ Scoring, per side of the road: a landmark's *pass frame* is the last frame in wh
 projects inside the left image (the camera poses interpolated between keyframes), the frame in which it
 leaves the view, which is how the truth's ``last_frame`` was read off the images. Landmarks and truth
 vehicles are paired by the Hungarian method on the pass-frame difference, at most :data:`TOLERANCE`
-frames. A landmark left over that lies within the tolerance of a paired vehicle is a **double**, one with
-no vehicle there is an **extra**, a counted vehicle left over is a **miss**.
+frames (for those still in view in the last frame, where every one "passes" there, their image columns
+in it instead, :func:`pair_cost`). A landmark left over that lies within the tolerance of a paired vehicle
+is a **double**, one with no vehicle there is an **extra**, a counted vehicle left over is a **miss**.
 
 The GeoJSON part fits the map's datum from the graph's keyframes and the OXTS packets as the planner does
 (services/planner/gnss.py, no ``--datum``), exports the map, and reports the distance of every exported
@@ -50,6 +51,7 @@ RESULTS = Path(__file__).parent / "results"
 DATE = "2026-12-22"
 TRUTH = RESULTS / f"real-street-truth-{DATE}.csv"
 TOLERANCE = 8  # frames (0.8 s, ~6 m at this drive's speed): about the spacing of cars parked nose to tail
+PX_PER_FRAME = 20.0  # still in view at the end: 160 px of image column is the tolerance
 COUNT_TARGET = 0.10
 
 
@@ -62,6 +64,7 @@ class TruthVehicle:
     last: int
     counted: bool
     note: str
+    u_last: float | None = None  # image column in the last frame, for vehicles still in view at the end
 
 
 @dataclass(frozen=True)
@@ -72,12 +75,14 @@ class Landmark:
     pass_frame: int
     first_frame: int
     last_frame: int
+    u: float = 0.0  # image column at the pass frame
 
 
 def read_truth(path: Path) -> list[TruthVehicle]:
     rows = [line for line in path.read_text().splitlines() if line and not line.startswith("#")]
     return [TruthVehicle(r["id"], r["side"], r["class"], int(r["first_frame"]), int(r["last_frame"]),
-                         r["counted"] == "1", r["note"]) for r in csv.DictReader(rows)]
+                         r["counted"] == "1", r["note"], float(r["u_last"]) if r.get("u_last") else None)
+            for r in csv.DictReader(rows)]
 
 
 def frame_poses(graph: dict, frames: int) -> np.ndarray:
@@ -92,28 +97,34 @@ def frame_poses(graph: dict, frames: int) -> np.ndarray:
     return out
 
 
-def landmark_pass(position: np.ndarray, poses: np.ndarray, fx: float, cx: float, width: int) -> tuple[int, str]:
-    """The last frame whose image holds the point (pass frame) and the side it passes on (L/R)."""
+def landmark_pass(position: np.ndarray, poses: np.ndarray, fx: float, cx: float,
+                  width: int) -> tuple[int, str, float]:
+    """The last frame whose image holds the point (pass frame), the side it passes on (L/R), its column there."""
     local = np.einsum("fji,fj->fi", poses[:, :, :3], position[None, :] - poses[:, :, 3])  # R^T (p - c)
     u = fx * local[:, 0] / np.maximum(local[:, 2], 1e-6) + cx
     visible = np.flatnonzero((local[:, 2] > 0.5) & (u >= 0) & (u < width))
-    if not len(visible):
-        frame = int(np.argmin(np.linalg.norm(local, axis=1)))
-        return frame, "L" if local[frame, 0] < 0 else "R"
-    frame = int(visible[-1])
-    return frame, "L" if local[frame, 0] < 0 else "R"
+    frame = int(visible[-1]) if len(visible) else int(np.argmin(np.linalg.norm(local, axis=1)))
+    return frame, "L" if local[frame, 0] < 0 else "R", float(u[frame])
 
 
 def graph_landmarks(graph: dict, poses: np.ndarray, fx: float, cx: float, width: int) -> list[Landmark]:
     out = []
     for v in graph.get("vehicles", []):
-        frame, side = landmark_pass(np.asarray(v["position"], dtype=np.float64), poses, fx, cx, width)
+        frame, side, u = landmark_pass(np.asarray(v["position"], dtype=np.float64), poses, fx, cx, width)
         out.append(Landmark(int(v["id"]), str(v["class"]), side, frame, int(v.get("first_frame", -1)),
-                            int(v.get("last_frame", -1))))
+                            int(v.get("last_frame", -1)), u))
     return out
 
 
-def match(landmarks: list[Landmark], truth: list[TruthVehicle]) -> dict:
+def pair_cost(lm: Landmark, t: TruthVehicle, last_frame: int) -> float:
+    """Frames between the landmark's pass and the vehicle's; for two still in view at the end, where both
+    "pass" at the last frame, their image columns there (:data:`PX_PER_FRAME` px count as a frame)."""
+    if lm.pass_frame == t.last == last_frame and t.u_last is not None:
+        return abs(lm.u - t.u_last) / PX_PER_FRAME
+    return abs(lm.pass_frame - t.last)
+
+
+def match(landmarks: list[Landmark], truth: list[TruthVehicle], last_frame: int) -> dict:
     """Pairs (landmark -> truth), doubles, extras and misses (see the module docstring)."""
     pairs: dict[int, TruthVehicle] = {}
     for side in ("L", "R"):
@@ -121,7 +132,7 @@ def match(landmarks: list[Landmark], truth: list[TruthVehicle]) -> dict:
         ts = [t for t in truth if t.side == side]
         if not ls or not ts:
             continue
-        cost = np.array([[abs(lm.pass_frame - t.last) for t in ts] for lm in ls], dtype=np.float64)
+        cost = np.array([[pair_cost(lm, t, last_frame) for t in ts] for lm in ls], dtype=np.float64)
         rows, cols = linear_sum_assignment(np.where(cost <= TOLERANCE, cost, 1e6))
         for r, c in zip(rows, cols):
             if cost[r, c] <= TOLERANCE:
@@ -130,9 +141,9 @@ def match(landmarks: list[Landmark], truth: list[TruthVehicle]) -> dict:
     for lm in landmarks:
         if lm.id in pairs:
             continue
-        near = [t for t in truth if t.side == lm.side and abs(t.last - lm.pass_frame) <= TOLERANCE]
+        near = [t for t in truth if t.side == lm.side and pair_cost(lm, t, last_frame) <= TOLERANCE]
         if near:
-            doubles.append((lm, min(near, key=lambda t: abs(t.last - lm.pass_frame))))
+            doubles.append((lm, min(near, key=lambda t: pair_cost(lm, t, last_frame))))
         else:
             extras.append(lm)
     matched = {t.id for t in pairs.values()}
@@ -229,8 +240,8 @@ def report(args, graph, landmarks, truth, result, georef, distances, run) -> str
     lines += [f"- {lm.cls} #{lm.id} passes at {lm.pass_frame} (seen {lm.first_frame}-{lm.last_frame}), beside {t.id}"
               for lm, t in result["doubles"]] or ["- none"]
     lines += ["", "Extras (no vehicle of the truth within the tolerance):", ""]
-    lines += [f"- {lm.cls} #{lm.id} {lm.side} passes at {lm.pass_frame} (seen {lm.first_frame}-{lm.last_frame})"
-              for lm in result["extras"]] or ["- none"]
+    lines += [f"- {lm.cls} #{lm.id} {lm.side} passes at {lm.pass_frame} (seen {lm.first_frame}-{lm.last_frame}, "
+              f"column {lm.u:.0f} px there)" for lm in result["extras"]] or ["- none"]
     if georef:
         d = np.array(distances)
         lines += ["", "## GeoJSON without --datum", "",
@@ -266,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
     poses = frame_poses(graph, len(seq))
     landmarks = graph_landmarks(graph, poses, camera.fx, camera.cx, camera.width)
     truth = read_truth(args.truth)
-    result = match(landmarks, truth)
+    result = match(landmarks, truth, len(seq) - 1)
     georef, distances = street_georeference(graph, args.kitti / "oxts")
     text = report(args, graph, landmarks, truth, result, georef, distances, run)
     if args.out:
