@@ -10,6 +10,8 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -19,7 +21,7 @@ from shared import keys
 from shared.geodesy import Datum, geodetic_to_enu
 from shared.messages import GnssFix, KeyframeEvent
 from shared.oxts import read_oxts_folder
-from tests.conftest import require_shared
+from tests.conftest import free_port, require_shared
 from tests.integration.test_planner_service import mopp, raw_get
 
 pytestmark = pytest.mark.integration
@@ -92,3 +94,60 @@ def test_the_planner_georeferences_the_street_from_published_fixes(make_stack, e
         e, n, _ = (geodetic_to_enu([lat], [lon], [0.0], reference) - geodetic_to_enu([fix_lat], [fix_lon], [0.0],
                                                                                    reference))[0]
         assert math.hypot(e, n) < 0.05
+
+
+COMPASS = """(() => {
+  const line = document.querySelector('#layer-compass .north-arrow');
+  const label = document.querySelector('#layer-compass .north-label');
+  const bar = document.querySelector('#layer-compass .scale-label');
+  if (!line || !label || !bar) return null;
+  const v = (name) => parseFloat(line.getAttribute(name));
+  return {dx: v('x2') - v('x1'), dy: v('y2') - v('y1'), label: label.textContent, scale: bar.textContent};
+})()"""
+
+
+@pytest.mark.slow
+def test_the_web_page_shows_north_and_a_scale_on_a_georeferenced_map(make_stack, endpoint, tmp_path):
+    from tests.integration.browser import Browser, find_chromium
+    from tests.integration.webstack import wait_for_line
+
+    chromium = find_chromium()
+    if chromium is None:
+        pytest.skip("no chromium on this machine")
+    fixes, events = street_map()
+    stack = make_stack(["router", "planner"])
+
+    async def feed(bus):
+        for event in events:
+            bus.put(keys.SLAM_KEYFRAME, event.encode())
+        for fix in fixes:
+            bus.put(keys.CAMERA_GNSS, fix.encode())
+        for _ in range(100):
+            if (await bus.get(keys.GRAPH))[0].json()["georeference"]:
+                return
+            await asyncio.sleep(0.1)
+        raise AssertionError("the planner did not georeference the map")
+
+    stack.call(feed)
+    port = free_port()
+    web = subprocess.Popen([sys.executable, "-m", "mopp.cli", "web", "--port", str(port), "--poll", "0.3",
+                            "--connect", endpoint], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    async def look() -> dict:
+        async with Browser(chromium, free_port(), tmp_path / "profile") as browser:
+            await browser.navigate(f"http://127.0.0.1:{port}/")
+            return await browser.wait_for(COMPASS)
+
+    try:
+        wait_for_line(web, "MOPP web page on http://127.0.0.1:")
+        compass = asyncio.run(look())
+    finally:
+        web.terminate()
+        web.wait(10)
+        web.stdout.close()
+    # North, as the page draws it (x right, y down on screen), is the map's (-sin h, cos h) in (x, z).
+    h = math.radians(MAP_HEADING)
+    assert compass["label"] == "N" and compass["scale"] in ("20 m", "50 m")
+    length = math.hypot(compass["dx"], compass["dy"])
+    assert compass["dx"] / length == pytest.approx(-math.sin(h), abs=0.01)
+    assert compass["dy"] / length == pytest.approx(-math.cos(h), abs=0.01)

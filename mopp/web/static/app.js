@@ -41,13 +41,14 @@ function drawGraph(graph) {
   $("graph-info").textContent = `map v${graph.version}: ${(graph.nodes || []).length} keyframes, ` +
     `${(graph.edges || []).length} edges` + (placeLayer ? `, ${places.length} places` : "") +
     (vehicles.length ? `, ${vehicles.length} vehicles` : "");
-  for (const id of ["layer-edges", "layer-nodes", "layer-vehicles", "layer-places", "layer-segments"]) $(id).replaceChildren();
+  for (const id of ["layer-edges", "layer-nodes", "layer-vehicles", "layer-places", "layer-segments", "layer-compass"]) $(id).replaceChildren();
   if (!pts.length) return;
   const xs = pts.map((p) => p[0]), ys = pts.map((p) => p[1]);
   const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
   const span = Math.max(x1 - x0, y1 - y0, 1), pad = span * 0.05;
   state.unit = span / 250;
   $("map").setAttribute("viewBox", `${x0 - pad} ${y0 - pad} ${x1 - x0 + 2 * pad} ${y1 - y0 + 2 * pad}`);
+  drawCompass(graph.georeference, x0 - pad, y1 + pad, span);
   for (const e of graph.edges || []) {
     const a = state.positions.get(e.a), b = state.positions.get(e.b);
     if (!a || !b) continue;
@@ -84,6 +85,29 @@ function drawGraph(graph) {
   }
   drawEnds();
   if (state.plan) drawPaths(state.plan);
+}
+
+// A scale bar (SVG units are map metres) in the lower left corner, and where the map is georeferenced
+// (mopp/graph's georeference, fitted to GNSS fixes; docs/georeference.md) an arrow to true north.
+function drawCompass(georeference, left, bottom, span) {
+  const layer = $("layer-compass"), u = state.unit;
+  const nice = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000].filter((m) => m <= span / 4).pop() || 1;
+  const x = left + 6 * u, y = bottom - 6 * u;
+  el("line", { x1: x, y1: y, x2: x + nice, y2: y, class: "scale-bar" }, layer);
+  for (const end of [x, x + nice]) el("line", { x1: end, y1: y - 1.5 * u, x2: end, y2: y + 1.5 * u, class: "scale-bar" }, layer);
+  const label = el("text", { x: x + nice / 2, y: y - 2.5 * u, "font-size": 5 * u, class: "scale-label" }, layer);
+  label.textContent = nice >= 1000 ? `${nice / 1000} km` : `${nice} m`;
+  if (!georeference || typeof georeference.heading !== "number") return;
+  // North in map (x, z): heading h is the first camera's bearing clockwise from north, so north is
+  // (-sin h, cos h); on screen z points up, hence the minus on the second coordinate.
+  const h = georeference.heading * Math.PI / 180, len = 12 * u;
+  const cx = x + nice + 14 * u, cy = y - len / 2, dx = -Math.sin(h), dy = -Math.cos(h);
+  const arrow = el("line", { x1: cx - dx * len / 2, y1: cy - dy * len / 2, x2: cx + dx * len / 2,
+                             y2: cy + dy * len / 2, class: "north-arrow" }, layer);
+  el("title", {}, arrow).textContent = `true north (the map's datum fitted on ${georeference.pairs} keyframes ` +
+    `with a GNSS fix, RMS ${georeference.rms_m} m)`;
+  el("text", { x: cx + dx * (len / 2 + 4 * u), y: cy + dy * (len / 2 + 4 * u) + 2 * u, "font-size": 5 * u,
+               class: "north-label" }, layer).textContent = "N";
 }
 
 function nearestNode(x, y) {
