@@ -220,17 +220,23 @@ async def _status(args) -> int:
 
 
 def plan_selector(start: str, goal: str, objectives: str | None = None, max_paths: int | None = None,
-                  by_xy: bool = False, layer: str | None = None, thin: int | None = None) -> str:
+                  by_xy: bool = False, layer: str | None = None, thin: int | None = None,
+                  by_latlon: bool = False) -> str:
     """The ``mopp/plan`` selector for a request.
 
     One encoding for every value: percent-encoding of everything but letters, digits, ``_.-~``
     and the list separator ``,``. ``;`` (Zenoh's parameter separator), ``&``, ``=``, ``%`` and
     blanks are thus escaped, so no value can add or override a parameter; the planner decodes
-    after splitting (shared/bus.py ``split_parameters``).
+    after splitting (shared/bus.py ``split_parameters``). ``by_xy``: start/goal are map ``X,Z``;
+    ``by_latlon``: WGS84 ``LAT,LON`` (the planner's map must be georeferenced, docs/georeference.md).
+
+    >>> plan_selector("49.0105,8.4233", "49.011,8.424", by_latlon=True)
+    'mopp/plan?start_latlon=49.0105,8.4233;goal_latlon=49.011,8.424'
     """
     from shared import keys
 
-    names = ("start_xy", "goal_xy") if by_xy else ("start", "goal")
+    suffix = "_latlon" if by_latlon else "_xy" if by_xy else ""
+    names = (f"start{suffix}", f"goal{suffix}")
     params = [(names[0], start), (names[1], goal)]
     if objectives is not None:
         params.append(("objectives", objectives))
@@ -289,10 +295,14 @@ def plan_main(argv: list[str]) -> int:
 
     parser = argparse.ArgumentParser(prog="mopp plan", description="Ask the planner for the Pareto set.")
     add_bus_arguments(parser)
-    parser.add_argument("--start", required=True, help="start keyframe id (or x,z with --xy)")
-    parser.add_argument("--goal", required=True, help="goal keyframe id (or x,z with --xy)")
-    parser.add_argument("--xy", action="store_true",
-                        help="start/goal are positions; use the nearest keyframes")
+    parser.add_argument("--start", required=True, help="start keyframe id (or x,z with --xy, lat,lon with --latlon)")
+    parser.add_argument("--goal", required=True, help="goal keyframe id (or x,z with --xy, lat,lon with --latlon)")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--xy", action="store_true",
+                       help="start/goal are positions; use the nearest keyframes")
+    where.add_argument("--latlon", action="store_true",
+                       help="start/goal are WGS84 latitude,longitude (a map georeferenced from GNSS fixes); "
+                            "use the nearest keyframes")
     parser.add_argument("--objectives", help="comma-separated subset and order, e.g. distance,car")
     parser.add_argument("--max-paths", type=int)
     parser.add_argument("--layer", choices=("places", "keyframes"), default="places",
@@ -312,7 +322,8 @@ async def _plan(args) -> int:
     from shared.config import bus_config_from_args
 
     config = bus_config_from_args(args)
-    selector = plan_selector(args.start, args.goal, args.objectives, args.max_paths, args.xy, layer=args.layer)
+    selector = plan_selector(args.start, args.goal, args.objectives, args.max_paths, args.xy, layer=args.layer,
+                             by_latlon=args.latlon)
     try:
         bus = await Bus.open(config)
     except Exception as exc:

@@ -78,6 +78,10 @@ def test_the_planner_georeferences_the_street_from_published_fixes(make_stack, e
     plan = json.loads(text)
     assert plan["start"] == round((start.timestamp - events[0].timestamp) / 0.5)
     assert plan["goal"] == round((goal.timestamp - events[0].timestamp) / 0.5)
+    by_cli = mopp(endpoint, "plan", "--latlon", "--start", f"{start.latitude},{start.longitude}",
+                  "--goal", f"{goal.latitude},{goal.longitude}", "--layer", "keyframes", "--json")
+    assert by_cli.returncode == 0, by_cli.stderr
+    assert (json.loads(by_cli.stdout)["start"], json.loads(by_cli.stdout)["goal"]) == (plan["start"], plan["goal"])
     # the GeoJSON needs no --datum, and its keyframes lie on the GPS track
     out = tmp_path / "street.geojson"
     result = mopp(endpoint, "export", "geojson", "--out", str(out))
