@@ -122,10 +122,12 @@ def evaluate(frame_times: np.ndarray, slam_poses: np.ndarray, track_times: np.nd
     slam = slam_poses[inside, :3, 3]
     # SLAM camera axes (x right, y down, z forward) -> a right-handed x, z, -y for the SE(3) alignment.
     slam_up = np.column_stack([slam[:, 0], slam[:, 2], -slam[:, 1]])
-    se3 = absolute_trajectory_error(pose_matrices(slam_up), pose_matrices(gps)).rmse
+    fit = absolute_trajectory_error(pose_matrices(slam_up), pose_matrices(gps))
+    residual = slam_up @ fit.rotation.T + fit.translation - gps
     slam_length, gps_length = length(slam), length(gps)
     return {"offset_s": offset, "frames": int(inside.sum()), "ate_se2": ate_se2(slam[:, [0, 2]], gps[:, :2]),
-            "ate_se3": se3, "slam_length": slam_length, "gps_length": gps_length,
+            "ate_se3": fit.rmse, "se3_axes": np.sqrt(np.mean(residual ** 2, axis=0)).tolist(),
+            "slam_length": slam_length, "gps_length": gps_length,
             "length_error_percent": 100.0 * (slam_length - gps_length) / gps_length}
 
 
@@ -169,7 +171,10 @@ def report(args: argparse.Namespace, runs: list[dict], no_arm: dict, packets: in
         f"| packet clock offset (s) | {med([f['offset_s'] for f in fitted])} | fitted |",
         f"| ATE SE(2), offset fitted (m) | {med([f['ate_se2'] for f in fitted])} | <= {ATE_TARGET_M} "
         f"({verdict(ate <= ATE_TARGET_M)}) |",
-        f"| ATE SE(3), offset fitted (m) | {med([f['ate_se3'] for f in fitted])} | |",
+        f"| ATE SE(3), offset fitted (m) | {med([f['ate_se3'] for f in fitted])} | <= {ATE_TARGET_M} "
+        f"({verdict(float(np.median([f['ate_se3'] for f in fitted])) <= ATE_TARGET_M)}) |",
+        f"| SE(3) residual RMS east / north / up (m), run 1 | "
+        f"{' / '.join(f'{v:.3f}' for v in fitted[0]['se3_axes'])} | |",
         f"| ATE SE(2), offset 0 (m) | {med([r['zero']['ate_se2'] for r in runs])} | |",
         f"| ATE SE(2), offset fitted, no lever arm (m) | {no_arm['ate_se2']:.3f} (first run) | |",
         f"| path length SLAM / GPS (m) | {np.median([f['slam_length'] for f in fitted]):.2f} / "
