@@ -15,7 +15,8 @@ leaves the view, which is how the truth's ``last_frame`` was read off the images
 vehicles are paired by the Hungarian method on the pass-frame difference, at most :data:`TOLERANCE`
 frames (for those still in view in the last frame, where every one "passes" there, their image columns
 in it instead, :func:`pair_cost`). A landmark left over that lies within the tolerance of a paired vehicle
-is a **double**, one with no vehicle there is an **extra**, a counted vehicle left over is a **miss**.
+and beside the camera within :data:`LATERAL_TOLERANCE` of that vehicle's landmark is a **double**, one with
+no vehicle there is an **extra**, a counted vehicle left over is a **miss**.
 
 The GeoJSON part fits the map's datum from the graph's keyframes and the OXTS packets as the planner does
 (services/planner/gnss.py, no ``--datum``), exports the map, and reports the distance of every exported
@@ -52,6 +53,9 @@ DATE = "2026-12-22"
 TRUTH = RESULTS / f"real-street-truth-{DATE}.csv"
 TOLERANCE = 8  # frames (0.8 s, ~6 m at this drive's speed): about the spacing of cars parked nose to tail
 PX_PER_FRAME = 20.0  # still in view at the end: 160 px of image column is the tolerance
+# A second landmark is a double of a paired vehicle only if it also lies beside the camera where that
+# vehicle's landmark does: a car is 1.8 m wide; one 4 m further out is something on the pavement.
+LATERAL_TOLERANCE = 2.0
 COUNT_TARGET = 0.10
 
 
@@ -76,6 +80,7 @@ class Landmark:
     first_frame: int
     last_frame: int
     u: float = 0.0  # image column at the pass frame
+    lateral: float = 0.0  # metres left (-) or right (+) of the camera at the pass frame
 
 
 def read_truth(path: Path) -> list[TruthVehicle]:
@@ -98,21 +103,22 @@ def frame_poses(graph: dict, frames: int) -> np.ndarray:
 
 
 def landmark_pass(position: np.ndarray, poses: np.ndarray, fx: float, cx: float,
-                  width: int) -> tuple[int, str, float]:
-    """The last frame whose image holds the point (pass frame), the side it passes on (L/R), its column there."""
+                  width: int) -> tuple[int, str, float, float]:
+    """The last frame whose image holds the point (pass frame), the side it passes on (L/R), its column and
+    its lateral offset (m) there."""
     local = np.einsum("fji,fj->fi", poses[:, :, :3], position[None, :] - poses[:, :, 3])  # R^T (p - c)
     u = fx * local[:, 0] / np.maximum(local[:, 2], 1e-6) + cx
     visible = np.flatnonzero((local[:, 2] > 0.5) & (u >= 0) & (u < width))
     frame = int(visible[-1]) if len(visible) else int(np.argmin(np.linalg.norm(local, axis=1)))
-    return frame, "L" if local[frame, 0] < 0 else "R", float(u[frame])
+    return frame, "L" if local[frame, 0] < 0 else "R", float(u[frame]), float(local[frame, 0])
 
 
 def graph_landmarks(graph: dict, poses: np.ndarray, fx: float, cx: float, width: int) -> list[Landmark]:
     out = []
     for v in graph.get("vehicles", []):
-        frame, side, u = landmark_pass(np.asarray(v["position"], dtype=np.float64), poses, fx, cx, width)
+        frame, side, u, lateral = landmark_pass(np.asarray(v["position"], dtype=np.float64), poses, fx, cx, width)
         out.append(Landmark(int(v["id"]), str(v["class"]), side, frame, int(v.get("first_frame", -1)),
-                            int(v.get("last_frame", -1)), u))
+                            int(v.get("last_frame", -1)), u, lateral))
     return out
 
 
@@ -138,10 +144,12 @@ def match(landmarks: list[Landmark], truth: list[TruthVehicle], last_frame: int)
             if cost[r, c] <= TOLERANCE:
                 pairs[ls[r].id] = ts[c]
     doubles, extras = [], []
+    paired_at = {t.id: next(x for x in landmarks if x.id == lm_id) for lm_id, t in pairs.items()}
     for lm in landmarks:
         if lm.id in pairs:
             continue
-        near = [t for t in truth if t.side == lm.side and pair_cost(lm, t, last_frame) <= TOLERANCE]
+        near = [t for t in truth if t.side == lm.side and pair_cost(lm, t, last_frame) <= TOLERANCE
+                and (t.id not in paired_at or abs(paired_at[t.id].lateral - lm.lateral) <= LATERAL_TOLERANCE)]
         if near:
             doubles.append((lm, min(near, key=lambda t: pair_cost(lm, t, last_frame))))
         else:
@@ -237,11 +245,12 @@ def report(args, graph, landmarks, truth, result, georef, distances, run) -> str
     lines += [f"- {t.id} {t.cls}, {t.side}, frames {t.first}-{t.last}: {t.note}"
               for t in result["misses"]] or ["- none"]
     lines += ["", "Doubles (a second landmark on a paired vehicle):", ""]
-    lines += [f"- {lm.cls} #{lm.id} passes at {lm.pass_frame} (seen {lm.first_frame}-{lm.last_frame}), beside {t.id}"
-              for lm, t in result["doubles"]] or ["- none"]
+    lines += [f"- {lm.cls} #{lm.id} passes at {lm.pass_frame} (seen {lm.first_frame}-{lm.last_frame}, "
+              f"{lm.lateral:+.1f} m beside the camera), beside {t.id}" for lm, t in result["doubles"]] or ["- none"]
     lines += ["", "Extras (no vehicle of the truth within the tolerance):", ""]
     lines += [f"- {lm.cls} #{lm.id} {lm.side} passes at {lm.pass_frame} (seen {lm.first_frame}-{lm.last_frame}, "
-              f"column {lm.u:.0f} px there)" for lm in result["extras"]] or ["- none"]
+              f"column {lm.u:.0f} px, {lm.lateral:+.1f} m beside the camera there)"
+              for lm in result["extras"]] or ["- none"]
     if georef:
         d = np.array(distances)
         lines += ["", "## GeoJSON without --datum", "",

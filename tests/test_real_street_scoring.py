@@ -30,25 +30,26 @@ def test_a_parked_car_passes_when_it_leaves_the_image_on_its_side() -> None:
     poses = frame_poses(straight_graph(), 100)
     assert poses[7, 2, 3] == pytest.approx(7 * 0.8)  # positions interpolated between keyframes
     # 3 m to the left, 40 m ahead: it leaves the image when it is 3 * FX / CX = 3.5 m ahead, at z = 36.5 m
-    frame, side, u = landmark_pass(np.array([-3.0, 1.0, 40.0]), poses, FX, CX, WIDTH)
-    assert side == "L" and frame == 45 and 0 <= u < 100
-    frame, side, _ = landmark_pass(np.array([3.0, 1.0, 60.0]), poses, FX, CX, WIDTH)
+    frame, side, u, lateral = landmark_pass(np.array([-3.0, 1.0, 40.0]), poses, FX, CX, WIDTH)
+    assert side == "L" and frame == 45 and 0 <= u < 100 and lateral == pytest.approx(-3.0)
+    frame, side, _, _ = landmark_pass(np.array([3.0, 1.0, 60.0]), poses, FX, CX, WIDTH)
     assert side == "R" and frame == 70
 
 
 def test_pairs_doubles_misses_and_extras() -> None:
     graph = straight_graph()
     graph["vehicles"] = [{"id": i, "class": "car", "position": p} for i, p in enumerate(
-        [[-3, 1, 40.0], [-3, 1, 41.0], [3, 1, 60.0], [-3, 1, 75.0]])]
+        [[-3, 1, 40.0], [-3, 1, 41.0], [3, 1, 60.0], [-3, 1, 75.0], [-7.5, 1, 45.0]])]
     landmarks = graph_landmarks(graph, frame_poses(graph, 100), FX, CX, WIDTH)
-    assert [lm.pass_frame for lm in landmarks] == [45, 46, 70, 89]
+    assert [lm.pass_frame for lm in landmarks] == [45, 46, 70, 89, 45]
     truth = [TruthVehicle("L1", "L", "car", 20, 46, True, "a"), TruthVehicle("R1", "R", "car", 40, 71, True, "b"),
              TruthVehicle("R2", "R", "van", 60, 90, True, "c"), TruthVehicle("L2", "L", "trailer", 5, 20, False, "d")]
     result = match(landmarks, truth, 99)
     # two landmarks on one car: the one passing at the truth's frame pairs, the other is its double
     assert {lm: t.id for lm, t in result["pairs"].items()} == {1: "L1", 2: "R1"}
     assert [(lm.id, t.id) for lm, t in result["doubles"]] == [(0, "L1")]
-    assert [lm.id for lm in result["extras"]] == [3]  # nothing on the left at frame 89
+    # nothing on the left at frame 89; and #4 passes with L1 but 4.5 m further out: the pavement, not L1
+    assert [lm.id for lm in result["extras"]] == [3, 4]
     assert [t.id for t in result["misses"]] == ["R2"]  # the trailer is listed but not counted
 
 
