@@ -37,6 +37,19 @@ def test_the_disparity_ceiling_is_a_depth_in_baselines_whatever_the_focal_length
         assert np.allclose(disparity, 12.0, atol=0.2) and int(valid.sum()) == kept
 
 
+def test_the_synthetic_town_stands_on_the_ground_of_any_camera_height() -> None:
+    from mopp.synth.route import named_route
+    from mopp.synth.town import TownError, generate_town
+
+    default = generate_town(named_route("short"), seed=3)
+    low = generate_town(named_route("short"), seed=3, camera_height=1.2)  # a small robot's camera
+    assert low.camera_height == 1.2 and [o.position[1] for o in low.objects] == [1.2] * len(low.objects)
+    assert {o.position[1] for o in default.objects} == {default.camera_height}
+    assert [o.position[::2] for o in low.objects] == [o.position[::2] for o in default.objects]
+    with pytest.raises(TownError, match="camera_height"):
+        generate_town(named_route("short"), camera_height=0.0)
+
+
 def test_a_malformed_synthetic_camera_is_one_clear_line(capsys) -> None:
     assert parse_camera("500, 0.3, 800x400").cx == pytest.approx(399.5)
     for bad in ("500,0.3", "500,0.3,800", "f,0.3,800x400", "500,0,800x400", "500,0.3,8x8", "nan,0.3,800x400"):

@@ -23,7 +23,7 @@ from mopp.synth.route import Route
 LANE_WIDTH = 3.3
 ROAD_HALF = 5.3
 SIDEWALK = 2.3
-CAMERA_HEIGHT = 1.65  # m above the ground, as KITTI's left camera
+CAMERA_HEIGHT = 1.65  # m above the ground: the default rig's (KITTI's left camera); generate_town takes any
 
 
 @dataclass(frozen=True)
@@ -211,6 +211,7 @@ def place_vehicles(
     count: int | None,
     truck_share: float = 0.12,
     density: float = 0.55,
+    ground_y: float = CAMERA_HEIGHT,
 ) -> list[Vehicle]:
     """Parked cars and box trucks in the parking lanes of every street, away from junctions and the path.
 
@@ -255,7 +256,7 @@ def place_vehicles(
             Vehicle(
                 id=vid,
                 cls=cls,
-                position=(float(centre[0]), CAMERA_HEIGHT, float(centre[1])),
+                position=(float(centre[0]), ground_y, float(centre[1])),
                 yaw=yaw,
                 size=tuple(float(v) for v in size),
                 shade=shade,
@@ -270,7 +271,7 @@ SIGN_BEFORE_JUNCTION = 1.0  # m before the junction zone (the zone reaches 4 m p
 
 
 def place_stop_signs(route: Route, rng: np.random.Generator, first_id: int, share: float = 0.5,
-                     grid_res: float = 0.5) -> list[Vehicle]:
+                     grid_res: float = 0.5, ground_y: float = CAMERA_HEIGHT) -> list[Vehicle]:
     """Stop signs on the right-hand pavement where a street enters a junction, facing the traffic.
 
     Each street end at a junction (in each driving direction) gets a sign with probability ``share``; each
@@ -295,7 +296,7 @@ def place_stop_signs(route: Route, rng: np.random.Generator, first_id: int, shar
                 n = side * np.array([t[1], -t[0]])
                 centre = pts[at] + n * (ROAD_HALF + SIGN_KERB_OFFSET)
                 facing = -t if side > 0 else t  # towards the traffic that drives up to the junction
-                where = (float(centre[0]), CAMERA_HEIGHT, float(centre[1]))
+                where = (float(centre[0]), ground_y, float(centre[1]))
                 yaw = float(np.arctan2(facing[0], facing[1]))
                 seed = int(rng.integers(0, 2**31 - 1))
                 for cls, size in (("stop sign", (0.05, 0.8, 2.5)), ("sign pole", (0.06, 0.07, 1.9))):
@@ -387,9 +388,11 @@ def generate_town(
     density: float = 0.55,
     truck_share: float = 0.12,
     stop_signs: float = 0.5,
+    camera_height: float = CAMERA_HEIGHT,
 ) -> Town:
     """Build the town for ``route`` from ``seed``: ground map, buildings, ``vehicles`` parked vehicles and
     stop signs (``stop_signs``: share of junction entries that get one, see :func:`place_stop_signs`).
+    ``camera_height``: metres from the camera down to the road (the ground plane ``y = camera_height``).
 
     ``density``: share of the free kerb slots that get a vehicle when ``vehicles`` is None;
     ``truck_share``: probability that a slot is sized for a truck. Each part draws from its own generator
@@ -401,12 +404,16 @@ def generate_town(
         raise TownError(f"density and truck_share must be in [0, 1], got {density} and {truck_share}")
     ss = np.random.SeedSequence(seed)
     g_build, g_veh, g_ground, g_sign = (np.random.default_rng(s) for s in ss.spawn(4))
-    parked = place_vehicles(route, g_veh, vehicles, truck_share=truck_share, density=density)
+    if not 0.1 <= camera_height <= 20.0:
+        raise TownError(f"camera_height must be within [0.1, 20] m, got {camera_height}")
+    parked = place_vehicles(route, g_veh, vehicles, truck_share=truck_share, density=density,
+                            ground_y=camera_height)
     return Town(
         streets=route.streets,
         buildings=place_buildings(route, g_build),
         vehicles=parked,
         ground=paint_ground(route, g_ground),
+        camera_height=camera_height,
         seed=seed,
-        signs=place_stop_signs(route, g_sign, first_id=len(parked), share=stop_signs),
+        signs=place_stop_signs(route, g_sign, first_id=len(parked), share=stop_signs, ground_y=camera_height),
     )
