@@ -19,7 +19,7 @@ and beside the camera within :data:`LATERAL_TOLERANCE` of that vehicle's landmar
 no vehicle there is an **extra**, a counted vehicle left over is a **miss**.
 
 The GeoJSON part fits the map's datum from the graph's keyframes and the OXTS packets as the planner does
-(services/planner/gnss.py, no ``--datum``), exports the map, and reports the distance of every exported
+(services/planner/map/gnss.py, no ``--datum``), exports the map, and reports the distance of every exported
 keyframe from the GPS track at its time. With ``--run`` the demo's frames skipped (replay, detector) and
 the load are reported too: the camera-rate check.
 """
@@ -42,7 +42,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from mopp.export import map_geojson
-from services.planner.state import PlannerState
+from services.planner.map.state import PlannerState
 from shared.geodesy import Datum, geodetic_to_enu
 from shared.kitti import KittiSequence
 from shared.messages import GnssFix, KeyframeEvent

@@ -14,7 +14,7 @@ outage does not pull the fit). A fit needs at least :data:`MIN_PAIRS` pairs spre
 :data:`MIN_SPAN_M` metres: over a shorter stretch the heading is not determined by a GNSS fix's
 metre-level noise.
 
-Used by the planner (services/planner/gnss.py) and the GPS bench (bench/bench_gps.py).
+Used by the planner (services/planner/map/gnss.py) and the GPS bench (bench/bench_gps.py).
 """
 
 from __future__ import annotations

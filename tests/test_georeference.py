@@ -11,9 +11,9 @@ import pytest
 
 from mopp.export import main as export_main
 from mopp.export import map_geojson
-from services.planner.gnss import MIN_FIX_INTERVAL_S, GnssTrack
+from services.planner.map.gnss import MIN_FIX_INTERVAL_S, GnssTrack
+from services.planner.map.state import PlannerState
 from services.planner.requests import PlanRequestError, parse_plan_request
-from services.planner.state import PlannerState
 from shared.geodesy import Datum, geodetic_to_enu, latlon_to_map_xz, map_to_lonlat
 from shared.georeference import fit_georeference
 from shared.messages import GnssFix, KeyframeEvent
@@ -182,3 +182,24 @@ def test_the_fit_on_the_real_street_gps_track() -> None:
     assert fit.pairs == len(packets) and fit.span_m > 100 and fit.rms_m < 0.01
     assert fit.datum.heading == pytest.approx(325.0, abs=1e-6)
     assert latlon_to_map_xz(lat[-1], lon[-1], fit.datum) == pytest.approx((x[-1], z[-1]), abs=0.01)
+
+
+def test_fixes_that_move_the_datum_move_the_graph_version_for_pollers() -> None:
+    # mopp/graph?since=V answers "unchanged" while the version is V: a datum moved by fixes alone must bump it
+    state = PlannerState()
+    points = curved_drive()
+    for event in keyframe_events(points):
+        state.on_keyframe(event)
+    fixes = fixes_along(points, TRUTH, noise_m=0.3)
+    for fix in fixes[: len(fixes) // 2]:
+        state.on_gnss(fix)
+    first = state.graph.to_json()
+    assert first["georeference"] is not None
+    state.graph.refresh_georeference()
+    assert state.graph.version == first["version"]  # nothing new: no bump
+    for fix in fixes[len(fixes) // 2:]:
+        state.on_gnss(fix)
+    assert state.graph.version == first["version"]  # fixes alone do not bump on arrival...
+    state.graph.refresh_georeference()
+    assert state.graph.version == first["version"] + 1  # ...but the refit that moved the datum does
+    assert state.graph.to_json()["georeference"]["pairs"] > first["georeference"]["pairs"]

@@ -16,7 +16,7 @@ import sys
 import numpy as np
 import pytest
 
-from services.planner.gnss import GnssTrack
+from services.planner.map.gnss import GnssTrack
 from shared import keys
 from shared.geodesy import Datum, geodetic_to_enu
 from shared.messages import GnssFix, KeyframeEvent
@@ -112,7 +112,7 @@ COMPASS = """(() => {
 
 @pytest.mark.slow
 def test_the_web_page_shows_north_and_a_scale_on_a_georeferenced_map(make_stack, endpoint, tmp_path):
-    from tests.integration.browser import Browser, find_chromium
+    from bench.browser import Browser, find_chromium
     from tests.integration.webstack import wait_for_line
 
     chromium = find_chromium()
