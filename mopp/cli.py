@@ -257,13 +257,18 @@ async def _status(args) -> int:
 
 
 def plan_request(start: str, goal: str, objectives: str | None = None, max_paths: int | None = None,
-                 by_xy: bool = False, layer: str | None = None, thin: int | None = None) -> dict[str, object]:
-    """The plan request of ``mopp plan``'s options (shared/plan.py writes its selector).
+                 by_xy: bool = False, layer: str | None = None, thin: int | None = None,
+                 by_latlon: bool = False) -> dict[str, object]:
+    """The plan request of ``mopp plan``'s options (shared/plan.py writes its selector). ``by_xy``: start/goal
+    are map ``X,Z``; ``by_latlon``: WGS84 ``LAT,LON`` (a georeferenced map, docs/georeference.md).
 
     >>> plan_request("1.5,2", "3,4", by_xy=True, layer="keyframes")
     {'start_xy': '1.5,2', 'goal_xy': '3,4', 'layer': 'keyframes'}
+    >>> plan_request("49.0105,8.4233", "49.011,8.424", by_latlon=True)
+    {'start_latlon': '49.0105,8.4233', 'goal_latlon': '49.011,8.424'}
     """
-    names = ("start_xy", "goal_xy") if by_xy else ("start", "goal")
+    suffix = "_latlon" if by_latlon else "_xy" if by_xy else ""
+    names = (f"start{suffix}", f"goal{suffix}")
     request = {names[0]: start, names[1]: goal, "objectives": objectives,
                "max_paths": None if max_paths is None else int(max_paths), "layer": layer,
                "thin": None if thin is None else int(thin)}
@@ -313,10 +318,14 @@ def plan_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="mopp plan", description="Ask the planner for the Pareto set.")
     add_bus_arguments(parser)
     add_namespace_argument(parser)
-    parser.add_argument("--start", required=True, help="start keyframe id (or x,z with --xy)")
-    parser.add_argument("--goal", required=True, help="goal keyframe id (or x,z with --xy)")
-    parser.add_argument("--xy", action="store_true",
-                        help="start/goal are positions; use the nearest keyframes")
+    parser.add_argument("--start", required=True, help="start keyframe id (or x,z with --xy, lat,lon with --latlon)")
+    parser.add_argument("--goal", required=True, help="goal keyframe id (or x,z with --xy, lat,lon with --latlon)")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--xy", action="store_true",
+                       help="start/goal are positions; use the nearest keyframes")
+    where.add_argument("--latlon", action="store_true",
+                       help="start/goal are WGS84 latitude,longitude (a map georeferenced from GNSS fixes); "
+                            "use the nearest keyframes")
     parser.add_argument("--objectives", help="comma-separated subset and order, e.g. distance,car")
     parser.add_argument("--max-paths", type=int)
     parser.add_argument("--layer", choices=("places", "keyframes"), default="places",
@@ -340,7 +349,7 @@ async def _plan(args) -> int:
 
     config = bus_config_from_args(args)
     request = plan_request(args.start, args.goal, args.objectives, args.max_paths, args.xy, layer=args.layer,
-                           thin=args.thin)
+                           thin=args.thin, by_latlon=args.latlon)
     try:
         bus = await Bus.open(config)
     except Exception as exc:
