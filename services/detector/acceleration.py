@@ -25,6 +25,7 @@ Kalamkar et al., "A Study of BFLOAT16 for Deep Learning Training" (arXiv:1905.12
 from __future__ import annotations
 
 import copy
+import io
 import os
 import threading
 import warnings
@@ -32,11 +33,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import nn
 
-Optimise = Literal["auto", "eager", "bf16", "compile"]
-OPTIMISE_CHOICES: tuple[str, ...] = ("auto", "eager", "bf16", "compile")
+Optimise = Literal["auto", "eager", "channels-first", "onednn", "onnxruntime", "bf16", "compile"]
+OPTIMISE_CHOICES: tuple[str, ...] = ("auto", "eager", "channels-first", "onednn", "onnxruntime", "bf16", "compile")
 # torch.compile's inductor keeps its generated kernels here, so only the first run on a machine pays the C++
 # build (minutes on 2 loaded cores); later runs load them (seconds). Set before inductor is imported.
 INDUCTOR_CACHE = Path(os.environ.get("MOPP_CACHE", Path.home() / ".cache" / "mopp")) / "inductor"
@@ -69,8 +71,10 @@ def resolve_optimise(optimise: str, device: torch.device) -> str:
     if optimise not in OPTIMISE_CHOICES:
         raise ValueError(f"optimise must be one of {', '.join(OPTIMISE_CHOICES)}, got {optimise!r}")
     bf16_here = device.type == "cpu" and native_bf16()
-    if optimise == "auto":
-        return "bf16" if bf16_here else "eager"
+    if optimise in ("auto", "eager"):
+        return optimise  # "auto": the start-up probe decides (probe.py)
+    if device.type != "cpu":
+        raise ValueError(f"optimise {optimise!r} is a CPU form; on {device.type} use 'auto' or 'eager'")
     if optimise == "bf16" and not bf16_here:
         raise ValueError("optimise 'bf16' needs a CPU with AMX or AVX512-BF16 and oneDNN (this one has "
                          "neither); use 'auto' or 'eager'")
@@ -140,8 +144,62 @@ def build_inductor(module: nn.Module, example: torch.Tensor) -> Forward:
     return compiled
 
 
+def build_onednn_fp32(module: nn.Module, example: torch.Tensor) -> Forward:
+    """A frozen TorchScript trace of ``module`` in fp32, fused by oneDNN Graph (convolution + bias + SiLU as
+    one partition): the bf16 graph's per-operator savings without bf16's rounding, on any x86 CPU."""
+    torch.jit.enable_onednn_fusion(True)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        graph = torch.jit.freeze(torch.jit.trace(copy.deepcopy(module).eval(), example, check_trace=False))
+        for _ in range(PROFILING_RUNS):
+            graph(example)
+    return graph
+
+
+def build_channels_first(module: nn.Module, example: torch.Tensor) -> Forward:
+    """Eager fp32 on contiguous (NCHW) tensors: the other memory layout, a separate copy of the weights."""
+    copied = copy.deepcopy(module).to(memory_format=torch.contiguous_format).eval()
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        return copied(x.contiguous())
+
+    with torch.no_grad():
+        forward(example)
+    return forward
+
+
+class OnnxRuntimeForm:
+    """The same module exported at start with ``torch.onnx.export`` (weights from torch, never from a file)
+    and run by onnxruntime's CPU provider with torch's thread count; specialised to ``example``'s shape."""
+
+    def __init__(self, module: nn.Module, example: torch.Tensor):
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise RuntimeError("onnxruntime is not installed") from None
+        buffer = io.BytesIO()
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the tracer's notes on shape checks that become constants
+            # The TorchScript exporter (dynamo=False): the dynamo one needs onnxscript, not a dependency here.
+            torch.onnx.export(copy.deepcopy(module).eval(), (example.contiguous(),), buffer, dynamo=False,
+                              input_names=["images"], output_names=["output"], opset_version=17)
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = torch.get_num_threads()
+        options.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        inputs = np.ascontiguousarray(x.detach().cpu().numpy())
+        return torch.from_numpy(self.session.run(None, {"images": inputs})[0])
+
+
 BUILDERS: dict[str, Callable[[nn.Module, torch.Tensor], Forward]] = {
-    "bf16": build_bf16_graph, "compile": build_inductor}
+    "bf16": build_bf16_graph, "compile": build_inductor, "onednn": build_onednn_fp32,
+    "channels-first": build_channels_first, "onnxruntime": OnnxRuntimeForm}
+FORM_NAMES: dict[str, str] = {
+    "eager": "eager fp32", "channels-first": "eager fp32 channels-first", "onednn": "oneDNN Graph fp32",
+    "onnxruntime": "onnxruntime fp32 (exported from torch)", "bf16": "bf16 oneDNN graph", "compile": "inductor fp32"}
 
 
 class FastPath:
@@ -165,6 +223,15 @@ class FastPath:
                              name=f"detector-{form}", daemon=True).start()
         else:
             self._build(BUILDERS[form], module, example)
+
+    @classmethod
+    def ready_made(cls, module: nn.Module, form: str, forward: Forward) -> FastPath:
+        """A form built already (by the start-up probe)."""
+        fast = cls.__new__(cls)
+        fast.form, fast.eager, fast.built, fast.error = form, module, forward, None
+        fast.ready = threading.Event()
+        fast.ready.set()
+        return fast
 
     def _build(self, builder, module: nn.Module, example: torch.Tensor) -> None:
         try:

@@ -37,8 +37,18 @@ import cv2
 import numpy as np
 import torch
 
-from services.detector.acceleration import FastPath, Optimise, resolve_optimise
+from services.detector.acceleration import FORM_NAMES, FastPath, Optimise, resolve_optimise
 from services.detector.model import STRIDES
+from services.detector.probe import (
+    PROBE_CACHE,
+    ProbeCache,
+    ProbeResult,
+    candidate_forms,
+    default_builders,
+    machine_key,
+    probe_image,
+    run_probe,
+)
 from services.detector.weights import DEFAULT_ONNX_PATH, build_yolox_nano
 
 # The 80 COCO classes in the order of the model's class scores (YOLOX's COCO_CLASSES).
@@ -315,6 +325,7 @@ class Detector:
         nms_iou: float = NMS_IOU,
         optimise: Optimise = "auto",
         rows: Sequence[float] | None = None,
+        probe_cache: str | Path | None = PROBE_CACHE,
     ):
         self.size = validate_size(size)
         self.rows = validate_rows(rows)
@@ -331,6 +342,8 @@ class Detector:
         self.device = torch.device(device)
         self.optimise = resolve_optimise(optimise, self.device) if backend == "torch" else "eager"
         self.fast: FastPath | None = None
+        self.probe: ProbeResult | None = None  # the start-up probe of optimise="auto" (probe.py)
+        self.probe_problem = ""  # why the probe cache could not be used, for the log
         if backend == "torch":
             if threads is not None:
                 torch.set_num_threads(threads)
@@ -339,7 +352,9 @@ class Detector:
             model = build_yolox_nano(model_path)
             model.backbone.stem = model.backbone.stem.as_strided_conv()
             self._model = model.to(self.device, memory_format=torch.channels_last)
-            if self.optimise != "eager":
+            if self.optimise == "auto":
+                self._choose_form(Path(model_path), probe_cache)
+            elif self.optimise != "eager":
                 example = torch.full((1, 3, *self.size), PAD_VALUE, device=self.device)
                 # bf16 builds in about a second, at once (the same form for every frame); inductor takes
                 # minutes, in a background thread while eager answers.
@@ -349,6 +364,32 @@ class Detector:
             if self.device.type != "cpu":
                 raise ValueError(f"the onnxruntime backend runs on cpu only, got device {device!r}")
             self._session = _onnx_session(Path(model_path), self.size, threads)
+
+    def _choose_form(self, model_path: Path, probe_cache: str | Path | None) -> None:
+        """``optimise="auto"``: the form the probe finds fastest among those agreeing with eager fp32, from the
+        cache when this machine was probed before (then only the winner is built)."""
+        forms = candidate_forms(self.device)
+        self.optimise = "eager"
+        if forms == ["eager"]:
+            return
+        example = torch.from_numpy(probe_image(self.size))[None].to(self.device)
+        example = example.contiguous(memory_format=torch.channels_last)
+        key = machine_key(self.size, torch.get_num_threads(), model_path)
+        cache = None if probe_cache is None else ProbeCache(Path(probe_cache))
+        self.probe = None if cache is None else cache.get(key)
+        if self.probe is not None:
+            self.optimise = self.probe.chosen
+            if self.optimise != "eager":
+                self.fast = FastPath(self._model, example, self.optimise, background=False)
+        else:
+            self.probe, built = run_probe(self._model, default_builders(self._model, example, forms), example,
+                                          self.size, key)
+            self.optimise = self.probe.chosen
+            if self.optimise != "eager":
+                self.fast = FastPath.ready_made(self._model, self.optimise, built[self.optimise])
+            if cache is not None:
+                cache.put(self.probe)
+        self.probe_problem = "" if cache is None else cache.problem
 
     def raw_outputs(self, batch: np.ndarray) -> np.ndarray:
         """Run the network on a ``(B, 3, H, W)`` float32 batch; returns ``(B, N, 85)`` numpy."""
@@ -369,8 +410,8 @@ class Detector:
         state = "" if self.fast is None else (" (eager fp32 until built)" if not self.fast.ready.is_set() else
                                                "" if self.fast.built is not None else
                                                f" (build failed, eager fp32: {self.fast.error})")
-        form = {"eager": "eager fp32", "bf16": "bf16 oneDNN graph", "compile": "inductor fp32"}[self.optimise]
-        return f"torch {form}{state}, {self.size[0]}x{self.size[1]}{self._rows_text()}"
+        probe = "" if self.probe is None else f"; {self.probe.summary()}"
+        return f"torch {FORM_NAMES[self.optimise]}{state}, {self.size[0]}x{self.size[1]}{self._rows_text()}{probe}"
 
     def _rows_text(self) -> str:
         return "" if self.rows is None else f", rows {self.rows[0]:g}:{self.rows[1]:g} of the image"
