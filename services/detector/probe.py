@@ -37,7 +37,8 @@ from services.detector.acceleration import BUILDERS, Forward, native_bf16
 SCORE_TOLERANCE = 0.05  # max |score - eager score| over every anchor (score = objectness x best class score)
 BOX_TOLERANCE_PX = 2.0  # max box-edge move (input pixels) of anchors eager scores >= BOX_CHECK_SCORE ...
 BOX_TOLERANCE_REL = 0.02  # ... plus this share of the box's size (a bf16 rounding scales with the box)
-BOX_CHECK_SCORE = 0.1  # the tracker's low score: boxes below it are never used
+BOX_CHECK_SCORE = 0.1  # the tracker's low score: boxes below it are never used ...
+BOX_CHECK_MIN_ANCHORS = 100  # ... but at least the 100 best anchors are checked, whatever their scores
 ROUNDS = 10  # interleaved timing rounds per form (about 1-2 s in all at 256x832 on 2 AVX2 cores)
 WARM_UP = 2
 PROBE_CACHE = Path(os.environ.get("MOPP_CACHE", Path.home() / ".cache" / "mopp")) / "detector-probe.json"
@@ -169,14 +170,16 @@ def agreement(reference: np.ndarray, candidate: np.ndarray, size: tuple[int, int
     """``(score error, box error, why refused or "")`` of one image's raw ``(N, 85)`` outputs against eager's.
 
     Score error: the largest score change over every anchor. Box error: the largest box-edge change, less the
-    relative allowance, over the anchors eager scores at least :data:`BOX_CHECK_SCORE`.
+    relative allowance, over the anchors eager scores at least :data:`BOX_CHECK_SCORE`, and at least the
+    :data:`BOX_CHECK_MIN_ANCHORS` best (the probe image has few confident boxes).
     """
     if candidate.shape != reference.shape or not np.isfinite(candidate).all():
         return float("inf"), float("inf"), f"outputs of shape {candidate.shape} or not finite"
     ref_score, ref_box = anchor_scores_and_boxes(reference, size)
     score, box = anchor_scores_and_boxes(candidate, size)
     score_error = float(np.abs(score - ref_score).max())
-    checked = ref_score >= BOX_CHECK_SCORE
+    best = np.sort(ref_score)[-min(BOX_CHECK_MIN_ANCHORS, len(ref_score))]
+    checked = ref_score >= min(BOX_CHECK_SCORE, best)
     box_error = 0.0
     if checked.any():
         extent = np.maximum(ref_box[checked, 2] - ref_box[checked, 0], ref_box[checked, 3] - ref_box[checked, 1])
