@@ -143,6 +143,7 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
             replies = await bus.get(plan_selector(str(start), str(goal)), timeout=30.0)
             timings["plan_round_trip_s"] = time.perf_counter() - t3
             keyframe_replies = await bus.get(plan_selector(str(start), str(goal), layer="keyframes"), timeout=60.0)
+            detector_stats = await bus.get(keys.stats("detector"), timeout=5.0)
         finally:
             bus.close()
         if not replies or not replies[0].ok:
@@ -158,6 +159,8 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
             print(f"(the keyframe log of passes, layer=keyframes, gives {len(by_passes['paths'])} Pareto paths "
                   f"for the same query; the place map gives {len(plan['paths'])})")
         print(map_summary(graph))
+        print("\n".join(detector_timing_lines(detector_stats[0].json() if detector_stats and detector_stats[0].ok
+                                               else {})))
         from services.planner.plot import draw_plan
 
         picture = draw_plan(graph, plan, out / "demo-plan.png")
@@ -242,6 +245,21 @@ async def slam_finished(bus: Bus) -> bool:
     if not replies or not replies[0].ok:
         return False
     return replies[0].json().get("counters", {}).get("sequences_finished", 0) > 0
+
+
+def detector_timing_lines(stats: dict) -> list[str]:
+    """The detector's per-frame times (p50/p95) and its queue, plus a warning line when frames were dropped."""
+    timing = stats.get("frame_timing")
+    if not timing:
+        return ["detector: no per-frame timing reported"]
+    detect, stereo = timing["detect_ms"], timing["stereo_ms"]
+    lines = [f"detector ({stats.get('network', '?').split(';')[0]}): detect p50 {detect['p50']} / p95 "
+             f"{detect['p95']} ms, stereo p50 {stereo['p50']} / p95 {stereo['p95']} ms over {detect['n']} frames; "
+             f"queue max {timing['queue_max']}, frames dropped {timing['frames_dropped']}"]
+    if timing["frames_dropped"]:
+        lines.append(f"WARNING: the detector dropped {timing['frames_dropped']} frames (it fell behind the camera: "
+                     f"the machine is loaded or the input too large); their vehicles are not counted")
+    return lines
 
 
 def map_summary(graph: dict) -> str:

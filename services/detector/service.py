@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import time
 
 from services.detector.cli import add_model_arguments
 from services.detector.counting import CountRule
@@ -32,6 +33,7 @@ from shared.runtime import (
 )
 
 FRAME_QUEUE = 20  # frames waiting for the detector (2 s at 10 Hz); older ones are dropped and reported
+DROPPED = "frames_dropped_by_queue"
 END_DRAIN_S = 10.0  # the end waits at most this long for the frames it overtook (ServiceContext.drain)
 
 
@@ -52,7 +54,11 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
     detector = await loop.run_in_executor(None, load_detector, settings, args.device, args.threads, args.backend,
                                           args.optimise)
     ctx.log.info("detector network: %s", detector.describe())
+    if detector.probe_problem:
+        ctx.log.warning(detector.probe_problem)
     state = DetectorState(settings, ctx, ctx.stats, ctx.log, open_store(args, "detector"))
+    state.network = detector.describe()
+    state.probe = None if detector.probe is None else detector.probe.as_dict()
 
     async def on_frame(frame: StereoFrame) -> None:
         problem = state.frame_problem(frame)
@@ -61,9 +67,15 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
             state.on_detections(frame.index, None)
             return
         left, right = frame.images()
+        state.timing.queued(ctx.pending(keys.CAMERA_STEREO))
 
         def detect_and_locate():  # each object with its stereo point, for the planner's landmarks
-            return locate(detector.detect(left), left, right, state.camera)
+            start = time.perf_counter()
+            found = detector.detect(left)
+            detected = time.perf_counter()
+            located = locate(found, left, right, state.camera)
+            state.timing.add(detected - start, time.perf_counter() - detected)
+            return located
 
         # The model runs in a worker thread (torch releases the GIL): the loop keeps taking keyframes.
         state.on_detections(frame.index, await loop.run_in_executor(None, detect_and_locate))
@@ -96,14 +108,15 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
                 Listen(keys.CAMERA_END, EndOfSequence, on_end),
                 Listen(keys.CAMERA_CALIBRATION, Calibration, state.on_calibration)],
         # A frame that fails validation is rejected and counted; the next good frame marks it skipped.
-        streams=[Stream(keys.CAMERA_STEREO, StereoFrame, on_frame, FRAME_QUEUE, "frames_dropped_by_queue")],
+        streams=[Stream(keys.CAMERA_STEREO, StereoFrame, on_frame, FRAME_QUEUE, DROPPED)],
         answers={keys.DETECTOR_COUNTS: lambda request: request.reply(state.snapshot().encode())},
         catch_up=[CatchUp(keys.SLAM_GRAPH, GraphSnapshot, items={"keyframe": (KeyframeEvent, state.on_keyframe)},
                           peers=("slam",)),
                   CatchUp(keys.CAMERA_CALIBRATION, Calibration, handler=state.on_calibration, peers=("replay",)),
                   CatchUp(keys.CAMERA_END, EndOfSequence, handler=on_missed_end, peers=("replay", "slam"),
                           timeout=2.0)],
-        publishes={keys.DETECTOR_EDGE_PATTERN: Publish()}, recovered=state.recovered, stats=state.report)
+        publishes={keys.DETECTOR_EDGE_PATTERN: Publish()}, recovered=state.recovered,
+        stats=lambda: {**state.report(), "frame_timing": state.timing.report(ctx.stats.counters[DROPPED])})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,6 +17,7 @@ import numpy as np
 from services.detector.counting import CountRule, EdgeCount, EdgeCounter, GroundPlane
 from services.detector.detect import DEFAULT_CLASSES, DEFAULT_SIZE, Detection, Detector, row_band
 from services.detector.pipeline import CountingPipeline
+from services.detector.timing import FrameTiming
 from shared import keys
 from shared.camera import StereoCamera
 from shared.log import fields
@@ -79,6 +80,9 @@ class DetectorState:
                                          fed_up_to=resume_after, closed=set(self.published))
         self.frame_shape: tuple[int, ...] | None = None
         self.camera: StereoCamera | None = None  # until the calibration arrives, objects have no position
+        self.timing = FrameTiming()
+        self.network = ""  # Detector.describe(): the form running, and the probe's choice
+        self.probe: dict | None = None  # the start-up probe's result (optimise="auto")
         self._update_ground()
 
     def on_calibration(self, msg: Calibration) -> None:
@@ -149,7 +153,7 @@ class DetectorState:
 
     def report(self) -> dict:
         return {"pending_edges": len(self.pipeline.pending()), "out_of_order": self.pipeline.out_of_order,
-                "late_keyframes": self.pipeline.late_keyframes}
+                "late_keyframes": self.pipeline.late_keyframes, "network": self.network, "probe": self.probe}
 
 
 def load_detector(settings: DetectorSettings, device: str = "cpu", threads: int | None = 1,
