@@ -31,6 +31,9 @@ from services.detector.tracking import iou_matrix
 
 CACHE_CLASSES = ("car", "truck", "bus", "motorcycle", "stop sign")
 CACHE_SCORE = 0.1
+# The synthetic town's camera (KITTI's: horizon row 185.2 of 376, 1.65 m up), as the detector service builds it
+# from the calibration; the counter has no height check without one.
+SYNTH_GROUND = GroundPlane(horizon_row=185.2, camera_height=1.65, image_rows=376)
 
 
 def detect_sequence(seq_dir: Path, cache: Path, detect: Callable[[np.ndarray], list[Detection]],
@@ -84,7 +87,7 @@ def count_sequence(dets: dict[int, list[Detection]], n_frames: int, classes: Seq
     Detections are filtered to ``classes`` first, as the detector service does (it asks the network for the
     counted classes only).
     """
-    counter = EdgeCounter(classes=classes, **counter_args)
+    counter = EdgeCounter(classes=classes, **{"ground": SYNTH_GROUND, **counter_args})
     totals = dict.fromkeys(classes, 0)
     boxes: dict[int, list] = defaultdict(list)
     matched: dict[int, list] = defaultdict(list)
@@ -304,7 +307,7 @@ def count_report(seq_dir: Path, dets: dict[int, list[Detection]], classes: Seque
     n_frames = len(list((seq_dir / "image_0").glob("*.png")))
     run = count_sequence(dets, n_frames, classes, keyframe_every, **counter_args)
     truth = truth_totals(doc, n_frames, classes, keyframe_every)
-    ground = counter_args.get("ground", GroundPlane())
+    ground = counter_args.get("ground", SYNTH_GROUND)
     shown = dets if ground is None else {f: relabel_short_trucks(d, ground) for f, d in dets.items()}
     det_conf = detection_confusion(doc, shown)
     trk = track_confusion(doc, run)

@@ -47,9 +47,11 @@ class StereoCamera:
         return cls(fx=float(message.fx), fy=float(message.fy), cx=float(message.cx), cy=float(message.cy),
                    baseline=float(message.baseline), width=int(message.width), height=int(message.height))
 
-    def to_message(self, sequence: str) -> Calibration:
-        """This camera as the ``calibration`` bus message of ``sequence``."""
-        return Calibration(sequence, self.fx, self.fy, self.cx, self.cy, self.baseline, self.width, self.height)
+    def to_message(self, sequence: str, camera_height: float | None = None) -> Calibration:
+        """This camera as the ``calibration`` bus message of ``sequence`` (with its height above the road, in
+        metres, when the source knows it)."""
+        return Calibration(sequence, self.fx, self.fy, self.cx, self.cy, self.baseline, self.width, self.height,
+                           camera_height)
 
     @property
     def K(self) -> np.ndarray:  # noqa: N802 - the conventional name of the intrinsic matrix

@@ -23,6 +23,7 @@ import numpy as np
 from shared.camera import StereoCamera
 
 __all__ = [
+    "KITTI_CAMERA_HEIGHT_M",
     "DatasetError",
     "KittiSequence",
     "read_calibration",
@@ -148,14 +149,20 @@ def _read_grey(path: Path) -> np.ndarray:
         raise DatasetError(f"cannot read image {path} (missing, truncated or not an image)")
     return image
 
+# The recording car's cameras sit 1.65 m above the road (Geiger, Lenz, Stiller, Urtasun, "Vision meets Robotics:
+# The KITTI Dataset", IJRR 2013, sensor setup); the synthetic town, written in this layout, uses the same height.
+KITTI_CAMERA_HEIGHT_M = 1.65
+
 
 class KittiSequence:
     """One validated KITTI odometry stereo sequence, optionally restricted to frames ``[start, end)``.
 
     Positions ``i`` passed to :meth:`read` run from 0 to ``len(seq) - 1``; ``frame_indices[i]`` is the
     KITTI frame number (``start + i``). ``timestamps`` and ``ground_truth`` are restricted to the range.
-    Create with :meth:`open`.
+    Create with :meth:`open`. ``camera_height``: the left camera's height above the road, in metres.
     """
+
+    camera_height: float = KITTI_CAMERA_HEIGHT_M
 
     def __init__(
         self,

@@ -206,9 +206,12 @@ class Calibration(Message):
     baseline: float
     width: int
     height: int
+    camera_height: float | None = None  # metres above a flat road, when the source knows it (KITTI: 1.65)
 
     def validate(self) -> None:
         _require(self.fx > 0 and self.fy > 0, self.SCHEMA, "focal lengths must be positive")
+        _require(self.camera_height is None or 0 < self.camera_height < 100, self.SCHEMA,
+                 f"camera height must be in (0, 100) m, got {self.camera_height}")
         _require(self.baseline > 0, self.SCHEMA, "baseline must be positive")
         _require(self.width > 0 and self.height > 0, self.SCHEMA, "image size must be positive")
 

@@ -194,6 +194,9 @@ def test_edge_count_as_dict_is_plain_data():
     assert out["detections"] == [[0, [["car", 0.8, 10.0, 180.0, 70.0, 220.0]]]]
 
 
+KITTI_GROUND = GroundPlane(horizon_row=185.2, camera_height=1.65, image_rows=376)  # KITTI's left camera
+
+
 def test_object_height_on_a_flat_road_by_similar_triangles():
     ground = GroundPlane(horizon_row=185.0, camera_height=1.65, image_rows=376)
     assert ground.object_height((0, 150, 50, 250)) == pytest.approx(1.65 * 100 / 65)
@@ -205,11 +208,11 @@ def test_object_height_on_a_flat_road_by_similar_triangles():
 def test_a_truck_label_on_a_car_sized_box_becomes_a_car_and_a_tall_truck_stays():
     car_sized = Detection("truck", 0.7, (100, 180, 160, 220))  # 1.9 m tall on the road
     far = Detection("truck", 0.7, (100, 190, 110, 200))  # bottom 15 rows under the horizon: not measured
-    kept = relabel_short_trucks([car_sized, tall_truck(400), far], GroundPlane())
+    kept = relabel_short_trucks([car_sized, tall_truck(400), far], KITTI_GROUND)
     assert [d.cls for d in kept] == ["car", "truck", "truck"]
     frames = {i: [Detection("truck", 0.8, (100 + 4 * i, 180, 160 + 4 * i, 220))] for i in range(6)}
     counts = {}
-    for ground in (GroundPlane(), None):
+    for ground in (KITTI_GROUND, None):
         counter = EdgeCounter(ground=ground)
         feed(counter, frames, 5)
         counts[ground is None] = counter.close_edge(0, 1, 5).counts

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import logging
 
+import pytest
+
 from services.detector.counting import GroundPlane
 from services.detector.detect import Detection
 from services.detector.state import DetectorSettings, DetectorState
@@ -94,14 +96,31 @@ def test_live_slam_republishes_its_map_when_keyframes_have_listeners_again():
 
 def test_the_detectors_height_check_follows_the_calibration_and_the_band_top():
     state = DetectorState(DetectorSettings(classes=("car", "truck"), rows=(0.27, 1.0)), Sink(), Stats(), LOG)
-    # KITTI's camera until anything is known; the band's top already applies to its 376 rows.
-    assert state.pipeline.counter.ground == GroundPlane(first_row=102.0)
-    state.on_calibration(Calibration("wide", 1000.0, 1000.0, 640.0, 352.5, 0.5, 1280, 720))
-    assert state.pipeline.counter.ground == GroundPlane(352.5, 1.65, 720, 194.0)  # round(0.27 * 720)
+    assert state.pipeline.counter.ground is None  # no horizon, no camera height: no height check, no guess
+    state.on_calibration(Calibration("wide", 1000.0, 1000.0, 640.0, 352.5, 0.5, 1280, 720, camera_height=1.4))
+    assert state.pipeline.counter.ground == GroundPlane(352.5, 1.4, 720, 194.0)  # round(0.27 * 720)
+    assert state.band == (0.27, 1.0)  # --rows overrides the band rule
     frame = StereoFrame("wide", 0, 0.0, 1280, 720, bytes(1280 * 720), bytes(1280 * 720))
     assert state.frame_problem(frame) is None
     assert state.pipeline.counter.ground.image_rows == 720
     whole = DetectorState(DetectorSettings(classes=("car",)), Sink(), Stats(), LOG)
-    assert whole.pipeline.counter.ground == GroundPlane()  # the default: unchanged until calibrated
+    assert whole.pipeline.counter.ground is None
     whole.on_calibration(Calibration("00", 718.9, 718.9, 607.2, 185.2, 0.537, 1241, 376))
-    assert whole.pipeline.counter.ground == GroundPlane(185.2, 1.65, 376, 0.0)
+    assert whole.pipeline.counter.ground is None  # a source that does not know its camera's height
+    told = DetectorState(DetectorSettings(classes=("car",), camera_height=1.65), Sink(), Stats(), LOG)
+    told.on_calibration(Calibration("00", 718.9, 718.9, 607.2, 185.2, 0.537, 1241, 376))
+    assert told.pipeline.counter.ground == GroundPlane(185.2, 1.65, 376, 0.0)
+    assert told.band is None  # KITTI's 3.3:1 frame fills 256x832 whole: the band rule keeps the whole image
+
+
+def test_the_detectors_band_follows_the_horizon_of_a_16_9_camera():
+    state = DetectorState(DetectorSettings(classes=("car", "truck")), Sink(), Stats(), LOG)
+    state.on_calibration(Calibration("wide", 1400.0, 1400.0, 800.0, 450.0, 0.5, 1600, 900, camera_height=1.5))
+    assert state.band is None  # the frames' size is not known yet
+    frame = StereoFrame("wide", 0, 0.0, 1600, 900, bytes(1600 * 900), bytes(1600 * 900))
+    assert state.frame_problem(frame) is None
+    rows = 1600 * 256 / 832  # fills 256x832 at its width-limited scale
+    top = 450.0 - rows * (2.5 - 1.5) / 2.5
+    assert state.band == pytest.approx((top / 900, (top + rows) / 900))
+    assert state.pipeline.counter.ground == GroundPlane(450.0, 1.5, 900, float(round(top)))
+    assert state.report()["band"] == [round(v, 4) for v in state.band]

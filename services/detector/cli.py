@@ -89,6 +89,16 @@ def parse_threshold(text: str) -> float:
     return value
 
 
+def parse_camera_height(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--camera-height must be metres, got {text!r}") from None
+    if not 0.0 < value < 100.0:
+        raise argparse.ArgumentTypeError(f"--camera-height must be in (0, 100) m, got {value}")
+    return value
+
+
 def parse_threads(text: str) -> int:
     try:
         value = int(text)
@@ -115,8 +125,9 @@ def add_model_arguments(parser: argparse.ArgumentParser, threads: int | None = N
                              "background, eager until ready)")
     parser.add_argument("--rows", type=parse_rows, default=None, metavar="TOP:BOTTOM",
                         help="give the network only this band of the image height (fractions), boxes still in "
-                             "whole-image pixels; for cameras narrower than the input (3.25:1 at 256x832), e.g. "
-                             "0.27:1 drops the sky of a 16:9 image (default: the whole image)")
+                             "whole-image pixels (default: the detector service takes the band rule's, from the "
+                             "calibration's horizon and the camera height, docs/detector.md; mopp detect the "
+                             "whole image), e.g. 0.35:0.8 for a 16:9 street camera")
     parser.add_argument("--threads", type=parse_threads, default=threads,
                         help=f"CPU threads for inference (default {threads or 'torch default'})")
 

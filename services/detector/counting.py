@@ -39,9 +39,10 @@ cars overlapping at an oblique view could still be merged, rarely. ``merge_split
 
 Four rules against over-counting (measured on the synthetic KITTI 00 and 07 routes, docs/detector.md):
 
-- *height check* (``ground=GroundPlane()``, KITTI's camera): a box labelled truck that stands on a flat road
-  less than 2.1 m tall is a car (the detector calls a quarter of close-up cars "truck"; their boxes measure
-  1.5-1.7 m, real trucks 2.5-3.7 m). ``ground=None`` turns it off (a camera that is not level, hills);
+- *height check* (``ground=GroundPlane(...)``: the camera's horizon row and height; off without one): a box
+  labelled truck that stands on a flat road less than 2.1 m tall is a car (the detector calls a quarter of
+  close-up cars "truck"; their boxes measure 1.5-1.7 m, real trucks 2.5-3.7 m). ``ground=None`` (the default)
+  turns it off (a camera that is not level, hills, or one whose height is unknown);
 - *class confusion* (``class_confusion``): a track's class is the most likely true class given how the
   detector confuses labels (:func:`services.detector.tracking.track_class`); ``None``: plain majority;
 - *wide hits* (``min_count_width``, ``wide_hits``): a confirmed track counts only once it has been matched
@@ -83,15 +84,15 @@ MAX_HORIZONTAL_OVERLAP = 0.3  # relative to the narrower box; more overlap is NM
 class GroundPlane:
     """A level camera ``camera_height`` m above a flat road whose horizon is image row ``horizon_row``.
 
-    Defaults: KITTI's left camera (principal point row 185.2 of 376 rectified rows, mounted 1.65 m up); the
-    synthetic town copies both. ``image_rows``: boxes reaching the last rows are cut and not measured.
+    All from the camera (no defaults: the service builds it from the calibration's ``cy`` and height, the image
+    height, and ``--camera-height``). ``image_rows``: boxes reaching the last rows are cut and not measured.
     ``first_row``: the first row the detector saw (0, or the top of its band, ``Detector(rows=...)``): boxes
     reaching it are cut by it and not measured either.
     """
 
-    horizon_row: float = 185.2
-    camera_height: float = 1.65
-    image_rows: int = 376
+    horizon_row: float
+    camera_height: float
+    image_rows: int
     first_row: float = 0.0
 
     def object_height(self, box: Sequence[float]) -> float | None:
@@ -262,7 +263,7 @@ class EdgeCounter:
         first_frame: int = 0,
         min_count_width: float = 40.0,
         class_confusion: ClassConfusion | None = VEHICLE_CONFUSION,
-        ground: GroundPlane | None = GroundPlane(),
+        ground: GroundPlane | None = None,
         wide_hits: int = 2,
         nested_fraction: float | None = NESTED_FRACTION,
         nested_classes: Sequence[str] = ("truck",),

@@ -13,7 +13,7 @@ import argparse
 import asyncio
 import time
 
-from services.detector.cli import add_model_arguments
+from services.detector.cli import add_model_arguments, parse_camera_height
 from services.detector.counting import CountRule
 from services.detector.landmarks import locate
 from services.detector.state import DetectorSettings, DetectorState, load_detector
@@ -41,6 +41,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_model_arguments(parser, threads=1)
     parser.add_argument("--rule", default=CountRule.TRACKED.value, choices=[r.value for r in CountRule],
                         help="counting rule (default %(default)s)")
+    parser.add_argument("--camera-height", type=parse_camera_height, default=None, metavar="M",
+                        help="the camera's height above the road in metres, for the band rule and the height "
+                             "check (default: the source's, from the calibration; KITTI and the synthetic town "
+                             "give 1.65; unknown: whole image, no height check)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--with-detections", action="store_true",
                         help="attach per-frame boxes to each edge message (for pictures)")
@@ -50,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 async def build(ctx: ServiceContext) -> ServiceSpec:
     args, loop = ctx.args, asyncio.get_running_loop()
     settings = DetectorSettings(args.size, args.threshold, tuple(args.classes), args.rule, args.with_detections,
-                                args.rows)
+                                args.rows, args.camera_height)
     detector = await loop.run_in_executor(None, load_detector, settings, args.device, args.threads, args.backend,
                                           args.optimise)
     ctx.log.info("detector network: %s", detector.describe())
@@ -68,6 +72,7 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
             return
         left, right = frame.images()
         state.timing.queued(ctx.pending(keys.CAMERA_STEREO))
+        detector.rows = state.band  # --rows, or the band rule's once the calibration and frame size are known
 
         def detect_and_locate():  # each object with its stereo point, for the planner's landmarks
             start = time.perf_counter()

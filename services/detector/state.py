@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.detector.band import road_band
 from services.detector.counting import CountRule, EdgeCount, EdgeCounter, GroundPlane
 from services.detector.detect import DEFAULT_CLASSES, DEFAULT_SIZE, Detection, Detector, row_band
 from services.detector.pipeline import CountingPipeline
@@ -37,23 +38,41 @@ class DetectorSettings:
     classes: tuple[str, ...] = DEFAULT_CLASSES
     rule: str = CountRule.TRACKED.value
     with_detections: bool = False
-    rows: tuple[float, float] | None = None  # the band of the image height given to the network (None: all)
+    rows: tuple[float, float] | None = None  # --rows: the band given to the network (None: the band rule's)
+    camera_height: float | None = None  # --camera-height, metres (None: the calibration's, when it has one)
 
 
-def ground_plane(camera: StereoCamera | None, frame_rows: int | None,
-                 rows: tuple[float, float] | None) -> GroundPlane:
-    """The counter's flat-road model for the height check.
+def horizon_row(camera: StereoCamera, frame_rows: int) -> float:
+    """The horizon of a level camera: the calibration's principal point row, in rows of the frames seen."""
+    return camera.cy * frame_rows / camera.height
 
-    The horizon is the calibration's principal point row (KITTI's, 185.2, until it arrives), the image height
-    the frames' (else the calibration's, else KITTI's 376). With a band (``rows``) the first row seen is the
-    band's top, so boxes cut by it are not measured (a close truck's top would be lost and it would measure
-    as a car).
+
+def ground_plane(camera: StereoCamera | None, frame_rows: int | None, rows: tuple[float, float] | None,
+                 camera_height: float | None) -> GroundPlane | None:
+    """The counter's flat-road model for the height check; None (no check) until the camera's horizon and
+    height are known.
+
+    The horizon is the calibration's principal point row, the image height the frames' (else the
+    calibration's). With a band (``rows``) the first row seen is the band's top, so boxes cut by it are not
+    measured (a close truck's top would be lost and it would measure as a car).
     """
-    kitti = GroundPlane()
-    horizon = kitti.horizon_row if camera is None else camera.cy
-    image_rows = frame_rows or (camera.height if camera is not None else kitti.image_rows)
+    if camera is None or camera_height is None:
+        return None
+    image_rows = frame_rows or camera.height
     first_row = float(row_band(image_rows, rows)[0])
-    return GroundPlane(horizon, kitti.camera_height, image_rows, first_row)
+    return GroundPlane(horizon_row(camera, image_rows), camera_height, image_rows, first_row)
+
+
+def input_band(settings: DetectorSettings, camera: StereoCamera | None, frame_shape: tuple[int, ...] | None,
+               camera_height: float | None) -> tuple[float, float] | None:
+    """The band of rows the network sees: ``--rows`` when given, else the band rule's (``band.road_band``)
+    once the calibration, the camera height and the frames' size are known, else the whole image (None)."""
+    if settings.rows is not None:
+        return settings.rows
+    if camera is None or camera_height is None or frame_shape is None:
+        return None
+    rows, cols = frame_shape[:2]
+    return road_band((rows, cols), horizon_row(camera, rows), camera_height, settings.size)
 
 
 def to_message(count: EdgeCount, revision: int, with_detections: bool) -> EdgeCounts:
@@ -80,6 +99,8 @@ class DetectorState:
                                          fed_up_to=resume_after, closed=set(self.published))
         self.frame_shape: tuple[int, ...] | None = None
         self.camera: StereoCamera | None = None  # until the calibration arrives, objects have no position
+        self.source_camera_height: float | None = None  # from the calibration, when the source knows it
+        self.band: tuple[float, float] | None = settings.rows  # what the network sees (input_band)
         self.timing = FrameTiming()
         self.network = ""  # Detector.describe(): the form running, and the probe's choice
         self.probe: dict | None = None  # the start-up probe's result (optimise="auto")
@@ -87,12 +108,26 @@ class DetectorState:
 
     def on_calibration(self, msg: Calibration) -> None:
         self.camera = StereoCamera.from_message(msg)
+        self.source_camera_height = msg.camera_height
         self._update_ground()
 
+    @property
+    def camera_height(self) -> float | None:
+        """``--camera-height``, else the source's (calibration), else unknown."""
+        return self.settings.camera_height if self.settings.camera_height is not None else \
+            self.source_camera_height
+
     def _update_ground(self) -> None:
-        """Fit the height check to the camera and the band seen, once either is known."""
+        """Fit the band the network sees and the height check to the camera and the frames, once known."""
         frame_rows = None if self.frame_shape is None else self.frame_shape[0]
-        self.pipeline.counter.ground = ground_plane(self.camera, frame_rows, self.settings.rows)
+        band = input_band(self.settings, self.camera, self.frame_shape, self.camera_height)
+        if band != self.band:
+            self.log.info("network input band", extra=fields(
+                rows="whole image" if band is None else f"{band[0]:.3f}:{band[1]:.3f}",
+                horizon=None if self.camera is None or frame_rows is None else round(
+                    horizon_row(self.camera, frame_rows), 1), camera_height=self.camera_height))
+        self.band = band
+        self.pipeline.counter.ground = ground_plane(self.camera, frame_rows, band, self.camera_height)
 
     def _keep_published(self, message: EdgeCounts) -> None:
         self.published[(message.a, message.b)] = message
@@ -153,7 +188,9 @@ class DetectorState:
 
     def report(self) -> dict:
         return {"pending_edges": len(self.pipeline.pending()), "out_of_order": self.pipeline.out_of_order,
-                "late_keyframes": self.pipeline.late_keyframes, "network": self.network, "probe": self.probe}
+                "late_keyframes": self.pipeline.late_keyframes, "network": self.network, "probe": self.probe,
+                "band": None if self.band is None else [round(v, 4) for v in self.band],
+                "camera_height": self.camera_height}
 
 
 def load_detector(settings: DetectorSettings, device: str = "cpu", threads: int | None = 1,

@@ -105,7 +105,7 @@ def open_dataset(args: argparse.Namespace) -> KittiSequence:
 
 def build(ctx: ServiceContext) -> ServiceSpec:
     args, seq = ctx.args, ctx.args.prepared
-    calibration = seq.calibration.to_message(seq.sequence)
+    calibration = seq.calibration.to_message(seq.sequence, seq.camera_height)
     ctx.log.info("dataset ok", extra=fields(root=args.kitti, sequence=seq.sequence, frames=len(seq)))
 
     async def main() -> int:
