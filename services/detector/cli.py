@@ -120,8 +120,10 @@ def add_model_arguments(parser: argparse.ArgumentParser, threads: int | None = N
                              "(default car,truck)")
     parser.add_argument("--backend", choices=("torch", "onnxruntime"), default="torch")
     parser.add_argument("--optimise", type=parse_optimise, default="auto", metavar="|".join(OPTIMISE_CHOICES),
-                        help="torch: auto (default: bf16 on CPUs with AMX or AVX512-BF16, else eager), eager "
-                             "(fp32), bf16 (oneDNN-fused bf16 graph), compile (inductor fp32, built in the "
+                        help="torch: auto (default: a start-up probe, cached per machine, picks the fastest form "
+                             "whose boxes agree with eager fp32), eager (fp32), channels-first, onednn (oneDNN "
+                             "Graph fp32), onnxruntime (the torch module exported at start), bf16 (oneDNN-fused "
+                             "bf16 graph, CPUs with AMX or AVX512-BF16), compile (inductor fp32, built in the "
                              "background, eager until ready)")
     parser.add_argument("--rows", type=parse_rows, default=None, metavar="TOP:BOTTOM",
                         help="give the network only this band of the image height (fractions), boxes still in "
