@@ -38,9 +38,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from services.detector.band import road_band
 from services.detector.cli import parse_rows, parse_size
 from services.detector.detect import DEFAULT_SIZE, Detection, Detector
 from services.detector.tracking import iou_matrix
+from shared.kitti import KITTI_CAMERA_HEIGHT_M
 
 VEHICLES = ("car", "truck", "bus")
 LABELLED = ("Car", "Van", "Truck")
@@ -52,6 +54,19 @@ class Image:
     name: str
     pixels: np.ndarray  # the 16:9 crop
     labels: list[tuple[float, float, float, float]]  # labelled vehicle boxes in crop coordinates
+    horizon_row: float = 0.0  # the calibration's principal point row (a crop keeps the rows)
+
+
+RULE = "rule"  # the band of the band rule (services/detector/band.py), from each image's calibration
+CAMERA_HEIGHT = KITTI_CAMERA_HEIGHT_M
+
+
+def calibration_cy(path: Path, line: str) -> float:
+    """Row of the principal point in a KITTI calibration file's projection ``line`` (P0, P2, ...)."""
+    for text in path.read_text().splitlines():
+        if text.startswith(f"{line}:"):
+            return float(text.split()[7])  # row-major 3x4: fx 0 cx tx 0 fy cy ...
+    raise SystemExit(f"bench_wide_crop: no {line} in {path}")
 
 
 def centre_crop_16_9(image: np.ndarray) -> tuple[np.ndarray, int]:
@@ -83,12 +98,17 @@ def load_images(data: Path) -> list[Image]:
     for path in sorted((obj / "image_2").glob("*.png")):
         crop, x0 = centre_crop_16_9(cv2.imread(str(path), cv2.IMREAD_COLOR))
         out.append(Image(f"object/{path.stem}", crop, read_labels(obj / "label_2" / f"{path.stem}.txt", x0,
-                                                                crop.shape[1])))
+                                                                crop.shape[1]),
+                         calibration_cy(obj / "calib" / f"{path.stem}.txt", "P2")))
+    # the colour frames of odometry 06: its rectified cameras share one principal point row (P0 = P2)
+    odometry_06 = calibration_cy(data / "kitti-mini" / "sequences" / "06" / "calib.txt", "P0")
     for path in sorted((data / "detector" / "kitti06_color").glob("*.png")):
-        out.append(Image(f"06-colour/{path.stem}", centre_crop_16_9(cv2.imread(str(path), cv2.IMREAD_COLOR))[0], []))
+        crop = centre_crop_16_9(cv2.imread(str(path), cv2.IMREAD_COLOR))[0]
+        out.append(Image(f"06-colour/{path.stem}", crop, [], odometry_06))
     for path in sorted((data / "kitti-mini" / "sequences").glob("*/image_0/*.png")):
         grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        out.append(Image(f"mini/{path.stem}", centre_crop_16_9(grey)[0], []))
+        out.append(Image(f"mini/{path.parts[-3]}-{path.stem}", centre_crop_16_9(grey)[0], [],
+                         calibration_cy(path.parents[1] / "calib.txt", "P0")))
     return out
 
 
@@ -110,10 +130,13 @@ def matched(found: list, wanted: list, min_iou: float = 0.5) -> int:
     return n
 
 
-def parse_variant(text: str) -> tuple[tuple[int, int], tuple[float, float] | None]:
-    """``HxW`` (the whole crop at that input) or ``HxW@TOP:BOTTOM`` (that band of the crop, fractions)."""
+def parse_variant(text: str) -> tuple[tuple[int, int], tuple[float, float] | str | None]:
+    """``HxW`` (the whole crop at that input), ``HxW@TOP:BOTTOM`` (that band of the crop, fractions) or
+    ``HxW@rule`` (the band rule's band for each image, from its calibration and KITTI's camera height)."""
     size_text, _, rows_text = text.partition("@")
     try:
+        if rows_text == RULE:
+            return parse_size(size_text), RULE
         return parse_size(size_text), parse_rows(rows_text) if rows_text else None
     except argparse.ArgumentTypeError as exc:
         raise argparse.ArgumentTypeError(f"a variant is HxW or HxW@TOP:BOTTOM, got {text!r}: {exc}") from None
@@ -121,9 +144,8 @@ def parse_variant(text: str) -> tuple[tuple[int, int], tuple[float, float] | Non
 
 # The band's top row is swept because the count is sensitive to it: a few rows change the scale and the anchor
 # grid's alignment, and most of the images are consecutive frames of one drive (the same parked cars).
-DEFAULT_VARIANTS = ("256x832", *(f"256x832@{top}:1" for top in ("0.2", "0.22", "0.24", "0.26", "0.27", "0.28", "0.3",
-                                                                 "0.32")),
-                    "256x832@0.373:0.92", *(f"320x832@{top}:1" for top in ("0.2", "0.25", "0.27", "0.3")), "288x512")
+DEFAULT_VARIANTS = ("256x832", "256x832@rule", "256x832@0.35:0.8", "256x832@0.27:1", "256x832@0.3:1",
+                    "320x832@rule", "288x512")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -148,17 +170,25 @@ def main(argv: list[str] | None = None) -> int:
 
     reference = detector((480, 832))
     variants = [("reference: 480x832, whole crop", reference)]
+    rules: dict[str, tuple[int, int]] = {}  # variant name -> its input size, for the band rule's band
     for size, rows in args.variants:
-        where = "whole crop" if rows is None else \
+        where = "whole crop" if rows is None else "**the band rule** (horizon + 1.65 m)" if rows == RULE else \
             f"rows {rows[0]:g}:{rows[1]:g} ({rows[0] * 375:.0f}-{rows[1] * 375:.0f} of 375)"
         default = " (the default input)" if size == DEFAULT_SIZE else ""
-        variants.append((f"{size[0]}x{size[1]}{default}, {where}", detector(size, rows)))
+        name = f"{size[0]}x{size[1]}{default}, {where}"
+        variants.append((name, detector(size, None if rows == RULE else rows)))
+        if rows == RULE:
+            rules[name] = size
     results = {name: {"found": 0, "of_reference": 0, "labelled": 0, "ms": []} for name, _ in variants}
     n_labels = sum(len(img.labels) for img in images)
     ref_total = 0
+    bands: dict[str, list] = {}
     for img in images:
         ref_boxes = None
         for name, det in variants:  # interleaved, so machine load hits every variant alike
+            if name in rules:
+                det.rows = road_band(img.pixels.shape[:2], img.horizon_row, CAMERA_HEIGHT, rules[name])
+                bands.setdefault(name, []).append(det.rows)
             t0 = time.perf_counter()
             dets = vehicles(det, img.pixels)
             results[name]["ms"].append((time.perf_counter() - t0) * 1000)
@@ -187,6 +217,10 @@ def main(argv: list[str] | None = None) -> int:
         r = results[name]
         lines.append(f"| {name} | {r['found']} | {r['of_reference']} | {r['labelled']} | "
                      f"{statistics.median(r['ms']):.1f} |")
+    for name, chosen in bands.items():
+        tops, bottoms = [b[0] for b in chosen if b], [b[1] for b in chosen if b]
+        lines.append(f"\n{name}: bands {min(tops):.3f}-{max(tops):.3f} : {min(bottoms):.3f}-{max(bottoms):.3f} "
+                     f"(top : bottom, fractions, over the {len(chosen)} images; horizons from each calibration)")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out is not None:
