@@ -1,6 +1,12 @@
 """Faster CPU forms of the detector network (:class:`FastPath`), with eager fp32 as the stand-in.
 
-Two forms, both the same network with the same weights (numbers in docs/detector.md, "Inference speed"):
+All are the same torch module with the same weights (numbers in docs/detector.md, "Inference speed"):
+
+- ``"channels-first"``: eager fp32 on contiguous NCHW tensors (eager itself runs channels-last).
+- ``"onednn"``: the module in fp32, traced and frozen with TorchScript and fused by oneDNN Graph, as ``"bf16"``
+  below but without its rounding; about a second to build.
+- ``"onnxruntime"``: the module exported at start with ``torch.onnx.export`` (under a second) and run by
+  onnxruntime's CPU provider: torch stays the definition and the source of the weights.
 
 - ``"bf16"``: the module in bfloat16, traced and frozen with TorchScript, with the oneDNN Graph fuser
   (``torch.jit.enable_onednn_fusion``) turning each convolution + bias + SiLU (and the casts) into one fused
@@ -15,8 +21,9 @@ Two forms, both the same network with the same weights (numbers in docs/detector
   1e-4). The first build takes minutes on a loaded 2-core machine, so it runs in a background thread while
   eager answers.
 
-``"auto"`` (the detector's default) picks ``"bf16"`` where the CPU does bf16 in hardware and ``"eager"``
-(plain fp32) elsewhere: on a CPU without those instructions oneDNN would emulate bf16, slower than fp32.
+``"auto"`` (the detector's default) is decided by a start-up probe (``probe.py``): the fastest form whose
+outputs agree with eager fp32 on this machine, cached per machine. ``"bf16"`` is a candidate only where the CPU
+does bf16 in hardware: without those instructions oneDNN emulates it, 14x slower than fp32 on AVX2.
 
 References: Intel, "oneDNN Graph API" (https://oneapi-src.github.io/oneDNN/graph_extension.html);
 Kalamkar et al., "A Study of BFLOAT16 for Deep Learning Training" (arXiv:1905.12322) for the format.

@@ -16,13 +16,13 @@ Pipeline (matches the official YOLOX export, see ``assets/PROVENANCE.md``):
    car 0.80 and truck 0.31 must count once), and it keeps its most likely class whatever classes were
    requested. Any of the 80 COCO classes may be requested (``COCO_NAMES``), e.g. ``person``, ``stop sign``.
 
-Default input size: 256x832 (H x W). A 1242x375 KITTI frame becomes 832x251 (r = 0.67). Measured on the
-2-core shared machine (``bench/bench_detector.py``, results in ``bench/results/``, docs/detector.md): one
-thread, the bf16 graph (the default form where the CPU has AMX or AVX512-BF16, ``acceleration.py``) takes
-about 19 ms per frame under load, eager fp32 about 32 ms; it finds 2 of the 3 labelled KITTI Car/Truck boxes
-(the miss: a 30 px truck 69 m away), as many as 288x928 and more than 384x1248; 320x1024 finds all 3 at 1.6-3x
-the time (the load varied), but the counting rules, tuned at 256x832, count too many trucks there; 416x416 finds none
-(small cars vanish).
+Default input size: 256x832 (H x W). A 1242x375 KITTI frame becomes 832x251 (r = 0.67). The form of the
+network is chosen at start by a probe (``optimise="auto"``, ``probe.py``): on the 2-core AVX2 machine here
+onnxruntime on the exported torch module, 1.5-1.7x faster than eager fp32 with the same boxes; on CPUs with
+AMX, the bf16 oneDNN graph where it agrees. On the 30 labelled KITTI object images it finds 38 of the 43
+vehicles at KITTI's moderate level, as many as 480x832 (``bench/bench_kitti_recall.py``, docs/detector.md);
+416x416 finds few (small cars vanish). Cameras narrower than the input's 3.25:1 get a band of rows around
+their horizon (``band.py``) through ``rows``.
 """
 
 from __future__ import annotations
@@ -296,10 +296,13 @@ class Detector:
     ``threads``: if given, ``torch.set_num_threads(threads)`` (process-wide) or onnxruntime's intra-op
     threads. ``backend``: ``"torch"`` (our native module, default) or ``"onnxruntime"`` (the shipped file).
     ``model_path``: the ONNX export to take weights from (default: the shipped asset). ``optimise``
-    (torch on CPU only, see ``acceleration.py``): ``"auto"`` (default: ``"bf16"`` where the CPU does bf16 in
-    hardware, else ``"eager"``), ``"eager"`` (fp32), ``"bf16"`` (oneDNN-fused bf16 graph, ~2x eager) or
+    (torch, see ``acceleration.py``): ``"auto"`` (default: the fastest form agreeing with eager fp32 on this
+    machine, by a start-up probe cached in ``probe_cache``, ``probe.py``; None: probe every time, cache
+    nothing), ``"eager"`` (fp32), ``"channels-first"``, ``"onednn"`` (oneDNN Graph fp32), ``"onnxruntime"``
+    (the module exported at start), ``"bf16"`` (oneDNN-fused bf16 graph, CPUs with AMX or AVX512-BF16) or
     ``"compile"`` (inductor, fp32, same outputs to 1e-4, built in a background thread while eager fp32
-    answers). :attr:`optimise` holds the form chosen, :attr:`fast` the :class:`FastPath` (None for eager).
+    answers). :attr:`optimise` holds the form chosen, :attr:`fast` the :class:`FastPath` (None for eager),
+    :attr:`probe` the probe's result (``"auto"`` only).
 
     ``rows``: ``None`` (default: the whole image) or ``(top, bottom)``, fractions of the image height
     (``0 <= top < bottom <= 1``): only that band goes to the network, and the boxes come back in the whole
