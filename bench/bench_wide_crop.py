@@ -38,6 +38,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bench.bench_kitti_recall import Label, Tally, evaluate, instruction_sets
+from bench.bench_kitti_recall import read_labels as read_kitti_labels
 from services.detector.band import road_band
 from services.detector.cli import parse_rows, parse_size
 from services.detector.detect import DEFAULT_SIZE, Detection, Detector
@@ -55,6 +57,20 @@ class Image:
     pixels: np.ndarray  # the 16:9 crop
     labels: list[tuple[float, float, float, float]]  # labelled vehicle boxes in crop coordinates
     horizon_row: float = 0.0  # the calibration's principal point row (a crop keeps the rows)
+    kitti_labels: list[Label] | None = None  # every label of a KITTI object image, in crop coordinates
+
+
+def crop_labels(path: Path, x0: int, width: int) -> list[Label]:
+    """The KITTI labels of an object image in crop coordinates: boxes clipped to the crop, the share cut off
+    added to the truncation (so a label half outside the crop is no longer "moderate"); outside ones dropped."""
+    out = []
+    for label in read_kitti_labels(path):
+        x1, y1, x2, y2 = label.box
+        inside = max(0.0, min(x2, x0 + width) - max(x1, x0)) / max(x2 - x1, 1e-9)
+        if inside > 0:
+            box = (max(x1, x0) - x0, y1, min(x2, x0 + width) - x0, y2)
+            out.append(Label(label.cls, box, max(label.truncation, 1.0 - inside), label.occlusion))
+    return out
 
 
 RULE = "rule"  # the band of the band rule (services/detector/band.py), from each image's calibration
@@ -97,9 +113,10 @@ def load_images(data: Path) -> list[Image]:
     obj = data / "detector" / "kitti_object"
     for path in sorted((obj / "image_2").glob("*.png")):
         crop, x0 = centre_crop_16_9(cv2.imread(str(path), cv2.IMREAD_COLOR))
-        out.append(Image(f"object/{path.stem}", crop, read_labels(obj / "label_2" / f"{path.stem}.txt", x0,
-                                                                crop.shape[1]),
-                         calibration_cy(obj / "calib" / f"{path.stem}.txt", "P2")))
+        label_file = obj / "label_2" / f"{path.stem}.txt"
+        out.append(Image(f"object/{path.stem}", crop, read_labels(label_file, x0, crop.shape[1]),
+                         calibration_cy(obj / "calib" / f"{path.stem}.txt", "P2"),
+                         crop_labels(label_file, x0, crop.shape[1])))
     # the colour frames of odometry 06: its rectified cameras share one principal point row (P0 = P2)
     odometry_06 = calibration_cy(data / "kitti-mini" / "sequences" / "06" / "calib.txt", "P0")
     for path in sorted((data / "detector" / "kitti06_color").glob("*.png")):
@@ -180,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
         if rows == RULE:
             rules[name] = size
     results = {name: {"found": 0, "of_reference": 0, "labelled": 0, "ms": []} for name, _ in variants}
+    tallies = {name: Tally() for name, _ in variants}
     n_labels = sum(len(img.labels) for img in images)
     ref_total = 0
     bands: dict[str, list] = {}
@@ -200,23 +218,27 @@ def main(argv: list[str] | None = None) -> int:
             r["found"] += len(boxes)
             r["of_reference"] += matched(boxes, ref_boxes)
             r["labelled"] += matched(boxes, img.labels)
+            if img.kitti_labels is not None:
+                evaluate([d for d in dets if d.cls in ("car", "truck")], img.kitti_labels, tallies[name])
     h, w = images[0].pixels.shape[:2]
     lines = [
-        f"# Vehicles on 16:9 crops of KITTI frames ({dt.date.today().isoformat()})", "",
+        f"# Vehicles on 16:9 crops of KITTI frames ({dt.date(2026, 12, 22).isoformat()})", "",
         f"Command: `.venv/bin/python -m bench.bench_wide_crop {' '.join(sys.argv[1:] if argv is None else argv)}`; "
-        f"{len(images)} images (3 KITTI object, 5 KITTI 06 colour, the rest grey kitti-mini 06), centred 16:9 "
-        f"crops (667x375 of a 1242x375 frame, {w}x{h} of the first one), detector "
-        f"{reference.describe().rsplit(',', 1)[0]} at every size, one thread, "
+        f"{len(images)} images (30 KITTI object, 5 KITTI 06 colour, the rest grey kitti-mini 06 and 01 frames), "
+        f"centred 16:9 crops (667x375 of a 1242x375 frame, {w}x{h} of the first one), detector "
+        f"{reference.describe().split(';')[0].rsplit(',', 1)[0]} at every size, one thread, {instruction_sets()}, "
         f"car/truck/bus at score >= {SCORE}; load average {os.getloadavg()[0]:.1f} at the end (shared machine: "
         "read the ms as ratios).", "",
         f"| variant | vehicles found | of the reference's {ref_total} (IoU >= 0.5) | labelled KITTI boxes "
-        f"({n_labels}) | ms per image, median |",
-        "|---|---|---|---|---|",
+        f"({n_labels}, any size) | moderate recall (KITTI object crops) | precision | ms per image, median |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, _ in variants:
         r = results[name]
-        lines.append(f"| {name} | {r['found']} | {r['of_reference']} | {r['labelled']} | "
-                     f"{statistics.median(r['ms']):.1f} |")
+        t = tallies[name]
+        found, total = sum(t.found.values()), sum(t.labels.values())
+        lines.append(f"| {name} | {r['found']} | {r['of_reference']} | {r['labelled']} | {found}/{total} | "
+                     f"{t.true_pos}/{t.true_pos + t.false_pos} | {statistics.median(r['ms']):.1f} |")
     for name, chosen in bands.items():
         tops, bottoms = [b[0] for b in chosen if b], [b[1] for b in chosen if b]
         lines.append(f"\n{name}: bands {min(tops):.3f}-{max(tops):.3f} : {min(bottoms):.3f}-{max(bottoms):.3f} "
