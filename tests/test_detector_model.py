@@ -164,9 +164,11 @@ def kitti_colour_frames() -> list[np.ndarray]:
 
 
 @pytest.mark.skipif(not acceleration.native_bf16(), reason="this CPU has no hardware bf16 (AMX or AVX512-BF16)")
-def test_bf16_is_the_default_here_and_finds_the_boxes_fp32_finds():
+def test_bf16_is_probed_here_and_finds_the_boxes_fp32_finds(tmp_path):
+    auto = Detector(threads=1, probe_cache=tmp_path / "probe.json")
+    assert "bf16" in [t.form for t in auto.probe.trials], auto.describe()  # whether it wins is the probe's call
     fp32 = Detector(threads=1, optimise="eager")
-    bf16 = Detector(threads=1)
+    bf16 = Detector(threads=1, optimise="bf16")
     assert bf16.optimise == "bf16" and bf16.fast.built is not None, bf16.describe()
     assert bf16.describe().startswith("torch bf16")
     found = total = 0
@@ -183,12 +185,15 @@ def test_bf16_is_the_default_here_and_finds_the_boxes_fp32_finds():
     assert total >= 15 and found >= total - 1, f"{found} of {total} fp32 boxes kept by bf16"
 
 
-def test_without_hardware_bf16_auto_is_fp32_and_asking_for_bf16_says_why(monkeypatch):
+def test_without_hardware_bf16_auto_never_probes_it_and_asking_for_bf16_says_why(monkeypatch):
     monkeypatch.setattr(acceleration, "native_bf16", lambda: False)
-    detector = Detector(threads=1)
-    assert detector.optimise == "eager" and detector.fast is None
-    assert detector.describe() == "torch eager fp32, 256x832"
+    detector = Detector(threads=1, probe_cache=None)
+    probed = {t.form for t in detector.probe.trials}
+    assert "bf16" not in probed and {"eager", "onednn", "onnxruntime"} <= probed
+    assert detector.optimise in probed and detector.describe().startswith("torch ")
     assert detector.detect(np.full((120, 300), 128, np.uint8)) == []
+    eager = Detector(threads=1, optimise="eager")
+    assert eager.optimise == "eager" and eager.fast is None and eager.describe() == "torch eager fp32, 256x832"
     with pytest.raises(ValueError, match="AMX or AVX512-BF16"):
         Detector(optimise="bf16")
 
@@ -240,7 +245,7 @@ def test_a_row_band_gives_boxes_in_whole_image_pixels_that_agree_with_the_whole_
     vehicles must come back in the same place (the band shifts the anchor grid, so not to the pixel)."""
     root = shared_path("data", "detector")
     whole, band = Detector(threads=1), Detector(rows=(0.27, 1.0), threads=1)
-    assert band.describe().endswith("rows 0.27:1 of the image")
+    assert "256x832, rows 0.27:1 of the image" in band.describe()
     matched = 0
     for path in (root / "kitti_object" / "image_2" / "000002.png", root / "kitti06_color" / "kitti06-17-color.png"):
         image = cv2.imread(str(path))

@@ -32,7 +32,8 @@ import cv2
 import numpy as np
 import torch
 
-from services.detector.acceleration import BUILDERS, Forward, native_bf16
+from services.detector import acceleration
+from services.detector.acceleration import Forward
 
 SCORE_TOLERANCE = 0.05  # max |score - eager score| over every anchor (score = objectness x best class score)
 BOX_TOLERANCE_PX = 2.0  # max box-edge move (input pixels) of anchors eager scores >= BOX_CHECK_SCORE ...
@@ -95,7 +96,7 @@ def candidate_forms(device: torch.device) -> list[str]:
         forms.append("onnxruntime")
     except ImportError:
         pass
-    if native_bf16():
+    if acceleration.native_bf16():
         forms.append("bf16")
     return forms
 
@@ -239,7 +240,8 @@ def run_probe(eager: Forward, builders: Mapping[str, Callable[[], Forward]], exa
 def default_builders(module: torch.nn.Module, example: torch.Tensor,
                      forms: list[str]) -> dict[str, Callable[[], Forward]]:
     """A builder for each form but eager (the reference), each on its own copy of ``module``."""
-    return {name: (lambda name=name: BUILDERS[name](module, example)) for name in forms if name != "eager"}
+    return {name: (lambda name=name: acceleration.BUILDERS[name](module, example))
+            for name in forms if name != "eager"}
 
 
 class ProbeCache:
@@ -273,7 +275,7 @@ class ProbeCache:
         except (KeyError, TypeError, ValueError) as exc:
             self.problem = f"detector probe cache entry unusable ({exc}); probing again"
             return None
-        return result if result.chosen in BUILDERS or result.chosen == "eager" else None
+        return result if result.chosen in acceleration.BUILDERS or result.chosen == "eager" else None
 
     def put(self, result: ProbeResult) -> None:
         entries = self._read()
