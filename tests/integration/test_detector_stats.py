@@ -1,8 +1,9 @@
 """The detector service reports per-frame timing in its stats: real router and detector processes, real frames.
 
-Ten grey KITTI 06 stereo pairs (kitti-mini; skipped when ../shared is absent) go to a running detector at
-5 Hz; its ``mopp/stats/detector`` then holds the p50/p95 of the detect and stereo steps over those frames, the
-queue's depth, the frames dropped, and the network form the start-up probe chose.
+Ten grey KITTI 06 stereo pairs (kitti-mini; skipped when ../shared is absent), cut to a centred 16:9 crop, go
+to a running detector at 5 Hz with a calibration that carries the camera height; its ``mopp/stats/detector``
+then holds the p50/p95 of the detect and stereo steps over those frames, the queue's depth, the frames
+dropped, the network form the start-up probe chose and the band rule's band for that camera.
 """
 
 from __future__ import annotations
@@ -13,12 +14,14 @@ import time
 import cv2
 import pytest
 
+from services.detector.band import road_band
 from shared import keys
 from shared.messages import Calibration, StereoFrame
 from tests.conftest import require_shared
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 FRAMES = 10
+WIDTH = 668  # a 16:9 crop of the 1241-column frames
 
 
 def test_detector_stats_hold_per_frame_timing_queue_and_drops(make_stack, tmp_path):
@@ -26,13 +29,17 @@ def test_detector_stats_hold_per_frame_timing_queue_and_drops(make_stack, tmp_pa
     lefts = sorted((sequence / "image_0").glob("*.png"))[:FRAMES]
     stack = make_stack(["router", "detector"], env={"MOPP_CACHE": str(tmp_path / "cache")})
 
+    x0, width = (1241 - WIDTH) // 2, WIDTH
+
     async def send(bus) -> None:
-        bus.put(keys.CAMERA_CALIBRATION, Calibration("06", 718.856, 718.856, 607.19, 185.22, 0.537, 1241, 376)
-                .encode())
+        bus.put(keys.CAMERA_CALIBRATION, Calibration("06", 718.856, 718.856, 607.19 - x0, 185.22, 0.537, width, 376,
+                                                     camera_height=1.65).encode())
+        await asyncio.sleep(0.5)  # the calibration is a control message; let it land before the first frame
         for index, left in enumerate(lefts):
             right = sequence / "image_1" / left.name
-            frame = StereoFrame.from_arrays("06", index, index / 10, cv2.imread(str(left), cv2.IMREAD_GRAYSCALE),
-                                            cv2.imread(str(right), cv2.IMREAD_GRAYSCALE))
+            frame = StereoFrame.from_arrays("06", index, index / 10,
+                                            cv2.imread(str(left), cv2.IMREAD_GRAYSCALE)[:, x0:x0 + width],
+                                            cv2.imread(str(right), cv2.IMREAD_GRAYSCALE)[:, x0:x0 + width])
             bus.put(keys.CAMERA_STEREO, frame.encode())
             await asyncio.sleep(0.2)
 
@@ -51,3 +58,5 @@ def test_detector_stats_hold_per_frame_timing_queue_and_drops(make_stack, tmp_pa
     assert timing["detect_ms"]["p50"] > timing["stereo_ms"]["p50"]  # the network dominates
     assert timing["frames_dropped"] == 0 and 0 <= timing["queue_max"] <= 20
     assert f"auto chose {stats['probe']['chosen']} (probe" in stats["network"]  # probed in the fresh cache
+    assert stats["camera_height"] == 1.65
+    assert stats["band"] == pytest.approx(road_band((376, width), 185.22, 1.65, (256, 832)), abs=1e-4)
