@@ -21,7 +21,7 @@ from tests.conftest import require_shared
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 FRAMES = 10
-WIDTH = 668  # a 16:9 crop of the 1241-column frames
+WIDTH = 658  # a 16:9 crop of the 1226x370 frames
 
 
 def test_detector_stats_hold_per_frame_timing_queue_and_drops(make_stack, tmp_path):
@@ -29,10 +29,11 @@ def test_detector_stats_hold_per_frame_timing_queue_and_drops(make_stack, tmp_pa
     lefts = sorted((sequence / "image_0").glob("*.png"))[:FRAMES]
     stack = make_stack(["router", "detector"], env={"MOPP_CACHE": str(tmp_path / "cache")})
 
-    x0, width = (1241 - WIDTH) // 2, WIDTH
+    rows, cols = cv2.imread(str(lefts[0]), cv2.IMREAD_GRAYSCALE).shape
+    x0, width = (cols - WIDTH) // 2, WIDTH
 
     async def send(bus) -> None:
-        bus.put(keys.CAMERA_CALIBRATION, Calibration("06", 718.856, 718.856, 607.19 - x0, 185.22, 0.537, width, 376,
+        bus.put(keys.CAMERA_CALIBRATION, Calibration("06", 707.09, 707.09, 601.89 - x0, 183.11, 0.537, width, rows,
                                                      camera_height=1.65).encode())
         await asyncio.sleep(0.5)  # the calibration is a control message; let it land before the first frame
         for index, left in enumerate(lefts):
@@ -59,4 +60,4 @@ def test_detector_stats_hold_per_frame_timing_queue_and_drops(make_stack, tmp_pa
     assert timing["frames_dropped"] == 0 and 0 <= timing["queue_max"] <= 20
     assert f"auto chose {stats['probe']['chosen']} (probe" in stats["network"]  # probed in the fresh cache
     assert stats["camera_height"] == 1.65
-    assert stats["band"] == pytest.approx(road_band((376, width), 185.22, 1.65, (256, 832)), abs=1e-4)
+    assert stats["band"] == pytest.approx(road_band((rows, width), 183.11, 1.65, (256, 832)), abs=1e-4)
