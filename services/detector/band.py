@@ -37,7 +37,13 @@ def band_rows(image_cols: int, input_size: tuple[int, int]) -> float:
 def road_band(image_size: tuple[int, int], horizon_row: float, camera_height: float,
               input_size: tuple[int, int], tallest: float = TALLEST_WHOLE_M) -> tuple[float, float] | None:
     """The band ``(top, bottom)`` (fractions of the image height) of an ``(rows, cols)`` image, or None when
-    the whole image fits the input at its width-limited scale. Raises ValueError on a non-positive height."""
+    the whole image fits the input at its width-limited scale. Raises ValueError on a non-positive height.
+
+    >>> road_band((375, 1242), 185.2, 1.65, (256, 832)) is None  # KITTI: the whole frame fills 256x832
+    True
+    >>> [round(v, 3) for v in road_band((375, 667), 185.2, 1.65, (256, 832))]  # its 16:9 crop
+    [0.308, 0.855]
+    """
     if not camera_height > 0 or not tallest > 0:
         raise ValueError(f"camera height and tallest vehicle must be positive metres, got {camera_height}, "
                          f"{tallest}")
