@@ -13,7 +13,8 @@ the bf16 oneDNN graph wins. So instead of a rule per CPU, the detector measures:
 
 The result is cached per machine (:func:`machine_key`: CPU model and flags, library versions, input size,
 threads, weights digest) in ``$MOPP_CACHE/detector-probe.json``, so a second start builds only the winner.
-A cache file that cannot be read is reported in one line and probed again.
+A cache file that cannot be read is reported in one line and probed again. The load average at the probe is
+kept with it (a probe on a saturated machine is noisier); deleting the file probes again.
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ class ProbeResult:
     key: dict
     cached: bool = False
     probe_s: float = 0.0
+    load_average: float | None = None  # 1-minute load when probed: a busy machine makes the timings noisy
     tolerance: dict = field(default_factory=lambda: {"score": SCORE_TOLERANCE, "box_px": BOX_TOLERANCE_PX,
                                                      "box_rel": BOX_TOLERANCE_REL})
 
@@ -73,14 +75,17 @@ class ProbeResult:
     @classmethod
     def from_dict(cls, data: Mapping) -> ProbeResult:
         trials = [FormTrial(**t) for t in data["trials"]]
+        load = data.get("load_average")
         return cls(str(data["chosen"]), trials, dict(data["key"]), True, float(data.get("probe_s", 0.0)),
-                   dict(data.get("tolerance", {})))
+                   None if load is None else float(load), dict(data.get("tolerance", {})))
 
     def summary(self) -> str:
         """One line for the log: every form's time, or why it was refused."""
         parts = [f"{t.form} {t.ms:.1f} ms" if not t.refused else f"{t.form} refused ({t.refused})"
                  for t in self.trials]
         origin = "cached probe" if self.cached else f"probe {self.probe_s:.1f} s"
+        if self.load_average is not None:
+            origin += f" at load {self.load_average:.1f}"
         return f"auto chose {self.chosen} ({origin}: {', '.join(parts)})"
 
 
@@ -233,7 +238,8 @@ def run_probe(eager: Forward, builders: Mapping[str, Callable[[], Forward]], exa
     for name, ms in time_forms(built, example, rounds).items():
         trials[name].ms = round(ms, 2)
     chosen = min(built, key=lambda name: trials[name].ms)
-    result = ProbeResult(chosen, list(trials.values()), key, probe_s=round(time.perf_counter() - started, 2))
+    result = ProbeResult(chosen, list(trials.values()), key, probe_s=round(time.perf_counter() - started, 2),
+                         load_average=round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None)
     return result, built
 
 
