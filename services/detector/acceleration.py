@@ -71,17 +71,18 @@ def native_bf16() -> bool:
 
 
 def resolve_optimise(optimise: str, device: torch.device) -> str:
-    """The form to build for ``optimise`` on ``device``: ``"auto"`` becomes ``"bf16"`` or ``"eager"``.
+    """``optimise`` checked for ``device`` (``"auto"`` stays: the detector's start-up probe decides, probe.py).
 
-    Raises ValueError for an unknown name, or for ``"bf16"`` asked on a device or CPU that lacks it.
+    Raises ValueError for an unknown name, a CPU form asked on another device, or ``"bf16"`` on a CPU
+    without hardware bf16.
     """
     if optimise not in OPTIMISE_CHOICES:
         raise ValueError(f"optimise must be one of {', '.join(OPTIMISE_CHOICES)}, got {optimise!r}")
     bf16_here = device.type == "cpu" and native_bf16()
     if optimise in ("auto", "eager"):
         return optimise  # "auto": the start-up probe decides (probe.py)
-    if device.type != "cpu":
-        raise ValueError(f"optimise {optimise!r} is a CPU form; on {device.type} use 'auto' or 'eager'")
+    if device.type != "cpu" and optimise != "compile":
+        raise ValueError(f"optimise {optimise!r} is a CPU form; on {device.type} use 'auto', 'eager' or 'compile'")
     if optimise == "bf16" and not bf16_here:
         raise ValueError("optimise 'bf16' needs a CPU with AMX or AVX512-BF16 and oneDNN (this one has "
                          "neither); use 'auto' or 'eager'")
