@@ -43,9 +43,9 @@ import cv2
 import numpy as np
 import torch
 
+from services.detector.box_tracking import iou_matrix
 from services.detector.detect import Detection, Detector
 from services.detector.probe import candidate_forms, cpu_identity
-from services.detector.tracking import iou_matrix
 
 VEHICLES = ("Car", "Van", "Truck", "Tram")
 OTHER_OBJECTS = ("Pedestrian", "Cyclist", "Misc", "Person_sitting")

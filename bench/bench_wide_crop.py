@@ -41,9 +41,9 @@ import numpy as np
 from bench.bench_kitti_recall import Label, Tally, evaluate, instruction_sets
 from bench.bench_kitti_recall import read_labels as read_kitti_labels
 from services.detector.band import road_band
-from services.detector.cli import parse_rows, parse_size
+from services.detector.box_tracking import iou_matrix
 from services.detector.detect import DEFAULT_SIZE, Detection, Detector
-from services.detector.tracking import iou_matrix
+from services.detector.options import parse_rows, parse_size
 from shared.kitti import KITTI_CAMERA_HEIGHT_M
 
 VEHICLES = ("car", "truck", "bus")

@@ -7,7 +7,7 @@ import argparse
 import pytest
 
 from services.detector.band import TALLEST_WHOLE_M, band_rows, road_band
-from services.detector.cli import parse_camera_height
+from services.detector.options import parse_camera_height
 from shared.messages import Calibration, MessageError, decode
 
 KITTI = dict(horizon_row=185.2, camera_height=1.65)
