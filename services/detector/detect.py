@@ -27,7 +27,6 @@ their horizon (``band.py``) through ``rows``.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ import numpy as np
 import torch
 
 from services.detector.acceleration import FORM_NAMES, FastPath, Optimise, resolve_optimise
+from services.detector.anchors import anchor_grid, decode_boxes  # noqa: F401 - anchor_grid: part of this API
 from services.detector.model import STRIDES
 from services.detector.probe import (
     PROBE_CACHE,
@@ -162,28 +162,6 @@ def letterbox(image: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, flo
     canvas = np.full((3, out_h, out_w), PAD_VALUE, dtype=np.float32)
     canvas[:, :new_h, :new_w] = resized.transpose(2, 0, 1)
     return canvas, r
-
-
-@functools.lru_cache(maxsize=8)
-def anchor_grid(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Per-anchor ``(gx, gy)`` cell offsets ``(N, 2)`` and stride ``(N, 1)`` for input ``size`` (H, W)."""
-    h, w = size
-    grids, strides = [], []
-    for s in STRIDES:
-        gy, gx = np.meshgrid(np.arange(h // s), np.arange(w // s), indexing="ij")
-        grids.append(np.stack((gx.ravel(), gy.ravel()), axis=1))
-        strides.append(np.full((gx.size, 1), s))
-    return np.concatenate(grids).astype(np.float32), np.concatenate(strides).astype(np.float32)
-
-
-def decode_boxes(raw: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Raw ``(N, >=4)`` regression rows -> ``(N, 4)`` ``x1, y1, x2, y2`` boxes in network-input pixels."""
-    grid, stride = anchor_grid(size)
-    if raw.shape[0] != grid.shape[0]:
-        raise ValueError(f"raw output has {raw.shape[0]} rows, input size {size} needs {grid.shape[0]}")
-    centre = (raw[:, :2] + grid) * stride
-    half = np.exp(raw[:, 2:4]) * stride / 2.0
-    return np.concatenate((centre - half, centre + half), axis=1)
 
 
 def box_iou(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:

@@ -35,6 +35,7 @@ import torch
 
 from services.detector import acceleration
 from services.detector.acceleration import Forward
+from services.detector.anchors import decode_boxes
 
 SCORE_TOLERANCE = 0.05  # max |score - eager score| over every anchor (score = objectness x best class score)
 BOX_TOLERANCE_PX = 2.0  # max box-edge move (input pixels) of anchors eager scores >= BOX_CHECK_SCORE ...
@@ -167,8 +168,6 @@ def probe_image(size: tuple[int, int], seed: int = 21) -> np.ndarray:
 
 def anchor_scores_and_boxes(raw: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Per anchor: best class score x objectness, and the decoded ``x1 y1 x2 y2`` box (input pixels)."""
-    from services.detector.detect import decode_boxes
-
     return (raw[:, 5:] * raw[:, 4:5]).max(axis=1), decode_boxes(raw, size)
 
 
