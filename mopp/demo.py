@@ -173,6 +173,7 @@ async def run_demo(source: list[str], args: argparse.Namespace, out: Path, log,
             timings["plan_round_trip_s"] = time.perf_counter() - t3
             with contextlib.suppress(PlanError):
                 by_passes = await client.plan({"start": start, "goal": goal, "layer": "keyframes"}, timeout_s=60.0)
+            detector_stats = (await client.stats("detector", timeout_s=5.0)).get("detector")
         except PlanError as exc:
             print(f"mopp demo: the planner did not answer: {exc}", file=sys.stderr)
             return 1
@@ -187,6 +188,7 @@ async def run_demo(source: list[str], args: argparse.Namespace, out: Path, log,
             print(f"(the keyframe log of passes, layer=keyframes, gives {len(by_passes['paths'])} Pareto paths "
                   f"for the same query; the place map gives {len(plan['paths'])})")
         print(map_summary(graph))
+        print("\n".join(detector_timing_lines({} if detector_stats is None else detector_stats.extra)))
         from mopp.plot import draw_plan
 
         picture = draw_plan(graph, plan, out / "demo-plan.png")
@@ -272,6 +274,21 @@ async def wait_for_complete_map(client: PlannerClient, log, timeout: float) -> d
 async def slam_finished(client: PlannerClient) -> bool:
     stats = (await client.stats("slam", timeout_s=5.0)).get("slam")
     return stats is not None and stats.counters.get("sequences_finished", 0) > 0
+
+
+def detector_timing_lines(stats: dict) -> list[str]:
+    """The detector's per-frame times (p50/p95) and its queue, plus a warning line when frames were dropped."""
+    timing = stats.get("frame_timing")
+    if not timing:
+        return ["detector: no per-frame timing reported"]
+    detect, stereo = timing["detect_ms"], timing["stereo_ms"]
+    lines = [f"detector ({stats.get('network', '?').split(';')[0]}): detect p50 {detect['p50']} / p95 "
+             f"{detect['p95']} ms, stereo p50 {stereo['p50']} / p95 {stereo['p95']} ms over {detect['n']} frames; "
+             f"queue max {timing['queue_max']}, frames dropped {timing['frames_dropped']}"]
+    if timing["frames_dropped"]:
+        lines.append(f"WARNING: the detector dropped {timing['frames_dropped']} frames (it fell behind the camera: "
+                     f"the machine is loaded or the input too large); their vehicles are not counted")
+    return lines
 
 
 def map_summary(graph: dict) -> str:

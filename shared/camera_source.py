@@ -57,6 +57,7 @@ class CameraSource(Protocol):
     timestamps: np.ndarray  # seconds, one per position
     frame_indices: np.ndarray  # frame numbers on the bus, one per position
     warnings: list[str]  # one line each, for what opening found and skipped (unpaired frames, bad packets)
+    camera_height: float | None  # the left camera's height above the road (m), when the source knows it
 
     def __len__(self) -> int: ...
 
@@ -122,9 +123,9 @@ def source_publishes(keys: KeySpace) -> dict[str, Publish]:
 
 
 def source_spec(keys: KeySpace, calibration: StereoCamera, sequence: str, main: Callable,
-                stats: Callable[[], dict]) -> ServiceSpec:
+                stats: Callable[[], dict], camera_height: float | None = None) -> ServiceSpec:
     """The ServiceSpec of a recorded camera source: what it publishes, the calibration it answers, its ``main``."""
-    message = calibration.to_message(sequence)
+    message = calibration.to_message(sequence, camera_height)
     return ServiceSpec(publishes=source_publishes(keys),
                        answers={keys.camera_calibration: lambda request: request.reply(message.encode())},
                        main=main, stats=stats)
@@ -135,10 +136,11 @@ def wanted_services(wait_for: str) -> list[str]:
     return [n.strip() for n in wait_for.split(",") if n.strip()]
 
 
-async def announce(ctx: ServiceContext, calibration: StereoCamera, sequence: str) -> None:
+async def announce(ctx: ServiceContext, calibration: StereoCamera, sequence: str,
+                   camera_height: float | None = None) -> None:
     """Publish the calibration once the frame channel has a listener (or after 5 s)."""
     await ctx.wait_for_listeners(ctx.keys.camera_stereo, 5.0)
-    ctx.send(ctx.keys.camera_calibration, calibration.to_message(sequence))
+    ctx.send(ctx.keys.camera_calibration, calibration.to_message(sequence, camera_height))
     await asyncio.sleep(CALIBRATION_SETTLE_S)
 
 

@@ -120,7 +120,7 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         wanted = wanted_services(args.wait_for)
         if wanted and not await wait_for_services(ctx.bus, wanted, args.wait_timeout, ctx.log, ctx.keys):
             return 1
-        await announce(ctx, source.calibration, source.sequence)
+        await announce(ctx, source.calibration, source.sequence, source.camera_height)
         finishers = [name for name in FINISHERS if name in wanted]
         before = {name: await progress(ctx.bus, name, ctx.keys) for name in finishers}
         with tqdm(total=len(source), desc=f"replay {source.sequence}", unit="frame",
@@ -134,7 +134,7 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         report_skipped("mopp replay", skipped)
         return 2 if skipped else 0
 
-    return source_spec(ctx.keys, source.calibration, source.sequence, main,
+    return source_spec(ctx.keys, source.calibration, source.sequence, main, camera_height=source.camera_height,
                        stats=lambda: {"frames": len(source), "sequence": source.sequence, "kind": source.kind})
 
 

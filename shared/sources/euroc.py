@@ -113,6 +113,7 @@ class EurocSource:
     """A validated EuRoC stereo recording behind the CameraSource protocol (rectified on read)."""
 
     kind = "euroc"
+    camera_height: float | None = None  # not in the format: --camera-height on the detector gives it
 
     def __init__(self, root: Path, pairs: list[tuple[int, Path, Path]], rectifier: StereoRectifier,
                  rate_hz: float, imu: list[ImuSamples], warnings: list[str], first: int) -> None:

@@ -35,6 +35,7 @@ class KittiSource:
         self.seq = seq
         self.sequence = seq.sequence
         self.calibration = seq.calibration
+        self.camera_height: float | None = seq.camera_height
         self.timestamps = seq.timestamps
         self.frame_indices = seq.frame_indices
         self.ground_truth = seq.ground_truth

@@ -115,6 +115,7 @@ class RosbagSource:
     """A stereo pair of a rosbag2 behind the CameraSource protocol; ``close()`` (or a with-block) ends it."""
 
     kind = "rosbag"
+    camera_height: float | None = None  # not in the format: --camera-height on the detector gives it
 
     def __init__(self, folder: Path, reader, left: _Side, right: _Side, pairs: list[tuple[int, int]],
                  gnss_raw: list[tuple[float, float, float, float, float]], warnings: list[str]) -> None:
