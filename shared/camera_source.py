@@ -23,7 +23,7 @@ import heapq
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import zenoh
@@ -74,7 +74,7 @@ class CameraSource(Protocol):
         ...
 
 
-def frame_rate(timestamps: Sequence[float], default: float = 0.0) -> float:
+def frame_rate(timestamps: Sequence[float] | np.ndarray, default: float = 0.0) -> float:
     """The nominal rate: 1 / the median frame interval (``default`` with fewer than two frames).
 
     >>> frame_rate([0.0, 0.1, 0.2, 0.51, 0.61])
@@ -101,7 +101,7 @@ def imu_batches(sequence: str, timestamps: np.ndarray, gyro: np.ndarray, accel: 
             for a, b in zip([0, *cuts.tolist()], [*cuts.tolist(), len(timestamps)])]
 
 
-def merge_streams(source: CameraSource) -> Iterator[tuple[float, str, object]]:
+def merge_streams(source: CameraSource) -> Iterator[tuple[float, str, Any]]:
     """Every item of the source in time order: ``(t, "frame", position)``, ``(t, "gnss", GnssFix)`` and
     ``(t, "imu", ImuSamples)`` (a batch at its first sample's time); side streams before a frame of the
     same time."""
@@ -163,7 +163,7 @@ async def progress(bus: Bus, service: str, keys: KeySpace = DEFAULT) -> tuple[in
     for reply in await bus.get(keys.stats(service), timeout=2.0):
         if reply.ok:
             try:
-                body = reply.json()
+                body: Any = reply.json()  # checked by the except below: a stats reply of another shape is skipped
                 return int(body["counters"].get("sequences_finished", 0)), time.time() - float(body["uptime_s"])
             except (ValueError, KeyError, TypeError, AttributeError):
                 continue

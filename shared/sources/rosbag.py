@@ -123,6 +123,8 @@ class RosbagSource:
         self.sequence = folder.name
         self._reader = reader
         self._left, self._right = left, right
+        if left.info is None or right.info is None:  # open() refuses a side without camera_info first
+            raise SourceError(f"{folder}: a stereo side has no camera_info")
         self.calibration, self.rectifier = stereo_camera(left.info, right.info, left.topic, right.topic)
         self._pairs = pairs
         stamps = np.array([left.stamps[i] for i, _ in pairs])
@@ -244,9 +246,10 @@ class RosbagSource:
             except UnsupportedImage as exc:
                 side.problem(str(exc), where)
                 continue
-            if image.shape != (side.info.height, side.info.width):
+            info = side.info
+            if info is not None and image.shape != (info.height, info.width):
                 side.problem(f"image {image.shape[1]}x{image.shape[0]} disagrees with its camera_info "
-                             f"({side.info.width}x{side.info.height})", where)
+                             f"({info.width}x{info.height})", where)
                 continue
             side.stamps.append(stamp_seconds(msg.header))
             side.log_times.append(int(log_time))
