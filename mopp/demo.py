@@ -10,7 +10,8 @@
    keyframes that have alternatives, prints it as a table and writes a picture;
 6. stops everything (with ``--web``: first keeps the live page of ``mopp web`` open until Ctrl-C).
 
-Also runs on a real KITTI-layout dataset: ``mopp demo --kitti ROOT --sequence NN``.
+Also runs on a recorded camera source, its kind detected (a KITTI sequence folder, an EuRoC folder, a ROS 2
+bag: docs/sources.md): ``mopp demo --source PATH``, or ``mopp demo --kitti ROOT --sequence NN``.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ from shared.config import BusConfig
 from shared.log import fields, setup_logging
 from shared.runtime import run_async
 
+NO_EDGE_GRACE_S = 3.0  # SLAM finished, the graph stable this long and still without an edge: no map to plan on
+
 
 def default_cache() -> Path:
     return Path(os.environ.get("MOPP_CACHE", Path.home() / ".cache" / "mopp"))
@@ -50,6 +53,11 @@ def free_endpoint() -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="mopp-demo",
                         help="folder for the picture, JSON and logs (default %(default)s)")
+    parser.add_argument("--source", metavar="PATH",
+                        help="replay this camera source instead of the synthetic town: a KITTI sequence folder, an "
+                             "EuRoC folder or a ROS 2 bag (its kind is detected)")
+    parser.add_argument("--left-topic", help="with a bag: its left image topic (default: found)")
+    parser.add_argument("--right-topic", help="with a bag: its right image topic")
     parser.add_argument("--kitti", metavar="ROOT",
                         help="replay this KITTI-layout dataset instead of the synthetic town")
     parser.add_argument("--sequence", default="00")
@@ -73,6 +81,15 @@ def main(argv: list[str] | None = None) -> int:
     add_arguments(parser)
     args = parser.parse_args(argv)
     log = setup_logging("demo")
+    if args.source:
+        from shared.camera_source import SourceError
+        from shared.sources.detect import source_kind
+
+        try:
+            source_kind(args.source)
+        except SourceError as exc:  # one line naming the path, before anything starts
+            print(f"mopp demo: {exc}", file=sys.stderr)
+            return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -81,15 +98,24 @@ def main(argv: list[str] | None = None) -> int:
     # do it alongside the rendering instead of inside the planner's start-up.
     warm_up = "from services.planner.search.compiled import warm_up; warm_up()"
     compiling = subprocess.Popen([sys.executable, "-c", warm_up])
-    root, sequence = (Path(args.kitti), args.sequence) if args.kitti else synthesise(args, log)
+    source = replay_source(args) if args.source or args.kitti else replay_source(args, *synthesise(args, log))
     timings["synthesis_s"] = time.perf_counter() - started
     compiling.wait()
     timings["planner_compile_wait_s"] = time.perf_counter() - started - timings["synthesis_s"]
-    code = run_async(run_demo(root, sequence, args, out, log, timings))
+    code = run_async(run_demo(source, args, out, log, timings))
     timings["total_s"] = time.perf_counter() - started
     print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
     (out / "timings.json").write_text(json.dumps(timings, indent=2))
     return code
+
+
+def replay_source(args: argparse.Namespace, root: Path | None = None, sequence: str | None = None) -> list[str]:
+    """The replay's source arguments: ``--source`` (with a bag's topics), ``--kitti`` or the rendered town."""
+    if args.source:
+        topics = [arg for flag, value in (("--left-topic", args.left_topic), ("--right-topic", args.right_topic))
+                  if value for arg in (flag, value)]
+        return ["--source", str(args.source), *topics]
+    return ["--kitti", str(root or args.kitti), "--sequence", sequence or args.sequence]
 
 
 def synthesise(args: argparse.Namespace, log) -> tuple[Path, str]:
@@ -105,7 +131,7 @@ def synthesise(args: argparse.Namespace, log) -> tuple[Path, str]:
     return target, args.sequence
 
 
-async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Path, log,
+async def run_demo(source: list[str], args: argparse.Namespace, out: Path, log,
                    timings: dict[str, float]) -> int:
     endpoint = free_endpoint()
     env = dict(os.environ, MOPP_ZENOH_CONNECT=endpoint)
@@ -126,8 +152,7 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
         timings["services_up_s"] = time.perf_counter() - t0
         recording = await start_recording(endpoint, args.record) if args.record else None
         t1 = time.perf_counter()
-        replay = [sys.executable, "-m", "services.replay", "--kitti", str(root), "--sequence", sequence,
-                  "--rate", str(args.rate), "--connect", endpoint]
+        replay = [sys.executable, "-m", "services.replay", *source, "--rate", str(args.rate), "--connect", endpoint]
         result = await asyncio.to_thread(subprocess.run, replay, env=env)
         if result.returncode != 0:
             print("mopp demo: the replay failed (see above)", file=sys.stderr)
@@ -148,6 +173,7 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
             timings["plan_round_trip_s"] = time.perf_counter() - t3
             with contextlib.suppress(PlanError):
                 by_passes = await client.plan({"start": start, "goal": goal, "layer": "keyframes"}, timeout_s=60.0)
+            detector_stats = (await client.stats("detector", timeout_s=5.0)).get("detector")
         except PlanError as exc:
             print(f"mopp demo: the planner did not answer: {exc}", file=sys.stderr)
             return 1
@@ -161,6 +187,7 @@ async def run_demo(root: Path, sequence: str, args: argparse.Namespace, out: Pat
             print(f"(the keyframe log of passes, layer=keyframes, gives {len(by_passes.paths)} Pareto paths "
                   f"for the same query; the place map gives {len(plan['paths'])})")
         print(map_summary(graph))
+        print("\n".join(detector_timing_lines({} if detector_stats is None else detector_stats.extra)))
         from mopp.plot import draw_plan
 
         picture = draw_plan(graph, plan, out / "demo-plan.png")
@@ -235,6 +262,9 @@ async def wait_for_complete_map(client: PlannerClient, log, timeout: float) -> d
             if final and odometry and pending == 0 and time.monotonic() - stable_since > 1.0:
                 log.info("map complete", extra=fields(keyframes=len(graph["nodes"]), edges=len(graph["edges"])))
                 return graph
+            if final and not odometry and time.monotonic() - stable_since > NO_EDGE_GRACE_S:
+                raise SystemExit(f"mopp demo: SLAM finished with {len(graph['nodes'])} keyframe(s) and no edge: "
+                                 "nothing to plan on (the camera moved less than one keyframe spacing)")
         if time.monotonic() > deadline:
             raise SystemExit("mopp demo: the map did not complete in time (see the logs)")
         await asyncio.sleep(0.5)
@@ -243,6 +273,21 @@ async def wait_for_complete_map(client: PlannerClient, log, timeout: float) -> d
 async def slam_finished(client: PlannerClient) -> bool:
     stats = (await client.stats("slam", timeout_s=5.0)).get("slam")
     return stats is not None and stats.counters.get("sequences_finished", 0) > 0
+
+
+def detector_timing_lines(stats: dict) -> list[str]:
+    """The detector's per-frame times (p50/p95) and its queue, plus a warning line when frames were dropped."""
+    timing = stats.get("frame_timing")
+    if not timing:
+        return ["detector: no per-frame timing reported"]
+    detect, stereo = timing["detect_ms"], timing["stereo_ms"]
+    lines = [f"detector ({stats.get('network', '?').split(';')[0]}): detect p50 {detect['p50']} / p95 "
+             f"{detect['p95']} ms, stereo p50 {stereo['p50']} / p95 {stereo['p95']} ms over {detect['n']} frames; "
+             f"queue max {timing['queue_max']}, frames dropped {timing['frames_dropped']}"]
+    if timing["frames_dropped"]:
+        lines.append(f"WARNING: the detector dropped {timing['frames_dropped']} frames (it fell behind the camera: "
+                     f"the machine is loaded or the input too large); their vehicles are not counted")
+    return lines
 
 
 def map_summary(graph: dict) -> str:

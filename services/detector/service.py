@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import time
 
 from services.detector.counting import CountRule
-from services.detector.options import add_model_arguments
+from services.detector.options import add_model_arguments, parse_camera_height
 from services.detector.sightings import locate
 from services.detector.state import DetectorSettings, DetectorState, load_detector
 from shared.messages import Calibration, GraphSnapshot, KeyframeEvent, StereoFrame
@@ -31,6 +32,7 @@ from shared.runtime import (
 )
 
 FRAME_QUEUE = 20  # frames waiting for the detector (2 s at 10 Hz); older ones are dropped and reported
+DROPPED = "frames_dropped_by_queue"
 END_DRAIN_S = 10.0  # the end waits at most this long for the frames it overtook (EndOfStream)
 
 
@@ -38,6 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_model_arguments(parser, threads=1)
     parser.add_argument("--rule", default=CountRule.TRACKED.value, choices=[r.value for r in CountRule],
                         help="counting rule (default %(default)s)")
+    parser.add_argument("--camera-height", type=parse_camera_height, default=None, metavar="M",
+                        help="the camera's height above the road in metres, for the band rule and the height "
+                             "check (default: the source's, from the calibration; KITTI and the synthetic town "
+                             "give 1.65; unknown: whole image, no height check)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--with-detections", action="store_true",
                         help="attach per-frame boxes to each edge message (for pictures)")
@@ -47,11 +53,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 async def build(ctx: ServiceContext) -> ServiceSpec:
     args, keys, loop = ctx.args, ctx.keys, asyncio.get_running_loop()
     settings = DetectorSettings(args.size, args.threshold, tuple(args.classes), args.rule, args.with_detections,
-                                args.rows)
+                                args.rows, args.camera_height)
     detector = await loop.run_in_executor(None, load_detector, settings, args.device, args.threads, args.backend,
                                           args.optimise)
     ctx.log.info("detector network: %s", detector.describe())
+    if detector.probe_problem:
+        ctx.log.warning(detector.probe_problem)
     state = DetectorState(settings, ctx, ctx.stats, ctx.log, open_store(args, "detector"), keys)
+    state.network = detector.describe()
+    state.probe = None if detector.probe is None else detector.probe.as_dict()
 
     async def on_frame(frame: StereoFrame) -> None:
         problem = state.frame_problem(frame)
@@ -60,9 +70,16 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
             state.on_detections(frame.index, None)
             return
         left, right = frame.images()
+        state.timing.queued(ctx.pending(keys.camera_stereo))
+        detector.rows = state.band  # --rows, or the band rule's once the calibration and frame size are known
 
         def detect_and_locate():  # each object with its stereo point, for the planner's landmarks
-            return locate(detector.detect(left), left, right, state.camera)
+            start = time.perf_counter()
+            found = detector.detect(left)
+            detected = time.perf_counter()
+            located = locate(found, left, right, state.camera)
+            state.timing.add(detected - start, time.perf_counter() - detected)
+            return located
 
         # The model runs in a worker thread (torch releases the GIL): the loop keeps taking keyframes.
         state.on_detections(frame.index, await loop.run_in_executor(None, detect_and_locate))
@@ -78,12 +95,13 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         listen=[Listen(keys.slam_keyframe, KeyframeEvent, state.on_keyframe),
                 Listen(keys.camera_calibration, Calibration, state.on_calibration)],
         # A frame that fails validation is rejected and counted; the next good frame marks it skipped.
-        streams=[Stream(keys.camera_stereo, StereoFrame, on_frame, FRAME_QUEUE, "frames_dropped_by_queue")],
+        streams=[Stream(keys.camera_stereo, StereoFrame, on_frame, FRAME_QUEUE, DROPPED)],
         answers={keys.detector_counts: lambda request: request.reply(state.snapshot().encode())},
         catch_up=[CatchUp(keys.slam_graph, GraphSnapshot, items={"keyframe": (KeyframeEvent, state.on_keyframe)},
                           peers=("slam",)),
                   CatchUp(keys.camera_calibration, Calibration, handler=state.on_calibration, peers=("replay",))],
-        end=end, publishes={keys.detector_edge_pattern: Publish()}, recovered=state.recovered, stats=state.report)
+        end=end, publishes={keys.detector_edge_pattern: Publish()}, recovered=state.recovered,
+        stats=lambda: {**state.report(), "frame_timing": state.timing.report(ctx.stats.counters[DROPPED])})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,7 +1,8 @@
 """The planner service: keeps the map from SLAM and detector messages and answers plans.
 
-Wiring only: the state is services/planner/map/state.py, the map graph.py, requests/replies requests.py,
-the search pareto.py. Subscribes to keyframes, loops, optimised poses and edge counts; catches up from
+Wiring only: the state is services/planner/map/state.py, the map map/graph.py, requests/replies requests.py,
+the search search/pareto.py. Subscribes to keyframes, loops, optimised poses, edge counts and the source's GNSS
+fixes (the map's georeference, services/planner/map/gnss.py); catches up from
 ``mopp/slam/graph`` and ``mopp/detector/counts`` at start and when SLAM, the detector or the router
 return. Answers ``mopp/plan`` (JSON Pareto set, ``reply_err`` for bad requests) and ``mopp/graph`` (``?since=V``:
 just the version while the map is still at V; shared/plan.py).
@@ -26,7 +27,7 @@ from services.planner.requests import (
 )
 from shared.bus import Request
 from shared.log import fields
-from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
+from shared.messages import CountsSnapshot, EdgeCounts, GnssFix, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
 from shared.runtime import CatchUp, Listen, ServiceContext, ServiceSpec, add_state_argument, open_store, run_service
 
 
@@ -87,7 +88,8 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         listen=[Listen(keys.slam_keyframe, KeyframeEvent, state.on_keyframe),
                 Listen(keys.slam_loop, LoopEvent, state.on_loop),
                 Listen(keys.slam_poses, PosesEvent, state.on_poses),
-                Listen(keys.detector_edge_pattern, EdgeCounts, state.on_counts)],
+                Listen(keys.detector_edge_pattern, EdgeCounts, state.on_counts),
+                Listen(keys.camera_gnss, GnssFix, state.on_gnss)],
         answers={keys.plan: answer_plan, keys.graph: answer_graph},
         catch_up=[CatchUp(keys.slam_graph, GraphSnapshot, items=state.items, peers=("slam",)),
                   CatchUp(keys.detector_counts, CountsSnapshot, items=state.items, peers=("detector",))],

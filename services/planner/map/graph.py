@@ -31,10 +31,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from services.planner.map import objectives as declared
+from services.planner.map.gnss import GnssTrack, fit_map_georeference
 from services.planner.map.objectives import DISTANCE, EdgeFacts, Objective, edge_costs
 from services.planner.map.place_layer import PlaceLayer
 from services.planner.search.costgraph import CostGraph
-from shared.messages import Sighting
+from shared.georeference import Georeference
+from shared.messages import GnssFix, Sighting
 
 DEFAULT_CLASSES = ("car", "truck")
 EDGE_KINDS = ("odometry", "loop", "proximity", "closest")
@@ -107,6 +109,8 @@ class MapGraph:
     _edges_cache: tuple[int, list[MapEdge]] | None = field(default=None, repr=False)
     _cost_cache: dict[tuple[int, tuple[str, ...]], CostGraph] = field(default_factory=dict, repr=False)
     _places: PlaceLayer | None = field(default=None, repr=False)
+    gnss: GnssTrack = field(default_factory=GnssTrack)
+    _georeference_cache: tuple[tuple[int, int], Georeference | None] | None = field(default=None, repr=False)
 
     @property
     def places(self) -> PlaceLayer:
@@ -158,6 +162,33 @@ class MapGraph:
             if kf_id in self.keyframes:
                 self.keyframes[kf_id].pose = list(pose)
         return self._bump(True)
+
+    def add_fix(self, fix: GnssFix) -> bool:
+        """Keep a GNSS fix (services/planner/map/gnss.py thins them); True if kept. The plannable graph is
+        unchanged, so ``version`` is not bumped: the georeference is refitted from ``gnss.revision``."""
+        return self.gnss.add(fix)
+
+    @property
+    def georeference(self) -> Georeference | None:
+        """The map's datum fitted to the GNSS fixes (None without enough of them), cached per change."""
+        return self.refresh_georeference()
+
+    def refresh_georeference(self) -> Georeference | None:
+        """Refit the datum if keyframes, poses or fixes changed since the last fit.
+
+        Fixes do not bump ``version`` as they arrive (the plannable graph stays the same, and the compiled
+        search graphs stay cached). But when fixes alone moved the fitted datum, the graph reply changed,
+        so ``version`` is bumped here: a ``mopp/graph?since=V`` poller must not be told "unchanged".
+        """
+        stamp = (self.version, self.gnss.revision)
+        if self._georeference_cache is not None and self._georeference_cache[0] == stamp:
+            return self._georeference_cache[1]
+        fitted = fit_map_georeference(self.keyframes.values(), self.gnss)
+        previous = self._georeference_cache
+        if previous is not None and previous[0][0] == self.version and _moved(previous[1], fitted):
+            self._bump(True)
+        self._georeference_cache = ((self.version, self.gnss.revision), fitted)
+        return fitted
 
     def _bump(self, changed: bool) -> bool:
         if changed:
@@ -310,6 +341,9 @@ class MapGraph:
                       for kf in sorted(self.keyframes.values(), key=lambda k: k.id)],
             "edges": [{"a": e.a, "b": e.b, "kind": e.kind, "costs": e.costs, "counts_known": e.counts_known}
                       for e in self.edges()],
+            # The map-to-WGS84 datum (docs/georeference.md), None until GNSS fixes span enough of the map.
+            "georeference": georeference.as_json() if (georeference := self.georeference) else None,
+            "gnss": self.gnss.as_json(),
         }
 
     def size(self) -> dict:
@@ -317,6 +351,17 @@ class MapGraph:
         for e in self.edges():
             kinds[e.kind] = kinds.get(e.kind, 0) + 1
         return {"nodes": len(self.keyframes), "edges": sum(kinds.values()), "by_kind": kinds}
+
+
+def _moved(before: Georeference | None, after: Georeference | None) -> bool:
+    """Whether a refit changed the datum by more than a centimetre or a thousandth of a degree (or appeared)."""
+    if before is None or after is None:
+        return (before is None) != (after is None)
+    a, b = before.datum, after.datum
+    metres_per_degree = 111_320.0
+    return (abs(a.latitude - b.latitude) * metres_per_degree > 0.01
+            or abs(a.longitude - b.longitude) * metres_per_degree * math.cos(math.radians(a.latitude)) > 0.01
+            or abs((a.heading - b.heading + 180.0) % 360.0 - 180.0) > 0.001 or before.pairs != after.pairs)
 
 
 def _key(a: int, b: int) -> tuple[int, int]:
