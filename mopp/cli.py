@@ -43,8 +43,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("-V", "--version"):
+        print(f"mopp {version()}")
+        return 0
     if not argv or argv[0] in ("-h", "--help"):
-        print("usage: mopp COMMAND [options]   (mopp COMMAND --help for its options)\n\ncommands:")
+        print("usage: mopp [--version] COMMAND [options]   (mopp COMMAND --help for its options)\n\ncommands:")
         for name, (_, _, text) in COMMANDS.items():
             print(f"  {name:<13} {text}")
         return 0 if argv else 2
@@ -57,6 +60,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mopp: unknown command {name!r}; run 'mopp --help' for the list", file=sys.stderr)
         return 2
     return int(getattr(importlib.import_module(module), function)(rest) or 0)
+
+
+def version() -> str:
+    """The installed package's version (pyproject.toml), or "unknown" outside an install."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as package_version
+
+    try:
+        return package_version("mopp")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
 
 
 # --- mopp up --------------------------------------------------------------------------------------
@@ -203,14 +217,14 @@ def status_main(argv: list[str]) -> int:
 
 async def _status(args) -> int:
     from mopp.client import PlannerClient, keyspace_from_args
-    from shared.bus import Bus
+    from shared.bus import Bus, router_unreachable
     from shared.config import bus_config_from_args
 
     config = bus_config_from_args(args)
     try:
         bus = await Bus.open(config)
     except Exception as exc:
-        print(f"mopp status: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
+        print(f"mopp status: {router_unreachable(config, exc)}", file=sys.stderr)
         return 1
     try:
         status = await PlannerClient(bus, keyspace_from_args(args)).status(args.timeout)
@@ -311,7 +325,7 @@ def plan_main(argv: list[str]) -> int:
 
 async def _plan(args) -> int:
     from mopp.client import PlanError, PlannerClient, keyspace_from_args
-    from shared.bus import Bus
+    from shared.bus import Bus, router_unreachable
     from shared.config import bus_config_from_args
     from shared.plan import ReplyError
 
@@ -321,7 +335,7 @@ async def _plan(args) -> int:
     try:
         bus = await Bus.open(config)
     except Exception as exc:
-        print(f"mopp plan: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
+        print(f"mopp plan: {router_unreachable(config, exc)}", file=sys.stderr)
         return 1
     client = PlannerClient(bus, keyspace_from_args(args), timeout_s=args.timeout, plan_timeout_s=args.timeout)
     graph = None

@@ -18,13 +18,15 @@ import json
 import struct
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cv2
-import numpy as np
-from tqdm import tqdm
-
-from services.detector.detect import Detection, Detector, as_bgr
 from services.detector.options import add_model_arguments
+from shared.progress import progress_bar
+
+if TYPE_CHECKING:  # torch, OpenCV and numpy load when images are read, not for --help
+    import numpy as np
+
+    from services.detector.detect import Detection
 
 # BGR colours per class for --draw.
 CLASS_COLOURS = {
@@ -63,6 +65,11 @@ def detections_table(image: str, detections: list[Detection]) -> str:
 
 def draw_detections(image: np.ndarray, detections: list[Detection]) -> np.ndarray:
     """A BGR copy of ``image`` with each box and its ``class score`` label drawn."""
+    import cv2
+    import numpy as np
+
+    from services.detector.detect import as_bgr
+
     out = np.ascontiguousarray(as_bgr(image)).copy()
     for d in detections:
         colour = CLASS_COLOURS.get(d.cls, (0, 0, 255))
@@ -122,6 +129,9 @@ def _too_large(width: int, height: int) -> str | None:
 
 def read_image(path: str) -> tuple[np.ndarray | None, str]:
     """Decode the image file at ``path``; returns ``(image, "")`` or ``(None, why it failed)``."""
+    import cv2
+    import numpy as np
+
     try:
         with open(path, "rb") as file:
             size = header_size(file)
@@ -141,13 +151,18 @@ def read_image(path: str) -> tuple[np.ndarray | None, str]:
 def main(argv: list[str]) -> int:
     """Entry point of ``mopp detect``; returns 0, or 1 when an image could not be read or written."""
     args = build_parser().parse_args(argv)
+    import cv2
+    import numpy as np
+
+    from services.detector.detect import Detector
+
     detector = Detector(size=args.size, score_threshold=args.threshold, classes=args.classes,
                         threads=args.threads, backend=args.backend, optimise=args.optimise, rows=args.rows)
     if args.draw is not None:
         args.draw.mkdir(parents=True, exist_ok=True)
     failed = 0
     # The bar goes to stderr and only for many images, so stdout stays clean for --json consumers.
-    for path in tqdm(args.images, unit="img", disable=len(args.images) < 10, file=sys.stderr):
+    for path in progress_bar(args.images, enabled=len(args.images) >= 10, unit="img"):
         image, problem = read_image(path)
         if image is None:
             print(f"mopp detect: cannot read image {path!r}: {problem}", file=sys.stderr)

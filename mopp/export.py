@@ -207,14 +207,14 @@ def read_json(path: str, what: str) -> dict:
 
 
 async def fetch_graph(args: argparse.Namespace) -> dict:
-    from shared.bus import Bus
+    from shared.bus import Bus, router_unreachable
     from shared.plan import ReplyError
 
     config = bus_config_from_args(args)
     try:
         bus = await Bus.open(config)
     except Exception as exc:
-        raise ExportError(f"cannot reach the router ({config.describe()}): {exc}") from None
+        raise ExportError(router_unreachable(config, exc)) from None
     client = PlannerClient(bus, keyspace_from_args(args))
     try:
         graph = await client.graph(timeout_s=args.timeout)

@@ -38,6 +38,23 @@ class Received:
     encoding: str = ""
 
 
+
+START_ROUTER_HINT = "start one with `mopp up` (or `mopp router`)"
+
+
+def router_unreachable(config: BusConfig, exc: BaseException) -> str:
+    """The one line a user sees when ``Bus.open`` fails: which router, Zenoh's reason without the Rust
+    source location it appends (``... at /root/.cargo/...rs:123.``), and how to start one.
+
+    >>> from shared.config import BusConfig
+    >>> print(router_unreachable(BusConfig(mode="client", connect=["tcp/127.0.0.1:1"]),  # doctest: +ELLIPSIS
+    ...                          Exception("Unable to connect! at /r/src/a.rs:9.")))
+    cannot reach the router (mode=client connect=tcp/127.0.0.1:1): Unable to connect!; start one with `mopp up` ...
+    """
+    reason = str(exc).split(" at /", 1)[0].strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return f"cannot reach the router ({config.describe()}): {reason}; {START_ROUTER_HINT}"
+
+
 @dataclass(frozen=True)
 class BusReply:
     """One reply to a query: ``ok`` False means the replier answered ``reply_err``."""

@@ -307,9 +307,9 @@ def _frames(n: int, workers: int, job: tuple):
 
 
 def _progress(items, total: int, enabled: bool):
-    """Wrap ``items`` in a tqdm bar (frames, rate, ETA) when ``enabled``."""
-    if not enabled:
-        return items
-    from tqdm import tqdm
+    """Wrap ``items`` in a tqdm bar (frames, rate, ETA) when ``enabled`` and stderr is a terminal."""
+    from shared.progress import on_terminal, progress_bar
 
-    return tqdm(items, total=total, desc="synth", unit="frame")
+    if not (enabled and on_terminal()):
+        return items
+    return progress_bar(items, total=total, desc="synth", unit="frame")

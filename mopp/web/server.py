@@ -31,7 +31,7 @@ import orjson
 from aiohttp import WSMsgType, web
 
 from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args
-from shared.bus import Bus
+from shared.bus import Bus, router_unreachable
 from shared.config import BusConfig, add_bus_arguments, bus_config_from_args
 from shared.keys import KeySpace
 from shared.log import setup_logging
@@ -205,7 +205,7 @@ async def serve_web(config: BusConfig, host: str, port: int, stop: asyncio.Event
     try:
         bus = await Bus.open(config)
     except Exception as exc:
-        raise WebError(f"cannot reach the router ({config.describe()}): {exc}") from None
+        raise WebError(router_unreachable(config, exc)) from None
     keyspace = keyspace or (keyspace_from_args(args) if args is not None else None)
     view = LiveView(bus, poll_s, keyspace=keyspace)
     ros2 = attach_ros2(view, bus, args)

@@ -35,8 +35,9 @@ from typing import Literal
 import torch
 from torch import nn
 
+from services.detector.options import OPTIMISE_CHOICES  # re-exported: the one list, kept where torch is not
+
 Optimise = Literal["auto", "eager", "bf16", "compile"]
-OPTIMISE_CHOICES: tuple[str, ...] = ("auto", "eager", "bf16", "compile")
 # torch.compile's inductor keeps its generated kernels here, so only the first run on a machine pays the C++
 # build (minutes on 2 loaded cores); later runs load them (seconds). Set before inductor is imported.
 INDUCTOR_CACHE = Path(os.environ.get("MOPP_CACHE", Path.home() / ".cache" / "mopp")) / "inductor"

@@ -39,6 +39,7 @@ import torch
 
 from services.detector.acceleration import FastPath, Optimise, resolve_optimise
 from services.detector.model import STRIDES
+from services.detector.options import DEFAULT_CLASSES, DEFAULT_SIZE
 from services.detector.weights import DEFAULT_ONNX_PATH, build_yolox_nano
 
 # The 80 COCO classes in the order of the model's class scores (YOLOX's COCO_CLASSES).
@@ -55,8 +56,6 @@ COCO_NAMES: tuple[str, ...] = (
 )
 COCO_IDS: dict[str, int] = {name: i for i, name in enumerate(COCO_NAMES)}
 COCO_VEHICLE_IDS: dict[str, int] = {"car": 2, "motorcycle": 3, "bus": 5, "truck": 7}
-DEFAULT_SIZE: tuple[int, int] = (256, 832)
-DEFAULT_CLASSES: tuple[str, ...] = ("car", "truck")
 NMS_IOU = 0.45
 PAD_VALUE = 114.0
 

@@ -1,23 +1,23 @@
-"""The detector's model options and their validators, shared by the service and ``mopp detect``."""
+"""The detector's model options and their validators, shared by the service and ``mopp detect``.
+
+No torch, OpenCV or model import at module level: building the parser must stay cheap, so that
+``mopp detect --help`` and ``mopp detector --help`` answer at once; the validators import the model
+code when an option is actually parsed.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-import torch
-
-from services.detector.acceleration import OPTIMISE_CHOICES, resolve_optimise
-from services.detector.detect import (
-    DEFAULT_CLASSES,
-    DEFAULT_SIZE,
-    validate_classes,
-    validate_rows,
-    validate_size,
-)
+DEFAULT_SIZE: tuple[int, int] = (256, 832)
+DEFAULT_CLASSES: tuple[str, ...] = ("car", "truck")
+OPTIMISE_CHOICES: tuple[str, ...] = ("auto", "eager", "bf16", "compile")
 
 
 def parse_size(text: str) -> tuple[int, int]:
     """``"256x832"`` -> ``(256, 832)``; argparse error unless two multiples of 32."""
+    from services.detector.detect import validate_size
+
     try:
         h, w = (int(v) for v in text.lower().split("x"))
         return validate_size((h, w))
@@ -26,6 +26,8 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def parse_classes(text: str) -> tuple[str, ...]:
+    from services.detector.detect import validate_classes
+
     try:
         return validate_classes([c.strip() for c in text.split(",") if c.strip()])
     except ValueError as exc:
@@ -34,6 +36,8 @@ def parse_classes(text: str) -> tuple[str, ...]:
 
 def parse_rows(text: str) -> tuple[float, float]:
     """``"0.27:1"`` -> ``(0.27, 1.0)``; argparse error unless two fractions with 0 <= top < bottom <= 1."""
+    from services.detector.detect import validate_rows
+
     try:
         rows = validate_rows(tuple(float(v) for v in text.split(":")))
     except ValueError:
@@ -46,6 +50,10 @@ def parse_rows(text: str) -> tuple[float, float]:
 
 def parse_optimise(text: str) -> str:
     """An ``--optimise`` form; argparse error for an unknown one, or for bf16 on a CPU without it."""
+    import torch
+
+    from services.detector.acceleration import resolve_optimise
+
     try:
         resolve_optimise(text, torch.device("cpu"))
     except ValueError as exc:

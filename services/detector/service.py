@@ -14,8 +14,6 @@ import asyncio
 
 from services.detector.counting import CountRule
 from services.detector.options import add_model_arguments
-from services.detector.sightings import locate
-from services.detector.state import DetectorSettings, DetectorState, load_detector
 from shared.messages import Calibration, GraphSnapshot, KeyframeEvent, StereoFrame
 from shared.runtime import (
     CatchUp,
@@ -45,6 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 async def build(ctx: ServiceContext) -> ServiceSpec:
+    # The model code (torch, OpenCV) loads here, not at import: `mopp detector --help` stays instant.
+    from services.detector.sightings import locate
+    from services.detector.state import DetectorSettings, DetectorState, load_detector
+
     args, keys, loop = ctx.args, ctx.keys, asyncio.get_running_loop()
     settings = DetectorSettings(args.size, args.threshold, tuple(args.classes), args.rule, args.with_detections,
                                 args.rows)

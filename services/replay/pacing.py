@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from tqdm import tqdm
-
 from shared.kitti import KittiSequence
+from shared.progress import progress_bar
 
 
 def verify_images(seq: KittiSequence, progress: bool = True) -> None:
     """Decode every image once so that a corrupt file stops the replay before it starts."""
-    for i in tqdm(range(len(seq)), desc="checking images", unit="pair", disable=not progress, leave=False):
+    for i in progress_bar(range(len(seq)), desc="checking images", unit="pair", enabled=progress, leave=False):
         seq.read(i)
 
 

@@ -31,7 +31,6 @@ import sys
 import time
 
 import zenoh
-from tqdm import tqdm
 
 from services.replay.pacing import schedule, verify_images
 from shared.bus import Bus, Request
@@ -39,6 +38,7 @@ from shared.keys import DEFAULT, KeySpace, service_of_alive_key
 from shared.kitti import DatasetError, KittiSequence
 from shared.log import fields
 from shared.messages import EndOfSequence, StereoFrame
+from shared.progress import progress_bar
 from shared.runtime import Publish, ServiceConfigError, ServiceContext, ServiceSpec, run_service
 
 ENV = "MOPP_REPLAY_"  # MOPP_REPLAY_KITTI, _SEQUENCE, _RATE, _START, _END: the dataset as configuration
@@ -200,7 +200,7 @@ async def publish_frames(ctx: ServiceContext, seq: KittiSequence, rate: float,
     started = time.monotonic()
     sent = 0
     skipped: list[str] = []
-    with tqdm(total=len(seq), desc=f"replay {seq.sequence}", unit="frame", disable=not progress) as bar:
+    with progress_bar(total=len(seq), desc=f"replay {seq.sequence}", unit="frame", enabled=progress) as bar:
         for i in range(len(seq)):
             if ctx.stop.is_set():
                 break

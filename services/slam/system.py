@@ -410,10 +410,10 @@ def run_sequence(
     ``rate_hz`` paces the frames like a live camera (None: back to back). Image decoding is not counted in
     :attr:`SlamRun.frame_ms`. ``progress`` shows a tqdm bar with rate and ETA on stderr.
     """
-    from tqdm import tqdm
+    from shared.progress import progress_bar
 
     system = SlamSystem(seq.calibration, config=config, backend=backend)
-    positions = tqdm(range(len(seq)), desc=f"slam {seq.sequence}", unit="frame", disable=not progress)
+    positions = progress_bar(range(len(seq)), desc=f"slam {seq.sequence}", unit="frame", enabled=progress)
     t0 = time.perf_counter()
     for i in positions:
         if rate_hz:

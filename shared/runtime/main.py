@@ -13,7 +13,7 @@ from typing import Any
 
 import zenoh
 
-from shared.bus import Bus, Request
+from shared.bus import Bus, Request, router_unreachable
 from shared.config import BusConfig, add_bus_arguments, bus_config_from_args
 from shared.keys import DEFAULT, KeySpace
 from shared.log import fields, setup_logging
@@ -115,8 +115,7 @@ async def _service_main(name: str, build: Build, args: argparse.Namespace, confi
     try:
         bus = await Bus.open(config)
     except zenoh.ZError as exc:
-        reason = str(exc).split(" at /", 1)[0]  # Zenoh appends its Rust source location
-        print(f"mopp {name}: cannot reach the router ({config.describe()}): {reason}", file=sys.stderr, flush=True)
+        print(f"mopp {name}: {router_unreachable(config, exc)}", file=sys.stderr, flush=True)
         return 1
     if one_per_bus:
         twin = await live_twin(bus, name, keys=keys)

@@ -8,7 +8,7 @@ import sys
 from collections.abc import Coroutine
 from typing import Any
 
-from shared.bus import Bus
+from shared.bus import Bus, router_unreachable
 from shared.config import BusConfig
 
 
@@ -26,7 +26,7 @@ async def open_tool_bus(prog: str, config: BusConfig) -> Bus | None:
     try:
         return await Bus.open(config)
     except Exception as exc:
-        print(f"{prog}: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
+        print(f"{prog}: {router_unreachable(config, exc)}", file=sys.stderr)
         return None
 
 
