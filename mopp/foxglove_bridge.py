@@ -20,6 +20,13 @@ optionally any other plan parameter of shared/plan.py: ``objectives``, ``max_pat
 ``--plan START:GOAL`` asks a standing plan again whenever the map changes.
 
 Frames: the ``map`` frame of mopp/frames.py (z up: x forward, y left of the first camera).
+
+Late joiners: the last message of each state topic (:data:`LATCHED_TOPICS`: the map, the scene, the
+keyframes, tf, the pose and the plan) is kept and sent to a client the moment it subscribes, to that
+client alone, so an app opened after the map has settled shows it at once instead of waiting for the map
+to change (a bridge started after the drive, which saw no keyframe live, sends the camera at the map's
+last keyframe). Both WebSocket subprotocols are served, ``foxglove.sdk.v1`` and the classic
+``foxglove.websocket.v1`` (mopp/foxglove_gateway.py).
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ import cv2
 import numpy as np
 
 from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args, parse_standing
+from mopp.foxglove_gateway import SUBPROTOCOLS, start_gateway
 from mopp.frames import pose_to_map, to_map
 from shared.bus import Bus
 from shared.config import add_bus_arguments, bus_config_from_args
@@ -74,6 +82,8 @@ PLAN_REQUEST_FIELDS = {"start": {"type": "integer"}, "goal": {"type": "integer"}
                        "all_paths": {"type": "boolean"}, "layer": {"type": "string", "enum": ["places", "keyframes"]},
                        "thin": {"type": "integer"}}
 TOPICS = ("/camera/left", "/slam/pose", "/tf", "/slam/keyframes", "/map/scene", "/plan/paths", "/plan/result")
+# State, not a stream: a new subscriber gets the last message at once (the camera is a stream, and 10 Hz anyway).
+LATCHED_TOPICS = frozenset(TOPICS) - {"/camera/left"}
 
 
 def parse_plan_request(payload: bytes | str) -> dict[str, str]:
@@ -157,6 +167,16 @@ def graph_scene(graph: dict, stamp) -> object:
     return fm.SceneUpdate(entities=entities)
 
 
+def camera_messages(pose, stamp) -> tuple[object, object]:
+    """The camera ``pose`` (3x4 row-major, SLAM frame) as a PoseInFrame and a ``map -> camera`` FrameTransform."""
+    position, quaternion = pose_to_map(pose)
+    transform = fm.FrameTransform(
+        timestamp=stamp, parent_frame_id=MAP_FRAME, child_frame_id="camera",
+        translation=fm.Vector3(x=position[0], y=position[1], z=position[2]),
+        rotation=fm.Quaternion(x=quaternion[0], y=quaternion[1], z=quaternion[2], w=quaternion[3]))
+    return fm.PoseInFrame(timestamp=stamp, frame_id=MAP_FRAME, pose=_pose(position, quaternion)), transform
+
+
 def paths_scene(plan: dict, graph: dict | None, stamp) -> object:
     """Each Pareto path as a coloured line (earlier paths replaced: a deletion of all, then the new ones)."""
     positions = {n["id"]: to_map(n["position"])[0] for n in (graph or {}).get("nodes", [])}
@@ -189,6 +209,7 @@ class FoxgloveBridge:
         self.version: int | None = None
         self.counts = dict.fromkeys(TOPICS, 0)
         self.rejected = 0
+        self.latest: dict[str, tuple[object, object, int]] = {}  # topic -> (channel, message, log time)
         self.plan_hooks: list[Callable[[dict, dict | None], None]] = []  # (plan, graph): the ROS 2 bridge
         self.image = fc.CompressedImageChannel("/camera/left", context=context)
         self.pose = fc.PoseInFrameChannel("/slam/pose", context=context)
@@ -203,6 +224,30 @@ class FoxgloveBridge:
     def _log(self, channel, topic: str, message, log_time: int) -> None:
         channel.log(message, log_time=log_time)
         self.counts[topic] += 1
+        if topic in LATCHED_TOPICS:
+            self.latest[topic] = (channel, message, log_time)
+
+    def send_latest(self, topic: str, sink_id: int) -> bool:
+        """Send ``topic``'s last message to the one sink ``sink_id`` (a client that just subscribed)."""
+        latest = self.latest.get(topic) or self._camera_from_map(topic)
+        if latest is None:
+            return False
+        channel, message, log_time = latest
+        channel.log(message, log_time=log_time, sink_id=sink_id)
+        return True
+
+    def _camera_from_map(self, topic: str) -> tuple[object, object, int] | None:
+        """/slam/pose or /tf for a bridge that started after the drive (no keyframe seen live): the camera
+        at the map's last keyframe. Only for late joiners, so a recording holds one pose per live keyframe."""
+        nodes = [n for n in (self.graph or {}).get("nodes", []) if len(n.get("pose", [])) == 12]
+        if topic not in ("/slam/pose", "/tf") or not nodes:
+            return None
+        ns, stamp = _now()
+        pose, transform = camera_messages(nodes[-1]["pose"], stamp)
+        return (self.pose, pose, ns) if topic == "/slam/pose" else (self.tf, transform, ns)
+
+    def subscription_listener(self, loop: asyncio.AbstractEventLoop) -> LateJoiners:
+        return LateJoiners(self, loop)
 
     # --- bus messages -> channels -------------------------------------------------------------
 
@@ -218,13 +263,9 @@ class FoxgloveBridge:
 
     def on_keyframe(self, keyframe: KeyframeEvent) -> None:
         ns, stamp = _now()
-        position, quaternion = pose_to_map(keyframe.pose)
-        self._log(self.pose, "/slam/pose", fm.PoseInFrame(timestamp=stamp, frame_id=MAP_FRAME,
-                                                          pose=_pose(position, quaternion)), ns)
-        self._log(self.tf, "/tf", fm.FrameTransform(
-            timestamp=stamp, parent_frame_id=MAP_FRAME, child_frame_id="camera",
-            translation=fm.Vector3(x=position[0], y=position[1], z=position[2]),
-            rotation=fm.Quaternion(x=quaternion[0], y=quaternion[1], z=quaternion[2], w=quaternion[3])), ns)
+        pose, transform = camera_messages(keyframe.pose, stamp)
+        self._log(self.pose, "/slam/pose", pose, ns)
+        self._log(self.tf, "/tf", transform, ns)
 
     def on_graph(self, reply: GraphReply) -> None:
         ns, stamp = _now()
@@ -305,6 +346,24 @@ class FoxgloveBridge:
             await asyncio.gather(*tasks, return_exceptions=True)
 
 
+class LateJoiners:
+    """A foxglove ServerListener: each new subscription gets its topic's last message (FoxgloveBridge.latest).
+
+    The SDK calls it on its own thread; the message is sent from the event loop, which owns the bridge's state.
+    """
+
+    def __init__(self, bridge: FoxgloveBridge, loop: asyncio.AbstractEventLoop) -> None:
+        self.bridge = bridge
+        self.loop = loop
+
+    def on_subscribe(self, client, channel) -> None:
+        if channel.topic in LATCHED_TOPICS and not self.loop.is_closed():
+            self.loop.call_soon_threadsafe(self.bridge.send_latest, channel.topic, client.id)
+
+    def on_unsubscribe(self, client, channel) -> None:
+        return None
+
+
 def add_bridge_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-every", type=int, default=1, help="send every N-th camera frame (default 1)")
     parser.add_argument("--jpeg-quality", type=int, default=80)
@@ -378,20 +437,29 @@ async def _serve(args: argparse.Namespace, standing: list[dict[str, object]]) ->
     if ros2 is not None:
         bridge.plan_hooks.append(ros2.publish_plan)
     writer = foxglove.open_mcap(args.record, allow_overwrite=True, context=context) if args.record else None
-    try:
-        server = foxglove.start_server(name="mopp", host=args.host, port=args.port, context=context,
-                                       capabilities=[foxglove.Capability.Services],
-                                       supported_encodings=["json"],
-                                       services=[plan_service(bridge, asyncio.get_running_loop())])
+    loop = asyncio.get_running_loop()
+    try:  # the SDK server on a private loopback port; the public one is the gateway's (both subprotocols)
+        server = foxglove.start_server(name="mopp", host="127.0.0.1", port=0, context=context,
+                                       capabilities=[foxglove.Capability.Services], supported_encodings=["json"],
+                                       server_listener=bridge.subscription_listener(loop),
+                                       services=[plan_service(bridge, loop)])
     except Exception as exc:
-        print(f"mopp foxglove: cannot serve on {args.host}:{args.port}: {exc}", file=sys.stderr)
+        print(f"mopp foxglove: cannot start the Foxglove server: {exc}", file=sys.stderr)
         bus.close()
         return 1
-    print(f"Foxglove bridge on ws://{args.host}:{server.port} (open it in Foxglove: Open connection -> "
-          f"Foxglove WebSocket); Ctrl-C stops", flush=True)
+    try:
+        gateway, port = await start_gateway(args.host, args.port, server.port)
+    except OSError as exc:
+        print(f"mopp foxglove: cannot serve on {args.host}:{args.port}: {exc.strerror or exc}", file=sys.stderr)
+        server.stop()
+        bus.close()
+        return 1
+    print(f"Foxglove bridge on ws://{args.host}:{port} (open it in Foxglove: Open connection -> "
+          f"Foxglove WebSocket; subprotocols {' and '.join(SUBPROTOCOLS)}); Ctrl-C stops", flush=True)
     try:
         await asyncio.gather(bridge.run(stop), *([ros2.run(stop)] if ros2 else []))
     finally:
+        await gateway.cleanup()
         server.stop()
         if writer is not None:
             writer.close()

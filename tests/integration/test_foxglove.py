@@ -197,3 +197,89 @@ def test_record_until_end_stops_by_itself_after_the_replay(map_stack, frames_roo
         summary = mcap_reader.make_reader(stream).get_summary()
     counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
     assert counts["/camera/left"] >= 1 and counts["/map/scene"] >= 1
+
+
+async def late_joiner_session(url: str, subprotocol: str, topics: set[str]) -> dict:
+    """Connect with ``subprotocol``, subscribe to ``topics`` as soon as they are advertised; seconds from the
+    subscription to each topic's first message (a topic absent from the result sent nothing in 5 s)."""
+    import aiohttp
+
+    loop = asyncio.get_running_loop()
+    result: dict = {"first_s": {}}
+    async with aiohttp.ClientSession() as session, session.ws_connect(url, protocols=[subprotocol]) as ws:
+        result["protocol"] = ws.protocol
+        by_subscription: dict[int, str] = {}
+        subscribed_at = None
+        deadline = loop.time() + 20
+        while loop.time() < deadline and set(result["first_s"]) != topics:
+            if subscribed_at is not None and loop.time() > subscribed_at + 5:
+                break
+            try:
+                message = await ws.receive(timeout=1)
+            except TimeoutError:
+                continue
+            if message.type == aiohttp.WSMsgType.TEXT:
+                body = json.loads(message.data)
+                if body["op"] == "advertise":
+                    wanted = [c for c in body["channels"] if c["topic"] in topics]
+                    subscriptions = [{"id": 100 + i, "channelId": c["id"]} for i, c in enumerate(wanted)]
+                    by_subscription.update({100 + i: c["topic"] for i, c in enumerate(wanted)})
+                    await ws.send_str(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+                    subscribed_at = loop.time()
+            elif message.type == aiohttp.WSMsgType.BINARY and message.data[0] == 1:  # message data
+                topic = by_subscription.get(struct.unpack_from("<I", message.data, 1)[0])
+                if topic is not None and subscribed_at is not None:
+                    result["first_s"].setdefault(topic, loop.time() - subscribed_at)
+    return result
+
+
+def test_a_late_joiner_gets_the_settled_map_at_once_over_either_subprotocol(map_stack) -> None:
+    """The map is published before the bridge and does not change again: only the late-joiner path can deliver
+    it. The second client comes long after the bridge sent the map to the first, with the classic subprotocol."""
+    port = free_port()
+    process = subprocess.Popen([sys.executable, "-m", "mopp.cli", "foxglove", "--port", str(port), "--poll", "0.3",
+                                "--connect", map_stack.endpoint], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True)
+    state = {"/map/scene", "/slam/keyframes", "/tf", "/slam/pose"}
+    try:
+        wait_for_line(process, "Foxglove bridge on ws://127.0.0.1:")
+        url = f"ws://127.0.0.1:{port}"
+        first = asyncio.run(late_joiner_session(url, "foxglove.sdk.v1", state))
+        time.sleep(2.0)  # several polls of an unchanged map: nothing new is sent to anyone
+        late = asyncio.run(late_joiner_session(url, "foxglove.websocket.v1", state))
+    finally:
+        process.terminate()
+        process.wait(10)
+        process.stdout.close()
+    assert first["protocol"] == "foxglove.sdk.v1" and late["protocol"] == "foxglove.websocket.v1"
+    assert {"/map/scene", "/slam/keyframes"} <= set(first["first_s"]), first  # the map as it arrived
+    # The late joiner: everything at once, the camera at the map's last keyframe (no keyframe was seen live).
+    assert set(late["first_s"]) == state, late
+    assert max(late["first_s"].values()) < 2.0, late
+
+
+def test_a_websocket_without_a_foxglove_subprotocol_is_refused_with_400(map_stack) -> None:
+    import aiohttp
+
+    port = free_port()
+    process = subprocess.Popen([sys.executable, "-m", "mopp.cli", "foxglove", "--port", str(port),
+                                "--connect", map_stack.endpoint], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True)
+
+    async def handshake(protocols: list[str]) -> int:
+        async with aiohttp.ClientSession() as session:
+            try:
+                async with session.ws_connect(f"ws://127.0.0.1:{port}", protocols=protocols):
+                    return 101
+            except aiohttp.WSServerHandshakeError as exc:
+                return exc.status
+
+    try:
+        wait_for_line(process, "Foxglove bridge on ws://127.0.0.1:")
+        assert asyncio.run(handshake(["some.other.v1"])) == 400
+        assert asyncio.run(handshake([])) == 400
+        assert asyncio.run(handshake(["foxglove.websocket.v1"])) == 101
+    finally:
+        process.terminate()
+        process.wait(10)
+        process.stdout.close()
