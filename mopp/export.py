@@ -5,9 +5,13 @@
   ``kind`` and every cost), vehicles and places where the graph has them. ``--plan plan.json`` writes
   the plan instead: one LineString per Pareto path (``layer: path``, ``rank``, ``cost`` per objective,
   a ``stroke`` colour for viewers that follow the simplestyle convention).
-- ``mopp export graphml --out map.graphml`` writes the graph as GraphML (undirected; node attributes
-  x, y, z, frame_index; edge attributes kind, counts_known and one per objective), read by networkx,
-  Gephi, yEd and igraph.
+- ``mopp export graphml --out map.graphml`` writes both layers of the map as one undirected GraphML graph,
+  each node and edge with a ``layer`` attribute: keyframes (x, y, z, frame_index, timestamp) and their edges
+  (kind, counts_known, one attribute per objective); places (``place:<id>``: x, y, z, keyframe, keyframes)
+  with ``membership`` edges to their keyframes and place edges with costs; segments as edges between their
+  end places (places, summed costs); landmarks (``landmark:<id>``: class, frames, sightings) with
+  ``counted_on`` edges to the places they are counted between. Read by networkx, Gephi, yEd and igraph,
+  and by :func:`read_graphml` here (standard library).
 
 The graph comes from ``--graph graph.json`` (as ``mopp demo`` writes it) or, without that flag, from the
 planner's ``mopp/graph`` queryable; ``--plan -`` reads ``mopp plan --json`` from standard input.
@@ -156,40 +160,148 @@ def _datum_member(datum: Datum, graph: dict) -> dict:
 # --- GraphML ----------------------------------------------------------------------------------
 
 GRAPHML_NS = "http://graphml.graphdrawing.org/xmlns"
+# Node and edge attributes (GraphML keys): name -> type. A node or edge carries the ones its layer has.
+NODE_ATTRIBUTES = {"layer": "string", "x": "double", "y": "double", "z": "double", "frame_index": "int",
+                   "timestamp": "double", "keyframe": "int", "keyframes": "string", "class": "string",
+                   "first_frame": "int", "last_frame": "int", "sightings": "int", "tracks": "string",
+                   "counted_on": "string"}
+EDGE_ATTRIBUTES = {"layer": "string", "kind": "string", "counts_known": "boolean", "segment": "string",
+                   "places": "string"}
+GRAPHML_TYPES = {"double": float, "int": int, "boolean": bool, "string": str}
+
+
+def place_node_id(place_id) -> str:
+    return f"place:{place_id}"
+
+
+def landmark_node_id(landmark_id) -> str:
+    return f"landmark:{landmark_id}"
+
+
+def _listed(values) -> str:
+    """A list attribute as GraphML text (GraphML has no list type): space-separated."""
+    return " ".join(str(v) for v in values)
+
+
+def graphml_items(graph: dict) -> tuple[list[tuple[str, dict]], list[tuple[str, str, dict]]]:
+    """Both layers of a graph reply as plain nodes ``(id, attributes)`` and edges ``(source, target, attributes)``.
+
+    - keyframes: node id = the keyframe id (as before), layer ``keyframe``; their edges (odometry, loop, ...)
+      with one attribute per objective;
+    - places: ``place:<id>``, with the representative keyframe and the member keyframes; a ``membership`` edge
+      to each member keyframe; place edges (layer ``place``) with their costs and segment;
+    - segments: one edge (layer ``segment``) between the end places of each chain, with its places and its
+      summed costs;
+    - landmarks (the planner's ``vehicles``): ``landmark:<id>`` with class, frames, sightings, and a
+      ``counted_on`` edge to each place of the place edge it is counted on.
+    """
+    positions = node_positions(graph)
+    nodes: list[tuple[str, dict]] = []
+    edges: list[tuple[str, str, dict]] = []
+    for node in graph["nodes"]:
+        attributes = {"layer": "keyframe", **dict(zip("xyz", positions[int(node["id"])])),
+                      "frame_index": node.get("frame_index"), "timestamp": node.get("timestamp")}
+        nodes.append((str(int(node["id"])), attributes))
+    for edge in graph.get("edges", []):
+        if edge.get("a") in positions and edge.get("b") in positions:
+            edges.append((str(edge["a"]), str(edge["b"]), {
+                "layer": "keyframe", "kind": edge.get("kind", ""), "counts_known": bool(edge.get("counts_known", True)),
+                **edge.get("costs", {})}))
+    layers = graph_layers(graph)
+    places = {}
+    for place in layers["places"]:
+        position = item_position(place)
+        if place.get("id") is None or position is None:
+            continue
+        places[place["id"]] = place_node_id(place["id"])
+        members = [k for k in place.get("keyframes", []) if k in positions]
+        nodes.append((places[place["id"]], {"layer": "place", **dict(zip("xyz", position)),
+                                             "keyframe": place.get("keyframe"), "keyframes": _listed(members)}))
+        edges += [(places[place["id"]], str(k), {"layer": "membership"}) for k in members]
+    for edge in layers["segments"]:  # the place layer's edges (graph_layers names them segments)
+        if edge.get("a") in places and edge.get("b") in places:
+            edges.append((places[edge["a"]], places[edge["b"]], {
+                "layer": "place", "kind": edge.get("kind", ""),
+                "segment": None if edge.get("segment") is None else str(edge["segment"]), **edge.get("costs", {})}))
+    place_layer = graph.get("places") if isinstance(graph.get("places"), dict) else {}
+    for segment in place_layer.get("segments", []) if isinstance(place_layer.get("segments"), list) else []:
+        ends = [p for p in segment.get("places", []) if p in places] if isinstance(segment, dict) else []
+        if len(ends) >= 2:
+            edges.append((places[ends[0]], places[ends[-1]], {
+                "layer": "segment", "segment": str(segment.get("id")), "places": _listed(segment["places"]),
+                **segment.get("costs", {})}))
+    for landmark in layers["vehicles"]:
+        position = item_position(landmark)
+        if landmark.get("id") is None or position is None:
+            continue
+        node_id = landmark_node_id(landmark["id"])
+        counted_on = [p for p in (landmark.get("edge") or []) if p in places]
+        nodes.append((node_id, {
+            "layer": "landmark", **dict(zip("xyz", position)), "class": landmark.get("class"),
+            "first_frame": landmark.get("first_frame"), "last_frame": landmark.get("last_frame"),
+            "sightings": landmark.get("sightings"), "tracks": _listed(landmark.get("tracks", [])),
+            "counted_on": _listed(landmark.get("edge") or [])}))
+        edges += [(node_id, places[p], {"layer": "counted_on"}) for p in counted_on]
+    return nodes, edges
+
+
+def _graphml_text(value, kind: str) -> str:
+    if kind == "boolean":
+        return "true" if value else "false"
+    if kind == "double":
+        return repr(float(value))
+    return str(int(value)) if kind == "int" else str(value)
 
 
 def graphml_document(graph: dict) -> ET.ElementTree:
-    """The graph as GraphML 1.0 (http://graphml.graphdrawing.org/specification.html)."""
-    positions = node_positions(graph)
+    """The graph, both layers, as GraphML 1.0 (http://graphml.graphdrawing.org/specification.html); see
+    :func:`graphml_items` for what each layer holds. Undirected; attributes without a value are left out."""
+    nodes, edges = graphml_items(graph)
     objectives = [str(o) for o in graph.get("objectives", [])]
-    for edge in graph.get("edges", []):
-        objectives += [name for name in edge.get("costs", {}) if name not in objectives]
+    for *_, attributes in edges:
+        objectives += [name for name in attributes if name not in EDGE_ATTRIBUTES and name not in objectives]
+    edge_attributes = {**EDGE_ATTRIBUTES, **dict.fromkeys(objectives, "double")}
     root = ET.Element("graphml", {"xmlns": GRAPHML_NS})
-    node_keys = [("x", "double"), ("y", "double"), ("z", "double"), ("frame_index", "int")]
-    edge_keys = [("kind", "string"), ("counts_known", "boolean")] + [(name, "double") for name in objectives]
-    for domain, entries in (("node", node_keys), ("edge", edge_keys)):
-        for name, kind in entries:
+    for domain, entries in (("node", NODE_ATTRIBUTES), ("edge", edge_attributes)):
+        for name, kind in entries.items():
             ET.SubElement(root, "key", {"id": f"{domain[0]}_{name}", "for": domain, "attr.name": name,
                                         "attr.type": kind})
     body = ET.SubElement(root, "graph", {"id": "mopp", "edgedefault": "undirected"})
-    frames = {int(n["id"]): n.get("frame_index") for n in graph["nodes"]}
-    for node_id in sorted(positions):
-        element = ET.SubElement(body, "node", {"id": str(node_id)})
-        for name, value in zip("xyz", positions[node_id]):
-            ET.SubElement(element, "data", {"key": f"n_{name}"}).text = repr(float(value))
-        if frames.get(node_id) is not None:
-            ET.SubElement(element, "data", {"key": "n_frame_index"}).text = str(int(frames[node_id]))
-    for i, edge in enumerate(graph.get("edges", [])):
-        if edge.get("a") not in positions or edge.get("b") not in positions:
-            continue
-        element = ET.SubElement(body, "edge", {"id": f"e{i}", "source": str(edge["a"]), "target": str(edge["b"])})
-        ET.SubElement(element, "data", {"key": "e_kind"}).text = str(edge.get("kind", ""))
-        known = bool(edge.get("counts_known", True))
-        ET.SubElement(element, "data", {"key": "e_counts_known"}).text = "true" if known else "false"
-        for name, value in edge.get("costs", {}).items():
-            ET.SubElement(element, "data", {"key": f"e_{name}"}).text = repr(float(value))
+
+    def add_data(element: ET.Element, domain: str, attributes: dict, types: dict[str, str]) -> None:
+        for name, value in attributes.items():
+            if value is not None and value != "" and name in types:
+                ET.SubElement(element, "data", {"key": f"{domain}_{name}"}).text = _graphml_text(value, types[name])
+
+    for node_id, attributes in nodes:
+        add_data(ET.SubElement(body, "node", {"id": node_id}), "n", attributes, NODE_ATTRIBUTES)
+    for i, (source, target, attributes) in enumerate(edges):
+        element = ET.SubElement(body, "edge", {"id": f"e{i}", "source": source, "target": target})
+        add_data(element, "e", attributes, edge_attributes)
     ET.indent(root)
     return ET.ElementTree(root)
+
+
+def read_graphml(path) -> tuple[dict[str, dict], list[tuple[str, str, dict]]]:
+    """A GraphML file back as ``{node id: attributes}`` and ``[(source, target, attributes)]``, typed by its
+    keys (standard library only; for tests and for users without networkx)."""
+    ns = {"g": GRAPHML_NS}
+    root = ET.parse(path).getroot()
+    keys = {k.get("id"): (k.get("attr.name"), GRAPHML_TYPES.get(k.get("attr.type"), str))
+            for k in root.findall("g:key", ns)}
+
+    def attributes(element: ET.Element) -> dict:
+        found = {}
+        for data in element.findall("g:data", ns):
+            name, kind = keys[data.get("key")]
+            text = data.text or ""
+            found[name] = text == "true" if kind is bool else kind(text)
+        return found
+
+    body = root.find("g:graph", ns)
+    nodes = {n.get("id"): attributes(n) for n in body.findall("g:node", ns)}
+    edges = [(e.get("source"), e.get("target"), attributes(e)) for e in body.findall("g:edge", ns)]
+    return nodes, edges
 
 
 # --- command ----------------------------------------------------------------------------------

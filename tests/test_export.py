@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mopp.export import ExportError, graphml_document, main, map_geojson, plan_geojson
+from mopp.export import ExportError, graphml_document, main, map_geojson, plan_geojson, read_graphml
 from mopp.geodesy import WGS84_A, WGS84_E2, Datum, DatumError, ecef_to_geodetic, geodetic_to_ecef, map_to_lonlat
 
 MUNICH = Datum(48.137, 11.575, 0.0)
@@ -124,3 +124,59 @@ def test_cli_writes_files_and_refuses_bad_input_in_one_line(tmp_path: Path, caps
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert err.startswith("mopp export: ") and err.count("\n") == 1 and "Traceback" not in err
+
+
+# The planner's own shape (services/planner/map/graph.py to_json, place_layer.py, landmarks.py as_json).
+LAYERED = dict(
+    GRAPH,
+    places={"objectives": ["distance", "car", "truck"],
+            "nodes": [{"id": 0, "position": [0.0, 0.0, 0.0], "keyframe": 0, "keyframes": [0, 1]},
+                      {"id": 1, "position": [0.0, 0.0, 20.0], "keyframe": 2, "keyframes": [2]},
+                      {"id": 2, "position": [0.0, 0.0, 30.0], "keyframe": 3, "keyframes": [3]}],
+            "edges": [{"a": 0, "b": 1, "kind": "odometry", "costs": {"distance": 20.0, "car": 1, "truck": 0},
+                       "segment": 0},
+                      {"a": 1, "b": 2, "kind": "odometry", "costs": {"distance": 10.0, "car": 2, "truck": 1},
+                       "segment": 0}],
+            "segments": [{"id": 0, "places": [0, 1, 2], "costs": {"distance": 30.0, "car": 3, "truck": 1}}],
+            "moving_objects": 0, "unlocated_objects": 0},
+    vehicles=[{"id": 7, "class": "truck", "position": [2.0, 0.0, 25.0], "first_frame": 9, "last_frame": 14,
+               "sightings": 4, "tracks": [3, 5], "edge": [1, 2]}],
+)
+
+
+def by_layer(items, layer: str) -> list:
+    return [item for item in items if item[-1]["layer"] == layer]
+
+
+def test_graphml_carries_both_layers_and_reads_back_with_the_standard_library(tmp_path: Path) -> None:
+    path = tmp_path / "layers.graphml"
+    graphml_document(LAYERED).write(path, encoding="utf-8", xml_declaration=True)
+    nodes, edges = read_graphml(path)
+    assert sorted(n for n, a in nodes.items() if a["layer"] == "keyframe") == ["0", "1", "2", "3"]
+    assert nodes["2"] == {"layer": "keyframe", "x": 0.0, "y": 0.0, "z": 20.0, "frame_index": 10}
+    assert nodes["place:0"] == {"layer": "place", "x": 0.0, "y": 0.0, "z": 0.0, "keyframe": 0, "keyframes": "0 1"}
+    assert nodes["landmark:7"] == {"layer": "landmark", "x": 2.0, "y": 0.0, "z": 25.0, "class": "truck",
+                                   "first_frame": 9, "last_frame": 14, "sightings": 4, "tracks": "3 5",
+                                   "counted_on": "1 2"}
+    keyframe_edges = {(s, t): a for s, t, a in by_layer(edges, "keyframe")}
+    assert len(keyframe_edges) == 4 and keyframe_edges["2", "3"]["counts_known"] is False
+    assert keyframe_edges["0", "3"] == {"layer": "keyframe", "kind": "loop", "counts_known": True,
+                                        "distance": 30.0, "car": 0.0, "truck": 0.0}
+    assert {(s, t) for s, t, _ in by_layer(edges, "membership")} == {
+        ("place:0", "0"), ("place:0", "1"), ("place:1", "2"), ("place:2", "3")}
+    place_edges = {(s, t): a for s, t, a in by_layer(edges, "place")}
+    assert place_edges["place:1", "place:2"] == {"layer": "place", "kind": "odometry", "segment": "0",
+                                                  "distance": 10.0, "car": 2.0, "truck": 1.0}
+    assert by_layer(edges, "segment") == [("place:0", "place:2", {
+        "layer": "segment", "segment": "0", "places": "0 1 2", "distance": 30.0, "car": 3.0, "truck": 1.0})]
+    assert {(s, t) for s, t, _ in by_layer(edges, "counted_on")} == {("landmark:7", "place:1"),
+                                                                      ("landmark:7", "place:2")}
+    # every edge joins two declared nodes, as GraphML readers require
+    assert all(s in nodes and t in nodes for s, t, _ in edges)
+
+
+def test_graphml_of_a_keyframe_only_graph_has_no_other_layer(tmp_path: Path) -> None:
+    path = tmp_path / "k.graphml"
+    graphml_document(GRAPH).write(path, encoding="utf-8", xml_declaration=True)
+    nodes, edges = read_graphml(path)
+    assert {a["layer"] for a in nodes.values()} == {"keyframe"} and {a["layer"] for *_, a in edges} == {"keyframe"}
