@@ -204,7 +204,6 @@ async def _up(supervisor, timeout: float) -> int:
 def status_main(argv: list[str]) -> int:
     from mopp.client import add_namespace_argument
     from shared.config import add_bus_arguments
-    from shared.runtime import run_async
 
     parser = argparse.ArgumentParser(prog="mopp status", description="List the live MOPP services.")
     add_bus_arguments(parser)
@@ -212,6 +211,8 @@ def status_main(argv: list[str]) -> int:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--timeout", type=float, default=2.0)
     args = parser.parse_args(argv)
+    from shared.runtime import run_async  # after parsing: --help needs neither Zenoh nor the runtime
+
     return run_async(_status(args))
 
 
@@ -299,7 +300,6 @@ def format_plan_table(plan: dict, routes: int | None = DEFAULT_ROUTES) -> str:
 def plan_main(argv: list[str]) -> int:
     from mopp.client import add_namespace_argument
     from shared.config import add_bus_arguments
-    from shared.runtime import run_async
 
     parser = argparse.ArgumentParser(prog="mopp plan", description="Ask the planner for the Pareto set.")
     add_bus_arguments(parser)
@@ -320,6 +320,8 @@ def plan_main(argv: list[str]) -> int:
     parser.add_argument("--plot", metavar="FILE.png", help="also draw the map and the paths")
     parser.add_argument("--timeout", type=float, default=10.0)
     args = parser.parse_args(argv)
+    from shared.runtime import run_async  # after parsing: --help needs neither Zenoh nor the runtime
+
     return run_async(_plan(args))
 
 

@@ -12,10 +12,10 @@ import argparse
 import json
 import os
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-import zenoh
-
-from shared.messages import MAX_MESSAGE_BYTES
+if TYPE_CHECKING:  # Zenoh and the message schemas (numpy) load in to_zenoh: every --help builds these options
+    import zenoh
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 ENV_CONNECT = "MOPP_ZENOH_CONNECT"
@@ -36,6 +36,10 @@ class BusConfig:
     connect_timeout_ms: int = 5000
 
     def to_zenoh(self) -> zenoh.Config:
+        import zenoh
+
+        from shared.messages import MAX_MESSAGE_BYTES
+
         conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
         conf.insert_json5("mode", json.dumps(self.mode))
         if not self.config_file:

@@ -13,12 +13,9 @@ import asyncio
 import os
 import signal
 
-import zenoh
-
 from shared.config import add_bus_arguments, bus_config_from_args
 from shared.keys import ENV_NAMESPACE, PREFIX, KeySpace, check_namespace
 from shared.log import fields, setup_logging
-from shared.runtime import run_async
 
 
 def namespaces(text: str) -> list[KeySpace]:
@@ -37,12 +34,16 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"comma-separated namespaces of the stacks it routes for (default %(default)s; env "
                              f"{ENV_NAMESPACE})")
     args = parser.parse_args(argv)
+    from shared.runtime import run_async  # after parsing: `mopp router --help` loads neither it nor Zenoh
+
     log = setup_logging("router", args.log_level)
     config = bus_config_from_args(args, mode="router")
     return run_async(_serve(config, log, args.namespace or [KeySpace()]))
 
 
 async def _serve(config, log, spaces: list[KeySpace]) -> int:
+    import zenoh
+
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
