@@ -91,6 +91,21 @@ def publisher_token(domain: int, zid: str, node_id: int, entity_id: int, namespa
             f"{mangle(node)}/{mangle(topic)}/{dds_type_name(msgtype)}/{type_hash}/{qos}")
 
 
+def subscription_topic(token: str, domain: int) -> str | None:
+    """The topic of an rmw_zenoh subscription's liveliness token in ``domain`` (None for any other token).
+
+    >>> subscription_topic("@ros2_lv/0/ab/3/9/MS/%/%/rviz/%mopp%map/visualization_msgs::msg::dds_::MarkerArray_/"
+    ...                    "RIHS01_x/::,10:,:,:,,", 0)
+    '/mopp/map'
+    >>> subscription_topic("@ros2_lv/0/ab/3/9/MP/%/%/talker/%chatter/std_msgs::msg::dds_::String_/h/q", 0) is None
+    True
+    """
+    fields = token.split("/")
+    if len(fields) < 10 or fields[0] != ADMIN_SPACE or fields[1] != str(int(domain)) or fields[5] != "MS":
+        return None
+    return fields[9].replace("%", "/")
+
+
 def attachment(sequence: int, timestamp_ns: int, gid: bytes) -> bytes:
     """rmw_zenoh's per-sample attachment: Zenoh-serialised (int64, int64, 16 bytes), 33 bytes."""
     from zenoh.ext import Int64, z_serialize
@@ -232,6 +247,8 @@ class Ros2Bridge:
         self.counts = {"paths": 0, "maps": 0, "plans": 0}
         self.publishers: dict[str, Ros2Publisher] = {}
         self._zenoh_publishers: dict[str, object] = {}
+        self.latest: dict[str, object] = {}  # topic -> its last message, for subscribers that come later
+        self.resent = 0  # messages re-sent to new subscribers
         self.map_topic = f"/{self.prefix}/map"
         self.path_topics = [f"/{self.prefix}/plan/path{i}" for i in range(path_topics)]
 
@@ -250,6 +267,7 @@ class Ros2Bridge:
             self.bus.declare_alive(token)
 
     def publish(self, topic: str, message) -> None:
+        self.latest[topic] = message
         publisher = self.publishers[topic]
         publisher.sequence += 1
         now = time.time_ns()
@@ -306,10 +324,34 @@ class Ros2Bridge:
                                   on_plan=self.on_standing_plan)
         return self.version != before
 
+    def on_subscription(self, token: str) -> bool:
+        """A new ROS 2 subscription (its liveliness token): re-send the last message of its topic, which is what
+        a transient-local publisher gives it. Our topics are volatile (rmw_zenoh's default), so without this an
+        RViz started after the map settled would get paths only when the next plan is answered."""
+        topic = subscription_topic(token, self.domain)
+        if topic not in self.publishers or topic not in self.latest:
+            return False
+        self.publish(topic, self.latest[topic])
+        self.resent += 1
+        return True
+
+    async def serve_late_joiners(self, stop: asyncio.Event) -> None:
+        inbox = self.bus.watch_alive(f"{ADMIN_SPACE}/{int(self.domain)}/**")
+        async for change in inbox:
+            if stop.is_set():
+                break
+            if change.is_put:
+                self.on_subscription(change.key)
+
     async def run(self, stop: asyncio.Event) -> None:
         self.last_map = time.monotonic()
-        await self.client.watch(stop, on_graph=self.on_graph, standing=self.standing_plans,
-                                on_plan=self.on_standing_plan, after_poll=self.after_poll, poll_s=self.poll_s)
+        late = asyncio.ensure_future(self.serve_late_joiners(stop))
+        try:
+            await self.client.watch(stop, on_graph=self.on_graph, standing=self.standing_plans,
+                                    on_plan=self.on_standing_plan, after_poll=self.after_poll, poll_s=self.poll_s)
+        finally:
+            late.cancel()
+            await asyncio.gather(late, return_exceptions=True)
 
 
 def add_ros2_arguments(parser: argparse.ArgumentParser) -> None:

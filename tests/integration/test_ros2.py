@@ -111,3 +111,51 @@ def test_every_plan_the_web_page_answers_reaches_ros2(map_stack) -> None:
     assert sorted(k.split("/")[3] for k, _ in samples) == sorted(f"path{i}" for i in range(wanted))
     by_topic = {k.split("/")[3]: store.deserialize_cdr(payload, PATH_TYPE) for k, payload in samples}
     assert [len(by_topic[f"path{i}"].poses) for i in range(wanted)] == [len(p["nodes"]) for p in plan["paths"][:8]]
+
+
+def test_a_ros2_subscriber_that_comes_later_gets_the_map_and_the_paths_at_once(map_stack) -> None:
+    """What transient-local durability gives a ROS 2 user: the bridge re-sends a topic's last message when a
+    subscription's liveliness token appears. --map-every is an hour, so the periodic resend cannot help."""
+    from mopp.ros2 import MARKERS_TYPE, PATH_TYPE, Messages
+
+    store = Messages().store
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{map_stack.endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    path_hash, map_hash = store.hash_rihs01(PATH_TYPE), store.hash_rihs01(MARKERS_TYPE)
+    arrived: dict[str, float] = {}
+    process = subprocess.Popen([sys.executable, "-m", "mopp.cli", "ros2", "--domain", "9", "--plan", "16:28",
+                                "--map-every", "3600", "--poll", "0.3", "--connect", map_stack.endpoint],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for_line(process, "ROS 2 node /mopp_bridge (domain 9)")
+        with zenoh.open(conf) as session:
+            published: list[str] = []
+            session.declare_subscriber("9/**", lambda s: published.append(str(s.key_expr)))
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and not any("Path_" in k for k in published):
+                time.sleep(0.1)
+            assert any("Path_" in k for k in published), "the standing plan was never published"
+            time.sleep(2.0)  # the map and the plan have settled: nothing more is sent unless asked for
+            topics = {"/mopp/map": ("visualization_msgs::msg::dds_::MarkerArray_", map_hash),
+                      "/mopp/plan/path0": ("nav_msgs::msg::dds_::Path_", path_hash)}
+            started = time.monotonic()
+            for topic in topics:
+                key = f"9{topic}/{topics[topic][0]}/{topics[topic][1]}"
+                session.declare_subscriber(key, lambda s, t=topic: arrived.setdefault(t, time.monotonic() - started))
+            # rmw_zenoh's subscription tokens (liveliness_utils.cpp), as an RViz node would declare them
+            tokens = [session.liveliness().declare_token(
+                f"@ros2_lv/9/{session.info.zid()}/5/{10 + i}/MS/%/%/rviz/{topic.replace('/', '%')}/{kind}/{type_hash}/"
+                "::,10:,:,:,,") for i, (topic, (kind, type_hash)) in enumerate(topics.items())]
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline and len(arrived) < len(topics):
+                time.sleep(0.05)
+            for token in tokens:
+                token.undeclare()
+    finally:
+        process.terminate()
+        process.wait(10)
+        process.stdout.close()
+    assert set(arrived) == {"/mopp/map", "/mopp/plan/path0"}, arrived
+    assert max(arrived.values()) < 2.0, arrived
