@@ -35,7 +35,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from services.detector.options import OPTIMISE_CHOICES  # re-exported: the one list, kept where torch is not
+from services.detector.defaults import OPTIMISE_CHOICES
 
 Optimise = Literal["auto", "eager", "bf16", "compile"]
 # torch.compile's inductor keeps its generated kernels here, so only the first run on a machine pays the C++

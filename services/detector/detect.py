@@ -38,8 +38,8 @@ import numpy as np
 import torch
 
 from services.detector.acceleration import FastPath, Optimise, resolve_optimise
+from services.detector.defaults import DEFAULT_CLASSES, DEFAULT_SIZE
 from services.detector.model import STRIDES
-from services.detector.options import DEFAULT_CLASSES, DEFAULT_SIZE
 from services.detector.weights import DEFAULT_ONNX_PATH, build_yolox_nano
 
 # The 80 COCO classes in the order of the model's class scores (YOLOX's COCO_CLASSES).

@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-DEFAULT_SIZE: tuple[int, int] = (256, 832)
-DEFAULT_CLASSES: tuple[str, ...] = ("car", "truck")
-OPTIMISE_CHOICES: tuple[str, ...] = ("auto", "eager", "bf16", "compile")
+from services.detector.defaults import DEFAULT_CLASSES, DEFAULT_SIZE, OPTIMISE_CHOICES
 
 
 def parse_size(text: str) -> tuple[int, int]:
