@@ -8,6 +8,10 @@ Off by default: a separate bridge process (``mopp ros2``), a bus client like any
   keyframes as a SPHERE_LIST, vehicles as CUBEs and places where the graph has them; sent whenever the map
   changes and every ``--map-every`` seconds (the topic is volatile, so a late ``ros2 topic echo`` sees it).
 
+Late joiners: when a ROS 2 subscription appears (its rmw_zenoh liveliness token, ``MS``), the last message of
+its topic is sent again at once, which is what transient-local durability would give it. Only the path topics
+the current plan fills stay advertised; the others are un-advertised until a plan fills them.
+
 Plans: ``--plan START:GOAL`` (repeatable) is asked again on every map change. The planner does not announce
 the plans other clients ask for; ``mopp web --ros2`` and ``mopp foxglove --ros2`` run this bridge inside
 them and publish every plan they answer (see docs/interfaces.md).
@@ -248,6 +252,7 @@ class Ros2Bridge:
         self.publishers: dict[str, Ros2Publisher] = {}
         self._zenoh_publishers: dict[str, object] = {}
         self.latest: dict[str, object] = {}  # topic -> its last message, for subscribers that come later
+        self.tokens: dict[str, object] = {}  # topic -> its publisher's liveliness token while advertised
         self.resent = 0  # messages re-sent to new subscribers
         self.map_topic = f"/{self.prefix}/map"
         self.path_topics = [f"/{self.prefix}/plan/path{i}" for i in range(path_topics)]
@@ -264,7 +269,17 @@ class Ros2Bridge:
                                       gid_of(token))
             self.publishers[topic] = publisher
             self._zenoh_publishers[topic] = self.bus.publisher(publisher.key)
-            self.bus.declare_alive(token)
+            self.tokens[topic] = self.bus.declare_alive(token)
+
+    def advertise_paths(self, count: int) -> None:
+        """Advertise the first ``count`` path topics only: a topic the current plan leaves empty disappears from
+        ``ros2 topic list`` (and its old path from late joiners) until a plan fills it again."""
+        for index, topic in enumerate(self.path_topics):
+            if index < count and topic not in self.tokens:
+                self.tokens[topic] = self.bus.declare_alive(self.publishers[topic].token)
+            elif index >= count and topic in self.tokens:
+                self.tokens.pop(topic).undeclare()
+                self.latest.pop(topic, None)
 
     def publish(self, topic: str, message) -> None:
         self.latest[topic] = message
@@ -287,6 +302,7 @@ class Ros2Bridge:
         if len(paths) > len(self.path_topics):
             log.info("plan %s->%s has %d paths; the first %d are published (--path-topics)", plan.get("start"),
                      plan.get("goal"), len(paths), len(self.path_topics))
+        self.advertise_paths(len(paths))
         now = time.time_ns()
         for topic, path in zip(self.path_topics, paths):
             self.publish(topic, self.messages.path(path["nodes"], self.graph or {}, now))

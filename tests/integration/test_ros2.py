@@ -69,7 +69,7 @@ def test_bridge_publishes_paths_and_map_in_the_rmw_zenoh_layout(map_stack) -> No
     node_tokens = [t for t in tokens if "/NN/" in t]
     publishers = [t for t in tokens if "/MP/" in t]
     assert len(node_tokens) == 1 and node_tokens[0].endswith("/NN/%/%/mopp_bridge")
-    assert len(publishers) == 9  # the map and 8 path topics
+    assert len(publishers) == 1 + len(expected_paths)  # the map and the path topics the plan fills (of 8)
     assert f"/%robot1%mopp%map/visualization_msgs::msg::dds_::MarkerArray_/{map_hash}/::,10:,:,:,," in \
         next(t for t in publishers if "MarkerArray" in t)
     zid = node_tokens[0].split("/")[2]
@@ -125,8 +125,11 @@ def test_a_ros2_subscriber_that_comes_later_gets_the_map_and_the_paths_at_once(m
     conf.insert_json5("scouting/multicast/enabled", "false")
     path_hash, map_hash = store.hash_rihs01(PATH_TYPE), store.hash_rihs01(MARKERS_TYPE)
     arrived: dict[str, float] = {}
+    paths = len(plan_of(map_stack, 16, 28)["paths"])
+    assert 0 < paths < 40
     process = subprocess.Popen([sys.executable, "-m", "mopp.cli", "ros2", "--domain", "9", "--plan", "16:28",
-                                "--map-every", "3600", "--poll", "0.3", "--connect", map_stack.endpoint],
+                                "--map-every", "3600", "--poll", "0.3", "--path-topics", "40",
+                                "--connect", map_stack.endpoint],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         wait_for_line(process, "ROS 2 node /mopp_bridge (domain 9)")
@@ -138,6 +141,8 @@ def test_a_ros2_subscriber_that_comes_later_gets_the_map_and_the_paths_at_once(m
                 time.sleep(0.1)
             assert any("Path_" in k for k in published), "the standing plan was never published"
             time.sleep(2.0)  # the map and the plan have settled: nothing more is sent unless asked for
+            advertised = [str(r.ok.key_expr) for r in session.liveliness().get("@ros2_lv/9/**/MP/**", timeout=5)
+                          if r.ok]
             topics = {"/mopp/map": ("visualization_msgs::msg::dds_::MarkerArray_", map_hash),
                       "/mopp/plan/path0": ("nav_msgs::msg::dds_::Path_", path_hash)}
             started = time.monotonic()
@@ -159,3 +164,6 @@ def test_a_ros2_subscriber_that_comes_later_gets_the_map_and_the_paths_at_once(m
         process.stdout.close()
     assert set(arrived) == {"/mopp/map", "/mopp/plan/path0"}, arrived
     assert max(arrived.values()) < 2.0, arrived
+    # only the path topics the plan fills stay advertised (of the 40 declared at start), and the map's
+    path_tokens = sorted(int(t.split("/")[9].rsplit("path", 1)[1]) for t in advertised if "%plan%path" in t)
+    assert path_tokens == list(range(paths)) and sum("MarkerArray" in t for t in advertised) == 1
