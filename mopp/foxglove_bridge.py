@@ -43,7 +43,6 @@ import cv2
 import numpy as np
 
 from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args, parse_standing
-from mopp.foxglove_gateway import SUBPROTOCOLS, start_gateway
 from mopp.frames import pose_to_map, to_map
 from shared.bus import Bus
 from shared.config import add_bus_arguments, bus_config_from_args
@@ -436,6 +435,8 @@ async def _serve(args: argparse.Namespace, standing: list[dict[str, object]]) ->
                             poll_s=args.poll, standing_plans=standing, keyspace=keyspace_from_args(args))
     if ros2 is not None:
         bridge.plan_hooks.append(ros2.publish_plan)
+    from mopp.foxglove_gateway import SUBPROTOCOLS, start_gateway  # aiohttp: only for the live server
+
     writer = foxglove.open_mcap(args.record, allow_overwrite=True, context=context) if args.record else None
     loop = asyncio.get_running_loop()
     try:  # the SDK server on a private loopback port; the public one is the gateway's (both subprotocols)
