@@ -1,6 +1,12 @@
 """Faster CPU forms of the detector network (:class:`FastPath`), with eager fp32 as the stand-in.
 
-Two forms, both the same network with the same weights (numbers in docs/detector.md, "Inference speed"):
+All are the same torch module with the same weights (numbers in docs/detector.md, "Inference speed"):
+
+- ``"channels-first"``: eager fp32 on contiguous NCHW tensors (eager itself runs channels-last).
+- ``"onednn"``: the module in fp32, traced and frozen with TorchScript and fused by oneDNN Graph, as ``"bf16"``
+  below but without its rounding; about a second to build.
+- ``"onnxruntime"``: the module exported at start with ``torch.onnx.export`` (under a second) and run by
+  onnxruntime's CPU provider: torch stays the definition and the source of the weights.
 
 - ``"bf16"``: the module in bfloat16, traced and frozen with TorchScript, with the oneDNN Graph fuser
   (``torch.jit.enable_onednn_fusion``) turning each convolution + bias + SiLU (and the casts) into one fused
@@ -15,8 +21,9 @@ Two forms, both the same network with the same weights (numbers in docs/detector
   1e-4). The first build takes minutes on a loaded 2-core machine, so it runs in a background thread while
   eager answers.
 
-``"auto"`` (the detector's default) picks ``"bf16"`` where the CPU does bf16 in hardware and ``"eager"``
-(plain fp32) elsewhere: on a CPU without those instructions oneDNN would emulate bf16, slower than fp32.
+``"auto"`` (the detector's default) is decided by a start-up probe (``probe.py``): the fastest form whose
+outputs agree with eager fp32 on this machine, cached per machine. ``"bf16"`` is a candidate only where the CPU
+does bf16 in hardware: without those instructions oneDNN emulates it, 14x slower than fp32 on AVX2.
 
 References: Intel, "oneDNN Graph API" (https://oneapi-src.github.io/oneDNN/graph_extension.html);
 Kalamkar et al., "A Study of BFLOAT16 for Deep Learning Training" (arXiv:1905.12322) for the format.
@@ -25,6 +32,7 @@ Kalamkar et al., "A Study of BFLOAT16 for Deep Learning Training" (arXiv:1905.12
 from __future__ import annotations
 
 import copy
+import io
 import os
 import threading
 import warnings
@@ -32,12 +40,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import nn
 
 from services.detector.defaults import OPTIMISE_CHOICES
 
-Optimise = Literal["auto", "eager", "bf16", "compile"]
+Optimise = Literal["auto", "eager", "channels-first", "onednn", "onnxruntime", "bf16", "compile"]
 # torch.compile's inductor keeps its generated kernels here, so only the first run on a machine pays the C++
 # build (minutes on 2 loaded cores); later runs load them (seconds). Set before inductor is imported.
 INDUCTOR_CACHE = Path(os.environ.get("MOPP_CACHE", Path.home() / ".cache" / "mopp")) / "inductor"
@@ -63,15 +72,18 @@ def native_bf16() -> bool:
 
 
 def resolve_optimise(optimise: str, device: torch.device) -> str:
-    """The form to build for ``optimise`` on ``device``: ``"auto"`` becomes ``"bf16"`` or ``"eager"``.
+    """``optimise`` checked for ``device`` (``"auto"`` stays: the detector's start-up probe decides, probe.py).
 
-    Raises ValueError for an unknown name, or for ``"bf16"`` asked on a device or CPU that lacks it.
+    Raises ValueError for an unknown name, a CPU form asked on another device, or ``"bf16"`` on a CPU
+    without hardware bf16.
     """
     if optimise not in OPTIMISE_CHOICES:
         raise ValueError(f"optimise must be one of {', '.join(OPTIMISE_CHOICES)}, got {optimise!r}")
     bf16_here = device.type == "cpu" and native_bf16()
-    if optimise == "auto":
-        return "bf16" if bf16_here else "eager"
+    if optimise in ("auto", "eager"):
+        return optimise  # "auto": the start-up probe decides (probe.py)
+    if device.type != "cpu" and optimise != "compile":
+        raise ValueError(f"optimise {optimise!r} is a CPU form; on {device.type} use 'auto', 'eager' or 'compile'")
     if optimise == "bf16" and not bf16_here:
         raise ValueError("optimise 'bf16' needs a CPU with AMX or AVX512-BF16 and oneDNN (this one has "
                          "neither); use 'auto' or 'eager'")
@@ -141,8 +153,62 @@ def build_inductor(module: nn.Module, example: torch.Tensor) -> Forward:
     return compiled
 
 
+def build_onednn_fp32(module: nn.Module, example: torch.Tensor) -> Forward:
+    """A frozen TorchScript trace of ``module`` in fp32, fused by oneDNN Graph (convolution + bias + SiLU as
+    one partition): the bf16 graph's per-operator savings without bf16's rounding, on any x86 CPU."""
+    torch.jit.enable_onednn_fusion(True)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        graph = torch.jit.freeze(torch.jit.trace(copy.deepcopy(module).eval(), example, check_trace=False))
+        for _ in range(PROFILING_RUNS):
+            graph(example)
+    return graph
+
+
+def build_channels_first(module: nn.Module, example: torch.Tensor) -> Forward:
+    """Eager fp32 on contiguous (NCHW) tensors: the other memory layout, a separate copy of the weights."""
+    copied = copy.deepcopy(module).to(memory_format=torch.contiguous_format).eval()
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        return copied(x.contiguous())
+
+    with torch.no_grad():
+        forward(example)
+    return forward
+
+
+class OnnxRuntimeForm:
+    """The same module exported at start with ``torch.onnx.export`` (weights from torch, never from a file)
+    and run by onnxruntime's CPU provider with torch's thread count; specialised to ``example``'s shape."""
+
+    def __init__(self, module: nn.Module, example: torch.Tensor):
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise RuntimeError("onnxruntime is not installed") from None
+        buffer = io.BytesIO()
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the tracer's notes on shape checks that become constants
+            # The TorchScript exporter (dynamo=False): the dynamo one needs onnxscript, not a dependency here.
+            torch.onnx.export(copy.deepcopy(module).eval(), (example.contiguous(),), buffer, dynamo=False,
+                              input_names=["images"], output_names=["output"], opset_version=17)
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = torch.get_num_threads()
+        options.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        inputs = np.ascontiguousarray(x.detach().cpu().numpy())
+        return torch.from_numpy(self.session.run(None, {"images": inputs})[0])
+
+
 BUILDERS: dict[str, Callable[[nn.Module, torch.Tensor], Forward]] = {
-    "bf16": build_bf16_graph, "compile": build_inductor}
+    "bf16": build_bf16_graph, "compile": build_inductor, "onednn": build_onednn_fp32,
+    "channels-first": build_channels_first, "onnxruntime": OnnxRuntimeForm}
+FORM_NAMES: dict[str, str] = {
+    "eager": "eager fp32", "channels-first": "eager fp32 channels-first", "onednn": "oneDNN Graph fp32",
+    "onnxruntime": "onnxruntime fp32 (exported from torch)", "bf16": "bf16 oneDNN graph", "compile": "inductor fp32"}
 
 
 class FastPath:
@@ -166,6 +232,15 @@ class FastPath:
                              name=f"detector-{form}", daemon=True).start()
         else:
             self._build(BUILDERS[form], module, example)
+
+    @classmethod
+    def ready_made(cls, module: nn.Module, form: str, forward: Forward) -> FastPath:
+        """A form built already (by the start-up probe)."""
+        fast = cls.__new__(cls)
+        fast.form, fast.eager, fast.built, fast.error = form, module, forward, None
+        fast.ready = threading.Event()
+        fast.ready.set()
+        return fast
 
     def _build(self, builder, module: nn.Module, example: torch.Tensor) -> None:
         try:

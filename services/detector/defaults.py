@@ -5,4 +5,4 @@ from __future__ import annotations
 
 DEFAULT_SIZE: tuple[int, int] = (256, 832)  # network input H x W: KITTI's 3.3:1 aspect, multiples of 32
 DEFAULT_CLASSES: tuple[str, ...] = ("car", "truck")
-OPTIMISE_CHOICES: tuple[str, ...] = ("auto", "eager", "bf16", "compile")
+OPTIMISE_CHOICES: tuple[str, ...] = ("auto", "eager", "channels-first", "onednn", "onnxruntime", "bf16", "compile")

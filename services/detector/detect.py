@@ -16,18 +16,17 @@ Pipeline (matches the official YOLOX export, see ``assets/PROVENANCE.md``):
    car 0.80 and truck 0.31 must count once), and it keeps its most likely class whatever classes were
    requested. Any of the 80 COCO classes may be requested (``COCO_NAMES``), e.g. ``person``, ``stop sign``.
 
-Default input size: 256x832 (H x W). A 1242x375 KITTI frame becomes 832x251 (r = 0.67). Measured on the
-2-core shared machine (``bench/bench_detector.py``, results in ``bench/results/``, docs/detector.md): one
-thread, the bf16 graph (the default form where the CPU has AMX or AVX512-BF16, ``acceleration.py``) takes
-about 19 ms per frame under load, eager fp32 about 32 ms; it finds 2 of the 3 labelled KITTI Car/Truck boxes
-(the miss: a 30 px truck 69 m away), as many as 288x928 and more than 384x1248; 320x1024 finds all 3 at 1.6-3x
-the time (the load varied), but the counting rules, tuned at 256x832, count too many trucks there; 416x416 finds none
-(small cars vanish).
+Default input size: 256x832 (H x W). A 1242x375 KITTI frame becomes 832x251 (r = 0.67). The form of the
+network is chosen at start by a probe (``optimise="auto"``, ``probe.py``): on the 2-core AVX2 machine here
+onnxruntime on the exported torch module, 1.5-1.7x faster than eager fp32 with the same boxes; on CPUs with
+AMX, the bf16 oneDNN graph where it agrees. On the 30 labelled KITTI object images it finds 38 of the 43
+vehicles at KITTI's moderate level, as many as 480x832 (``bench/bench_kitti_recall.py``, docs/detector.md);
+416x416 finds few (small cars vanish). Cameras narrower than the input's 3.25:1 get a band of rows around
+their horizon (``band.py``) through ``rows``.
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,9 +36,20 @@ import cv2
 import numpy as np
 import torch
 
-from services.detector.acceleration import FastPath, Optimise, resolve_optimise
+from services.detector.acceleration import FORM_NAMES, FastPath, Optimise, resolve_optimise
+from services.detector.anchors import anchor_grid, decode_boxes  # noqa: F401 - anchor_grid: part of this API
 from services.detector.defaults import DEFAULT_CLASSES, DEFAULT_SIZE
 from services.detector.model import STRIDES
+from services.detector.probe import (
+    PROBE_CACHE,
+    ProbeCache,
+    ProbeResult,
+    candidate_forms,
+    default_builders,
+    machine_key,
+    probe_image,
+    run_probe,
+)
 from services.detector.weights import DEFAULT_ONNX_PATH, build_yolox_nano
 
 # The 80 COCO classes in the order of the model's class scores (YOLOX's COCO_CLASSES).
@@ -153,28 +163,6 @@ def letterbox(image: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, flo
     return canvas, r
 
 
-@functools.lru_cache(maxsize=8)
-def anchor_grid(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Per-anchor ``(gx, gy)`` cell offsets ``(N, 2)`` and stride ``(N, 1)`` for input ``size`` (H, W)."""
-    h, w = size
-    grids, strides = [], []
-    for s in STRIDES:
-        gy, gx = np.meshgrid(np.arange(h // s), np.arange(w // s), indexing="ij")
-        grids.append(np.stack((gx.ravel(), gy.ravel()), axis=1))
-        strides.append(np.full((gx.size, 1), s))
-    return np.concatenate(grids).astype(np.float32), np.concatenate(strides).astype(np.float32)
-
-
-def decode_boxes(raw: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Raw ``(N, >=4)`` regression rows -> ``(N, 4)`` ``x1, y1, x2, y2`` boxes in network-input pixels."""
-    grid, stride = anchor_grid(size)
-    if raw.shape[0] != grid.shape[0]:
-        raise ValueError(f"raw output has {raw.shape[0]} rows, input size {size} needs {grid.shape[0]}")
-    centre = (raw[:, :2] + grid) * stride
-    half = np.exp(raw[:, 2:4]) * stride / 2.0
-    return np.concatenate((centre - half, centre + half), axis=1)
-
-
 def box_iou(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """IoU of one ``(4,)`` box with each row of ``(M, 4)`` boxes (xyxy)."""
     ix1 = np.maximum(box[0], boxes[:, 0])
@@ -285,10 +273,13 @@ class Detector:
     ``threads``: if given, ``torch.set_num_threads(threads)`` (process-wide) or onnxruntime's intra-op
     threads. ``backend``: ``"torch"`` (our native module, default) or ``"onnxruntime"`` (the shipped file).
     ``model_path``: the ONNX export to take weights from (default: the shipped asset). ``optimise``
-    (torch on CPU only, see ``acceleration.py``): ``"auto"`` (default: ``"bf16"`` where the CPU does bf16 in
-    hardware, else ``"eager"``), ``"eager"`` (fp32), ``"bf16"`` (oneDNN-fused bf16 graph, ~2x eager) or
+    (torch, see ``acceleration.py``): ``"auto"`` (default: the fastest form agreeing with eager fp32 on this
+    machine, by a start-up probe cached in ``probe_cache``, ``probe.py``; None: probe every time, cache
+    nothing), ``"eager"`` (fp32), ``"channels-first"``, ``"onednn"`` (oneDNN Graph fp32), ``"onnxruntime"``
+    (the module exported at start), ``"bf16"`` (oneDNN-fused bf16 graph, CPUs with AMX or AVX512-BF16) or
     ``"compile"`` (inductor, fp32, same outputs to 1e-4, built in a background thread while eager fp32
-    answers). :attr:`optimise` holds the form chosen, :attr:`fast` the :class:`FastPath` (None for eager).
+    answers). :attr:`optimise` holds the form chosen, :attr:`fast` the :class:`FastPath` (None for eager),
+    :attr:`probe` the probe's result (``"auto"`` only).
 
     ``rows``: ``None`` (default: the whole image) or ``(top, bottom)``, fractions of the image height
     (``0 <= top < bottom <= 1``): only that band goes to the network, and the boxes come back in the whole
@@ -314,6 +305,7 @@ class Detector:
         nms_iou: float = NMS_IOU,
         optimise: Optimise = "auto",
         rows: Sequence[float] | None = None,
+        probe_cache: str | Path | None = PROBE_CACHE,
     ):
         self.size = validate_size(size)
         self.rows = validate_rows(rows)
@@ -330,6 +322,8 @@ class Detector:
         self.device = torch.device(device)
         self.optimise = resolve_optimise(optimise, self.device) if backend == "torch" else "eager"
         self.fast: FastPath | None = None
+        self.probe: ProbeResult | None = None  # the start-up probe of optimise="auto" (probe.py)
+        self.probe_problem = ""  # why the probe cache could not be used, for the log
         if backend == "torch":
             if threads is not None:
                 torch.set_num_threads(threads)
@@ -338,7 +332,9 @@ class Detector:
             model = build_yolox_nano(model_path)
             model.backbone.stem = model.backbone.stem.as_strided_conv()
             self._model = model.to(self.device, memory_format=torch.channels_last)
-            if self.optimise != "eager":
+            if self.optimise == "auto":
+                self._choose_form(Path(model_path), probe_cache)
+            elif self.optimise != "eager":
                 example = torch.full((1, 3, *self.size), PAD_VALUE, device=self.device)
                 # bf16 builds in about a second, at once (the same form for every frame); inductor takes
                 # minutes, in a background thread while eager answers.
@@ -348,6 +344,32 @@ class Detector:
             if self.device.type != "cpu":
                 raise ValueError(f"the onnxruntime backend runs on cpu only, got device {device!r}")
             self._session = _onnx_session(Path(model_path), self.size, threads)
+
+    def _choose_form(self, model_path: Path, probe_cache: str | Path | None) -> None:
+        """``optimise="auto"``: the form the probe finds fastest among those agreeing with eager fp32, from the
+        cache when this machine was probed before (then only the winner is built)."""
+        forms = candidate_forms(self.device)
+        self.optimise = "eager"
+        if forms == ["eager"]:
+            return
+        example = torch.from_numpy(probe_image(self.size))[None].to(self.device)
+        example = example.contiguous(memory_format=torch.channels_last)
+        key = machine_key(self.size, torch.get_num_threads(), model_path)
+        cache = None if probe_cache is None else ProbeCache(Path(probe_cache))
+        self.probe = None if cache is None else cache.get(key)
+        if self.probe is not None:
+            self.optimise = self.probe.chosen
+            if self.optimise != "eager":
+                self.fast = FastPath(self._model, example, self.optimise, background=False)
+        else:
+            self.probe, built = run_probe(self._model, default_builders(self._model, example, forms), example,
+                                          self.size, key)
+            self.optimise = self.probe.chosen
+            if self.optimise != "eager":
+                self.fast = FastPath.ready_made(self._model, self.optimise, built[self.optimise])
+            if cache is not None:
+                cache.put(self.probe)
+        self.probe_problem = "" if cache is None else cache.problem
 
     def raw_outputs(self, batch: np.ndarray) -> np.ndarray:
         """Run the network on a ``(B, 3, H, W)`` float32 batch; returns ``(B, N, 85)`` numpy."""
@@ -368,8 +390,8 @@ class Detector:
         state = "" if self.fast is None else (" (eager fp32 until built)" if not self.fast.ready.is_set() else
                                                "" if self.fast.built is not None else
                                                f" (build failed, eager fp32: {self.fast.error})")
-        form = {"eager": "eager fp32", "bf16": "bf16 oneDNN graph", "compile": "inductor fp32"}[self.optimise]
-        return f"torch {form}{state}, {self.size[0]}x{self.size[1]}{self._rows_text()}"
+        probe = "" if self.probe is None else f"; {self.probe.summary()}"
+        return f"torch {FORM_NAMES[self.optimise]}{state}, {self.size[0]}x{self.size[1]}{self._rows_text()}{probe}"
 
     def _rows_text(self) -> str:
         return "" if self.rows is None else f", rows {self.rows[0]:g}:{self.rows[1]:g} of the image"
