@@ -48,9 +48,10 @@ def variants(old_tree: Path | None) -> dict[str, tuple[list[str], Path]]:
         "(python -c pass)": ([python, "-c", "pass"], REPO_ROOT),
         "(mopp --help)": ([python, "-m", "mopp.cli", "--help"], REPO_ROOT),
     }
+    old_commands = (old_tree / "mopp" / "cli.py").read_text() if old_tree is not None else ""
     for name in COMMANDS:
         table[name] = ([python, "-m", "mopp.cli", name, "--help"], REPO_ROOT)
-        if old_tree is not None:
+        if old_tree is not None and f'"{name}": (' in old_commands:  # a command the old commit has
             table[f"{name} @old"] = ([python, "-m", "mopp.cli", name, "--help"], old_tree)
     return table
 
