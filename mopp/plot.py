@@ -11,11 +11,6 @@ import json
 import sys
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")  # files only: no screen on servers and CI
-import matplotlib.pyplot as plt  # noqa: E402
-
 EDGE_STYLE = {
     "odometry": {"color": "0.65", "lw": 1.0, "ls": "-"},
     "loop": {"color": "tab:red", "lw": 1.6, "ls": "--"},
@@ -30,6 +25,17 @@ HIGHLIGHTED = 8  # routes drawn in colour and labelled; the others are thin grey
 VEHICLE_STYLE = {"car": ("s", "tab:blue"), "truck": ("^", "tab:orange")}
 
 
+def _pyplot():
+    """matplotlib's pyplot on the Agg backend (files only: no screen on servers and CI), loaded on first
+    drawing, so that `mopp plot --help` does not pay for it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def _positions(layer: dict) -> dict[int, tuple[float, float]]:
     # Bird's eye view of the KITTI camera frame: x to the right, z forward (y points down).
     return {n["id"]: (n["position"][0], n["position"][2]) for n in layer["nodes"]}
@@ -37,6 +43,7 @@ def _positions(layer: dict) -> dict[int, tuple[float, float]]:
 
 def path_colours(n: int) -> list:
     """Distinct colours for n paths (tab10 while it lasts), shared by the map and the front."""
+    plt = _pyplot()
     if n <= 10:
         return [plt.cm.tab10(i) for i in range(n)]
     return [plt.cm.turbo(i / (n - 1)) for i in range(n)]
@@ -145,6 +152,7 @@ def draw_front(ax, plan: dict) -> None:
 
 def draw_plan(graph: dict, plan: dict | None, out: str | Path) -> Path:
     """Write the map (with the plan's paths) and, for a plan, its Pareto front to ``out`` (PNG)."""
+    plt = _pyplot()
     fig, axes = plt.subplots(1, 2 if plan else 1, figsize=(16 if plan else 9, 9), squeeze=False)
     draw_map(axes[0][0], graph, plan)
     layer, name = _plan_layer(graph, plan)

@@ -84,3 +84,18 @@ def test_a_requested_bar_stays_off_when_not_enabled():
         terminal.flush()
     assert os.read(leader, 4096) == b"end"
     os.close(leader)
+
+
+def test_plot_help_does_not_load_matplotlib_and_drawing_still_works(tmp_path):
+    probe = ("import sys\nfrom mopp.cli import main\ntry:\n    main(['plot', '--help'])\nexcept SystemExit:\n    pass\n"
+             "print('MPL' if 'matplotlib' in sys.modules else 'NO-MPL', file=sys.stderr)")
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert result.stderr.strip().splitlines()[-1] == "NO-MPL"
+    from mopp.plot import draw_plan
+
+    graph = {"nodes": [{"id": i, "position": [0.0, 0.0, 10.0 * i]} for i in range(3)],
+             "edges": [{"a": 0, "b": 1, "kind": "odometry"}, {"a": 1, "b": 2, "kind": "odometry"}]}
+    plan = {"start": 0, "goal": 2, "objectives": ["distance", "car"], "layer": "keyframes",
+            "paths": [{"nodes": [0, 1, 2], "cost": [20.0, 1.0]}]}
+    out = draw_plan(graph, plan, tmp_path / "plan.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
