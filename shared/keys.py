@@ -188,3 +188,18 @@ def stats(service: str) -> str:
 def service_of_alive_key(key: str) -> str:
     """Service name from a liveliness key ``<namespace>/alive/<service>``."""
     return str(key).rsplit("/", 1)[-1]
+
+
+def edge_of_detector_key(key: str) -> tuple[int, int] | None:
+    """The keyframe ids ``(a, b)`` a ``<namespace>/detector/edge/<a>/<b>`` key names, or None for another key.
+
+    >>> edge_of_detector_key("fleet/car1/detector/edge/3/4")
+    (3, 4)
+    >>> edge_of_detector_key("mopp/detector/edge/3/x") is None
+    True
+    """
+    parts = str(key).split("/")
+    if len(parts) < 4 or parts[-4:-2] != ["detector", "edge"] or not all(p.isascii() and p.isdigit()
+                                                                       for p in parts[-2:]):
+        return None
+    return int(parts[-2]), int(parts[-1])

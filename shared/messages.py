@@ -26,6 +26,19 @@ MAX_CLASSES = 16  # vehicle classes an edge may count (each becomes a planner ob
 MAX_SIGHTINGS = 4096  # per edge message
 MAX_SIGHTING_POINTS = 64
 
+# Physical ranges at the contract (issue 22): a finite but absurd number (x = 1e200) passes an isfinite check,
+# then overflows the first square or sum downstream (distances, nearest-keyframe search, the Pareto costs) and
+# breaks every later query; stored, it broke the planner for good. Each bound is far beyond any real drive, and
+# small enough that squares and sums of a few thousand of them stay finite in float64.
+MAX_POSITION_M = 1e7  # map coordinates: 10,000 km from the first camera (a quarter of the Earth's circumference)
+MAX_ROTATION_ENTRY = 1.5  # entries of a rotation matrix lie in [-1, 1]; the margin tolerates an unorthogonalised one
+MAX_DISTANCE_M = 1e7  # a distance travelled between two keyframes, or a loop's length
+MAX_DEPTH_M = 1e4  # a stereo point in camera coordinates: 10 km, past any stereo rig's range
+MAX_FRAME_INDEX = 10**9  # frame indices and keyframe ids: 115 days of frames at 100 Hz
+MAX_PIXELS = 8192  # image width and height, and the range of the principal point
+MAX_FOCAL_PX = 1e6  # focal length in pixels: a 1e6 px lens on an 8192 px sensor is a 0.5 degree field of view
+MAX_BASELINE_M = 100.0  # stereo baseline
+
 
 class MessageError(ValueError):
     """A payload that is not a valid message of the expected schema."""
@@ -137,6 +150,27 @@ def _require(condition: bool, schema: str, what: str) -> None:
 def _check_pose(schema: str, name: str, pose: list[float]) -> None:
     _require(len(pose) == 12, schema, f"{name} must have 12 numbers (3x4 row-major), got {len(pose)}")
     _require(all(math.isfinite(x) for x in pose), schema, f"{name} has non-finite numbers")
+    rotation = [pose[i] for i in (0, 1, 2, 4, 5, 6, 8, 9, 10)]
+    _require(all(abs(x) <= MAX_ROTATION_ENTRY for x in rotation), schema,
+             f"{name} rotation entries must lie within +-{MAX_ROTATION_ENTRY:g}")
+    _require(all(abs(pose[i]) <= MAX_POSITION_M for i in (3, 7, 11)), schema,
+             f"{name} position must lie within +-{MAX_POSITION_M:g} m")
+
+
+def _check_index(schema: str, name: str, value: int, lowest: int = 0) -> None:
+    _require(lowest <= value <= MAX_FRAME_INDEX, schema,
+             f"{name} must be within [{lowest}, {MAX_FRAME_INDEX:g}], got {_short(value)}")
+
+
+def _check_distance(schema: str, name: str, value: float) -> None:
+    _require(math.isfinite(value) and 0 <= value <= MAX_DISTANCE_M, schema,
+             f"{name} must be finite and >= 0, at most {MAX_DISTANCE_M:g} m, got {_short(value)}")
+
+
+def _short(value: Any) -> str:
+    """A number quoted in an error, cut short (a 4000-digit integer must not make a 4 KB log line)."""
+    text = repr(value)
+    return text if len(text) <= 40 else text[:40] + "..."
 
 
 def pose_to_list(pose: np.ndarray) -> list[float]:
@@ -169,8 +203,9 @@ class StereoFrame(Message):
     right: bytes
 
     def validate(self) -> None:
-        _require(self.index >= 0, self.SCHEMA, f"index must be >= 0, got {self.index}")
-        _require(0 < self.width <= 8192 and 0 < self.height <= 8192, self.SCHEMA,
+        _check_index(self.SCHEMA, "index", self.index)
+        _check_timestamp(self.SCHEMA, "timestamp", self.timestamp)
+        _require(0 < self.width <= MAX_PIXELS and 0 < self.height <= MAX_PIXELS, self.SCHEMA,
                  f"implausible image size {self.width}x{self.height}")
         size = self.width * self.height
         for side in ("left", "right"):
@@ -208,9 +243,15 @@ class Calibration(Message):
     height: int
 
     def validate(self) -> None:
-        _require(self.fx > 0 and self.fy > 0, self.SCHEMA, "focal lengths must be positive")
-        _require(self.baseline > 0, self.SCHEMA, "baseline must be positive")
-        _require(self.width > 0 and self.height > 0, self.SCHEMA, "image size must be positive")
+        # Comparisons are written so that NaN fails them (NaN > 0 is False).
+        _require(0 < self.fx <= MAX_FOCAL_PX and 0 < self.fy <= MAX_FOCAL_PX, self.SCHEMA,
+                 f"focal lengths must be finite pixels within (0, {MAX_FOCAL_PX:g}], got {self.fx!r}, {self.fy!r}")
+        _require(-MAX_PIXELS <= self.cx <= 2 * MAX_PIXELS and -MAX_PIXELS <= self.cy <= 2 * MAX_PIXELS, self.SCHEMA,
+                 f"principal point must be finite pixels near the image, got {self.cx!r}, {self.cy!r}")
+        _require(0 < self.baseline <= MAX_BASELINE_M, self.SCHEMA,
+                 f"baseline must be finite metres within (0, {MAX_BASELINE_M:g}], got {self.baseline!r}")
+        _require(0 < self.width <= MAX_PIXELS and 0 < self.height <= MAX_PIXELS, self.SCHEMA,
+                 f"image size must be within 1-{MAX_PIXELS} pixels, got {self.width}x{self.height}")
 
 
 @dataclass
@@ -222,6 +263,11 @@ class EndOfSequence(Message):
     sequence: str
     frames: int
     last_index: int
+
+    def validate(self) -> None:
+        # A receiver walks frames up to last_index: an unbounded one froze the detector (issue 22).
+        _check_index(self.SCHEMA, "frames", self.frames)
+        _check_index(self.SCHEMA, "last_index", self.last_index, lowest=-1)
 
 
 MAX_IMU_SAMPLES = 2000  # per ImuSamples batch (10 s at 200 Hz)
@@ -309,9 +355,13 @@ class KeyframeEvent(Message):
 
     def validate(self) -> None:
         _check_pose(self.SCHEMA, "pose", self.pose)
-        _require(self.id >= 0 and self.frame_index >= 0, self.SCHEMA, "id and frame_index must be >= 0")
-        _require(math.isfinite(self.distance) and self.distance >= 0, self.SCHEMA,
-                 f"distance must be finite and >= 0, got {self.distance}")
+        _check_index(self.SCHEMA, "id", self.id)
+        _check_index(self.SCHEMA, "frame_index", self.frame_index)
+        for name in ("prev_id", "prev_frame_index"):
+            if getattr(self, name) is not None:
+                _check_index(self.SCHEMA, name, getattr(self, name))
+        _check_timestamp(self.SCHEMA, "timestamp", self.timestamp)
+        _check_distance(self.SCHEMA, "distance", self.distance)
         _require((self.prev_id is None) == (self.prev_frame_index is None), self.SCHEMA,
                  "prev_id and prev_frame_index must both be set or both be null")
 
@@ -330,8 +380,10 @@ class LoopEvent(Message):
 
     def validate(self) -> None:
         _check_pose(self.SCHEMA, "relative_pose", self.relative_pose)
+        _check_index(self.SCHEMA, "a", self.a)
+        _check_index(self.SCHEMA, "b", self.b)
         _require(self.a != self.b, self.SCHEMA, "a loop needs two different keyframes")
-        _require(math.isfinite(self.distance) and self.distance >= 0, self.SCHEMA, "distance must be >= 0")
+        _check_distance(self.SCHEMA, "distance", self.distance)
 
 
 @dataclass
@@ -347,6 +399,7 @@ class PosesEvent(Message):
     def validate(self) -> None:
         _require(len(self.ids) == len(self.poses), self.SCHEMA, "ids and poses differ in length")
         for i, pose in zip(self.ids, self.poses):
+            _check_index(self.SCHEMA, "keyframe id", i)
             _check_pose(self.SCHEMA, f"pose of keyframe {i}", pose)
 
 
@@ -359,6 +412,9 @@ class SlamStatus(Message):
     frame_index: int
     state: str
     message: str
+
+    def validate(self) -> None:
+        _check_index(self.SCHEMA, "frame_index", self.frame_index, lowest=-1)
 
 
 # --- detector -> planner ------------------------------------------------------------------------
@@ -396,8 +452,16 @@ class EdgeCounts(Message):
         _require(len(self.counts) <= MAX_CLASSES, self.SCHEMA, f"at most {MAX_CLASSES} classes, got {len(self.counts)}")
         _require(all(0 < len(name) <= 32 for name in self.counts), self.SCHEMA, "class names must have 1-32 characters")
         _require(all(v >= 0 for v in self.counts.values()), self.SCHEMA, "counts must be >= 0")
+        _require(all(v <= MAX_FRAME_INDEX for v in self.counts.values()), self.SCHEMA,
+                 f"counts must be <= {MAX_FRAME_INDEX:g}")
         _require(self.frames_processed >= 0 and self.frames_skipped >= 0, self.SCHEMA,
                  "frame counters must be >= 0")
+        _check_index(self.SCHEMA, "a", self.a)
+        _check_index(self.SCHEMA, "b", self.b)
+        for name in ("frames_processed", "frames_skipped", "revision"):
+            _check_index(self.SCHEMA, name, getattr(self, name))
+        for name in ("first_frame", "last_frame"):
+            _check_index(self.SCHEMA, name, getattr(self, name), lowest=-1)
 
 
 def _check_sighting(schema: str, item: dict) -> None:
@@ -411,11 +475,16 @@ def _check_sighting(schema: str, item: dict) -> None:
     points = item["points"]
     _require(isinstance(points, list) and len(points) <= MAX_SIGHTING_POINTS, schema,
              f"sighting points must be a list of at most {MAX_SIGHTING_POINTS}")
+    _require(all(0 <= item[k] <= MAX_FRAME_INDEX for k in ("track", "a", "b")), schema,
+             f"sighting track, a and b must be within [0, {MAX_FRAME_INDEX:g}]")
     for point in points:
         _require(isinstance(point, list) and len(point) == 4
                  and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in point)
                  and all(math.isfinite(v) for v in point), schema,
                  "a sighting point is [frame, x, y, z] with finite numbers")
+        _require(0 <= point[0] <= MAX_FRAME_INDEX and all(abs(v) <= MAX_DEPTH_M for v in point[1:]), schema,
+                 f"a sighting point's frame must be within [0, {MAX_FRAME_INDEX:g}] "
+                 f"and its x, y, z within +-{MAX_DEPTH_M:g} m")
 
 
 # --- late joiners ------------------------------------------------------------------------------

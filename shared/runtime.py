@@ -194,11 +194,17 @@ class Outbox(Protocol):
 
 @dataclass(frozen=True)
 class Listen:
-    """A control topic: every valid ``cls`` message on ``key`` goes to ``handler``, in arrival order."""
+    """A control topic: every valid ``cls`` message on ``key`` goes to ``handler``, in arrival order.
+
+    ``agrees(key, message)``, when given, checks a message against the key it came on (the key of a wildcard
+    subscription names what the message is about) and returns why they disagree, or None; a message that
+    disagrees is rejected like an invalid one.
+    """
 
     key: str
     cls: type[Message]
     handler: Handler
+    agrees: Callable[[str, Message], str | None] | None = None
 
 
 @dataclass(frozen=True)
@@ -369,7 +375,11 @@ class ServiceContext:
         async def pump() -> None:
             async for sample in inbox:
                 message = self.decode(item.cls, sample)
-                if message is not None:
+                disagreement = None if message is None or item.agrees is None else item.agrees(sample.key, message)
+                if disagreement is not None:
+                    self.stats.reject(sample.key, disagreement)
+                    self.log.warning("rejected message", extra=fields(key=sample.key, reason=disagreement))
+                elif message is not None:
                     await self._handle(sample.key, item.handler, message)
 
         self.spawn(pump(), f"listen {item.key}")
@@ -533,6 +543,14 @@ def add_state_argument(parser: argparse.ArgumentParser) -> None:
                              "default: memory only)")
 
 
+def state_dir_problem(args: argparse.Namespace) -> str | None:
+    """Why ``--state-dir`` cannot hold state (it names a file, not a folder), or None."""
+    state_dir = getattr(args, "state_dir", None)
+    if state_dir and Path(state_dir).exists() and not Path(state_dir).is_dir():
+        return f"--state-dir {str(state_dir)[:200]!r} is a file, not a folder: give a folder (it is created if missing)"
+    return None
+
+
 def open_store(args: argparse.Namespace, service: str) -> MessageStore | None:
     """The service's durable store under ``--state-dir``, or None when state is kept in memory."""
     if not getattr(args, "state_dir", None):
@@ -565,6 +583,9 @@ def run_service(name: str, build: Build, argv: list[str] | None = None,
     args = parser.parse_args(argv)
     log = setup_logging(name, args.log_level)
     try:
+        problem = state_dir_problem(args)
+        if problem:
+            raise ServiceConfigError(problem)
         args.prepared = check(args) if check else None
     except ServiceConfigError as exc:
         print(f"mopp {name}: {exc}", file=sys.stderr, flush=True)

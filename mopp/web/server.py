@@ -25,6 +25,7 @@ import ipaddress
 import logging
 import sys
 import time
+from collections.abc import Mapping
 from importlib import resources
 from urllib.parse import quote
 
@@ -43,13 +44,56 @@ STATIC_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/htm
 DEFAULT_PORT = 8321
 
 
+# Pushes that may wait for one page. The sends to a page run in its own task, so a page that stops reading
+# (3-4 MB of pushes filled the socket buffers) once froze every page's updates (issue 22); now it is cut off
+# when this many pushes are waiting, and the others carry on.
+VIEWER_QUEUE_MESSAGES = 16
+
+
+class Viewer:
+    """One open page: its socket and the pushes waiting for it, sent by :meth:`pump` in the page's own task."""
+
+    def __init__(self, socket: web.WebSocketResponse, transport: asyncio.BaseTransport | None) -> None:
+        self.socket = socket
+        self.transport = transport
+        self.queue: asyncio.Queue[str] = asyncio.Queue(maxsize=VIEWER_QUEUE_MESSAGES)
+
+    def offer(self, text: str) -> bool:
+        """Queue a push; False when the page is too far behind to take it."""
+        try:
+            self.queue.put_nowait(text)
+        except asyncio.QueueFull:
+            return False
+        return True
+
+    async def pump(self) -> None:
+        while True:
+            await self.socket.send_str(await self.queue.get())
+
+    def cut_off(self) -> None:
+        """Drop the connection now: a close handshake would wait on the very page that does not read."""
+        if self.transport is not None:
+            self.transport.abort()
+
+
 class WebError(RuntimeError):
     """The page cannot be served (router unreachable, port taken); the message says which."""
 
 
-def plan_selector_from_query(query: dict[str, str]) -> str:
-    """``mopp/plan`` selector from the page's query string; unknown parameters are refused (ValueError)."""
+def _repeated(query: Mapping[str, str]) -> list[str]:
+    """Names given more than once in a multi-valued query (aiohttp's MultiDict); a dict has none."""
+    getall = getattr(query, "getall", None)
+    return sorted({name for name in query if len(getall(name)) > 1}) if getall else []
+
+
+def plan_selector_from_query(query: Mapping[str, str]) -> str:
+    """``mopp/plan`` selector from the page's query string; unknown parameters are refused (ValueError), and so
+    are repeated ones, as the planner refuses them (``start=0&goal=19&start=5``: which start was meant?)."""
     unknown = sorted(set(query) - set(PLAN_PARAMETERS))
+    repeated = _repeated(query)
+    if repeated:
+        raise ValueError(f"parameter(s) given more than once: {', '.join(r[:40] for r in repeated[:5])}; "
+                         "give each once")
     if unknown:
         raise ValueError(f"unknown parameter(s) {', '.join(u[:40] for u in unknown[:5])}; "
                          f"use {', '.join(PLAN_PARAMETERS)}")
@@ -71,8 +115,8 @@ class LiveView:
         self.graph: dict | None = None
         self.graph_bytes: bytes = b"null"
         self.status: dict = {"alive": [], "stats": {}, "stats_permitted": True, "updated": None}
-        self.sockets: set[web.WebSocketResponse] = set()
-        self.counters = {"graph_polls": 0, "graph_updates": 0, "plans": 0, "plan_errors": 0}
+        self.viewers: set[Viewer] = set()
+        self.counters = {"graph_polls": 0, "graph_updates": 0, "plans": 0, "plan_errors": 0, "slow_pages_cut_off": 0}
         # Called with (plan, graph) for each plan the page got (the ROS 2 bridge of --ros2); failures are logged.
         self.plan_hooks: list = []
 
@@ -113,7 +157,7 @@ class LiveView:
                        "updated": time.time(), "web": dict(self.counters)}
         await self.broadcast(dumps({"type": "status", **self.status}))
 
-    async def plan(self, query: dict[str, str]) -> tuple[int, bytes]:
+    async def plan(self, query: Mapping[str, str]) -> tuple[int, bytes]:
         """(HTTP status, body) for a plan request forwarded to the planner."""
         try:
             selector = plan_selector_from_query(query)
@@ -135,12 +179,15 @@ class LiveView:
         return 200, replies[0].payload
 
     async def broadcast(self, message: bytes) -> None:
+        """Queue ``message`` for every page; never waits on one (a page too far behind is cut off)."""
         text = message.decode()
-        for socket in list(self.sockets):
-            try:
-                await socket.send_str(text)
-            except (ConnectionError, RuntimeError):
-                self.sockets.discard(socket)
+        for viewer in list(self.viewers):
+            if not viewer.offer(text):
+                self.viewers.discard(viewer)
+                self.counters["slow_pages_cut_off"] += 1
+                log.warning("a page stopped reading its updates (%d waiting); disconnected it",
+                            VIEWER_QUEUE_MESSAGES)
+                viewer.cut_off()
 
     async def run(self, stop: asyncio.Event) -> None:
         """Poll until ``stop``; a failed poll is logged once per kind and retried."""
@@ -190,22 +237,27 @@ def make_app(view: LiveView) -> web.Application:
 
     @routes.get("/api/plan")
     async def plan(request: web.Request) -> web.Response:
-        code, body = await view.plan(dict(request.query))
+        code, body = await view.plan(request.query)
         return web.Response(status=code, body=body, content_type="application/json")
 
     @routes.get("/ws")
     async def websocket(request: web.Request) -> web.WebSocketResponse:
         socket = web.WebSocketResponse(heartbeat=20.0)
         await socket.prepare(request)
-        view.sockets.add(socket)
+        viewer = Viewer(socket, request.transport)
+        viewer.offer('{"type":"graph","graph":' + view.graph_bytes.decode() + "}")
+        viewer.offer(dumps({"type": "status", **view.status}).decode())
+        view.viewers.add(viewer)
+        sender = asyncio.ensure_future(viewer.pump())
         try:
-            await socket.send_str('{"type":"graph","graph":' + view.graph_bytes.decode() + "}")
-            await socket.send_str(dumps({"type": "status", **view.status}).decode())
             async for message in socket:  # read-only: anything the page sends is ignored
                 if message.type == WSMsgType.ERROR:
                     break
         finally:
-            view.sockets.discard(socket)
+            view.viewers.discard(viewer)
+            sender.cancel()
+            with contextlib.suppress(asyncio.CancelledError, ConnectionError, RuntimeError):
+                await sender
         return socket
 
     app = web.Application()
@@ -239,8 +291,9 @@ async def serve_web(config: BusConfig, host: str, port: int, stop: asyncio.Event
             ready.set_result(url)
         await asyncio.gather(view.run(stop), *([ros2.run(stop)] if ros2 else []))
     finally:
-        for socket in list(view.sockets):
-            await socket.close()
+        closing = [viewer.socket.close() for viewer in view.viewers]
+        with contextlib.suppress(Exception):  # a page that does not read must not hold up the exit
+            await asyncio.wait_for(asyncio.gather(*closing, return_exceptions=True), 2.0)
         await runner.cleanup()
         bus.close()
 

@@ -110,6 +110,12 @@ class CountingPipeline:
         return ready
 
     def _feed_through(self, last: int) -> None:
-        for index in range(self.fed_up_to + 1, last + 1):
-            self.counter.add_frame(index, self.frames.pop(index, None))
+        # Only the frames held are fed: a message chose ``last`` (an end of sequence, a keyframe's frame), and
+        # walking every index up to it froze the detector on a jump to 1e8 (issue 22). The counter needs no
+        # entry for a skipped frame: an edge's skipped frames are its span minus the frames processed.
+        held = sorted(index for index in self.frames if index <= last)
+        for index in held:
+            detections = self.frames.pop(index)
+            if index > self.fed_up_to:  # an older one came too late for its edge: dropped, never counted twice
+                self.counter.add_frame(index, detections)
         self.fed_up_to = max(self.fed_up_to, last)

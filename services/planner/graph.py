@@ -32,6 +32,7 @@ from scipy.spatial import cKDTree
 
 from services.planner.costgraph import CostGraph
 from services.planner.place_layer import PlaceLayer
+from shared.messages import MAX_CLASSES
 
 DEFAULT_CLASSES = ("car", "truck")
 DISTANCE = "distance"
@@ -143,7 +144,8 @@ class MapGraph:
             return False
         self.counts[edge] = counts
         for name in counts.counts:
-            if name not in self.settings.classes and name != DISTANCE:
+            # Capped: each class is an objective of every search, and 16 messages once made 227 of them.
+            if name not in self.settings.classes and name != DISTANCE and len(self.settings.classes) < MAX_CLASSES:
                 self.settings.classes = (*self.settings.classes, name)
         return self._bump(True)
 

@@ -29,6 +29,7 @@ from services.planner.costgraph import CostGraph
 from services.planner.graph import MapGraph, UnknownObjectiveError
 from services.planner.pareto import ParetoResult, pareto_paths
 from services.planner.thinning import thin_routes
+from shared.messages import MAX_POSITION_M
 
 MAX_PATHS_LIMIT = 1_000_000
 QUOTE = 40  # characters of a bad value quoted back in an error message
@@ -149,6 +150,8 @@ def _position(text: str, name: str) -> tuple[float, float]:
     x, z = float(parts[0]), float(parts[1])
     if not (math.isfinite(x) and math.isfinite(z)):  # 1e400 parses to inf
         raise PlanRequestError(f"{name} must be finite, got {_shown(text)}")
+    if max(abs(x), abs(z)) > MAX_POSITION_M:  # the map's own bound; 1e155 squared overflows
+        raise PlanRequestError(f"{name} must lie within +-{MAX_POSITION_M:g} m, got {_shown(text)}")
     return x, z
 
 

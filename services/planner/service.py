@@ -53,7 +53,7 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
             plan_request = parse_plan_request(request.parameters, state.graph)
         except PlanRequestError as exc:
             ctx.stats.count("plan_errors")
-            ctx.log.info("plan refused", extra=fields(selector=request.raw_parameters, reason=str(exc)))
+            ctx.log.info("plan refused", extra=fields(selector=_shortened(request.raw_parameters), reason=str(exc)))
             request.reply_err(str(exc))
             return
         started = time.perf_counter()
@@ -69,11 +69,26 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         listen=[Listen(keys.SLAM_KEYFRAME, KeyframeEvent, state.on_keyframe),
                 Listen(keys.SLAM_LOOP, LoopEvent, state.on_loop),
                 Listen(keys.SLAM_POSES, PosesEvent, state.on_poses),
-                Listen(keys.DETECTOR_EDGE_PATTERN, EdgeCounts, state.on_counts)],
+                Listen(keys.DETECTOR_EDGE_PATTERN, EdgeCounts, state.on_counts, agrees=counts_agree_with_key)],
         answers={keys.PLAN: answer_plan, keys.GRAPH: lambda request: request.reply_json(state.graph.to_json())},
         catch_up=[CatchUp(keys.SLAM_GRAPH, GraphSnapshot, items=state.items, peers=("slam",)),
                   CatchUp(keys.DETECTOR_COUNTS, CountsSnapshot, items=state.items, peers=("detector",))],
         recovered=recovered, stats=state.stats)
+
+
+LOGGED_SELECTOR_CHARS = 200  # a refused selector is echoed this far: a 100 KB query must not make a 100 KB line
+
+
+def _shortened(text: str) -> str:
+    return text if len(text) <= LOGGED_SELECTOR_CHARS else f"{text[:LOGGED_SELECTOR_CHARS]}... ({len(text)} chars)"
+
+
+def counts_agree_with_key(key: str, message: EdgeCounts) -> str | None:
+    """The edge is the one its key names: counts published on ``.../edge/3/4`` for edge 5-6 are refused."""
+    edge = keys.edge_of_detector_key(key)
+    if edge != (message.a, message.b):
+        return f"edge counts for {message.a}-{message.b} arrived on the key of edge {edge}"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
