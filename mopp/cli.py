@@ -184,6 +184,7 @@ def status_main(argv: list[str]) -> int:
 
 
 async def _status(args) -> int:
+    from mopp.stats_reply import StatsReplyError, parse_stats_reply
     from shared import keys
     from shared.bus import Bus
     from shared.config import bus_config_from_args
@@ -200,8 +201,12 @@ async def _status(args) -> int:
         stats = {}
         for reply in await bus.get(keys.STATS_PATTERN, timeout=args.timeout, all_replies=True):
             if reply.ok:
-                body = reply.json()
-                stats[body.get("service", reply.key)] = body
+                try:
+                    name, body = parse_stats_reply(reply.key, reply.payload)
+                except StatsReplyError as exc:
+                    print(f"mopp status: {exc}; skipped", file=sys.stderr)
+                    continue
+                stats[name] = body
     finally:
         bus.close()
     if args.json:

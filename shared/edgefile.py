@@ -36,6 +36,9 @@ from pathlib import Path
 
 __all__ = [
     "KIND",
+    "MAX_DECLARED_NODES",
+    "MAX_FILE_BYTES",
+    "MAX_LINE_BYTES",
     "EdgeColumns",
     "format_row",
     "header_columns",
@@ -46,6 +49,12 @@ __all__ = [
 ]
 
 KIND = "kind"
+# Reading limits (issue 22: ``--edges /dev/zero`` grew to 8 GB): the file is streamed line by line, and refused
+# past these. 1 GiB holds about 20 million rows, more than a continent's road network at one row per road edge;
+# a row of 64 KiB holds thousands of costs.
+MAX_FILE_BYTES = 1 << 30
+MAX_LINE_BYTES = 64 * 1024
+MAX_DECLARED_NODES = 100_000_000  # the ``# n=`` header declares nodes 1..n, each of which is allocated
 _INT_TEXT = re.compile(r"-?[0-9]+")  # ASCII digits only: int() would also take "1_0" or "٣"
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 

@@ -32,6 +32,7 @@ from urllib.parse import quote
 import orjson
 from aiohttp import WSMsgType, web
 
+from mopp.stats_reply import StatsReplyError, parse_stats_reply
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig, add_bus_arguments, bus_config_from_args
@@ -147,11 +148,13 @@ class LiveView:
         for reply in await self.bus.get(keys.STATS_PATTERN, timeout=self.timeout_s, all_replies=True):
             if reply.ok:
                 permitted = True
-                with contextlib.suppress(orjson.JSONDecodeError, AttributeError):
-                    body = reply.json()
-                    stats[body.get("service", reply.key)] = {
-                        "uptime_s": body.get("uptime_s"),
-                        "counters": {k: v for k, v in body.get("counters", {}).items() if ":" not in k}}
+                try:
+                    name, body = parse_stats_reply(reply.key, reply.payload)
+                except StatsReplyError as exc:
+                    log.warning("%s; skipped", exc)
+                    continue
+                stats[name] = {"uptime_s": body.get("uptime_s"),
+                               "counters": {k: v for k, v in body["counters"].items() if ":" not in k}}
         # No reply at all while services are alive: the access rules hide the counters from this user.
         self.status = {"alive": alive, "stats": stats, "stats_permitted": permitted or not alive,
                        "updated": time.time(), "web": dict(self.counters)}

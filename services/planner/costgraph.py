@@ -322,18 +322,36 @@ def read_edge_file(path: str | Path, directed: bool = False) -> EdgeFile:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as handle:
+            return _parse_edges(path, _bounded_lines(path, handle), directed)
     except FileNotFoundError:
         raise
-    except UnicodeDecodeError as exc:
-        raise EdgeFileError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset "
-                            f"{exc.start})") from None
     except OSError as exc:
         raise EdgeFileError(f"{path}: cannot read the edge file: {exc.strerror or exc}") from None
-    return _parse_edges(path, text.splitlines(), directed)
 
 
-def _parse_edges(path: Path, lines: list[str], directed: bool) -> EdgeFile:
+def _bounded_lines(path: Path, handle) -> Iterable[str]:
+    """The file's lines as text, read one at a time (never the whole file), within the format's limits."""
+    offset = 0
+    while True:
+        raw = handle.readline(edgefile.MAX_LINE_BYTES + 1)
+        if not raw:
+            return
+        if len(raw) > edgefile.MAX_LINE_BYTES:
+            raise EdgeFileError(f"{path}: a line at byte offset {offset} is longer than "
+                                f"{edgefile.MAX_LINE_BYTES} bytes (is this an edge file?)")
+        if offset + len(raw) > edgefile.MAX_FILE_BYTES:
+            raise EdgeFileError(f"{path}: larger than the {edgefile.MAX_FILE_BYTES >> 20} MiB an edge file may have")
+        try:
+            line = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise EdgeFileError(f"{path}: not UTF-8 text (byte {raw[exc.start]:#04x} at offset "
+                                f"{offset + exc.start})") from None
+        offset += len(raw)
+        yield line
+
+
+def _parse_edges(path: Path, lines: Iterable[str], directed: bool) -> EdgeFile:
     header: tuple[int, int, int] | None = None
     columns: edgefile.EdgeColumns | None = None
     edges: list[tuple[int, int, list[float]]] = []
@@ -347,6 +365,9 @@ def _parse_edges(path: Path, lines: list[str], directed: bool) -> EdgeFile:
             match = _HEADER.match(line)
             if number == 1 and match:
                 header = (int(match[1]), int(match[2]), int(match[3]))
+                if header[0] > edgefile.MAX_DECLARED_NODES:
+                    raise EdgeFileError(f"{path}:1: the header declares {_short(match[1], 40)} nodes, more than "
+                                        f"{edgefile.MAX_DECLARED_NODES}")
             continue
         fields = [f.strip() for f in line.split(",")]
         where = f"{path}:{number}"
