@@ -8,14 +8,13 @@ An unreadable image is reported on stderr and skipped; the exit code is then 1 (
 Images above :data:`MAX_IMAGE_PIXELS` (50 megapixels, e.g. 8660x5773; a KITTI frame has 0.47) are
 refused the same way, before they are decoded: the network sees at most a few hundred thousand pixels
 anyway, and a 20000x20000 PNG would take ~10 s and 2.6 GB to decode. The size comes from the file's
-header for PNG, JPEG, BMP, GIF and PNM files; other formats are checked after decoding.
+header, read by Pillow's lazy open; a file whose size Pillow cannot read is refused undecoded.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import struct
 import sys
 from pathlib import Path
 
@@ -163,43 +162,25 @@ def draw_detections(image: np.ndarray, detections: list[Detection]) -> np.ndarra
 
 
 MAX_IMAGE_PIXELS = 50_000_000
-JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
 def header_size(file) -> tuple[int, int] | None:
-    """(width, height) read from an image file's header without decoding it, or None when unknown."""
-    head = file.read(32)
-    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-        return struct.unpack(">II", head[16:24])
-    if head[:2] == b"BM" and len(head) >= 26:
-        width, height = struct.unpack("<ii", head[18:26])
-        return abs(width), abs(height)
-    if head[:6] in (b"GIF87a", b"GIF89a"):
-        return struct.unpack("<HH", head[6:10])
-    if head[:2] in (b"P1", b"P2", b"P3", b"P4", b"P5", b"P6"):
-        numbers = [t for t in head[2:].split() if not t.startswith(b"#")][:2]
-        return (int(numbers[0]), int(numbers[1])) if len(numbers) == 2 and all(n.isdigit() for n in numbers) else None
-    if head[:2] == b"\xff\xd8":
-        return _jpeg_size(file)
-    return None
+    """(width, height) from an image file's header, without decoding it; None when the format is unknown.
 
+    Pillow's lazy open reads only the header and knows every format it decodes; a format it cannot size
+    is refused rather than decoded to find out (a 9000x9000 Radiance .hdr took 2.18 GB that way, issue 22).
+    A truncated or garbled header (a 6-byte ``GIF89a`` file) is None too, never an exception.
+    """
+    from PIL import Image
 
-def _jpeg_size(file) -> tuple[int, int] | None:
-    """Walk the JPEG segments up to the first start-of-frame marker (it holds the size)."""
-    file.seek(2)
-    while True:
-        marker = file.read(2)
-        if len(marker) < 2 or marker[0] != 0xFF:
-            return None
-        if marker[1] in (0xD8, 0x01) or 0xD0 <= marker[1] <= 0xD7:  # markers without a length
-            continue
-        length = file.read(2)
-        if len(length) < 2:
-            return None
-        if marker[1] in JPEG_SOF:
-            body = file.read(5)
-            return (struct.unpack(">H", body[3:5])[0], struct.unpack(">H", body[1:3])[0]) if len(body) == 5 else None
-        file.seek(struct.unpack(">H", length)[0] - 2, 1)
+    limit, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None  # the size is checked here, against our own limit
+    try:
+        with Image.open(file) as image:  # lazy: the pixels are not read
+            return image.size
+    except Exception:  # UnidentifiedImageError, and whatever a broken header makes a plugin raise
+        return None
+    finally:
+        Image.MAX_IMAGE_PIXELS = limit
 
 
 def _too_large(width: int, height: int) -> str | None:
@@ -213,15 +194,20 @@ def read_image(path: str) -> tuple[np.ndarray | None, str]:
     """Decode the image file at ``path``; returns ``(image, "")`` or ``(None, why it failed)``."""
     try:
         with open(path, "rb") as file:
+            if not file.read(1):
+                return None, "empty file"
+            file.seek(0)
             size = header_size(file)
-        if size is not None and (problem := _too_large(*size)):
+        if size is None:
+            return None, "not an image whose size can be read before decoding (e.g. PNG, JPEG, BMP, TIFF, WebP)"
+        if problem := _too_large(*size):
             return None, problem
         data = np.fromfile(path, dtype=np.uint8)  # not cv2.imread: it only warns, and not with the reason
     except OSError as exc:
         return None, exc.strerror or str(exc)
     image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if image is None or image.size == 0:
-        return None, "not a decodable image" if data.size else "empty file"
+        return None, "not a decodable image"
     if problem := _too_large(image.shape[1], image.shape[0]):
         return None, problem
     return image, ""
