@@ -122,6 +122,7 @@ def replay_args(args: argparse.Namespace, names: list[str]) -> list[str]:
 
 async def _up(supervisor, timeout: float) -> int:
     import asyncio
+    import contextlib
     import signal
 
     from shared.supervisor import StartupError
@@ -130,8 +131,19 @@ async def _up(supervisor, timeout: float) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    # The preflight may wait 5 s for a router (--connect): a Ctrl-C or SIGTERM meanwhile stops it at once.
+    checking = asyncio.ensure_future(supervisor.preflight())
+    stopping = asyncio.ensure_future(stop.wait())
+    await asyncio.wait({checking, stopping}, return_when=asyncio.FIRST_COMPLETED)
+    stopping.cancel()
+    if not checking.done():
+        checking.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await checking
+        print("mopp up: interrupted while checking the bus; nothing was started", file=sys.stderr, flush=True)
+        return 130
     try:
-        await supervisor.preflight()
+        checking.result()
     except StartupError as exc:
         print(f"mopp up: {exc}", file=sys.stderr, flush=True)
         return 2

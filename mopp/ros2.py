@@ -31,6 +31,7 @@ import argparse
 import asyncio
 import hashlib
 import logging
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -318,12 +319,45 @@ def add_ros2_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--ros2-prefix", default="mopp", help="topic prefix (default %(default)s)")
 
 
+# ROS 2 names (design.ros2.org "Topic and Service name mapping"): tokens of ASCII letters, digits and
+# underscores that do not start with a digit, joined by single slashes.
+_NAME_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+MAX_PATH_TOPICS = 64
+PERIOD_RANGE_S = (0.01, 3600.0)  # --poll and --map-every: faster floods the bus, slower is never
+
+
+def _is_ros_name(text: str) -> bool:
+    tokens = text.strip("/").split("/")
+    return bool(text.strip("/")) and len(text) <= 200 and all(_NAME_TOKEN.fullmatch(t) for t in tokens)
+
+
+def _shown(text: str) -> str:
+    return repr(text if len(text) <= 40 else text[:40] + "...")
+
+
 def check_options(domain: int, prefix: str) -> None:
     """ValueError with a clear message for a domain id or topic prefix ROS 2 would not take."""
     if not 0 <= domain <= 232:
         raise ValueError(f"the ROS domain id must be in 0..232, got {domain}")
-    if not prefix.strip("/") or "//" in prefix or any(c in prefix for c in "*?#$ "):
-        raise ValueError(f"the topic prefix must be plain, such as mopp or robot1/mopp, got {prefix!r}")
+    if "//" in prefix or not _is_ros_name(prefix):
+        raise ValueError(f"the topic prefix must be plain, such as mopp or robot1/mopp (ASCII letters, digits "
+                         f"and _, no token starting with a digit), got {_shown(prefix)}")
+
+
+def check_node_options(node: str, namespace: str, path_topics: int, map_every_s: float, poll_s: float) -> None:
+    """ValueError with a clear message for ``mopp ros2`` options ROS 2 (or the bridge) would not take."""
+    if not _NAME_TOKEN.fullmatch(node) or len(node) > 200:
+        raise ValueError(f"the node name must be ASCII letters, digits and _, not starting with a digit, "
+                         f"got {_shown(node)}")
+    if namespace != "/" and (not namespace.startswith("/") or namespace.endswith("/") or "//" in namespace
+                             or not _is_ros_name(namespace)):
+        raise ValueError(f"the namespace must be / or /name[/name...], got {_shown(namespace)}")
+    if not 1 <= path_topics <= MAX_PATH_TOPICS:
+        raise ValueError(f"--path-topics must be in 1..{MAX_PATH_TOPICS}, got {path_topics}")
+    low, high = PERIOD_RANGE_S
+    for name, value in (("--map-every", map_every_s), ("--poll", poll_s)):
+        if not low <= value <= high:  # NaN fails this too
+            raise ValueError(f"{name} must be {low:g}..{high:g} seconds, got {value!r}")
 
 
 def bridge_from_args(bus: Bus, args: argparse.Namespace) -> Ros2Bridge | None:
@@ -366,6 +400,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         standing = parse_standing(args.plan)
         check_options(args.domain, args.prefix)
+        check_node_options(args.node, args.namespace, args.path_topics, args.map_every, args.poll)
     except ValueError as exc:
         print(f"mopp ros2: {exc}", file=sys.stderr)
         return 2

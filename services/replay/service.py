@@ -46,14 +46,21 @@ MAX_SKIP_LINES = 5  # a dataset broken all through gets a few lines and a count,
 FINISHERS = ("slam", "detector")  # services whose work ends with mopp/camera/end: the replay answers it for them
 
 
+# --rate's range besides 0 (as fast as possible): 1e-300 was accepted and would have spaced two frames 1e299 s apart.
+MIN_RATE, MAX_RATE = 0.001, 1000.0
+
+
 def replay_rate(text: str) -> float:
-    """``--rate``: a finite number >= 0 (0 = as fast as possible)."""
+    """``--rate``: 0 (as fast as possible) or a number of times real time in [MIN_RATE, MAX_RATE]."""
     try:
         rate = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text[:40]!r}") from None
     if not math.isfinite(rate) or rate < 0:
         raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (0 = as fast as possible), got {text[:40]!r}")
+    if rate != 0 and not MIN_RATE <= rate <= MAX_RATE:
+        raise argparse.ArgumentTypeError(f"must be 0 (as fast as possible) or {MIN_RATE:g}..{MAX_RATE:g} times real "
+                                         f"time, got {text[:40]!r}")
     return rate
 
 
