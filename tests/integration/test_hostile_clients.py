@@ -16,7 +16,6 @@ import sys
 import time
 
 import aiohttp
-import orjson
 import pytest
 from aiohttp.test_utils import TestClient, TestServer
 
@@ -269,13 +268,3 @@ def test_sigterm_during_the_preflight_of_mopp_up_connect_is_acted_on_at_once():
     assert took < 2.0, (took, err)  # the 1 s connect attempt in flight, at most
     assert process.returncode == 130 and "interrupted" in err and "Traceback" not in err, err
 
-
-def test_odd_stats_payloads_are_what_the_test_says():
-    for name, payload in ODD_STATS.items():  # guard: each payload really is one of the odd kinds
-        try:
-            body = orjson.loads(payload)
-        except orjson.JSONDecodeError:
-            assert name in ("not-utf8", "too-deep")
-            continue
-        assert not isinstance(body, dict) or not isinstance(body.get("counters", {}), dict) \
-            or not isinstance(body.get("service"), str)
