@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import bisect
 import contextlib
 import inspect
 import logging
@@ -149,7 +150,7 @@ class FrameRecord:
         elif not runs or index > runs[-1][1]:
             runs.append([index, index])
         else:  # out of order (never with one inbox per stream): keep the record exact all the same
-            runs[:] = to_intervals(sorted({i for a, b in runs for i in range(a, b + 1)} | {index}))
+            _insert_index(runs, index)
         if self._journal is not None:
             os.write(self._journal, f"{sequence} {index}\n".encode())
 
@@ -157,6 +158,24 @@ class FrameRecord:
         if self._journal is not None:
             os.close(self._journal)
             self._journal = None
+
+
+def _insert_index(runs: list[list[int]], index: int) -> None:
+    """Add ``index`` to sorted disjoint ``[first, last]`` runs in place, merging neighbours. Never walks the
+    runs' frames: a hostile publisher's indices (0, 1e9, then 5) must not cost a loop over a billion."""
+    pos = bisect.bisect_right(runs, index, key=lambda run: run[0])  # runs[pos - 1] starts at or before index
+    if pos and runs[pos - 1][1] >= index:
+        return
+    joins_left = pos > 0 and runs[pos - 1][1] + 1 == index
+    joins_right = pos < len(runs) and runs[pos][0] - 1 == index
+    if joins_left and joins_right:
+        runs[pos - 1][1] = runs.pop(pos)[1]
+    elif joins_left:
+        runs[pos - 1][1] = index
+    elif joins_right:
+        runs[pos][0] = index
+    else:
+        runs.insert(pos, [index, index])
 
 
 def to_intervals(indices: Iterable[int]) -> list[list[int]]:

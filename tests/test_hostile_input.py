@@ -250,3 +250,16 @@ def test_replay_rates_outside_the_range_are_refused(text):
     with pytest.raises(argparse.ArgumentTypeError, match="times real time"):
         replay_rate(text)
     assert replay_rate("0") == 0 and replay_rate("0.001") == 0.001 and replay_rate("1000") == 1000
+
+
+def test_the_frame_record_takes_out_of_order_indices_without_walking_the_runs():
+    import random
+
+    from shared.runtime import FrameRecord, to_intervals
+
+    record = FrameRecord()
+    rng = random.Random(22)
+    indices = [0, 10**9, 5, 10**9 - 1, 3, 4, 6] + [rng.randrange(0, 200) for _ in range(500)]
+    for index in indices:  # before: each out-of-order index expanded every run into a set (10**9 here)
+        record.add("s", index)
+    assert record.intervals["s"] == to_intervals(sorted(set(indices)))
