@@ -261,3 +261,29 @@ def test_exports_read_the_planners_place_layer():
     assert layers["places"] and all("position" in p for p in layers["places"])
     assert layers["segments"] and all({"a", "b"} <= set(s) for s in layers["segments"])
     assert [v["class"] for v in layers["vehicles"]] == ["car"]
+
+
+def street_with_cars(edge_order: list[int]) -> MapGraph:
+    """A 60 m street, three parked cars 2.6 and 2.4 m apart, each counted on its own edge, in ``edge_order``."""
+    graph = MapGraph()
+    for k, z in enumerate(np.arange(0.0, 60.1, 3.0)):
+        graph.add_keyframe(MapKeyframe(k, 10 * k, k, level_pose(0.0, float(z), 0.0)), k - 1 if k else None, 3.0)
+    cars = {8: (5.0, 28.0), 9: (5.0, 30.6), 10: (5.0, 33.0)}  # edge a -> a + 1: its car, seen on frame 10 a + 5
+    for a in edge_order:
+        sightings = ()
+        if a in cars:
+            point = seen_from(graph, 10 * a + 5, cars[a])
+            sightings = ({"track": a, "cls": "car", "a": a, "b": a + 1, "points": [point]},)
+        graph.set_counts(a, a + 1, Counts({"car": len(sightings), "truck": 0}, 1, sightings=sightings))
+    return graph
+
+
+def test_equal_counts_arriving_in_another_order_give_equal_landmarks_and_plans():
+    # The landmarks fuse greedily in the order the tracks were seen (first frame, track), not in the arrival
+    # order of the counts, which a restart or a catch-up changes: equal inputs give equal plans (issue 22).
+    # Here the order matters: fused forward the cars make landmarks at 29.3 and 33.0; fused in the backward
+    # arrival order they would make 28.0 and 31.8.
+    forward = street_with_cars(list(range(20)))
+    backward = street_with_cars(list(reversed(range(20))))
+    assert forward.to_json()["vehicles"] == backward.to_json()["vehicles"]
+    assert forward.to_json()["places"] == backward.to_json()["places"]
