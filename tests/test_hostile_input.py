@@ -14,15 +14,15 @@ import numpy as np
 import pytest
 from multidict import MultiDict
 
+from mopp.detect import main as detect_main
+from mopp.detect import read_image
+from mopp.pareto_cli import main as pareto_main
 from mopp.web.server import plan_selector_from_query
-from services.detector.cli import main as detect_main
-from services.detector.cli import read_image
 from services.detector.counting import EdgeCounter
 from services.detector.pipeline import CountingPipeline
-from services.planner.edges_cli import main as pareto_main
-from services.planner.graph import Counts, MapGraph, MapKeyframe
+from services.planner.map.graph import Counts, MapGraph, MapKeyframe
+from services.planner.map.state import PlannerState
 from services.planner.requests import PlanRequestError, parse_plan_request, run_plan
-from services.planner.state import PlannerState
 from services.replay.service import replay_rate
 from shared import edgefile
 from shared.messages import (
@@ -34,6 +34,7 @@ from shared.messages import (
     LoopEvent,
     MessageError,
     PosesEvent,
+    Sighting,
     SlamStatus,
     StereoFrame,
     decode,
@@ -76,8 +77,8 @@ def test_keyframe_and_frame_timestamps_must_be_finite_seconds(timestamp):
     assert "timestamp" in refused(StereoFrame("00", 3, timestamp, 4, 2, bytes(8), bytes(8)))
 
 
-def sighting(point: list[float]) -> dict:
-    return {"track": 1, "cls": "car", "a": 1, "b": 2, "points": [point]}
+def sighting(point: list[float]) -> Sighting:
+    return Sighting(1, "car", 1, 2, [point])
 
 
 @pytest.mark.parametrize("point", [[5, 1e200, 0.0, 8.0], [5, 0.0, 0.0, 2e4], [-1, 0.0, 0.0, 8.0],
@@ -103,8 +104,7 @@ def test_a_stored_row_out_of_range_is_held_back_on_recovery_and_the_planner_keep
     # A row written before the contract had its ranges (encode does not validate): keyframe 4 at x = 1e200.
     store.put("keyframe/4", KeyframeEvent(4, 40, 4.0, pose_at(1e200, 8.0), 3, 30, 2.0))
     store.put("counts/3/4", EdgeCounts(3, 4, {"car": 1}, "tracked", 10, 0,
-                                       sightings=[{"track": 1, "cls": "car", "a": 3, "b": 4,
-                                                   "points": [[35, 1e200, 0.0, 5.0]]}]))
+                                       sightings=[Sighting(1, "car", 3, 4, [[35, 1e200, 0.0, 5.0]])]))
     state = PlannerState(store=store)
     applied = state.recover()
     assert applied.bad == 2 and sorted(state.graph.keyframes) == [0, 1, 2, 3]
@@ -240,7 +240,7 @@ def test_the_number_of_objectives_is_capped():
 
 
 def test_the_web_api_refuses_repeated_parameters_as_the_planner_does():
-    with pytest.raises(ValueError, match="more than once: start"):
+    with pytest.raises(ValueError, match="more than once: 'start'"):
         plan_selector_from_query(MultiDict([("start", "0"), ("goal", "19"), ("start", "5")]))
     assert plan_selector_from_query(MultiDict([("start", "0"), ("goal", "19")])) == "mopp/plan?start=0;goal=19"
 

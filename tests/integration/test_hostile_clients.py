@@ -129,7 +129,7 @@ def test_the_web_api_answers_a_repeated_parameter_with_400():
             await client.close()
 
     status, body = asyncio.run(run())
-    assert status == 400 and "more than once: start" in body["error"]
+    assert status == 400 and "more than once: 'start'" in body["error"]
 
 
 # --- items 1, 2, 4, 7: hostile messages against the real services ----------------------------------------
