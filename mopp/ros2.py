@@ -402,7 +402,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         standing = parse_standing(args.plan)
         check_options(args.domain, args.prefix)
-        check_node_options(args.node, args.namespace, args.path_topics, args.map_every, args.poll)
+        check_node_options(args.node, args.node_namespace, args.path_topics, args.map_every, args.poll)
     except ValueError as exc:
         print(f"mopp ros2: {exc}", file=sys.stderr)
         return 2

@@ -237,16 +237,17 @@ def test_mopp_status_skips_stats_replies_that_are_not_objects(make_stack):
     result = stack.call(run)
     assert "Traceback" not in result.stderr, result.stderr[-2000:]
     assert result.returncode == 0 and "router" in result.stdout
-    skipped = [line for line in result.stderr.splitlines() if line.startswith("mopp status:")]
-    assert len(skipped) == len(ODD_STATS) and all(line.endswith("skipped") for line in skipped), skipped
-    assert all(len(line) < 300 for line in skipped)
+    lines = result.stderr.splitlines()
+    for name in ("not-utf8", "a-list", "counters-list", "too-deep"):  # unreadable: skipped, one line each
+        assert sum(keys.stats(name) in line for line in lines) == 1, (name, lines)
+    assert all(len(line) < 300 for line in lines), lines
 
 
 # --- item 7: tool options and start-up signals --------------------------------------------------------------
 
 
 @pytest.mark.parametrize("option", [["--node", "a*b"], ["--poll", "nan"], ["--prefix", "é"], ["--node", "9x"],
-                                    ["--path-topics", "-1"], ["--map-every", "0"], ["--namespace", "ns"]])
+                                    ["--path-topics", "-1"], ["--map-every", "0"], ["--node-namespace", "ns"]])
 def test_mopp_ros2_refuses_bad_options_in_one_line(option):
     pytest.importorskip("rosbags")
     result = subprocess.run([sys.executable, "-m", "mopp.cli", "ros2", "--connect", f"tcp/127.0.0.1:{free_port()}",
