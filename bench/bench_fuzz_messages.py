@@ -91,7 +91,7 @@ def valid(cls: type[m.Message]) -> m.Message:
         m.PosesEvent: m.PosesEvent(3, [4, 5], [pose(0.0, 8.0), pose(0.0, 10.0)]),
         m.SlamStatus: m.SlamStatus(7, "lost", "fuzz"),
         m.EdgeCounts: m.EdgeCounts(4, 5, {"car": 1, "truck": 0}, "tracked", 10, 0, 1, None, 40, 50,
-                                   [{"track": 1, "cls": "car", "a": 4, "b": 5, "points": [[45, 1.0, 0.5, 9.0]]}]),
+                                   [m.Sighting(1, "car", 4, 5, [[45, 1.0, 0.5, 9.0]])]),
         m.GraphSnapshot: m.GraphSnapshot([m.KeyframeEvent(6, 60, 6.0, pose(0.0, 12.0), 5, 50, 2.0).encode()], [],
                                          None),
         m.CountsSnapshot: m.CountsSnapshot([m.EdgeCounts(5, 6, {"car": 2}, "tracked", 10, 0, 1).encode()]),
@@ -122,8 +122,9 @@ def field_strategy(hint: typing.Any) -> st.SearchStrategy:
             return st.lists(st.binary(max_size=64), max_size=4)
         if typing.get_origin(item) is list:
             return st.lists(poses, max_size=6)
-        if typing.get_origin(item) is dict:
-            return sightings
+        if typing.get_origin(item) is dict or item is m.Sighting:
+            return st.one_of(sightings, st.lists(st.builds(m.Sighting, track=ints, cls=texts, a=ints, b=ints,
+                                                           points=points), max_size=6))
         if item is int:
             return st.lists(ints, max_size=6)
         return st.lists(st.one_of(ints, floats, texts), max_size=4)
