@@ -27,8 +27,9 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "planner": ("services.planner.service", "main", "run the planner service"),
     "detector": ("services.detector.service", "main", "run the detector service"),
     "slam": ("services.slam.service", "main", "run the SLAM service (with --kitti: slam-offline)"),
-    "slam-offline": ("mopp.slam_offline", "main", "offline SLAM over a KITTI sequence: trajectory, edges"),
-    "replay": ("services.replay.service", "main", "publish a KITTI-layout sequence on the bus"),
+    "slam-offline": ("mopp.slam_offline", "main", "offline SLAM over a recorded source: trajectory, edges"),
+    "replay": ("services.replay.service", "main", "publish a recorded source (KITTI, EuRoC, ROS 2 bag) on the bus"),
+    "ros2cam": ("services.ros2cam.service", "main", "a live ROS 2 stereo camera (rmw_zenoh) as the source"),
     "synth": ("mopp.synth.cli", "main", "render the synthetic town as a KITTI sequence"),
     "detect": ("mopp.detect", "main", "detect vehicles in image files"),
     "pareto": ("mopp.pareto_cli", "main", "Pareto paths on an edges.csv file, offline"),
@@ -49,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {name:<13} {text}")
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
-    if name == "slam" and "--kitti" in rest:  # the service takes no dataset: this is offline SLAM
+    if name == "slam" and ("--kitti" in rest or "--source" in rest):  # the service takes no dataset: offline SLAM
         name = "slam-offline"
     if name in COMMANDS:
         module, function, _ = COMMANDS[name]
@@ -94,9 +95,15 @@ def _up_main(argv: list[str], started: list) -> int:
                         help="key prefix of this stack, passed to every service (a vehicle or fleet name; default "
                              f"%(default)s; env {ENV_NAMESPACE}): two stacks with two namespaces share one router")
     replay = parser.add_argument_group("replay (with --services ...,replay)")
+    replay.add_argument("--source", metavar="PATH", help="the camera source the replay publishes (KITTI sequence "
+                        "folder, EuRoC folder or ROS 2 bag; docs/sources.md)")
     replay.add_argument("--kitti", metavar="ROOT", help="the dataset the replay publishes (ROOT/sequences/NN)")
     replay.add_argument("--sequence", help="its sequence number (default 00)")
     replay.add_argument("--rate", help="1 = real time (default), 0 = as fast as possible")
+    camera = parser.add_argument_group("live ROS 2 camera (with --services ...,ros2cam; docs/sources.md)")
+    camera.add_argument("--left-topic", help="its left image topic (default /stereo/left/image_raw)")
+    camera.add_argument("--right-topic", help="its right image topic (default /stereo/right/image_raw)")
+    camera.add_argument("--compressed", action="store_true", help="the image topics are CompressedImage")
     args = parser.parse_args(argv)
     if args.endpoint:
         print("mopp up: --endpoint is deprecated; use --listen (or --connect) like every other command",
@@ -107,7 +114,8 @@ def _up_main(argv: list[str], started: list) -> int:
     try:
         supervisor = Supervisor.for_services(names, up_endpoint(args), log, restart=not args.no_restart,
                                              log_dir=args.log_dir, env=env,
-                                             extra_args={"replay": replay_args(args, names)},
+                                             extra_args={"replay": replay_args(args, names),
+                                                         "ros2cam": ros2cam_args(args, names)},
                                              keys=KeySpace(args.namespace))
     except ValueError as exc:
         print(f"mopp up: {exc}", file=sys.stderr)
@@ -130,10 +138,25 @@ def replay_args(args: argparse.Namespace, names: list[str]) -> list[str]:
     serving after the last frame, so a supervisor that restarts what exits does not replay it again."""
     consumers = ",".join(n for n in names if n in ("slam", "detector"))
     extra = ["--keep-serving", "--no-progress", "--wait-for", consumers, "--router-timeout", "-1"]
-    for flag, value in (("--kitti", args.kitti), ("--sequence", args.sequence), ("--rate", args.rate)):
+    for flag, value in (("--source", args.source), ("--kitti", args.kitti), ("--sequence", args.sequence),
+                        ("--rate", args.rate)):
         if value is not None:
             extra += [flag, str(value)]
     return extra
+
+
+def ros2cam_args(args: argparse.Namespace, names: list[str]) -> list[str]:
+    """The live camera's topics; it waits for the consumers this stack starts (a live camera never ends, so
+    a supervisor restarting it is harmless).
+
+    >>> ros2cam_args(argparse.Namespace(left_topic="/l/image", right_topic=None, compressed=True), ["slam", "ros2cam"])
+    ['--wait-for', 'slam', '--left-topic', '/l/image', '--compressed']
+    """
+    extra = ["--wait-for", ",".join(n for n in names if n in ("slam", "detector"))]
+    for flag, value in (("--left-topic", args.left_topic), ("--right-topic", args.right_topic)):
+        if value is not None:
+            extra += [flag, value]
+    return extra + (["--compressed"] if args.compressed else [])
 
 
 async def _up(supervisor, timeout: float) -> int:
@@ -246,13 +269,18 @@ async def _status(args) -> int:
 
 
 def plan_request(start: str, goal: str, objectives: str | None = None, max_paths: int | None = None,
-                 by_xy: bool = False, layer: str | None = None, thin: int | None = None) -> dict[str, object]:
-    """The plan request of ``mopp plan``'s options (shared/plan.py writes its selector).
+                 by_xy: bool = False, layer: str | None = None, thin: int | None = None,
+                 by_latlon: bool = False) -> dict[str, object]:
+    """The plan request of ``mopp plan``'s options (shared/plan.py writes its selector). ``by_xy``: start/goal
+    are map ``X,Z``; ``by_latlon``: WGS84 ``LAT,LON`` (a georeferenced map, docs/georeference.md).
 
     >>> plan_request("1.5,2", "3,4", by_xy=True, layer="keyframes")
     {'start_xy': '1.5,2', 'goal_xy': '3,4', 'layer': 'keyframes'}
+    >>> plan_request("49.0105,8.4233", "49.011,8.424", by_latlon=True)
+    {'start_latlon': '49.0105,8.4233', 'goal_latlon': '49.011,8.424'}
     """
-    names = ("start_xy", "goal_xy") if by_xy else ("start", "goal")
+    suffix = "_latlon" if by_latlon else "_xy" if by_xy else ""
+    names = (f"start{suffix}", f"goal{suffix}")
     request = {names[0]: start, names[1]: goal, "objectives": objectives,
                "max_paths": None if max_paths is None else int(max_paths), "layer": layer,
                "thin": None if thin is None else int(thin)}
@@ -302,10 +330,14 @@ def plan_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="mopp plan", description="Ask the planner for the Pareto set.")
     add_bus_arguments(parser)
     add_namespace_argument(parser)
-    parser.add_argument("--start", required=True, help="start keyframe id (or x,z with --xy)")
-    parser.add_argument("--goal", required=True, help="goal keyframe id (or x,z with --xy)")
-    parser.add_argument("--xy", action="store_true",
-                        help="start/goal are positions; use the nearest keyframes")
+    parser.add_argument("--start", required=True, help="start keyframe id (or x,z with --xy, lat,lon with --latlon)")
+    parser.add_argument("--goal", required=True, help="goal keyframe id (or x,z with --xy, lat,lon with --latlon)")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--xy", action="store_true",
+                       help="start/goal are positions; use the nearest keyframes")
+    where.add_argument("--latlon", action="store_true",
+                       help="start/goal are WGS84 latitude,longitude (a map georeferenced from GNSS fixes); "
+                            "use the nearest keyframes")
     parser.add_argument("--objectives", help="comma-separated subset and order, e.g. distance,car")
     parser.add_argument("--max-paths", type=int)
     parser.add_argument("--layer", choices=("places", "keyframes"), default="places",
@@ -329,7 +361,7 @@ async def _plan(args) -> int:
 
     config = bus_config_from_args(args)
     request = plan_request(args.start, args.goal, args.objectives, args.max_paths, args.xy, layer=args.layer,
-                           thin=args.thin)
+                           thin=args.thin, by_latlon=args.latlon)
     try:
         bus = await Bus.open(config)
     except Exception as exc:

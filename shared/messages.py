@@ -260,6 +260,7 @@ class Calibration(Message):
     baseline: float
     width: int
     height: int
+    camera_height: float | None = None  # metres above a flat road, when the source knows it (KITTI: 1.65)
 
     def validate(self) -> None:
         # Comparisons are written so that NaN fails them (NaN > 0 is False).
@@ -271,6 +272,8 @@ class Calibration(Message):
                  f"baseline must be finite metres within (0, {MAX_BASELINE_M:g}], got {self.baseline!r}")
         _require(0 < self.width <= MAX_PIXELS and 0 < self.height <= MAX_PIXELS, self.SCHEMA,
                  f"image size must be within 1-{MAX_PIXELS} pixels, got {self.width}x{self.height}")
+        _require(self.camera_height is None or 0 < self.camera_height < 100, self.SCHEMA,
+                 f"camera height must be in (0, 100) m, got {self.camera_height}")
 
 
 @dataclass
