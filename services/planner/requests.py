@@ -32,6 +32,7 @@ from services.planner.search.costgraph import CostGraph
 from services.planner.search.kernelset import Kernels
 from services.planner.search.pareto import ParetoResult, pareto_paths
 from services.planner.search.thinning import thin_routes
+from shared.messages import MAX_POSITION_M
 from shared.plan import LAYERS, PLAN_PARAMETERS, PlanPath, PlanReply
 
 MAX_PATHS_LIMIT = 1_000_000
@@ -183,6 +184,8 @@ def _position(text: str, name: str) -> tuple[float, float]:
     x, z = float(parts[0]), float(parts[1])
     if not (math.isfinite(x) and math.isfinite(z)):  # 1e400 parses to inf
         raise PlanRequestError(f"{name} must be finite, got {_shown(text)}")
+    if max(abs(x), abs(z)) > MAX_POSITION_M:  # the map's own bound; 1e155 squared overflows
+        raise PlanRequestError(f"{name} must lie within +-{MAX_POSITION_M:g} m, got {_shown(text)}")
     return x, z
 
 

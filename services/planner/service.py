@@ -19,6 +19,7 @@ from services.planner.map.graph import GraphSettings
 from services.planner.map.state import PlannerState
 from services.planner.requests import PlanRequestError, parse_plan_request, plan_reply, search, search_inputs
 from shared.bus import Request
+from shared.keys import edge_of_detector_key
 from shared.log import fields
 from shared.messages import CountsSnapshot, EdgeCounts, GnssFix, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
 from shared.plan import GraphReply, graph_since
@@ -60,7 +61,7 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
             plan_request = parse_plan_request(request.parameters, state.graph)
         except PlanRequestError as exc:
             ctx.stats.count("plan_errors")
-            ctx.log.info("plan refused", extra=fields(selector=request.raw_parameters, reason=str(exc)))
+            ctx.log.info("plan refused", extra=fields(selector=_shortened(request.raw_parameters), reason=str(exc)))
             request.reply_err(str(exc))
             return
         started = time.perf_counter()
@@ -88,12 +89,27 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         listen=[Listen(keys.slam_keyframe, KeyframeEvent, state.on_keyframe),
                 Listen(keys.slam_loop, LoopEvent, state.on_loop),
                 Listen(keys.slam_poses, PosesEvent, state.on_poses),
-                Listen(keys.detector_edge_pattern, EdgeCounts, state.on_counts),
+                Listen(keys.detector_edge_pattern, EdgeCounts, state.on_counts, agrees=counts_agree_with_key),
                 Listen(keys.camera_gnss, GnssFix, state.on_gnss)],
         answers={keys.plan: answer_plan, keys.graph: answer_graph},
         catch_up=[CatchUp(keys.slam_graph, GraphSnapshot, items=state.items, peers=("slam",)),
                   CatchUp(keys.detector_counts, CountsSnapshot, items=state.items, peers=("detector",))],
         recovered=recovered, stats=state.stats)
+
+
+LOGGED_SELECTOR_CHARS = 200  # a refused selector is echoed this far: a 100 KB query must not make a 100 KB line
+
+
+def _shortened(text: str) -> str:
+    return text if len(text) <= LOGGED_SELECTOR_CHARS else f"{text[:LOGGED_SELECTOR_CHARS]}... ({len(text)} chars)"
+
+
+def counts_agree_with_key(key: str, message: EdgeCounts) -> str | None:
+    """The edge is the one its key names: counts published on ``.../edge/3/4`` for edge 5-6 are refused."""
+    edge = edge_of_detector_key(key)
+    if edge != (message.a, message.b):
+        return f"edge counts for {message.a}-{message.b} arrived on the key of edge {edge}"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -34,6 +34,14 @@ def add_state_argument(parser: argparse.ArgumentParser) -> None:
                              "default: memory only)")
 
 
+def state_dir_problem(args: argparse.Namespace) -> str | None:
+    """Why ``--state-dir`` cannot hold state (it names a file, not a folder), or None."""
+    state_dir = getattr(args, "state_dir", None)
+    if state_dir and Path(state_dir).exists() and not Path(state_dir).is_dir():
+        return f"--state-dir {str(state_dir)[:200]!r} is a file, not a folder: give a folder (it is created if missing)"
+    return None
+
+
 def open_store(args: argparse.Namespace, service: str) -> MessageStore | None:
     """The service's durable store under ``--state-dir``, or None when state is kept in memory."""
     if not getattr(args, "state_dir", None):

@@ -17,7 +17,7 @@ from shared.bus import Bus, Request, router_unreachable
 from shared.config import BusConfig, add_bus_arguments, bus_config_from_args
 from shared.keys import DEFAULT, KeySpace
 from shared.log import fields, setup_logging
-from shared.runtime.arguments import add_runtime_arguments, keyspace_of
+from shared.runtime.arguments import add_runtime_arguments, keyspace_of, state_dir_problem
 from shared.runtime.calls import call
 from shared.runtime.context import ServiceContext
 from shared.runtime.execute import execute
@@ -53,6 +53,9 @@ def run_service(name: str, build: Build, argv: list[str] | None = None,
     args = parser.parse_args(argv)
     log = setup_logging(name, args.log_level)
     try:
+        problem = state_dir_problem(args)  # a file there crash-looped the planner with FileExistsError
+        if problem:
+            raise ServiceConfigError(problem)
         args.prepared = check(args) if check else None
     except ServiceConfigError as exc:
         print(f"mopp {name}: {exc}", file=sys.stderr, flush=True)

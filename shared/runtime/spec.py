@@ -19,11 +19,17 @@ CONTROL = zenoh.Priority.INTERACTIVE_HIGH  # keyframes, counts, ends: never behi
 
 @dataclass(frozen=True)
 class Listen:
-    """A control topic: every valid ``cls`` message on ``key`` goes to ``handler``, in arrival order."""
+    """A control topic: every valid ``cls`` message on ``key`` goes to ``handler``, in arrival order.
+
+    ``agrees(key, message)``, when given, checks a message against the key it came on (the key of a wildcard
+    subscription names what the message is about) and returns why they disagree, or None; a message that
+    disagrees is rejected like an invalid one.
+    """
 
     key: str
     cls: type[Message]
     handler: Handler
+    agrees: Callable[[str, Message], str | None] | None = None
 
 
 @dataclass(frozen=True)
