@@ -44,8 +44,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("-V", "--version"):
+        print(f"mopp {version()}")
+        return 0
     if not argv or argv[0] in ("-h", "--help"):
-        print("usage: mopp COMMAND [options]   (mopp COMMAND --help for its options)\n\ncommands:")
+        print("usage: mopp [--version] COMMAND [options]   (mopp COMMAND --help for its options)\n\ncommands:")
         for name, (_, _, text) in COMMANDS.items():
             print(f"  {name:<13} {text}")
         return 0 if argv else 2
@@ -58,6 +61,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mopp: unknown command {name!r}; run 'mopp --help' for the list", file=sys.stderr)
         return 2
     return int(getattr(importlib.import_module(module), function)(rest) or 0)
+
+
+def version() -> str:
+    """The installed package's version (pyproject.toml), or "unknown" outside an install."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as package_version
+
+    try:
+        return package_version("mopp")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
 
 
 # --- mopp up --------------------------------------------------------------------------------------
@@ -161,6 +175,7 @@ def ros2cam_args(args: argparse.Namespace, names: list[str]) -> list[str]:
 
 async def _up(supervisor, timeout: float) -> int:
     import asyncio
+    import contextlib
     import signal
 
     from mopp.supervisor import StartupError
@@ -169,8 +184,19 @@ async def _up(supervisor, timeout: float) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    # The preflight may wait 5 s for a router (--connect): a Ctrl-C or SIGTERM meanwhile stops it at once.
+    checking = asyncio.ensure_future(supervisor.preflight())
+    stopping = asyncio.ensure_future(stop.wait())
+    await asyncio.wait({checking, stopping}, return_when=asyncio.FIRST_COMPLETED)
+    stopping.cancel()
+    if not checking.done():
+        checking.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await checking
+        print("mopp up: interrupted while checking the bus; nothing was started", file=sys.stderr, flush=True)
+        return 130
     try:
-        await supervisor.preflight()
+        checking.result()
     except StartupError as exc:
         print(f"mopp up: {exc}", file=sys.stderr, flush=True)
         return 2
@@ -213,7 +239,6 @@ async def _up(supervisor, timeout: float) -> int:
 def status_main(argv: list[str]) -> int:
     from mopp.client import add_namespace_argument
     from shared.config import add_bus_arguments
-    from shared.runtime import run_async
 
     parser = argparse.ArgumentParser(prog="mopp status", description="List the live MOPP services.")
     add_bus_arguments(parser)
@@ -221,19 +246,21 @@ def status_main(argv: list[str]) -> int:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--timeout", type=float, default=2.0)
     args = parser.parse_args(argv)
+    from shared.runtime import run_async  # after parsing: --help needs neither Zenoh nor the runtime
+
     return run_async(_status(args))
 
 
 async def _status(args) -> int:
     from mopp.client import PlannerClient, keyspace_from_args
-    from shared.bus import Bus
+    from shared.bus import Bus, router_unreachable
     from shared.config import bus_config_from_args
 
     config = bus_config_from_args(args)
     try:
         bus = await Bus.open(config)
     except Exception as exc:
-        print(f"mopp status: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
+        print(f"mopp status: {router_unreachable(config, exc)}", file=sys.stderr)
         return 1
     try:
         status = await PlannerClient(bus, keyspace_from_args(args)).status(args.timeout)
@@ -315,7 +342,6 @@ def format_plan_table(plan: dict, routes: int | None = DEFAULT_ROUTES) -> str:
 def plan_main(argv: list[str]) -> int:
     from mopp.client import add_namespace_argument
     from shared.config import add_bus_arguments
-    from shared.runtime import run_async
 
     parser = argparse.ArgumentParser(prog="mopp plan", description="Ask the planner for the Pareto set.")
     add_bus_arguments(parser)
@@ -340,12 +366,14 @@ def plan_main(argv: list[str]) -> int:
     parser.add_argument("--plot", metavar="FILE.png", help="also draw the map and the paths")
     parser.add_argument("--timeout", type=float, default=10.0)
     args = parser.parse_args(argv)
+    from shared.runtime import run_async  # after parsing: --help needs neither Zenoh nor the runtime
+
     return run_async(_plan(args))
 
 
 async def _plan(args) -> int:
     from mopp.client import PlanError, PlannerClient, keyspace_from_args
-    from shared.bus import Bus
+    from shared.bus import Bus, router_unreachable
     from shared.config import bus_config_from_args
     from shared.plan import ReplyError
 
@@ -355,7 +383,7 @@ async def _plan(args) -> int:
     try:
         bus = await Bus.open(config)
     except Exception as exc:
-        print(f"mopp plan: cannot reach the router ({config.describe()}): {exc}", file=sys.stderr)
+        print(f"mopp plan: {router_unreachable(config, exc)}", file=sys.stderr)
         return 1
     client = PlannerClient(bus, keyspace_from_args(args), timeout_s=args.timeout, plan_timeout_s=args.timeout)
     graph = None

@@ -8,6 +8,10 @@ Off by default: a separate bridge process (``mopp ros2``), a bus client like any
   keyframes as a SPHERE_LIST, vehicles as CUBEs and places where the graph has them; sent whenever the map
   changes and every ``--map-every`` seconds (the topic is volatile, so a late ``ros2 topic echo`` sees it).
 
+Late joiners: when a ROS 2 subscription appears (its rmw_zenoh liveliness token, ``MS``), the last message of
+its topic is sent again at once, which is what transient-local durability would give it. Only the path topics
+the current plan fills stay advertised; the others are un-advertised until a plan fills them.
+
 Plans: ``--plan START:GOAL`` (repeatable) is asked again on every map change. The planner does not announce
 the plans other clients ask for; ``mopp web --ros2`` and ``mopp foxglove --ros2`` run this bridge inside
 them and publish every plan they answer (see docs/interfaces.md).
@@ -31,6 +35,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -53,6 +58,7 @@ from shared.ros2_wire import (  # noqa: F401 - the wire layout, re-exported for 
     mangle,
     node_token,
     publisher_token,
+    subscription_topic,
     topic_key,
     typestore,
 )
@@ -193,6 +199,9 @@ class Ros2Bridge:
         self.counts = {"paths": 0, "maps": 0, "plans": 0}
         self.publishers: dict[str, Ros2Publisher] = {}
         self._zenoh_publishers: dict[str, object] = {}
+        self.latest: dict[str, object] = {}  # topic -> its last message, for subscribers that come later
+        self.tokens: dict[str, object] = {}  # topic -> its publisher's liveliness token while advertised
+        self.resent = 0  # messages re-sent to new subscribers
         self.map_topic = f"/{self.prefix}/map"
         self.path_topics = [f"/{self.prefix}/plan/path{i}" for i in range(path_topics)]
 
@@ -208,9 +217,20 @@ class Ros2Bridge:
                                       gid_of(token))
             self.publishers[topic] = publisher
             self._zenoh_publishers[topic] = self.bus.publisher(publisher.key)
-            self.bus.declare_alive(token)
+            self.tokens[topic] = self.bus.declare_alive(token)
+
+    def advertise_paths(self, count: int) -> None:
+        """Advertise the first ``count`` path topics only: a topic the current plan leaves empty disappears from
+        ``ros2 topic list`` (and its old path from late joiners) until a plan fills it again."""
+        for index, topic in enumerate(self.path_topics):
+            if index < count and topic not in self.tokens:
+                self.tokens[topic] = self.bus.declare_alive(self.publishers[topic].token)
+            elif index >= count and topic in self.tokens:
+                self.tokens.pop(topic).undeclare()
+                self.latest.pop(topic, None)
 
     def publish(self, topic: str, message) -> None:
+        self.latest[topic] = message
         publisher = self.publishers[topic]
         publisher.sequence += 1
         now = time.time_ns()
@@ -230,6 +250,7 @@ class Ros2Bridge:
         if len(paths) > len(self.path_topics):
             log.info("plan %s->%s has %d paths; the first %d are published (--path-topics)", plan.get("start"),
                      plan.get("goal"), len(paths), len(self.path_topics))
+        self.advertise_paths(len(paths))
         now = time.time_ns()
         for topic, path in zip(self.path_topics, paths):
             self.publish(topic, self.messages.path(path["nodes"], self.graph or {}, now))
@@ -267,10 +288,34 @@ class Ros2Bridge:
                                   on_plan=self.on_standing_plan)
         return self.version != before
 
+    def on_subscription(self, token: str) -> bool:
+        """A new ROS 2 subscription (its liveliness token): re-send the last message of its topic, which is what
+        a transient-local publisher gives it. Our topics are volatile (rmw_zenoh's default), so without this an
+        RViz started after the map settled would get paths only when the next plan is answered."""
+        topic = subscription_topic(token, self.domain)
+        if topic not in self.publishers or topic not in self.latest:
+            return False
+        self.publish(topic, self.latest[topic])
+        self.resent += 1
+        return True
+
+    async def serve_late_joiners(self, stop: asyncio.Event) -> None:
+        inbox = self.bus.watch_alive(f"{ADMIN_SPACE}/{int(self.domain)}/**")
+        async for change in inbox:
+            if stop.is_set():
+                break
+            if change.is_put:
+                self.on_subscription(change.key)
+
     async def run(self, stop: asyncio.Event) -> None:
         self.last_map = time.monotonic()
-        await self.client.watch(stop, on_graph=self.on_graph, standing=self.standing_plans,
-                                on_plan=self.on_standing_plan, after_poll=self.after_poll, poll_s=self.poll_s)
+        late = asyncio.ensure_future(self.serve_late_joiners(stop))
+        try:
+            await self.client.watch(stop, on_graph=self.on_graph, standing=self.standing_plans,
+                                    on_plan=self.on_standing_plan, after_poll=self.after_poll, poll_s=self.poll_s)
+        finally:
+            late.cancel()
+            await asyncio.gather(late, return_exceptions=True)
 
 
 def add_ros2_arguments(parser: argparse.ArgumentParser) -> None:
@@ -282,12 +327,45 @@ def add_ros2_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--ros2-prefix", default="mopp", help="topic prefix (default %(default)s)")
 
 
+# ROS 2 names (design.ros2.org "Topic and Service name mapping"): tokens of ASCII letters, digits and
+# underscores that do not start with a digit, joined by single slashes.
+_NAME_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+MAX_PATH_TOPICS = 64
+PERIOD_RANGE_S = (0.01, 3600.0)  # --poll and --map-every: faster floods the bus, slower is never
+
+
+def _is_ros_name(text: str) -> bool:
+    tokens = text.strip("/").split("/")
+    return bool(text.strip("/")) and len(text) <= 200 and all(_NAME_TOKEN.fullmatch(t) for t in tokens)
+
+
+def _shown(text: str) -> str:
+    return repr(text if len(text) <= 40 else text[:40] + "...")
+
+
 def check_options(domain: int, prefix: str) -> None:
     """ValueError with a clear message for a domain id or topic prefix ROS 2 would not take."""
     if not 0 <= domain <= 232:
         raise ValueError(f"the ROS domain id must be in 0..232, got {domain}")
-    if not prefix.strip("/") or "//" in prefix or any(c in prefix for c in "*?#$ "):
-        raise ValueError(f"the topic prefix must be plain, such as mopp or robot1/mopp, got {prefix!r}")
+    if "//" in prefix or not _is_ros_name(prefix):
+        raise ValueError(f"the topic prefix must be plain, such as mopp or robot1/mopp (ASCII letters, digits "
+                         f"and _, no token starting with a digit), got {_shown(prefix)}")
+
+
+def check_node_options(node: str, namespace: str, path_topics: int, map_every_s: float, poll_s: float) -> None:
+    """ValueError with a clear message for ``mopp ros2`` options ROS 2 (or the bridge) would not take."""
+    if not _NAME_TOKEN.fullmatch(node) or len(node) > 200:
+        raise ValueError(f"the node name must be ASCII letters, digits and _, not starting with a digit, "
+                         f"got {_shown(node)}")
+    if namespace != "/" and (not namespace.startswith("/") or namespace.endswith("/") or "//" in namespace
+                             or not _is_ros_name(namespace)):
+        raise ValueError(f"the namespace must be / or /name[/name...], got {_shown(namespace)}")
+    if not 1 <= path_topics <= MAX_PATH_TOPICS:
+        raise ValueError(f"--path-topics must be in 1..{MAX_PATH_TOPICS}, got {path_topics}")
+    low, high = PERIOD_RANGE_S
+    for name, value in (("--map-every", map_every_s), ("--poll", poll_s)):
+        if not low <= value <= high:  # NaN fails this too
+            raise ValueError(f"{name} must be {low:g}..{high:g} seconds, got {value!r}")
 
 
 def bridge_from_args(bus: Bus, args: argparse.Namespace) -> Ros2Bridge | None:
@@ -329,6 +407,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         standing = parse_standing(args.plan)
         check_options(args.domain, args.prefix)
+        check_node_options(args.node, args.node_namespace, args.path_topics, args.map_every, args.poll)
     except ValueError as exc:
         print(f"mopp ros2: {exc}", file=sys.stderr)
         return 2

@@ -43,6 +43,9 @@ import numpy as np
 
 __all__ = [
     "KIND",
+    "MAX_DECLARED_NODES",
+    "MAX_FILE_BYTES",
+    "MAX_LINE_BYTES",
     "EdgeColumns",
     "EdgeFileError",
     "EdgeRows",
@@ -56,6 +59,12 @@ __all__ = [
 ]
 
 KIND = "kind"
+# Reading limits (issue 22: ``--edges /dev/zero`` grew to 8 GB): the file is streamed line by line, and refused
+# past these. 1 GiB holds about 20 million rows, more than a continent's road network at one row per road edge;
+# a row of 64 KiB holds thousands of costs.
+MAX_FILE_BYTES = 1 << 30
+MAX_LINE_BYTES = 64 * 1024
+MAX_DECLARED_NODES = 100_000_000  # the ``# n=`` header declares nodes 1..n, each of which is allocated
 _INT_TEXT = re.compile(r"-?[0-9]+")  # ASCII digits only: int() would also take "1_0" or "٣"
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 # Optional first line of the benchmark format: "# n=400 m=724 k=3".
@@ -214,15 +223,36 @@ def read_edge_rows(path: str | Path) -> EdgeRows:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as handle:
+            text = _bounded_text(path, handle)
     except FileNotFoundError:
         raise
-    except UnicodeDecodeError as exc:
-        raise EdgeFileError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset "
-                            f"{exc.start})") from None
     except OSError as exc:
         raise EdgeFileError(f"{path}: cannot read the edge file: {exc.strerror or exc}") from None
     return _parse_plain_rows(path, text) or _parse_rows(path, text.splitlines())
+
+
+def _bounded_text(path: Path, handle) -> str:
+    """The file as text, read a line at a time within :data:`MAX_LINE_BYTES` and :data:`MAX_FILE_BYTES`.
+
+    Why not ``read_text``: ``--edges /dev/zero`` grew the tool to 8 GB in 6 s (issue 22); a line or a file
+    past the limits now ends the read at once, whatever the file is (a device, a pipe, a sparse file).
+    """
+    lines: list[bytes] = []
+    offset = 0
+    while raw := handle.readline(MAX_LINE_BYTES + 1):
+        if len(raw) > MAX_LINE_BYTES:
+            raise EdgeFileError(f"{path}: a line at byte offset {offset} is longer than {MAX_LINE_BYTES} bytes "
+                                "(is this an edge file?)")
+        offset += len(raw)
+        if offset > MAX_FILE_BYTES:
+            raise EdgeFileError(f"{path}: larger than the {MAX_FILE_BYTES >> 20} MiB an edge file may have")
+        lines.append(raw)
+    data = b"".join(lines)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise EdgeFileError(f"{path}: not UTF-8 text (byte {data[exc.start]:#04x} at offset {exc.start})") from None
 
 
 # The characters of a plain file: digits, signs, points, exponents, commas and newlines. Benchmark and planner
@@ -268,7 +298,7 @@ def _parse_plain_rows(path: Path, text: str) -> EdgeRows | None:
     nodes: range | None = None
     if header is not None:
         n, m, hk = header
-        if hk != k or m != len(lines) or ids.min() < 1 or ids.max() > n:
+        if hk != k or m != len(lines) or ids.min() < 1 or ids.max() > n or n > MAX_DECLARED_NODES:
             return None
         nodes = range(1, n + 1)
     return EdgeRows(path, ids[0], ids[1], costs, tuple(f"c{i + 1}" for i in range(k)), nodes)
@@ -319,6 +349,8 @@ def _parse_rows(path: Path, lines: list[str]) -> EdgeRows:
     nodes: range | None = None
     if header is not None:
         n, m, hk = header
+        if n > MAX_DECLARED_NODES:
+            raise EdgeFileError(f"{path}:1: the header declares {str(n)[:40]} nodes, more than {MAX_DECLARED_NODES}")
         if hk != k or m != len(edges):
             raise EdgeFileError(f"{path}:1: header says m={m} k={hk} but the file has {len(edges)} rows "
                                 f"with k={k}")

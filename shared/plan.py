@@ -78,6 +78,11 @@ def plan_parameters(request: Mapping[str, object]) -> dict[str, str]:
     >>> plan_parameters({"goal": 17, "start": 3, "objectives": ["distance", "car"], "thin": None})
     {'start': '3', 'goal': '17', 'objectives': 'distance,car'}
     """
+    getall = getattr(request, "getall", None)  # a multi-valued query (aiohttp's): the planner refuses repeats too
+    repeated = sorted(str(name) for name in set(request) if getall is not None and len(getall(name)) > 1)
+    if repeated:
+        raise ValueError(f"parameter(s) given more than once: {', '.join(_shown(r) for r in repeated[:5])}; "
+                         "give each once")
     unknown = sorted(str(name) for name in set(request) - set(PLAN_PARAMETERS))
     if unknown:
         raise ValueError(f"unknown parameter(s) {', '.join(_shown(u) for u in unknown[:5])}; "

@@ -113,3 +113,18 @@ def gid_of(token: str) -> bytes:
 
 __all__ = ["ADMIN_SPACE", "DEFAULT_QOS", "attachment", "dds_type_name", "entity_token", "gid_of", "mangle",
            "node_token", "parse_attachment", "publisher_token", "subscription_token", "topic_key", "typestore"]
+
+
+def subscription_topic(token: str, domain: int) -> str | None:
+    """The topic of an rmw_zenoh subscription's liveliness token in ``domain`` (None for any other token).
+
+    >>> subscription_topic("@ros2_lv/0/ab/3/9/MS/%/%/rviz/%mopp%map/visualization_msgs::msg::dds_::MarkerArray_/"
+    ...                    "RIHS01_x/::,10:,:,:,,", 0)
+    '/mopp/map'
+    >>> subscription_topic("@ros2_lv/0/ab/3/9/MP/%/%/talker/%chatter/std_msgs::msg::dds_::String_/h/q", 0) is None
+    True
+    """
+    fields = token.split("/")
+    if len(fields) < 10 or fields[0] != ADMIN_SPACE or fields[1] != str(int(domain)) or fields[5] != "MS":
+        return None
+    return fields[9].replace("%", "/")

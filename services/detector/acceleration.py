@@ -44,8 +44,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from services.detector.defaults import OPTIMISE_CHOICES
+
 Optimise = Literal["auto", "eager", "channels-first", "onednn", "onnxruntime", "bf16", "compile"]
-OPTIMISE_CHOICES: tuple[str, ...] = ("auto", "eager", "channels-first", "onednn", "onnxruntime", "bf16", "compile")
 # torch.compile's inductor keeps its generated kernels here, so only the first run on a machine pays the C++
 # build (minutes on 2 loaded cores); later runs load them (seconds). Set before inductor is imported.
 INDUCTOR_CACHE = Path(os.environ.get("MOPP_CACHE", Path.home() / ".cache" / "mopp")) / "inductor"

@@ -38,6 +38,7 @@ import torch
 
 from services.detector.acceleration import FORM_NAMES, FastPath, Optimise, resolve_optimise
 from services.detector.anchors import anchor_grid, decode_boxes  # noqa: F401 - anchor_grid: part of this API
+from services.detector.defaults import DEFAULT_CLASSES, DEFAULT_SIZE
 from services.detector.model import STRIDES
 from services.detector.probe import (
     PROBE_CACHE,
@@ -65,8 +66,6 @@ COCO_NAMES: tuple[str, ...] = (
 )
 COCO_IDS: dict[str, int] = {name: i for i, name in enumerate(COCO_NAMES)}
 COCO_VEHICLE_IDS: dict[str, int] = {"car": 2, "motorcycle": 3, "bus": 5, "truck": 7}
-DEFAULT_SIZE: tuple[int, int] = (256, 832)
-DEFAULT_CLASSES: tuple[str, ...] = ("car", "truck")
 NMS_IOU = 0.45
 PAD_VALUE = 114.0
 

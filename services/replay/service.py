@@ -31,8 +31,6 @@ import argparse
 import math
 import os
 
-from tqdm import tqdm
-
 from services.replay.pacing import verify_images
 from shared.camera_source import (
     FINISHERS,
@@ -49,20 +47,28 @@ from shared.camera_source import (
 from shared.kitti import DatasetError
 from shared.log import fields
 from shared.messages import EndOfSequence
+from shared.progress import progress_bar
 from shared.runtime import ServiceConfigError, ServiceContext, ServiceSpec, run_service
 from shared.sources.detect import add_source_arguments, source_from_args
 
 ENV = "MOPP_REPLAY_"  # MOPP_REPLAY_SOURCE, _KITTI, _SEQUENCE, _RATE, _START, _END: the dataset as configuration
 
 
+# --rate's range besides 0 (as fast as possible): 1e-300 was accepted and would have spaced two frames 1e299 s apart.
+MIN_RATE, MAX_RATE = 0.001, 1000.0
+
+
 def replay_rate(text: str) -> float:
-    """``--rate``: a finite number >= 0 (0 = as fast as possible)."""
+    """``--rate``: 0 (as fast as possible) or a number of times real time in [MIN_RATE, MAX_RATE]."""
     try:
         rate = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text[:40]!r}") from None
     if not math.isfinite(rate) or rate < 0:
         raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (0 = as fast as possible), got {text[:40]!r}")
+    if rate != 0 and not MIN_RATE <= rate <= MAX_RATE:
+        raise argparse.ArgumentTypeError(f"must be 0 (as fast as possible) or {MIN_RATE:g}..{MAX_RATE:g} times real "
+                                         f"time, got {text[:40]!r}")
     return rate
 
 
@@ -123,8 +129,8 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         await announce(ctx, source.calibration, source.sequence, source.camera_height)
         finishers = [name for name in FINISHERS if name in wanted]
         before = {name: await progress(ctx.bus, name, ctx.keys) for name in finishers}
-        with tqdm(total=len(source), desc=f"replay {source.sequence}", unit="frame",
-                  disable=args.no_progress) as bar:
+        with progress_bar(total=len(source), desc=f"replay {source.sequence}", unit="frame",
+                          enabled=not args.no_progress) as bar:
             sent, skipped = await publish_recorded(ctx, source, args.rate, bar)
         ctx.log.info("replay done", extra=fields(frames=sent, skipped=len(skipped)))
         end = EndOfSequence(source.sequence, sent, int(source.frame_indices[-1]))

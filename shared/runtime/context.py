@@ -125,7 +125,11 @@ class ServiceContext:
         async def pump() -> None:
             async for sample in inbox:
                 message = self.decode(item.cls, sample)
-                if message is not None:
+                disagreement = None if message is None or item.agrees is None else item.agrees(sample.key, message)
+                if disagreement is not None:
+                    self.stats.reject(sample.key, disagreement)
+                    self.log.warning("rejected message", extra=fields(key=sample.key, reason=disagreement))
+                elif message is not None:
                     await self._handle(sample.key, item.handler, message)
 
         self.spawn(pump(), f"listen {item.key}")

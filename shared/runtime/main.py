@@ -13,11 +13,11 @@ from typing import Any
 
 import zenoh
 
-from shared.bus import Bus, Request
+from shared.bus import Bus, Request, router_unreachable
 from shared.config import BusConfig, add_bus_arguments, bus_config_from_args
 from shared.keys import DEFAULT, KeySpace
 from shared.log import fields, setup_logging
-from shared.runtime.arguments import add_runtime_arguments, keyspace_of
+from shared.runtime.arguments import add_runtime_arguments, keyspace_of, state_dir_problem
 from shared.runtime.calls import call
 from shared.runtime.context import ServiceContext
 from shared.runtime.execute import execute
@@ -53,6 +53,9 @@ def run_service(name: str, build: Build, argv: list[str] | None = None,
     args = parser.parse_args(argv)
     log = setup_logging(name, args.log_level)
     try:
+        problem = state_dir_problem(args)  # a file there crash-looped the planner with FileExistsError
+        if problem:
+            raise ServiceConfigError(problem)
         args.prepared = check(args) if check else None
     except ServiceConfigError as exc:
         print(f"mopp {name}: {exc}", file=sys.stderr, flush=True)
@@ -115,8 +118,7 @@ async def _service_main(name: str, build: Build, args: argparse.Namespace, confi
     try:
         bus = await Bus.open(config)
     except zenoh.ZError as exc:
-        reason = str(exc).split(" at /", 1)[0]  # Zenoh appends its Rust source location
-        print(f"mopp {name}: cannot reach the router ({config.describe()}): {reason}", file=sys.stderr, flush=True)
+        print(f"mopp {name}: {router_unreachable(config, exc)}", file=sys.stderr, flush=True)
         return 1
     if one_per_bus:
         twin = await live_twin(bus, name, keys=keys)

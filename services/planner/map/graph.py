@@ -36,7 +36,7 @@ from services.planner.map.objectives import DISTANCE, EdgeFacts, Objective, edge
 from services.planner.map.place_layer import PlaceLayer
 from services.planner.search.costgraph import CostGraph
 from shared.georeference import Georeference
-from shared.messages import GnssFix, Sighting
+from shared.messages import MAX_CLASSES, GnssFix, Sighting
 
 DEFAULT_CLASSES = ("car", "truck")
 EDGE_KINDS = ("odometry", "loop", "proximity", "closest")
@@ -149,7 +149,8 @@ class MapGraph:
             return False
         self.counts[edge] = counts
         for name in counts.counts:
-            if name not in self.settings.classes and name != DISTANCE:
+            # Capped: each class is an objective of every search, and 16 messages once made 227 of them.
+            if name not in self.settings.classes and name != DISTANCE and len(self.settings.classes) < MAX_CLASSES:
                 self.settings.classes = (*self.settings.classes, name)
         return self._bump(True)
 
