@@ -1,10 +1,11 @@
-"""The replay service: a KITTI-layout stereo sequence published on the bus, paced like the camera.
+"""The replay service: a recorded camera source (KITTI folder, EuRoC, ROS 2 bag) published on the bus,
+paced like the camera (the source protocol itself: shared/camera_source.py).
 """
 
 from shared.lazy_exports import lazy_exports
 
 _EXPORTS = {
-    "schedule": "services.replay.pacing",
+    "verify_images": "services.replay.pacing",
     "main": "services.replay.service",
 }
 __all__ = sorted(_EXPORTS)

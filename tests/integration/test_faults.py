@@ -373,20 +373,24 @@ def test_kill_each_service_during_a_replay_and_lose_nothing(tmp_path):
     spans = sorted((e.first_frame, e.last_frame) for e in hurt["counts"])
     assert all(a_last < b_first for (_, a_last), (b_first, _) in zip(spans, spans[1:])), spans
     calm_counts = {(e.a, e.b): e for e in calm["counts"]}
-    compared = 0
+    compared = unseen_memory = 0
     for edge in kills["detector"]["closed"]:
         held = next(e for e in hurt["counts"] if (e.a, e.b) == edge)
         want = calm_counts[edge]
         if (held.first_frame, held.last_frame) != (want.first_frame, want.last_frame):
             continue  # the keyframes were shifted by a lost start-up frame (see above): not the same edge
-        frames = set(range(held.first_frame, held.last_frame + 1))
-        if frames & hurt["seen"]["detector"] != frames & calm["seen"]["detector"]:
-            continue  # one detector never got a frame of it (a start-up frame: its frame record says so)
+        # A count depends on the edge's frames and on the tracker's memory before them (a car first seen on an
+        # earlier edge is counted where it becomes countable), so both detectors must have processed every
+        # frame up to the edge's last; one that dropped an earlier frame (its frame record says so) is unseen.
+        memory = set(range(0, held.last_frame + 1))
+        if memory & hurt["seen"]["detector"] != memory & calm["seen"]["detector"]:
+            unseen_memory += 1
+            continue
         compared += 1
         assert (held.counts, held.frames_processed, held.frames_skipped) == \
             (want.counts, want.frames_processed, want.frames_skipped), edge
     lost_at_start = {0} - (calm["seen"]["detector"] & hurt["seen"]["detector"])
-    assert compared or before_kill != calm_prefix or lost_at_start, kills["detector"]["closed"]
+    assert compared or before_kill != calm_prefix or lost_at_start or unseen_memory, kills["detector"]["closed"]
     assert sum(e.frames_skipped for e in hurt["counts"]) > sum(e.frames_skipped for e in calm["counts"])
 
 
