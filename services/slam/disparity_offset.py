@@ -40,10 +40,11 @@ class DisparityOffsetConfig:
     enabled: bool = True
     min_translation_m: float = 0.5
     min_points: int = 60
-    min_spread: float = 3.0
+    min_spread: float = 2.0
     min_estimates: int = 3
     max_estimates: int = 30
     max_offset_px: float = 3.0
+    max_sigma_px: float = 0.5
     outlier_px: float = 2.0
     significance: float = 3.0
 
@@ -182,6 +183,8 @@ class DisparityOffset:
         """Keep a pair estimate (standard error ``sigma`` px) unless it failed or lies beyond
         ``max_offset_px``; True when kept."""
         if estimate is None or abs(estimate) > self.config.max_offset_px or not np.isfinite(sigma):
+            return False
+        if sigma > self.config.max_sigma_px:
             return False
         self.estimates.append(float(estimate))
         self.sigmas.append(float(sigma))

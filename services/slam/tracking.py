@@ -36,8 +36,10 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from services.slam.affine_klt import AffineKltConfig, track_affine_cells
 from services.slam.disparity_offset import DisparityOffset, DisparityOffsetConfig, estimate_disparity_offset
 from services.slam.keyframes import rotation_angle_deg
+from services.slam.pose_refine import PoseRefineConfig, refine_pose
 from services.slam.stereo import (
     FeatureConfig,
     OrbExtractor,
@@ -100,6 +102,9 @@ class TrackerConfig:
     klt_scale_step: float = 0.1
     klt_scaled_speed_m: float = 1.5
     klt_max_scale_steps: int = 6
+    klt_affine: AffineKltConfig | None = field(default_factory=AffineKltConfig)
+    klt_affine_when_scaled: bool = False
+    refine: PoseRefineConfig = field(default_factory=PoseRefineConfig)
     ransac_iterations: int = 100
     ransac_reprojection_px: float = 3.0
     ransac_confidence: float = 0.999
@@ -435,6 +440,10 @@ class Tracker:
         usable = self.camera.in_image(uv_pred) & (depth > 0)
         if usable.sum() < 6:
             return usable, np.zeros((0, 2)), None
+        if cfg.klt_affine is not None:  # far road texture shears too (affine_klt.py)
+            tracked, status = track_affine_cells(ref.image, left, ref.far_uv[usable], uv_pred[usable],
+                                                 self._klt_params(cfg.klt_levels), cfg.klt_affine)
+            return usable, tracked, status & self.camera.in_image(tracked)
         tracked, status, _ = cv2.calcOpticalFlowPyrLK(
             ref.image,
             left,
@@ -625,10 +634,15 @@ class Tracker:
         source_depth = ref.points_ref @ cam_from_ref_source[2, :3] + cam_from_ref_source[2, 3]
         with np.errstate(divide="ignore", invalid="ignore"):
             scale = np.where(usable & (source_depth > 0), source_depth / depth, 1.0)
-        tracked, status = track_scale_binned(
-            self._last_image, left, ref.uv_last, guess, scale, self._klt_params(levels),
-            cfg.klt_scale_step if scaled else 0.0, cfg.klt_max_scale_steps,
-        )
+        if cfg.klt_affine is not None and (not scaled or cfg.klt_affine_when_scaled):
+            tracked, status = track_affine_cells(
+                self._last_image, left, ref.uv_last, guess, self._klt_params(levels), cfg.klt_affine
+            )
+        else:
+            tracked, status = track_scale_binned(
+                self._last_image, left, ref.uv_last, guess, scale, self._klt_params(levels),
+                cfg.klt_scale_step if scaled else 0.0, cfg.klt_max_scale_steps,
+            )
         ok = status & self.camera.in_image(tracked)
         if ok.sum() < fewest:
             return _Candidate.failed(source, f"only {int(ok.sum())} points tracked (need {fewest})")
@@ -802,12 +816,29 @@ class Tracker:
         """Track the chosen candidate's inliers from now on and accept its pose."""
         ref = self._reference
         assert ref is not None and cand.pose is not None and cand.mask is not None
+        if self.config.refine.enabled:
+            cand = self._refined(left, cand)
         ref.points_ref = cand.points[cand.mask]
         ref.uv_last = np.ascontiguousarray(cand.pixels[cand.mask], dtype=np.float32)
         ref.index = cand.index[cand.mask]
         outcome = self._accept(left, cand.pose, cand.inliers, notes)
         outcome.source = cand.source
         return outcome
+
+    def _refined(self, left: np.ndarray, cand: _Candidate) -> _Candidate:
+        """``cand`` with its pose refined on its inliers plus the reference's far points tracked at that
+        pose, each weighted by its depth's uncertainty (services/slam/pose_refine.py); the tracked set is
+        unchanged."""
+        ref = self._reference
+        assert ref is not None and cand.mask is not None and cand.cam_from_ref is not None
+        points, pixels = cand.points[cand.mask], cand.pixels[cand.mask]
+        usable, tracked, ok = self._track_far(left, cand.pose)  # type: ignore[arg-type]
+        if ok is not None and ok.any():
+            points = np.concatenate([points, ref.far_points[usable][ok]])
+            pixels = np.concatenate([pixels, tracked[ok].astype(np.float64)])
+        cam_from_ref, _ = refine_pose(cand.cam_from_ref, points, pixels, self.camera.K,
+                                      self.camera.fx * self.camera.baseline, self.config.refine)
+        return dataclasses.replace(cand, pose=ref.pose @ np.linalg.inv(cam_from_ref), cam_from_ref=cam_from_ref)
 
     def tracked_observations(self) -> tuple[np.ndarray, np.ndarray]:
         """(feature indices in the reference keyframe, (K, 2) float32 pixels in the last good frame) of the
