@@ -7,6 +7,7 @@ alone). Skipped when the shared data is absent ($MOPP_SHARED or <repo root>/../s
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -71,6 +72,7 @@ def test_running_offset_weights_and_refuses() -> None:
     assert offset.add(1.0, 0.1)
     assert offset.value == 0.0  # not enough estimates yet
     assert not offset.add(5.0, 0.1)  # beyond max_offset_px: a failed fit
+    assert not offset.add(1.0, 0.6)  # beyond max_sigma_px: the pair barely shows the offset
     assert not offset.add(None)
     assert offset.add(1.2, 0.2)
     assert offset.value == pytest.approx((1.0 / 0.01 + 1.2 / 0.04) / (1 / 0.01 + 1 / 0.04))
@@ -99,8 +101,21 @@ def test_stereo_features_apply_the_offset() -> None:
     np.testing.assert_allclose(shifted.points_cam[:, 2], expected)
 
 
-def test_highway_clip_scale_and_drift() -> None:
-    """Front end alone (deterministic). Before the offset: scale 0.962, SE(3) ATE 0.623 m, drift 3.02 %."""
+def _step_rotation_errors_deg(poses: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(N - 1, 3) rotation error of each frame-to-frame step, as a rotation vector in degrees (camera
+    axes: pitch, yaw, roll)."""
+    errors = []
+    for i in range(1, len(poses)):
+        error = np.linalg.inv(np.linalg.inv(truth[i - 1]) @ truth[i]) @ (np.linalg.inv(poses[i - 1]) @ poses[i])
+        errors.append(np.degrees(cv2.Rodrigues(error[:3, :3])[0].ravel()))
+    return np.array(errors)
+
+
+def test_highway_clip_shape_scale_and_drift() -> None:
+    """Front end alone (deterministic). Before the affine KLT and the near + far refinement (commit
+    53a5ecd): Sim(3) ATE 0.228 m, yaw error per step 0.139 deg rms, scale 1.013, drift 2.14 %; after:
+    0.113 m, 0.059 deg, 0.967, 2.55 % (the scale now rests on the disparity offset alone: docs/slam.md,
+    "the highway clip"). Before the offset: scale 0.962, SE(3) ATE 0.623 m, drift 3.02 %."""
     seq = kitti01()
     system = SlamSystem(seq.calibration)
     for i in range(len(seq)):
@@ -110,7 +125,10 @@ def test_highway_clip_scale_and_drift() -> None:
     assert all(state is TrackingState.OK for state in run.states), run.warnings
     offset = system.tracker.disparity_offset
     assert 0.8 <= offset.value <= 2.0, offset.estimates
-    sim3 = absolute_trajectory_error(run.poses, seq.ground_truth, with_scale=True)
-    assert abs(sim3.scale - 1.0) <= 0.025, f"Sim(3) scale {sim3.scale:.3f}"
-    assert absolute_trajectory_error(run.poses, seq.ground_truth).rmse <= 0.4
-    assert endpoint_drift_percent(run.poses, seq.ground_truth) <= 2.6
+    truth = np.asarray(seq.ground_truth)
+    sim3 = absolute_trajectory_error(run.poses, truth, with_scale=True)
+    assert sim3.rmse <= 0.15, f"Sim(3) ATE {sim3.rmse:.3f} m"
+    yaw_rms = float(np.sqrt(np.mean(_step_rotation_errors_deg(run.poses, truth)[:, 1] ** 2)))
+    assert yaw_rms <= 0.09, f"yaw error per step {yaw_rms:.3f} deg rms"
+    assert abs(sim3.scale - 1.0) <= 0.04, f"Sim(3) scale {sim3.scale:.3f}"
+    assert endpoint_drift_percent(run.poses, truth) <= 3.0

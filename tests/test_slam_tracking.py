@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from services.slam.affine_klt import track_affine_cells
 from services.slam.evaluation import (
     absolute_trajectory_error,
     endpoint_drift_percent,
@@ -20,6 +21,7 @@ from services.slam.evaluation import (
     umeyama_alignment,
 )
 from services.slam.keyframes import KeyframePolicy, KeyframeStats, make_thumbnail
+from services.slam.pose_refine import PoseRefineConfig, refine_pose
 from services.slam.stereo import (
     FeatureConfig,
     OrbExtractor,
@@ -477,6 +479,68 @@ def test_scale_binned_klt_follows_patches_that_grew() -> None:
     assert plain < 0.6 * scaled, (plain, scaled)
     empty = track_scale_binned(source, target, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), params, 0.1, 6)
     assert empty[0].shape == (0, 2) and empty[1].shape == (0,)
+
+
+# ------------------------------------------------------------------------ road texture: shear and stretch
+def test_affine_klt_follows_sheared_road_patches() -> None:
+    """Road texture ahead of a car moving forward: each patch stretches vertically and shears sideways
+    (here 25 % and 0.2). Plain KLT, seeded at the true positions, slides off most points; with the warp
+    predicted from the guesses (one affine per cell) it lands on them."""
+    source = TEXTURE[100:100 + CAMERA.height, 200:200 + CAMERA.width].astype(np.uint8)
+    linear, centre = np.array([[1.05, 0.2], [0.0, 1.25]]), np.array([256.0, 88.0])
+    warp = np.column_stack([linear, centre - linear @ centre])
+    target = cv2.warpAffine(source, warp, (CAMERA.width, CAMERA.height), flags=cv2.INTER_LINEAR)
+    grid = np.stack(np.meshgrid(np.arange(190, 330, 12.0), np.arange(55, 125, 12.0)), axis=-1).reshape(-1, 2)
+    truth = grid @ linear.T + warp[:, 2]
+    params = dict(winSize=(21, 21), maxLevel=3, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
+    plain_out, plain_ok, _ = cv2.calcOpticalFlowPyrLK(
+        source, target, grid.astype(np.float32).reshape(-1, 1, 2), truth.astype(np.float32).reshape(-1, 1, 2),
+        **params)
+    plain_on = np.linalg.norm(plain_out.reshape(-1, 2) - truth, axis=1) < 0.5
+    plain = int((plain_ok.ravel().astype(bool) & plain_on).sum())
+    tracked, ok = track_affine_cells(source, target, grid, truth, params)
+    affine = int((ok & (np.linalg.norm(tracked - truth, axis=1) < 0.5)).sum())
+    assert affine >= 0.9 * len(grid), (plain, affine, len(grid))
+    assert plain < 0.6 * affine, (plain, affine)
+    empty = track_affine_cells(source, target, np.zeros((0, 2)), np.zeros((0, 2)), params)
+    assert empty[0].shape == (0, 2) and empty[1].shape == (0,)
+
+
+def test_far_points_pin_the_rotation_despite_their_depth_errors() -> None:
+    """Near points only on the road (low in the image, one plane, 1 px noise) plus far points whose stereo
+    depths err by up to 20 %: weighted by their depth uncertainty, the far points cut the rotation error
+    several times over the road alone, and cost less translation than when their depths are taken as
+    exact."""
+    rng = np.random.default_rng(5)
+    K = np.array([[718.0, 0.0, 607.0], [0.0, 718.0, 185.0], [0.0, 0.0, 1.0]])
+    fb = 718.0 * 0.54
+    road_z = rng.uniform(8.0, 20.0, 150)
+    road = np.column_stack([rng.uniform(-4.0, 1.0, 150), np.full(150, 1.65), road_z])
+    far_z = rng.uniform(25.0, 60.0, 150)
+    far = np.column_stack([rng.uniform(-0.6, 0.6, 150) * far_z, rng.uniform(-0.25, 0.05, 150) * far_z, far_z])
+    truth = np.eye(4)
+    truth[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(0.5), 0.0]))[0]
+    truth[:3, 3] = [0.02, 0.0, -1.0]
+    points = np.vstack([road, far])
+    cam = points @ truth[:3, :3].T + truth[:3, 3]
+    seen = cam[:, :2] / cam[:, 2:] * [718.0, 718.0] + [607.0, 185.0] + rng.normal(0.0, 1.0, (300, 2))
+    noisy = points.copy()
+    noisy[150:] *= rng.uniform(0.8, 1.2, 150)[:, None]  # far depths 20 % off at most
+    noisy[:150] *= rng.normal(1.0, 0.01, 150)[:, None]
+
+    def errors(config: PoseRefineConfig, count: int = 300) -> tuple[float, float]:
+        """(rotation error deg, translation error cm) of the refined pose on the first ``count`` points."""
+        pose, _ = refine_pose(np.eye(4), noisy[:count], seen[:count], K, fb, config)
+        rotation = float(np.degrees(np.linalg.norm(cv2.Rodrigues(pose[:3, :3] @ truth[:3, :3].T)[0])))
+        return rotation, 100.0 * float(np.linalg.norm(pose[:3, 3] - truth[:3, 3]))
+
+    weighted = errors(PoseRefineConfig())
+    road_only = errors(PoseRefineConfig(), count=150)
+    exact = errors(PoseRefineConfig(disparity_sigma_px=1e-4, outlier=1e9, huber=1e9))
+    # seed 5: 0.011 deg / 1.1 cm; road only 0.071 deg / 0.8 cm; far depths taken as exact 0.013 deg / 1.6 cm
+    assert weighted[0] < 0.3 * road_only[0], (weighted, road_only)
+    assert weighted[1] < 0.75 * exact[1], (weighted, exact)
 
 
 @pytest.mark.parametrize("step", [2.0, 3.0])
