@@ -86,6 +86,10 @@ class PlannerClient:
         self.keys = keys or KeySpace()
         self.timeout_s = timeout_s
         self.plan_timeout_s = plan_timeout_s
+        # Standing plans already said to wait (the keyframes they wait for) or refused (the planner's words):
+        # each is logged once, not at every map change.
+        self._waiting: dict[str, tuple[int, ...]] = {}
+        self._refused: dict[str, str] = {}
 
     # --- the map -----------------------------------------------------------------------------
 
@@ -142,8 +146,9 @@ class PlannerClient:
         if graph is None:
             return version
         await _call(on_graph, graph)
+        known = {node["id"] for node in graph.nodes}
         for request in standing:
-            await self._standing_plan(request, on_plan)
+            await self._standing_plan(request, on_plan, known)
         return graph.version
 
     async def watch(self, stop: asyncio.Event, *, on_graph: Handler | None = None,
@@ -171,12 +176,27 @@ class PlannerClient:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), poll_s)
 
-    async def _standing_plan(self, request: Mapping[str, object], on_plan: Handler | None) -> None:
+    async def _standing_plan(self, request: Mapping[str, object], on_plan: Handler | None,
+                             known: set[int] | None = None) -> None:
+        """Ask one standing plan. While a keyframe it names is not on the map yet (a bridge started before the
+        drive), it is not asked at all: no refusal, nothing on the planner's error counter, and one log line."""
+        name = _describe(request)
+        missing = missing_keyframes(request, known)
+        if missing:
+            if self._waiting.get(name) != missing:
+                log.info("standing plan %s: waiting for keyframe %s (asked once it is on the map)", name,
+                         ", ".join(str(n) for n in missing))
+                self._waiting[name] = missing
+            return
+        self._waiting.pop(name, None)
         try:
             plan = await self.plan(request)
         except (PlanError, ValueError) as exc:
-            log.warning("standing plan %s refused: %s", _describe(request), exc)
+            if self._refused.get(name) != str(exc):
+                log.warning("standing plan %s refused: %s", name, exc)
+                self._refused[name] = str(exc)
             return
+        self._refused.pop(name, None)
         await _call(on_plan, plan, request)
 
     # --- services ----------------------------------------------------------------------------
@@ -222,6 +242,20 @@ def _json(reply: BusReply, what: str) -> object:
         return orjson.loads(reply.payload)
     except orjson.JSONDecodeError:  # also not UTF-8, or nested past the parser's limit
         raise ReplyError(f"{what} from {str(reply.key or 'the bus')[:120]} is not JSON") from None
+
+
+def missing_keyframes(request: Mapping[str, object], known: set[int] | None) -> tuple[int, ...]:
+    """The keyframe ids ``request`` names as ``start``/``goal`` that are not in ``known`` (None: not checked).
+
+    >>> missing_keyframes({"start": "3", "goal": "17"}, {1, 2, 3})
+    (17,)
+    >>> missing_keyframes({"start_xy": "1,2", "goal": "x"}, set())
+    ()
+    """
+    if known is None:
+        return ()
+    ids = [str(request.get(role, "")).strip() for role in ("start", "goal")]
+    return tuple(int(i) for i in ids if i.isascii() and i.isdigit() and len(i) < 19 and int(i) not in known)
 
 
 def _describe(request: Mapping[str, object]) -> str:

@@ -41,6 +41,7 @@ from collections.abc import Callable
 
 import cv2
 import numpy as np
+import orjson
 
 from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args, parse_standing
 from mopp.frames import pose_to_map, to_map
@@ -49,7 +50,7 @@ from shared.config import add_bus_arguments, bus_config_from_args
 from shared.keys import KeySpace
 from shared.log import setup_logging
 from shared.messages import KeyframeEvent, MessageError, PosesEvent, StereoFrame, decode
-from shared.plan import PLAN_PARAMETERS, GraphReply, PlanReply, plan_parameters
+from shared.plan import PLAN_PARAMETERS, GraphReply, PlanAnnouncement, PlanReply, ReplyError, plan_parameters
 from shared.runtime import open_tool_bus, run_async, stop_on_signals
 
 try:
@@ -288,19 +289,23 @@ class FoxgloveBridge:
     # --- plans --------------------------------------------------------------------------------
 
     async def plan(self, params: dict[str, str]) -> dict:
-        """Ask the planner, log the answer on /plan/paths and /plan/result; ValueError with its message."""
+        """Ask the planner; ValueError with its message. The answer reaches /plan/paths and /plan/result as the
+        planner's announcement (:meth:`on_announced`), like every plan anyone asks."""
         try:
             reply = await self.client.plan(params)
         except PlanError as exc:
             raise ValueError(exc.refused if exc.refused is not None else str(exc)) from None
-        if self.graph is None:
-            await self.refresh_graph()
-        plan = reply.as_sent()
-        self.on_plan(plan)
-        return plan
+        return reply.as_sent()
 
     def on_standing_plan(self, reply: PlanReply, _request: object) -> None:
-        self.on_plan(reply.as_sent())
+        """Nothing: the answer comes back as the planner's announcement (it would be drawn twice)."""
+
+    async def on_announced(self, announcement: PlanAnnouncement) -> None:
+        """A plan the planner answered, whoever asked: drawn on /plan/paths, sent on /plan/result."""
+        plan = announcement.reply.to_json()
+        if self.graph is None or (announcement.reply.graph_version or 0) > (self.version or 0):
+            await self.refresh_graph()  # the paths are drawn on the map they were planned on
+        self.on_plan(plan)
 
     def service_handler(self, loop: asyncio.AbstractEventLoop) -> Callable:
         """The ``/mopp/plan`` service handler; foxglove calls it on its own thread."""
@@ -323,16 +328,22 @@ class FoxgloveBridge:
         inbox = self.bus.subscribe(key, maxsize=maxsize)
         async for sample in inbox:
             try:
-                message = decode(cls, sample.payload)
-            except MessageError as exc:
+                if cls is PlanAnnouncement:
+                    message = PlanAnnouncement.from_json(orjson.loads(sample.payload))
+                else:
+                    message = decode(cls, sample.payload)
+            except (MessageError, ReplyError, orjson.JSONDecodeError) as exc:
                 self.rejected += 1
                 log.warning("rejected message on %s: %s", sample.key, exc)
                 continue
-            handler(message)
+            result = handler(message)
+            if asyncio.iscoroutine(result):
+                await result
 
     async def run(self, stop: asyncio.Event) -> None:
         keys = self.keys
-        tasks = [asyncio.ensure_future(self._pump(keys.camera_stereo, StereoFrame, self.on_frame, maxsize=4)),
+        tasks = [asyncio.ensure_future(self._pump(keys.planner_plans, PlanAnnouncement, self.on_announced, maxsize=0)),
+                 asyncio.ensure_future(self._pump(keys.camera_stereo, StereoFrame, self.on_frame, maxsize=4)),
                  asyncio.ensure_future(self._pump(keys.slam_keyframe, KeyframeEvent, self.on_keyframe, maxsize=0)),
                  asyncio.ensure_future(self._pump(keys.slam_poses, PosesEvent, lambda _m: None, maxsize=1)),
                  asyncio.ensure_future(self.client.watch(stop, on_graph=self.on_graph, standing=self.standing_plans,
@@ -433,8 +444,6 @@ async def _serve(args: argparse.Namespace, standing: list[dict[str, object]]) ->
     context = foxglove.Context()
     bridge = FoxgloveBridge(bus, context, image_every=args.image_every, jpeg_quality=args.jpeg_quality,
                             poll_s=args.poll, standing_plans=standing, keyspace=keyspace_from_args(args))
-    if ros2 is not None:
-        bridge.plan_hooks.append(ros2.publish_plan)
     from mopp.foxglove_gateway import SUBPROTOCOLS, start_gateway  # aiohttp: only for the live server
 
     writer = foxglove.open_mcap(args.record, allow_overwrite=True, context=context) if args.record else None

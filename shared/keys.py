@@ -140,6 +140,12 @@ class KeySpace:
     def graph(self) -> str:
         return self._key("graph")
 
+    @property
+    def planner_plans(self) -> str:
+        """Every plan the planner answered, whoever asked (shared/plan.py ``PlanAnnouncement``): the bridges
+        forward them, so a plan asked with ``mopp plan`` or ``z_get`` reaches ROS 2 and Foxglove too."""
+        return self._key("planner/plans")
+
     # every service
     @property
     def alive_pattern(self) -> str:
@@ -178,6 +184,7 @@ DETECTOR_COUNTS = DEFAULT.detector_counts
 
 PLAN = DEFAULT.plan
 GRAPH = DEFAULT.graph
+PLANNER_PLANS = DEFAULT.planner_plans
 
 ALIVE_PATTERN = DEFAULT.alive_pattern
 STATS_PATTERN = DEFAULT.stats_pattern

@@ -270,6 +270,44 @@ class PlanReply:
         }
 
 
+@dataclass
+class PlanAnnouncement:
+    """What the planner publishes on ``<namespace>/planner/plans`` (``KeySpace.planner_plans``) for every plan it
+    answered, whoever asked: the request's parameters as given and the reply sent. The ROS 2 and Foxglove bridges
+    forward these, so a plan asked with ``mopp plan``, ``z_get``, the web page or Foxglove reaches every view.
+
+    >>> a = PlanAnnouncement({"start": "1", "goal": "4"}, PlanReply(1, 4, ["distance"], "keyframes",
+    ...                      [PlanPath([1, 4], [5.0])]))
+    >>> b = PlanAnnouncement.from_json(json.loads(json.dumps(a.to_json())))
+    >>> b.request, b.reply.paths[0].nodes
+    ({'start': '1', 'goal': '4'}, [1, 4])
+    >>> PlanAnnouncement.from_json({"plan": {}})
+    Traceback (most recent call last):
+    ...
+    shared.plan.ReplyError: plan announcement: missing 'request'
+    """
+
+    request: dict[str, str]
+    reply: PlanReply
+
+    @classmethod
+    def from_json(cls, body: object) -> PlanAnnouncement:
+        what = "plan announcement"
+        item = _mapping(body, what)
+        if "request" not in item:
+            raise ReplyError(f"{what}: missing 'request'")
+        request = _mapping(item["request"], f"{what} request")
+        return cls({str(k): str(v) for k, v in request.items()}, PlanReply.from_json(item.get("plan")))
+
+    @staticmethod
+    def json_of(request: Mapping[str, str], reply: Mapping[str, Any]) -> dict[str, Any]:
+        """The wire form from a request's parameters and the reply as sent (what the planner publishes)."""
+        return {"request": dict(request), "plan": dict(reply)}
+
+    def to_json(self) -> dict[str, Any]:
+        return self.json_of(self.request, self.reply.to_json())
+
+
 # --- mopp/graph ----------------------------------------------------------------------------------
 
 
@@ -390,6 +428,7 @@ class StatsReply:
 
 
 __all__ = [
-    "GRAPH_SINCE", "LAYERS", "PLAN_PARAMETERS", "GraphReply", "PlanPath", "PlanReply", "ReplyError", "StatsReply",
-    "escape", "graph_selector", "graph_since", "plan_parameters", "plan_selector", "selector",
+    "GRAPH_SINCE", "LAYERS", "PLAN_PARAMETERS", "GraphReply", "PlanAnnouncement", "PlanPath", "PlanReply",
+    "ReplyError", "StatsReply", "escape", "graph_selector", "graph_since", "plan_parameters", "plan_selector",
+    "selector",
 ]

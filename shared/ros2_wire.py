@@ -24,6 +24,9 @@ ADMIN_SPACE = "@ros2_lv"
 # Reliable, volatile, keep-last 10: written as rmw_zenoh writes the QoS of a default publisher/subscription
 # (every field equal to the default is left empty).
 DEFAULT_QOS = "::,10:,:,:,,"
+# Reliable, transient-local (durability 1), keep-last 1: a latched topic such as /tf_static
+# (``<reliability>:<durability>:<history>,<depth>:<deadline>:<lifespan>:<liveliness>``).
+TRANSIENT_LOCAL_QOS = ":1:,1:,:,:,,"
 NODE, PUBLISHER, SUBSCRIPTION = "NN", "MP", "MS"
 GID_BYTES = 16
 ATTACHMENT_BYTES = 33  # int64 + int64 + (1-byte length + 16-byte gid)
@@ -111,7 +114,7 @@ def gid_of(token: str) -> bytes:
     return hashlib.blake2b(token.encode(), digest_size=GID_BYTES).digest()
 
 
-__all__ = ["ADMIN_SPACE", "DEFAULT_QOS", "attachment", "dds_type_name", "entity_token", "gid_of", "mangle",
+__all__ = ["ADMIN_SPACE", "DEFAULT_QOS", "TRANSIENT_LOCAL_QOS", "attachment", "dds_type_name", "entity_token", "gid_of", "mangle",
            "node_token", "parse_attachment", "publisher_token", "subscription_token", "topic_key", "typestore"]
 
 

@@ -277,7 +277,8 @@ async def serve_web(config: BusConfig, host: str, port: int, stop: asyncio.Event
 
 
 def attach_ros2(view: LiveView, bus: Bus, args: argparse.Namespace | None):
-    """With ``--ros2``: a ROS 2 bridge on the same bus that publishes every plan the page answers."""
+    """With ``--ros2``: a ROS 2 bridge on the same bus. It publishes every plan the planner announces
+    (``mopp/planner/plans``), those the page answers among them, so no hook is needed here."""
     from mopp.ros2 import bridge_from_args
 
     try:
@@ -285,8 +286,6 @@ def attach_ros2(view: LiveView, bus: Bus, args: argparse.Namespace | None):
     except ValueError as exc:
         bus.close()
         raise WebError(str(exc)) from None
-    if bridge is not None:
-        view.plan_hooks.append(bridge.publish_plan)
     return bridge
 
 

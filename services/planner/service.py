@@ -4,7 +4,8 @@ Wiring only: the state is services/planner/map/state.py, the map map/graph.py, r
 the search search/pareto.py. Subscribes to keyframes, loops, optimised poses, edge counts and the source's GNSS
 fixes (the map's georeference, services/planner/map/gnss.py); catches up from
 ``mopp/slam/graph`` and ``mopp/detector/counts`` at start and when SLAM, the detector or the router
-return. Answers ``mopp/plan`` (JSON Pareto set, ``reply_err`` for bad requests) and ``mopp/graph`` (``?since=V``:
+return. Answers ``mopp/plan`` (JSON Pareto set, ``reply_err`` for bad requests; every answered plan is also published
+on ``mopp/planner/plans``, shared/plan.py ``PlanAnnouncement``) and ``mopp/graph`` (``?since=V``:
 just the version while the map is still at V; shared/plan.py).
 """
 
@@ -14,6 +15,8 @@ import argparse
 import asyncio
 import functools
 import time
+
+import orjson
 
 from services.planner.map.graph import GraphSettings
 from services.planner.map.state import PlannerState
@@ -29,6 +32,7 @@ from shared.bus import Request
 from shared.keys import edge_of_detector_key
 from shared.log import fields
 from shared.messages import CountsSnapshot, EdgeCounts, GnssFix, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
+from shared.plan import PlanAnnouncement
 from shared.runtime import CatchUp, Listen, ServiceContext, ServiceSpec, add_state_argument, open_store, run_service
 
 
@@ -74,7 +78,12 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         inputs = search_inputs(state.graph, plan_request)  # the layer's compiled graph, immutable
         # The search runs off the loop so that the planner keeps taking messages meanwhile.
         result = await loop.run_in_executor(None, functools.partial(search, inputs, plan_request, kernels=kernels))
-        request.reply_json(plan_reply(state.graph, plan_request, result, time.perf_counter() - started))
+        reply = plan_reply(state.graph, plan_request, result, time.perf_counter() - started)
+        request.reply_json(reply)
+        # Announced after the reply, whoever asked: the ROS 2 and Foxglove bridges forward every plan.
+        ctx.bus.put(keys.planner_plans, orjson.dumps(PlanAnnouncement.json_of(dict(request.parameters), reply),
+                                                       option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS))
+        ctx.stats.count("plans_announced")
 
     def answer_graph(request: Request) -> None:
         try:

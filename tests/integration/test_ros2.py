@@ -16,8 +16,9 @@ pytest.importorskip("rosbags", reason="rosbags is the optional extra '.[ros2]'")
 pytestmark = pytest.mark.integration
 
 
-def test_bridge_publishes_paths_and_map_in_the_rmw_zenoh_layout(map_stack) -> None:
-    from mopp.ros2 import MARKERS_TYPE, PATH_TYPE, Messages
+def test_bridge_publishes_paths_map_and_tf_in_the_rmw_zenoh_layout(map_stack) -> None:
+    """Started after the drive with --sim-time: paths, map, TF and /clock, all stamped with the data's time."""
+    from mopp.ros2 import CLOCK_TYPE, MARKERS_TYPE, PATH_TYPE, TF_TYPE, Messages
 
     store = Messages().store
     conf = zenoh.Config()
@@ -30,7 +31,7 @@ def test_bridge_publishes_paths_and_map_in_the_rmw_zenoh_layout(map_stack) -> No
         session.declare_subscriber("7/**", lambda s: samples.append(
             (str(s.key_expr), s.payload.to_bytes(), s.attachment.to_bytes() if s.attachment else None)))
         process = subprocess.Popen([sys.executable, "-m", "mopp.cli", "ros2", "--domain", "7", "--prefix",
-                                    "robot1/mopp", "--plan", "16:28", "--map-every", "0.5", "--poll", "0.3",
+                                    "robot1/mopp", "--plan", "16:28", "--map-every", "0.5", "--poll", "0.3", "--sim-time",
                                     "--connect", map_stack.endpoint], stdout=subprocess.PIPE,
                                    stderr=subprocess.STDOUT, text=True)
         try:
@@ -49,27 +50,60 @@ def test_bridge_publishes_paths_and_map_in_the_rmw_zenoh_layout(map_stack) -> No
     expected_paths = {f"7/robot1/mopp/plan/path{i}/nav_msgs::msg::dds_::Path_/{path_hash}": p
                       for i, p in enumerate(plan["paths"][:8])}
     map_key = f"7/robot1/mopp/map/visualization_msgs::msg::dds_::MarkerArray_/{map_hash}"
-    assert {k for k, _, _ in samples} == set(expected_paths) | {map_key}
+    tf_hash, clock_hash = store.hash_rihs01(TF_TYPE), store.hash_rihs01(CLOCK_TYPE)
+    tf_key, static_key = (f"7/{t}/tf2_msgs::msg::dds_::TFMessage_/{tf_hash}" for t in ("tf", "tf_static"))
+    clock_key = f"7/clock/rosgraph_msgs::msg::dds_::Clock_/{clock_hash}"
+    assert {k for k, _, _ in samples} == set(expected_paths) | {map_key, tf_key, static_key, clock_key}
 
     graph = map_stack.get("mopp/graph")[0].json()
+    # The data's time: keyframe timestamps (0.1 s per frame of the test map), not the wall clock.
+    node_ns = {n["id"]: round(n["timestamp"] * 1e9) for n in graph["nodes"]}
+    last = graph["nodes"][-1]
+
+    def ns(stamp) -> int:
+        return stamp.sec * 1_000_000_000 + stamp.nanosec
+
     sequences: dict[str, list[int]] = {}
+    transforms: dict[str, list] = {}
     for key, payload, attachment in samples:
         assert attachment is not None and len(attachment) == 33
-        sequence, stamp_ns, gid_length = struct.unpack_from("<qqB", attachment)
-        assert gid_length == 16 and abs(stamp_ns - time.time_ns()) < 120e9
+        sequence, source_ns, gid_length = struct.unpack_from("<qqB", attachment)
+        assert gid_length == 16 and abs(source_ns - time.time_ns()) < 120e9  # rmw's source time: when sent
         sequences.setdefault(key, []).append(sequence)
         if key == map_key:
             markers = store.deserialize_cdr(payload, MARKERS_TYPE).markers
             assert sum(len(m.points) // 2 for m in markers if m.ns.startswith("edges/")) == len(graph["edges"])
+            assert {ns(m.header.stamp) for m in markers} == {max(node_ns.values())}
+        elif key in (tf_key, static_key):
+            transforms.setdefault(key, []).extend(store.deserialize_cdr(payload, TF_TYPE).transforms)
+        elif key == clock_key:
+            assert ns(store.deserialize_cdr(payload, CLOCK_TYPE).clock) == max(node_ns.values())
         else:
             path = store.deserialize_cdr(payload, PATH_TYPE)
-            assert len(path.poses) == len(expected_paths[key]["nodes"])
+            nodes = expected_paths[key]["nodes"]
+            assert len(path.poses) == len(nodes)
+            assert [ns(p.header.stamp) for p in path.poses] == [node_ns[n] for n in nodes]
     assert all(s == list(range(1, len(s) + 1)) for s in sequences.values()), sequences
+    # TF: map -> odom -> base_link -> camera; odom -> base_link at the map's last keyframe (the bridge came
+    # after the drive), at its time. The test map has no calibration: the camera sits at base_link, turned to
+    # its optical axes (x right, y down, z forward).
+    static = {(t.header.frame_id, t.child_frame_id): t for t in transforms[static_key]}
+    assert set(static) == {("map", "odom"), ("base_link", "camera")}
+    optical = static[("base_link", "camera")].transform.rotation
+    assert [round(v, 6) for v in (optical.x, optical.y, optical.z, optical.w)] == [0.5, -0.5, 0.5, -0.5]
+    moving = transforms[tf_key][-1]
+    assert (moving.header.frame_id, moving.child_frame_id) == ("odom", "base_link")
+    assert ns(moving.header.stamp) == node_ns[last["id"]]
+    x, y, z = last["position"]
+    assert [round(v, 6) for v in (moving.transform.translation.x, moving.transform.translation.y,
+                                  moving.transform.translation.z)] == [round(v, 6) for v in (z, -x, -y)]
 
     node_tokens = [t for t in tokens if "/NN/" in t]
     publishers = [t for t in tokens if "/MP/" in t]
     assert len(node_tokens) == 1 and node_tokens[0].endswith("/NN/%/%/mopp_bridge")
-    assert len(publishers) == 1 + len(expected_paths)  # the map and the path topics the plan fills (of 8)
+    # the map, /tf, /tf_static, /clock and the path topics the plan fills (of 8)
+    assert len(publishers) == 4 + len(expected_paths)
+    assert next(t for t in publishers if "%tf_static/" in t).endswith("/:1:,1:,:,:,,")  # transient-local
     assert f"/%robot1%mopp%map/visualization_msgs::msg::dds_::MarkerArray_/{map_hash}/::,10:,:,:,," in \
         next(t for t in publishers if "MarkerArray" in t)
     zid = node_tokens[0].split("/")[2]
