@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import struct
 import subprocess
 import sys
@@ -111,8 +112,8 @@ def test_bridge_publishes_paths_map_and_tf_in_the_rmw_zenoh_layout(map_stack) ->
 
 
 def test_every_plan_the_web_page_answers_reaches_ros2(map_stack) -> None:
-    """``mopp web --ros2``: the plans users ask on the page are published as nav_msgs/Path."""
-    import json
+    """``mopp web --ros2``: the plans users ask on the page, and those any other client asks (a bare Zenoh
+    query, as ``z_get`` or ``mopp plan`` sends it), are published as nav_msgs/Path: the planner announces each."""
     import urllib.request
 
     from mopp.ros2 import PATH_TYPE, Messages
@@ -201,3 +202,58 @@ def test_a_ros2_subscriber_that_comes_later_gets_the_map_and_the_paths_at_once(m
     # only the path topics the plan fills stay advertised (of the 40 declared at start), and the map's
     path_tokens = sorted(int(t.split("/")[9].rsplit("path", 1)[1]) for t in advertised if "%plan%path" in t)
     assert path_tokens == list(range(paths)) and sum("MarkerArray" in t for t in advertised) == 1
+
+
+def test_a_standing_plan_waits_quietly_for_a_goal_that_does_not_exist_yet(map_stack) -> None:
+    """``--plan 16:N`` before keyframe N exists: one log line, no refusal on the planner's error counter at the
+    map changes meanwhile, and the paths as soon as N arrives. Last in this module: it extends the shared map."""
+    from mopp.ros2 import PATH_TYPE, Messages
+    from shared import keys
+    from shared.messages import KeyframeEvent
+
+    store = Messages().store
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{map_stack.endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    last = map_stack.events[-1]
+    goal = last.id + 3
+
+    def planner_errors(session) -> int:
+        reply = session.get(keys.stats("planner"), timeout=5).recv().ok
+        return json.loads(reply.payload.to_bytes())["counters"].get("plan_errors", 0)
+
+    paths: list[bytes] = []
+    with zenoh.open(conf) as session:
+        errors_before = planner_errors(session)
+        session.declare_subscriber("11/mopp/plan/**", lambda s: paths.append(s.payload.to_bytes()))
+        process = subprocess.Popen([sys.executable, "-m", "mopp.cli", "ros2", "--domain", "11", "--plan",
+                                    f"16:{goal}", "--poll", "0.2", "--connect", map_stack.endpoint],
+                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            wait_for_line(process, "ROS 2 node /mopp_bridge (domain 11)")
+            version = map_stack.get("mopp/graph")[0].json()["version"]
+            for step in range(1, 4):  # three map changes; the goal is the last keyframe of them
+                pose = list(last.pose)
+                pose[11] += 3.0 * step  # on along the world's z
+                event = KeyframeEvent(id=last.id + step, frame_index=last.frame_index + 5 * step,
+                                      timestamp=last.timestamp + 0.5 * step, pose=pose, prev_id=last.id + step - 1,
+                                      prev_frame_index=last.frame_index + 5 * (step - 1), distance=3.0, sequence="00")
+                session.put(keys.SLAM_KEYFRAME, event.encode())
+                deadline = time.monotonic() + 10
+                while time.monotonic() < deadline and map_stack.get("mopp/graph")[0].json()["version"] == version:
+                    time.sleep(0.1)
+                version = map_stack.get("mopp/graph")[0].json()["version"]
+                time.sleep(0.5)  # two polls of the bridge at this version
+                assert step == 3 or not paths, (step, len(paths))
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and not paths:
+                time.sleep(0.1)
+            errors_after = planner_errors(session)
+        finally:
+            process.terminate()
+            output = process.communicate(timeout=10)[0]
+    assert output.count(f"waiting for keyframe {goal}") == 1, output
+    assert "refused" not in output, output
+    assert errors_after == errors_before
+    assert paths and store.deserialize_cdr(paths[0], PATH_TYPE).poses, output
