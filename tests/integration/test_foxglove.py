@@ -13,24 +13,15 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import free_port
+from tests.integration.conftest import FRAMES
 from tests.integration.webstack import open_bus, plan_of, wait_for_line
 
 pytest.importorskip("foxglove", reason="foxglove-sdk is an optional extra: pip install -e '.[foxglove]'")
 mcap_reader = pytest.importorskip("mcap.reader", reason="the mcap reader is in the test extra")
 pytestmark = pytest.mark.integration
-FRAMES = 40
 SCHEMAS = {"/camera/left": "foxglove.CompressedImage", "/slam/pose": "foxglove.PoseInFrame",
            "/tf": "foxglove.FrameTransform", "/slam/keyframes": "foxglove.PosesInFrame",
            "/map/scene": "foxglove.SceneUpdate", "/plan/paths": "foxglove.SceneUpdate", "/plan/result": "mopp.Plan"}
-
-
-@pytest.fixture(scope="module")
-def frames_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("synth")
-    done = subprocess.run([sys.executable, "-m", "mopp.cli", "synth", "--out", str(root), "--route", "short",
-                           "--frames", str(FRAMES), "--quiet", "--workers", "1"], capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
-    return root
 
 
 def protobuf_class(schema):

@@ -32,8 +32,8 @@ def test_bridge_publishes_paths_map_and_tf_in_the_rmw_zenoh_layout(map_stack) ->
         session.declare_subscriber("7/**", lambda s: samples.append(
             (str(s.key_expr), s.payload.to_bytes(), s.attachment.to_bytes() if s.attachment else None)))
         process = subprocess.Popen([sys.executable, "-m", "mopp.cli", "ros2", "--domain", "7", "--prefix",
-                                    "robot1/mopp", "--plan", "16:28", "--map-every", "0.5", "--poll", "0.3", "--sim-time",
-                                    "--connect", map_stack.endpoint], stdout=subprocess.PIPE,
+                                    "robot1/mopp", "--plan", "16:28", "--map-every", "0.5", "--poll", "0.3",
+                                    "--sim-time", "--connect", map_stack.endpoint], stdout=subprocess.PIPE,
                                    stderr=subprocess.STDOUT, text=True)
         try:
             wait_for_line(process, "ROS 2 node /mopp_bridge (domain 7)")
@@ -202,6 +202,95 @@ def test_a_ros2_subscriber_that_comes_later_gets_the_map_and_the_paths_at_once(m
     # only the path topics the plan fills stay advertised (of the 40 declared at start), and the map's
     path_tokens = sorted(int(t.split("/")[9].rsplit("path", 1)[1]) for t in advertised if "%plan%path" in t)
     assert path_tokens == list(range(paths)) and sum("MarkerArray" in t for t in advertised) == 1
+
+
+def test_record_ros2_writes_a_rosbag2_that_the_rosbags_reader_reads_back(map_stack, frames_root, tmp_path) -> None:
+    """``mopp record --ros2 DIR`` through a replay: metadata.yaml and MCAP storage, every topic with its ROS 2
+    type, counts that agree three ways (metadata, messages read, the command's summary), fields decoded, and
+    every stamp the data's time (the frame's or keyframe's), which is also each message's log time."""
+    from rosbags.rosbag2 import Reader
+
+    from mopp.ros2 import Messages
+    from shared import keys
+
+    store = Messages().store
+    bag = tmp_path / "bag"
+    recorder = subprocess.Popen([sys.executable, "-m", "mopp.cli", "record", "--ros2", str(bag), "--until-end",
+                                 "--settle", "1", "--plan", "16:28", "--connect", map_stack.endpoint],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{map_stack.endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    try:
+        wait_for_line(recorder, "recording into")
+        time.sleep(0.5)  # its subscriptions reach the router
+        with zenoh.open(conf) as session:
+            for event in map_stack.events:  # SLAM's keyframes, live (the planner has them: no map change)
+                session.put(keys.SLAM_KEYFRAME, event.encode())
+        replay = subprocess.run([sys.executable, "-m", "mopp.cli", "replay", "--kitti", str(frames_root),
+                                 "--sequence", "00", "--rate", "0", "--wait-for", "", "--no-progress",
+                                 "--connect", map_stack.endpoint], capture_output=True, text=True, timeout=120)
+        assert replay.returncode == 0, replay.stderr
+        assert recorder.wait(30) == 0
+        output = recorder.stdout.read()
+    finally:
+        if recorder.poll() is None:
+            recorder.kill()
+        recorder.stdout.close()
+    summary = output.split(f"recorded the rosbag2 {bag}: ", 1)[1].splitlines()[0]
+    printed = {topic: int(n) for topic, n in (item.rsplit(" ", 1) for item in summary.split(", "))}
+
+    assert (bag / "metadata.yaml").is_file() and len(list(bag.glob("*.mcap"))) == 1
+    frame_ns = [round(float(t) * 1e9) for t in (frames_root / "sequences" / "00" / "times.txt").read_text().split()]
+    keyframe_ns = {round(e.timestamp * 1e9) for e in map_stack.events}
+    plan = plan_of(map_stack, 16, 28)
+    graph = map_stack.get("mopp/graph")[0].json()
+    node_ns = {n["id"]: round(n["timestamp"] * 1e9) for n in graph["nodes"]}
+    types = {"/mopp/camera/left/image_raw": "sensor_msgs/msg/Image",
+             "/mopp/camera/left/camera_info": "sensor_msgs/msg/CameraInfo",
+             "/mopp/map": "visualization_msgs/msg/MarkerArray",
+             "/tf": "tf2_msgs/msg/TFMessage", "/tf_static": "tf2_msgs/msg/TFMessage",
+             **{f"/mopp/plan/path{i}": "nav_msgs/msg/Path" for i in range(min(len(plan["paths"]), 8))}}
+
+    def ns(stamp) -> int:
+        return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+    with Reader(bag) as reader:
+        assert "storage_identifier: mcap" in (bag / "metadata.yaml").read_text()
+        assert {c.topic: c.msgtype for c in reader.connections} == types
+        durability = {c.topic: c.ext.offered_qos_profiles[0].durability.name for c in reader.connections}
+        assert durability["/tf_static"] == "TRANSIENT_LOCAL" and durability["/tf"] == "VOLATILE"
+        metadata_counts = {c.topic: c.msgcount for c in reader.connections}
+        messages: dict[str, list] = {}
+        for connection, log_ns, raw in reader.messages():
+            messages.setdefault(connection.topic, []).append((log_ns, store.deserialize_cdr(raw, connection.msgtype)))
+    assert metadata_counts == {t: len(m) for t, m in messages.items()} == printed
+
+    images = messages["/mopp/camera/left/image_raw"]
+    assert images and all(ns(m.header.stamp) == log_ns for log_ns, m in images)
+    assert {log_ns for log_ns, _ in images} <= set(frame_ns)  # frames may be skipped at --rate 0, not invented
+    image = images[-1][1]
+    assert (image.encoding, image.step, len(image.data)) == ("mono8", image.width, image.width * image.height)
+    infos = messages["/mopp/camera/left/camera_info"]
+    assert infos and {ns(m.header.stamp) for _, m in infos} <= set(frame_ns)
+    info = infos[-1][1]
+    assert (info.width, info.height) == (image.width, image.height) and info.k[0] > 0 and info.k[0] == info.p[0]
+
+    tf = [(log_ns, t) for log_ns, m in messages["/tf"] for t in m.transforms]
+    assert {(t.header.frame_id, t.child_frame_id) for _, t in tf} == {("odom", "base_link")}
+    assert {ns(t.header.stamp) for _, t in tf} <= keyframe_ns | set(node_ns.values())
+    assert all(ns(t.header.stamp) == log_ns for log_ns, t in tf) and len(tf) >= len(map_stack.events)
+    static = [(t.header.frame_id, t.child_frame_id) for _, m in messages["/tf_static"] for t in m.transforms]
+    assert set(static) == {("map", "odom"), ("base_link", "camera")}
+
+    markers = messages["/mopp/map"][-1][1].markers
+    assert sum(len(m.points) // 2 for m in markers if m.ns.startswith("edges/")) == len(graph["edges"])
+    for i, path in enumerate(plan["paths"][:8]):
+        poses = messages[f"/mopp/plan/path{i}"][-1][1].poses
+        assert [ns(p.header.stamp) for p in poses] == [node_ns[n] for n in path["nodes"]]
+    latest_data = max(frame_ns + list(node_ns.values()))
+    assert max(log_ns for m in messages.values() for log_ns, _ in m) <= latest_data  # no wall clock anywhere
 
 
 def test_a_standing_plan_waits_quietly_for_a_goal_that_does_not_exist_yet(map_stack) -> None:
