@@ -44,6 +44,7 @@ import numpy as np
 import orjson
 
 from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args, parse_standing
+from mopp.foxglove_clicks import ClickError, clicked, nearest_keyframe
 from mopp.frames import pose_to_map, to_map
 from shared.bus import Bus
 from shared.config import add_bus_arguments, bus_config_from_args
@@ -115,6 +116,12 @@ def _point(p):
     return fm.Point3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
 
 
+def _label(position, text: str, font_size: float):
+    """A text that faces the viewer at a constant size on screen (a keyframe's or place's name)."""
+    return fm.TextPrimitive(pose=_pose(position), billboard=True, font_size=font_size, scale_invariant=True,
+                            color=_colour((0.1, 0.1, 0.1)), text=text)
+
+
 def _now() -> tuple[int, object]:
     ns = time.time_ns()
     return ns, fm.Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
@@ -135,11 +142,16 @@ def graph_scene(graph: dict, stamp) -> object:
                                                        thickness=2.0, scale_invariant=True,
                                                        color=_colour(EDGE_COLOURS.get(kind, (0.3, 0.3, 0.3))))])
                 for kind, points in sorted(by_kind.items())]
-    if positions:
-        entities.append(fm.SceneEntity(
-            timestamp=stamp, frame_id=MAP_FRAME, id="keyframes",
-            spheres=[fm.SpherePrimitive(pose=_pose(p), size=fm.Vector3(x=0.6, y=0.6, z=0.6),
-                                        color=_colour((0.33, 0.43, 0.48))) for p in positions.values()]))
+    # One entity per keyframe and per place, with its id, a label and its attributes as metadata: what the 3D
+    # panel shows when one is clicked, and what a click to plan is snapped to (FoxgloveBridge.on_click).
+    timestamps = {n["id"]: n.get("timestamp") for n in graph.get("nodes", [])}
+    entities.extend(fm.SceneEntity(
+        timestamp=stamp, frame_id=MAP_FRAME, id=f"keyframe/{node}",
+        metadata=[fm.KeyValuePair(key="keyframe", value=str(node)),
+                  fm.KeyValuePair(key="timestamp", value=f"{timestamps.get(node) or 0.0:.3f}")],
+        spheres=[fm.SpherePrimitive(pose=_pose(p), size=fm.Vector3(x=0.6, y=0.6, z=0.6),
+                                    color=_colour((0.33, 0.43, 0.48)))],
+        texts=[_label(p, f"kf {node}", 10.0)]) for node, p in positions.items())
     layers = graph_layers(graph)
     cubes = []
     for vehicle in layers["vehicles"]:
@@ -157,13 +169,17 @@ def graph_scene(graph: dict, stamp) -> object:
     if places:
         segment_points = [_point(places[s[k]]) for s in layers["segments"] if s.get("a") in places
                           and s.get("b") in places for k in ("a", "b")]
-        entities.append(fm.SceneEntity(
-            timestamp=stamp, frame_id=MAP_FRAME, id="places",
+        if segment_points:
+            entities.append(fm.SceneEntity(
+                timestamp=stamp, frame_id=MAP_FRAME, id="segments",
+                lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, points=segment_points,
+                                        thickness=4.0, scale_invariant=True, color=_colour((0.22, 0.29, 0.67)))]))
+        entities.extend(fm.SceneEntity(
+            timestamp=stamp, frame_id=MAP_FRAME, id=f"place/{place}",
+            metadata=[fm.KeyValuePair(key="place", value=str(place))],
             spheres=[fm.SpherePrimitive(pose=_pose(p), size=fm.Vector3(x=3.0, y=3.0, z=0.5),
-                                        color=_colour((0.22, 0.29, 0.67), 0.6)) for p in places.values()],
-            lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, points=segment_points, thickness=4.0,
-                                    scale_invariant=True, color=_colour((0.22, 0.29, 0.67)))] if segment_points
-            else []))
+                                        color=_colour((0.22, 0.29, 0.67), 0.6))],
+            texts=[_label(p + [0, 0, 1.5], f"place {place}", 13.0)]) for place, p in places.items())
     return fm.SceneUpdate(entities=entities)
 
 
@@ -210,7 +226,9 @@ class FoxgloveBridge:
         self.counts = dict.fromkeys(TOPICS, 0)
         self.rejected = 0
         self.latest: dict[str, tuple[object, object, int]] = {}  # topic -> (channel, message, log time)
-        self.plan_hooks: list[Callable[[dict, dict | None], None]] = []  # (plan, graph): the ROS 2 bridge
+        self.plan_hooks: list[Callable[[dict, dict | None], None]] = []  # (plan, graph), for each plan drawn
+        self.click_ends: dict[int, dict[str, int]] = {}  # client -> the start and goal its clicks set
+        self._clicks: set[asyncio.Task] = set()
         self.image = fc.CompressedImageChannel("/camera/left", context=context)
         self.pose = fc.PoseInFrameChannel("/slam/pose", context=context)
         self.tf = fc.FrameTransformChannel("/tf", context=context)
@@ -300,6 +318,39 @@ class FoxgloveBridge:
     def on_standing_plan(self, reply: PlanReply, _request: object) -> None:
         """Nothing: the answer comes back as the planner's announcement (it would be drawn twice)."""
 
+    def click(self, client_id: int, topic: str, payload: bytes) -> None:
+        """A message a client published (the SDK's thread hands it to the loop): planned in the background."""
+        task = asyncio.ensure_future(self.on_click(client_id, topic, payload))
+        self._clicks.add(task)
+        task.add_done_callback(self._clicks.discard)
+
+    async def on_click(self, client_id: int, topic: str, payload: bytes) -> dict | None:
+        """Click to plan: the point snapped to the nearest keyframe sets the start or the goal of this client (a
+        ``/clicked_point`` sets them in turn); with both set, the plan is asked, and its answer reaches
+        /plan/paths as the planner's announcement. A bad message or a refused plan is one log line."""
+        try:
+            role, xy = clicked(topic, payload)
+            if self.graph is None:
+                await self.refresh_graph()
+            node, off = nearest_keyframe(self.graph, xy)
+        except ClickError as exc:
+            log.warning("click on %s ignored: %s", topic[:60], exc)
+            return None
+        ends = self.click_ends.setdefault(client_id, {})
+        if role == "next":
+            role = "goal" if "start" in ends and "goal" not in ends else "start"
+            if role == "start":
+                ends.clear()
+        ends[role] = node
+        log.info("click: %s at keyframe %d (%.1f m from the point)", role, node, off)
+        if "start" not in ends or "goal" not in ends:
+            return None
+        try:
+            return await self.plan({"start": str(ends["start"]), "goal": str(ends["goal"])})
+        except ValueError as exc:
+            log.warning("click to plan %d -> %d refused: %s", ends["start"], ends["goal"], exc)
+            return None
+
     async def on_announced(self, announcement: PlanAnnouncement) -> None:
         """A plan the planner answered, whoever asked: drawn on /plan/paths, sent on /plan/result."""
         plan = announcement.reply.to_json()
@@ -357,14 +408,27 @@ class FoxgloveBridge:
 
 
 class LateJoiners:
-    """A foxglove ServerListener: each new subscription gets its topic's last message (FoxgloveBridge.latest).
+    """A foxglove ServerListener: each new subscription gets its topic's last message (FoxgloveBridge.latest),
+    and what a client publishes on a click topic (mopp/foxglove_clicks.py) goes to FoxgloveBridge.on_click.
 
-    The SDK calls it on its own thread; the message is sent from the event loop, which owns the bridge's state.
+    The SDK calls it on its own thread; the work is done on the event loop, which owns the bridge's state.
     """
 
     def __init__(self, bridge: FoxgloveBridge, loop: asyncio.AbstractEventLoop) -> None:
         self.bridge = bridge
         self.loop = loop
+        self.client_topics: dict[tuple[int, int], str] = {}  # (client, its channel id) -> topic
+
+    def on_client_advertise(self, client, channel) -> None:
+        self.client_topics[(client.id, channel.id)] = channel.topic
+
+    def on_client_unadvertise(self, client, client_channel_id: int) -> None:
+        self.client_topics.pop((client.id, client_channel_id), None)
+
+    def on_message_data(self, client, client_channel_id: int, data: bytes) -> None:
+        topic = self.client_topics.get((client.id, client_channel_id))
+        if topic is not None and not self.loop.is_closed():
+            self.loop.call_soon_threadsafe(self.bridge.click, client.id, topic, bytes(data))
 
     def on_subscribe(self, client, channel) -> None:
         if channel.topic in LATCHED_TOPICS and not self.loop.is_closed():
@@ -450,7 +514,9 @@ async def _serve(args: argparse.Namespace, standing: list[dict[str, object]]) ->
     loop = asyncio.get_running_loop()
     try:  # the SDK server on a private loopback port; the public one is the gateway's (both subprotocols)
         server = foxglove.start_server(name="mopp", host="127.0.0.1", port=0, context=context,
-                                       capabilities=[foxglove.Capability.Services], supported_encodings=["json"],
+                                       capabilities=[foxglove.Capability.Services,
+                                                     foxglove.Capability.ClientPublish],
+                                       supported_encodings=["json"],
                                        server_listener=bridge.subscription_listener(loop),
                                        services=[plan_service(bridge, loop)])
     except Exception as exc:

@@ -132,18 +132,96 @@ async def foxglove_session(url: str, start: int, goal: int) -> dict:
     return seen
 
 
-def test_live_server_advertises_channels_and_answers_the_plan_service(map_stack) -> None:
+async def click_session(url: str, points: list[tuple[float, float]], ends: tuple[int, int]) -> dict:
+    """What Foxglove's 3D panel does on "publish point": advertise /clicked_point (JSON PointStamped, the only
+    encoding the bridge offers), publish each click; meanwhile subscribe to /plan/result and /map/scene, until
+    the plan from ``ends[0]`` to ``ends[1]`` arrives (the latched last plan comes first)."""
+    import aiohttp
+
+    loop = asyncio.get_running_loop()
+    seen: dict = {"results": [], "scene": None}
+    async with aiohttp.ClientSession() as session, session.ws_connect(url, protocols=["foxglove.websocket.v1"]) as ws:
+        topics: dict[int, str] = {}
+        schemas: dict[str, dict] = {}
+        clicked = False
+        deadline = loop.time() + 20
+        while loop.time() < deadline and not (any((r["start"], r["goal"]) == ends for r in seen["results"])
+                                              and seen["scene"] is not None):
+            try:
+                message = await ws.receive(timeout=1)
+            except TimeoutError:
+                continue
+            if message.type == aiohttp.WSMsgType.TEXT:
+                body = json.loads(message.data)
+                if body["op"] == "serverInfo":
+                    seen["capabilities"] = body["capabilities"]
+                elif body["op"] == "advertise":
+                    wanted = [c for c in body["channels"] if c["topic"] in ("/plan/result", "/map/scene")]
+                    schemas.update({c["topic"]: c for c in wanted})
+                    topics.update({200 + i: c["topic"] for i, c in enumerate(wanted)})
+                    await ws.send_str(json.dumps({"op": "subscribe", "subscriptions": [
+                        {"id": 200 + i, "channelId": c["id"]} for i, c in enumerate(wanted)]}))
+                    if not clicked:
+                        await ws.send_str(json.dumps({"op": "advertise", "channels": [
+                            {"id": 1, "topic": "/clicked_point", "encoding": "json",
+                             "schemaName": "geometry_msgs/msg/PointStamped"}]}))
+                        await asyncio.sleep(0.2)
+                        await ws.send_bytes(b"\x01" + struct.pack("<I", 1) + b"{not json")  # one log line
+                        for x, y in points:
+                            point = {"header": {"frame_id": "map", "stamp": {"sec": 0, "nsec": 0}},
+                                     "point": {"x": x, "y": y, "z": 0.0}}
+                            await ws.send_bytes(b"\x01" + struct.pack("<I", 1) + json.dumps(point).encode())
+                        clicked = True
+            elif message.type == aiohttp.WSMsgType.BINARY and message.data[0] == 1:
+                topic = topics.get(struct.unpack_from("<I", message.data, 1)[0])
+                if topic == "/plan/result":
+                    seen["results"].append(json.loads(message.data[13:]))
+                elif topic == "/map/scene":
+                    seen["scene"] = (schemas[topic], bytes(message.data[13:]))
+    return seen
+
+
+def scene_from_ws(channel: dict, data: bytes):
+    """A SceneUpdate received over the WebSocket (its schema: a base64 FileDescriptorSet in the advertisement)."""
+    import base64
+    from types import SimpleNamespace
+
+    assert channel["encoding"] == "protobuf"
+    schema = SimpleNamespace(name=channel["schemaName"], data=base64.b64decode(channel["schema"]))
+    return protobuf_class(schema).FromString(data)
+
+
+def test_live_server_advertises_channels_answers_the_plan_service_and_plans_on_clicks(map_stack) -> None:
+    from mopp.export import graph_layers, item_position
+    from mopp.frames import to_map
+
     port = free_port()
     process = subprocess.Popen([sys.executable, "-m", "mopp.cli", "foxglove", "--port", str(port), "--poll", "0.3",
                                 "--connect", map_stack.endpoint], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                text=True)
+    graph = map_stack.get("mopp/graph")[0].json()
+    where = {n["id"]: to_map(n["position"])[0] for n in graph["nodes"]}
+    # A click 0.8 m beside keyframe 20, then one beside 28: snapped to them, start then goal.
+    clicks = [(float(where[20][0]) + 0.8, float(where[20][1])), (float(where[28][0]), float(where[28][1]) - 0.8)]
     try:
         wait_for_line(process, "Foxglove bridge on ws://127.0.0.1:")
         seen = asyncio.run(foxglove_session(f"ws://127.0.0.1:{port}", 16, 28))
+        clicked = asyncio.run(click_session(f"ws://127.0.0.1:{port}", clicks, (20, 28)))
     finally:
         process.terminate()
-        process.wait(10)
-        process.stdout.close()
+        output = process.communicate(timeout=10)[0]
+    assert "clientPublish" in clicked["capabilities"]
+    assert [(r["start"], r["goal"]) for r in clicked["results"]][-1:] == [(20, 28)], clicked["results"]
+    expected = [p["nodes"] for p in plan_of(map_stack, 20, 28)["paths"]]
+    assert [p["nodes"] for p in clicked["results"][-1]["paths"]] == expected
+    assert "click on /clicked_point ignored: a message on /clicked_point that is not JSON" in output
+    assert "click: start at keyframe 20 (0.8 m from the point)" in output
+    scene = scene_from_ws(*clicked["scene"])
+    labels = {e.id: e.texts[0].text for e in scene.entities if e.texts}
+    assert labels["keyframe/20"] == "kf 20"
+    assert len([i for i in labels if i.startswith("keyframe/")]) == len(graph["nodes"])
+    places = [p for p in graph_layers(graph)["places"] if item_position(p) is not None]
+    assert places and {i for i in labels if i.startswith("place/")} == {f"place/{p['id']}" for p in places}
     failures = seen.get("failures", {})
     assert set(failures) == {5, 6}, failures
     assert "not JSON" in failures[5] and "unknown goal keyframe 99999" in failures[6]
