@@ -193,7 +193,7 @@ async def run_demo(source: list[str], args: argparse.Namespace, out: Path, log,
         picture = draw_plan(graph, plan, out / "demo-plan.png")
         print(f"picture: {picture}")
         if recording is not None:
-            await finish_recording(recording, plan)
+            await finish_recording(recording)
         if args.web:
             await keep_web_open(endpoint, args.web_port)
         return 0 if plan["paths"] else 1
@@ -215,11 +215,15 @@ async def start_recording(endpoint: str, path: str):
     return recorder, bus
 
 
-async def finish_recording(recording, plan: dict) -> None:
+async def finish_recording(recording) -> None:
+    """Close the recording. The demo's plans are in it already: the planner announced each (mopp/planner/plans)
+    and the recorder logged the announcements (waited for here, in case one is still on its way)."""
     from mopp.record import summary
 
     recorder, bus = recording
-    recorder.bridge.on_plan(plan)
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and recorder.bridge.counts.get("/plan/result", 0) == 0:
+        await asyncio.sleep(0.1)
     await recorder.__aexit__(None, None, None)
     bus.close()
     print(summary(recorder.bridge, recorder.path))

@@ -10,14 +10,21 @@ show them without configuration:
 | ``/slam/pose`` | ``foxglove.PoseInFrame`` | each ``mopp/slam/keyframe`` |
 | ``/tf`` | ``foxglove.FrameTransform`` ``map`` -> ``camera`` | each keyframe |
 | ``/slam/keyframes`` | ``foxglove.PosesInFrame`` | the map, whenever its version changes |
-| ``/map/scene`` | ``foxglove.SceneUpdate``: edges as lines, vehicles as cubes, places | ``mopp/graph`` |
-| ``/plan/paths`` | ``foxglove.SceneUpdate``: one coloured line per Pareto path | each answered plan |
-| ``/plan/result`` | JSON: the planner's reply | each answered plan |
+| ``/map/scene`` | ``foxglove.SceneUpdate``: edges, vehicles, labelled keyframes and places | ``mopp/graph`` |
+| ``/plan/paths`` | ``foxglove.SceneUpdate``: one coloured line per Pareto path | every plan the planner announces |
+| ``/plan/result`` | JSON: the planner's reply | every plan the planner announces |
 
 Plans are answered by the Foxglove service ``/mopp/plan`` (JSON request ``{"start": 3, "goal": 17}``,
 optionally any other plan parameter of shared/plan.py: ``objectives``, ``max_paths``, ``start_xy``/``goal_xy``,
 ``layer``, ``thin``, ...; the reply is the planner's JSON), and
-``--plan START:GOAL`` asks a standing plan again whenever the map changes.
+``--plan START:GOAL`` asks a standing plan again whenever the map changes. Click to plan: the server offers
+``clientPublish``; a point the 3D panel publishes on ``/clicked_point`` (start, then goal), ``/initialpose``
+(start) or ``/move_base_simple/goal`` (goal) is snapped to the nearest keyframe (mopp/foxglove_clicks.py) and
+planned. Every plan anyone asks reaches ``/plan/paths`` and ``/plan/result`` the same way: as the planner's
+announcement on ``mopp/planner/plans`` (shared/plan.py ``PlanAnnouncement``).
+
+Scene entities: one per keyframe (``keyframe/<id>``) and per place (``place/<id>``), each with a text label
+and its id as metadata, so the 3D panel names what is clicked.
 
 Frames: the ``map`` frame of mopp/frames.py (z up: x forward, y left of the first camera).
 
