@@ -115,7 +115,8 @@ def gid_of(token: str) -> bytes:
 
 
 __all__ = ["ADMIN_SPACE", "DEFAULT_QOS", "TRANSIENT_LOCAL_QOS", "attachment", "dds_type_name", "entity_token",
-           "gid_of", "mangle", "node_token", "parse_attachment", "publisher_token", "subscription_token", "topic_key", "typestore"]
+           "gid_of", "mangle", "node_token", "parse_attachment", "publisher_token", "subscription_token", "topic_key",
+           "typestore"]
 
 
 def subscription_topic(token: str, domain: int) -> str | None:
