@@ -73,13 +73,19 @@ def make_secrets(tmp: Path) -> Path:
 
 
 def wait_for_alive(deployment: Deployment, service: str, timeout: float = 60.0) -> None:
-    with deployment.session("operator") as session:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            replies = session.liveliness().get(keys.alive(service), timeout=1.0)
-            if any(r.ok is not None for r in replies):
-                return
-            time.sleep(0.2)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:  # on a loaded machine the TLS router may take longer than one 3 s connect attempt
+            session = deployment.session("operator")
+        except zenoh.ZError:
+            time.sleep(0.5)
+            continue
+        with session:
+            while time.monotonic() < deadline:
+                replies = session.liveliness().get(keys.alive(service), timeout=1.0)
+                if any(r.ok is not None for r in replies):
+                    return
+                time.sleep(0.2)
     raise RuntimeError(f"{service} not alive after {timeout} s")
 
 
@@ -226,6 +232,24 @@ def test_only_the_detector_user_may_publish_counts(deployment):
                 break
             time.sleep(0.1)
         assert edge is not None and edge["costs"]["car"] == 3 and edge["costs"]["truck"] == 1, edge
+
+
+def test_every_user_hears_the_planners_announcements_and_none_can_forge_one(deployment):
+    """mopp/planner/plans: the planner may put it, every user may subscribe; a viewer's forged one is dropped."""
+    with deployment.session("viewer") as listener, deployment.session("viewer") as impostor, \
+            deployment.session("viewer") as asker:
+        heard: list[dict] = []
+        listener.declare_subscriber(keys.PLANNER_PLANS, lambda s: heard.append(json.loads(s.payload.to_bytes())))
+        time.sleep(0.5)
+        impostor.put(keys.PLANNER_PLANS, b'{"request": {}, "plan": {"start": 0, "goal": 1, "paths": "fake"}}')
+        time.sleep(0.5)
+        ((ok, payload),) = replies_of(asker, f"{keys.PLAN}?start=0;goal=1")
+        assert ok, payload
+        deadline = time.monotonic() + 5
+        while not heard and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)
+    assert heard == [{"request": {"start": "0", "goal": "1"}, "plan": json.loads(payload)}], heard
 
 
 def test_viewer_cannot_serve_a_fake_plan_nor_read_the_counters(deployment):
