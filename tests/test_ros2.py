@@ -124,3 +124,81 @@ def test_a_subscription_token_has_the_publisher_layout_with_ms() -> None:
     for bad in (None, b"", b"\x00" * 32, attachment(9, 1, gid)[:-1] + b"\x00\x00"):
         with pytest.raises(ValueError):
             parse_attachment(bad)
+
+
+def test_tf_chain_puts_the_camera_where_slam_says_it_is() -> None:
+    """odom -> base_link (from SLAM's pose) composed with base_link -> camera (the mount) is the camera pose in
+    map (mopp/frames.py pose_to_map), for a turned, raised camera with and without a known height."""
+    from scipy.spatial.transform import Rotation
+
+    from mopp.frames import pose_to_map
+    from mopp.ros2_frames import base_link_in_map, camera_in_base
+
+    turn = Rotation.from_euler("xyz", [4.0, 35.0, -2.0], degrees=True).as_matrix()
+    pose = np.c_[turn, [3.0, -1.2, 40.0]].reshape(-1)
+    camera_position, camera_quaternion = pose_to_map(pose)
+    for height in (None, 1.65):
+        base_t, base_q = base_link_in_map(pose, height)
+        mount_t, mount_q = camera_in_base(height)
+        base = Rotation.from_quat(base_q)
+        assert np.allclose(base_t + base.apply(mount_t), camera_position)
+        assert np.allclose((base * Rotation.from_quat(mount_q)).as_matrix(),
+                           Rotation.from_quat(camera_quaternion).as_matrix())
+    # base_link is z up: a camera turned about its down axis turns base_link about z only (a yaw).
+    level = np.c_[Rotation.from_euler("y", 30, degrees=True).as_matrix(), [0.0, 0.0, 0.0]].reshape(-1)
+    roll, pitch, yaw = Rotation.from_quat(base_link_in_map(level)[1]).as_euler("xyz", degrees=True)
+    assert np.allclose([roll, pitch, yaw], [0.0, 0.0, -30.0])
+
+
+def test_tf_image_camera_info_and_clock_decode_with_rosbags() -> None:
+    from mopp.ros2 import CAMERA_INFO_TYPE, CLOCK_TYPE, IMAGE_TYPE, TF_TYPE
+    from shared.messages import Calibration, StereoFrame
+
+    messages = Messages()
+    store = messages.store
+    tf = messages.tf([messages.transform("odom", "base_link", (1.0, 2.0, 3.0), (0.0, 0.0, 0.0, 1.0), 2_500_000_000)])
+    decoded = store.deserialize_cdr(messages.cdr(tf, TF_TYPE), TF_TYPE).transforms[0]
+    assert (decoded.header.frame_id, decoded.child_frame_id, decoded.header.stamp.sec,
+            decoded.header.stamp.nanosec) == ("odom", "base_link", 2, 500_000_000)
+    assert store.deserialize_cdr(messages.cdr(messages.clock(7), CLOCK_TYPE), CLOCK_TYPE).clock.nanosec == 7
+    pixels = bytes(range(24))
+    frame = StereoFrame(sequence="00", index=3, timestamp=0.3, width=6, height=4, left=pixels, right=pixels)
+    image = store.deserialize_cdr(messages.cdr(messages.image(frame, 300_000_000), IMAGE_TYPE), IMAGE_TYPE)
+    assert (image.width, image.height, image.step, image.encoding, image.header.frame_id) == (6, 4, 6, "mono8",
+                                                                                               "camera")
+    assert bytes(image.data) == pixels
+    calibration = Calibration(sequence="00", fx=700.0, fy=701.0, cx=600.0, cy=180.0, baseline=0.54, width=1241,
+                              height=376, camera_height=1.65)
+    info = store.deserialize_cdr(messages.cdr(messages.camera_info(calibration, 1), CAMERA_INFO_TYPE),
+                                 CAMERA_INFO_TYPE)
+    assert list(info.k) == [700.0, 0, 600.0, 0, 701.0, 180.0, 0, 0, 1] and list(info.d) == [0.0] * 5
+    assert (info.p[0], info.p[3], info.p[5], info.width, info.height) == (700.0, 0.0, 701.0, 1241, 376)
+
+
+def test_a_click_is_read_from_each_publish_topic_and_bad_ones_are_one_clear_line() -> None:
+    from mopp.foxglove_clicks import ClickError, clicked, nearest_keyframe
+
+    assert clicked("/initialpose", b'{"pose": {"pose": {"position": {"x": 1.5, "y": -2, "z": 0}}, "covariance": []}}') \
+        == ("start", (1.5, -2.0))
+    for topic, payload, reason in [("/clicked_point", b"\xff", "not JSON"), ("/clicked_point", b"[1]", "position"),
+                                   ("/clicked_point", b'{"point": {"x": "1", "y": 2}}', "finite number"),
+                                   ("/clicked_point", b'{"point": {"x": 1e999, "y": 2}}', "finite number"),
+                                   ("/chatter", b"{}", "not a click topic")]:
+        with pytest.raises(ClickError, match=reason):
+            clicked(topic, payload)
+    with pytest.raises(ClickError, match="no keyframes yet"):
+        nearest_keyframe({"nodes": []}, (0.0, 0.0))
+    # map frame (x forward = camera z, y left = -camera x): the point (4, -1) is keyframe 2 of GRAPH
+    assert nearest_keyframe(GRAPH, (4.1, -1.0)) == (2, 0.1)
+
+
+def test_record_ros2_refuses_an_existing_directory_in_one_line(tmp_path) -> None:
+    """rosbags never overwrites a bag: said before any bus is opened (no router needed)."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "mopp.cli", "record", "--ros2", str(tmp_path)], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert done.stderr.strip().splitlines() == [f"mopp record: {tmp_path} exists already; a rosbag2 is written into "
+                                                "a new directory"]

@@ -45,6 +45,7 @@ async def record_run(endpoint: str, path: Path, frames_root: Path, events, start
                 sys.executable, "-m", "mopp.cli", "replay", "--kitti", str(frames_root), "--sequence", "00",
                 "--rate", "1", "--wait-for", "", "--no-progress", "--connect", endpoint)
             bus.put("mopp/slam/keyframe", b"not msgpack")  # rejected with one log line; the bridge carries on
+            bus.put("mopp/planner/plans", b'{"request": {}, "plan": "not a plan"}')  # rejected the same way
             for event in events:  # SLAM's keyframes again (the planner already has them: no map change)
                 bus.put("mopp/slam/keyframe", event.encode())
             assert await replay.wait() == 0
@@ -76,7 +77,7 @@ def test_recorded_mcap_reads_back_with_every_channel(map_stack, frames_root, tmp
             messages[channel.topic].append((schema, message))
     assert counts == {topic: len(m) for topic, m in messages.items()} == recorded["counts"]
     assert counts["/camera/left"] == FRAMES
-    assert recorded["rejected"] == 1
+    assert recorded["rejected"] == 2
     assert counts["/slam/pose"] == counts["/tf"] == len(map_stack.events)
     assert counts["/map/scene"] == counts["/slam/keyframes"] >= 1 and counts["/plan/paths"] == 1
 

@@ -344,5 +344,5 @@ def test_a_standing_plan_waits_quietly_for_a_goal_that_does_not_exist_yet(map_st
             output = process.communicate(timeout=10)[0]
     assert output.count(f"waiting for keyframe {goal}") == 1, output
     assert "refused" not in output, output
-    assert errors_after == errors_before
+    assert errors_after == errors_before == 0
     assert paths and store.deserialize_cdr(paths[0], PATH_TYPE).poses, output
