@@ -174,10 +174,12 @@ class Request:
         self._query.reply(key or self.served_key, payload, encoding=encoding)
         self.replied = True
 
-    def reply_json(self, value: object) -> None:
+    def reply_json(self, value: object) -> bytes:
+        """Reply ``value`` as JSON; returns the bytes sent (the planner announces them too, unencoded again)."""
         # orjson: a 400-path Pareto set serialises in 0.5 ms instead of 6 ms with the json module.
-        self.reply(orjson.dumps(value, option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS),
-                   encoding=zenoh.Encoding.APPLICATION_JSON)
+        payload = orjson.dumps(value, option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS)
+        self.reply(payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+        return payload
 
     def reply_err(self, message: str) -> None:
         self._query.reply_err(message, encoding=zenoh.Encoding.TEXT_PLAIN)

@@ -301,8 +301,18 @@ class PlanAnnouncement:
 
     @staticmethod
     def json_of(request: Mapping[str, str], reply: Mapping[str, Any]) -> dict[str, Any]:
-        """The wire form from a request's parameters and the reply as sent (what the planner publishes)."""
+        """The wire form from a request's parameters and the reply as sent."""
         return {"request": dict(request), "plan": dict(reply)}
+
+    @staticmethod
+    def encode(request: Mapping[str, str], reply_payload: bytes) -> bytes:
+        """What the planner publishes: the reply's JSON bytes as sent, wrapped without decoding them again (a
+        400-path Pareto set is not serialised twice).
+
+        >>> PlanAnnouncement.encode({"start": "1"}, b'{"paths": []}')
+        b'{"request": {"start": "1"}, "plan": {"paths": []}}'
+        """
+        return b'{"request": ' + json.dumps(dict(request)).encode() + b', "plan": ' + bytes(reply_payload) + b"}"
 
     def to_json(self) -> dict[str, Any]:
         return self.json_of(self.request, self.reply.to_json())

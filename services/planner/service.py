@@ -16,8 +16,6 @@ import asyncio
 import functools
 import time
 
-import orjson
-
 from services.planner.map.graph import GraphSettings
 from services.planner.map.state import PlannerState
 from services.planner.requests import (
@@ -79,10 +77,9 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         # The search runs off the loop so that the planner keeps taking messages meanwhile.
         result = await loop.run_in_executor(None, functools.partial(search, inputs, plan_request, kernels=kernels))
         reply = plan_reply(state.graph, plan_request, result, time.perf_counter() - started)
-        request.reply_json(reply)
+        payload = request.reply_json(reply)
         # Announced after the reply, whoever asked: the ROS 2 and Foxglove bridges forward every plan.
-        ctx.bus.put(keys.planner_plans, orjson.dumps(PlanAnnouncement.json_of(dict(request.parameters), reply),
-                                                       option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS))
+        ctx.bus.put(keys.planner_plans, PlanAnnouncement.encode(request.parameters, payload))
         ctx.stats.count("plans_announced")
 
     def answer_graph(request: Request) -> None:
