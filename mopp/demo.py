@@ -10,6 +10,10 @@
    keyframes that have alternatives, prints it as a table and writes a picture;
 6. stops everything (with ``--web``: first keeps the live page of ``mopp web`` open until Ctrl-C).
 
+With ``--web`` the page's URL is the first line printed: its port (8321, or the next free one; mopp/web/port.py)
+is bound before anything else, and the page is served from the moment the router is up, so the drive can be
+watched live: the map growing, the vehicle's pose and its camera.
+
 Also runs on a recorded camera source, its kind detected (a KITTI sequence folder, an EuRoC folder, a ROS 2
 bag: docs/sources.md): ``mopp demo --source PATH``, or ``mopp demo --kitti ROOT --sequence NN``.
 """
@@ -68,8 +72,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--goal", type=int, help="plan to this keyframe (default: chosen automatically)")
     parser.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
     parser.add_argument("--web", action="store_true",
-                        help="afterwards keep the services and the live web page (mopp web) open until Ctrl-C")
-    parser.add_argument("--web-port", type=int, default=None, help="port of the page (default: mopp web's)")
+                        help="serve the live web page (mopp web) during the drive, its URL printed first, and keep "
+                             "it and the services open afterwards until Ctrl-C")
+    parser.add_argument("--web-port", type=int, default=None,
+                        help="port of the page (default 8321, or the next free one when it is taken)")
     parser.add_argument("--record", metavar="FILE.mcap",
                         help="record the run (camera, poses, map, the plan) into an MCAP file (needs '.[foxglove]')")
     parser.add_argument("--classes", default="car,truck",
@@ -92,6 +98,9 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    page = open_page_port(args.web_port) if args.web else None
+    if args.web and page is None:
+        return 1
     timings: dict[str, float] = {}
     started = time.perf_counter()
     # numba compiles the planner's core on the very first run (tens of seconds, then cached on disk):
@@ -102,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     timings["synthesis_s"] = time.perf_counter() - started
     compiling.wait()
     timings["planner_compile_wait_s"] = time.perf_counter() - started - timings["synthesis_s"]
-    code = run_async(run_demo(source, args, out, log, timings))
+    code = run_async(run_demo(source, args, out, log, timings, page))
     timings["total_s"] = time.perf_counter() - started
     print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
     (out / "timings.json").write_text(json.dumps(timings, indent=2))
@@ -131,14 +140,29 @@ def synthesise(args: argparse.Namespace, log) -> tuple[Path, str]:
     return target, args.sequence
 
 
+def open_page_port(port: int | None):
+    """With ``--web``: the page's listening socket, its URL printed at once; None (and one line) when no port."""
+    from mopp.web.port import PortError, listen, url_of
+
+    try:
+        sock = listen("127.0.0.1", port)
+    except PortError as exc:
+        print(f"mopp demo: the web page cannot start: {exc}", file=sys.stderr)
+        return None
+    print(f"live page: {url_of(sock)}  (served as soon as the services are up; Ctrl-C stops everything)",
+          flush=True)
+    return sock
+
+
 async def run_demo(source: list[str], args: argparse.Namespace, out: Path, log,
-                   timings: dict[str, float]) -> int:
+                   timings: dict[str, float], page=None) -> int:
     endpoint = free_endpoint()
     env = dict(os.environ, MOPP_ZENOH_CONNECT=endpoint)
     supervisor = Supervisor.for_services(["router", "planner", "detector", "slam"], endpoint, log, env=env,
                                          restart=False, log_dir=str(out / "logs"),
                                          extra_args={"detector": ["--classes", args.classes]})
     t0 = time.perf_counter()
+    web: tuple[asyncio.Event, asyncio.Task] | None = None
     supervisor.start_all()
     try:
         try:
@@ -150,6 +174,7 @@ async def run_demo(source: list[str], args: argparse.Namespace, out: Path, log,
             print(f"mopp demo: services did not come up: {sorted(alive)}; logs in {out / 'logs'}", file=sys.stderr)
             return 1
         timings["services_up_s"] = time.perf_counter() - t0
+        web = start_web(endpoint, page) if page is not None else None
         recording = await start_recording(endpoint, args.record) if args.record else None
         t1 = time.perf_counter()
         replay = [sys.executable, "-m", "services.replay", *source, "--rate", str(args.rate), "--connect", endpoint]
@@ -194,10 +219,15 @@ async def run_demo(source: list[str], args: argparse.Namespace, out: Path, log,
         print(f"picture: {picture}")
         if recording is not None:
             await finish_recording(recording, plan)
-        if args.web:
-            await keep_web_open(endpoint, args.web_port)
+        if web is not None:
+            await keep_web_open(*web)
         return 0 if plan["paths"] else 1
     finally:
+        if web is not None:
+            web[0].set()
+            await asyncio.gather(web[1], return_exceptions=True)
+        elif page is not None:
+            page.close()
         supervisor.stop_all()
 
 
@@ -225,24 +255,31 @@ async def finish_recording(recording, plan: dict) -> None:
     print(summary(recorder.bridge, recorder.path))
 
 
-async def keep_web_open(endpoint: str, port: int | None) -> None:
-    """Serve the live page on loopback over the demo's bus until Ctrl-C (or SIGTERM)."""
-    import signal
-
-    from mopp.web.server import DEFAULT_PORT, serve_web
+def start_web(endpoint: str, sock) -> tuple[asyncio.Event, asyncio.Task]:
+    """Serve the live page on the demo's bus from the already bound ``sock``, in the background, until the
+    returned event is set; a page that fails says so in one line and the drive goes on."""
+    from mopp.web.server import serve_web
 
     stop = asyncio.Event()
+
+    async def serve() -> None:
+        try:
+            await serve_web(BusConfig(connect=[endpoint]), "127.0.0.1", None, stop, sock=sock)
+        except Exception as exc:
+            print(f"mopp demo: the web page stopped: {exc}", file=sys.stderr)
+
+    return stop, asyncio.ensure_future(serve())
+
+
+async def keep_web_open(stop: asyncio.Event, task: asyncio.Task) -> None:
+    """After the drive: keep the page (and the services) up until Ctrl-C or SIGTERM."""
+    import signal
+
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
-    ready: asyncio.Future = loop.create_future()
-    task = asyncio.ensure_future(serve_web(BusConfig(connect=[endpoint]), "127.0.0.1",
-                                           DEFAULT_PORT if port is None else port, stop, ready=ready))
-    await asyncio.wait([task, ready], return_when=asyncio.FIRST_COMPLETED)
-    if task.done() and task.exception() is not None:
-        print(f"mopp demo: the web page did not start: {task.exception()}", file=sys.stderr)
-        return
-    print(f"live page: {ready.result()}  (services stay up; Ctrl-C stops everything)", flush=True)
+    if not task.done():
+        print("the drive is done; the live page stays up (Ctrl-C stops everything)", flush=True)
     await task
 
 

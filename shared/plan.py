@@ -36,6 +36,7 @@ from urllib.parse import quote
 PLAN_PARAMETERS: tuple[str, ...] = ("start", "goal", "start_xy", "goal_xy", "start_latlon", "goal_latlon",
                                     "objectives", "max_paths", "all_paths", "layer", "thin")
 LAYERS: tuple[str, ...] = ("places", "keyframes")
+MAX_THIN = 1000  # the largest ``thin`` the planner takes (a bigger set is not "a few clearly different routes")
 GRAPH_SINCE = "since"  # mopp/graph?since=V: just the version when the map is still at version V
 QUOTED = 40  # characters of a bad name or value quoted back in an error
 
@@ -390,6 +391,7 @@ class StatsReply:
 
 
 __all__ = [
-    "GRAPH_SINCE", "LAYERS", "PLAN_PARAMETERS", "GraphReply", "PlanPath", "PlanReply", "ReplyError", "StatsReply",
+    "GRAPH_SINCE", "LAYERS", "MAX_THIN", "PLAN_PARAMETERS", "GraphReply", "PlanPath", "PlanReply", "ReplyError",
+    "StatsReply",
     "escape", "graph_selector", "graph_since", "plan_parameters", "plan_selector", "selector",
 ]

@@ -9,12 +9,20 @@ Polling rather than subscribing keeps it within the compose security rules of th
 HTTP (aiohttp, inside the same uvloop loop as the bus), all GET, bound to loopback by default:
 
 - ``/`` the page, ``/static/*`` its script and style (shipped in the package; no CDN, no build step);
-- ``/api/graph`` the last graph (JSON), ``/api/status`` live services and counters;
+- ``/api/graph`` the last graph (JSON), ``/api/status`` live services, counters, the vehicle's pose and
+  the camera's newest frame number; ``/api/parameters`` the plan parameters, layers and ``thin`` range of
+  shared/plan.py (the page builds its controls from them);
+- ``/api/camera.jpg`` a small JPEG of the newest camera frame (mopp/web/vehicle.py: made on demand,
+  throttled), 404 while there is none;
 - ``/api/plan?start=S&goal=G[&objectives=..][&max_paths=N][&layer=..][&thin=N]`` (or ``start_xy``/``goal_xy``;
   any parameter of shared/plan.py ``PLAN_PARAMETERS``) the planner's reply unchanged, 400 with the planner's
   message for a bad request, 503 when no planner answers;
-- ``/ws`` a WebSocket that pushes ``{"type": "graph", "graph": ...}`` whenever the map's version changes
-  and ``{"type": "status", ...}`` every poll. The page never writes anything to the bus.
+- ``/ws`` a WebSocket that pushes ``{"type": "graph", "graph": ...}`` whenever the map's version changes,
+  ``{"type": "pose", "pose": ...}`` at each live keyframe and ``{"type": "status", ...}`` every poll. The
+  page never writes anything to the bus.
+
+The pose and the camera picture come from two subscriptions (mopp/web/vehicle.py) that the ``viewer`` user
+is not granted; the page then shows the map's latest keyframe as the pose and says there is no picture.
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ import asyncio
 import contextlib
 import ipaddress
 import logging
+import socket
 import sys
 import time
 from collections.abc import Mapping
@@ -33,16 +42,17 @@ import orjson
 from aiohttp import WSMsgType, web
 
 from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args
+from mopp.web.port import DEFAULT_PORT, PortError, listen, url_of
+from mopp.web.vehicle import LiveVehicle
 from shared.bus import Bus, router_unreachable
 from shared.config import BusConfig, add_bus_arguments, bus_config_from_args
 from shared.keys import KeySpace
 from shared.log import setup_logging
-from shared.plan import GraphReply, ReplyError, plan_selector
+from shared.plan import LAYERS, MAX_THIN, PLAN_PARAMETERS, GraphReply, ReplyError, plan_selector
 from shared.runtime import run_async
 
 log = logging.getLogger("mopp.web")
 STATIC_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html", ".svg": "image/svg+xml"}
-DEFAULT_PORT = 8321
 
 
 # Pushes that may wait for one page. The sends to a page run in its own task, so a page that stops reading
@@ -107,6 +117,8 @@ class LiveView:
         # Called with (plan, graph) for each plan the page got (the ROS 2 bridge of --ros2); failures are logged.
         self.plan_hooks: list = []
         self.skipped: set[str] = set()  # the unreadable stats replies already logged
+        self.vehicle = LiveVehicle(bus, keyspace)
+        self.vehicle.on_pose.append(self.on_pose)
 
     async def refresh_graph(self) -> bool:
         """Poll ``mopp/graph``; True (and a push to every page) when its version changed."""
@@ -125,6 +137,11 @@ class LiveView:
         self.graph_bytes = graph.payload or dumps(graph.body)
         self.counters["graph_updates"] += 1
         await self.broadcast(b'{"type":"graph","graph":' + self.graph_bytes + b"}")
+        if self.vehicle.keyframe is None:  # no live keyframes here: the map's latest is the pose
+            await self.on_pose(self.vehicle.pose(self.graph))
+
+    async def on_pose(self, pose: dict | None) -> None:
+        await self.broadcast(dumps({"type": "pose", "pose": pose}))
 
     async def after_poll(self, _changed: bool) -> None:
         self.counters["graph_polls"] += 1
@@ -137,7 +154,8 @@ class LiveView:
         self.skipped |= set(status.skipped)
         stats = {name: {"uptime_s": s.uptime_s, "counters": s.summary_counters()} for name, s in status.stats.items()}
         self.status = {"alive": status.alive, "stats": stats, "stats_permitted": status.stats_permitted,
-                       "updated": time.time(), "web": dict(self.counters)}
+                       "updated": time.time(), "web": {**self.counters, **self.vehicle.counters},
+                       "pose": self.vehicle.pose(self.graph), "camera": self.vehicle.camera()}
         await self.broadcast(dumps({"type": "status", **self.status}))
 
     async def plan(self, query: Mapping[str, str]) -> tuple[int, bytes]:
@@ -173,8 +191,11 @@ class LiveView:
                 viewer.cut_off()
 
     async def run(self, stop: asyncio.Event) -> None:
-        """Poll until ``stop`` (mopp/client.py ``watch``); a failed poll is logged and retried."""
-        await self.client.watch(stop, on_graph=self.on_graph, after_poll=self.after_poll, poll_s=self.poll_s)
+        """Poll until ``stop`` (mopp/client.py ``watch``); a failed poll is logged and retried. The vehicle's
+        pose and camera arrive alongside (mopp/web/vehicle.py)."""
+        await asyncio.gather(self.client.watch(stop, on_graph=self.on_graph, after_poll=self.after_poll,
+                                               poll_s=self.poll_s),
+                             self.vehicle.run(stop))
 
 
 # --- HTTP handlers ----------------------------------------------------------------------------
@@ -185,6 +206,11 @@ def _static_bytes(name: str) -> bytes | None:
         return None
     entry = resources.files("mopp.web") / "static" / name
     return entry.read_bytes() if entry.is_file() else None
+
+
+def plan_controls() -> dict:
+    """The plan parameters the page may send, from shared/plan.py: names, layers and the ``thin`` range."""
+    return {"parameters": list(PLAN_PARAMETERS), "layers": list(LAYERS), "thin": [1, MAX_THIN]}
 
 
 def make_app(view: LiveView) -> web.Application:
@@ -211,6 +237,18 @@ def make_app(view: LiveView) -> web.Application:
     async def status(_request: web.Request) -> web.Response:
         return web.Response(body=dumps(view.status), content_type="application/json")
 
+    @routes.get("/api/parameters")
+    async def parameters(_request: web.Request) -> web.Response:
+        return web.Response(body=dumps(plan_controls()), content_type="application/json")
+
+    @routes.get("/api/camera.jpg")
+    async def camera(_request: web.Request) -> web.Response:
+        jpeg = view.vehicle.thumbnail()
+        if jpeg is None:
+            raise web.HTTPNotFound(text="no camera frame has reached the page's server (none sent yet, or this "
+                                        "bus user may not read the camera)")
+        return web.Response(body=jpeg, content_type="image/jpeg", headers={"Cache-Control": "no-store"})
+
     @routes.get("/api/plan")
     async def plan(request: web.Request) -> web.Response:
         code, body = await view.plan(request.query)
@@ -223,6 +261,7 @@ def make_app(view: LiveView) -> web.Application:
         viewer = Viewer(socket, request.transport)
         viewer.offer('{"type":"graph","graph":' + view.graph_bytes.decode() + "}")
         viewer.offer(dumps({"type": "status", **view.status}).decode())
+        viewer.offer(dumps({"type": "pose", "pose": view.vehicle.pose(view.graph)}).decode())
         view.viewers.add(viewer)
         sender = asyncio.ensure_future(viewer.pump())
         try:
@@ -241,16 +280,23 @@ def make_app(view: LiveView) -> web.Application:
     return app
 
 
-async def serve_web(config: BusConfig, host: str, port: int, stop: asyncio.Event, poll_s: float = 1.0,
+async def serve_web(config: BusConfig, host: str, port: int | None, stop: asyncio.Event, poll_s: float = 1.0,
                     ready: asyncio.Future | None = None, args: argparse.Namespace | None = None,
-                    keyspace: KeySpace | None = None) -> None:
-    """Open the bus, serve the page on ``host:port`` until ``stop``; ``ready`` gets the URL.
+                    keyspace: KeySpace | None = None, sock: socket.socket | None = None) -> None:
+    """Open the bus, serve the page on ``host:port`` (None: the default port or a free fallback, mopp/web/port.py)
+    or on the already listening ``sock`` until ``stop``; ``ready`` gets the URL.
 
     Raises WebError (one line for the user) when the router or the port is not available.
     """
+    if sock is None:
+        try:
+            sock = listen(host, port)
+        except PortError as exc:
+            raise WebError(str(exc)) from None
     try:
         bus = await Bus.open(config)
     except Exception as exc:
+        sock.close()
         raise WebError(router_unreachable(config, exc)) from None
     keyspace = keyspace or (keyspace_from_args(args) if args is not None else None)
     view = LiveView(bus, poll_s, keyspace=keyspace)
@@ -258,13 +304,8 @@ async def serve_web(config: BusConfig, host: str, port: int, stop: asyncio.Event
     runner = web.AppRunner(make_app(view), access_log=None)
     await runner.setup()
     try:
-        site = web.TCPSite(runner, host, port)
-        try:
-            await site.start()
-        except OSError as exc:
-            raise WebError(f"cannot serve on {host}:{port}: {exc.strerror or exc}") from None
-        bound = runner.addresses[0]
-        url = f"http://{bound[0]}:{bound[1]}/" if ":" not in bound[0] else f"http://[{bound[0]}]:{bound[1]}/"
+        await web.SockSite(runner, sock).start()
+        url = url_of(sock)
         if ready is not None and not ready.done():
             ready.set_result(url)
         await asyncio.gather(view.run(stop), *([ros2.run(stop)] if ros2 else []))
@@ -300,7 +341,8 @@ def is_loopback(host: str) -> bool:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mopp web", description=__doc__.splitlines()[0])
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port (default %(default)s; 0 = any)")
+    parser.add_argument("--port", type=int, default=None,
+                        help=f"TCP port (default {DEFAULT_PORT}, or the next free one when it is taken; 0 = any)")
     parser.add_argument("--poll", type=float, default=1.0, help="seconds between map/status refreshes")
     add_bus_arguments(parser)
     add_namespace_argument(parser)

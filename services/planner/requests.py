@@ -33,7 +33,7 @@ from services.planner.search.kernelset import Kernels
 from services.planner.search.pareto import ParetoResult, pareto_paths
 from services.planner.search.thinning import thin_routes
 from shared.messages import MAX_POSITION_M
-from shared.plan import LAYERS, PLAN_PARAMETERS, GraphReply, PlanPath, PlanReply, graph_since
+from shared.plan import LAYERS, MAX_THIN, PLAN_PARAMETERS, GraphReply, PlanPath, PlanReply, graph_since
 
 MAX_PATHS_LIMIT = 1_000_000
 QUOTE = 40  # characters of a bad value quoted back in an error message
@@ -46,7 +46,6 @@ def _shown(text: str) -> str:
 KNOWN_PARAMETERS = frozenset(PLAN_PARAMETERS)  # the one list, shared/plan.py
 ENDPOINT_FORMS = ("", "_xy", "_latlon")
 MAX_LATLON_OFF_MAP_M = 250.0  # a lat/lon farther than this from every keyframe is a typo, not a place on the map
-MAX_THIN = 1000
 # ASCII only: Python's int()/float() also take "1_0", Arabic-Indic or full-width digits, which a
 # selector should never mean silently.
 INTEGER = re.compile(r"-?[0-9]+")
