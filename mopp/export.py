@@ -3,8 +3,10 @@
 - ``mopp export geojson [--datum LAT,LON[,HEADING]] --out map.geojson`` writes the map as an RFC 7946
   FeatureCollection: keyframes (Point, ``layer: keyframe``), edges (LineString, ``layer: edge``, with
   ``kind`` and every cost), vehicles and places where the graph has them. ``--plan plan.json`` writes
-  the plan instead: one LineString per Pareto path (``layer: path``, ``rank``, ``cost`` per objective,
-  a ``stroke`` colour for viewers that follow the simplestyle convention).
+  the plan instead: one LineString per Pareto path (``layer: path``, ``rank``, one property per objective,
+  a ``stroke`` colour for viewers that follow the simplestyle convention). Properties are flat
+  (:func:`flat_properties`): costs become one property per objective, any other object ``name_key``
+  properties, so QGIS and ogr2ogr give every value its own typed column instead of one opaque string.
 - ``mopp export graphml --out map.graphml`` writes both layers of the map as one undirected GraphML graph,
   each node and edge with a ``layer`` attribute: keyframes (x, y, z, frame_index, timestamp) and their edges
   (kind, counts_known, one attribute per objective); places (``place:<id>``: x, y, z, keyframe, keyframes)
@@ -98,9 +100,40 @@ def _lonlat(points: Iterable[list[float]], datum: Datum) -> list[list[float]]:
     return [[round(lon, DIGITS), round(lat, DIGITS)] for lon, lat in map_to_lonlat(array, datum)]
 
 
+def _scalar(value: object) -> bool:
+    return value is None or isinstance(value, (str, int, float, bool))
+
+
+def flat_properties(properties: dict, prefix: str = "") -> dict:
+    """GeoJSON properties without nested objects, which GIS tools show as one opaque string.
+
+    ``costs`` (a cost per objective) becomes one property per objective, as on the planner's edges; any
+    other object becomes ``name_key`` properties; a list of numbers or of strings stays a list (GDAL's
+    IntegerList, RealList, StringList); any other list becomes its JSON text.
+
+    >>> flat_properties({"layer": "segment", "costs": {"distance": 30.0, "car": 3}, "places": [0, 1],
+    ...                  "gnss": {"fix": {"rms": 0.4}}, "odd": [[1, 2], "x"]})
+    {'layer': 'segment', 'distance': 30.0, 'car': 3, 'places': [0, 1], 'gnss_fix_rms': 0.4, 'odd': '[[1, 2], "x"]'}
+    """
+    flat: dict = {}
+    for key, value in properties.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            bare = key in ("costs", "cost") and not prefix  # objective names; "cost_" only where one collides
+            for sub, item in flat_properties(value, "" if bare else f"{name}_").items():
+                flat[f"cost_{sub}" if bare and sub in flat else sub] = item
+        elif isinstance(value, (list, tuple)):
+            kinds = {bool if isinstance(v, bool) else (float if isinstance(v, int) else type(v)) for v in value}
+            uniform = all(_scalar(v) and v is not None for v in value) and len(kinds) <= 1
+            flat[name] = list(value) if uniform else json.dumps(value)
+        else:
+            flat[name] = value
+    return flat
+
+
 def _feature(geometry_type: str, coordinates, properties: dict) -> dict:
     return {"type": "Feature", "geometry": {"type": geometry_type, "coordinates": coordinates},
-            "properties": properties}
+            "properties": flat_properties(properties)}
 
 
 def map_geojson(graph: dict, datum: Datum) -> dict:
@@ -115,7 +148,7 @@ def map_geojson(graph: dict, datum: Datum) -> dict:
         if a not in positions or b not in positions:
             continue
         props = {"layer": "edge", "a": a, "b": b, "kind": edge.get("kind", ""),
-                 "counts_known": edge.get("counts_known", True), **edge.get("costs", {})}
+                 "counts_known": edge.get("counts_known", True), "costs": edge.get("costs", {})}
         features.append(_feature("LineString", _lonlat([positions[a], positions[b]], datum), props))
     layers = graph_layers(graph)
     for layer in ("vehicles", "places"):

@@ -90,9 +90,36 @@ def test_plan_geojson_follows_each_path() -> None:
     doc = plan_geojson(PLAN, GRAPH, MUNICH)
     assert [f["properties"]["rank"] for f in doc["features"]] == [1, 2]
     assert len(doc["features"][0]["geometry"]["coordinates"]) == 4
-    assert doc["features"][1]["properties"]["cost"] == {"distance": 30.0, "car": 0.0, "truck": 0.0}
+    second = doc["features"][1]["properties"]
+    assert {k: second[k] for k in PLAN["objectives"]} == {"distance": 30.0, "car": 0.0, "truck": 0.0}
+    assert second["nodes"] == [0, 3] and "cost" not in second
     with pytest.raises(ExportError, match="keyframe 9"):
         plan_geojson({"paths": [{"nodes": [0, 9], "cost": [1]}]}, GRAPH, MUNICH)
+
+
+def flat(value) -> bool:
+    """A GeoJSON property value QGIS gives its own column: a scalar, or a list of numbers or of strings."""
+    if isinstance(value, list):
+        return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value) or \
+            all(isinstance(v, str) for v in value)
+    return value is None or isinstance(value, (str, int, float, bool))
+
+
+def test_geojson_properties_are_flat_for_gis_tools() -> None:
+    # The planner's own shape (LAYERED, below): place edges and segments carry a costs object, places a
+    # keyframe list, landmarks their tracks and edge; a foreign nested member must flatten too.
+    graph = dict(LAYERED, vehicles=[{**LAYERED["vehicles"][0], "extra": {"score": {"value": 0.9}}}])
+    features = map_geojson(graph, MUNICH)["features"] + plan_geojson(PLAN, GRAPH, MUNICH)["features"]
+    assert {f["properties"]["layer"] for f in features} == {"keyframe", "edge", "vehicle", "place", "segment", "path"}
+    for feature in features:
+        assert all(flat(v) for v in feature["properties"].values()), feature["properties"]
+    segment = next(f["properties"] for f in features if f["properties"]["layer"] == "segment")
+    assert (segment["distance"], segment["car"], segment["truck"]) == (20.0, 1, 0) and "costs" not in segment
+    vehicle = next(f["properties"] for f in features if f["properties"]["layer"] == "vehicle")
+    assert vehicle["extra_score_value"] == 0.9 and vehicle["tracks"] == [3, 5] and vehicle["edge"] == [1, 2]
+    # the geometry keeps its accuracy: the truck 25 m ahead of a datum facing north is 25 m north
+    lon, lat = next(f["geometry"]["coordinates"] for f in features if f["properties"]["layer"] == "vehicle")
+    assert lat > MUNICH.latitude and abs(lat - MUNICH.latitude - 25.0 / 111_200) < 2e-6
 
 
 def test_graphml_reads_back_in_networkx(tmp_path: Path) -> None:

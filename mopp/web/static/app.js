@@ -2,9 +2,17 @@
 "use strict";
 
 const SVG = "http://www.w3.org/2000/svg";
-const COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf",
-                 "#bcbd22", "#7f7f7f"];
-const state = { graph: null, positions: new Map(), picks: [], plan: null, unit: 1, sticky: null, hl: null };
+// Routes take the Okabe-Ito colours (told apart with the common colour-vision deficiencies; yellow and black
+// left out: too faint on white, and black is the markers'). Everything else on the map is grey, black or
+// white and is told apart by its shape, so no marker shares a colour with a route.
+const COLOURS = ["#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E00"];
+// Landmark classes and their symbols; a class not listed gets the diamond.
+const SYMBOLS = { car: "square", truck: "triangle", bus: "pentagon", person: "circle", bicycle: "cross",
+                  motorcycle: "cross" };
+const EDGE_KINDS = { odometry: "driven (odometry)", loop: "loop closure", proximity: "nearby, not driven",
+                     closest: "closest link" };
+const state = { graph: null, positions: new Map(), picks: [], plan: null, unit: 1, sticky: null, hl: null,
+                pose: null, cameraIndex: null };
 const $ = (id) => document.getElementById(id);
 
 function el(name, attrs, parent) {
@@ -41,20 +49,19 @@ function drawGraph(graph) {
   $("graph-info").textContent = `map v${graph.version}: ${(graph.nodes || []).length} keyframes, ` +
     `${(graph.edges || []).length} edges` + (placeLayer ? `, ${places.length} places` : "") +
     (vehicles.length ? `, ${vehicles.length} vehicles` : "");
-  for (const id of ["layer-edges", "layer-nodes", "layer-vehicles", "layer-places", "layer-segments", "layer-compass"]) $(id).replaceChildren();
-  if (!pts.length) return;
+  for (const id of ["layer-edges", "layer-nodes", "layer-vehicles", "layer-places", "layer-segments"]) $(id).replaceChildren();
+  if (!pts.length) { drawLegend(graph, []); return; }
   const xs = pts.map((p) => p[0]), ys = pts.map((p) => p[1]);
   const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
   const span = Math.max(x1 - x0, y1 - y0, 1), pad = span * 0.05;
   state.unit = span / 250;
   $("map").setAttribute("viewBox", `${x0 - pad} ${y0 - pad} ${x1 - x0 + 2 * pad} ${y1 - y0 + 2 * pad}`);
-  drawCompass(graph.georeference, x0 - pad, y1 + pad, span);
   for (const e of graph.edges || []) {
     const a = state.positions.get(e.a), b = state.positions.get(e.b);
     if (!a || !b) continue;
     const [ax, ay] = toSvg(a), [bx, by] = toSvg(b);
-    el("line", { x1: ax, y1: ay, x2: bx, y2: by, class: `edge ${e.kind}${e.counts_known === false ? " pending" : ""}` },
-       $("layer-edges"));
+    el("line", { x1: ax, y1: ay, x2: bx, y2: by, class: `edge ${e.kind}${e.counts_known === false ? " pending" : ""}`,
+                 "data-kind": e.kind }, $("layer-edges"));
   }
   // Dense maps (thousands of keyframes a metre or two apart) get smaller dots, so routes stay visible.
   const nodeRadius = state.unit * (state.positions.size > 500 ? 0.6 : 1.6);
@@ -78,36 +85,163 @@ function drawGraph(graph) {
   }
   for (const v of vehicles) {
     const q = itemPosition(v); if (!q) continue;
-    const [x, y] = toSvg(q), s = state.unit * 3;
-    const r = el("rect", { x: x - s / 2, y: y - s / 2, width: s, height: s, class: `vehicle ${v.class || ""}` },
-                 $("layer-vehicles"));
-    el("title", {}, r).textContent = `${v.class || "vehicle"} ${v.id ?? ""}`;
+    const [x, y] = toSvg(q);
+    const mark = symbol(SYMBOLS[v.class] || "diamond", x, y, state.unit * 5, $("layer-vehicles"));
+    mark.setAttribute("class", `vehicle ${SYMBOLS[v.class] || "diamond"}`);
+    mark.dataset.class = v.class || "";
+    el("title", {}, mark).textContent = `${v.class || "landmark"} ${v.id ?? ""}` +
+      (v.sightings ? ` (seen ${v.sightings} times)` : "");
   }
   drawEnds();
+  drawPose();
+  drawLegend(graph, vehicles);
+  drawCompass();
   if (state.plan) drawPaths(state.plan);
 }
 
-// A scale bar (SVG units are map metres) in the lower left corner, and where the map is georeferenced
-// (mopp/graph's georeference, fitted to GNSS fixes; docs/georeference.md) an arrow to true north.
-function drawCompass(georeference, left, bottom, span) {
-  const layer = $("layer-compass"), u = state.unit;
-  const nice = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000].filter((m) => m <= span / 4).pop() || 1;
-  const x = left + 6 * u, y = bottom - 6 * u;
-  el("line", { x1: x, y1: y, x2: x + nice, y2: y, class: "scale-bar" }, layer);
-  for (const end of [x, x + nice]) el("line", { x1: end, y1: y - 1.5 * u, x2: end, y2: y + 1.5 * u, class: "scale-bar" }, layer);
-  const label = el("text", { x: x + nice / 2, y: y - 2.5 * u, "font-size": 5 * u, class: "scale-label" }, layer);
-  label.textContent = nice >= 1000 ? `${nice / 1000} km` : `${nice} m`;
+// One landmark symbol of size s (map metres) centred on (x, y).
+function symbol(shape, x, y, s, parent) {
+  const h = s / 2;
+  const polygon = (pts) => el("polygon", { points: pts.map(([px, py]) => `${x + px * h},${y + py * h}`).join(" ") }, parent);
+  if (shape === "square") return el("rect", { x: x - h * 0.8, y: y - h * 0.8, width: 1.6 * h, height: 1.6 * h }, parent);
+  if (shape === "triangle") return polygon([[0, -1], [0.95, 0.75], [-0.95, 0.75]]);
+  if (shape === "circle") return el("circle", { cx: x, cy: y, r: h * 0.85 }, parent);
+  if (shape === "pentagon") return polygon([0, 1, 2, 3, 4].map((k) => [Math.sin(k * 1.2566), -Math.cos(k * 1.2566)]));
+  if (shape === "cross") {
+    const t = 0.3;
+    return polygon([[-t, -1], [t, -1], [t, -t], [1, -t], [1, t], [t, t], [t, 1], [-t, 1], [-t, t], [-1, t], [-1, -t], [-t, -t]]);
+  }
+  return polygon([[0, -1], [1, 0], [0, 1], [-1, 0]]);  // diamond
+}
+
+// The legend: what every mark on the map means, only the kinds this map has (plus the plan's marks).
+function drawLegend(graph, vehicles) {
+  const entries = [];
+  const swatch = (draw) => {
+    const svg = document.createElementNS(SVG, "svg");
+    svg.setAttribute("viewBox", "-10 -10 20 20"); svg.setAttribute("width", "20"); svg.setAttribute("height", "20");
+    draw(svg); return svg;
+  };
+  const add = (key, label, draw) => entries.push({ key, label, draw });
+  if ((graph.nodes || []).length) add("keyframe", "keyframe (camera position)", (g) => el("circle", { r: 2.5, class: "node" }, g));
+  const kinds = new Set((graph.edges || []).map((e) => e.kind));
+  for (const [kind, label] of Object.entries(EDGE_KINDS)) {
+    if (kinds.has(kind)) add(`edge-${kind}`, label, (g) => el("line", { x1: -9, y1: 0, x2: 9, y2: 0, class: `edge ${kind}` }, g));
+  }
+  if ((graph.edges || []).some((e) => e.counts_known === false)) {
+    add("edge-pending", "not counted yet", (g) => el("line", { x1: -9, y1: 0, x2: 9, y2: 0, class: "edge pending" }, g));
+  }
+  if ($("layer-places").childElementCount) add("place", "place (junction or stretch)", (g) => el("circle", { r: 5, class: "place" }, g));
+  if ($("layer-segments").childElementCount) add("segment", "road segment between places", (g) => el("line", { x1: -9, y1: 0, x2: 9, y2: 0, class: "segment" }, g));
+  const classes = [...new Set(vehicles.map((v) => v.class || "landmark"))].sort();
+  for (const cls of classes) {
+    const shape = SYMBOLS[cls] || "diamond", n = vehicles.filter((v) => (v.class || "landmark") === cls).length;
+    add(`landmark-${cls}`, `${cls} (${n} counted once)`, (g) => symbol(shape, 0, 0, 14, g).setAttribute("class", `vehicle ${shape}`));
+  }
+  add("pose", "vehicle now (and its heading)", (g) => drawPoseMark(g, 0, 0, [0, 1], 4));
+  add("start", "start (first click)", (g) => drawEnd(g, 0, 0, 8, "start"));
+  add("goal", "goal (second click)", (g) => drawEnd(g, 0, 0, 8, "goal"));
+  add("routes", "Pareto routes (colours as in the table)", (g) => COLOURS.slice(0, 3).forEach((c, i) =>
+    el("line", { x1: -9, y1: -5 + 5 * i, x2: 9, y2: -5 + 5 * i, stroke: c, class: "path" }, g)));
+  $("legend").replaceChildren(...entries.map(({ key, label, draw }) => {
+    const row = document.createElement("div"); row.className = "entry"; row.dataset.key = key;
+    const text = document.createElement("span"); text.textContent = label;
+    row.append(swatch(draw), text); return row;
+  }));
+  const units = document.createElement("div"); units.className = "units";
+  units.textContent = graph.georeference ? "map metres; north from the GNSS fit" :
+    "map metres: x right, the first camera's forward (z) up; no GNSS, so no north";
+  $("legend").appendChild(units);
+}
+
+// A scale bar and, where the map is georeferenced (mopp/graph's georeference, fitted to GNSS fixes;
+// docs/georeference.md), an arrow to true north, both in screen pixels on their own overlay: the bar's
+// length is a round number of metres that spans about 80-160 pixels at the map's current scale.
+function drawCompass() {
+  const overlay = $("compass"); overlay.replaceChildren();
+  const ctm = $("map").getScreenCTM();
+  if (!ctm || !state.positions.size) return;
+  const pxPerMetre = Math.hypot(ctm.a, ctm.b);
+  if (!(pxPerMetre > 0)) return;
+  const nice = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000, 20000, 50000]
+    .find((m) => m * pxPerMetre >= 80) || 50000;
+  const length = nice * pxPerMetre, x = 16, y = overlay.clientHeight - 18;
+  const bar = el("g", { id: "scale-bar", "data-metres": nice, "data-pixels": length.toFixed(1) }, overlay);
+  el("rect", { x: x - 6, y: y - 22, width: length + 12, height: 30, class: "compass-back" }, bar);
+  el("line", { x1: x, y1: y, x2: x + length, y2: y, class: "scale-bar" }, bar);
+  for (const end of [x, x + length / 2, x + length]) {
+    el("line", { x1: end, y1: y - (end === x + length / 2 ? 3 : 6), x2: end, y2: y + 3, class: "scale-bar" }, bar);
+  }
+  el("text", { x: x + length / 2, y: y - 8, class: "scale-label" }, bar).textContent =
+    nice >= 1000 ? `${nice / 1000} km` : `${nice} m`;
+  const georeference = state.graph && state.graph.georeference;
   if (!georeference || typeof georeference.heading !== "number") return;
   // North in map (x, z): heading h is the first camera's bearing clockwise from north, so north is
   // (-sin h, cos h); on screen z points up, hence the minus on the second coordinate.
-  const h = georeference.heading * Math.PI / 180, len = 12 * u;
-  const cx = x + nice + 14 * u, cy = y - len / 2, dx = -Math.sin(h), dy = -Math.cos(h);
-  const arrow = el("line", { x1: cx - dx * len / 2, y1: cy - dy * len / 2, x2: cx + dx * len / 2,
-                             y2: cy + dy * len / 2, class: "north-arrow" }, layer);
-  el("title", {}, arrow).textContent = `true north (the map's datum fitted on ${georeference.pairs} keyframes ` +
+  const h = georeference.heading * Math.PI / 180, dx = -Math.sin(h), dy = -Math.cos(h);
+  const cx = x + length + 44, cy = y - 14, len = 34;
+  const north = el("g", { id: "north-arrow", "data-dx": dx.toFixed(4), "data-dy": dy.toFixed(4) }, overlay);
+  el("circle", { cx, cy, r: len / 2 + 9, class: "compass-back" }, north);
+  const tip = [cx + dx * len / 2, cy + dy * len / 2], tail = [cx - dx * len / 2, cy - dy * len / 2];
+  const side = [-dy * 6, dx * 6];
+  el("line", { x1: tail[0], y1: tail[1], x2: tip[0], y2: tip[1], class: "north-arrow" }, north);
+  el("polygon", { points: `${tip[0]},${tip[1]} ${tip[0] - dx * 10 + side[0]},${tip[1] - dy * 10 + side[1]} ` +
+                          `${tip[0] - dx * 10 - side[0]},${tip[1] - dy * 10 - side[1]}`, class: "north-head" }, north);
+  el("text", { x: cx + dx * (len / 2 + 2) - dy * 12, y: cy + dy * (len / 2 + 2) + dx * 12 + 4, class: "north-label" },
+     north).textContent = "N";
+  el("title", {}, north).textContent = `true north (the map's datum fitted on ${georeference.pairs} keyframes ` +
     `with a GNSS fix, RMS ${georeference.rms_m} m)`;
-  el("text", { x: cx + dx * (len / 2 + 4 * u), y: cy + dy * (len / 2 + 4 * u) + 2 * u, "font-size": 5 * u,
-               class: "north-label" }, layer).textContent = "N";
+}
+
+// The vehicle now: a disc with a wedge along the camera's optical axis. The pose comes from the live
+// keyframes or, when this page's server may not read them, from the map's latest keyframe.
+function drawPoseMark(parent, x, y, forward, r) {
+  const g = el("g", { class: "pose" }, parent);
+  const [fx, fy] = [forward[0], -forward[1]];  // map (x, z) -> screen (x, -z)
+  if (fx || fy) {
+    const side = [-fy * r * 0.9, fx * r * 0.9], tip = [x + fx * r * 2.6, y + fy * r * 2.6];
+    el("polygon", { points: `${tip[0]},${tip[1]} ${x + side[0]},${y + side[1]} ${x - side[0]},${y - side[1]}`,
+                    class: "pose-heading" }, g);
+  }
+  el("circle", { cx: x, cy: y, r, class: "pose-body" }, g);
+  return g;
+}
+
+function drawPose() {
+  $("layer-pose").replaceChildren();
+  const pose = state.pose;
+  if (!pose || !Array.isArray(pose.position) || !state.positions.size) { $("pose-info").textContent = ""; return; }
+  const [x, y] = toSvg(pose.position);
+  const mark = drawPoseMark($("layer-pose"), x, y, pose.forward || [0, 0], state.unit * 3);
+  mark.id = "pose-marker";
+  mark.dataset.keyframe = pose.keyframe ?? "";
+  mark.dataset.source = pose.source || "";
+  el("title", {}, mark).textContent = `the vehicle at keyframe ${pose.keyframe}`;
+  $("pose-info").textContent = `Vehicle at x ${pose.position[0].toFixed(1)} m, z ${pose.position[2].toFixed(1)} m` +
+    ` (keyframe ${pose.keyframe}${pose.source === "map" ? ", the map's latest" : ", live"}).`;
+}
+
+function onPose(pose) {
+  state.pose = pose;
+  drawPose();
+}
+
+// The camera picture: fetched again only when the server has a newer frame (the server encodes at most
+// twice a second and only on request, so a page never slows the stack).
+function drawCamera(camera) {
+  if (!camera || !camera.frames) {
+    $("camera").hidden = true;
+    $("camera-info").textContent = "no camera picture (no frame sent yet, or this bus user may not read the camera)";
+    return;
+  }
+  if (camera.frames === state.cameraIndex) return;
+  state.cameraIndex = camera.frames;
+  const image = new Image();
+  image.onload = () => {
+    $("camera").src = image.src; $("camera").hidden = false;
+    $("camera-info").textContent = `camera, ${image.naturalWidth}x${image.naturalHeight} (newest frame)`;
+  };
+  image.src = `/api/camera.jpg?n=${camera.frames}`;
 }
 
 function nearestNode(x, y) {
@@ -119,12 +253,21 @@ function nearestNode(x, y) {
   return best;
 }
 
+// Start: a black disc with "S"; goal: a black square with "G" (shape and letter, not colour, tell them apart).
+function drawEnd(parent, x, y, r, kind) {
+  const g = el("g", { class: `end ${kind}` }, parent);
+  if (kind === "start") el("circle", { cx: x, cy: y, r }, g);
+  else el("rect", { x: x - r * 0.9, y: y - r * 0.9, width: r * 1.8, height: r * 1.8 }, g);
+  el("text", { x, y: y + r * 0.42, "font-size": r * 1.2, class: "end-label" }, g).textContent = kind === "start" ? "S" : "G";
+  return g;
+}
+
 function drawEnds() {
   $("layer-ends").replaceChildren();
   state.picks.forEach((id, i) => {
     const p = state.positions.get(id); if (!p) return;
     const [x, y] = toSvg(p);
-    el("circle", { cx: x, cy: y, r: state.unit * 4, class: `end ${i ? "goal" : "start"}` }, $("layer-ends"));
+    drawEnd($("layer-ends"), x, y, state.unit * 4, i ? "goal" : "start");
   });
 }
 
@@ -308,12 +451,44 @@ function connect() {
   socket.onmessage = (event) => {
     const message = JSON.parse(event.data);
     if (message.type === "graph" && message.graph) drawGraph(message.graph);
-    else if (message.type === "status") drawStatus(message);
+    else if (message.type === "pose") onPose(message.pose);
+    else if (message.type === "status") {
+      drawStatus(message);
+      if (message.pose && !state.pose) onPose(message.pose);
+      drawCamera(message.camera);
+    }
   };
+}
+
+// The plan controls from the planner's own contract (shared/plan.py via /api/parameters): its layers, and
+// "thin" choices within its range. Until they arrive the page offers the places layer and the complete set.
+const THIN_CHOICES = [8, 3];
+
+function planControls(contract) {
+  const layers = contract && Array.isArray(contract.layers) && contract.layers.length ? contract.layers : ["places"];
+  const [lo, hi] = contract && Array.isArray(contract.thin) ? contract.thin : [1, 0];
+  const keep = [$("plan-layer").value, $("plan-thin").value];
+  $("plan-layer").replaceChildren(...layers.map((name) => new Option(name, name)));
+  $("plan-thin").replaceChildren(new Option("all (complete set)", ""),
+    ...THIN_CHOICES.filter((n) => n >= lo && n <= hi).map((n) => new Option(`at most ${n} different`, String(n))));
+  if (keep[0] && layers.includes(keep[0])) $("plan-layer").value = keep[0];
+  if (keep[1]) $("plan-thin").value = keep[1];
+  $("plan-options").dataset.ready = contract ? "yes" : "no";
+}
+
+async function loadPlanControls() {
+  planControls(null);
+  try {
+    planControls(await (await fetch("/api/parameters")).json());
+  } catch (error) {
+    $("plan-info").textContent = `the plan options could not be read (${error.message}); planning on places`;
+  }
 }
 
 $("map").addEventListener("click", onMapClick);
 for (const id of ["front-x", "front-y"]) $(id).addEventListener("change", () => state.plan && drawFront(state.plan));
+window.addEventListener("resize", drawCompass);
+loadPlanControls();
 connect();
 
 // A new layer or thinning asks the shown plan again.
