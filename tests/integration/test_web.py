@@ -4,13 +4,18 @@ from __future__ import annotations
 
 import asyncio
 
+import cv2
+import numpy as np
 import orjson
 import pytest
 from aiohttp.test_utils import TestClient, TestServer
 
+from mopp.web.port import PortError, listen
 from mopp.web.server import LiveView, make_app, plan_selector_from_query
 from shared import keys
-from shared.messages import KeyframeEvent
+from shared.keys import KeySpace
+from shared.messages import KeyframeEvent, StereoFrame
+from shared.plan import LAYERS, MAX_THIN, PLAN_PARAMETERS
 from tests.integration.webstack import open_bus, plan_of
 
 pytestmark = pytest.mark.integration
@@ -21,9 +26,9 @@ def without_timings(plan: dict) -> dict:
     return {k: v for k, v in plan.items() if k not in VOLATILE}
 
 
-async def with_client(endpoint: str, work, poll_s: float = 0.2):
+async def with_client(endpoint: str, work, poll_s: float = 0.2, keyspace: KeySpace | None = None):
     bus = await open_bus(endpoint)
-    view = LiveView(bus, poll_s=poll_s)
+    view = LiveView(bus, poll_s=poll_s, keyspace=keyspace)
     client = TestClient(TestServer(make_app(view)))
     await client.start_server()
     try:
@@ -139,3 +144,91 @@ def test_no_planner_is_503_with_a_clear_message(tmp_path) -> None:
     finally:
         stack.stop()
     assert status == 503 and "no planner answered" in body["error"]
+
+
+async def until(condition, what: str, put=None, timeout: float = 10.0) -> None:
+    """Wait for ``condition()``; ``put()`` is sent again every 0.3 s meanwhile (a subscription may be new)."""
+    deadline = asyncio.get_running_loop().time() + timeout
+    while not condition():
+        if asyncio.get_running_loop().time() > deadline:
+            raise AssertionError(f"never happened: {what}")
+        if put is not None:
+            put()
+        await asyncio.sleep(0.3)
+
+
+def test_camera_thumbnail_is_small_throttled_and_survives_a_corrupt_frame_and_the_pose_is_live(map_stack) -> None:
+    # Its own namespace: the frames and the keyframe here must not reach the module's planner and map.
+    space = KeySpace("webcam")
+    ramp = np.add.outer(np.arange(480), np.arange(640)).astype(np.uint8)
+    frames = [StereoFrame.from_arrays("00", i, 0.1 * i, picture, picture).encode()
+              for i, picture in enumerate((ramp, 255 - ramp))]
+
+    async def work(client, view, bus):
+        runner = asyncio.ensure_future(view.run(stop := asyncio.Event()))
+        vehicle = view.vehicle
+        try:
+            none_yet = await client.get("/api/camera.jpg")
+            await until(lambda: vehicle.frames_seen >= 1, "a first frame",
+                        lambda: vehicle.frames_seen or bus.put(space.camera_stereo, frames[0]))
+            first = await client.get("/api/camera.jpg")
+            first_jpeg = await first.read()
+            vehicle.interval_s = 3600.0  # a newer frame within the interval: the same picture, not encoded again
+            bus.put(space.camera_stereo, frames[1])
+            await until(lambda: vehicle.frames_seen >= 2, "the second frame")
+            throttled = await (await client.get("/api/camera.jpg")).read()
+            encoded_throttled = vehicle.counters["thumbnails_encoded"]
+            vehicle.interval_s = 0.0
+            second = await (await client.get("/api/camera.jpg")).read()
+            again = await (await client.get("/api/camera.jpg")).read()  # no newer frame: nothing encoded
+            encoded = vehicle.counters["thumbnails_encoded"]
+            bus.put(space.camera_stereo, b"\x93not a frame")
+            await until(lambda: vehicle.frames_seen >= 3, "the corrupt frame")
+            kept = await client.get("/api/camera.jpg")
+            kept_jpeg = await kept.read()
+            pose_before = vehicle.pose(view.graph)
+            bus.put(space.slam_keyframe, b"\x93not a keyframe")
+            keyframe = KeyframeEvent(id=5, frame_index=50, timestamp=5.0, sequence="00", prev_id=4, prev_frame_index=40,
+                                     distance=3.0, pose=[0.0, 0, 1, 2.0, 0, 1, 0, -1.5, -1, 0, 0, 7.0])
+            await until(lambda: vehicle.keyframe is not None, "the keyframe",
+                        lambda: vehicle.keyframe or bus.put(space.slam_keyframe, keyframe.encode()))
+            await view.refresh_status()
+            status = await (await client.get("/api/status")).json()
+            controls = await (await client.get("/api/parameters")).json()
+        finally:
+            stop.set()
+            await runner
+        return (none_yet.status, first, first_jpeg, throttled, encoded_throttled, second, again, encoded, kept,
+                kept_jpeg, vehicle.counters, pose_before, status, controls)
+
+    (none_yet, first, first_jpeg, throttled, encoded_throttled, second, again, encoded, kept, kept_jpeg, counters,
+     pose_before, status, controls) = asyncio.run(with_client(map_stack.endpoint, work, keyspace=space))
+    assert none_yet == 404
+    assert first.status == 200 and first.content_type == "image/jpeg" and first.headers["Cache-Control"] == "no-store"
+    picture = cv2.imdecode(np.frombuffer(first_jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert picture.shape == (240, 320) and len(first_jpeg) < 30_000
+    assert abs(float(picture.mean()) - float(cv2.resize(ramp, (320, 240), interpolation=cv2.INTER_AREA).mean())) < 2
+    assert throttled == first_jpeg and encoded_throttled == 1
+    assert second != first_jpeg and again == second and encoded == 2
+    assert kept.status == 200 and kept_jpeg == second and counters["bad_camera_frames"] == 1
+    assert counters["bad_keyframes"] == 1
+    assert pose_before is None  # no graph in this namespace and no live keyframe yet
+    # The camera looks along +x of the map (third column of the rotation): the page's heading is (1, 0).
+    assert status["pose"] == {"position": [2.0, -1.5, 7.0], "forward": [1.0, 0.0], "keyframe": 5,
+                              "timestamp": 5.0, "source": "live"}
+    assert status["camera"]["frames"] == 3 and status["web"]["thumbnails_encoded"] == 2
+    assert controls == {"parameters": list(PLAN_PARAMETERS), "layers": list(LAYERS), "thin": [1, MAX_THIN]}
+
+
+def test_a_taken_port_falls_back_to_the_next_or_is_refused_in_one_line() -> None:
+    first = listen("127.0.0.1", None)
+    try:
+        port = first.getsockname()[1]
+        second = listen("127.0.0.1", None)  # the default (or the fallback the first took) is busy: the next one
+        assert second.getsockname()[1] not in (port,)
+        second.close()
+        with pytest.raises(PortError) as refused:
+            listen("127.0.0.1", port)  # asked for explicitly: refused, not moved
+        assert str(refused.value).startswith(f"cannot serve on 127.0.0.1:{port}: ") and "\n" not in str(refused.value)
+    finally:
+        first.close()
