@@ -1,6 +1,6 @@
 """Screenshot of a running ``mopp web`` page after two clicks, in headless Chromium (for the README).
 
-    .venv/bin/mopp demo --web --web-port 8321 &        # wait for "live page: ..."
+    .venv/bin/mopp demo --web &    # the URL is its first line; wait for "the drive is done"
     .venv/bin/python -m bench.web_screenshot --url http://127.0.0.1:8321/ --start 27 --goal 63 \
         --hover 3 --out bench/results/web-demo-DATE.png
 

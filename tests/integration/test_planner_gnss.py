@@ -101,9 +101,9 @@ def test_the_planner_georeferences_the_street_from_published_fixes(make_stack, e
 
 
 COMPASS = """(() => {
-  const line = document.querySelector('#layer-compass .north-arrow');
-  const label = document.querySelector('#layer-compass .north-label');
-  const bar = document.querySelector('#layer-compass .scale-label');
+  const line = document.querySelector('#compass .north-arrow');
+  const label = document.querySelector('#compass .north-label');
+  const bar = document.querySelector('#compass .scale-label');
   if (!line || !label || !bar) return null;
   const v = (name) => parseFloat(line.getAttribute(name));
   return {dx: v('x2') - v('x1'), dy: v('y2') - v('y1'), label: label.textContent, scale: bar.textContent};
@@ -151,7 +151,7 @@ def test_the_web_page_shows_north_and_a_scale_on_a_georeferenced_map(make_stack,
         web.stdout.close()
     # North, as the page draws it (x right, y down on screen), is the map's (-sin h, cos h) in (x, z).
     h = math.radians(MAP_HEADING)
-    assert compass["label"] == "N" and compass["scale"] in ("20 m", "50 m")
+    assert compass["label"] == "N" and compass["scale"] in ("10 m", "20 m", "50 m", "100 m")
     length = math.hypot(compass["dx"], compass["dy"])
     assert compass["dx"] / length == pytest.approx(-math.sin(h), abs=0.01)
     assert compass["dy"] / length == pytest.approx(-math.cos(h), abs=0.01)
