@@ -9,6 +9,7 @@ const COLOURS = ["#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E00
 // Landmark classes and their symbols; a class not listed gets the diamond.
 const SYMBOLS = { car: "square", truck: "triangle", bus: "pentagon", person: "circle", bicycle: "cross",
                   motorcycle: "cross" };
+const shapeOf = (cls) => (Object.hasOwn(SYMBOLS, cls) ? SYMBOLS[cls] : "diamond");  // a class is bus input
 const EDGE_KINDS = { odometry: "driven (odometry)", loop: "loop closure", proximity: "nearby, not driven",
                      closest: "closest link" };
 const state = { graph: null, positions: new Map(), picks: [], plan: null, unit: 1, sticky: null, hl: null,
@@ -86,8 +87,8 @@ function drawGraph(graph) {
   for (const v of vehicles) {
     const q = itemPosition(v); if (!q) continue;
     const [x, y] = toSvg(q);
-    const mark = symbol(SYMBOLS[v.class] || "diamond", x, y, state.unit * 5, $("layer-vehicles"));
-    mark.setAttribute("class", `vehicle ${SYMBOLS[v.class] || "diamond"}`);
+    const mark = symbol(shapeOf(v.class), x, y, state.unit * 5, $("layer-vehicles"));
+    mark.setAttribute("class", `vehicle ${shapeOf(v.class)}`);
     mark.dataset.class = v.class || "";
     el("title", {}, mark).textContent = `${v.class || "landmark"} ${v.id ?? ""}` +
       (v.sightings ? ` (seen ${v.sightings} times)` : "");
@@ -135,7 +136,7 @@ function drawLegend(graph, vehicles) {
   if ($("layer-segments").childElementCount) add("segment", "road segment between places", (g) => el("line", { x1: -9, y1: 0, x2: 9, y2: 0, class: "segment" }, g));
   const classes = [...new Set(vehicles.map((v) => v.class || "landmark"))].sort();
   for (const cls of classes) {
-    const shape = SYMBOLS[cls] || "diamond", n = vehicles.filter((v) => (v.class || "landmark") === cls).length;
+    const shape = shapeOf(cls), n = vehicles.filter((v) => (v.class || "landmark") === cls).length;
     add(`landmark-${cls}`, `${cls} (${n} counted once)`, (g) => symbol(shape, 0, 0, 14, g).setAttribute("class", `vehicle ${shape}`));
   }
   add("pose", "vehicle now (and its heading)", (g) => drawPoseMark(g, 0, 0, [0, 1], 4));
