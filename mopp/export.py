@@ -38,8 +38,9 @@ from shared.config import add_bus_arguments, bus_config_from_args
 from shared.geodesy import Datum, DatumError, map_to_lonlat
 from shared.runtime import run_async
 
-PATH_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf",
-                "#bcbd22", "#7f7f7f")
+# The web page's route colours (app.js COLOURS: Okabe-Ito without yellow and black), so a plan opened in a
+# GIS shows each route in the colour it had on the page.
+PATH_COLOURS = ("#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E00")
 DIGITS = 8  # decimal degrees: ~1 mm, below any SLAM error
 
 

@@ -207,3 +207,15 @@ def test_graphml_of_a_keyframe_only_graph_has_no_other_layer(tmp_path: Path) -> 
     graphml_document(GRAPH).write(path, encoding="utf-8", xml_declaration=True)
     nodes, edges = read_graphml(path)
     assert {a["layer"] for a in nodes.values()} == {"keyframe"} and {a["layer"] for *_, a in edges} == {"keyframe"}
+
+
+def test_plan_geojson_routes_have_the_web_pages_colours() -> None:
+    import re
+
+    from mopp.export import PATH_COLOURS
+
+    script = (Path(__file__).resolve().parents[1] / "mopp" / "web" / "static" / "app.js").read_text()
+    page = re.search(r"const COLOURS = \[([^\]]*)\]", script)
+    assert page is not None and tuple(re.findall(r'"(#[0-9A-Fa-f]{6})"', page.group(1))) == PATH_COLOURS
+    strokes = [f["properties"]["stroke"] for f in plan_geojson(PLAN, GRAPH, MUNICH)["features"]]
+    assert strokes == list(PATH_COLOURS[:2])
