@@ -35,9 +35,18 @@ def decoded(message):
 
 
 def scene_rows(scene) -> list[str]:
-    """One line per entity: id, and the count of each primitive kind (lines: their points)."""
+    """One line per entity: id, and the count of each primitive kind (lines: their points). Entities of one
+    kind with an id each (``keyframe/<id>``, ``place/<id>``: one per item, clickable) are summed in one line."""
     rows = []
+    grouped: dict[str, Counter] = {}
     for entity in decoded(scene).entities:
+        kind_of, _, item = entity.id.rpartition("/")
+        if kind_of in ("keyframe", "place") and item.isdigit():
+            counts = grouped.setdefault(kind_of, Counter())
+            counts["entities"] += 1
+            for kind in PRIMITIVES:
+                counts[kind] += len(list(getattr(entity, kind, None) or []))
+            continue
         parts = []
         for kind in PRIMITIVES:
             items = list(getattr(entity, kind, None) or [])
@@ -48,6 +57,9 @@ def scene_rows(scene) -> list[str]:
         metadata = list(getattr(entity, "metadata", None) or [])
         rows.append(f"`{entity.id}`: {', '.join(parts) or 'empty'}"
                     + (f"; metadata {', '.join(f'{m.key}={m.value}' for m in metadata)}" if metadata else ""))
+    for kind_of, counts in grouped.items():
+        primitives = ", ".join(f"{n} {kind}" for kind, n in counts.items() if kind != "entities" and n)
+        rows.append(f"`{kind_of}/<id>`: {counts['entities']} entities with a label and metadata ({primitives})")
     return rows
 
 
