@@ -148,8 +148,8 @@ async def _record(args: argparse.Namespace, standing: list[dict[str, object]]) -
                                       **options))
         if args.ros2 is not None:
             # One recorder asks the standing plans; the planner's announcement reaches both.
-            recorders.append(Ros2Recorder(bus, args.ros2, **{**options, "standing_plans": [] if recorders
-                                                            else standing}))
+            recorders.append(Ros2Recorder(bus, args.ros2, image_every=args.image_every,
+                                          **{**options, "standing_plans": [] if recorders else standing}))
     except Exception as exc:
         bus.close()
         print(f"mopp record: cannot write {args.out or args.ros2}: {exc}", file=sys.stderr)

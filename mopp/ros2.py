@@ -240,7 +240,8 @@ class Ros2Bridge:
     def __init__(self, bus: Bus, *, domain: int = 0, prefix: str = "mopp", node: str = "mopp_bridge",
                  namespace: str = "/", path_topics: int = 8, map_every_s: float = 5.0, poll_s: float = 1.0,
                  standing_plans: list[dict[str, object]] | None = None, keyspace: KeySpace | None = None,
-                 sim_time: bool = False, camera: bool = False, zenoh: bool = True, bag=None) -> None:
+                 sim_time: bool = False, camera: bool = False, image_every: int = 1, zenoh: bool = True,
+                 bag=None) -> None:
         self.bus = bus
         self.client = PlannerClient(bus, keyspace)
         self.messages = Messages(bag.store if bag is not None else None)
@@ -248,6 +249,7 @@ class Ros2Bridge:
         self.map_every_s, self.poll_s = map_every_s, poll_s
         self.standing_plans = standing_plans or []
         self.sim_time, self.camera, self.zenoh, self.bag = sim_time, camera, zenoh, bag
+        self.image_every = max(1, int(image_every))  # raw mono8: 467 kB a KITTI frame, 4.7 MB/s at 10 Hz
         self.zid = str(bus.session.info.zid())
         self.node_id = 0
         self.graph: dict | None = None
@@ -379,6 +381,8 @@ class Ros2Bridge:
     def on_frame(self, frame: StereoFrame) -> None:
         """The left image (mono8) and, once the calibration is known, its CameraInfo, at the frame's time."""
         self.advance(frame.timestamp)
+        if frame.index % self.image_every:
+            return
         ns = stamp_ns(frame.timestamp)
         self.publish(self.image_topic, self.messages.image(frame, ns), ns)
         if self.calibration is not None:
@@ -583,6 +587,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also publish the data's time on /clock (for nodes run with use_sim_time:=true)")
     parser.add_argument("--camera", action="store_true",
                         help="also publish the left image (sensor_msgs/Image, mono8) and its CameraInfo")
+    parser.add_argument("--image-every", type=int, default=1, help="with --camera: every N-th frame (default 1)")
     add_bus_arguments(parser)
     add_namespace_argument(parser)
     return parser
@@ -599,6 +604,8 @@ def main(argv: list[str] | None = None) -> int:
         standing = parse_standing(args.plan)
         check_options(args.domain, args.prefix)
         check_node_options(args.node, args.node_namespace, args.path_topics, args.map_every, args.poll)
+        if args.image_every < 1:
+            raise ValueError(f"--image-every must be 1 or more, got {args.image_every}")
     except ValueError as exc:
         print(f"mopp ros2: {exc}", file=sys.stderr)
         return 2
@@ -615,7 +622,7 @@ async def _main(args: argparse.Namespace, standing: list[dict[str, object]]) -> 
         bridge = Ros2Bridge(bus, domain=args.domain, prefix=args.prefix, node=args.node,
                             namespace=args.node_namespace, path_topics=args.path_topics, map_every_s=args.map_every,
                             poll_s=args.poll, standing_plans=standing, keyspace=keyspace_from_args(args),
-                            sim_time=args.sim_time, camera=args.camera)
+                            sim_time=args.sim_time, camera=args.camera, image_every=args.image_every)
         bridge.declare()
         print(f"ROS 2 node {args.node_namespace.rstrip('/')}/{args.node} (domain {args.domain}) publishing "
               f"{bridge.map_topic}, {len(bridge.path_topics)} path topics, /tf and /tf_static"
