@@ -242,6 +242,15 @@ def test_record_ros2_writes_a_rosbag2_that_the_rosbags_reader_reads_back(map_sta
     printed = {topic: int(n) for topic, n in (item.rsplit(" ", 1) for item in summary.split(", "))}
 
     assert (bag / "metadata.yaml").is_file() and len(list(bag.glob("*.mcap"))) == 1
+    # What ros2 bag's MCAP storage plugin expects, read by the independent mcap reader: profile ros2,
+    # ros2msg schemas, CDR messages.
+    mcap_reader = pytest.importorskip("mcap.reader", reason="the mcap reader is in the test extra")
+    with next(bag.glob("*.mcap")).open("rb") as stream:
+        reader = mcap_reader.make_reader(stream)
+        header, mcap_summary = reader.get_header(), reader.get_summary()
+    assert header.profile == "ros2"
+    assert {s.encoding for s in mcap_summary.schemas.values()} == {"ros2msg"}
+    assert {c.message_encoding for c in mcap_summary.channels.values()} == {"cdr"}
     frame_ns = [round(float(t) * 1e9) for t in (frames_root / "sequences" / "00" / "times.txt").read_text().split()]
     keyframe_ns = {round(e.timestamp * 1e9) for e in map_stack.events}
     plan = plan_of(map_stack, 16, 28)
