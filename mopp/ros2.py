@@ -53,7 +53,7 @@ from dataclasses import dataclass
 import numpy as np
 import orjson
 
-from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args, parse_standing
+from mopp.client import PlannerClient, add_namespace_argument, keyspace_from_args, parse_standing
 from mopp.frames import pose_to_map, to_map
 from mopp.ros2_frames import BASE_FRAME, CAMERA_FRAME, MAP_FRAME, ODOM_FRAME, base_link_in_map, camera_in_base, stamp_ns
 from shared.bus import Bus
@@ -390,15 +390,6 @@ class Ros2Bridge:
         self.counts["images"] += 1
 
     # --- the bus ------------------------------------------------------------------------------
-
-    async def ask(self, start: str, goal: str) -> dict | None:
-        """Ask the planner; the answer reaches the topics as the planner's announcement (:meth:`on_announced`)."""
-        try:
-            reply = await self.client.plan({"start": start, "goal": goal})
-        except PlanError as exc:
-            log.warning("plan %s:%s not answered: %s", start, goal, exc)
-            return None
-        return reply.to_json()
 
     def on_graph(self, reply: GraphReply) -> None:
         self.graph, self.version = reply.body, reply.version
