@@ -362,7 +362,11 @@ class FoxgloveBridge:
         """A plan the planner answered, whoever asked: drawn on /plan/paths, sent on /plan/result."""
         plan = announcement.reply.to_json()
         if self.graph is None or (announcement.reply.graph_version or 0) > (self.version or 0):
-            await self.refresh_graph()  # the paths are drawn on the map they were planned on
+            # The paths are drawn on the map they were planned on. The map only: the poll loop asks the
+            # standing plans at its next poll, once.
+            graph = await self.client.changed_graph(self.version)
+            if graph is not None:
+                self.on_graph(graph)
         self.on_plan(plan)
 
     def service_handler(self, loop: asyncio.AbstractEventLoop) -> Callable:

@@ -410,7 +410,10 @@ class Ros2Bridge:
     async def on_announced(self, announcement: PlanAnnouncement) -> None:
         """A plan the planner answered, whoever asked: on the path topics, drawn on the map it was planned on."""
         if self.graph is None or (announcement.reply.graph_version or 0) > (self.version or 0):
-            await self.refresh()
+            # The map only: the poll loop asks the standing plans at its next poll, once.
+            graph = await self.client.changed_graph(self.version)
+            if graph is not None:
+                self.on_graph(graph)
         self.publish_plan(announcement.reply.to_json())
 
     def after_poll(self, changed: bool) -> None:
