@@ -34,13 +34,13 @@ from pathlib import Path
 import numpy as np
 
 from mopp.client import PlannerClient, add_namespace_argument, keyspace_from_args
+from mopp.palette import ROUTE_COLOURS
 from shared.config import add_bus_arguments, bus_config_from_args
 from shared.geodesy import Datum, DatumError, map_to_lonlat
 from shared.runtime import run_async
 
-# The web page's route colours (app.js COLOURS: Okabe-Ito without yellow and black), so a plan opened in a
-# GIS shows each route in the colour it had on the page.
-PATH_COLOURS = ("#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E00")
+# The web page's route colours (mopp/palette.py), so a plan opened in a GIS shows each route in its page colour.
+PATH_COLOURS = ROUTE_COLOURS
 DIGITS = 8  # decimal degrees: ~1 mm, below any SLAM error
 
 

@@ -53,6 +53,7 @@ import orjson
 from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args, parse_standing
 from mopp.foxglove_clicks import ClickError, clicked, nearest_keyframe
 from mopp.frames import pose_to_map, to_map
+from mopp.palette import PLACE_RGB, SEGMENT_RGB, landmark_rgb, route_colour
 from shared.bus import Bus
 from shared.config import add_bus_arguments, bus_config_from_args
 from shared.keys import KeySpace
@@ -71,8 +72,6 @@ except ImportError:  # the optional extra is not installed: main() says so in on
 log = logging.getLogger("mopp.foxglove")
 EDGE_COLOURS = {"odometry": (0.45, 0.45, 0.45), "loop": (0.5, 0.34, 0.76), "proximity": (0.15, 0.65, 0.6),
                 "closest": (0.9, 0.6, 0.1)}
-PATH_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf",
-                "#bcbd22", "#7f7f7f")
 VEHICLE_SIZE = {"car": (4.5, 1.8, 1.5), "truck": (8.0, 2.5, 3.2)}
 MAP_FRAME = "map"
 PLAN_SERVICE = "/mopp/plan"
@@ -167,8 +166,7 @@ def graph_scene(graph: dict, stamp) -> object:
             size = VEHICLE_SIZE.get(str(vehicle.get("class")), (4.5, 1.8, 1.5))
             centre = to_map(position)[0]
             cubes.append(fm.CubePrimitive(pose=_pose(centre), size=fm.Vector3(x=size[0], y=size[1], z=size[2]),
-                                          color=_colour((0.9, 0.22, 0.21) if vehicle.get("class") != "truck"
-                                                        else (0.43, 0.3, 0.25), 0.85)))
+                                          color=_colour(landmark_rgb(vehicle.get("class")), 0.85)))
     if cubes:
         entities.append(fm.SceneEntity(timestamp=stamp, frame_id=MAP_FRAME, id="vehicles", cubes=cubes))
     places = {p.get("id"): item_position(p) for p in layers["places"]}
@@ -180,12 +178,12 @@ def graph_scene(graph: dict, stamp) -> object:
             entities.append(fm.SceneEntity(
                 timestamp=stamp, frame_id=MAP_FRAME, id="segments",
                 lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, points=segment_points,
-                                        thickness=4.0, scale_invariant=True, color=_colour((0.22, 0.29, 0.67)))]))
+                                        thickness=4.0, scale_invariant=True, color=_colour(SEGMENT_RGB))]))
         entities.extend(fm.SceneEntity(
             timestamp=stamp, frame_id=MAP_FRAME, id=f"place/{place}",
             metadata=[fm.KeyValuePair(key="place", value=str(place))],
             spheres=[fm.SpherePrimitive(pose=_pose(p), size=fm.Vector3(x=3.0, y=3.0, z=0.5),
-                                        color=_colour((0.22, 0.29, 0.67), 0.6))],
+                                        color=_colour(PLACE_RGB, 0.6))],
             texts=[_label(p + [0, 0, 1.5], f"place {place}", 13.0)]) for place, p in places.items())
     return fm.SceneUpdate(entities=entities)
 
@@ -211,7 +209,7 @@ def paths_scene(plan: dict, graph: dict | None, stamp) -> object:
             timestamp=stamp, frame_id=MAP_FRAME, id=f"path{i}",
             metadata=[fm.KeyValuePair(key="cost", value=cost)],
             lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, points=points, thickness=4.0,
-                                    scale_invariant=True, color=_hex_colour(PATH_COLOURS[i % len(PATH_COLOURS)]))]))
+                                    scale_invariant=True, color=_hex_colour(route_colour(i)))]))
     return fm.SceneUpdate(deletions=[fm.SceneEntityDeletion(timestamp=stamp, type=fm.SceneEntityDeletionType.All)],
                           entities=entities)
 

@@ -55,6 +55,7 @@ import orjson
 
 from mopp.client import PlannerClient, add_namespace_argument, keyspace_from_args, parse_standing
 from mopp.frames import pose_to_map, to_map
+from mopp.palette import PLACE_RGB, landmark_rgb
 from mopp.ros2_frames import BASE_FRAME, CAMERA_FRAME, MAP_FRAME, ODOM_FRAME, base_link_in_map, camera_in_base, stamp_ns
 from shared.bus import Bus
 from shared.config import add_bus_arguments, bus_config_from_args
@@ -206,11 +207,11 @@ class Messages:
                 markers.append(self.marker(ns, f"vehicles/{vehicle.get('class', 'vehicle')}", i, "CUBE",
                                            pose=self.pose(to_map(position)[0]),
                                            scale=(8.0, 2.5, 3.2) if truck else (4.5, 1.8, 1.5),
-                                           colour=(0.43, 0.3, 0.25, 0.85) if truck else (0.9, 0.22, 0.21, 0.85)))
+                                           colour=(*landmark_rgb(vehicle.get("class")), 0.85)))
         places = [to_map(p)[0] for p in (item_position(q) for q in layers["places"]) if p is not None]
         if places:
             markers.append(self.marker(ns, "places", 0, "SPHERE_LIST", points=places, scale=(3.0, 3.0, 0.5),
-                                       colour=(0.22, 0.29, 0.67, 0.6)))
+                                       colour=(*PLACE_RGB, 0.6)))
         return self.t[MARKERS_TYPE](markers=markers)
 
     def cdr(self, message, msgtype: str) -> bytes:
