@@ -17,6 +17,7 @@ import datetime as dt
 import os
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent
@@ -60,11 +61,12 @@ def per_frame_table(poses: np.ndarray, truth: np.ndarray, rows: list[dict]) -> l
     sim3 = absolute_trajectory_error(poses, truth, with_scale=True)
     aligned = sim3.scale * poses[:, :3, 3] @ sim3.rotation.T + sim3.translation
     lines = [
-        "| frame | true step m | est step m | step error cm | step rot error deg | Sim(3) pos error m "
-        "| inliers | candidate | state | keyframe |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| frame | true step m | est step m | step error cm | step rot error deg | pitch / yaw / roll error deg "
+        "| Sim(3) pos error m | inliers | candidate | state | keyframe |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for i, row in enumerate(rows):
+        axes = np.zeros(3)
         if i == 0:
             true_step = est_step = step_cm = step_deg = 0.0
         else:
@@ -73,12 +75,31 @@ def per_frame_table(poses: np.ndarray, truth: np.ndarray, rows: list[dict]) -> l
             error = np.linalg.inv(rel_true) @ rel_est
             true_step, est_step = float(np.linalg.norm(rel_true[:3, 3])), float(np.linalg.norm(rel_est[:3, 3]))
             step_cm, step_deg = 100.0 * float(np.linalg.norm(error[:3, 3])), rotation_angle_deg(error)
+            axes = step_rotation_axes_deg(error)
         position_error = float(np.linalg.norm(aligned[i] - truth[i, :3, 3]))
         lines.append(
             f"| {row['frame']} | {true_step:.3f} | {est_step:.3f} | {step_cm:.1f} | {step_deg:.3f} | "
-            f"{position_error:.3f} | {row['inliers']} | {row['source']} | {row['state']} | {row['keyframe']} |"
+            f"{axes[0]:+.3f} / {axes[1]:+.3f} / {axes[2]:+.3f} | {position_error:.3f} | {row['inliers']} | "
+            f"{row['source']} | {row['state']} | {row['keyframe']} |"
         )
     return lines
+
+
+def step_rotation_axes_deg(error: np.ndarray) -> np.ndarray:
+    """A step's rotation error (4x4 ``inv(true step) @ estimated step``) as a rotation vector in degrees
+    about the camera's x, y, z axes: pitch, yaw, roll."""
+    return np.degrees(cv2.Rodrigues(error[:3, :3])[0].ravel())
+
+
+def step_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N - 1, 3) rotation errors (pitch, yaw, roll, degrees) and (N - 1, 3) translation errors (x
+    sideways, y down, z forward, metres) of every frame-to-frame step."""
+    rotations, translations = [], []
+    for i in range(1, len(poses)):
+        error = np.linalg.inv(np.linalg.inv(truth[i - 1]) @ truth[i]) @ (np.linalg.inv(poses[i - 1]) @ poses[i])
+        rotations.append(step_rotation_axes_deg(error))
+        translations.append(error[:3, 3])
+    return np.array(rotations), np.array(translations)
 
 
 def summary(poses: np.ndarray, truth: np.ndarray, rows: list[dict]) -> list[str]:
@@ -90,6 +111,20 @@ def summary(poses: np.ndarray, truth: np.ndarray, rows: list[dict]) -> list[str]
         f"Front end only: SE(3) ATE {se3.rmse:.3f} m, Sim(3) ATE {sim3.rmse:.3f} m (scale {sim3.scale:.3f}), "
         f"end-point drift {endpoint_drift_percent(poses, truth):.2f} %, {keyframes} keyframes, "
         f"{not_ok} frames not OK.",
+        "",
+    ] + axis_summary(poses, truth)
+
+
+def axis_summary(poses: np.ndarray, truth: np.ndarray) -> list[str]:
+    rotations, translations = step_errors(poses, truth)
+    cm = 100.0 * translations
+    return [
+        "| per step | pitch deg | yaw deg | roll deg | x cm (sideways) | y cm (down) | z cm (forward) |",
+        "|---|---|---|---|---|---|---|",
+        "| mean | " + " | ".join(f"{v:+.3f}" for v in rotations.mean(axis=0)) + " | "
+        + " | ".join(f"{v:+.2f}" for v in cm.mean(axis=0)) + " |",
+        "| rms | " + " | ".join(f"{v:.3f}" for v in np.sqrt((rotations**2).mean(axis=0))) + " | "
+        + " | ".join(f"{v:.2f}" for v in np.sqrt((cm**2).mean(axis=0))) + " |",
     ]
 
 

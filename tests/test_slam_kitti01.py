@@ -114,7 +114,7 @@ def _step_rotation_errors_deg(poses: np.ndarray, truth: np.ndarray) -> np.ndarra
 def test_highway_clip_shape_scale_and_drift() -> None:
     """Front end alone (deterministic). Before the affine KLT and the near + far refinement (commit
     53a5ecd): Sim(3) ATE 0.228 m, yaw error per step 0.139 deg rms, scale 1.013, drift 2.14 %; after:
-    0.113 m, 0.059 deg, 0.967, 2.55 % (the scale now rests on the disparity offset alone: docs/slam.md,
+    0.107 m, 0.040 deg, 0.986, 1.64 % (the scale now rests on the disparity offset alone: docs/slam.md,
     "the highway clip"). Before the offset: scale 0.962, SE(3) ATE 0.623 m, drift 3.02 %."""
     seq = kitti01()
     system = SlamSystem(seq.calibration)

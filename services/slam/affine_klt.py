@@ -35,6 +35,9 @@ class AffineKltConfig:
     linear part differs from the identity by less than this (largest singular value of ``A - I``) is not
     applied (the patch barely changes: KLT is exact enough); ``max_distortion``: a warp whose singular
     values leave [1 / this, this] is a bad fit (a cell mixing a near car and the far road): plain KLT.
+    ``max_level``: pyramid levels for the warped cells (None: the caller's); the warped copy already puts
+    each point at its predicted position, so a shallower pyramid suffices, and the crop's margin (the
+    window at the coarsest level) shrinks with it.
     """
 
     rows: int = 4
@@ -42,6 +45,7 @@ class AffineKltConfig:
     min_points: int = 6
     min_distortion: float = 0.02
     max_distortion: float = 2.0
+    max_level: int | None = 2
 
 
 def cell_affine(source: np.ndarray, guess: np.ndarray) -> np.ndarray | None:
@@ -100,7 +104,10 @@ def track_affine_cells(
     cell = row * config.cols + col
     plain = np.ones(n, dtype=bool)
     window = int(klt_params.get("winSize", (21, 21))[0])
-    margin = (window // 2 + 2) * 2 ** int(klt_params.get("maxLevel", 3))
+    cell_params = dict(klt_params)
+    if config.max_level is not None:
+        cell_params["maxLevel"] = min(config.max_level, int(klt_params.get("maxLevel", 3)))
+    margin = (window // 2 + 2) * 2 ** int(cell_params.get("maxLevel", 3))
     for c in np.unique(cell):
         members = np.flatnonzero(cell == c)
         if len(members) < config.min_points:
@@ -124,7 +131,7 @@ def track_affine_cells(
         offset = np.array([x0, y0], dtype=np.float64)
         out, ok, _ = cv2.calcOpticalFlowPyrLK(
             warped, crop, np.ascontiguousarray(start - offset, dtype=np.float32).reshape(-1, 1, 2),
-            np.ascontiguousarray(uv_guess[members] - offset, dtype=np.float32).reshape(-1, 1, 2), **klt_params,
+            np.ascontiguousarray(uv_guess[members] - offset, dtype=np.float32).reshape(-1, 1, 2), **cell_params,
         )
         tracked[members] = out.reshape(-1, 2) + offset
         status[members] = ok.reshape(-1).astype(bool)
