@@ -6,9 +6,13 @@ descriptor search):
 1. The reference keyframe's stereo 3-D points (in its camera frame) are projected with the
    constant-velocity prediction of the current pose; the projections seed pyramidal KLT from the last good
    frame to the current one (``OPTFLOW_USE_INITIAL_FLOW``), which copes with the large forward motion of a
-   car at 10 Hz.
+   car at 10 Hz. Each cell of a grid is tracked from a copy of the last image warped by the affine map
+   its points' predictions imply (services/slam/affine_klt.py: road texture stretches and shears, and
+   translation-only KLT slides on it).
 2. The pose is estimated from the 3-D/2-D correspondences with ``cv2.solvePnPRansac`` and refined on the
-   inliers with ``cv2.solvePnPRefineLM`` (Levenberg-Marquardt on the reprojection error).
+   inliers with ``cv2.solvePnPRefineLM`` (Levenberg-Marquardt on the reprojection error); the winning
+   pose is then refined once more on those inliers plus the keyframe's far points, each weighted by its
+   depth's uncertainty (services/slam/pose_refine.py: the far points fix the rotation).
 3. The result is accepted when it has enough inliers and stays within a plausible jump of the prediction.
    Outliers are dropped from the tracked set so bad KLT tracks do not come back.
 4. When the prediction is in doubt — none yet (start, after a loss), KLT failed, or KLT's pose is far from
@@ -93,6 +97,9 @@ class TrackerConfig:
     pose is also within ``check_jump_m`` / ``check_jump_deg`` of a known constant-velocity prior, as a
     last resort when every other candidate failed (two independent sources agree; the pose is solved
     again without the prior first, see :meth:`Tracker._last_resort`).
+    ``klt_affine``: the per-cell affine warp of the tracked patches (None: plain KLT below
+    ``klt_scaled_speed_m``); at speed the scale-binned KLT is used instead unless ``klt_affine_when_scaled``.
+    ``refine``: the near + far refinement of the winning pose (``enabled=False``: PnP's pose is kept).
     """
 
     klt_window: int = 21
