@@ -53,9 +53,10 @@ def cell_affine(source: np.ndarray, guess: np.ndarray) -> np.ndarray | None:
     points do not span the plane (fewer than 3, or collinear).
 
     >>> src = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]])
-    >>> np.round(cell_affine(src, src * [1.1, 1.2] + [3.0, -1.0]), 6)
-    array([[ 1.1,  0. ,  3. ],
-           [ 0. ,  1.2, -1. ]])
+    >>> bool(np.allclose(cell_affine(src, src * [1.1, 1.2] + [3.0, -1.0]), [[1.1, 0, 3], [0, 1.2, -1]]))
+    True
+    >>> cell_affine(src[:2], src[:2]) is None
+    True
     """
     if len(source) < 3:
         return None
