@@ -117,6 +117,17 @@ class KeySpace:
         """Tracking state changes (lost, recovered)."""
         return self._key("slam/status")
 
+    # slam -> fleet (docs/fleet.md): place descriptors cross vehicles, images never do
+    @property
+    def slam_descriptor(self) -> str:
+        """One compact place descriptor per keyframe (shared/messages.py ``PlaceDescriptor``)."""
+        return self._key("slam/descriptor")
+
+    @property
+    def slam_verify(self) -> str:
+        """Queryable: verify a candidate match against one of this vehicle's keyframes (``VerifyRequest``)."""
+        return self._key("slam/verify")
+
     # detector -> planner
     @property
     def detector_edge_pattern(self) -> str:
@@ -196,6 +207,44 @@ def alive(service: str) -> str:
 def stats(service: str) -> str:
     """Queryable key where a service reports its counters (messages received, rejected, dropped)."""
     return DEFAULT.stats(service)
+
+
+FLEET = "fleet"  # the reserved chunk of the merged map's namespace: ``mopp/fleet``; no vehicle may take it
+
+
+def vehicle_namespace(vehicle: str, root: str = PREFIX) -> str:
+    """The namespace of vehicle ``vehicle``'s stack (docs/fleet.md): ``mopp/<vehicle>``.
+
+    >>> vehicle_namespace("car1")
+    'mopp/car1'
+    >>> vehicle_namespace("fleet")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ValueError: vehicle name 'fleet' is reserved ...
+    """
+    if vehicle == FLEET:
+        raise ValueError(f"vehicle name {FLEET!r} is reserved for the merged map's namespace ({root}/{FLEET})")
+    if not isinstance(vehicle, str) or not re.fullmatch(_CHUNK, vehicle):
+        raise ValueError(f"vehicle name {vehicle!r} is not a valid key chunk: use letters, digits, '_' and '-', "
+                         "starting with a letter, no '/'")
+    return check_namespace(f"{root}/{vehicle}")
+
+
+def fleet_namespace(root: str = PREFIX) -> str:
+    """The namespace the fleet service publishes the merged map in (``mopp/fleet``)."""
+    return check_namespace(f"{root}/{FLEET}")
+
+
+def vehicle_of_key(key: str, root: str = PREFIX) -> str | None:
+    """The vehicle whose namespace ``key`` lies in (``mopp/car1/slam/keyframe`` -> ``car1``), else None.
+
+    >>> vehicle_of_key("mopp/car1/slam/keyframe"), vehicle_of_key("mopp/fleet/slam/keyframe")
+    ('car1', None)
+    """
+    parts = str(key).split("/")
+    if len(parts) < 3 or parts[0] != root or parts[1] == FLEET or not re.fullmatch(_CHUNK, parts[1]):
+        return None
+    return parts[1]
 
 
 def service_of_alive_key(key: str) -> str:

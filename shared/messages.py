@@ -181,6 +181,20 @@ def _check_index(schema: str, name: str, value: int, lowest: int = 0) -> None:
              f"{name} must be within [{lowest}, {MAX_FRAME_INDEX:g}], got {_short(value)}")
 
 
+def _check_keyframe_id(schema: str, name: str, value: int) -> None:
+    """A keyframe id: a plain one (``0..MAX_FRAME_INDEX``) or one that carries a vehicle label
+    (shared/keyframe_id.py; the merged fleet map's ids, docs/fleet.md) whose index is in that range."""
+    from shared.keyframe_id import split_id
+
+    try:
+        _label, index = split_id(value)
+    except ValueError:
+        index = -1
+    _require(0 <= index <= MAX_FRAME_INDEX, schema,
+             f"{name} must be a keyframe id (plain, or labelled with a vehicle) with an index within "
+             f"[0, {MAX_FRAME_INDEX:g}], got {_short(value)}")
+
+
 def _check_distance(schema: str, name: str, value: float) -> None:
     _require(math.isfinite(value) and 0 <= value <= MAX_DISTANCE_M, schema,
              f"{name} must be finite and >= 0, at most {MAX_DISTANCE_M:g} m, got {_short(value)}")
@@ -377,11 +391,12 @@ class KeyframeEvent(Message):
 
     def validate(self) -> None:
         _check_pose(self.SCHEMA, "pose", self.pose)
-        _check_index(self.SCHEMA, "id", self.id)
+        _check_keyframe_id(self.SCHEMA, "id", self.id)
         _check_index(self.SCHEMA, "frame_index", self.frame_index)
-        for name in ("prev_id", "prev_frame_index"):
-            if getattr(self, name) is not None:
-                _check_index(self.SCHEMA, name, getattr(self, name))
+        if self.prev_id is not None:
+            _check_keyframe_id(self.SCHEMA, "prev_id", self.prev_id)
+        if self.prev_frame_index is not None:
+            _check_index(self.SCHEMA, "prev_frame_index", self.prev_frame_index)
         _check_timestamp(self.SCHEMA, "timestamp", self.timestamp)
         _check_distance(self.SCHEMA, "distance", self.distance)
         _require((self.prev_id is None) == (self.prev_frame_index is None), self.SCHEMA,
@@ -402,8 +417,8 @@ class LoopEvent(Message):
 
     def validate(self) -> None:
         _check_pose(self.SCHEMA, "relative_pose", self.relative_pose)
-        _check_index(self.SCHEMA, "a", self.a)
-        _check_index(self.SCHEMA, "b", self.b)
+        _check_keyframe_id(self.SCHEMA, "a", self.a)
+        _check_keyframe_id(self.SCHEMA, "b", self.b)
         _require(self.a != self.b, self.SCHEMA, "a loop needs two different keyframes")
         _check_distance(self.SCHEMA, "distance", self.distance)
 
@@ -421,7 +436,7 @@ class PosesEvent(Message):
     def validate(self) -> None:
         _require(len(self.ids) == len(self.poses), self.SCHEMA, "ids and poses differ in length")
         for i, pose in zip(self.ids, self.poses):
-            _check_index(self.SCHEMA, "keyframe id", i)
+            _check_keyframe_id(self.SCHEMA, "keyframe id", i)
             _check_pose(self.SCHEMA, f"pose of keyframe {i}", pose)
 
 
@@ -466,8 +481,9 @@ class Sighting:
         _require(0 < len(self.cls) <= 32, schema, "sighting class must have 1-32 characters")
         _require(len(self.points) <= MAX_SIGHTING_POINTS, schema,
                  f"sighting points must be a list of at most {MAX_SIGHTING_POINTS}")
-        _require(all(0 <= v <= MAX_FRAME_INDEX for v in (self.track, self.a, self.b)), schema,
-                 f"sighting track, a and b must be within [0, {MAX_FRAME_INDEX:g}]")
+        _require(0 <= self.track <= MAX_FRAME_INDEX, schema, f"sighting track must be within [0, {MAX_FRAME_INDEX:g}]")
+        _check_keyframe_id(schema, "sighting a", self.a)
+        _check_keyframe_id(schema, "sighting b", self.b)
         for point in self.points:
             _require(isinstance(point, list) and len(point) == 4
                      and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in point)
@@ -522,12 +538,111 @@ class EdgeCounts(Message):
                  f"counts must be <= {MAX_FRAME_INDEX:g}")
         _require(self.frames_processed >= 0 and self.frames_skipped >= 0, self.SCHEMA,
                  "frame counters must be >= 0")
-        _check_index(self.SCHEMA, "a", self.a)
-        _check_index(self.SCHEMA, "b", self.b)
+        _check_keyframe_id(self.SCHEMA, "a", self.a)
+        _check_keyframe_id(self.SCHEMA, "b", self.b)
         for name in ("frames_processed", "frames_skipped", "revision"):
             _check_index(self.SCHEMA, name, getattr(self, name))
         for name in ("first_frame", "last_frame"):
             _check_index(self.SCHEMA, name, getattr(self, name), lowest=-1)
+
+
+# --- slam -> fleet (docs/fleet.md) -------------------------------------------------------------
+
+PLACE_WORDS = 2048  # global descriptor length: 8 tables x 256 buckets of ORB bits (services/fleet/descriptors.py)
+MAX_PLACE_FEATURES = 1000  # ORB features per place descriptor
+ORB_BYTES = 32
+
+
+def _check_features(schema: str, n: int, keypoints: bytes, descriptors: bytes) -> None:
+    _require(0 <= n <= MAX_PLACE_FEATURES, schema, f"features must be 0-{MAX_PLACE_FEATURES}, got {_short(n)}")
+    _require(len(keypoints) == 8 * n, schema, f"keypoints must be {n} float32 pairs ({8 * n} bytes), "
+             f"got {len(keypoints)}")
+    _require(len(descriptors) == ORB_BYTES * n, schema, f"descriptors must be {n} ORB rows "
+             f"({ORB_BYTES * n} bytes), got {len(descriptors)}")
+    pixels = np.frombuffer(keypoints, np.float32)
+    _require(bool(np.isfinite(pixels).all()) and bool((np.abs(pixels) <= 2 * MAX_PIXELS).all()), schema,
+             "keypoints must be finite pixels near the image")
+
+
+@dataclass
+class PlaceDescriptor(Message):
+    """A compact description of one keyframe's place, for inter-vehicle place recognition (docs/fleet.md).
+
+    ``words`` is the global descriptor (``PLACE_WORDS`` bucket counts, one byte each, of the keyframe's ORB
+    descriptors hashed on fixed bit subsets); ``keypoints`` (float32 pixels, n x 2) and ``descriptors``
+    (ORB, n x 32 bytes) are the keyframe's strongest stereo features, which the owner of a candidate
+    keyframe needs to verify a match. No image: a few kB per keyframe. ``keyframe`` is the vehicle's own id.
+    """
+
+    SCHEMA: ClassVar[str] = "place_descriptor"
+
+    vehicle: str
+    keyframe: int
+    frame_index: int
+    words: bytes
+    n: int
+    keypoints: bytes
+    descriptors: bytes
+
+    def validate(self) -> None:
+        _require(0 < len(self.vehicle) <= 63, self.SCHEMA, "vehicle must have 1-63 characters")
+        _check_keyframe_id(self.SCHEMA, "keyframe", self.keyframe)
+        _check_index(self.SCHEMA, "frame_index", self.frame_index)
+        _require(len(self.words) == PLACE_WORDS, self.SCHEMA,
+                 f"words must be {PLACE_WORDS} bytes, got {len(self.words)}")
+        _check_features(self.SCHEMA, self.n, self.keypoints, self.descriptors)
+
+    def features(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(keypoints (n, 2) float32, descriptors (n, 32) uint8)``."""
+        return (np.frombuffer(self.keypoints, np.float32).reshape(self.n, 2),
+                np.frombuffer(self.descriptors, np.uint8).reshape(self.n, ORB_BYTES))
+
+
+@dataclass
+class VerifyRequest(Message):
+    """Payload of ``<vehicle>/slam/verify``: does my keyframe ``candidate`` see the place of ``query``?
+
+    ``query`` is the other vehicle's :class:`PlaceDescriptor` (encoded, validated with its own rules)."""
+
+    SCHEMA: ClassVar[str] = "verify_request"
+
+    candidate: int
+    query: bytes
+
+    def validate(self) -> None:
+        _check_keyframe_id(self.SCHEMA, "candidate", self.candidate)
+        _require(0 < len(self.query) <= MAX_MESSAGE_BYTES, self.SCHEMA, "query must be an encoded place descriptor")
+
+    def place(self) -> PlaceDescriptor:
+        return decode(PlaceDescriptor, self.query)
+
+
+@dataclass
+class VerifyReply(Message):
+    """Answer of ``<vehicle>/slam/verify``: the query keyframe's pose in the candidate's camera frame
+    (``relative_pose``, 3x4 row-major ``T_candidate_query``) with its inlier count, or a refusal (``verified``
+    false, ``reason`` says why, ``relative_pose`` empty)."""
+
+    SCHEMA: ClassVar[str] = "verify_reply"
+
+    candidate: int
+    keyframe: int
+    verified: bool
+    reason: str
+    matches: int
+    inliers: int
+    relative_pose: list[float] = field(default_factory=list)
+
+    def validate(self) -> None:
+        _check_keyframe_id(self.SCHEMA, "candidate", self.candidate)
+        _check_keyframe_id(self.SCHEMA, "keyframe", self.keyframe)
+        _require(0 <= self.inliers <= self.matches <= 100 * MAX_PLACE_FEATURES, self.SCHEMA,
+                 "inliers and matches must satisfy 0 <= inliers <= matches")
+        _require(len(self.reason) <= 300, self.SCHEMA, "reason must have at most 300 characters")
+        if self.verified:
+            _check_pose(self.SCHEMA, "relative_pose", self.relative_pose)
+        else:
+            _require(not self.relative_pose, self.SCHEMA, "a refusal carries no relative pose")
 
 
 # --- late joiners ------------------------------------------------------------------------------
@@ -567,12 +682,12 @@ class CountsSnapshot(Message):
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
     StereoFrame, Calibration, EndOfSequence, GnssFix, ImuSamples, KeyframeEvent, LoopEvent, PosesEvent, SlamStatus,
-    EdgeCounts, GraphSnapshot, CountsSnapshot,
+    EdgeCounts, GraphSnapshot, CountsSnapshot, PlaceDescriptor, VerifyRequest, VerifyReply,
 )
 
 __all__ = [
     "ALL_MESSAGES", "Calibration", "CountsSnapshot", "EdgeCounts", "EndOfSequence", "GnssFix", "GraphSnapshot",
     "ImuSamples", "KeyframeEvent", "LoopEvent", "Message",
-    "MessageError", "PosesEvent", "Sighting", "SlamStatus", "StereoFrame", "decode", "field", "pose_from_list",
-    "pose_to_list",
+    "MessageError", "PlaceDescriptor", "PosesEvent", "Sighting", "SlamStatus", "StereoFrame", "VerifyReply",
+    "VerifyRequest", "decode", "field", "pose_from_list", "pose_to_list",
 ]

@@ -20,9 +20,12 @@ from shared.messages import (
     KeyframeEvent,
     LoopEvent,
     MessageError,
+    PlaceDescriptor,
     PosesEvent,
     SlamStatus,
     StereoFrame,
+    VerifyReply,
+    VerifyRequest,
     decode,
     pose_from_list,
     pose_to_list,
@@ -30,6 +33,7 @@ from shared.messages import (
 
 POSE = [1.0, 0, 0, 1.5, 0, 1.0, 0, 0, 0, 0, 1.0, 2.5]
 KEYFRAME = KeyframeEvent(3, 30, 3.0, POSE, 2, 20, 4.2, "00")
+PLACE = PlaceDescriptor("car1", 4, 40, bytes(2048), 2, np.array([[1, 2], [3, 4]], np.float32).tobytes(), bytes(64))
 SAMPLES = [
     StereoFrame.from_arrays("00", 7, 0.7, np.full((4, 6), 9, np.uint8), np.zeros((4, 6), np.uint8)),
     Calibration("00", 718.9, 718.9, 607.2, 185.2, 0.537, 1241, 376),
@@ -43,7 +47,34 @@ SAMPLES = [
     CountsSnapshot([EdgeCounts(2, 3, {"car": 1}, "tracked", 10, 0).encode()]),
     GnssFix("r0926", 1.25, 49.0093, 8.4376, 112.9, 0.3),
     ImuSamples("v101", [0.0, 0.005], [[0.0, 0.1, -0.2], [0.01, 0.1, -0.2]], [[9.8, 0.0, 0.1], [9.7, 0.0, 0.1]]),
+    PLACE,
+    VerifyRequest(7, PLACE.encode()),
+    VerifyReply(7, 4, True, "verified", 90, 80, POSE),
 ]
+
+
+def test_labelled_keyframe_ids_are_valid_and_a_huge_plain_one_is_not():
+    from shared.keyframe_id import labeled_id
+
+    labelled = labeled_id("b", 17)
+    assert decode(LoopEvent, LoopEvent(labelled, labeled_id("a", 3), POSE, 50, 1.0).encode()).a == labelled
+    with pytest.raises(MessageError, match="keyframe id"):
+        decode(LoopEvent, LoopEvent(10**12, 1, POSE, 50, 1.0).encode())
+
+
+def test_place_descriptor_with_non_finite_keypoints_or_wrong_sizes_is_refused():
+    nan = np.array([[np.nan, 2]], np.float32).tobytes()
+    for bad, match in ((PlaceDescriptor("car1", 1, 1, bytes(2048), 1, nan, bytes(32)), "finite"),
+                       (PlaceDescriptor("car1", 1, 1, bytes(10), 0, b"", b""), "words"),
+                       (PlaceDescriptor("car1", 1, 1, bytes(2048), 2, bytes(16), bytes(32)), "descriptors")):
+        with pytest.raises(MessageError, match=match):
+            decode(PlaceDescriptor, bad.encode())
+
+
+def test_verify_reply_with_non_finite_pose_is_refused():
+    with pytest.raises(MessageError, match="non-finite"):
+        decode(VerifyReply, VerifyReply(1, 2, True, "verified", 90, 80, [float("nan")] * 12).encode())
+    assert decode(VerifyReply, VerifyReply(1, 2, False, "12 matches < 30", 12, 0).encode()).relative_pose == []
 
 
 def body(message) -> dict:
