@@ -24,6 +24,7 @@ import numpy as np
 
 from services.slam.backend import BackendProcess, LoopAccepted, PosesOptimised
 from services.slam.persistence import SlamStore, StoredMap, optimised_events
+from services.slam.places import HeldPlace, held_place, place_descriptor, vehicle_of_namespace
 from services.slam.resume import ResumeConfig, ResumeError, resume_status
 from services.slam.system import FrameResult, SlamConfig, SlamSystem
 from services.slam.tracking import TrackingState
@@ -51,6 +52,10 @@ class LiveSlam:
     def __init__(self, outbox: Outbox, stats: Stats, log: logging.Logger, store: MessageStore | None = None,
                  loop_closing: bool = True, resume: ResumeConfig | None = None, keys: KeySpace = DEFAULT) -> None:
         self.outbox, self.stats, self.log, self.keys = outbox, stats, log, keys
+        # The fleet's place descriptors (docs/fleet.md): the features each keyframe is verified against.
+        # ~16 kB a keyframe; kept in memory, unlike the rest of the front end's features.
+        self.vehicle = vehicle_of_namespace(keys.namespace)
+        self.places: dict[int, HeldPlace] = {}
         self.loop_closing, self.resume_config = loop_closing, resume or ResumeConfig()
         self.calibration: Calibration | None = None
         self.system: SlamSystem | None = None
@@ -88,6 +93,8 @@ class LiveSlam:
             self.outbox.send(self.keys.slam_loop, loop)
         if self.poses is not None:
             self.outbox.send(self.keys.slam_poses, self.poses)
+        for kf_id, held in self.places.items():
+            self.outbox.send(self.keys.slam_descriptor, place_descriptor(self.vehicle, kf_id, held))
         self.stats.count("republished")
         self.log.info("graph republished", extra=fields(reason=reason, keyframes=len(self.keyframes),
                                                         loops=len(self.loops)))
@@ -209,6 +216,9 @@ class LiveSlam:
         self.keyframes[kf.id] = message
         self.outbox.send(self.keys.slam_keyframe, message)
         self.stats.count("keyframes")
+        if len(kf.keypoints):
+            self.places[kf.id] = held_place(kf)
+            self.outbox.send(self.keys.slam_descriptor, place_descriptor(self.vehicle, kf.id, self.places[kf.id]))
         status = resume_status(kf, prev)
         if status is not None:
             self.outbox.send(self.keys.slam_status, status)

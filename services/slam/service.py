@@ -4,7 +4,8 @@ Wiring only: the session is services/slam/live.py (SLAM: system.py, back end: ba
 stored map: resume.py, persistence: persistence.py). Publishes every keyframe at once
 (``mopp/slam/keyframe``), every accepted loop (``mopp/slam/loop``), the optimised poses after each
 optimisation (``mopp/slam/poses``) and tracking-state changes (``mopp/slam/status``); answers
-``mopp/slam/graph`` with the whole graph for late joiners. A final optimisation runs at the end of the
+``mopp/slam/graph`` with the whole graph for late joiners. For the fleet (docs/fleet.md) it also publishes a
+place descriptor per keyframe (``<ns>/slam/descriptor``) and answers ``<ns>/slam/verify``. A final optimisation runs at the end of the
 sequence.
 """
 
@@ -14,9 +15,12 @@ import argparse
 import asyncio
 
 from services.slam.live import LiveSlam
+from services.slam.loop_closing import camera_matrix
 from services.slam.resume import ResumeConfig
+from services.slam.verify import answer
+from shared.bus import Request
 from shared.log import fields
-from shared.messages import Calibration, StereoFrame
+from shared.messages import Calibration, MessageError, StereoFrame
 from shared.runtime import (
     CatchUp,
     EndOfStream,
@@ -92,11 +96,26 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         await ctx.wait_for_listeners(keys.slam_status, 0.5)
         slam.republish("restarted with a stored map")
 
+    async def answer_verify(request: Request) -> None:
+        """The fleet asks whether one of our keyframes shows another vehicle's place (services/slam/verify.py)."""
+        ctx.stats.count("verify_queries")
+        K = camera_matrix(slam.system.camera) if slam.system is not None else None
+        try:
+            reply = await asyncio.get_running_loop().run_in_executor(None, answer, request.payload, slam.places, K)
+        except MessageError as exc:
+            ctx.stats.reject(keys.slam_verify, str(exc))
+            request.reply_err(str(exc))
+            return
+        ctx.stats.count("verify_accepted" if reply.verified else "verify_refused")
+        request.reply(reply.encode())
+
     return ServiceSpec(
-        publishes={key: Publish() for key in (keys.slam_keyframe, keys.slam_loop, keys.slam_poses, keys.slam_status)},
+        publishes={key: Publish() for key in (keys.slam_keyframe, keys.slam_loop, keys.slam_poses, keys.slam_status,
+                                              keys.slam_descriptor)},
         listen=[Listen(keys.camera_calibration, Calibration, on_calibration)],
         streams=[Stream(keys.camera_stereo, StereoFrame, on_frame, FRAME_QUEUE, "frames_dropped_by_queue")],
-        answers={keys.slam_graph: lambda request: request.reply(slam.snapshot().encode())},
+        answers={keys.slam_graph: lambda request: request.reply(slam.snapshot().encode()),
+                 keys.slam_verify: answer_verify},
         catch_up=[calibration], end=end, start=start, recovered=slam.recovered, close=slam.close,
         tasks={"backend events": lambda: every(BACKEND_POLL_S, slam.poll_backend),
                "listener watch": lambda: every(LISTENER_CHECK_S, slam.check_listeners)})
