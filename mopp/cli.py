@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "slam-offline": ("mopp.slam_offline", "main", "offline SLAM over a recorded source: trajectory, edges"),
     "replay": ("services.replay.service", "main", "publish a recorded source (KITTI, EuRoC, ROS 2 bag) on the bus"),
     "ros2cam": ("services.ros2cam.service", "main", "a live ROS 2 stereo camera (rmw_zenoh) as the source"),
+    "fleet": ("services.fleet.service", "main", "merge several vehicles' maps into mopp/fleet (docs/fleet.md)"),
     "synth": ("mopp.synth.cli", "main", "render the synthetic town as a KITTI sequence"),
     "detect": ("mopp.detect", "main", "detect vehicles in image files"),
     "pareto": ("mopp.pareto_cli", "main", "Pareto paths on an edges.csv file, offline"),

@@ -46,6 +46,7 @@ SERVICE_MODULES: dict[str, str] = {
     "slam": "services.slam",
     "replay": "services.replay",
     "ros2cam": "services.ros2cam",
+    "fleet": "services.fleet",
 }
 DEFAULT_SERVICES = ("router", "planner", "detector", "slam")
 

@@ -142,6 +142,12 @@ class KeySpace:
         """Key of the vehicle counts along the odometry edge from keyframe ``a`` to keyframe ``b``."""
         return self._key(f"detector/edge/{int(a)}/{int(b)}")
 
+    # fleet (queryable, in the fleet's namespace)
+    @property
+    def fleet_summary(self) -> str:
+        """The fleet service's vehicles, their labels and fragments (JSON)."""
+        return self._key("fleet/summary")
+
     # planner (queryables)
     @property
     def plan(self) -> str:

@@ -5,8 +5,8 @@ stored map: resume.py, persistence: persistence.py). Publishes every keyframe at
 (``mopp/slam/keyframe``), every accepted loop (``mopp/slam/loop``), the optimised poses after each
 optimisation (``mopp/slam/poses``) and tracking-state changes (``mopp/slam/status``); answers
 ``mopp/slam/graph`` with the whole graph for late joiners. For the fleet (docs/fleet.md) it also publishes a
-place descriptor per keyframe (``<ns>/slam/descriptor``) and answers ``<ns>/slam/verify``. A final optimisation runs at the end of the
-sequence.
+place descriptor per keyframe (``<ns>/slam/descriptor``) and answers ``<ns>/slam/verify``. A final
+optimisation runs at the end of the sequence.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from shared.messages import MessageError, VerifyReply, VerifyRequest, decode, po
 
 
 def answer(payload: bytes, held: dict[int, HeldPlace], K: np.ndarray | None,
-           config: LoopConfig = LoopConfig()) -> VerifyReply:
+           config: LoopConfig | None = None) -> VerifyReply:
     """The reply to one verify query's ``payload``; MessageError (one line) when the payload is not a valid
     request. A request about a keyframe this vehicle does not hold is refused in the reply, not an error."""
     request = decode(VerifyRequest, payload)
@@ -29,7 +29,7 @@ def answer(payload: bytes, held: dict[int, HeldPlace], K: np.ndarray | None,
         return VerifyReply(request.candidate, query.keyframe, False, why, 0, 0)
     keypoints, descriptors = query.features()
     check = verify_loop_geometry(keypoints.astype(np.float64), descriptors, candidate.points_cam.astype(np.float64),
-                                 candidate.descriptors, K, config)
+                                 candidate.descriptors, K, config or LoopConfig())
     if not check.verified or check.T_a_b is None or not np.isfinite(check.T_a_b).all():
         return VerifyReply(request.candidate, query.keyframe, False, check.reason[:300], check.matches,
                            min(check.inliers, check.matches))

@@ -1,0 +1,166 @@
+"""The fleet service: merges every vehicle's map and republishes it in ``mopp/fleet`` (docs/fleet.md).
+
+Wiring only: the state is state.py, the merge core descriptors.py, recognition.py, verification.py,
+fragments.py, merged_graph.py, republish.py. It finds vehicles by their SLAMs' liveliness tokens
+(``mopp/<v>/alive/slam``; ``--vehicles`` names some in advance), listens to each one's keyframes, loops,
+poses, place descriptors and edge counts, catches up from each one's ``slam/graph`` and ``detector/counts``,
+asks the owner of each recognised candidate to verify it (``mopp/<owner>/slam/verify``), and every
+``--merge-interval`` seconds, when anything changed, merges and publishes the new part of the merged map with
+the planner's schemas in ``mopp/fleet``, where it also answers ``slam/graph`` and ``detector/counts``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import functools
+
+from services.fleet.state import Ask, FleetFull, FleetState
+from shared.bus import Request
+from shared.keys import FLEET, KeySpace, check_namespace, vehicle_namespace, vehicle_of_key
+from shared.log import fields
+from shared.messages import (
+    CountsSnapshot,
+    EdgeCounts,
+    GraphSnapshot,
+    KeyframeEvent,
+    LoopEvent,
+    MessageError,
+    PlaceDescriptor,
+    PosesEvent,
+    VerifyReply,
+    decode,
+)
+from shared.runtime import CatchUp, Listen, Publish, ServiceContext, ServiceSpec, catch_up, every, run_service
+
+VERIFY_TIMEOUT_S = 5.0
+
+
+def vehicles_argument(text: str) -> list[str]:
+    """``--vehicles car1,car2``: valid vehicle names (one clear argparse line otherwise)."""
+    names = [n for n in text.split(",") if n]
+    for name in names:
+        try:
+            vehicle_namespace(name)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    return names
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--vehicles", type=vehicles_argument, default=[],
+                        help="vehicles to listen to from the start (comma-separated; others are found by their "
+                             "SLAM's liveliness)")
+    parser.add_argument("--merge-interval", type=float, default=1.0,
+                        help="seconds between merges while anything changes (default %(default)s)")
+
+
+def root_of(namespace: str) -> str:
+    """The namespace the vehicles live under: ``mopp`` for the fleet's ``mopp/fleet`` (or a plain ``mopp``)."""
+    parts = namespace.split("/")
+    return check_namespace("/".join(parts[:-1])) if len(parts) > 1 and parts[-1] == FLEET else namespace
+
+
+async def build(ctx: ServiceContext) -> ServiceSpec:
+    root = root_of(ctx.keys.namespace)
+    out = KeySpace(f"{root}/{FLEET}")
+    if out != ctx.keys:
+        ctx.log.info("publishing the merged map", extra=fields(namespace=out.namespace))
+    state = FleetState(ctx.stats, ctx.log)
+    listening: set[str] = set()
+    loop = asyncio.get_running_loop()
+
+    async def ask(item: Ask) -> None:
+        keys = KeySpace(vehicle_namespace(item.owner, root))
+        replies = await ctx.bus.get(keys.slam_verify, payload=item.request.encode(), timeout=VERIFY_TIMEOUT_S)
+        good = [r for r in replies if r.ok]
+        if not good:
+            state.on_verify_reply(item, None, replies[0].text() if replies else "no answer")
+            return
+        try:
+            reply = decode(VerifyReply, good[0].payload)
+        except MessageError as exc:
+            ctx.stats.reject(keys.slam_verify, str(exc))
+            ctx.stats.count("relative_poses_refused")
+            ctx.log.warning("verify reply refused", extra=fields(vehicle=item.owner, reason=str(exc)))
+            return
+        found = state.on_verify_reply(item, reply)
+        if found is not None:
+            ctx.log.info("inter-vehicle loop verified", extra=fields(owner=item.owner, query=item.query_vehicle,
+                                                                     inliers=found.inliers))
+
+    def on_descriptor(name: str, msg: PlaceDescriptor) -> None:
+        for item in state.on_descriptor(name, msg):
+            ctx.spawn(ask(item), f"verify {item.owner}")
+
+    async def join(name: str) -> None:
+        """Listen to vehicle ``name`` (once) and catch up with what it published before (each time its SLAM
+        appears: a vehicle whose link was down sends nothing meanwhile)."""
+        keys = KeySpace(vehicle_namespace(name, root))
+        if name not in listening:
+            try:
+                state.vehicle(name)
+            except FleetFull as exc:
+                ctx.log.error("vehicle refused", extra=fields(vehicle=name, reason=str(exc)))
+                return
+            listening.add(name)
+            listen_to(name, keys)
+        await catch_up_with(name, keys)
+
+    def listen_to(name: str, keys: KeySpace) -> None:
+        on = {"keyframe": functools.partial(state.on_keyframe, name), "loop": functools.partial(state.on_loop, name),
+              "poses": functools.partial(state.on_poses, name), "counts": functools.partial(state.on_counts, name)}
+        for listen in (Listen(keys.slam_keyframe, KeyframeEvent, on["keyframe"]),
+                       Listen(keys.slam_loop, LoopEvent, on["loop"]), Listen(keys.slam_poses, PosesEvent, on["poses"]),
+                       Listen(keys.detector_edge_pattern, EdgeCounts, on["counts"]),
+                       Listen(keys.slam_descriptor, PlaceDescriptor, functools.partial(on_descriptor, name))):
+            ctx.listen(listen)
+
+    async def catch_up_with(name: str, keys: KeySpace) -> None:
+        on = {"keyframe": functools.partial(state.on_keyframe, name), "loop": functools.partial(state.on_loop, name),
+              "poses": functools.partial(state.on_poses, name), "counts": functools.partial(state.on_counts, name)}
+        items = {"keyframe": (KeyframeEvent, on["keyframe"]), "loop": (LoopEvent, on["loop"]),
+                 "poses": (PosesEvent, on["poses"]), "counts": (EdgeCounts, on["counts"])}
+        for item in (CatchUp(keys.slam_graph, GraphSnapshot, items=items, peers=("slam",)),
+                     CatchUp(keys.detector_counts, CountsSnapshot, items=items, peers=("detector",))):
+            await catch_up(ctx, item)
+
+    async def discover() -> None:
+        for name in ctx.args.vehicles:
+            await join(name)
+        watch = ctx.bus.watch_alive(f"{root}/*/alive/slam")
+        for key in await ctx.bus.alive_keys(f"{root}/*/alive/slam"):
+            if (name := vehicle_of_key(key, root)) is not None:
+                await join(name)
+        async for change in watch:
+            name = vehicle_of_key(change.key, root)
+            if change.is_put and name is not None:
+                await join(name)
+
+    async def publish() -> None:
+        if not state.dirty:
+            return
+        await loop.run_in_executor(None, state.merge)
+        for kind, message in state.merged_messages():
+            if kind == "counts":
+                ctx.send(out.detector_edge(message.a, message.b), message)
+            else:
+                ctx.send({"keyframe": out.slam_keyframe, "loop": out.slam_loop, "poses": out.slam_poses}[kind], message)
+        ctx.stats.count("merges")
+
+    def answer_summary(request: Request) -> None:
+        request.reply_json(state.summary())
+
+    return ServiceSpec(
+        publishes={key: Publish() for key in (out.slam_keyframe, out.slam_loop, out.slam_poses,
+                                              out.detector_edge_pattern)},
+        answers={out.slam_graph: lambda request: request.reply(state.graph_snapshot().encode()),
+                 out.detector_counts: lambda request: request.reply(state.counts_snapshot().encode()),
+                 out.fleet_summary: answer_summary},
+        tasks={"discover vehicles": discover,
+               "merge": lambda: every(ctx.args.merge_interval, publish)})
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service("fleet", build, argv, add_arguments, description="Fleet map service: merges the vehicles' "
+                       "maps into mopp/fleet.", one_per_bus=True)
