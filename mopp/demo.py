@@ -63,7 +63,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sequence", default="00")
     parser.add_argument("--frames", type=int, help="synthetic town: number of frames (default: the built-in route)")
     parser.add_argument("--seed", type=int, default=7, help="synthetic town seed (default %(default)s)")
-    parser.add_argument("--rate", type=float, default=1.0, help="replay speed, 1 = camera rate (default)")
+    parser.add_argument("--rate", type=float, default=None,
+                        help="replay speed, 1 = camera rate (default; with --vehicles: mopp/fleet_demo.py FLEET_RATE)")
+    parser.add_argument("--vehicles", type=int, default=None,
+                        help="a fleet: N overlapping drives through the town at once, merged by the fleet service "
+                             "into one map (docs/fleet.md)")
+    parser.add_argument("--overlap", type=int, default=30, help="with --vehicles: frames each drive shares with "
+                        "the next (default %(default)s)")
+    parser.add_argument("--poses", help="synthetic town around this KITTI poses file instead of the built-in route")
     parser.add_argument("--start", type=int, help="plan from this keyframe (default: chosen automatically)")
     parser.add_argument("--goal", type=int, help="plan to this keyframe (default: chosen automatically)")
     parser.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
@@ -80,6 +87,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="mopp demo", description=__doc__.splitlines()[0])
     add_arguments(parser)
     args = parser.parse_args(argv)
+    if args.vehicles is not None and not 1 <= args.vehicles <= 52:
+        parser.error(f"--vehicles must be 1-52 (one keyframe label each), got {args.vehicles}")
+    if args.vehicles is not None and (args.source or args.kitti):
+        parser.error("--vehicles drives the synthetic town; it does not take --source or --kitti")
     log = setup_logging("demo")
     if args.source:
         from shared.camera_source import SourceError
@@ -98,11 +109,21 @@ def main(argv: list[str] | None = None) -> int:
     # do it alongside the rendering instead of inside the planner's start-up.
     warm_up = "from services.planner.search.compiled import warm_up; warm_up()"
     compiling = subprocess.Popen([sys.executable, "-c", warm_up])
-    source = replay_source(args) if args.source or args.kitti else replay_source(args, *synthesise(args, log))
+    synthetic = None if args.source or args.kitti else synthesise(args, log)
+    source = replay_source(args, *(synthetic or ()))
     timings["synthesis_s"] = time.perf_counter() - started
     compiling.wait()
     timings["planner_compile_wait_s"] = time.perf_counter() - started - timings["synthesis_s"]
-    code = run_async(run_demo(source, args, out, log, timings))
+    if args.vehicles is not None and synthetic is not None:
+        from mopp.fleet_demo import run_fleet_demo
+        from shared.kitti import KittiSequence
+
+        frames = len(KittiSequence.open(synthetic[0], synthetic[1]).frame_indices)
+        code = run_async(run_fleet_demo(synthetic[0], synthetic[1], frames, args, out, log, timings))
+    else:
+        if args.rate is None:
+            args.rate = 1.0
+        code = run_async(run_demo(source, args, out, log, timings))
     timings["total_s"] = time.perf_counter() - started
     print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
     (out / "timings.json").write_text(json.dumps(timings, indent=2))
@@ -121,10 +142,14 @@ def replay_source(args: argparse.Namespace, root: Path | None = None, sequence: 
 def synthesise(args: argparse.Namespace, log) -> tuple[Path, str]:
     from mopp.synth import cli as synth_cli
 
-    target = default_cache() / (f"synth-seed{args.seed}" + ("" if args.frames is None else f"-{args.frames}"))
+    poses = getattr(args, "poses", None)
+    target = default_cache() / (f"synth-seed{args.seed}" + ("" if args.frames is None else f"-{args.frames}")
+                                + ("" if poses is None else f"-{Path(poses).stem}"))
     argv = ["--out", str(target), "--sequence", args.sequence, "--seed", str(args.seed)]
     if args.frames is not None:
         argv += ["--frames", str(args.frames)]
+    if poses is not None:
+        argv += ["--poses", str(poses)]
     log.info("synthetic town", extra=fields(folder=target))
     if synth_cli.main(argv) != 0:
         raise SystemExit("mopp demo: rendering the synthetic town failed")

@@ -46,7 +46,7 @@ def run(state: FleetState, fleet, answer_with=answer) -> None:
     for name, (events, _) in fleet.items():
         for event in events:
             state.on_keyframe(name, event)
-    for name, (events, held) in fleet.items():
+    for name, (_events, held) in fleet.items():
         for kf_id, place in held.items():
             for ask in state.on_descriptor(name, place_descriptor(name, kf_id, place)):
                 reply = answer_with(ask.request.encode(), fleet[ask.owner][1], K)
