@@ -67,3 +67,18 @@ def test_a_malformed_or_non_finite_request_is_one_message_error(scene):
     body["keypoints"] = np.full((query.n, 2), np.nan, np.float32).tobytes()
     with pytest.raises(MessageError, match="finite"):
         answer(VerifyRequest(7, msgpack.packb(body, use_bin_type=True)).encode(), held, K)
+
+
+def test_a_vehicle_named_fleet_or_not_a_key_chunk_is_refused_in_one_line():
+    import argparse
+
+    from services.slam.service import refuse_fleet_namespace
+    from shared.keys import vehicle_namespace
+    from shared.runtime import ServiceConfigError
+
+    with pytest.raises(ServiceConfigError, match="'fleet' is reserved"):
+        refuse_fleet_namespace(argparse.Namespace(namespace="mopp/fleet"))
+    refuse_fleet_namespace(argparse.Namespace(namespace="mopp/car1"))
+    for bad in ("car/1", "1car", "ca*r", "fleet"):
+        with pytest.raises(ValueError, match="not a valid key chunk|reserved"):
+            vehicle_namespace(bad)

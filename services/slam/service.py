@@ -16,9 +16,11 @@ import asyncio
 
 from services.slam.live import LiveSlam
 from services.slam.loop_closing import camera_matrix
+from services.slam.places import vehicle_of_namespace
 from services.slam.resume import ResumeConfig
 from services.slam.verify import answer
 from shared.bus import Request
+from shared.keys import FLEET
 from shared.log import fields
 from shared.messages import Calibration, MessageError, StereoFrame
 from shared.runtime import (
@@ -26,12 +28,14 @@ from shared.runtime import (
     EndOfStream,
     Listen,
     Publish,
+    ServiceConfigError,
     ServiceContext,
     ServiceSpec,
     Stream,
     add_state_argument,
     catch_up,
     every,
+    keyspace_of,
     open_store,
     run_service,
 )
@@ -121,6 +125,15 @@ def build(ctx: ServiceContext) -> ServiceSpec:
                "listener watch": lambda: every(LISTENER_CHECK_S, slam.check_listeners)})
 
 
+def refuse_fleet_namespace(args: argparse.Namespace) -> None:
+    """A SLAM maps one vehicle; the fleet's namespace holds the merged map (docs/fleet.md), where a vehicle's
+    keyframes would collide with the fleet service's."""
+    namespace = keyspace_of(args).namespace
+    if vehicle_of_namespace(namespace) == FLEET:
+        raise ServiceConfigError(f"namespace {namespace} is the fleet's merged map; '{FLEET}' is reserved and "
+                                 "cannot be a vehicle's name (use e.g. --namespace mopp/car1)")
+
+
 def main(argv: list[str] | None = None) -> int:
     return run_service("slam", build, argv, add_arguments, description="Stereo visual SLAM service.",
-                       epilog=OFFLINE, one_per_bus=True)
+                       epilog=OFFLINE, one_per_bus=True, check=refuse_fleet_namespace)
