@@ -21,6 +21,8 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -67,27 +69,36 @@ def fleet_supervisors(n: int, endpoint: str, out: Path, log, classes: str) -> li
     return [fleet, *cars]
 
 
-async def run_fleet_demo(root: Path, sequence: str, frames: int, args: argparse.Namespace, out: Path, log,
-                         timings: dict[str, float]) -> int:
+@dataclass
+class FleetRun:
+    """What one fleet run left: the fleet planner's map, the fleet's summary and counters, each SLAM's."""
+
+    graph: dict
+    summary: dict
+    fleet_stats: dict
+    slam_stats: dict[str, dict]
+    endpoint: str
+
+
+async def fleet_run(root: Path, sequence: str, parts: list[tuple[int, int]], rate: float, out: Path, log,
+                    classes: str = "car,truck", timeout: float = 600.0,
+                    timings: dict[str, float] | None = None,
+                    then: Callable[[Bus, FleetRun], Awaitable[None]] | None = None) -> FleetRun:
+    """Start the fleet and one stack per part, replay the parts at once, wait for the merged map (then run
+    ``then`` on the live stack)."""
     from mopp.demo import free_endpoint
 
+    timings = {} if timings is None else timings
     endpoint = free_endpoint()
-    n = args.vehicles
-    parts = split_drive(frames, n, args.overlap)
-    supervisors = fleet_supervisors(n, endpoint, out, log, args.classes)
+    n = len(parts)
+    supervisors = fleet_supervisors(n, endpoint, out, log, classes)
     t0 = time.perf_counter()
     for supervisor in supervisors:
         supervisor.start_all()
     try:
         for supervisor in supervisors:
-            try:
-                await supervisor.wait_alive(120.0)
-            except StartupError as exc:
-                print(f"mopp demo: {exc}", file=sys.stderr)
-                return 1
+            await supervisor.wait_alive(180.0)
         timings["services_up_s"] = time.perf_counter() - t0
-        rate = args.rate if args.rate is not None else FLEET_RATE
-        print(f"{n} vehicles, frames {parts}, replay rate {rate}")
         t1 = time.perf_counter()
         env = dict(os.environ, MOPP_ZENOH_CONNECT=endpoint)
         replays = [subprocess.Popen([sys.executable, "-m", "services.replay", "--kitti", str(root), "--sequence",
@@ -96,37 +107,69 @@ async def run_fleet_demo(root: Path, sequence: str, frames: int, args: argparse.
                                     env=env) for name, (a, b) in zip(vehicle_names(n), parts)]
         codes = await asyncio.gather(*(asyncio.to_thread(r.wait) for r in replays))
         if any(codes):
-            print(f"mopp demo: a replay failed (exit codes {codes})", file=sys.stderr)
-            return 1
+            raise StartupError(f"a replay failed (exit codes {codes})")
         timings["replay_s"] = time.perf_counter() - t1
         bus = await Bus.open(BusConfig(connect=[endpoint]))
         try:
-            graph, summary = await wait_for_merged_map(bus, n, log, args.timeout)
-            client = PlannerClient(bus, KeySpace(fleet_namespace()))
-            start, goal = cross_query(graph, n)
-            try:
-                plan = (await client.plan({"start": start, "goal": goal}, timeout_s=60.0)).as_sent()
-            except PlanError as exc:
-                print(f"mopp demo: the fleet's planner did not answer: {exc}", file=sys.stderr)
-                return 1
+            t2 = time.perf_counter()
+            graph, summary = await wait_for_merged_map(bus, n, log, timeout)
+            timings["merged_after_replay_s"] = time.perf_counter() - t2
+            fleet_stats = (await PlannerClient(bus, KeySpace(fleet_namespace())).stats("fleet", timeout_s=5.0))
+            slam_stats = {}
+            for name in vehicle_names(n):
+                got = (await PlannerClient(bus, KeySpace(vehicle_namespace(name))).stats("slam", timeout_s=5.0))
+                slam_stats[name] = got["slam"].to_json() if "slam" in got else {}
+            run = FleetRun(graph, summary, fleet_stats["fleet"].to_json() if "fleet" in fleet_stats else {},
+                           slam_stats, endpoint)
+            if then is not None:
+                await then(bus, run)
+            return run
         finally:
             bus.close()
-        (out / "fleet-graph.json").write_text(json.dumps(graph))
-        (out / "fleet-plan.json").write_text(json.dumps(plan, indent=1))
-        print(merged_against_truth(graph, summary, root, sequence))
-        print(f"plan from {format_id(start)} ({vehicle_of(summary, start)}) to {format_id(goal)} "
-              f"({vehicle_of(summary, goal)}):")
-        print(format_plan_table(plan))
-        from mopp.fleet_plot import draw_fleet_map
-        from mopp.plot import draw_plan
-
-        names = {v["label"]: name for name, v in summary["vehicles"].items()}
-        print(f"pictures: {draw_fleet_map(graph, out / 'fleet-map.png', names, true_track(root, sequence))}, "
-              f"{draw_plan(graph, plan, out / 'fleet-plan.png')}")
-        return 0 if plan["paths"] else 1
     finally:
         for supervisor in reversed(supervisors):
             supervisor.stop_all()
+
+
+async def run_fleet_demo(root: Path, sequence: str, frames: int, args: argparse.Namespace, out: Path, log,
+                         timings: dict[str, float]) -> int:
+    n = args.vehicles
+    parts = split_drive(frames, n, args.overlap)
+    rate = args.rate if args.rate is not None else FLEET_RATE
+    print(f"{n} vehicles, frames {parts}, replay rate {rate}")
+    plans: dict[str, dict] = {}
+
+    async def plan_across(bus: Bus, run: FleetRun) -> None:
+        start, goal = cross_query(run.graph)
+        try:
+            reply = await PlannerClient(bus, KeySpace(fleet_namespace())).plan({"start": start, "goal": goal},
+                                                                               timeout_s=60.0)
+            plans["plan"] = reply.as_sent()
+        except PlanError as exc:
+            print(f"mopp demo: the fleet's planner did not answer: {exc}", file=sys.stderr)
+
+    try:
+        run = await fleet_run(root, sequence, parts, rate, out, log, args.classes, args.timeout, timings, plan_across)
+    except StartupError as exc:
+        print(f"mopp demo: {exc}", file=sys.stderr)
+        return 1
+    if "plan" not in plans:
+        return 1
+    plan = plans["plan"]
+    start, goal = cross_query(run.graph)
+    (out / "fleet-graph.json").write_text(json.dumps(run.graph))
+    (out / "fleet-plan.json").write_text(json.dumps(plan, indent=1))
+    print(merged_against_truth(run.graph, run.summary, root, sequence))
+    print(f"plan from {format_id(start)} ({vehicle_of(run.summary, start)}) to {format_id(goal)} "
+          f"({vehicle_of(run.summary, goal)}):")
+    print(format_plan_table(plan))
+    from mopp.fleet_plot import draw_fleet_map
+    from mopp.plot import draw_plan
+
+    names = {v["label"]: name for name, v in run.summary["vehicles"].items()}
+    print(f"pictures: {draw_fleet_map(run.graph, out / 'fleet-map.png', names, true_track(root, sequence))}, "
+          f"{draw_plan(run.graph, plan, out / 'fleet-plan.png')}")
+    return 0 if plan["paths"] else 1
 
 
 async def wait_for_merged_map(bus: Bus, n: int, log, timeout: float) -> tuple[dict, dict]:
@@ -161,13 +204,17 @@ def vehicle_of(summary: dict, kf_id: int) -> str:
     return next((name for name, v in summary.get("vehicles", {}).items() if v["label"] == label), str(label))
 
 
-def cross_query(graph: dict, n: int) -> tuple[int, int]:
-    """The first vehicle's first keyframe and the last vehicle's last one (a street only the other drove)."""
-    ids = sorted(node["id"] for node in graph["nodes"])
+def cross_query(graph: dict) -> tuple[int, int]:
+    """The first vehicle's first keyframe, and the last vehicle's keyframe farthest from anything the first
+    vehicle drove (a street only the other one drove)."""
+    position = {n["id"]: np.array(n["position"])[[0, 2]] for n in graph["nodes"]}
+    ids = sorted(position)
     labels = sorted({str(label_of(i)) for i in ids})
     first = [i for i in ids if label_of(i) == labels[0]]
     last = [i for i in ids if label_of(i) == labels[-1]]
-    return first[0], last[-1]
+    driven = np.array([position[i] for i in first])
+    goal = max(last, key=lambda i: float(np.linalg.norm(driven - position[i], axis=1).min()))
+    return first[0], goal
 
 
 def true_track(root: Path, sequence: str) -> np.ndarray:

@@ -15,6 +15,7 @@ import argparse
 import asyncio
 import functools
 
+from services.fleet.merged_graph import merge
 from services.fleet.state import Ask, FleetFull, FleetState
 from shared.bus import Request
 from shared.keys import FLEET, KeySpace, check_namespace, vehicle_namespace, vehicle_of_key
@@ -140,7 +141,16 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
     async def publish() -> None:
         if not state.dirty:
             return
-        await loop.run_in_executor(None, state.merge)
+        inputs = state.merge_inputs()
+        try:
+            result = await loop.run_in_executor(None, lambda: merge(*inputs))
+        except Exception as exc:  # noqa: BLE001 - a failed merge keeps the last merged map; the service goes on
+            ctx.stats.count("merge_errors")
+            ctx.stats.error(f"merge: {type(exc).__name__}: {exc}")
+            ctx.log.error("merge failed; keeping the last merged map", extra=fields(error=f"{type(exc).__name__}: "
+                                                                                         f"{str(exc)[:200]}"))
+            return
+        state.take(result)
         for kind, message in state.merged_messages():
             if kind == "counts":
                 ctx.send(out.detector_edge(message.a, message.b), message)

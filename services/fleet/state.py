@@ -187,10 +187,20 @@ class FleetState:
 
     # --- the merged map ----------------------------------------------------------------------
 
-    def merge(self) -> MergeResult:
-        tracks = {v.label: v.track for v in self.vehicles.values() if v.track.poses}
-        self.result = merge(tracks, list(self.inter_loops.values()), self.config)
+    def merge_inputs(self) -> tuple[dict[str, VehicleTrack], list[InterLoop], MergeConfig]:
+        """A copy of what the merge reads, so that it can run in a worker thread while messages keep coming."""
+        tracks = {v.label: VehicleTrack(v.label, dict(v.track.poses), dict(v.track.prev), list(v.track.loops))
+                  for v in self.vehicles.values() if v.track.poses}
         self.dirty = False
+        return tracks, list(self.inter_loops.values()), self.config
+
+    def merge(self) -> MergeResult:
+        """Merge now (in this thread) and take the result."""
+        return self.take(merge(*self.merge_inputs()))
+
+    def take(self, result: MergeResult) -> MergeResult:
+        """Hold the merge ``result`` (computed from :meth:`merge_inputs`) as the merged map."""
+        self.result = result
         self.stats.counters["fragments"] = len(self.result.fragments.roots())
         self.stats.counters["inter_loops_accepted"] = len(self.result.accepted)
         self.stats.counters["inter_loops_rejected"] = len(self.result.rejected)

@@ -1,0 +1,183 @@
+"""The fleet's merged map against one vehicle driving it all, and against the truth.
+
+Renders (or reuses) the synthetic town along a drive (``--poses``, e.g. KITTI 00's ground truth; default: the
+built-in route), then runs it twice on real processes over one router, at the same replay ``--rate``:
+
+1. **fleet**: the drive split into ``--vehicles`` overlapping parts (mopp/fleet_demo.py ``split_drive``), one
+   SLAM + detector per vehicle in ``mopp/carK``, all at once, merged by the fleet service into ``mopp/fleet``;
+2. **single**: the whole drive by one vehicle, through the same fleet service (its merged map is its own).
+
+Reports, from each run's ``mopp/fleet`` planner map: keyframe ATE (one SE(3) alignment for the whole map, on
+the ground plane: both trajectories flattened, y = 0), the fleet's against the single run's (target <= 1.2x);
+distinct landmarks per class against the town's truth (target within 10 %); shared streets as one chain of
+places: of the keyframes that stand (truly) within ``--shared-radius`` of another vehicle's keyframe, the share
+whose place holds a keyframe of another vehicle too (target: all); the fleet's counters; the SLAMs' dropped
+frames (the rate these cores hold). Writes bench/results/fleet-<label>-2026-12-22.md and a picture of the merged
+map coloured by vehicle.
+
+    .venv/bin/python -m bench.bench_fleet [--poses FILE] [--vehicles 3] [--rate 0.3] [--label default]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mopp.fleet_demo import FRAME_STRIDE, FleetRun, fleet_run, split_drive, true_track
+from mopp.synth import cli as synth_cli
+from shared.keyframe_id import label_of
+
+REPO = Path(__file__).resolve().parents[1]
+DATE = "2026-12-22"
+
+
+def render(args: argparse.Namespace) -> tuple[Path, int]:
+    root = Path(args.root) / (f"synth-seed{args.seed}" + (f"-{Path(args.poses).stem}" if args.poses else "")
+                              + (f"-{args.frames}" if args.frames else ""))
+    argv = ["--out", str(root), "--seed", str(args.seed), "--quiet"]
+    argv += ["--poses", args.poses] if args.poses else []
+    argv += ["--frames", str(args.frames)] if args.frames else []
+    if synth_cli.main(argv) != 0:
+        raise SystemExit("bench_fleet: rendering failed")
+    frames = len(list((root / "sequences" / "00" / "image_0").glob("*.png")))
+    return root, frames
+
+
+def flat(positions: np.ndarray) -> np.ndarray:
+    out = np.array(positions, float)
+    out[:, 1] = 0.0
+    return out
+
+
+def keyframe_ate(graph: dict, truth: np.ndarray) -> tuple[float, dict[str, float]]:
+    """RMSE (m) of the keyframes after one rigid alignment on the ground plane, and per vehicle label."""
+    from services.slam.evaluation import absolute_trajectory_error
+
+    nodes = [n for n in graph["nodes"] if n["frame_index"] % FRAME_STRIDE < len(truth)]
+    est = np.tile(np.eye(4), (len(nodes), 1, 1))
+    gt = np.tile(np.eye(4), (len(nodes), 1, 1))
+    est[:, :3, 3] = flat([n["position"] for n in nodes])
+    gt[:, :3, 3] = flat([truth[n["frame_index"] % FRAME_STRIDE][:3, 3] for n in nodes])
+    ate = absolute_trajectory_error(est, gt)
+    aligned = est[:, :3, 3] @ np.asarray(ate.rotation).T * ate.scale + np.asarray(ate.translation)
+    error = np.linalg.norm(aligned - gt[:, :3, 3], axis=1)
+    labels = np.array([str(label_of(n["id"])) for n in nodes])
+    return ate.rmse, {lb: float(np.sqrt((error[labels == lb] ** 2).mean())) for lb in sorted(set(labels))}
+
+
+def shared_streets(graph: dict, truth: np.ndarray, radius: float) -> tuple[int, int]:
+    """(keyframes on a street another vehicle drove, of them those whose place holds another vehicle's too)."""
+    nodes = {n["id"]: n for n in graph["nodes"]}
+    true_xz = {i: truth[n["frame_index"] % FRAME_STRIDE][[0, 2], 3] for i, n in nodes.items()
+               if n["frame_index"] % FRAME_STRIDE < len(truth)}
+    place_of = {}
+    for place in (graph.get("places") or {}).get("nodes", []):
+        for member in place.get("keyframes", []):
+            place_of[member] = place["id"]
+    members: dict[int, set[str]] = {}
+    for kf, pid in place_of.items():
+        members.setdefault(pid, set()).add(str(label_of(kf)))
+    ids = sorted(true_xz)
+    xz = np.array([true_xz[i] for i in ids])
+    labels = np.array([str(label_of(i)) for i in ids])
+    shared = joined = 0
+    for k, i in enumerate(ids):
+        others = labels != labels[k]
+        if others.any() and np.linalg.norm(xz[others] - xz[k], axis=1).min() <= radius:
+            shared += 1
+            joined += len(members.get(place_of.get(i), set())) > 1
+    return shared, joined
+
+
+def landmarks(graph: dict, root: Path) -> dict[str, tuple[int, int]]:
+    from mopp.map_truth import distinct_truth, map_totals
+
+    truth = distinct_truth(json.loads((root / "sequences" / "00" / "vehicles.json").read_text()))
+    counted = map_totals(graph["places"]) if graph.get("places") else {}
+    return {c: (counted.get(c, 0), truth[c]) for c in truth}
+
+
+def dropped(run: FleetRun) -> str:
+    return ", ".join(f"{name} {s.get('counters', {}).get('frames_dropped_by_queue', 0)}"
+                     for name, s in run.slam_stats.items())
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--poses", help="KITTI poses file the town is built around (default: the built-in route)")
+    parser.add_argument("--frames", type=int, help="keep the first N frames of the drive")
+    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--vehicles", type=int, default=3)
+    parser.add_argument("--overlap", type=int, default=30)
+    parser.add_argument("--rate", type=float, default=0.3)
+    parser.add_argument("--shared-radius", type=float, default=3.0)
+    parser.add_argument("--root", default=os.environ.get("MOPP_CACHE", str(Path(tempfile.gettempdir()) / "mopp-bench")))
+    parser.add_argument("--label", default="default")
+    parser.add_argument("--skip-single", action="store_true", help="only the fleet run")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    log = logging.getLogger("bench.fleet")
+    root, frames = render(args)
+    truth = np.loadtxt(root / "poses" / "00.txt").reshape(-1, 3, 4)
+    out = Path(tempfile.mkdtemp(prefix="bench-fleet-"))
+    parts = split_drive(frames, args.vehicles, args.overlap)
+    timings: dict[str, dict[str, float]] = {"fleet": {}, "single": {}}
+    started = time.perf_counter()
+    fleet = asyncio.run(fleet_run(root, "00", parts, args.rate, out / "fleet", log, timings=timings["fleet"]))
+    single = None if args.skip_single else asyncio.run(
+        fleet_run(root, "00", [(0, frames)], args.rate, out / "single", log, timings=timings["single"]))
+    load = os.getloadavg()[0]
+    rows = [f"# Fleet map: {args.vehicles} vehicles against one ({DATE})", "",
+            f"Machine: {platform.machine()}, {os.cpu_count()} cores (AMD EPYC, AVX2) shared with other engineers' jobs "
+            f"(1-min load average {load:.1f} at the end). Command: `python -m bench.bench_fleet "
+            f"{' '.join(argv or [])}`. Drive: {frames} frames of the synthetic town "
+            f"({'around ' + Path(args.poses).name if args.poses else 'built-in route'}, seed {args.seed}); parts "
+            f"{parts}; replay rate {args.rate} for both runs; {time.perf_counter() - started:.0f} s in all.", "",
+            "| | fleet | single vehicle | target |", "|---|---|---|---|"]
+    fleet_ate, per_vehicle = keyframe_ate(fleet.graph, truth)
+    single_ate = keyframe_ate(single.graph, truth)[0] if single else float("nan")
+    names = {v["label"]: n for n, v in fleet.summary.get("vehicles", {}).items()}
+    rows.append(f"| keyframes | {len(fleet.graph['nodes'])} | {len(single.graph['nodes']) if single else '-'} | |")
+    rows.append(f"| fragments | {len({v['fragment'] for v in fleet.summary['vehicles'].values()})} | 1 | 1 |")
+    rows.append(f"| keyframe ATE, ground plane, one alignment (m) | {fleet_ate:.2f} | {single_ate:.2f} | fleet <= "
+                f"1.2x single: {'met' if fleet_ate <= 1.2 * single_ate else 'NOT met'} "
+                f"({fleet_ate / single_ate:.2f}x) |")
+    lm_fleet, lm_single = landmarks(fleet.graph, root), landmarks(single.graph, root) if single else {}
+    for cls, (counted, true) in lm_fleet.items():
+        within = abs(counted - true) <= 0.1 * true
+        rows.append(f"| distinct {cls} (truth {true}) | {counted} | {lm_single.get(cls, ('-',))[0]} | within 10 %: "
+                    f"{'met' if within else 'NOT met'} |")
+    shared, joined = shared_streets(fleet.graph, truth, args.shared_radius)
+    rows.append(f"| keyframes on shared streets whose place is shared | {joined} / {shared} | - | all: "
+                f"{'met' if shared and joined == shared else 'NOT met'} |")
+    counters = fleet.fleet_stats.get("counters", {})
+    rows.append(f"| SLAM frames dropped (queue) | {dropped(fleet)} | {dropped(single) if single else '-'} | 0 |")
+    rows += ["", "Per vehicle, keyframe error after the one alignment: "
+             + ", ".join(f"{names.get(lb, lb)} {e:.2f} m" for lb, e in per_vehicle.items()),
+             "", "Fleet counters: " + ", ".join(f"{k} {counters.get(k, 0)}" for k in (
+                 "descriptors", "descriptors_refused", "verify_asked", "inter_loops", "inter_loops_accepted",
+                 "inter_loops_rejected", "verify_refused", "relative_poses_refused", "merge_errors", "merges")),
+             "", "Timings (s): " + json.dumps({k: {n: round(v, 1) for n, v in t.items()} for k, t in timings.items()})]
+    from mopp.fleet_plot import draw_fleet_map
+
+    results = REPO / "bench" / "results"
+    picture = draw_fleet_map(fleet.graph, results / f"fleet-{args.label}-{DATE}.png", names, true_track(root, "00"),
+                             title=f"{args.vehicles} vehicles merged")
+    rows += ["", f"Picture: {picture.name}"]
+    text = "\n".join(rows) + "\n"
+    (results / f"fleet-{args.label}-{DATE}.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
