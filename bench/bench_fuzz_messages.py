@@ -187,7 +187,7 @@ def generate(cls: type[m.Message], count: int) -> list[bytes]:
 TOPIC_KEYS = {m.StereoFrame: keys.CAMERA_STEREO, m.Calibration: keys.CAMERA_CALIBRATION,
               m.EndOfSequence: keys.CAMERA_END, m.GnssFix: keys.CAMERA_GNSS, m.ImuSamples: keys.CAMERA_IMU,
               m.KeyframeEvent: keys.SLAM_KEYFRAME, m.LoopEvent: keys.SLAM_LOOP, m.PosesEvent: keys.SLAM_POSES,
-              m.SlamStatus: keys.SLAM_STATUS}
+              m.SlamStatus: keys.SLAM_STATUS, m.PlaceDescriptor: keys.DEFAULT.slam_descriptor}
 
 
 def edge_key(payload: bytes, n: int) -> str:
@@ -315,7 +315,9 @@ def run(per_type: int, out: Path | None) -> bool:
     generated_s = time.monotonic() - started
     log_dir = Path(tempfile.mkdtemp(prefix="fuzz-messages-"))
     sent: dict[str, int] = {}
-    topics = {c: p for c, p in batches.items() if c not in (m.GraphSnapshot, m.CountsSnapshot)}
+    # snapshots are query replies, verify requests/replies query payloads (the fleet's): not topics
+    topics = {c: p for c, p in batches.items()
+              if c not in (m.GraphSnapshot, m.CountsSnapshot, m.VerifyRequest, m.VerifyReply)}
     # Phase 1: every topic against router, planner, detector and SLAM.
     report = run_phase(SERVICES, log_dir / "topics", lambda bus: publish_topics(bus, topics, sent))
     # Phase 2: the snapshots, served to a planner whose slam and detector peers are this script (a real
