@@ -36,7 +36,7 @@ from shared.keyframe_id import format_id, label_of, split_id
 from shared.keys import KeySpace, fleet_namespace, vehicle_namespace
 from shared.log import fields
 
-FLEET_RATE = 0.5  # the replay rate N=3 drives hold on 2 shared cores (docs/fleet.md)
+FLEET_RATE = 0.3  # the replay rate 3 drives hold on 2 shared cores (docs/fleet.md, measured)
 FRAME_STRIDE = 10_000_000  # services/fleet/republish.py: a vehicle's frames in the merged map
 
 

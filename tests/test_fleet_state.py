@@ -90,3 +90,15 @@ def test_bad_descriptors_and_relative_poses_are_refused_counted_and_never_merged
     run(state, vehicles, skewed)
     assert state.stats.counters["relative_poses_refused"] > 0 and not state.inter_loops
     assert state.merge().fragment_of("b") == "b"
+
+
+def test_the_services_vehicle_names_and_namespaces():
+    import argparse
+
+    from services.fleet.service import root_of, vehicles_argument
+
+    assert vehicles_argument("car1,car-2") == ["car1", "car-2"]
+    for bad in ("car1,a*b", "fleet", "car/1"):
+        with pytest.raises(argparse.ArgumentTypeError, match="valid key chunk|reserved"):
+            vehicles_argument(bad)
+    assert root_of("mopp/fleet") == "mopp" and root_of("mopp") == "mopp" and root_of("site/mopp/fleet") == "site/mopp"
