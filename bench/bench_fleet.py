@@ -119,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--vehicles", type=int, default=3)
     parser.add_argument("--overlap", type=int, default=30)
     parser.add_argument("--rate", type=float, default=0.3)
+    parser.add_argument("--single-rate", type=float, default=None,
+                        help="replay rate of the single-vehicle run (default: --rate; one stack holds more)")
     parser.add_argument("--shared-radius", type=float, default=3.0)
     parser.add_argument("--root", default=os.environ.get("MOPP_CACHE", str(Path(tempfile.gettempdir()) / "mopp-bench")))
     parser.add_argument("--label", default="default")
@@ -134,14 +136,20 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     fleet = asyncio.run(fleet_run(root, "00", parts, args.rate, out / "fleet", log, timings=timings["fleet"]))
     single = None if args.skip_single else asyncio.run(
-        fleet_run(root, "00", [(0, frames)], args.rate, out / "single", log, timings=timings["single"]))
+        fleet_run(root, "00", [(0, frames)], args.single_rate or args.rate, out / "single", log,
+                  timings=timings["single"]))
     load = os.getloadavg()[0]
+    shared = os.environ.get("MOPP_SHARED")
+    command = " ".join(argv if argv is not None else __import__("sys").argv[1:])
+    if shared:
+        command = command.replace(str(Path(shared)), "<shared>")
     rows = [f"# Fleet map: {args.vehicles} vehicles against one ({DATE})", "",
             f"Machine: {platform.machine()}, {os.cpu_count()} cores (AMD EPYC, AVX2) shared with other engineers' jobs "
             f"(1-min load average {load:.1f} at the end). Command: `python -m bench.bench_fleet "
-            f"{' '.join(argv or [])}`. Drive: {frames} frames of the synthetic town "
+            f"{command}`. Drive: {frames} frames of the synthetic town "
             f"({'around ' + Path(args.poses).name if args.poses else 'built-in route'}, seed {args.seed}); parts "
-            f"{parts}; replay rate {args.rate} for both runs; {time.perf_counter() - started:.0f} s in all.", "",
+            f"{parts}; replay rate {args.rate} (fleet), {args.single_rate or args.rate} (single); "
+            f"{time.perf_counter() - started:.0f} s in all.", "",
             "| | fleet | single vehicle | target |", "|---|---|---|---|"]
     fleet_ate, per_vehicle = keyframe_ate(fleet.graph, truth)
     single_ate = keyframe_ate(single.graph, truth)[0] if single else float("nan")
