@@ -52,6 +52,15 @@ def split_drive(frames: int, n: int, overlap: int) -> list[tuple[int, int]]:
     return [(max(0, edges[k] - overlap), min(frames, edges[k + 1] + overlap)) for k in range(n)]
 
 
+def free_endpoint() -> str:
+    """A loopback TCP endpoint on a port that was free a moment ago (the OS picked it)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
 def vehicle_names(n: int) -> list[str]:
     return [f"car{k + 1}" for k in range(n)]
 
@@ -86,8 +95,6 @@ async def fleet_run(root: Path, sequence: str, parts: list[tuple[int, int]], rat
                     then: Callable[[Bus, FleetRun], Awaitable[None]] | None = None) -> FleetRun:
     """Start the fleet and one stack per part, replay the parts at once, wait for the merged map (then run
     ``then`` on the live stack)."""
-    from mopp.demo import free_endpoint
-
     timings = {} if timings is None else timings
     endpoint = free_endpoint()
     n = len(parts)
