@@ -71,7 +71,9 @@ def fleet_supervisors(n: int, endpoint: str, out: Path, log, classes: str) -> li
     every = ",".join([fleet_namespace(), *(vehicle_namespace(v) for v in names)])
     fleet = Supervisor.for_services(["router", "planner", "fleet"], endpoint, log, env=env, restart=False,
                                     log_dir=str(out / "logs" / "fleet"), keys=KeySpace(fleet_namespace()),
-                                    extra_args={"router": ["--namespace", every]})
+                                    extra_args={"router": ["--namespace", every],
+                                                # named in order, so that car1 is label a, car2 b, ...
+                                                "fleet": ["--vehicles", ",".join(names)]})
     cars = [Supervisor.for_services(["detector", "slam"], endpoint, log, env=env, restart=False,
                                     log_dir=str(out / "logs" / name), keys=KeySpace(vehicle_namespace(name)),
                                     extra_args={"detector": ["--classes", classes]}) for name in names]
