@@ -15,7 +15,7 @@ import os
 import sys
 import time
 
-DEFAULT_ROUTES = 8  # rows of the plan table unless --all
+from mopp.options.plan import DEFAULT_ROUTES  # rows of the plan table unless --all-routes
 
 # name -> (module, function, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
@@ -41,6 +41,30 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "ros2": ("mopp.ros2", "main", "publish plans and the map as ROS 2 topics over rmw_zenoh"),
 }
 
+# name -> "module:function" making the command's whole parser from light modules only: ``mopp NAME --help``
+# builds it without importing the command (numpy, Zenoh, torch, OpenCV), and the command itself parses with
+# the same function, so the help cannot drift from what is accepted. Commands not listed here are light
+# already (their module imports nothing heavy before parse_args).
+PARSERS: dict[str, str] = {
+    "planner": "services.planner.options:parser",
+    "detector": "services.detector.options:parser",
+    "slam": "services.slam.options:parser",
+    "replay": "services.replay.options:parser",
+    "ros2cam": "services.ros2cam.options:parser",
+    "up": "mopp.options.up:build_parser",
+    "plan": "mopp.options.plan:build_parser",
+    "demo": "mopp.options.demo:build_parser",
+    "slam-offline": "mopp.options.slam_offline:build_parser",
+    "synth": "mopp.options.synth:build_parser",
+    "pareto": "mopp.options.pareto:build_parser",
+    "export": "mopp.options.export:build_parser",
+    "web": "mopp.options.web:build_parser",
+    "foxglove": "mopp.options.foxglove:build_parser",
+    "record": "mopp.options.record:build_parser",
+    "ros2": "mopp.options.ros2:build_parser",
+}
+HELP_FLAGS = ("-h", "--help")
+
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -60,7 +84,21 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"mopp: unknown command {name!r}; run 'mopp --help' for the list", file=sys.stderr)
         return 2
+    if name in PARSERS and any(flag in rest for flag in HELP_FLAGS):
+        return help_only(name, rest)
     return int(getattr(importlib.import_module(module), function)(rest) or 0)
+
+
+def help_only(name: str, rest: list[str]) -> int:
+    """``mopp NAME ... --help`` from the command's light parser: argparse prints the help (or the usage
+    error that comes first, as the command would) and exits."""
+    owner, function = PARSERS[name].split(":")
+    parser = getattr(importlib.import_module(owner), function)()
+    try:
+        parser.parse_args(rest)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return 0
 
 
 def version() -> str:
@@ -90,34 +128,13 @@ def up_main(argv: list[str]) -> int:
 
 
 def _up_main(argv: list[str], started: list) -> int:
-    from mopp.supervisor import DEFAULT_SERVICES, SERVICE_MODULES, Supervisor
-    from shared.config import add_bus_arguments
-    from shared.keys import ENV_NAMESPACE, PREFIX, KeySpace, namespace_argument
+    from mopp.options.up import build_parser as build_up_parser
+    from mopp.supervisor import Supervisor
+    from shared.keys import KeySpace
     from shared.log import setup_logging
     from shared.runtime import run_async
 
-    parser = argparse.ArgumentParser(prog="mopp up", description=up_main.__doc__)
-    add_bus_arguments(parser)
-    parser.add_argument("--endpoint", help=argparse.SUPPRESS)  # deprecated: --listen (the router's endpoint)
-    parser.add_argument("--services", default=",".join(DEFAULT_SERVICES),
-                        help=f"comma-separated, from {','.join(SERVICE_MODULES)} (default: %(default)s)")
-    parser.add_argument("--no-restart", action="store_true", help="do not restart a service that dies")
-    parser.add_argument("--log-dir", help="write each service's log to LOG_DIR/<service>.log")
-    parser.add_argument("--timeout", type=float, default=90.0, help="seconds to wait for liveliness")
-    parser.add_argument("--state-dir", help="services persist their state here and recover it on restart")
-    parser.add_argument("--namespace", type=namespace_argument, default=os.environ.get(ENV_NAMESPACE, PREFIX),
-                        help="key prefix of this stack, passed to every service (a vehicle or fleet name; default "
-                             f"%(default)s; env {ENV_NAMESPACE}): two stacks with two namespaces share one router")
-    replay = parser.add_argument_group("replay (with --services ...,replay)")
-    replay.add_argument("--source", metavar="PATH", help="the camera source the replay publishes (KITTI sequence "
-                        "folder, EuRoC folder or ROS 2 bag; docs/sources.md)")
-    replay.add_argument("--kitti", metavar="ROOT", help="the dataset the replay publishes (ROOT/sequences/NN)")
-    replay.add_argument("--sequence", help="its sequence number (default 00)")
-    replay.add_argument("--rate", help="1 = real time (default), 0 = as fast as possible")
-    camera = parser.add_argument_group("live ROS 2 camera (with --services ...,ros2cam; docs/sources.md)")
-    camera.add_argument("--left-topic", help="its left image topic (default /stereo/left/image_raw)")
-    camera.add_argument("--right-topic", help="its right image topic (default /stereo/right/image_raw)")
-    camera.add_argument("--compressed", action="store_true", help="the image topics are CompressedImage")
+    parser = build_up_parser()
     args = parser.parse_args(argv)
     if args.endpoint:
         print("mopp up: --endpoint is deprecated; use --listen (or --connect) like every other command",
@@ -318,7 +335,7 @@ def format_plan_table(plan: dict, routes: int | None = DEFAULT_ROUTES) -> str:
              f"graph v{plan.get('graph', {}).get('version', '?')}, {plan.get('elapsed_ms', 0):.1f} ms)"]
     if len(shown_paths) < len(paths):
         lines.append(f"showing {len(shown_paths)} clearly different routes (each other path is within 10 % of "
-                     f"one of them on every objective; --all or --json for all {len(paths)})")
+                     f"one of them on every objective; --all-routes or --json for all {len(paths)})")
     header = ["#", *objectives, "segments" if layer == "places" else "nodes", "keyframes"]
     rows = []
     for i, path in enumerate(shown_paths, 1):
@@ -340,32 +357,12 @@ def format_plan_table(plan: dict, routes: int | None = DEFAULT_ROUTES) -> str:
 
 
 def plan_main(argv: list[str]) -> int:
-    from mopp.client import add_namespace_argument
-    from shared.config import add_bus_arguments
+    from mopp.options.plan import build_parser as build_plan_parser
+    from mopp.options.vocabulary import plan_ends
 
-    parser = argparse.ArgumentParser(prog="mopp plan", description="Ask the planner for the Pareto set.")
-    add_bus_arguments(parser)
-    add_namespace_argument(parser)
-    parser.add_argument("--start", required=True, help="start keyframe id (or x,z with --xy, lat,lon with --latlon)")
-    parser.add_argument("--goal", required=True, help="goal keyframe id (or x,z with --xy, lat,lon with --latlon)")
-    where = parser.add_mutually_exclusive_group()
-    where.add_argument("--xy", action="store_true",
-                       help="start/goal are positions; use the nearest keyframes")
-    where.add_argument("--latlon", action="store_true",
-                       help="start/goal are WGS84 latitude,longitude (a map georeferenced from GNSS fixes); "
-                            "use the nearest keyframes")
-    parser.add_argument("--objectives", help="comma-separated subset and order, e.g. distance,car")
-    parser.add_argument("--max-paths", type=int)
-    parser.add_argument("--layer", choices=("places", "keyframes"), default="places",
-                        help="plan on the place graph (default) or on the keyframe log of passes")
-    parser.add_argument("--thin", type=int, metavar="N",
-                        help="ask the planner for at most N clearly different routes instead of the complete set")
-    parser.add_argument("--all", action="store_true",
-                        help=f"table of every Pareto path (default: at most {DEFAULT_ROUTES} clearly different)")
-    parser.add_argument("--json", action="store_true", help="print the planner's JSON reply (the complete set)")
-    parser.add_argument("--plot", metavar="FILE.png", help="also draw the map and the paths")
-    parser.add_argument("--timeout", type=float, default=10.0)
+    parser = build_plan_parser()
     args = parser.parse_args(argv)
+    args.start, args.goal = plan_ends(parser, args)
     from shared.runtime import run_async  # after parsing: --help needs neither Zenoh nor the runtime
 
     return run_async(_plan(args))
@@ -401,7 +398,7 @@ async def _plan(args) -> int:
         # the reply as the planner sent it, whatever fields it adds (the same JSON as a raw z_get)
         print(json.dumps(plan.as_sent(), indent=2))
     else:
-        print(format_plan_table(plan.to_json(), None if args.all else DEFAULT_ROUTES))
+        print(format_plan_table(plan.to_json(), None if args.all_routes else DEFAULT_ROUTES))
         print(f"(round trip {1000 * (time.perf_counter() - started):.1f} ms)")
     if args.plot:
         from mopp.plot import draw_plan

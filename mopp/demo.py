@@ -28,6 +28,8 @@ from pathlib import Path
 
 from mopp.cli import format_plan_table
 from mopp.client import PlanError, PlannerClient
+from mopp.options.demo import build_parser
+from mopp.options.vocabulary import plan_ends
 from mopp.supervisor import StartupError, Supervisor
 from services.planner.map.graph import cost_graph_from_json
 from shared.bus import Bus
@@ -50,36 +52,11 @@ def free_endpoint() -> str:
         return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", default="mopp-demo",
-                        help="folder for the picture, JSON and logs (default %(default)s)")
-    parser.add_argument("--source", metavar="PATH",
-                        help="replay this camera source instead of the synthetic town: a KITTI sequence folder, an "
-                             "EuRoC folder or a ROS 2 bag (its kind is detected)")
-    parser.add_argument("--left-topic", help="with a bag: its left image topic (default: found)")
-    parser.add_argument("--right-topic", help="with a bag: its right image topic")
-    parser.add_argument("--kitti", metavar="ROOT",
-                        help="replay this KITTI-layout dataset instead of the synthetic town")
-    parser.add_argument("--sequence", default="00")
-    parser.add_argument("--frames", type=int, help="synthetic town: number of frames (default: the built-in route)")
-    parser.add_argument("--seed", type=int, default=7, help="synthetic town seed (default %(default)s)")
-    parser.add_argument("--rate", type=float, default=1.0, help="replay speed, 1 = camera rate (default)")
-    parser.add_argument("--start", type=int, help="plan from this keyframe (default: chosen automatically)")
-    parser.add_argument("--goal", type=int, help="plan to this keyframe (default: chosen automatically)")
-    parser.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
-    parser.add_argument("--web", action="store_true",
-                        help="afterwards keep the services and the live web page (mopp web) open until Ctrl-C")
-    parser.add_argument("--web-port", type=int, default=None, help="port of the page (default: mopp web's)")
-    parser.add_argument("--record", metavar="FILE.mcap",
-                        help="record the run (camera, poses, map, the plan) into an MCAP file (needs '.[foxglove]')")
-    parser.add_argument("--classes", default="car,truck",
-                        help="COCO classes the detector counts, each a planner objective (default %(default)s)")
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="mopp demo", description=__doc__.splitlines()[0])
-    add_arguments(parser)
+    parser = build_parser()
     args = parser.parse_args(argv)
+    ends = plan_ends(parser, args, required=False)
+    args.start, args.goal = ends if ends is not None else (None, None)
     log = setup_logging("demo")
     if args.source:
         from shared.camera_source import SourceError

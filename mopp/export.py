@@ -31,8 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mopp.client import PlannerClient, add_namespace_argument, keyspace_from_args
-from shared.config import add_bus_arguments, bus_config_from_args
+from mopp.client import PlannerClient, keyspace_from_args
+from mopp.options.export import build_parser
+from shared.config import bus_config_from_args
 from shared.geodesy import Datum, DatumError, map_to_lonlat
 from shared.runtime import run_async
 
@@ -360,21 +361,6 @@ async def fetch_graph(args: argparse.Namespace) -> dict:
     return graph.body
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mopp export", description="The map and plans as GeoJSON or GraphML.")
-    parser.add_argument("format", choices=("geojson", "graphml"))
-    parser.add_argument("--out", required=True, help="output file")
-    parser.add_argument("--graph", help="graph JSON file (default: ask the planner's mopp/graph)")
-    parser.add_argument("--plan", help="geojson: write this plan (mopp plan --json; '-' = stdin) instead of the map")
-    parser.add_argument("--datum", help="geojson: LAT,LON[,HEADING[,HEIGHT]] of the first camera (degrees; "
-                                        "heading clockwise from north); default: the map's georeference "
-                                        "from GNSS fixes")
-    parser.add_argument("--timeout", type=float, default=10.0)
-    add_bus_arguments(parser)
-    add_namespace_argument(parser)
-    return parser
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -388,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.format == "graphml":
             graphml_document(graph).write(args.out, encoding="utf-8", xml_declaration=True)
         else:
-            document = plan_geojson(read_json(args.plan, "plan"), graph, datum) if args.plan \
+            document = plan_geojson(read_json(args.plan_file, "plan"), graph, datum) if args.plan_file \
                 else map_geojson(graph, datum)
             Path(args.out).write_text(json.dumps(document, separators=(",", ":")))
     except (ExportError, DatumError) as exc:

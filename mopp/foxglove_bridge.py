@@ -42,10 +42,11 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args, parse_standing
+from mopp.client import PlanError, PlannerClient, keyspace_from_args, parse_standing
 from mopp.frames import pose_to_map, to_map
+from mopp.options.foxglove import build_parser
 from shared.bus import Bus
-from shared.config import add_bus_arguments, bus_config_from_args
+from shared.config import bus_config_from_args
 from shared.keys import KeySpace
 from shared.log import setup_logging
 from shared.messages import KeyframeEvent, MessageError, PosesEvent, StereoFrame, decode
@@ -363,16 +364,6 @@ class LateJoiners:
         return None
 
 
-def add_bridge_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--image-every", type=int, default=1, help="send every N-th camera frame (default 1)")
-    parser.add_argument("--jpeg-quality", type=int, default=80)
-    parser.add_argument("--plan", action="append", metavar="START:GOAL",
-                        help="a standing plan, asked again whenever the map changes (repeatable)")
-    parser.add_argument("--poll", type=float, default=1.0, help="seconds between map refreshes")
-    add_bus_arguments(parser)
-    add_namespace_argument(parser)
-
-
 def require_foxglove(prog: str) -> bool:
     if foxglove is None:
         print(f"{prog}: foxglove-sdk is not installed; pip install -e '.[foxglove]' (about 54 MB)", file=sys.stderr)
@@ -390,18 +381,6 @@ def plan_service(bridge: FoxgloveBridge, loop: asyncio.AbstractEventLoop):
     return foxglove.Service(PLAN_SERVICE, schema=foxglove.ServiceSchema("mopp.Plan", request=request,
                                                                         response=response),
                             handler=bridge.service_handler(loop))
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mopp foxglove", description="Foxglove WebSocket bridge of the MOPP bus.")
-    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
-    parser.add_argument("--port", type=int, default=8765, help="Foxglove WebSocket port (default %(default)s)")
-    parser.add_argument("--record", metavar="FILE.mcap", help="also write everything into this MCAP file")
-    add_bridge_arguments(parser)
-    from mopp.ros2 import add_ros2_arguments
-
-    add_ros2_arguments(parser)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,7 +2,7 @@
 
 Usage::
 
-    mopp pareto --edges FILE --start S --goal G [--objectives 1,3 | c1,c3] [--directed]
+    mopp pareto --edges FILE --plan S:G [--objectives 1,3 | c1,c3] [--directed]
                 [--all-paths] [--max-paths N] [--backend auto|compiled|python] [--json]
 
 ``FILE`` holds rows ``[kind,]u,v,c1,...,ck`` with an optional header row naming the columns: the
@@ -15,14 +15,14 @@ unknown node, bad option).
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections.abc import Sequence
 
+from mopp.options.pareto import build_parser
+from mopp.options.vocabulary import plan_ends
 from services.planner.search.costgraph import CostGraph, EdgeFileError, read_edge_file
-from services.planner.search.pareto import BACKENDS, ParetoResult, UnknownNodeError, pareto_paths
-from shared import edgefile
+from services.planner.search.pareto import ParetoResult, UnknownNodeError, pareto_paths
 
 __all__ = ["main", "parse_objectives"]
 
@@ -61,36 +61,12 @@ def parse_objectives(text: str, num_objectives: int, names: Sequence[str] = ()) 
     return indices
 
 
-def _node_id(text: str) -> int:
-    try:
-        return edgefile.parse_node_id(text.strip())
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mopp pareto", description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--edges", required=True, help="edge file: rows [kind,]u,v,c1,...,ck (as mopp slam "
-                                                       "--out writes)")
-    parser.add_argument("--start", required=True, type=_node_id, help="start node id")
-    parser.add_argument("--goal", required=True, type=_node_id, help="goal node id")
-    parser.add_argument("--objectives", help="objectives to use, in order: 1-based indices or names, "
-                                             "e.g. 1,3 or c1,c3 (default: all)")
-    parser.add_argument("--directed", action="store_true", help="an edge u,v allows u -> v only")
-    parser.add_argument("--all-paths", action="store_true",
-                        help="list every loopless path with an efficient cost, not one per cost vector")
-    parser.add_argument("--max-paths", type=int, help="print at most N paths (the answer is then marked "
-                                                      "incomplete if more exist)")
-    parser.add_argument("--backend", choices=BACKENDS, default="auto", help="search implementation")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    return parser
-
-
 def main(argv: list[str]) -> int:
     """Run ``mopp pareto`` with ``argv`` (the arguments after ``pareto``); returns the exit status."""
     try:
-        args = _parser().parse_args(argv)
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        args.start, args.goal = plan_ends(parser, args)
     except SystemExit as exc:  # argparse has printed the usage message already
         return int(exc.code or 0)
     try:

@@ -172,14 +172,16 @@ def draw_plan(graph: dict, plan: dict | None, out: str | Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from mopp.options.vocabulary import add_plan_file_argument
+
     parser = argparse.ArgumentParser(prog="mopp plot", description="Draw a map and a plan as a PNG picture.")
     parser.add_argument("--graph", required=True, help="JSON of mopp/graph (e.g. saved by mopp demo)")
-    parser.add_argument("--plan", help="JSON of a mopp/plan reply (mopp plan --json > plan.json)")
+    add_plan_file_argument(parser, help="JSON of a mopp/plan reply (mopp plan --json > plan.json)")
     parser.add_argument("--out", default="mopp-plan.png", help="PNG to write (default %(default)s)")
     args = parser.parse_args(argv)
     try:
         graph = json.loads(Path(args.graph).read_text())
-        plan = json.loads(Path(args.plan).read_text()) if args.plan else None
+        plan = json.loads(Path(args.plan_file).read_text()) if args.plan_file else None
     except (OSError, json.JSONDecodeError) as exc:
         print(f"mopp plot: cannot read input: {exc}", file=sys.stderr)
         return 2

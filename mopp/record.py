@@ -16,7 +16,8 @@ import time
 from pathlib import Path
 
 from mopp.client import keyspace_from_args, parse_standing
-from mopp.foxglove_bridge import FoxgloveBridge, add_bridge_arguments, require_foxglove
+from mopp.foxglove_bridge import FoxgloveBridge, require_foxglove
+from mopp.options.record import build_parser
 from shared.bus import Bus
 from shared.config import bus_config_from_args
 from shared.log import setup_logging
@@ -53,17 +54,6 @@ class Recorder:
 def summary(bridge: FoxgloveBridge, path: Path) -> str:
     counts = ", ".join(f"{topic} {n}" for topic, n in bridge.counts.items())
     return f"recorded {path} ({path.stat().st_size / 1e6:.1f} MB): {counts}"
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mopp record", description="Record the MOPP bus into an MCAP file.")
-    parser.add_argument("--out", required=True, help="MCAP file to write (replaced if it exists)")
-    parser.add_argument("--duration", type=float, help="stop after this many seconds")
-    parser.add_argument("--until-end", action="store_true",
-                        help="stop once the replay's end of sequence arrived and the map is stable for --settle s")
-    parser.add_argument("--settle", type=float, default=5.0)
-    add_bridge_arguments(parser)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

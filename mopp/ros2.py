@@ -42,10 +42,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args, parse_standing
+from mopp.client import PlanError, PlannerClient, keyspace_from_args, parse_standing
 from mopp.frames import pose_to_map, to_map
+from mopp.options.ros2 import build_parser
 from shared.bus import Bus
-from shared.config import add_bus_arguments, bus_config_from_args
+from shared.config import bus_config_from_args
 from shared.keys import KeySpace
 from shared.log import setup_logging
 from shared.plan import GraphReply, PlanReply
@@ -318,15 +319,6 @@ class Ros2Bridge:
             await asyncio.gather(late, return_exceptions=True)
 
 
-def add_ros2_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--ros2`` for another command (mopp web, mopp foxglove): also publish the plans it answers."""
-    group = parser.add_argument_group("ROS 2 (off by default)")
-    group.add_argument("--ros2", action="store_true",
-                       help="also publish each plan answered here, and the map, as ROS 2 topics over rmw_zenoh")
-    group.add_argument("--ros2-domain", type=int, default=0, help="ROS_DOMAIN_ID (default 0)")
-    group.add_argument("--ros2-prefix", default="mopp", help="topic prefix (default %(default)s)")
-
-
 # ROS 2 names (design.ros2.org "Topic and Service name mapping"): tokens of ASCII letters, digits and
 # underscores that do not start with a digit, joined by single slashes.
 _NAME_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
@@ -380,21 +372,6 @@ def bridge_from_args(bus: Bus, args: argparse.Namespace) -> Ros2Bridge | None:
     bridge = Ros2Bridge(bus, domain=args.ros2_domain, prefix=args.ros2_prefix, keyspace=keyspace_from_args(args))
     bridge.declare()
     return bridge
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mopp ros2", description="Plans and the map as ROS 2 topics (rmw_zenoh).")
-    parser.add_argument("--domain", type=int, default=0, help="ROS_DOMAIN_ID (default 0)")
-    parser.add_argument("--prefix", default="mopp", help="topic prefix (default %(default)s: /mopp/map, ...)")
-    parser.add_argument("--node", default="mopp_bridge", help="ROS 2 node name (default %(default)s)")
-    parser.add_argument("--node-namespace", default="/", help="ROS 2 node namespace (default /)")
-    parser.add_argument("--path-topics", type=int, default=8, help="publish at most this many paths per plan")
-    parser.add_argument("--map-every", type=float, default=5.0, help="resend the map every N seconds")
-    parser.add_argument("--poll", type=float, default=1.0, help="seconds between map refreshes")
-    parser.add_argument("--plan", action="append", metavar="START:GOAL", help="a standing plan (repeatable)")
-    add_bus_arguments(parser)
-    add_namespace_argument(parser)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,42 +19,20 @@ Exit status: 0 on success, 2 on bad arguments or a missing/truncated dataset, 1 
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from mopp.options.slam_offline import build_parser
 from services.slam.formats import parse_formats, write_trajectories
 from services.slam.system import SlamRun, run_sequence
 from shared.camera import StereoCamera
 from shared.edgefile import write_edges_csv
 from shared.kitti import DatasetError, write_poses_file
-from shared.sources.detect import add_source_arguments, source_from_args
+from shared.sources.detect import source_from_args
 
 __all__ = ["build_parser", "main", "write_outputs"]
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mopp slam-offline", description="Offline stereo SLAM on a recorded "
-                                     "source (KITTI, EuRoC, ROS 2 bag), no bus (also 'mopp slam --kitti ...').")
-    add_source_arguments(parser)
-    parser.add_argument("--kitti", type=Path, help="KITTI odometry root (holds sequences/); with --sequence")
-    parser.add_argument("--sequence", default="00", help="sequence number with --kitti, e.g. 06")
-    parser.add_argument("--out", required=True, type=Path, help="output folder (created if missing)")
-    parser.add_argument("--start", type=int, default=None, help="first frame (default 0)")
-    parser.add_argument("--end", type=int, default=None, help="frame to stop before (exclusive; default all)")
-    parser.add_argument(
-        "--no-loop-closing", action="store_true", help="run the front end only (no back-end process)"
-    )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument(
-        "--backend-timeout", type=float, default=120.0, help="seconds for the final optimisation"
-    )
-    parser.add_argument("--format", default="kitti", metavar="tum|kitti",
-                        help="also write trajectory.<fmt> and keyframes.<fmt> for evo; comma-separated "
-                             "for both (default %(default)s)")
-    return parser
 
 
 def write_outputs(run: SlamRun, out_dir: Path, formats: tuple[str, ...] = ("kitti",)) -> None:

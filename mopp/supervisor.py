@@ -33,23 +33,14 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from mopp.options.up import SERVICE_MODULES
 from shared.bus import Bus
 from shared.config import BusConfig
 from shared.keys import DEFAULT, KeySpace, service_of_alive_key
 from shared.log import fields
 
+
 # The module each service runs as; the order is the start order.
-SERVICE_MODULES: dict[str, str] = {
-    "router": "shared.router",
-    "planner": "services.planner",
-    "detector": "services.detector",
-    "slam": "services.slam",
-    "replay": "services.replay",
-    "ros2cam": "services.ros2cam",
-}
-DEFAULT_SERVICES = ("router", "planner", "detector", "slam")
-
-
 class StartupError(RuntimeError):
     """The stack cannot start as asked; the message names the endpoint or service and why."""
 

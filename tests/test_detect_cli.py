@@ -16,7 +16,7 @@ import torch
 
 from mopp.detect import header_size, main, read_image
 from services.detector import acceleration
-from services.detector.service import add_arguments as add_service_arguments
+from services.detector.options import add_service_arguments
 from tests.conftest import require_shared
 
 REPO_ROOT = Path(__file__).resolve().parents[1]

@@ -32,9 +32,10 @@ from importlib import resources
 import orjson
 from aiohttp import WSMsgType, web
 
-from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args
+from mopp.client import PlanError, PlannerClient, keyspace_from_args
+from mopp.options.web import build_parser
 from shared.bus import Bus, router_unreachable
-from shared.config import BusConfig, add_bus_arguments, bus_config_from_args
+from shared.config import BusConfig, bus_config_from_args
 from shared.keys import KeySpace
 from shared.log import setup_logging
 from shared.plan import GraphReply, ReplyError, plan_selector
@@ -42,7 +43,6 @@ from shared.runtime import run_async
 
 log = logging.getLogger("mopp.web")
 STATIC_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html", ".svg": "image/svg+xml"}
-DEFAULT_PORT = 8321
 
 
 # Pushes that may wait for one page. The sends to a page run in its own task, so a page that stops reading
@@ -295,19 +295,6 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return host == "localhost"
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mopp web", description=__doc__.splitlines()[0])
-    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port (default %(default)s; 0 = any)")
-    parser.add_argument("--poll", type=float, default=1.0, help="seconds between map/status refreshes")
-    add_bus_arguments(parser)
-    add_namespace_argument(parser)
-    from mopp.ros2 import add_ros2_arguments
-
-    add_ros2_arguments(parser)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

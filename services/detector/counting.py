@@ -66,9 +66,9 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import StrEnum
 
 from services.detector.box_tracking import VEHICLE_CONFUSION, BoxDetection, ByteTracker, ClassConfusion, Track
+from services.detector.defaults import CountRule
 from services.detector.sightings import Sighting, SightingCollector
 
 # Shape limits for merging the two halves of one split side view (see the module docstring).
@@ -139,11 +139,6 @@ def relabel_short_trucks(detections: Sequence[BoxDetection], ground: GroundPlane
                 det = dataclasses.replace(det, cls="car")
         out.append(det)
     return out
-
-
-class CountRule(StrEnum):
-    MAX_PER_FRAME = "max_per_frame"
-    TRACKED = "tracked"
 
 
 @dataclass(frozen=True)

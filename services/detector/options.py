@@ -9,7 +9,11 @@ from __future__ import annotations
 
 import argparse
 
-from services.detector.defaults import DEFAULT_CLASSES, DEFAULT_SIZE, OPTIMISE_CHOICES
+from services.detector.defaults import DEFAULT_CLASSES, DEFAULT_SIZE, OPTIMISE_CHOICES, CountRule
+from shared.service_options import add_state_argument, service_parser
+
+NAME = "detector"
+DESCRIPTION = "Vehicle detector and per-edge counter service."
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -112,3 +116,23 @@ def add_model_arguments(parser: argparse.ArgumentParser, threads: int | None = N
                              "whole image), e.g. 0.35:0.8 for a 16:9 street camera")
     parser.add_argument("--threads", type=parse_threads, default=threads,
                         help=f"CPU threads for inference (default {threads or 'torch default'})")
+
+
+def add_service_arguments(parser: argparse.ArgumentParser) -> None:
+    """The detector service's own options (the model's, the counting rule's, the state directory)."""
+    add_model_arguments(parser, threads=1)
+    parser.add_argument("--rule", default=CountRule.TRACKED.value, choices=[r.value for r in CountRule],
+                        help="counting rule (default %(default)s)")
+    parser.add_argument("--camera-height", type=parse_camera_height, default=None, metavar="M",
+                        help="the camera's height above the road in metres, for the band rule and the height "
+                             "check (default: the source's, from the calibration; KITTI and the synthetic town "
+                             "give 1.65; unknown: whole image, no height check)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--with-detections", action="store_true",
+                        help="attach per-frame boxes to each edge message (for pictures)")
+    add_state_argument(parser)
+
+
+def parser() -> argparse.ArgumentParser:
+    """``mopp detector``'s whole command line (the bus and runtime flags included)."""
+    return service_parser(NAME, add_service_arguments, DESCRIPTION)

@@ -9,12 +9,10 @@ counts are control messages: never dropped, sent at a higher priority. Each clos
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import time
 
-from services.detector.counting import CountRule
-from services.detector.options import add_model_arguments, parse_camera_height
+from services.detector import options
 from shared.messages import Calibration, GraphSnapshot, KeyframeEvent, StereoFrame
 from shared.runtime import (
     CatchUp,
@@ -24,7 +22,6 @@ from shared.runtime import (
     ServiceContext,
     ServiceSpec,
     Stream,
-    add_state_argument,
     open_store,
     run_service,
 )
@@ -32,20 +29,6 @@ from shared.runtime import (
 FRAME_QUEUE = 20  # frames waiting for the detector (2 s at 10 Hz); older ones are dropped and reported
 DROPPED = "frames_dropped_by_queue"
 END_DRAIN_S = 10.0  # the end waits at most this long for the frames it overtook (EndOfStream)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_model_arguments(parser, threads=1)
-    parser.add_argument("--rule", default=CountRule.TRACKED.value, choices=[r.value for r in CountRule],
-                        help="counting rule (default %(default)s)")
-    parser.add_argument("--camera-height", type=parse_camera_height, default=None, metavar="M",
-                        help="the camera's height above the road in metres, for the band rule and the height "
-                             "check (default: the source's, from the calibration; KITTI and the synthetic town "
-                             "give 1.65; unknown: whole image, no height check)")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda")
-    parser.add_argument("--with-detections", action="store_true",
-                        help="attach per-frame boxes to each edge message (for pictures)")
-    add_state_argument(parser)
 
 
 async def build(ctx: ServiceContext) -> ServiceSpec:
@@ -107,5 +90,4 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("detector", build, argv, add_arguments,
-                       description="Vehicle detector and per-edge counter service.", one_per_bus=True)
+    return run_service(options.NAME, build, argv, parser=options.parser, one_per_bus=True)

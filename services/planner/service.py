@@ -10,12 +10,12 @@ just the version while the map is still at V; shared/plan.py).
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import functools
 import time
 
-from services.planner.map.graph import GraphSettings
+from services.planner import options
+from services.planner.map.settings import GraphSettings
 from services.planner.map.state import PlannerState
 from services.planner.requests import (
     PlanRequestError,
@@ -29,19 +29,7 @@ from shared.bus import Request
 from shared.keys import edge_of_detector_key
 from shared.log import fields
 from shared.messages import CountsSnapshot, EdgeCounts, GnssFix, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
-from shared.runtime import CatchUp, Listen, ServiceContext, ServiceSpec, add_state_argument, open_store, run_service
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    defaults = GraphSettings()
-    parser.add_argument("--no-proximity", action="store_true", help="do not add proximity edges at revisits")
-    parser.add_argument("--proximity-radius", type=float, default=defaults.proximity_radius,
-                        help="metres (default %(default)s)")
-    parser.add_argument("--proximity-min-separation", type=float, default=defaults.proximity_min_separation,
-                        help="metres of route between the two keyframes (default %(default)s)")
-    parser.add_argument("--closest-to-last", action="store_true",
-                        help="the reference work's edge from the last keyframe to its closest keyframe")
-    add_state_argument(parser)
+from shared.runtime import CatchUp, Listen, ServiceContext, ServiceSpec, open_store, run_service
 
 
 async def build(ctx: ServiceContext) -> ServiceSpec:
@@ -113,5 +101,4 @@ def counts_agree_with_key(key: str, message: EdgeCounts) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("planner", build, argv, add_arguments, description="Multi-objective planner service.",
-                       one_per_bus=True)
+    return run_service(options.NAME, build, argv, parser=options.parser, one_per_bus=True)

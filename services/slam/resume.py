@@ -22,6 +22,7 @@ import numpy as np
 
 from services.slam.keyframes import Keyframe
 from services.slam.loop_closing import KeyframeFormatError, LoopConfig, validate_keyframe, verify_loop_geometry
+from services.slam.options import DEFAULT_MAX_FAILED_FRAMES
 from services.slam.stereo import OrbExtractor, StereoConfig, StereoFeatures, extract_stereo_features
 from services.slam.tracking import Tracker, TrackerConfig, TrackingState
 from shared.camera import StereoCamera
@@ -52,7 +53,7 @@ class ResumeConfig:
     (~1100 instead of ~450) up to 8-13 m ahead, 0.01-0.2 m from the tracked pose.
     """
 
-    max_failed_frames: int = 10
+    max_failed_frames: int = DEFAULT_MAX_FAILED_FRAMES
     verification: LoopConfig = field(default_factory=LoopConfig)
     scales: tuple[float, ...] = (1.0, 1.44, 2.07)
     max_gap_m: float = 150.0

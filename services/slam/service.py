@@ -10,9 +10,9 @@ sequence.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 
+from services.slam import options
 from services.slam.live import LiveSlam
 from services.slam.resume import ResumeConfig
 from shared.log import fields
@@ -25,7 +25,6 @@ from shared.runtime import (
     ServiceContext,
     ServiceSpec,
     Stream,
-    add_state_argument,
     catch_up,
     every,
     open_store,
@@ -36,18 +35,8 @@ from shared.runtime import (
 # frames are lost at speed), bounded so that a tracker that cannot keep up loses the oldest, never stalls
 # the camera.
 FRAME_QUEUE = 30
-# offline SLAM is a tool (mopp/slam_offline.py); ``mopp slam --kitti ...`` is routed there by the dispatcher
-OFFLINE = "offline SLAM over a dataset, no bus: 'mopp slam-offline --help' (also 'mopp slam --kitti ...')"
 LISTENER_CHECK_S = 0.25  # how often SLAM checks that its keyframes have subscribers (LiveSlam.check_listeners)
 BACKEND_POLL_S = 0.25  # back-end events between frames (a loop found after the last frame)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--no-loop-closing", action="store_true", help="run the front end only")
-    parser.add_argument("--resume-max-failed-frames", type=int, default=ResumeConfig().max_failed_frames,
-                        help="after a restart, frames that may fail to relocalise before a new chain starts "
-                             "(the map is then split; default %(default)s)")
-    add_state_argument(parser)
 
 
 def build(ctx: ServiceContext) -> ServiceSpec:
@@ -103,5 +92,4 @@ def build(ctx: ServiceContext) -> ServiceSpec:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("slam", build, argv, add_arguments, description="Stereo visual SLAM service.",
-                       epilog=OFFLINE, one_per_bus=True)
+    return run_service(options.NAME, build, argv, parser=options.parser, one_per_bus=True)

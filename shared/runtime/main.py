@@ -14,15 +14,16 @@ from typing import Any
 import zenoh
 
 from shared.bus import Bus, Request, router_unreachable
-from shared.config import BusConfig, add_bus_arguments, bus_config_from_args
+from shared.config import BusConfig, bus_config_from_args
 from shared.keys import DEFAULT, KeySpace
 from shared.log import fields, setup_logging
-from shared.runtime.arguments import add_runtime_arguments, keyspace_of, state_dir_problem
+from shared.runtime.arguments import keyspace_of, state_dir_problem
 from shared.runtime.calls import call
 from shared.runtime.context import ServiceContext
 from shared.runtime.execute import execute
 from shared.runtime.spec import ServiceSpec
 from shared.runtime.tools import run_async
+from shared.service_options import service_parser
 
 Build = Callable[[ServiceContext], "ServiceSpec | Awaitable[ServiceSpec]"]
 TWIN_STATS_TIMEOUT_S = 2.0  # how long a live twin has to answer its stats query (it answers in ms when alive)
@@ -36,21 +37,18 @@ def run_service(name: str, build: Build, argv: list[str] | None = None,
                 add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
                 description: str | None = None,
                 check: Callable[[argparse.Namespace], Any] | None = None, epilog: str | None = None,
-                one_per_bus: bool = False) -> int:
+                one_per_bus: bool = False, parser: Callable[[], argparse.ArgumentParser] | None = None) -> int:
     """Parse arguments, join the bus, build the service and run its spec until SIGINT/SIGTERM.
 
     ``check(args)`` runs before the bus is joined (a bad dataset is reported before anything starts);
     it raises :class:`ServiceConfigError` and may return something ``build`` finds in ``ctx.prepared``.
     With ``one_per_bus`` the service refuses to start (one line, exit code 2) while another live instance
-    of it answers in its namespace (:func:`live_twin`). Returns an exit code.
+    of it answers in its namespace (:func:`live_twin`). ``parser``, when given, makes the whole command line
+    (the service's ``options.parser``, which ``mopp <name> --help`` builds without importing the service);
+    otherwise it is :func:`~shared.service_options.service_parser` of the other arguments. Returns an exit code.
     """
-    parser = argparse.ArgumentParser(prog=f"mopp {name}", description=description, epilog=epilog,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_bus_arguments(parser)
-    add_runtime_arguments(parser)
-    if add_arguments:
-        add_arguments(parser)
-    args = parser.parse_args(argv)
+    made = parser() if parser is not None else service_parser(name, add_arguments, description, epilog)
+    args = made.parse_args(argv)
     log = setup_logging(name, args.log_level)
     try:
         problem = state_dir_problem(args)  # a file there crash-looped the planner with FileExistsError

@@ -10,7 +10,7 @@ _EXPORTS = {
     "open_source": "shared.sources.detect",
     "source_kind": "shared.sources.detect",
     "source_from_args": "shared.sources.detect",
-    "add_source_arguments": "shared.sources.detect",
+    "add_source_arguments": "shared.sources.options",
 }
 __all__ = sorted(_EXPORTS)
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -8,13 +8,13 @@ an EuRoC ASL folder (``mav0/`` or its parent), a KITTI odometry sequence folder 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
 from shared.camera_source import CameraSource, SourceError
 from shared.sources.euroc import EurocSource, euroc_root
 from shared.sources.kitti import KittiSource, is_kitti_sequence
+from shared.sources.options import add_source_arguments
 from shared.sources.rosbag import RosbagSource, bag_folder
 
 KINDS = ("rosbag", "euroc", "kitti")
@@ -50,16 +50,6 @@ def open_source(path: str | Path, *, start: int | None = None, end: int | None =
     if kind == "euroc":
         return EurocSource.open(path, start, end)
     return KittiSource.open(path, start, end)
-
-
-def add_source_arguments(parser: argparse.ArgumentParser, env: str | None = None) -> None:
-    """``--source PATH`` (kind detected) and a bag's ``--left-topic/--right-topic``; ``env`` names the
-    environment variable prefix of a service's configuration (``MOPP_REPLAY_`` -> ``MOPP_REPLAY_SOURCE``)."""
-    parser.add_argument("--source", default=os.environ.get(env + "SOURCE") if env else None, metavar="PATH",
-                        help="a KITTI sequence folder (ROOT/sequences/NN), an EuRoC folder (mav0/ or its parent) "
-                             "or a ROS 2 bag folder; its kind is detected" + (f" (env {env}SOURCE)" if env else ""))
-    parser.add_argument("--left-topic", help="a bag's left image topic (default: found when the bag has one pair)")
-    parser.add_argument("--right-topic", help="a bag's right image topic")
 
 
 def source_from_args(args: argparse.Namespace, prog: str, env: str | None = None) -> CameraSource:

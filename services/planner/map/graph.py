@@ -34,11 +34,11 @@ from services.planner.map import objectives as declared
 from services.planner.map.gnss import GnssTrack, fit_map_georeference
 from services.planner.map.objectives import DISTANCE, EdgeFacts, Objective, edge_costs
 from services.planner.map.place_layer import PlaceLayer
+from services.planner.map.settings import GraphSettings
 from services.planner.search.costgraph import CostGraph
 from shared.georeference import Georeference
 from shared.messages import MAX_CLASSES, GnssFix, Sighting
 
-DEFAULT_CLASSES = ("car", "truck")
 EDGE_KINDS = ("odometry", "loop", "proximity", "closest")
 
 
@@ -71,17 +71,6 @@ class Counts:
     frames_processed: int = 0
     frames_skipped: int = 0
     sightings: tuple[Sighting, ...] = ()  # EdgeCounts.sightings: the counted objects, for the landmarks
-
-
-@dataclass
-class GraphSettings:
-    """How the planner adds edges the camera never drove along (see the module docstring)."""
-
-    proximity: bool = True
-    proximity_radius: float = 4.0
-    proximity_min_separation: float = 30.0
-    closest_to_last: bool = False
-    classes: tuple[str, ...] = DEFAULT_CLASSES
 
 
 @dataclass
