@@ -15,7 +15,7 @@ import os
 import sys
 import time
 
-from mopp.options.plan import DEFAULT_ROUTES  # rows of the plan table unless --all-routes
+from mopp.options.vocabulary import DEFAULT_ROUTES  # rows of the plan table unless --all-routes
 
 # name -> (module, function, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {

@@ -15,14 +15,14 @@ unknown node, bad option).
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from collections.abc import Sequence
 
 from mopp.options.pareto import build_parser
 from mopp.options.vocabulary import plan_ends
-from services.planner.search.costgraph import CostGraph, EdgeFileError, read_edge_file
-from services.planner.search.pareto import ParetoResult, UnknownNodeError, pareto_paths
+from services.planner.search.result import ParetoResult, UnknownNodeError
 
 __all__ = ["main", "parse_objectives"]
 
@@ -70,25 +70,64 @@ def main(argv: list[str]) -> int:
     except SystemExit as exc:  # argparse has printed the usage message already
         return int(exc.code or 0)
     try:
-        edge_file = read_edge_file(args.edges, directed=args.directed)
-        graph, names = edge_file.graph, list(edge_file.names)
-        if args.objectives:
-            chosen = parse_objectives(args.objectives, graph.num_objectives, names)
-            graph = graph.objectives_subset(chosen)
-            names = [names[i] for i in chosen]
         if args.max_paths is not None and args.max_paths < 1:
             raise UsageError(f"--max-paths must be >= 1, got {args.max_paths}")
-        result = pareto_paths(graph, args.start, args.goal, backend=args.backend, all_paths=args.all_paths,
-                              max_paths=args.max_paths)
+        answer = _without_numpy(args) if args.backend == "auto" and not args.all_paths else None
+        if answer is None:
+            answer = _with_numpy(args)
+        result, names, description = answer
     except FileNotFoundError:
         return _fail(f"edge file not found: {args.edges}")
-    except (EdgeFileError, UnknownNodeError, UsageError) as exc:
+    except (UnknownNodeError, UsageError) as exc:
         return _fail(str(exc))
+    except ValueError as exc:
+        if _edge_file_error(exc):
+            return _fail(str(exc))
+        raise
     if args.json:
         print(json.dumps(_as_json(result)))
     else:
-        print(_table(result, names, graph))
+        print(_table(result, names, description))
     return 0
+
+
+def _edge_file_error(exc: ValueError) -> bool:
+    """Whether ``exc`` is the edge-file reader's error. Only the numpy path raises one, and it has imported
+    shared.edgefile then; the numpy-free path must not import it (numpy) just to name the class."""
+    edgefile = sys.modules.get("shared.edgefile")
+    return edgefile is not None and isinstance(exc, edgefile.EdgeFileError)
+
+
+def _without_numpy(args: argparse.Namespace) -> tuple[ParetoResult, list[str], str] | None:
+    """The search on a plain edge file by the C kernel (services/planner/search/native.py), or None when that
+    path cannot answer it exactly (then :func:`_with_numpy` does, and words any error)."""
+    from services.planner.search import native
+
+    lib = native.kernel()
+    edges = native.read_plain(args.edges) if lib is not None else None
+    if lib is None or edges is None:
+        return None
+    names = [f"c{i + 1}" for i in range(edges.k)]
+    if args.objectives:
+        chosen = parse_objectives(args.objectives, edges.k, names)
+        edges, names = native.choose_columns(edges, chosen), [names[i] for i in chosen]
+    result = native.search_plain(lib, edges, args.start, args.goal, directed=args.directed, max_paths=args.max_paths)
+    return None if result is None else (result, names, edges.describe(args.directed))
+
+
+def _with_numpy(args: argparse.Namespace) -> tuple[ParetoResult, list[str], str]:
+    from services.planner.search.costgraph import read_edge_file
+    from services.planner.search.pareto import pareto_paths
+
+    edge_file = read_edge_file(args.edges, directed=args.directed)
+    graph, names = edge_file.graph, list(edge_file.names)
+    if args.objectives:
+        chosen = parse_objectives(args.objectives, graph.num_objectives, names)
+        graph = graph.objectives_subset(chosen)
+        names = [names[i] for i in chosen]
+    result = pareto_paths(graph, args.start, args.goal, backend=args.backend, all_paths=args.all_paths,
+                          max_paths=args.max_paths)
+    return result, names, repr(graph)
 
 
 def _fail(message: str) -> int:
@@ -110,7 +149,7 @@ def _number(value: float) -> float | int:
     return int(value) if float(value).is_integer() else value
 
 
-def _table(result: ParetoResult, names: Sequence[str], graph: CostGraph) -> str:
+def _table(result: ParetoResult, names: Sequence[str], description: str) -> str:
     header = ["#", *names, "hops", "path"]
     rows = []
     for number, path in enumerate(result.paths, start=1):
@@ -125,5 +164,5 @@ def _table(result: ParetoResult, names: Sequence[str], graph: CostGraph) -> str:
     status = "complete" if result.complete else "INCOMPLETE"
     summary = (f"{len(result.paths)} Pareto-optimal path(s), {status}"
                f"{f' ({result.reason})' if result.reason else ''}; {result.labels_expanded} labels expanded "
-               f"in {result.elapsed_s * 1000:.1f} ms [{result.backend}] on {graph!r}")
+               f"in {result.elapsed_s * 1000:.1f} ms [{result.backend}] on {description}")
     return "\n".join([*lines, summary])

@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from shared.node_id import _INT_TEXT, parse_node_id
+
 __all__ = [
     "KIND",
     "MAX_DECLARED_NODES",
@@ -65,8 +67,6 @@ KIND = "kind"
 MAX_FILE_BYTES = 1 << 30
 MAX_LINE_BYTES = 64 * 1024
 MAX_DECLARED_NODES = 100_000_000  # the ``# n=`` header declares nodes 1..n, each of which is allocated
-_INT_TEXT = re.compile(r"-?[0-9]+")  # ASCII digits only: int() would also take "1_0" or "٣"
-_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 # Optional first line of the benchmark format: "# n=400 m=724 k=3".
 _BENCHMARK_HEADER = re.compile(r"^#\s*n=(\d+)\s+m=(\d+)\s+k=(\d+)\s*$")
 
@@ -121,23 +121,6 @@ def header_columns(fields: Sequence[str]) -> EdgeColumns:
     has_kind = bool(fields) and fields[0].strip().lower() == KIND
     names = tuple(name.strip() for name in fields[(3 if has_kind else 2):])
     return EdgeColumns(has_kind, tuple(name or f"c{i + 1}" for i, name in enumerate(names)))
-
-
-def parse_node_id(text: str) -> int:
-    """A node id field as an int; ValueError (with the reason) for anything but a 64-bit ASCII integer.
-
-    >>> parse_node_id("42")
-    42
-    >>> parse_node_id("12345678901234567890")
-    Traceback (most recent call last):
-    ValueError: node id 12345678901234567890 does not fit in a signed 64-bit integer
-    """
-    if _INT_TEXT.fullmatch(text) is None:
-        raise ValueError(f"node ids must be integers (ASCII digits), got {text[:40]!r}")
-    value = int(text)
-    if not _INT64_MIN <= value <= _INT64_MAX:
-        raise ValueError(f"node id {text[:40]} does not fit in a signed 64-bit integer")
-    return value
 
 
 def header_row(names: Sequence[str], with_kind: bool = True) -> str:

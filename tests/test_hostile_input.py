@@ -180,7 +180,10 @@ def test_pareto_refuses_an_endless_line_in_one_line():
 def test_pareto_refuses_a_file_over_the_size_limit(tmp_path, monkeypatch, capsys):
     path = tmp_path / "edges.csv"
     path.write_text("".join(f"{i},{i + 1},1.0\n" for i in range(200)))
+    from services.planner.search import native
+
     monkeypatch.setattr(edgefile, "MAX_FILE_BYTES", 1000)
+    monkeypatch.setattr(native, "MAX_FILE_BYTES", 1000)  # the numpy-free reader leaves it to the one above
     assert pareto_main(["--edges", str(path), "--start", "0", "--goal", "5"]) == 2
     assert "larger than" in capsys.readouterr().err
 

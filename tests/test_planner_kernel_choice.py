@@ -21,7 +21,8 @@ EDGES = "# n=4 m=4 k=3\n1,2,1,5,0\n2,4,1,5,0\n1,3,2,0,1\n3,4,2,0,1\n"
 def run_pareto(tmp_path: Path, cache: Path) -> subprocess.CompletedProcess[str]:
     edges = tmp_path / "edges.csv"
     edges.write_text(EDGES)
-    env = dict(os.environ, MOPP_CACHE_DIR=str(cache), PYTHONPATH=str(REPO_ROOT))
+    # MOPP_NATIVE=0: these are the numpy kernels' choices (the numpy-free kernel: tests/test_pareto_native.py)
+    env = dict(os.environ, MOPP_CACHE_DIR=str(cache), PYTHONPATH=str(REPO_ROOT), MOPP_NATIVE="0")
     env.pop("MOPP_KERNELS", None)
     return subprocess.run([sys.executable, "-m", "mopp.cli", "pareto", "--edges", str(edges), "--start", "1",
                            "--goal", "4", "--json"], capture_output=True, text=True, env=env, cwd=REPO_ROOT,

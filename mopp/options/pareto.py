@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from mopp.options.vocabulary import add_plan_argument
+from shared.node_id import parse_node_id
 
 BACKENDS = ("auto", "compiled", "python")  # services/planner/search/pareto.py checks it is its list
 DESCRIPTION = "``mopp pareto``: the complete Pareto set between two nodes of an edge file, offline (no bus)."
@@ -12,10 +13,8 @@ DESCRIPTION = "``mopp pareto``: the complete Pareto set between two nodes of an 
 
 def node_id(text: str) -> int:
     """A node id of the edge file (shared/edgefile.py's rule), as argparse wants it."""
-    from shared import edgefile  # numpy: only once a value is parsed
-
     try:
-        return edgefile.parse_node_id(text.strip())
+        return parse_node_id(text.strip())
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 

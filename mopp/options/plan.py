@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from mopp.options.vocabulary import add_all_routes_argument, add_plan_argument
+from mopp.options.vocabulary import DEFAULT_ROUTES, add_all_routes_argument, add_plan_argument
 from shared.config import add_bus_arguments
-
-DEFAULT_ROUTES = 8  # rows of the plan table unless --all-routes
 
 
 def build_parser() -> argparse.ArgumentParser:

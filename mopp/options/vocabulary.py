@@ -31,6 +31,7 @@ import argparse
 from typing import Any
 
 PLAN_METAVAR = "START:GOAL"
+DEFAULT_ROUTES = 8  # rows of the plan table unless --all-routes (mopp plan, mopp demo)
 
 
 def split_plan(text: str) -> tuple[str, str]:
