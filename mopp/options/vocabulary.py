@@ -28,7 +28,7 @@ which is not the table's ``--all-routes``.
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from collections.abc import Callable
 
 PLAN_METAVAR = "START:GOAL"
 DEFAULT_ROUTES = 8  # rows of the plan table unless --all-routes (mopp plan, mopp demo)
@@ -43,7 +43,7 @@ def split_plan(text: str) -> tuple[str, str]:
 
 
 def add_plan_argument(parser: argparse.ArgumentParser, help: str = "start and goal keyframe ids, e.g. 3:17",
-                      start_type: Any = str) -> None:
+                      start_type: Callable[[str], object] = str) -> None:
     """``--plan START:GOAL``, with the old ``--start``/``--goal`` as hidden aliases (:func:`plan_ends` joins
     them). ``start_type`` converts each end of either spelling."""
     parser.add_argument("--plan", metavar=PLAN_METAVAR, help=help)
@@ -53,7 +53,7 @@ def add_plan_argument(parser: argparse.ArgumentParser, help: str = "start and go
 
 
 def plan_ends(parser: argparse.ArgumentParser, args: argparse.Namespace,
-              required: bool = True) -> tuple[Any, Any] | None:
+              required: bool = True) -> tuple[object, object] | None:
     """The (start, goal) of ``--plan`` or of the old ``--start``/``--goal``; a usage error (argparse's exit
     2 with one line) when both spellings or only one end are given, or none when ``required``."""
     old = (args.start, args.goal)

@@ -28,13 +28,11 @@ import ctypes
 import math
 import os
 import stat
-import subprocess
 import sys
 import time
 import zlib
 from array import array
 from collections.abc import Sequence
-from dataclasses import dataclass
 from operator import itemgetter
 from pathlib import Path
 
@@ -53,7 +51,6 @@ _PLAIN = b"0123456789.,eE+-\n"
 _INT32_MAX = 2**31 - 1
 
 
-@dataclass(frozen=True)
 class PlainEdges:
     """A plain edge file as flat arrays: dense endpoints, the costs column by column, the dense order's ids.
 
@@ -61,11 +58,12 @@ class PlainEdges:
     declares, else the endpoints in first-seen order); ``index`` maps ids back, None when it is ``id - 1``.
     """
 
-    node_ids: Sequence[int]
-    index: dict[int, int] | None
-    us: array
-    vs: array
-    columns: list[array]  # one float64 array per objective
+    __slots__ = ("node_ids", "index", "us", "vs", "columns")
+
+    def __init__(self, node_ids: Sequence[int], index: dict[int, int] | None, us: array, vs: array,
+                 columns: list[array]) -> None:
+        self.node_ids, self.index, self.us, self.vs = node_ids, index, us, vs
+        self.columns = columns  # one float64 array per objective
 
     @property
     def rows(self) -> int:
@@ -298,11 +296,13 @@ def _build(folder: Path) -> None:
     half a library); a failure leaves ``failed`` with the compiler's words."""
     folder.mkdir(parents=True, exist_ok=True)
     partial = folder / f"{LIBRARY}.{os.getpid()}.tmp"
+    import subprocess  # only to build: not on every run
+
     command = [compiler(), "-O2", "-march=native", "-fno-fast-math", "-ffp-contract=off", "-shared", "-fPIC",
                "-o", str(partial), str(SOURCE), "-lm"]
     try:
         done = subprocess.run(command, capture_output=True, text=True, timeout=120, check=False)
-    except (OSError, subprocess.TimeoutExpired) as exc:  # no compiler
+    except (OSError, subprocess.SubprocessError) as exc:  # no compiler
         (folder / FAILED).write_text(f"{' '.join(command)}: {exc}\n")
         print(f"planner kernels: no C compiler for the native kernel ({compiler()}; {folder / FAILED}); using the "
               "numpy kernels", file=sys.stderr)
