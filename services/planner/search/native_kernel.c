@@ -43,8 +43,47 @@ static int grow(void **p, int64_t *cap, int64_t need, size_t item) {
     return 0;
 }
 
+/* Two dimensions (three objectives, the common case) keep the front as a staircase: sorted by the first
+ * component, strictly increasing, the second then strictly decreasing (no vector of it weakly dominates
+ * another). The vectors are the same as the linear front's (same set, same answers); a check is a binary
+ * search instead of a scan: among the vectors whose first component is <= x0 (a prefix), the last has the
+ * smallest second component. */
+static int64_t upper_bound0(const Front *f, double x0) {  /* the first vector with t0 > x0 */
+    int64_t lo = 0, hi = f->len;
+    while (lo < hi) {
+        int64_t mid = lo + (hi - lo) / 2;
+        if (f->v[2 * mid] <= x0) lo = mid + 1; else hi = mid;
+    }
+    return lo;
+}
+
+static int dominated2(const Front *f, const double *x) {
+    int64_t i = upper_bound0(f, x[0]);
+    return i > 0 && f->v[2 * (i - 1) + 1] <= x[1];
+}
+
+/* x is not weakly dominated by the front (the caller checked): the vectors it weakly dominates are the
+ * ones from the first with t0 >= x0 while t1 >= x1, a contiguous run; x takes their place */
+static int add_front2(Front *f, const double *x) {
+    int64_t lo = 0, hi = f->len;
+    while (lo < hi) {  /* the first vector with t0 >= x0 */
+        int64_t mid = lo + (hi - lo) / 2;
+        if (f->v[2 * mid] < x[0]) lo = mid + 1; else hi = mid;
+    }
+    int64_t end = lo;
+    while (end < f->len && f->v[2 * end + 1] >= x[1]) end++;
+    int64_t len = f->len - (end - lo) + 1;
+    if (grow((void **)&f->v, &f->cap, len, sizeof(double) * 2)) return -1;
+    memmove(f->v + 2 * (lo + 1), f->v + 2 * end, sizeof(double) * 2 * (size_t)(f->len - end));
+    f->v[2 * lo] = x[0];
+    f->v[2 * lo + 1] = x[1];
+    f->len = len;
+    return 0;
+}
+
 /* some vector of the front is <= x in every one of `dim` components (dim 0: the front is not empty) */
 static int dominated(const Front *f, const double *x, int dim) {
+    if (dim == 2) return dominated2(f, x);
     for (int64_t j = 0; j < f->len; j++) {
         const double *t = f->v + j * dim;
         int c = 0;
@@ -54,8 +93,9 @@ static int dominated(const Front *f, const double *x, int dim) {
     return 0;
 }
 
-/* drop the vectors x weakly dominates, then append x */
+/* drop the vectors x weakly dominates, then append x (x is not weakly dominated by the front) */
 static int add_front(Front *f, const double *x, int dim) {
+    if (dim == 2) return add_front2(f, x);
     int64_t kept = 0;
     for (int64_t j = 0; j < f->len; j++) {
         const double *t = f->v + j * dim;
