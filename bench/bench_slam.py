@@ -296,7 +296,7 @@ def synthetic_sequence(route: str, root: Path) -> KittiSequence:
         if not poses.is_file():
             sys.exit(f"KITTI poses for route {route} not found at {poses}: set MOPP_SHARED")
         print(f"rendering route {route} into {root} (minutes) ...", flush=True)
-        if synth_cli.main(["--poses", str(poses), "--out", str(root), "--sequence", route, "--quiet"]) != 0:
+        if synth_cli.main(["--poses", str(poses), "--out", str(root), "--sequence", route, "--no-progress"]) != 0:
             sys.exit(f"mopp synth failed for route {route}")
     return KittiSequence.open(root, route)
 

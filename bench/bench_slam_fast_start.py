@@ -92,7 +92,7 @@ def render(name: str, poses: Path, every: int, cache: Path) -> Path:
 
     out = cache / name
     argv = ["--poses", str(poses), "--every", str(every), "--frames", str(FRAMES), "--out", str(out),
-            "--sequence", "01", "--workers", "1", "--quiet"]
+            "--sequence", "01", "--workers", "1", "--no-progress"]
     if synth_cli.main(argv) != 0:
         sys.exit(f"mopp synth failed for {name}")
     return out

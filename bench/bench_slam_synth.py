@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     root = Path(args.cache) / f"synth-seed{args.seed}{'-' + args.route if args.route else ''}"
-    synth_argv = ["--out", str(root), "--seed", str(args.seed), "--quiet"]
+    synth_argv = ["--out", str(root), "--seed", str(args.seed), "--no-progress"]
     if args.route:
         synth_argv += ["--route", args.route]
     if synth_cli.main(synth_argv) != 0:
