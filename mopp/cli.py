@@ -62,6 +62,7 @@ PARSERS: dict[str, str] = {
     "foxglove": "mopp.options.foxglove:build_parser",
     "record": "mopp.options.record:build_parser",
     "ros2": "mopp.options.ros2:build_parser",
+    "router": "shared.router:build_parser",
 }
 HELP_FLAGS = ("-h", "--help")
 
@@ -85,20 +86,23 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mopp: unknown command {name!r}; run 'mopp --help' for the list", file=sys.stderr)
         return 2
     if name in PARSERS and any(flag in rest for flag in HELP_FLAGS):
-        return help_only(name, rest)
+        code = help_only(name, rest)
+        if code is not None:
+            return code
     return int(getattr(importlib.import_module(module), function)(rest) or 0)
 
 
-def help_only(name: str, rest: list[str]) -> int:
+def help_only(name: str, rest: list[str]) -> int | None:
     """``mopp NAME ... --help`` from the command's light parser: argparse prints the help (or the usage
-    error that comes first, as the command would) and exits."""
+    error that comes first, as the command would) and exits; its exit code. None when the arguments parse
+    without asking for help (``--help`` was a value, after ``--``): then the command runs."""
     owner, function = PARSERS[name].split(":")
     parser = getattr(importlib.import_module(owner), function)()
     try:
         parser.parse_args(rest)
     except SystemExit as exc:
         return int(exc.code or 0)
-    return 0
+    return None
 
 
 def version() -> str:
@@ -254,7 +258,7 @@ async def _up(supervisor, timeout: float) -> int:
 
 
 def status_main(argv: list[str]) -> int:
-    from mopp.client import add_namespace_argument
+    from mopp.options.vocabulary import add_namespace_argument
     from shared.config import add_bus_arguments
 
     parser = argparse.ArgumentParser(prog="mopp status", description="List the live MOPP services.")

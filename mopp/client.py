@@ -21,14 +21,14 @@ import asyncio
 import contextlib
 import inspect
 import logging
-import os
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import orjson
 
-from shared.keys import ENV_NAMESPACE, PREFIX, KeySpace, namespace_argument, service_of_alive_key
+from mopp.options.vocabulary import add_namespace_argument
+from shared.keys import PREFIX, KeySpace, service_of_alive_key
 from shared.plan import GraphReply, PlanReply, ReplyError, StatsReply, graph_selector, plan_selector
 
 if TYPE_CHECKING:  # the bus (Zenoh) is loaded by whoever opens one, not by a tool that reads a file
@@ -243,17 +243,7 @@ def parse_standing(texts: Sequence[str] | None) -> list[dict[str, object]]:
     return requests
 
 
-# --- the tools' --namespace ------------------------------------------------------------------------
-
-
-def add_namespace_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup,
-                           flag: str = "--namespace") -> None:
-    """The bus namespace a tool talks to: the services' and ``mopp up``'s ``--namespace`` (env
-    ``MOPP_NAMESPACE``), a vehicle or fleet name."""
-    parser.add_argument(flag, dest="bus_namespace", default=os.environ.get(ENV_NAMESPACE, PREFIX),
-                        type=namespace_argument, metavar="NAME",
-                        help=f"bus namespace of the stack (a vehicle or fleet name; default %(default)s; "
-                             f"env {ENV_NAMESPACE})")
+# --- the tools' --namespace (the flag itself: mopp/options/vocabulary.py, light for --help) --------------
 
 
 def keyspace_from_args(args: argparse.Namespace) -> KeySpace:

@@ -9,9 +9,7 @@ catch up when it returns.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import os
-import signal
 
 from shared.config import add_bus_arguments, bus_config_from_args
 from shared.keys import ENV_NAMESPACE, PREFIX, KeySpace, check_namespace
@@ -26,14 +24,18 @@ def namespaces(text: str) -> list[KeySpace]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mopp router", description="Run the MOPP Zenoh router.")
     add_bus_arguments(parser)
     parser.add_argument("--log-level", default=None)
     parser.add_argument("--namespace", type=namespaces, default=os.environ.get(ENV_NAMESPACE, PREFIX),
                         help=f"comma-separated namespaces of the stacks it routes for (default %(default)s; env "
                              f"{ENV_NAMESPACE})")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     from shared.runtime import run_async  # after parsing: `mopp router --help` loads neither it nor Zenoh
 
     log = setup_logging("router", args.log_level)
@@ -42,6 +44,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 async def _serve(config, log, spaces: list[KeySpace]) -> int:
+    import asyncio  # here, not at the top: `mopp router --help` needs neither asyncio nor Zenoh
+    import signal
+
     import zenoh
 
     stop = asyncio.Event()

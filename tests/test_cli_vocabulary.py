@@ -53,7 +53,7 @@ def test_light_parsers_are_the_commands_own():
     from services.planner.search.pareto import BACKENDS
 
     assert set(PARSERS) <= set(COMMANDS)
-    assert set(COMMANDS) - set(PARSERS) == {"status", "router", "detect", "plot"}  # light modules already
+    assert set(COMMANDS) - set(PARSERS) == {"status", "detect", "plot"}  # light modules already
     assert pareto.BACKENDS == BACKENDS and tuple(sorted(ROUTES)) == synth.ROUTE_NAMES
 
 

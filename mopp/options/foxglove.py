@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from mopp.client import add_namespace_argument
 from mopp.options.ros2 import add_ros2_arguments
+from mopp.options.vocabulary import add_namespace_argument
 from shared.config import add_bus_arguments
 
 

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import argparse
 
-from mopp.options.vocabulary import DEFAULT_ROUTES, add_all_routes_argument, add_plan_argument
+from mopp.options.vocabulary import DEFAULT_ROUTES, add_all_routes_argument, add_namespace_argument, add_plan_argument
 from shared.config import add_bus_arguments
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from mopp.client import add_namespace_argument  # orjson and the plan contract: not for `mopp --help`
-
     parser = argparse.ArgumentParser(prog="mopp plan", description="Ask the planner for the Pareto set.")
     add_bus_arguments(parser)
     add_namespace_argument(parser)

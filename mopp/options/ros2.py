@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from mopp.client import add_namespace_argument
+from mopp.options.vocabulary import add_namespace_argument
 from shared.config import add_bus_arguments
 
 

@@ -28,6 +28,7 @@ which is not the table's ``--all-routes``.
 from __future__ import annotations
 
 import argparse
+import os
 from collections.abc import Callable
 
 PLAN_METAVAR = "START:GOAL"
@@ -91,3 +92,15 @@ def add_plan_file_argument(parser: argparse.ArgumentParser, help: str) -> None:
     """``--plan-file FILE``, with the old ``--plan FILE`` as a hidden alias."""
     parser.add_argument("--plan-file", metavar="FILE", help=help)
     parser.add_argument("--plan", dest="plan_file", help=argparse.SUPPRESS)
+
+
+def add_namespace_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+                           flag: str = "--namespace") -> None:
+    """The bus namespace a tool talks to: the services' and ``mopp up``'s ``--namespace`` (env
+    ``MOPP_NAMESPACE``), a vehicle or fleet name (``mopp.client.keyspace_from_args`` reads it)."""
+    from shared.keys import ENV_NAMESPACE, PREFIX, namespace_argument  # dataclasses: not for mopp pareto
+
+    parser.add_argument(flag, dest="bus_namespace", default=os.environ.get(ENV_NAMESPACE, PREFIX),
+                        type=namespace_argument, metavar="NAME",
+                        help=f"bus namespace of the stack (a vehicle or fleet name; default %(default)s; "
+                             f"env {ENV_NAMESPACE})")
