@@ -107,7 +107,7 @@ def _without_numpy(args: argparse.Namespace) -> tuple[ParetoResult, list[str], s
     edges = native.read_plain(args.edges) if lib is not None else None
     if lib is None or edges is None:
         return None
-    names = [f"c{i + 1}" for i in range(edges.k)]
+    names = list(edges.names)
     if args.objectives:
         chosen = parse_objectives(args.objectives, edges.k, names)
         edges, names = native.choose_columns(edges, chosen), [names[i] for i in chosen]

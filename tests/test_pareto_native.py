@@ -128,7 +128,16 @@ def test_plain_rows_are_the_careful_readers_and_the_rest_is_left_to_it(tmp_path)
     unheaded.write_text("30,10,1\n10,20,2\n")
     graph, ours = read_edge_file(unheaded).graph, native.read_plain(unheaded)
     assert ours is not None and list(ours.node_ids) == graph.node_ids.tolist() == [30, 10, 20]
-    for text in ("a,b,c1\n1,2,3\n", "kind,a,b,d\nodometry,1,2,3\n", "1,2,3\n# note\n2,3,4\n", "1,2,3\n\n2,3,4\n",
+    for text in ("kind,a,b,distance\nodometry,0,1,1.250000\nloop,1,2,0.500000\n", "u,v,,time\n5,6,1,2\n",
+                 "# n=3 m=1 k=1\nKind , a, b ,d\nx y,3,1,2\n"):
+        path = tmp_path / "headed.csv"
+        path.write_text(text)
+        rows, ours = edgefile.read_edge_rows(path), native.read_plain(path)
+        assert ours is not None and ours.names == rows.names, text
+        assert [ours.node_ids[u] for u in ours.us] == rows.us.tolist() and [list(c) for c in ours.columns] == \
+            rows.costs.T.tolist()
+    for text in ("kind,a,b,d\n1,2,3\n", "a,b\n1,2\n", "kind,a,b,d\nodometry, 1,2,3\n", "a,b,c\n1,2,3\n#\n",
+                 "1,2,3\n# note\n2,3,4\n", "1,2,3\n\n2,3,4\n",
                  "+1,2,3\n", "1,2,-1\n", "1,2,1e999\n", "1,2,3\n1,2\n", "# n=2 m=2 k=1\n1,2,3\n", "1.0,2,3\n",
                  "# n=1 m=1 k=1\n1,2,3\n", "1,2,3 \n", "1,2,٣\n", "", "1,2\n"):
         path = tmp_path / "other.csv"

@@ -58,12 +58,13 @@ class PlainEdges:
     declares, else the endpoints in first-seen order); ``index`` maps ids back, None when it is ``id - 1``.
     """
 
-    __slots__ = ("node_ids", "index", "us", "vs", "columns")
+    __slots__ = ("node_ids", "index", "us", "vs", "columns", "names")
 
     def __init__(self, node_ids: Sequence[int], index: dict[int, int] | None, us: array, vs: array,
-                 columns: list[array]) -> None:
+                 columns: list[array], names: Sequence[str] | None = None) -> None:
         self.node_ids, self.index, self.us, self.vs = node_ids, index, us, vs
         self.columns = columns  # one float64 array per objective
+        self.names = tuple(names) if names is not None else tuple(f"c{i + 1}" for i in range(len(columns)))
 
     @property
     def rows(self) -> int:
@@ -86,10 +87,11 @@ class PlainEdges:
 
 
 def read_plain(path: str | Path) -> PlainEdges | None:
-    """The rows of a plain edge file (an optional ``# n= m= k=`` first line, then ``u,v,c1..ck`` rows of
-    digits), the same as shared/edgefile.py's bulk reader gives; None for anything else (a header row, a kind
-    column, comments, blank lines, a malformed or negative number, a header that disagrees): the careful
-    reader then reads it, or words what is wrong."""
+    """The rows of a plain edge file, the same as shared/edgefile.py's readers give: an optional ``# n= m= k=``
+    first line, an optional header row (``[kind,]a,b,name...``: ``mopp slam-offline``'s files), then
+    ``[kind,]u,v,c1..ck`` rows whose ids and costs are plain digits; None for anything else (comments or blank
+    lines further down, spaces, a malformed or negative number, a header that disagrees): the careful reader
+    then reads it, or words what is wrong."""
     try:
         info = os.stat(path)
         if not stat.S_ISREG(info.st_mode) or info.st_size > MAX_FILE_BYTES:  # /dev/zero: the careful reader
@@ -104,6 +106,16 @@ def read_plain(path: str | Path) -> PlainEdges | None:
         declared = _benchmark_header(first.decode("ascii", errors="replace").strip())
         if declared is None:
             return None
+    names: tuple[str, ...] | None = None
+    first, _, rest = data.partition(b"\n")
+    if first.translate(None, _PLAIN):  # a header row (``kind,a,b,distance``, as mopp slam-offline writes)?
+        columns_of = _header_row(first)
+        if columns_of is None:
+            return None
+        has_kind, names = columns_of
+        data = _without_kind(rest) if has_kind else rest
+        if data is None:
+            return None
     data = data.rstrip(b"\n")
     if not data or data.translate(None, _PLAIN):  # a byte that is not a digit, sign, point, e, comma, newline
         return None
@@ -112,6 +124,8 @@ def read_plain(path: str | Path) -> PlainEdges | None:
     width = lines[0].count(",") + 1
     k = width - 2
     if k < 1 or max(map(len, lines)) >= MAX_LINE_BYTES or any(line.count(",") != width - 1 for line in lines):
+        return None
+    if names is not None and len(names) != k:
         return None
     fields = body.replace("\n", ",").split(",")
     rows = len(lines)
@@ -135,7 +149,7 @@ def read_plain(path: str | Path) -> PlainEdges | None:
             return None
         # nodes 1..n come first in CostGraph's dense order, and every endpoint is one of them: dense = id - 1
         return PlainEdges(range(1, n + 1), None, array("i", [u - 1 for u in us_ids]),
-                          array("i", [v - 1 for v in vs_ids]), columns)
+                          array("i", [v - 1 for v in vs_ids]), columns, names)
     index: dict[int, int] = {}
     for u, v in zip(us_ids, vs_ids, strict=True):  # CostGraph's dense order: endpoints in first-seen order
         index.setdefault(u, len(index))
@@ -143,7 +157,36 @@ def read_plain(path: str | Path) -> PlainEdges | None:
     if len(index) > _INT32_MAX or rows > _INT32_MAX:
         return None
     return PlainEdges(list(index), index, array("i", [index[u] for u in us_ids]),
-                      array("i", [index[v] for v in vs_ids]), columns)
+                      array("i", [index[v] for v in vs_ids]), columns, names)
+
+
+def _header_row(line: bytes) -> tuple[bool, tuple[str, ...]] | None:
+    """``(has kind column, cost names)`` of a header row as shared/edgefile.py's ``header_columns`` reads it
+    (neither of the first two fields an integer; ``kind`` first declares the kind column; an empty name is
+    ``c<i>``), or None when it is not one (or is not UTF-8)."""
+    try:
+        fields = [field.strip() for field in line.decode("utf-8").strip().split(",")]
+    except UnicodeDecodeError:
+        return None
+    if len(fields) < 2 or any(_is_int_text(field) for field in fields[:2]):
+        return None
+    has_kind = fields[0].lower() == "kind"
+    names = tuple(name or f"c{i + 1}" for i, name in enumerate(fields[3 if has_kind else 2:]))
+    return (has_kind, names) if names else None
+
+
+def _is_int_text(text: str) -> bool:
+    digits = text[1:] if text.startswith("-") else text
+    return digits.isascii() and digits.isdigit()
+
+
+def _without_kind(data: bytes) -> bytes | None:
+    """The rows with their leading kind field cut off (the planner ignores it); None when a row has none."""
+    rows = data.rstrip(b"\n").split(b"\n")
+    cut = [row.partition(b",")[2] for row in rows]
+    if not all(cut):
+        return None
+    return b"\n".join(cut)
 
 
 def _benchmark_header(line: str) -> tuple[int, int, int] | None:
@@ -180,7 +223,8 @@ def search_file(path: str | Path, start: int, goal: int, *, directed: bool = Fal
 
 def choose_columns(edges: PlainEdges, chosen: Sequence[int]) -> PlainEdges:
     """The same rows with the costs of 0-based columns ``chosen``, in that order."""
-    return PlainEdges(edges.node_ids, edges.index, edges.us, edges.vs, [edges.columns[c] for c in chosen])
+    return PlainEdges(edges.node_ids, edges.index, edges.us, edges.vs, [edges.columns[c] for c in chosen],
+                      [edges.names[c] for c in chosen])
 
 
 def search_plain(lib: ctypes.CDLL, edges: PlainEdges, start: int, goal: int, *, directed: bool = False,
