@@ -27,8 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       start_type=int)
     parser.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
     parser.add_argument("--web", action="store_true",
-                        help="afterwards keep the services and the live web page (mopp web) open until Ctrl-C")
-    parser.add_argument("--web-port", type=int, default=None, help="port of the page (default: mopp web's)")
+                        help="serve the live web page (mopp web) during the drive, its URL printed first, and keep "
+                             "it and the services open afterwards until Ctrl-C")
+    parser.add_argument("--web-port", type=int, default=None,
+                        help="port of the page (default 8321, or the next free one when it is taken)")
     parser.add_argument("--record", metavar="FILE.mcap",
                         help="record the run (camera, poses, map, the plan) into an MCAP file (needs '.[foxglove]')")
     parser.add_argument("--classes", default="car,truck",
