@@ -32,6 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="list every loopless path with an efficient cost, not one per cost vector")
     parser.add_argument("--max-paths", type=int, help="print at most N paths (the answer is then marked "
                                                       "incomplete if more exist)")
-    parser.add_argument("--backend", choices=BACKENDS, default="auto", help="search implementation")
+    parser.add_argument("--backend", choices=BACKENDS, default="auto",
+                        help="search implementation; auto (default): on a plain file the numpy-free C kernel "
+                             "(built on first use; MOPP_NATIVE=0 turns it off), else the compiled kernels")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     return parser
