@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     instance, start, goal = args.query.split(",")
     edges = SHARED / "bench" / "mosp" / instance / "edges.csv"
-    pareto = ["pareto", "--edges", str(edges), "--start", start, "--goal", goal]
+    pareto = ["pareto", "--edges", str(edges), "--plan", f"{start}:{goal}"]
     python = sys.executable
     from services.planner.search import aot as pareto_aot
 

@@ -2,7 +2,7 @@
 
 - ``mopp export geojson [--datum LAT,LON[,HEADING]] --out map.geojson`` writes the map as an RFC 7946
   FeatureCollection: keyframes (Point, ``layer: keyframe``), edges (LineString, ``layer: edge``, with
-  ``kind`` and every cost), vehicles and places where the graph has them. ``--plan plan.json`` writes
+  ``kind`` and every cost), vehicles and places where the graph has them. ``--plan-file plan.json`` writes
   the plan instead: one LineString per Pareto path (``layer: path``, ``rank``, one property per objective,
   a ``stroke`` colour for viewers that follow the simplestyle convention). Properties are flat
   (:func:`flat_properties`): costs become one property per objective, any other object ``name_key``
@@ -17,7 +17,7 @@
 
 Without ``--datum`` the datum is the graph's own ``georeference`` (the planner fits it to the source's GNSS
 fixes, docs/georeference.md); ``--datum`` overrides it. The graph comes from ``--graph graph.json`` (as
-``mopp demo`` writes it) or, without that flag, from the planner's ``mopp/graph`` queryable; ``--plan -``
+``mopp demo`` writes it) or, without that flag, from the planner's ``mopp/graph`` queryable; ``--plan-file -``
 reads ``mopp plan --json`` from standard input.
 Map metres become longitude/latitude through shared/geodesy.py (exact WGS84, no dependency).
 """
@@ -35,13 +35,13 @@ import numpy as np
 
 from mopp.client import PlannerClient, keyspace_from_args
 from mopp.options.export import build_parser
+from mopp.palette import ROUTE_COLOURS
 from shared.config import bus_config_from_args
 from shared.geodesy import Datum, DatumError, map_to_lonlat
 from shared.runtime import run_async
 
-# The web page's route colours (app.js COLOURS: Okabe-Ito without yellow and black), so a plan opened in a
-# GIS shows each route in the colour it had on the page.
-PATH_COLOURS = ("#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E00")
+# The web page's route colours (mopp/palette.py), so a plan opened in a GIS shows each route in its page colour.
+PATH_COLOURS = ROUTE_COLOURS
 DIGITS = 8  # decimal degrees: ~1 mm, below any SLAM error
 
 

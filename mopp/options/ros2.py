@@ -26,7 +26,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--path-topics", type=int, default=8, help="publish at most this many paths per plan")
     parser.add_argument("--map-every", type=float, default=5.0, help="resend the map every N seconds")
     parser.add_argument("--poll", type=float, default=1.0, help="seconds between map refreshes")
-    parser.add_argument("--plan", action="append", metavar="START:GOAL", help="a standing plan (repeatable)")
+    parser.add_argument("--plan", action="append", metavar="START:GOAL",
+                        help="a standing plan, asked again on every map change (repeatable); one whose keyframes "
+                             "do not exist yet waits quietly")
+    parser.add_argument("--sim-time", action="store_true",
+                        help="also publish the data's time on /clock (for nodes run with use_sim_time:=true)")
+    parser.add_argument("--camera", action="store_true",
+                        help="also publish the left image (sensor_msgs/Image, mono8) and its CameraInfo")
+    parser.add_argument("--image-every", type=int, default=1, help="with --camera: every N-th frame (default 1)")
     add_bus_arguments(parser)
     add_namespace_argument(parser)
     return parser
