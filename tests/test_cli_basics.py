@@ -70,9 +70,25 @@ def test_progress_bar_draws_on_a_terminal():
         assert on_terminal(terminal)
         for _ in progress_bar(range(5), file=terminal, desc="frames", mininterval=0):
             pass
-    drawn = os.read(leader, 4096).decode(errors="replace")
+    drawn = _read_pending(leader)
     os.close(leader)
     assert "frames" in drawn and "5/5" in drawn
+
+
+def _read_pending(leader: int) -> str:
+    """All that the terminal holds: one read may return only the first draw (seen under load)."""
+    import select
+
+    chunks = []
+    while select.select([leader], [], [], 0.5)[0]:
+        try:
+            chunk = os.read(leader, 4096)
+        except OSError:  # the follower side is closed and drained
+            break
+        if not chunk:
+            break
+        chunks.append(chunk)
+    return b"".join(chunks).decode(errors="replace")
 
 
 def test_a_requested_bar_stays_off_when_not_enabled():
