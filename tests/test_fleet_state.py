@@ -95,7 +95,8 @@ def test_bad_descriptors_and_relative_poses_are_refused_counted_and_never_merged
 def test_the_services_vehicle_names_and_namespaces():
     import argparse
 
-    from services.fleet.service import root_of, vehicles_argument
+    from services.fleet.options import vehicles_argument
+    from services.fleet.service import root_of
 
     assert vehicles_argument("car1,car-2") == ["car1", "car-2"]
     for bad in ("car1,a*b", "fleet", "car/1"):

@@ -11,10 +11,10 @@ the planner's schemas in ``mopp/fleet``, where it also answers ``slam/graph`` an
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import functools
 
+from services.fleet import options
 from services.fleet.merged_graph import merge
 from services.fleet.state import Ask, FleetFull, FleetState
 from shared.bus import Request
@@ -35,25 +35,6 @@ from shared.messages import (
 from shared.runtime import CatchUp, Listen, Publish, ServiceContext, ServiceSpec, catch_up, every, run_service
 
 VERIFY_TIMEOUT_S = 5.0
-
-
-def vehicles_argument(text: str) -> list[str]:
-    """``--vehicles car1,car2``: valid vehicle names (one clear argparse line otherwise)."""
-    names = [n for n in text.split(",") if n]
-    for name in names:
-        try:
-            vehicle_namespace(name)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-    return names
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--vehicles", type=vehicles_argument, default=[],
-                        help="vehicles to listen to from the start (comma-separated; others are found by their "
-                             "SLAM's liveliness)")
-    parser.add_argument("--merge-interval", type=float, default=1.0,
-                        help="seconds between merges while anything changes (default %(default)s)")
 
 
 def root_of(namespace: str) -> str:
@@ -172,5 +153,4 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("fleet", build, argv, add_arguments, description="Fleet map service: merges the vehicles' "
-                       "maps into mopp/fleet.", one_per_bus=True)
+    return run_service(options.NAME, build, argv, parser=options.parser, one_per_bus=True)

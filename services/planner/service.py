@@ -4,18 +4,19 @@ Wiring only: the state is services/planner/map/state.py, the map map/graph.py, r
 the search search/pareto.py. Subscribes to keyframes, loops, optimised poses, edge counts and the source's GNSS
 fixes (the map's georeference, services/planner/map/gnss.py); catches up from
 ``mopp/slam/graph`` and ``mopp/detector/counts`` at start and when SLAM, the detector or the router
-return. Answers ``mopp/plan`` (JSON Pareto set, ``reply_err`` for bad requests) and ``mopp/graph`` (``?since=V``:
+return. Answers ``mopp/plan`` (JSON Pareto set, ``reply_err`` for bad requests; every answered plan is also published
+on ``mopp/planner/plans``, shared/plan.py ``PlanAnnouncement``) and ``mopp/graph`` (``?since=V``:
 just the version while the map is still at V; shared/plan.py).
 """
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import functools
 import time
 
-from services.planner.map.graph import GraphSettings
+from services.planner import options
+from services.planner.map.settings import GraphSettings
 from services.planner.map.state import PlannerState
 from services.planner.requests import (
     PlanRequestError,
@@ -29,19 +30,8 @@ from shared.bus import Request
 from shared.keys import edge_of_detector_key
 from shared.log import fields
 from shared.messages import CountsSnapshot, EdgeCounts, GnssFix, GraphSnapshot, KeyframeEvent, LoopEvent, PosesEvent
-from shared.runtime import CatchUp, Listen, ServiceContext, ServiceSpec, add_state_argument, open_store, run_service
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    defaults = GraphSettings()
-    parser.add_argument("--no-proximity", action="store_true", help="do not add proximity edges at revisits")
-    parser.add_argument("--proximity-radius", type=float, default=defaults.proximity_radius,
-                        help="metres (default %(default)s)")
-    parser.add_argument("--proximity-min-separation", type=float, default=defaults.proximity_min_separation,
-                        help="metres of route between the two keyframes (default %(default)s)")
-    parser.add_argument("--closest-to-last", action="store_true",
-                        help="the reference work's edge from the last keyframe to its closest keyframe")
-    add_state_argument(parser)
+from shared.plan import PlanAnnouncement
+from shared.runtime import CatchUp, Listen, ServiceContext, ServiceSpec, open_store, run_service
 
 
 async def build(ctx: ServiceContext) -> ServiceSpec:
@@ -74,7 +64,11 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         inputs = search_inputs(state.graph, plan_request)  # the layer's compiled graph, immutable
         # The search runs off the loop so that the planner keeps taking messages meanwhile.
         result = await loop.run_in_executor(None, functools.partial(search, inputs, plan_request, kernels=kernels))
-        request.reply_json(plan_reply(state.graph, plan_request, result, time.perf_counter() - started))
+        reply = plan_reply(state.graph, plan_request, result, time.perf_counter() - started)
+        payload = request.reply_json(reply)
+        # Announced after the reply, whoever asked: the ROS 2 and Foxglove bridges forward every plan.
+        ctx.bus.put(keys.planner_plans, PlanAnnouncement.encode(request.parameters, payload))
+        ctx.stats.count("plans_announced")
 
     def answer_graph(request: Request) -> None:
         try:
@@ -113,5 +107,4 @@ def counts_agree_with_key(key: str, message: EdgeCounts) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("planner", build, argv, add_arguments, description="Multi-objective planner service.",
-                       one_per_bus=True)
+    return run_service(options.NAME, build, argv, parser=options.parser, one_per_bus=True)
