@@ -103,3 +103,23 @@ def test_the_services_vehicle_names_and_namespaces():
         with pytest.raises(argparse.ArgumentTypeError, match="valid key chunk|reserved"):
             vehicles_argument(bad)
     assert root_of("mopp/fleet") == "mopp" and root_of("mopp") == "mopp" and root_of("site/mopp/fleet") == "site/mopp"
+
+
+def test_a_lying_owners_wrong_loop_is_rejected_by_the_robust_back_end(fleet):
+    """A verified reply that is wrong (an owner's repeated facade, or a lying one): the merge turns it off and
+    no keyframe moves."""
+    from services.fleet.state import Ask
+    from services.fleet.verification import verify_request
+
+    vehicles, _ = fleet
+    state = FleetState(Stats(), logging.getLogger("test"))
+    run(state, vehicles)
+    clean = state.merge().poses
+    # car1's keyframe 2 (z = 10 m) "is" car2's keyframe 15 (z = 125 m)
+    held = vehicles["car2"][1][15]
+    ask = Ask("car1", 2, "car2", 15, verify_request(2, place_descriptor("car2", 15, held)))
+    wrong = VerifyReply(2, 15, True, "verified", 300, 280, pose_to_list(np.eye(4)))
+    assert state.on_verify_reply(ask, wrong) is not None
+    result = state.merge()
+    assert [(lp.a, lp.b) for lp in result.rejected] == [(labeled_id("a", 2), labeled_id("b", 15))]
+    assert max(np.linalg.norm(result.poses[k][:3, 3] - clean[k][:3, 3]) for k in clean) < 0.05
