@@ -40,7 +40,6 @@ from shared.keys import DEFAULT, KeySpace, service_of_alive_key
 from shared.log import fields
 
 
-# The module each service runs as; the order is the start order.
 class StartupError(RuntimeError):
     """The stack cannot start as asked; the message names the endpoint or service and why."""
 
