@@ -41,11 +41,12 @@ from importlib import resources
 import orjson
 from aiohttp import WSMsgType, web
 
-from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args
-from mopp.web.port import DEFAULT_PORT, PortError, listen, url_of
+from mopp.client import PlanError, PlannerClient, keyspace_from_args
+from mopp.options.web import build_parser
+from mopp.web.port import PortError, listen, url_of
 from mopp.web.vehicle import LiveVehicle
 from shared.bus import Bus, router_unreachable
-from shared.config import BusConfig, add_bus_arguments, bus_config_from_args
+from shared.config import BusConfig, bus_config_from_args
 from shared.keys import KeySpace
 from shared.log import setup_logging
 from shared.plan import LAYERS, MAX_THIN, PLAN_PARAMETERS, GraphReply, ReplyError, plan_selector
@@ -335,20 +336,6 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return host == "localhost"
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mopp web", description=__doc__.splitlines()[0])
-    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
-    parser.add_argument("--port", type=int, default=None,
-                        help=f"TCP port (default {DEFAULT_PORT}, or the next free one when it is taken; 0 = any)")
-    parser.add_argument("--poll", type=float, default=1.0, help="seconds between map/status refreshes")
-    add_bus_arguments(parser)
-    add_namespace_argument(parser)
-    from mopp.ros2 import add_ros2_arguments
-
-    add_ros2_arguments(parser)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
