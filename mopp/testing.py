@@ -115,3 +115,20 @@ def wait_for_line(process, text: str, max_lines: int = 50) -> str:
             return line
     process.kill()
     raise AssertionError(f"never printed {text!r}:\n{''.join(seen)}{process.stdout.read()}")
+
+
+def slowness() -> float:
+    """How much slower than a quiet machine a process runs now: the runnable processes per core, at least 1.
+
+    A deadline in a test that waits for real processes is scaled by it: with 8 runnable processes on 2 cores a
+    service gets about a quarter of a core, and a start-up that takes 3 s on a quiet machine takes 12. The
+    1-minute load average counts the runnable processes (Linux: and those in uninterruptible sleep).
+
+    >>> slowness() >= 1.0
+    True
+    """
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # not available on this platform: assume quiet
+        return 1.0
+    return max(1.0, load / (os.cpu_count() or 1))

@@ -17,6 +17,7 @@ import time
 import pytest
 
 from mopp.supervisor import StartupError, Supervisor
+from mopp.testing import slowness
 
 pytestmark = pytest.mark.integration
 
@@ -35,6 +36,19 @@ def held_port():
         holder.bind(("127.0.0.1", 0))
         holder.listen()
         yield holder.getsockname()[1]
+
+
+def wait_for_line_on(stream, text: str, process: subprocess.Popen, max_lines: int = 50) -> None:
+    """Read ``stream`` until a line containing ``text``; on failure kill ``process`` and show what it said."""
+    seen = []
+    for _ in range(max_lines):
+        line = stream.readline()
+        seen.append(line)
+        if not line or text in line:
+            break
+    if text not in seen[-1]:
+        process.kill()
+        raise AssertionError(f"never printed {text!r}:\n{''.join(seen)}")
 
 
 def error_lines(result: subprocess.CompletedProcess) -> list[str]:
@@ -75,7 +89,9 @@ def test_ctrl_c_stops_up_while_its_services_are_still_starting(endpoint):
     up = subprocess.Popen([sys.executable, "-m", "mopp.cli", "up", "--listen", endpoint, "--services",
                            "router,planner", "--timeout", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                           text=True)
-    time.sleep(1.0)  # started, not yet up (the planner takes seconds to load)
+    # An event, not a sleep: once the supervisor logged that it started the planner, the signal lands while it
+    # waits for the services (the planner takes seconds to load); a fixed sleep landed anywhere under load.
+    wait_for_line_on(up.stderr, "started service=planner", up)
     started = time.monotonic()
     up.send_signal(signal.SIGINT)
     try:
@@ -83,7 +99,7 @@ def test_ctrl_c_stops_up_while_its_services_are_still_starting(endpoint):
     finally:
         up.kill()
     assert up.returncode == 130, err
-    assert time.monotonic() - started < 12
+    assert time.monotonic() - started < 12 * slowness()  # stopping what started takes longer on a loaded machine
     assert "interrupted while starting" in err
 
 
