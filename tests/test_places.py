@@ -288,3 +288,57 @@ def test_equal_counts_arriving_in_another_order_give_equal_landmarks_and_plans()
     backward = street_with_cars(list(reversed(range(20))))
     assert forward.to_json()["vehicles"] == backward.to_json()["vehicles"]
     assert forward.to_json()["places"] == backward.to_json()["places"]
+
+
+def block_twice(live: bool, loops_late: bool) -> MapGraph:
+    """A 36 m block driven twice, the second lap 5 m off the first (its places stay apart until the loops merge
+    them), every seventh edge with an unlocated car and every eleventh with a truck; two loop closures.
+
+    ``live``: the map is read (as a query or a graph publication would) after every keyframe and loop; ``loops_late``:
+    the loops come after every keyframe instead of right after their later keyframe (a slow back end)."""
+    poses = []
+    for off in (0.0, 5.0):  # the second lap 5 m to the right on the first street, outside on the others
+        poses += [level_pose(off, z, 0.0) for z in np.arange(0, 36, 3.0)]
+        poses += [level_pose(x, 36 + off, math.pi / 2) for x in np.arange(0, 36, 3.0)]
+        poses += [level_pose(36 + off, z, math.pi) for z in np.arange(36, 0, -3.0)]
+        poses += [level_pose(x, off, -math.pi / 2) for x in np.arange(36, 0, -3.0)]
+    half = len(poses) // 2
+    loops = {half + 3: 3, half + 15: 15}
+    graph = MapGraph()
+    messages: list[tuple] = []
+    for k, pose in enumerate(poses):
+        messages.append(("keyframe", k, pose))
+        if k in loops and not loops_late:
+            messages.append(("loop", k, loops[k]))
+        if k:
+            messages.append(("counts", k - 1, {"car": int(k % 7 == 0), "truck": int(k % 11 == 0)}))
+    if loops_late:
+        messages += [("loop", a, b) for a, b in loops.items()]
+    for kind, k, body in messages:
+        if kind == "keyframe":
+            graph.add_keyframe(MapKeyframe(k, 10 * k, k, body), k - 1 if k else None, 3.0)
+        elif kind == "loop":
+            graph.add_loop(k, body)
+        else:
+            graph.set_counts(k, k + 1, Counts(body, 1))
+        if live and kind != "counts":
+            graph.places.view(graph)
+    return graph
+
+
+def test_equal_inputs_give_equal_places_and_plans_whenever_the_map_was_read():
+    # The place graph was built in arrival order: a live planner read between the messages (every query and
+    # graph publication does) got other places, edges and counts than one that read the same map once at the
+    # end; the moving and unlocated objects then sat on other place edges (issue 22). Now one canonical order.
+    once = block_twice(live=False, loops_late=False)
+    runs = [once, block_twice(live=True, loops_late=False), block_twice(live=True, loops_late=True)]
+    maps = [run.to_json() for run in runs]
+    assert len(maps[0]["places"]["nodes"]) < len(maps[0]["nodes"]) // 2 + 2, "the loops merged the two laps"
+    for other in maps[1:]:
+        assert other == maps[0]
+    goal = max(once.keyframes)
+    plans = [run_plan(run, parse_plan_request({"start": "0", "goal": str(goal)}, run)) for run in runs]
+    assert plans[0]["layer"] == "places" and plans[0]["paths"]
+    for plan in plans:
+        plan.pop("elapsed_ms"), plan.pop("search_ms")  # timings, not results
+    assert all(plan == plans[0] for plan in plans[1:])

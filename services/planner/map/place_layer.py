@@ -13,6 +13,7 @@ classes):
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,6 +56,22 @@ class PlaceView:
     unlocated: int
 
 
+KEYFRAME, LOOP = 0, 1  # the kinds of canonical steps
+
+
+def canonical_steps(keyframes: Mapping[int, object],
+                    loops: Iterable[tuple[int, int]]) -> list[tuple[int, int, int, int]]:
+    """The order the place graph is built in: ``(keyframe id, KEYFRAME, id, id)`` by id, each loop between two
+    known keyframes as ``(later id, LOOP, a, b)`` right after its later keyframe (see :meth:`PlaceLayer.sync`).
+
+    >>> canonical_steps({0: None, 1: None, 2: None}, {(0, 2), (0, 1), (1, 5)})
+    [(0, 0, 0, 0), (1, 0, 1, 1), (1, 1, 0, 1), (2, 0, 2, 2), (2, 1, 0, 2)]
+    """
+    steps = [(k, KEYFRAME, k, k) for k in keyframes]
+    steps += [(max(a, b), LOOP, a, b) for a, b in loops if a in keyframes and b in keyframes]
+    return sorted(steps)
+
+
 class PlaceLayer:
     """The place graph of a MapGraph, updated incrementally (see the module docstring)."""
 
@@ -65,6 +82,8 @@ class PlaceLayer:
         self._poses_version: int | None = None
         self._added: dict[int, tuple] = {}  # keyframe id -> pose it was placed with
         self._loops: set[tuple[int, int]] = set()
+        self._applied: set[tuple[int, int, int, int]] = set()  # the canonical steps applied (see sync)
+        self._last: tuple[int, int, int, int] = (-1, -1, -1, -1)  # the latest of them in canonical order
         self._view: PlaceView | None = None
         self._cost_cache: dict[tuple, CostGraph] = {}
         self.rebuilds = 0
@@ -72,29 +91,42 @@ class PlaceLayer:
     # --- keeping in step ---------------------------------------------------------------------------
 
     def sync(self, graph) -> None:
-        """Bring the place graph up to ``graph`` (incremental unless poses changed or a keyframe was replaced)."""
-        ids = sorted(graph.keyframes)
+        """Bring the place graph up to ``graph``: the same place graph whatever the order the messages came in
+        and whenever the map was read meanwhile (equal inputs give equal plans).
+
+        The places are always built as from scratch in one canonical order (:func:`canonical_steps`): keyframes
+        by id, each loop right after the later of its two keyframes. Extending the graph in place is that
+        order only while everything new comes after everything applied; a keyframe or loop that arrives late
+        (a loop is found in the back end after the next keyframe went out), new poses or a replaced keyframe
+        rebuild it. Applied in arrival order instead, the places depended on when a query or a graph
+        publication happened to read the map between two messages.
+        """
+        steps = canonical_steps(graph.keyframes, graph.loops)
         replaced = any(tuple(graph.keyframes[k].pose) != pose for k, pose in self._added.items()
                        if k in graph.keyframes) or any(k not in graph.keyframes for k in self._added)
-        appended_in_order = not self._added or ids[:len(self._added)] == sorted(self._added)
-        if graph.poses_version != self._poses_version or replaced or not appended_in_order:
+        applied = self._applied
+        if graph.poses_version != self._poses_version or replaced or \
+                any(step <= self._last for step in steps if step not in applied):
             self.places = PlaceGraph(self.settings)
-            self._added, self._loops = {}, set()
+            self._added, self._loops, self._applied, self._last = {}, set(), set(), (-1, -1, -1, -1)
             self._poses_version = graph.poses_version
             self.rebuilds += 1
         prev_of = {b: a for a, b in graph.odometry}
-        for kf_id in ids:
-            if kf_id in self._added:
+        for step in steps:
+            if step in self._applied:
                 continue
-            kf = graph.keyframes[kf_id]
-            x, _, z = kf.position
-            prev = prev_of.get(kf_id)
-            self.places.add_keyframe(kf_id, (x, z), heading_of(kf.pose), prev if prev in self._added else None)
-            self._added[kf_id] = tuple(kf.pose)
-        for a, b in sorted(graph.loops - self._loops):
-            if a in self._added and b in self._added:
-                self.places.add_loop(a, b)
-                self._loops.add((a, b))
+            if step[1] == KEYFRAME:
+                kf_id = step[0]
+                kf = graph.keyframes[kf_id]
+                x, _, z = kf.position
+                prev = prev_of.get(kf_id)
+                self.places.add_keyframe(kf_id, (x, z), heading_of(kf.pose), prev if prev in self._added else None)
+                self._added[kf_id] = tuple(kf.pose)
+            else:
+                self.places.add_loop(step[2], step[3])
+                self._loops.add((step[2], step[3]))
+            self._applied.add(step)
+            self._last = max(self._last, step)
 
     def view(self, graph) -> PlaceView:
         """Edges, costs, segments and landmarks for the current ``graph.version`` (cached)."""
