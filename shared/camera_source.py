@@ -22,7 +22,7 @@ import asyncio
 import heapq
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Awaitable, Callable, Iterator, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -216,10 +216,15 @@ def send_frame(ctx: ServiceContext, sequence: str, index: int, timestamp: float,
 
 
 async def publish_recorded(ctx: ServiceContext, source: CameraSource, rate: float,
-                           bar=None, prog: str = "mopp replay") -> tuple[int, list[str]]:
+                           bar=None, prog: str = "mopp replay",
+                           pace: Callable[[], Awaitable[float]] | None = None) -> tuple[int, list[str]]:
     """Publish every readable frame, GNSS fix and IMU batch on schedule (``rate`` x real time, 0 = flat out);
     returns (frames sent, the frames that could not be read). ``bar`` (a tqdm bar) counts the frames and
-    shows the first few skipped ones, each one line starting with ``prog``."""
+    shows the first few skipped ones, each one line starting with ``prog``.
+
+    ``pace``, when given, is awaited before each frame and returns the seconds it held the frame back (the
+    replay's ``--max-queued``: wait for slow consumers); the schedule moves on by that much, so the frames after
+    a pause keep the camera's spacing instead of going out in a burst."""
     started = time.monotonic()
     t0 = float(source.timestamps[0]) if len(source) else 0.0
     sent = 0
@@ -227,6 +232,8 @@ async def publish_recorded(ctx: ServiceContext, source: CameraSource, rate: floa
     for t, kind, item in merge_streams(source):
         if ctx.stop.is_set():
             break
+        if pace is not None and kind == "frame":
+            started += await pace()
         wait = started + (t - t0) / rate - time.monotonic() if rate > 0 else 0.0
         if wait > 0:
             await asyncio.sleep(wait)

@@ -18,6 +18,10 @@ naming it (SLAM and the detector see a dropped frame); the replay goes on, sends
 and exits with code 2 so that a script notices. Run by hand it gives up on a missing router after
 ``--router-timeout`` seconds with one line and code 1, like ``mopp plan``.
 
+With ``--max-queued N`` (tests and benchmarks) the replay holds each frame back while SLAM or the detector
+has N or more frames waiting, so that a loaded machine slows it down instead of making them drop frames
+(services/replay/pacing.py).
+
 The end of the sequence is also state: when SLAM or the detector is among ``--wait-for``, the replay
 keeps answering ``mopp/camera/end`` after sending it, until each of them reports the sequence finished
 (``mopp/stats/<service>``, ``sequences_finished``) or ``--finish-timeout`` passes. A SLAM that was down
@@ -31,7 +35,7 @@ import argparse
 import math
 import os
 
-from services.replay.pacing import verify_images
+from services.replay.pacing import ConsumerPacer, verify_images
 from shared.camera_source import (
     FINISHERS,
     CameraSource,
@@ -56,6 +60,7 @@ ENV = "MOPP_REPLAY_"  # MOPP_REPLAY_SOURCE, _KITTI, _SEQUENCE, _RATE, _START, _E
 
 # --rate's range besides 0 (as fast as possible): 1e-300 was accepted and would have spaced two frames 1e299 s apart.
 MIN_RATE, MAX_RATE = 0.001, 1000.0
+MAX_QUEUED = 16  # --max-queued: a limit at or above a consumer's inbox (the detector's holds 20) would never hold
 
 
 def replay_rate(text: str) -> float:
@@ -70,6 +75,24 @@ def replay_rate(text: str) -> float:
         raise argparse.ArgumentTypeError(f"must be 0 (as fast as possible) or {MIN_RATE:g}..{MAX_RATE:g} times real "
                                          f"time, got {text[:40]!r}")
     return rate
+
+
+def queue_limit(text: str) -> int:
+    """``--max-queued``: 0 (off) or a number of queued frames, below the smallest consumer inbox (20).
+
+    >>> queue_limit("4"), queue_limit("0")
+    (4, 0)
+    >>> queue_limit("99")
+    Traceback (most recent call last):
+    argparse.ArgumentTypeError: must be 0 (off) or 1..16 frames, got '99'
+    """
+    try:
+        limit = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text[:40]!r}") from None
+    if not 0 <= limit <= MAX_QUEUED:
+        raise argparse.ArgumentTypeError(f"must be 0 (off) or 1..{MAX_QUEUED} frames, got {text[:40]!r}")
+    return limit
 
 
 def _env(name: str, default: str | None = None) -> str | None:
@@ -95,6 +118,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-for", default="slam,detector",
                         help="services that must be alive before frames go out ('' = none; default %(default)s)")
     parser.add_argument("--wait-timeout", type=float, default=120.0)
+    parser.add_argument("--max-queued", type=queue_limit, default=0, metavar="N",
+                        help="hold each frame back while SLAM or the detector (of --wait-for) has N or more frames "
+                             "waiting: a loaded machine slows the replay instead of making them drop frames "
+                             "(tests, benchmarks; 0 = never wait, like a camera: default)")
     parser.add_argument("--no-verify", action="store_true", help="skip decoding every image before the replay")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--keep-serving", action="store_true",
@@ -131,7 +158,10 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         before = {name: await progress(ctx.bus, name, ctx.keys) for name in finishers}
         with progress_bar(total=len(source), desc=f"replay {source.sequence}", unit="frame",
                           enabled=not args.no_progress) as bar:
-            sent, skipped = await publish_recorded(ctx, source, args.rate, bar)
+            pacer = None
+            if args.max_queued and (consumers := [n for n in FINISHERS if n in wanted]):
+                pacer = ConsumerPacer(ctx.bus, ctx.keys, consumers, args.max_queued, ctx.log, ctx.stats)
+            sent, skipped = await publish_recorded(ctx, source, args.rate, bar, pace=pacer)
         ctx.log.info("replay done", extra=fields(frames=sent, skipped=len(skipped)))
         end = EndOfSequence(source.sequence, sent, int(source.frame_indices[-1]))
         await finish_sequence(ctx, end, finishers, before, args.finish_timeout)

@@ -58,9 +58,14 @@ def assert_plan_matches_offline(stack, graph: dict, start: int, goal: int) -> di
 def test_kitti_mini_replay_builds_a_plannable_map(make_stack):
     root = require_shared("data", "kitti-mini")
     stack = make_stack(SERVICES)
-    result = replay(stack, root, "06")
+    # As fast as the consumers take the frames (--max-queued): none is dropped, however loaded the machine.
+    result = replay(stack, root, "06", "--rate", "0", "--max-queued", "2")
     assert result.returncode == 0, result.stderr
     graph = wait_for_map(stack)
+    for service in ("slam", "detector"):
+        counters = stack.get(keys.stats(service))[0].json()["counters"]
+        assert counters.get("frames_dropped_by_queue", 0) == 0, (service, counters)
+    assert stack.get(keys.stats("slam"))[0].json()["counters"]["frames_tracked"] == 51
     ids = [n["id"] for n in graph["nodes"]]
     assert len(ids) >= 5, "a 55 m drive must give several keyframes"
     assert ids == list(range(len(ids)))

@@ -56,9 +56,14 @@ def synthetic_drive(tmp_path_factory) -> Path:
 
 def test_synthetic_drive_end_to_end(make_stack, synthetic_drive):
     stack = make_stack(SERVICES)
-    result = replay(stack, synthetic_drive, "00", timeout=400)
+    # As fast as SLAM and the detector take the frames, none dropped (--max-queued): a drive they saw only in
+    # part under load (frames dropped from their inboxes) closed no loop, and counted other vehicles.
+    result = replay(stack, synthetic_drive, "00", "--rate", "0", "--max-queued", "4", timeout=600)
     assert result.returncode == 0, result.stderr
     graph = wait_for_map(stack, timeout=120)
+    for service in ("slam", "detector"):
+        counters = stack.get(keys.stats(service))[0].json()["counters"]
+        assert counters.get("frames_dropped_by_queue", 0) == 0, (service, counters)
     (out_dir := stack.log_dir.parent / "out").mkdir(exist_ok=True)
     (out_dir / "graph.json").write_text(json.dumps(graph))
     kinds = Counter(e["kind"] for e in graph["edges"])
