@@ -162,7 +162,8 @@ def build(ctx: ServiceContext) -> ServiceSpec:
             if args.max_queued and (consumers := [n for n in FINISHERS if n in wanted]):
                 pacer = ConsumerPacer(ctx.bus, ctx.keys, consumers, args.max_queued, ctx.log, ctx.stats)
             sent, skipped = await publish_recorded(ctx, source, args.rate, bar, pace=pacer)
-        ctx.log.info("replay done", extra=fields(frames=sent, skipped=len(skipped)))
+        ctx.log.info("replay done", extra=fields(frames=sent, skipped=len(skipped),
+                                                 held_back=ctx.stats.counters.get("frames_held_back", 0)))
         end = EndOfSequence(source.sequence, sent, int(source.frame_indices[-1]))
         await finish_sequence(ctx, end, finishers, before, args.finish_timeout)
         if args.keep_serving:

@@ -26,7 +26,9 @@ before the detector kill have the undisturbed counts where both detectors proces
 them (a start-up frame is now and then lost to one of them; its frame record says so); the skipped
 frames are reported; the planner answers a plan at the end; the supervisor logged each restart.
 
-**At camera rate** (``test_kill_each_service_at_camera_rate_on_a_long_drive``): the built-in ``long``
+**At camera rate** (``test_kill_each_service_at_camera_rate_on_a_long_drive``, a long job outside the
+suite's time budget: it runs with ``MOPP_LONG_JOBS=1`` or through bench/bench_faults_camera_rate.py, whose
+last result is in bench/results/faults-camera-rate-*.md): the built-in ``long``
 synthetic drive (640 frames, 64 s; rendered by ``mopp synth``, never skipped) at 1.0x, the planner, the
 detector, SLAM and the router each killed once at a set share of the drive. "Provably unseen" comes from
 each service's own frame record (``frames_seen`` and its journal, shared/runtime/frame_journal.py ``FrameRecord``), not
@@ -38,6 +40,11 @@ offline Pareto set of that map. The Pareto fronts over the keyframes both runs m
 exactly, distances within 5 %: the pose graph is optimised over other keyframes) unless an edge they
 use carries other counts. Not trivial: each kill happened during the replay, was restarted and cost
 frames; the map has >= 60 keyframes, >= 20 of them compared exactly, and >= 10 edges compared.
+
+Neither run may lose frames to load: the replay waits while SLAM or the detector has 4 frames queued
+(``--max-queued``; a killed one is not waited for), so what one run saw and the other did not comes from the
+faults alone; and the KITTI clip's rate is divided by the machine's slowness (``mopp.testing.slowness``), so
+the four kills and restarts, each as much slower, still fall inside the replay.
 
 Status messages are events, not state: one sent just before the router is killed is lost with it (seen
 here when the router kill followed SLAM's restart by < 1 s), so the resume is asserted from SLAM's own
@@ -61,6 +68,7 @@ from pathlib import Path
 import pytest
 
 from mopp.supervisor import Supervisor
+from mopp.testing import slowness
 from services.planner.map.graph import cost_graph_from_json
 from services.planner.search.pareto import pareto_paths
 from shared import keys
@@ -90,6 +98,7 @@ class Clip:
     sequence: str
     rate: float
     kill_at: dict[str, int] | None = None
+    max_queued: int = 4  # the replay waits for SLAM and the detector (--max-queued): load drops no frame
 
     @property
     def frames(self) -> int:
@@ -143,7 +152,8 @@ class SupervisedStack:
     def replay(self, clip: Clip) -> subprocess.Popen:
         env = dict(os.environ, MOPP_ZENOH_CONNECT=self.endpoint)
         return subprocess.Popen([sys.executable, "-m", "services.replay", "--kitti", str(clip.root), "--sequence",
-                                 clip.sequence, "--rate", str(clip.rate), "--no-progress"], env=env,
+                                 clip.sequence, "--rate", str(clip.rate), "--no-progress",
+                                 "--max-queued", str(clip.max_queued)], env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -255,6 +265,8 @@ async def run_replay(stack: SupervisedStack, clip: Clip, faults: list[str]) -> d
         output, _ = await asyncio.get_running_loop().run_in_executor(None, replay.communicate, None)
         assert replay.returncode == 0, output
         record["replay_s"] = round(time.monotonic() - started, 2)
+        record["replay_done"] = next((line.split(" replay done ", 1)[1] for line in output.splitlines()
+                                      if " replay done " in line), "")  # frames, skipped, held_back (pacing)
         record["graph"], record["counts"], record["keyframes"] = await wait_for_final_map(bus)
         record["done_s"] = round(time.monotonic() - started, 2)
         nodes = record["graph"]["nodes"]
@@ -308,14 +320,17 @@ def run_stack(tmp_path: Path, name: str, clip: Clip, faults: list[str]) -> tuple
 
 
 def test_kill_each_service_during_a_replay_and_lose_nothing(tmp_path):
-    clip = Clip(kitti_mini(), "06", RATE)
+    # Slower on a loaded machine: the four kills and restarts must all fall inside the replay, and each restart
+    # (torch, gtsam, numba) takes as many times longer as the machine is slower.
+    clip = Clip(kitti_mini(), "06", RATE / slowness())
     t0 = time.monotonic()
     calm, calm_events = run_stack(tmp_path, "undisturbed", clip, [])
     t1 = time.monotonic()
     hurt, events = run_stack(tmp_path, "faults", clip, FAULTS)
     t2 = time.monotonic()
     kills = {k["service"]: k for k in hurt["kills"]}
-    summary = {"undisturbed_s": round(t1 - t0, 1), "faulted_s": round(t2 - t1, 1),
+    summary = {"undisturbed_s": round(t1 - t0, 1), "faulted_s": round(t2 - t1, 1), "rate": clip.rate,
+               "replays": [calm["replay_done"], hurt["replay_done"]],
                "kills": [{k: v for k, v in kill.items() if k not in ("slam_keyframes", "closed")}
                          for kill in hurt["kills"]],
                "keyframes": [len(calm["keyframes"]), len(hurt["keyframes"])],
@@ -531,6 +546,12 @@ def compare_plans(calm: dict, hurt: dict, exact_before: int, goals: list[int]) -
     return result
 
 
+LONG_JOBS = "MOPP_LONG_JOBS"  # =1: run the camera-rate job too (bench/bench_faults_camera_rate.py sets it)
+
+
+@pytest.mark.skipif(os.environ.get(LONG_JOBS) != "1",
+                    reason=f"a long job (2 x 64 s of camera and 8 restarts, ~5 min): {LONG_JOBS}=1, or run "
+                           "bench/bench_faults_camera_rate.py, which records its result in bench/results/")
 def test_kill_each_service_at_camera_rate_on_a_long_drive(tmp_path, long_drive):
     """At 1.0x on the 64 s synthetic drive, kill -9 each part once; equal to an undisturbed run except the
     frames each service provably did not process (its own frame record), which the summary lists."""
@@ -547,6 +568,7 @@ def test_kill_each_service_at_camera_rate_on_a_long_drive(tmp_path, long_drive):
               for run, record in (("undisturbed", calm), ("faulted", hurt))}
     exact_before = first_difference(calm["seen"]["slam"], hurt["seen"]["slam"], frames)
     summary = {"undisturbed_s": round(t1 - t0, 1), "faulted_s": round(t2 - t1, 1), "frames": frames,
+               "load": round(os.getloadavg()[0], 1), "replays": [calm["replay_done"], hurt["replay_done"]],
                "kills": [{k: v for k, v in kill.items() if k not in ("slam_keyframes", "closed")}
                          for kill in hurt["kills"]],
                "unseen": unseen, "slam_identical_before_frame": exact_before,
@@ -598,5 +620,8 @@ def test_kill_each_service_at_camera_rate_on_a_long_drive(tmp_path, long_drive):
         summary["plans"] = compare_plans(calm, hurt, exact_before, goals)
         assert summary["plans"]["equal"] >= MIN_EQUAL_PLANS, summary["plans"]
     finally:
-        (tmp_path / "faults-camera-rate-summary.json").write_text(json.dumps(summary, indent=1, default=str))
-        print(json.dumps(summary, indent=1, default=str))
+        text = json.dumps(summary, indent=1, default=str)
+        (tmp_path / "faults-camera-rate-summary.json").write_text(text)
+        if os.environ.get("MOPP_FAULTS_SUMMARY"):  # where the bench job reads it
+            Path(os.environ["MOPP_FAULTS_SUMMARY"]).write_text(text)
+        print(text)
