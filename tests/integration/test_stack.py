@@ -12,12 +12,25 @@ import time
 
 import pytest
 
+from mopp.testing import Stack, free_port
 from shared import keys
 from shared.messages import KeyframeEvent
 
 pytestmark = pytest.mark.integration
 
 ALL = ["router", "planner", "detector", "slam"]
+
+
+@pytest.fixture(scope="module")
+def full_stack(tmp_path_factory):
+    """One router, planner, detector and SLAM for this module's tests (a start costs ~10-20 s here). The tests
+    that use it leave it as they found it, except the last, which kills SLAM."""
+    stack = Stack(ALL, f"tcp/127.0.0.1:{free_port()}", tmp_path_factory.mktemp("logs"))
+    stack.start()
+    try:
+        yield stack
+    finally:
+        stack.stop()
 
 
 def mopp(*args: str, endpoint: str, timeout: float = 60) -> subprocess.CompletedProcess:
@@ -32,9 +45,9 @@ def stats_of(stack, service: str) -> dict:
     return stats
 
 
-def test_all_services_come_up_and_status_lists_them(make_stack, endpoint):
-    stack = make_stack(ALL)
-    result = mopp("status", "--json", endpoint=endpoint)
+def test_all_services_come_up_and_status_lists_them(full_stack):
+    stack = full_stack
+    result = mopp("status", "--json", endpoint=stack.endpoint)
     assert result.returncode == 0, result.stderr
     status = json.loads(result.stdout)
     assert set(status["alive"]) == set(ALL)
@@ -63,19 +76,6 @@ def test_plan_without_planner_fails_clearly(make_stack, endpoint):
     assert "no planner answered" in result.stderr
 
 
-@pytest.mark.slow  # over 10 s on the shared 2-core machine: out of the fast loop
-def test_killing_one_service_leaves_the_others_up(make_stack, endpoint):
-    stack = make_stack(ALL)
-    slam = stack.child("slam").process
-    slam.send_signal(signal.SIGKILL)
-    slam.wait(10)
-    time.sleep(0.5)
-    alive = stack.call(lambda bus: bus.alive_keys(keys.ALIVE_PATTERN))
-    assert {keys.service_of_alive_key(k) for k in alive} == {"router", "planner", "detector"}
-    for name in ("planner", "detector"):
-        assert stats_of(stack, name)["service"] == name
-
-
 GARBAGE = [b"", b"\x00\xff garbage", b"\x93\x01\x02\x03", b"\xc1"]
 # what each service subscribes to, among the keys flooded below
 SUBSCRIBED = {
@@ -86,8 +86,8 @@ SUBSCRIBED = {
 
 
 @pytest.mark.slow  # over 10 s on the shared 2-core machine: out of the fast loop
-def test_malformed_messages_are_rejected_logged_and_survived(make_stack):
-    stack = make_stack(ALL)
+def test_malformed_messages_are_rejected_logged_and_survived(full_stack):
+    stack = full_stack
     wrong_version = KeyframeEvent(1, 10, 1.0, [0.0] * 12, None, None, 0.0).encode().replace(b"\xa1v\x01", b"\xa1v\x63")
     payloads = [*GARBAGE, wrong_version]
     flooded = sorted({key for key_list in SUBSCRIBED.values() for key in key_list})
@@ -115,6 +115,19 @@ def test_malformed_messages_are_rejected_logged_and_survived(make_stack):
     assert [n["id"] for n in graph["nodes"]] == [7]
     logs = stack.logs()
     assert "rejected message" in logs and "unsupported schema version 99" in logs
+
+
+@pytest.mark.slow  # over 10 s on the shared 2-core machine: out of the fast loop
+def test_killing_one_service_leaves_the_others_up(full_stack):  # last of the full_stack tests: it kills SLAM
+    stack = full_stack
+    slam = stack.child("slam").process
+    slam.send_signal(signal.SIGKILL)
+    slam.wait(10)
+    time.sleep(0.5)
+    alive = stack.call(lambda bus: bus.alive_keys(keys.ALIVE_PATTERN))
+    assert {keys.service_of_alive_key(k) for k in alive} == {"router", "planner", "detector"}
+    for name in ("planner", "detector"):
+        assert stats_of(stack, name)["service"] == name
 
 
 def test_mopp_up_supervises_the_replay_with_its_dataset(endpoint, tmp_path):
