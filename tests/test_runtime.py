@@ -189,6 +189,13 @@ def test_drain_waits_for_the_frames_an_end_overtook_and_stops_once_the_stream_is
         start = asyncio.get_running_loop().time()
         assert not await ctx.drain(keys.CAMERA_STEREO, lambda: len(frames) == 6, quiet_s=0.3, max_s=10)
         assert asyncio.get_running_loop().time() - start < 2.0
+        # max_s counts from the last frame handled, not from the end: five queued frames of 0.15 s each take
+        # longer than max_s together, and the drain still waits for all of them (a loaded machine's detector)
+        for i in range(5, 11):
+            peer.put(keys.CAMERA_STEREO, StereoFrame("s", i, 0.1 * i, 1, 1, b"\x01", b"\x02").encode())
+        await eventually(lambda: 5 in frames)
+        assert await ctx.drain(keys.CAMERA_STEREO, lambda: len(frames) == 11, quiet_s=0.5, max_s=0.6)
+        assert frames == list(range(11))
 
         ctx.stop.set()
         await asyncio.wait_for(running, 5)

@@ -25,6 +25,7 @@ from shared.runtime.frame_journal import FrameRecord
 from shared.runtime.spec import CONTROL, Handler, Listen, Publish, Stream
 
 M = TypeVar("M", bound=Message)
+DRAIN_LIMIT_S = 300.0  # the longest an end waits for the frames it overtook while they are still being handled
 
 
 @dataclass
@@ -47,6 +48,7 @@ class ServiceContext:
     _patterns: list[tuple[zenoh.KeyExpr, zenoh.Priority]] = field(default_factory=list)
     _queues: dict[str, Inbox] = field(default_factory=dict)  # the drop-oldest inboxes, for their depth
     _handling: set[str] = field(default_factory=set)  # streams whose handler is running right now
+    _handled: dict[str, int] = field(default_factory=dict)  # messages each stream's handler has finished (drain)
     _tasks: list[asyncio.Task] = field(default_factory=list)
     _frames: FrameRecord | None = None
 
@@ -152,18 +154,24 @@ class ServiceContext:
         return 0 if inbox is None else inbox.pending()
 
     async def drain(self, key: str, reached: Callable[[], bool] | None = None, *, quiet_s: float = 0.5,
-                    max_s: float = 10.0, poll_s: float = 0.02) -> bool:
+                    max_s: float = 10.0, limit_s: float = DRAIN_LIMIT_S, poll_s: float = 0.02) -> bool:
         """Wait for the messages of stream ``key`` still coming: until ``reached()``, or until the stream has been
-        idle (nothing queued, no handler running) for ``quiet_s``, at most ``max_s``. Returns ``reached()``.
+        idle (nothing queued, no handler running) for ``quiet_s``, or ``max_s`` passed without one message
+        handled (a stuck handler), at most ``limit_s`` in all (a flood that never ends). Returns ``reached()``.
 
         Why: an end of sequence is a control message and overtakes the frames (data priority) still queued here;
-        a service that closes its books on it at once would count those frames as never seen.
+        a service that closes its books on it at once would count those frames as never seen. ``max_s`` counts
+        from the last message handled, not from the end: on a loaded machine four queued frames took over 10 s
+        to detect, and a fixed 10 s closed the last edge with its frames "skipped" that were processed after.
         """
         loop = asyncio.get_running_loop()
-        quiet_since = loop.time()
-        deadline = quiet_since + max_s
+        quiet_since = started = loop.time()
+        handled = self._handled.get(key, 0)
+        deadline = started + max_s
         done = reached or (lambda: False)
-        while not done() and loop.time() < deadline:
+        while not done() and loop.time() < min(deadline, started + limit_s):
+            if self._handled.get(key, 0) != handled:
+                handled, deadline = self._handled.get(key, 0), loop.time() + max_s
             if key in self._handling or self.pending(key):
                 quiet_since = loop.time()
             elif loop.time() - quiet_since >= quiet_s:
@@ -180,6 +188,7 @@ class ServiceContext:
                     await self._handle(item.key, item.handler, message)
                 finally:
                     self._handling.discard(item.key)
+                    self._handled[item.key] = self._handled.get(item.key, 0) + 1
 
         self.spawn(pump(), f"stream {item.key}")
 
