@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import threading
 from pathlib import Path
 
 import cv2
@@ -140,7 +142,44 @@ def test_image_shapes_accepted_and_refused():
         detector.detect([[0, 1], [2, 3]])
 
 
+def test_a_form_built_in_the_background_answers_eager_until_ready_then_its_own_outputs(monkeypatch):
+    # What Detector(optimise="compile") relies on (FastPath, background=True), with a form that builds in a
+    # second: the inductor build itself takes minutes on a fresh machine and is the long job below. The real
+    # channels-first builder runs; the test only holds it back until it has seen eager answer meanwhile.
+    model = build_yolox_nano()
+    model.backbone.stem = model.backbone.stem.as_strided_conv()
+    model = model.to(memory_format=torch.channels_last).eval()
+    x = torch.from_numpy(letterbox(np.full((370, 1224, 3), 90, np.uint8), (256, 832))[0])[None]
+    x = x.contiguous(memory_format=torch.channels_last)
+    release = threading.Event()
+
+    def held_back(module, example):
+        assert release.wait(60), "the test never released the build"
+        return acceleration.build_channels_first(module, example)
+
+    monkeypatch.setitem(acceleration.BUILDERS, "channels-first", held_back)
+    with torch.inference_mode():
+        fast = acceleration.FastPath(model, x, "channels-first", background=True)
+        before, eager = fast(x), model(x)
+        assert not fast.ready.is_set() and fast.built is None
+        assert torch.equal(before, eager)  # eager itself answered while the build ran
+        release.set()
+        assert fast.wait(timeout=60), f"build failed: {fast.error}"
+        after = fast(x)
+    assert fast.built is not None
+    assert torch.allclose(after, eager, atol=1e-3)
+    with pytest.raises(ValueError, match="optimise"):  # (also in the long job below)
+        Detector(optimise="tensorrt")
+
+
+LONG_JOBS = "MOPP_LONG_JOBS"
+
+
 @pytest.mark.slow
+@pytest.mark.skipif(os.environ.get(LONG_JOBS) != "1",
+                    reason=f"a long job: inductor's first C++ build takes 2-6 min on a fresh 2-core machine "
+                           f"({LONG_JOBS}"
+                           "=1 runs it; bench/bench_detector_forms.py --with-compile measures the form)")
 def test_compiled_detector_runs_eager_until_ready_then_gives_the_same_boxes(monkeypatch):
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(Path.home() / ".cache" / "mopp" / "inductor"))
     image = cv2.imread(str(shared_path("data", "detector", "kitti_object", "image_2", "000001.png")))
