@@ -62,3 +62,14 @@ def compiled_planner_core():
     from services.planner.search.compiled import warm_up
 
     warm_up()
+
+
+@pytest.fixture(scope="session")
+def aot_kernel_cache(tmp_path_factory) -> Path:
+    """A planner cache (``MOPP_CACHE_DIR``) holding the ahead-of-time kernel build for these sources, built once
+    for the session: it compiles every kernel (a minute or two here), and two test files load it."""
+    from services.planner.search import aot, aot_build
+
+    cache = tmp_path_factory.mktemp("aot-cache")
+    aot_build.build_into(cache / "planner-kernels" / aot.stamp())
+    return cache

@@ -12,7 +12,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.planner.search import aot as pareto_aot
-from services.planner.search import aot_build
 from services.planner.search import compiled as pareto_core
 from services.planner.search.costgraph import CostGraph
 
@@ -20,10 +19,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def aot_kernels(tmp_path_factory: pytest.TempPathFactory):
-    directory = tmp_path_factory.mktemp("aot")
-    aot_build.build(directory)
-    kernels = pareto_aot.load(directory)
+def aot_kernels(aot_kernel_cache: Path):
+    kernels = pareto_aot.load(aot_kernel_cache / "planner-kernels" / pareto_aot.stamp())  # (tests/conftest.py)
     assert kernels is not None and kernels.ahead_of_time
     return kernels
 

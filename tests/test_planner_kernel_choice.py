@@ -91,21 +91,20 @@ def test_a_build_of_other_sources_is_not_loaded(tmp_path: Path) -> None:
     assert aot.load(tmp_path) is None
 
 
-def kernels_chosen(tmp_path: Path, code: str, **env: str) -> str:
-    """Which kernels ``default()`` picks in a fresh process that first runs ``code``."""
+def kernels_chosen(cache: Path, code: str, **env: str) -> str:
+    """Which kernels ``default()`` picks in a fresh process that first runs ``code``, with planner cache ``cache``."""
     script = f"{code}\nfrom services.planner.search import kernelset\nprint(kernelset.describe(kernelset.default()))"
     environment = {k: v for k, v in os.environ.items() if k != "MOPP_KERNELS"}
-    environment.update(PYTHONPATH=str(REPO_ROOT), MOPP_CACHE_DIR=str(tmp_path / "cache"), **env)
+    environment.update(PYTHONPATH=str(REPO_ROOT), MOPP_CACHE_DIR=str(cache), **env)
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=environment,
                           cwd=REPO_ROOT, timeout=300, check=True)
     return done.stdout.strip()
 
 
 @pytest.mark.slow
-def test_a_fresh_process_loads_the_build_and_one_with_numba_keeps_the_jit(tmp_path: Path) -> None:
-    from services.planner.search import aot_build
-
-    aot_build.build_into(build_folder_in(tmp_path / "cache"))  # compiles every kernel: a minute or two
-    assert kernels_chosen(tmp_path, "pass") == "ahead-of-time"
-    assert kernels_chosen(tmp_path, "import numba") == "jit"
-    assert kernels_chosen(tmp_path, "pass", MOPP_KERNELS="jit") == "jit"
+def test_a_fresh_process_loads_the_build_and_one_with_numba_keeps_the_jit(aot_kernel_cache: Path) -> None:
+    # aot_kernel_cache (tests/conftest.py): the build of every kernel, made once for the session
+    assert (build_folder_in(aot_kernel_cache) / aot.INDEX).exists()
+    assert kernels_chosen(aot_kernel_cache, "pass") == "ahead-of-time"
+    assert kernels_chosen(aot_kernel_cache, "import numba") == "jit"
+    assert kernels_chosen(aot_kernel_cache, "pass", MOPP_KERNELS="jit") == "jit"
