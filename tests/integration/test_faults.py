@@ -43,8 +43,9 @@ frames; the map has >= 60 keyframes, >= 20 of them compared exactly, and >= 10 e
 
 Neither run may lose frames to load: the replay waits while SLAM or the detector has 4 frames queued
 (``--max-queued``; a killed one is not waited for), so what one run saw and the other did not comes from the
-faults alone; and the KITTI clip's rate is divided by the machine's slowness (``mopp.testing.slowness``), so
-the four kills and restarts, each as much slower, still fall inside the replay.
+faults alone; and the KITTI clip's rate is divided by (1 + the machine's slowness) / 2
+(``mopp.testing.slowness``), so the four kills and restarts, each slower on a loaded machine, still fall
+inside the replay.
 
 Status messages are events, not state: one sent just before the router is killed is lost with it (seen
 here when the router kill followed SLAM's restart by < 1 s), so the resume is asserted from SLAM's own
@@ -320,9 +321,10 @@ def run_stack(tmp_path: Path, name: str, clip: Clip, faults: list[str]) -> tuple
 
 
 def test_kill_each_service_during_a_replay_and_lose_nothing(tmp_path):
-    # Slower on a loaded machine: the four kills and restarts must all fall inside the replay, and each restart
-    # (torch, gtsam, numba) takes as many times longer as the machine is slower.
-    clip = Clip(kitti_mini(), "06", RATE / slowness())
+    # Slower on a loaded machine: the four kills and restarts must all fall inside the replay. Measured, the
+    # cycle of all four took ~11 s quiet, ~22 s at load 7 (where the 20 s replay ended first) and 37 s at load
+    # 14 (slowness 7): it grows about half as fast as the slowness, so the rate is divided by (1 + slowness) / 2.
+    clip = Clip(kitti_mini(), "06", RATE / ((1 + slowness()) / 2))
     t0 = time.monotonic()
     calm, calm_events = run_stack(tmp_path, "undisturbed", clip, [])
     t1 = time.monotonic()
