@@ -15,7 +15,8 @@ import time
 
 from services.detector.counting import CountRule
 from services.detector.options import add_model_arguments, parse_camera_height
-from shared.messages import Calibration, GraphSnapshot, KeyframeEvent, StereoFrame
+from services.detector.slam_wait import wait_for_slam
+from shared.messages import Calibration, EndOfSequence, GraphSnapshot, KeyframeEvent, StereoFrame
 from shared.runtime import (
     CatchUp,
     EndOfStream,
@@ -90,7 +91,14 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
     # The end overtakes the last frames: the runtime drains them (until the pipeline has processed the last
     # index) before the last edges close. A detector that was down when the end went out asks the replay
     # for it after the keyframes are caught up, and again whenever the replay, SLAM or the router returns.
-    end = EndOfStream(state.on_end, reached=lambda msg: state.pipeline.processed_up_to >= msg.last_index,
+    async def finish(msg: EndOfSequence) -> None:
+        # The last edge closes on SLAM's last keyframe: wait (bounded) until SLAM has tracked the last frames
+        # (services/detector/slam_wait.py), or a detector that keeps up closes the drive's last edge empty.
+        why = await wait_for_slam(ctx.bus, keys, msg.sequence, msg.last_index)
+        ctx.stats.count(f"end_waited_for_slam:{why}")
+        state.on_end(msg)
+
+    end = EndOfStream(finish, reached=lambda msg: state.pipeline.processed_up_to >= msg.last_index,
                       finished=lambda: state.ended, peers=("replay", "slam"), drain_s=END_DRAIN_S)
 
     return ServiceSpec(
