@@ -22,7 +22,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sequence", default="00")
     parser.add_argument("--frames", type=int, help="synthetic town: number of frames (default: the built-in route)")
     parser.add_argument("--seed", type=int, default=7, help="synthetic town seed (default %(default)s)")
-    parser.add_argument("--rate", type=float, default=1.0, help="replay speed, 1 = camera rate (default)")
+    parser.add_argument("--rate", type=float, default=None,
+                        help="replay speed, 1 = camera rate (default; with --vehicles: mopp/fleet_demo.py FLEET_RATE)")
+    parser.add_argument("--vehicles", type=int, default=None,
+                        help="a fleet: N overlapping drives through the town at once, merged by the fleet service "
+                             "into one map (docs/fleet.md)")
+    parser.add_argument("--overlap", type=int, default=30, help="with --vehicles: frames each drive shares with "
+                        "the next (default %(default)s)")
+    parser.add_argument("--poses", help="synthetic town around this KITTI poses file instead of the built-in route")
     add_plan_argument(parser, help="plan between these keyframes, e.g. 3:17 (default: chosen automatically)",
                       start_type=int)
     parser.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
