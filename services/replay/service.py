@@ -18,6 +18,10 @@ naming it (SLAM and the detector see a dropped frame); the replay goes on, sends
 and exits with code 2 so that a script notices. Run by hand it gives up on a missing router after
 ``--router-timeout`` seconds with one line and code 1, like ``mopp plan``.
 
+With ``--max-queued N`` (tests and benchmarks) the replay holds each frame back while SLAM or the detector
+has N or more frames waiting, so that a loaded machine slows it down instead of making them drop frames
+(services/replay/pacing.py).
+
 The end of the sequence is also state: when SLAM or the detector is among ``--wait-for``, the replay
 keeps answering ``mopp/camera/end`` after sending it, until each of them reports the sequence finished
 (``mopp/stats/<service>``, ``sequences_finished``) or ``--finish-timeout`` passes. A SLAM that was down
@@ -31,7 +35,7 @@ import argparse
 
 from services.replay import options
 from services.replay.options import ENV, MAX_RATE, MIN_RATE, replay_rate
-from services.replay.pacing import verify_images
+from services.replay.pacing import ConsumerPacer, verify_images
 from shared.camera_source import (
     FINISHERS,
     CameraSource,
@@ -79,8 +83,12 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         before = {name: await progress(ctx.bus, name, ctx.keys) for name in finishers}
         with progress_bar(total=len(source), desc=f"replay {source.sequence}", unit="frame",
                           enabled=not args.no_progress) as bar:
-            sent, skipped = await publish_recorded(ctx, source, args.rate, bar)
-        ctx.log.info("replay done", extra=fields(frames=sent, skipped=len(skipped)))
+            pacer = None
+            if args.max_queued and (consumers := [n for n in FINISHERS if n in wanted]):
+                pacer = ConsumerPacer(ctx.bus, ctx.keys, consumers, args.max_queued, ctx.log, ctx.stats)
+            sent, skipped = await publish_recorded(ctx, source, args.rate, bar, pace=pacer)
+        ctx.log.info("replay done", extra=fields(frames=sent, skipped=len(skipped),
+                                                 held_back=ctx.stats.counters.get("frames_held_back", 0)))
         end = EndOfSequence(source.sequence, sent, int(source.frame_indices[-1]))
         await finish_sequence(ctx, end, finishers, before, args.finish_timeout)
         if args.keep_serving:
