@@ -16,6 +16,7 @@ ENV = "MOPP_REPLAY_"  # MOPP_REPLAY_SOURCE, _KITTI, _SEQUENCE, _RATE, _START, _E
 
 # --rate's range besides 0 (as fast as possible): 1e-300 was accepted and would have spaced two frames 1e299 s apart.
 MIN_RATE, MAX_RATE = 0.001, 1000.0
+MAX_QUEUED = 16  # --max-queued: a limit at or above a consumer's inbox (the detector's holds 20) would never hold
 
 
 def replay_rate(text: str) -> float:
@@ -30,6 +31,24 @@ def replay_rate(text: str) -> float:
         raise argparse.ArgumentTypeError(f"must be 0 (as fast as possible) or {MIN_RATE:g}..{MAX_RATE:g} times real "
                                          f"time, got {text[:40]!r}")
     return rate
+
+
+def queue_limit(text: str) -> int:
+    """``--max-queued``: 0 (off) or a number of queued frames, below the smallest consumer inbox (20).
+
+    >>> queue_limit("4"), queue_limit("0")
+    (4, 0)
+    >>> queue_limit("99")
+    Traceback (most recent call last):
+    argparse.ArgumentTypeError: must be 0 (off) or 1..16 frames, got '99'
+    """
+    try:
+        limit = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text[:40]!r}") from None
+    if not 0 <= limit <= MAX_QUEUED:
+        raise argparse.ArgumentTypeError(f"must be 0 (off) or 1..{MAX_QUEUED} frames, got {text[:40]!r}")
+    return limit
 
 
 def _env(name: str, default: str | None = None) -> str | None:
@@ -55,6 +74,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-for", default="slam,detector",
                         help="services that must be alive before frames go out ('' = none; default %(default)s)")
     parser.add_argument("--wait-timeout", type=float, default=120.0)
+    parser.add_argument("--max-queued", type=queue_limit, default=0, metavar="N",
+                        help="hold each frame back while SLAM or the detector (of --wait-for) has N or more frames "
+                             "waiting: a loaded machine slows the replay instead of making them drop frames "
+                             "(tests, benchmarks; 0 = never wait, like a camera: default)")
     parser.add_argument("--no-verify", action="store_true", help="skip decoding every image before the replay")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--keep-serving", action="store_true",
