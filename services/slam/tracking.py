@@ -6,9 +6,13 @@ descriptor search):
 1. The reference keyframe's stereo 3-D points (in its camera frame) are projected with the
    constant-velocity prediction of the current pose; the projections seed pyramidal KLT from the last good
    frame to the current one (``OPTFLOW_USE_INITIAL_FLOW``), which copes with the large forward motion of a
-   car at 10 Hz.
+   car at 10 Hz. Each cell of a grid is tracked from a copy of the last image warped by the affine map
+   its points' predictions imply (services/slam/affine_klt.py: road texture stretches and shears, and
+   translation-only KLT slides on it).
 2. The pose is estimated from the 3-D/2-D correspondences with ``cv2.solvePnPRansac`` and refined on the
-   inliers with ``cv2.solvePnPRefineLM`` (Levenberg-Marquardt on the reprojection error).
+   inliers with ``cv2.solvePnPRefineLM`` (Levenberg-Marquardt on the reprojection error); the winning
+   pose is then refined once more on those inliers plus the keyframe's far points, each weighted by its
+   depth's uncertainty (services/slam/pose_refine.py: the far points fix the rotation).
 3. The result is accepted when it has enough inliers and stays within a plausible jump of the prediction.
    Outliers are dropped from the tracked set so bad KLT tracks do not come back.
 4. When the prediction is in doubt — none yet (start, after a loss), KLT failed, or KLT's pose is far from
@@ -36,8 +40,10 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from services.slam.affine_klt import AffineKltConfig, track_affine_cells
 from services.slam.disparity_offset import DisparityOffset, DisparityOffsetConfig, estimate_disparity_offset
 from services.slam.keyframes import rotation_angle_deg
+from services.slam.pose_refine import PoseRefineConfig, refine_pose
 from services.slam.stereo import (
     FeatureConfig,
     OrbExtractor,
@@ -91,6 +97,9 @@ class TrackerConfig:
     pose is also within ``check_jump_m`` / ``check_jump_deg`` of a known constant-velocity prior, as a
     last resort when every other candidate failed (two independent sources agree; the pose is solved
     again without the prior first, see :meth:`Tracker._last_resort`).
+    ``klt_affine``: the per-cell affine warp of the tracked patches (None: plain KLT below
+    ``klt_scaled_speed_m``); at speed the scale-binned KLT is used instead unless ``klt_affine_when_scaled``.
+    ``refine``: the near + far refinement of the winning pose (``enabled=False``: PnP's pose is kept).
     """
 
     klt_window: int = 21
@@ -100,6 +109,9 @@ class TrackerConfig:
     klt_scale_step: float = 0.1
     klt_scaled_speed_m: float = 1.5
     klt_max_scale_steps: int = 6
+    klt_affine: AffineKltConfig | None = field(default_factory=AffineKltConfig)
+    klt_affine_when_scaled: bool = False
+    refine: PoseRefineConfig = field(default_factory=PoseRefineConfig)
     ransac_iterations: int = 100
     ransac_reprojection_px: float = 3.0
     ransac_confidence: float = 0.999
@@ -435,6 +447,10 @@ class Tracker:
         usable = self.camera.in_image(uv_pred) & (depth > 0)
         if usable.sum() < 6:
             return usable, np.zeros((0, 2)), None
+        if cfg.klt_affine is not None:  # far road texture shears too (affine_klt.py)
+            tracked, status = track_affine_cells(ref.image, left, ref.far_uv[usable], uv_pred[usable],
+                                                 self._klt_params(cfg.klt_levels), cfg.klt_affine)
+            return usable, tracked, status & self.camera.in_image(tracked)
         tracked, status, _ = cv2.calcOpticalFlowPyrLK(
             ref.image,
             left,
@@ -625,10 +641,15 @@ class Tracker:
         source_depth = ref.points_ref @ cam_from_ref_source[2, :3] + cam_from_ref_source[2, 3]
         with np.errstate(divide="ignore", invalid="ignore"):
             scale = np.where(usable & (source_depth > 0), source_depth / depth, 1.0)
-        tracked, status = track_scale_binned(
-            self._last_image, left, ref.uv_last, guess, scale, self._klt_params(levels),
-            cfg.klt_scale_step if scaled else 0.0, cfg.klt_max_scale_steps,
-        )
+        if cfg.klt_affine is not None and (not scaled or cfg.klt_affine_when_scaled):
+            tracked, status = track_affine_cells(
+                self._last_image, left, ref.uv_last, guess, self._klt_params(levels), cfg.klt_affine
+            )
+        else:
+            tracked, status = track_scale_binned(
+                self._last_image, left, ref.uv_last, guess, scale, self._klt_params(levels),
+                cfg.klt_scale_step if scaled else 0.0, cfg.klt_max_scale_steps,
+            )
         ok = status & self.camera.in_image(tracked)
         if ok.sum() < fewest:
             return _Candidate.failed(source, f"only {int(ok.sum())} points tracked (need {fewest})")
@@ -802,12 +823,29 @@ class Tracker:
         """Track the chosen candidate's inliers from now on and accept its pose."""
         ref = self._reference
         assert ref is not None and cand.pose is not None and cand.mask is not None
+        if self.config.refine.enabled:
+            cand = self._refined(left, cand)
         ref.points_ref = cand.points[cand.mask]
         ref.uv_last = np.ascontiguousarray(cand.pixels[cand.mask], dtype=np.float32)
         ref.index = cand.index[cand.mask]
         outcome = self._accept(left, cand.pose, cand.inliers, notes)
         outcome.source = cand.source
         return outcome
+
+    def _refined(self, left: np.ndarray, cand: _Candidate) -> _Candidate:
+        """``cand`` with its pose refined on its inliers plus the reference's far points tracked at that
+        pose, each weighted by its depth's uncertainty (services/slam/pose_refine.py); the tracked set is
+        unchanged."""
+        ref = self._reference
+        assert ref is not None and cand.mask is not None and cand.cam_from_ref is not None
+        points, pixels = cand.points[cand.mask], cand.pixels[cand.mask]
+        usable, tracked, ok = self._track_far(left, cand.pose)  # type: ignore[arg-type]
+        if ok is not None and ok.any():
+            points = np.concatenate([points, ref.far_points[usable][ok]])
+            pixels = np.concatenate([pixels, tracked[ok].astype(np.float64)])
+        cam_from_ref, _ = refine_pose(cand.cam_from_ref, points, pixels, self.camera.K,
+                                      self.camera.fx * self.camera.baseline, self.config.refine)
+        return dataclasses.replace(cand, pose=ref.pose @ np.linalg.inv(cam_from_ref), cam_from_ref=cam_from_ref)
 
     def tracked_observations(self) -> tuple[np.ndarray, np.ndarray]:
         """(feature indices in the reference keyframe, (K, 2) float32 pixels in the last good frame) of the
