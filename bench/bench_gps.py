@@ -32,7 +32,8 @@ import numpy as np
 
 from services.slam.backend import BackendProcess
 from services.slam.evaluation import absolute_trajectory_error
-from services.slam.system import run_sequence
+from services.slam.system import SlamConfig, run_sequence
+from services.slam.tracking import TRACKER_PRESETS, TrackerConfig
 from shared.geodesy import kitti_mercator
 from shared.georeference import fit_rigid_2d
 from shared.kitti import KittiSequence
@@ -131,10 +132,11 @@ def evaluate(frame_times: np.ndarray, slam_poses: np.ndarray, track_times: np.nd
             "length_error_percent": 100.0 * (slam_length - gps_length) / gps_length}
 
 
-def one_run(seq: KittiSequence, track_times: np.ndarray, track: np.ndarray) -> dict:
+def one_run(seq: KittiSequence, track_times: np.ndarray, track: np.ndarray, tracker: str = "fast") -> dict:
     backend = BackendProcess(seq.calibration)
     backend.start()
-    run = run_sequence(seq, backend=backend, progress=False, timeout=120.0)
+    config = SlamConfig(tracker=TrackerConfig.preset(tracker))
+    run = run_sequence(seq, backend=backend, progress=False, timeout=120.0, config=config)
     frame_times = np.asarray(seq.timestamps, dtype=np.float64)
     xz = run.poses[:, :3, 3][:, [0, 2]]
     offset, _ = fit_time_offset(frame_times, xz, track_times, track)
@@ -194,6 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--root", type=Path, default=shared / "data" / "kitti-raw-0926")
     parser.add_argument("--sequence", default="r0926")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--tracker", choices=TRACKER_PRESETS, default="fast", help="tracker preset (default fast)")
     parser.add_argument("--out", type=Path, default=RESULTS / f"gps-{DATE}.md")
     args = parser.parse_args(argv)
     if not (args.root / "oxts").is_dir():
@@ -204,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     track_times, track = gps_camera_track(packets)
     runs = []
     for i in range(args.repeats):
-        runs.append(one_run(seq, track_times, track))
+        runs.append(one_run(seq, track_times, track, args.tracker))
         f = runs[-1]["fitted"]
         print(f"run {i + 1}: offset {f['offset_s']:+.3f} s, ATE SE2 {f['ate_se2']:.3f} m, SE3 {f['ate_se3']:.3f} m, "
               f"length {f['length_error_percent']:+.2f} %, lost {runs[-1]['lost']}", flush=True)

@@ -47,7 +47,8 @@ import numpy as np
 from services.slam.backend import BackendConfig
 from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent
 from services.slam.local_mapping import LocalMappingConfig
-from services.slam.system import SlamRun, run_sequence
+from services.slam.system import SlamConfig, SlamRun, run_sequence
+from services.slam.tracking import TRACKER_PRESETS, TrackerConfig
 from shared.kitti import KittiSequence
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -67,7 +68,7 @@ def backend_config(local_ba: bool) -> BackendConfig:
 
 def one_run(
     seq: KittiSequence, rate_hz: float | None, with_backend: bool, local_ba: bool = True,
-    progress: bool = False, timeout: float = 60.0,
+    progress: bool = False, timeout: float = 60.0, tracker: str = "fast",
 ) -> tuple[SlamRun, dict]:
     backend = None
     if with_backend:
@@ -76,7 +77,8 @@ def one_run(
         backend = BackendProcess(seq.calibration, backend_config(local_ba))
         backend.start()
     start = time.perf_counter()
-    run = run_sequence(seq, backend=backend, progress=progress, rate_hz=rate_hz, timeout=timeout)
+    config = SlamConfig(tracker=TrackerConfig.preset(tracker))
+    run = run_sequence(seq, backend=backend, progress=progress, rate_hz=rate_hz, timeout=timeout, config=config)
     wall = time.perf_counter() - start
     gt = seq.ground_truth
     stats = {
@@ -388,7 +390,8 @@ def synthetic_main(args: argparse.Namespace) -> int:
     seq = synthetic_sequence(route, root)
     gt = seq.ground_truth
     print(f"route {route}: {len(seq)} frames from {root}; mopp ...", flush=True)
-    run, stats = one_run(seq, None, with_backend=True, local_ba=args.local_ba, progress=True, timeout=1800.0)
+    run, stats = one_run(seq, None, with_backend=True, local_ba=args.local_ba, progress=True, timeout=1800.0,
+                         tracker=args.tracker)
     ours_rss = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                    resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
     lost = [int(i) for i, state in zip(run.frame_indices, run.states) if state.value != "ok"]
@@ -423,6 +426,7 @@ def synthetic_report(args, seq, root, run, stats, ours_rss, lost, peer, segments
     command = (f"{'PYTHONPATH=/tmp/pyorbslam3_pkg ' if args.orbslam3 else ''}.venv/bin/python "
                f"-m bench.bench_slam --synthetic {args.synthetic} --synthetic-root {root}"
                f"{' --orbslam3' if args.orbslam3 else ''}{'' if args.local_ba else ' --no-local-ba'}"
+               f" --tracker {args.tracker}"
                f"{f' --vocabulary-every {args.vocabulary_every}' if args.vocabulary_every != 20 else ''}"
                f"{f' --peer-saved {args.peer_saved}' if args.peer_saved else ''}")
     length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
@@ -480,6 +484,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=3, help="runs per feeding mode")
     parser.add_argument("--no-backend", action="store_true", help="front end only")
+    parser.add_argument("--tracker", choices=TRACKER_PRESETS, default="fast", help="tracker preset (default fast)")
     parser.add_argument("--orbslam3", action="store_true", help="also run ORB-SLAM3 (pyorbslam3) on the clip")
     parser.add_argument("--no-local-ba", dest="local_ba", action="store_false",
                         help="run the back end without its local bundle adjustment (on by default)")
@@ -520,7 +525,8 @@ def main(argv: list[str] | None = None) -> int:
         for _ in range(args.runs):  # interleaved, so both systems see the same machine load
             for name, rate in modes:
                 loads.append(os.getloadavg()[0])
-                run, stats = one_run(seq, rate, with_backend=not args.no_backend, local_ba=args.local_ba)
+                run, stats = one_run(seq, rate, with_backend=not args.no_backend, local_ba=args.local_ba,
+                                      tracker=args.tracker)
                 ours[name].append(stats)
                 frames[name].append(run.frame_ms)
                 all_runs.append(run)
@@ -559,7 +565,7 @@ def render_report(args, seq, rows, pooled, png_ms, kf_ms, other_ms, load_min, lo
         f"Command: `{'PYTHONPATH=/tmp/pyorbslam3_pkg ' if args.orbslam3 else ''}"
         f".venv/bin/python -m bench.bench_slam --runs {args.runs}"
         f"{' --no-backend' if args.no_backend else ''}{' --orbslam3' if args.orbslam3 else ''}"
-        f"{'' if args.local_ba else ' --no-local-ba'}"
+        f"{'' if args.local_ba else ' --no-local-ba'} --tracker {args.tracker}"
         f"{'' if args.sequence == '06' else ' --sequence ' + args.sequence}`",
         f"Clip: {len(seq)} stereo pairs {seq.calibration.width}x{seq.calibration.height}; "
         f"back end: {backend}.",

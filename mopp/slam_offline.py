@@ -26,7 +26,8 @@ import numpy as np
 
 from mopp.options.slam_offline import build_parser
 from services.slam.formats import parse_formats, write_trajectories
-from services.slam.system import SlamRun, run_sequence
+from services.slam.system import SlamConfig, SlamRun, run_sequence
+from services.slam.tracking import TrackerConfig
 from shared.camera import StereoCamera
 from shared.edgefile import write_edges_csv
 from shared.kitti import DatasetError, write_poses_file
@@ -101,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             return 1
     try:
-        run = run_sequence(seq, backend=backend, progress=not args.no_progress, timeout=args.backend_timeout)
+        run = run_sequence(seq, backend=backend, progress=not args.no_progress, timeout=args.backend_timeout,
+                           config=SlamConfig(tracker=TrackerConfig.preset(args.tracker)))
     except DatasetError as exc:  # an image unreadable in the middle of the run (truncated PNG)
         _close_quietly(backend)
         print(f"error: {exc}", file=sys.stderr)

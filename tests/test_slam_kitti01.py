@@ -14,8 +14,8 @@ import pytest
 from services.slam.disparity_offset import DisparityOffset, DisparityOffsetConfig, estimate_disparity_offset
 from services.slam.evaluation import absolute_trajectory_error, endpoint_drift_percent
 from services.slam.stereo import OrbExtractor, StereoConfig, extract_stereo_features
-from services.slam.system import SlamSystem
-from services.slam.tracking import TrackingState
+from services.slam.system import SlamConfig, SlamSystem
+from services.slam.tracking import TRACKER_PRESETS, TrackerConfig, TrackingState
 from shared.kitti import KittiSequence
 from tests.conftest import require_shared
 
@@ -112,12 +112,13 @@ def _step_rotation_errors_deg(poses: np.ndarray, truth: np.ndarray) -> np.ndarra
 
 
 def test_highway_clip_shape_scale_and_drift() -> None:
-    """Front end alone (deterministic). Before the affine KLT and the near + far refinement (commit
-    53a5ecd): Sim(3) ATE 0.228 m, yaw error per step 0.139 deg rms, scale 1.013, drift 2.14 %; after:
-    0.107 m, 0.040 deg, 0.986, 1.64 % (the scale now rests on the disparity offset alone: docs/slam.md,
-    "the highway clip"). Before the offset: scale 0.962, SE(3) ATE 0.623 m, drift 3.02 %."""
+    """Front end alone (deterministic), the ``accurate`` tracker preset. Before the affine KLT and the
+    near + far refinement (commit 53a5ecd; the ``fast`` preset now): Sim(3) ATE 0.228 m, yaw error per
+    step 0.139 deg rms, scale 1.013, drift 2.14 %; accurate: 0.107 m, 0.040 deg, 0.986,
+    1.64 % (the scale now rests on the disparity offset alone: docs/slam.md, "the highway clip").
+    Before the offset: scale 0.962, SE(3) ATE 0.623 m, drift 3.02 %."""
     seq = kitti01()
-    system = SlamSystem(seq.calibration)
+    system = SlamSystem(seq.calibration, SlamConfig(tracker=TrackerConfig.preset("accurate")))
     for i in range(len(seq)):
         left, right = seq.read(i)
         system.process(int(seq.frame_indices[i]), float(seq.timestamps[i]), left, right)
@@ -132,3 +133,14 @@ def test_highway_clip_shape_scale_and_drift() -> None:
     assert yaw_rms <= 0.09, f"yaw error per step {yaw_rms:.3f} deg rms"
     assert abs(sim3.scale - 1.0) <= 0.04, f"Sim(3) scale {sim3.scale:.3f}"
     assert endpoint_drift_percent(run.poses, truth) <= 3.0
+
+
+def test_the_command_line_offers_the_tracker_presets() -> None:
+    """``--tracker`` (services/slam/options.py, kept free of OpenCV for --help) names exactly the presets."""
+    from services.slam import options
+
+    assert options.TRACKER_PRESETS == TRACKER_PRESETS
+    assert options.parser().parse_args(["--tracker", "accurate"]).tracker == "accurate"
+    assert options.parser().parse_args([]).tracker == "fast"
+    for name in TRACKER_PRESETS:
+        TrackerConfig.preset(name)

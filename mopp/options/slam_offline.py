@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from mopp.options.vocabulary import add_no_progress_argument
+from services.slam.options import add_tracker_argument
 from shared.sources.options import add_source_arguments
 
 
@@ -22,6 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-loop-closing", action="store_true", help="run the front end only (no back-end process)"
     )
     add_no_progress_argument(parser)
+    add_tracker_argument(parser)
     parser.add_argument(
         "--backend-timeout", type=float, default=120.0, help="seconds for the final optimisation"
     )

@@ -27,7 +27,7 @@ from services.slam.persistence import SlamStore, StoredMap, optimised_events
 from services.slam.places import HeldPlace, held_place, place_descriptor, vehicle_of_namespace
 from services.slam.resume import ResumeConfig, ResumeError, resume_status
 from services.slam.system import FrameResult, SlamConfig, SlamSystem
-from services.slam.tracking import TrackingState
+from services.slam.tracking import TrackerConfig, TrackingState
 from shared.camera import StereoCamera
 from shared.keys import DEFAULT, KeySpace
 from shared.log import fields
@@ -50,13 +50,15 @@ class LiveSlam:
     """One SLAM session; converts SLAM results into bus messages (see the module docstring)."""
 
     def __init__(self, outbox: Outbox, stats: Stats, log: logging.Logger, store: MessageStore | None = None,
-                 loop_closing: bool = True, resume: ResumeConfig | None = None, keys: KeySpace = DEFAULT) -> None:
+                 loop_closing: bool = True, resume: ResumeConfig | None = None, keys: KeySpace = DEFAULT,
+                 tracker: TrackerConfig | None = None) -> None:
         self.outbox, self.stats, self.log, self.keys = outbox, stats, log, keys
         # The fleet's place descriptors (docs/fleet.md): the features each keyframe is verified against.
         # ~16 kB a keyframe; kept in memory, unlike the rest of the front end's features.
         self.vehicle = vehicle_of_namespace(keys.namespace)
         self.places: dict[int, HeldPlace] = {}
         self.loop_closing, self.resume_config = loop_closing, resume or ResumeConfig()
+        self.tracker_config = tracker or TrackerConfig()
         self.calibration: Calibration | None = None
         self.system: SlamSystem | None = None
         self.backend: BackendProcess | None = None
@@ -130,8 +132,8 @@ class LiveSlam:
         self.calibration = msg
         # Tracking starts at once; the back end (a new process importing gtsam: seconds) joins when it is
         # up and is handed the keyframes made meanwhile, so no frame waits for it.
-        self.system = SlamSystem(StereoCamera.from_message(msg), SlamConfig(resume=self.resume_config),
-                                 record_frames=False)
+        config = SlamConfig(tracker=self.tracker_config, resume=self.resume_config)
+        self.system = SlamSystem(StereoCamera.from_message(msg), config, record_frames=False)
         self.resume_stored_map(msg)
         self.log.info("calibration received", extra=fields(sequence=msg.sequence, fx=msg.fx,
                                                            baseline=round(msg.baseline, 4)))

@@ -19,6 +19,7 @@ from services.slam.live import LiveSlam
 from services.slam.loop_closing import camera_matrix
 from services.slam.places import vehicle_of_namespace
 from services.slam.resume import ResumeConfig
+from services.slam.tracking import TrackerConfig
 from services.slam.verify import answer
 from shared.bus import Request
 from shared.keys import FLEET
@@ -51,7 +52,8 @@ BACKEND_POLL_S = 0.25  # back-end events between frames (a loop found after the 
 def build(ctx: ServiceContext) -> ServiceSpec:
     args, keys = ctx.args, ctx.keys
     slam = LiveSlam(ctx, ctx.stats, ctx.log, open_store(args, "slam"), loop_closing=not args.no_loop_closing,
-                    resume=ResumeConfig(max_failed_frames=args.resume_max_failed_frames), keys=keys)
+                    resume=ResumeConfig(max_failed_frames=args.resume_max_failed_frames), keys=keys,
+                    tracker=TrackerConfig.preset(args.tracker))
     attaching: list[asyncio.Task] = []  # the back end's start, which the end of the sequence waits for
 
     def on_calibration(msg: Calibration) -> None:

@@ -53,7 +53,8 @@ from services.slam.stereo import (
 )
 from shared.camera import StereoCamera
 
-__all__ = ["TrackingState", "TrackerConfig", "TrackOutcome", "Tracker", "check_frame", "track_scale_binned"]
+__all__ = ["TRACKER_PRESETS", "TrackingState", "TrackerConfig", "TrackOutcome", "Tracker", "check_frame",
+           "track_scale_binned"]
 
 
 class TrackingState(enum.StrEnum):
@@ -100,6 +101,9 @@ class TrackerConfig:
     ``klt_affine``: the per-cell affine warp of the tracked patches (None: plain KLT below
     ``klt_scaled_speed_m``); at speed the scale-binned KLT is used instead unless ``klt_affine_when_scaled``.
     ``refine``: the near + far refinement of the winning pose (``enabled=False``: PnP's pose is kept).
+    Both are off by default and on in the ``accurate`` preset (:meth:`preset`): they roughly halve the
+    rotation error on real highway images but cost about 2x the front end's time (docs/slam.md, "the two
+    tracker presets"), which the default's 10 Hz budget on two cores cannot pay.
     """
 
     klt_window: int = 21
@@ -109,9 +113,9 @@ class TrackerConfig:
     klt_scale_step: float = 0.1
     klt_scaled_speed_m: float = 1.5
     klt_max_scale_steps: int = 6
-    klt_affine: AffineKltConfig | None = field(default_factory=AffineKltConfig)
+    klt_affine: AffineKltConfig | None = None
     klt_affine_when_scaled: bool = False
-    refine: PoseRefineConfig = field(default_factory=PoseRefineConfig)
+    refine: PoseRefineConfig = field(default_factory=lambda: PoseRefineConfig(enabled=False))
     ransac_iterations: int = 100
     ransac_reprojection_px: float = 3.0
     ransac_confidence: float = 0.999
@@ -136,6 +140,27 @@ class TrackerConfig:
     stereo: StereoConfig = field(
         default_factory=lambda: StereoConfig(far_depth_baselines=80.0, min_near_points=150)
     )
+
+    @classmethod
+    def preset(cls, name: str) -> TrackerConfig:
+        """The tracker of a named preset: ``fast`` (the default: plain KLT, PnP's pose) or ``accurate``
+        (the per-cell affine KLT and the near + far pose refinement).
+
+        >>> TrackerConfig.preset("accurate").refine.enabled, TrackerConfig.preset("fast").klt_affine is None
+        (True, True)
+        >>> TrackerConfig.preset("best")
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown tracker preset 'best' (choose fast or accurate)
+        """
+        if name == "fast":
+            return cls()
+        if name == "accurate":
+            return cls(klt_affine=AffineKltConfig(), refine=PoseRefineConfig(enabled=True))
+        raise ValueError(f"unknown tracker preset {name!r} (choose {' or '.join(TRACKER_PRESETS)})")
+
+
+TRACKER_PRESETS = ("fast", "accurate")
 
 
 @dataclass
