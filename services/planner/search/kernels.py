@@ -24,6 +24,7 @@ import numpy as np
 from numba import njit, types
 from numba.extending import overload
 
+from services.planner.search.heap import place, rise, sink
 from services.planner.search.abi import (
     DONE,
     GROW,
@@ -68,36 +69,23 @@ def dijkstra_bounds(indptr, heads, costs, goal):
     k = costs.shape[1]
     out = np.full((n, k), np.inf)
     # Lazy deletion pushes at most once per relaxed arc (plus the goal): the heap never needs to grow.
-    hkey = np.empty(heads.shape[0] + 1, np.float64)
-    hnode = np.empty(heads.shape[0] + 1, np.int32)
+    # Rows (distance, node), binary, plus the scratch row of a push (services.planner.search.heap).
+    hp = np.empty((heads.shape[0] + 2, 2), np.float64)
+    s = hp.shape[0] - 1
     dist = np.empty(n, np.float64)
     for i in range(k):
         dist[:] = np.inf
         dist[goal] = 0.0
         size = 1
-        hkey[0] = 0.0
-        hnode[0] = goal
+        hp[0, 0] = 0.0
+        hp[0, 1] = goal
         while size > 0:
-            d = hkey[0]
-            u = hnode[0]
+            d = hp[0, 0]
+            u = np.int64(hp[0, 1])
             size -= 1
-            if size > 0:  # move the last entry into the hole at the root and sift it down
-                lk = hkey[size]
-                ln = hnode[size]
-                j = 0
-                while True:
-                    c = 2 * j + 1
-                    if c >= size:
-                        break
-                    if c + 1 < size and hkey[c + 1] < hkey[c]:
-                        c += 1
-                    if hkey[c] >= lk:
-                        break
-                    hkey[j] = hkey[c]
-                    hnode[j] = hnode[c]
-                    j = c
-                hkey[j] = lk
-                hnode[j] = ln
+            hole = 0 if size > 0 else -1  # the last entry sinks from the root
+            while hole >= 0:
+                hole = sink(hp, hole, size, 1, 2, 2)
             if d > dist[u]:
                 continue
             for a in range(indptr[u], indptr[u + 1]):
@@ -105,17 +93,13 @@ def dijkstra_bounds(indptr, heads, costs, goal):
                 nd = d + costs[a, i]
                 if nd < dist[w]:
                     dist[w] = nd
+                    hp[s, 0] = nd
+                    hp[s, 1] = w
                     j = size
-                    size += 1
                     while j > 0:
-                        p = (j - 1) >> 1
-                        if hkey[p] <= nd:
-                            break
-                        hkey[j] = hkey[p]
-                        hnode[j] = hnode[p]
-                        j = p
-                    hkey[j] = nd
-                    hnode[j] = w
+                        j = rise(hp, j, s, 1, 2, 2)
+                    place(hp, -1 - j if j < 0 else j, s, 2)
+                    size += 1
         out[:, i] = dist
     return out
 
@@ -302,7 +286,7 @@ def _ol_queue_open(c1, qs):
 def _ol_queue_fill(c1, qs):
     if _integer(c1):
         return lambda c1, qs: qs[1]
-    return lambda c1, qs: qs[0]
+    return lambda c1, qs: qs[0] + 1  # the heap's entries and the scratch row of a push
 
 
 @overload(_queue_front, inline="always")
@@ -359,36 +343,8 @@ def _ol_queue_settle(c1, qa, qs, hole):
     if _integer(c1):
         return lambda c1, qa, qs, hole: np.int64(-1)
 
-    def heap(c1, qa, qs, hole):
-        size = qs[0]
-        l0 = qa[size, 0]
-        l1 = qa[size, 1]
-        c = 4 * hole + 1
-        if c < size:
-            b = c
-            b0 = qa[c, 0]
-            b1 = qa[c, 1]
-            # the other three children, unrolled (no loop in here, see above)
-            e = c + 1
-            if e < size and (qa[e, 0] < b0 or (qa[e, 0] == b0 and qa[e, 1] < b1)):
-                b, b0, b1 = e, qa[e, 0], qa[e, 1]
-            e = c + 2
-            if e < size and (qa[e, 0] < b0 or (qa[e, 0] == b0 and qa[e, 1] < b1)):
-                b, b0, b1 = e, qa[e, 0], qa[e, 1]
-            e = c + 3
-            if e < size and (qa[e, 0] < b0 or (qa[e, 0] == b0 and qa[e, 1] < b1)):
-                b, b0, b1 = e, qa[e, 0], qa[e, 1]
-            if b0 < l0 or (b0 == l0 and b1 < l1):  # the child rises into the hole
-                qa[hole, 0] = b0
-                qa[hole, 1] = b1
-                qa[hole, 2] = qa[b, 2]
-                qa[hole, 3] = qa[b, 3]
-                return b
-        qa[hole, 0] = l0
-        qa[hole, 1] = l1
-        qa[hole, 2] = qa[size, 2]
-        qa[hole, 3] = qa[size, 3]
-        return np.int64(-1)
+    def heap(c1, qa, qs, hole):  # (f1, packed f2 f3) keys, 4-ary, rows of 4 (services.planner.search.heap)
+        return sink(qa, hole, qs[0], 2, 4, 4)
     return heap
 
 
@@ -416,21 +372,15 @@ def _ol_queue_push(c1, qa, qb, qs, swap, w, label, v, g1, gx, gy, fx, fy, f1):
 
     def heap(c1, qa, qb, qs, swap, w, label, v, g1, gx, gy, fx, fy, f1):
         key2 = float(fy * _PACK + fx) if swap else float(fx * _PACK + fy)
+        s = qa.shape[0] - 1  # the scratch row (the room check counts it: _queue_fill)
+        qa[s, 0] = f1
+        qa[s, 1] = key2
+        qa[s, 2] = g1
+        qa[s, 3] = w * _NODE_SHIFT + (label + 1.0)
         j = qs[0]
         while j > 0:
-            p = (j - 1) >> 2
-            p0 = qa[p, 0]
-            if p0 < f1 or (p0 == f1 and qa[p, 1] <= key2):
-                break
-            qa[j, 0] = p0
-            qa[j, 1] = qa[p, 1]
-            qa[j, 2] = qa[p, 2]
-            qa[j, 3] = qa[p, 3]
-            j = p
-        qa[j, 0] = f1
-        qa[j, 1] = key2
-        qa[j, 2] = g1
-        qa[j, 3] = w * _NODE_SHIFT + (label + 1.0)
+            j = rise(qa, j, s, 2, 4, 4)
+        place(qa, -1 - j if j < 0 else j, s, 4)
         return (qs[0] + 1, qs[1], qs[2], qs[3], qs[4])
     return heap
 

@@ -1,0 +1,112 @@
+"""The one heap of the numba kernels: a d-ary min-heap over the rows of a float64 matrix.
+
+Entry ``i`` of a heap of ``size`` entries is row ``i`` of ``a`` (``0 <= i < size``), all ``ncol`` columns
+of it; entries are ordered lexicographically on the first ``nkey`` columns, and the root (row 0) is the
+least. The other columns ride along (a node, a parent, a packed pair: anything exact in a float64).
+``arity`` is the number of children (entry ``i``'s are ``arity * i + 1 .. arity * i + arity``).
+
+Why this shape: one entry is one contiguous row, so a comparison reads no second array, and a 4-ary heap
+of 32-byte rows has its four children in two cache lines. Both sift directions use the hole technique
+(entries move one way into a hole; the moving entry is written once, at the end).
+
+Why single steps: the kernels call these through ``inline="always"``, and numba reference-counts an
+array handed to an inlined helper wherever the helper's body keeps it across a loop, which in a search
+loop costs atomic operations. So each helper does one level and holds no loop of unknown length (the
+loops over ``nkey``, ``arity`` and ``ncol`` have constant trip counts at every call site and unroll); the
+loop over the levels stays in the kernel:
+
+* push: write the new entry into the **scratch row** ``s`` (any row the heap does not use; the kernels
+  use the matrix's last row, so a heap of ``size`` entries needs ``size + 2`` rows to push), then
+  ``j = size; while j > 0: j = rise(...)`` with ``rise`` returning the next hole or ``-1 - j`` when the
+  entry stops at ``j``; then ``place(a, j, s, ncol)``.
+* pop: read row 0, ``size -= 1``, and while ``hole >= 0``: ``hole = sink(a, hole, size, ...)``, starting
+  from ``hole = 0`` when ``size > 0``: the former last entry (row ``size``) sinks from the root.
+
+A heapsort in plain Python (``py_func``: the bodies without numba) shows the calls:
+
+>>> import numpy as np
+>>> a = np.zeros((8, 2))  # 6 entries (key, payload), room for the scratch row
+>>> size = 0
+>>> for key, payload in [(3, 30), (1, 10), (2, 20), (1, 11), (0, 5), (2, 19)]:
+...     s = a.shape[0] - 1
+...     a[s] = key, payload
+...     j = size
+...     while j > 0:
+...         j = rise.py_func(a, j, s, 1, 4, 2)
+...     j = -1 - j if j < 0 else j
+...     place.py_func(a, j, s, 2)
+...     size += 1
+>>> out = []
+>>> while size > 0:
+...     out.append(tuple(int(x) for x in a[0]))
+...     size -= 1
+...     hole = 0 if size > 0 else -1
+...     while hole >= 0:
+...         hole = sink.py_func(a, hole, size, 1, 4, 2)
+>>> [key for key, _ in out]
+[0, 1, 1, 2, 2, 3]
+"""
+
+from __future__ import annotations
+
+from numba import njit
+
+__all__ = ["before", "place", "rise", "sink"]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def before(a, i, j, nkey):
+    """Whether row ``i`` of ``a`` comes strictly before row ``j`` (lexicographic on ``nkey`` columns).
+
+    Element reads only (no row views: a view is an array, and arrays are reference-counted).
+    """
+    for c in range(nkey):
+        x = a[i, c]
+        y = a[j, c]
+        if x != y:
+            return x < y
+    return False
+
+
+@njit(cache=True, nogil=True, inline="always")
+def place(a, j, s, ncol):
+    """Copy row ``s`` into row ``j`` (the moving entry reaching its place)."""
+    for c in range(ncol):
+        a[j, c] = a[s, c]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def rise(a, j, s, nkey, arity, ncol):
+    """One level of a push: the entry in row ``s`` stands at hole ``j > 0``.
+
+    If it comes before its parent, the parent moves down into the hole and the parent's place is the
+    next hole (returned); otherwise ``-1 - j``: the entry belongs at ``j``. Equal keys stay below (a new
+    entry goes after the equal ones above it).
+    """
+    p = (j - 1) // arity
+    if before(a, s, p, nkey):
+        place(a, j, p, ncol)
+        return p
+    return -1 - j
+
+
+@njit(cache=True, nogil=True, inline="always")
+def sink(a, hole, size, nkey, arity, ncol):
+    """One level of a pop: the entry in row ``size`` (the former last) stands at ``hole``.
+
+    The least child moves up into the hole if it comes before the entry, and its place is the next
+    hole (returned); otherwise the entry is written into the hole and ``-1`` is returned. Among equal
+    children the first wins.
+    """
+    c = arity * hole + 1
+    if c < size:
+        b = c
+        for t in range(1, arity):
+            e = c + t
+            if e < size and before(a, e, b, nkey):
+                b = e
+        if before(a, b, size, nkey):
+            place(a, hole, b, ncol)
+            return b
+    place(a, hole, size, ncol)
+    return -1
