@@ -76,7 +76,12 @@ out = {}
 for instance, s, t in QUERIES:
     g = read_edges_csv(f"{ROOT}/{instance}/edges.csv")
     si, ti = g.index_of(s), g.index_of(t)
-    h = pareto_core.dijkstra_bounds(g.rev_indptr, g.rev_heads, g.rev_costs, ti)
+    cpu = []
+    for _ in range(REPEAT):  # the heuristic: one Dijkstra per objective
+        c0 = time.thread_time()
+        h = pareto_core.dijkstra_bounds(g.rev_indptr, g.rev_heads, g.rev_costs, ti)
+        cpu.append(time.thread_time() - c0)
+    out[f"{instance}|{s}|{t}|dijkstra"] = [statistics.median(cpu), float(h[h != float("inf")].sum())]
     for variant in ("staircase", "generic"):
         cpu, size = [], 0
         for _ in range(REPEAT):
@@ -110,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     # CPU time, not wall time: bench_planner records both (search_s, search_cpu_s) in its JSON.
     parser.add_argument("--instances", default=None, help="comma-separated instance names (default: all)")
     parser.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "results")
+    parser.add_argument("--name", default="planner-ab", help="result file: <out>/<name>-<date>.md")
     args = parser.parse_args(argv)
     extra = ["--instances", args.instances] if args.instances else []
     with tempfile.TemporaryDirectory(prefix="compare-planner-") as tmp:
@@ -132,11 +138,11 @@ def main(argv: list[str] | None = None) -> int:
                     forced = (f"{instance}", int(s), int(t), variant)
                     times[which].setdefault(forced, []).append(seconds)
                     sizes[which][forced] = size
-                    kinds[forced] = f"forced {variant}"
+                    kinds[forced] = "heuristic" if variant == "dijkstra" else f"forced {variant}"
                 print(f"round {number + 1}/{args.rounds}: {which} done", flush=True)
     text = report(args, times, sizes, kinds)
     args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / f"planner-ab-{datetime.date.today().isoformat()}.md"
+    path = args.out / f"{args.name}-{datetime.date.today().isoformat()}.md"
     path.write_text(text)
     print(text)
     print(f"wrote {path}")
@@ -167,7 +173,8 @@ def report(args: argparse.Namespace, times: dict, sizes: dict, kinds: dict) -> s
     lines += ["", f"bench_planner queries (bucket queue): sum of the CPU medians old {total_old * 1000:.1f} ms, new "
                   f"{total_new * 1000:.1f} ms (new / old {total_new / total_old:.3f}). Median ratio over all rows, "
                   f"forced variants included: {statistics.median(ratios):.3f}. Rows 'forced staircase' and 'forced "
-                  "generic' run the heap and the generic kernel on the same queries (median of the same repeats)."]
+                  "generic' run the heap and the generic kernel on the same queries (median of the same repeats); "
+                  "rows 'heuristic' time `dijkstra_bounds` alone (size column: the sum of its finite bounds)."]
     return "\n".join(lines) + "\n"
 
 
