@@ -305,8 +305,9 @@ def _run_generic(
     d = max(m - (0 if all_paths else 1), 1)
     slots = 1 << 12
     sf, sg = np.empty((slots, m), np.float64), np.empty((slots, m), np.float64)
-    snd, spr, heap = np.empty(slots, np.int32), np.empty(slots, np.int32), np.empty(slots, np.int32)
-    sf[0], sg[0], snd[0], spr[0], heap[0] = h[start], 0.0, start, -1, 0
+    snd, spr = np.empty(slots, np.int32), np.empty(slots, np.int32)
+    heap = np.empty((slots, m + 1), np.float64)  # rows (f, slot): services.planner.search.heap
+    sf[0], sg[0], snd[0], spr[0], heap[0, :m], heap[0, m] = h[start], 0.0, start, -1, h[start], 0.0
     state = _new_state()
     state[abi.S_Q0], state[abi.S_Q1] = 1, 1  # heap size, slots used
     fixed = (graph.indptr, graph.heads, graph.costs, h, goal, max_solutions, all_paths, np.zeros(n, np.int64),

@@ -4,12 +4,13 @@ Two kernels, one per kind of front (the method: ``docs/planner-search.md``):
 
 * :func:`search_staircase`, three objectives with objectives 2 and 3 small integers. One skeleton,
   LTMOA* over dense 2-D staircase fronts. Its queue is picked by the type of objective 1: integer costs
-  get a bucket queue on ``f1``, float costs a 4-ary lexicographic heap. The queue operations are small
+  get a bucket queue on ``f1``, float costs a 4-ary lexicographic heap (both heaps of this module are
+  :mod:`services.planner.search.heap`). The queue operations are small
   ``@overload`` specialisations (``_queue_*``) chosen at compile time from ``c1.dtype``; everything else
   (room checks, the lazy checks at extraction, the cheap checks at generation, the solutions) is written
   once.
 * :func:`search_generic`, any number of objectives, float costs, all-paths mode. Linear-scan fronts of
-  truncated vectors and a binary heap of label slots.
+  truncated vectors and a binary heap of (f, slot) rows.
 
 Both are resumable and never reallocate an array (numba would then reference-count it on every use:
 atomic operations that took half the time). Before taking a label that might not fit, a kernel stores its
@@ -24,7 +25,6 @@ import numpy as np
 from numba import njit, types
 from numba.extending import overload
 
-from services.planner.search.heap import place, rise, sink
 from services.planner.search.abi import (
     DONE,
     GROW,
@@ -45,6 +45,7 @@ from services.planner.search.abi import (
     S_STOP,
     S_USED,
 )
+from services.planner.search.heap import place, rise, sink
 
 __all__ = ["DONE", "GROW", "OVERFLOW", "KERNELS", "dijkstra_bounds", "rebuild_paths", "search_generic",
            "search_staircase"]
@@ -562,17 +563,6 @@ def _front_insert(fpool, foff, flen, fcap, used, v, x, cut, prune):
     return used
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _rows_less(a, i, j, k):
-    """Whether row ``i`` of ``a`` is lexicographically smaller than row ``j`` (no views: no refcounts)."""
-    for c in range(k):
-        x = a[i, c]
-        y = a[j, c]
-        if x != y:
-            return x < y
-    return False
-
-
 @njit(cache=True, nogil=True)
 def _on_path(enode, epar, label, w):
     while label >= 0:
@@ -584,12 +574,14 @@ def _on_path(enode, epar, label, w):
 
 @njit(cache=True, nogil=True)
 def search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff, flen, fcap, g, f, gnew, fnew,
-                   fpool, enode, epar, sol_labels, sol_cost, sf, sg, snd, spr, free, heap, state):
+                   fpool, enode, epar, sol_labels, sol_cost, sf, sg, snd, spr, free, hq, state):
     """LTMOA* with linear-scan fronts for any ``k``; ``all_paths`` keeps labels with equal costs.
 
     Generated labels live in slots (``sf``/``sg`` rows of f and g, node ``snd``, parent label ``spr``)
-    recycled through the ``free`` stack; ``heap`` is a binary heap of slot ids ordered lexicographically
-    by f. Default mode keeps truncated vectors (objectives 2..k) in the fronts and prunes on weak
+    recycled through the ``free`` stack; ``hq`` is a binary heap (:mod:`services.planner.search.heap`) of
+    rows ``(f_1 .. f_k, slot)`` ordered lexicographically by f, as long as the slot arrays (its last row
+    is the scratch row of a push: the room check's slack of one, the label being expanded, covers it).
+    Default mode keeps truncated vectors (objectives 2..k) in the fronts and prunes on weak
     dominance; all-paths mode keeps full vectors, prunes on strict dominance only and rejects a node
     already on the label's path. The goal's front is the solutions' front. ``g``, ``f``, ``gnew``,
     ``fnew`` are scratch vectors of length k. Queue state: ``state[S_Q0:S_Q0 + 3]`` = (heap size, slots
@@ -601,7 +593,7 @@ def search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff
     size, nslots, nfree = state[S_Q0], state[S_Q1], state[S_Q2]
     status = np.int64(DONE)
     while size > 0:
-        slot = heap[0]
+        slot = np.int64(hq[0, k])
         v = snd[slot]
         need_pool = fused + max(4, 2 * fcap[v])
         need_queue = nslots + indptr[v + 1] - indptr[v]
@@ -611,20 +603,9 @@ def search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff
             status = np.int64(GROW)
             break
         size -= 1
-        if size > 0:
-            last = heap[size]
-            j = 0
-            while True:
-                c = 2 * j + 1
-                if c >= size:
-                    break
-                if c + 1 < size and _rows_less(sf, heap[c + 1], heap[c], k):
-                    c += 1
-                if not _rows_less(sf, heap[c], last, k):
-                    break
-                heap[j] = heap[c]
-                j = c
-            heap[j] = last
+        hole = 0 if size > 0 else -1  # the last entry sinks from the root
+        while hole >= 0:
+            hole = sink(hq, hole, size, k, 2, k + 1)
         for i in range(k):
             f[i] = sf[slot, i]
             g[i] = sg[slot, i]
@@ -676,15 +657,15 @@ def search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff
             snd[s] = w
             spr[s] = label
             npush += 1
+            sc = hq.shape[0] - 1  # the scratch row
+            for i in range(k):
+                hq[sc, i] = fnew[i]
+            hq[sc, k] = s
             j = size
-            size += 1
             while j > 0:
-                p = (j - 1) >> 1
-                if not _rows_less(sf, s, heap[p], k):
-                    break
-                heap[j] = heap[p]
-                j = p
-            heap[j] = s
+                j = rise(hq, j, sc, k, 2, k + 1)
+            place(hq, -1 - j if j < 0 else j, sc, k + 1)
+            size += 1
         maxopen = max(maxopen, size)
     _save_counters(state, fused, nexp, nsol, nalive, npush, ndrop, maxopen, stop)
     state[S_Q0], state[S_Q1], state[S_Q2] = size, nslots, nfree
