@@ -39,7 +39,7 @@ MODULE = "_pareto_aot"
 INDEX = f"{MODULE}.json"
 LOCK, FAILED, LOG = "building.lock", "failed", "build.log"
 _HERE = Path(__file__).resolve().parent
-_SOURCES = ("kernels.py", "abi.py")
+_SOURCES = ("kernels.py", "abi.py", "heap.py")
 _STALE_LOCK_S = 30 * 60  # a build takes about a minute; a lock this old belongs to a build that died
 
 
