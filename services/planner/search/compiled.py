@@ -304,17 +304,17 @@ def _run_generic(
     n, m = graph.num_nodes, graph.num_objectives
     d = max(m - (0 if all_paths else 1), 1)
     slots = 1 << 12
-    sf, sg = np.empty((slots, m), np.float64), np.empty((slots, m), np.float64)
+    sg = np.empty((slots, m), np.float64)
     snd, spr = np.empty(slots, np.int32), np.empty(slots, np.int32)
     heap = np.empty((slots, m + 1), np.float64)  # rows (f, slot): services.planner.search.heap
-    sf[0], sg[0], snd[0], spr[0], heap[0, :m], heap[0, m] = h[start], 0.0, start, -1, h[start], 0.0
+    sg[0], snd[0], spr[0], heap[0, :m], heap[0, m] = 0.0, start, -1, h[start], 0.0
     state = _new_state()
     state[abi.S_Q0], state[abi.S_Q1] = 1, 1  # heap size, slots used
     fixed = (graph.indptr, graph.heads, graph.costs, h, goal, max_solutions, all_paths, np.zeros(n, np.int64),
              np.zeros(n, np.int64), np.zeros(n, np.int64), *(np.empty(m, np.float64) for _ in range(4)))
     growing = [(_POOL, np.empty((max(64, 4 * n), d), np.float64)), (_LABELS, np.empty(1 << 12, np.int32)),
                (_LABELS, np.empty(1 << 12, np.int32)), (_SOLUTIONS, np.empty(64, np.int32)),
-               (_SOLUTIONS, np.empty((64, m), np.float64)), (_QUEUE, sf), (_QUEUE, sg), (_QUEUE, snd),
+               (_SOLUTIONS, np.empty((64, m), np.float64)), (_QUEUE, sg), (_QUEUE, snd),
                (_QUEUE, spr), (_QUEUE, np.empty(slots, np.int32)), (_QUEUE, heap)]
     _, arrays = _resume(k.search_generic, fixed, growing, state)
     _, enode, epar, sol_labels, sol_cost = arrays[:5]

@@ -574,12 +574,12 @@ def _on_path(enode, epar, label, w):
 
 @njit(cache=True, nogil=True)
 def search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff, flen, fcap, g, f, gnew, fnew,
-                   fpool, enode, epar, sol_labels, sol_cost, sf, sg, snd, spr, free, hq, state):
+                   fpool, enode, epar, sol_labels, sol_cost, sg, snd, spr, free, hq, state):
     """LTMOA* with linear-scan fronts for any ``k``; ``all_paths`` keeps labels with equal costs.
 
-    Generated labels live in slots (``sf``/``sg`` rows of f and g, node ``snd``, parent label ``spr``)
-    recycled through the ``free`` stack; ``hq`` is a binary heap (:mod:`services.planner.search.heap`) of
-    rows ``(f_1 .. f_k, slot)`` ordered lexicographically by f, as long as the slot arrays (its last row
+    Generated labels live in slots (``sg`` rows of g, node ``snd``, parent label ``spr``) recycled
+    through the ``free`` stack; their f lives in ``hq``, a binary heap (:mod:`services.planner.search.heap`)
+    of rows ``(f_1 .. f_k, slot)`` ordered lexicographically by f, as long as the slot arrays (its last row
     is the scratch row of a push: the room check's slack of one, the label being expanded, covers it).
     Default mode keeps truncated vectors (objectives 2..k) in the fronts and prunes on weak
     dominance; all-paths mode keeps full vectors, prunes on strict dominance only and rejects a node
@@ -597,18 +597,18 @@ def search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff
         v = snd[slot]
         need_pool = fused + max(4, 2 * fcap[v])
         need_queue = nslots + indptr[v + 1] - indptr[v]
-        if _out_of_room(nexp, enode.shape[0], nsol, sol_labels.shape[0], need_queue, sf.shape[0], need_pool,
+        if _out_of_room(nexp, enode.shape[0], nsol, sol_labels.shape[0], need_queue, sg.shape[0], need_pool,
                         fpool.shape[0]):
             _ask_for_room(state, need_pool, need_queue)
             status = np.int64(GROW)
             break
+        for i in range(k):
+            f[i] = hq[0, i]
+            g[i] = sg[slot, i]
         size -= 1
         hole = 0 if size > 0 else -1  # the last entry sinks from the root
         while hole >= 0:
             hole = sink(hq, hole, size, k, 2, k + 1)
-        for i in range(k):
-            f[i] = sf[slot, i]
-            g[i] = sg[slot, i]
         par = spr[slot]
         free[nfree] = slot
         nfree += 1
@@ -652,7 +652,6 @@ def search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff
                 s = nslots
                 nslots += 1
             for i in range(k):
-                sf[s, i] = fnew[i]
                 sg[s, i] = gnew[i]
             snd[s] = w
             spr[s] = label
