@@ -24,6 +24,10 @@ written out for those numbers (:func:`_source`); otherwise the plain functions b
 * pop: read row 0, ``size -= 1``, and while ``hole >= 0``: ``hole = sink(a, hole, size, ...)``, starting
   from ``hole = 0`` when ``size > 0``: the former last entry (row ``size``) sinks from the root.
 
+numba's disk cache stamps ``kernels.py`` only, not what it inlines from here: after editing this file
+alone, touch ``kernels.py`` (or delete its ``.nbi``/``.nbc`` files), or the JIT keeps running the old code.
+The ahead-of-time build's stamp (:mod:`services.planner.search.aot`) includes this file.
+
 A heapsort in plain Python (the functions as written; numba compiles its own versions) shows the calls:
 
 >>> import numpy as np
