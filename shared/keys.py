@@ -124,6 +124,11 @@ class KeySpace:
         return self._key("slam/descriptor")
 
     @property
+    def slam_places(self) -> str:
+        """Queryable: every place descriptor published so far (``PlacesSnapshot``), for a fleet that joins late."""
+        return self._key("slam/places")
+
+    @property
     def slam_verify(self) -> str:
         """Queryable: verify a candidate match against one of this vehicle's keyframes (``VerifyRequest``)."""
         return self._key("slam/verify")

@@ -680,14 +680,30 @@ class CountsSnapshot(Message):
         return [("counts", edge) for edge in self.edges]
 
 
+@dataclass
+class PlacesSnapshot(Message):
+    """Every place descriptor a SLAM has published (answer of ``<vehicle>/slam/places``): each item an encoded
+    :class:`PlaceDescriptor`, validated by the receiver with the live message's rules. Apart from
+    ``slam/graph`` because only the fleet needs them (~18 kB a keyframe), not every planner that joins late."""
+
+    SCHEMA: ClassVar[str] = "places_snapshot"
+
+    places: list[bytes]
+
+    def items(self) -> list[tuple[str, bytes]]:
+        return [("descriptor", place) for place in self.places]
+
+
 ALL_MESSAGES: tuple[type[Message], ...] = (
     StereoFrame, Calibration, EndOfSequence, GnssFix, ImuSamples, KeyframeEvent, LoopEvent, PosesEvent, SlamStatus,
-    EdgeCounts, GraphSnapshot, CountsSnapshot, PlaceDescriptor, VerifyRequest, VerifyReply,
+    EdgeCounts, GraphSnapshot, CountsSnapshot, PlaceDescriptor, PlacesSnapshot, VerifyRequest,
+    VerifyReply,
 )
 
 __all__ = [
     "ALL_MESSAGES", "Calibration", "CountsSnapshot", "EdgeCounts", "EndOfSequence", "GnssFix", "GraphSnapshot",
     "ImuSamples", "KeyframeEvent", "LoopEvent", "Message",
-    "MessageError", "PlaceDescriptor", "PosesEvent", "Sighting", "SlamStatus", "StereoFrame", "VerifyReply",
+    "MessageError", "PlaceDescriptor", "PlacesSnapshot", "PosesEvent", "Sighting", "SlamStatus", "StereoFrame",
+    "VerifyReply",
     "VerifyRequest", "decode", "field", "pose_from_list", "pose_to_list",
 ]

@@ -21,6 +21,7 @@ from shared.messages import (
     LoopEvent,
     MessageError,
     PlaceDescriptor,
+    PlacesSnapshot,
     PosesEvent,
     SlamStatus,
     StereoFrame,
@@ -48,6 +49,7 @@ SAMPLES = [
     GnssFix("r0926", 1.25, 49.0093, 8.4376, 112.9, 0.3),
     ImuSamples("v101", [0.0, 0.005], [[0.0, 0.1, -0.2], [0.01, 0.1, -0.2]], [[9.8, 0.0, 0.1], [9.7, 0.0, 0.1]]),
     PLACE,
+    PlacesSnapshot([PLACE.encode()]),
     VerifyRequest(7, PLACE.encode()),
     VerifyReply(7, 4, True, "verified", 90, 80, POSE),
 ]

@@ -3,7 +3,8 @@
 Wiring only: the state is state.py, the merge core descriptors.py, recognition.py, verification.py,
 fragments.py, merged_graph.py, republish.py. It finds vehicles by their SLAMs' liveliness tokens
 (``mopp/<v>/alive/slam``; ``--vehicles`` names some in advance), listens to each one's keyframes, loops,
-poses, place descriptors and edge counts, catches up from each one's ``slam/graph`` and ``detector/counts``,
+poses, place descriptors and edge counts, catches up from each one's ``slam/graph``, ``slam/places`` (the
+descriptors of keyframes published before the fleet came) and ``detector/counts``,
 asks the owner of each recognised candidate to verify it (``mopp/<owner>/slam/verify``), and every
 ``--merge-interval`` seconds, when anything changed, merges and publishes the new part of the merged map with
 the planner's schemas in ``mopp/fleet``, where it also answers ``slam/graph`` and ``detector/counts``.
@@ -28,6 +29,7 @@ from shared.messages import (
     LoopEvent,
     MessageError,
     PlaceDescriptor,
+    PlacesSnapshot,
     PosesEvent,
     VerifyReply,
     decode,
@@ -102,8 +104,11 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         on = {"keyframe": functools.partial(state.on_keyframe, name), "loop": functools.partial(state.on_loop, name),
               "poses": functools.partial(state.on_poses, name), "counts": functools.partial(state.on_counts, name)}
         items = {"keyframe": (KeyframeEvent, on["keyframe"]), "loop": (LoopEvent, on["loop"]),
-                 "poses": (PosesEvent, on["poses"]), "counts": (EdgeCounts, on["counts"])}
+                 "poses": (PosesEvent, on["poses"]), "counts": (EdgeCounts, on["counts"]),
+                 "descriptor": (PlaceDescriptor, functools.partial(on_descriptor, name))}
+        # Places after the graph: a place whose verified loop arrives refers to keyframes already held.
         for item in (CatchUp(keys.slam_graph, GraphSnapshot, items=items, peers=("slam",)),
+                     CatchUp(keys.slam_places, PlacesSnapshot, items=items, peers=("slam",)),
                      CatchUp(keys.detector_counts, CountsSnapshot, items=items, peers=("detector",))):
             await catch_up(ctx, item)
 

@@ -263,7 +263,12 @@ class FleetState:
         return {"vehicles": {v.name: {"label": v.label, "keyframes": len(v.keyframes),
                                       "fragment": result.fragment_of(v.label) if result and v.label in
                                       result.fragments.root else v.label} for v in self.vehicles.values()},
-                "places": len(self.index), "inter_loops": len(self.inter_loops)}
+                "places": len(self.index), "inter_loops": len(self.inter_loops),
+                "inter_loops_rejected": [[lp.a, lp.b] for lp in result.rejected] if result else [],
+                "refused": {name: self.stats.counters.get(name, 0)
+                            for name in ("descriptors_refused", "relative_poses_refused", "verify_refused")},
+                # messages the runtime refused before they reached the state (malformed, non-finite), per key
+                "rejected": {k: n for k, n in self.stats.counters.items() if k.startswith("rejected")}}
 
 
 __all__ = ["LABELS", "Ask", "FleetFull", "FleetState"]

@@ -37,6 +37,7 @@ from shared.messages import (
     GraphSnapshot,
     KeyframeEvent,
     LoopEvent,
+    PlacesSnapshot,
     PosesEvent,
     SlamStatus,
     StereoFrame,
@@ -119,6 +120,11 @@ class LiveSlam:
     def snapshot(self) -> GraphSnapshot:
         return GraphSnapshot([k.encode() for k in self.keyframes.values()], [lp.encode() for lp in self.loops],
                              self.poses.encode() if self.poses else None)
+
+    def places_snapshot(self) -> PlacesSnapshot:
+        """``<vehicle>/slam/places``: every held place descriptor, for a fleet that joins late."""
+        return PlacesSnapshot([place_descriptor(self.vehicle, kf_id, held).encode()
+                               for kf_id, held in self.places.items()])
 
     # --- set-up ----------------------------------------------------------------------------------
 

@@ -5,7 +5,8 @@ stored map: resume.py, persistence: persistence.py). Publishes every keyframe at
 (``mopp/slam/keyframe``), every accepted loop (``mopp/slam/loop``), the optimised poses after each
 optimisation (``mopp/slam/poses``) and tracking-state changes (``mopp/slam/status``); answers
 ``mopp/slam/graph`` with the whole graph for late joiners. For the fleet (docs/fleet.md) it also publishes a
-place descriptor per keyframe (``<ns>/slam/descriptor``) and answers ``<ns>/slam/verify``. A final
+place descriptor per keyframe (``<ns>/slam/descriptor``), answers ``<ns>/slam/places`` with all of them
+(a fleet that joins late) and ``<ns>/slam/verify``. A final
 optimisation runs at the end of the sequence.
 """
 
@@ -111,6 +112,7 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         listen=[Listen(keys.camera_calibration, Calibration, on_calibration)],
         streams=[Stream(keys.camera_stereo, StereoFrame, on_frame, FRAME_QUEUE, "frames_dropped_by_queue")],
         answers={keys.slam_graph: lambda request: request.reply(slam.snapshot().encode()),
+                 keys.slam_places: lambda request: request.reply(slam.places_snapshot().encode()),
                  keys.slam_verify: answer_verify},
         catch_up=[calibration], end=end, start=start, recovered=slam.recovered, close=slam.close,
         tasks={"backend events": lambda: every(BACKEND_POLL_S, slam.poll_backend),

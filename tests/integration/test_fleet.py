@@ -6,20 +6,39 @@ share 20 frames of street and car2 drives 16 frames further; the fleet service a
 ``mopp/fleet``. The fleet must find the shared street (place descriptors, verification by the owner's SLAM),
 merge the two maps, and the planner must plan from car1's first keyframe to car2's last one, a street only car2
 drove. The router is one here; the meshed routers are the mesh test's (docs/fleet.md).
+
+The fleet starts only after both replays are done: it must catch up keyframes, loops, poses and place
+descriptors (``<v>/slam/places``) from the vehicles' queryables. Then the test lies on the bus the way a
+perceptual alias would: car2 "publishes" one more keyframe, 1 m past its last one, whose place descriptor is a
+copy of car1's first keyframe's. Car1's real SLAM verifies that copy (its own features: hundreds of inliers),
+so a wrong inter-vehicle loop of ~40 m enters through the real path; the robust back end must turn it off and
+the merged map must not bend. A malformed and a non-finite descriptor are refused and counted too.
 """
 
 from __future__ import annotations
 
+import asyncio
 import os
 import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from mopp.testing import Stack
 from shared.keyframe_id import label_of, labeled_id
 from shared.keys import KeySpace
+from shared.messages import (
+    GraphSnapshot,
+    KeyframeEvent,
+    PlaceDescriptor,
+    PlacesSnapshot,
+    PosesEvent,
+    decode,
+    pose_from_list,
+    pose_to_list,
+)
 from tests.conftest import require_shared
 
 pytestmark = [pytest.mark.integration]
@@ -54,13 +73,53 @@ def merged_graph(fleet: Stack, timeout: float = 60.0) -> dict:
     raise AssertionError(f"no merged map after {timeout} s: {summary}\n{fleet.logs()}")
 
 
-def test_a_plan_between_two_vehicles_keyframes_on_the_merged_map(endpoint, tmp_path):
+def summary_of(fleet: Stack) -> dict:
+    replies = [r for r in fleet.get(FLEET.fleet_summary, timeout=3.0) if r.ok]
+    return replies[0].json() if replies else {}
+
+
+def merged_positions(fleet: Stack) -> dict[int, np.ndarray]:
+    """The fleet's merged keyframe positions (its ``mopp/fleet/slam/graph``), by fleet id."""
+    snapshot = decode(GraphSnapshot, next(r for r in fleet.get(FLEET.slam_graph) if r.ok).payload)
+    poses = decode(PosesEvent, snapshot.poses)
+    return {i: pose_from_list(p)[:3, 3] for i, p in zip(poses.ids, poses.poses)}
+
+
+def forge_alias(fleet: Stack) -> tuple[int, int]:
+    """Car2's fake keyframe 1 m past its last one, with car1's first place: the fleet ids of the wrong pair."""
+    car1_places = decode(PlacesSnapshot, next(r for r in fleet.get(CAR1.slam_places) if r.ok).payload)
+    first = min((decode(PlaceDescriptor, p) for p in car1_places.places), key=lambda p: p.keyframe)
+    graph = decode(GraphSnapshot, next(r for r in fleet.get(CAR2.slam_graph) if r.ok).payload)
+    last = max((decode(KeyframeEvent, k) for k in graph.keyframes), key=lambda k: k.id)
+    pose = pose_from_list(last.pose)
+    pose[:3, 3] += pose[:3, 2]  # 1 m along the camera's optical axis: odometry says "just past the last one"
+    fake = last.id + 100
+    event = KeyframeEvent(fake, last.frame_index + 1, last.timestamp + 0.1, pose_to_list(pose), last.id,
+                          last.frame_index, 1.0, last.sequence)
+    alias = PlaceDescriptor("car2", fake, last.frame_index + 1, first.words, first.n, first.keypoints,
+                            first.descriptors)
+    nan = PlaceDescriptor("car2", fake + 1, last.frame_index + 2, first.words, first.n,
+                          np.full(2 * first.n, np.nan, np.float32).tobytes(), first.descriptors)
+
+    async def send(bus) -> None:
+        bus.put(CAR2.slam_keyframe, event.encode())
+        await asyncio.sleep(0.3)
+        for payload in (b"not a descriptor", nan.encode(), alias.encode()):
+            bus.put(CAR2.slam_descriptor, payload)
+        await asyncio.sleep(0.5)
+
+    fleet.call(send)
+    return labeled_id("a", first.keyframe), labeled_id("b", fake)
+
+
+def test_a_late_fleet_merges_two_vehicles_and_rejects_a_wrong_loop_injected_on_the_bus(endpoint, tmp_path):
     root = require_shared("data", "kitti-mini", "sequences", "06").parents[1]
-    fleet = Stack(["router", "planner", "fleet"], endpoint, tmp_path / "fleet", keys=FLEET,
-                  extra_args={"router": ["--namespace", "mopp/fleet,mopp/car1,mopp/car2"]})
+    base = Stack(["router", "planner"], endpoint, tmp_path / "base", keys=FLEET,
+                 extra_args={"router": ["--namespace", "mopp/fleet,mopp/car1,mopp/car2"]})
+    fleet = Stack(["fleet"], endpoint, tmp_path / "fleet", keys=FLEET)
     cars = [Stack(["slam"], endpoint, tmp_path / keys.namespace.replace("/", "-"), keys=keys) for keys in (CAR1, CAR2)]
     replays: list[subprocess.Popen] = []
-    fleet.start(timeout=120)
+    base.start(timeout=120)
     try:
         for car in cars:
             car.start(timeout=120)
@@ -68,6 +127,7 @@ def test_a_plan_between_two_vehicles_keyframes_on_the_merged_map(endpoint, tmp_p
         for replay in replays:
             output, _ = replay.communicate(timeout=120)
             assert replay.returncode == 0, output
+        fleet.start(timeout=120)  # after the vehicles: everything it merges comes from their queryables
         graph = merged_graph(fleet)
         ids = sorted(n["id"] for n in graph["nodes"])
         car1 = [i for i in ids if label_of(i) == "a"]
@@ -75,16 +135,35 @@ def test_a_plan_between_two_vehicles_keyframes_on_the_merged_map(endpoint, tmp_p
         assert car1[0] == labeled_id("a", 0) and len(car2) >= 2
         cross = [e for e in graph["edges"] if label_of(e["a"]) != label_of(e["b"])]
         assert cross, "the merged map has no edge between the two vehicles' keyframes"
-        reply = fleet.plan({"start": car1[0], "goal": car2[-1]})
+        reply = base.plan({"start": car1[0], "goal": car2[-1]})
         assert reply["paths"], reply
         nodes = reply["paths"][0]["nodes"]
         assert nodes[0] == car1[0] and nodes[-1] == car2[-1] and {label_of(n) for n in nodes} == {"a", "b"}
         stats = fleet.stats("fleet")["counters"]
+        assert stats.get("descriptors", 0) >= len(ids), stats  # every keyframe's place, caught up
         assert stats.get("inter_loops_accepted", 0) >= 3 and not stats.get("relative_poses_refused"), stats
+
+        before = merged_positions(fleet)
+        wrong = forge_alias(fleet)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and list(wrong) not in summary_of(fleet).get("inter_loops_rejected", []):
+            time.sleep(0.5)
+        summary = summary_of(fleet)
+        assert list(wrong) in summary["inter_loops_rejected"], (summary, fleet.logs())
+        after = merged_positions(fleet)
+        assert wrong[1] in after  # the fake keyframe is in the map, its wrong loop is not
+        moved = max(float(np.linalg.norm(after[i] - before[i])) for i in before)
+        assert moved < 0.05, f"the wrong loop bent the merged map by {moved:.3f} m"
+        alias_m = float(np.linalg.norm(after[wrong[1]] - after[wrong[0]]))
+        assert alias_m > 5.0, f"the injected loop was not wrong enough to test anything ({alias_m:.1f} m)"
+        rejected = sum(n for k, n in summary["rejected"].items() if k.endswith("car2/slam/descriptor"))
+        assert rejected >= 2, summary  # the malformed and the non-finite descriptor, refused and counted
+        assert not any({e["a"], e["b"]} == set(wrong) for e in base.graph()["edges"]), "the planner got the wrong loop"
     finally:
         for replay in replays:
             if replay.poll() is None:
                 replay.kill()
+        fleet.stop()
         for car in cars:
             car.stop()
-        fleet.stop()
+        base.stop()
