@@ -25,8 +25,10 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from mopp.testing import Stack
+from shared.config import BusConfig
 from shared.keyframe_id import label_of, labeled_id
 from shared.keys import KeySpace
 from shared.messages import (
@@ -120,7 +122,11 @@ def test_a_late_fleet_merges_two_vehicles_and_rejects_a_wrong_loop_injected_on_t
     cars = [Stack(["slam"], endpoint, tmp_path / keys.namespace.replace("/", "-"), keys=keys) for keys in (CAR1, CAR2)]
     replays: list[subprocess.Popen] = []
     base.start(timeout=120)
+    # Stands for each vehicle's own receivers (detector, planner), there all along: SLAM never sees its
+    # keyframes' listeners return, so it does not republish when the fleet comes; the fleet must ask.
+    receivers = zenoh.open(BusConfig(connect=[endpoint]).to_zenoh())
     try:
+        receivers.declare_subscriber("mopp/*/slam/keyframe", lambda sample: None)
         for car in cars:
             car.start(timeout=120)
         replays = [start_replay(root, endpoint, keys) for keys in (CAR1, CAR2)]
@@ -139,6 +145,7 @@ def test_a_late_fleet_merges_two_vehicles_and_rejects_a_wrong_loop_injected_on_t
         assert reply["paths"], reply
         nodes = reply["paths"][0]["nodes"]
         assert nodes[0] == car1[0] and nodes[-1] == car2[-1] and {label_of(n) for n in nodes} == {"a", "b"}
+        assert not any("graph republished" in car.logs() for car in cars)  # so the places came by catch-up
         stats = fleet.stats("fleet")["counters"]
         assert stats.get("descriptors", 0) >= len(ids), stats  # every keyframe's place, caught up
         assert stats.get("inter_loops_accepted", 0) >= 3 and not stats.get("relative_poses_refused"), stats
@@ -166,4 +173,5 @@ def test_a_late_fleet_merges_two_vehicles_and_rejects_a_wrong_loop_injected_on_t
         fleet.stop()
         for car in cars:
             car.stop()
+        receivers.close()
         base.stop()
