@@ -123,3 +123,4 @@ def test_a_lying_owners_wrong_loop_is_rejected_by_the_robust_back_end(fleet):
     result = state.merge()
     assert [(lp.a, lp.b) for lp in result.rejected] == [(labeled_id("a", 2), labeled_id("b", 15))]
     assert max(np.linalg.norm(result.poses[k][:3, 3] - clean[k][:3, 3]) for k in clean) < 0.05
+    assert state.summary()["inter_loops_rejected"] == [[labeled_id("a", 2), labeled_id("b", 15)]]
