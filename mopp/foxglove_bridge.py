@@ -28,6 +28,13 @@ and its id as metadata, so the 3D panel names what is clicked.
 
 Frames: the ``map`` frame of mopp/frames.py (z up: x forward, y left of the first camera).
 
+Stamps: the data's time, never the wall clock, so a recording replays on the data's timeline and a live view
+lines the camera up with the map. Each message's ``timestamp`` field and its log time (the MCAP log time, the
+WebSocket message time) are the same: a camera image at its frame's time; ``/slam/pose`` and ``/tf`` at their
+keyframe's; ``/slam/keyframes``, ``/map/scene``, ``/plan/paths`` and ``/plan/result`` at the map's latest
+keyframe (mopp/ros2_frames.py ``stamp_ns``, ``map_stamp_ns``, as the ROS 2 bridge does). A replay's times
+start near 0 (KITTI's ``times.txt``), so Foxglove shows them as 1970: that is the data's clock.
+
 Late joiners: the last message of each state topic (:data:`LATCHED_TOPICS`: the map, the scene, the
 keyframes, tf, the pose and the plan) is kept and sent to a client the moment it subscribes, to that
 client alone, so an app opened after the map has settled shows it at once instead of waiting for the map
@@ -43,7 +50,6 @@ import asyncio
 import json
 import logging
 import sys
-import time
 from collections.abc import Callable
 
 import cv2
@@ -55,6 +61,7 @@ from mopp.foxglove_clicks import ClickError, clicked, nearest_keyframe
 from mopp.frames import pose_to_map, to_map
 from mopp.options.foxglove import build_parser
 from mopp.palette import PLACE_RGB, SEGMENT_RGB, landmark_rgb, route_colour
+from mopp.ros2_frames import map_stamp_ns, stamp_ns
 from shared.bus import Bus
 from shared.config import bus_config_from_args
 from shared.keys import KeySpace
@@ -129,9 +136,9 @@ def _label(position, text: str, font_size: float):
                             color=_colour((0.1, 0.1, 0.1)), text=text)
 
 
-def _now() -> tuple[int, object]:
-    ns = time.time_ns()
-    return ns, fm.Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+def _stamp(ns: int) -> object:
+    """Integer nanoseconds of the data's time as a Foxglove Timestamp (the message's own ``timestamp``)."""
+    return fm.Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
 
 
 def graph_scene(graph: dict, stamp) -> object:
@@ -266,8 +273,8 @@ class FoxgloveBridge:
         nodes = [n for n in (self.graph or {}).get("nodes", []) if len(n.get("pose", [])) == 12]
         if topic not in ("/slam/pose", "/tf") or not nodes:
             return None
-        ns, stamp = _now()
-        pose, transform = camera_messages(nodes[-1]["pose"], stamp)
+        ns = stamp_ns(nodes[-1].get("timestamp") or 0.0)  # that keyframe's time, as a live one would have
+        pose, transform = camera_messages(nodes[-1]["pose"], _stamp(ns))
         return (self.pose, pose, ns) if topic == "/slam/pose" else (self.tf, transform, ns)
 
     def subscription_listener(self, loop: asyncio.AbstractEventLoop) -> LateJoiners:
@@ -281,19 +288,20 @@ class FoxgloveBridge:
         image = np.frombuffer(frame.left, dtype=np.uint8).reshape(frame.height, frame.width)
         ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         if ok:
-            ns, stamp = _now()
-            self._log(self.image, "/camera/left",
-                      fm.CompressedImage(timestamp=stamp, frame_id="camera", data=jpeg.tobytes(), format="jpeg"), ns)
+            ns = stamp_ns(frame.timestamp)
+            self._log(self.image, "/camera/left", fm.CompressedImage(timestamp=_stamp(ns), frame_id="camera",
+                                                                     data=jpeg.tobytes(), format="jpeg"), ns)
 
     def on_keyframe(self, keyframe: KeyframeEvent) -> None:
-        ns, stamp = _now()
-        pose, transform = camera_messages(keyframe.pose, stamp)
+        ns = stamp_ns(keyframe.timestamp)
+        pose, transform = camera_messages(keyframe.pose, _stamp(ns))
         self._log(self.pose, "/slam/pose", pose, ns)
         self._log(self.tf, "/tf", transform, ns)
 
     def on_graph(self, reply: GraphReply) -> None:
-        ns, stamp = _now()
         graph = self.graph = reply.body
+        ns = map_stamp_ns(graph)
+        stamp = _stamp(ns)
         self.version = reply.version
         poses = [_pose(*pose_to_map(n["pose"])) for n in graph.get("nodes", []) if len(n.get("pose", [])) == 12]
         self._log(self.keyframes, "/slam/keyframes", fm.PosesInFrame(timestamp=stamp, frame_id=MAP_FRAME,
@@ -301,8 +309,8 @@ class FoxgloveBridge:
         self._log(self.scene, "/map/scene", graph_scene(graph, stamp), ns)
 
     def on_plan(self, plan: dict) -> None:
-        ns, stamp = _now()
-        self._log(self.paths, "/plan/paths", paths_scene(plan, self.graph, stamp), ns)
+        ns = map_stamp_ns(self.graph)  # the map the paths are drawn on (on_announced brings it up to date)
+        self._log(self.paths, "/plan/paths", paths_scene(plan, self.graph, _stamp(ns)), ns)
         self._log(self.result, "/plan/result", plan, ns)
         for hook in self.plan_hooks:
             try:

@@ -7,13 +7,16 @@
   ``camera_height`` metres above ``base_link`` when the source knows it (KITTI: 1.65 m), else at it.
 
 Stamps are the data's time (a keyframe's or frame's ``timestamp``, seconds), never the wall clock, so the
-messages line up with the camera images and with a ``/clock`` published under ``--sim-time``.
+messages line up with the camera images and with a ``/clock`` published under ``--sim-time``. The Foxglove
+bridge and its MCAP recordings (mopp/foxglove_bridge.py) stamp with the same two functions.
 
 >>> transform = base_link_in_map([1, 0, 0, 2, 0, 1, 0, 0, 0, 0, 1, 5], camera_height=1.5)
 >>> [round(float(v), 6) for v in transform[0]], [round(float(v), 6) for v in transform[1]]
 ([5.0, -2.0, -1.5], [0.0, 0.0, 0.0, 1.0])
 >>> stamp_ns(12.5)
 12500000000
+>>> map_stamp_ns({"nodes": [{"timestamp": 0.3}, {"timestamp": 1.2}, {"timestamp": None}]})
+1200000000
 """
 
 from __future__ import annotations
@@ -32,6 +35,12 @@ def stamp_ns(seconds: float) -> int:
     """A data timestamp (seconds) as integer nanoseconds (negative and non-finite ones become 0)."""
     value = float(seconds)
     return int(round(value * 1e9)) if np.isfinite(value) and value > 0 else 0
+
+
+def map_stamp_ns(graph: dict | None) -> int:
+    """A map's time: its latest keyframe's timestamp in nanoseconds (0 for a map without keyframes). The map
+    is what the data showed up to that keyframe, so its scene, keyframes and paths are stamped with it."""
+    return max((stamp_ns(n.get("timestamp") or 0.0) for n in (graph or {}).get("nodes", [])), default=0)
 
 
 def camera_in_base(camera_height: float | None) -> tuple[np.ndarray, np.ndarray]:
@@ -53,4 +62,5 @@ def base_link_in_map(pose12, camera_height: float | None = None) -> tuple[np.nda
     return base[:3, 3], Rotation.from_matrix(base[:3, :3]).as_quat()
 
 
-__all__ = ["BASE_FRAME", "CAMERA_FRAME", "MAP_FRAME", "ODOM_FRAME", "base_link_in_map", "camera_in_base", "stamp_ns"]
+__all__ = ["BASE_FRAME", "CAMERA_FRAME", "MAP_FRAME", "ODOM_FRAME", "base_link_in_map", "camera_in_base",
+           "map_stamp_ns", "stamp_ns"]

@@ -94,6 +94,35 @@ def test_recorded_mcap_reads_back_with_every_channel(map_stack, frames_root, tmp
     image_schema, image_message = messages["/camera/left"][0]
     image = protobuf_class(image_schema).FromString(image_message.data)
     assert image.format == "jpeg" and image.data[:2] == b"\xff\xd8"
+    check_data_stamps(messages, frames_root, map_stack.events, map_stack.get("mopp/graph")[0].json())
+
+
+def ns(stamp) -> int:
+    """A protobuf Timestamp in nanoseconds."""
+    return stamp.seconds * 1_000_000_000 + stamp.nanos
+
+
+def check_data_stamps(messages: dict, frames_root: Path, events, graph: dict) -> None:
+    """Every message of the recording at the data's time, never the wall clock: its MCAP log time and its own
+    timestamp(s) both the frame's (camera), the keyframe's (pose, tf) or the map's latest keyframe's (map, plans)."""
+    frame_ns = [round(float(t) * 1e9) for t in (frames_root / "sequences" / "00" / "times.txt").read_text().split()]
+    node_ns = {round(n["timestamp"] * 1e9) for n in graph["nodes"]}
+    decoded = {topic: [(m.log_time, protobuf_class(schema).FromString(m.data) if topic != "/plan/result" else None)
+                       for schema, m in items] for topic, items in messages.items()}
+    assert [t for t, _ in decoded["/camera/left"]] == frame_ns  # one per frame, in the data's order
+    assert all(ns(image.timestamp) == t for t, image in decoded["/camera/left"])
+    for topic in ("/slam/pose", "/tf"):
+        assert sorted(t for t, _ in decoded[topic]) == sorted(round(e.timestamp * 1e9) for e in events), topic
+        assert all(ns(m.timestamp) == t for t, m in decoded[topic]), topic
+    assert [t for t, _ in decoded["/slam/keyframes"]] == [t for t, _ in decoded["/map/scene"]]
+    assert decoded["/map/scene"][-1][0] == max(node_ns)  # the final map: its latest keyframe
+    assert {t for t, _ in decoded["/map/scene"]} <= node_ns
+    assert all(ns(m.timestamp) == t for t, m in decoded["/slam/keyframes"])
+    for topic in ("/map/scene", "/plan/paths"):
+        for t, scene in decoded[topic]:
+            stamps = [ns(e.timestamp) for e in scene.entities] + [ns(d.timestamp) for d in scene.deletions]
+            assert stamps and set(stamps) == {t}, topic
+    assert [t for t, _ in decoded["/plan/paths"]] == [t for t, _ in decoded["/plan/result"]] == [max(node_ns)]
 
 
 def service_call(service_id: int, call_id: int, body: bytes) -> bytes:
@@ -297,9 +326,11 @@ async def late_joiner_session(url: str, subprotocol: str, topics: set[str]) -> d
                     await ws.send_str(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
                     subscribed_at = loop.time()
             elif message.type == aiohttp.WSMsgType.BINARY and message.data[0] == 1:  # message data
-                topic = by_subscription.get(struct.unpack_from("<I", message.data, 1)[0])
+                subscription, log_ns = struct.unpack_from("<IQ", message.data, 1)
+                topic = by_subscription.get(subscription)
                 if topic is not None and subscribed_at is not None:
                     result["first_s"].setdefault(topic, loop.time() - subscribed_at)
+                    result.setdefault("log_ns", {}).setdefault(topic, log_ns)
     return result
 
 
@@ -326,6 +357,13 @@ def test_a_late_joiner_gets_the_settled_map_at_once_over_either_subprotocol(map_
     # The late joiner: everything at once, the camera at the map's last keyframe (no keyframe was seen live).
     assert set(late["first_s"]) == state, late
     assert max(late["first_s"].values()) < 2.0, late
+    # The message time on the wire is the data's: the map's latest keyframe; the camera at the last keyframe.
+    nodes = map_stack.get("mopp/graph")[0].json()["nodes"]
+    map_ns, last_ns = max(round(n["timestamp"] * 1e9) for n in nodes), round(nodes[-1]["timestamp"] * 1e9)
+    expected = {"/map/scene": map_ns, "/slam/keyframes": map_ns, "/tf": last_ns, "/slam/pose": last_ns}
+    assert late["log_ns"] == expected, late
+    assert {t: first["log_ns"][t] for t in ("/map/scene", "/slam/keyframes")} == {"/map/scene": map_ns,
+                                                                                   "/slam/keyframes": map_ns}
 
 
 def test_a_websocket_without_a_foxglove_subprotocol_is_refused_with_400(map_stack) -> None:
