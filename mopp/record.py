@@ -2,7 +2,8 @@
 
 ``--out``: the same topics and schemas as ``mopp foxglove`` (see mopp/foxglove_bridge.py), written with
 foxglove-sdk's MCAP writer, so Foxglove opens the file as it shows a live run, and ``mcap`` tools
-(``mcap info run.mcap``) read it.
+(``mcap info run.mcap``) read it. Each message is logged at its data stamp (a frame's, a keyframe's, the map's
+latest keyframe's), so the file replays on the data's timeline.
 
 ``--ros2 DIR``: a rosbag2 (MCAP storage, ``metadata.yaml``, ROS 2 CDR) of the topics of ``mopp ros2 --camera``
 (mopp/ros2.py: sensor_msgs/Image and CameraInfo, nav_msgs/Path per route, the map as a MarkerArray,
