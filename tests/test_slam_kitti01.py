@@ -68,7 +68,8 @@ def test_offset_not_shown_by_one_depth() -> None:
 
 
 def test_running_offset_weights_and_refuses() -> None:
-    offset = DisparityOffset(DisparityOffsetConfig(min_estimates=2, max_estimates=3, max_offset_px=3.0))
+    offset = DisparityOffset(DisparityOffsetConfig(min_estimates=2, max_estimates=3, max_offset_px=3.0,
+                                                   max_sigma_px=0.5))
     assert offset.add(1.0, 0.1)
     assert offset.value == 0.0  # not enough estimates yet
     assert not offset.add(5.0, 0.1)  # beyond max_offset_px: a failed fit

@@ -35,16 +35,18 @@ class DisparityOffsetConfig:
     even a 0.03 px change moves keyframe decisions on a short clip. Estimation stops after
     ``max_estimates``. Estimates beyond ``max_offset_px`` are refused (not a
     calibration error but a failed fit). ``outlier_px``: tracks this far off after a first fit are dropped
-    before the second (moving cars, slid KLT tracks)."""
+    before the second (moving cars, slid KLT tracks). ``max_sigma_px``: a pair estimate with a larger
+    standard error is refused (none by default; the ``accurate`` tracker preset, whose tracks do not slide,
+    takes pairs from a 2x spread and refuses those over 0.5 px: services/slam/tracking.py)."""
 
     enabled: bool = True
     min_translation_m: float = 0.5
     min_points: int = 60
-    min_spread: float = 2.0
+    min_spread: float = 3.0
     min_estimates: int = 3
     max_estimates: int = 30
     max_offset_px: float = 3.0
-    max_sigma_px: float = 0.5
+    max_sigma_px: float = float("inf")
     outlier_px: float = 2.0
     significance: float = 3.0
 

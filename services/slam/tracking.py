@@ -144,7 +144,8 @@ class TrackerConfig:
     @classmethod
     def preset(cls, name: str) -> TrackerConfig:
         """The tracker of a named preset: ``fast`` (the default: plain KLT, PnP's pose) or ``accurate``
-        (the per-cell affine KLT and the near + far pose refinement).
+        (the per-cell affine KLT, the near + far pose refinement, and disparity-offset pairs from a 2x spread
+        with a standard error of at most 0.5 px).
 
         >>> TrackerConfig.preset("accurate").refine.enabled, TrackerConfig.preset("fast").klt_affine is None
         (True, True)
@@ -156,7 +157,8 @@ class TrackerConfig:
         if name == "fast":
             return cls()
         if name == "accurate":
-            return cls(klt_affine=AffineKltConfig(), refine=PoseRefineConfig(enabled=True))
+            return cls(klt_affine=AffineKltConfig(), refine=PoseRefineConfig(enabled=True),
+                       disparity_offset=DisparityOffsetConfig(min_spread=2.0, max_sigma_px=0.5))
         raise ValueError(f"unknown tracker preset {name!r} (choose {' or '.join(TRACKER_PRESETS)})")
 
 
