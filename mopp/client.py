@@ -7,7 +7,8 @@ so the queries are written once: the selectors by shared/plan.py, the keys by th
 
 - :meth:`PlannerClient.graph` asks ``<ns>/graph``; with ``since`` the planner answers just the version
   when nothing changed (:attr:`shared.plan.GraphReply.unchanged`);
-- :meth:`PlannerClient.plan` asks ``<ns>/plan`` and raises :class:`PlanError` with one line for the user
+- :meth:`PlannerClient.plan` asks ``<ns>/plan`` of every planner replica (the first good answer wins; asked
+  again while none answered, so a replica killed mid-query loses nothing) and raises :class:`PlanError` with one line for the user
   when no planner answers or the planner refuses;
 - :meth:`PlannerClient.watch` is the one "poll the map, and when its version changed, hand it over and
   ask the standing plans again" loop;
@@ -38,6 +39,7 @@ log = logging.getLogger("mopp.client")
 GRAPH_TIMEOUT_S = 5.0
 PLAN_TIMEOUT_S = 30.0
 STATUS_TIMEOUT_S = 2.0
+RETRY_PAUSE_S = 0.2  # between two tries of a query no replica answered (a killed one's router tidying up)
 
 
 class PlanError(RuntimeError):
@@ -94,7 +96,10 @@ class PlannerClient:
 
         Raises :class:`shared.plan.ReplyError` when the answer is not a graph.
         """
-        replies = await self.bus.get(graph_selector(self.keys.graph, since), timeout=timeout_s or self.timeout_s)
+        # One replica answers (Zenoh's best match: the map is big, and each replica numbers its own versions);
+        # asked again when the one it picked went away.
+        replies = await self._ask_replicas(graph_selector(self.keys.graph, since), timeout_s or self.timeout_s,
+                                           every_replica=False)
         if not replies or not replies[0].ok:
             return None
         return GraphReply.from_json(_json(replies[0], "graph reply"), payload=replies[0].payload)
@@ -119,7 +124,7 @@ class PlannerClient:
         planner answers, the planner refuses (its message), or the answer is not a plan.
         """
         selector = self.plan_selector(request)
-        replies = await self.bus.get(selector, timeout=timeout_s or self.plan_timeout_s)
+        replies = await self._ask_replicas(selector, timeout_s or self.plan_timeout_s)
         if not replies:
             raise PlanError(f"no planner answered {self.keys.plan} (is 'mopp up' running?)")
         if not replies[0].ok:
@@ -128,6 +133,27 @@ class PlannerClient:
             return PlanReply.from_json(_json(replies[0], "plan reply"), payload=replies[0].payload)
         except ReplyError as exc:
             raise PlanError(str(exc)) from None
+
+    async def _ask_replicas(self, selector: str, timeout_s: float, every_replica: bool = True) -> list[BusReply]:
+        """Ask the planner replicas (all at once with ``every_replica``: the first good answer wins); while none
+        answered but a planner is still alive, ask again.
+
+        A replica killed with -9 while it holds the query answers nothing, and its router ends the query
+        early with no reply when it sees the session gone: the query then goes again to the replicas left,
+        until one answers or ``timeout_s`` has passed. With no planner alive at all, the empty answer is
+        returned at once (docs/mesh.md, "Planner replicas").
+        """
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while True:
+            replies = await self.bus.get(selector, timeout=max(0.1, deadline - loop.time()),
+                                         every_replica=every_replica)
+            left = deadline - loop.time()
+            if replies or left <= RETRY_PAUSE_S:
+                return replies
+            if not await self.bus.alive_keys(self.keys.alive("planner"), min(1.0, left)):
+                return replies
+            await asyncio.sleep(RETRY_PAUSE_S)
 
     # --- standing plans and graph changes ----------------------------------------------------
 

@@ -255,10 +255,14 @@ class Bus:
     # --- queries ------------------------------------------------------------------------------
 
     async def get(self, selector: str, *, payload: bytes | str | None = None, timeout: float = 5.0,
-                  all_replies: bool = False) -> list[BusReply]:
+                  all_replies: bool = False, every_replica: bool = False) -> list[BusReply]:
         """Send a query and await all replies (or none, at once, when no queryable matches).
 
         ``all_replies`` disables consolidation (Zenoh otherwise keeps the last reply per key).
+        ``every_replica`` sends the query to every matching queryable (``QueryTarget.ALL``, not Zenoh's one
+        best match) and returns as soon as the first good reply arrives: replicas on several hosts all work on
+        it, and one that died meanwhile costs nothing (docs/mesh.md). Error replies are kept until every
+        replica has answered, so an error is returned only when none answered well.
         """
         loop = self.loop
         done: asyncio.Future[list[BusReply]] = loop.create_future()
@@ -269,6 +273,8 @@ class Bus:
                 sample = reply.ok
                 replies.append(BusReply(True, sample.payload.to_bytes(), str(sample.key_expr),
                                         str(sample.encoding)))
+                if every_replica and not loop.is_closed():
+                    loop.call_soon_threadsafe(_resolve_once, done, [replies[-1]])
             elif reply.err is not None:
                 replies.append(BusReply(False, reply.err.payload.to_bytes(), None, str(reply.err.encoding)))
 
@@ -276,9 +282,10 @@ class Bus:
             if not loop.is_closed():
                 loop.call_soon_threadsafe(_resolve_once, done, list(replies))
 
-        consolidation = zenoh.ConsolidationMode.NONE if all_replies else None
+        consolidation = zenoh.ConsolidationMode.NONE if all_replies or every_replica else None
+        target = zenoh.QueryTarget.ALL if every_replica else None
         self.session.get(selector, zenoh.handlers.Callback(on_reply, on_done), payload=payload,
-                         timeout=timeout, consolidation=consolidation)
+                         timeout=timeout, consolidation=consolidation, target=target)
         return await done
 
     def serve(self, key: str, handler: QueryHandler, *, on_error: Callable[[Exception], None] | None = None,

@@ -34,6 +34,9 @@ class BusConfig:
     # A client waits this long for its router at start-up (ms, -1 = forever); services use -1 so
     # that start order does not matter, CLI tools a short time so that they fail with a message.
     connect_timeout_ms: int = 5000
+    # A mesh router (``mopp router --mesh-interface``): its links to the other hosts' routers use these
+    # interfaces, and the vehicle-only keys never cross them (shared/mesh_policy.py).
+    mesh_interfaces: list[str] = field(default_factory=list)
 
     def to_zenoh(self) -> zenoh.Config:
         import zenoh
@@ -53,6 +56,16 @@ class BusConfig:
             conf.insert_json5("connect/timeout_ms", json.dumps(self.connect_timeout_ms))
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(self.listen))
+        if self.mode == "router" and self.connect:
+            # A router meshed with others by explicit endpoints: no gossip, so it links to those addresses only
+            # (gossip would hand it every locator the others listen on, loopback and container addresses too).
+            conf.insert_json5("scouting/gossip/enabled", "false")
+            # ... and it starts while the other hosts are away, linking to each when it comes (Zenoh retries).
+            conf.insert_json5("connect/exit_on_failure", "false")
+        if self.mesh_interfaces:
+            from shared.mesh_policy import mesh_access_control
+
+            conf.insert_json5("access_control", json.dumps(mesh_access_control(self.mesh_interfaces)))
         return conf
 
     def describe(self) -> str:
@@ -90,4 +103,5 @@ def bus_config_from_args(args: argparse.Namespace | None = None, *, mode: str = 
     elif not connect and not config_file:
         connect = [DEFAULT_ROUTER]
     return BusConfig(mode=mode, connect=connect, listen=listen, config_file=config_file,
-                     connect_timeout_ms=connect_timeout_ms)
+                     connect_timeout_ms=connect_timeout_ms,
+                     mesh_interfaces=_split(",".join(getattr(args, "mesh_interface", None) or [])))

@@ -160,6 +160,11 @@ class KeySpace:
 
 DEFAULT = KeySpace(PREFIX)
 
+# What never leaves a vehicle's router for the mesh (shared/mesh_policy.py): the camera's frames, and with them
+# everything else its source publishes (calibration, GNSS, IMU); SLAM and the detector run next to the camera.
+# ``**`` spans any namespace depth (``mopp/car1``, ``fleet/car1``).
+VEHICLE_ONLY_PATTERNS = ("**/camera/**",)
+
 # The default namespace's keys, for code that runs one stack.
 CAMERA_STEREO = DEFAULT.camera_stereo
 CAMERA_CALIBRATION = DEFAULT.camera_calibration

@@ -1,7 +1,9 @@
 """``mopp router``: a Zenoh router in a Python session.
 
 No ``zenohd`` ships on PyPI or Debian; a session opened in ``router`` mode routes for every
-client that connects to it. It also declares ``<namespace>/alive/router`` in each namespace it routes for
+client that connects to it. Routers of several hosts mesh by naming each other's endpoints
+(``--connect tcp/<other host>:7447``, gossip off); ``--mesh-interface`` keeps camera frames off those links
+(shared/mesh_policy.py, docs/mesh.md). It also declares ``<namespace>/alive/router`` in each namespace it routes for
 (``--namespace a,b``; default ``mopp``), so that ``mopp status`` sees it and the services of each stack
 catch up when it returns.
 """
@@ -33,7 +35,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--namespace", type=namespaces, default=os.environ.get(ENV_NAMESPACE, PREFIX),
                         help=f"comma-separated namespaces of the stacks it routes for (default %(default)s; env "
                              f"{ENV_NAMESPACE})")
+    parser.add_argument("--mesh-interface", action="append", metavar="IFACE",
+                        help="the network interface of this router's links to other hosts' routers (--connect): "
+                             "camera frames never cross it (repeatable; docs/mesh.md)")
     args = parser.parse_args(argv)
+    if args.mesh_interface and not all(0 < len(i.strip()) <= 15 for i in ",".join(args.mesh_interface).split(",")):
+        parser.error(f"--mesh-interface takes network interface names (1-15 characters), got {args.mesh_interface}")
     from shared.runtime import run_async  # after parsing: `mopp router --help` loads neither it nor Zenoh
 
     log = setup_logging("router", args.log_level)

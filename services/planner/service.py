@@ -34,6 +34,9 @@ from shared.runtime import CatchUp, Listen, ServiceContext, ServiceSpec, add_sta
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = GraphSettings()
+    parser.add_argument("--replica", action="store_true",
+                        help="start beside another live planner of this namespace (another host's): both answer "
+                             "plans for the same map, a client takes the first answer (docs/mesh.md)")
     parser.add_argument("--no-proximity", action="store_true", help="do not add proximity edges at revisits")
     parser.add_argument("--proximity-radius", type=float, default=defaults.proximity_radius,
                         help="metres (default %(default)s)")

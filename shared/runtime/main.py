@@ -120,7 +120,7 @@ async def _service_main(name: str, build: Build, args: argparse.Namespace, confi
     except zenoh.ZError as exc:
         print(f"mopp {name}: {router_unreachable(config, exc)}", file=sys.stderr, flush=True)
         return 1
-    if one_per_bus:
+    if one_per_bus and not getattr(args, "replica", False):  # a replica (the planner's --replica) may have twins
         twin = await live_twin(bus, name, keys=keys)
         if twin is not None:
             print(twin_refusal(name, twin, config, keys), file=sys.stderr, flush=True)

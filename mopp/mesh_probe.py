@@ -1,0 +1,163 @@
+"""``python -m mopp.mesh_probe``: small bus programs the mesh tests and benchmark run inside a host.
+
+A process in one network namespace cannot open a session on another's loopback, so what a test does on a
+host runs as one of these, connected to that host's router, printing JSON lines the test reads:
+
+- ``feed NS``: publish a map in namespace NS as SLAM and the detector would (keyframes and counts: the
+  messages of shared/messages.py), camera frames of real size beside it, and keep answering the SLAM graph
+  and counts snapshots, so a planner started (or restarted) anywhere on the mesh catches up;
+- ``watch PATTERN SECONDS``: count what arrives under PATTERN, by the key's kind (camera, slam, detector);
+- ``ask NS COUNT``: plan queries in a loop through :class:`mopp.client.PlannerClient`, one line per answer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import signal
+import sys
+import time
+
+import numpy as np
+
+from mopp.client import PlanError, PlannerClient
+from shared.bus import Bus, Request
+from shared.config import BusConfig
+from shared.keys import KeySpace, namespace_argument
+from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, StereoFrame
+
+LOCAL_ROUTER = "tcp/127.0.0.1:7447"
+
+
+def say(**fields: object) -> None:
+    print(json.dumps(fields), flush=True)
+
+
+def kind_of(key: str) -> str:
+    """``camera``, ``slam``, ``detector``... : the chunk after the namespace that names the publisher."""
+    for part in ("camera", "slam", "detector", "plan", "graph", "alive", "stats"):
+        if f"/{part}/" in f"/{key}/":
+            return part
+    return "other"
+
+
+def street(n: int = 12, spacing: float = 3.0) -> tuple[list[KeyframeEvent], list[EdgeCounts]]:
+    """A straight street of ``n`` keyframes ``spacing`` m apart with uneven counts on each edge.
+
+    >>> events, counts = street(3)
+    >>> [e.id for e in events], [(c.a, c.b) for c in counts]
+    ([0, 1, 2], [(0, 1), (1, 2)])
+    """
+    events = [KeyframeEvent(id=i, frame_index=5 * i, timestamp=0.5 * i,
+                            pose=[1.0, 0.0, 0.0, spacing * i, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+                            prev_id=i - 1 if i else None, prev_frame_index=5 * (i - 1) if i else None,
+                            distance=spacing if i else 0.0, sequence="00") for i in range(n)]
+    counts = [EdgeCounts(a=e.prev_id, b=e.id, counts={"car": e.id % 3}, rule="mesh-probe", frames_processed=5,
+                         frames_skipped=0, first_frame=e.prev_frame_index, last_frame=e.frame_index)
+              for e in events if e.prev_id is not None and e.prev_frame_index is not None]
+    return events, counts
+
+
+async def feed(bus: Bus, keys: KeySpace, frames: int, frame_hz: float, hold_s: float) -> None:
+    events, counts = street()
+    frame = StereoFrame.from_arrays("00", 0, 0.0, np.zeros((376, 1241), np.uint8), np.zeros((376, 1241), np.uint8))
+    encoded_keyframes = [e.encode() for e in events]
+    encoded_counts = [c.encode() for c in counts]
+
+    async def answer_graph(request: Request) -> None:
+        request.reply(GraphSnapshot(keyframes=encoded_keyframes, loops=[]).encode())
+
+    async def answer_counts(request: Request) -> None:
+        request.reply(CountsSnapshot(edges=encoded_counts).encode())
+
+    bus.serve(keys.slam_graph, answer_graph)
+    bus.serve(keys.detector_counts, answer_counts)
+    await asyncio.sleep(0.5)  # the subscriptions across the mesh reach this router
+    for event in events:
+        bus.put(keys.slam_keyframe, event.encode())
+    for edge in counts:
+        bus.put(keys.detector_edge(edge.a, edge.b), edge.encode())
+    payload = frame.encode()
+    for index in range(frames):
+        bus.put(keys.camera_stereo, payload, drop_when_congested=True)
+        await asyncio.sleep(1.0 / frame_hz)
+    say(fed=keys.namespace, keyframes=len(events), counts=len(counts), frames=frames, frame_bytes=len(payload))
+    await asyncio.sleep(hold_s)
+
+
+async def watch(bus: Bus, pattern: str, seconds: float) -> None:
+    inbox = bus.subscribe(pattern)
+    seen: dict[str, int] = {}
+    deadline = time.monotonic() + seconds
+    say(watching=pattern)
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            sample = await asyncio.wait_for(inbox.get(), left)
+        except TimeoutError:
+            break
+        if sample is None:
+            break
+        seen[kind_of(sample.key)] = seen.get(kind_of(sample.key), 0) + 1
+    say(seen=seen)
+
+
+async def ask(bus: Bus, keys: KeySpace, count: int, interval_s: float, timeout_s: float) -> None:
+    client = PlannerClient(bus, keys, plan_timeout_s=timeout_s)
+    answered = 0
+    for index in range(count):
+        started = time.monotonic()
+        try:
+            reply = await client.plan({"start": 0, "goal": 8})
+            answered += 1
+            say(query=index, ok=True, paths=len(reply.paths), s=round(time.monotonic() - started, 3))
+        except PlanError as exc:
+            say(query=index, ok=False, error=str(exc), s=round(time.monotonic() - started, 3))
+        await asyncio.sleep(interval_s)
+    say(asked=count, answered=answered)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mopp.mesh_probe", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--connect", default=LOCAL_ROUTER)
+    sub = parser.add_subparsers(dest="command", required=True)
+    f = sub.add_parser("feed")
+    f.add_argument("namespace", type=namespace_argument)
+    f.add_argument("--frames", type=int, default=10)
+    f.add_argument("--hz", type=float, default=10.0)
+    f.add_argument("--hold", type=float, default=3600.0, help="seconds to keep answering the snapshots")
+    w = sub.add_parser("watch")
+    w.add_argument("pattern")
+    w.add_argument("seconds", type=float)
+    a = sub.add_parser("ask")
+    a.add_argument("namespace", type=namespace_argument)
+    a.add_argument("count", type=int)
+    a.add_argument("--interval", type=float, default=0.1)
+    a.add_argument("--timeout", type=float, default=10.0)
+    args = parser.parse_args(argv)
+
+    async def run() -> None:
+        bus = await Bus.open(BusConfig(connect=[args.connect], connect_timeout_ms=10000))
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        loop.add_signal_handler(signal.SIGTERM, stop.set)
+        if args.command == "feed":
+            work = feed(bus, KeySpace(args.namespace), args.frames, args.hz, args.hold)
+        elif args.command == "watch":
+            work = watch(bus, args.pattern, args.seconds)
+        else:
+            work = ask(bus, KeySpace(args.namespace), args.count, args.interval, args.timeout)
+        task = asyncio.ensure_future(work)
+        stopping = asyncio.ensure_future(stop.wait())
+        await asyncio.wait({task, stopping}, return_when=asyncio.FIRST_COMPLETED)
+        for pending in (task, stopping):
+            pending.cancel()
+        bus.close()
+
+    asyncio.run(run())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

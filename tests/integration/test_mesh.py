@@ -1,0 +1,128 @@
+"""Two hosts (Linux network namespaces), a router on each, meshed: what crosses, and planner replicas.
+
+Real parts: a ``mopp router`` per host (``--connect`` the other, ``--mesh-interface eth0``), real planners
+in vehicle namespaces, and on each host a feed (mopp/mesh_probe.py) publishing its vehicle's keyframes and
+counts, the very messages SLAM and the detector send, with real-size camera frames beside them. Each
+vehicle's planner runs on the *other* host, so its map reaches it only over the mesh. Skipped, with the
+reason, where network namespaces are not allowed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mopp.mesh import Mesh, why_no_netns
+
+pytestmark = pytest.mark.integration
+
+CAR1, CAR2 = "mopp/car1", "mopp/car2"
+FRAMES = 20  # camera frames each feed publishes at 10 Hz: ~19 MB that must stay on their host
+
+
+def probe(*args: str) -> list[str]:
+    return [sys.executable, "-m", "mopp.mesh_probe", *args]
+
+
+def lines(process: subprocess.Popen, timeout: float = 30.0) -> list[dict]:
+    out, _ = process.communicate(timeout=timeout)
+    return [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+
+
+def wait_ready(log: Path, timeout: float = 40.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if log.exists() and " ready" in log.read_text(errors="replace"):
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{log.name} not ready after {timeout} s:\n{log.read_text(errors='replace')[-3000:]}")
+
+
+@pytest.fixture(scope="module")
+def mesh(tmp_path_factory):
+    if reason := why_no_netns():
+        pytest.skip(f"no network namespaces here: {reason}")
+    logs = tmp_path_factory.mktemp("mesh")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(Path.cwd()), os.environ.get("PYTHONPATH")])))
+    with Mesh(2) as mesh:
+        mesh.env, mesh.logs = env, logs
+
+        def start(host: int, name: str, argv: list[str]) -> subprocess.Popen:
+            log = open(logs / f"{name}.log", "w")  # noqa: SIM115 (kept by the process)
+            return mesh.popen(host, argv, env=env, stdout=log, stderr=subprocess.STDOUT)
+
+        def planner(host: int, namespace: str, name: str, *extra: str) -> subprocess.Popen:
+            process = start(host, name, [sys.executable, "-m", "services.planner", "--connect",
+                                         mesh.hosts[host].local_endpoint, "--namespace", namespace, *extra])
+            return process
+
+        mesh.start, mesh.planner = start, planner
+        for host in mesh.hosts:
+            start(host.index, f"router{host.index}", mesh.router_argv(host, sys.executable, [CAR1, CAR2]))
+        for host in mesh.hosts:
+            wait_ready(logs / f"router{host.index}.log")
+        # each vehicle's planner on the other host: its map reaches it over the mesh only
+        mesh.planners = {CAR2: planner(0, CAR2, "planner-car2"), CAR1: planner(1, CAR1, "planner-car1")}
+        wait_ready(logs / "planner-car2.log")
+        wait_ready(logs / "planner-car1.log")
+        yield mesh
+
+
+def test_keyframes_cross_the_mesh_and_camera_frames_do_not(mesh):
+    far = mesh.popen(1, probe("watch", f"{CAR1}/**", "6"), env=mesh.env, stdout=subprocess.PIPE, text=True)
+    near = mesh.popen(0, probe("watch", f"{CAR1}/**", "6"), env=mesh.env, stdout=subprocess.PIPE, text=True)
+    time.sleep(1.5)  # the watchers' subscriptions reach both routers
+    rx0, tx0 = mesh.link_bytes(0)
+    feeds = [mesh.popen(0, probe("feed", CAR1, "--frames", str(FRAMES)), env=mesh.env, stdout=subprocess.PIPE,
+                        text=True),
+             mesh.popen(1, probe("feed", CAR2, "--frames", str(FRAMES)), env=mesh.env, stdout=subprocess.PIPE,
+                        text=True)]
+    mesh.feeds = feeds
+    seen_far, seen_near = lines(far)[-1]["seen"], lines(near)[-1]["seen"]
+    _, tx1 = mesh.link_bytes(0)
+    assert seen_near.get("camera") == FRAMES, seen_near  # the frames are there, on their own host
+    assert "camera" not in seen_far, seen_far  # ... and never reached the other one
+    assert seen_far.get("slam") == 12 and seen_far.get("detector") == 11, seen_far  # the map did
+    frame_bytes = 2 * 376 * 1241
+    assert tx1 - tx0 < FRAMES * frame_bytes / 20, (tx1 - tx0)  # not even a tenth of one frame a frame went out
+
+    # each vehicle's map, planned on by the planner on the other host, asked from either host
+    for host, namespace in ((0, CAR1), (1, CAR2), (1, CAR1)):
+        ask = mesh.popen(host, probe("ask", namespace, "1"), env=mesh.env, stdout=subprocess.PIPE, text=True)
+        answers = lines(ask)
+        assert answers[-1] == {"asked": 1, "answered": 1}, (host, namespace, answers)
+        assert answers[0]["paths"] >= 1, answers
+
+
+def test_a_planner_replica_killed_with_9_loses_no_query_and_a_restarted_one_catches_up(mesh):
+    if not getattr(mesh, "feeds", None):
+        pytest.skip("needs the map fed by the test before")
+    remote = mesh.planners[CAR1]  # on host 1
+    local = mesh.planner(0, CAR1, "replica-car1", "--replica")
+    wait_ready(mesh.logs / "replica-car1.log")
+    asker = mesh.popen(0, probe("ask", CAR1, "60", "--interval", "0.1"), env=mesh.env, stdout=subprocess.PIPE,
+                       text=True)
+    time.sleep(1.5)
+    remote.send_signal(signal.SIGKILL)  # the planner itself: `ip netns exec` execs its command
+    answers = lines(asker, timeout=60)
+    assert answers[-1] == {"asked": 60, "answered": 60}, [a for a in answers if not a.get("ok", True)]
+
+    # the killed replica comes back, catches up from the feed's snapshots, and alone answers every query
+    mesh.planners[CAR1] = mesh.planner(1, CAR1, "planner-car1-again", "--replica")
+    wait_ready(mesh.logs / "planner-car1-again.log")
+    time.sleep(1.0)  # its catch-up queries (answered by the feed on host 0, across the mesh)
+    local.send_signal(signal.SIGKILL)
+    local.wait(5)
+    asker = mesh.popen(0, probe("ask", CAR1, "10", "--interval", "0.1"), env=mesh.env, stdout=subprocess.PIPE,
+                       text=True)
+    answers = lines(asker, timeout=60)
+    assert answers[-1] == {"asked": 10, "answered": 10}, answers
+    assert all(a["paths"] >= 1 for a in answers[:-1]), answers
+
