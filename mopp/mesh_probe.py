@@ -86,14 +86,16 @@ async def feed(bus: Bus, keys: KeySpace, frames: int, frame_hz: float, hold_s: f
     await asyncio.sleep(hold_s)
 
 
-async def watch(bus: Bus, pattern: str, seconds: float) -> None:
+async def watch(bus: Bus, pattern: str, seconds: float, idle_s: float) -> None:
+    """Count samples under ``pattern`` by kind for at most ``seconds``, or until ``idle_s`` passed without one
+    (after the first)."""
     inbox = bus.subscribe(pattern)
     seen: dict[str, int] = {}
     deadline = time.monotonic() + seconds
     say(watching=pattern)
     while (left := deadline - time.monotonic()) > 0:
         try:
-            sample = await asyncio.wait_for(inbox.get(), left)
+            sample = await asyncio.wait_for(inbox.get(), min(left, idle_s) if seen else left)
         except TimeoutError:
             break
         if sample is None:
@@ -130,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     w = sub.add_parser("watch")
     w.add_argument("pattern")
     w.add_argument("seconds", type=float)
+    w.add_argument("--idle", type=float, default=2.0, help="stop after this long without a sample")
     a = sub.add_parser("ask")
     a.add_argument("namespace", type=namespace_argument)
     a.add_argument("count", type=int)
@@ -145,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "feed":
             work = feed(bus, KeySpace(args.namespace), args.frames, args.hz, args.hold)
         elif args.command == "watch":
-            work = watch(bus, args.pattern, args.seconds)
+            work = watch(bus, args.pattern, args.seconds, args.idle)
         else:
             work = ask(bus, KeySpace(args.namespace), args.count, args.interval, args.timeout)
         task = asyncio.ensure_future(work)

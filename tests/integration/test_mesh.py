@@ -24,6 +24,7 @@ from mopp.mesh import Mesh, why_no_netns
 pytestmark = pytest.mark.integration
 
 CAR1, CAR2 = "mopp/car1", "mopp/car2"
+FROZEN_S = 2.0  # a replica hangs this long before it is killed, twice the asker's query timeout
 FRAMES = 20  # camera frames each feed publishes at 10 Hz: ~19 MB that must stay on their host
 
 
@@ -76,9 +77,11 @@ def mesh(tmp_path_factory):
 
 
 def test_keyframes_cross_the_mesh_and_camera_frames_do_not(mesh):
-    far = mesh.popen(1, probe("watch", f"{CAR1}/**", "6"), env=mesh.env, stdout=subprocess.PIPE, text=True)
-    near = mesh.popen(0, probe("watch", f"{CAR1}/**", "6"), env=mesh.env, stdout=subprocess.PIPE, text=True)
-    time.sleep(1.5)  # the watchers' subscriptions reach both routers
+    far = mesh.popen(1, probe("watch", f"{CAR1}/**", "20"), env=mesh.env, stdout=subprocess.PIPE, text=True)
+    near = mesh.popen(0, probe("watch", f"{CAR1}/**", "20"), env=mesh.env, stdout=subprocess.PIPE, text=True)
+    for watcher in (far, near):
+        assert "watching" in watcher.stdout.readline()
+    time.sleep(0.5)  # their subscriptions reach both routers
     rx0, tx0 = mesh.link_bytes(0)
     feeds = [mesh.popen(0, probe("feed", CAR1, "--frames", str(FRAMES)), env=mesh.env, stdout=subprocess.PIPE,
                         text=True),
@@ -87,7 +90,8 @@ def test_keyframes_cross_the_mesh_and_camera_frames_do_not(mesh):
     mesh.feeds = feeds
     seen_far, seen_near = lines(far)[-1]["seen"], lines(near)[-1]["seen"]
     _, tx1 = mesh.link_bytes(0)
-    assert seen_near.get("camera") == FRAMES, seen_near  # the frames are there, on their own host
+    # the frames are there, on their own host (a frame may be dropped under load: they are sent drop-when-congested)
+    assert seen_near.get("camera", 0) >= FRAMES // 2, seen_near
     assert "camera" not in seen_far, seen_far  # ... and never reached the other one
     assert seen_far.get("slam") == 12 and seen_far.get("detector") == 11, seen_far  # the map did
     frame_bytes = 2 * 376 * 1241
@@ -104,25 +108,32 @@ def test_keyframes_cross_the_mesh_and_camera_frames_do_not(mesh):
 def test_a_planner_replica_killed_with_9_loses_no_query_and_a_restarted_one_catches_up(mesh):
     if not getattr(mesh, "feeds", None):
         pytest.skip("needs the map fed by the test before")
-    remote = mesh.planners[CAR1]  # on host 1
+    # two replicas of car1's planner: host 1's, and one on host 0 beside the asker (the one that answers first)
     local = mesh.planner(0, CAR1, "replica-car1", "--replica")
     wait_ready(mesh.logs / "replica-car1.log")
-    asker = mesh.popen(0, probe("ask", CAR1, "60", "--interval", "0.1"), env=mesh.env, stdout=subprocess.PIPE,
+    asker = mesh.popen(0, probe("ask", CAR1, "40", "--interval", "0.05", "--timeout", "1"), env=mesh.env, stdout=subprocess.PIPE,
                        text=True)
-    time.sleep(1.5)
-    remote.send_signal(signal.SIGKILL)  # the planner itself: `ip netns exec` execs its command
-    answers = lines(asker, timeout=60)
-    assert answers[-1] == {"asked": 60, "answered": 60}, [a for a in answers if not a.get("ok", True)]
-
-    # the killed replica comes back, catches up from the feed's snapshots, and alone answers every query
-    mesh.planners[CAR1] = mesh.planner(1, CAR1, "planner-car1-again", "--replica")
-    wait_ready(mesh.logs / "planner-car1-again.log")
-    time.sleep(1.0)  # its catch-up queries (answered by the feed on host 0, across the mesh)
+    assert '"ok": true' in asker.stdout.readline()  # it is asking
+    # Frozen first, so that it surely dies holding a query (a plan here takes a millisecond), and longer than
+    # a query may wait (1 s): a client that waits for the replica its query went to loses that query. Then
+    # killed (the planner itself: `ip netns exec` execs its command).
+    local.send_signal(signal.SIGSTOP)
+    time.sleep(FROZEN_S)
     local.send_signal(signal.SIGKILL)
-    local.wait(5)
-    asker = mesh.popen(0, probe("ask", CAR1, "10", "--interval", "0.1"), env=mesh.env, stdout=subprocess.PIPE,
-                       text=True)
     answers = lines(asker, timeout=60)
-    assert answers[-1] == {"asked": 10, "answered": 10}, answers
-    assert all(a["paths"] >= 1 for a in answers[:-1]), answers
+    assert answers[-1] == {"asked": 40, "answered": 40}, [a for a in answers if not a.get("ok", True)]
 
+    # it comes back, catches up from the feed's snapshots, and answers alone once host 1's replica is killed
+    local = mesh.planner(0, CAR1, "replica-car1-again", "--replica")
+    wait_ready(mesh.logs / "replica-car1-again.log")
+    asker = mesh.popen(0, probe("ask", CAR1, "40", "--interval", "0.05", "--timeout", "1"), env=mesh.env, stdout=subprocess.PIPE,
+                       text=True)
+    assert '"ok": true' in asker.stdout.readline()
+    mesh.planners[CAR1].send_signal(signal.SIGSTOP)
+    time.sleep(FROZEN_S)
+    mesh.planners[CAR1].send_signal(signal.SIGKILL)
+    answers = lines(asker, timeout=60)
+    assert answers[-1] == {"asked": 40, "answered": 40}, answers
+    assert all(a["paths"] >= 1 for a in answers[:-1]), answers  # on the map it caught up
+    after = mesh.popen(0, probe("ask", CAR1, "1"), env=mesh.env, stdout=subprocess.PIPE, text=True)
+    assert lines(after)[-1] == {"asked": 1, "answered": 1}  # only the restarted replica is left to answer
