@@ -8,8 +8,8 @@ so the queries are written once: the selectors by shared/plan.py, the keys by th
 - :meth:`PlannerClient.graph` asks ``<ns>/graph``; with ``since`` the planner answers just the version
   when nothing changed (:attr:`shared.plan.GraphReply.unchanged`);
 - :meth:`PlannerClient.plan` asks ``<ns>/plan`` of every planner replica (the first good answer wins; asked
-  again while none answered, so a replica killed mid-query loses nothing) and raises :class:`PlanError` with one line for the user
-  when no planner answers or the planner refuses;
+  again while none answered, so a replica killed mid-query loses nothing) and raises :class:`PlanError` with
+  one line for the user when no planner answers or the planner refuses;
 - :meth:`PlannerClient.watch` is the one "poll the map, and when its version changed, hand it over and
   ask the standing plans again" loop;
 - :meth:`PlannerClient.status` reads the liveliness tokens and every ``<ns>/stats/<service>``.

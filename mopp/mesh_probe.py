@@ -79,7 +79,7 @@ async def feed(bus: Bus, keys: KeySpace, frames: int, frame_hz: float, hold_s: f
     for edge in counts:
         bus.put(keys.detector_edge(edge.a, edge.b), edge.encode())
     payload = frame.encode()
-    for index in range(frames):
+    for _ in range(frames):
         bus.put(keys.camera_stereo, payload, drop_when_congested=True)
         await asyncio.sleep(1.0 / frame_hz)
     say(fed=keys.namespace, keyframes=len(events), counts=len(counts), frames=frames, frame_bytes=len(payload))

@@ -28,8 +28,10 @@ FROZEN_S = 2.0  # a replica hangs this long before it is killed, twice the asker
 FRAMES = 20  # camera frames each feed publishes at 10 Hz: ~19 MB that must stay on their host
 
 
-def probe(*args: str) -> list[str]:
-    return [sys.executable, "-m", "mopp.mesh_probe", *args]
+def probe(mesh: Mesh, host: int, *args: str) -> subprocess.Popen:
+    """A mopp/mesh_probe.py program on ``host``, its JSON lines on a pipe."""
+    return mesh.popen(host, [sys.executable, "-m", "mopp.mesh_probe", *args], env=mesh.env, stdout=subprocess.PIPE,
+                      text=True)
 
 
 def lines(process: subprocess.Popen, timeout: float = 30.0) -> list[dict]:
@@ -77,17 +79,13 @@ def mesh(tmp_path_factory):
 
 
 def test_keyframes_cross_the_mesh_and_camera_frames_do_not(mesh):
-    far = mesh.popen(1, probe("watch", f"{CAR1}/**", "20"), env=mesh.env, stdout=subprocess.PIPE, text=True)
-    near = mesh.popen(0, probe("watch", f"{CAR1}/**", "20"), env=mesh.env, stdout=subprocess.PIPE, text=True)
+    far = probe(mesh, 1, "watch", f"{CAR1}/**", "20")
+    near = probe(mesh, 0, "watch", f"{CAR1}/**", "20")
     for watcher in (far, near):
         assert "watching" in watcher.stdout.readline()
     time.sleep(0.5)  # their subscriptions reach both routers
-    rx0, tx0 = mesh.link_bytes(0)
-    feeds = [mesh.popen(0, probe("feed", CAR1, "--frames", str(FRAMES)), env=mesh.env, stdout=subprocess.PIPE,
-                        text=True),
-             mesh.popen(1, probe("feed", CAR2, "--frames", str(FRAMES)), env=mesh.env, stdout=subprocess.PIPE,
-                        text=True)]
-    mesh.feeds = feeds
+    _, tx0 = mesh.link_bytes(0)
+    mesh.feeds = [probe(mesh, host, "feed", car, "--frames", str(FRAMES)) for host, car in ((0, CAR1), (1, CAR2))]
     seen_far, seen_near = lines(far)[-1]["seen"], lines(near)[-1]["seen"]
     _, tx1 = mesh.link_bytes(0)
     # the frames are there, on their own host (a frame may be dropped under load: they are sent drop-when-congested)
@@ -99,7 +97,7 @@ def test_keyframes_cross_the_mesh_and_camera_frames_do_not(mesh):
 
     # each vehicle's map, planned on by the planner on the other host, asked from either host
     for host, namespace in ((0, CAR1), (1, CAR2), (1, CAR1)):
-        ask = mesh.popen(host, probe("ask", namespace, "1"), env=mesh.env, stdout=subprocess.PIPE, text=True)
+        ask = probe(mesh, host, "ask", namespace, "1")
         answers = lines(ask)
         assert answers[-1] == {"asked": 1, "answered": 1}, (host, namespace, answers)
         assert answers[0]["paths"] >= 1, answers
@@ -111,8 +109,7 @@ def test_a_planner_replica_killed_with_9_loses_no_query_and_a_restarted_one_catc
     # two replicas of car1's planner: host 1's, and one on host 0 beside the asker (the one that answers first)
     local = mesh.planner(0, CAR1, "replica-car1", "--replica")
     wait_ready(mesh.logs / "replica-car1.log")
-    asker = mesh.popen(0, probe("ask", CAR1, "40", "--interval", "0.05", "--timeout", "1"), env=mesh.env, stdout=subprocess.PIPE,
-                       text=True)
+    asker = probe(mesh, 0, "ask", CAR1, "40", "--interval", "0.05", "--timeout", "1")
     assert '"ok": true' in asker.stdout.readline()  # it is asking
     # Frozen first, so that it surely dies holding a query (a plan here takes a millisecond), and longer than
     # a query may wait (1 s): a client that waits for the replica its query went to loses that query. Then
@@ -126,8 +123,7 @@ def test_a_planner_replica_killed_with_9_loses_no_query_and_a_restarted_one_catc
     # it comes back, catches up from the feed's snapshots, and answers alone once host 1's replica is killed
     local = mesh.planner(0, CAR1, "replica-car1-again", "--replica")
     wait_ready(mesh.logs / "replica-car1-again.log")
-    asker = mesh.popen(0, probe("ask", CAR1, "40", "--interval", "0.05", "--timeout", "1"), env=mesh.env, stdout=subprocess.PIPE,
-                       text=True)
+    asker = probe(mesh, 0, "ask", CAR1, "40", "--interval", "0.05", "--timeout", "1")
     assert '"ok": true' in asker.stdout.readline()
     mesh.planners[CAR1].send_signal(signal.SIGSTOP)
     time.sleep(FROZEN_S)
@@ -135,5 +131,5 @@ def test_a_planner_replica_killed_with_9_loses_no_query_and_a_restarted_one_catc
     answers = lines(asker, timeout=60)
     assert answers[-1] == {"asked": 40, "answered": 40}, answers
     assert all(a["paths"] >= 1 for a in answers[:-1]), answers  # on the map it caught up
-    after = mesh.popen(0, probe("ask", CAR1, "1"), env=mesh.env, stdout=subprocess.PIPE, text=True)
+    after = probe(mesh, 0, "ask", CAR1, "1")
     assert lines(after)[-1] == {"asked": 1, "answered": 1}  # only the restarted replica is left to answer
