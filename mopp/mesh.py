@@ -191,8 +191,10 @@ class Mesh:
         """``mopp router`` for ``host``: listens on loopback and its mesh address, connects to the hosts before
         it (one link per pair), and keeps images off the mesh interface (shared/mesh_policy.py)."""
         host = self.hosts[host] if isinstance(host, int) else host
-        argv = [python, "-m", "shared.router", "--listen", host.local_endpoint, "--listen", host.router_endpoint,
-                "--mesh-interface", HOST_IFACE, "--namespace", ",".join(namespaces)]
+        # One listener on every address, as on a real host (compose/mesh/): the services' links then come in on
+        # loopback, the other routers' on eth0, and only eth0 is the mesh interface.
+        argv = [python, "-m", "shared.router", "--listen", f"tcp/0.0.0.0:{MESH_PORT}", "--mesh-interface", HOST_IFACE,
+                "--namespace", ",".join(namespaces)]
         for other in self.hosts[:host.index]:
             argv += ["--connect", other.router_endpoint]
         return argv
