@@ -7,7 +7,9 @@ host runs as one of these, connected to that host's router, printing JSON lines 
   messages of shared/messages.py), camera frames of real size beside it, and keep answering the SLAM graph
   and counts snapshots, so a planner started (or restarted) anywhere on the mesh catches up;
 - ``watch PATTERN SECONDS``: count what arrives under PATTERN, by the key's kind (camera, slam, detector);
-- ``ask NS COUNT``: plan queries in a loop through :class:`mopp.client.PlannerClient`, one line per answer.
+- ``ask NS COUNT``: plan queries in a loop through :class:`mopp.client.PlannerClient`, one line per answer;
+- ``graph NS`` / ``snapshot NS``: keyframes, counted edges and loops of the planner's map, and of the vehicle's
+  own SLAM and detector (what the far host's map must match after a fault).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from mopp.client import PlanError, PlannerClient
 from shared.bus import Bus, Request
 from shared.config import BusConfig
 from shared.keys import KeySpace, namespace_argument
-from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, StereoFrame
+from shared.messages import CountsSnapshot, EdgeCounts, GraphSnapshot, KeyframeEvent, LoopEvent, StereoFrame, decode
 
 LOCAL_ROUTER = "tcp/127.0.0.1:7447"
 
@@ -104,19 +106,46 @@ async def watch(bus: Bus, pattern: str, seconds: float, idle_s: float) -> None:
     say(seen=seen)
 
 
-async def ask(bus: Bus, keys: KeySpace, count: int, interval_s: float, timeout_s: float) -> None:
+async def ask(bus: Bus, keys: KeySpace, count: int, interval_s: float, timeout_s: float, goal: int = 8) -> None:
     client = PlannerClient(bus, keys, plan_timeout_s=timeout_s)
     answered = 0
     for index in range(count):
         started = time.monotonic()
         try:
-            reply = await client.plan({"start": 0, "goal": 8})
+            reply = await client.plan({"start": 0, "goal": goal})
             answered += 1
             say(query=index, ok=True, paths=len(reply.paths), s=round(time.monotonic() - started, 3))
         except PlanError as exc:
             say(query=index, ok=False, error=str(exc), s=round(time.monotonic() - started, 3))
         await asyncio.sleep(interval_s)
     say(asked=count, answered=answered)
+
+
+async def graph(bus: Bus, keys: KeySpace) -> None:
+    """The planner's map of ``keys`` as the sets the far host must agree on: keyframes, counted edges, loops."""
+    reply = await PlannerClient(bus, keys).graph(timeout_s=10.0)
+    if reply is None:
+        say(graph=None)
+        return
+    edges = reply.edges
+    say(version=reply.version, keyframes=sorted(n["id"] for n in reply.nodes),
+        counted=sorted([e["a"], e["b"]] for e in edges if e["kind"] == "odometry" and e.get("counts_known")),
+        loops=sorted([e["a"], e["b"]] for e in edges if e["kind"] == "loop"))
+
+
+async def snapshot(bus: Bus, keys: KeySpace) -> None:
+    """The same sets from the vehicle's own SLAM and detector (their late-joiner snapshots): the truth."""
+    out: dict[str, object] = {}
+    for reply in await bus.get(keys.slam_graph, timeout=10.0):
+        if reply.ok:
+            snap = decode(GraphSnapshot, reply.payload)
+            out["keyframes"] = sorted(decode(KeyframeEvent, k).id for k in snap.keyframes)
+            out["loops"] = sorted([lp.a, lp.b] for lp in (decode(LoopEvent, raw) for raw in snap.loops))
+    for reply in await bus.get(keys.detector_counts, timeout=10.0):
+        if reply.ok:
+            out["counted"] = sorted([c.a, c.b] for c in (decode(EdgeCounts, raw)
+                                                         for raw in decode(CountsSnapshot, reply.payload).edges))
+    say(**out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -138,6 +167,9 @@ def main(argv: list[str] | None = None) -> int:
     a.add_argument("count", type=int)
     a.add_argument("--interval", type=float, default=0.1)
     a.add_argument("--timeout", type=float, default=10.0)
+    a.add_argument("--goal", type=int, default=8, help="the goal keyframe (the start is 0)")
+    for name in ("graph", "snapshot"):
+        sub.add_parser(name).add_argument("namespace", type=namespace_argument)
     args = parser.parse_args(argv)
 
     async def run() -> None:
@@ -149,8 +181,12 @@ def main(argv: list[str] | None = None) -> int:
             work = feed(bus, KeySpace(args.namespace), args.frames, args.hz, args.hold)
         elif args.command == "watch":
             work = watch(bus, args.pattern, args.seconds, args.idle)
+        elif args.command == "graph":
+            work = graph(bus, KeySpace(args.namespace))
+        elif args.command == "snapshot":
+            work = snapshot(bus, KeySpace(args.namespace))
         else:
-            work = ask(bus, KeySpace(args.namespace), args.count, args.interval, args.timeout)
+            work = ask(bus, KeySpace(args.namespace), args.count, args.interval, args.timeout, args.goal)
         task = asyncio.ensure_future(work)
         stopping = asyncio.ensure_future(stop.wait())
         await asyncio.wait({task, stopping}, return_when=asyncio.FIRST_COMPLETED)

@@ -1,0 +1,242 @@
+"""Benchmark: one vehicle on a real two-router mesh (two network namespaces): traffic, a link-down fault, a
+planner replica killed with -9.
+
+Host 0 is the vehicle ``mopp/car1``: its router, the real SLAM and detector, and the replay of a real drive
+(default: the KITTI raw street of ../shared, 200 frames). Host 1 is the far host: its router (meshed with
+host 0's over their veth links, ``--mesh-interface eth0``), a planner of ``mopp/car1`` that gets the map
+only over the mesh, and a subscriber to everything under ``mopp/car1/**`` (it asks for the camera frames
+too: the mesh router must refuse them).
+
+1. **Traffic**: the replay at 10 Hz (``--rate 1``); host 0's link counters (``/sys/class/net/eth0/
+   statistics``, rx + tx) over the drive, in kB/s. Target: < 50 kB/s with no images.
+2. **Link down**: the replay again, slower (``--fault-rate``, so that the drive outlasts the outage),
+   with host 0's link down for ``--outage`` s (default 30) from 5 s in. After the drive, the far planner's
+   map (keyframes, counted edges, loops) is compared with the vehicle's own SLAM and detector snapshots.
+3. **Replica kill**: a second planner of ``mopp/car1`` on host 0 (``--replica``, catching up from the
+   vehicle); ``--queries`` plan queries from host 1 while the host-1 replica is frozen (SIGSTOP, longer than
+   a query may wait) and killed with -9. Every query must be answered.
+
+Usage (root, for ``ip netns``): ``python -m bench.bench_mesh [--frames 200] [--outage 30]``
+Writes ``bench/results/mesh-2026-12-22.md`` (``--out``) and prints the same tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from mopp.mesh import Mesh, why_no_netns
+
+CAR = "mopp/car1"
+REPO = Path(__file__).resolve().parents[1]
+FRAME_BYTES = 2 * 1242 * 375  # one grey stereo pair of the KITTI raw street, what crossing would cost
+
+
+def default_source() -> Path | None:
+    root = os.environ.get("MOPP_SHARED")
+    path = Path(root or REPO.parent / "shared") / "data" / "kitti-raw-0926" / "sequences" / "r0926"
+    return path if path.is_dir() else None
+
+
+class Run:
+    """A mesh of two hosts with the vehicle's services on host 0 and the far planner on host 1."""
+
+    def __init__(self, mesh: Mesh, logs: Path, source: Path, frames: int) -> None:
+        self.mesh, self.logs, self.source, self.frames = mesh, logs, source, frames
+        self.env = dict(os.environ, PYTHONPATH=str(REPO))
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, host: int, name: str, argv: list[str]) -> subprocess.Popen:
+        log = open(self.logs / f"{name}.log", "w")  # noqa: SIM115 (kept by the process)
+        process = self.mesh.popen(host, argv, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        self.procs[name] = process
+        return process
+
+    def service(self, host: int, name: str, module: str, *extra: str) -> subprocess.Popen:
+        return self.start(host, name, [sys.executable, "-m", module, "--connect", "tcp/127.0.0.1:7447",
+                                       "--namespace", CAR, *extra])
+
+    def wait_ready(self, name: str, timeout: float = 300.0) -> None:
+        deadline = time.monotonic() + timeout
+        log = self.logs / f"{name}.log"
+        while time.monotonic() < deadline:
+            if " ready" in log.read_text(errors="replace"):
+                return
+            if self.procs[name].poll() is not None:
+                raise SystemExit(f"{name} exited:\n{log.read_text(errors='replace')[-2000:]}")
+            time.sleep(0.2)
+        raise SystemExit(f"{name} not ready after {timeout} s")
+
+    def probe(self, host: int, *args: str, timeout: float = 120.0) -> list[dict]:
+        out = subprocess.run(["ip", "netns", "exec", self.mesh.hosts[host].netns, sys.executable, "-m",
+                              "mopp.mesh_probe", *args], env=self.env, capture_output=True, text=True,
+                             timeout=timeout).stdout
+        return [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+
+    def bring_up(self) -> None:
+        for host in self.mesh.hosts:
+            self.start(host.index, f"router{host.index}", self.mesh.router_argv(host, sys.executable, [CAR]))
+        for host in self.mesh.hosts:
+            self.wait_ready(f"router{host.index}")
+        self.service(0, "slam", "services.slam")
+        self.service(0, "detector", "services.detector")
+        self.service(1, "planner-far", "services.planner")
+        for name in ("slam", "detector", "planner-far"):
+            self.wait_ready(name)
+        watcher = [sys.executable, "-m", "mopp.mesh_probe", "watch", f"{CAR}/**", "3600", "--idle", "3600"]
+        self.procs["watcher"] = self.mesh.popen(1, watcher, env=self.env, stdout=subprocess.PIPE, text=True)
+
+    def drive(self, rate: float, during=None) -> float:
+        """Replay the drive at ``rate``; ``during(elapsed)`` is called every 0.5 s. Returns the drive's seconds."""
+        started = time.monotonic()
+        replay = self.service(0, "replay", "services.replay", "--source", str(self.source), "--end",
+                              str(self.frames), "--rate", str(rate), "--no-progress", "--wait-for", "slam,detector")
+        while replay.poll() is None:
+            if during:
+                during(time.monotonic() - started)
+            time.sleep(0.5)
+        if replay.returncode != 0:
+            raise SystemExit(f"replay failed:\n{(self.logs / 'replay.log').read_text()[-2000:]}")
+        return time.monotonic() - started
+
+    def settled_maps(self, timeout: float = 120.0) -> tuple[dict, dict]:
+        """The vehicle's own snapshot and the far planner's map, once they agree or ``timeout`` passed."""
+        deadline = time.monotonic() + timeout
+        while True:
+            truth = self.probe(0, "snapshot", CAR)[-1]
+            far = self.probe(1, "graph", CAR)[-1]
+            same = all(truth.get(k) == far.get(k) for k in ("keyframes", "counted", "loops"))
+            if same or time.monotonic() > deadline:
+                return truth, far
+            time.sleep(2.0)
+
+
+def traffic(run: Run) -> dict:
+    rx0, tx0 = run.mesh.link_bytes(0)
+    seconds = run.drive(1.0)
+    time.sleep(3.0)  # the last optimisations and counts
+    rx1, tx1 = run.mesh.link_bytes(0)
+    truth, far = run.settled_maps(60.0)
+    return {"seconds": seconds, "rx": rx1 - rx0, "tx": tx1 - tx0, "truth": truth, "far": far}
+
+
+def link_down(run: Run, rate: float, outage_s: float, at_s: float = 5.0) -> dict:
+    events: list[str] = []
+
+    def during(elapsed: float) -> None:
+        if elapsed >= at_s and not events:
+            run.mesh.set_link(0, up=False)
+            events.append(f"down at {elapsed:.1f} s")
+        elif events and len(events) == 1 and elapsed >= at_s + outage_s:
+            run.mesh.set_link(0, up=True)
+            events.append(f"up at {elapsed:.1f} s")
+
+    seconds = run.drive(rate, during)
+    if len(events) == 1:  # the drive ended inside the outage: keep the link down the full time anyway
+        time.sleep(max(0.0, at_s + outage_s - seconds))
+        run.mesh.set_link(0, up=True)
+        events.append(f"up after the drive, {at_s + outage_s:.1f} s")
+    started = time.monotonic()
+    truth, far = run.settled_maps(120.0)
+    return {"seconds": seconds, "events": events, "truth": truth, "far": far,
+            "settle_s": time.monotonic() - started}
+
+
+def replica_kill(run: Run, queries: int) -> dict:
+    run.service(0, "planner-near", "services.planner", "--replica")
+    run.wait_ready("planner-near")
+    time.sleep(3.0)  # its catch-up from the vehicle's snapshots
+    goal = run.probe(0, "graph", CAR)[-1]["keyframes"][-1]
+    argv = ["ip", "netns", "exec", run.mesh.hosts[1].netns, sys.executable, "-m", "mopp.mesh_probe", "ask", CAR,
+            str(queries), "--interval", "0.05", "--timeout", "1", "--goal", str(goal)]
+    asker = subprocess.Popen(argv, env=run.env, stdout=subprocess.PIPE, text=True)
+    first = asker.stdout.readline() if asker.stdout else ""
+    far = run.procs["planner-far"]
+    far.send_signal(signal.SIGSTOP)  # frozen with a query in hand, for longer than a query may wait
+    time.sleep(2.0)
+    far.send_signal(signal.SIGKILL)
+    out, _ = asker.communicate(timeout=300)
+    answers = [json.loads(line) for line in [first, *out.splitlines()] if line.startswith("{")]
+    latencies = [a["s"] for a in answers if "s" in a and a.get("ok")]
+    return {"summary": answers[-1], "failed": [a for a in answers if a.get("ok") is False],
+            "median_s": statistics.median(latencies) if latencies else None,
+            "max_s": max(latencies) if latencies else None}
+
+
+def compare(truth: dict, far: dict) -> str:
+    parts = []
+    for key in ("keyframes", "counted", "loops"):
+        a, b = truth.get(key, []), far.get(key, [])
+        parts.append(f"{key} {len(b)}/{len(a)}{'' if a == b else ' DIFFER'}")
+    return ", ".join(parts)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--source", type=Path, default=default_source(), help="a KITTI-layout sequence folder")
+    parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--outage", type=float, default=30.0, help="seconds the vehicle's link is down")
+    parser.add_argument("--fault-rate", type=float, default=0.4, help="replay rate of the fault run (1 = 10 Hz)")
+    parser.add_argument("--queries", type=int, default=100)
+    parser.add_argument("--skip", default="", help="comma-separated parts to skip: traffic,fault,replica")
+    parser.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "mesh-2026-12-22.md")
+    parser.add_argument("--logs", type=Path, default=Path("/tmp/mopp-bench-mesh"))
+    args = parser.parse_args(argv)
+    if reason := why_no_netns():
+        print(f"bench_mesh: no network namespaces here: {reason}", file=sys.stderr)
+        return 2
+    if args.source is None or not args.source.is_dir():
+        print("bench_mesh: no drive to replay (give --source ROOT/sequences/NN)", file=sys.stderr)
+        return 2
+    skip = set(args.skip.split(","))
+    args.logs.mkdir(parents=True, exist_ok=True)
+    load = os.getloadavg()
+    lines = ["# Mesh: one vehicle on a two-router mesh (network namespaces)", "",
+             f"`python -m bench.bench_mesh --frames {args.frames} --outage {args.outage:g} --fault-rate "
+             f"{args.fault_rate:g} --queries {args.queries}` (root), drive `{args.source.name}` ({args.frames} "
+             f"frames), {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load average at "
+             f"start {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (the machine is shared).", ""]
+    with Mesh(2) as mesh:
+        run = Run(mesh, args.logs, args.source, args.frames)
+        run.bring_up()
+        if "traffic" not in skip:
+            t = traffic(run)
+            kbps = (t["rx"] + t["tx"]) / t["seconds"] / 1000
+            frames_kbps = args.frames * FRAME_BYTES / t["seconds"] / 1000
+            lines += ["## Traffic at 10 Hz (replay --rate 1), host 0's veth link", "",
+                      "| drive s | rx kB | tx kB | kB/s (rx+tx) | target | frames, had they crossed |",
+                      "|---|---|---|---|---|---|",
+                      f"| {t['seconds']:.1f} | {t['rx'] / 1000:.1f} | {t['tx'] / 1000:.1f} | **{kbps:.1f}** | < 50 | "
+                      f"{frames_kbps:,.0f} kB/s (computed: {args.frames} x {FRAME_BYTES} B) |", "",
+                      f"Far planner's map against the vehicle's own: {compare(t['truth'], t['far'])}.", ""]
+            print("\n".join(lines[-8:]), flush=True)
+        if "fault" not in skip:
+            f = link_down(run, args.fault_rate, args.outage)
+            lines += [f"## Link down {args.outage:g} s mid-drive (replay --rate {args.fault_rate:g})", "",
+                      f"Drive {f['seconds']:.1f} s; link {', '.join(f['events'])}; the far map settled "
+                      f"{f['settle_s']:.1f} s after the drive.", "",
+                      f"Far planner's map against the vehicle's own after the fault: {compare(f['truth'], f['far'])}."
+                      , ""]
+            print("\n".join(lines[-6:]), flush=True)
+        if "replica" not in skip:
+            r = replica_kill(run, args.queries)
+            lines += ["## Planner replica killed with -9 (frozen 2 s first, query timeout 1 s)", "",
+                      "| asked | answered | failed | median s | max s |", "|---|---|---|---|---|",
+                      f"| {r['summary'].get('asked')} | {r['summary'].get('answered')} | {len(r['failed'])} | "
+                      f"{r['median_s']:.3f} | {r['max_s']:.3f} |", ""]
+            print("\n".join(lines[-6:]), flush=True)
+    args.out.write_text("\n".join(lines) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
