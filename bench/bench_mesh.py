@@ -209,15 +209,20 @@ def main(argv: list[str] | None = None) -> int:
         run.bring_up()
         if "traffic" not in skip:
             t = traffic(run)
-            kbps = (t["rx"] + t["tx"]) / t["seconds"] / 1000
-            frames_kbps = args.frames * FRAME_BYTES / t["seconds"] / 1000
+            # Per second of driving (frames / 10 Hz): every byte of the whole window (replay start-up, the
+            # drive, SLAM's and the detector's last messages after it) is charged to the drive's 20 s.
+            driving_s = args.frames / 10.0
+            kbps = (t["rx"] + t["tx"]) / driving_s / 1000
+            frames_kbps = args.frames * FRAME_BYTES / driving_s / 1000
             lines += ["## Traffic at 10 Hz (replay --rate 1), host 0's veth link", "",
-                      "| drive s | rx kB | tx kB | kB/s (rx+tx) | target | frames, had they crossed |",
-                      "|---|---|---|---|---|---|",
-                      f"| {t['seconds']:.1f} | {t['rx'] / 1000:.1f} | {t['tx'] / 1000:.1f} | **{kbps:.1f}** | < 50 | "
-                      f"{frames_kbps:,.0f} kB/s (computed: {args.frames} x {FRAME_BYTES} B) |", "",
+                      "| drive s | window s | rx kB | tx kB | kB/s (rx+tx per driving second) | target | "
+                      "frames, had they crossed |", "|---|---|---|---|---|---|---|",
+                      f"| {driving_s:.1f} | {t['seconds'] + 3:.1f} | {t['rx'] / 1000:.1f} | {t['tx'] / 1000:.1f} | "
+                      f"**{kbps:.1f}** | < 50 | {frames_kbps:,.0f} kB/s (computed: {args.frames} x {FRAME_BYTES} B) |",
+                      "", "The window runs from the replay's start to 3 s after it exited; all its bytes are charged "
+                      "to the driving seconds.", "",
                       f"Far planner's map against the vehicle's own: {compare(t['truth'], t['far'])}.", ""]
-            print("\n".join(lines[-8:]), flush=True)
+            print("\n".join(lines[-10:]), flush=True)
         if "fault" not in skip:
             f = link_down(run, args.fault_rate, args.outage)
             lines += [f"## Link down {args.outage:g} s mid-drive (replay --rate {args.fault_rate:g})", "",

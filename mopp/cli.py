@@ -108,6 +108,9 @@ def _up_main(argv: list[str], started: list) -> int:
     parser.add_argument("--namespace", type=namespace_argument, default=os.environ.get(ENV_NAMESPACE, PREFIX),
                         help="key prefix of this stack, passed to every service (a vehicle or fleet name; default "
                              f"%(default)s; env {ENV_NAMESPACE}): two stacks with two namespaces share one router")
+    parser.add_argument("--replica", action="store_true",
+                        help="the planner is a replica: it starts beside the planner another host runs in this "
+                             "namespace, and both answer plans (docs/mesh.md)")
     replay = parser.add_argument_group("replay (with --services ...,replay)")
     replay.add_argument("--source", metavar="PATH", help="the camera source the replay publishes (KITTI sequence "
                         "folder, EuRoC folder or ROS 2 bag; docs/sources.md)")
@@ -129,7 +132,8 @@ def _up_main(argv: list[str], started: list) -> int:
         supervisor = Supervisor.for_services(names, up_endpoint(args), log, restart=not args.no_restart,
                                              log_dir=args.log_dir, env=env,
                                              extra_args={"replay": replay_args(args, names),
-                                                         "ros2cam": ros2cam_args(args, names)},
+                                                         "ros2cam": ros2cam_args(args, names),
+                                                         "planner": ["--replica"] if args.replica else []},
                                              keys=KeySpace(args.namespace))
     except ValueError as exc:
         print(f"mopp up: {exc}", file=sys.stderr)

@@ -200,4 +200,34 @@ class Mesh:
         return argv
 
 
-__all__ = ["HOST_IFACE", "MESH_PORT", "Host", "Mesh", "MeshError", "why_no_netns"]
+def main(argv: list[str] | None = None) -> int:
+    """``python -m mopp.mesh up N``: a mesh of N hosts with a router each, until Ctrl-C (compose/mesh.sh)."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(prog="python -m mopp.mesh", description=main.__doc__)
+    parser.add_argument("hosts", type=int, help="how many hosts (network namespaces)")
+    parser.add_argument("--namespace", default="mopp/car1,mopp/car2,mopp/fleet",
+                        help="comma-separated namespaces the routers declare themselves in")
+    parser.add_argument("--tag", default="mopp-mesh", help="name prefix of the namespaces (default %(default)s)")
+    args = parser.parse_args(argv)
+    try:
+        with Mesh(args.hosts, tag=args.tag) as mesh:
+            for host in mesh.hosts:
+                mesh.popen(host, mesh.router_argv(host, sys.executable, args.namespace.split(",")))
+                print(f"host {host.index}: netns {host.netns}, address {host.address}, router "
+                      f"{host.router_endpoint}; run in it: ip netns exec {host.netns} mopp ...", flush=True)
+            print("Ctrl-C removes the mesh", flush=True)
+            # blocked only now, after the routers started (children inherit the mask), then waited for
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+            signal.sigwait({signal.SIGINT, signal.SIGTERM})
+    except (MeshError, ValueError) as exc:
+        print(f"mopp mesh: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+__all__ = ["HOST_IFACE", "MESH_PORT", "Host", "Mesh", "MeshError", "main", "why_no_netns"]
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -201,7 +201,9 @@ class Supervisor:
             alive = {service_of_alive_key(k) for k in await bus.alive_keys(self.keys.alive_pattern, 1.0)}
         finally:
             bus.close()
-        doubled = sorted(alive & set(names))
+        # A planner started with --replica joins the one alive on purpose (docs/mesh.md, "Planner replicas").
+        replicas = {c.name for c in self.children if "--replica" in c.argv}
+        doubled = sorted(alive & (set(names) - replicas))
         if doubled:
             raise StartupError(f"{', '.join(doubled)} already alive on the bus at {self.endpoint} in namespace "
                                f"{self.keys.namespace}: MOPP runs one of each service per namespace ('mopp status' "

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
+import sys
 from pathlib import Path
 
+import pytest
 import zenoh
 
 from shared.mesh_policy import mesh_access_control
@@ -59,3 +62,30 @@ def test_the_mesh_router_configuration_file_holds_the_same_rules_as_the_flag():
     rule = {k: v for k, v in acl["rules"][0].items() if v is not None}
     assert rule == expected["rules"][0]
     assert acl["subjects"][0]["interfaces"] == ["eth0"]
+
+
+def test_the_mesh_script_makes_hosts_with_routers_and_removes_them_on_ctrl_c():
+    from mopp.mesh import why_no_netns
+
+    if reason := why_no_netns():
+        pytest.skip(f"no network namespaces here: {reason}")
+    env = {**os.environ, "MOPP_MESH_TAG": f"mopp-t{os.getpid()}", "PATH": f"{Path(sys.executable).parent}:"
+           f"{os.environ['PATH']}", "PYTHONPATH": str(COMPOSE_DIR.parent)}
+    up = subprocess.Popen(["sh", str(COMPOSE_DIR / "mesh.sh"), "up", "2"], env=env, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True)
+    try:
+        output = [up.stdout.readline() for _ in range(3)]
+        assert output[-1].startswith("Ctrl-C removes the mesh"), output
+        listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+        assert f"mopp-t{os.getpid()}-h1" in listed
+    finally:
+        up.send_signal(signal.SIGINT)
+        up.wait(20)
+    assert up.returncode == 0
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    assert f"mopp-t{os.getpid()}-" not in listed
+
+
+def test_the_mesh_script_explains_itself():
+    result = subprocess.run(["sh", str(COMPOSE_DIR / "mesh.sh")], capture_output=True, text=True, timeout=10)
+    assert result.returncode == 2 and "compose/mesh.sh up 2" in result.stdout
