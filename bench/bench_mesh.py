@@ -51,6 +51,7 @@ class Run:
 
     def __init__(self, mesh: Mesh, logs: Path, source: Path, frames: int) -> None:
         self.mesh, self.logs, self.source, self.frames = mesh, logs, source, frames
+        logs.mkdir(parents=True, exist_ok=True)
         self.env = dict(os.environ, PYTHONPATH=str(REPO))
         self.procs: dict[str, subprocess.Popen] = {}
 
@@ -130,8 +131,12 @@ def traffic(run: Run) -> dict:
 
 def link_down(run: Run, rate: float, outage_s: float, at_s: float = 5.0) -> dict:
     events: list[str] = []
+    inside: dict = {}
 
     def during(elapsed: float) -> None:
+        if len(events) == 1 and not inside and elapsed >= at_s + outage_s - 8.0:
+            # the far map inside the outage, against the vehicle's: the link is really gone
+            inside.update(truth=run.probe(0, "snapshot", CAR)[-1], far=run.probe(1, "graph", CAR)[-1])
         if elapsed >= at_s and not events:
             run.mesh.set_link(0, up=False)
             events.append(f"down at {elapsed:.1f} s")
@@ -146,7 +151,7 @@ def link_down(run: Run, rate: float, outage_s: float, at_s: float = 5.0) -> dict
         events.append(f"up after the drive, {at_s + outage_s:.1f} s")
     started = time.monotonic()
     truth, far = run.settled_maps(120.0)
-    return {"seconds": seconds, "events": events, "truth": truth, "far": far,
+    return {"seconds": seconds, "events": events, "truth": truth, "far": far, "inside": inside,
             "settle_s": time.monotonic() - started}
 
 
@@ -204,10 +209,12 @@ def main(argv: list[str] | None = None) -> int:
              f"{args.fault_rate:g} --queries {args.queries}` (root), drive `{args.source.name}` ({args.frames} "
              f"frames), {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load average at "
              f"start {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (the machine is shared).", ""]
-    with Mesh(2) as mesh:
-        run = Run(mesh, args.logs, args.source, args.frames)
-        run.bring_up()
-        if "traffic" not in skip:
+    # Each drive gets a fresh mesh and vehicle: SLAM takes a sequence once (a second replay of the same drive
+    # is not a new drive).
+    if "traffic" not in skip:
+        with Mesh(2) as mesh:
+            run = Run(mesh, args.logs / "traffic", args.source, args.frames)
+            run.bring_up()
             t = traffic(run)
             # Per second of driving (frames / 10 Hz): every byte of the whole window (replay start-up, the
             # drive, SLAM's and the detector's last messages after it) is charged to the drive's 20 s.
@@ -223,24 +230,36 @@ def main(argv: list[str] | None = None) -> int:
                       "to the driving seconds.", "",
                       f"Far planner's map against the vehicle's own: {compare(t['truth'], t['far'])}.", ""]
             print("\n".join(lines[-10:]), flush=True)
-        if "fault" not in skip:
-            f = link_down(run, args.fault_rate, args.outage)
-            lines += [f"## Link down {args.outage:g} s mid-drive (replay --rate {args.fault_rate:g})", "",
-                      f"Drive {f['seconds']:.1f} s; link {', '.join(f['events'])}; the far map settled "
-                      f"{f['settle_s']:.1f} s after the drive.", "",
-                      f"Far planner's map against the vehicle's own after the fault: {compare(f['truth'], f['far'])}."
-                      , ""]
-            print("\n".join(lines[-6:]), flush=True)
-        if "replica" not in skip:
-            r = replica_kill(run, args.queries)
-            lines += ["## Planner replica killed with -9 (frozen 2 s first, query timeout 1 s)", "",
-                      "| asked | answered | failed | median s | max s |", "|---|---|---|---|---|",
-                      f"| {r['summary'].get('asked')} | {r['summary'].get('answered')} | {len(r['failed'])} | "
-                      f"{r['median_s']:.3f} | {r['max_s']:.3f} |", ""]
-            print("\n".join(lines[-6:]), flush=True)
+    if not {"fault", "replica"} <= skip:
+        with Mesh(2) as mesh:
+            run = Run(mesh, args.logs / "fault", args.source, args.frames)
+            run.bring_up()
+            run_fault_and_replica(run, args, skip, lines)
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
     return 0
+
+
+def run_fault_and_replica(run: Run, args: argparse.Namespace, skip: set[str], lines: list[str]) -> None:
+    if "fault" not in skip:
+        f = link_down(run, args.fault_rate, args.outage)
+        lines += [f"## Link down {args.outage:g} s mid-drive (replay --rate {args.fault_rate:g})", "",
+                  f"Drive {f['seconds']:.1f} s (replay start to exit); link {', '.join(f['events'])}; the far map "
+                  f"matched {f['settle_s']:.1f} s after the drive.", "",
+                  f"Far planner's map against the vehicle's own after the fault: {compare(f['truth'], f['far'])}.", ""]
+        if f["inside"]:
+            inside = compare(f["inside"]["truth"], f["inside"]["far"])
+            lines += [f"Inside the outage (8 s before the link came back): {inside}.", ""]
+        print("\n".join(lines[-8:]), flush=True)
+    else:
+        run.drive(1.0)  # the replicas need a map
+    if "replica" not in skip:
+        r = replica_kill(run, args.queries)
+        lines += ["## Planner replica killed with -9 (frozen 2 s first, query timeout 1 s)", "",
+                  "| asked | answered | failed | median s | max s |", "|---|---|---|---|---|",
+                  f"| {r['summary'].get('asked')} | {r['summary'].get('answered')} | {len(r['failed'])} | "
+                  f"{r['median_s']:.3f} | {r['max_s']:.3f} |", ""]
+        print("\n".join(lines[-6:]), flush=True)
 
 
 if __name__ == "__main__":
