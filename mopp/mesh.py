@@ -207,7 +207,9 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m mopp.mesh", description=main.__doc__)
     parser.add_argument("hosts", type=int, help="how many hosts (network namespaces)")
-    parser.add_argument("--namespace", default="mopp/car1,mopp/car2,mopp/fleet",
+    from shared.keys import PREFIX
+
+    parser.add_argument("--namespace", default=",".join(f"{PREFIX}/{name}" for name in ("car1", "car2", "fleet")),
                         help="comma-separated namespaces the routers declare themselves in")
     parser.add_argument("--tag", default="mopp-mesh", help="name prefix of the namespaces (default %(default)s)")
     args = parser.parse_args(argv)
