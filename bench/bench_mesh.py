@@ -9,9 +9,10 @@ too: the mesh router must refuse them).
 
 1. **Traffic**: the replay at 10 Hz (``--rate 1``); host 0's link counters (``/sys/class/net/eth0/
    statistics``, rx + tx) over the drive, in kB/s. Target: < 50 kB/s with no images.
-2. **Link down**: the replay again, slower (``--fault-rate``, so that the drive outlasts the outage),
-   with host 0's link down for ``--outage`` s (default 30) from 5 s in. After the drive, the far planner's
-   map (keyframes, counted edges, loops) is compared with the vehicle's own SLAM and detector snapshots.
+2. **Link down**: a fresh vehicle, the replay slower (``--fault-rate``, so that the drive outlasts the
+   outage), host 0's link down for ``--outage`` s (default 30) from 10 s after the replay started. After the
+   drive, the far planner's map (keyframes, counted edges, loops) is compared with the vehicle's own SLAM and
+   detector snapshots, and once inside the outage.
 3. **Replica kill**: a second planner of ``mopp/car1`` on host 0 (``--replica``, catching up from the
    vehicle); ``--queries`` plan queries from host 1 while the host-1 replica is frozen (SIGSTOP, longer than
    a query may wait) and killed with -9. Every query must be answered.
@@ -129,7 +130,7 @@ def traffic(run: Run) -> dict:
     return {"seconds": seconds, "rx": rx1 - rx0, "tx": tx1 - tx0, "truth": truth, "far": far}
 
 
-def link_down(run: Run, rate: float, outage_s: float, at_s: float = 5.0) -> dict:
+def link_down(run: Run, rate: float, outage_s: float, at_s: float = 10.0) -> dict:
     events: list[str] = []
     inside: dict = {}
 
@@ -177,6 +178,8 @@ def replica_kill(run: Run, queries: int) -> dict:
 
 
 def compare(truth: dict, far: dict) -> str:
+    if "keyframes" not in far:
+        return "the far planner did not answer"
     parts = []
     for key in ("keyframes", "counted", "loops"):
         a, b = truth.get(key, []), far.get(key, [])

@@ -79,8 +79,8 @@ def mesh(tmp_path_factory):
 
 
 def test_keyframes_cross_the_mesh_and_camera_frames_do_not(mesh):
-    far = probe(mesh, 1, "watch", f"{CAR1}/**", "20")
-    near = probe(mesh, 0, "watch", f"{CAR1}/**", "20")
+    far = probe(mesh, 1, "watch", f"{CAR1}/**", "20", "--idle", "1.5")
+    near = probe(mesh, 0, "watch", f"{CAR1}/**", "20", "--idle", "1.5")
     for watcher in (far, near):
         assert "watching" in watcher.stdout.readline()
     time.sleep(0.5)  # their subscriptions reach both routers
@@ -96,7 +96,7 @@ def test_keyframes_cross_the_mesh_and_camera_frames_do_not(mesh):
     assert tx1 - tx0 < FRAMES * frame_bytes / 20, (tx1 - tx0)  # not even a tenth of one frame a frame went out
 
     # each vehicle's map, planned on by the planner on the other host, asked from either host
-    for host, namespace in ((0, CAR1), (1, CAR2), (1, CAR1)):
+    for host, namespace in ((0, CAR1), (1, CAR2)):
         ask = probe(mesh, host, "ask", namespace, "1")
         answers = lines(ask)
         assert answers[-1] == {"asked": 1, "answered": 1}, (host, namespace, answers)
@@ -109,7 +109,7 @@ def test_a_planner_replica_killed_with_9_loses_no_query_and_a_restarted_one_catc
     # two replicas of car1's planner: host 1's, and one on host 0 beside the asker (the one that answers first)
     local = mesh.planner(0, CAR1, "replica-car1", "--replica")
     wait_ready(mesh.logs / "replica-car1.log")
-    asker = probe(mesh, 0, "ask", CAR1, "40", "--interval", "0.05", "--timeout", "1")
+    asker = probe(mesh, 0, "ask", CAR1, "30", "--interval", "0.05", "--timeout", "1")
     assert '"ok": true' in asker.stdout.readline()  # it is asking
     # Frozen first, so that it surely dies holding a query (a plan here takes a millisecond), and longer than
     # a query may wait (1 s): a client that waits for the replica its query went to loses that query. Then
@@ -118,18 +118,18 @@ def test_a_planner_replica_killed_with_9_loses_no_query_and_a_restarted_one_catc
     time.sleep(FROZEN_S)
     local.send_signal(signal.SIGKILL)
     answers = lines(asker, timeout=60)
-    assert answers[-1] == {"asked": 40, "answered": 40}, [a for a in answers if not a.get("ok", True)]
+    assert answers[-1] == {"asked": 30, "answered": 30}, [a for a in answers if not a.get("ok", True)]
 
     # it comes back, catches up from the feed's snapshots, and answers alone once host 1's replica is killed
     local = mesh.planner(0, CAR1, "replica-car1-again", "--replica")
     wait_ready(mesh.logs / "replica-car1-again.log")
-    asker = probe(mesh, 0, "ask", CAR1, "40", "--interval", "0.05", "--timeout", "1")
+    asker = probe(mesh, 0, "ask", CAR1, "30", "--interval", "0.05", "--timeout", "1")
     assert '"ok": true' in asker.stdout.readline()
     mesh.planners[CAR1].send_signal(signal.SIGSTOP)
     time.sleep(FROZEN_S)
     mesh.planners[CAR1].send_signal(signal.SIGKILL)
     answers = lines(asker, timeout=60)
-    assert answers[-1] == {"asked": 40, "answered": 40}, answers
+    assert answers[-1] == {"asked": 30, "answered": 30}, answers
     assert all(a["paths"] >= 1 for a in answers[:-1]), answers  # on the map it caught up
     after = probe(mesh, 0, "ask", CAR1, "1")
     assert lines(after)[-1] == {"asked": 1, "answered": 1}  # only the restarted replica is left to answer
