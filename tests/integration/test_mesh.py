@@ -120,8 +120,11 @@ def test_a_planner_replica_killed_with_9_loses_no_query_and_a_restarted_one_catc
     answers = lines(asker, timeout=60)
     assert answers[-1] == {"asked": 30, "answered": 30}, [a for a in answers if not a.get("ok", True)]
 
-    # it comes back, catches up from the feed's snapshots, and answers alone once host 1's replica is killed
-    local = mesh.planner(0, CAR1, "replica-car1-again", "--replica")
+    # it comes back (as `mopp up --replica` starts it beside the live twin on host 1), catches up from the feed's
+    # snapshots, and answers alone once host 1's replica is killed
+    mesh.start(0, "replica-car1-again", [sys.executable, "-m", "mopp.cli", "up", "--services", "planner",
+                                         "--replica", "--no-restart", "--connect", mesh.hosts[0].local_endpoint,
+                                         "--namespace", CAR1])
     wait_ready(mesh.logs / "replica-car1-again.log")
     asker = probe(mesh, 0, "ask", CAR1, "30", "--interval", "0.05", "--timeout", "1")
     assert '"ok": true' in asker.stdout.readline()
