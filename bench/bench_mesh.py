@@ -41,6 +41,15 @@ REPO = Path(__file__).resolve().parents[1]
 FRAME_BYTES = 2 * 1242 * 375  # one grey stereo pair of the KITTI raw street, what crossing would cost
 
 
+def cpu_name() -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.machine()
+    names = [line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")]
+    return names[0] if names else platform.machine()
+
+
 def default_source() -> Path | None:
     root = os.environ.get("MOPP_SHARED")
     path = Path(root or REPO.parent / "shared") / "data" / "kitti-raw-0926" / "sequences" / "r0926"
@@ -210,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["# Mesh: one vehicle on a two-router mesh (network namespaces)", "",
              f"`python -m bench.bench_mesh --frames {args.frames} --outage {args.outage:g} --fault-rate "
              f"{args.fault_rate:g} --queries {args.queries}` (root), drive `{args.source.name}` ({args.frames} "
-             f"frames), {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load average at "
+             f"frames), {cpu_name()}, {os.cpu_count()} CPUs, load average at "
              f"start {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (the machine is shared).", ""]
     # Each drive gets a fresh mesh and vehicle: SLAM takes a sequence once (a second replay of the same drive
     # is not a new drive).
