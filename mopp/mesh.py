@@ -9,6 +9,7 @@ sent to and got from the others (its mesh traffic), and ``ip link set eth0 down`
 Processes run inside a host with ``ip netns exec``. Everything the mesh made is removed by :meth:`close`
 (also on a failure, by the context manager, and at interpreter exit): the processes still running in its
 namespaces are killed (only ours: the namespaces are ours), then the namespaces, which takes their links.
+A mesh whose process was killed with -9 is removed by the next one (:func:`remove_stale_meshes`).
 
 ``compose/mesh.sh`` does the same by hand for people who want to try a mesh in a shell.
 """
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import atexit
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -59,6 +61,24 @@ def why_no_netns() -> str | None:
     return None
 
 
+_STALE = re.compile(r"mopp(\d+)-(sw|h\d+)")
+
+
+def remove_stale_meshes() -> list[str]:
+    """Delete the namespaces of meshes whose process is gone (killed with -9: no clean-up ran); their names
+    carry that process's pid (``mopp<pid>-h0``). Returns the names removed."""
+    removed = []
+    for line in _ip("netns", "list", check=False).stdout.splitlines():
+        name = line.split(" ", 1)[0]
+        match = _STALE.fullmatch(name)
+        if match is None or os.path.exists(f"/proc/{match.group(1)}"):
+            continue
+        Mesh._kill_all_in(name)
+        _ip("netns", "del", name, check=False)
+        removed.append(name)
+    return removed
+
+
 @dataclass
 class Host:
     """One simulated host: its namespace, its address, and the processes started in it."""
@@ -85,7 +105,7 @@ class Mesh:
     def __init__(self, n: int, tag: str | None = None) -> None:
         if not 1 <= n <= 200:
             raise ValueError(f"a mesh has 1 to 200 hosts, not {n}")
-        self.tag = tag or f"mopp{os.getpid() % 100000}"
+        self.tag = tag or f"mopp{os.getpid()}"
         # Two octets from the tag's pid keep concurrent meshes (several test runs) on different subnets.
         pid = os.getpid()
         self.subnet = f"10.{200 + pid % 50}.{(pid // 50) % 250}"
@@ -110,6 +130,7 @@ class Mesh:
         if reason := why_no_netns():
             raise MeshError(reason)
         atexit.register(self.close)
+        remove_stale_meshes()
         self._add_netns(self.switch)
         _ip("-n", self.switch, "link", "add", "br0", "type", "bridge")
         _ip("-n", self.switch, "link", "set", "br0", "up")
@@ -229,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["HOST_IFACE", "MESH_PORT", "Host", "Mesh", "MeshError", "main", "why_no_netns"]
+__all__ = ["HOST_IFACE", "MESH_PORT", "Host", "Mesh", "MeshError", "main", "remove_stale_meshes", "why_no_netns"]
 
 if __name__ == "__main__":
     raise SystemExit(main())

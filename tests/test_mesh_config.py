@@ -9,7 +9,7 @@ import subprocess
 import pytest
 import zenoh
 
-from mopp.mesh import Mesh, why_no_netns
+from mopp.mesh import Mesh, remove_stale_meshes, why_no_netns
 from shared.config import BusConfig, bus_config_from_args
 from shared.keys import VEHICLE_ONLY_PATTERNS, KeySpace
 from shared.mesh_policy import mesh_access_control
@@ -96,3 +96,17 @@ def test_the_netns_mesh_cleans_up_even_when_the_work_fails():
     assert sleeper.wait(5) == -9
     listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert not [n for n in names if n in listed.split()], listed
+
+
+def test_a_mesh_left_by_a_process_killed_with_9_is_removed_by_the_next():
+    if reason := why_no_netns():
+        pytest.skip(f"no network namespaces here: {reason}")
+    dead = subprocess.Popen(["true"])
+    dead.wait()  # a pid that no longer runs
+    stale = f"mopp{dead.pid}-h0"
+    subprocess.run(["ip", "netns", "add", stale], check=True)
+    try:
+        assert stale in remove_stale_meshes()
+        assert stale not in subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
+    finally:
+        subprocess.run(["ip", "netns", "del", stale], capture_output=True)
