@@ -69,10 +69,11 @@ def mesh(tmp_path_factory):
         mesh.start, mesh.planner = start, planner
         for host in mesh.hosts:
             start(host.index, f"router{host.index}", mesh.router_argv(host, sys.executable, [CAR1, CAR2]))
+        # each vehicle's planner on the other host: its map reaches it over the mesh only (started at once:
+        # a service waits for its router)
+        mesh.planners = {CAR2: planner(0, CAR2, "planner-car2"), CAR1: planner(1, CAR1, "planner-car1")}
         for host in mesh.hosts:
             wait_ready(logs / f"router{host.index}.log")
-        # each vehicle's planner on the other host: its map reaches it over the mesh only
-        mesh.planners = {CAR2: planner(0, CAR2, "planner-car2"), CAR1: planner(1, CAR1, "planner-car1")}
         wait_ready(logs / "planner-car2.log")
         wait_ready(logs / "planner-car1.log")
         yield mesh
@@ -96,10 +97,10 @@ def test_keyframes_cross_the_mesh_and_camera_frames_do_not(mesh):
     assert tx1 - tx0 < FRAMES * frame_bytes / 20, (tx1 - tx0)  # not even a tenth of one frame a frame went out
 
     # each vehicle's map, planned on by the planner on the other host, asked from either host
-    for host, namespace in ((0, CAR1), (1, CAR2)):
-        ask = probe(mesh, host, "ask", namespace, "1")
+    asks = {(host, namespace): probe(mesh, host, "ask", namespace, "1") for host, namespace in ((0, CAR1), (1, CAR2))}
+    for where, ask in asks.items():
         answers = lines(ask)
-        assert answers[-1] == {"asked": 1, "answered": 1}, (host, namespace, answers)
+        assert answers[-1] == {"asked": 1, "answered": 1}, (where, answers)
         assert answers[0]["paths"] >= 1, answers
 
 
