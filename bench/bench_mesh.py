@@ -108,11 +108,14 @@ class Run:
     def drive(self, rate: float, during=None) -> float:
         """Replay the drive at ``rate``; ``during(elapsed)`` is called every 0.5 s. Returns the drive's seconds."""
         started = time.monotonic()
+        self.samples: list[tuple[float, int]] = []  # (seconds since the replay started, rx + tx bytes so far)
         replay = self.service(0, "replay", "services.replay", "--source", str(self.source), "--end",
                               str(self.frames), "--rate", str(rate), "--no-progress", "--wait-for", "slam,detector")
         while replay.poll() is None:
             if during:
                 during(time.monotonic() - started)
+            rx, tx = self.mesh.link_bytes(0)
+            self.samples.append((time.monotonic() - started, rx + tx))
             time.sleep(0.5)
         if replay.returncode != 0:
             raise SystemExit(f"replay failed:\n{(self.logs / 'replay.log').read_text()[-2000:]}")
@@ -136,7 +139,8 @@ def traffic(run: Run) -> dict:
     time.sleep(3.0)  # the last optimisations and counts
     rx1, tx1 = run.mesh.link_bytes(0)
     truth, far = run.settled_maps(60.0)
-    return {"seconds": seconds, "rx": rx1 - rx0, "tx": tx1 - tx0, "truth": truth, "far": far}
+    return {"seconds": seconds, "rx": rx1 - rx0, "tx": tx1 - tx0, "truth": truth, "far": far,
+            "samples": run.samples}
 
 
 def link_down(run: Run, rate: float, outage_s: float, at_s: float = 10.0) -> dict:
@@ -162,6 +166,7 @@ def link_down(run: Run, rate: float, outage_s: float, at_s: float = 10.0) -> dic
     started = time.monotonic()
     truth, far = run.settled_maps(120.0)
     return {"seconds": seconds, "events": events, "truth": truth, "far": far, "inside": inside,
+            "samples": run.samples, "outage": (at_s, at_s + outage_s),
             "settle_s": time.monotonic() - started}
 
 
@@ -184,6 +189,31 @@ def replica_kill(run: Run, queries: int) -> dict:
     return {"summary": answers[-1], "failed": [a for a in answers if a.get("ok") is False],
             "median_s": statistics.median(latencies) if latencies else None,
             "max_s": max(latencies) if latencies else None}
+
+
+def plot(series: dict[str, dict], path: Path) -> None:
+    """kB/s on host 0's link over each drive (from the 0.5 s samples), the outage shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for label, result in series.items():
+        samples = result["samples"]
+        times = [(a[0] + b[0]) / 2 for a, b in zip(samples, samples[1:], strict=False)]
+        rates = [(b[1] - a[1]) / max(1e-3, b[0] - a[0]) / 1000 for a, b in zip(samples, samples[1:], strict=False)]
+        ax.plot(times, rates, label=label)
+        if "outage" in result:
+            ax.axvspan(*result["outage"], color="0.85", label="link down")
+    ax.axhline(50, color="red", linestyle="--", linewidth=1, label="target 50 kB/s")
+    ax.set_xlabel("seconds since the replay started")
+    ax.set_ylabel("host 0 veth rx+tx, kB/s")
+    ax.set_yscale("symlog", linthresh=1)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def compare(truth: dict, far: dict) -> str:
@@ -221,6 +251,7 @@ def main(argv: list[str] | None = None) -> int:
              f"{args.fault_rate:g} --queries {args.queries}` (root), drive `{args.source.name}` ({args.frames} "
              f"frames), {cpu_name()}, {os.cpu_count()} CPUs, load average at "
              f"start {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (the machine is shared).", ""]
+    series: dict[str, dict] = {}
     # Each drive gets a fresh mesh and vehicle: SLAM takes a sequence once (a second replay of the same drive
     # is not a new drive).
     if "traffic" not in skip:
@@ -228,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
             run = Run(mesh, args.logs / "traffic", args.source, args.frames)
             run.bring_up()
             t = traffic(run)
+            series["10 Hz drive"] = t
             # Per second of driving (frames / 10 Hz): every byte of the whole window (replay start-up, the
             # drive, SLAM's and the detector's last messages after it) is charged to the drive's 20 s.
             driving_s = args.frames / 10.0
@@ -246,13 +278,20 @@ def main(argv: list[str] | None = None) -> int:
         with Mesh(2) as mesh:
             run = Run(mesh, args.logs / "fault", args.source, args.frames)
             run.bring_up()
-            run_fault_and_replica(run, args, skip, lines)
+            fault = run_fault_and_replica(run, args, skip, lines)
+            if fault:
+                series[f"{args.fault_rate:g}x drive, link down {args.outage:g} s"] = fault
+    if series:
+        picture = args.out.with_suffix(".png")
+        plot(series, picture)
+        lines += [f"![host 0's mesh traffic over the drives]({picture.name})", ""]
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
     return 0
 
 
-def run_fault_and_replica(run: Run, args: argparse.Namespace, skip: set[str], lines: list[str]) -> None:
+def run_fault_and_replica(run: Run, args: argparse.Namespace, skip: set[str], lines: list[str]) -> dict | None:
+    f = None
     if "fault" not in skip:
         f = link_down(run, args.fault_rate, args.outage)
         lines += [f"## Link down {args.outage:g} s mid-drive (replay --rate {args.fault_rate:g})", "",
@@ -272,6 +311,7 @@ def run_fault_and_replica(run: Run, args: argparse.Namespace, skip: set[str], li
                   f"| {r['summary'].get('asked')} | {r['summary'].get('answered')} | {len(r['failed'])} | "
                   f"{r['median_s']:.3f} | {r['max_s']:.3f} |", ""]
         print("\n".join(lines[-6:]), flush=True)
+    return f
 
 
 if __name__ == "__main__":
