@@ -205,7 +205,7 @@ def plot(series: dict[str, dict], path: Path) -> None:
         rates = [(b[1] - a[1]) / max(1e-3, b[0] - a[0]) / 1000 for a, b in zip(samples, samples[1:], strict=False)]
         ax.plot(times, rates, label=label)
         if "outage" in result:
-            ax.axvspan(*result["outage"], color="0.85", label="link down")
+            ax.axvspan(*result["outage"], color="0.85", label=f"link down ({label})")
     ax.axhline(50, color="red", linestyle="--", linewidth=1, label="target 50 kB/s")
     ax.set_xlabel("seconds since the replay started")
     ax.set_ylabel("host 0 veth rx+tx, kB/s")
