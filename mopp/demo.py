@@ -32,6 +32,8 @@ from pathlib import Path
 
 from mopp.cli import format_plan_table
 from mopp.client import PlanError, PlannerClient
+from mopp.options.demo import build_parser
+from mopp.options.vocabulary import plan_ends
 from mopp.supervisor import StartupError, Supervisor
 from services.planner.map.graph import cost_graph_from_json
 from shared.bus import Bus
@@ -54,38 +56,15 @@ def free_endpoint() -> str:
         return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", default="mopp-demo",
-                        help="folder for the picture, JSON and logs (default %(default)s)")
-    parser.add_argument("--source", metavar="PATH",
-                        help="replay this camera source instead of the synthetic town: a KITTI sequence folder, an "
-                             "EuRoC folder or a ROS 2 bag (its kind is detected)")
-    parser.add_argument("--left-topic", help="with a bag: its left image topic (default: found)")
-    parser.add_argument("--right-topic", help="with a bag: its right image topic")
-    parser.add_argument("--kitti", metavar="ROOT",
-                        help="replay this KITTI-layout dataset instead of the synthetic town")
-    parser.add_argument("--sequence", default="00")
-    parser.add_argument("--frames", type=int, help="synthetic town: number of frames (default: the built-in route)")
-    parser.add_argument("--seed", type=int, default=7, help="synthetic town seed (default %(default)s)")
-    parser.add_argument("--rate", type=float, default=1.0, help="replay speed, 1 = camera rate (default)")
-    parser.add_argument("--start", type=int, help="plan from this keyframe (default: chosen automatically)")
-    parser.add_argument("--goal", type=int, help="plan to this keyframe (default: chosen automatically)")
-    parser.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
-    parser.add_argument("--web", action="store_true",
-                        help="serve the live web page (mopp web) during the drive, its URL printed first, and keep "
-                             "it and the services open afterwards until Ctrl-C")
-    parser.add_argument("--web-port", type=int, default=None,
-                        help="port of the page (default 8321, or the next free one when it is taken)")
-    parser.add_argument("--record", metavar="FILE.mcap",
-                        help="record the run (camera, poses, map, the plan) into an MCAP file (needs '.[foxglove]')")
-    parser.add_argument("--classes", default="car,truck",
-                        help="COCO classes the detector counts, each a planner objective (default %(default)s)")
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="mopp demo", description=__doc__.splitlines()[0])
-    add_arguments(parser)
+    parser = build_parser()
     args = parser.parse_args(argv)
+    ends = plan_ends(parser, args, required=False)
+    args.start, args.goal = ends if ends is not None else (None, None)
+    if args.vehicles is not None and not 1 <= args.vehicles <= 52:
+        parser.error(f"--vehicles must be 1-52 (one keyframe label each), got {args.vehicles}")
+    if args.vehicles is not None and (args.source or args.kitti):
+        parser.error("--vehicles drives the synthetic town; it does not take --source or --kitti")
     log = setup_logging("demo")
     if args.source:
         from shared.camera_source import SourceError
@@ -107,11 +86,21 @@ def main(argv: list[str] | None = None) -> int:
     # do it alongside the rendering instead of inside the planner's start-up.
     warm_up = "from services.planner.search.compiled import warm_up; warm_up()"
     compiling = subprocess.Popen([sys.executable, "-c", warm_up])
-    source = replay_source(args) if args.source or args.kitti else replay_source(args, *synthesise(args, log))
+    synthetic = None if args.source or args.kitti else synthesise(args, log)
+    source = replay_source(args, *(synthetic or ()))
     timings["synthesis_s"] = time.perf_counter() - started
     compiling.wait()
     timings["planner_compile_wait_s"] = time.perf_counter() - started - timings["synthesis_s"]
-    code = run_async(run_demo(source, args, out, log, timings, page))
+    if args.vehicles is not None and synthetic is not None:
+        from mopp.fleet_demo import run_fleet_demo
+        from shared.kitti import KittiSequence
+
+        frames = len(KittiSequence.open(synthetic[0], synthetic[1]).frame_indices)
+        code = run_async(run_fleet_demo(synthetic[0], synthetic[1], frames, args, out, log, timings))
+    else:
+        if args.rate is None:
+            args.rate = 1.0
+        code = run_async(run_demo(source, args, out, log, timings, page))
     timings["total_s"] = time.perf_counter() - started
     print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
     (out / "timings.json").write_text(json.dumps(timings, indent=2))
@@ -130,10 +119,14 @@ def replay_source(args: argparse.Namespace, root: Path | None = None, sequence: 
 def synthesise(args: argparse.Namespace, log) -> tuple[Path, str]:
     from mopp.synth import cli as synth_cli
 
-    target = default_cache() / (f"synth-seed{args.seed}" + ("" if args.frames is None else f"-{args.frames}"))
+    poses = getattr(args, "poses", None)
+    target = default_cache() / (f"synth-seed{args.seed}" + ("" if args.frames is None else f"-{args.frames}")
+                                + ("" if poses is None else f"-{Path(poses).stem}"))
     argv = ["--out", str(target), "--sequence", args.sequence, "--seed", str(args.seed)]
     if args.frames is not None:
         argv += ["--frames", str(args.frames)]
+    if poses is not None:
+        argv += ["--poses", str(poses)]
     log.info("synthetic town", extra=fields(folder=target))
     if synth_cli.main(argv) != 0:
         raise SystemExit("mopp demo: rendering the synthetic town failed")
@@ -218,7 +211,7 @@ async def run_demo(source: list[str], args: argparse.Namespace, out: Path, log,
         picture = draw_plan(graph, plan, out / "demo-plan.png")
         print(f"picture: {picture}")
         if recording is not None:
-            await finish_recording(recording, plan)
+            await finish_recording(recording)
         if web is not None:
             await keep_web_open(*web)
         return 0 if plan["paths"] else 1
@@ -245,11 +238,15 @@ async def start_recording(endpoint: str, path: str):
     return recorder, bus
 
 
-async def finish_recording(recording, plan: dict) -> None:
+async def finish_recording(recording) -> None:
+    """Close the recording. The demo's plans are in it already: the planner announced each (mopp/planner/plans)
+    and the recorder logged the announcements (waited for here, in case one is still on its way)."""
     from mopp.record import summary
 
     recorder, bus = recording
-    recorder.bridge.on_plan(plan)
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and recorder.bridge.counts.get("/plan/result", 0) == 0:
+        await asyncio.sleep(0.1)
     await recorder.__aexit__(None, None, None)
     bus.close()
     print(summary(recorder.bridge, recorder.path))

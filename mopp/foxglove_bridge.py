@@ -10,14 +10,21 @@ show them without configuration:
 | ``/slam/pose`` | ``foxglove.PoseInFrame`` | each ``mopp/slam/keyframe`` |
 | ``/tf`` | ``foxglove.FrameTransform`` ``map`` -> ``camera`` | each keyframe |
 | ``/slam/keyframes`` | ``foxglove.PosesInFrame`` | the map, whenever its version changes |
-| ``/map/scene`` | ``foxglove.SceneUpdate``: edges as lines, vehicles as cubes, places | ``mopp/graph`` |
-| ``/plan/paths`` | ``foxglove.SceneUpdate``: one coloured line per Pareto path | each answered plan |
-| ``/plan/result`` | JSON: the planner's reply | each answered plan |
+| ``/map/scene`` | ``foxglove.SceneUpdate``: edges, vehicles, labelled keyframes and places | ``mopp/graph`` |
+| ``/plan/paths`` | ``foxglove.SceneUpdate``: one coloured line per Pareto path | every plan the planner announces |
+| ``/plan/result`` | JSON: the planner's reply | every plan the planner announces |
 
 Plans are answered by the Foxglove service ``/mopp/plan`` (JSON request ``{"start": 3, "goal": 17}``,
 optionally any other plan parameter of shared/plan.py: ``objectives``, ``max_paths``, ``start_xy``/``goal_xy``,
 ``layer``, ``thin``, ...; the reply is the planner's JSON), and
-``--plan START:GOAL`` asks a standing plan again whenever the map changes.
+``--plan START:GOAL`` asks a standing plan again whenever the map changes. Click to plan: the server offers
+``clientPublish``; a point the 3D panel publishes on ``/clicked_point`` (start, then goal), ``/initialpose``
+(start) or ``/move_base_simple/goal`` (goal) is snapped to the nearest keyframe (mopp/foxglove_clicks.py) and
+planned. Every plan anyone asks reaches ``/plan/paths`` and ``/plan/result`` the same way: as the planner's
+announcement on ``mopp/planner/plans`` (shared/plan.py ``PlanAnnouncement``).
+
+Scene entities: one per keyframe (``keyframe/<id>``) and per place (``place/<id>``), each with a text label
+and its id as metadata, so the 3D panel names what is clicked.
 
 Frames: the ``map`` frame of mopp/frames.py (z up: x forward, y left of the first camera).
 
@@ -41,15 +48,19 @@ from collections.abc import Callable
 
 import cv2
 import numpy as np
+import orjson
 
-from mopp.client import PlanError, PlannerClient, add_namespace_argument, keyspace_from_args, parse_standing
+from mopp.client import PlanError, PlannerClient, keyspace_from_args, parse_standing
+from mopp.foxglove_clicks import ClickError, clicked, nearest_keyframe
 from mopp.frames import pose_to_map, to_map
+from mopp.options.foxglove import build_parser
+from mopp.palette import PLACE_RGB, SEGMENT_RGB, landmark_rgb, route_colour
 from shared.bus import Bus
-from shared.config import add_bus_arguments, bus_config_from_args
+from shared.config import bus_config_from_args
 from shared.keys import KeySpace
 from shared.log import setup_logging
 from shared.messages import KeyframeEvent, MessageError, PosesEvent, StereoFrame, decode
-from shared.plan import PLAN_PARAMETERS, GraphReply, PlanReply, plan_parameters
+from shared.plan import PLAN_PARAMETERS, GraphReply, PlanAnnouncement, PlanReply, ReplyError, plan_parameters
 from shared.runtime import open_tool_bus, run_async, stop_on_signals
 
 try:
@@ -62,8 +73,6 @@ except ImportError:  # the optional extra is not installed: main() says so in on
 log = logging.getLogger("mopp.foxglove")
 EDGE_COLOURS = {"odometry": (0.45, 0.45, 0.45), "loop": (0.5, 0.34, 0.76), "proximity": (0.15, 0.65, 0.6),
                 "closest": (0.9, 0.6, 0.1)}
-PATH_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf",
-                "#bcbd22", "#7f7f7f")
 VEHICLE_SIZE = {"car": (4.5, 1.8, 1.5), "truck": (8.0, 2.5, 3.2)}
 MAP_FRAME = "map"
 PLAN_SERVICE = "/mopp/plan"
@@ -114,6 +123,12 @@ def _point(p):
     return fm.Point3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
 
 
+def _label(position, text: str, font_size: float):
+    """A text that faces the viewer at a constant size on screen (a keyframe's or place's name)."""
+    return fm.TextPrimitive(pose=_pose(position), billboard=True, font_size=font_size, scale_invariant=True,
+                            color=_colour((0.1, 0.1, 0.1)), text=text)
+
+
 def _now() -> tuple[int, object]:
     ns = time.time_ns()
     return ns, fm.Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
@@ -134,11 +149,16 @@ def graph_scene(graph: dict, stamp) -> object:
                                                        thickness=2.0, scale_invariant=True,
                                                        color=_colour(EDGE_COLOURS.get(kind, (0.3, 0.3, 0.3))))])
                 for kind, points in sorted(by_kind.items())]
-    if positions:
-        entities.append(fm.SceneEntity(
-            timestamp=stamp, frame_id=MAP_FRAME, id="keyframes",
-            spheres=[fm.SpherePrimitive(pose=_pose(p), size=fm.Vector3(x=0.6, y=0.6, z=0.6),
-                                        color=_colour((0.33, 0.43, 0.48))) for p in positions.values()]))
+    # One entity per keyframe and per place, with its id, a label and its attributes as metadata: what the 3D
+    # panel shows when one is clicked, and what a click to plan is snapped to (FoxgloveBridge.on_click).
+    timestamps = {n["id"]: n.get("timestamp") for n in graph.get("nodes", [])}
+    entities.extend(fm.SceneEntity(
+        timestamp=stamp, frame_id=MAP_FRAME, id=f"keyframe/{node}",
+        metadata=[fm.KeyValuePair(key="keyframe", value=str(node)),
+                  fm.KeyValuePair(key="timestamp", value=f"{timestamps.get(node) or 0.0:.3f}")],
+        spheres=[fm.SpherePrimitive(pose=_pose(p), size=fm.Vector3(x=0.6, y=0.6, z=0.6),
+                                    color=_colour((0.33, 0.43, 0.48)))],
+        texts=[_label(p, f"kf {node}", 10.0)]) for node, p in positions.items())
     layers = graph_layers(graph)
     cubes = []
     for vehicle in layers["vehicles"]:
@@ -147,8 +167,7 @@ def graph_scene(graph: dict, stamp) -> object:
             size = VEHICLE_SIZE.get(str(vehicle.get("class")), (4.5, 1.8, 1.5))
             centre = to_map(position)[0]
             cubes.append(fm.CubePrimitive(pose=_pose(centre), size=fm.Vector3(x=size[0], y=size[1], z=size[2]),
-                                          color=_colour((0.9, 0.22, 0.21) if vehicle.get("class") != "truck"
-                                                        else (0.43, 0.3, 0.25), 0.85)))
+                                          color=_colour(landmark_rgb(vehicle.get("class")), 0.85)))
     if cubes:
         entities.append(fm.SceneEntity(timestamp=stamp, frame_id=MAP_FRAME, id="vehicles", cubes=cubes))
     places = {p.get("id"): item_position(p) for p in layers["places"]}
@@ -156,13 +175,17 @@ def graph_scene(graph: dict, stamp) -> object:
     if places:
         segment_points = [_point(places[s[k]]) for s in layers["segments"] if s.get("a") in places
                           and s.get("b") in places for k in ("a", "b")]
-        entities.append(fm.SceneEntity(
-            timestamp=stamp, frame_id=MAP_FRAME, id="places",
+        if segment_points:
+            entities.append(fm.SceneEntity(
+                timestamp=stamp, frame_id=MAP_FRAME, id="segments",
+                lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, points=segment_points,
+                                        thickness=4.0, scale_invariant=True, color=_colour(SEGMENT_RGB))]))
+        entities.extend(fm.SceneEntity(
+            timestamp=stamp, frame_id=MAP_FRAME, id=f"place/{place}",
+            metadata=[fm.KeyValuePair(key="place", value=str(place))],
             spheres=[fm.SpherePrimitive(pose=_pose(p), size=fm.Vector3(x=3.0, y=3.0, z=0.5),
-                                        color=_colour((0.22, 0.29, 0.67), 0.6)) for p in places.values()],
-            lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, points=segment_points, thickness=4.0,
-                                    scale_invariant=True, color=_colour((0.22, 0.29, 0.67)))] if segment_points
-            else []))
+                                        color=_colour(PLACE_RGB, 0.6))],
+            texts=[_label(p + [0, 0, 1.5], f"place {place}", 13.0)]) for place, p in places.items())
     return fm.SceneUpdate(entities=entities)
 
 
@@ -187,7 +210,7 @@ def paths_scene(plan: dict, graph: dict | None, stamp) -> object:
             timestamp=stamp, frame_id=MAP_FRAME, id=f"path{i}",
             metadata=[fm.KeyValuePair(key="cost", value=cost)],
             lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, points=points, thickness=4.0,
-                                    scale_invariant=True, color=_hex_colour(PATH_COLOURS[i % len(PATH_COLOURS)]))]))
+                                    scale_invariant=True, color=_hex_colour(route_colour(i)))]))
     return fm.SceneUpdate(deletions=[fm.SceneEntityDeletion(timestamp=stamp, type=fm.SceneEntityDeletionType.All)],
                           entities=entities)
 
@@ -209,7 +232,9 @@ class FoxgloveBridge:
         self.counts = dict.fromkeys(TOPICS, 0)
         self.rejected = 0
         self.latest: dict[str, tuple[object, object, int]] = {}  # topic -> (channel, message, log time)
-        self.plan_hooks: list[Callable[[dict, dict | None], None]] = []  # (plan, graph): the ROS 2 bridge
+        self.plan_hooks: list[Callable[[dict, dict | None], None]] = []  # (plan, graph), for each plan drawn
+        self.click_ends: dict[int, dict[str, int]] = {}  # client -> the start and goal its clicks set
+        self._clicks: set[asyncio.Task] = set()
         self.image = fc.CompressedImageChannel("/camera/left", context=context)
         self.pose = fc.PoseInFrameChannel("/slam/pose", context=context)
         self.tf = fc.FrameTransformChannel("/tf", context=context)
@@ -288,19 +313,60 @@ class FoxgloveBridge:
     # --- plans --------------------------------------------------------------------------------
 
     async def plan(self, params: dict[str, str]) -> dict:
-        """Ask the planner, log the answer on /plan/paths and /plan/result; ValueError with its message."""
+        """Ask the planner; ValueError with its message. The answer reaches /plan/paths and /plan/result as the
+        planner's announcement (:meth:`on_announced`), like every plan anyone asks."""
         try:
             reply = await self.client.plan(params)
         except PlanError as exc:
             raise ValueError(exc.refused if exc.refused is not None else str(exc)) from None
-        if self.graph is None:
-            await self.refresh_graph()
-        plan = reply.as_sent()
-        self.on_plan(plan)
-        return plan
+        return reply.as_sent()
 
     def on_standing_plan(self, reply: PlanReply, _request: object) -> None:
-        self.on_plan(reply.as_sent())
+        """Nothing: the answer comes back as the planner's announcement (it would be drawn twice)."""
+
+    def click(self, client_id: int, topic: str, payload: bytes) -> None:
+        """A message a client published (the SDK's thread hands it to the loop): planned in the background."""
+        task = asyncio.ensure_future(self.on_click(client_id, topic, payload))
+        self._clicks.add(task)
+        task.add_done_callback(self._clicks.discard)
+
+    async def on_click(self, client_id: int, topic: str, payload: bytes) -> dict | None:
+        """Click to plan: the point snapped to the nearest keyframe sets the start or the goal of this client (a
+        ``/clicked_point`` sets them in turn); with both set, the plan is asked, and its answer reaches
+        /plan/paths as the planner's announcement. A bad message or a refused plan is one log line."""
+        try:
+            role, xy = clicked(topic, payload)
+            if self.graph is None:
+                await self.refresh_graph()
+            node, off = nearest_keyframe(self.graph, xy)
+        except ClickError as exc:
+            log.warning("click on %s ignored: %s", topic[:60], exc)
+            return None
+        ends = self.click_ends.setdefault(client_id, {})
+        if role == "next":
+            role = "goal" if "start" in ends and "goal" not in ends else "start"
+            if role == "start":
+                ends.clear()
+        ends[role] = node
+        log.info("click: %s at keyframe %d (%.1f m from the point)", role, node, off)
+        if "start" not in ends or "goal" not in ends:
+            return None
+        try:
+            return await self.plan({"start": str(ends["start"]), "goal": str(ends["goal"])})
+        except ValueError as exc:
+            log.warning("click to plan %d -> %d refused: %s", ends["start"], ends["goal"], exc)
+            return None
+
+    async def on_announced(self, announcement: PlanAnnouncement) -> None:
+        """A plan the planner answered, whoever asked: drawn on /plan/paths, sent on /plan/result."""
+        plan = announcement.reply.to_json()
+        if self.graph is None or (announcement.reply.graph_version or 0) > (self.version or 0):
+            # The paths are drawn on the map they were planned on. The map only: the poll loop asks the
+            # standing plans at its next poll, once.
+            graph = await self.client.changed_graph(self.version)
+            if graph is not None:
+                self.on_graph(graph)
+        self.on_plan(plan)
 
     def service_handler(self, loop: asyncio.AbstractEventLoop) -> Callable:
         """The ``/mopp/plan`` service handler; foxglove calls it on its own thread."""
@@ -323,16 +389,22 @@ class FoxgloveBridge:
         inbox = self.bus.subscribe(key, maxsize=maxsize)
         async for sample in inbox:
             try:
-                message = decode(cls, sample.payload)
-            except MessageError as exc:
+                if cls is PlanAnnouncement:
+                    message = PlanAnnouncement.from_json(orjson.loads(sample.payload))
+                else:
+                    message = decode(cls, sample.payload)
+            except (MessageError, ReplyError, orjson.JSONDecodeError) as exc:
                 self.rejected += 1
                 log.warning("rejected message on %s: %s", sample.key, exc)
                 continue
-            handler(message)
+            result = handler(message)
+            if asyncio.iscoroutine(result):
+                await result
 
     async def run(self, stop: asyncio.Event) -> None:
         keys = self.keys
-        tasks = [asyncio.ensure_future(self._pump(keys.camera_stereo, StereoFrame, self.on_frame, maxsize=4)),
+        tasks = [asyncio.ensure_future(self._pump(keys.planner_plans, PlanAnnouncement, self.on_announced, maxsize=0)),
+                 asyncio.ensure_future(self._pump(keys.camera_stereo, StereoFrame, self.on_frame, maxsize=4)),
                  asyncio.ensure_future(self._pump(keys.slam_keyframe, KeyframeEvent, self.on_keyframe, maxsize=0)),
                  asyncio.ensure_future(self._pump(keys.slam_poses, PosesEvent, lambda _m: None, maxsize=1)),
                  asyncio.ensure_future(self.client.watch(stop, on_graph=self.on_graph, standing=self.standing_plans,
@@ -346,14 +418,27 @@ class FoxgloveBridge:
 
 
 class LateJoiners:
-    """A foxglove ServerListener: each new subscription gets its topic's last message (FoxgloveBridge.latest).
+    """A foxglove ServerListener: each new subscription gets its topic's last message (FoxgloveBridge.latest),
+    and what a client publishes on a click topic (mopp/foxglove_clicks.py) goes to FoxgloveBridge.on_click.
 
-    The SDK calls it on its own thread; the message is sent from the event loop, which owns the bridge's state.
+    The SDK calls it on its own thread; the work is done on the event loop, which owns the bridge's state.
     """
 
     def __init__(self, bridge: FoxgloveBridge, loop: asyncio.AbstractEventLoop) -> None:
         self.bridge = bridge
         self.loop = loop
+        self.client_topics: dict[tuple[int, int], str] = {}  # (client, its channel id) -> topic
+
+    def on_client_advertise(self, client, channel) -> None:
+        self.client_topics[(client.id, channel.id)] = channel.topic
+
+    def on_client_unadvertise(self, client, client_channel_id: int) -> None:
+        self.client_topics.pop((client.id, client_channel_id), None)
+
+    def on_message_data(self, client, client_channel_id: int, data: bytes) -> None:
+        topic = self.client_topics.get((client.id, client_channel_id))
+        if topic is not None and not self.loop.is_closed():
+            self.loop.call_soon_threadsafe(self.bridge.click, client.id, topic, bytes(data))
 
     def on_subscribe(self, client, channel) -> None:
         if channel.topic in LATCHED_TOPICS and not self.loop.is_closed():
@@ -361,16 +446,6 @@ class LateJoiners:
 
     def on_unsubscribe(self, client, channel) -> None:
         return None
-
-
-def add_bridge_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--image-every", type=int, default=1, help="send every N-th camera frame (default 1)")
-    parser.add_argument("--jpeg-quality", type=int, default=80)
-    parser.add_argument("--plan", action="append", metavar="START:GOAL",
-                        help="a standing plan, asked again whenever the map changes (repeatable)")
-    parser.add_argument("--poll", type=float, default=1.0, help="seconds between map refreshes")
-    add_bus_arguments(parser)
-    add_namespace_argument(parser)
 
 
 def require_foxglove(prog: str) -> bool:
@@ -390,18 +465,6 @@ def plan_service(bridge: FoxgloveBridge, loop: asyncio.AbstractEventLoop):
     return foxglove.Service(PLAN_SERVICE, schema=foxglove.ServiceSchema("mopp.Plan", request=request,
                                                                         response=response),
                             handler=bridge.service_handler(loop))
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mopp foxglove", description="Foxglove WebSocket bridge of the MOPP bus.")
-    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
-    parser.add_argument("--port", type=int, default=8765, help="Foxglove WebSocket port (default %(default)s)")
-    parser.add_argument("--record", metavar="FILE.mcap", help="also write everything into this MCAP file")
-    add_bridge_arguments(parser)
-    from mopp.ros2 import add_ros2_arguments
-
-    add_ros2_arguments(parser)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -433,15 +496,15 @@ async def _serve(args: argparse.Namespace, standing: list[dict[str, object]]) ->
     context = foxglove.Context()
     bridge = FoxgloveBridge(bus, context, image_every=args.image_every, jpeg_quality=args.jpeg_quality,
                             poll_s=args.poll, standing_plans=standing, keyspace=keyspace_from_args(args))
-    if ros2 is not None:
-        bridge.plan_hooks.append(ros2.publish_plan)
     from mopp.foxglove_gateway import SUBPROTOCOLS, start_gateway  # aiohttp: only for the live server
 
     writer = foxglove.open_mcap(args.record, allow_overwrite=True, context=context) if args.record else None
     loop = asyncio.get_running_loop()
     try:  # the SDK server on a private loopback port; the public one is the gateway's (both subprotocols)
         server = foxglove.start_server(name="mopp", host="127.0.0.1", port=0, context=context,
-                                       capabilities=[foxglove.Capability.Services], supported_encodings=["json"],
+                                       capabilities=[foxglove.Capability.Services,
+                                                     foxglove.Capability.ClientPublish],
+                                       supported_encodings=["json"],
                                        server_listener=bridge.subscription_listener(loop),
                                        services=[plan_service(bridge, loop)])
     except Exception as exc:

@@ -11,9 +11,7 @@ catch up when it returns.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import os
-import signal
 
 from shared.config import add_bus_arguments, bus_config_from_args
 from shared.keys import ENV_NAMESPACE, PREFIX, KeySpace, check_namespace
@@ -28,7 +26,7 @@ def namespaces(text: str) -> list[KeySpace]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mopp router", description="Run the MOPP Zenoh router.")
     add_bus_arguments(parser)
     parser.add_argument("--log-level", default=None)
@@ -38,6 +36,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mesh-interface", action="append", metavar="IFACE",
                         help="the network interface of this router's links to other hosts' routers (--connect): "
                              "camera frames never cross it (repeatable; docs/mesh.md)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.mesh_interface and not all(0 < len(i.strip()) <= 15 for i in ",".join(args.mesh_interface).split(",")):
         parser.error(f"--mesh-interface takes network interface names (1-15 characters), got {args.mesh_interface}")
@@ -49,6 +52,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 async def _serve(config, log, spaces: list[KeySpace]) -> int:
+    import asyncio  # here, not at the top: `mopp router --help` needs neither asyncio nor Zenoh
+    import signal
+
     import zenoh
 
     stop = asyncio.Event()
