@@ -9,7 +9,8 @@ host runs as one of these, connected to that host's router, printing JSON lines 
 - ``watch PATTERN SECONDS``: count what arrives under PATTERN, by the key's kind (camera, slam, detector);
 - ``ask NS COUNT``: plan queries in a loop through :class:`mopp.client.PlannerClient`, one line per answer;
 - ``graph NS`` / ``snapshot NS``: keyframes, counted edges and loops of the planner's map, and of the vehicle's
-  own SLAM and detector (what the far host's map must match after a fault).
+  own SLAM and detector (what the far host's map must match after a fault); ``summary NS``: the fleet
+  service's summary.
 """
 
 from __future__ import annotations
@@ -148,6 +149,15 @@ async def snapshot(bus: Bus, keys: KeySpace) -> None:
     say(**out)
 
 
+async def summary(bus: Bus, keys: KeySpace) -> None:
+    """The fleet service's summary (vehicles, their keyframes and fragments; inter-vehicle loops)."""
+    for reply in await bus.get(keys.fleet_summary, timeout=10.0):
+        if reply.ok:
+            say(**reply.json())
+            return
+    say(summary=None)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mopp.mesh_probe", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -168,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     a.add_argument("--interval", type=float, default=0.1)
     a.add_argument("--timeout", type=float, default=10.0)
     a.add_argument("--goal", type=int, default=8, help="the goal keyframe (the start is 0)")
-    for name in ("graph", "snapshot"):
+    for name in ("graph", "snapshot", "summary"):
         sub.add_parser(name).add_argument("namespace", type=namespace_argument)
     args = parser.parse_args(argv)
 
@@ -185,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
             work = graph(bus, KeySpace(args.namespace))
         elif args.command == "snapshot":
             work = snapshot(bus, KeySpace(args.namespace))
+        elif args.command == "summary":
+            work = summary(bus, KeySpace(args.namespace))
         else:
             work = ask(bus, KeySpace(args.namespace), args.count, args.interval, args.timeout, args.goal)
         task = asyncio.ensure_future(work)
