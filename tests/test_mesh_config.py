@@ -61,6 +61,7 @@ def test_mesh_interfaces_come_from_the_router_flag():
     ("services.planner", ["--namespace", "mopp/car*", "--replica"]),
     ("mopp.mesh_probe", ["feed", "mopp/$*"]),
     ("mopp.mesh_probe", ["ask", "mopp//car1", "1"]),
+    ("services.fleet", ["--vehicles", "car1,car 2"]),
 ])
 def test_a_bad_vehicle_name_or_interface_gets_one_line(main, argv, capsys):
     module = __import__(main, fromlist=["main"])
@@ -69,7 +70,7 @@ def test_a_bad_vehicle_name_or_interface_gets_one_line(main, argv, capsys):
     assert exit_.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len([line for line in err if "error:" in line]) == 1 and "Traceback" not in "\n".join(err), err
-    assert "not a valid key prefix" in err[-1] or "network interface" in err[-1], err
+    assert "not a valid key" in err[-1] or "network interface" in err[-1], err
 
 
 @pytest.mark.parametrize("argv", [["up", "--namespace", "car/", "--services", "planner"],
