@@ -139,8 +139,12 @@ def traffic(run: Run) -> dict:
     time.sleep(3.0)  # the last optimisations and counts
     rx1, tx1 = run.mesh.link_bytes(0)
     truth, far = run.settled_maps(60.0)
+    watcher = run.procs["watcher"]
+    watcher.terminate()  # it prints what reached the far host, by key
+    out, _ = watcher.communicate(timeout=30)
+    seen = [json.loads(line) for line in out.splitlines() if line.startswith('{"seen"')]
     return {"seconds": seconds, "rx": rx1 - rx0, "tx": tx1 - tx0, "truth": truth, "far": far,
-            "samples": run.samples}
+            "samples": run.samples, "far_bytes": seen[-1]["payload_bytes"] if seen else {}}
 
 
 def link_down(run: Run, rate: float, outage_s: float, at_s: float = 10.0) -> dict:
@@ -272,8 +276,11 @@ def main(argv: list[str] | None = None) -> int:
                       f"**{kbps:.1f}** | < 50 | {frames_kbps:,.0f} kB/s (computed: {args.frames} x {FRAME_BYTES} B) |",
                       "", "The window runs from the replay's start to 3 s after it exited; all its bytes are charged "
                       "to the driving seconds.", "",
-                      f"Far planner's map against the vehicle's own: {compare(t['truth'], t['far'])}.", ""]
-            print("\n".join(lines[-10:]), flush=True)
+                      f"Far planner's map against the vehicle's own: {compare(t['truth'], t['far'])}.", "",
+                      "Payload bytes that reached the far host's subscriber to everything of the vehicle, by key: "
+                      + (", ".join(f"{k} {v / 1000:.1f} kB" for k, v in sorted(t["far_bytes"].items())) or "none")
+                      + ".", ""]
+            print("\n".join(lines[-12:]), flush=True)
     if not {"fault", "replica"} <= skip:
         with Mesh(2) as mesh:
             run = Run(mesh, args.logs / "fault", args.source, args.frames)

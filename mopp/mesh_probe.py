@@ -94,17 +94,22 @@ async def watch(bus: Bus, pattern: str, seconds: float, idle_s: float) -> None:
     (after the first)."""
     inbox = bus.subscribe(pattern)
     seen: dict[str, int] = {}
+    payload_bytes: dict[str, int] = {}  # by the key's last chunk (keyframe, descriptor, ...)
     deadline = time.monotonic() + seconds
     say(watching=pattern)
-    while (left := deadline - time.monotonic()) > 0:
-        try:
-            sample = await asyncio.wait_for(inbox.get(), min(left, idle_s) if seen else left)
-        except TimeoutError:
-            break
-        if sample is None:
-            break
-        seen[kind_of(sample.key)] = seen.get(kind_of(sample.key), 0) + 1
-    say(seen=seen)
+    try:
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                sample = await asyncio.wait_for(inbox.get(), min(left, idle_s) if seen else left)
+            except TimeoutError:
+                break
+            if sample is None:
+                break
+            seen[kind_of(sample.key)] = seen.get(kind_of(sample.key), 0) + 1
+            leaf = "edge" if "/edge/" in sample.key else sample.key.rsplit("/", 1)[-1]
+            payload_bytes[leaf] = payload_bytes.get(leaf, 0) + len(sample.payload)
+    finally:  # also when stopped (SIGTERM): what was seen so far
+        say(seen=seen, payload_bytes=payload_bytes)
 
 
 async def ask(bus: Bus, keys: KeySpace, count: int, interval_s: float, timeout_s: float, goal: int = 8) -> None:
