@@ -65,6 +65,11 @@ class BusConfig:
         if self.mesh_interfaces:
             from shared.mesh_policy import mesh_access_control
 
+            # Zenoh hands large payloads to a session on the same machine through shared memory, around the
+            # network: routers of two network namespaces on one machine (tests, bench) would then move
+            # descriptors outside the links the mesh is measured on. A mesh router's traffic is network traffic.
+            conf.insert_json5("transport/shared_memory/enabled", "false")
+
             conf.insert_json5("access_control", json.dumps(mesh_access_control(self.mesh_interfaces)))
         return conf
 

@@ -56,6 +56,7 @@ def test_the_mesh_router_configuration_file_holds_the_same_rules_as_the_flag():
     assert conf.get_json("mode") == '"router"'
     assert conf.get_json("scouting/gossip/enabled") == "false"
     assert conf.get_json("scouting/multicast/enabled") == "false"
+    assert conf.get_json("transport/shared_memory/enabled") == "false"
     acl = json.loads(conf.get_json("access_control"))
     expected = mesh_access_control(["eth0"])
     assert acl["enabled"] and acl["default_permission"] == expected["default_permission"]

@@ -21,6 +21,7 @@ def test_a_mesh_router_links_only_to_the_given_routers_and_keeps_camera_keys_off
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/10.0.0.2:7447"]
     assert conf.get_json("scouting/gossip/enabled") == "false"
     assert conf.get_json("scouting/multicast/enabled") == "false"
+    assert conf.get_json("transport/shared_memory/enabled") == "false"  # all of it goes over the links
     acl = json.loads(conf.get_json("access_control"))
     assert acl["enabled"] and acl["default_permission"] == "allow"
     assert acl["subjects"][0]["interfaces"] == ["eth0"]
