@@ -250,8 +250,9 @@ def main(argv: list[str] | None = None) -> int:
     skip = set(args.skip.split(","))
     args.logs.mkdir(parents=True, exist_ok=True)
     load = os.getloadavg()
+    skipping = f"--skip {args.skip} " if args.skip else ""
     lines = ["# Mesh: one vehicle on a two-router mesh (network namespaces)", "",
-             f"`python -m bench.bench_mesh --frames {args.frames} --outage {args.outage:g} --fault-rate "
+             f"`python -m bench.bench_mesh {skipping}--frames {args.frames} --outage {args.outage:g} --fault-rate "
              f"{args.fault_rate:g} --queries {args.queries}` (root), drive `{args.source.name}` ({args.frames} "
              f"frames), {cpu_name()}, {os.cpu_count()} CPUs, load average at "
              f"start {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (the machine is shared).", ""]
