@@ -152,7 +152,8 @@ def _up_main(argv: list[str], started: list) -> int:
         supervisor = Supervisor.for_services(names, up_endpoint(args), log, restart=not args.no_restart,
                                              log_dir=args.log_dir, env=env,
                                              extra_args={"replay": replay_args(args, names),
-                                                         "ros2cam": ros2cam_args(args, names)},
+                                                         "ros2cam": ros2cam_args(args, names),
+                                                         "planner": ["--replica"] if args.replica else []},
                                              keys=KeySpace(args.namespace))
     except ValueError as exc:
         print(f"mopp up: {exc}", file=sys.stderr)
