@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--namespace", type=namespace_argument, default=os.environ.get(ENV_NAMESPACE, PREFIX),
                         help="key prefix of this stack, passed to every service (a vehicle or fleet name; default "
                              f"%(default)s; env {ENV_NAMESPACE}): two stacks with two namespaces share one router")
+    parser.add_argument("--replica", action="store_true",
+                        help="the planner is a replica: it starts beside the planner another host runs in this "
+                             "namespace, and both answer plans (docs/mesh.md)")
     replay = parser.add_argument_group("replay (with --services ...,replay)")
     replay.add_argument("--source", metavar="PATH", help="the camera source the replay publishes (KITTI sequence "
                         "folder, EuRoC folder or ROS 2 bag; docs/sources.md)")
