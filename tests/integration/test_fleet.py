@@ -12,12 +12,15 @@ descriptors (``<v>/slam/places``) from the vehicles' queryables. Then the test l
 perceptual alias would: car2 "publishes" one more keyframe, 1 m past its last one, whose place descriptor is a
 copy of car1's first keyframe's. Car1's real SLAM verifies that copy (its own features: hundreds of inliers),
 so a wrong inter-vehicle loop of ~40 m enters through the real path; the robust back end must turn it off and
-the merged map must not bend. A malformed and a non-finite descriptor are refused and counted too.
+the merged map must not bend. A malformed and a non-finite descriptor are refused and counted too, and so is
+a non-finite relative pose from a lying owner (a fake car3 whose verify answers carry NaN).
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
+import math
 import os
 import subprocess
 import sys
@@ -37,6 +40,8 @@ from shared.messages import (
     PlaceDescriptor,
     PlacesSnapshot,
     PosesEvent,
+    VerifyReply,
+    VerifyRequest,
     decode,
     pose_from_list,
     pose_to_list,
@@ -45,7 +50,7 @@ from tests.conftest import require_shared
 
 pytestmark = [pytest.mark.integration]
 
-FLEET, CAR1, CAR2 = KeySpace("mopp/fleet"), KeySpace("mopp/car1"), KeySpace("mopp/car2")
+FLEET, CAR1, CAR2, CAR3 = (KeySpace(f"mopp/{name}") for name in ("fleet", "car1", "car2", "car3"))
 FRAMES = {"mopp/car1": (0, 35), "mopp/car2": (14, 51)}
 
 
@@ -87,10 +92,15 @@ def merged_positions(fleet: Stack) -> dict[int, np.ndarray]:
     return {i: pose_from_list(p)[:3, 3] for i, p in zip(poses.ids, poses.poses)}
 
 
+def car1_place(fleet: Stack, last: bool = False) -> PlaceDescriptor:
+    """Car1's first (or last) keyframe's place descriptor, from its ``slam/places``."""
+    snapshot = decode(PlacesSnapshot, next(r for r in fleet.get(CAR1.slam_places) if r.ok).payload)
+    return (max if last else min)((decode(PlaceDescriptor, p) for p in snapshot.places), key=lambda p: p.keyframe)
+
+
 def forge_alias(fleet: Stack) -> tuple[int, int]:
     """Car2's fake keyframe 1 m past its last one, with car1's first place: the fleet ids of the wrong pair."""
-    car1_places = decode(PlacesSnapshot, next(r for r in fleet.get(CAR1.slam_places) if r.ok).payload)
-    first = min((decode(PlaceDescriptor, p) for p in car1_places.places), key=lambda p: p.keyframe)
+    first = car1_place(fleet)
     graph = decode(GraphSnapshot, next(r for r in fleet.get(CAR2.slam_graph) if r.ok).payload)
     last = max((decode(KeyframeEvent, k) for k in graph.keyframes), key=lambda k: k.id)
     pose = pose_from_list(last.pose)
@@ -112,6 +122,33 @@ def forge_alias(fleet: Stack) -> tuple[int, int]:
 
     fleet.call(send)
     return labeled_id("a", first.keyframe), labeled_id("b", fake)
+
+
+def lie_as_car3(session: zenoh.Session, fleet: Stack, place: PlaceDescriptor) -> int:
+    """A fake vehicle car3 that holds a copy of ``place`` and answers every verify with a NaN pose; then car2
+    "sees" that place too, so the fleet asks car3. Returns the fleet's relative_poses_refused afterwards."""
+    def on_query(query) -> None:
+        request = decode(VerifyRequest, query.payload.to_bytes())
+        nan = VerifyReply(request.candidate, request.place().keyframe, True, "verified", 300, 280, [math.nan] * 12)
+        query.reply(CAR3.slam_verify, nan.encode())  # encode() does not validate: the lie reaches the wire
+
+    held = [session.declare_queryable(CAR3.slam_verify, on_query),
+            session.liveliness().declare_token(CAR3.alive("slam"))]
+    deadline, refused = time.monotonic() + 15, 0
+    while "car3" not in summary_of(fleet).get("vehicles", {}) and time.monotonic() < deadline:
+        time.sleep(0.3)
+    copy = dataclasses.replace(place, vehicle="car3", keyframe=0)
+    session.put(CAR3.slam_descriptor, copy.encode())
+    time.sleep(0.5)
+    session.put(CAR2.slam_descriptor, dataclasses.replace(place, vehicle="car2", keyframe=500).encode())
+    while time.monotonic() < deadline:
+        refused = summary_of(fleet)["refused"]["relative_poses_refused"]
+        if refused:
+            break
+        time.sleep(0.3)
+    for item in held:
+        item.undeclare()
+    return refused
 
 
 def test_a_late_fleet_merges_two_vehicles_and_rejects_a_wrong_loop_injected_on_the_bus(endpoint, tmp_path):
@@ -165,6 +202,9 @@ def test_a_late_fleet_merges_two_vehicles_and_rejects_a_wrong_loop_injected_on_t
         assert alias_m > 5.0, f"the injected loop was not wrong enough to test anything ({alias_m:.1f} m)"
         rejected = sum(n for k, n in summary["rejected"].items() if k.endswith("car2/slam/descriptor"))
         assert rejected >= 2, summary  # the malformed and the non-finite descriptor, refused and counted
+        assert lie_as_car3(receivers, fleet, car1_place(fleet, last=True)) >= 1, fleet.logs("fleet")
+        moved = max(float(np.linalg.norm(merged_positions(fleet)[i] - before[i])) for i in before)
+        assert moved < 0.05, f"the lying owner's loops bent the merged map by {moved:.3f} m"
         assert not any({e["a"], e["b"]} == set(wrong) for e in base.graph()["edges"]), "the planner got the wrong loop"
     finally:
         for replay in replays:
