@@ -125,7 +125,7 @@ class KeySpace:
 
     @property
     def slam_places(self) -> str:
-        """Queryable: every place descriptor published so far (``PlacesSnapshot``), for a fleet that joins late."""
+        """Queryable: the place descriptors so far (``PlacesSnapshot``, ``?after=<id>`` pages), for a late fleet."""
         return self._key("slam/places")
 
     @property

@@ -124,3 +124,20 @@ def test_the_detectors_band_follows_the_horizon_of_a_16_9_camera():
     assert state.band == pytest.approx((top / 900, (top + rows) / 900))
     assert state.pipeline.counter.ground == GroundPlane(450.0, 1.5, 900, float(round(top)))
     assert state.report()["band"] == [round(v, 4) for v in state.band]
+
+
+def test_live_slam_answers_its_places_in_pages_after_a_keyframe():
+    import numpy as np
+
+    from services.slam.places import HeldPlace
+    from shared.messages import PlaceDescriptor, decode
+
+    slam = LiveSlam(Sink(), Stats(), LOG)
+    kp, desc = np.zeros((40, 2), np.float32), np.zeros((40, 32), np.uint8)
+    slam.places = {i: HeldPlace(kp, desc, np.ones((40, 3), np.float32), 10 * i) for i in (4, 0, 2, 7)}
+
+    def page(after: int, limit: int) -> list[int]:
+        return [decode(PlaceDescriptor, p).keyframe for p in slam.places_snapshot(after, limit).places]
+
+    assert page(-1, 500) == [0, 2, 4, 7]  # in id order, whatever order they were held in
+    assert page(-1, 2) == [0, 2] and page(2, 2) == [4, 7] and page(7, 2) == []  # the asker pages on the last id

@@ -104,13 +104,21 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         on = {"keyframe": functools.partial(state.on_keyframe, name), "loop": functools.partial(state.on_loop, name),
               "poses": functools.partial(state.on_poses, name), "counts": functools.partial(state.on_counts, name)}
         items = {"keyframe": (KeyframeEvent, on["keyframe"]), "loop": (LoopEvent, on["loop"]),
-                 "poses": (PosesEvent, on["poses"]), "counts": (EdgeCounts, on["counts"]),
-                 "descriptor": (PlaceDescriptor, functools.partial(on_descriptor, name))}
-        # Places after the graph: a place whose verified loop arrives refers to keyframes already held.
-        for item in (CatchUp(keys.slam_graph, GraphSnapshot, items=items, peers=("slam",)),
-                     CatchUp(keys.slam_places, PlacesSnapshot, items=items, peers=("slam",)),
-                     CatchUp(keys.detector_counts, CountsSnapshot, items=items, peers=("detector",))):
-            await catch_up(ctx, item)
+                 "poses": (PosesEvent, on["poses"]), "counts": (EdgeCounts, on["counts"])}
+        await catch_up(ctx, CatchUp(keys.slam_graph, GraphSnapshot, items=items, peers=("slam",)))
+        # Places after the graph (a loop they verify names keyframes already held), page by page.
+        seen = [-1]  # the last keyframe id of the pages so far (refused places count: the next page is after)
+
+        def place(msg: PlaceDescriptor) -> None:
+            seen.append(max(seen[-1], msg.keyframe))
+            on_descriptor(name, msg)
+
+        pages = dict(items, descriptor=(PlaceDescriptor, place))
+        after = None
+        while after != seen[-1]:
+            after = seen[-1]
+            await catch_up(ctx, CatchUp(f"{keys.slam_places}?after={after}", PlacesSnapshot, items=pages))
+        await catch_up(ctx, CatchUp(keys.detector_counts, CountsSnapshot, items=items, peers=("detector",)))
 
     async def discover() -> None:
         for name in ctx.args.vehicles:

@@ -24,7 +24,7 @@ import numpy as np
 
 from services.slam.backend import BackendProcess, LoopAccepted, PosesOptimised
 from services.slam.persistence import SlamStore, StoredMap, optimised_events
-from services.slam.places import HeldPlace, held_place, place_descriptor, vehicle_of_namespace
+from services.slam.places import PLACES_PAGE, HeldPlace, held_place, place_descriptor, vehicle_of_namespace
 from services.slam.resume import ResumeConfig, ResumeError, resume_status
 from services.slam.system import FrameResult, SlamConfig, SlamSystem
 from services.slam.tracking import TrackerConfig, TrackingState
@@ -121,10 +121,12 @@ class LiveSlam:
         return GraphSnapshot([k.encode() for k in self.keyframes.values()], [lp.encode() for lp in self.loops],
                              self.poses.encode() if self.poses else None)
 
-    def places_snapshot(self) -> PlacesSnapshot:
-        """``<vehicle>/slam/places``: every held place descriptor, for a fleet that joins late."""
-        return PlacesSnapshot([place_descriptor(self.vehicle, kf_id, held).encode()
-                               for kf_id, held in self.places.items()])
+    def places_snapshot(self, after: int = -1, limit: int = PLACES_PAGE) -> PlacesSnapshot:
+        """``<vehicle>/slam/places?after=<id>``: the first ``limit`` held place descriptors of keyframes after
+        ``after``, for a fleet that joins late. Pages, because all of a long drive's (~18 kB a keyframe) would
+        pass the bus's message limit; the asker goes on until a page comes back short."""
+        ids = sorted(kf_id for kf_id in self.places if kf_id > after)[:limit]
+        return PlacesSnapshot([place_descriptor(self.vehicle, kf_id, self.places[kf_id]).encode() for kf_id in ids])
 
     # --- set-up ----------------------------------------------------------------------------------
 

@@ -20,6 +20,7 @@ from services.slam.keyframes import Keyframe
 from shared.messages import PlaceDescriptor
 from shared.place_words import place_words
 
+PLACES_PAGE = 500  # place descriptors per ``slam/places`` reply: ~9 MB, well under the 32 MB message limit
 PLACE_FEATURES = 400  # 16 kB of features a keyframe: ~20-35 kB/s at KITTI's 1-2 keyframes/s, under 50 kB/s
 
 
@@ -53,4 +54,4 @@ def vehicle_of_namespace(namespace: str) -> str:
     return namespace.rsplit("/", 1)[-1]
 
 
-__all__ = ["PLACE_FEATURES", "HeldPlace", "held_place", "place_descriptor", "vehicle_of_namespace"]
+__all__ = ["PLACES_PAGE", "PLACE_FEATURES", "HeldPlace", "held_place", "place_descriptor", "vehicle_of_namespace"]

@@ -93,6 +93,15 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         await ctx.wait_for_listeners(keys.slam_status, 0.5)
         slam.republish("restarted with a stored map")
 
+    def answer_places(request: Request) -> None:
+        """A page of place descriptors for a fleet that joins late (``?after=<keyframe id>``, default all)."""
+        after = request.parameters.get("after", "-1")
+        try:
+            request.reply(slam.places_snapshot(int(after)).encode())
+        except ValueError:
+            ctx.stats.reject(keys.slam_places, f"after={after!r} is not a keyframe id")
+            request.reply_err(f"after={after!r} is not a keyframe id (an integer)")
+
     async def answer_verify(request: Request) -> None:
         """The fleet asks whether one of our keyframes shows another vehicle's place (services/slam/verify.py)."""
         ctx.stats.count("verify_queries")
@@ -112,7 +121,7 @@ def build(ctx: ServiceContext) -> ServiceSpec:
         listen=[Listen(keys.camera_calibration, Calibration, on_calibration)],
         streams=[Stream(keys.camera_stereo, StereoFrame, on_frame, FRAME_QUEUE, "frames_dropped_by_queue")],
         answers={keys.slam_graph: lambda request: request.reply(slam.snapshot().encode()),
-                 keys.slam_places: lambda request: request.reply(slam.places_snapshot().encode()),
+                 keys.slam_places: answer_places,
                  keys.slam_verify: answer_verify},
         catch_up=[calibration], end=end, start=start, recovered=slam.recovered, close=slam.close,
         tasks={"backend events": lambda: every(BACKEND_POLL_S, slam.poll_backend),
