@@ -124,6 +124,11 @@ class KeySpace:
         return self._key("slam/descriptor")
 
     @property
+    def slam_places(self) -> str:
+        """Queryable: the place descriptors so far (``PlacesSnapshot``, ``?after=<id>`` pages), for a late fleet."""
+        return self._key("slam/places")
+
+    @property
     def slam_verify(self) -> str:
         """Queryable: verify a candidate match against one of this vehicle's keyframes (``VerifyRequest``)."""
         return self._key("slam/verify")
@@ -182,6 +187,11 @@ class KeySpace:
 
 
 DEFAULT = KeySpace(PREFIX)
+
+# What never leaves a vehicle's router for the mesh (shared/mesh_policy.py): the camera's frames, and with them
+# everything else its source publishes (calibration, GNSS, IMU); SLAM and the detector run next to the camera.
+# ``**`` spans any namespace depth (``mopp/car1``, ``fleet/car1``).
+VEHICLE_ONLY_PATTERNS = ("**/camera/**",)
 
 # The default namespace's keys, for code that runs one stack.
 CAMERA_STEREO = DEFAULT.camera_stereo

@@ -3,7 +3,8 @@
 Wiring only: the state is state.py, the merge core descriptors.py, recognition.py, verification.py,
 fragments.py, merged_graph.py, republish.py. It finds vehicles by their SLAMs' liveliness tokens
 (``mopp/<v>/alive/slam``; ``--vehicles`` names some in advance), listens to each one's keyframes, loops,
-poses, place descriptors and edge counts, catches up from each one's ``slam/graph`` and ``detector/counts``,
+poses, place descriptors and edge counts, catches up from each one's ``slam/graph``, ``slam/places`` (the
+descriptors of keyframes published before the fleet came) and ``detector/counts``,
 asks the owner of each recognised candidate to verify it (``mopp/<owner>/slam/verify``), and every
 ``--merge-interval`` seconds, when anything changed, merges and publishes the new part of the merged map with
 the planner's schemas in ``mopp/fleet``, where it also answers ``slam/graph`` and ``detector/counts``.
@@ -28,6 +29,7 @@ from shared.messages import (
     LoopEvent,
     MessageError,
     PlaceDescriptor,
+    PlacesSnapshot,
     PosesEvent,
     VerifyReply,
     decode,
@@ -103,9 +105,20 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
               "poses": functools.partial(state.on_poses, name), "counts": functools.partial(state.on_counts, name)}
         items = {"keyframe": (KeyframeEvent, on["keyframe"]), "loop": (LoopEvent, on["loop"]),
                  "poses": (PosesEvent, on["poses"]), "counts": (EdgeCounts, on["counts"])}
-        for item in (CatchUp(keys.slam_graph, GraphSnapshot, items=items, peers=("slam",)),
-                     CatchUp(keys.detector_counts, CountsSnapshot, items=items, peers=("detector",))):
-            await catch_up(ctx, item)
+        await catch_up(ctx, CatchUp(keys.slam_graph, GraphSnapshot, items=items, peers=("slam",)))
+        # Places after the graph (a loop they verify names keyframes already held), page by page.
+        seen = [-1]  # the last keyframe id of the pages so far (refused places count: the next page is after)
+
+        def place(msg: PlaceDescriptor) -> None:
+            seen.append(max(seen[-1], msg.keyframe))
+            on_descriptor(name, msg)
+
+        pages = dict(items, descriptor=(PlaceDescriptor, place))
+        after = None
+        while after != seen[-1]:
+            after = seen[-1]
+            await catch_up(ctx, CatchUp(f"{keys.slam_places}?after={after}", PlacesSnapshot, items=pages))
+        await catch_up(ctx, CatchUp(keys.detector_counts, CountsSnapshot, items=items, peers=("detector",)))
 
     async def discover() -> None:
         for name in ctx.args.vehicles:
