@@ -4,12 +4,13 @@ Two kernels, one per kind of front (the method: ``docs/planner-search.md``):
 
 * :func:`search_staircase`, three objectives with objectives 2 and 3 small integers. One skeleton,
   LTMOA* over dense 2-D staircase fronts. Its queue is picked by the type of objective 1: integer costs
-  get a bucket queue on ``f1``, float costs a 4-ary lexicographic heap. The queue operations are small
+  get a bucket queue on ``f1``, float costs a 4-ary lexicographic heap (both heaps of this module are
+  :mod:`services.planner.search.heap`). The queue operations are small
   ``@overload`` specialisations (``_queue_*``) chosen at compile time from ``c1.dtype``; everything else
   (room checks, the lazy checks at extraction, the cheap checks at generation, the solutions) is written
   once.
 * :func:`search_generic`, any number of objectives, float costs, all-paths mode. Linear-scan fronts of
-  truncated vectors and a binary heap of label slots.
+  truncated vectors and a binary heap of (f, slot) rows.
 
 Both are resumable and never reallocate an array (numba would then reference-count it on every use:
 atomic operations that took half the time). Before taking a label that might not fit, a kernel stores its
@@ -44,6 +45,7 @@ from services.planner.search.abi import (
     S_STOP,
     S_USED,
 )
+from services.planner.search.heap import place, rise, sink
 
 __all__ = ["DONE", "GROW", "OVERFLOW", "KERNELS", "dijkstra_bounds", "rebuild_paths", "search_generic",
            "search_staircase"]
@@ -68,36 +70,23 @@ def dijkstra_bounds(indptr, heads, costs, goal):
     k = costs.shape[1]
     out = np.full((n, k), np.inf)
     # Lazy deletion pushes at most once per relaxed arc (plus the goal): the heap never needs to grow.
-    hkey = np.empty(heads.shape[0] + 1, np.float64)
-    hnode = np.empty(heads.shape[0] + 1, np.int32)
+    # Rows (distance, node), binary, plus the scratch row of a push (services.planner.search.heap).
+    hp = np.empty((heads.shape[0] + 2, 2), np.float64)
+    s = hp.shape[0] - 1
     dist = np.empty(n, np.float64)
     for i in range(k):
         dist[:] = np.inf
         dist[goal] = 0.0
         size = 1
-        hkey[0] = 0.0
-        hnode[0] = goal
+        hp[0, 0] = 0.0
+        hp[0, 1] = goal
         while size > 0:
-            d = hkey[0]
-            u = hnode[0]
+            d = hp[0, 0]
+            u = np.int64(hp[0, 1])
             size -= 1
-            if size > 0:  # move the last entry into the hole at the root and sift it down
-                lk = hkey[size]
-                ln = hnode[size]
-                j = 0
-                while True:
-                    c = 2 * j + 1
-                    if c >= size:
-                        break
-                    if c + 1 < size and hkey[c + 1] < hkey[c]:
-                        c += 1
-                    if hkey[c] >= lk:
-                        break
-                    hkey[j] = hkey[c]
-                    hnode[j] = hnode[c]
-                    j = c
-                hkey[j] = lk
-                hnode[j] = ln
+            hole = 0 if size > 0 else -1  # the last entry sinks from the root
+            while hole >= 0:
+                hole = sink(hp, hole, size, 1, 2, 2)
             if d > dist[u]:
                 continue
             for a in range(indptr[u], indptr[u + 1]):
@@ -105,17 +94,13 @@ def dijkstra_bounds(indptr, heads, costs, goal):
                 nd = d + costs[a, i]
                 if nd < dist[w]:
                     dist[w] = nd
+                    hp[s, 0] = nd
+                    hp[s, 1] = w
                     j = size
-                    size += 1
                     while j > 0:
-                        p = (j - 1) >> 1
-                        if hkey[p] <= nd:
-                            break
-                        hkey[j] = hkey[p]
-                        hnode[j] = hnode[p]
-                        j = p
-                    hkey[j] = nd
-                    hnode[j] = w
+                        j = rise(hp, j, s, 1, 2, 2)
+                    place(hp, -1 - j if j < 0 else j, s, 2)
+                    size += 1
         out[:, i] = dist
     return out
 
@@ -302,7 +287,7 @@ def _ol_queue_open(c1, qs):
 def _ol_queue_fill(c1, qs):
     if _integer(c1):
         return lambda c1, qs: qs[1]
-    return lambda c1, qs: qs[0]
+    return lambda c1, qs: qs[0] + 1  # the heap's entries and the scratch row of a push
 
 
 @overload(_queue_front, inline="always")
@@ -359,36 +344,8 @@ def _ol_queue_settle(c1, qa, qs, hole):
     if _integer(c1):
         return lambda c1, qa, qs, hole: np.int64(-1)
 
-    def heap(c1, qa, qs, hole):
-        size = qs[0]
-        l0 = qa[size, 0]
-        l1 = qa[size, 1]
-        c = 4 * hole + 1
-        if c < size:
-            b = c
-            b0 = qa[c, 0]
-            b1 = qa[c, 1]
-            # the other three children, unrolled (no loop in here, see above)
-            e = c + 1
-            if e < size and (qa[e, 0] < b0 or (qa[e, 0] == b0 and qa[e, 1] < b1)):
-                b, b0, b1 = e, qa[e, 0], qa[e, 1]
-            e = c + 2
-            if e < size and (qa[e, 0] < b0 or (qa[e, 0] == b0 and qa[e, 1] < b1)):
-                b, b0, b1 = e, qa[e, 0], qa[e, 1]
-            e = c + 3
-            if e < size and (qa[e, 0] < b0 or (qa[e, 0] == b0 and qa[e, 1] < b1)):
-                b, b0, b1 = e, qa[e, 0], qa[e, 1]
-            if b0 < l0 or (b0 == l0 and b1 < l1):  # the child rises into the hole
-                qa[hole, 0] = b0
-                qa[hole, 1] = b1
-                qa[hole, 2] = qa[b, 2]
-                qa[hole, 3] = qa[b, 3]
-                return b
-        qa[hole, 0] = l0
-        qa[hole, 1] = l1
-        qa[hole, 2] = qa[size, 2]
-        qa[hole, 3] = qa[size, 3]
-        return np.int64(-1)
+    def heap(c1, qa, qs, hole):  # (f1, packed f2 f3) keys, 4-ary, rows of 4 (services.planner.search.heap)
+        return sink(qa, hole, qs[0], 2, 4, 4)
     return heap
 
 
@@ -416,21 +373,15 @@ def _ol_queue_push(c1, qa, qb, qs, swap, w, label, v, g1, gx, gy, fx, fy, f1):
 
     def heap(c1, qa, qb, qs, swap, w, label, v, g1, gx, gy, fx, fy, f1):
         key2 = float(fy * _PACK + fx) if swap else float(fx * _PACK + fy)
+        s = qa.shape[0] - 1  # the scratch row (the room check counts it: _queue_fill)
+        qa[s, 0] = f1
+        qa[s, 1] = key2
+        qa[s, 2] = g1
+        qa[s, 3] = w * _NODE_SHIFT + (label + 1.0)
         j = qs[0]
         while j > 0:
-            p = (j - 1) >> 2
-            p0 = qa[p, 0]
-            if p0 < f1 or (p0 == f1 and qa[p, 1] <= key2):
-                break
-            qa[j, 0] = p0
-            qa[j, 1] = qa[p, 1]
-            qa[j, 2] = qa[p, 2]
-            qa[j, 3] = qa[p, 3]
-            j = p
-        qa[j, 0] = f1
-        qa[j, 1] = key2
-        qa[j, 2] = g1
-        qa[j, 3] = w * _NODE_SHIFT + (label + 1.0)
+            j = rise(qa, j, s, 2, 4, 4)
+        place(qa, -1 - j if j < 0 else j, s, 4)
         return (qs[0] + 1, qs[1], qs[2], qs[3], qs[4])
     return heap
 
@@ -612,17 +563,6 @@ def _front_insert(fpool, foff, flen, fcap, used, v, x, cut, prune):
     return used
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _rows_less(a, i, j, k):
-    """Whether row ``i`` of ``a`` is lexicographically smaller than row ``j`` (no views: no refcounts)."""
-    for c in range(k):
-        x = a[i, c]
-        y = a[j, c]
-        if x != y:
-            return x < y
-    return False
-
-
 @njit(cache=True, nogil=True)
 def _on_path(enode, epar, label, w):
     while label >= 0:
@@ -634,12 +574,14 @@ def _on_path(enode, epar, label, w):
 
 @njit(cache=True, nogil=True)
 def search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff, flen, fcap, g, f, gnew, fnew,
-                   fpool, enode, epar, sol_labels, sol_cost, sf, sg, snd, spr, free, heap, state):
+                   fpool, enode, epar, sol_labels, sol_cost, sg, snd, spr, free, hq, state):
     """LTMOA* with linear-scan fronts for any ``k``; ``all_paths`` keeps labels with equal costs.
 
-    Generated labels live in slots (``sf``/``sg`` rows of f and g, node ``snd``, parent label ``spr``)
-    recycled through the ``free`` stack; ``heap`` is a binary heap of slot ids ordered lexicographically
-    by f. Default mode keeps truncated vectors (objectives 2..k) in the fronts and prunes on weak
+    Generated labels live in slots (``sg`` rows of g, node ``snd``, parent label ``spr``) recycled
+    through the ``free`` stack; their f lives in ``hq``, a binary heap (:mod:`services.planner.search.heap`)
+    of rows ``(f_1 .. f_k, slot)`` ordered lexicographically by f, as long as the slot arrays (its last row
+    is the scratch row of a push: the room check's slack of one, the label being expanded, covers it).
+    Default mode keeps truncated vectors (objectives 2..k) in the fronts and prunes on weak
     dominance; all-paths mode keeps full vectors, prunes on strict dominance only and rejects a node
     already on the label's path. The goal's front is the solutions' front. ``g``, ``f``, ``gnew``,
     ``fnew`` are scratch vectors of length k. Queue state: ``state[S_Q0:S_Q0 + 3]`` = (heap size, slots
@@ -651,33 +593,22 @@ def search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff
     size, nslots, nfree = state[S_Q0], state[S_Q1], state[S_Q2]
     status = np.int64(DONE)
     while size > 0:
-        slot = heap[0]
+        slot = np.int64(hq[0, k])
         v = snd[slot]
         need_pool = fused + max(4, 2 * fcap[v])
         need_queue = nslots + indptr[v + 1] - indptr[v]
-        if _out_of_room(nexp, enode.shape[0], nsol, sol_labels.shape[0], need_queue, sf.shape[0], need_pool,
+        if _out_of_room(nexp, enode.shape[0], nsol, sol_labels.shape[0], need_queue, sg.shape[0], need_pool,
                         fpool.shape[0]):
             _ask_for_room(state, need_pool, need_queue)
             status = np.int64(GROW)
             break
-        size -= 1
-        if size > 0:
-            last = heap[size]
-            j = 0
-            while True:
-                c = 2 * j + 1
-                if c >= size:
-                    break
-                if c + 1 < size and _rows_less(sf, heap[c + 1], heap[c], k):
-                    c += 1
-                if not _rows_less(sf, heap[c], last, k):
-                    break
-                heap[j] = heap[c]
-                j = c
-            heap[j] = last
         for i in range(k):
-            f[i] = sf[slot, i]
+            f[i] = hq[0, i]
             g[i] = sg[slot, i]
+        size -= 1
+        hole = 0 if size > 0 else -1  # the last entry sinks from the root
+        while hole >= 0:
+            hole = sink(hq, hole, size, k, 2, k + 1)
         par = spr[slot]
         free[nfree] = slot
         nfree += 1
@@ -721,20 +652,19 @@ def search_generic(indptr, heads, costs, h, goal, max_solutions, all_paths, foff
                 s = nslots
                 nslots += 1
             for i in range(k):
-                sf[s, i] = fnew[i]
                 sg[s, i] = gnew[i]
             snd[s] = w
             spr[s] = label
             npush += 1
+            sc = hq.shape[0] - 1  # the scratch row
+            for i in range(k):
+                hq[sc, i] = fnew[i]
+            hq[sc, k] = s
             j = size
-            size += 1
             while j > 0:
-                p = (j - 1) >> 1
-                if not _rows_less(sf, s, heap[p], k):
-                    break
-                heap[j] = heap[p]
-                j = p
-            heap[j] = s
+                j = rise(hq, j, sc, k, 2, k + 1)
+            place(hq, -1 - j if j < 0 else j, sc, k + 1)
+            size += 1
         maxopen = max(maxopen, size)
     _save_counters(state, fused, nexp, nsol, nalive, npush, ndrop, maxopen, stop)
     state[S_Q0], state[S_Q1], state[S_Q2] = size, nslots, nfree
