@@ -232,3 +232,30 @@ def test_a_taken_port_falls_back_to_the_next_or_is_refused_in_one_line() -> None
         assert str(refused.value).startswith(f"cannot serve on 127.0.0.1:{port}: ") and "\n" not in str(refused.value)
     finally:
         first.close()
+
+
+def test_a_late_page_gets_the_settled_map_within_2_s(map_stack) -> None:
+    """The late joiner of the page: a web server started after the drive (production poll of 1 s), and a
+    page opened on it, each receive the whole settled map within 2 s of connecting."""
+
+    async def first_full_graph(socket) -> float:
+        started = asyncio.get_running_loop().time()
+        while True:
+            message = orjson.loads((await socket.receive(timeout=10)).data)
+            if message["type"] == "graph" and message["graph"] and \
+                    len(message["graph"]["nodes"]) == len(map_stack.events):
+                return asyncio.get_running_loop().time() - started
+
+    async def work(client, view, _bus):
+        runner = asyncio.ensure_future(view.run(stop := asyncio.Event()))
+        try:
+            server_late = await first_full_graph(await client.ws_connect("/ws"))  # the server has just started
+            await asyncio.sleep(1.5)  # the map is settled: no change comes after this
+            page_late = await first_full_graph(await client.ws_connect("/ws"))  # a page opened later still
+            return server_late, page_late
+        finally:
+            stop.set()
+            await runner
+
+    server_late, page_late = asyncio.run(with_client(map_stack.endpoint, work, poll_s=1.0))
+    assert server_late < 2.0 and page_late < 2.0, (server_late, page_late)
