@@ -237,14 +237,16 @@ def test_a_taken_port_falls_back_to_the_next_or_is_refused_in_one_line() -> None
 def test_a_late_page_gets_the_settled_map_within_2_s(map_stack) -> None:
     """The late joiner of the page: a web server started after the drive (production poll of 1 s), and a
     page opened on it, each receive the whole settled map within 2 s of connecting."""
+    settled = len(map_stack.get(keys.GRAPH)[0].json()["nodes"])  # earlier tests of the module may grow it
 
     async def first_full_graph(socket) -> float:
-        started = asyncio.get_running_loop().time()
-        while True:
+        loop = asyncio.get_running_loop()
+        started = loop.time()
+        while loop.time() - started < 10.0:
             message = orjson.loads((await socket.receive(timeout=10)).data)
-            if message["type"] == "graph" and message["graph"] and \
-                    len(message["graph"]["nodes"]) == len(map_stack.events):
-                return asyncio.get_running_loop().time() - started
+            if message["type"] == "graph" and message["graph"] and len(message["graph"]["nodes"]) == settled:
+                return loop.time() - started
+        raise AssertionError(f"no graph of {settled} nodes within 10 s")
 
     async def work(client, view, _bus):
         runner = asyncio.ensure_future(view.run(stop := asyncio.Event()))
