@@ -54,8 +54,8 @@ from collections.abc import Callable
 
 import cv2
 import numpy as np
-import orjson
 
+from mopp.bridge_inputs import pump
 from mopp.client import PlanError, PlannerClient, keyspace_from_args, parse_standing
 from mopp.foxglove_clicks import ClickError, clicked, nearest_keyframe
 from mopp.frames import pose_to_map, to_map
@@ -66,8 +66,8 @@ from shared.bus import Bus
 from shared.config import bus_config_from_args
 from shared.keys import KeySpace
 from shared.log import setup_logging
-from shared.messages import KeyframeEvent, MessageError, PosesEvent, StereoFrame, decode
-from shared.plan import PLAN_PARAMETERS, GraphReply, PlanAnnouncement, PlanReply, ReplyError, plan_parameters
+from shared.messages import KeyframeEvent, PosesEvent, StereoFrame
+from shared.plan import PLAN_PARAMETERS, GraphReply, PlanAnnouncement, PlanReply, plan_parameters
 from shared.runtime import open_tool_bus, run_async, stop_on_signals
 
 try:
@@ -394,20 +394,10 @@ class FoxgloveBridge:
         return self.version != before
 
     async def _pump(self, key: str, cls, handler, maxsize: int) -> None:
-        inbox = self.bus.subscribe(key, maxsize=maxsize)
-        async for sample in inbox:
-            try:
-                if cls is PlanAnnouncement:
-                    message = PlanAnnouncement.from_json(orjson.loads(sample.payload))
-                else:
-                    message = decode(cls, sample.payload)
-            except (MessageError, ReplyError, orjson.JSONDecodeError) as exc:
-                self.rejected += 1
-                log.warning("rejected message on %s: %s", sample.key, exc)
-                continue
-            result = handler(message)
-            if asyncio.iscoroutine(result):
-                await result
+        def rejected() -> None:
+            self.rejected += 1
+
+        await pump(self.bus, key, cls, handler, maxsize, rejected, log)
 
     async def run(self, stop: asyncio.Event) -> None:
         keys = self.keys

@@ -51,8 +51,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import orjson
 
+from mopp.bridge_inputs import pump
 from mopp.client import PlannerClient, keyspace_from_args, parse_standing
 from mopp.frames import pose_to_map, to_map
 from mopp.options.ros2 import build_parser
@@ -62,8 +62,8 @@ from shared.bus import Bus
 from shared.config import bus_config_from_args
 from shared.keys import KeySpace
 from shared.log import setup_logging
-from shared.messages import Calibration, KeyframeEvent, MessageError, StereoFrame, decode
-from shared.plan import GraphReply, PlanAnnouncement, PlanReply, ReplyError
+from shared.messages import Calibration, KeyframeEvent, StereoFrame, decode
+from shared.plan import GraphReply, PlanAnnouncement, PlanReply
 from shared.ros2_wire import (  # noqa: F401 - the wire layout, re-exported for the callers of mopp.ros2
     ADMIN_SPACE,
     DEFAULT_QOS,
@@ -451,20 +451,10 @@ class Ros2Bridge:
                 self.on_subscription(change.key)
 
     async def _pump(self, key: str, cls, handler, maxsize: int = 0) -> None:
-        inbox = self.bus.subscribe(key, maxsize=maxsize)
-        async for sample in inbox:
-            try:
-                if cls is PlanAnnouncement:
-                    message = PlanAnnouncement.from_json(orjson.loads(sample.payload))
-                else:
-                    message = decode(cls, sample.payload)
-            except (MessageError, ReplyError, orjson.JSONDecodeError) as exc:
-                self.rejected += 1
-                log.warning("rejected message on %s: %s", sample.key, exc)
-                continue
-            result = handler(message)
-            if asyncio.iscoroutine(result):
-                await result
+        def rejected() -> None:
+            self.rejected += 1
+
+        await pump(self.bus, key, cls, handler, maxsize, rejected, log)
 
     def inputs(self) -> list[tuple[str, type, Callable, int]]:
         """What the bridge listens to: (key, message class, handler, inbox size; 0: unbounded)."""
