@@ -178,9 +178,14 @@ def main(argv: list[str] | None = None) -> int:
     from mopp.fleet_plot import draw_fleet_map
 
     results = REPO / "bench" / "results"
+    # The merged maps themselves, for offline analysis (place membership, landmarks); they hold poses and
+    # counts of the synthetic town only.
+    (out / "fleet-graph.json").write_text(json.dumps(fleet.graph))
+    if single:
+        (out / "single-graph.json").write_text(json.dumps(single.graph))
     picture = draw_fleet_map(fleet.graph, results / f"fleet-{args.label}-{DATE}.png", names, true_track(root, "00"),
                              title=f"{args.vehicles} vehicles merged")
-    rows += ["", f"Picture: {picture.name}"]
+    rows += ["", f"Picture: {picture.name}", "", f"Merged maps (JSON): {out}"]
     text = "\n".join(rows) + "\n"
     (results / f"fleet-{args.label}-{DATE}.md").write_text(text)
     print(text)
