@@ -165,6 +165,48 @@ DEFAULT_VARIANTS = ("256x832", "256x832@rule", "256x832@0.35:0.8", "256x832@0.27
                     "320x832@rule", "288x512")
 
 
+def shifted(rows: tuple[float, float], dy: float) -> tuple[float, float]:
+    """The band ``rows`` moved by ``dy`` (a fraction of the image height), kept inside the image."""
+    dy = min(max(dy, -rows[0]), 1.0 - rows[1])
+    return rows[0] + dy, rows[1] + dy
+
+
+def phase_sweep(images: list[Image], shifts: list[int]) -> list[str]:
+    """The labelled counts of the band rule and of rows 0.35:0.8, each moved by ``shifts`` image rows.
+
+    Why: both bands give the same scale (the image's width fills the input), so what differs between them is
+    only where the content lands on the network's stride-8/16/32 anchor grid. A small car near the threshold
+    flips with that phase; the sweep shows how large that noise is beside the difference of the two bands.
+    """
+    labelled = [img for img in images if img.kitti_labels is not None]
+    det = Detector(size=DEFAULT_SIZE, score_threshold=0.1, classes=VEHICLES, threads=1)
+    lines = ["", f"Band placement sweep on the {len(labelled)} labelled crops (256x832): each band moved by a few "
+             "image rows; labelled KITTI boxes found (any size) and moderate recall.", "",
+             "| shift (rows of 375) | rule: labelled | rule: moderate | 0.35:0.8: labelled | 0.35:0.8: moderate |",
+             "|---|---|---|---|---|"]
+    sums = {"rule": [0, 0], "fixed": [0, 0]}
+    for shift in shifts:
+        cells = []
+        for name in ("rule", "fixed"):
+            n_labelled, tally = 0, Tally()
+            for img in labelled:
+                band = road_band(img.pixels.shape[:2], img.horizon_row, CAMERA_HEIGHT, DEFAULT_SIZE) \
+                    if name == "rule" else (0.35, 0.8)
+                det.rows = shifted(band or (0.0, 1.0), shift / img.pixels.shape[0])
+                dets = vehicles(det, img.pixels)
+                n_labelled += matched([d.box for d in dets], img.labels)
+                evaluate([d for d in dets if d.cls in ("car", "truck")], img.kitti_labels or [], tally)
+            found, total = sum(tally.found.values()), sum(tally.labels.values())
+            sums[name][0] += n_labelled
+            sums[name][1] += found
+            cells += [str(n_labelled), f"{found}/{total}"]
+        lines.append(f"| {shift:+d} | " + " | ".join(cells) + " |")
+    n = len(shifts)
+    lines.append(f"| mean | {sums['rule'][0] / n:.1f} | {sums['rule'][1] / n:.1f} | {sums['fixed'][0] / n:.1f} | "
+                 f"{sums['fixed'][1] / n:.1f} |")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=None, help="folder holding detector/ and kitti-mini/")
@@ -173,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="compared with the 480x832 reference: HxW or HxW@TOP:BOTTOM (band of the crop's "
                          "height, fractions)")
     ap.add_argument("--out", type=Path, default=None, help="results markdown (default: print only)")
+    ap.add_argument("--phase-sweep", default="-16,-8,-4,-2,0,2,4,8,16",
+                    help="row shifts of the band rule and of rows 0.35:0.8 on the labelled crops ('' skips it)")
     args = ap.parse_args(argv)
     if args.data is None:
         from bench.bench_detector import shared_root
@@ -243,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
         tops, bottoms = [b[0] for b in chosen if b], [b[1] for b in chosen if b]
         lines.append(f"\n{name}: bands {min(tops):.3f}-{max(tops):.3f} : {min(bottoms):.3f}-{max(bottoms):.3f} "
                      f"(top : bottom, fractions, over the {len(chosen)} images; horizons from each calibration)")
+    if args.phase_sweep:
+        lines += phase_sweep(images, [int(v) for v in args.phase_sweep.split(",")])
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out is not None:

@@ -77,6 +77,11 @@ def test_two_vehicles_merge_and_come_out_in_the_planners_schemas(fleet):
     counted = snapshot_digest(snapshot)
     assert state.graph_digest() == {"keyframe": counted["keyframe"], "loop": counted["loop"]}
     assert state.counts_digest() == {"counts": len(state.counts_snapshot().edges)}
+    # what the fleet's own digest checks compare with each vehicle's: what it holds of that vehicle
+    assert state.vehicle_graph_digest("car1") == {"keyframe": 20, "loop": 0}
+    assert state.vehicle_graph_digest("car2")["keyframe"] == 20
+    assert state.vehicle_graph_digest("car9") == {"keyframe": 0, "loop": 0}  # not joined yet: behind anything
+    assert state.vehicle_counts_digest("car1") == {"counts": len(state.vehicles["car1"].edges)}
 
 
 def test_bad_descriptors_and_relative_poses_are_refused_counted_and_never_merged(fleet):

@@ -202,6 +202,41 @@ def test_a_copy_left_behind_without_any_liveliness_change_is_caught_up_by_the_di
     asyncio.run(asyncio.wait_for(scenario(), 30))
 
 
+def test_a_digest_check_with_an_action_runs_that_action_when_behind(router):
+    """The fleet's check: behind a vehicle's digest, it runs its own whole catch-up (graph, place pages, counts)
+    instead of the one snapshot query; level with the peer, it runs nothing."""
+    from shared.runtime.catch_up import DigestCheck, answer_snapshot
+
+    async def scenario() -> None:
+        service_bus, peer = await Bus.open(client(router)), await Bus.open(client(router))
+        ctx = ServiceContext("test", service_bus, argparse.Namespace(), LOG)
+        held: set[int] = set()
+        snapshot = GraphSnapshot([keyframe(i).encode() for i in range(3)], [])
+        peer.serve(keys.SLAM_GRAPH, answer_snapshot(lambda: snapshot))
+        ran: list[int] = []
+
+        async def whole_catch_up() -> None:
+            ran.append(len(snapshot.keyframes))
+            held.update(range(len(snapshot.keyframes)))
+
+        item = CatchUp(keys.SLAM_GRAPH, GraphSnapshot, handler=lambda _m: None, have=lambda: {"keyframe": len(held)})
+        check = DigestCheck(ctx, item, action=whole_catch_up)
+        for _ in range(50):  # the router knows the queryable
+            if await check.digest() is not None:
+                break
+            await asyncio.sleep(0.1)
+        held.update(range(3))
+        assert not await check.once() and not await check.once()  # level: nothing to do
+        snapshot.keyframes.extend(keyframe(i).encode() for i in range(3, 7))
+        assert not await check.once()  # the peer's digest grew, but its items may still be in flight
+        assert await check.once() and ran == [7] and held == set(range(7))
+        assert ctx.stats.counters["catch_ups_behind"] == 1
+        service_bus.close()
+        peer.close()
+
+    asyncio.run(asyncio.wait_for(scenario(), 30))
+
+
 def test_drain_waits_for_the_frames_an_end_overtook_and_stops_once_the_stream_is_idle(router):
     async def scenario() -> None:
         service_bus, peer = await Bus.open(client(router)), await Bus.open(client(router))

@@ -28,6 +28,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(comma-separated; others are found by their SLAM's liveliness)")
     parser.add_argument("--merge-interval", type=float, default=1.0,
                         help="seconds between merges while anything changes (default %(default)s)")
+    parser.add_argument("--check-interval", type=float, default=5.0,
+                        help="seconds between checks of each vehicle's SLAM and detector digests, catching up when "
+                             "the fleet's copy stays behind (a link back without any event, docs/mesh.md; 0: off; "
+                             "default %(default)s)")
 
 
 def parser() -> argparse.ArgumentParser:

@@ -45,9 +45,13 @@ from shared.runtime import (
     every,
     run_service,
 )
-from shared.runtime.catch_up import catch_up_answered
+from shared.runtime.catch_up import DigestCheck, catch_up_answered
 
 VERIFY_TIMEOUT_S = 5.0
+
+
+def ignore(_message: object) -> None:
+    """The handler of a digest-check item: its catch-up is the fleet's own (``catch_up_with``), never this."""
 
 
 def root_of(namespace: str) -> str:
@@ -102,7 +106,22 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
                 return
             listening.add(name)
             listen_to(name, keys)
+            check_digests(name, keys)
         await catch_up_with(name, keys, returned)
+
+    def check_digests(name: str, keys: KeySpace) -> None:
+        """Every ``--check-interval`` compare what the fleet holds of ``name`` with its SLAM's and detector's
+        digests, and run the whole catch-up (graph, place descriptors, counts) when it stays behind: on a mesh a
+        link can come back without any liveliness event (docs/mesh.md), and the fleet is as far from a vehicle
+        as a far planner is."""
+        if ctx.args.check_interval <= 0:
+            return
+        again = functools.partial(catch_up_with, name, keys)
+        for key, cls, have in ((keys.slam_graph, GraphSnapshot, functools.partial(state.vehicle_graph_digest, name)),
+                               (keys.detector_counts, CountsSnapshot,
+                                functools.partial(state.vehicle_counts_digest, name))):
+            item = CatchUp(key, cls, handler=ignore, have=have, check_s=ctx.args.check_interval)
+            ctx.spawn(DigestCheck(ctx, item, action=again).run(), f"check {key}")
 
     def listen_to(name: str, keys: KeySpace) -> None:
         on = {"keyframe": functools.partial(state.on_keyframe, name), "loop": functools.partial(state.on_loop, name),

@@ -263,6 +263,16 @@ class FleetState:
         """``mopp/fleet/detector/counts?digest``: the edges whose counts were published."""
         return {"counts": len(self.published.edges)}
 
+    def vehicle_graph_digest(self, name: str) -> dict[str, int]:
+        """What the fleet holds of vehicle ``name``'s ``slam/graph`` items, by kind (compared with its digest)."""
+        v = self.vehicles.get(name)
+        return {"keyframe": len(v.keyframes) if v else 0, "loop": len(v.loops) if v else 0}
+
+    def vehicle_counts_digest(self, name: str) -> dict[str, int]:
+        """What the fleet holds of vehicle ``name``'s ``detector/counts`` items (its edges' counts)."""
+        v = self.vehicles.get(name)
+        return {"counts": len(v.edges) if v else 0}
+
     def counts_snapshot(self) -> CountsSnapshot:
         """``mopp/fleet/detector/counts``: every vehicle's edge counts in merged ids."""
         return CountsSnapshot([republish.counts(v.label, e).encode() for v in self.vehicles.values()

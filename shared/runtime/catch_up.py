@@ -167,11 +167,16 @@ class DigestCheck:
     to arrive live, so a message still in flight never triggers a catch-up (on a busy drive the newest keyframe
     is always in flight). A gap that one catch-up did not close (a peer item this service refuses, say) is
     allowed from then on, so it cannot cost a snapshot every period.
+
+    ``action``, when given, is run instead of the plain catch-up of ``item``: a service whose catch-up is more
+    than one query (the fleet reads a vehicle's graph, then its place descriptors page by page, then its counts).
     """
 
-    def __init__(self, ctx: ServiceContext, item: CatchUp) -> None:
+    def __init__(self, ctx: ServiceContext, item: CatchUp,
+                 action: Callable[[], Awaitable[object]] | None = None) -> None:
         assert item.have is not None
         self.ctx, self.item, self.have = ctx, item, item.have
+        self.action = action
         self.previous: Digest | None = None
         self.allowed: Digest = {}
 
@@ -192,7 +197,10 @@ class DigestCheck:
             return False
         self.ctx.stats.count("catch_ups_behind")
         self.ctx.log.warning("behind the peer, catching up", extra=fields(key=self.item.key, short=short))
-        await catch_up(self.ctx, self.item)
+        if self.action is not None:
+            await self.action()
+        else:
+            await catch_up(self.ctx, self.item)
         # what is still missing of that digest after a whole snapshot was applied is not a lost message
         still = shortfall(self.have(), previous, self.allowed)
         for kind, n in still.items():
