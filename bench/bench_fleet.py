@@ -11,7 +11,8 @@ Reports, from each run's ``mopp/fleet`` planner map: keyframe ATE (one SE(3) ali
 the ground plane: both trajectories flattened, y = 0), the fleet's against the single run's (target <= 1.2x);
 distinct landmarks per class against the town's truth (target within 10 %); shared streets as one chain of
 places: of the keyframes that stand (truly) within ``--shared-radius`` of another vehicle's keyframe, the share
-whose place holds a keyframe of another vehicle too (target: all); the fleet's counters; the SLAMs' dropped
+on one chain of places with that vehicle (target: all; ``shared_streets`` says why), and the share whose place
+holds a keyframe of another vehicle too; the fleet's counters; the SLAMs' dropped
 frames (the rate these cores hold). Writes bench/results/fleet-<label>-2026-12-22.md and a picture of the merged
 map coloured by vehicle.
 
@@ -74,28 +75,80 @@ def keyframe_ate(graph: dict, truth: np.ndarray) -> tuple[float, dict[str, float
     return ate.rmse, {lb: float(np.sqrt((error[labels == lb] ** 2).mean())) for lb in sorted(set(labels))}
 
 
-def shared_streets(graph: dict, truth: np.ndarray, radius: float) -> tuple[int, int]:
-    """(keyframes on a street another vehicle drove, of them those whose place holds another vehicle's too)."""
+def shared_streets(graph: dict, truth: np.ndarray, radius: float) -> tuple[int, int, int]:
+    """Keyframes on a street another vehicle drove (truly within ``radius`` of one of its keyframes), and of
+    them: those whose place holds another vehicle's keyframe too (``joined``), and those on one chain of places
+    with the other vehicles (``chained``: joined, or a road neighbour of its place holds one).
+
+    Why both: places are laid where keyframes fall, so where one vehicle's keyframes lie 4-8 m apart the other
+    vehicle's keyframes can fall in the gaps and found places of their own *in series* with the first one's
+    (31 - 271 - 32 - 272 - 33, alternating): one chain, though such a place holds one vehicle only. Two parallel
+    chains, one per vehicle (the failure the target is about), fail both counts: their road neighbours are
+    their own vehicle's places.
+    """
     nodes = {n["id"]: n for n in graph["nodes"]}
     true_xz = {i: truth[n["frame_index"] % FRAME_STRIDE][[0, 2], 3] for i, n in nodes.items()
                if n["frame_index"] % FRAME_STRIDE < len(truth)}
-    place_of = {}
-    for place in (graph.get("places") or {}).get("nodes", []):
-        for member in place.get("keyframes", []):
-            place_of[member] = place["id"]
+    places = graph.get("places") or {}
+    place_of = {member: place["id"] for place in places.get("nodes", []) for member in place.get("keyframes", [])}
     members: dict[int, set[str]] = {}
     for kf, pid in place_of.items():
         members.setdefault(pid, set()).add(str(label_of(kf)))
+    road: dict[int, set[int]] = {}
+    for edge in places.get("edges", []):
+        if edge.get("kind") == "road":
+            road.setdefault(edge["a"], set()).add(edge["b"])
+            road.setdefault(edge["b"], set()).add(edge["a"])
     ids = sorted(true_xz)
     xz = np.array([true_xz[i] for i in ids])
     labels = np.array([str(label_of(i)) for i in ids])
-    shared = joined = 0
+    shared = joined = chained = 0
     for k, i in enumerate(ids):
         others = labels != labels[k]
-        if others.any() and np.linalg.norm(xz[others] - xz[k], axis=1).min() <= radius:
-            shared += 1
-            joined += len(members.get(place_of.get(i), set())) > 1
-    return shared, joined
+        if not (others.any() and np.linalg.norm(xz[others] - xz[k], axis=1).min() <= radius):
+            continue
+        shared += 1
+        pid = place_of.get(i)
+        own = members.get(pid, set())
+        joined += len(own) > 1
+        chained += len(own) > 1 or any(members.get(n, set()) - {labels[k]} for n in road.get(pid, ()))
+    return shared, joined, chained
+
+
+def single_vehicle_places(graph: dict, truth: np.ndarray, radius: float) -> list[str]:
+    """The shared-street keyframes whose place holds only their own vehicle, each with its place's road
+    neighbours' vehicles (what ``chained`` looks at), for reading one by one."""
+    nodes = {n["id"]: n for n in graph["nodes"]}
+    places = {p["id"]: p for p in (graph.get("places") or {}).get("nodes", [])}
+    place_of = {m: pid for pid, p in places.items() for m in p["keyframes"]}
+    vehicles = {pid: sorted({str(label_of(m)) for m in p["keyframes"]}) for pid, p in places.items()}
+    road: dict[int, set[int]] = {}
+    for edge in (graph.get("places") or {}).get("edges", []):
+        if edge.get("kind") == "road":
+            road.setdefault(edge["a"], set()).add(edge["b"])
+            road.setdefault(edge["b"], set()).add(edge["a"])
+    ids = [i for i, n in nodes.items() if n["frame_index"] % FRAME_STRIDE < len(truth)]
+    xz = {i: truth[nodes[i]["frame_index"] % FRAME_STRIDE][[0, 2], 3] for i in ids}
+    lines = []
+    for i in sorted(ids):
+        near = [j for j in ids if label_of(j) != label_of(i) and np.linalg.norm(xz[j] - xz[i]) <= radius]
+        pid = place_of.get(i)
+        if near and len(vehicles.get(pid, [])) == 1:
+            lines.append(f"- {label_of(i)} frame {nodes[i]['frame_index'] % FRAME_STRIDE}: place {pid} "
+                         f"(vehicles {vehicles.get(pid)}), road neighbours "
+                         + ", ".join(f"{n} {vehicles.get(n)}" for n in sorted(road.get(pid, ()))))
+    return lines
+
+
+def evaluate_saved(graph_file: Path, truth_file: Path, radius: float) -> int:
+    """``--evaluate-graph``: the shared-street figures of a saved merged map (no run)."""
+    graph = json.loads(graph_file.read_text())
+    truth = np.loadtxt(truth_file).reshape(-1, 3, 4)
+    shared, joined, chained = shared_streets(graph, truth, radius)
+    print(f"{graph_file}: {len(graph['nodes'])} keyframes; on shared streets {shared}: on one chain of places "
+          f"with the other vehicle {chained}, in a place holding another vehicle's keyframe {joined}")
+    print("\n".join(single_vehicle_places(graph, truth, radius)))
+    return 0
 
 
 def landmarks(graph: dict, root: Path) -> dict[str, tuple[int, int]]:
@@ -125,7 +178,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--root", default=os.environ.get("MOPP_CACHE", str(Path(tempfile.gettempdir()) / "mopp-bench")))
     parser.add_argument("--label", default="default")
     parser.add_argument("--skip-single", action="store_true", help="only the fleet run")
+    parser.add_argument("--evaluate-graph", type=Path, metavar="JSON",
+                        help="only evaluate the shared streets of a saved merged map (fleet-graph.json of an earlier "
+                             "run) against the truth poses of --truth")
+    parser.add_argument("--truth", type=Path, help="the rendered town's poses file, for --evaluate-graph")
     args = parser.parse_args(argv)
+    if args.evaluate_graph:
+        if not args.truth:
+            parser.error("--evaluate-graph needs --truth (the rendered town's poses/00.txt)")
+        return evaluate_saved(args.evaluate_graph, args.truth, args.shared_radius)
     logging.basicConfig(level=logging.WARNING)
     log = logging.getLogger("bench.fleet")
     root, frames = render(args)
@@ -156,17 +217,19 @@ def main(argv: list[str] | None = None) -> int:
     names = {v["label"]: n for n, v in fleet.summary.get("vehicles", {}).items()}
     rows.append(f"| keyframes | {len(fleet.graph['nodes'])} | {len(single.graph['nodes']) if single else '-'} | |")
     rows.append(f"| fragments | {len({v['fragment'] for v in fleet.summary['vehicles'].values()})} | 1 | 1 |")
-    rows.append(f"| keyframe ATE, ground plane, one alignment (m) | {fleet_ate:.2f} | {single_ate:.2f} | fleet <= "
-                f"1.2x single: {'met' if fleet_ate <= 1.2 * single_ate else 'NOT met'} "
-                f"({fleet_ate / single_ate:.2f}x) |")
+    verdict = "no single run (--skip-single)" if single is None else \
+        f"{'met' if fleet_ate <= 1.2 * single_ate else 'NOT met'} ({fleet_ate / single_ate:.2f}x)"
+    rows.append(f"| keyframe ATE, ground plane, one alignment (m) | {fleet_ate:.2f} | "
+                f"{'-' if single is None else f'{single_ate:.2f}'} | fleet <= 1.2x single: {verdict} |")
     lm_fleet, lm_single = landmarks(fleet.graph, root), landmarks(single.graph, root) if single else {}
     for cls, (counted, true) in lm_fleet.items():
         within = abs(counted - true) <= 0.1 * true
         rows.append(f"| distinct {cls} (truth {true}) | {counted} | {lm_single.get(cls, ('-',))[0]} | within 10 %: "
                     f"{'met' if within else 'NOT met'} |")
-    shared, joined = shared_streets(fleet.graph, truth, args.shared_radius)
-    rows.append(f"| keyframes on shared streets whose place is shared | {joined} / {shared} | - | all: "
-                f"{'met' if shared and joined == shared else 'NOT met'} |")
+    shared, joined, chained = shared_streets(fleet.graph, truth, args.shared_radius)
+    rows.append(f"| keyframes on shared streets on one chain of places with the other vehicle | {chained} / "
+                f"{shared} | - | all: {'met' if shared and chained == shared else 'NOT met'} |")
+    rows.append(f"| of them, in a place holding another vehicle's keyframe too | {joined} / {shared} | - | |")
     counters = fleet.fleet_stats.get("counters", {})
     rows.append(f"| SLAM frames dropped (queue) | {dropped(fleet)} | {dropped(single) if single else '-'} | 0 |")
     rows += ["", "Per vehicle, keyframe error after the one alignment: "
