@@ -23,7 +23,7 @@ from mopp.mesh import Mesh, why_no_netns
 
 pytestmark = pytest.mark.integration
 
-CAR1, CAR2 = "mopp/car1", "mopp/car2"
+CAR1, CAR2, FLEET = "mopp/car1", "mopp/car2", "mopp/fleet"
 FROZEN_S = 2.0  # a replica hangs this long before it is killed, twice the asker's query timeout
 FRAMES = 20  # camera frames each feed publishes at 10 Hz: ~19 MB that must stay on their host
 
@@ -144,6 +144,12 @@ def far_map(mesh: Mesh, namespace: str) -> dict:
     return lines(probe(mesh, 1, "graph", namespace), timeout=30)[-1]
 
 
+def fleet_keyframes(mesh: Mesh) -> int:
+    """How many of car1's keyframes the fleet service on host 1 holds (mopp/mesh_probe.py ``summary``)."""
+    summary = lines(probe(mesh, 1, "summary", FLEET), timeout=30)[-1]
+    return (summary.get("vehicles") or {}).get("car1", {}).get("keyframes", 0)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(("silent_s", "recovered_by"), [(6.0, "caught up"), (10.0, "behind the peer")])
 def test_a_link_back_whose_catch_up_goes_unanswered_still_ends_with_the_vehicles_map(tmp_path, silent_s,
@@ -155,7 +161,9 @@ def test_a_link_back_whose_catch_up_goes_unanswered_still_ends_with_the_vehicles
     back, and it triggers that one unanswered catch-up: before the fix the far map kept 12 of 20 keyframes for
     good. Now it must end equal to the vehicle's: a 6 s silence is outlasted by the catch-up asked again (0.5, 1,
     2, 4 s), a 10 s one by the planner's digest check (``slam/graph?digest``, every 2 s here), which finds its
-    copy behind."""
+    copy behind. A fleet service on the far host too (``--vehicles car1``) must end with all 20 keyframes: it
+    catches up a vehicle when that vehicle's SLAM token returns, and the feed has none, so in both cases only the
+    fleet's own digest check can bring back the 8 it missed."""
     if reason := why_no_netns():
         pytest.skip(f"no network namespaces here: {reason}")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(Path.cwd()), os.environ.get("PYTHONPATH")])))
@@ -170,7 +178,9 @@ def test_a_link_back_whose_catch_up_goes_unanswered_still_ends_with_the_vehicles
             start(host.index, f"router{host.index}", mesh.router_argv(host, sys.executable, [CAR1]))
         start(1, "planner", [sys.executable, "-m", "services.planner", "--connect", mesh.hosts[1].local_endpoint,
                              "--namespace", CAR1, "--check-interval", "2"])
-        for name in ("router0", "router1", "planner"):
+        start(1, "fleet", [sys.executable, "-m", "services.fleet", "--connect", mesh.hosts[1].local_endpoint,
+                           "--namespace", FLEET, "--vehicles", "car1", "--check-interval", "2"])
+        for name in ("router0", "router1", "planner", "fleet"):
             wait_ready(tmp_path / f"{name}.log")
         feed = probe(mesh, 0, "feed", CAR1, "--frames", "0", "--later", "8", "--later-at", "4",
                      "--unanswered-after-return", str(silent_s))
@@ -186,6 +196,10 @@ def test_a_link_back_whose_catch_up_goes_unanswered_still_ends_with_the_vehicles
         while (far := far_map(mesh, CAR1)).get("keyframes") != list(range(20)) or len(far["counted"]) != 19:
             assert time.monotonic() < deadline, (far, (tmp_path / "planner.log").read_text()[-3000:])
             time.sleep(1.0)
+        while fleet_keyframes(mesh) != 20:
+            assert time.monotonic() < deadline, (tmp_path / "fleet.log").read_text()[-3000:]
+            time.sleep(1.0)
+        assert "behind the peer" in (tmp_path / "fleet.log").read_text()
         feed.terminate()
         fed = lines(feed)
         assert fed[-1]["unanswered"] >= 1, fed  # the silence really met a catch-up
