@@ -13,7 +13,9 @@ follows its images can match the truth there.
 It then chains an *image-consistent* trajectory (the fitted motions at the truth's step lengths) and prints
 its end-point drift: the drift an estimator would show that agreed with its tracks exactly and knew the
 scale. Last, per step, the yaw error of the local BA's relative pose at insertion
-(what the pose graph takes) with and without the far points, against the truth and against the fit.
+(what the pose graph takes) with and without the far points, against the truth and against the fit, and
+the same check on tracks that owe nothing to the front end (plain KLT from a zero-motion start with a
+forward-backward check, and OpenCV's five-point RANSAC on them).
 
     python -m bench.slam_truth_consistency --sequence 06 [--tracker fast|accurate] [--free-direction] [--out FILE]
 
@@ -107,6 +109,28 @@ def step_consistency(pixels_a: np.ndarray, pixels_b: np.ndarray, K: np.ndarray, 
         np.degrees(rotation), direction, fitted)
 
 
+def plain_tracks(image_a: np.ndarray, image_b: np.ndarray, max_corners: int = 1500) -> tuple[np.ndarray, np.ndarray]:
+    """Tracks from image a to b that owe nothing to the front end: Shi-Tomasi corners, pyramidal KLT from a
+    zero-motion start, kept where tracking back lands within 0.3 px of the start."""
+    import cv2
+
+    corners = cv2.goodFeaturesToTrack(image_a, max_corners, 0.01, 8)
+    forward, ok, _ = cv2.calcOpticalFlowPyrLK(image_a, image_b, corners, None, winSize=(21, 21), maxLevel=4)
+    back, ok_back, _ = cv2.calcOpticalFlowPyrLK(image_b, image_a, forward, None, winSize=(21, 21), maxLevel=4)
+    keep = (ok[:, 0] == 1) & (ok_back[:, 0] == 1) & (np.linalg.norm(back - corners, axis=2)[:, 0] < 0.3)
+    return corners[keep, 0].astype(np.float64), forward[keep, 0].astype(np.float64)
+
+
+def five_point_rotation_deg(pixels_a: np.ndarray, pixels_b: np.ndarray, K: np.ndarray,
+                            truth: np.ndarray) -> np.ndarray:
+    """Rotation vector (deg, camera frame) of OpenCV's five-point RANSAC motion (0.5 px) against ``truth``."""
+    import cv2
+
+    essential, inliers = cv2.findEssentialMat(pixels_a, pixels_b, K, cv2.RANSAC, 0.999, 0.5)
+    _, b_from_a, _, _ = cv2.recoverPose(essential, pixels_a, pixels_b, K, mask=inliers)
+    return np.degrees(Rotation.from_matrix(truth[:3, :3].T @ b_from_a.T).as_rotvec())
+
+
 def chain(first: np.ndarray, relatives: list[np.ndarray]) -> np.ndarray:
     """(N + 1, 4, 4) poses: ``first`` composed with each relative pose in turn."""
     poses = [first]
@@ -159,8 +183,9 @@ def report(sequence: str, tracker: str, free_direction: bool = False) -> str:
     lines = [f"KITTI {sequence} clip, {tracker} preset: `python -m bench.slam_truth_consistency --sequence "
              f"{sequence} --tracker {tracker}{' --free-direction' if free_direction else ''}`", "",
              "| step | frames | tracks | median px at truth / at fit | fit - truth: pitch / yaw / roll deg "
-             "| direction x / y (1e-3) | BA yaw err vs truth, far on / off | vs fit, on / off |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| direction x / y (1e-3) | BA yaw err vs truth, far on / off | vs fit, on / off "
+             "| plain KLT: median px truth / fit, yaw fit - truth; 5-point yaw - truth |",
+             "|---|---|---|---|---|---|---|---|---|"]
     fitted, yaw_errors = [], []
     for i, (a, b) in enumerate(zip(run.keyframes[:-1], run.keyframes[1:])):
         true_relative = np.linalg.inv(truth[i]) @ truth[i + 1]
@@ -173,10 +198,15 @@ def report(sequence: str, tracker: str, free_direction: bool = False) -> str:
         ba = [yaw_error_deg(r, true_relative) if r is not None else float("nan") for r in (with_far[i], without[i])]
         ba_fit = [yaw_error_deg(r, step.fitted) if r is not None else float("nan") for r in (with_far[i], without[i])]
         yaw_errors.append(ba + ba_fit)
+        plain = plain_tracks(seq.read(position[a.frame_index])[0], seq.read(position[b.frame_index])[0])
+        independent = step_consistency(*plain, K, true_relative)
+        five_point = five_point_rotation_deg(*plain, K, true_relative)
         lines.append(f"| {i} | {a.frame_index}-{b.frame_index} | {step.tracks} | {step.median_px_truth:.2f} / "
                      f"{step.median_px_fit:.2f} | {' / '.join(f'{v:+.3f}' for v in step.rotation_deg)} | "
                      f"{step.direction[0] * 1e3:+.1f} / {step.direction[1] * 1e3:+.1f} | "
-                     f"{ba[0]:+.3f} / {ba[1]:+.3f} | {ba_fit[0]:+.3f} / {ba_fit[1]:+.3f} |")
+                     f"{ba[0]:+.3f} / {ba[1]:+.3f} | {ba_fit[0]:+.3f} / {ba_fit[1]:+.3f} | "
+                     f"{independent.median_px_truth:.2f} / {independent.median_px_fit:.2f}, "
+                     f"{independent.rotation_deg[1]:+.3f}; {five_point[1]:+.3f} |")
     rms = np.sqrt(np.nanmean(np.square(yaw_errors), axis=0))
     lines += ["", f"BA yaw error per step, rms deg: against the truth {rms[0]:.3f} with the far points / {rms[1]:.3f} "
               f"without; against the tracks' fit {rms[2]:.3f} / {rms[3]:.3f}."]
