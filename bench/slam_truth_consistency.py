@@ -10,6 +10,9 @@ direction) against the truth. Where the truth fits the tracks about as well as t
 (median ~0.2-0.6 px on KITTI), truth and images agree; where it is several times worse, no estimator that
 follows its images can match the truth there.
 
+It also lists the runs of frames over which the truth repeats one frame-to-frame rotation (KITTI 06's frames
+0-11: to 0.0005 deg, where measured steps differ by ~0.05 deg): a constant-velocity fill, not a measurement.
+
 It then chains an *image-consistent* trajectory (the fitted motions at the truth's step lengths) and prints
 its end-point drift: the drift an estimator would show that agreed with its tracks exactly and knew the
 scale. Last, per step, the yaw error of the local BA's relative pose at insertion
@@ -131,6 +134,24 @@ def five_point_rotation_deg(pixels_a: np.ndarray, pixels_b: np.ndarray, K: np.nd
     return np.degrees(Rotation.from_matrix(truth[:3, :3].T @ b_from_a.T).as_rotvec())
 
 
+def repeated_truth_runs(truth: np.ndarray, tolerance_deg: float = 0.002, min_steps: int = 4) -> list[tuple[int, int]]:
+    """(first frame, last frame) of each run of at least ``min_steps`` frame-to-frame steps whose true
+    rotations agree within ``tolerance_deg`` on every axis: a truth that repeats one motion that exactly is a
+    fill (constant velocity), not a measurement; a car's measured steps differ by ~0.01-0.05 deg (KITTI 06)."""
+    steps = np.array([np.degrees(Rotation.from_matrix((np.linalg.inv(a) @ b)[:3, :3]).as_rotvec())
+                      for a, b in zip(truth[:-1], truth[1:])])
+    same = np.r_[False, np.all(np.abs(np.diff(steps, axis=0)) <= tolerance_deg, axis=1)]  # step i repeats i - 1
+    runs, start = [], None
+    for i, repeat in enumerate(np.r_[same, False]):
+        if repeat and start is None:
+            start = i - 1
+        elif not repeat and start is not None:
+            if i - start >= min_steps:
+                runs.append((start, i))  # steps start .. i - 1 join frames start .. i
+            start = None
+    return runs
+
+
 def chain(first: np.ndarray, relatives: list[np.ndarray]) -> np.ndarray:
     """(N + 1, 4, 4) poses: ``first`` composed with each relative pose in turn."""
     poses = [first]
@@ -207,6 +228,11 @@ def report(sequence: str, tracker: str, free_direction: bool = False) -> str:
                      f"{ba[0]:+.3f} / {ba[1]:+.3f} | {ba_fit[0]:+.3f} / {ba_fit[1]:+.3f} | "
                      f"{independent.median_px_truth:.2f} / {independent.median_px_fit:.2f}, "
                      f"{independent.rotation_deg[1]:+.3f}; {five_point[1]:+.3f} |")
+    frames = np.asarray(seq.frame_indices)
+    runs = repeated_truth_runs(np.asarray(seq.ground_truth))
+    lines += ["", "Runs of frames over which the truth repeats one frame-to-frame rotation to 0.002 deg (a fill, "
+              "not a measurement): " + (", ".join(f"frames {frames[a]}-{frames[b]}" for a, b in runs) or "none")
+              + "."]
     rms = np.sqrt(np.nanmean(np.square(yaw_errors), axis=0))
     lines += ["", f"BA yaw error per step, rms deg: against the truth {rms[0]:.3f} with the far points / {rms[1]:.3f} "
               f"without; against the tracks' fit {rms[2]:.3f} / {rms[3]:.3f}."]

@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from bench.slam_truth_consistency import image_consistent_trajectory, step_consistency, step_tracks
+from bench.slam_truth_consistency import (
+    image_consistent_trajectory,
+    repeated_truth_runs,
+    step_consistency,
+    step_tracks,
+)
 from services.slam.keyframes import Keyframe
 
 K = np.array([[700.0, 0.0, 600.0], [0.0, 700.0, 180.0], [0.0, 0.0, 1.0]])
@@ -66,3 +71,13 @@ def test_the_tracks_of_a_step_are_the_near_and_far_ones_from_that_reference() ->
     assert old == pytest.approx(np.r_[near[[1, 3]], far[[2]]]) and new == pytest.approx(old + [[1], [1], [2]])
     keyframe.extra["far_tracked_from"] = (3, np.array([2]), far[[2]])  # from another reference: not this step's
     assert len(step_tracks(reference, keyframe)[0]) == 2
+
+
+def test_a_truth_that_repeats_one_motion_is_found() -> None:
+    rng = np.random.default_rng(5)
+    steps = [_motion(0.04)] * 8 + [_motion(0.04 + rng.normal(0.0, 0.05)) for _ in range(10)] + [_motion(-0.1)] * 5
+    truth = np.array([np.eye(4)] + [np.eye(4)] * len(steps))
+    for i, step in enumerate(steps):
+        truth[i + 1] = truth[i] @ step
+    assert repeated_truth_runs(truth) == [(0, 8), (18, 23)]
+    assert repeated_truth_runs(truth, min_steps=6) == [(0, 8)]
