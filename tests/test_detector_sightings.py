@@ -91,3 +91,37 @@ def test_malformed_sightings_are_rejected(bad):
     message = EdgeCounts(0, 1, {"car": 1}, "tracked", 10, 0, sightings=[bad])
     with pytest.raises(MessageError, match="sighting"):
         decode(EdgeCounts, message.encode())
+
+
+def approaching(frame: int, cls: str, width: float) -> list[LocatedDetection]:
+    """One vehicle straight ahead growing as the camera drives up to it (box ``width`` px, 0.4 as tall)."""
+    return [LocatedDetection(cls, 0.6, (400 - width / 2, 150 - 0.4 * width, 400 + width / 2, 150),
+                             (0.0, 0.5, 700.0 * 2.5 / width))]
+
+
+def test_a_far_truck_counted_as_a_car_is_sighted_as_the_truck_it_is_close_up():
+    # Issue 25: far away (under 40 px) the detector calls a truck "car"; the track counts on its first two wide
+    # boxes, still labelled car, and every nearer box says truck. The edge keeps the car it counted; the
+    # sighting (the landmark's class) takes the whole track's wide boxes.
+    pipeline = CountingPipeline(EdgeCounter(classes=("car", "truck")))
+    widths = [30.0 + 2 * k for k in range(5)] + [41.0, 43.0] + [46.0 + 6 * k for k in range(14)]
+    for frame, width in enumerate(widths):
+        pipeline.add_frame(frame, approaching(frame, "car" if frame < 7 else "truck", width))
+    (counted,) = pipeline.add_keyframe(0, 1, 6)
+    assert counted.counts == {"car": 1, "truck": 0}, "counted on its second wide box, when all said car"
+    for frame in range(len(widths), len(widths) + 12):
+        pipeline.add_frame(frame, [])
+    (last,) = pipeline.add_keyframe(1, 2, len(widths) + 11)
+    (sighting,) = last.sightings
+    assert (sighting.cls, sighting.a, sighting.b) == ("truck", 0, 1)
+
+
+def test_a_sighting_keeps_its_counted_class_when_no_wide_box_says_otherwise():
+    pipeline = CountingPipeline(EdgeCounter(classes=("car", "truck")))
+    for frame in range(10):
+        pipeline.add_frame(frame, approaching(frame, "car", 50.0 + frame))
+    (counted,) = pipeline.add_keyframe(0, 1, 9)
+    for frame in range(10, 22):
+        pipeline.add_frame(frame, [])
+    (edge,) = pipeline.add_keyframe(1, 2, 21)
+    assert counted.counts["car"] == 1 and [s.cls for s in edge.sightings] == ["car"]

@@ -342,3 +342,17 @@ def test_equal_inputs_give_equal_places_and_plans_whenever_the_map_was_read():
     for plan in plans:
         plan.pop("elapsed_ms"), plan.pop("search_ms")  # timings, not results
     assert all(plan == plans[0] for plan in plans[1:])
+
+
+def test_a_car_counted_on_its_edge_but_sighted_as_a_truck_is_one_truck_on_the_places():
+    # The detector counts a far truck as a car on its edge and names the sighting by the whole track (truck,
+    # services/detector/sightings.py): the landmark is the truck, and the edge's car is that truck, not one more.
+    graph = two_pass_map()
+    for (a, b), counts in list(graph.counts.items()):
+        if counts.sightings:
+            trucks = tuple(Sighting(s.track, "truck", s.a, s.b, s.points) for s in counts.sightings)
+            graph.set_counts(a, b, Counts(dict(counts.counts), counts.revision + 1, sightings=trucks))
+    view = graph.places.view(graph)
+    assert [lm.cls for lm in view.landmarks] == ["truck"]
+    assert sum(c["truck"] for c in view.costs) == 1
+    assert sum(c["car"] for c in view.costs) == 0, "the car its edges counted is the truck landmark"

@@ -280,7 +280,8 @@ class EdgeCounter:
         )
         self._pending: list[_Frame] = []
         self._confirmations: list[tuple[int, Track]] = []  # (frame confirmed, track), not yet counted
-        self.sightings = SightingCollector()
+        # A sighting's class is decided over the whole track, from the boxes wide enough to count (sightings.py).
+        self.sightings = SightingCollector(min_count_width, class_confusion, self.classes)
         self._edge_start = first_frame
         self._last_added: int | None = None
         self.counted_tracks: dict[int, str] = {}  # track id -> the class it was counted as (evaluation)

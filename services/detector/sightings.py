@@ -19,6 +19,14 @@ A :class:`SightingCollector` follows the tracker: for each track matched on a fr
 point of the detection matched to it, and when the track ends it
 yields a :class:`Sighting` with the edge the track was counted on and at most ``MAX_OBSERVATIONS`` points,
 the nearest ones (depth error grows with the square of the distance).
+
+The sighting's class is the track's class over its whole life (:func:`sighting_class`), not the class it had
+when it was counted: a track counts early, as soon as two of its boxes are 40 px wide, and a truck far away is
+labelled "car" by the detector on most frames (its box then covers only the lower part of the truck: 0.9-1.8 m
+tall on the flat road); close up the same track says truck on every frame. Only labels of boxes at least
+``min_width`` px wide (the counter's ``min_count_width``) are evidence; a track without any keeps the class it
+was counted as. The edge's count keeps the class counted; the planner's landmark takes the sighting's
+(docs/detector.md, "The class of a landmark").
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from services.detector.box_tracking import BoxDetection, Track, TrackingStep
+from services.detector.box_tracking import BoxDetection, ClassConfusion, Track, TrackingStep, track_class
 from shared.camera import StereoCamera
 from shared.messages import Sighting as WireSighting
 
@@ -62,6 +70,9 @@ class LocatedDetection:
 @dataclass(frozen=True)
 class Sighting:
     """One counted track: its class, the edge ``a -> b`` it was counted on, and camera-frame points per frame.
+
+    ``cls``: the track's class from the labels of all its wide boxes (:func:`sighting_class`), which may
+    differ from the class its edge counted it as.
 
     ``points``: ``(frame_index, x, y, z)`` tuples, nearest first. Empty when no frame gave a depth.
     """
@@ -152,35 +163,71 @@ def locate(detections: Iterable[BoxDetection], left: np.ndarray, right: np.ndarr
     return located
 
 
+def sighting_class(votes: dict[str, list[float]], counted_as: str, classes: Sequence[str] | None,
+                   confusion: ClassConfusion | None) -> str:
+    """The class of a counted track from its wide boxes' labels (module docstring).
+
+    ``votes``: label -> [count, summed score] of the track's boxes at least the counter's width; the most likely
+    class given how the detector confuses labels (:func:`~services.detector.box_tracking.track_class`). No such
+    label, or a most likely class outside ``classes`` (the counted ones; None: any): ``counted_as``.
+
+    >>> from services.detector.box_tracking import VEHICLE_CONFUSION
+    >>> sighting_class({"car": [3, 1.0], "truck": [12, 8.4]}, "car", ("car", "truck"), VEHICLE_CONFUSION)
+    'truck'
+    >>> sighting_class({}, "car", ("car", "truck"), VEHICLE_CONFUSION)
+    'car'
+    """
+    if not votes:
+        return counted_as
+    cls = track_class(votes, confusion)
+    return cls if classes is None or cls in classes else counted_as
+
+
 @dataclass
 class _TrackPoints:
     track: Track
     points: list[tuple[int, float, float, float]] = field(default_factory=list)
     counted_on: tuple[int, int] | None = None
     counted_as: str = ""
+    wide_votes: dict[str, list[float]] = field(default_factory=dict)  # label -> [count, summed score]
 
 
 class SightingCollector:
-    """Collects per-track points from tracking steps and yields a :class:`Sighting` when a counted track ends."""
+    """Collects per-track points from tracking steps and yields a :class:`Sighting` when a counted track ends.
 
-    def __init__(self) -> None:
+    ``min_width`` (px), ``confusion`` and ``classes``: how the sighting's class is decided over the whole
+    track (:func:`sighting_class`); the defaults (0 px, no table, any class) make it the plain majority of
+    all its labels.
+    """
+
+    def __init__(self, min_width: float = 0.0, confusion: ClassConfusion | None = None,
+                 classes: Sequence[str] | None = None) -> None:
         self._tracks: dict[int, _TrackPoints] = {}
         self._ready: list[Sighting] = []
+        self.min_width = float(min_width)
+        self.confusion = confusion
+        self.classes = None if classes is None else tuple(classes)
 
     def observe(self, frame_index: int, step: TrackingStep) -> None:
-        """Record the points of the tracks matched on ``frame_index`` (their detection's); retire the removed."""
+        """Record the points of the tracks matched on ``frame_index`` (their detection's) and the labels of
+        their wide boxes; retire the removed."""
         for track in step.matched:
             entry = self._tracks.setdefault(track.track_id, _TrackPoints(track))
-            point = getattr(track.last_detection, "point", None)
+            detection = track.last_detection
+            point = getattr(detection, "point", None)
             if point is not None:
                 entry.points.append((frame_index, *point))
+            if detection is not None and detection.box[2] - detection.box[0] >= self.min_width:
+                tally = entry.wide_votes.setdefault(detection.cls, [0, 0.0])
+                tally[0] += 1
+                tally[1] += float(detection.score)
         for track in step.removed:
             self._retire(track.track_id)
 
     def counted(self, track: Track, a: int, b: int) -> None:
         """``track`` was counted on the edge ``a -> b``: it will yield a sighting when it ends."""
         entry = self._tracks.setdefault(track.track_id, _TrackPoints(track))
-        # The class it was counted as, not its later vote: the planner matches sightings against the counts.
+        # The class it was counted as: the sighting's class when no wide box gave a label (sighting_class).
         entry.counted_on, entry.counted_as = (a, b), track.cls
 
     def take(self) -> tuple[Sighting, ...]:
@@ -200,4 +247,5 @@ class SightingCollector:
             return  # never counted (too short, or a class not counted): no landmark either
         nearest = sorted(entry.points, key=lambda p: p[3])[:MAX_OBSERVATIONS]
         a, b = entry.counted_on
-        self._ready.append(Sighting(track_id, entry.counted_as, a, b, tuple(nearest)))
+        cls = sighting_class(entry.wide_votes, entry.counted_as, self.classes, self.confusion)
+        self._ready.append(Sighting(track_id, cls, a, b, tuple(nearest)))

@@ -294,19 +294,44 @@ def transient_counts(counts: Mapping[tuple[int, int], Mapping[str, int]], placed
     """Per keyframe edge, the counted objects that are *not* landmarks (moving, unlocated, or still in view).
 
     The edge's count from the detector, less its sightings that became landmarks: what is left is counted per
-    pass on that edge, as the keyframe layer does.
+    pass on that edge, as the keyframe layer does (:func:`take_counted`).
     """
-    in_landmarks: dict[tuple[int, int], dict[str, int]] = {}
+    in_landmarks: dict[tuple[int, int], list[str]] = {}
     for p in placed:
         if p.position is not None and not p.moving:
-            edge = _key(p.record.a, p.record.b)
-            bucket = in_landmarks.setdefault(edge, {})
-            bucket[p.record.cls] = bucket.get(p.record.cls, 0) + 1
+            in_landmarks.setdefault(_key(p.record.a, p.record.b), []).append(p.record.cls)
     out = {}
     for edge, held in counts.items():
-        fused = in_landmarks.get(edge, {})
-        out[edge] = {c: max(0, int(held.get(c, 0)) - fused.get(c, 0)) for c in classes}
+        left = {c: int(held.get(c, 0)) for c in classes}
+        for cls in in_landmarks.get(edge, ()):
+            take_counted(left, cls)
+        out[edge] = left
     return out
+
+
+def take_counted(left: dict[str, int], cls: str) -> None:
+    """Remove the one object a sighting of class ``cls`` stands for from an edge's count ``left`` (in place).
+
+    A sighting's class is its track's over the whole track, the count's the class the track had when it was
+    counted (services/detector/sightings.py): a far truck counted as a car is a truck sighting. So when the edge
+    holds no ``cls`` left, the object is one of the edge's other vehicles, and a vehicle sighting takes one of
+    another vehicle class instead; otherwise the car would be counted twice, once as the truck landmark and
+    once as a car left on the edge.
+
+    >>> left = {"car": 1, "truck": 0}
+    >>> take_counted(left, "truck"); left
+    {'car': 0, 'truck': 0}
+    >>> take_counted(left, "car"); left   # nothing left to take: counts never go negative
+    {'car': 0, 'truck': 0}
+    """
+    if left.get(cls, 0) > 0:
+        left[cls] -= 1
+        return
+    if cls not in VEHICLES:
+        return
+    other = next((c for c in left if c in VEHICLES and c != cls and left[c] > 0), None)
+    if other is not None:
+        left[other] -= 1
 
 
 def _key(a: int, b: int) -> tuple[int, int]:
