@@ -6,8 +6,11 @@ detector snapshots, answering ``?digest`` as they do), host 1 a planner of ``mop
 so host 0's veth bytes (rx + tx) over ``--seconds`` are the digest checks plus Zenoh's keep-alives; the same
 window with ``--check-interval 0`` (checks off) is the keep-alive baseline, and the difference is the checks.
 
-Usage (root, for ``ip netns``): ``python -m bench.bench_mesh_digest [--seconds 60] [--interval 5]``; prints one
-JSON line per setting.
+With ``--fleet`` host 1 also runs a fleet service (``--vehicles car1``) checking the same two digests at the same
+interval: the cost of a far planner and a far fleet together.
+
+Usage (root, for ``ip netns``): ``python -m bench.bench_mesh_digest [--seconds 60] [--interval 5] [--fleet]``;
+prints one JSON line per setting.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ def wait_ready(log: Path, timeout: float = 60.0) -> None:
         time.sleep(0.2)
 
 
-def measure(interval: float, seconds: float, logs: Path) -> dict:
+def measure(interval: float, seconds: float, logs: Path, fleet: bool = False) -> dict:
     """Host 0's link bytes per second over ``seconds`` with the far planner checking every ``interval`` s."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
     logs.mkdir(parents=True, exist_ok=True)
@@ -47,17 +50,22 @@ def measure(interval: float, seconds: float, logs: Path) -> dict:
             start(host.index, f"router{host.index}", mesh.router_argv(host, sys.executable, [CAR]))
         start(1, "planner", [sys.executable, "-m", "services.planner", "--connect", mesh.hosts[1].local_endpoint,
                              "--namespace", CAR, "--check-interval", str(interval)])
-        for name in ("router0", "router1", "planner"):
+        names = ["router0", "router1", "planner"]
+        if fleet:
+            start(1, "fleet", [sys.executable, "-m", "services.fleet", "--connect", mesh.hosts[1].local_endpoint,
+                               "--namespace", "mopp/fleet", "--vehicles", "car1", "--check-interval", str(interval)])
+            names.append("fleet")
+        for name in names:
             wait_ready(logs / f"{name}.log")
         start(0, "feed", [sys.executable, "-m", "mopp.mesh_probe", "feed", CAR, "--frames", "0"])
         time.sleep(10.0)  # the feed's map crossed, the first checks ran
         rx0, tx0 = mesh.link_bytes(0)
         time.sleep(seconds)
         rx1, tx1 = mesh.link_bytes(0)
-    planner_log = (logs / "planner.log").read_text(errors="replace")
-    return {"check_interval_s": interval, "seconds": seconds, "rx": rx1 - rx0, "tx": tx1 - tx0,
-            "bytes_per_s": round((rx1 - rx0 + tx1 - tx0) / seconds, 1),
-            "catch_ups_behind": planner_log.count("behind the peer")}
+    behind = sum((logs / f"{name}.log").read_text(errors="replace").count("behind the peer")
+                 for name in ("planner", "fleet") if (logs / f"{name}.log").exists())
+    return {"check_interval_s": interval, "fleet": fleet, "seconds": seconds, "rx": rx1 - rx0, "tx": tx1 - tx0,
+            "bytes_per_s": round((rx1 - rx0 + tx1 - tx0) / seconds, 1), "catch_ups_behind": behind}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,11 +73,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--interval", type=float, default=5.0, help="the planner's --check-interval")
     parser.add_argument("--logs", type=Path, default=Path("/tmp/mopp-bench-mesh-digest"))
+    parser.add_argument("--fleet", action="store_true", help="a far fleet service checking too")
     args = parser.parse_args(argv)
     if reason := why_no_netns():
         print(f"bench_mesh_digest: no network namespaces here: {reason}", file=sys.stderr)
         return 2
-    results = [measure(interval, args.seconds, args.logs / f"check-{interval:g}") for interval in (0.0, args.interval)]
+    results = [measure(interval, args.seconds, args.logs / f"check-{interval:g}", args.fleet)
+               for interval in (0.0, args.interval)]
     for result in results:
         print(json.dumps(result), flush=True)
     cost = results[1]["bytes_per_s"] - results[0]["bytes_per_s"]
