@@ -75,6 +75,16 @@ def keyframe_ate(graph: dict, truth: np.ndarray) -> tuple[float, dict[str, float
     return ate.rmse, {lb: float(np.sqrt((error[labels == lb] ** 2).mean())) for lb in sorted(set(labels))}
 
 
+def road_neighbours(places: dict) -> dict[int, set[int]]:
+    """Place id -> the places a driven (``road``) place edge joins it to, in the planner's place layer."""
+    road: dict[int, set[int]] = {}
+    for edge in places.get("edges", []):
+        if edge.get("kind") == "road":
+            road.setdefault(edge["a"], set()).add(edge["b"])
+            road.setdefault(edge["b"], set()).add(edge["a"])
+    return road
+
+
 def shared_streets(graph: dict, truth: np.ndarray, radius: float) -> tuple[int, int, int]:
     """Keyframes on a street another vehicle drove (truly within ``radius`` of one of its keyframes), and of
     them: those whose place holds another vehicle's keyframe too (``joined``), and those on one chain of places
@@ -94,11 +104,7 @@ def shared_streets(graph: dict, truth: np.ndarray, radius: float) -> tuple[int, 
     members: dict[int, set[str]] = {}
     for kf, pid in place_of.items():
         members.setdefault(pid, set()).add(str(label_of(kf)))
-    road: dict[int, set[int]] = {}
-    for edge in places.get("edges", []):
-        if edge.get("kind") == "road":
-            road.setdefault(edge["a"], set()).add(edge["b"])
-            road.setdefault(edge["b"], set()).add(edge["a"])
+    road = road_neighbours(places)
     ids = sorted(true_xz)
     xz = np.array([true_xz[i] for i in ids])
     labels = np.array([str(label_of(i)) for i in ids])
@@ -122,11 +128,7 @@ def single_vehicle_places(graph: dict, truth: np.ndarray, radius: float) -> list
     places = {p["id"]: p for p in (graph.get("places") or {}).get("nodes", [])}
     place_of = {m: pid for pid, p in places.items() for m in p["keyframes"]}
     vehicles = {pid: sorted({str(label_of(m)) for m in p["keyframes"]}) for pid, p in places.items()}
-    road: dict[int, set[int]] = {}
-    for edge in (graph.get("places") or {}).get("edges", []):
-        if edge.get("kind") == "road":
-            road.setdefault(edge["a"], set()).add(edge["b"])
-            road.setdefault(edge["b"], set()).add(edge["a"])
+    road = road_neighbours(graph.get("places") or {})
     ids = [i for i, n in nodes.items() if n["frame_index"] % FRAME_STRIDE < len(truth)]
     xz = {i: truth[nodes[i]["frame_index"] % FRAME_STRIDE][[0, 2], 3] for i in ids}
     lines = []
