@@ -21,6 +21,9 @@ DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 ENV_CONNECT = "MOPP_ZENOH_CONNECT"
 ENV_LISTEN = "MOPP_ZENOH_LISTEN"
 ENV_CONFIG = "ZENOH_CONFIG"
+# A mesh router waits this long (us) for room on a full link before it closes the link (Zenoh default 5 s): a far
+# router that vanished must not hold the vehicle's own traffic for seconds; the link is opened again when it is back.
+MESH_BLOCK_WAIT_US = 200_000
 
 
 @dataclass
@@ -71,6 +74,12 @@ class BusConfig:
             conf.insert_json5("transport/shared_memory/enabled", "false")
 
             conf.insert_json5("access_control", json.dumps(mesh_access_control(self.mesh_interfaces)))
+            # A mesh link whose far router vanished (link down, lease not yet expired) fills up; a message sent
+            # with congestion control "block" (keyframes, descriptors) then waits for room, and the router stops
+            # forwarding the vehicle's own traffic meanwhile: Zenoh's default 5 s wait held the vehicle's SLAM
+            # and detector ~10 s of a 30 s outage (docs/mesh.md, "A mesh link never stalls the vehicle").
+            conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                              json.dumps(MESH_BLOCK_WAIT_US))
         return conf
 
     def describe(self) -> str:

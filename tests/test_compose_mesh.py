@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from shared.config import MESH_BLOCK_WAIT_US
 from shared.mesh_policy import mesh_access_control
 from tests.test_compose import COMPOSE_DIR, compose_binary
 
@@ -57,6 +58,8 @@ def test_the_mesh_router_configuration_file_holds_the_same_rules_as_the_flag():
     assert conf.get_json("scouting/gossip/enabled") == "false"
     assert conf.get_json("scouting/multicast/enabled") == "false"
     assert conf.get_json("transport/shared_memory/enabled") == "false"
+    assert conf.get_json("transport/link/tx/queue/congestion_control/block/wait_before_close") == str(
+        MESH_BLOCK_WAIT_US)
     acl = json.loads(conf.get_json("access_control"))
     expected = mesh_access_control(["eth0"])
     assert acl["enabled"] and acl["default_permission"] == expected["default_permission"]

@@ -22,6 +22,8 @@ def test_a_mesh_router_links_only_to_the_given_routers_and_keeps_camera_keys_off
     assert conf.get_json("scouting/gossip/enabled") == "false"
     assert conf.get_json("scouting/multicast/enabled") == "false"
     assert conf.get_json("transport/shared_memory/enabled") == "false"  # all of it goes over the links
+    # a vanished far router holds nothing for long: a blocked mesh link is closed after 200 ms, not Zenoh's 5 s
+    assert conf.get_json("transport/link/tx/queue/congestion_control/block/wait_before_close") == "200000"
     acl = json.loads(conf.get_json("access_control"))
     assert acl["enabled"] and acl["default_permission"] == "allow"
     assert acl["subjects"][0]["interfaces"] == ["eth0"]
