@@ -29,6 +29,7 @@ import os
 import platform
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +86,50 @@ def road_neighbours(places: dict) -> dict[int, set[int]]:
     return road
 
 
+@dataclass(frozen=True)
+class SharedKeyframe:
+    """A keyframe on a street another vehicle drove: its vehicle, frame, place, and the vehicles of that place
+    and of each of the place's road neighbours."""
+
+    label: str
+    frame: int
+    place: int | None
+    place_vehicles: frozenset[str]
+    neighbour_vehicles: dict[int, frozenset[str]]
+
+    @property
+    def joined(self) -> bool:
+        return len(self.place_vehicles) > 1
+
+    @property
+    def chained(self) -> bool:
+        return self.joined or any(v - {self.label} for v in self.neighbour_vehicles.values())
+
+
+def shared_keyframes(graph: dict, truth: np.ndarray, radius: float) -> list[SharedKeyframe]:
+    """The keyframes that stand (truly) within ``radius`` of another vehicle's keyframe, in id order."""
+    nodes = [n for n in graph["nodes"] if n["frame_index"] % FRAME_STRIDE < len(truth)]
+    nodes.sort(key=lambda n: n["id"])
+    places = graph.get("places") or {}
+    place_of = {member: place["id"] for place in places.get("nodes", []) for member in place.get("keyframes", [])}
+    vehicles: dict[int, set[str]] = {}
+    for kf, pid in place_of.items():
+        vehicles.setdefault(pid, set()).add(str(label_of(kf)))
+    road = road_neighbours(places)
+    xz = np.array([truth[n["frame_index"] % FRAME_STRIDE][[0, 2], 3] for n in nodes]).reshape(-1, 2)
+    labels = np.array([str(label_of(n["id"])) for n in nodes])
+    out = []
+    for k, node in enumerate(nodes):
+        others = labels != labels[k]
+        if not (others.any() and np.linalg.norm(xz[others] - xz[k], axis=1).min() <= radius):
+            continue
+        pid = place_of.get(node["id"])
+        out.append(SharedKeyframe(labels[k], node["frame_index"] % FRAME_STRIDE, pid,
+                                  frozenset(vehicles.get(pid, ())),
+                                  {n: frozenset(vehicles.get(n, ())) for n in sorted(road.get(pid, ()))}))
+    return out
+
+
 def shared_streets(graph: dict, truth: np.ndarray, radius: float) -> tuple[int, int, int]:
     """Keyframes on a street another vehicle drove (truly within ``radius`` of one of its keyframes), and of
     them: those whose place holds another vehicle's keyframe too (``joined``), and those on one chain of places
@@ -96,60 +141,27 @@ def shared_streets(graph: dict, truth: np.ndarray, radius: float) -> tuple[int, 
     chains, one per vehicle (the failure the target is about), fail both counts: their road neighbours are
     their own vehicle's places.
     """
-    nodes = {n["id"]: n for n in graph["nodes"]}
-    true_xz = {i: truth[n["frame_index"] % FRAME_STRIDE][[0, 2], 3] for i, n in nodes.items()
-               if n["frame_index"] % FRAME_STRIDE < len(truth)}
-    places = graph.get("places") or {}
-    place_of = {member: place["id"] for place in places.get("nodes", []) for member in place.get("keyframes", [])}
-    members: dict[int, set[str]] = {}
-    for kf, pid in place_of.items():
-        members.setdefault(pid, set()).add(str(label_of(kf)))
-    road = road_neighbours(places)
-    ids = sorted(true_xz)
-    xz = np.array([true_xz[i] for i in ids])
-    labels = np.array([str(label_of(i)) for i in ids])
-    shared = joined = chained = 0
-    for k, i in enumerate(ids):
-        others = labels != labels[k]
-        if not (others.any() and np.linalg.norm(xz[others] - xz[k], axis=1).min() <= radius):
-            continue
-        shared += 1
-        pid = place_of.get(i)
-        own = members.get(pid, set())
-        joined += len(own) > 1
-        chained += len(own) > 1 or any(members.get(n, set()) - {labels[k]} for n in road.get(pid, ()))
-    return shared, joined, chained
+    found = shared_keyframes(graph, truth, radius)
+    return len(found), sum(k.joined for k in found), sum(k.chained for k in found)
 
 
-def single_vehicle_places(graph: dict, truth: np.ndarray, radius: float) -> list[str]:
+def single_vehicle_places(found: list[SharedKeyframe]) -> list[str]:
     """The shared-street keyframes whose place holds only their own vehicle, each with its place's road
     neighbours' vehicles (what ``chained`` looks at), for reading one by one."""
-    nodes = {n["id"]: n for n in graph["nodes"]}
-    places = {p["id"]: p for p in (graph.get("places") or {}).get("nodes", [])}
-    place_of = {m: pid for pid, p in places.items() for m in p["keyframes"]}
-    vehicles = {pid: sorted({str(label_of(m)) for m in p["keyframes"]}) for pid, p in places.items()}
-    road = road_neighbours(graph.get("places") or {})
-    ids = [i for i, n in nodes.items() if n["frame_index"] % FRAME_STRIDE < len(truth)]
-    xz = {i: truth[nodes[i]["frame_index"] % FRAME_STRIDE][[0, 2], 3] for i in ids}
-    lines = []
-    for i in sorted(ids):
-        near = [j for j in ids if label_of(j) != label_of(i) and np.linalg.norm(xz[j] - xz[i]) <= radius]
-        pid = place_of.get(i)
-        if near and len(vehicles.get(pid, [])) == 1:
-            lines.append(f"- {label_of(i)} frame {nodes[i]['frame_index'] % FRAME_STRIDE}: place {pid} "
-                         f"(vehicles {vehicles.get(pid)}), road neighbours "
-                         + ", ".join(f"{n} {vehicles.get(n)}" for n in sorted(road.get(pid, ()))))
-    return lines
+    return [f"- {k.label} frame {k.frame}: place {k.place} (vehicles {sorted(k.place_vehicles)}), road neighbours "
+            + ", ".join(f"{n} {sorted(v)}" for n, v in k.neighbour_vehicles.items())
+            for k in found if len(k.place_vehicles) == 1]
 
 
 def evaluate_saved(graph_file: Path, truth_file: Path, radius: float) -> int:
     """``--evaluate-graph``: the shared-street figures of a saved merged map (no run)."""
     graph = json.loads(graph_file.read_text())
     truth = np.loadtxt(truth_file).reshape(-1, 3, 4)
-    shared, joined, chained = shared_streets(graph, truth, radius)
-    print(f"{graph_file}: {len(graph['nodes'])} keyframes; on shared streets {shared}: on one chain of places "
-          f"with the other vehicle {chained}, in a place holding another vehicle's keyframe {joined}")
-    print("\n".join(single_vehicle_places(graph, truth, radius)))
+    found = shared_keyframes(graph, truth, radius)
+    print(f"{graph_file}: {len(graph['nodes'])} keyframes; on shared streets {len(found)}: on one chain of places "
+          f"with the other vehicle {sum(k.chained for k in found)}, in a place holding another vehicle's keyframe "
+          f"{sum(k.joined for k in found)}")
+    print("\n".join(single_vehicle_places(found)))
     return 0
 
 

@@ -66,8 +66,7 @@ class Run:
         self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self, host: int, name: str, argv: list[str]) -> subprocess.Popen:
-        log = open(self.logs / f"{name}.log", "w")  # noqa: SIM115 (kept by the process)
-        process = self.mesh.popen(host, argv, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        process = self.mesh.popen_logged(host, argv, self.logs / f"{name}.log", self.env)
         self.procs[name] = process
         return process
 

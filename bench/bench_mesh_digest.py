@@ -43,8 +43,7 @@ def measure(interval: float, seconds: float, logs: Path, fleet: bool = False) ->
     logs.mkdir(parents=True, exist_ok=True)
     with Mesh(2) as mesh:
         def start(host: int, name: str, argv: list[str]) -> subprocess.Popen:
-            log = open(logs / f"{name}.log", "w")  # noqa: SIM115 (kept by the process)
-            return mesh.popen(host, argv, env=env, stdout=log, stderr=subprocess.STDOUT)
+            return mesh.popen_logged(host, argv, logs / f"{name}.log", env)
 
         for host in mesh.hosts:
             start(host.index, f"router{host.index}", mesh.router_argv(host, sys.executable, [CAR]))

@@ -44,8 +44,7 @@ class FleetMesh:
         self.spaces = [vehicle_namespace(v) for v in VEHICLES] + [fleet_namespace()]
 
     def start(self, host: int, name: str, argv: list[str]) -> subprocess.Popen:
-        log = open(self.logs / f"{name}.log", "w")  # noqa: SIM115 (kept by the process)
-        self.procs[name] = self.mesh.popen(host, argv, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        self.procs[name] = self.mesh.popen_logged(host, argv, self.logs / f"{name}.log", self.env)
         return self.procs[name]
 
     def service(self, host: int, name: str, module: str, namespace: str, *extra: str) -> subprocess.Popen:

@@ -23,8 +23,9 @@ import shutil
 import signal
 import subprocess
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 MESH_PORT = 7447  # each host's router listens here on its own address (and on loopback for its services)
 HOST_IFACE = "eth0"  # the host's end of its link to the switch, inside the host namespace
@@ -184,6 +185,12 @@ class Mesh:
         process = subprocess.Popen(["ip", "netns", "exec", host.netns, *argv], **kwargs)
         host.processes.append(process)
         return process
+
+    def popen_logged(self, host: Host | int, argv: Sequence[str], log: Path, env: Mapping[str, str] | None = None
+                     ) -> subprocess.Popen:
+        """:meth:`popen` with stdout and stderr written to the file ``log`` (the tests' and benches' services)."""
+        with open(log, "w") as out:  # the child keeps its own descriptor
+            return self.popen(host, argv, env=env, stdout=out, stderr=subprocess.STDOUT)
 
     def run(self, host: Host | int, argv: Sequence[str], timeout: float = 20.0) -> subprocess.CompletedProcess:
         host = self.hosts[host] if isinstance(host, int) else host

@@ -202,7 +202,7 @@ def test_a_copy_left_behind_without_any_liveliness_change_is_caught_up_by_the_di
     asyncio.run(asyncio.wait_for(scenario(), 30))
 
 
-def test_a_digest_check_with_an_action_runs_that_action_when_behind(router):
+def test_a_digest_check_runs_its_catch_up_when_behind(router):
     """The fleet's check: behind a vehicle's digest, it runs its own whole catch-up (graph, place pages, counts)
     instead of the one snapshot query; level with the peer, it runs nothing."""
     from shared.runtime.catch_up import DigestCheck, answer_snapshot
@@ -219,8 +219,7 @@ def test_a_digest_check_with_an_action_runs_that_action_when_behind(router):
             ran.append(len(snapshot.keyframes))
             held.update(range(len(snapshot.keyframes)))
 
-        item = CatchUp(keys.SLAM_GRAPH, GraphSnapshot, handler=lambda _m: None, have=lambda: {"keyframe": len(held)})
-        check = DigestCheck(ctx, item, action=whole_catch_up)
+        check = DigestCheck(ctx, keys.SLAM_GRAPH, lambda: {"keyframe": len(held)}, whole_catch_up)
         for _ in range(50):  # the router knows the queryable
             if await check.digest() is not None:
                 break

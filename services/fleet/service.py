@@ -50,10 +50,6 @@ from shared.runtime.catch_up import DigestCheck, catch_up_answered
 VERIFY_TIMEOUT_S = 5.0
 
 
-def ignore(_message: object) -> None:
-    """The handler of a digest-check item: its catch-up is the fleet's own (``catch_up_with``), never this."""
-
-
 def root_of(namespace: str) -> str:
     """The namespace the vehicles live under: ``mopp`` for the fleet's ``mopp/fleet`` (or a plain ``mopp``)."""
     parts = namespace.split("/")
@@ -111,32 +107,41 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
 
     def check_digests(name: str, keys: KeySpace) -> None:
         """Every ``--check-interval`` compare what the fleet holds of ``name`` with its SLAM's and detector's
-        digests, and run the whole catch-up (graph, place descriptors, counts) when it stays behind: on a mesh a
+        digests, and catch up what stays behind (the graph with its place descriptors, or the counts): on a mesh a
         link can come back without any liveliness event (docs/mesh.md), and the fleet is as far from a vehicle
         as a far planner is."""
         if ctx.args.check_interval <= 0:
             return
-        again = functools.partial(catch_up_with, name, keys)
-        for key, cls, have in ((keys.slam_graph, GraphSnapshot, functools.partial(state.vehicle_graph_digest, name)),
-                               (keys.detector_counts, CountsSnapshot,
-                                functools.partial(state.vehicle_counts_digest, name))):
-            item = CatchUp(key, cls, handler=ignore, have=have, check_s=ctx.args.check_interval)
-            ctx.spawn(DigestCheck(ctx, item, action=again).run(), f"check {key}")
+        for key, have, again in (
+                (keys.slam_graph, state.vehicle_graph_digest, catch_up_graph),
+                (keys.detector_counts, state.vehicle_counts_digest, catch_up_counts)):
+            check = DigestCheck(ctx, key, functools.partial(have, name), functools.partial(again, name, keys),
+                                ctx.args.check_interval)
+            ctx.spawn(check.run(), f"check {key}")
 
     def listen_to(name: str, keys: KeySpace) -> None:
-        on = {"keyframe": functools.partial(state.on_keyframe, name), "loop": functools.partial(state.on_loop, name),
-              "poses": functools.partial(state.on_poses, name), "counts": functools.partial(state.on_counts, name)}
+        on = {kind: handler for kind, (_cls, handler) in items_of(name).items()}
         for listen in (Listen(keys.slam_keyframe, KeyframeEvent, on["keyframe"]),
                        Listen(keys.slam_loop, LoopEvent, on["loop"]), Listen(keys.slam_poses, PosesEvent, on["poses"]),
                        Listen(keys.detector_edge_pattern, EdgeCounts, on["counts"]),
                        Listen(keys.slam_descriptor, PlaceDescriptor, functools.partial(on_descriptor, name))):
             ctx.listen(listen)
 
+    def items_of(name: str) -> dict:
+        """The snapshot item kinds of vehicle ``name`` and the fleet's handlers for them."""
+        return {"keyframe": (KeyframeEvent, functools.partial(state.on_keyframe, name)),
+                "loop": (LoopEvent, functools.partial(state.on_loop, name)),
+                "poses": (PosesEvent, functools.partial(state.on_poses, name)),
+                "counts": (EdgeCounts, functools.partial(state.on_counts, name))}
+
     async def catch_up_with(name: str, keys: KeySpace, returned: bool = False) -> None:
-        on = {"keyframe": functools.partial(state.on_keyframe, name), "loop": functools.partial(state.on_loop, name),
-              "poses": functools.partial(state.on_poses, name), "counts": functools.partial(state.on_counts, name)}
-        items = {"keyframe": (KeyframeEvent, on["keyframe"]), "loop": (LoopEvent, on["loop"]),
-                 "poses": (PosesEvent, on["poses"]), "counts": (EdgeCounts, on["counts"])}
+        await catch_up_graph(name, keys, returned)
+        await catch_up_counts(name, keys, returned)
+
+    async def catch_up_graph(name: str, keys: KeySpace, returned: bool = False) -> None:
+        """Vehicle ``name``'s graph, then its place descriptors page by page (a keyframe lost on the way took its
+        descriptor with it)."""
+        items = items_of(name)
         query = catch_up_answered if returned else catch_up
         await query(ctx, CatchUp(keys.slam_graph, GraphSnapshot, items=items, peers=("slam",)))
         # Places after the graph (a loop they verify names keyframes already held), page by page.
@@ -151,7 +156,10 @@ async def build(ctx: ServiceContext) -> ServiceSpec:
         while after != seen[-1]:
             after = seen[-1]
             await catch_up(ctx, CatchUp(f"{keys.slam_places}?after={after}", PlacesSnapshot, items=pages))
-        await query(ctx, CatchUp(keys.detector_counts, CountsSnapshot, items=items, peers=("detector",)))
+
+    async def catch_up_counts(name: str, keys: KeySpace, returned: bool = False) -> None:
+        query = catch_up_answered if returned else catch_up
+        await query(ctx, CatchUp(keys.detector_counts, CountsSnapshot, items=items_of(name), peers=("detector",)))
 
     async def discover() -> None:
         for name in ctx.args.vehicles:

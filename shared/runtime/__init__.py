@@ -50,8 +50,7 @@ __all__ = [
     "CONTROL", "ENV_NAMESPACE", "ENV_STATE_DIR", "Applied", "Build", "CatchUp", "EndGuard", "EndOfStream",
     "FrameRecord", "Handler", "Items", "Listen", "Outbox", "Publish", "ServiceConfigError", "ServiceContext",
     "ServiceSpec", "Stats", "Stream", "add_runtime_arguments", "add_state_argument", "answer_snapshot", "apply_items",
-    "catch_up",
-    "every", "execute", "keyspace_of", "live_twin", "on_peer_return", "open_store", "open_tool_bus",
+    "catch_up", "every", "execute", "keyspace_of", "live_twin", "on_peer_return", "open_store", "open_tool_bus",
     "read_frame_journal", "recover_store", "run_async", "run_service", "stop_on_signals", "to_intervals",
     "twin_refusal",
 ]

@@ -168,20 +168,20 @@ class DigestCheck:
     is always in flight). A gap that one catch-up did not close (a peer item this service refuses, say) is
     allowed from then on, so it cannot cost a snapshot every period.
 
-    ``action``, when given, is run instead of the plain catch-up of ``item``: a service whose catch-up is more
-    than one query (the fleet reads a vehicle's graph, then its place descriptors page by page, then its counts).
+    ``key`` is the snapshot key, ``have()`` what this service holds of it by kind, and ``catch_up()`` what to run
+    when behind: the plain query of a :class:`CatchUp` (:func:`watch_and_catch_up`), or a service's own when its
+    catch-up is more than one query (the fleet reads a vehicle's graph, then its place descriptors page by page).
     """
 
-    def __init__(self, ctx: ServiceContext, item: CatchUp,
-                 action: Callable[[], Awaitable[object]] | None = None) -> None:
-        assert item.have is not None
-        self.ctx, self.item, self.have = ctx, item, item.have
-        self.action = action
+    def __init__(self, ctx: ServiceContext, key: str, have: Callable[[], Mapping[str, int]],
+                 catch_up: Callable[[], Awaitable[object]], check_s: float = 5.0, timeout: float = 3.0) -> None:
+        self.ctx, self.key, self.have, self.catch_up = ctx, key, have, catch_up
+        self.check_s, self.timeout = check_s, timeout
         self.previous: Digest | None = None
         self.allowed: Digest = {}
 
     async def digest(self) -> Digest | None:
-        for reply in await self.ctx.bus.get(digest_selector(self.item.key), timeout=self.item.timeout):
+        for reply in await self.ctx.bus.get(digest_selector(self.key), timeout=self.timeout):
             if reply.ok and (digest := parse_digest(reply.payload)) is not None:
                 return digest
         return None
@@ -196,11 +196,8 @@ class DigestCheck:
         if not short:
             return False
         self.ctx.stats.count("catch_ups_behind")
-        self.ctx.log.warning("behind the peer, catching up", extra=fields(key=self.item.key, short=short))
-        if self.action is not None:
-            await self.action()
-        else:
-            await catch_up(self.ctx, self.item)
+        self.ctx.log.warning("behind the peer, catching up", extra=fields(key=self.key, short=short))
+        await self.catch_up()
         # what is still missing of that digest after a whole snapshot was applied is not a lost message
         still = shortfall(self.have(), previous, self.allowed)
         for kind, n in still.items():
@@ -209,12 +206,12 @@ class DigestCheck:
 
     async def run(self) -> None:
         while True:
-            await asyncio.sleep(self.item.check_s)
+            await asyncio.sleep(self.check_s)
             try:
                 await self.once()
             except Exception as exc:  # a check is a safety net: one that failed must not stop the service
                 self.ctx.stats.count("handler_errors")
-                self.ctx.log.error("digest check failed", extra=fields(key=self.item.key, error=repr(exc)))
+                self.ctx.log.error("digest check failed", extra=fields(key=self.key, error=repr(exc)))
 
 
 def watch_and_catch_up(ctx: ServiceContext, item: CatchUp) -> None:
@@ -228,4 +225,5 @@ def watch_and_catch_up(ctx: ServiceContext, item: CatchUp) -> None:
     if item.peers:
         on_peer_return(ctx, item.peers, again)
     if item.have is not None and item.check_s > 0:
-        ctx.spawn(DigestCheck(ctx, item).run(), f"check {item.key}")
+        check = DigestCheck(ctx, item.key, item.have, lambda: catch_up(ctx, item), item.check_s, item.timeout)
+        ctx.spawn(check.run(), f"check {item.key}")

@@ -58,8 +58,7 @@ def mesh(tmp_path_factory):
         mesh.env, mesh.logs = env, logs
 
         def start(host: int, name: str, argv: list[str]) -> subprocess.Popen:
-            log = open(logs / f"{name}.log", "w")  # noqa: SIM115 (kept by the process)
-            return mesh.popen(host, argv, env=env, stdout=log, stderr=subprocess.STDOUT)
+            return mesh.popen_logged(host, argv, logs / f"{name}.log", env)
 
         def planner(host: int, namespace: str, name: str, *extra: str) -> subprocess.Popen:
             process = start(host, name, [sys.executable, "-m", "services.planner", "--connect",
@@ -171,8 +170,7 @@ def test_a_link_back_whose_catch_up_goes_unanswered_still_ends_with_the_vehicles
         mesh.env = env
 
         def start(host: int, name: str, argv: list[str]) -> subprocess.Popen:
-            log = open(tmp_path / f"{name}.log", "w")  # noqa: SIM115 (kept by the process)
-            return mesh.popen(host, argv, env=env, stdout=log, stderr=subprocess.STDOUT)
+            return mesh.popen_logged(host, argv, tmp_path / f"{name}.log", env)
 
         for host in mesh.hosts:
             start(host.index, f"router{host.index}", mesh.router_argv(host, sys.executable, [CAR1]))
